@@ -1,0 +1,77 @@
+"""The single entry point ``acr``; subcommand groups live in daemon/commands/.
+
+Each command module exposes ``register(subparsers)`` and sets ``func(args) -> int`` on its
+parsers. Errors that users can cause are turned into one line on stderr and exit code 2 here,
+in one place; anything else is a bug and is logged with its traceback at debug level only.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# Order is the order of ``acr --help``.
+COMMAND_MODULES = (
+    "daemon.commands.estimate",   # acr estimate pose
+    "daemon.commands.sim",        # acr sim run
+    "daemon.commands.service",    # acr daemon / status / inspect / reference / sites / history / abort / demo
+)
+
+EXIT_USER_ERROR = 2
+EXIT_INTERNAL_ERROR = 3
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="acr", description="i2ACR camera relocalization controller")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:      # group not installed in this build
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    from drivers.errors import DriverError
+    from estimation.errors import EstimationError
+
+    types: list[type[BaseException]] = [EstimationError, DriverError]
+    try:
+        from daemon.errors import DaemonError
+
+        types.append(DaemonError)
+    except ModuleNotFoundError:
+        pass
+    return tuple(types)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return EXIT_USER_ERROR
+    try:
+        return int(args.func(args) or 0)
+    except _user_error_types() as exc:
+        print(f"acr: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("acr: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug: one line for the user, the traceback for the maintainer
+        logging.getLogger("acr").debug("internal error", exc_info=True)
+        print(f"acr: internal error: {type(exc).__name__}: {exc} (run with -vv for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

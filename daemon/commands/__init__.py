@@ -1,0 +1,1 @@
+"""One module per ``acr`` subcommand group; each exposes ``register(subparsers)``."""

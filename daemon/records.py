@@ -1,0 +1,138 @@
+"""Value types of the inspection procedure, persisted by the reference store.
+
+Frames: ``T_ee_new`` is a commanded end-effector motion (new ee pose in the current ee frame).
+Units: metres and radians inside; millimetres and degrees appear only in ``summary()`` and JSON
+fields whose names carry the unit (``_mm``, ``_deg``, ``_px``, ``_s``).
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimation.camera_model import Intrinsics
+from estimation.geometry import Pose
+from estimation.types import Features, PlaneSegmentation
+
+
+@dataclass(frozen=True)
+class SparseDepth:
+    """Metric depth (metres, along the optical axis) at reference keypoints.
+
+    ``idx``: indices into the reference Features; ``depth``: (P,) metres. Source says how it
+    was obtained ("ref-aux" from the reference's own aux pair, or "init" by the paper's route).
+    """
+
+    idx: np.ndarray
+    depth: np.ndarray
+    source: str
+
+
+@dataclass(frozen=True)
+class ReferenceData:
+    """Everything an inspection needs from a reference capture of one site."""
+
+    site: str
+    image: np.ndarray                 # full resolution, uint8, lossless
+    aux_image: np.ndarray             # same light, after a known stage translation
+    aux_translation_ee: np.ndarray    # (3,) metres: the known stage translation, ee frame
+    intrinsics: Intrinsics
+    axis_positions: dict[str, float]  # SI units, at the reference image
+    features: Features
+    aux_features: Features
+    planes: PlaneSegmentation | None = None
+    depth: SparseDepth | None = None
+    meta: dict = field(default_factory=dict)   # time, software version, operator note, light...
+
+
+class Outcome(enum.Enum):
+    CONVERGED = "converged"
+    NOT_CONVERGED = "not_converged"   # iteration cap reached
+    DIVERGED = "diverged"             # divergence guard tripped
+    ABORTED = "aborted"               # operator abort, shutdown or crash recovery
+    FAILED = "failed"                 # an error (estimation, device) ended it
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One ACR iteration: what was seen, estimated, commanded and measured."""
+
+    index: int
+    R_cur_ref: np.ndarray
+    t_cur_ref: np.ndarray          # unit direction (or zeros)
+    scale_m: float                 # S_i (metres); nan for policies that guess it
+    n_matches: int
+    planes: int
+    commanded: Pose | None         # T_ee_new sent to the rig; None on the stopping iteration
+    axis_positions: dict[str, float]
+    afd_px: float
+    compute_seconds: float
+    motion_seconds: float
+    true_error_mm: float | None = None     # twin only: remaining camera position error
+    true_error_deg: float | None = None    # twin only: remaining camera rotation error
+    note: str = ""
+
+    def to_json(self) -> dict:
+        d = {
+            "iteration": self.index,
+            "R": np.asarray(self.R_cur_ref).tolist(),
+            "t": np.asarray(self.t_cur_ref).tolist(),
+            "S_m": None if not np.isfinite(self.scale_m) else float(self.scale_m),
+            "n_matches": int(self.n_matches),
+            "planes": int(self.planes),
+            "commanded": None if self.commanded is None else self.commanded.to_dict(),
+            "axis_positions": {k: float(v) for k, v in self.axis_positions.items()},
+            "afd_px": float(self.afd_px),
+            "compute_seconds": float(self.compute_seconds),
+            "motion_seconds": float(self.motion_seconds),
+            "note": self.note,
+        }
+        if self.true_error_mm is not None:
+            d["true_error_mm"] = float(self.true_error_mm)
+            d["true_error_deg"] = float(self.true_error_deg)
+        return d
+
+
+@dataclass(frozen=True)
+class InspectionResult:
+    site: str
+    method: str
+    outcome: Outcome
+    reason: str
+    iterations: int
+    afd_px: float
+    per_iteration: tuple[IterationRecord, ...]
+    final_axis_positions: dict[str, float]
+    final_image: np.ndarray | None
+    sim_seconds: float             # rig time (simulated on the twin)
+    compute_seconds: float
+    wall_seconds: float
+    started: float                 # unix time
+    final_error_mm: float | None = None    # twin only
+    final_error_deg: float | None = None   # twin only
+    recording: str = ""
+
+    @property
+    def converged(self) -> bool:
+        return self.outcome is Outcome.CONVERGED
+
+    def to_json(self) -> dict:
+        return {
+            "site": self.site,
+            "method": self.method,
+            "outcome": self.outcome.value,
+            "converged": self.converged,
+            "reason": self.reason,
+            "iterations": self.iterations,
+            "afd_px": float(self.afd_px),
+            "final_error_mm": self.final_error_mm,
+            "final_error_deg": self.final_error_deg,
+            "sim_seconds": float(self.sim_seconds),
+            "compute_seconds": float(self.compute_seconds),
+            "wall_seconds": float(self.wall_seconds),
+            "started": self.started,
+            "final_axis_positions": {k: float(v) for k, v in self.final_axis_positions.items()},
+            "recording": self.recording,
+            "per_iteration": [r.to_json() for r in self.per_iteration],
+        }

@@ -1,0 +1,94 @@
+"""The rig interface that the inspection procedure drives (daemon/inspection.py).
+
+Implemented by the pure twin (drivers/sim/twin_rig.py), and by ``AxesRig`` (drivers/axes_rig.py)
+over real or emulated axis drivers and a camera. Frames:
+- ``base``: the fixed rig base; ``ee``: the end effector (the hand); ``cam``: the camera.
+- A motion request is ``T_ee_new``, the desired new end-effector pose expressed in the current
+  end-effector frame (X_ee_cur = R X_ee_new + t). With the hand-eye taken as identity the
+  i2ACR step is T_ee_new = T_cur_ref (the estimated relative camera pose).
+"""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimation.geometry import Pose
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One captured image. ``image``: HxW (grey) or HxWx3 (BGR) uint8 at full resolution."""
+
+    image: np.ndarray
+    timestamp: float                  # trigger time, seconds (board clock or sim clock)
+    sequence: int                     # trigger sequence number
+    exposure_s: float = 0.0
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class MoveReport:
+    """What a commanded end-effector motion did."""
+
+    target_positions: dict[str, float]     # per axis, SI (m / rad)
+    reached_positions: dict[str, float]    # per axis, SI, measured after settling
+    seconds: float                         # motion time (simulated on the twin, wall otherwise)
+    unexecuted: Pose | None = None         # part of T_ee_new the axes cannot produce (None = all done)
+
+
+class Rig(abc.ABC):
+    """A camera on a motion stage. One owner (the daemon's main loop) calls these methods."""
+
+    @abc.abstractmethod
+    def capture(self, timeout: float = 10.0) -> Frame:
+        """Trigger and return a fresh frame; CaptureError if none arrives in time."""
+
+    @abc.abstractmethod
+    def move_relative(self, T_ee_new: Pose, timeout: float = 60.0) -> MoveReport:
+        """Move the end effector to T_ee_new (new ee pose in the current ee frame).
+
+        Every axis target is checked against its travel limits before anything moves
+        (LimitError). Blocks until all axes are in position or raises MotionTimeout.
+        """
+
+    @abc.abstractmethod
+    def move_axes(self, positions: dict[str, float], timeout: float = 60.0) -> MoveReport:
+        """Move the named axes to absolute positions (SI), limits checked first."""
+
+    @abc.abstractmethod
+    def axis_positions(self) -> dict[str, float]:
+        """Measured positions per axis, SI units."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Stop all motion now (safe to call from the shutdown path, never raises)."""
+
+    @property
+    @abc.abstractmethod
+    def intrinsics(self):
+        """estimation.camera_model.Intrinsics of the camera at full resolution."""
+
+    def elapsed_seconds(self) -> float:
+        """Rig time consumed so far (simulated on the twin: motion + capture). Wall rigs: 0."""
+        return 0.0
+
+    @abc.abstractmethod
+    def _shutdown(self) -> None: ...
+
+    def shutdown(self) -> None:
+        """Idempotent: stops motion and releases devices."""
+        if getattr(self, "_rig_shut_down", False):
+            return
+        self._rig_shut_down = True
+        try:
+            self.stop()
+        finally:
+            self._shutdown()
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
