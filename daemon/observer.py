@@ -1,0 +1,76 @@
+"""What the inspection procedure reports while it runs (the recorder, progress output and the
+state machine listen). The procedure calls these on its own thread; implementations must be
+quick and must not raise (a failing observer is logged and ignored by ``ObserverGroup``)."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from drivers.rig import Frame
+from estimation.types import RelativePose, View
+
+from .records import InspectionResult, IterationRecord, ReferenceData, SparseDepth
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class IterationContext:
+    """Everything one iteration saw, for the recorder: views carry images, features, planes."""
+
+    record: IterationRecord
+    reference: ReferenceData
+    cur_view: View
+    estimate: RelativePose | None
+    depth: SparseDepth | None
+
+
+class InspectionObserver:
+    """Base observer: every hook is a no-op; override what you need."""
+
+    def on_phase(self, phase: str, detail: str = "") -> None:
+        """Phase names: 'approach', 'initialization', 'iterating', 'final capture', 'reference'."""
+
+    def on_frame(self, role: str, frame: Frame) -> None:
+        """role: 'reference', 'reference-aux', 'initial', 'init', 'iteration', 'final'."""
+
+    def on_reference(self, reference: ReferenceData) -> None: ...
+
+    def on_iteration(self, ctx: IterationContext) -> None: ...
+
+    def on_result(self, result: InspectionResult) -> None: ...
+
+    def should_abort(self) -> bool:
+        return False
+
+
+class ObserverGroup(InspectionObserver):
+    """Fans out to several observers; one failing observer never stops the others."""
+
+    def __init__(self, *observers: InspectionObserver) -> None:
+        self.observers = [o for o in observers if o is not None]
+
+    def _each(self, name: str, *args) -> None:
+        for o in self.observers:
+            try:
+                getattr(o, name)(*args)
+            except Exception:  # an observer must never break an inspection
+                log.exception("observer %s.%s failed", type(o).__name__, name)
+
+    def on_phase(self, phase: str, detail: str = "") -> None:
+        self._each("on_phase", phase, detail)
+
+    def on_frame(self, role: str, frame: Frame) -> None:
+        self._each("on_frame", role, frame)
+
+    def on_reference(self, reference: ReferenceData) -> None:
+        self._each("on_reference", reference)
+
+    def on_iteration(self, ctx: IterationContext) -> None:
+        self._each("on_iteration", ctx)
+
+    def on_result(self, result: InspectionResult) -> None:
+        self._each("on_result", result)
+
+    def should_abort(self) -> bool:
+        return any(o.should_abort() for o in self.observers)
