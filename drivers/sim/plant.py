@@ -1,0 +1,153 @@
+"""One simulated axis mechanism (the 'plant'): trapezoidal point-to-point motion in SI units.
+
+Shared by the pure twin (driven by a simulated clock) and by the device emulators (driven by
+``time.monotonic``): the emulators speak the wire protocol, the plant decides where the axis
+physically is. Thread-safe: emulator threads command it while renderer threads read it.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+
+@dataclass(frozen=True)
+class PlantLimits:
+    """Physical limits of the mechanism (SI: m, m/s, m/s^2 or rad, rad/s, rad/s^2)."""
+
+    max_speed: float
+    max_accel: float
+    settle_s: float = 0.0     # time after the profile ends before the axis is 'in position'
+
+
+@dataclass(frozen=True)
+class _Segment:
+    start: float
+    target: float
+    t0: float
+    speed: float
+    accel: float
+    duration: float           # profile duration, excluding settle
+
+
+def trapezoid_duration(distance: float, speed: float, accel: float) -> float:
+    """Time of a rest-to-rest trapezoidal (or triangular) profile over ``distance``."""
+    d = abs(distance)
+    if d == 0.0:
+        return 0.0
+    t_acc = speed / accel
+    d_acc = 0.5 * accel * t_acc * t_acc
+    if 2.0 * d_acc >= d:                       # triangular: never reaches cruise speed
+        return 2.0 * math.sqrt(d / accel)
+    return 2.0 * t_acc + (d - 2.0 * d_acc) / speed
+
+
+def _profile_position(seg: _Segment, t: float) -> float:
+    tau = min(max(t - seg.t0, 0.0), seg.duration)
+    d = seg.target - seg.start
+    sign = 1.0 if d >= 0 else -1.0
+    dist = abs(d)
+    a, v = seg.accel, seg.speed
+    t_acc = v / a
+    if 2.0 * 0.5 * a * t_acc * t_acc >= dist:  # triangular
+        t_half = seg.duration / 2.0
+        if tau <= t_half:
+            s = 0.5 * a * tau * tau
+        else:
+            r = seg.duration - tau
+            s = dist - 0.5 * a * r * r
+    else:
+        t_cruise = seg.duration - 2.0 * t_acc
+        if tau <= t_acc:
+            s = 0.5 * a * tau * tau
+        elif tau <= t_acc + t_cruise:
+            s = 0.5 * a * t_acc * t_acc + v * (tau - t_acc)
+        else:
+            r = seg.duration - tau
+            s = dist - 0.5 * a * r * r
+    return seg.start + sign * min(s, dist)
+
+
+class AxisPlant:
+    """Where one axis physically is, as a function of its clock.
+
+    ``command_move`` starts a profile from the current position; ``stop`` freezes the axis at
+    its current position (an idealised quick stop). ``error`` is added to every target: the
+    twin uses it for repeatability and backlash (set by the stage model).
+    """
+
+    def __init__(self, name: str, limits: PlantLimits, position: float = 0.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.name = name
+        self.limits = limits
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._seg = _Segment(position, position, clock(), limits.max_speed, limits.max_accel, 0.0)
+
+    def _now_position(self, t: float) -> float:
+        return _profile_position(self._seg, t)
+
+    def command_move(self, target: float, speed: float | None = None, accel: float | None = None) -> float:
+        """Start moving to ``target``; returns the profile duration in seconds (plus settle)."""
+        v = min(speed or self.limits.max_speed, self.limits.max_speed)
+        a = min(accel or self.limits.max_accel, self.limits.max_accel)
+        if v <= 0 or a <= 0:
+            raise ValueError(f"{self.name}: speed and acceleration must be positive")
+        with self._lock:
+            t = self._clock()
+            start = self._now_position(t)
+            dur = trapezoid_duration(target - start, v, a)
+            self._seg = _Segment(start, float(target), t, v, a, dur)
+            return dur + self.limits.settle_s
+
+    def stop(self) -> None:
+        with self._lock:
+            t = self._clock()
+            p = self._now_position(t)
+            self._seg = _Segment(p, p, t, self.limits.max_speed, self.limits.max_accel, 0.0)
+
+    def set_position(self, position: float) -> None:
+        """Teleport (homing reference set, or a disturbance injected by the twin)."""
+        with self._lock:
+            self._seg = _Segment(position, position, self._clock(), self.limits.max_speed, self.limits.max_accel, 0.0)
+
+    def position(self) -> float:
+        with self._lock:
+            return self._now_position(self._clock())
+
+    def target(self) -> float:
+        with self._lock:
+            return self._seg.target
+
+    def is_moving(self) -> bool:
+        with self._lock:
+            return self._clock() < self._seg.t0 + self._seg.duration
+
+    def in_position(self) -> bool:
+        with self._lock:
+            return self._clock() >= self._seg.t0 + self._seg.duration + self.limits.settle_s
+
+    def remaining_seconds(self) -> float:
+        """Time until in position (0 when there)."""
+        with self._lock:
+            return max(0.0, self._seg.t0 + self._seg.duration + self.limits.settle_s - self._clock())
+
+
+class SimClock:
+    """A simulated clock for the pure twin: time advances only when told to."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        self._t = start
+        self._lock = threading.Lock()
+
+    def __call__(self) -> float:
+        with self._lock:
+            return self._t
+
+    def advance(self, seconds: float) -> None:
+        if seconds < 0:
+            raise ValueError("simulated time cannot go backwards")
+        with self._lock:
+            self._t += seconds
