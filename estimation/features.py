@@ -1,0 +1,313 @@
+"""SIFT / RootSIFT features at a reduced working resolution, and exact descriptor matching.
+
+Every coordinate returned is in full-resolution pixels of the image handed in (CONTRIBUTING:
+"full-resolution pixel coordinates in every output"), whatever working resolution SIFT ran at.
+``Features.points`` are the undistorted keypoints (pinhole pixels of the same K); geometry
+(homographies, poses) uses those.
+
+Matching is exact brute force (NOTES.md: FLANN changes results between runs). The unguided
+matcher computes the whole distance matrix block by block with one BLAS product per block, so a
+single pass yields both the two nearest neighbours of every A descriptor (ratio test) and the
+nearest neighbour of every B descriptor (mutual check).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .camera_model import Intrinsics
+from .errors import InputError, TooFewFeaturesError
+from .types import Features, Matches
+
+log = logging.getLogger(__name__)
+
+# Iterative undistortion: OpenCV's default is a fixed 5 iterations, which leaves tenths of a
+# pixel at the corners of a wide lens; iterate to 1e-6 px or 50 rounds (measured: converges in < 20).
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
+# Rows of A matched per BLAS block: 2048 x 12k float32 distances = 98 MB, fits the rig's memory.
+MATCH_BLOCK_ROWS = 2048
+# RootSIFT: epsilon of the L1 normalisation (Arandjelovic & Zisserman 2012 use L1 then sqrt).
+ROOTSIFT_EPS = 1e-7
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Parameters of ``extract_features``.
+
+    ``working_max_side``: the image is downscaled (INTER_AREA) so max(w, h) <= this before SIFT;
+    SIFT on a full 5760x3840 frame takes ~9 s on the rig's 2 cores, at 1920 about 1 s.
+    ``max_features``: keep the strongest N (0 = unlimited). ``contrast_threshold``: OpenCV's
+    contrastThreshold (default 0.04; 0.02 keeps weak texture of shaded facades).
+    ``min_features``: fewer detections raise TooFewFeaturesError (8 = two homography samples).
+    """
+
+    working_max_side: int = 1920
+    max_features: int = 12000
+    root_sift: bool = True
+    contrast_threshold: float = 0.02
+    edge_threshold: float = 10.0
+    min_features: int = 8
+
+    def __post_init__(self) -> None:
+        if self.working_max_side < 64:
+            raise InputError(f"features: working_max_side must be >= 64, got {self.working_max_side}")
+        if self.max_features < 0:
+            raise InputError(f"features: max_features must be >= 0, got {self.max_features}")
+        if not 0.0 < self.contrast_threshold < 1.0:
+            raise InputError(f"features: contrast_threshold must be in (0, 1), got {self.contrast_threshold}")
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Lowe ratio test (on distances, d1 < ratio * d2) and the mutual nearest-neighbour check."""
+
+    ratio: float = 0.8
+    mutual: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.ratio <= 1.0:
+            raise InputError(f"matching: ratio must be in (0, 1], got {self.ratio}")
+
+
+def to_grey_u8(image: np.ndarray) -> np.ndarray:
+    """Grey uint8 view of a grey/BGR/BGRA uint8 or uint16 image (validated)."""
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"image: expected a numpy array, got {type(image).__name__}")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"image: dtype must be uint8 or uint16, got {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 3 and image.shape[2] not in (3, 4) or image.ndim not in (2, 3):
+        raise InputError(f"image: expected HxW or HxWx3/4, got shape {image.shape}")
+    if image.shape[0] < 16 or image.shape[1] < 16:
+        raise InputError(f"image: too small or empty ({image.shape[1]}x{image.shape[0]}), need >= 16x16")
+    if image.ndim == 3:
+        code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        image = cv2.cvtColor(np.ascontiguousarray(image), code)
+    if image.dtype == np.uint16:
+        # 10/12/14-bit sensors stored in uint16 rarely reach 65535: stretch by the image maximum
+        # so SIFT's contrast threshold sees the same range as for 8-bit data.
+        top = float(image.max())
+        image = np.zeros(image.shape, np.uint8) if top == 0 else \
+            cv2.convertScaleAbs(image, alpha=255.0 / top)
+    return np.ascontiguousarray(image)
+
+
+def working_scale(width: int, height: int, working_max_side: int) -> float:
+    """Factor full -> working resolution (<= 1)."""
+    return min(1.0, working_max_side / float(max(width, height)))
+
+
+def work_to_full(xy_work: np.ndarray, scale: float) -> np.ndarray:
+    """Pixel-centre convention (as Intrinsics.scaled): x_full = (x_work + 0.5) / s - 0.5."""
+    return (np.asarray(xy_work, np.float64) + 0.5) / scale - 0.5
+
+
+def undistort_pixels(xy: np.ndarray, intrinsics: Intrinsics | None) -> np.ndarray:
+    """Distorted full-res pixels -> undistorted pinhole pixels of the same K."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    if intrinsics is None or not intrinsics.has_distortion or xy.shape[0] == 0:
+        return xy.copy()
+    out = cv2.undistortImagePoints(xy.reshape(-1, 1, 2), intrinsics.K, intrinsics.dist,
+                                   criteria=UNDISTORT_CRITERIA)
+    return np.asarray(out, np.float64).reshape(-1, 2)
+
+
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    """RootSIFT: L1-normalise then square root (Hellinger kernel); rows have unit L2 norm."""
+    d = np.asarray(desc, np.float32)
+    d = d / (np.abs(d).sum(axis=1, keepdims=True) + ROOTSIFT_EPS)
+    return np.sqrt(d).astype(np.float32)
+
+
+def extract_features(image: np.ndarray, intrinsics: Intrinsics | None = None,
+                     config: FeatureConfig = FeatureConfig(), mask: np.ndarray | None = None) -> Features:
+    """SIFT (or RootSIFT) of a full-resolution image; coordinates reported at full resolution.
+
+    ``mask``: optional (H, W) array at full resolution, nonzero where features may be detected.
+    Raises InputError on a bad image/mask or a size mismatch with ``intrinsics`` and
+    TooFewFeaturesError when fewer than ``config.min_features`` keypoints are found.
+    """
+    grey = to_grey_u8(image)
+    h, w = grey.shape
+    if intrinsics is not None and (intrinsics.width, intrinsics.height) != (w, h):
+        raise InputError(f"image: size {w}x{h} does not match intrinsics {intrinsics.width}x{intrinsics.height}")
+    s = working_scale(w, h, config.working_max_side)
+    work = grey if s == 1.0 else cv2.resize(grey, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    work_mask = None
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape[:2] != (h, w) or mask.ndim != 2:
+            raise InputError(f"mask: shape {mask.shape} does not match image {h}x{w}")
+        work_mask = (mask != 0).astype(np.uint8) * 255
+        if s != 1.0:
+            work_mask = cv2.resize(work_mask, (work.shape[1], work.shape[0]), interpolation=cv2.INTER_NEAREST)
+    sift = cv2.SIFT_create(nfeatures=config.max_features, contrastThreshold=config.contrast_threshold,
+                           edgeThreshold=config.edge_threshold)
+    kps, desc = sift.detectAndCompute(work, work_mask)
+    n = len(kps)
+    if n < config.min_features or desc is None:
+        raise TooFewFeaturesError(f"features: only {n} keypoints found (need {config.min_features}); "
+                                  "image blank, out of focus or masked out?")
+    xy_work = np.array([k.pt for k in kps], np.float64)
+    keypoints = work_to_full(xy_work, s)
+    desc = np.asarray(desc, np.float32)
+    return Features(
+        keypoints=keypoints,
+        points=undistort_pixels(keypoints, intrinsics),
+        descriptors=root_sift(desc) if config.root_sift else desc,
+        sizes=(np.array([k.size for k in kps], np.float32) / np.float32(s)),
+        angles=np.array([k.angle for k in kps], np.float32),
+        responses=np.array([k.response for k in kps], np.float32),
+        image_width=w, image_height=h,
+        descriptor="rootsift" if config.root_sift else "sift",
+    )
+
+
+def _subset(n: int, subset: np.ndarray | None, name: str) -> np.ndarray:
+    if subset is None:
+        return np.arange(n, dtype=np.int64)
+    idx = np.asarray(subset)
+    if idx.dtype == bool:
+        if idx.shape != (n,):
+            raise InputError(f"matching: boolean {name} has shape {idx.shape}, features have {n}")
+        return np.flatnonzero(idx).astype(np.int64)
+    idx = idx.astype(np.int64).reshape(-1)
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise InputError(f"matching: {name} indexes outside 0..{n - 1}")
+    return idx
+
+
+def _check_pair(fa: Features, fb: Features) -> None:
+    if fa.descriptor != fb.descriptor:
+        raise InputError(f"matching: descriptor kinds differ ({fa.descriptor} vs {fb.descriptor})")
+
+
+def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig(),
+                   subset_a: np.ndarray | None = None, subset_b: np.ndarray | None = None) -> Matches:
+    """Exact nearest-neighbour matching A -> B with ratio test and optional mutual check.
+
+    ``subset_a``/``subset_b`` (index or boolean arrays) restrict the search; the returned
+    ``idx_a``/``idx_b`` are global indices into ``fa``/``fb``; ``distance`` is the L2 distance.
+    """
+    _check_pair(fa, fb)
+    ia = _subset(len(fa), subset_a, "subset_a")
+    ib = _subset(len(fb), subset_b, "subset_b")
+    if ia.size == 0 or ib.size == 0:
+        return Matches.empty()
+    A = np.ascontiguousarray(fa.descriptors[ia], np.float32)
+    B = np.ascontiguousarray(fb.descriptors[ib], np.float32)
+    nb = B.shape[0]
+    b2 = np.einsum("ij,ij->i", B, B)
+    a2 = np.einsum("ij,ij->i", A, A)
+    best = np.empty(A.shape[0], np.int64)
+    d1 = np.empty(A.shape[0], np.float32)
+    d2 = np.full(A.shape[0], np.inf, np.float32)
+    col_best = np.full(nb, np.inf, np.float32)
+    col_arg = np.zeros(nb, np.int64)
+    rows = np.arange(min(MATCH_BLOCK_ROWS, A.shape[0]))
+    for r0 in range(0, A.shape[0], MATCH_BLOCK_ROWS):
+        blk = A[r0:r0 + MATCH_BLOCK_ROWS]
+        D = blk @ B.T          # squared distance = a2 + b2 - 2 a.b, built in place
+        D *= -2.0
+        D += b2[None, :]
+        D += a2[r0:r0 + blk.shape[0], None]
+        r = rows[:blk.shape[0]]
+        j = np.argmin(D, axis=1)
+        best[r0:r0 + blk.shape[0]] = j
+        d1[r0:r0 + blk.shape[0]] = D[r, j]
+        if config.mutual:
+            cj = np.argmin(D, axis=0)
+            cv = D[cj, np.arange(nb)]
+            better = cv < col_best
+            col_best[better] = cv[better]
+            col_arg[better] = cj[better] + r0
+        if nb > 1:
+            D[r, j] = np.inf
+            d2[r0:r0 + blk.shape[0]] = D.min(axis=1)
+    d1 = np.sqrt(np.maximum(d1, 0.0))
+    d2 = np.sqrt(np.maximum(d2, 0.0))
+    keep = d1 < config.ratio * d2 if nb > 1 else np.ones(A.shape[0], bool)
+    if config.mutual:
+        keep &= col_arg[best] == np.arange(A.shape[0])
+    sel = np.flatnonzero(keep)
+    return Matches(ia[sel], ib[best[sel]], d1[sel].astype(np.float32))
+
+
+def _predict(predict_b: Callable[[np.ndarray], np.ndarray] | np.ndarray, pts: np.ndarray) -> np.ndarray:
+    if callable(predict_b):
+        out = np.asarray(predict_b(pts), np.float64)
+    else:
+        H = np.asarray(predict_b, np.float64)
+        if H.shape != (3, 3) or not np.all(np.isfinite(H)):
+            raise InputError(f"guided matching: predict_b must be a finite 3x3 homography or a function, got shape {H.shape}")
+        q = pts @ H[:, :2].T + H[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = q[:, :2] / q[:, 2:3]
+    if out.shape != pts.shape:
+        raise InputError(f"guided matching: prediction has shape {out.shape}, expected {pts.shape}")
+    return out
+
+
+def match_features_guided(fa: Features, fb: Features, predict_b: Callable[[np.ndarray], np.ndarray] | np.ndarray,
+                          radius_px: float, config: MatchConfig = MatchConfig(ratio=0.9),
+                          subset_a: np.ndarray | None = None, subset_b: np.ndarray | None = None) -> Matches:
+    """Matching restricted to B keypoints within ``radius_px`` of where A's keypoints are predicted.
+
+    ``predict_b``: 3x3 homography on undistorted full-res pixels (``points``) a -> b, or a function
+    (N,2) -> (N,2). The ratio test runs among the candidates of each A keypoint (a lone
+    candidate passes it: the geometric prior is then the only test); the mutual check keeps a pair
+    only if A is also the best A among those predicted near that B. Global indices returned.
+    """
+    _check_pair(fa, fb)
+    if not radius_px > 0:
+        raise InputError(f"guided matching: radius_px must be > 0, got {radius_px}")
+    ia = _subset(len(fa), subset_a, "subset_a")
+    ib = _subset(len(fb), subset_b, "subset_b")
+    if ia.size == 0 or ib.size == 0:
+        return Matches.empty()
+    pred = _predict(predict_b, fa.points[ia])
+    ok = np.all(np.isfinite(pred), axis=1)
+    ia, pred = ia[ok], pred[ok]
+    if ia.size == 0:
+        return Matches.empty()
+    pairs = cKDTree(pred).sparse_distance_matrix(cKDTree(fb.points[ib]), float(radius_px), output_type="ndarray")
+    if pairs.size == 0:
+        return Matches.empty()
+    pa = ia[pairs["i"].astype(np.int64)]
+    pb = ib[pairs["j"].astype(np.int64)]
+    diff = fa.descriptors[pa] - fb.descriptors[pb]
+    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff)).astype(np.float32)
+    # Best and second best per A: sort by (a, distance); the group's first row is the best.
+    order = np.lexsort((dist, pa))
+    pa, pb, dist = pa[order], pb[order], dist[order]
+    first = np.ones(pa.size, bool)
+    first[1:] = pa[1:] != pa[:-1]
+    starts = np.flatnonzero(first)
+    has_second = np.zeros(starts.size, bool)
+    second = np.full(starts.size, np.inf, np.float32)
+    nxt = starts + 1
+    inb = nxt < pa.size
+    inb[inb] &= ~first[nxt[inb]]
+    has_second[:] = inb
+    second[inb] = dist[nxt[inb]]
+    keep = dist[starts] < config.ratio * second
+    keep |= ~has_second
+    cand_a, cand_b, cand_d = pa[starts[keep]], pb[starts[keep]], dist[starts[keep]]
+    if config.mutual and cand_a.size:
+        # Among all candidate pairs, the best A for each B (same candidate sets, reverse direction).
+        order_b = np.lexsort((dist, pb))
+        pb_s, pa_s = pb[order_b], pa[order_b]
+        first_b = np.ones(pb_s.size, bool)
+        first_b[1:] = pb_s[1:] != pb_s[:-1]
+        lut = np.full(len(fb), -1, np.int64)
+        lut[pb_s[first_b]] = pa_s[first_b]
+        m = lut[cand_b] == cand_a
+        cand_a, cand_b, cand_d = cand_a[m], cand_b[m], cand_d[m]
+    order = np.argsort(cand_a, kind="stable")
+    return Matches(cand_a[order], cand_b[order], cand_d[order])
