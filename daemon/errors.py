@@ -1,0 +1,61 @@
+"""Typed errors of the daemon layer (config, reference store, control socket, busy).
+
+Each error is one line the CLI prints as ``acr: error: <message>``; the message names the
+problem (the config key, the bundle file and what failed) and ends with a short hint of what
+to do, kept in ``hint`` as well so the control socket can send it as a separate field.
+"""
+from __future__ import annotations
+
+
+class DaemonError(Exception):
+    """Base class of every error a user of the daemon can cause or fix."""
+
+    default_hint = ""
+
+    def __init__(self, message: str, *, hint: str | None = None) -> None:
+        self.message = message
+        self.hint = self.default_hint if hint is None else hint
+        super().__init__(f"{message} (hint: {self.hint})" if self.hint else message)
+
+
+class ConfigError(DaemonError):
+    """A config value is missing, malformed, out of bounds or unknown. ``key`` names it."""
+
+    default_hint = "fix the key in the config file; `acr daemon --help` names the file"
+
+    def __init__(self, key: str, problem: str, *, source: str = "", hint: str | None = None) -> None:
+        self.key = key
+        self.source = source
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}config key '{key}': {problem}", hint=hint)
+
+
+class StoreError(DaemonError):
+    """The reference store cannot do what was asked (unknown site, bad name, I/O failure)."""
+
+    default_hint = "check the store directory (StateDirectory) and `acr sites`"
+
+
+class CorruptBundleError(StoreError):
+    """A stored bundle failed verification. ``path`` names the file, ``check`` what failed:
+    'checksum', 'schema version', 'missing member', 'manifest' or 'content'."""
+
+    default_hint = ("the bundle is left untouched for inspection; load an older reference by id "
+                    "(`acr history SITE`) or capture a new one")
+
+    def __init__(self, path: str, check: str, detail: str, *, hint: str | None = None) -> None:
+        self.path = path
+        self.check = check
+        super().__init__(f"{path}: {check} failed: {detail}", hint=hint)
+
+
+class RequestError(DaemonError):
+    """A control-socket request is malformed or unknown (bad JSON, unknown command, bad field)."""
+
+    default_hint = "see `acr --help` for the commands the daemon accepts"
+
+
+class BusyError(DaemonError):
+    """The daemon is running an inspection (or reference capture) and cannot start another."""
+
+    default_hint = "wait for it (`acr status`) or stop it with `acr abort`"
