@@ -1,0 +1,196 @@
+"""Multi-homography fitting of point pairs and growing of plane regions from the inliers.
+
+Shared by the two-view source (view <-> aux, same light) and the fallback source (ref <-> cur).
+Fitting: sequential USAC (MAGSAC++) homographies with inlier removal, then a few rounds of
+reassigning every pair to the model that explains it best, refitting, merging near-equal models
+and discarding small ones (the polishing step of Progressive-X / J-linkage, done greedily).
+
+Limit: planes that induce (nearly) the same homography cannot be told apart from the point
+pairs. With a pure small translation b between the views, H = K (I - b n^T / d) K^-1 depends on
+n / d only: parallel planes at similar depth (a facade and a slightly recessed panel) merge into
+one model, and any plane seen with b almost parallel to it (b . n ~ 0) looks like the plane at
+infinity. The photometric cue of the two-view source still separates them only where
+the residual differs, i.e. not at all for identical homographies.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .base import PlaneConfig, label_shape
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HomographyModels:
+    """Models fitted to pairs p -> q. ``H[k]`` maps p to q for plane label k + 1;
+    ``assignment`` (N,) holds the label of each pair (0 = outlier)."""
+
+    H: tuple[np.ndarray, ...]
+    assignment: np.ndarray
+
+    @property
+    def n_models(self) -> int:
+        return len(self.H)
+
+
+def transfer_error(H: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """|H p - q| in pixels of q (inf where H sends p to infinity)."""
+    x = p @ H[:, :2].T + H[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.linalg.norm(x[:, :2] / x[:, 2:3] - q, axis=1)
+    return np.where(np.isfinite(e), e, np.inf)
+
+
+def _fit_lsq(p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+    if p.shape[0] < 4:
+        return None
+    H, _ = cv2.findHomography(p, q, 0)
+    return None if H is None or not np.all(np.isfinite(H)) else H
+
+
+def fit_homographies(p: np.ndarray, q: np.ndarray, threshold_px: float, config: PlaneConfig) -> HomographyModels:
+    """Fit several homographies to pairs (p_i -> q_i), full-res undistorted pixels."""
+    p = np.asarray(p, np.float64).reshape(-1, 2)
+    q = np.asarray(q, np.float64).reshape(-1, 2)
+    n = p.shape[0]
+    models: list[np.ndarray] = []
+    remaining = np.arange(n)
+    while remaining.size >= config.min_model_inliers and len(models) < config.max_models:
+        H, mask = cv2.findHomography(p[remaining], q[remaining], cv2.USAC_MAGSAC, threshold_px,
+                                     maxIters=config.usac_max_iters, confidence=config.usac_confidence)
+        if H is None or mask is None:
+            break
+        inl = remaining[mask.ravel() > 0]
+        # Re-score with the plain threshold: MAGSAC's mask uses its own sigma marginalisation.
+        inl = inl[transfer_error(H, p[inl], q[inl]) < threshold_px]
+        if inl.size < config.min_model_inliers:
+            break
+        models.append(H)
+        remaining = np.setdiff1d(remaining, inl, assume_unique=True)
+    assignment = np.zeros(n, np.int64)
+    for _ in range(config.refine_rounds):
+        if not models:
+            break
+        assignment = _assign(models, p, q, threshold_px)
+        refit = []
+        for k in range(len(models)):
+            idx = np.flatnonzero(assignment == k + 1)
+            H = _fit_lsq(p[idx], q[idx]) if idx.size >= config.min_model_inliers else None
+            if H is not None:
+                refit.append(H)
+        models = _merge(refit, p, q, threshold_px, config)
+    assignment = _assign(models, p, q, threshold_px) if models else np.zeros(n, np.int64)
+    # Order planes by support (label 1 = most inliers) and drop those left too small.
+    counts = np.array([(assignment == k + 1).sum() for k in range(len(models))], np.int64)
+    order = [k for k in np.argsort(-counts, kind="stable") if counts[k] >= config.min_model_inliers]
+    models = [models[k] for k in order]
+    assignment = _assign(models, p, q, threshold_px) if models else np.zeros(n, np.int64)
+    log.debug("multi-homography: %d pairs -> %d models, %d inliers", n, len(models), int((assignment > 0).sum()))
+    return HomographyModels(tuple(models), assignment)
+
+
+def _assign(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px: float) -> np.ndarray:
+    err = np.stack([transfer_error(H, p, q) for H in models], axis=1)
+    best = np.argmin(err, axis=1)
+    ok = err[np.arange(p.shape[0]), best] < threshold_px
+    return np.where(ok, best + 1, 0).astype(np.int64)
+
+
+def _merge(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px: float,
+           config: PlaneConfig) -> list[np.ndarray]:
+    """Merge models whose inliers the other model also explains (nearly equal homographies)."""
+    merged = True
+    while merged and len(models) > 1:
+        merged = False
+        assignment = _assign(models, p, q, threshold_px)
+        for i in range(len(models)):
+            for j in range(i + 1, len(models)):
+                ii, jj = assignment == i + 1, assignment == j + 1
+                if ii.sum() < 4 or jj.sum() < 4:
+                    continue
+                e_ij = np.median(transfer_error(models[i], p[jj], q[jj]))
+                e_ji = np.median(transfer_error(models[j], p[ii], q[ii]))
+                if max(e_ij, e_ji) < config.merge_factor * threshold_px:
+                    union = ii | jj
+                    H = _fit_lsq(p[union], q[union])
+                    if H is not None:
+                        models = [m for k, m in enumerate(models) if k not in (i, j)] + [H]
+                        merged = True
+                        break
+            if merged:
+                break
+    return models
+
+
+def seed_labels(keypoints_full: np.ndarray, assignment: np.ndarray, width: int, height: int,
+                scale: float, config: PlaneConfig) -> np.ndarray:
+    """Label image by nearest inlier keypoint, limited to each model's convex hull (dilated by
+    the seed reach) and to ``seed_reach_frac`` of the diagonal from any inlier."""
+    shape = label_shape(width, height, scale)
+    labels = np.zeros(shape, np.int16)
+    if not np.any(assignment > 0):
+        return labels
+    xy = (np.asarray(keypoints_full, np.float64) + 0.5) * scale - 0.5
+    reach = config.seed_reach_frac * float(np.hypot(*shape))
+    seeds = np.full(shape, 255, np.uint8)
+    seed_label = np.zeros(shape, np.int16)
+    pix = np.clip(np.rint(xy).astype(np.int64), 0, [shape[1] - 1, shape[0] - 1])
+    inl = np.flatnonzero(assignment > 0)
+    seeds[pix[inl, 1], pix[inl, 0]] = 0
+    seed_label[pix[inl, 1], pix[inl, 0]] = assignment[inl]
+    dist, nearest = cv2.distanceTransformWithLabels(seeds, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    # Map Voronoi cell ids back to the label of the seed pixel that owns the cell.
+    ys, xs = np.nonzero(seeds == 0)
+    cell_to_label = np.zeros(int(nearest.max()) + 1, np.int16)
+    cell_to_label[nearest[ys, xs]] = seed_label[ys, xs]
+    labels = cell_to_label[nearest]
+    labels[dist > reach] = 0
+    hulls = model_hulls(pix, assignment, shape, reach)
+    for k in range(1, int(assignment.max()) + 1):
+        labels[(labels == k) & (hulls[k - 1] == 0)] = 0
+    return labels
+
+
+def model_hulls(pix: np.ndarray, assignment: np.ndarray, shape: tuple[int, int], dilate_px: float) -> list[np.ndarray]:
+    """Per model, the convex hull of its inlier pixels dilated by ``dilate_px`` (uint8 masks)."""
+    out = []
+    kernel = None
+    if dilate_px >= 1:
+        r = int(round(dilate_px))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    for k in range(1, int(assignment.max()) + 1):
+        m = np.zeros(shape, np.uint8)
+        pts = pix[assignment == k].astype(np.int32)
+        if pts.shape[0] >= 3:
+            cv2.fillConvexPoly(m, cv2.convexHull(pts), 1)
+        if kernel is not None:
+            m = cv2.dilate(m, kernel)
+        out.append(m)
+    return out
+
+
+def clean_labels(labels: np.ndarray, config: PlaneConfig) -> np.ndarray:
+    """Median-smooth and drop connected pieces below ``min_region_frac`` of the image.
+
+    Labels keep their numbers (model k+1 stays label k+1, so a view and its partner segmented
+    from the same clusters agree); a model whose region vanished leaves a gap in the ids.
+    """
+    lab = labels.astype(np.int16)
+    if lab.max() <= 0:
+        return lab
+    # medianBlur on 8-bit supports any odd ksize; labels fit in uint8 (<= max_models).
+    lab = cv2.medianBlur(np.clip(lab, 0, 255).astype(np.uint8), 5).astype(np.int16)
+    min_area = config.min_region_frac * lab.size
+    out = np.zeros_like(lab)
+    for k in range(1, int(lab.max()) + 1):
+        m = (lab == k).astype(np.uint8)
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
+        keep = np.zeros(n, bool)
+        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
+        out[keep[comp]] = k
+    return out
