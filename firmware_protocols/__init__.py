@@ -1,0 +1,1 @@
+"""Wire-level protocol definitions and the device emulators that speak them."""

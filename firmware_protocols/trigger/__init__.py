@@ -1,0 +1,1 @@
+"""The camera trigger board's serial protocol (PROTOCOL.md), its framing and its emulator."""
