@@ -1,0 +1,74 @@
+"""Absolute-scale solver figures: O(N) arrow solver time, dense SVD oracle time, and scale
+accuracy with pixel noise and outliers on synthetic data (points 3-5 m away, 1920x1280, f=1600 px).
+
+    .venv/bin/python benchmarks/scale_bench.py [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from estimation.geometry import rotvec_to_R
+from estimation.scale import iteration_scale, scale_from_reference_depth, solve_depth_scale
+
+K = np.array([[1600.0, 0, 960], [0, 1600.0, 640], [0, 0, 1]])
+
+
+def synth(n, rng, S=0.06, noise_px=0.5, outliers=0.2):
+    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.3, 1.3, n), rng.uniform(3, 5, n)])
+    R = rotvec_to_R(rng.normal(0, 0.02, 3))
+    t = rng.normal(0, 1, 3)
+    t /= np.linalg.norm(t)
+    Xb = X @ R.T + t * S
+    pa = (X @ K.T)[:, :2] / (X @ K.T)[:, 2:] + rng.normal(0, noise_px, (n, 2))
+    pb = (Xb @ K.T)[:, :2] / (Xb @ K.T)[:, 2:] + rng.normal(0, noise_px, (n, 2))
+    bad = rng.random(n) < outliers
+    pb[bad] = rng.uniform([0, 0], [1920, 1280], (int(bad.sum()), 2))
+    return pa, pb, R, t, X[:, 2]
+
+
+def best_time(fn, repeats):
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    print("| N | arrow (ms) | dense SVD oracle (ms) |")
+    print("|---|---|---|")
+    for n in (100, 500, 1000, 2000, 10000):
+        pa, pb, R, t, _ = synth(n, rng)
+        ta = best_time(lambda: solve_depth_scale(pa, pb, K, R, t), 5)
+        td = "-"
+        if n <= (1000 if args.quick else 2000):
+            td = f"{1e3 * best_time(lambda: solve_depth_scale(pa, pb, K, R, t, method='dense'), 1):.0f}"
+        print(f"| {n} | {1e3 * ta:.2f} | {td} |")
+    print()
+    print("Scale error, 0.5 px noise, 20% outliers, S = 60 mm, N = 2000 (trials: 20)")
+    print("| route | median rel. error | max rel. error |")
+    print("|---|---|---|")
+    for label, fn in (
+        ("Eq. 15 robust, paper system", lambda pa, pb, R, t, D: iteration_scale(solve_depth_scale(pa, pb, K, R, t), D).S),
+        ("Eq. 15 robust, residual system",
+         lambda pa, pb, R, t, D: iteration_scale(solve_depth_scale(pa, pb, K, R, t, system="residual"), D).S),
+        ("fixed reference depth", lambda pa, pb, R, t, D: scale_from_reference_depth(pa, pb, K, R, t, D).S),
+    ):
+        errs = []
+        trial_rng = np.random.default_rng(1)
+        for _ in range(20):
+            pa, pb, R, t, D = synth(2000, trial_rng)
+            errs.append(abs(fn(pa, pb, R, t, D) / 0.06 - 1))
+        print(f"| {label} | {100 * np.median(errs):.3f}% | {100 * np.max(errs):.3f}% |")
+
+
+if __name__ == "__main__":
+    main()
