@@ -40,7 +40,8 @@ log = logging.getLogger(__name__)
 HOT_FOLDER_POLL_S = 0.05
 HOT_FOLDER_STABLE_POLLS = 2
 HOT_FOLDER_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
-V4L2_JOIN_S = 2.0
+V4L2_JOIN_S = 2.0                 # grab() returns at the next frame or the device read timeout
+V4L2_RETRY_S = 0.1                # back-off after a failed grab
 
 
 class FrameSource(abc.ABC):
@@ -169,16 +170,19 @@ class V4L2Source(FrameSource):
             ok = self._cap.grab()            # blocks until the device delivers (no spinning)
             t = time.monotonic()
             if not ok:
+                # A read timeout (external-trigger camera without a pulse) or an ended stream:
+                # remembered for the error message, retried after a bounded back-off.
                 with self._cond:
-                    self._error = "device stopped delivering frames (grab failed)"
-                    self._cond.notify_all()
-                return
+                    self._error = "grab failed (device timeout or end of stream)"
+                self._stop.wait(V4L2_RETRY_S)
+                continue
             ok, image = self._cap.retrieve()
             if not ok or image is None:
                 continue
             index += 1
             with self._cond:
                 self._latest = _Grabbed(image, t, index)
+                self._error = ""
                 self._cond.notify_all()
 
     def arm(self) -> object:
@@ -191,11 +195,11 @@ class V4L2Source(FrameSource):
                 g = self._latest
                 if g is not None and g.index > int(token) and g.host_time_s >= trigger.host_time_s:
                     return g.image
-                if self._error:
-                    raise CaptureError(f"{self._error}; no frame after trigger {trigger.count}", device=self.name)
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise CaptureError(f"no frame after trigger {trigger.count} before the deadline", device=self.name)
+                    why = f" (last device error: {self._error})" if self._error else ""
+                    raise CaptureError(f"no frame after trigger {trigger.count} before the deadline{why}",
+                                       device=self.name)
                 self._cond.wait(remaining)
 
     def shutdown(self) -> None:

@@ -124,11 +124,10 @@ class ExternalTriggerDevice:
         return self.open
 
     def grab(self) -> bool:
-        while self.open:
-            if self.pulses.acquire(timeout=0.05):
-                time.sleep(0.02)                    # readout
-                self.count += 1
-                return True
+        if self.open and self.pulses.acquire(timeout=0.05):   # 50 ms read timeout
+            time.sleep(0.02)                                  # readout
+            self.count += 1
+            return True
         return False
 
     def retrieve(self):
@@ -156,5 +155,5 @@ def test_v4l2_source_on_ended_stream_is_capture_error(tmp_path):
                      open_capture=lambda: cv2.VideoCapture(str(tmp_path / "f%03d.png"), cv2.CAP_IMAGES))
     time.sleep(0.2)                                        # the three frames are read and gone
     with TriggerBoardEmulator() as emu, TriggeredCamera(TriggerBoard(emu.port), src, K) as cam:
-        with pytest.raises(CaptureError, match="stopped delivering frames"):
+        with pytest.raises(CaptureError, match=r"no frame after trigger 1 before the deadline \(last device error: grab failed"):
             cam.capture(timeout=0.5)
