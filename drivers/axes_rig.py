@@ -1,0 +1,169 @@
+"""``AxesRig``: the Rig over axis drivers, a kinematic chain and a camera.
+
+Frames: ``base`` (fixed rig base), ``ee`` (end effector). ``move_relative(T_ee_new)`` moves the
+end effector to T_base_ee_cur @ T_ee_new (T_ee_new: new ee pose in the current ee frame).
+
+Safety order (STYLE.md, one shutdown path): every target is checked against the chain's and the
+axis driver's travel limits before any axis moves; then all axes start, and all are waited on
+concurrently against one deadline, so the first fault of any axis is seen at once. Any error
+during a move (fault, lost communication, timeout) stops every axis through ``stop()`` and is
+raised naming the axis.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import time
+from typing import Mapping
+
+from estimation.geometry import Pose
+
+from .axis import Axis, AxisKind
+from .camera import Camera
+from .errors import DeviceFault, DriverConfigError, DriverError, LimitError, MotionTimeout
+from .kinematics import LIMIT_TOL_M, LIMIT_TOL_RAD, KinematicChain
+from .rig import Frame, MoveReport, Rig
+
+log = logging.getLogger(__name__)
+
+
+def _with_axis(exc: DriverError, axis: str) -> DriverError:
+    """The same error, naming ``axis`` if the driver did not (message and code kept)."""
+    if exc.axis:
+        return exc
+    new = exc.__class__.__new__(exc.__class__)
+    Exception.__init__(new, f"axis {axis}, {exc}")
+    new.__dict__.update(exc.__dict__)
+    new.axis = axis
+    return new
+
+
+class AxesRig(Rig):
+    """One owner thread calls the public methods; waits run on a small pool (one per axis)."""
+
+    def __init__(self, axes: Mapping[str, Axis], chain: KinematicChain, camera: Camera) -> None:
+        missing = [n for n in chain.names if n not in axes]
+        extra = [n for n in axes if n not in chain.names]
+        if missing or extra:
+            raise DriverConfigError(f"rig axes must match the chain: missing drivers {missing}, "
+                                    f"drivers not in the chain {extra}")
+        self.axes: dict[str, Axis] = {n: axes[n] for n in chain.names}
+        self.chain = chain
+        self.camera = camera
+        self._pool = cf.ThreadPoolExecutor(max_workers=2 * len(self.axes), thread_name_prefix="axis-wait")
+
+    # -- preparation ----------------------------------------------------------------------
+    def enable_all(self) -> None:
+        for ax in self.axes.values():
+            try:
+                ax.enable()
+            except DriverError as exc:
+                self.stop()
+                raise _with_axis(exc, ax.name) from None
+
+    def home_all(self, timeout: float = 60.0) -> None:
+        """Home every axis (concurrently), one deadline; any failure stops all and raises."""
+        self._run_all({n: (lambda ax=ax, t=timeout: ax.home(t)) for n, ax in self.axes.items()}, timeout,
+                      what="homing")
+
+    # -- Rig ------------------------------------------------------------------------------
+    def capture(self, timeout: float = 10.0) -> Frame:
+        return self.camera.capture(timeout)
+
+    @property
+    def intrinsics(self):
+        return self.camera.intrinsics
+
+    def axis_positions(self) -> dict[str, float]:
+        out = {}
+        for n, ax in self.axes.items():
+            try:
+                out[n] = ax.position()
+            except DriverError as exc:
+                raise _with_axis(exc, n) from None
+        return out
+
+    def move_relative(self, T_ee_new: Pose, timeout: float = 60.0) -> MoveReport:
+        """Move to T_base_ee_cur @ T_ee_new. The part of the motion the chain cannot produce is
+        returned as ``unexecuted`` (T_reached_target, in the reached ee frame)."""
+        q = self.axis_positions()
+        T_base_target = self.chain.forward(q) @ T_ee_new
+        inv = self.chain.inverse(T_base_target, initial=q)
+        report = self._move(inv.positions, timeout)
+        return MoveReport(report.target_positions, report.reached_positions, report.seconds, inv.residual)
+
+    def move_axes(self, positions: dict[str, float], timeout: float = 60.0) -> MoveReport:
+        unknown = [n for n in positions if n not in self.axes]
+        if unknown:
+            raise LimitError(f"no such axis (axes: {', '.join(self.axes)})", axis=unknown[0])
+        return self._move(dict(positions), timeout)
+
+    def _check(self, targets: Mapping[str, float]) -> None:
+        self.chain.check_limits(targets)
+        for n, v in targets.items():
+            ax = self.axes[n]
+            tol = LIMIT_TOL_M if ax.kind is AxisKind.LINEAR else LIMIT_TOL_RAD
+            if not ax.limits.contains(v, tol):
+                unit = "m" if ax.kind is AxisKind.LINEAR else "rad"
+                raise LimitError(f"target {v:.6g} {unit} outside the drive's travel limits "
+                                 f"[{ax.limits.low:.6g}, {ax.limits.high:.6g}] {unit}", axis=n)
+
+    def _move(self, targets: dict[str, float], timeout: float) -> MoveReport:
+        self._check(targets)                       # nothing has moved yet
+        t0 = time.monotonic()
+        deadline = t0 + timeout
+        for n, v in targets.items():
+            ax = self.axes[n]
+            # Clamp IK round-off at a limit edge into the drive's range (checked above within tol).
+            v = min(max(v, ax.limits.low), ax.limits.high)
+            try:
+                ax.move_to(v)
+            except DriverError as exc:
+                self.stop()
+                raise _with_axis(exc, n) from None
+        self._run_all({n: (lambda ax=self.axes[n]: ax.wait_in_position(max(0.0, deadline - time.monotonic())))
+                       for n in targets}, timeout, what="move", deadline=deadline)
+        seconds = time.monotonic() - t0
+        return MoveReport(dict(targets), self.axis_positions(), seconds, None)
+
+    def _run_all(self, jobs: dict[str, object], timeout: float, *, what: str, deadline: float | None = None) -> None:
+        """Run blocking per-axis jobs concurrently; the first error stops all axes and is raised."""
+        deadline = time.monotonic() + timeout if deadline is None else deadline
+        futures = {self._pool.submit(fn): n for n, fn in jobs.items()}  # type: ignore[arg-type]
+        pending = set(futures)
+        while pending:
+            remaining = deadline - time.monotonic()
+            done, pending = cf.wait(pending, timeout=max(0.0, remaining) + 0.05, return_when=cf.FIRST_EXCEPTION)
+            for fut in done:
+                exc = fut.exception()
+                if exc is None:
+                    continue
+                self.stop()
+                name = futures[fut]
+                if isinstance(exc, DriverError):
+                    raise _with_axis(exc, name) from None
+                raise DeviceFault(f"{what} failed: {type(exc).__name__}: {exc}", axis=name) from exc
+            if pending and time.monotonic() >= deadline + 0.05:
+                self.stop()
+                names = sorted(futures[f] for f in pending)
+                raise MotionTimeout(f"{what} not finished within {timeout:.3g} s by axes {', '.join(names)}",
+                                    axis=names[0])
+
+    def stop(self) -> None:
+        for n, ax in self.axes.items():
+            try:
+                ax.stop()
+            except Exception:                  # never raises: this is the shutdown path
+                log.exception("axis %s: stop failed", n)
+
+    def _shutdown(self) -> None:
+        for n, ax in self.axes.items():
+            try:
+                ax.shutdown()
+            except Exception:
+                log.exception("axis %s: shutdown failed", n)
+        try:
+            self.camera.shutdown()
+        except Exception:
+            log.exception("camera: shutdown failed")
+        self._pool.shutdown(wait=False, cancel_futures=True)
