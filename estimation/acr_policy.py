@@ -1,0 +1,306 @@
+"""ACR policies: from one relative-pose estimate to the next end-effector motion (pure logic).
+
+Frames: the estimate is T_cur_ref (X_cur = R X_ref + t_dir S). The camera must move so that its
+new pose is the reference one: T_cur_new = [R | S t_dir] (NOTES.md "Frames and the hand motion").
+With the hand-eye X = T_ee_cam, the end-effector motion is T_ee_new = X T_cur_new X^-1; the
+policies take X = I (the paper's X~ = I) and keep every commanded motion with its estimate in a
+history, so an online hand-eye learner can replace ``hand_eye()`` later.
+"""
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import DegenerateGeometryError, InputError, TooFewFeaturesError
+from .geometry import Pose, R_to_rotvec, rotvec_to_R
+from .scale import (
+    ScaleEstimate, iteration_scale, scale_from_reference_depth, solve_depth_scale, sparse_depth,
+    translation_direction_pure,
+)
+
+# i2ACR stop rule on the *estimated* remaining motion (our defaults; the paper stops when S is
+# "small enough"): 0.5 mm is ~0.2 px of parallax at 4 m and f = 1600 px, 0.02 deg ~ 0.5 px.
+I2ACR_STOP_TRANSLATION_M = 0.5e-3
+I2ACR_STOP_ROTATION_RAD = math.radians(0.02)
+I2ACR_MAX_ITERATIONS = 10
+# Divergence guard: the remaining error (translation + rotation x scene depth) grew this much
+# over the best seen, this many estimates in a row; or a step larger than the rig could need.
+DIVERGENCE_GROWTH = 1.5
+DIVERGENCE_PATIENCE = 2
+MAX_STEP_TRANSLATION_M = 1.0
+MAX_STEP_ROTATION_RAD = math.radians(30.0)
+# Below this step the homogeneous system (Eq. 15) is biased upward: the parallax filter keeps
+# points whose parallax is mostly noise (point-rig test: 1.4 mm estimated for 0.48 mm true, with
+# 0.3 px noise at 4 m); the fixed-depth route stays unbiased there (our measurement).
+AUTO_SWITCH_M = 5e-3
+# 5pt-ACR, as flybirdtian/ACR_Python CameraRelocation/ACRBisection.py does it (NOTES.md).
+FIVEPT_INIT_S_M = 30e-3
+FIVEPT_INIT_ANGLE_BOUND_RAD = math.radians(5.0)
+FIVEPT_STOP_S_M = 0.5e-3
+FIVEPT_STOP_ANGLE_RAD = math.radians(0.1)
+FIVEPT_MAX_STEPS = 30
+FIVEPT_FLIP_DOT = -1e-6            # their test: np.dot(t, lastT) < -1e-6
+
+
+class Verdict:
+    """Why a policy stopped (values of daemon.records.Outcome, kept here free of the daemon)."""
+
+    CONVERGED = "converged"
+    NOT_CONVERGED = "not_converged"
+    DIVERGED = "diverged"
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One estimate handed to a policy.
+
+    ``R_cur_ref``/``t_dir_cur_ref``: T_cur_ref with a unit (or zero) translation direction;
+    ``pts_ref``/``pts_cur``: (P,2) undistorted full-resolution pixels of the inlier
+    correspondences; ``ref_idx``: their reference keypoint indices (identities kept across pairs).
+    """
+
+    index: int
+    R_cur_ref: np.ndarray
+    t_dir_cur_ref: np.ndarray
+    pts_ref: np.ndarray
+    pts_cur: np.ndarray
+    ref_idx: np.ndarray
+    K: np.ndarray
+    pure_rotation: bool = False
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A policy's answer: a motion T_ee_new (new ee pose in the current ee frame) or a stop."""
+
+    T_ee_new: Pose | None
+    scale_m: float                      # S_i used (metres); the guess for 5pt-ACR
+    stop: bool
+    verdict: str = ""                   # a Verdict value when stop
+    reason: str = ""
+    camera_motion: Pose | None = None   # T_cur_new before the hand-eye mapping
+
+
+@dataclass(frozen=True)
+class HistoryEntry:
+    """A commanded motion with the estimate that produced it (for hand-eye learning)."""
+
+    observation: Observation
+    decision: Decision
+
+
+@dataclass(frozen=True)
+class DepthMap:
+    """Metric depth (metres) at reference keypoint indices; ``source``: "ref-aux" or "init"."""
+
+    idx: np.ndarray
+    depth: np.ndarray
+    source: str
+
+    def lookup(self, ref_idx: np.ndarray) -> np.ndarray:
+        """(P,) depths for the given reference keypoint indices, nan where unknown."""
+        order = np.argsort(self.idx)
+        sorted_idx = self.idx[order]
+        ref_idx = np.asarray(ref_idx, dtype=np.int64)
+        pos = np.clip(np.searchsorted(sorted_idx, ref_idx), 0, max(len(sorted_idx) - 1, 0))
+        out = np.full(len(ref_idx), np.nan)
+        if len(sorted_idx):
+            hit = sorted_idx[pos] == ref_idx
+            out[hit] = self.depth[order][pos[hit]]
+        return out
+
+
+def pure_translation_depth(pts_a: np.ndarray, pts_b: np.ndarray, idx_a: np.ndarray, K: np.ndarray,
+                           translation_m: float, source: str) -> tuple[DepthMap, np.ndarray]:
+    """Depth of view a's keypoints from a pure stage translation a -> b of known length.
+
+    R_b_a = I (a translation of the stage is a translation of the camera whatever the hand-eye,
+    paper 3.3.4), t_dir estimated from the images, S = |t_B| (Eq. 13). Returns the depth map and
+    t_dir_b_a in the camera frame.
+    """
+    t_dir, inl = translation_direction_pure(pts_a, pts_b, K)
+    ratios = solve_depth_scale(np.asarray(pts_a)[inl], np.asarray(pts_b)[inl], K, np.eye(3), t_dir)
+    D_a, _ = sparse_depth(ratios, translation_m)
+    idx = np.asarray(idx_a, dtype=np.int64)[inl]
+    ok = np.isfinite(D_a) & (D_a > 0)
+    if int(ok.sum()) < 3:
+        raise TooFewFeaturesError(f"i2acr: {int(ok.sum())} points with depth from the {source} pair")
+    return DepthMap(idx[ok], D_a[ok], source), t_dir
+
+
+class ACRPolicy(abc.ABC):
+    """Decides the next motion from an estimate. One instance per inspection (keeps history)."""
+
+    name: str = ""
+
+    def __init__(self) -> None:
+        self.history: list[HistoryEntry] = []
+
+    def hand_eye(self) -> Pose:
+        """T_ee_cam used to map camera motions to hand motions; identity until learned."""
+        return Pose.identity()
+
+    def learn_hand_eye(self) -> None:
+        """Hook for online hand-eye learning from ``self.history`` (not implemented: X = I)."""
+
+    def camera_to_hand(self, T_cur_new: Pose) -> Pose:
+        """B = X A X^-1: camera motion T_cur_new to end-effector motion T_ee_new."""
+        X = self.hand_eye()
+        return X @ T_cur_new @ X.inverse()
+
+    @property
+    def needs_depth(self) -> bool:
+        return False
+
+    def decide(self, obs: Observation) -> Decision:
+        decision = self._decide(obs)
+        if decision.T_ee_new is not None:
+            self.history.append(HistoryEntry(obs, decision))
+            self.learn_hand_eye()
+        return decision
+
+    @abc.abstractmethod
+    def _decide(self, obs: Observation) -> Decision: ...
+
+
+@dataclass(frozen=True)
+class I2ACRConfig:
+    """``scale_route``: "eq15" (paper, robust median; "fixed-depth" only when the homogeneous
+    system is degenerate), "fixed-depth" always, or "auto" (default: Eq. 15, switching to
+    fixed-depth when Eq. 15 says the step is below AUTO_SWITCH_M)."""
+
+    stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
+    stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD
+    max_iterations: int = I2ACR_MAX_ITERATIONS
+    scale_route: str = "auto"
+    init_translation_m: tuple[float, float, float] = (0.0, 0.04, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.scale_route not in ("eq15", "fixed-depth", "auto"):
+            raise InputError(f"i2acr: scale_route must be 'eq15', 'fixed-depth' or 'auto', got '{self.scale_route}'")
+        if self.stop_translation_m <= 0 or self.stop_rotation_rad <= 0 or self.max_iterations < 1:
+            raise InputError("i2acr: stop thresholds must be positive and max_iterations >= 1")
+        if float(np.linalg.norm(self.init_translation_m)) <= 1e-4:
+            raise InputError("i2acr: init_translation_m must be longer than 0.1 mm")
+
+
+class I2ACRPolicy(ACRPolicy):
+    """i2ACR (paper section 3.3): exact scale S_i from the reference depth, full step each time."""
+
+    name = "i2acr"
+
+    def __init__(self, config: I2ACRConfig = I2ACRConfig()) -> None:
+        super().__init__()
+        self.config = config
+        self.depth: DepthMap | None = None
+        self._best_err = math.inf
+        self._grew = 0
+
+    @property
+    def needs_depth(self) -> bool:
+        return True
+
+    def initialization_motion(self) -> Pose:
+        """The known stage translation t_B_init (T_ee_new, pure translation)."""
+        return Pose(np.eye(3), np.asarray(self.config.init_translation_m, dtype=np.float64))
+
+    def set_depth(self, depth: DepthMap) -> None:
+        self.depth = depth
+
+    def scale(self, obs: Observation) -> tuple[ScaleEstimate, str]:
+        if self.depth is None:
+            raise InputError("i2acr: no reference depth; run the initialization first")
+        if obs.pure_rotation or float(np.linalg.norm(obs.t_dir_cur_ref)) < 1e-12:
+            return ScaleEstimate(0.0, len(obs.ref_idx), 0.0), "pure rotation"
+        D_ref = self.depth.lookup(obs.ref_idx)
+        if self.config.scale_route in ("eq15", "auto"):
+            try:
+                ratios = solve_depth_scale(obs.pts_ref, obs.pts_cur, obs.K, obs.R_cur_ref, obs.t_dir_cur_ref)
+                est = iteration_scale(ratios, D_ref)
+                if self.config.scale_route == "eq15" or abs(est.S) >= AUTO_SWITCH_M:
+                    return est, "eq15"
+            except (TooFewFeaturesError, DegenerateGeometryError):
+                pass    # tiny motion: no parallax left for the homogeneous system
+        return scale_from_reference_depth(obs.pts_ref, obs.pts_cur, obs.K, obs.R_cur_ref, obs.t_dir_cur_ref,
+                                          D_ref), "fixed-depth"
+
+    def _decide(self, obs: Observation) -> Decision:
+        est, route = self.scale(obs)
+        S = est.S
+        if S < 0:       # the depths say the direction is reversed: S t_dir stays right
+            route += ", direction reversed by depth"
+        theta = float(np.linalg.norm(R_to_rotvec(obs.R_cur_ref)))
+        t_m = S * np.asarray(obs.t_dir_cur_ref, dtype=np.float64)
+        note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
+        if abs(S) < self.config.stop_translation_m and theta < self.config.stop_rotation_rad:
+            return Decision(None, S, True, Verdict.CONVERGED, "estimated motion below the stop thresholds; " + note)
+        if abs(S) > MAX_STEP_TRANSLATION_M or theta > MAX_STEP_ROTATION_RAD:
+            return Decision(None, S, True, Verdict.DIVERGED, "estimated motion beyond what the rig needs; " + note)
+        depth_scale = float(np.median(self.depth.depth)) if self.depth is not None else 1.0
+        err = abs(S) + theta * depth_scale
+        if err > DIVERGENCE_GROWTH * self._best_err:
+            self._grew += 1
+            if self._grew >= DIVERGENCE_PATIENCE:
+                return Decision(None, S, True, Verdict.DIVERGED, "remaining error grew twice in a row; " + note)
+        else:
+            self._grew = 0
+        self._best_err = min(self._best_err, err)
+        if obs.index >= self.config.max_iterations:
+            return Decision(None, S, True, Verdict.NOT_CONVERGED, "iteration cap reached; " + note)
+        A = Pose(obs.R_cur_ref, t_m)
+        return Decision(self.camera_to_hand(A), S, False, "", note, A)
+
+
+@dataclass(frozen=True)
+class FivePointACRConfig:
+    init_S_m: float = FIVEPT_INIT_S_M
+    init_angle_bound_rad: float = FIVEPT_INIT_ANGLE_BOUND_RAD
+    stop_S_m: float = FIVEPT_STOP_S_M
+    stop_angle_rad: float = FIVEPT_STOP_ANGLE_RAD
+    max_steps: int = FIVEPT_MAX_STEPS
+
+
+class FivePointACRPolicy(ACRPolicy):
+    """5pt-ACR bisection (Tian et al.): guessed S halved on direction flips, rotation bounded."""
+
+    name = "5pt-acr"
+
+    def __init__(self, config: FivePointACRConfig = FivePointACRConfig()) -> None:
+        super().__init__()
+        self.config = config
+        self.S = config.init_S_m
+        self.angle_bound = config.init_angle_bound_rad
+        self._last_t: np.ndarray | None = None
+        self._last_axis: np.ndarray | None = None
+
+    def _decide(self, obs: Observation) -> Decision:
+        t = np.asarray(obs.t_dir_cur_ref, dtype=np.float64)
+        rv = R_to_rotvec(obs.R_cur_ref)
+        theta = float(np.linalg.norm(rv))
+        axis = rv / theta if theta > 0 else np.zeros(3)
+        if self._last_t is not None and float(t @ self._last_t) < FIVEPT_FLIP_DOT:
+            self.S /= 2.0
+        if self._last_axis is not None and float(axis @ self._last_axis) < FIVEPT_FLIP_DOT:
+            self.angle_bound = max(self.angle_bound / 2.0, self.config.stop_angle_rad)
+        self._last_t, self._last_axis = t, axis
+        note = f"S guess {self.S * 1e3:.3f} mm, bound {math.degrees(self.angle_bound):.3f} deg, " \
+               f"rotation {math.degrees(theta):.4f} deg"
+        if self.S < self.config.stop_S_m and theta < self.config.stop_angle_rad:
+            return Decision(None, self.S, True, Verdict.CONVERGED, "guessed step and rotation below the stop; " + note)
+        if obs.index >= self.config.max_steps:
+            return Decision(None, self.S, True, Verdict.NOT_CONVERGED, "step cap reached; " + note)
+        R = rotvec_to_R(axis * min(theta, self.angle_bound))
+        A = Pose(R, t * self.S)
+        return Decision(self.camera_to_hand(A), self.S, False, "", note, A)
+
+
+def make_policy(method: str) -> ACRPolicy:
+    """'i2acr' or '5pt-acr' with default settings."""
+    if method == "i2acr":
+        return I2ACRPolicy()
+    if method == "5pt-acr":
+        return FivePointACRPolicy()
+    raise InputError(f"unknown ACR method '{method}' (known: i2acr, 5pt-acr)")

@@ -1,0 +1,187 @@
+"""ACR policies (estimation/acr_policy.py) on a geometric point rig: no images, exact projections
+with pixel noise, an unknown hand-eye X = T_ee_cam. Pins the frame convention (a sign error never
+converges), i2ACR's iteration count, 5pt-ACR's bisection and the stop/divergence rules."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimation.acr_policy import (
+    FivePointACRPolicy, I2ACRConfig, I2ACRPolicy, Observation, Verdict, make_policy, pure_translation_depth,
+)
+from estimation.errors import InputError
+from estimation.geometry import Pose, rotvec_to_R
+
+K = np.array([[1600.0, 0, 960], [0, 1600.0, 640], [0, 0, 1]])
+
+
+class PointRig:
+    """World points on a wall 3-5 m away; the camera rides on the ee through X = T_ee_cam."""
+
+    def __init__(self, rng, X: Pose, noise_px=0.3):
+        self.rng = rng
+        self.noise = noise_px
+        n = 1500
+        self.P_w = np.column_stack([rng.uniform(-2.5, 2.5, n), rng.uniform(-1.7, 1.7, n), rng.uniform(3.5, 4.5, n)])
+        self.X = X
+        self.T_w_ee = X.inverse()                  # camera at the world origin = reference
+        self.T_w_camref = self.T_w_ee @ X
+
+    @property
+    def T_w_cam(self) -> Pose:
+        return self.T_w_ee @ self.X
+
+    def project(self, T_w_cam: Pose):
+        P_c = T_w_cam.inverse().apply(self.P_w)
+        q = (P_c @ K.T)[:, :2] / (P_c @ K.T)[:, 2:]
+        return q + self.rng.normal(0, self.noise, q.shape)
+
+    def move(self, T_ee_new: Pose):
+        self.T_w_ee = self.T_w_ee @ T_ee_new
+
+    def true_T_cur_ref(self) -> Pose:
+        return self.T_w_cam.inverse() @ self.T_w_camref
+
+    def observation(self, index, rot_noise_rad=0.0, dir_noise_rad=0.0) -> Observation:
+        T = self.true_T_cur_ref()
+        R = rotvec_to_R(self.rng.normal(0, rot_noise_rad, 3)) @ T.R
+        t = T.t / max(np.linalg.norm(T.t), 1e-15)
+        t = rotvec_to_R(self.rng.normal(0, dir_noise_rad, 3)) @ t
+        idx = np.arange(len(self.P_w))
+        return Observation(index, R, t, self.project(self.T_w_camref), self.project(self.T_w_cam), idx, K)
+
+    def errors(self):
+        T = self.true_T_cur_ref()
+        return np.linalg.norm(T.t), math.degrees(T.rotation_angle())
+
+
+def ref_depth(rig: PointRig, aux_t_ee=(0.0, 0.04, 0.0)):
+    """The reference's own aux pair: a known 40 mm stage translation."""
+    T_w_aux = rig.T_w_camref.inverse().inverse()  # copy
+    T_w_aux = (rig.T_w_ee @ Pose(np.eye(3), np.asarray(aux_t_ee))) @ rig.X
+    depth, t_dir = pure_translation_depth(rig.project(rig.T_w_camref), rig.project(T_w_aux),
+                                          np.arange(len(rig.P_w)), K, float(np.linalg.norm(aux_t_ee)), "ref-aux")
+    return depth, t_dir, T_w_aux
+
+
+def hand_eye(rng, deg=3.0, mm=80.0):
+    axis = rng.normal(size=3)
+    t = rng.normal(size=3)
+    return Pose(rotvec_to_R(axis / np.linalg.norm(axis) * math.radians(deg)), t / np.linalg.norm(t) * mm * 1e-3)
+
+
+def run(policy, rig, disturbance: Pose, max_steps=40, **noise):
+    rig.move(disturbance)
+    for i in range(max_steps):
+        d = policy.decide(rig.observation(i, **noise))
+        if d.stop:
+            return i, d
+        rig.move(d.T_ee_new)
+    raise AssertionError("policy never stopped")
+
+
+def test_reference_depth_from_aux_pair_is_metric():
+    rng = np.random.default_rng(1)
+    rig = PointRig(rng, hand_eye(rng))
+    depth, t_dir, T_w_aux = ref_depth(rig)
+    true_t = (T_w_aux.inverse() @ rig.T_w_camref).t           # X_aux = X_ref + t
+    assert np.degrees(np.arccos(np.clip(t_dir @ true_t / np.linalg.norm(true_t), -1, 1))) < 1.0
+    P_c = rig.T_w_camref.inverse().apply(rig.P_w)
+    rel = depth.depth / P_c[depth.idx, 2] - 1
+    assert np.median(np.abs(rel)) < 0.03
+    assert len(depth.idx) > 1000
+
+
+def test_i2acr_converges_in_few_iterations_with_unknown_hand_eye():
+    rng = np.random.default_rng(2)
+    iters = []
+    for k in range(5):
+        rig = PointRig(rng, hand_eye(rng, deg=3.0, mm=80.0))
+        policy = I2ACRPolicy()
+        policy.set_depth(ref_depth(rig)[0])
+        disturbance = Pose(rotvec_to_R(rng.normal(0, 0.04, 3)), rng.normal(0, 0.05, 3))
+        n, d = run(policy, rig, disturbance, rot_noise_rad=math.radians(0.003), dir_noise_rad=math.radians(0.05))
+        assert d.verdict == Verdict.CONVERGED, d.reason
+        mm, deg = rig.errors()
+        assert mm * 1e3 < 1.0 and deg < 0.03
+        iters.append(n)
+    assert np.mean(iters) <= 4.0       # motions; the stopping estimate is not a motion
+    assert max(iters) <= 5
+
+
+def test_sign_error_is_caught_one_step_moves_to_reference_without_hand_eye():
+    """With X = I and exact estimates, one full i2ACR step lands on the reference."""
+    rng = np.random.default_rng(3)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    policy = I2ACRPolicy()
+    policy.set_depth(ref_depth(rig)[0])
+    rig.move(Pose(rotvec_to_R([0.02, -0.03, 0.01]), [0.04, -0.02, 0.03]))
+    before_mm, _ = rig.errors()
+    d = policy.decide(rig.observation(0))
+    assert d.camera_motion.t == pytest.approx(rig.true_T_cur_ref().t, abs=1e-6)
+    rig.move(d.T_ee_new)
+    mm, deg = rig.errors()
+    assert before_mm > 0.04 and mm < 1e-5 and deg < 1e-6
+    # The inverse motion (the paper's Eq. 3 applied to our T_cur_ref) moves away instead.
+    rig2 = PointRig(np.random.default_rng(3), Pose.identity(), noise_px=0.0)
+    rig2.move(Pose(rotvec_to_R([0.02, -0.03, 0.01]), [0.04, -0.02, 0.03]))
+    rig2.move(d.camera_motion.inverse())
+    assert rig2.errors()[0] > 1.9 * before_mm
+
+
+def test_fivept_bisection_converges_slowly():
+    rng = np.random.default_rng(4)
+    rig = PointRig(rng, hand_eye(rng, deg=3.0, mm=80.0))
+    policy = FivePointACRPolicy()
+    n, d = run(policy, rig, Pose(rotvec_to_R([0.03, 0.02, -0.02]), [0.06, -0.03, 0.04]))
+    assert d.verdict == Verdict.CONVERGED, d.reason
+    assert 8 <= n <= 30                   # six halvings at least: 30 mm -> < 0.5 mm
+    assert policy.S < 0.5e-3
+    mm, deg = rig.errors()
+    assert mm * 1e3 < 2.0 and deg < 0.1
+
+
+def test_fivept_halves_on_flip_and_caps_rotation():
+    p = FivePointACRPolicy()
+    obs = lambda i, t, rv: Observation(i, rotvec_to_R(rv), np.asarray(t, float), np.zeros((0, 2)),
+                                       np.zeros((0, 2)), np.zeros(0, np.int64), K)
+    d0 = p.decide(obs(0, [1, 0, 0], [0, math.radians(8), 0]))
+    assert d0.scale_m == pytest.approx(0.03)
+    assert math.degrees(d0.T_ee_new.rotation_angle()) == pytest.approx(5.0)
+    d1 = p.decide(obs(1, [-1, 0, 0], [0, -math.radians(8), 0]))
+    assert d1.scale_m == pytest.approx(0.015)
+    assert math.degrees(d1.T_ee_new.rotation_angle()) == pytest.approx(2.5)
+    np.testing.assert_allclose(d1.T_ee_new.t, [-0.015, 0, 0])
+
+
+def test_i2acr_iteration_cap_and_divergence():
+    rng = np.random.default_rng(5)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    policy = I2ACRPolicy(I2ACRConfig(max_iterations=1))
+    policy.set_depth(ref_depth(rig)[0])
+    rig.move(Pose(np.eye(3), [0.05, 0.0, 0.0]))
+    assert not policy.decide(rig.observation(0)).stop
+    rig.move(Pose(np.eye(3), [0.05, 0.0, 0.0]))   # ignore the command: error persists
+    d = policy.decide(rig.observation(1))
+    assert d.stop and d.verdict == Verdict.NOT_CONVERGED
+    # An ever-growing error trips the guard.
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    policy = I2ACRPolicy()
+    policy.set_depth(ref_depth(rig)[0])
+    verdicts = []
+    for i in range(4):
+        rig.move(Pose(np.eye(3), [0.05 * 2 ** i, 0.0, 0.0]))
+        verdicts.append(policy.decide(rig.observation(i)).verdict)
+    assert Verdict.DIVERGED in verdicts
+
+
+def test_bad_config_and_method_are_typed_errors():
+    with pytest.raises(InputError, match="scale_route"):
+        I2ACRConfig(scale_route="guess")
+    with pytest.raises(InputError, match="unknown ACR method"):
+        make_policy("bisect")
+    with pytest.raises(InputError, match="reference depth"):
+        I2ACRPolicy().decide(Observation(0, np.eye(3), np.array([1.0, 0, 0]), np.zeros((3, 2)),
+                                         np.zeros((3, 2)), np.arange(3), K))
