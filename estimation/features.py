@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 # Iterative undistortion: OpenCV's default is a fixed 5 iterations, which leaves tenths of a
 # pixel at the corners of a wide lens; iterate to 1e-6 px or 50 rounds (measured: converges in < 20).
 UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
+# Lowe's values (3 layers per octave, sigma 1.6), OpenCV's defaults.
+SIFT_OCTAVE_LAYERS = 3
+SIFT_SIGMA = 1.6
 # Rows of A matched per BLAS block: 2048 x 12k float32 distances = 98 MB, fits the rig's memory.
 MATCH_BLOCK_ROWS = 2048
 # RootSIFT: epsilon of the L1 normalisation (Arandjelovic & Zisserman 2012 use L1 then sqrt).
@@ -147,13 +150,21 @@ def extract_features(image: np.ndarray, intrinsics: Intrinsics | None = None,
         work_mask = (mask != 0).astype(np.uint8) * 255
         if s != 1.0:
             work_mask = cv2.resize(work_mask, (work.shape[1], work.shape[0]), interpolation=cv2.INTER_NEAREST)
-    sift = cv2.SIFT_create(nfeatures=config.max_features, contrastThreshold=config.contrast_threshold,
-                           edgeThreshold=config.edge_threshold)
+    # enable_precise_upscale: without it OpenCV's 2x upsampled first octave shifts keypoints by
+    # -0.25 px (measured here: -0.250 px between full and half working resolution, 0.0002 with it).
+    sift = cv2.SIFT_create(config.max_features, SIFT_OCTAVE_LAYERS, config.contrast_threshold,
+                           config.edge_threshold, SIFT_SIGMA, enable_precise_upscale=True)
     kps, desc = sift.detectAndCompute(work, work_mask)
     n = len(kps)
     if n < config.min_features or desc is None:
         raise TooFewFeaturesError(f"features: only {n} keypoints found (need {config.min_features}); "
                                   "image blank, out of focus or masked out?")
+    responses = np.array([k.response for k in kps], np.float32)
+    if config.max_features and n > config.max_features:
+        # OpenCV keeps ties at the cut (and one keypoint per orientation): enforce the cap.
+        keep = np.sort(np.argsort(-responses, kind="stable")[:config.max_features])
+        kps = [kps[i] for i in keep]
+        desc, responses = desc[keep], responses[keep]
     xy_work = np.array([k.pt for k in kps], np.float64)
     keypoints = work_to_full(xy_work, s)
     desc = np.asarray(desc, np.float32)
@@ -163,7 +174,7 @@ def extract_features(image: np.ndarray, intrinsics: Intrinsics | None = None,
         descriptors=root_sift(desc) if config.root_sift else desc,
         sizes=(np.array([k.size for k in kps], np.float32) / np.float32(s)),
         angles=np.array([k.angle for k in kps], np.float32),
-        responses=np.array([k.response for k in kps], np.float32),
+        responses=responses,
         image_width=w, image_height=h,
         descriptor="rootsift" if config.root_sift else "sift",
     )
