@@ -1,0 +1,641 @@
+"""The daemon: one owner thread runs the state machine, the rig and every job.
+
+Threads: the owner (the main thread, in ``Daemon.run``) and the control server's I/O threads.
+The I/O threads never touch the rig or the state machine: ``status`` and ``job`` read a
+lock-protected snapshot, ``abort`` sets an Event that the procedure's observer reads, and every
+other request goes through ``queue.Queue`` to the owner, which answers it. While a job runs on
+the owner thread, the observer hooks (called by the procedure between steps) drain the queue:
+read-only requests are answered, new jobs are refused (BusyError) or queued if
+``daemon.queue_inspections`` says so.
+
+Shutdown has one idempotent path (``_shutdown``): SIGTERM/SIGINT only set Events; the owner
+aborts the job, stops the rig, closes the recorder and the socket, notifies STOPPING; each step
+is isolated so one failing step never skips the others. Crash recovery happens at start
+(``_recover``): an inspection that was running is stored as an ABORTED result, the stages are
+stopped (or sent to ``daemon.safe_pose``), and ``store.recover()`` removes half-written bundles.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import queue
+import signal
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+from drivers.rig import Rig
+
+from .config import DaemonConfig
+from .control import ControlServer, Request
+from .errors import BusyError, DaemonError, RequestError, StoreError
+from .faults import classify
+from .observer import InspectionObserver, IterationContext, ObserverGroup
+from .persist import Activity, PersistedState
+from .procedures import Procedures, default_procedures
+from .records import InspectionResult, Outcome
+from .sdnotify import Notifier
+from .states import OBSERVER_PHASES, DaemonState, StateMachine, Transition
+
+log = logging.getLogger(__name__)
+
+TICK_S: Final = 0.5               # owner loop wake-up when idle: watchdog + stop checks (idle CPU ~0)
+REPLY_TIMEOUT_S: Final = 30.0     # an I/O thread waits this long for the owner's answer
+JOBS_KEPT: Final = 32             # finished jobs answerable by `job` (bounded: the daemon runs for months)
+STATUS_TRANSITIONS: Final = 10    # transitions shown by `acr status`
+
+S = DaemonState
+READ_ONLY: Final = frozenset({"sites", "history"})
+JOB_COMMANDS: Final = frozenset({"inspect", "reference_capture"})
+
+
+@dataclass
+class _Pending:
+    """A request handed to the owner thread and the slot its reply comes back in."""
+
+    request: Request
+    done: threading.Event = field(default_factory=threading.Event)
+    reply: dict | None = None
+    error: BaseException | None = None
+
+    def answer(self, reply: dict) -> None:
+        self.reply = reply
+        self.done.set()
+
+    def fail(self, exc: BaseException) -> None:
+        self.error = exc
+        self.done.set()
+
+
+@dataclass(frozen=True)
+class _Job:
+    job_id: int
+    kind: str          # "inspect" or "reference_capture"
+    site: str
+    note: str = ""
+
+
+def jsonable(obj: Any) -> Any:
+    """Replace non-finite floats by None (JSON has no NaN) in nested dicts/lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    return obj
+
+
+def result_summary(result: InspectionResult) -> dict:
+    """The result without per-iteration detail, plus the per-iteration AFD/S trace (short)."""
+    d = result.to_json()
+    per = d.pop("per_iteration")
+    d["trace"] = [{"iteration": r["iteration"], "afd_px": r["afd_px"], "S_m": r["S_m"],
+                   "true_error_mm": r.get("true_error_mm")} for r in per]
+    return jsonable(d)
+
+
+class _JobObserver(InspectionObserver):
+    """The daemon's own listener on a job: phases, progress, abort, and queue service."""
+
+    def __init__(self, daemon: "Daemon", job: _Job) -> None:
+        self.daemon = daemon
+        self.job = job
+        self.hook_seconds = 0.0        # daemon time spent in these hooks (overhead figure)
+
+    def on_phase(self, phase: str, detail: str = "") -> None:
+        t0 = time.perf_counter()
+        self.daemon._on_phase(phase, detail)
+        self.hook_seconds += time.perf_counter() - t0
+
+    def on_iteration(self, ctx: IterationContext) -> None:
+        t0 = time.perf_counter()
+        self.daemon._on_iteration(self.job, ctx)
+        self.hook_seconds += time.perf_counter() - t0
+
+    def should_abort(self) -> bool:
+        t0 = time.perf_counter()
+        self.daemon._between_steps()
+        self.hook_seconds += time.perf_counter() - t0
+        return self.daemon._abort.is_set()
+
+
+class Daemon:
+    """The service. ``run()`` blocks on the calling (main) thread until stopped."""
+
+    def __init__(self, config: DaemonConfig, *, procedures: Procedures | None = None,
+                 notifier: Notifier | None = None) -> None:
+        self.config = config
+        self.procedures = procedures or default_procedures()
+        self.notifier = notifier or Notifier()
+        self._requests: queue.Queue[_Pending] = queue.Queue()
+        self._abort = threading.Event()
+        self._stop = threading.Event()
+        self._stop_reason = ""
+        self._lock = threading.Lock()               # guards the status fields below
+        self._job: dict | None = None               # the running job and its progress
+        self._jobs: OrderedDict[int, dict] = OrderedDict()
+        self._queued: deque[_Job] = deque()
+        self._fault: dict | None = None
+        self._recovered: dict | None = None
+        self._next_job_id = 1
+        self._started = time.time()
+        self.machine = StateMachine(listeners=(self._on_transition,))
+        self.persist = PersistedState(config.daemon.state_dir)
+        self.rig: Rig | None = None
+        self.store = None
+        self.recorder = None                        # the running job's recording (one per job)
+        self.server: ControlServer | None = None
+        self._watchdog_s = self.notifier.watchdog_interval()
+        self._last_watchdog = 0.0
+        self._shut_down = False
+        self.hook_seconds_total = 0.0
+
+    # ================================================================= thread-safe entry points
+    def request_stop(self, reason: str) -> None:
+        """From a signal handler or any thread: only sets Events (the owner does the work)."""
+        if not self._stop.is_set():
+            self._stop_reason = reason
+        self._abort.set()
+        self._stop.set()
+
+    def handle(self, req: Request) -> dict:
+        """Called on a control I/O thread for every valid request."""
+        if req.cmd == "status":
+            return self.status()
+        if req.cmd == "job":
+            return self._job_reply(req.fields["job_id"])
+        if req.cmd == "abort":
+            return self._request_abort()
+        state = self.machine.state
+        if state is S.STOPPING:
+            raise BusyError("the daemon is stopping", hint="wait for it to restart")
+        if req.cmd in JOB_COMMANDS | {"sim_lighting", "sim_disturb"} and state in (S.INSPECTING, S.CAPTURING_REFERENCE):
+            if not (req.cmd == "inspect" and self.config.daemon.queue_inspections):
+                raise BusyError(f"busy: {state.value} (job {self._current_job_id()}); '{req.cmd}' refused")
+        pending = _Pending(req)
+        self._requests.put(pending)
+        if not pending.done.wait(REPLY_TIMEOUT_S):
+            raise DaemonError(f"the daemon did not answer '{req.cmd}' within {REPLY_TIMEOUT_S:g} s",
+                              hint="it may be in a long motion; retry, see `acr status`")
+        if pending.error is not None:
+            raise pending.error
+        assert pending.reply is not None
+        return pending.reply
+
+    def status(self) -> dict:
+        snap = self.machine.snapshot()
+        with self._lock:
+            out = {
+                "state": snap.state.value,
+                "phase": None if snap.phase is None else snap.phase.value,
+                "since": snap.since,
+                "reason": snap.reason,
+                "job": None if self._job is None else dict(self._job, progress=dict(self._job["progress"])),
+                "last_job": next(reversed(self._jobs.values()), None),
+                "queued": [{"job_id": j.job_id, "kind": j.kind, "site": j.site} for j in self._queued],
+                "fault": self._fault,
+                "recovered": self._recovered,
+            }
+        out.update(
+            transitions=[t.to_json() for t in snap.transitions[-STATUS_TRANSITIONS:]],
+            pid=os.getpid(), uptime_s=time.time() - self._started,
+            config=str(self.config.source), socket=str(self.config.daemon.socket_path),
+            logs_dir=str(self.config.daemon.logs_dir), state_dir=str(self.config.daemon.state_dir),
+            rig={"type": str(self.config.rig.get("type", "")), "twin": self.procedures.twin_controls(self.rig) is not None
+                 if self.rig is not None else False},
+            sites=sorted(self.config.sites),
+        )
+        return jsonable(out)
+
+    def _job_reply(self, job_id: int) -> dict:
+        with self._lock:
+            if self._job is not None and self._job["job_id"] == job_id:
+                return {"job": dict(self._job, progress=dict(self._job["progress"]))}
+            if job_id in self._jobs:
+                return {"job": self._jobs[job_id]}
+            if any(j.job_id == job_id for j in self._queued):
+                return {"job": {"job_id": job_id, "status": "queued"}}
+        raise RequestError(f"no job {job_id} (only the last {JOBS_KEPT} are kept)", hint="`acr history SITE`")
+
+    def _request_abort(self) -> dict:
+        with self._lock:
+            running = self._job is not None
+            dropped = len(self._queued)
+            self._queued.clear()
+        if running:
+            self._abort.set()
+            log.warning("abort requested by a control client")
+        return {"aborting": running, "dropped_queued": dropped}
+
+    def _current_job_id(self) -> int | None:
+        with self._lock:
+            return None if self._job is None else self._job["job_id"]
+
+    # ================================================================= owner thread
+    def run(self) -> int:
+        """Start, serve until SIGTERM/SIGINT (or a fatal start-up error), shut down. Exit code."""
+        self._install_signals()
+        try:
+            self._start()
+        except BaseException as exc:
+            log.error("start-up failed: %s", exc)
+            self._shutdown(f"start-up failed: {exc}")
+            raise
+        try:
+            self._loop()
+        finally:
+            self._shutdown(self._stop_reason or "loop ended")
+        return 0
+
+    def _install_signals(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return          # tests run the daemon on a thread and stop it with request_stop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda signum, frame: self.request_stop(signal.Signals(signum).name))
+
+    def _start(self) -> None:
+        d = self.config.daemon
+        for p in (d.state_dir, d.logs_dir, d.runtime_dir):
+            p.mkdir(parents=True, exist_ok=True)
+        self.store = self.procedures.open_store(d.state_dir / "store")
+        removed = self.store.recover()
+        previous = self.persist.load()
+        self.rig = self.procedures.build_rig(self.config)
+        self._recover(previous, removed)
+        self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: classify(e).kind,
+                                    max_clients=d.max_clients, timeout=d.client_timeout_s)
+        self.server.start()
+        self.machine.transition(S.IDLE, "started")
+        self.notifier.ready(status=f"idle; socket {d.socket_path}")
+        self._feed_watchdog(force=True)
+
+    def _recover(self, previous: Activity | None, removed: list) -> None:
+        """After a crash or power loss: record what was interrupted; make the stages safe."""
+        if previous is None or previous.activity == "idle":
+            self.persist.clear()
+            return
+        what = f"{previous.activity} of site '{previous.site}' (job {previous.job_id}, pid {previous.pid})"
+        log.warning("recovering: the previous daemon was interrupted during %s", what)
+        info: dict = {"interrupted": previous.activity, "site": previous.site, "job_id": previous.job_id,
+                      "iteration": previous.iteration, "removed_partial_writes": [str(p) for p in removed]}
+        assert self.rig is not None and self.store is not None
+        try:
+            self.rig.stop()
+            if self.config.daemon.safe_pose:
+                self.rig.move_axes(self.config.daemon.safe_pose)
+                info["safe_pose"] = "reached"
+        except Exception as exc:       # recorded, and the daemon starts in FAULT below
+            info["safe_pose_error"] = str(exc)
+            log.error("recovery: could not make the stages safe: %s", exc)
+        if previous.activity == "inspecting":
+            result = InspectionResult(
+                site=previous.site, method=self.config.policy.method, outcome=Outcome.ABORTED,
+                reason=(f"interrupted after iteration {previous.iteration} by a daemon crash or power loss "
+                        f"(pid {previous.pid}); recorded at restart"),
+                iterations=previous.iteration, afd_px=float("nan"), per_iteration=(),
+                final_axis_positions=self._safe_positions(previous.axis_positions), final_image=None,
+                sim_seconds=0.0, compute_seconds=0.0, wall_seconds=max(0.0, time.time() - previous.started),
+                started=previous.started, recording=previous.recording,
+            )
+            try:
+                info["result_id"] = self.store.save_result(previous.site, result)
+            except DaemonError as exc:
+                info["result_error"] = str(exc)
+                log.error("recovery: could not store the aborted result: %s", exc)
+        with self._lock:
+            self._recovered = info
+        self.persist.clear()
+        if "safe_pose_error" in info:
+            self._enter_fault(RuntimeError(info["safe_pose_error"]), "recovery")
+
+    def _safe_positions(self, fallback: dict[str, float]) -> dict[str, float]:
+        try:
+            assert self.rig is not None
+            return dict(self.rig.axis_positions())
+        except Exception:
+            return dict(fallback)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            self._feed_watchdog()
+            job = self._next_queued()
+            if job is not None:
+                self._run_job(job)
+                continue
+            try:
+                pending = self._requests.get(timeout=TICK_S)
+            except queue.Empty:
+                continue
+            self._serve(pending, busy=False)
+
+    def _next_queued(self) -> _Job | None:
+        if self.machine.state is not S.IDLE:
+            return None
+        with self._lock:
+            return self._queued.popleft() if self._queued else None
+
+    def _serve(self, pending: _Pending, *, busy: bool) -> None:
+        """Answer one queued request on the owner thread. ``busy``: a job is running."""
+        req = pending.request
+        try:
+            if req.cmd in READ_ONLY:
+                pending.answer(self._read_only(req))
+            elif req.cmd in JOB_COMMANDS:
+                job = self._accept_job(req, busy=busy)
+                pending.answer({"job_id": job.job_id, "status": "queued" if busy else "accepted"})
+                if not busy:
+                    self._run_job(job)     # the reply is sent first: clients poll status meanwhile
+            elif req.cmd == "clear_fault":
+                pending.answer(self._clear_fault())
+            elif req.cmd in ("sim_lighting", "sim_disturb"):
+                if busy:
+                    raise BusyError(f"'{req.cmd}' refused while a job runs")
+                pending.answer(self._sim_control(req))
+            else:
+                raise RequestError(f"'{req.cmd}' is not served by the owner thread")
+        except DaemonError as exc:
+            pending.fail(exc)
+        except Exception as exc:   # a bug in a handler must not kill the owner loop
+            log.exception("request %s failed", req.cmd)
+            pending.fail(exc)
+
+    def _read_only(self, req: Request) -> dict:
+        assert self.store is not None
+        if req.cmd == "sites":
+            sites = []
+            for name in sorted(set(self.config.sites) | set(self.store.list_sites())):
+                entry: dict = {"site": name, "configured": name in self.config.sites,
+                               "note": self.config.sites[name].note if name in self.config.sites else "",
+                               "schedule": self.config.sites[name].schedule if name in self.config.sites else ""}
+                try:
+                    info = self.store.site_info(name)
+                    entry.update(current=info.current, references=info.references, results=info.results,
+                                 last_result=None if info.last_result is None else vars(info.last_result))
+                except StoreError:
+                    entry.update(current=None, references=0, results=0, last_result=None)
+                sites.append(entry)
+            return {"sites": jsonable(sites)}
+        site = req.fields["site"]
+        limit = req.fields.get("limit", 20)
+        if limit < 1:
+            raise RequestError("history: 'limit' must be >= 1")
+        refs = [vars(r) for r in self.store.history(site)]
+        results = [vars(r) for r in self.store.results(site)]
+        if not refs and not results:
+            raise StoreError(f"unknown site '{site}'", hint="`acr sites` lists the known sites")
+        return {"site": site, "references": jsonable(refs[-limit:]), "results": jsonable(results[-limit:])}
+
+    def _accept_job(self, req: Request, *, busy: bool) -> _Job:
+        site = req.fields["site"]
+        if site not in self.config.sites:
+            raise RequestError(f"unknown site '{site}' (configured: {', '.join(sorted(self.config.sites)) or 'none'})",
+                               hint="add a [sites.NAME] table to the config")
+        state = self.machine.state
+        if state is S.FAULT:
+            raise BusyError(f"in fault: {self._fault['error'] if self._fault else ''}",
+                            hint="fix the cause, then `acr clear-fault`")
+        if req.cmd == "inspect":
+            assert self.store is not None
+            if self.store.current_id(site) is None:
+                raise StoreError(f"site '{site}' has no reference", hint=f"capture one: `acr reference capture {site}`")
+        if busy and not (req.cmd == "inspect" and self.config.daemon.queue_inspections):
+            raise BusyError(f"busy with job {self._current_job_id()}; '{req.cmd}' refused")
+        with self._lock:
+            if busy and len(self._queued) >= self.config.daemon.max_queue:
+                raise BusyError(f"inspection queue full ({self.config.daemon.max_queue})")
+            job = _Job(self._next_job_id, req.cmd, site, req.fields.get("note", ""))
+            self._next_job_id += 1
+            if busy:
+                self._queued.append(job)
+        return job
+
+    def _clear_fault(self) -> dict:
+        if self.machine.state is not S.FAULT:
+            raise RequestError(f"not in fault (state {self.machine.state.value})", hint="nothing to clear")
+        with self._lock:
+            cleared = self._fault
+            self._fault = None
+        self.machine.transition(S.IDLE, "fault cleared by the operator")
+        return {"cleared": cleared}
+
+    def _sim_control(self, req: Request) -> dict:
+        twin = self.procedures.twin_controls(self.rig)
+        if twin is None:
+            raise RequestError(f"'{req.cmd}' works only on the twin/emulated rig (this rig: "
+                               f"{self.config.rig.get('type', '?')})", hint="sim controls are refused on hardware")
+        if self.machine.state is not S.IDLE:
+            raise BusyError(f"'{req.cmd}' only when idle (state {self.machine.state.value})")
+        if req.cmd == "sim_lighting":
+            twin.set_lighting_epoch(req.fields["epoch"])
+            return {"lighting_epoch": req.fields["epoch"]}
+        report = twin.disturb(req.fields["seed"])
+        return {"disturbed": jsonable(report)}
+
+    # ----------------------------------------------------------------- jobs
+    def _run_job(self, job: _Job) -> None:
+        target = S.INSPECTING if job.kind == "inspect" else S.CAPTURING_REFERENCE
+        started = time.time()
+        self._abort.clear()
+        self.machine.transition(target, f"{job.kind} {job.site} (job {job.job_id})")
+        with self._lock:
+            self._job = {"job_id": job.job_id, "kind": job.kind, "site": job.site, "started": started,
+                         "status": "running", "progress": {"phase": None, "iteration": 0, "S_m": None,
+                                                           "afd_px": None, "n_matches": None}}
+        own = _JobObserver(self, job)
+        record: dict = {"job_id": job.job_id, "kind": job.kind, "site": job.site, "started": started}
+        next_state = S.IDLE
+        try:
+            self.recorder = self.procedures.make_recorder(
+                self.config, job.site, "inspection" if job.kind == "inspect" else "reference")
+            observer = ObserverGroup(own, self.recorder)
+            record["recording"] = self._recording_path()
+            self._save_activity(job, started, iteration=0)
+            if job.kind == "reference_capture":
+                record.update(self._capture(job, observer))
+            else:
+                record.update(self._inspect(job, observer))
+            record["status"] = "done"
+        except Exception as exc:
+            decision = classify(exc)
+            log.error("job %d (%s %s) failed [%s]: %s", job.job_id, job.kind, job.site, decision.kind, exc)
+            record.update(status="failed", error=getattr(exc, "message", None) or str(exc),
+                          error_kind=decision.kind, hint=decision.hint)
+            if job.kind == "inspect":
+                record["result_id"] = self._store_failed(job, started, exc)
+            next_state = decision.state
+            if decision.kind == "internal":
+                log.debug("traceback of job %d", job.job_id, exc_info=True)
+        finally:
+            self._close_recorder()
+            self.hook_seconds_total += own.hook_seconds
+            record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds)
+            with self._lock:
+                self._job = None
+                self._jobs[job.job_id] = jsonable(record)
+                while len(self._jobs) > JOBS_KEPT:
+                    self._jobs.popitem(last=False)
+            self.persist.clear()
+        if self._stop.is_set():
+            return                         # _shutdown goes to STOPPING from here
+        if next_state is S.FAULT:
+            self._enter_fault_record(record)
+        else:
+            self.machine.transition(S.IDLE, f"job {job.job_id} {record['status']}")
+
+    def _capture(self, job: _Job, observer: InspectionObserver) -> dict:
+        assert self.rig is not None and self.store is not None
+        ref = self.procedures.capture_reference(self.rig, job.site, self.config, observer)
+        if self._abort.is_set():
+            return {"aborted": True, "reference_id": None}
+        ref_id = self.store.save_reference(ref, note=job.note)
+        return {"reference_id": ref_id, "features": len(ref.features), "aux_features": len(ref.aux_features),
+                "planes": None if ref.planes is None else ref.planes.n_planes,
+                "axis_positions": dict(ref.axis_positions)}
+
+    def _inspect(self, job: _Job, observer: InspectionObserver) -> dict:
+        assert self.rig is not None and self.store is not None
+        reference = self.store.load_reference(job.site)
+        result = self.procedures.run_inspection(self.rig, reference, self.config, observer)
+        if self.recorder is not None and not result.recording:
+            result = dataclasses.replace(result, recording=self._recording_path())
+        result_id = self.store.save_result(job.site, result, reference.meta.get("reference_id"))
+        return {"reference_id": reference.meta.get("reference_id"), "result_id": result_id,
+                "result": result_summary(result)}
+
+    def _store_failed(self, job: _Job, started: float, exc: BaseException) -> str | None:
+        """An inspection that raised is still a result (FAILED), so history shows it."""
+        assert self.store is not None
+        result = InspectionResult(
+            site=job.site, method=self.config.policy.method, outcome=Outcome.FAILED,
+            reason=f"{classify(exc).kind}: {getattr(exc, 'message', None) or exc}", iterations=0,
+            afd_px=float("nan"), per_iteration=(), final_axis_positions=self._safe_positions({}),
+            final_image=None, sim_seconds=0.0, compute_seconds=0.0, wall_seconds=time.time() - started,
+            started=started, recording=self._recording_path())
+        try:
+            return self.store.save_result(job.site, result)
+        except Exception as store_exc:
+            log.error("could not store the failed result of job %d: %s", job.job_id, store_exc)
+            return None
+
+    def _save_activity(self, job: _Job, started: float, iteration: int) -> None:
+        positions = self._safe_positions({})
+        self.persist.save(Activity(activity="inspecting" if job.kind == "inspect" else "capturing_reference",
+                                   site=job.site, job_id=job.job_id, started=started, iteration=iteration,
+                                   recording=self._recording_path(), axis_positions=positions))
+
+    def _recording_path(self) -> str:
+        return str(getattr(self.recorder, "path", "") or "")
+
+    def _close_recorder(self) -> None:
+        recorder, self.recorder = self.recorder, None
+        if recorder is not None:
+            recorder.close()
+
+    def _enter_fault(self, exc: BaseException, where: str) -> None:
+        decision = classify(exc)
+        self._enter_fault_record({"error": str(exc), "error_kind": decision.kind, "hint": decision.hint,
+                                  "job_id": None, "where": where})
+
+    def _enter_fault_record(self, record: dict) -> None:
+        try:
+            assert self.rig is not None
+            self.rig.stop()            # a fault leaves nothing moving
+        except Exception:
+            log.exception("rig.stop() on fault failed")
+        with self._lock:
+            self._fault = {"error": record.get("error", ""), "kind": record.get("error_kind", ""),
+                           "hint": record.get("hint", ""), "job_id": record.get("job_id"), "since": time.time()}
+        self.machine.transition(S.FAULT, f"{record.get('error_kind', 'fault')}: {record.get('error', '')}"[:300])
+
+    # ----------------------------------------------------------------- hooks (owner thread, during a job)
+    def _on_phase(self, phase: str, detail: str) -> None:
+        mapped = OBSERVER_PHASES.get(phase)
+        with self._lock:
+            if self._job is not None:
+                self._job["progress"]["phase"] = phase
+                self._job["progress"]["detail"] = detail
+        if mapped is not None and self.machine.state is S.INSPECTING:
+            self.machine.set_phase(mapped, detail or phase)
+        self._between_steps()
+
+    def _on_iteration(self, job: _Job, ctx: IterationContext) -> None:
+        r = ctx.record
+        with self._lock:
+            if self._job is not None:
+                self._job["progress"].update(iteration=r.index, S_m=jsonable(float(r.scale_m)),
+                                             afd_px=jsonable(float(r.afd_px)), n_matches=int(r.n_matches),
+                                             true_error_mm=jsonable(r.true_error_mm))
+                started = self._job["started"]
+            else:
+                started = time.time()
+        self._save_activity(job, started, iteration=r.index)
+        self._between_steps()
+
+    def _between_steps(self) -> None:
+        """Keep the daemon responsive while a job runs on this thread."""
+        self._feed_watchdog()
+        while True:
+            try:
+                pending = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            self._serve(pending, busy=True)
+
+    # ----------------------------------------------------------------- notify, watchdog, shutdown
+    def _on_transition(self, tr: Transition, machine: StateMachine) -> None:
+        self.notifier.status(f"{tr.target}: {tr.reason}")
+
+    def _feed_watchdog(self, force: bool = False) -> None:
+        """Only the owner loop feeds it, and only while the control server still accepts."""
+        if self._watchdog_s is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._last_watchdog < self._watchdog_s:
+            return
+        if self.server is not None and not self.server.alive():
+            log.error("control server thread died: no watchdog ping (systemd will restart us)")
+            return
+        self._last_watchdog = now
+        self.notifier.watchdog()
+
+    def _shutdown(self, reason: str) -> None:
+        """The one shutdown path: idempotent, each step isolated from the others."""
+        if self._shut_down:
+            return
+        self._shut_down = True
+        self._abort.set()
+        steps = (
+            ("state", lambda: self.machine.transition(S.STOPPING, reason) if self.machine.can(S.STOPPING) else None),
+            ("notify", lambda: self.notifier.stopping(status=f"stopping: {reason}")),
+            ("refuse waiting requests", self._refuse_pending),
+            ("stop rig", lambda: self.rig.stop() if self.rig is not None else None),
+            ("shut down rig", lambda: self.rig.shutdown() if self.rig is not None else None),
+            ("close recorder", self._close_recorder),
+            ("close socket", lambda: self.server.close() if self.server is not None else None),
+            ("persist", self.persist.clear),
+        )
+        for name, step in steps:
+            try:
+                step()
+            except Exception:
+                log.exception("shutdown step '%s' failed", name)
+        log.info("stopped: %s", reason)
+
+    def _refuse_pending(self) -> None:
+        while True:
+            try:
+                pending = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            pending.fail(BusyError("the daemon is stopping"))
+
+
+def run_daemon(config: DaemonConfig) -> int:
+    """`acr daemon`: run until SIGTERM/SIGINT."""
+    return Daemon(config).run()
