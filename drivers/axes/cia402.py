@@ -1,0 +1,509 @@
+"""CiA 402 stage drive over CANopen (python-can + canopen): profile position and homing.
+
+Wire definition: firmware_protocols/cia402/PROTOCOL.md. Positions are SI (m or rad) at the Axis
+interface and drive increments on the wire; ``increments_per_mm`` / ``increments_per_deg`` is the
+config value at the edge.
+
+Why a RemoteNode and our own 402 logic rather than canopen's BaseNode402: its state setter polls
+with sleeps, its op_mode setter only logs a refused mode switch, and homing() returns False
+instead of raising (NOTES.md). Here every wait blocks on ``self._cond``, which the network's
+notifier thread signals on each TPDO, EMCY or heartbeat; errors found on that thread are stored and
+re-raised on the caller's thread (with canopen's ``Network.check()`` for the notifier itself).
+The SDO client is used from the caller's thread only (it is not thread-safe).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import can
+import canopen
+from canopen.emcy import EmcyError
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
+from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
+                            FirmwareVersionError, MotionTimeout)
+from firmware_protocols.cia402 import objects as cia
+
+from .config import UNIT_NAME, UNIT_SCALE, SectionReader
+
+logger = logging.getLogger(__name__)
+
+INTERFACES = ("socketcan", "pcan", "slcan", "kvaser", "ixxat", "vector", "gs_usb", "virtual", "udp_multicast")
+#: A heartbeat is lost after this many producer periods without one (CiA 301 practice: 1.5-3).
+HEARTBEAT_MISSES = 3
+#: A 402 state transition or a set-point acknowledge takes a few drive cycles; 0.5 s is generous.
+STATE_TIMEOUT_S = 0.5
+#: Time for the first TPDO after NMT start (event-driven TPDOs are sent on entering OPERATIONAL).
+FIRST_PDO_TIMEOUT_S = 1.0
+#: canopen's notifier blocks this long in recv(); it bounds shutdown(), 1 s by default.
+NOTIFIER_CYCLE_S = 0.25
+TPDO1_BYTES = 6                      # statusword u16 + position actual i32
+MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
+
+
+@dataclass(frozen=True)
+class CiA402Settings:
+    interface: str
+    channel: str
+    bitrate: int
+    node_id: int
+    kind: AxisKind
+    increments_per_unit: float        # per m or per rad (SI)
+    limits: TravelLimits              # SI
+    speed: float                      # SI/s
+    accel: float                      # SI/s^2
+    homing_method: int
+    homing_speed: float               # SI/s
+    following_window: float           # SI
+    heartbeat_ms: int
+    sdo_timeout_s: float
+
+
+def read_settings(name: str, section: dict[str, Any]) -> CiA402Settings:
+    r = SectionReader(name, section)
+    kind = r.kind()
+    u, scale = UNIT_NAME[kind], UNIT_SCALE[kind]
+    settings = CiA402Settings(
+        interface=r.string("interface", choices=INTERFACES),
+        channel=r.string("channel"),
+        bitrate=r.integer("bitrate", 500_000, lo=10_000, hi=1_000_000),
+        node_id=r.integer("node_id", lo=1, hi=127),
+        kind=kind,
+        increments_per_unit=r.number(f"increments_per_{u}", lo=1e-3, hi=1e9) / scale,
+        limits=TravelLimits(r.number(f"travel_min_{u}", lo=-1e6, hi=1e6) * scale,
+                            r.number(f"travel_max_{u}", lo=-1e6, hi=1e6) * scale),
+        speed=r.number(f"speed_{u}_s", lo=1e-3, hi=1e5) * scale,
+        accel=r.number(f"accel_{u}_s2", lo=1e-3, hi=1e6) * scale,
+        homing_method=r.integer("homing_method", int(cia.HomingMethod.CURRENT_POSITION), lo=-128, hi=127),
+        homing_speed=r.number(f"homing_speed_{u}_s", 1.0, lo=1e-3, hi=1e5) * scale,
+        following_window=r.number(f"following_error_window_{u}", 1.0, lo=1e-6, hi=1e6) * scale,
+        heartbeat_ms=r.integer("heartbeat_ms", 100, lo=10, hi=1000),
+        sdo_timeout_s=r.number("sdo_timeout_s", 0.3, lo=0.01, hi=5.0),
+    )
+    r.finish()
+    if settings.homing_method not in cia.SUPPORTED_HOMING_METHODS:
+        raise DriverConfigError(f"[{name}] option 'homing_method' = {settings.homing_method} not one of "
+                                f"{sorted(cia.SUPPORTED_HOMING_METHODS)}")
+    if not settings.limits.low < settings.limits.high:
+        raise DriverConfigError(f"[{name}] option 'travel_min_{u}' must be below 'travel_max_{u}'")
+    for key, value in (("travel_min", settings.limits.low), ("travel_max", settings.limits.high)):
+        if abs(value * settings.increments_per_unit) >= 2**31:
+            raise DriverConfigError(f"[{name}] option '{key}_{u}' does not fit the drive's int32 increments")
+    return settings
+
+
+class CiA402Axis(Axis):
+    """One CiA 402 drive (profile position mode) as an Axis. Call ``enable()`` first."""
+
+    @classmethod
+    def from_config(cls, name: str, section: dict[str, Any]) -> "CiA402Axis":
+        return cls(name, read_settings(name, section))
+
+    def __init__(self, name: str, settings: CiA402Settings) -> None:
+        super().__init__(name, settings.kind, settings.limits)
+        self.settings = settings
+        self.device = f"CANopen {settings.interface}:{settings.channel} node {settings.node_id}"
+        self._k = settings.increments_per_unit
+        self._cond = threading.Condition()
+        self._network: canopen.Network | None = None
+        self._node: canopen.RemoteNode | None = None
+        self._sw: int | None = None
+        self._actual_inc = 0
+        self._tpdo_seq = 0
+        self._error: DriverError | None = None
+        self._last_heartbeat = 0.0
+        self._watch_stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
+        self._cw = 0
+        self._target_inc = 0
+        self._move_seq: int | None = None     # TPDO count at the set-point acknowledge
+        self._move_target: float | None = None
+
+    # -- errors named for this device and axis -------------------------------------------------
+    def _comm(self, message: str) -> CommunicationError:
+        return CommunicationError(message, device=self.device, axis=self.name)
+
+    def _fault(self, message: str, code: int = 0, text: str = "") -> DeviceFault:
+        return DeviceFault(message, code=code, text=text, device=self.device, axis=self.name)
+
+    def _sdo(self, what: str, fn: Callable[[], Any]) -> Any:
+        """Run one SDO transfer; canopen's errors become ours, the abort code kept."""
+        try:
+            return fn()
+        except SdoAbortedError as exc:
+            raise self._fault(f"SDO {what} refused", code=exc.code, text=str(exc)) from exc
+        except SdoCommunicationError as exc:
+            raise self._comm(f"SDO {what}: {exc} (timeout {self.settings.sdo_timeout_s:g} s)") from exc
+        except can.CanError as exc:
+            raise self._comm(f"CAN bus error during SDO {what}: {exc}") from exc
+
+    def _read(self, index: int, sub: int | None = None) -> int:
+        assert self._node is not None
+        var = self._node.sdo[index] if sub is None else self._node.sdo[index][sub]
+        return int(self._sdo(f"read 0x{index:04X}:{sub or 0:02X}", lambda: var.raw))
+
+    def _write(self, index: int, value: int, sub: int | None = None) -> None:
+        assert self._node is not None
+        var = self._node.sdo[index] if sub is None else self._node.sdo[index][sub]
+
+        def do() -> None:
+            var.raw = value
+        self._sdo(f"write 0x{index:04X}:{sub or 0:02X} = {value}", do)
+
+    # -- connection ------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Bus, identity and protocol version check, heartbeat, PDO mapping, NMT OPERATIONAL."""
+        if self._network is not None:
+            return
+        s = self.settings
+        net = canopen.Network()
+        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+        try:
+            kwargs: dict[str, Any] = {"interface": s.interface, "channel": s.channel}
+            if s.interface != "virtual":
+                kwargs["bitrate"] = s.bitrate
+            net.connect(**kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise self._comm(f"cannot open CAN interface: {exc}") from exc
+        node = canopen.RemoteNode(s.node_id, str(cia.EDS_PATH))
+        node.sdo.RESPONSE_TIMEOUT = s.sdo_timeout_s
+        net.add_node(node)
+        node.emcy.add_callback(self._on_emcy)
+        node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        self._network, self._node = net, node
+        try:
+            self._configure(node)
+        except BaseException:
+            self._disconnect()
+            raise
+
+    def _configure(self, node: canopen.RemoteNode) -> None:
+        s = self.settings
+        node.nmt.state = "PRE-OPERATIONAL"
+        vendor = self._read(cia.IDENTITY, cia.IDENTITY_VENDOR)
+        product = self._read(cia.IDENTITY, cia.IDENTITY_PRODUCT)
+        major, minor = cia.decode_revision(self._read(cia.IDENTITY, cia.IDENTITY_REVISION))
+        if (vendor, product) != (cia.VENDOR_ID, cia.PRODUCT_CODE):
+            raise FirmwareVersionError(f"not an acr stage drive (vendor 0x{vendor:08X}, product 0x{product:08X})",
+                                       device=self.device, axis=self.name)
+        if major != cia.PROTOCOL_MAJOR or minor < MIN_PROTOCOL_MINOR:
+            raise FirmwareVersionError(f"drive protocol {major}.{minor}, driver needs "
+                                       f"{cia.PROTOCOL_MAJOR}.{MIN_PROTOCOL_MINOR} or a later {cia.PROTOCOL_MAJOR}.x",
+                                       device=self.device, axis=self.name)
+        k = self._k
+        self._write(cia.HEARTBEAT_PRODUCER, s.heartbeat_ms)
+        self._write(cia.SOFTWARE_POSITION_LIMIT, round(s.limits.low * k), cia.SW_LIMIT_MIN)
+        self._write(cia.SOFTWARE_POSITION_LIMIT, round(s.limits.high * k), cia.SW_LIMIT_MAX)
+        self._write(cia.PROFILE_VELOCITY, max(1, round(s.speed * k)))
+        self._write(cia.PROFILE_ACCELERATION, max(1, round(s.accel * k)))
+        self._write(cia.PROFILE_DECELERATION, max(1, round(s.accel * k)))
+        self._write(cia.FOLLOWING_ERROR_WINDOW, max(1, round(s.following_window * k)))
+        self._write(cia.HOMING_METHOD, s.homing_method)
+        self._write(cia.HOMING_SPEEDS, max(1, round(s.homing_speed * k)), cia.HOMING_SPEED_SWITCH)
+        self._write(cia.HOMING_ACCELERATION, max(1, round(s.accel * k)))
+        # TPDO1: statusword + actual position, on change and on the event timer (2 heartbeats).
+        self._sdo("read PDO configuration", node.tpdo.read)
+        self._sdo("read PDO configuration", node.rpdo.read)
+        tpdo = node.tpdo[1]
+        tpdo.clear()
+        tpdo.add_variable(cia.STATUSWORD)
+        tpdo.add_variable(cia.POSITION_ACTUAL)
+        tpdo.trans_type = cia.PDO_TRANSMISSION_EVENT
+        tpdo.event_timer = 2 * s.heartbeat_ms
+        tpdo.enabled = True
+        self._sdo("write TPDO1 mapping", tpdo.save)
+        tpdo.add_callback(self._on_tpdo)
+        rpdo = node.rpdo[1]
+        rpdo.clear()
+        rpdo.add_variable(cia.CONTROLWORD)
+        rpdo.add_variable(cia.TARGET_POSITION)
+        rpdo.trans_type = cia.PDO_TRANSMISSION_EVENT
+        rpdo.enabled = True
+        self._sdo("write RPDO1 mapping", rpdo.save)
+        self._cw = self._read(cia.CONTROLWORD)
+        self._target_inc = self._read(cia.POSITION_ACTUAL)
+        with self._cond:
+            self._last_heartbeat = time.monotonic()
+            seq = self._tpdo_seq
+        node.nmt.state = "OPERATIONAL"
+        self._watch_stop.clear()
+        self._watchdog = threading.Thread(target=self._watch_heartbeat, name=f"hb-watch-{self.name}", daemon=True)
+        self._watchdog.start()
+        self._wait(lambda: self._tpdo_seq > seq, FIRST_PDO_TIMEOUT_S, "first TPDO1 after NMT start",
+                   on_timeout=self._comm)
+
+    def _disconnect(self) -> None:
+        self._watch_stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=2.0)
+            self._watchdog = None
+        if self._network is not None:
+            try:
+                self._network.disconnect()
+            except Exception as exc:  # noqa: BLE001 - shutting down: report, never mask the cause
+                logger.warning("%s: disconnect failed: %s", self.device, exc)
+        self._network = self._node = None
+
+    # -- notifier-thread callbacks: store, notify, never raise ------------------------------------
+    def _on_tpdo(self, pdo_map: Any) -> None:
+        with self._cond:
+            data = bytes(pdo_map.data)
+            if len(data) != TPDO1_BYTES:
+                self._store_locked(self._comm(f"malformed TPDO1: {len(data)} bytes {data.hex()}, expected {TPDO1_BYTES}"))
+                return
+            self._sw = int.from_bytes(data[0:2], "little")
+            self._actual_inc = int.from_bytes(data[2:6], "little", signed=True)
+            self._tpdo_seq += 1
+            self._cond.notify_all()
+
+    def _on_emcy(self, entry: EmcyError) -> None:
+        if entry.code & 0xFF00 == 0:        # error reset / no error
+            return
+        with self._cond:
+            self._store_locked(self._fault("drive reported an emergency (EMCY)", code=entry.code,
+                                           text=cia.error_text(entry.code)))
+
+    def _on_heartbeat(self, state: int) -> None:
+        with self._cond:
+            self._last_heartbeat = time.monotonic()
+
+    def _store_locked(self, error: DriverError) -> None:
+        if self._error is None:             # the first cause wins; later ones are consequences
+            self._error = error
+        self._cond.notify_all()
+
+    def _watch_heartbeat(self) -> None:
+        period = self.settings.heartbeat_ms / 1000.0
+        limit = HEARTBEAT_MISSES * period
+        with self._cond:
+            while not self._watch_stop.is_set():
+                silent = time.monotonic() - self._last_heartbeat
+                if silent > limit:
+                    self._store_locked(self._comm(f"heartbeat lost: none for {silent * 1000:.0f} ms "
+                                                  f"(producer period {self.settings.heartbeat_ms} ms)"))
+                    self._cond.wait(limit)
+                else:
+                    self._cond.wait(limit - silent + 1e-3)
+
+    # -- waiting -----------------------------------------------------------------------------------
+    def _raise_pending(self) -> None:
+        assert self._network is not None
+        try:
+            self._network.check()
+        except Exception as exc:  # noqa: BLE001 - the notifier thread died: the bus is gone
+            raise self._comm(f"CAN receive thread stopped: {exc}") from exc
+        with self._cond:
+            error = self._error
+            fault_bit = self._sw is not None and self._sw & cia.SW_FAULT
+        if error is not None:
+            raise error
+        if fault_bit:
+            code = self._read(cia.ERROR_CODE)
+            raise self._fault("drive in fault state", code=code, text=cia.error_text(code))
+
+    def _wait(self, predicate: Callable[[], bool], timeout: float, what: str,
+              on_timeout: Callable[[str], DriverError] | None = None) -> None:
+        """Block on TPDO/EMCY/heartbeat notifications until ``predicate`` (called locked) holds."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self._raise_pending()
+            with self._cond:
+                if self._error is None and not (self._sw is not None and self._sw & cia.SW_FAULT):
+                    if predicate():
+                        return
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        make = on_timeout or self._comm
+                        raise make(f"timed out after {timeout:g} s waiting for {what}")
+                    self._cond.wait(remaining)
+
+    def _state_locked(self) -> cia.DriveState | None:
+        return None if self._sw is None else cia.decode_state(self._sw)
+
+    def _send_rpdo(self) -> None:
+        assert self._node is not None
+        rpdo = self._node.rpdo[1]
+        rpdo[cia.CONTROLWORD].raw = self._cw
+        rpdo[cia.TARGET_POSITION].raw = self._target_inc
+        try:
+            rpdo.transmit()
+        except can.CanError as exc:
+            raise self._comm(f"cannot send RPDO1: {exc}") from exc
+
+    def _command(self, cw: int, state: cia.DriveState) -> None:
+        self._cw = cw
+        self._send_rpdo()
+        self._wait(lambda: self._state_locked() is state, STATE_TIMEOUT_S, f"state '{state.value}'")
+
+    def _write_cw_and_wait(self, bits: int, timeout: float, what: str,
+                           on_timeout: Callable[[str], DriverError] | None = None) -> None:
+        """Write ``self._cw`` over SDO, then wait until the statusword has all ``bits``.
+
+        Ordering, not luck: the drive answers the SDO read after it processed the write, and
+        the notifier delivers frames in order, so the read shows the new state and every TPDO
+        counted after the read is newer than the command (a TPDO counted before may be stale).
+        """
+        self._write(cia.CONTROLWORD, self._cw)
+        sw = self._read(cia.STATUSWORD)
+        with self._cond:
+            seq = self._tpdo_seq
+        if sw & bits == bits and not sw & cia.SW_FAULT:
+            return
+        self._wait(lambda: self._tpdo_seq > seq and self._sw is not None and self._sw & bits == bits,
+                   timeout, what, on_timeout=on_timeout)
+
+    def _set_mode(self, mode: cia.OpMode) -> None:
+        self._write(cia.MODES_OF_OPERATION, int(mode))
+        shown = self._read(cia.MODES_OF_OPERATION_DISPLAY)   # canopen's p402 setter would only log
+        if shown != mode:
+            raise self._fault(f"drive refused mode {mode.name.lower()} ({int(mode)}): 0x6061 shows {shown}")
+
+    # -- Axis ----------------------------------------------------------------------------------------
+    def enable(self) -> None:
+        """Connect if needed, reset a fault, profile position mode, Operation enabled."""
+        self.connect()
+        with self._cond:
+            self._error = None
+        S = cia.DriveState
+        with self._cond:
+            state = self._state_locked()
+        if state in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+            self._cw = cia.CW_DISABLE_VOLTAGE
+            self._send_rpdo()
+            self._cw = cia.CW_FAULT_RESET             # rising edge of bit 7
+            self._send_rpdo()
+            deadline = time.monotonic() + STATE_TIMEOUT_S
+            with self._cond:
+                while self._state_locked() is not S.SWITCH_ON_DISABLED and self._error is None:
+                    if not self._cond.wait(max(0.0, deadline - time.monotonic())):
+                        break
+                self._error = None
+        self._set_mode(cia.OpMode.PROFILE_POSITION)
+        with self._cond:
+            state = self._state_locked()
+        if state is not S.OPERATION_ENABLED:
+            self._command(cia.CW_SHUTDOWN, S.READY_TO_SWITCH_ON)
+            self._command(cia.CW_SWITCH_ON_CMD, S.SWITCHED_ON)
+            self._command(cia.CW_ENABLE_OPERATION_CMD, S.OPERATION_ENABLED)
+        self._move_seq = None
+
+    def _require_enabled(self) -> None:
+        self._raise_pending()
+        with self._cond:
+            state = self._state_locked()
+        if state is not cia.DriveState.OPERATION_ENABLED:
+            raise self._fault(f"drive is '{state.value if state else 'unknown'}', not 'operation enabled': call enable()")
+
+    def home(self, timeout: float) -> None:
+        """Run the configured homing method; the drive's zero is then its home reference."""
+        self._require_enabled()
+        self._set_mode(cia.OpMode.HOMING)
+        try:
+            self._cw = cia.CW_ENABLE_OPERATION_CMD
+            self._write(cia.CONTROLWORD, self._cw)
+            self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_NEW_SET_POINT    # bit 4: start homing
+            try:
+                self._write_cw_and_wait(cia.SW_HOMING_ATTAINED | cia.SW_TARGET_REACHED, timeout,
+                                        "homing attained", on_timeout=self._timeout)
+            except DriverError:
+                self._halt_quietly()
+                raise
+        finally:
+            self._cw = cia.CW_ENABLE_OPERATION_CMD
+            if self._error is None:
+                self._write(cia.CONTROLWORD, self._cw)
+        self._set_mode(cia.OpMode.PROFILE_POSITION)
+
+    def _timeout(self, message: str) -> MotionTimeout:
+        return MotionTimeout(message, device=self.device, axis=self.name)
+
+    def _start_move(self, position: float) -> None:
+        self._require_enabled()
+        self._wait(lambda: self._sw is not None and not self._sw & cia.SW_SET_POINT_ACK,
+                   STATE_TIMEOUT_S, "set-point acknowledge to clear")
+        self._target_inc = round(position * self._k)
+        base = cia.CW_ENABLE_OPERATION_CMD | cia.CW_CHANGE_IMMEDIATELY
+        self._cw = base | cia.CW_NEW_SET_POINT
+        self._move_target = position
+        self._send_rpdo()
+        try:
+            self._wait(lambda: self._sw is not None and bool(self._sw & cia.SW_SET_POINT_ACK),
+                       STATE_TIMEOUT_S, "set-point acknowledge (statusword bit 12)")
+        finally:
+            with self._cond:
+                self._move_seq = self._tpdo_seq
+            self._cw = base
+            self._send_rpdo()
+
+    def wait_in_position(self, timeout: float) -> None:
+        if self._move_seq is None:
+            self._raise_pending()
+            return
+        seq = self._move_seq
+        try:
+            self._wait(lambda: self._tpdo_seq >= seq and self._sw is not None
+                       and bool(self._sw & cia.SW_TARGET_REACHED) and not self._sw & cia.SW_SET_POINT_ACK,
+                       timeout, f"target {self._move_target:.6g} (target reached, statusword bit 10)",
+                       on_timeout=self._timeout)
+        except DriverError:
+            self._halt_quietly()
+            raise
+
+    def _halt_quietly(self) -> None:
+        """Best-effort halt after an error (one RPDO, no SDO): the error being raised matters more."""
+        if self._node is None:
+            return
+        self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
+        try:
+            self._send_rpdo()
+        except CommunicationError as exc:
+            logger.warning("%s: halt after error not sent: %s", self.device, exc)
+
+    def stop(self) -> None:
+        """Halt (controlword bit 8) and wait until the drive reports standstill."""
+        self._require_enabled()
+        self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
+        self._write_cw_and_wait(cia.SW_TARGET_REACHED, STATE_TIMEOUT_S, "standstill after halt")
+        self._cw = cia.CW_ENABLE_OPERATION_CMD
+        self._send_rpdo()
+        self._move_seq = None
+
+    def position(self) -> float:
+        if self._node is None:
+            raise self._comm("not connected: call enable()")
+        self._raise_pending()
+        return self._read(cia.POSITION_ACTUAL) / self._k
+
+    def status(self) -> AxisStatus:
+        if self._node is None:
+            raise self._comm("not connected: call enable()")
+        sw = self._read(cia.STATUSWORD)
+        pos = self._read(cia.POSITION_ACTUAL) / self._k
+        state = cia.decode_state(sw)
+        fault = bool(sw & cia.SW_FAULT)
+        text = ""
+        if fault:
+            code = self._read(cia.ERROR_CODE)
+            text = f"0x{code:04X}: {cia.error_text(code)}"
+        enabled = state is cia.DriveState.OPERATION_ENABLED
+        return AxisStatus(position=pos, in_position=enabled and bool(sw & cia.SW_TARGET_REACHED),
+                          homed=bool(sw & cia.SW_HOMED), enabled=enabled, fault=fault, fault_text=text)
+
+    def _shutdown(self) -> None:
+        if self._node is not None:
+            try:
+                self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
+                self._send_rpdo()
+                self._cw = cia.CW_SHUTDOWN            # to Ready to switch on: power stage off
+                self._send_rpdo()
+                self._node.nmt.state = "PRE-OPERATIONAL"
+            except (DriverError, can.CanError) as exc:
+                logger.warning("%s: shutdown commands not sent: %s", self.device, exc)
+        self._disconnect()

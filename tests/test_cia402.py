@@ -1,0 +1,320 @@
+"""CiA 402 driver against the emulated drive, through canopen and python-can's virtual bus.
+
+Each test uses its own virtual channel. The plant is the physical truth the driver never sees.
+"""
+from __future__ import annotations
+
+import itertools
+import time
+
+import can
+import pytest
+
+from drivers.axes.cia402 import CiA402Axis
+from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
+                            LimitError)
+from drivers.sim.plant import AxisPlant, PlantLimits, trapezoid_duration
+from firmware_protocols.cia402 import objects as cia
+from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
+
+NODE = 3
+INC_PER_M = 1e6                      # 1000 increments per mm
+SPEED = 0.05                         # m/s
+ACCEL = 0.2                          # m/s^2
+FAULT_DEADLINE_S = 1.0               # brief: every injected fault reported within 1 s
+_channels = itertools.count()
+
+
+def section(channel: str, **overrides: object) -> dict:
+    s = dict(interface="virtual", channel=channel, node_id=NODE, kind="linear", increments_per_mm=1000,
+             travel_min_mm=-50, travel_max_mm=200, speed_mm_s=SPEED * 1e3, accel_mm_s2=ACCEL * 1e3,
+             heartbeat_ms=50, sdo_timeout_s=0.2, following_error_window_mm=0.5)
+    s.update(overrides)
+    return s
+
+
+@pytest.fixture
+def rig(request):
+    """(emulator, axis, plant) on a fresh virtual channel; the axis is enabled."""
+    channel = f"cia402-{request.node.name}-{next(_channels)}"
+    plant = AxisPlant("x", PlantLimits(max_speed=0.5, max_accel=2.0), 0.0)
+    emu = CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)).start()
+    axis = CiA402Axis.from_config("x", section(channel))
+    axis.enable()
+    yield emu, axis, plant
+    axis.shutdown()
+    emu.stop()
+
+
+def test_enable_move_reaches_target_in_profile_time(rig):
+    emu, axis, plant = rig
+    st = axis.status()
+    assert st.enabled and not st.fault and st.in_position
+    t0 = time.monotonic()
+    axis.move_to(0.02)
+    axis.wait_in_position(5.0)
+    elapsed = time.monotonic() - t0
+    expected = trapezoid_duration(0.02, SPEED, ACCEL)          # 0.65 s
+    assert expected <= elapsed + 0.02 and elapsed < expected + 0.1
+    assert axis.position() == pytest.approx(0.02, abs=1e-6)
+    assert plant.position() == pytest.approx(0.02, abs=1e-9)
+    assert axis.status().in_position
+
+
+def test_homing_current_position_sets_zero_without_moving(rig):
+    emu, axis, plant = rig
+    axis.move_to(0.004)
+    axis.wait_in_position(2.0)
+    axis.home(2.0)                      # method 37: this position reads the home offset (0)
+    assert axis.position() == pytest.approx(0.0, abs=1e-6)
+    assert plant.position() == pytest.approx(0.004, abs=1e-9)
+    assert axis.status().homed
+    axis.move_to(0.001)
+    axis.wait_in_position(2.0)
+    assert plant.position() == pytest.approx(0.005, abs=1e-9)
+
+
+def test_homing_switch_search_moves_to_switch():
+    channel = f"cia402-switch-{next(_channels)}"
+    plant = AxisPlant("x", PlantLimits(0.5, 2.0), 0.01)
+    with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)):
+        with CiA402Axis.from_config("x", section(channel, homing_method=17, homing_speed_mm_s=50)) as axis:
+            axis.enable()
+            t0 = time.monotonic()
+            axis.home(3.0)
+            assert time.monotonic() - t0 >= trapezoid_duration(0.015, 0.05, ACCEL) - 0.02
+            assert plant.position() == pytest.approx(-0.005, abs=1e-9)
+            assert axis.position() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_homing_without_switch_is_a_device_fault():
+    channel = f"cia402-noswitch-{next(_channels)}"
+    plant = AxisPlant("x", PlantLimits(0.5, 2.0), 0.01)
+    with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=None)):
+        with CiA402Axis.from_config("x", section(channel, homing_method=17)) as axis:
+            axis.enable()
+            with pytest.raises(DeviceFault) as exc:
+                axis.home(2.0)
+            assert exc.value.code == cia.ERR_HOMING
+            assert "axis x" in str(exc.value) and f"node {NODE}" in str(exc.value)
+
+
+def test_limits_refused_before_motion(rig):
+    emu, axis, plant = rig
+    with pytest.raises(LimitError, match="axis x"):
+        axis.move_to(0.25)
+    time.sleep(0.05)
+    assert plant.target() == 0.0 and not plant.is_moving()
+
+
+def test_drive_software_limit_is_a_second_guard(rig):
+    """A target the driver would accept but the drive's 0x607D refuses: a fault, no motion."""
+    emu, axis, plant = rig
+    axis._write(cia.SOFTWARE_POSITION_LIMIT, 10_000, cia.SW_LIMIT_MAX)     # 10 mm on the drive
+    with pytest.raises(DeviceFault) as exc:
+        axis.move_to(0.02)
+        axis.wait_in_position(1.0)
+    assert exc.value.code == cia.ERR_SOFTWARE_LIMIT
+    assert plant.target() == 0.0
+
+
+def _assert_stopped(plant: AxisPlant) -> None:
+    time.sleep(0.05)                  # the halt may still be on its way to the drive
+    p = plant.position()
+    time.sleep(0.05)
+    assert not plant.is_moving() and plant.position() == p
+
+
+def test_injected_fault_reports_emcy_code_and_stops(rig):
+    emu, axis, plant = rig
+    axis.move_to(0.1)
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    emu.inject_fault(cia.ERR_DRIVE_TEMPERATURE)
+    with pytest.raises(DeviceFault) as exc:
+        axis.wait_in_position(5.0)
+    assert time.monotonic() - t0 < FAULT_DEADLINE_S
+    assert exc.value.code == 0x4310 and "temperature" in str(exc.value)
+    assert "axis x" in str(exc.value) and f"node {NODE}" in str(exc.value)
+    _assert_stopped(plant)
+    assert 0.0 < plant.position() < 0.1
+    # fault reset through enable(), then the axis moves again
+    axis.enable()
+    axis.move_to(0.0)
+    axis.wait_in_position(5.0)
+    assert plant.position() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_stall_trips_following_error(rig):
+    emu, axis, plant = rig
+    axis.move_to(0.1)
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    emu.inject_stall()
+    with pytest.raises(DeviceFault) as exc:
+        axis.wait_in_position(5.0)
+    # 0.5 mm window at up to 50 mm/s: trips within ~10 ms plus one update period
+    assert time.monotonic() - t0 < 0.2
+    assert exc.value.code == cia.ERR_FOLLOWING_ERROR and "following error" in str(exc.value)
+    _assert_stopped(plant)
+
+
+def test_off_bus_is_a_lost_heartbeat(rig):
+    emu, axis, plant = rig
+    axis.move_to(0.1)
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    emu.inject_off_bus()
+    with pytest.raises(CommunicationError, match="heartbeat lost") as exc:
+        axis.wait_in_position(5.0)
+    # heartbeat 50 ms x 3 misses
+    assert time.monotonic() - t0 < 0.3
+    assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
+    _assert_stopped(plant)
+
+
+def test_late_answers_time_out(rig):
+    emu, axis, plant = rig
+    emu.inject_late()
+    t0 = time.monotonic()
+    with pytest.raises(CommunicationError, match="SDO read 0x6064") as exc:
+        axis.position()
+    assert 0.19 < time.monotonic() - t0 < 0.5               # sdo_timeout_s = 0.2
+    assert "axis x" in str(exc.value)
+    emu.clear_injections()
+    time.sleep(emu.config.late_delay_s)                      # the late answer arrives and is dropped
+    assert axis.position() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_garbage_pdo_stops_the_axis(rig):
+    emu, axis, plant = rig
+    axis.move_to(0.1)
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    emu.inject_garbage()
+    with pytest.raises(CommunicationError, match="malformed TPDO1: 3 bytes") as exc:
+        axis.wait_in_position(5.0)
+    assert time.monotonic() - t0 < FAULT_DEADLINE_S
+    assert f"node {NODE}" in str(exc.value)
+    _assert_stopped(plant)                                   # the halt RPDO still got through
+    with pytest.raises(CommunicationError):
+        axis._read(cia.STATUSWORD)                           # garbage SDO answers too
+
+
+@pytest.mark.parametrize("revision,message", [(cia.encode_revision(2, 0), "protocol 2.0"),
+                                              (cia.encode_revision(1, 1), "protocol 1.1")])
+def test_version_mismatch_refused_at_connect(revision, message):
+    channel = f"cia402-version-{next(_channels)}"
+    plant = AxisPlant("x", PlantLimits(0.5, 2.0))
+    with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, revision=revision)):
+        axis = CiA402Axis.from_config("x", section(channel))
+        with pytest.raises(FirmwareVersionError, match=message):
+            axis.enable()
+        axis.shutdown()
+
+
+def test_no_drive_on_the_bus():
+    axis = CiA402Axis.from_config("x", section(f"cia402-empty-{next(_channels)}"))
+    with pytest.raises(CommunicationError, match="SDO read 0x1018:01"):
+        axis.enable()
+    axis.shutdown()
+
+
+@pytest.mark.parametrize("key,value,message", [
+    ("node_id", 128, "'node_id' = 128 outside"),
+    ("interface", "usb", "'interface'"),
+    ("speed_mm", 3.0, "unknown option 'speed_mm'"),
+    ("homing_method", 1, "'homing_method' = 1"),
+    ("travel_max_mm", -60, "must be below"),
+])
+def test_bad_config_names_the_key(key, value, message):
+    with pytest.raises(DriverConfigError, match=message):
+        CiA402Axis.from_config("x", section("unused", **{key: value}))
+
+
+def test_config_rotary_units():
+    axis = CiA402Axis.from_config("pan", dict(interface="virtual", channel="unused", node_id=4, kind="rotary",
+                                              increments_per_deg=1000, travel_min_deg=-90, travel_max_deg=90,
+                                              speed_deg_s=10, accel_deg_s2=40))
+    assert axis.settings.increments_per_unit == pytest.approx(1000 * 180 / 3.141592653589793)
+    assert axis.limits.high == pytest.approx(3.141592653589793 / 2)
+
+
+# -- scripted byte transcripts (canopen's test_sdo.py style) -------------------------------------
+class Script:
+    """The other end of a virtual channel: asserts each frame the driver sends, answers it."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+
+    def expect(self, can_id: int, data: str, reply: tuple[int, str] | None = None) -> None:
+        deadline = time.monotonic() + 1.0
+        while True:
+            msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            assert msg is not None, f"no frame 0x{can_id:03X} {data}"
+            if msg.arbitration_id == 0x000 and can_id != 0x000:
+                continue                                    # NMT broadcasts we do not script
+            break
+        assert (msg.arbitration_id, msg.data.hex(" ")) == (can_id, data)
+        if reply is not None:
+            self.bus.send(can.Message(arbitration_id=reply[0], data=bytes.fromhex(reply[1]), is_extended_id=False))
+
+
+def test_transcript_identity_and_version_refusal():
+    """The exact frames of the identity check: node 3 answers protocol 2.0 and is refused."""
+    channel = f"cia402-script-{next(_channels)}"
+    script = Script(channel)
+    axis = CiA402Axis.from_config("x", section(channel))
+    import threading
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            axis.enable()
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            errors.append(exc)
+    t = threading.Thread(target=run)
+    t.start()
+    script.expect(0x000, "80 03")                                                   # NMT pre-op, node 3
+    script.expect(0x603, "40 18 10 01 00 00 00 00", (0x583, "43 18 10 01 52 1c 0a 00"))  # vendor
+    script.expect(0x603, "40 18 10 02 00 00 00 00", (0x583, "43 18 10 02 02 04 00 00"))  # product
+    script.expect(0x603, "40 18 10 03 00 00 00 00", (0x583, "43 18 10 03 00 00 02 00"))  # rev 2.0
+    t.join(2.0)
+    axis.shutdown()
+    script.bus.shutdown()
+    assert len(errors) == 1 and isinstance(errors[0], FirmwareVersionError)
+    assert "drive protocol 2.0" in str(errors[0])
+
+
+def test_transcript_emulator_sdo_and_rpdo():
+    """Raw frames to the emulated drive: statusword upload, mode download, enable over RPDO1."""
+    channel = f"cia402-raw-{next(_channels)}"
+    plant = AxisPlant("x", PlantLimits(0.5, 2.0))
+    with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M)):
+        script = Script(channel)
+        try:
+            # statusword 0x0260: switch on disabled (0x40) | quick stop off (0x20) | remote (0x200)
+            script.bus.send(can.Message(arbitration_id=0x603, data=bytes.fromhex("40 41 60 00 00 00 00 00"),
+                                        is_extended_id=False))
+            script.expect(0x583, "4b 41 60 00 60 02 00 00")
+            # modes of operation := 1 (expedited, 1 byte) -> download response
+            script.bus.send(can.Message(arbitration_id=0x603, data=bytes.fromhex("2f 60 60 00 01 00 00 00"),
+                                        is_extended_id=False))
+            script.expect(0x583, "60 60 60 00 00 00 00 00")
+            # mode 3 (profile velocity) is not supported: abort 0x06090030
+            script.bus.send(can.Message(arbitration_id=0x603, data=bytes.fromhex("2f 60 60 00 03 00 00 00"),
+                                        is_extended_id=False))
+            script.expect(0x583, "80 60 60 00 30 00 09 06")
+            script.bus.send(can.Message(arbitration_id=0x000, data=bytes([0x01, NODE]), is_extended_id=False))
+            for cw, sw in ((0x06, "31 02"), (0x07, "33 02"), (0x0F, "37 06")):   # 0x0231, 0x0233, 0x0637
+                script.bus.send(can.Message(arbitration_id=0x203, data=bytes([cw, 0, 0, 0, 0, 0]),
+                                            is_extended_id=False))
+                deadline = time.monotonic() + 1.0
+                while True:                                  # skip heartbeats and older TPDOs
+                    msg = script.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+                    assert msg is not None
+                    if msg.arbitration_id == 0x183 and msg.data[:2].hex(" ") == sw:
+                        assert msg.data[2:].hex(" ") == "00 00 00 00"
+                        break
+        finally:
+            script.bus.shutdown()
