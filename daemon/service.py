@@ -475,18 +475,22 @@ class Daemon:
             self._close_recorder()
             self.hook_seconds_total += own.hook_seconds
             record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds)
-            with self._lock:
-                self._job = None
-                self._jobs[job.job_id] = jsonable(record)
-                while len(self._jobs) > JOBS_KEPT:
-                    self._jobs.popitem(last=False)
             self.persist.clear()
-        if self._stop.is_set():
-            return                         # _shutdown goes to STOPPING from here
-        if next_state is S.FAULT:
-            self._enter_fault_record(record)
-        else:
-            self.machine.transition(S.IDLE, f"job {job.job_id} {record['status']}")
+            # the state changes before the job reads as finished: a client that sees "done"
+            # and sends the next request finds the daemon idle
+            try:
+                if self._stop.is_set():
+                    pass                       # _shutdown goes to STOPPING from here
+                elif next_state is S.FAULT:
+                    self._enter_fault_record(record)
+                else:
+                    self.machine.transition(S.IDLE, f"job {job.job_id} {record['status']}")
+            finally:
+                with self._lock:
+                    self._job = None
+                    self._jobs[job.job_id] = jsonable(record)
+                    while len(self._jobs) > JOBS_KEPT:
+                        self._jobs.popitem(last=False)
 
     def _capture(self, job: _Job, observer: InspectionObserver) -> dict:
         assert self.rig is not None and self.store is not None

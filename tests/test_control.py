@@ -1,0 +1,361 @@
+"""The control socket (every kind of bad request answered, bounded clients) and the daemon's
+own logic (busy refusal, abort, fault and clear-fault, recovery after a crash) on a minimal
+in-test rig with in-test procedures. The real rig and procedure run in test_daemon_e2e.py."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import stat
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon.config import parse_config
+from daemon.control import MAX_REQUEST_BYTES, ControlClient, ControlServer, ReplyError, parse_request
+from daemon.errors import RequestError
+from daemon.observer import IterationContext
+from daemon.persist import Activity, PersistedState
+from daemon.procedures import Procedures
+from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
+from daemon.service import Daemon
+from daemon.store import ReferenceStore
+from drivers.errors import DeviceFault, LimitError
+from drivers.rig import Frame, MoveReport, Rig
+from estimation.camera_model import Intrinsics
+from estimation.types import Features
+
+
+# ----------------------------------------------------------------------------- socket level
+@pytest.fixture
+def server(tmp_path):
+    calls = []
+
+    def handler(req):
+        calls.append(req)
+        if req.cmd == "history":
+            raise RuntimeError("handler bug")
+        return {"echo": req.cmd, **req.fields}
+
+    srv = ControlServer(tmp_path / "c.sock", handler, kind_of=lambda e: "request", max_clients=2, timeout=0.5)
+    srv.start()
+    yield srv, ControlClient(tmp_path / "c.sock", timeout=5.0), calls
+    srv.close()
+
+
+BAD = [
+    (b"{not json\n", "not valid JSON"),
+    (b"[1, 2]\n", "must be a JSON object"),
+    (b'{"site": "demo"}\n', "needs a string field 'cmd'"),
+    (b'{"cmd": "launch"}\n', "unknown command 'launch'"),
+    (b'{"cmd": "inspect"}\n', "missing field 'site'"),
+    (b'{"cmd": "inspect", "site": 3}\n', "must be str, got int"),
+    (b'{"cmd": "sim_lighting", "epoch": true}\n', "must be int, got bool"),
+    (b'{"cmd": "inspect", "site": "demo", "force": 1}\n', "unknown field 'force'"),
+    (b'{"cmd": "inspect", "site": ""}\n', "1-64 characters"),
+    (b"\xff\xfe\n", "not valid JSON"),
+]
+
+
+@pytest.mark.parametrize("payload, words", BAD)
+def test_malformed_requests_get_error_replies(server, payload, words):
+    srv, client, calls = server
+    reply = client.raw(payload)
+    assert reply["ok"] is False and reply["error"] == "request"
+    assert words in reply["message"]
+    assert calls == []                                   # never reached the daemon
+    assert client.request("status")["echo"] == "status"  # and the server still answers
+
+
+def test_oversized_request_and_incomplete_line(server):
+    srv, client, calls = server
+    reply = client.raw(b'{"cmd": "status", "pad": "' + b"x" * (MAX_REQUEST_BYTES + 10))
+    assert reply["ok"] is False and "byte limit" in reply["message"]
+    # a client that sends half a line and waits is timed out (0.5 s here), not served forever
+    s = socket.socket(socket.AF_UNIX)
+    s.connect(str(srv.path))
+    s.sendall(b'{"cmd": "sta')
+    s.settimeout(3.0)
+    t0 = time.monotonic()
+    line = s.recv(4096)
+    assert time.monotonic() - t0 < 2.0 and b"incomplete" in line
+    s.close()
+    assert client.request("status")["ok"] is True
+
+
+def test_handler_bug_answered_and_ids_echoed(server):
+    srv, client, calls = server
+    r = client.raw(b'{"cmd": "history", "site": "a", "id": 7}\n')
+    assert r == {"ok": False, "error": "internal", "message": "handler bug", "hint": "", "id": 7}
+    # several requests on one connection, in order
+    s = socket.socket(socket.AF_UNIX)
+    s.connect(str(srv.path))
+    s.sendall(b'{"cmd": "status", "id": 1}\n{"cmd": "sites", "id": 2}\n')
+    s.shutdown(socket.SHUT_WR)
+    data = b""
+    while chunk := s.recv(4096):
+        data += chunk
+    s.close()
+    assert [json.loads(l)["id"] for l in data.splitlines()] == [1, 2]
+
+
+def test_connections_are_bounded_and_socket_mode(server):
+    srv, client, calls = server
+    assert stat.S_IMODE(os.stat(srv.path).st_mode) == 0o660
+    idle = [socket.socket(socket.AF_UNIX) for _ in range(2)]
+    for s in idle:
+        s.connect(str(srv.path))
+    time.sleep(0.1)
+    r = client.raw(b'{"cmd": "status"}\n')              # a third client while two hold their slots
+    assert r["ok"] is False and r["error"] == "busy"
+    for s in idle:
+        s.close()
+    time.sleep(0.7)                                      # their threads time out / see EOF
+    assert client.request("status")["ok"] is True
+
+
+def test_stale_socket_replaced_and_live_one_refused(tmp_path):
+    path = tmp_path / "s.sock"
+    stale = socket.socket(socket.AF_UNIX)
+    stale.bind(str(path))
+    stale.close()                                        # file left behind, nobody listening
+    a = ControlServer(path, lambda r: {}, kind_of=lambda e: "x")
+    a.start()
+    b = ControlServer(path, lambda r: {}, kind_of=lambda e: "x")
+    with pytest.raises(Exception, match="another daemon"):
+        b.start()
+    a.close()
+    assert not path.exists()
+
+
+def test_parse_request_rejects_before_json():
+    with pytest.raises(RequestError, match="exceeds"):
+        parse_request(b"x" * (MAX_REQUEST_BYTES + 1))
+
+
+# ----------------------------------------------------------------------------- daemon logic
+def _features(n: int, seed: int) -> Features:
+    rng = np.random.default_rng(seed)
+    kp = rng.uniform(0, 60, (n, 2))
+    return Features(kp, kp.copy(), rng.random((n, 128), dtype=np.float32), np.ones(n, np.float32),
+                    np.zeros(n, np.float32), np.ones(n, np.float32), 64, 48)
+
+
+class PointRig(Rig):
+    """A minimal in-test rig: two axes that jump to their targets; can be told to fail."""
+
+    def __init__(self):
+        self.pos = {"x": 0.0, "y": 0.0}
+        self.stops = 0
+        self.fail_with: Exception | None = None
+        self.epoch = 0
+
+    def capture(self, timeout=10.0):
+        return Frame(np.full((48, 64), 100 + self.epoch, np.uint8), time.time(), 0)
+
+    def move_relative(self, T_ee_new, timeout=60.0):
+        if self.fail_with is not None:
+            raise self.fail_with
+        target = {"x": self.pos["x"] + T_ee_new.t[0], "y": self.pos["y"] + T_ee_new.t[1]}
+        self.pos = target
+        return MoveReport(target, target, 0.0)
+
+    def move_axes(self, positions, timeout=60.0):
+        self.pos.update(positions)
+        return MoveReport(dict(positions), dict(positions), 0.0)
+
+    def axis_positions(self):
+        return dict(self.pos)
+
+    def stop(self):
+        self.stops += 1
+
+    @property
+    def intrinsics(self):
+        return Intrinsics(np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]), 64, 48)
+
+    def _shutdown(self):
+        pass
+
+    # twin-only controls (TwinControls protocol)
+    def set_lighting_epoch(self, epoch):
+        self.epoch = epoch
+
+    def disturb(self, seed):
+        self.pos = {"x": 0.01 * seed, "y": -0.01 * seed}
+        return dict(self.pos)
+
+
+class Gate:
+    """Lets a test hold the in-test procedure between iterations."""
+
+    def __init__(self):
+        self.proceed = threading.Event()
+        self.proceed.set()
+        self.at_iteration = threading.Event()
+
+
+def _procedures(rig: PointRig, gate: Gate) -> Procedures:
+    from estimation.geometry import Pose
+
+    def capture_reference(rig_, site, config, observer):
+        observer.on_phase("reference")
+        f = rig_.capture()
+        return ReferenceData(site, f.image, f.image, np.array([0.0, 0.04, 0.0]), rig_.intrinsics,
+                             rig_.axis_positions(), _features(20, 1), _features(20, 2))
+
+    def run_inspection(rig_, ref, config, observer):
+        started = time.time()
+        observer.on_phase("approach")
+        rig_.move_axes(ref.axis_positions)
+        observer.on_phase("iterating")
+        records = []
+        for i in range(1, 4):
+            gate.at_iteration.set()
+            while not gate.proceed.wait(0.05):
+                if observer.should_abort():
+                    break
+            if observer.should_abort():
+                return InspectionResult(ref.site, "test", Outcome.ABORTED, "operator abort", i - 1, 1.0,
+                                        tuple(records), rig_.axis_positions(), None, 0, 0, time.time() - started, started)
+            rig_.move_relative(Pose(np.eye(3), np.array([0.001, 0, 0])))
+            rec = IterationRecord(i, np.eye(3), np.zeros(3), 0.001, 50, 2, None, rig_.axis_positions(),
+                                  4.0 / i, 0.0, 0.0)
+            records.append(rec)
+            observer.on_iteration(IterationContext(rec, ref, None, None, None))
+        observer.on_phase("final capture")
+        return InspectionResult(ref.site, "test", Outcome.CONVERGED, "stop rule", 3, 4.0 / 3, tuple(records),
+                                rig_.axis_positions(), None, 0, 0, time.time() - started, started)
+
+    return Procedures(open_store=ReferenceStore, build_rig=lambda cfg: rig, make_recorder=lambda c, s, k: None,
+                      capture_reference=capture_reference, run_inspection=run_inspection,
+                      twin_controls=lambda r: r)
+
+
+@pytest.fixture
+def daemon_env(tmp_path):
+    def start(extra: dict | None = None, rig: PointRig | None = None):
+        rig = rig or PointRig()
+        gate = Gate()
+        data = {"rig": {"type": "test"}, "sites": {"wall": {"note": "n"}},
+                "daemon": {"client_timeout_s": 2.0, **(extra or {})}}
+        cfg = parse_config(data, tmp_path / "acr.toml", env={})
+        d = Daemon(cfg, procedures=_procedures(rig, gate))
+        t = threading.Thread(target=d.run, daemon=True)
+        t.start()
+        client = ControlClient(cfg.daemon.socket_path, timeout=10)
+        deadline = time.monotonic() + 5
+        while True:
+            try:
+                if client.request("status")["state"] == "idle":
+                    break
+            except Exception:
+                pass
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        started.append((d, t))
+        return d, client, rig, gate
+
+    started: list = []
+    yield start
+    for d, t in started:
+        d.request_stop("test end")
+        t.join(10)
+        assert not t.is_alive()
+
+
+def _wait(client, job_id, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.request("job", job_id=job_id)["job"]
+        if job.get("status") in ("done", "failed"):
+            return job
+        assert time.monotonic() < deadline, job
+        time.sleep(0.02)
+
+
+def test_reference_inspect_and_busy_refusal(daemon_env):
+    d, client, rig, gate = daemon_env()
+    with pytest.raises(ReplyError, match="has no reference"):
+        client.request("inspect", site="wall")
+    with pytest.raises(ReplyError, match="unknown site 'nowhere'"):
+        client.request("reference_capture", site="nowhere")
+    ref = _wait(client, client.request("reference_capture", site="wall", note="first")["job_id"])
+    assert ref["status"] == "done" and ref["features"] == 20
+    gate.proceed.clear()
+    job_id = client.request("inspect", site="wall")["job_id"]
+    assert gate.at_iteration.wait(5)
+    st = client.request("status")
+    assert st["state"] == "inspecting" and st["phase"] == "iterating" and st["job"]["job_id"] == job_id
+    with pytest.raises(ReplyError) as e:                    # one inspection at a time
+        client.request("inspect", site="wall")
+    assert e.value.kind == "busy"
+    with pytest.raises(ReplyError, match="refused"):
+        client.request("sim_lighting", epoch=2)
+    assert client.request("sites")["sites"][0]["references"] == 1   # read-only served while busy
+    gate.proceed.set()
+    job = _wait(client, job_id)
+    assert job["status"] == "done"
+    assert job["result"]["converged"] is True and job["result"]["iterations"] == 3
+    assert job["result"]["final_axis_positions"]["x"] == pytest.approx(0.003)
+    hist = client.request("history", site="wall")
+    assert [r["outcome"] for r in hist["results"]] == ["converged"]
+    targets = [t["to"] for t in client.request("status")["transitions"]]
+    assert targets[-5:] == ["inspecting", "inspecting/approach", "inspecting/iterating",
+                            "inspecting/final_capture", "idle"]
+
+
+def test_abort_queue_and_fault_clear(daemon_env):
+    d, client, rig, gate = daemon_env({"queue_inspections": True, "max_queue": 1})
+    _wait(client, client.request("reference_capture", site="wall")["job_id"])
+    gate.proceed.clear()
+    first = client.request("inspect", site="wall")["job_id"]
+    assert gate.at_iteration.wait(5)
+    queued = client.request("inspect", site="wall")
+    assert queued["status"] == "queued"
+    with pytest.raises(ReplyError, match="queue full"):
+        client.request("inspect", site="wall")
+    r = client.request("abort")
+    assert r == {"ok": True, "aborting": True, "dropped_queued": 1}
+    job = _wait(client, first)
+    assert job["result"]["outcome"] == "aborted"
+    # a device fault -> FAULT, rig stopped, jobs refused until clear_fault
+    gate.proceed.set()
+    rig.fail_with = DeviceFault("following error", code=0x8611, text="following error", axis="x")
+    stops = rig.stops
+    job = _wait(client, client.request("inspect", site="wall")["job_id"])
+    assert job["status"] == "failed" and job["error_kind"] == "device_fault" and "0x8611" in job["error"]
+    st = client.request("status")
+    assert st["state"] == "fault" and st["fault"]["kind"] == "device_fault" and rig.stops > stops
+    with pytest.raises(ReplyError, match="in fault"):
+        client.request("inspect", site="wall")
+    assert client.request("clear_fault")["cleared"]["kind"] == "device_fault"
+    # a limit error leaves the rig usable: failed result, back to idle
+    rig.fail_with = LimitError("target outside travel limits", axis="x")
+    job = _wait(client, client.request("inspect", site="wall")["job_id"])
+    assert job["error_kind"] == "limit" and client.request("status")["state"] == "idle"
+    outcomes = [r["outcome"] for r in client.request("history", site="wall")["results"]]
+    assert outcomes == ["aborted", "failed", "failed"]
+
+
+def test_recovery_after_crash_records_aborted(tmp_path, daemon_env):
+    state_dir = tmp_path / "state"
+    state_dir.mkdir()
+    # a previous daemon died during iteration 2 of an inspection of 'wall', with a reference stored
+    store = ReferenceStore(state_dir / "store")
+    rig = PointRig()
+    ref = _procedures(rig, Gate()).capture_reference(rig, "wall", None, type("O", (), {"on_phase": lambda *a: None})())
+    store.save_reference(ref)
+    (state_dir / "store" / "wall" / "references" / ".tmp-half").mkdir()    # a half-written bundle
+    PersistedState(state_dir).save(Activity("inspecting", "wall", 5, time.time() - 30, iteration=2))
+    d, client, rig, gate = daemon_env({"safe_pose": {"x_mm": 5.0}}, rig=rig)
+    st = client.request("status")
+    assert st["recovered"]["interrupted"] == "inspecting" and st["recovered"]["iteration"] == 2
+    assert st["recovered"]["safe_pose"] == "reached" and rig.pos["x"] == pytest.approx(0.005)
+    assert any(".tmp-half" in p for p in st["recovered"]["removed_partial_writes"])
+    res = client.request("history", site="wall")["results"]
+    assert len(res) == 1 and res[0]["outcome"] == "aborted" and res[0]["iterations"] == 2
+    assert PersistedState(state_dir).load().activity == "idle"
