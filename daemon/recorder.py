@@ -1,0 +1,392 @@
+"""Rerun recordings of inspections and reference captures (rerun-sdk 0.41).
+
+One ``RerunRecorder`` is one recording: ``<logs_dir>/<site>-<kind>-<UTC time>.rrd``, opened at
+construction, flushed after every iteration, closed by ``on_result`` (inspection),
+``on_reference`` (reference capture) or ``close()``. Optionally the same stream is also sent live
+to a remote viewer (``live_url``, a ``rerun+http://host:9876/proxy`` URL; off by default).
+
+Timelines: ``iteration`` (sequence: the ACR iteration index) and ``wall_time`` (timestamp).
+Entities (world = the reference camera frame, RDF: x right, y down, z forward, metres):
+- ``world/ref_cam``: Pinhole at the identity; ``image``, ``planes``, ``matches`` below it.
+- ``world/cur_cam``: Transform3D T_ref_cur = inverse of the estimated T_cur_ref
+  (X_cur = R_cur_ref X_ref + t_cur_ref), translation scaled by S_i; same children.
+- ``world/aux_cam``: the reference's aux camera at its known stage translation (hand-eye taken
+  as identity, as in drivers/rig.py); ``world/depth``: sparse depth points, reference frame.
+- ``metrics/*``: Scalars (S_i, AFD, remaining error on the twin, matches); ``log``: TextLog.
+Images are downscaled to ``image_max_side``; the 2-D positions logged beside an image are in
+that image's pixels (full-resolution pixel * display_scale, pixel-centre convention), and its
+Pinhole is the full-resolution intrinsics scaled the same way, so 2-D and 3-D views agree.
+"""
+from __future__ import annotations
+
+import colorsys
+import datetime as _dt
+import logging
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from estimation.camera_model import Intrinsics
+from estimation.geometry import Pose
+from estimation.types import Features, PlaneSegmentation
+
+from .errors import ConfigError, StoreError
+from .observer import InspectionObserver, IterationContext
+from .records import InspectionResult, Outcome, ReferenceData, SparseDepth
+from .store import validate_site
+
+log = logging.getLogger(__name__)
+
+APPLICATION_ID = "acr"
+KINDS = ("inspection", "reference")
+DEFAULT_IMAGE_MAX_SIDE = 1024
+# Frustum depth in the 3-D view: the rig's steps are centimetres to decimetres, so a 0.2 m
+# frustum stays visible next to them without hiding the depth points (metres to tens).
+FRUSTUM_DEPTH_M = 0.2
+# Translation length drawn when S_i is unknown (policies that guess it): the direction is
+# still shown; the text log says the length is nominal.
+NOMINAL_TRANSLATION_M = 0.1
+# A flush waits at most this long so that a slow live viewer never stalls an inspection.
+FLUSH_TIMEOUT_S = 2.0
+# Plane labels get distinct colours up to this id; higher ids reuse the palette cyclically.
+ANNOTATED_PLANES = 32
+MATCH_RADIUS_PX = 2.0
+
+
+def open_command(path: str | Path) -> str:
+    """The shell command that opens a recording in the Rerun viewer."""
+    import shlex
+
+    return f"rerun {shlex.quote(str(path))}"
+
+
+def plane_annotation() -> rr.AnnotationContext:
+    """Class 0 = no plane (transparent); 1..n = planes, colours spaced by the golden angle."""
+    classes = [rr.ClassDescription(info=rr.AnnotationInfo(id=0, label="no plane", color=(0, 0, 0, 0)))]
+    for i in range(1, ANNOTATED_PLANES + 1):
+        r, g, b = colorsys.hsv_to_rgb((i * 0.618033988749895) % 1.0, 0.85, 1.0)
+        classes.append(rr.ClassDescription(info=rr.AnnotationInfo(
+            id=i, label=f"plane {i}", color=(int(r * 255), int(g * 255), int(b * 255), 255))))
+    return rr.AnnotationContext(classes)
+
+
+def _class_ids(labels: np.ndarray) -> np.ndarray:
+    """Plane ids -> annotation class ids (0 stays 0; ids beyond the palette wrap around)."""
+    ids = np.asarray(labels, dtype=np.int64)
+    return np.where(ids > 0, (ids - 1) % ANNOTATED_PLANES + 1, 0).astype(np.uint16)
+
+
+def blueprint(kind: str) -> rrb.Blueprint:
+    """Operator layout: the two images with planes and matches, the cameras in 3-D, the
+    per-iteration curves and the event log."""
+    second = ("world/cur_cam", "Current") if kind == "inspection" else ("world/aux_cam", "Aux (stage-translated)")
+    top = rrb.Horizontal(
+        rrb.Spatial2DView(origin="world/ref_cam", name="Reference"),
+        rrb.Spatial2DView(origin=second[0], name=second[1]),
+        rrb.Spatial3DView(origin="world", name="Cameras and sparse depth"),
+        column_shares=[2, 2, 2],
+    )
+    bottom = rrb.Horizontal(
+        rrb.TimeSeriesView(origin="metrics/afd_px", name="AFD (px)"),
+        rrb.TimeSeriesView(origin="metrics/scale_m", name="S_i (m)"),
+        rrb.TimeSeriesView(origin="metrics/error", name="Remaining error (twin)"),
+        rrb.TextLogView(origin="log", name="Events"),
+        column_shares=[1, 1, 1, 2],
+    )
+    return rrb.Blueprint(rrb.Vertical(top, bottom, row_shares=[3, 2]), collapse_panels=True)
+
+
+def _connect_quietly(stream: rr.RecordingStream, url: str) -> None:
+    try:
+        stream.set_sinks(rr.GrpcSink(url))
+    except Exception as exc:
+        log.warning("recorder: live viewer %s: %s", url, exc)
+
+
+def _disconnect_quietly(stream: rr.RecordingStream, url: str, connecting: threading.Thread | None) -> None:
+    if connecting is not None:
+        connecting.join()
+    try:
+        stream.disconnect()
+    except Exception as exc:  # the viewer went away: nothing left to save
+        log.warning("recorder: live viewer %s: %s", url, exc)
+
+
+def recording_name(site: str, kind: str, when: _dt.datetime) -> str:
+    return f"{site}-{kind}-{when:%Y%m%dT%H%M%SZ}"
+
+
+class RerunRecorder(InspectionObserver):
+    """One .rrd recording of one inspection (kind='inspection') or reference capture
+    (kind='reference'). Hooks never raise (ObserverGroup would log it; we log ourselves and
+    stop recording rather than disturb the inspection)."""
+
+    def __init__(self, logs_dir: str | Path, site: str, kind: str = "inspection", *,
+                 image_max_side: int = DEFAULT_IMAGE_MAX_SIDE, live_url: str = "",
+                 now: _dt.datetime | None = None) -> None:
+        if kind not in KINDS:
+            raise ConfigError("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
+        if not isinstance(image_max_side, int) or not 16 <= image_max_side <= 16384:
+            raise ConfigError("recording.image_max_side", f"{image_max_side!r} is not an integer in 16..16384")
+        if live_url and not live_url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+            raise ConfigError("recording.live_url", f"'{live_url}' is not a rerun://, rerun+http:// or "
+                              "rerun+https:// URL (e.g. rerun+http://viewer-host:9876/proxy)")
+        self.site = validate_site(site)
+        self.kind = kind
+        self.image_max_side = image_max_side
+        self.live_url = live_url
+        logs = Path(logs_dir)
+        try:
+            logs.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"{logs}: cannot create the logs directory ({exc.strerror})") from None
+        when = now or _dt.datetime.now(_dt.timezone.utc)
+        name = recording_name(self.site, kind, when)
+        path = logs / f"{name}.rrd"
+        n = 1
+        while path.exists():            # two recordings in the same second: never overwrite
+            path = logs / f"{name}-{n}.rrd"
+            n += 1
+        self.path = path
+        self.iterations_logged = 0
+        self._lock = threading.Lock()
+        self._closed = False
+        self._last_iteration = 0
+        self._ref_logged = False
+        # Two streams with the same recording id rather than one stream with two sinks: an
+        # unreachable live viewer makes a tee'd flush wait and fail, and the file must never wait
+        # for the network. The file stream is flushed each iteration; the live one never is.
+        self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=path.stem)
+        self._rec.set_sinks(rr.FileSink(str(path)))
+        self._streams = [self._rec]
+        self._live_connect: threading.Thread | None = None
+        if live_url:
+            # set_sinks(GrpcSink) blocks until connected (up to ~5 s for an absent viewer in
+            # rerun 0.41); the stream buffers meanwhile, so connect off the caller's thread.
+            live = rr.RecordingStream(APPLICATION_ID, recording_id=path.stem)
+            self._live_connect = threading.Thread(target=_connect_quietly, args=(live, live_url),
+                                                  name="rerun-live-connect", daemon=True)
+            self._live_connect.start()
+            self._streams.append(live)
+        for stream in self._streams:
+            stream.send_recording_name(path.stem)
+            stream.send_blueprint(blueprint(kind))
+        self._log("world", rr.ViewCoordinates.RDF, static=True)
+        self._log("world", plane_annotation(), static=True)
+        self._log("world/ref_cam", rr.Transform3D(translation=[0.0, 0.0, 0.0], mat3x3=np.eye(3)), static=True)
+        self._event(f"{kind} recording of site {self.site} started", "INFO")
+        log.info("recording %s", path)
+
+    # ---------------------------------------------------------------- plumbing
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _at(self, iteration: int) -> None:
+        # set_time is per thread: set both timelines before every batch, under the lock.
+        now = time.time()
+        for stream in self._streams:
+            stream.set_time("iteration", sequence=int(iteration))
+            stream.set_time("wall_time", timestamp=now)
+
+    def _log(self, entity: str, data, static: bool = False) -> None:
+        for stream in self._streams:
+            stream.log(entity, data, static=static)
+
+    def _guard(self, what: str, fn, *args) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                fn(*args)
+            except Exception:   # a recording problem must never break an inspection
+                log.exception("recorder: %s failed; recording %s continues without it", what, self.path)
+
+    def _flush(self) -> None:
+        """Flush the file stream (the live stream sends on its own and is never waited for)."""
+        self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+
+    def _event(self, text: str, level: str) -> None:
+        self._at(self._last_iteration)
+        self._log("log", rr.TextLog(text, level=level))
+
+    def log_event(self, text: str, level: str = "INFO") -> None:
+        """A state transition or fault from the daemon (levels: TRACE DEBUG INFO WARN ERROR CRITICAL)."""
+        self._guard("log_event", self._event, text, level)
+
+    def close(self) -> None:
+        """Flush and finish the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._flush()
+            except Exception:
+                log.exception("recorder: flushing %s failed", self.path)
+            try:
+                self._rec.disconnect()      # drops the sink: the file gets its footer
+            except Exception:
+                log.exception("recorder: closing %s failed", self.path)
+            for live in self._streams[1:]:
+                # An unreachable viewer makes disconnect wait for a last connection attempt
+                # (about 5 s in rerun 0.41): do it off the inspection's thread.
+                threading.Thread(target=_disconnect_quietly, args=(live, self.live_url, self._live_connect),
+                                 name="rerun-live-close", daemon=True).start()
+
+    def __enter__(self) -> "RerunRecorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _scaled(self, image: np.ndarray) -> tuple[np.ndarray, float]:
+        h, w = image.shape[:2]
+        f = min(1.0, self.image_max_side / max(h, w))
+        if f < 1.0:
+            image = cv2.resize(image, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+        return image, f
+
+    def _log_camera(self, entity: str, image: np.ndarray, intr: Intrinsics | None,
+                    planes: PlaneSegmentation | None, static: bool = False) -> float:
+        """Image (+ Pinhole, + plane labels resampled to the displayed image). Returns the scale."""
+        small, f = self._scaled(image)
+        h, w = small.shape[:2]
+        if intr is not None:
+            K = intr.scaled(w / intr.width).K if intr.width != w else intr.K
+            self._log(entity, rr.Pinhole(image_from_camera=K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
+                                            image_plane_distance=FRUSTUM_DEPTH_M), static=static)
+        color = "BGR" if small.ndim == 3 else "L"
+        self._log(f"{entity}/image", rr.Image(small, color_model=color), static=static)
+        if planes is not None and planes.labels.size:
+            labels = cv2.resize(_class_ids(planes.labels), (w, h), interpolation=cv2.INTER_NEAREST)
+            self._log(f"{entity}/planes", rr.SegmentationImage(labels, opacity=0.35, draw_order=1.0), static=static)
+        return f
+
+    def _log_points(self, entity: str, features: Features, idx: np.ndarray, f: float,
+                    class_ids: np.ndarray, static: bool = False) -> None:
+        xy = (features.keypoints[idx] + 0.5) * f - 0.5
+        self._log(entity, rr.Points2D(xy, class_ids=class_ids, radii=MATCH_RADIUS_PX, draw_order=2.0), static=static)
+
+    # ---------------------------------------------------------------- observer hooks
+
+    def on_phase(self, phase: str, detail: str = "") -> None:
+        self._guard("on_phase", self._event, f"phase: {phase}" + (f" ({detail})" if detail else ""), "INFO")
+
+    def on_frame(self, role: str, frame) -> None:
+        # Iteration frames arrive again in on_iteration with their features; log them once there.
+        if role == "iteration":
+            return
+        self._guard("on_frame", self._frame, role, frame)
+
+    def _frame(self, role: str, frame) -> None:
+        self._at(self._last_iteration)
+        small, _ = self._scaled(np.asarray(frame.image))
+        self._log(f"frames/{role}", rr.Image(small, color_model="BGR" if small.ndim == 3 else "L"))
+        self._log("log", rr.TextLog(f"frame {role}: seq {frame.sequence}, exposure {frame.exposure_s * 1e3:.2f} ms",
+                                        level="DEBUG"))
+
+    def on_reference(self, reference: ReferenceData) -> None:
+        self._guard("on_reference", self._reference, reference)
+        if self.kind == "reference":
+            self.close()
+
+    def _reference(self, ref: ReferenceData) -> None:
+        self._ref_logged = True
+        self._at(0)
+        f = self._log_camera("world/ref_cam", ref.image, ref.intrinsics, ref.planes, static=True)
+        n = len(ref.features)
+        labels = ref.planes.label_of(ref.features.keypoints) if ref.planes is not None else np.zeros(n, np.int64)
+        self._log_points("world/ref_cam/features", ref.features, np.arange(n), f, _class_ids(labels), static=True)
+        t = np.asarray(ref.aux_translation_ee, dtype=np.float64).reshape(3)
+        self._log("world/aux_cam", rr.Transform3D(translation=t, mat3x3=np.eye(3)), static=True)
+        self._log_camera("world/aux_cam", ref.aux_image, ref.intrinsics, None, static=True)
+        if ref.depth is not None:
+            self._depth(ref, ref.depth, static=True)
+        self._log("log", rr.TextLog(
+            f"reference {ref.meta.get('reference_id', '(new)')}: {n} features, "
+            f"{ref.planes.n_planes if ref.planes is not None else 0} planes, "
+            f"aux stage translation {np.linalg.norm(t) * 1e3:.1f} mm", level="INFO"))
+        self._flush()
+
+    def _depth(self, ref: ReferenceData, depth: SparseDepth, static: bool = False) -> None:
+        """Back-project the sparse depth (metres along z) through the full-res K: reference frame."""
+        idx = np.asarray(depth.idx, dtype=np.int64)
+        uv1 = np.column_stack([ref.features.points[idx], np.ones(idx.size)])
+        X_ref = (uv1 @ ref.intrinsics.K_inv.T) * np.asarray(depth.depth, dtype=np.float64)[:, None]
+        labels = ref.planes.label_of(ref.features.keypoints[idx]) if ref.planes is not None else np.zeros(idx.size)
+        self._log("world/depth", rr.Points3D(X_ref, class_ids=_class_ids(labels), radii=0.01), static=static)
+
+    def on_iteration(self, ctx: IterationContext) -> None:
+        self._guard("on_iteration", self._iteration, ctx)
+
+    def _iteration(self, ctx: IterationContext) -> None:
+        rec, ref, view, est = ctx.record, ctx.reference, ctx.cur_view, ctx.estimate
+        if not self._ref_logged:      # the procedure may not call on_reference: log it once here
+            self._reference(ref)
+        self._last_iteration = rec.index
+        self._at(rec.index)
+        # Camera pose: T_ref_cur = (T_cur_ref)^-1; t_cur_ref is a unit direction, S_i its length.
+        scale = rec.scale_m if np.isfinite(rec.scale_m) else NOMINAL_TRANSLATION_M
+        T_cur_ref = Pose(rec.R_cur_ref, np.asarray(rec.t_cur_ref, dtype=np.float64) * scale)
+        T_ref_cur = T_cur_ref.inverse()
+        self._log("world/cur_cam", rr.Transform3D(translation=T_ref_cur.t, mat3x3=T_ref_cur.R))
+        f_cur = self._log_camera("world/cur_cam", view.image, ref.intrinsics, view.planes)
+        f_ref = min(1.0, self.image_max_side / max(ref.image.shape[:2]))
+        if est is not None and len(est.inlier_ref_idx):
+            ri = np.asarray(est.inlier_ref_idx, dtype=np.int64)
+            ci = np.asarray(est.inlier_cur_idx, dtype=np.int64)
+            if ref.planes is not None:
+                labels = ref.planes.label_of(ref.features.keypoints[ri])
+            elif view.planes is not None:
+                labels = view.planes.label_of(view.features.keypoints[ci])
+            else:
+                labels = np.zeros(ri.size, np.int64)
+            cls = _class_ids(labels)
+            self._log_points("world/ref_cam/matches", ref.features, ri, f_ref, cls)
+            self._log_points("world/cur_cam/matches", view.features, ci, f_cur, cls)
+        else:
+            self._log("world/ref_cam/matches", rr.Clear(recursive=False))
+            self._log("world/cur_cam/matches", rr.Clear(recursive=False))
+        if ctx.depth is not None:
+            self._depth(ref, ctx.depth)
+        if np.isfinite(rec.scale_m):
+            self._log("metrics/scale_m", rr.Scalars(float(rec.scale_m)))
+        self._log("metrics/afd_px", rr.Scalars(float(rec.afd_px)))
+        self._log("metrics/n_matches", rr.Scalars(float(rec.n_matches)))
+        if rec.true_error_mm is not None:
+            self._log("metrics/error/position_mm", rr.Scalars(float(rec.true_error_mm)))
+            self._log("metrics/error/rotation_deg", rr.Scalars(float(rec.true_error_deg)))
+        s_text = f"S={rec.scale_m * 1e3:.1f} mm" if np.isfinite(rec.scale_m) else \
+            f"S unknown (drawn {NOMINAL_TRANSLATION_M * 1e3:.0f} mm)"
+        rot_deg = np.degrees(T_cur_ref.rotation_angle())
+        self._log("log", rr.TextLog(
+            f"iteration {rec.index}: {rec.n_matches} matches on {rec.planes} planes, AFD {rec.afd_px:.2f} px, "
+            f"{s_text}, rotation {rot_deg:.3f} deg, compute {rec.compute_seconds:.2f} s, motion {rec.motion_seconds:.2f} s"
+            + (f" - {rec.note}" if rec.note else ""), level="INFO"))
+        self.iterations_logged += 1
+        self._flush()
+
+    def on_result(self, result: InspectionResult) -> None:
+        self._guard("on_result", self._result, result)
+        self.close()
+
+    def _result(self, result: InspectionResult) -> None:
+        # After the last iteration, so per-iteration entities keep one entry per iteration.
+        self._at(max(self._last_iteration + 1, result.iterations))
+        if result.final_image is not None:
+            self._log_camera("final", result.final_image, None, None)
+        level = {Outcome.CONVERGED: "INFO", Outcome.NOT_CONVERGED: "WARN", Outcome.ABORTED: "WARN",
+                 Outcome.DIVERGED: "ERROR", Outcome.FAILED: "ERROR"}[result.outcome]
+        err = "" if result.final_error_mm is None else \
+            f", remaining error {result.final_error_mm:.2f} mm / {result.final_error_deg:.3f} deg"
+        self._log("log", rr.TextLog(
+            f"result: {result.outcome.value} after {result.iterations} iterations ({result.reason}); "
+            f"AFD {result.afd_px:.2f} px{err}; rig {result.sim_seconds:.1f} s, compute {result.compute_seconds:.1f} s",
+            level=level))

@@ -1,0 +1,226 @@
+"""Rerun recorder: files that `rerun rrd verify` accepts, one entry per iteration, read back."""
+from __future__ import annotations
+
+import datetime as dt
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from daemon.errors import ConfigError, StoreError
+from daemon.observer import IterationContext, ObserverGroup
+from daemon.records import InspectionResult, IterationRecord, Outcome, SparseDepth
+from daemon.recorder import RerunRecorder, open_command
+from drivers.rig import Frame
+from estimation.geometry import Pose, rotvec_to_R
+from estimation.types import RelativePose, View
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_store import make_features, make_reference  # noqa: E402
+
+RERUN = Path(sys.executable).parent / "rerun"
+if not RERUN.exists():
+    RERUN = Path(shutil.which("rerun") or "rerun")
+AFD = [12.5, 6.25, 2.0, 0.75]
+NOW = dt.datetime(2026, 12, 14, 4, 30, 5, tzinfo=dt.timezone.utc)
+
+
+def verify(path: Path) -> str:
+    out = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return out.stdout + out.stderr
+
+
+def column(path: Path, entity: str, name: str) -> list:
+    """Values of ``name`` (a timeline or component column) over all chunks of ``entity``."""
+    values = []
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.entity_path == entity:
+            batch = chunk.to_record_batch()
+            if name in batch.schema.names:       # an entity's archetypes may sit in separate chunks
+                values += batch.column(name).to_pylist()
+    return values
+
+
+def run_inspection(observer, n_iter: int = len(AFD), scale_known: bool = True,
+                   outcome: Outcome = Outcome.CONVERGED) -> tuple[InspectionResult, object]:
+    ref = make_reference(with_depth=True)
+    rng = np.random.default_rng(5)
+    records = []
+    observer.on_phase("approach", "to stored axis positions")
+    observer.on_frame("initial", Frame(ref.image, 0.0, 1, 0.004))
+    for i in range(n_iter):
+        R = rotvec_to_R(np.array([0.0, 0.02, 0.0]) / (i + 1))
+        t = np.array([1.0, 0.0, 0.1]) / np.linalg.norm([1.0, 0.0, 0.1])
+        rec = IterationRecord(i, R, t, 0.05 / (i + 1) if scale_known else float("nan"), 40 - i, 2,
+                              Pose(R, t * 0.05) if i < n_iter - 1 else None, {"x": 0.1 * i}, AFD[i % len(AFD)],
+                              0.3, 1.0, true_error_mm=10.0 / (i + 1), true_error_deg=0.5 / (i + 1))
+        records.append(rec)
+        cur = make_features(rng, 30, 128, 96)
+        est = RelativePose(R, t, "i2acr", 30, 2, 0.3, np.arange(25, dtype=np.int64), np.arange(25, dtype=np.int64))
+        view = View(ref.image, cur, planes=ref.planes)
+        observer.on_frame("iteration", Frame(ref.image, float(i), i + 2))
+        observer.on_iteration(IterationContext(rec, ref, view, est, ref.depth))
+    result = InspectionResult("north-wall", "i2acr", outcome, "AFD below 1 px", n_iter, AFD[n_iter - 1],
+                              tuple(records), {"x": 0.3}, ref.image, 12.0, 1.2, 13.0, time.time(), 0.4, 0.01)
+    observer.on_result(result)
+    return result, ref
+
+
+def test_inspection_recording_verifies_with_one_entry_per_iteration(tmp_path):
+    rec = RerunRecorder(tmp_path / "logs", "north-wall", image_max_side=64, now=NOW)
+    assert rec.path == tmp_path / "logs" / "north-wall-inspection-20261214T043005Z.rrd"
+    run_inspection(ObserverGroup(rec))
+    assert rec.closed and rec.iterations_logged == 4
+    assert "verified" in verify(rec.path)
+    reader = RrdReader(str(rec.path))
+    assert [r.recording_id for r in reader.recordings()] == [rec.path.stem]
+    assert len(reader.blueprints()) == 1          # the operator layout travels with the file
+    assert column(rec.path, "/metrics/afd_px", "iteration") == [0, 1, 2, 3]
+    assert np.allclose(np.concatenate(column(rec.path, "/metrics/afd_px", "Scalars:scalars")), AFD)
+    assert np.allclose(np.concatenate(column(rec.path, "/metrics/scale_m", "Scalars:scalars")),
+                       [0.05, 0.025, 0.05 / 3, 0.0125])
+    assert sorted(column(rec.path, "/world/cur_cam/matches", "iteration")) == [0, 1, 2, 3]
+    # the current camera is drawn at T_ref_cur = inverse(T_cur_ref), translation scaled by S_i
+    tr = column(rec.path, "/world/cur_cam", "Transform3D:translation")
+    R0 = rotvec_to_R(np.array([0.0, 0.02, 0.0]))
+    t0 = np.array([1.0, 0.0, 0.1]) / np.linalg.norm([1.0, 0.0, 0.1]) * 0.05
+    np.testing.assert_allclose(np.asarray(tr[0]).reshape(3), -R0.T @ t0, atol=1e-6)
+    texts = column(rec.path, "/log", "TextLog:text")
+    flat = [t for batch in texts for t in (batch if isinstance(batch, list) else [batch])]
+    assert any("result: converged after 4 iterations" in t for t in flat)
+    assert any(t.startswith("phase: approach") for t in flat)
+
+
+def test_images_are_downscaled_to_max_side(tmp_path):
+    rec = RerunRecorder(tmp_path, "north-wall", image_max_side=64, now=NOW)
+    run_inspection(rec, n_iter=1)
+    fmt = column(rec.path, "/world/cur_cam/image", "Image:format")
+    assert fmt[0][0]["width"] == 64 and fmt[0][0]["height"] == 48
+    pin = column(rec.path, "/world/cur_cam", "Pinhole:resolution")
+    np.testing.assert_allclose(np.asarray(pin[0]).reshape(2), [64, 48])
+
+
+def test_reference_capture_recording_closes_on_reference(tmp_path):
+    rec = RerunRecorder(tmp_path, "apse", kind="reference", now=NOW)
+    ref = replace(make_reference(site="apse"), depth=SparseDepth(np.array([0, 1]), np.array([2.0, 4.0]), "ref-aux"))
+    rec.on_phase("reference", "capturing")
+    rec.on_frame("reference", Frame(ref.image, 0.0, 1))
+    rec.on_reference(ref)
+    assert rec.closed
+    assert rec.path.name == "apse-reference-20261214T043005Z.rrd"
+    verify(rec.path)
+    pts = column(rec.path, "/world/depth", "Points3D:positions")
+    P = np.asarray(pts[0], dtype=np.float64).reshape(-1, 3)
+    assert P.shape == (2, 3)
+    np.testing.assert_allclose(P[:, 2], [2.0, 4.0], rtol=1e-6)   # depth is along the optical axis
+    rec.on_phase("late", "after close")                        # ignored, never raises
+
+
+def test_same_second_never_overwrites(tmp_path):
+    a = RerunRecorder(tmp_path, "north-wall", now=NOW)
+    b = RerunRecorder(tmp_path, "north-wall", now=NOW)
+    assert a.path != b.path and b.path.name.endswith("-1.rrd")
+    a.close()
+    b.close()
+    a.close()        # idempotent
+
+
+def test_unknown_scale_and_failed_outcome(tmp_path):
+    rec = RerunRecorder(tmp_path, "north-wall", now=NOW)
+    run_inspection(rec, n_iter=2, scale_known=False, outcome=Outcome.FAILED)
+    verify(rec.path)
+    assert column(rec.path, "/metrics/scale_m", "iteration") == []      # no S_i to plot
+    assert column(rec.path, "/metrics/afd_px", "iteration") == [0, 1]
+    # the nominal length is drawn along the unit direction: |t_ref_cur| = 0.1 m
+    tr = column(rec.path, "/world/cur_cam", "Transform3D:translation")
+    assert np.linalg.norm(np.asarray(tr[0]).reshape(3)) == pytest.approx(0.1, rel=1e-6)
+    texts = [t for b in column(rec.path, "/log", "TextLog:text") for t in b]
+    levels = [lv for b in column(rec.path, "/log", "TextLog:level") for lv in b]
+    assert levels[next(i for i, t in enumerate(texts) if t.startswith("result: failed"))] == "ERROR"
+    assert any("S unknown (drawn 100 mm)" in t for t in texts)
+
+
+def test_bad_configuration_refused(tmp_path):
+    with pytest.raises(ConfigError, match="recording.live_url"):
+        RerunRecorder(tmp_path, "north-wall", live_url="http://viewer:9876")
+    with pytest.raises(ConfigError, match="recording.image_max_side"):
+        RerunRecorder(tmp_path, "north-wall", image_max_side=4)
+    with pytest.raises(StoreError, match="invalid site name"):
+        RerunRecorder(tmp_path, "../x")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unreachable_live_viewer_does_not_stall_or_lose_the_file(tmp_path):
+    import socket
+
+    with socket.socket() as s:        # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    rec = RerunRecorder(tmp_path, "north-wall", live_url=f"rerun+http://127.0.0.1:{port}/proxy", now=NOW)
+    run_inspection(rec, n_iter=2)
+    elapsed = time.monotonic() - t0
+    # rerun 0.41 waits ~5 s to connect to an absent viewer; none of it on the inspection's thread
+    assert elapsed < 2.5
+    verify(rec.path)
+    assert column(rec.path, "/metrics/afd_px", "iteration") == [0, 1]
+
+
+def test_open_command():
+    assert open_command("/var/log/acr/north-wall-inspection-20261214T043005Z.rrd") == \
+        "rerun /var/log/acr/north-wall-inspection-20261214T043005Z.rrd"
+    assert open_command("/tmp/a b.rrd") == "rerun '/tmp/a b.rrd'"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_live_stream_reaches_a_viewer_on_loopback(tmp_path):
+    """A real Rerun server (`rerun --save`, loopback only) receives the live stream."""
+    import signal
+
+    port = _free_port()
+    received = tmp_path / "received.rrd"
+    server = subprocess.Popen([str(RERUN), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        import socket
+
+        deadline = time.monotonic() + 20
+        while True:     # wait until it listens
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert server.poll() is None and time.monotonic() < deadline, "rerun server did not start"
+            time.sleep(0.1)
+        rec = RerunRecorder(tmp_path / "logs", "north-wall", live_url=f"rerun+http://127.0.0.1:{port}/proxy", now=NOW)
+        run_inspection(rec, n_iter=3)
+        deadline = time.monotonic() + 20
+        while b"/metrics/afd_px" not in (received.read_bytes() if received.exists() else b""):
+            assert time.monotonic() < deadline, "no live data reached the server"
+            time.sleep(0.2)
+        time.sleep(0.5)
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(5)
+    out = subprocess.run([str(RERUN), "rrd", "print", str(received)], capture_output=True, text=True, timeout=60)
+    rows = [int(line.split(" with ")[1].split(" rows")[0]) for line in out.stdout.splitlines()
+            if line.endswith("/metrics/afd_px - data columns: [Scalars:scalars]")]
+    assert sum(rows) == 3
+    verify(rec.path)    # the file is complete as well
