@@ -53,8 +53,21 @@ class DaemonSection:
 
 @dataclass(frozen=True)
 class EstimationSection:
-    pose_method: str                 # "planes" (i2PE) or "whole-image"; read by daemon/inspection.py
-    options: dict[str, Any]          # passed to the estimation config (validated there)
+    """daemon/inspection.py's InspectionConfig at the edge; None/{} = its own defaults.
+
+    ``features`` and ``pose`` hold scalar options of estimation.features.FeatureConfig and
+    estimation.i2pe.PoseConfig by field name; their names and bounds are checked when the daemon
+    builds the procedure's config at start (daemon/procedures.py), naming the key."""
+
+    pose_method: str                              # "" (the policy's own), "i2pe", "5pt", "deh"
+    depth_route: str                              # "ref-aux" or "init"
+    aux_translation_m: tuple[float, float, float] | None
+    reference_planes: bool | None
+    afd_every_iteration: bool | None
+    capture_timeout_s: float | None
+    move_timeout_s: float | None
+    features: dict[str, Any] = field(default_factory=dict)
+    pose: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -206,11 +219,48 @@ def _daemon(data: Any, base: Path, env: Mapping[str, str], src: str) -> DaemonSe
     return section
 
 
+def _vector_mm(t: _Table, name: str, lo_m: float, hi_m: float) -> tuple[float, float, float] | None:
+    if name not in t.data:
+        t.seen.add(name)
+        return None
+    v = t.get(name, list, [])
+    if len(v) != 3 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+        raise t.err(name, "expected an array of 3 numbers (ee frame, mm)")
+    vec = tuple(float(x) * 1e-3 for x in v)
+    if not lo_m <= math.hypot(*vec) <= hi_m:
+        raise t.err(name, f"length must be {lo_m * 1e3:g}..{hi_m * 1e3:g} mm")
+    return vec
+
+
+def _scalars(t: _Table, name: str) -> dict[str, Any]:
+    raw = t.table(name)
+    for k, v in raw.items():
+        if not isinstance(v, (bool, int, float, str)):
+            raise t.err(f"{name}.{k}", "expected a number, boolean or string")
+    return raw
+
+
 def _estimation(data: Any, src: str) -> EstimationSection:
     t = _Table(data, "estimation", src)
+
+    def opt(name: str, types, lo: float | None = None, hi: float | None = None):
+        if name not in t.data:
+            t.seen.add(name)
+            return None
+        if lo is None:
+            return t.get(name, types, None)
+        return t.number(name, 0.0, lo, hi)
+
     section = EstimationSection(
-        pose_method=t.choice("pose_method", "planes", ("planes", "whole-image")),
-        options=t.table("options"),
+        pose_method=t.choice("pose_method", "", ("", "i2pe", "5pt", "deh")),
+        depth_route=t.choice("depth_route", "ref-aux", ("ref-aux", "init")),
+        aux_translation_m=_vector_mm(t, "aux_translation_mm", 1e-3, 0.5),
+        reference_planes=opt("reference_planes", bool),
+        afd_every_iteration=opt("afd_every_iteration", bool),
+        capture_timeout_s=opt("capture_timeout_s", float, 0.1, 600.0),
+        move_timeout_s=opt("move_timeout_s", float, 1.0, 3600.0),
+        features=_scalars(t, "features"),
+        pose=_scalars(t, "pose"),
     )
     t.done()
     return section
@@ -228,14 +278,7 @@ def _policy(data: Any, src: str) -> PolicySection:
         for k in keys:
             if other != method and k in t.data:
                 raise t.err(k, f"applies to method '{other}' only (method is '{method}')")
-    init_t = None
-    if "init_translation_mm" in t.data:
-        v = t.get("init_translation_mm", list, [])
-        if len(v) != 3 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
-            raise t.err("init_translation_mm", "expected an array of 3 numbers (ee frame, mm)")
-        init_t = tuple(float(x) * 1e-3 for x in v)
-        if math.hypot(*init_t) < 0.1e-3 or math.hypot(*init_t) > 0.5:
-            raise t.err("init_translation_mm", "length must be 0.1..500 mm")
+    init_t = _vector_mm(t, "init_translation_mm", 0.1e-3, 0.5)
     section = PolicySection(
         method=method,
         max_iterations=None if "max_iterations" not in t.data else t.integer("max_iterations", 10, 1, 100),

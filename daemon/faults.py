@@ -17,6 +17,7 @@ from drivers.errors import (
 from estimation.errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
 
 from .errors import BusyError, ConfigError, CorruptBundleError, DaemonError, RequestError, StoreError
+from .inspection import InspectionAborted
 from .states import DaemonState
 
 
@@ -54,6 +55,7 @@ FAULT_TABLE: Final[tuple[tuple[type[BaseException], FaultDecision], ...]] = (
     (InputError, FaultDecision(IDLE, "estimation_input", "the images or intrinsics were unusable; see the "
                                "journal")),
     (EstimationError, FaultDecision(IDLE, "estimation", "the pose could not be estimated; see the journal")),
+    (InspectionAborted, FaultDecision(IDLE, "aborted", InspectionAborted.default_hint)),
     (CorruptBundleError, FaultDecision(IDLE, "corrupt_bundle", "the stored reference failed verification; "
                                        "capture the reference again")),
     (StoreError, FaultDecision(IDLE, "store", "check the store directory and `acr sites`")),

@@ -100,6 +100,57 @@ def result_summary(result: InspectionResult) -> dict:
     return jsonable(d)
 
 
+class WatchedRig(Rig):
+    """The rig as the daemon hands it to the procedure: remembers the last driver error.
+
+    The procedure turns driver errors into a FAILED result (daemon/inspection.py); the daemon
+    still needs the error's class to choose between IDLE and FAULT (daemon/faults.py).
+    Everything else, including twin-only methods, goes to the wrapped rig.
+    """
+
+    def __init__(self, inner: Rig) -> None:
+        self.inner = inner
+        self.last_error: BaseException | None = None
+
+    def _watch(self, fn, *args, **kw):
+        try:
+            return fn(*args, **kw)
+        except Exception as exc:
+            self.last_error = exc
+            raise
+
+    def capture(self, timeout: float = 10.0):
+        return self._watch(self.inner.capture, timeout)
+
+    def move_relative(self, T_ee_new, timeout: float = 60.0):
+        return self._watch(self.inner.move_relative, T_ee_new, timeout)
+
+    def move_axes(self, positions, timeout: float = 60.0):
+        return self._watch(self.inner.move_axes, positions, timeout)
+
+    def axis_positions(self):
+        return self._watch(self.inner.axis_positions)
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+    @property
+    def intrinsics(self):
+        return self.inner.intrinsics
+
+    def elapsed_seconds(self) -> float:
+        return self.inner.elapsed_seconds()
+
+    def _shutdown(self) -> None:
+        self.inner.shutdown()
+
+    def __getattr__(self, name: str):
+        # only reached for attributes Rig does not define: the twin's truth and controls
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
 class _JobObserver(InspectionObserver):
     """The daemon's own listener on a job: phases, progress, abort, and queue service."""
 
@@ -207,8 +258,7 @@ class Daemon:
             pid=os.getpid(), uptime_s=time.time() - self._started,
             config=str(self.config.source), socket=str(self.config.daemon.socket_path),
             logs_dir=str(self.config.daemon.logs_dir), state_dir=str(self.config.daemon.state_dir),
-            rig={"type": str(self.config.rig.get("type", "")), "twin": self.procedures.twin_controls(self.rig) is not None
-                 if self.rig is not None else False},
+            rig={"type": str(self.config.rig.get("type", "")), "twin": self._twin() is not None},
             sites=sorted(self.config.sites),
         )
         return jsonable(out)
@@ -266,7 +316,8 @@ class Daemon:
         self.store = self.procedures.open_store(d.state_dir / "store")
         removed = self.store.recover()
         previous = self.persist.load()
-        self.rig = self.procedures.build_rig(self.config)
+        self.procedures.validate(self.config)          # procedure/policy options fail at start, not at the first job
+        self.rig = WatchedRig(self.procedures.build_rig(self.config))
         self._recover(previous, removed)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: classify(e).kind,
                                     max_clients=d.max_clients, timeout=d.client_timeout_s)
@@ -425,7 +476,7 @@ class Daemon:
         return {"cleared": cleared}
 
     def _sim_control(self, req: Request) -> dict:
-        twin = self.procedures.twin_controls(self.rig)
+        twin = self._twin()
         if twin is None:
             raise RequestError(f"'{req.cmd}' works only on the twin/emulated rig (this rig: "
                                f"{self.config.rig.get('type', '?')})", hint="sim controls are refused on hardware")
@@ -436,6 +487,9 @@ class Daemon:
             return {"lighting_epoch": req.fields["epoch"]}
         report = twin.disturb(req.fields["seed"])
         return {"disturbed": jsonable(report)}
+
+    def _twin(self):
+        return None if self.rig is None else self.procedures.twin_controls(self.rig.inner)
 
     # ----------------------------------------------------------------- jobs
     def _run_job(self, job: _Job) -> None:
@@ -448,6 +502,8 @@ class Daemon:
                          "status": "running", "progress": {"phase": None, "iteration": 0, "S_m": None,
                                                            "afd_px": None, "n_matches": None}}
         own = _JobObserver(self, job)
+        if self.rig is not None:
+            self.rig.last_error = None
         record: dict = {"job_id": job.job_id, "kind": job.kind, "site": job.site, "started": started}
         next_state = S.IDLE
         try:
@@ -460,6 +516,7 @@ class Daemon:
                 record.update(self._capture(job, observer))
             else:
                 record.update(self._inspect(job, observer))
+                next_state = self._state_after_failed_result(record)
             record["status"] = "done"
         except Exception as exc:
             decision = classify(exc)
@@ -511,6 +568,15 @@ class Daemon:
         result_id = self.store.save_result(job.site, result, reference.meta.get("reference_id"))
         return {"reference_id": reference.meta.get("reference_id"), "result_id": result_id,
                 "result": result_summary(result)}
+
+    def _state_after_failed_result(self, record: dict) -> DaemonState:
+        """A FAILED result caused by a driver error may still need FAULT (motion timeout, ...)."""
+        assert self.rig is not None
+        if record["result"]["outcome"] != Outcome.FAILED.value or self.rig.last_error is None:
+            return S.IDLE
+        decision = classify(self.rig.last_error)
+        record.update(error=str(self.rig.last_error), error_kind=decision.kind, hint=decision.hint)
+        return decision.state
 
     def _store_failed(self, job: _Job, started: float, exc: BaseException) -> str | None:
         """An inspection that raised is still a result (FAILED), so history shows it."""
