@@ -151,6 +151,29 @@ class WatchedRig(Rig):
         return getattr(self.inner, name)
 
 
+class _TimedGroup(ObserverGroup):
+    """ObserverGroup that also measures the time spent in every observer (the daemon's overhead
+    inside the procedure: its own hooks and the recorder)."""
+
+    def __init__(self, *observers: InspectionObserver) -> None:
+        super().__init__(*observers)
+        self.seconds = 0.0
+
+    def _each(self, name: str, *args) -> None:
+        t0 = time.perf_counter()
+        try:
+            super()._each(name, *args)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+    def should_abort(self) -> bool:
+        t0 = time.perf_counter()
+        try:
+            return super().should_abort()
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+
 class _JobObserver(InspectionObserver):
     """The daemon's own listener on a job: phases, progress, abort, and queue service."""
 
@@ -502,6 +525,8 @@ class Daemon:
                          "status": "running", "progress": {"phase": None, "iteration": 0, "S_m": None,
                                                            "afd_px": None, "n_matches": None}}
         own = _JobObserver(self, job)
+        observer: _TimedGroup | None = None
+        t_job = time.perf_counter()
         if self.rig is not None:
             self.rig.last_error = None
         record: dict = {"job_id": job.job_id, "kind": job.kind, "site": job.site, "started": started}
@@ -509,7 +534,7 @@ class Daemon:
         try:
             self.recorder = self.procedures.make_recorder(
                 self.config, job.site, "inspection" if job.kind == "inspect" else "reference")
-            observer = ObserverGroup(own, self.recorder)
+            observer = _TimedGroup(own, self.recorder)
             record["recording"] = self._recording_path()
             self._save_activity(job, started, iteration=0)
             if job.kind == "reference_capture":
@@ -531,7 +556,9 @@ class Daemon:
         finally:
             self._close_recorder()
             self.hook_seconds_total += own.hook_seconds
-            record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds)
+            record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds,
+                          observer_seconds=None if observer is None else observer.seconds,
+                          job_seconds=time.perf_counter() - t_job)
             self.persist.clear()
             # the state changes before the job reads as finished: a client that sees "done"
             # and sends the next request finds the daemon idle

@@ -1,0 +1,130 @@
+"""The daemon's own costs, measured on `acr daemon` with the sim profile (emulated rig).
+
+Targets (issue 5): overhead per iteration beyond estimation, capture and motion <= 50 ms;
+idle CPU < 1 % of a core; resident memory steady over 50 back-to-back inspections (growth
+<= 5 % after warm-up). Usage:
+
+    .venv/bin/python benchmarks/daemon_bench.py [--quick] [--inspections N] [--scene NAME]
+
+Overhead per iteration = (time in every observer hook: the daemon's own and the recorder's
++ job time outside the procedure: store load/save, recorder open/close, state changes) /
+iterations. Idle CPU from /proc/PID/stat (utime+stime) over an idle window. Memory = VmRSS
+from /proc/PID/status after each inspection; growth compares the last to the one after warm-up.
+Results go to benchmarks/results/daemon_bench.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from daemon.commands.service import SIM_CONFIG, start_daemon, stop_daemon, wait_ready  # noqa: E402
+from daemon.control import ControlClient  # noqa: E402
+
+OVERHEAD_TARGET_S = 0.050
+IDLE_CPU_TARGET = 0.01
+RSS_GROWTH_TARGET = 0.05
+WARMUP = 5
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_bytes(pid: int) -> int:
+    m = re.search(r"VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text())
+    return int(m.group(1)) * 1024
+
+
+def wait_job(client: ControlClient, job_id: int, timeout: float = 600.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.request("job", job_id=job_id)["job"]
+        if job.get("status") in ("done", "failed"):
+            return job
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"job {job_id} did not finish")
+        time.sleep(0.2)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="10 inspections, 10 s idle window")
+    ap.add_argument("--inspections", type=int, default=None)
+    ap.add_argument("--idle-seconds", type=float, default=None)
+    ap.add_argument("--scene", default="ci_small", help="twin scene of the emulated rig")
+    args = ap.parse_args()
+    n = args.inspections or (10 if args.quick else 50)
+    idle_s = args.idle_seconds or (10.0 if args.quick else 30.0)
+
+    work = Path(tempfile.mkdtemp(prefix="acr-bench-"))
+    text = re.sub(r"\[rig\]\n(?:(?!\[).*\n)*", f'[rig]\ntype = "emulated"\nscene = "{args.scene}"\n\n', SIM_CONFIG.read_text())
+    config = work / "bench.toml"
+    config.write_text(text)
+    proc, sock, log = start_daemon(config, work)
+    client = ControlClient(sock, timeout=60)
+    out: dict = {"inspections": n, "scene": args.scene, "workdir": str(work)}
+    try:
+        wait_ready(proc, client, log, 120)
+        time.sleep(2.0)                                   # let start-up settle before the idle window
+        c0, t0 = cpu_seconds(proc.pid), time.monotonic()
+        time.sleep(idle_s)
+        out["idle_cpu_fraction"] = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - t0)
+        print(f"idle CPU: {out['idle_cpu_fraction'] * 100:.3f} % of a core over {idle_s:g} s "
+              f"(target < {IDLE_CPU_TARGET * 100:g} %)", flush=True)
+
+        client.request("sim_lighting", epoch=0)
+        ref = wait_job(client, client.request("reference_capture", site="demo")["job_id"])
+        if ref["status"] != "done":
+            raise RuntimeError(f"reference capture failed: {ref}")
+        client.request("sim_lighting", epoch=1)
+        rss, per_iter, iters, outcomes, walls = [], [], 0, [], []
+        for i in range(n):
+            client.request("sim_disturb", seed=i + 1)
+            job = wait_job(client, client.request("inspect", site="demo")["job_id"])
+            rss.append(rss_bytes(proc.pid))
+            res = job.get("result") or {}
+            k = max(1, len(res.get("trace", [])))
+            outside = job["job_seconds"] - (res.get("wall_seconds") or 0.0)
+            per_iter.append(((job.get("observer_seconds") or 0.0) + outside) / k)
+            iters += k
+            outcomes.append(res.get("outcome", job["status"]))
+            walls.append(res.get("wall_seconds"))
+            print(f"inspection {i + 1}/{n}: {outcomes[-1]}, {k} estimates, wall {walls[-1]:.1f} s, "
+                  f"daemon overhead {per_iter[-1] * 1e3:.1f} ms/iteration, RSS {rss[-1] / 2**20:.1f} MiB", flush=True)
+        base = rss[min(WARMUP, len(rss)) - 1]
+        out.update(
+            overhead_per_iteration_s_mean=sum(per_iter) / len(per_iter),
+            overhead_per_iteration_s_max=max(per_iter),
+            rss_first_mib=rss[0] / 2**20, rss_after_warmup_mib=base / 2**20, rss_last_mib=rss[-1] / 2**20,
+            rss_growth_after_warmup=(rss[-1] - base) / base, rss_mib=[r / 2**20 for r in rss],
+            outcomes=outcomes, inspection_wall_s=walls, estimates=iters,
+        )
+    finally:
+        code = stop_daemon(proc)
+        out["exit_code"] = code
+    print(f"overhead: {out['overhead_per_iteration_s_mean'] * 1e3:.1f} ms/iteration mean, "
+          f"{out['overhead_per_iteration_s_max'] * 1e3:.1f} ms max (target <= {OVERHEAD_TARGET_S * 1e3:g} ms)")
+    print(f"RSS: {out['rss_first_mib']:.1f} MiB first, {out['rss_after_warmup_mib']:.1f} after {WARMUP}, "
+          f"{out['rss_last_mib']:.1f} last: growth {out['rss_growth_after_warmup'] * 100:+.2f} % "
+          f"(target <= {RSS_GROWTH_TARGET * 100:g} %)")
+    results = REPO / "benchmarks" / "results"
+    results.mkdir(parents=True, exist_ok=True)
+    (results / "daemon_bench.json").write_text(json.dumps(out, indent=1))
+    ok = (out["idle_cpu_fraction"] < IDLE_CPU_TARGET and out["overhead_per_iteration_s_mean"] <= OVERHEAD_TARGET_S
+          and out["rss_growth_after_warmup"] <= RSS_GROWTH_TARGET)
+    print("all targets met" if ok else "TARGET MISSED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
