@@ -1,0 +1,339 @@
+"""Vectorised numpy ray caster for twin scenes: photo-like images with exact ground truth.
+
+``Renderer(scene).render(T_world_cam, epoch, seed)`` casts one ray per pixel centre (OpenCV
+convention: pixel (u, v) has its centre at integer u, v; lens distortion applied through the
+undistorted ray of each pixel), intersects the scene's primitives, shades with bilinear texture
+lookup (mip level per primitive), relief (height-map normals), Lambertian + Blinn-Phong specular
+from one point light with inverse-square falloff and cast shadows, plus ambient light, then
+supersamples the pixels on label edges, adds sensor noise and gamma-encodes.
+
+Ground truth is exact at pixel centres: ``depth`` is the camera-frame Z (m; inf on background),
+``labels`` 1..n for planes (scene order), n+1.. for objects, 0 for background, and
+``T_world_cam`` the camera pose (X_world = R X_cam + t).
+"""
+from __future__ import annotations
+
+import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from estimation.camera_model import Intrinsics
+from estimation.geometry import Pose
+from .primitives import INF, PlaneGeom, Primitive, build_primitives
+from .scene import Lighting, Scene
+from .textures import MipTexture, build_texture
+
+# Rays start this far (m) in front of the camera centre: nothing is closer than a lens.
+NEAR_M = 1e-3
+# Shadow rays ignore hits this close to either end (fraction of the segment): avoids the
+# receiving surface and a light sitting on a surface shadowing themselves through round-off.
+SHADOW_EPS = 1e-4
+# Two threads: the machine has 2 cores; numpy and OpenCV release the GIL on large arrays.
+RENDER_THREADS = 2
+_GAMMA_LUT_BITS = 16
+_LOOKUP_COLS = 2048
+
+
+@dataclass(frozen=True)
+class Rendering:
+    """One rendered frame with its exact ground truth (see the module docstring)."""
+
+    image: np.ndarray          # HxWx3 BGR uint8, or HxW grey when the scene camera is mono
+    depth: np.ndarray          # HxW float32 camera-frame Z (m), inf on background
+    labels: np.ndarray         # HxW int16
+    T_world_cam: Pose
+    lighting: Lighting
+    changed: bool              # whether the scene's surface changes were applied
+
+
+def _ray_grid(intr: Intrinsics) -> np.ndarray:
+    """HxWx3 float32 camera-frame rays (x, y, 1) through every pixel centre, undistorted."""
+    w, h = intr.width, intr.height
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    xy = _normalized(intr, np.stack([u.ravel(), v.ravel()], axis=1)).reshape(h, w, 2)
+    return np.concatenate([xy, np.ones((h, w, 1))], axis=2).astype(np.float32)
+
+
+def _normalized(intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
+    """Nx2 distorted pixels -> Nx2 normalised undistorted coordinates."""
+    if not intr.has_distortion:
+        K = intr.K
+        x = (uv[:, 0] - K[0, 2] - K[0, 1] * (uv[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
+        return np.stack([x, (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+    out = cv2.undistortPointsIter(uv.reshape(-1, 1, 2).astype(np.float64), intr.K, intr.dist, None, None, crit)
+    return out.reshape(-1, 2)
+
+
+def _lookup(src: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """Bilinear, wrapping lookup of src (HxWxC) at N texel coordinates -> (N, C)."""
+    n = mx.size
+    # cv2.remap wants maps below SHRT_MAX rows: lay the N lookups out as rows of _LOOKUP_COLS.
+    rows = -(-n // _LOOKUP_COLS)
+    pad = rows * _LOOKUP_COLS - n
+    mxp = np.concatenate([mx, np.zeros(pad, np.float32)]).reshape(rows, _LOOKUP_COLS)
+    myp = np.concatenate([my, np.zeros(pad, np.float32)]).reshape(rows, _LOOKUP_COLS)
+    out = cv2.remap(src, mxp, myp, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out.reshape(rows * _LOOKUP_COLS, -1)[:n]
+
+
+class Renderer:
+    """Renders one scene; caches its rays and textures (thread-safe, reusable for many frames)."""
+
+    def __init__(self, scene: Scene, *, threads: int = RENDER_THREADS) -> None:
+        self.scene = scene
+        self.prims: list[Primitive] = build_primitives(scene)
+        self.intr = scene.camera.intrinsics
+        self.threads = max(1, int(threads))
+        self._rays = _ray_grid(self.intr)
+        self._tex: dict[tuple[int, bool], MipTexture] = {}
+        self._tex_lock = threading.Lock()
+        self._changes = {i: [c for c in scene.changes if c.target == p.name] for i, p in enumerate(self.prims)}
+        lut_x = np.linspace(0.0, 1.0, 2 ** _GAMMA_LUT_BITS)
+        self._gamma_lut = np.round(255.0 * lut_x ** (1.0 / scene.camera.gamma)).astype(np.uint8)
+
+    # -- textures -------------------------------------------------------------------------
+    def texture(self, i: int, changed: bool) -> MipTexture:
+        key = (i, bool(changed and self._changes[i]))
+        with self._tex_lock:
+            if key not in self._tex:
+                p = self.prims[i]
+                self._tex[key] = MipTexture(build_texture(p.surface_spec.texture, p.surface_m,
+                                                          self._changes[i] if key[1] else None))
+            return self._tex[key]
+
+    # -- public ---------------------------------------------------------------------------
+    def render(self, T_world_cam: Pose, epoch: str | Lighting = "reference", seed: int | None = None,
+               *, changed: bool | None = None) -> Rendering:
+        """Render the camera at T_world_cam (X_world = R X_cam + t) under the epoch's light (or
+        a given Lighting). ``changed``: apply the scene's surface changes (default: only in the
+        'inspection' epoch). ``seed`` makes the sensor noise reproducible (None: fresh noise)."""
+        if isinstance(epoch, Lighting):
+            lighting = epoch
+            chg = bool(changed)
+        else:
+            lighting = self.scene.lighting(epoch)
+            chg = (epoch == "inspection") if changed is None else bool(changed)
+        cam = self.scene.camera
+        h, w = self.intr.height, self.intr.width
+        for i in range(len(self.prims)):        # build outside the worker threads
+            self.texture(i, chg)
+        R = T_world_cam.R.astype(np.float32)
+        O = T_world_cam.t.astype(np.float64)
+        L = lighting.position()
+        boxes = [self._screen_box(p, T_world_cam) for p in self.prims]
+        bands = np.linspace(0, h, self.threads + 1).astype(int)
+
+        radiance = np.empty((h, w, 3), np.float32)
+        depth = np.empty((h, w), np.float32)
+        labels = np.empty((h, w), np.int16)
+
+        def band(k: int) -> None:
+            r0, r1 = bands[k], bands[k + 1]
+            Dw = self._rays[r0:r1] @ R.T
+            t, lab = self._trace_rect(O, Dw, r0, boxes)
+            radiance[r0:r1] = self._shade(O, Dw.reshape(-1, 3), t.ravel(), lab.ravel(), L, lighting, chg,
+                                          1.0 / self.intr.K[0, 0]).reshape(r1 - r0, w, 3)
+            depth[r0:r1] = t
+            labels[r0:r1] = lab
+
+        self._run(band, self.threads)
+        if cam.supersample > 1:
+            self._supersample_edges(radiance, labels, R, O, L, lighting, chg, cam.supersample)
+        image = self._sensor(radiance, seed)
+        return Rendering(image, depth, labels, T_world_cam, lighting, chg)
+
+    # -- internals ------------------------------------------------------------------------
+    def _run(self, fn, n: int) -> None:
+        if n == 1:
+            fn(0)
+            return
+        with ThreadPoolExecutor(max_workers=n) as ex:
+            for f in [ex.submit(fn, k) for k in range(n)]:
+                f.result()
+
+    def _screen_box(self, p: Primitive, T_world_cam: Pose) -> tuple[int, int, int, int]:
+        """Conservative pixel rectangle (x0, x1, y0, y1) where the primitive can appear."""
+        h, w = self.intr.height, self.intr.width
+        X = T_world_cam.inverse().apply(p.bound_points())
+        if np.any(X[:, 2] < NEAR_M):
+            return 0, w, 0, h
+        xy = X[:, :2] / X[:, 2:3]
+        if self.intr.has_distortion:
+            uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.intr.K, self.intr.dist)
+            uv = uv.reshape(-1, 2)
+            margin = 0.03 * max(w, h)        # distortion bends straight edges outside the corners' hull
+        else:
+            uv = xy @ self.intr.K[:2, :2].T + self.intr.K[:2, 2]
+            margin = 2.0
+        x0 = int(max(0, math.floor(uv[:, 0].min() - margin)))
+        x1 = int(min(w, math.ceil(uv[:, 0].max() + margin) + 1))
+        y0 = int(max(0, math.floor(uv[:, 1].min() - margin)))
+        y1 = int(min(h, math.ceil(uv[:, 1].max() + margin) + 1))
+        return x0, max(x0, x1), y0, max(y0, y1)
+
+    def _trace_rect(self, O: np.ndarray, Dw: np.ndarray, r0: int, boxes) -> tuple[np.ndarray, np.ndarray]:
+        hb, w = Dw.shape[:2]
+        tbest = np.full((hb, w), INF, np.float32)
+        lab = np.zeros((hb, w), np.int16)
+        for i, p in enumerate(self.prims):
+            x0, x1, y0, y1 = boxes[i]
+            y0, y1 = max(y0 - r0, 0), min(y1 - r0, hb)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            D = Dw[y0:y1, x0:x1].reshape(-1, 3)
+            t = p.intersect(O, D, NEAR_M).reshape(y1 - y0, x1 - x0)
+            sub_t, sub_l = tbest[y0:y1, x0:x1], lab[y0:y1, x0:x1]
+            better = t < sub_t
+            sub_t[better] = t[better]
+            sub_l[better] = i + 1
+        return tbest, lab
+
+    def _trace_flat(self, O: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tbest = np.full(D.shape[0], INF, np.float32)
+        lab = np.zeros(D.shape[0], np.int16)
+        for i, p in enumerate(self.prims):
+            t = p.intersect(O, D, NEAR_M)
+            better = t < tbest
+            tbest[better] = t[better]
+            lab[better] = i + 1
+        return tbest, lab
+
+    def _shade(self, O, D, t, lab, L, lighting: Lighting, changed: bool, px_m_per_m: float) -> np.ndarray:
+        """Linear radiance (N,3) of rays D (N,3) from O hitting primitive lab-1 at depth t."""
+        out = np.empty((D.shape[0], 3), np.float32)
+        out[:] = np.asarray(self.scene.background, np.float32)
+        Lf = L.astype(np.float32)
+        Of = O.astype(np.float32)
+        color = np.asarray(lighting.color, np.float32)
+        for i, p in enumerate(self.prims):
+            idx = np.nonzero(lab == i + 1)[0]
+            if idx.size == 0:
+                continue
+            Di = D[idx]
+            P = Of + t[idx, None] * Di
+            n, es, et, s, tt = p.surface(P)
+            sf = p.surface_spec
+            # Structure of arrays from here: (3, n) rows are contiguous.
+            PT, nT, DT = np.ascontiguousarray(P.T), np.ascontiguousarray(n.T), np.ascontiguousarray(Di.T)
+            dlen = np.sqrt(DT[0] * DT[0] + DT[1] * DT[1] + DT[2] * DT[2])
+            ndot = nT[0] * DT[0] + nT[1] * DT[1] + nT[2] * DT[2]
+            # Pixel footprint on the surface (m): depth / fx, stretched by obliquity.
+            cos_v = float(np.median(np.abs(ndot) / dlen))
+            mip = self.texture(i, changed)
+            fp = float(np.median(t[idx])) * px_m_per_m / math.sqrt(max(cos_v, 0.2))
+            lvl = max(0, int(math.floor(math.log2(max(fp / mip.maps.texel_m, 1e-6)))))
+            A, G, texel = mip.level(lvl)
+            mx = np.mod(s / texel - 0.5, A.shape[1]).astype(np.float32)
+            my = np.mod(tt / texel - 0.5, A.shape[0]).astype(np.float32)
+            col = _lookup(A, mx, my)
+            # Two-sided planes: shade the side the camera sees.
+            flip = np.where(ndot > 0, np.float32(-1.0), np.float32(1.0))
+            if sf.relief > 0:
+                g = _lookup(G, mx, my) * np.float32(sf.relief)
+                esT, etT = np.ascontiguousarray(es.T), np.ascontiguousarray(et.T)
+                g0, g1 = np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])
+                npT = nT - g0 * esT - g1 * etT
+                npT *= flip / np.sqrt(npT[0] * npT[0] + npT[1] * npT[1] + npT[2] * npT[2])
+            else:
+                npT = nT * flip
+            LT = Lf[:, None] - PT
+            dist2 = LT[0] * LT[0] + LT[1] * LT[1] + LT[2] * LT[2]
+            LT /= np.sqrt(dist2)
+            cos_l = npT[0] * LT[0] + npT[1] * LT[1] + npT[2] * LT[2]
+            front = (nT[0] * LT[0] + nT[1] * LT[1] + nT[2] * LT[2]) * flip > 0
+            lit = front & (cos_l > 0)
+            E = np.float32(lighting.power) / dist2
+            E *= lit
+            cand = np.nonzero(lit)[0]
+            if cand.size:
+                E[cand] *= self._visibility(P[cand], i, L)
+            diff = np.maximum(cos_l, 0.0) * E + np.float32(lighting.ambient)
+            rad = col * (diff * np.float32(sf.albedo))[:, None]
+            if sf.specular > 0:
+                HT = LT - DT / dlen
+                hn = np.sqrt(HT[0] * HT[0] + HT[1] * HT[1] + HT[2] * HT[2])
+                ch = np.maximum((npT[0] * HT[0] + npT[1] * HT[1] + npT[2] * HT[2]) / np.maximum(hn, 1e-12), 0.0)
+                rad += (np.float32(sf.specular) * ch ** np.float32(sf.shininess) * E)[:, None]
+            out[idx] = rad * color
+        return out
+
+    def _visibility(self, P: np.ndarray, recv: int, L: np.ndarray) -> np.ndarray:
+        """1 where the segment P -> L (world, (N,3)) is free, 0 where another primitive blocks it.
+        The receiving primitive ``recv`` is skipped: convex primitives cannot shadow themselves
+        where the light faces the surface (the cosine already handles the rest)."""
+        vis = np.ones(P.shape[0], np.float32)
+        E = P - L.astype(np.float32)
+        enorm = np.linalg.norm(E, axis=1)
+        for j, p in enumerate(self.prims):
+            if j == recv:
+                continue
+            if isinstance(p, PlaneGeom):
+                # The segment crosses the plane only if P and L lie on opposite sides of it.
+                sl = float(p.n @ (L - p.c))
+                cand = (P @ p.n.astype(np.float32) - np.float32(p.n @ p.c)) * np.float32(sl) < 0
+            else:
+                c, rho = p.bounding_sphere()
+                wv = c - L
+                dw = float(np.linalg.norm(wv))
+                if dw <= rho:
+                    cand = np.ones(P.shape[0], bool)
+                else:
+                    cos_a = math.sqrt(max(0.0, 1.0 - (rho / dw) ** 2))
+                    cand = (E @ (wv / dw).astype(np.float32) >= enorm * np.float32(cos_a)) & (enorm >= dw - rho)
+            cand &= vis > 0
+            idx = np.nonzero(cand)[0]
+            if idx.size == 0:
+                continue
+            Ps = P[idx]
+            tau = p.intersect(Ps, L.astype(np.float32) - Ps, SHADOW_EPS)
+            vis[idx[tau < 1.0 - SHADOW_EPS]] = 0.0
+        return vis
+
+    def _supersample_edges(self, radiance, labels, R, O, L, lighting, chg, k: int) -> None:
+        """Replace the radiance of pixels on label edges by the mean of k x k sub-pixel rays."""
+        lab = labels
+        edge = np.zeros(lab.shape, bool)
+        edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+        edge[:, :-1] |= lab[:, 1:] != lab[:, :-1]
+        edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+        edge[:-1, :] |= lab[1:, :] != lab[:-1, :]
+        ys, xs = np.nonzero(edge)
+        if ys.size == 0:
+            return
+        off = (np.arange(k) + 0.5) / k - 0.5
+        ox, oy = np.meshgrid(off, off)
+        parts = np.array_split(np.arange(ys.size), self.threads)
+        results: list[np.ndarray | None] = [None] * len(parts)
+
+        def job(q: int) -> None:
+            sel = parts[q]
+            uv = np.stack([(xs[sel][:, None] + ox.ravel()[None, :]).ravel(),
+                           (ys[sel][:, None] + oy.ravel()[None, :]).ravel()], axis=1)
+            xy = _normalized(self.intr, uv)
+            Dc = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1).astype(np.float32)
+            Dw = Dc @ R.T
+            t, lb = self._trace_flat(O, Dw)
+            rad = self._shade(O, Dw, t, lb, L, lighting, chg, 1.0 / (self.intr.K[0, 0] * k))
+            results[q] = rad.reshape(sel.size, k * k, 3).mean(axis=1)
+
+        self._run(job, len(parts))
+        radiance[ys, xs] = np.concatenate([r for r in results if r is not None], axis=0)
+
+    def _sensor(self, radiance: np.ndarray, seed: int | None) -> np.ndarray:
+        cam = self.scene.camera
+        v = radiance * np.float32(cam.gain)
+        if cam.read_noise > 0 or cam.shot_noise > 0:
+            rng = np.random.default_rng(seed)
+            std = np.sqrt(np.float32(cam.read_noise ** 2) + np.float32(cam.shot_noise ** 2) * np.maximum(v, 0))
+            v = v + std * rng.standard_normal(v.shape, dtype=np.float32)
+        q = (np.clip(v, 0.0, 1.0) * np.float32(2 ** _GAMMA_LUT_BITS - 1) + 0.5).astype(np.uint16)
+        rgb = self._gamma_lut[q]
+        bgr = np.ascontiguousarray(rgb[..., ::-1])
+        if not cam.color:
+            return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+        return bgr
