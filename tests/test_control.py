@@ -237,13 +237,13 @@ def _procedures(rig: PointRig, gate: Gate) -> Procedures:
 
 @pytest.fixture
 def daemon_env(tmp_path):
-    def start(extra: dict | None = None, rig: PointRig | None = None):
+    def start(extra: dict | None = None, rig: PointRig | None = None, notifier=None):
         rig = rig or PointRig()
         gate = Gate()
         data = {"rig": {"type": "test"}, "sites": {"wall": {"note": "n"}},
                 "daemon": {"client_timeout_s": 2.0, **(extra or {})}}
         cfg = parse_config(data, tmp_path / "acr.toml", env={})
-        d = Daemon(cfg, procedures=_procedures(rig, gate))
+        d = Daemon(cfg, procedures=_procedures(rig, gate), notifier=notifier)
         t = threading.Thread(target=d.run, daemon=True)
         t.start()
         client = ControlClient(cfg.daemon.socket_path, timeout=10)
@@ -359,3 +359,71 @@ def test_recovery_after_crash_records_aborted(tmp_path, daemon_env):
     res = client.request("history", site="wall")["results"]
     assert len(res) == 1 and res[0]["outcome"] == "aborted" and res[0]["iterations"] == 2
     assert PersistedState(state_dir).load().activity == "idle"
+
+
+def test_cli_commands_against_the_daemon(daemon_env, capsys):
+    from daemon.cli import main
+
+    d, client, rig, gate = daemon_env()
+    sock = str(d.config.daemon.socket_path)
+    assert main(["reference", "capture", "wall", "--note", "from the CLI", "--socket", sock]) == 0
+    assert "reference 000001-" in capsys.readouterr().out
+    assert main(["inspect", "wall", "--wait", "--json", "--socket", sock]) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert res["converged"] is True and res["iterations"] == 3
+    assert res["afd_px"] == pytest.approx(4.0 / 3) and res["final_axis_positions"]["x"] == pytest.approx(0.003)
+    assert "recording" in res and cap.err.strip()                 # progress went to stderr
+    assert main(["status", "--socket", sock]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("state: idle") and "last job 2: inspect wall done" in out
+    assert main(["history", "wall", "--socket", sock]) == 0
+    assert "converged" in capsys.readouterr().out
+    assert main(["twin", "lighting", "3", "--socket", sock]) == 0 and rig.epoch == 3
+    assert main(["clear-fault", "--socket", sock]) == 2              # not in fault: one line, exit 2
+    err = capsys.readouterr().err
+    assert err.startswith("acr: error: not in fault") and err.count("\n") == 1
+
+
+def test_cli_without_daemon(tmp_path, capsys):
+    from daemon.cli import main
+
+    assert main(["status", "--socket", str(tmp_path / "none.sock")]) == 2
+    err = capsys.readouterr().err
+    assert "no daemon at" in err and "acr daemon --config" in err
+
+
+class _Listener:
+    """A datagram socket standing in for systemd's $NOTIFY_SOCKET."""
+
+    def __init__(self, path: Path):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.2)
+        self.messages: list[str] = []
+
+    def drain(self) -> list[str]:
+        while True:
+            try:
+                self.messages.append(self.sock.recv(4096).decode())
+            except (TimeoutError, socket.timeout):
+                return self.messages
+
+
+def test_sd_notify_ready_status_watchdog_stopping(daemon_env, tmp_path):
+    from daemon.sdnotify import Notifier
+
+    listener = _Listener(tmp_path / "notify.sock")
+    notifier = Notifier({"NOTIFY_SOCKET": str(tmp_path / "notify.sock"), "WATCHDOG_USEC": "400000"})
+    d, client, rig, gate = daemon_env(notifier=notifier)
+    time.sleep(0.8)                                   # watchdog every 0.2 s from the idle loop
+    _wait(client, client.request("reference_capture", site="wall")["job_id"])
+    d.request_stop("test")
+    time.sleep(0.6)
+    msgs = listener.drain()
+    assert any(m.startswith("READY=1") for m in msgs)
+    assert sum(m == "WATCHDOG=1" for m in msgs) >= 3
+    statuses = [m for m in msgs if m.startswith("STATUS=")]
+    assert any(m.startswith("STATUS=capturing_reference") for m in statuses)
+    assert any(m.startswith("STOPPING=1") for m in msgs)
+    assert msgs.index(next(m for m in msgs if m.startswith("READY=1"))) < len(msgs) - 1
