@@ -1,0 +1,419 @@
+"""Combine the per-plane poses into one T_cur_ref, then refine it jointly over all planes.
+
+Frames: every pose is T_cur_ref (X_cur = R_cur_ref X_ref + t_cur_ref); plane k is
+n_k^T X_ref = d_k in the reference camera, written m_k = n_k / d_k, so its homography on
+normalised coordinates is G_k = R + t m_k^T.
+
+Fusion weights (paper 3.4.3 "reliability"): w_k = n_inliers_k * spread_k, where spread_k in
+[0, 1] is the fraction of the plane region's grid cells (``SPREAD_GRID`` x ``SPREAD_GRID`` over
+the image) that hold at least one inlier. Many inliers bunched in one corner constrain the
+homography poorly (its perspective terms are extrapolated), hence the product. Planes whose
+rotation disagrees with the weighted consensus by more than ROTATION_AGREEMENT_DEG get weight 0.
+
+Joint refinement: one (R, t) and the K plane vectors m_k minimise the transfer error of every
+plane's inliers (full-res pixels, Huber loss), so that each plane's normal constrains the shared
+motion; a pure-rotation model (t = 0) competes and wins unless translation lowers the cost by more
+than a chi-square test says noise would (a converged rig must read t = 0).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import chi2
+
+from .errors import DegenerateGeometryError
+from .geometry import R_to_rotvec, orthonormalize, rotation_error_deg, rotvec_to_R, skew
+from .homography_pose import ROTATION_AGREEMENT_DEG
+from .types import PlanePose
+
+log = logging.getLogger(__name__)
+
+# Fusion rejects a plane whose rotation is this far from the consensus (degrees): per-plane noise
+# under side light reaches ~1 deg with tens of inliers, wrong decompositions at a rig step sit
+# |t/d| ~ 2-4 deg away (measured on tests/planar_scene.py's building, 1280 px, 100 mm steps).
+FUSION_REJECT_DEG = 1.5
+# Grid of the spread measure (our choice: 8 x 8 cells resolves "bunched in a corner" at any size).
+SPREAD_GRID = 8
+# Huber scale of the joint refinement, full-res pixels at 1920 px width (SIFT keypoints are
+# good to ~0.3 working px; 1 px keeps good matches quadratic and caps the pull of outliers).
+HUBER_PX_AT_1920 = 1.0
+# Translation must beat pure rotation at this significance (chi-square, dof = 2 + 3K extra
+# parameters): 1e-3 keeps a converged rig at t = 0 in 999 of 1000 noise draws.
+TRANSLATION_TEST_ALPHA = 1e-3
+# Residuals beyond this many robust sigmas are excluded from the model test (outliers).
+TEST_OUTLIER_SIGMAS = 3.0
+# Weight of the gauge residual |t|^2 - 1 (t and m_k trade scale; pin |t| = 1).
+GAUGE_WEIGHT = 100.0
+
+
+def spread(points_px: np.ndarray, region_cells: np.ndarray | None, width: int, height: int) -> float:
+    """Fraction of the region's SPREAD_GRID^2 cells that hold at least one of ``points_px``.
+
+    ``region_cells``: (G, G) bool, cells the plane region touches (None: the whole image).
+    """
+    p = np.asarray(points_px, np.float64).reshape(-1, 2)
+    if p.shape[0] == 0:
+        return 0.0
+    gx = np.clip((p[:, 0] / width * SPREAD_GRID).astype(int), 0, SPREAD_GRID - 1)
+    gy = np.clip((p[:, 1] / height * SPREAD_GRID).astype(int), 0, SPREAD_GRID - 1)
+    occ = np.zeros((SPREAD_GRID, SPREAD_GRID), bool)
+    occ[gy, gx] = True
+    region = np.ones_like(occ) if region_cells is None else np.asarray(region_cells, bool) | occ
+    return float(occ.sum() / max(1, region.sum()))
+
+
+def rotation_mean(Rs: list[np.ndarray], weights: np.ndarray) -> np.ndarray:
+    """Weighted chordal L2 mean of rotations (SVD projection of the weighted sum)."""
+    S = sum(w * R for w, R in zip(weights, Rs))
+    return orthonormalize(S)
+
+
+def rotation_consensus(candidates: list[list[np.ndarray]], weights: np.ndarray) -> np.ndarray | None:
+    """The rotation most planes agree on, each plane offering 1-2 candidate R_cur_ref.
+
+    Every candidate is a seed; a seed's support is the summed weight of planes with some candidate
+    within ROTATION_AGREEMENT_DEG. Wrong decompositions differ plane to plane (they depend on the
+    normal), the true rotation is shared. Returns the supporters' mean, or None with < 2 planes
+    supporting any seed.
+    """
+    best, best_support = None, 0.0
+    for k, cands in enumerate(candidates):
+        for Rs in cands:
+            support, members = 0.0, []
+            for j, other in enumerate(candidates):
+                errs = [rotation_error_deg(Ro, Rs) for Ro in other]
+                if errs and min(errs) <= ROTATION_AGREEMENT_DEG:
+                    support += float(weights[j])
+                    members.append((other[int(np.argmin(errs))], float(weights[j])))
+            if len(members) >= 2 and support > best_support:
+                best_support = support
+                best = rotation_mean([m[0] for m in members], np.array([m[1] for m in members]))
+    return best
+
+
+@dataclass(frozen=True)
+class FusedPose:
+    """Weighted fusion of plane poses: T_cur_ref with unit t (or zeros), and the weighted planes."""
+
+    R_cur_ref: np.ndarray
+    t_cur_ref: np.ndarray
+    planes: tuple[PlanePose, ...]
+
+
+def fuse_plane_poses(planes: list[PlanePose], consensus_R: np.ndarray | None = None) -> FusedPose:
+    """Fuse plane poses by weight, rejecting planes whose rotation disagrees with the consensus.
+
+    The consensus starts from ``consensus_R`` when given (the ranked joint seed), else from the
+    plane with the largest summed weight of planes agreeing with it (a medoid, robust to one
+    wrong plane where a plain mean is not).
+    """
+    if not planes:
+        raise DegenerateGeometryError("fusion: no plane pose to fuse")
+    w = np.array([p.n_inliers * max(p.spread, 1e-3) for p in planes], np.float64)
+    Rs = [p.R_cur_ref for p in planes]
+    support = [sum(w[j] for j in range(len(planes)) if rotation_error_deg(Rs[j], Rs[i]) <= ROTATION_AGREEMENT_DEG)
+               for i in range(len(planes))]
+    R_c = Rs[int(np.argmax(support))] if consensus_R is None else np.asarray(consensus_R, np.float64)
+    for _ in range(2):
+        agree = np.array([rotation_error_deg(R, R_c) <= FUSION_REJECT_DEG for R in Rs])
+        if not agree.any():
+            break
+        R_c = rotation_mean([Rs[i] for i in np.flatnonzero(agree)], w[agree])
+    agree = np.array([rotation_error_deg(R, R_c) <= FUSION_REJECT_DEG for R in Rs])
+    if not agree.any():
+        raise DegenerateGeometryError(f"fusion: no plane within {FUSION_REJECT_DEG} deg of the consensus rotation")
+    out = []
+    for i, p in enumerate(planes):
+        if agree[i]:
+            out.append(replace(p, weight=float(w[i])))
+        else:
+            out.append(replace(p, weight=0.0, rejected_reason=(
+                f"rotation {rotation_error_deg(p.R_cur_ref, R_c):.2f} deg from the consensus")))
+    t_sum = sum(p.weight * p.t_cur_ref for p in out)
+    nt = float(np.linalg.norm(t_sum))
+    t = t_sum / nt if nt > 1e-12 else np.zeros(3)
+    return FusedPose(R_c, t, tuple(out))
+
+
+@dataclass(frozen=True)
+class PlaneCorrespondences:
+    """Inlier correspondences of one plane, normalised coordinates (K^-1 x), ref -> cur."""
+
+    x_ref: np.ndarray
+    x_cur: np.ndarray
+    m_init: np.ndarray      # n / d of the plane in the ref frame, scaled so that |t| = 1
+
+
+@dataclass(frozen=True)
+class JointResult:
+    """Jointly refined T_cur_ref (unit t or zeros), plane vectors m_k, and the model test."""
+
+    R_cur_ref: np.ndarray
+    t_cur_ref: np.ndarray
+    m: tuple[np.ndarray, ...]
+    pure_rotation: bool
+    rms_px: float
+    delta_chi2: float
+    threshold_chi2: float
+
+
+# IRLS Levenberg-Marquardt: iterations and convergence (relative cost change, parameter step).
+IRLS_MAX_ITERS = 50
+IRLS_TOL = 1e-10
+
+
+def _huber_cost(r: np.ndarray, c: float, gauge: int) -> float:
+    """Huber cost over 2D point residuals (per point norm), the last ``gauge`` entries squared."""
+    body = r[:r.size - gauge].reshape(-1, 2)
+    e = np.sqrt(np.sum(body ** 2, axis=1))
+    h = np.where(e <= c, 0.5 * e ** 2, c * (e - 0.5 * c))
+    return float(h.sum() + 0.5 * np.sum(r[r.size - gauge:] ** 2))
+
+
+def robust_lm(fun, jac, p0: np.ndarray, huber_px: float, gauge: int = 0,
+              max_iters: int | None = IRLS_MAX_ITERS) -> tuple[np.ndarray, float, np.ndarray]:
+    """Minimise the Huber cost of fun(p) (2D point residuals, then ``gauge`` plain residuals) by
+    iteratively reweighted Levenberg-Marquardt. Why not scipy's least_squares: its trust-region
+    solver runs an SVD of the whole Jacobian per step, ~10x slower here on the rig's 2 cores.
+    Returns (p, cost, residuals)."""
+    p = np.asarray(p0, np.float64).copy()
+    r = fun(p)
+    cost = _huber_cost(r, huber_px, gauge)
+    lam = 1e-3
+    for _ in range(max_iters or IRLS_MAX_ITERS):
+        J = jac(p)
+        body = r[:r.size - gauge].reshape(-1, 2)
+        e = np.sqrt(np.sum(body ** 2, axis=1))
+        w_pt = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-300))
+        w = np.concatenate([np.repeat(w_pt, 2), np.ones(gauge)])
+        JW = J * w[:, None]
+        A = JW.T @ J
+        g = JW.T @ r
+        improved = False
+        for _ in range(10):
+            step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+            p_new = p + step
+            r_new = fun(p_new)
+            c_new = _huber_cost(r_new, huber_px, gauge)
+            if np.isfinite(c_new) and c_new <= cost:
+                improved = True
+                lam = max(lam / 10.0, 1e-12)
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        done = cost - c_new <= IRLS_TOL * max(cost, 1e-300) or np.linalg.norm(step) < 1e-12
+        p, r, cost = p_new, r_new, c_new
+        if done:
+            break
+    return p, cost, r
+
+
+def _left_jacobian(w: np.ndarray) -> np.ndarray:
+    """SO(3) left Jacobian: d exp(w) = [J_l(w) dw]_x exp(w)."""
+    th = float(np.linalg.norm(w))
+    W = skew(w)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * W
+    return np.eye(3) + (1 - np.cos(th)) / th ** 2 * W + (th - np.sin(th)) / th ** 3 * (W @ W)
+
+
+def _dproj(q: np.ndarray, focal_px: float) -> np.ndarray:
+    """(N,2,3) derivative of focal * (q1/q3, q2/q3) wrt q."""
+    iz = 1.0 / q[:, 2]
+    D = np.zeros((q.shape[0], 2, 3))
+    D[:, 0, 0] = iz
+    D[:, 1, 1] = iz
+    D[:, 0, 2] = -q[:, 0] * iz ** 2
+    D[:, 1, 2] = -q[:, 1] * iz ** 2
+    return focal_px * D
+
+
+def _drot(Rx: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(N,3,3) derivative of exp(w) R0 x wrt w, given Rx = exp(w) R0 x: -[Rx]_x J_l(w)."""
+    Jl = _left_jacobian(w)
+    S = np.zeros((Rx.shape[0], 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -Rx[:, 2], Rx[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = Rx[:, 2], -Rx[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -Rx[:, 1], Rx[:, 0]
+    return -S @ Jl
+
+
+def _project(G: np.ndarray, x: np.ndarray) -> np.ndarray:
+    q = x @ G[:, :2].T + G[:, 2]
+    return q[:, :2] / q[:, 2:3]
+
+
+def refine_joint(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondences], focal_px: float,
+                 huber_px: float, allow_translation: bool = True) -> JointResult:
+    """Refine one T_cur_ref over all planes; choose pure rotation unless translation is significant.
+
+    ``R0``, ``t0``: initial T_cur_ref (t0 unit, or zeros). ``focal_px`` converts normalised
+    residuals to pixels.
+    """
+    if not planes:
+        raise DegenerateGeometryError("joint refinement: no plane correspondences")
+    sizes = [p.x_ref.shape[0] for p in planes]
+    xr_all = np.concatenate([p.x_ref for p in planes])
+    xc_all = np.concatenate([p.x_cur for p in planes])
+    n_pts = xr_all.shape[0]
+
+    def res_rot(w: np.ndarray) -> np.ndarray:
+        R = rotvec_to_R(w) @ R0
+        return (focal_px * (_project(R, xr_all) - xc_all)).ravel()
+
+    xh_all = np.c_[xr_all, np.ones(n_pts)]
+
+    def jac_rot(w: np.ndarray) -> np.ndarray:
+        q = xh_all @ (rotvec_to_R(w) @ R0).T
+        return np.einsum("nij,njk->nik", _dproj(q, focal_px), _drot(q, w)).reshape(-1, 3)
+
+    w_rot, _, fun_rot = robust_lm(res_rot, jac_rot, np.zeros(3), huber_px)
+    R_rot = rotvec_to_R(w_rot) @ R0
+    r_rot = fun_rot.reshape(-1, 2)
+
+    if not allow_translation:
+        rms = float(np.sqrt(np.mean(np.sum(r_rot ** 2, axis=1))))
+        return JointResult(R_rot, np.zeros(3), tuple(np.zeros(3) for _ in planes), True, rms, 0.0, 0.0)
+
+    K = len(planes)
+    full, _, r_full = _refine_full(R0, t0, planes, focal_px, huber_px, None)
+    # Model test on the inliers of the full model, in units of its robust noise level.
+    sigma = 1.4826 * np.median(np.abs(r_full)) + 1e-12
+    inl = np.all(np.abs(r_full) < TEST_OUTLIER_SIGMAS * sigma, axis=1)
+    delta = float((np.sum(r_rot[inl] ** 2) - np.sum(r_full[inl] ** 2)) / sigma ** 2)
+    dof = 2 + 3 * K
+    thr = float(chi2.ppf(1.0 - TRANSLATION_TEST_ALPHA, dof))
+    if delta <= thr or n_pts < dof + 4:
+        rms = float(np.sqrt(np.mean(np.sum(r_rot[inl] ** 2, axis=1))))
+        return JointResult(R_rot, np.zeros(3), tuple(np.zeros(3) for _ in planes), True, rms, delta, thr)
+    rms = float(np.sqrt(np.mean(np.sum(r_full[inl] ** 2, axis=1))))
+    return replace(full, rms_px=rms, delta_chi2=delta, threshold_chi2=thr)
+
+
+def rotvec_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Rotation vector of R_a R_b^T (for diagnostics)."""
+    return R_to_rotvec(R_a @ np.asarray(R_b).T)
+
+
+# Seeds are compared on at most this many correspondences per plane (random, seeded): enough to
+# rank a handful of (R, t) hypotheses, and cheap (the full refinement follows on all points).
+SEED_POINTS_PER_PLANE = 150
+SEED_MAX_NFEV = 15
+
+
+@dataclass(frozen=True)
+class Seed:
+    """A starting T_cur_ref (t unit or zeros) for the joint model, and where it came from."""
+
+    R_cur_ref: np.ndarray
+    t_cur_ref: np.ndarray
+    origin: str
+
+
+@dataclass(frozen=True)
+class SeedRanking:
+    best: int
+    costs: tuple[float, ...]
+    refined: tuple[JointResult, ...]
+
+
+def rank_seeds(seeds: list[Seed], planes: list[PlaneCorrespondences], focal_px: float,
+               huber_px: float, seed: int = 0) -> SeedRanking:
+    """Refine each seed briefly on a subsample of every plane and rank by robust cost.
+
+    Why not rotation consensus alone: the wrong decomposition of each plane has a normal close
+    to the (shared) translation direction, so wrong hypotheses of different planes agree with
+    each other in rotation - often better than the noisy right ones (measured on the building
+    scene under side light). The right (R, t) is the one that explains every plane with a shared
+    t; a short joint refinement per seed tests exactly that.
+    """
+    if not seeds:
+        raise DegenerateGeometryError("joint refinement: no seed")
+    rng = np.random.default_rng(seed)
+    sub = []
+    for p in planes:
+        n = p.x_ref.shape[0]
+        idx = rng.choice(n, size=min(n, SEED_POINTS_PER_PLANE), replace=False)
+        sub.append(PlaneCorrespondences(p.x_ref[idx], p.x_cur[idx], p.m_init))
+    costs, refined = [], []
+    for s in seeds:
+        subs = [replace(p, m_init=m_linear(s.R_cur_ref, s.t_cur_ref, p)) for p in sub]
+        res, cost, _ = _refine_full(s.R_cur_ref, s.t_cur_ref, subs, focal_px, huber_px, SEED_MAX_NFEV)
+        costs.append(cost)
+        refined.append(res)
+    return SeedRanking(int(np.argmin(costs)), tuple(costs), tuple(refined))
+
+
+def m_linear(R: np.ndarray, t: np.ndarray, p: PlaneCorrespondences) -> np.ndarray:
+    """Least-squares m for fixed (R, t): x_cur x (R x_ref + t (m . x_ref)) = 0 is linear in m."""
+    if not np.any(t):
+        return np.zeros(3)
+    n = p.x_ref.shape[0]
+    xr = np.c_[p.x_ref, np.ones(n)]
+    xc = np.c_[p.x_cur, np.ones(n)]
+    a = np.cross(xc, xr @ R.T)                # (N,3): the rotation part
+    b = np.cross(xc, np.broadcast_to(t, (n, 3)))
+    # a + b (xr . m) = 0  ->  rows: b_j xr^T m = -a_j for j = 0..2
+    A = (b[:, :, None] * xr[:, None, :]).reshape(-1, 3)
+    m, *_ = np.linalg.lstsq(A, -a.reshape(-1), rcond=None)
+    return m
+
+
+def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondences], focal_px: float,
+                 huber_px: float, max_nfev: int | None) -> tuple[JointResult, float, np.ndarray]:
+    """Full model (R, t, m_k) from (R0, t0, m_init); returns it, its robust cost, its residuals."""
+    t_init = np.asarray(t0, np.float64).reshape(3)
+    if np.linalg.norm(t_init) < 1e-9:
+        t_init = np.array([1.0, 0.0, 0.0])
+    t_init = t_init / np.linalg.norm(t_init)
+    K = len(planes)
+    sizes = [p.x_ref.shape[0] for p in planes]
+    xr_all = np.concatenate([p.x_ref for p in planes])
+    xc_all = np.concatenate([p.x_cur for p in planes])
+    splits = np.cumsum(sizes)[:-1]
+    p0 = np.concatenate([np.zeros(3), t_init] + [p.m_init for p in planes])
+
+    def res_full(p: np.ndarray) -> np.ndarray:
+        R = rotvec_to_R(p[:3]) @ R0
+        t = p[3:6]
+        out = []
+        for k, (xr, xc) in enumerate(zip(np.split(xr_all, splits), np.split(xc_all, splits))):
+            G = R + np.outer(t, p[6 + 3 * k:9 + 3 * k])
+            out.append((focal_px * (_project(G, xr) - xc)).ravel())
+        out.append([GAUGE_WEIGHT * (t @ t - 1.0)])
+        return np.concatenate(out)
+
+    xh_all = np.c_[xr_all, np.ones(xr_all.shape[0])]
+    plane_of = np.repeat(np.arange(K), sizes)
+
+    def jac_full(p: np.ndarray) -> np.ndarray:
+        R = rotvec_to_R(p[:3]) @ R0
+        t = p[3:6]
+        M = p[6:].reshape(K, 3)
+        Rx = xh_all @ R.T
+        mx = np.einsum("ij,ij->i", xh_all, M[plane_of])
+        q = Rx + mx[:, None] * t
+        D = _dproj(q, focal_px)                                     # (N,2,3)
+        J = np.zeros((2 * xr_all.shape[0] + 1, 6 + 3 * K))
+        J[:-1, 0:3] = np.einsum("nij,njk->nik", D, _drot(Rx, p[:3])).reshape(-1, 3)
+        J[:-1, 3:6] = (D * mx[:, None, None]).reshape(-1, 3)
+        Dt = np.einsum("nij,j->ni", D, t)                           # (N,2): d r / d (m . x)
+        blk = (Dt[:, :, None] * xh_all[:, None, :]).reshape(-1, 3)  # (2N,3)
+        rows = np.repeat(plane_of, 2)
+        for k in range(K):
+            sel = rows == k
+            J[:-1][sel, 6 + 3 * k:9 + 3 * k] = blk[sel]
+        J[-1, 3:6] = GAUGE_WEIGHT * 2.0 * t
+        return J
+
+    p, cost, fun = robust_lm(res_full, jac_full, p0, huber_px, gauge=1, max_iters=max_nfev)
+    t = p[3:6]
+    nt = float(np.linalg.norm(t))
+    ms = tuple(p[6 + 3 * k:9 + 3 * k] * nt for k in range(K))
+    r = fun[:-1].reshape(-1, 2)
+    rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+    res = JointResult(rotvec_to_R(p[:3]) @ R0, t / max(nt, 1e-12), ms, False, rms, 0.0, 0.0)
+    return res, float(cost), r

@@ -1,0 +1,301 @@
+"""Illumination-invariant relative pose (i2PE, paper section 3.4) and the method dispatcher.
+
+Frames: ``estimate_pose`` returns T_cur_ref (X_cur = R_cur_ref X_ref + t_cur_ref) with unit t, or
+t = 0 for a pure rotation (a converged rig). Pixel coordinates are undistorted full-resolution
+pixels (``Features.points``); plane labels are looked up with the distorted ``keypoints``.
+
+i2PE: SIFT matches ref <-> cur; plane regions in both images (precomputed ``View.planes``, the
+two-view source when both views carry an aux image, else the fallback clustering of the matches);
+plane pairs by graph matching; per pair a USAC MAGSAC++ homography on the pair's matches only,
+all its decompositions, and a selection by rotation consensus across planes; fusion weighted by
+inliers x spread with outlier planes rejected (estimation/fusion.py). Then what NOTES.md found
+the accuracy is lost to (too few correct matches under a new light): guided matching inside each
+plane with its homography as the prior multiplies the matches, and one (R, t) is refined jointly
+over all planes with their normals, pure rotation competing with translation.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .baselines import deh, five_point
+from .camera_model import Intrinsics
+from .errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
+from .features import MatchConfig, match_features, match_features_guided
+from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
+                     rank_seeds, refine_joint, rotation_consensus, spread)
+from .homography_pose import (decompose_homography, fit_homography, normalise_points, select_hypothesis,
+                              transfer_error_px)
+from .plane_matching import PlaneMatchConfig, match_planes
+from .planes import PlaneConfig, make_plane_source, segment_pair
+from .types import Matches, PlanePose, PlaneSegmentation, RelativePose, View
+
+log = logging.getLogger(__name__)
+
+METHODS = ("i2pe", "5pt", "deh")
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Parameters of ``estimate_pose``; thresholds are in pixels of a 1920 px wide image and scale
+    with the image (SIFT runs at 1920 px: its keypoint noise is ~0.3 of those pixels).
+
+    ``match``: ref <-> cur matching (Lowe 0.8 + mutual: a looser ratio than the baseline's 0.7
+    because plane restriction and the robust fit remove what it lets through).
+    ``plane_source``: "auto" (precomputed labels, else two-view with aux images, else fallback),
+    or a PlaneConfig source name. ``homography_px_at_1920``: MAGSAC++'s maximum threshold (3 px:
+    lighting-shifted SIFT keypoints reach 2 px). ``guided_radius_px_at_1920`` and
+    ``guided_ratio``: guided matching's search radius around the plane homography's prediction
+    and its (looser) ratio, NOTES.md "coarse pose first, then guided matching".
+    ``guided_rounds``: guided-matching + refit rounds (the second starts from the joint model).
+    ``final_inlier_px_at_1920``: a correspondence is an inlier of the final model within this.
+    """
+
+    match: MatchConfig = MatchConfig(ratio=0.8, mutual=True)
+    planes: PlaneConfig = field(default_factory=lambda: PlaneConfig(source="fallback"))
+    plane_match: PlaneMatchConfig = PlaneMatchConfig()
+    plane_source: str = "auto"
+    homography_px_at_1920: float = 3.0
+    min_plane_inliers: int = 15
+    guided_rounds: int = 2
+    guided_radius_px_at_1920: float = 4.0
+    guided_ratio: float = 0.9
+    final_inlier_px_at_1920: float = 2.0
+    joint_refinement: bool = True
+
+    def __post_init__(self) -> None:
+        if self.plane_source not in ("auto", "two-view", "learned", "fallback"):
+            raise InputError(f"pose: unknown plane_source '{self.plane_source}' (auto, two-view, learned, fallback)")
+        if self.min_plane_inliers < 8:
+            raise InputError(f"pose: min_plane_inliers must be >= 8, got {self.min_plane_inliers}")
+        if self.guided_rounds < 0:
+            raise InputError(f"pose: guided_rounds must be >= 0, got {self.guided_rounds}")
+
+
+def _check_view(view: View, intr: Intrinsics, name: str) -> None:
+    h, w = view.image.shape[:2]
+    if (w, h) != (intr.width, intr.height):
+        raise InputError(f"{name} image: size {w}x{h} does not match intrinsics {intr.width}x{intr.height}")
+    f = view.features
+    if (f.image_width, f.image_height) != (w, h):
+        raise InputError(f"{name} features: extracted from a {f.image_width}x{f.image_height} image, view is {w}x{h}")
+
+
+def estimate_pose(ref: View, cur: View, intrinsics: Intrinsics, method: str = "i2pe",
+                  config: PoseConfig = PoseConfig()) -> RelativePose:
+    """Relative pose T_cur_ref between two views (X_cur = R X_ref + t, t unit or zeros).
+
+    ``method``: "i2pe" (this module), "5pt" or "deh" (estimation/baselines.py).
+    """
+    if method not in METHODS:
+        raise InputError(f"pose: unknown method '{method}' (known: {', '.join(METHODS)})")
+    _check_view(ref, intrinsics, "ref")
+    _check_view(cur, intrinsics, "cur")
+    if method == "5pt":
+        return five_point(ref.features, cur.features, intrinsics)
+    if method == "deh":
+        return deh(ref.features, cur.features, intrinsics)
+    return _i2pe(ref, cur, intrinsics, config)
+
+
+def _segmentations(ref: View, cur: View, intr: Intrinsics, m: Matches,
+                   config: PoseConfig) -> tuple[PlaneSegmentation, PlaneSegmentation]:
+    source = config.plane_source
+    if source == "auto":
+        if ref.planes is not None and cur.planes is not None:
+            return ref.planes, cur.planes
+        source = "two-view" if (ref.aux is not None or ref.planes is not None) and \
+            (cur.aux is not None or cur.planes is not None) else "fallback"
+    if source == "fallback":
+        seg_ref, seg_cur, _ = segment_pair(ref, cur, m, intr, _with_source(config.planes, "fallback"))
+        return seg_ref, seg_cur
+    src = make_plane_source(_with_source(config.planes, source))
+    seg_ref = ref.planes if ref.planes is not None else src.segment(ref, intr)
+    seg_cur = cur.planes if cur.planes is not None else src.segment(cur, intr)
+    return seg_ref, seg_cur
+
+
+def _with_source(pc: PlaneConfig, source: str) -> PlaneConfig:
+    from dataclasses import replace
+    return pc if pc.source == source else replace(pc, source=source)
+
+
+def _region_cells(seg: PlaneSegmentation, plane: int) -> np.ndarray:
+    h, w = seg.labels.shape
+    ys, xs = np.nonzero(seg.labels == plane)
+    cells = np.zeros((SPREAD_GRID, SPREAD_GRID), bool)
+    cells[np.minimum(ys * SPREAD_GRID // h, SPREAD_GRID - 1), np.minimum(xs * SPREAD_GRID // w, SPREAD_GRID - 1)] = True
+    return cells
+
+
+@dataclass
+class _Plane:
+    ref_plane: int
+    cur_plane: int
+    ia: np.ndarray            # candidate ref feature indices inside the ref plane
+    ib: np.ndarray            # candidate cur feature indices inside the cur plane
+    idx_ref: np.ndarray       # current correspondences (global feature indices)
+    idx_cur: np.ndarray
+    H: np.ndarray | None = None
+    inl: np.ndarray | None = None
+    hyps: list = field(default_factory=list)
+    cells: np.ndarray | None = None
+
+
+def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> RelativePose:
+    t_start = time.perf_counter()
+    side = max(intr.width, intr.height) / 1920.0
+    fr, fc = ref.features, cur.features
+    m = match_features(fr, fc, config.match)
+    if len(m) < config.min_plane_inliers:
+        raise TooFewFeaturesError(f"i2pe: {len(m)} SIFT matches between ref and cur, need >= {config.min_plane_inliers}")
+    seg_ref, seg_cur = _segmentations(ref, cur, intr, m, config)
+    pm = match_planes(seg_ref, seg_cur, fr, fc, m, config.plane_match)
+    lab_ref_all = seg_ref.label_of(fr.keypoints)
+    lab_cur_all = seg_cur.label_of(fc.keypoints)
+    lr, lc = lab_ref_all[m.idx_a], lab_cur_all[m.idx_b]
+    diag: dict = {"plane_matching_refused": list(pm.refused), "plane_source": seg_ref.source}
+    planes: list[_Plane] = []
+    thr = config.homography_px_at_1920 * side
+    for pair in pm.pairs:
+        sel = (lr == pair.ref_plane) & (lc == pair.cur_plane)
+        p = _Plane(pair.ref_plane, pair.cur_plane, np.flatnonzero(lab_ref_all == pair.ref_plane),
+                   np.flatnonzero(lab_cur_all == pair.cur_plane), m.idx_a[sel], m.idx_b[sel])
+        if not _fit(p, fr, fc, intr, thr, config):
+            diag.setdefault("planes_skipped", []).append(f"plane {pair.ref_plane}->{pair.cur_plane}: too few inliers")
+            continue
+        p.cells = _region_cells(seg_ref, pair.ref_plane)
+        planes.append(p)
+    if not planes:
+        # No plane pair supports a homography: the whole image as one region (De-H-like).
+        p = _Plane(0, 0, np.arange(len(fr)), np.arange(len(fc)), m.idx_a, m.idx_b)
+        if not _fit(p, fr, fc, intr, thr, config):
+            raise TooFewFeaturesError(f"i2pe: no plane and no single homography with >= {config.min_plane_inliers} inliers")
+        planes.append(p)
+        diag["whole_image_fallback"] = True
+
+    # Seeds: every visible decomposition of every plane, ranked by a short joint refinement.
+    seeds = [Seed(h.R_cur_ref, _unit(h.t_over_d), f"plane {p.ref_plane}") for p in planes for h in p.hyps if h.visible]
+    f_px, huber = float(intr.K[0, 0]), max(1.0, HUBER_PX_AT_1920 * side)
+    corr0 = [_corr(p, fr, fc, intr, np.zeros(3)) for p in planes]
+    ranking = rank_seeds(seeds, corr0, f_px, huber) if seeds else None
+    consensus = ranking.refined[ranking.best].R_cur_ref if ranking else None
+    plane_poses = _select_and_fuse(planes, fr, fc, intr, diag, consensus)
+    fused = fuse_plane_poses(plane_poses, consensus)
+    keep = [i for i, pp in enumerate(fused.planes) if pp.weight > 0]
+    if ranking is not None:
+        best = ranking.refined[ranking.best]
+        R, t = best.R_cur_ref, best.t_cur_ref
+        diag["seed"] = seeds[ranking.best].origin
+    else:
+        R, t = fused.R_cur_ref, fused.t_cur_ref
+    active = [planes[i] for i in keep]
+    ms = [m_linear(R, t, _corr(p, fr, fc, intr, np.zeros(3))) for p in active]
+    pure = not np.any(t)
+    joint = None
+    for rnd in range(config.guided_rounds + 1):
+        if rnd > 0:
+            for k, p in enumerate(active):
+                G = R + np.outer(t, ms[k])
+                H = intr.K @ G @ np.linalg.inv(intr.K)
+                _guided(p, fr, fc, H / H[2, 2], config, side, intr, thr)
+        if not config.joint_refinement:
+            break
+        corr = [_corr(p, fr, fc, intr, ms[k]) for k, p in enumerate(active)]
+        joint = refine_joint(R, t, corr, f_px, huber)
+        R, t, ms, pure = joint.R_cur_ref, joint.t_cur_ref, list(joint.m), joint.pure_rotation
+    if joint is not None:
+        diag.update(joint_rms_px=joint.rms_px, translation_delta_chi2=joint.delta_chi2,
+                    translation_threshold_chi2=joint.threshold_chi2)
+    # Final inliers under the returned model, keypoint identities kept for the scale estimate.
+    fin = config.final_inlier_px_at_1920 * side
+    keep_r, keep_c = [], []
+    for k, p in enumerate(active):
+        G = R + np.outer(t, ms[k])
+        H = intr.K @ G @ np.linalg.inv(intr.K)
+        e = transfer_error_px(H, fr.points[p.idx_ref], fc.points[p.idx_cur])
+        ok = e < fin
+        keep_r.append(p.idx_ref[ok])
+        keep_c.append(p.idx_cur[ok])
+    ir = np.concatenate(keep_r) if keep_r else np.zeros(0, np.int64)
+    ic = np.concatenate(keep_c) if keep_c else np.zeros(0, np.int64)
+    return RelativePose(R, t if not pure else np.zeros(3), "i2pe", len(m), len(active),
+                        time.perf_counter() - t_start, ir.astype(np.int64), ic.astype(np.int64),
+                        pure_rotation=bool(pure), per_plane=fused.planes, diagnostics=diag)
+
+
+def _fit(p: _Plane, fr, fc, intr: Intrinsics, thr: float, config: PoseConfig) -> bool:
+    if p.idx_ref.size < config.min_plane_inliers:
+        return False
+    try:
+        f = fit_homography(fr.points[p.idx_ref], fc.points[p.idx_cur], thr)
+    except EstimationError:
+        return False
+    if f.inliers.sum() < config.min_plane_inliers:
+        return False
+    p.H, p.inl = f.H_cur_ref, f.inliers
+    p.hyps = decompose_homography(f.H_cur_ref, intr.K, fr.points[p.idx_ref[f.inliers]], fc.points[p.idx_cur[f.inliers]])
+    return True
+
+
+def _guided(p: _Plane, fr, fc, H: np.ndarray, config: PoseConfig, side: float, intr: Intrinsics, thr: float) -> None:
+    """Replace the plane's correspondences by guided matches around H's prediction, refit H."""
+    g = match_features_guided(fr, fc, H, config.guided_radius_px_at_1920 * side,
+                              MatchConfig(ratio=config.guided_ratio, mutual=True), subset_a=p.ia, subset_b=p.ib)
+    if len(g) < config.min_plane_inliers:
+        return
+    e = transfer_error_px(H, fr.points[g.idx_a], fc.points[g.idx_b])
+    ok = e < thr
+    if ok.sum() < config.min_plane_inliers or ok.sum() < p.inl.sum():
+        return
+    p.idx_ref, p.idx_cur, p.inl = g.idx_a, g.idx_b, ok
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else np.zeros(3)
+
+
+def _corr(p: _Plane, fr, fc, intr: Intrinsics, m: np.ndarray) -> PlaneCorrespondences:
+    return PlaneCorrespondences(normalise_points(fr.points[p.idx_ref[p.inl]], intr.K),
+                                normalise_points(fc.points[p.idx_cur[p.inl]], intr.K), m)
+
+
+def _select_and_fuse(planes: list[_Plane], fr, fc, intr: Intrinsics, diag: dict,
+                     consensus: np.ndarray | None) -> list[PlanePose]:
+    """One PlanePose per plane: the decomposition closest to the consensus rotation (T_cur_ref)."""
+    if consensus is None and len(planes) >= 2:
+        weights = np.array([p.inl.sum() for p in planes], np.float64)
+        consensus = rotation_consensus([[h.R_cur_ref for h in p.hyps if h.visible] for p in planes], weights)
+    out = []
+    for p in planes:
+        sel = select_hypothesis(p.hyps, consensus_R=consensus)
+        if sel.index is None:
+            vis = [i for i, h in enumerate(p.hyps) if h.visible] or list(range(len(p.hyps)))
+            # Refused (one plane, or no consensus): a rig faces the facade it inspects, so take
+            # the decomposition whose normal is closest to the optical axis; reported as such.
+            idx = max(vis, key=lambda i: abs(p.hyps[i].normal_ref[2]))
+            reason = f"{sel.reason}; took the normal closest to the optical axis"
+            diag.setdefault("ambiguous_planes", []).append(p.ref_plane)
+        else:
+            idx, reason = sel.index, sel.reason
+        h = p.hyps[idx]
+        nt = float(np.linalg.norm(h.t_over_d))
+        pts = fr.points[p.idx_ref[p.inl]]
+        out.append(PlanePose(p.ref_plane, p.cur_plane, h.R_cur_ref, h.t_over_d / nt if nt > 0 else np.zeros(3),
+                             h.t_over_d, h.normal_ref, int(p.inl.sum()),
+                             spread(pts, p.cells, intr.width, intr.height), 0.0, ""))
+        diag.setdefault("selection", []).append(reason)
+    return out
+
+
+def _m_init(pp: PlanePose, t_unit: np.ndarray) -> np.ndarray:
+    """Plane vector m = n / d scaled for the fused unit t: t m^T ~ (t/d) n^T of this plane."""
+    if not np.any(t_unit) or not np.any(pp.t_over_d):
+        return np.zeros(3)
+    s = float(np.linalg.norm(pp.t_over_d))
+    sign = 1.0 if pp.t_over_d @ t_unit >= 0 else -1.0
+    return sign * s * pp.normal_ref
