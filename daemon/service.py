@@ -62,6 +62,7 @@ class _Pending:
     done: threading.Event = field(default_factory=threading.Event)
     reply: dict | None = None
     error: BaseException | None = None
+    cancelled: bool = False        # the asking thread gave up waiting: do not start anything for it
 
     def answer(self, reply: dict) -> None:
         self.reply = reply
@@ -246,7 +247,7 @@ class Daemon:
             return self._job_reply(req.fields["job_id"])
         if req.cmd == "abort":
             return self._request_abort()
-        state = self.machine.state
+        state = self.machine.snapshot().state
         if state is S.STOPPING:
             raise BusyError("the daemon is stopping", hint="wait for it to restart")
         if req.cmd in JOB_COMMANDS | {"sim_lighting", "sim_disturb"} and state in (S.INSPECTING, S.CAPTURING_REFERENCE):
@@ -255,6 +256,7 @@ class Daemon:
         pending = _Pending(req)
         self._requests.put(pending)
         if not pending.done.wait(REPLY_TIMEOUT_S):
+            pending.cancelled = True
             raise DaemonError(f"the daemon did not answer '{req.cmd}' within {REPLY_TIMEOUT_S:g} s",
                               hint="it may be in a long motion; retry, see `acr status`")
         if pending.error is not None:
@@ -417,6 +419,9 @@ class Daemon:
     def _serve(self, pending: _Pending, *, busy: bool) -> None:
         """Answer one queued request on the owner thread. ``busy``: a job is running."""
         req = pending.request
+        if pending.cancelled:
+            log.warning("dropping '%s': its client stopped waiting", req.cmd)
+            return
         try:
             if req.cmd in READ_ONLY:
                 pending.answer(self._read_only(req))
