@@ -181,8 +181,8 @@ class I2ACRConfig:
     def __post_init__(self) -> None:
         if self.scale_route not in ("eq15", "fixed-depth", "auto"):
             raise InputError(f"i2acr: scale_route must be 'eq15', 'fixed-depth' or 'auto', got '{self.scale_route}'")
-        if self.stop_translation_m <= 0 or self.stop_rotation_rad <= 0 or self.max_iterations < 1:
-            raise InputError("i2acr: stop thresholds must be positive and max_iterations >= 1")
+        if self.stop_translation_m <= 0 or self.stop_rotation_rad <= 0 or self.max_iterations < 0:
+            raise InputError("i2acr: stop thresholds must be positive and max_iterations >= 0 (0: estimate only)")
         if float(np.linalg.norm(self.init_translation_m)) <= 1e-4:
             raise InputError("i2acr: init_translation_m must be longer than 0.1 mm")
 

@@ -1,0 +1,297 @@
+"""The one inspection procedure, shared by ``acr sim`` and the daemon, against drivers/rig.py's Rig.
+
+``capture_reference``: capture the reference, make the known stage translation, capture the aux
+image under the same light, move back, then features, planes and the reference's metric depth
+from its own aux pair. ``run_inspection``: the ACR loop (capture, estimate T_cur_ref, ask the
+policy, move) until the policy stops, with one IterationRecord per estimate.
+
+Frames: estimates are T_cur_ref (X_cur = R X_ref + t); motions are T_ee_new (new ee pose in the
+current ee frame, drivers/rig.py). Free of daemon state-machine concerns: errors become an
+Outcome.FAILED result with the reason and the rig stopped; the caller maps the rest.
+
+Twin truth: when the rig offers ``true_error_to_reference()`` (drivers/sim/twin_rig.py) its
+result fills the records' true_error_mm/deg; it is never used to decide anything.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.errors import DriverError
+from drivers.rig import Frame, Rig
+from estimation.acr_policy import (
+    ACRPolicy, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
+)
+from estimation.errors import EstimationError, InputError, TooFewFeaturesError
+from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
+from estimation.geometry import Pose
+from estimation.i2pe import PoseConfig, estimate_pose
+from estimation.metrics import afd
+from estimation.planes import PlaneConfig, TwoViewPlaneSource
+from estimation.scale import reference_depth, solve_depth_scale
+from estimation.types import RelativePose, View
+
+from .errors import DaemonError
+from .observer import InspectionObserver, IterationContext
+from .records import InspectionResult, IterationRecord, Outcome, ReferenceData, SparseDepth
+
+log = logging.getLogger(__name__)
+
+# The reference's aux translation (ee frame, metres): 40 mm sideways gives ~16 px of parallax at
+# 4 m with f = 1600 px, enough for 2-3% depth per point and well under 0.1% for the median.
+DEFAULT_AUX_TRANSLATION_M = (0.04, 0.0, 0.0)
+# Same light, small known translation: a strict ratio keeps the depth pair clean.
+AUX_MATCH = MatchConfig(ratio=0.7, mutual=True)
+POSE_METHOD_OF_POLICY = {"i2acr": "i2pe", "5pt-acr": "5pt"}
+DEPTH_ROUTES = ("ref-aux", "init")
+
+
+@dataclass(frozen=True)
+class InspectionConfig:
+    """``pose_method``: "i2pe", "5pt", "deh", or "" for the policy's own (i2acr: i2pe, 5pt-acr:
+    5pt as its authors did). ``depth_route``: "ref-aux" (the reference's aux pair, same light:
+    our default) or "init" (the paper's I0/I_init initialization, Eqs. 13-14).
+    ``afd_every_iteration``: AFD (two SIFT passes) per iteration, else only at the end; AFD
+    is logged, never used to stop, and not counted in compute time."""
+
+    aux_translation_m: tuple[float, float, float] = DEFAULT_AUX_TRANSLATION_M
+    features: FeatureConfig = FeatureConfig()
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    pose_method: str = ""
+    depth_route: str = "ref-aux"
+    reference_planes: bool = True
+    afd_every_iteration: bool = True
+    capture_timeout_s: float = 10.0
+    move_timeout_s: float = 120.0
+
+    def __post_init__(self) -> None:
+        if self.pose_method not in ("", "i2pe", "5pt", "deh"):
+            raise InputError(f"inspection: pose_method must be i2pe, 5pt or deh, got '{self.pose_method}'")
+        if self.depth_route not in DEPTH_ROUTES:
+            raise InputError(f"inspection: depth_route must be one of {', '.join(DEPTH_ROUTES)}, "
+                             f"got '{self.depth_route}'")
+        if not 1e-3 <= float(np.linalg.norm(self.aux_translation_m)) <= 0.5:
+            raise InputError("inspection: aux_translation_m must be 1-500 mm long")
+
+
+class InspectionAborted(DaemonError):
+    """The observer asked to abort (operator abort or shutdown) before a capture or motion."""
+
+    default_hint = "the rig was stopped where it was; start the job again when ready"
+
+
+_Aborted = InspectionAborted
+
+
+def _translation(t: tuple[float, float, float] | np.ndarray) -> Pose:
+    return Pose(np.eye(3), np.asarray(t, dtype=np.float64))
+
+
+def _capture(rig: Rig, config: InspectionConfig, observer: InspectionObserver, role: str) -> Frame:
+    if observer.should_abort():
+        raise _Aborted(f"aborted before the {role} capture")
+    frame = rig.capture(timeout=config.capture_timeout_s)
+    observer.on_frame(role, frame)
+    return frame
+
+
+def _move(rig: Rig, T_ee_new: Pose, config: InspectionConfig, observer: InspectionObserver) -> float:
+    if observer.should_abort():
+        raise _Aborted("aborted before a motion")
+    return float(rig.move_relative(T_ee_new, timeout=config.move_timeout_s).seconds)
+
+
+def _pair_depth(feat_a, feat_b, intr, translation_m: float, source: str) -> tuple[DepthMap, np.ndarray]:
+    """Metric depth at view a's keypoints from a pure stage translation a -> b."""
+    m = match_features(feat_a, feat_b, AUX_MATCH)
+    if len(m) < 8:
+        raise TooFewFeaturesError(f"{source} pair: {len(m)} matches, need 8")
+    return pure_translation_depth(feat_a.points[m.idx_a], feat_b.points[m.idx_b], m.idx_a, intr.K,
+                                  translation_m, source)
+
+
+def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: InspectionObserver) -> ReferenceData:
+    """Reference image, aux image after the known stage translation, back to the reference.
+
+    Raises the estimation/driver error that stops it, or InspectionAborted (the rig is stopped
+    first when it moved).
+    """
+    observer.on_phase("reference", site)
+    intr = rig.intrinsics
+    try:
+        frame = _capture(rig, config, observer, "reference")
+        positions = rig.axis_positions()
+        rig.move_relative(_translation(config.aux_translation_m), timeout=config.move_timeout_s)
+        aux = _capture(rig, config, observer, "reference-aux")
+        rig.move_axes(positions, timeout=config.move_timeout_s)
+    except (DriverError, _Aborted):
+        rig.stop()
+        raise
+    feat = extract_features(frame.image, intr, config.features)
+    feat_aux = extract_features(aux.image, intr, config.features)
+    S_aux = float(np.linalg.norm(config.aux_translation_m))
+    depth, t_dir = _pair_depth(feat, feat_aux, intr, S_aux, "ref-aux")
+    aux_baseline = -t_dir * S_aux           # X_aux = X_ref + t_dir S = X_ref - baseline
+    planes = None
+    if config.reference_planes:
+        try:
+            ref_view = View(frame.image, feat, View(aux.image, feat_aux), aux_baseline)
+            planes = TwoViewPlaneSource(PlaneConfig(source="two-view")).segment(ref_view, intr)
+        except EstimationError as exc:     # planes are optional here: i2PE segments on its own
+            log.warning("reference planes not computed: %s", exc)
+    reference = ReferenceData(
+        site=site, image=frame.image, aux_image=aux.image,
+        aux_translation_ee=np.asarray(config.aux_translation_m, dtype=np.float64), intrinsics=intr,
+        axis_positions=dict(positions), features=feat, aux_features=feat_aux, planes=planes,
+        depth=SparseDepth(depth.idx, depth.depth, depth.source),
+        meta={"time": time.time(), "aux_baseline_cam_m": aux_baseline.tolist(),
+              "aux_t_dir_cam": t_dir.tolist(), "timestamp": frame.timestamp},
+    )
+    observer.on_reference(reference)
+    return reference
+
+
+def _true_error(rig: Rig) -> tuple[float | None, float | None]:
+    """(mm, deg) of the camera's remaining error to the reference pose, when the rig knows it."""
+    fn = getattr(rig, "true_error_to_reference", None)
+    if fn is None:
+        return None, None
+    err = fn()
+    if isinstance(err, Pose):
+        return float(np.linalg.norm(err.t)) * 1e3, math.degrees(err.rotation_angle())
+    metres, radians = err
+    return float(metres) * 1e3, math.degrees(float(radians))
+
+
+def _ref_view(reference: ReferenceData) -> View:
+    baseline = reference.meta.get("aux_baseline_cam_m")
+    return View(reference.image, reference.features, View(reference.aux_image, reference.aux_features),
+                None if baseline is None else np.asarray(baseline, dtype=np.float64), reference.planes)
+
+
+def _init_depth(rig: Rig, reference: ReferenceData, ref_view: View, policy: I2ACRPolicy, method: str,
+                config: InspectionConfig, observer: InspectionObserver) -> tuple[DepthMap, Frame, float, float]:
+    """The paper's initialization: I0, known translation, I_init; D0 (Eq. 13), D_ref (Eq. 14).
+    Returns the depth, the I_init frame (the first iteration starts there), motion and compute s."""
+    intr = reference.intrinsics
+    f0 = _capture(rig, config, observer, "initial")
+    motion_s = _move(rig, policy.initialization_motion(), config, observer)
+    f_init = _capture(rig, config, observer, "init")
+    t0 = time.perf_counter()
+    feat0 = extract_features(f0.image, intr, config.features)
+    feat_init = extract_features(f_init.image, intr, config.features)
+    S_init = float(np.linalg.norm(policy.initialization_motion().t))
+    depth0, _ = _pair_depth(feat0, feat_init, intr, S_init, "init")
+    est = estimate_pose(ref_view, View(f0.image, feat0), intr, method, config.pose)
+    if est.pure_rotation:
+        raise TooFewFeaturesError("init: the reference and I0 differ by a pure rotation; no parallax for Eq. 14")
+    ratios = solve_depth_scale(reference.features.points[est.inlier_ref_idx], feat0.points[est.inlier_cur_idx],
+                               intr.K, est.R_cur_ref, est.t_cur_ref)
+    idx, D = reference_depth(ratios, est.inlier_ref_idx, est.inlier_cur_idx, depth0.idx, depth0.depth)
+    if len(idx) < 3:
+        raise TooFewFeaturesError(f"init: {len(idx)} reference keypoints with depth (P <= L <= J)")
+    return DepthMap(idx, D, "init"), f_init, motion_s, time.perf_counter() - t0
+
+
+def _afd(a: np.ndarray, b: np.ndarray) -> float:
+    try:
+        return afd(a, b)
+    except TooFewFeaturesError:
+        return float("nan")
+
+
+def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config: InspectionConfig,
+                   observer: InspectionObserver) -> InspectionResult:
+    """The ACR loop. Never raises for estimation or driver errors: they end it as FAILED."""
+    started, wall0 = time.time(), time.perf_counter()
+    sim0 = rig.elapsed_seconds()
+    method = config.pose_method or POSE_METHOD_OF_POLICY.get(policy.name, "i2pe")
+    intr = reference.intrinsics
+    ref_view = _ref_view(reference)
+    records: list[IterationRecord] = []
+    compute_s = 0.0
+    last_image: np.ndarray | None = None
+    outcome, reason = Outcome.FAILED, ""
+    first_frame: Frame | None = None
+    try:
+        if policy.needs_depth:
+            observer.on_phase("initialization", config.depth_route)
+            if config.depth_route == "ref-aux" and reference.depth is not None:
+                policy.set_depth(DepthMap(np.asarray(reference.depth.idx), np.asarray(reference.depth.depth),
+                                          reference.depth.source))
+            else:
+                depth, first_frame, _, c = _init_depth(rig, reference, ref_view, policy, method, config, observer)
+                compute_s += c
+                policy.set_depth(depth)
+        observer.on_phase("iterating", policy.name)
+        for index in range(10_000):
+            frame = first_frame if first_frame is not None else _capture(rig, config, observer, "iteration")
+            first_frame = None
+            last_image = frame.image
+            t0 = time.perf_counter()
+            feat = extract_features(frame.image, intr, config.features)
+            cur_view = View(frame.image, feat)
+            est = estimate_pose(ref_view, cur_view, intr, method, config.pose)
+            obs = Observation(index, est.R_cur_ref, est.t_cur_ref, reference.features.points[est.inlier_ref_idx],
+                              feat.points[est.inlier_cur_idx], est.inlier_ref_idx, intr.K, est.pure_rotation)
+            decision = policy.decide(obs)
+            step_compute = time.perf_counter() - t0
+            compute_s += step_compute
+            afd_px = _afd(reference.image, frame.image) if (config.afd_every_iteration or decision.stop) else math.nan
+            err_mm, err_deg = _true_error(rig)
+            positions = rig.axis_positions()          # where this image was taken
+            aborting = not decision.stop and observer.should_abort()
+            motion_s = 0.0
+            if not decision.stop and not aborting:
+                motion_s = _move(rig, decision.T_ee_new, config, observer)
+            record = IterationRecord(
+                index=index, R_cur_ref=est.R_cur_ref, t_cur_ref=est.t_cur_ref, scale_m=decision.scale_m,
+                n_matches=est.n_matches, planes=est.planes, commanded=None if aborting else decision.T_ee_new,
+                axis_positions=positions, afd_px=afd_px, compute_seconds=step_compute,
+                motion_seconds=motion_s, true_error_mm=err_mm, true_error_deg=err_deg,
+                note=("aborted before the motion; " if aborting else "") + decision.reason)
+            records.append(record)
+            depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
+            observer.on_iteration(IterationContext(
+                record, reference, cur_view, est,
+                None if depth is None else SparseDepth(depth.idx, depth.depth, depth.source)))
+            if aborting:
+                raise InspectionAborted("aborted before a motion")
+            if decision.stop:
+                outcome = {Verdict.CONVERGED: Outcome.CONVERGED, Verdict.DIVERGED: Outcome.DIVERGED}.get(
+                    decision.verdict, Outcome.NOT_CONVERGED)
+                reason = decision.reason
+                break
+    except _Aborted as exc:
+        rig.stop()
+        outcome, reason = Outcome.ABORTED, exc.message
+    except (EstimationError, DriverError) as exc:
+        rig.stop()
+        outcome, reason = Outcome.FAILED, f"{type(exc).__name__}: {exc}"
+        log.warning("inspection of %s failed: %s", reference.site, reason)
+    except BaseException:
+        rig.stop()          # a bug or an interrupt: never leave the stage moving
+        raise
+    final_mm, final_deg = (None, None)
+    if records:
+        final_mm, final_deg = records[-1].true_error_mm, records[-1].true_error_deg
+        if last_image is not None:
+            observer.on_frame("final", Frame(last_image, time.time(), -1))
+    try:
+        final_positions = rig.axis_positions()
+    except DriverError:
+        final_positions = {}
+    result = InspectionResult(
+        site=reference.site, method=policy.name, outcome=outcome, reason=reason,
+        iterations=sum(1 for r in records if r.commanded is not None),
+        afd_px=records[-1].afd_px if records else math.nan, per_iteration=tuple(records),
+        final_axis_positions=final_positions, final_image=last_image,
+        sim_seconds=rig.elapsed_seconds() - sim0, compute_seconds=compute_s,
+        wall_seconds=time.perf_counter() - wall0, started=started,
+        final_error_mm=final_mm, final_error_deg=final_deg)
+    observer.on_result(result)
+    return result

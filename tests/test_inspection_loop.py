@@ -1,0 +1,211 @@
+"""The inspection procedure (daemon/inspection.py) end to end: reference capture, the ACR loop,
+failure and abort paths, the frame convention. TinyPlaneRig (a camera on a stage looking at one
+textured wall rendered exactly by cv2.warpPerspective, hand-eye unknown to the policies) keeps
+the loop tested on its own; the twin tests live at the end of the file."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from daemon.inspection import InspectionConfig, capture_reference, run_inspection
+from daemon.observer import InspectionObserver, IterationContext
+from daemon.records import Outcome
+from drivers.rig import Frame, MoveReport, Rig
+from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, make_policy
+from estimation.camera_model import Intrinsics
+from estimation.errors import InputError
+from estimation.features import FeatureConfig
+from estimation.geometry import Pose, rotation_error_deg, rotvec_to_R
+
+
+def texture(seed: int, size: int = 2048) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.zeros((size, size), np.float32)
+    for s in (1.5, 4.0, 12.0, 40.0):
+        n = cv2.GaussianBlur(rng.standard_normal((size, size)).astype(np.float32), (0, 0), s)
+        out += n / (n.std() + 1e-9)
+    out = (out - out.min()) / (out.max() - out.min())
+    return (out * 255).astype(np.uint8)
+
+
+class TinyPlaneRig(Rig):
+    def __init__(self, X: Pose, *, seed: int = 0, width: int = 960, height: int = 640, f: float = 900.0,
+                 distance_m: float = 3.0, repeat_m: float = 5e-6, repeat_rad: float = math.radians(0.002)):
+        self._intr = Intrinsics(np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]]), width, height)
+        self.X = X
+        self.tex = texture(seed)
+        self.texel_m = 8.0 / self.tex.shape[0]
+        self.origin = np.array([-4.0, -4.0, distance_m])
+        self.rng = np.random.default_rng(seed + 1)
+        self.T_w_ee = X.inverse()               # the reference camera sits at the world origin
+        self.T_w_camref = self.T_w_ee @ X
+        self.repeat_m, self.repeat_rad = repeat_m, repeat_rad
+        self._elapsed = 0.0
+        self._seq = 0
+        self.gain = 1.0
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._intr
+
+    def _render(self) -> np.ndarray:
+        T_c_w = (self.T_w_ee @ self.X).inverse()
+        e1, e2 = np.array([1.0, 0, 0]) * self.texel_m, np.array([0, 1.0, 0]) * self.texel_m
+        H = self._intr.K @ np.column_stack([T_c_w.R @ e1, T_c_w.R @ e2, T_c_w.apply(self.origin)])
+        img = cv2.warpPerspective(self.tex, H, (self._intr.width, self._intr.height), flags=cv2.INTER_LINEAR)
+        img = np.clip(img.astype(np.float32) * self.gain + self.rng.normal(0, 1.0, img.shape), 0, 255)
+        return img.astype(np.uint8)
+
+    def capture(self, timeout: float = 10.0) -> Frame:
+        self._elapsed += 0.5
+        self._seq += 1
+        return Frame(self._render(), self._elapsed, self._seq)
+
+    def move_relative(self, T_ee_new: Pose, timeout: float = 60.0) -> MoveReport:
+        noise = Pose(rotvec_to_R(self.rng.normal(0, self.repeat_rad, 3)), self.rng.normal(0, self.repeat_m, 3))
+        self.T_w_ee = self.T_w_ee @ T_ee_new @ noise
+        seconds = 2.0 + np.linalg.norm(T_ee_new.t) / 0.01 + math.degrees(T_ee_new.rotation_angle()) / 2.0
+        self._elapsed += seconds
+        return MoveReport({}, {}, seconds)
+
+    def move_axes(self, positions, timeout: float = 60.0) -> MoveReport:
+        # Positions are the ee pose's rotvec+translation in the world (test-only encoding).
+        self.T_w_ee = Pose(rotvec_to_R([positions["rx"], positions["ry"], positions["rz"]]),
+                           [positions["x"], positions["y"], positions["z"]])
+        self._elapsed += 3.0
+        return MoveReport(dict(positions), dict(positions), 3.0)
+
+    def axis_positions(self) -> dict[str, float]:
+        rv = self.T_w_ee.rotvec()
+        t = self.T_w_ee.t
+        return {"x": t[0], "y": t[1], "z": t[2], "rx": rv[0], "ry": rv[1], "rz": rv[2]}
+
+    def stop(self) -> None:
+        pass
+
+    def elapsed_seconds(self) -> float:
+        return self._elapsed
+
+    def _shutdown(self) -> None:
+        pass
+
+    def disturb(self, T_ee: Pose) -> None:
+        self.T_w_ee = self.T_w_ee @ T_ee
+
+    def true_error_to_reference(self) -> tuple[float, float]:
+        T = (self.T_w_ee @ self.X).inverse() @ self.T_w_camref
+        return float(np.linalg.norm(T.t)), T.rotation_angle()
+
+
+FEATURES = FeatureConfig(working_max_side=960, max_features=4000)
+CONFIG = InspectionConfig(features=FEATURES, reference_planes=False, afd_every_iteration=False)
+HAND_EYE = Pose(rotvec_to_R(np.radians([2.0, -1.5, 1.0])), [0.05, -0.03, 0.06])
+
+
+class Recorder(InspectionObserver):
+    def __init__(self, abort_after_frames: int | None = None):
+        self.roles: list[str] = []
+        self.iterations: list[IterationContext] = []
+        self.results: list = []
+        self.abort_after = abort_after_frames
+
+    def on_frame(self, role, frame):
+        self.roles.append(role)
+
+    def on_iteration(self, ctx):
+        self.iterations.append(ctx)
+
+    def on_result(self, result):
+        self.results.append(result)
+
+    def should_abort(self):
+        return self.abort_after is not None and len(self.roles) >= self.abort_after
+
+
+def test_reference_capture_returns_to_reference_with_metric_depth():
+    rig = TinyPlaneRig(HAND_EYE)
+    obs = Recorder()
+    ref = capture_reference(rig, "wall", CONFIG, obs)
+    assert obs.roles == ["reference", "reference-aux"]
+    mm, deg = rig.true_error_to_reference()
+    assert mm < 1e-4 and deg < 1e-4                         # moved back to the reference
+    # The wall is 3 m in front of the reference camera, tilted by the hand-eye rotation only.
+    assert len(ref.depth.idx) > 500
+    assert np.median(ref.depth.depth) == pytest.approx(3.0, rel=0.01)
+    # The aux baseline is the stage translation seen in the camera frame: length 40 mm.
+    assert np.linalg.norm(ref.meta["aux_baseline_cam_m"]) == pytest.approx(0.04)
+
+
+def test_estimate_sign_commands_the_inverse_of_a_known_disturbance():
+    """No hand-eye: after a known ee motion D, the first i2ACR command must be about D^-1."""
+    rig = TinyPlaneRig(Pose.identity(), seed=3)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    D = Pose(rotvec_to_R(np.radians([0.0, 0.5, 0.0])), [0.03, -0.01, 0.02])
+    rig.disturb(D)
+    obs = Recorder()
+    policy = I2ACRPolicy(I2ACRConfig(max_iterations=0))   # estimate once, never move
+    result = run_inspection(rig, ref, policy, CONFIG, obs)
+    rec = result.per_iteration[0]
+    assert result.outcome is Outcome.NOT_CONVERGED and result.iterations == 0
+    expected = D.inverse()
+    T_cur_ref = Pose(rec.R_cur_ref, rec.t_cur_ref * rec.scale_m)
+    assert float(T_cur_ref.t @ expected.t) / np.linalg.norm(expected.t) ** 2 == pytest.approx(1.0, abs=0.1)
+    assert rotation_error_deg(T_cur_ref.R, expected.R) < 0.1
+
+
+@pytest.mark.parametrize("method", ["i2acr"])
+def test_round_trip_converges_on_tiny_rig(method):
+    rig = TinyPlaneRig(HAND_EYE, seed=1)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    rig.disturb(Pose(rotvec_to_R(np.radians([1.0, 2.0, -0.5])), [0.04, -0.02, 0.03]))
+    obs = Recorder()
+    result = run_inspection(rig, ref, make_policy(method), CONFIG, obs)
+    assert result.outcome is Outcome.CONVERGED, result.reason
+    assert result.iterations <= 5
+    assert result.final_error_mm < 1.0 and result.final_error_deg < 0.05
+    assert result.afd_px < 1.0
+    assert result.sim_seconds > 0 and result.compute_seconds > 0
+    assert len(obs.iterations) == len(result.per_iteration) == result.iterations + 1
+    assert obs.roles[-1] == "final" and obs.results == [result]
+    errors = [r.true_error_mm for r in result.per_iteration]
+    assert errors[-1] < 0.05 * errors[0]
+
+
+def test_abort_stops_with_aborted_outcome():
+    rig = TinyPlaneRig(HAND_EYE, seed=2)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    rig.disturb(Pose(np.eye(3), [0.02, 0.0, 0.0]))
+    result = run_inspection(rig, ref, make_policy("i2acr"), CONFIG, Recorder(abort_after_frames=1))
+    assert result.outcome is Outcome.ABORTED
+    assert len(result.per_iteration) == 1
+
+
+class BlindRig(TinyPlaneRig):
+    """Captures a blank image after the reference: estimation must fail cleanly."""
+
+    blind = False
+    stopped = 0
+
+    def _render(self):
+        return np.zeros((self._intr.height, self._intr.width), np.uint8) if self.blind else super()._render()
+
+    def stop(self):
+        self.stopped += 1
+
+
+def test_estimation_error_ends_as_failed_with_reason_and_rig_stopped():
+    rig = BlindRig(HAND_EYE)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    rig.blind = True
+    result = run_inspection(rig, ref, make_policy("i2acr"), CONFIG, Recorder())
+    assert result.outcome is Outcome.FAILED
+    assert "TooFewFeaturesError" in result.reason
+    assert rig.stopped == 1
+
+
+def test_bad_inspection_config_is_typed():
+    with pytest.raises(InputError, match="depth_route"):
+        InspectionConfig(depth_route="guess")
