@@ -1,0 +1,151 @@
+"""The pure digital twin of the rig: drivers.rig.Rig over a virtual stage, a renderer and a SimClock.
+
+Frames: ``world`` (scene), ``base`` (rig base), ``ee`` (end effector), ``cam`` (camera). The
+controller sees only the Rig interface: encoder positions, images, elapsed simulated time. The
+truth (T_world_cam, the hand-eye T_ee_cam) is available through the twin-only methods for tests
+and benchmarks.
+
+Time: every move advances the simulated clock by the slowest axis' profile plus its settle time;
+every capture by the camera's exposure plus readout (from the scene).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from estimation.camera_model import Intrinsics
+from estimation.geometry import Pose, rotvec_to_R
+from ..errors import LimitError, MotionTimeout
+from ..rig import Frame, MoveReport, Rig
+from .plant import SimClock
+from .render import Renderer
+from .scene import EPOCHS, Scene, SceneError, load_scene
+from .stage import VirtualStage
+
+
+def _random_unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.standard_normal(3)
+    return v / np.linalg.norm(v)
+
+
+class TwinRig(Rig):
+    """Rig implementation on the twin. ``seed`` fixes positioning errors, sensor noise and
+    disturbances (None: fresh randomness). Starts at the scene's reference pose, reference epoch."""
+
+    def __init__(self, scene: Scene | str | Path, *, seed: int | None = None,
+                 renderer: Renderer | None = None) -> None:
+        self.scene = scene if isinstance(scene, Scene) else load_scene(scene)
+        self.clock = SimClock()
+        self._seed = seed
+        self.stage = VirtualStage(self.scene, self.clock, seed=seed)
+        self.renderer = renderer if renderer is not None else Renderer(self.scene)
+        self._epoch = "reference"
+        self._sequence = 0
+
+    # -- Rig interface ----------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self.scene.camera.intrinsics
+
+    def capture(self, timeout: float = 10.0) -> Frame:
+        """Render at the true camera pose under the current epoch; costs exposure + readout."""
+        cam = self.scene.camera
+        t_trigger = self.clock()
+        self._sequence += 1
+        noise_seed = None if self._seed is None else int(
+            np.random.SeedSequence([self._seed, self._sequence]).generate_state(1)[0])
+        r = self.renderer.render(self.stage.T_world_cam(), self._epoch, noise_seed)
+        self.clock.advance(cam.exposure_s + cam.readout_s)
+        return Frame(image=r.image, timestamp=t_trigger, sequence=self._sequence, exposure_s=cam.exposure_s,
+                     meta={"source": "twin", "epoch": self._epoch})
+
+    def move_relative(self, T_ee_new: Pose, timeout: float = 60.0) -> MoveReport:
+        """Move the end effector to T_ee_new (new ee pose in the current ee frame, as the
+        encoders see it); limits checked before any axis moves."""
+        q_now = self.stage.encoder_positions()
+        T_base_target = self.stage.chain.forward(q_now) @ T_ee_new
+        res = self.stage.chain.inverse(T_base_target, initial=q_now)
+        self.stage.chain.check_limits(res.positions)
+        return self._execute(res.positions, timeout, res.residual)
+
+    def move_axes(self, positions: dict[str, float], timeout: float = 60.0) -> MoveReport:
+        full = {**self.stage.encoder_positions(), **positions}
+        self.stage.chain.check_limits(full)
+        return self._execute(full, timeout, None)
+
+    def axis_positions(self) -> dict[str, float]:
+        return self.stage.encoder_positions()
+
+    def stop(self) -> None:
+        self.stage.stop()
+
+    def elapsed_seconds(self) -> float:
+        return self.clock()
+
+    def _shutdown(self) -> None:
+        pass        # nothing to release: no threads or devices outside a render call
+
+    def _execute(self, targets: Mapping[str, float], timeout: float, residual: Pose | None) -> MoveReport:
+        seconds = self.stage.command(targets)
+        if seconds > timeout:
+            self.clock.advance(timeout)
+            self.stage.stop()
+            raise MotionTimeout(f"move needs {seconds:.3f} s of simulated time, timeout {timeout:.3f} s",
+                                device="twin")
+        self.clock.advance(seconds)
+        return MoveReport(target_positions=dict(targets), reached_positions=self.stage.encoder_positions(),
+                          seconds=seconds, unexecuted=residual)
+
+    # -- twin-only controls -----------------------------------------------------------------
+    @property
+    def epoch(self) -> str:
+        return self._epoch
+
+    def set_epoch(self, epoch: str) -> None:
+        if epoch not in EPOCHS:
+            raise SceneError(f"{self.scene.name}: unknown epoch {epoch!r} (expected one of {', '.join(EPOCHS)})")
+        self._epoch = epoch
+
+    def go_to_reference_pose(self) -> None:
+        """Teleport to the scene's reference axis positions (no simulated time)."""
+        self.stage.teleport(self.scene.poses.reference)
+
+    def go_to_start_pose(self) -> None:
+        """Teleport to the start of inspection: explicit positions, the scene's perturbation of
+        the reference, or the reference itself."""
+        p = self.scene.poses
+        if p.start is not None:
+            self.stage.teleport(p.start)
+        elif p.perturbation is not None:
+            self.disturb(p.perturbation.seed, translation_m=p.perturbation.translation_m,
+                         rotation_rad=p.perturbation.rotation_rad)
+        else:
+            self.go_to_reference_pose()
+
+    def disturb(self, seed: int, *, translation_m: float, rotation_rad: float) -> Pose:
+        """Teleport to the reference pose moved by a random end-effector motion M (returned:
+        T_ee_ref_ee_new) with |t| = translation_m and rotation angle rotation_rad."""
+        rng = np.random.default_rng(seed)
+        M = Pose(rotvec_to_R(_random_unit(rng) * rotation_rad), _random_unit(rng) * translation_m)
+        chain = self.stage.chain
+        T_base_target = chain.forward(self.scene.poses.reference) @ M
+        res = chain.inverse(T_base_target, initial=self.scene.poses.reference)
+        if res.residual is not None:
+            raise LimitError(f"disturbance (seed {seed}) not reachable by the chain", device="twin")
+        self.stage.teleport(res.positions)
+        return M
+
+    def true_T_world_cam(self) -> Pose:
+        return self.stage.T_world_cam()
+
+    def reference_T_world_cam(self) -> Pose:
+        """True camera pose at the scene's reference axis positions (no positioning error)."""
+        return self.scene.T_world_cam_at(self.scene.poses.reference)
+
+    def true_error_to(self, T_world_cam_ref: Pose) -> tuple[float, float]:
+        """(translation mm, rotation deg) between the true camera pose and T_world_cam_ref."""
+        d = T_world_cam_ref.inverse() @ self.stage.T_world_cam()
+        return float(np.linalg.norm(d.t) * 1e3), math.degrees(d.rotation_angle())

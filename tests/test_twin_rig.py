@@ -1,0 +1,122 @@
+"""Twin rig: hand-eye conjugation of moves, limits before motion, simulated time, captures."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from drivers.errors import LimitError, MotionTimeout
+from drivers.sim.plant import trapezoid_duration
+from drivers.sim.render import Renderer
+from drivers.sim.scene import load_scene, shipped_scene
+from drivers.sim.stage import VirtualStage
+from drivers.sim.twin_rig import TwinRig
+from estimation.geometry import Pose, rotvec_to_R
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene(shipped_scene("ci_small"))
+
+
+def _ideal(scene):
+    """The same scene with perfect positioning (no repeatability error, no backlash)."""
+    motion = {n: dataclasses.replace(m, repeatability=0.0, backlash=0.0) for n, m in scene.rig.motion.items()}
+    return dataclasses.replace(scene, rig=dataclasses.replace(scene.rig, motion=motion))
+
+
+def _diff(a: Pose, b: Pose) -> tuple[float, float]:
+    d = a.inverse() @ b
+    return float(np.linalg.norm(d.t)), d.rotation_angle()
+
+
+def test_move_changes_camera_pose_by_hand_eye_conjugate(scene):
+    rig = TwinRig(_ideal(scene), seed=1)
+    X = scene.T_ee_cam
+    assert X.rotation_angle() > math.radians(1)          # the conjugation is not trivial here
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        M = Pose(rotvec_to_R(rng.normal(size=3) * 0.02), rng.normal(size=3) * 0.01)   # T_ee_old_ee_new
+        before = rig.true_T_world_cam()
+        rep = rig.move_relative(M)
+        assert rep.unexecuted is None
+        after = rig.true_T_world_cam()
+        A = before.inverse() @ after                     # camera motion, T_cam_old_cam_new
+        expected = X.inverse() @ M @ X                   # B = X A X^-1  <=>  A = X^-1 B X
+        dt, dr = _diff(A, expected)
+        assert dt < 1e-9 and dr < 1e-9
+        # ... and it is not the unconjugated motion: the hand-eye matters.
+        assert _diff(A, M)[0] > 1e-4
+
+
+def test_positioning_errors_are_small_seeded_and_backlash_shows_on_reversal(scene):
+    st = VirtualStage(scene, seed=3)
+    p = st.plant("x")
+    mot = scene.rig.motion["x"]
+    p.command_move(0.02)
+    e1 = p.positioning_error()
+    p.command_move(0.0)
+    e2 = p.positioning_error()
+    # Approaching from below stops b/2 short, from above b/2 over: difference ~ backlash.
+    assert (e1 - e2) == pytest.approx(-mot.backlash, abs=8 * mot.repeatability)
+    st2 = VirtualStage(scene, seed=3)
+    st2.plant("x").command_move(0.02)
+    assert st2.plant("x").positioning_error() == e1           # same seed, same error
+
+
+def test_limits_refused_before_any_motion(scene):
+    rig = TwinRig(_ideal(scene), seed=0)
+    q0 = rig.axis_positions()
+    T0 = rig.true_T_world_cam()
+    with pytest.raises(LimitError, match="axis x"):
+        rig.move_relative(Pose(np.eye(3), [0.5, 0.0, 0.0]))
+    with pytest.raises(LimitError, match="axis pitch"):
+        rig.move_axes({"pitch": math.radians(40)})
+    assert rig.axis_positions() == q0
+    assert _diff(T0, rig.true_T_world_cam()) == pytest.approx((0.0, 0.0), abs=1e-15)
+    assert rig.elapsed_seconds() == 0.0
+
+
+def test_simulated_time_is_the_slowest_profile_plus_settle(scene):
+    rig = TwinRig(_ideal(scene), seed=0)
+    mx, myaw = scene.rig.motion["x"], scene.rig.motion["yaw"]
+    rep = rig.move_axes({"x": 0.05, "yaw": math.radians(2.0)})
+    tx = trapezoid_duration(0.05, mx.speed, mx.accel) + mx.settle_s
+    tyaw = trapezoid_duration(math.radians(2.0), myaw.speed, myaw.accel) + myaw.settle_s
+    assert rep.seconds == pytest.approx(max(tx, tyaw), rel=1e-12)
+    assert rig.elapsed_seconds() == pytest.approx(max(tx, tyaw), rel=1e-12)
+    assert rep.reached_positions["x"] == pytest.approx(0.05, abs=1e-12)
+    with pytest.raises(MotionTimeout):
+        rig.move_axes({"x": -0.15}, timeout=1.0)
+
+
+def test_start_pose_perturbation_and_true_error(scene):
+    rig = TwinRig(_ideal(scene), seed=0)
+    ref = rig.reference_T_world_cam()
+    assert rig.true_error_to(ref) == pytest.approx((0.0, 0.0), abs=1e-9)
+    rig.go_to_start_pose()
+    mm, deg = rig.true_error_to(ref)
+    # The camera rotates by the ee rotation (conjugation keeps the angle); translation changes.
+    assert deg == pytest.approx(scene.poses.perturbation.rotation_rad * 180 / math.pi, abs=1e-6)
+    assert 5.0 < mm < 200.0
+    rig.go_to_reference_pose()
+    assert rig.true_error_to(ref)[0] < 1e-9
+
+
+def test_capture_renders_true_pose_and_costs_exposure_plus_readout(scene):
+    rig = TwinRig(scene, seed=5, renderer=Renderer(scene))
+    f = rig.capture()
+    cam = scene.camera
+    assert f.image.shape == (cam.intrinsics.height, cam.intrinsics.width, 3)
+    assert rig.elapsed_seconds() == pytest.approx(cam.exposure_s + cam.readout_s)
+    assert f.sequence == 1 and f.timestamp == 0.0
+    direct = rig.renderer.render(rig.true_T_world_cam(), "reference", seed=None)
+    # Same pose and light: images agree up to sensor noise.
+    diff = np.abs(f.image.astype(np.int16) - direct.image.astype(np.int16))
+    assert float(np.median(diff)) <= 3.0
+    rig.set_epoch("inspection")
+    g = rig.capture()
+    assert g.meta["epoch"] == "inspection"
+    assert float(np.mean(np.abs(g.image.astype(np.int16) - f.image.astype(np.int16)))) > 10.0
