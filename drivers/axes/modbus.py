@@ -1,0 +1,306 @@
+"""Modbus rotary-stage controller (register map: firmware_protocols/modbus_stage/REGISTERS.md).
+
+pymodbus 3.16 sync clients over TCP or RTU (serial). Every reply is checked: a transport failure
+or an undecodable answer is a CommunicationError, a Modbus exception response a DeviceFault with
+the exception code, a set fault bit a DeviceFault with the controller's fault code and text; each
+names the device and the axis. pymodbus clients are not thread-safe: one lock serialises them.
+
+Modbus has no unsolicited frames, so waiting means polling; the poll interval follows the
+predicted remaining profile time (the controller's trapezoidal profile, REGISTERS.md): slow
+(100 ms) early in a long move, 10 ms near its end, nothing while holding. The sleep is an
+``Event.wait`` that ``stop()`` and ``shutdown()`` cut short: blocking, never spinning.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from pymodbus.client import ModbusSerialClient, ModbusTcpClient
+from pymodbus.exceptions import ModbusException
+from pymodbus.pdu import ExceptionResponse
+
+from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
+from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
+                            FirmwareVersionError, MotionTimeout)
+from drivers.sim.plant import trapezoid_duration
+from firmware_protocols.modbus_stage import registers as R
+
+from .config import UNIT_SCALE, SectionReader
+
+logger = logging.getLogger(__name__)
+
+MDEG_PER_RAD = 180.0 / math.pi * R.UNITS_PER_DEGREE
+MIN_PROTOCOL_MINOR = 1                  # the protocol 2.x minor this driver needs
+#: Poll bounds while waiting: 100 ms bounds how late a fault is seen (brief: < 1 s); 10 ms bounds
+#: how late arrival is seen (brief: in position within the motion time + 100 ms).
+POLL_SLOW_S = 0.1
+POLL_FAST_S = 0.01
+POLL_UNKNOWN_S = 0.05                   # homing: the end cannot be predicted
+EXCEPTION_TEXTS = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
+                   4: "device failure (not possible in the present state)", 5: "acknowledge",
+                   6: "device busy", 11: "gateway target failed to respond"}
+
+
+@dataclass(frozen=True)
+class ModbusSettings:
+    transport: str                     # "tcp" or "rtu"
+    host: str
+    port: int
+    serial_port: str
+    baudrate: int
+    parity: str
+    device_id: int
+    limits: TravelLimits               # rad
+    speed: float                       # rad/s
+    accel: float                       # rad/s^2
+    following_window: float            # rad
+    timeout_s: float
+    retries: int
+
+    @property
+    def device(self) -> str:
+        where = f"{self.host}:{self.port}" if self.transport == "tcp" else self.serial_port
+        return f"Modbus {self.transport.upper()} {where} device {self.device_id}"
+
+
+def read_settings(name: str, section: dict[str, Any]) -> ModbusSettings:
+    r = SectionReader(name, section)
+    deg = UNIT_SCALE[AxisKind.ROTARY]
+    transport = r.string("transport", choices=("tcp", "rtu"))
+    host, port, serial_port, baudrate, parity = "", 0, "", 0, "N"
+    if transport == "tcp":
+        host = r.string("host")
+        port = r.integer("port", 502, lo=1, hi=65535)
+    else:
+        serial_port = r.string("serial_port")
+        baudrate = r.integer("baudrate", 115200, lo=1200, hi=4_000_000)
+        parity = r.string("parity", "N", choices=("N", "E", "O"))
+    s = ModbusSettings(
+        transport=transport, host=host, port=port, serial_port=serial_port, baudrate=baudrate, parity=parity,
+        device_id=r.integer("device_id", 1, lo=1, hi=247),
+        limits=TravelLimits(r.number("travel_min_deg", lo=-2e6, hi=2e6) * deg,
+                            r.number("travel_max_deg", lo=-2e6, hi=2e6) * deg),
+        speed=r.number("speed_deg_s", lo=1e-3, hi=2e6) * deg,
+        accel=r.number("accel_deg_s2", lo=1e-3, hi=2e6) * deg,
+        following_window=r.number("following_error_window_deg", 0.5, lo=0.001, hi=65.0) * deg,
+        timeout_s=r.number("timeout_s", 0.3, lo=0.01, hi=10.0),
+        retries=r.integer("retries", 0, lo=0, hi=3),
+    )
+    r.finish()
+    if not s.limits.low < s.limits.high:
+        raise DriverConfigError(f"[{name}] option 'travel_min_deg' must be below 'travel_max_deg'")
+    for key, value in (("travel_min_deg", s.limits.low), ("travel_max_deg", s.limits.high)):
+        if abs(value * MDEG_PER_RAD) >= 2**31:
+            raise DriverConfigError(f"[{name}] option '{key}' does not fit the controller's int32 millidegrees")
+    return s
+
+
+class ModbusAxis(Axis):
+    """A rotary stage on a Modbus controller, positions in radians. Call ``enable()`` first."""
+
+    @classmethod
+    def from_config(cls, name: str, section: dict[str, Any]) -> "ModbusAxis":
+        return cls(name, read_settings(name, section))
+
+    def __init__(self, name: str, settings: ModbusSettings) -> None:
+        super().__init__(name, AxisKind.ROTARY, settings.limits)
+        self.settings = settings
+        self.device = settings.device
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._client: ModbusTcpClient | ModbusSerialClient | None = None
+        self._move_end: float | None = None      # monotonic time the profile should end
+        self._move_target: float | None = None
+
+    # -- errors ------------------------------------------------------------------------------------
+    def _comm(self, message: str) -> CommunicationError:
+        return CommunicationError(message, device=self.device, axis=self.name)
+
+    def _fault(self, message: str, code: int = 0, text: str = "") -> DeviceFault:
+        return DeviceFault(message, code=code, text=text, device=self.device, axis=self.name)
+
+    def _call(self, what: str, fn: Callable[[Any], Any], count: int | None = None) -> Any:
+        """One request; its reply checked. ``count``: registers a read must return."""
+        if self._client is None:
+            raise self._comm(f"{what}: not connected (call enable())")
+        with self._lock:
+            try:
+                reply = fn(self._client)
+            except ModbusException as exc:
+                raise self._comm(f"no valid answer to {what}: {exc}") from exc
+        if reply is None:
+            raise self._comm(f"no answer to {what}")
+        if reply.isError():
+            if isinstance(reply, ExceptionResponse):
+                code = int(reply.exception_code)
+                raise self._fault(f"{what} refused (Modbus exception)", code=code,
+                                  text=EXCEPTION_TEXTS.get(code, "unknown exception"))
+            raise self._comm(f"error reply to {what}: {reply}")
+        if count is not None and len(reply.registers) != count:
+            raise self._comm(f"{what}: {len(reply.registers)} registers in the reply, expected {count}")
+        return reply
+
+    def _read(self, address: int, count: int, what: str) -> list[int]:
+        dev = self.settings.device_id
+        reply = self._call(what, lambda c: c.read_holding_registers(address, count=count, device_id=dev), count)
+        return list(reply.registers)
+
+    def _write(self, address: int, values: list[int], what: str) -> None:
+        # FC 16 even for one register: its reply (address, count) is checkable, FC 6's echo is not
+        dev = self.settings.device_id
+        reply = self._call(what, lambda c: c.write_registers(address, values, device_id=dev))
+        if (reply.address, reply.count) != (address, len(values)):
+            raise self._comm(f"{what}: reply confirms {reply.count} registers at {reply.address}, "
+                             f"wrote {len(values)} at {address}")
+
+    def _command(self, command: R.Command) -> None:
+        self._write(R.COMMAND.address, [int(command)], f"command {command.name}")
+
+    # -- connection ------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Open the transport, check the protocol version, write limits and profile."""
+        if self._client is not None:
+            return
+        s = self.settings
+        if s.transport == "tcp":
+            client: Any = ModbusTcpClient(s.host, port=s.port, timeout=s.timeout_s, retries=s.retries)
+        else:
+            client = ModbusSerialClient(s.serial_port, baudrate=s.baudrate, parity=s.parity,
+                                        timeout=s.timeout_s, retries=s.retries)
+        if not client.connect():
+            client.close()
+            raise self._comm("cannot connect")
+        self._client = client
+        try:
+            self._configure()
+        except BaseException:
+            self._close()
+            raise
+
+    def _configure(self) -> None:
+        s = self.settings
+        proto, firmware = self._read(R.PROTOCOL_VERSION.address, 2, "read protocol/firmware version")
+        major, minor = R.decode_version(proto)
+        if major != R.PROTOCOL_MAJOR or minor < MIN_PROTOCOL_MINOR:
+            fw = "%d.%d" % R.decode_version(firmware)
+            raise FirmwareVersionError(f"controller protocol {major}.{minor} (firmware {fw}), driver needs "
+                                       f"{R.PROTOCOL_MAJOR}.{MIN_PROTOCOL_MINOR} or a later {R.PROTOCOL_MAJOR}.x",
+                                       device=self.device, axis=self.name)
+        lo, hi = round(s.limits.low * MDEG_PER_RAD), round(s.limits.high * MDEG_PER_RAD)
+        window = min(0xFFFF, max(1, round(s.following_window * MDEG_PER_RAD)))
+        self._write(R.LIMIT_MIN.address, R.to_words(lo, True) + R.to_words(hi, True) + [window],
+                    "write software limits and following error window")
+        self._write(R.SPEED.address, self._profile_words(), "write speed and acceleration")
+
+    def _profile_words(self) -> list[int]:
+        s = self.settings
+        return (R.to_words(max(1, round(s.speed * MDEG_PER_RAD)), False)
+                + R.to_words(max(1, round(s.accel * MDEG_PER_RAD)), False))
+
+    def _close(self) -> None:
+        if self._client is not None:
+            with self._lock:
+                self._client.close()
+            self._client = None
+
+    # -- reading state -----------------------------------------------------------------------------
+    def _poll(self) -> tuple[int, int, float]:
+        """(status bits, fault code, actual position in rad) in one request."""
+        st, fault, hi, lo = self._read(*R.STATUS_BLOCK, "read status")
+        return st, fault, R.from_words([hi, lo], True) / MDEG_PER_RAD
+
+    def _check_fault(self, st: int, fault: int) -> None:
+        if st & R.ST_FAULT:
+            raise self._fault("controller in fault", code=fault, text=R.fault_text(fault))
+
+    # -- Axis ----------------------------------------------------------------------------------------
+    def enable(self) -> None:
+        self.connect()
+        st, fault, _ = self._poll()
+        if st & R.ST_FAULT:
+            logger.info("%s: clearing fault %d (%s)", self.device, fault, R.fault_text(fault))
+            self._command(R.Command.CLEAR_FAULT)
+        self._command(R.Command.ENABLE)
+        st, fault, _ = self._poll()
+        self._check_fault(st, fault)
+        if not st & R.ST_ENABLED:
+            raise self._fault("controller did not enable")
+        self._move_end = None
+
+    def home(self, timeout: float) -> None:
+        self._wake.clear()
+        self._command(R.Command.HOME)
+        self._move_end = None                    # the index mark's distance is unknown
+        self._wait(lambda st: bool(st & R.ST_HOMED) and not st & R.ST_MOVING, timeout, "homing")
+
+    def _start_move(self, position: float) -> None:
+        st, fault, current = self._poll()
+        self._check_fault(st, fault)
+        target = round(position * MDEG_PER_RAD)
+        values = R.to_words(target, True) + self._profile_words() + [int(R.Command.MOVE_ABSOLUTE)]
+        self._wake.clear()
+        self._write(R.TARGET_POSITION.address, values, f"move to {math.degrees(position):.3f} deg")
+        self._move_end = time.monotonic() + trapezoid_duration(position - current, self.settings.speed,
+                                                               self.settings.accel)
+        self._move_target = position
+
+    def wait_in_position(self, timeout: float) -> None:
+        target = "" if self._move_target is None else f" {math.degrees(self._move_target):.3f} deg"
+        self._wait(lambda st: bool(st & R.ST_IN_POSITION) and not st & R.ST_MOVING, timeout, f"target{target}")
+
+    def _wait(self, done: Callable[[int], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        try:
+            while True:
+                st, fault, _ = self._poll()
+                self._check_fault(st, fault)
+                if done(st):
+                    return
+                now = time.monotonic()
+                if now >= deadline:
+                    raise MotionTimeout(f"{what} not reached within {timeout:g} s", device=self.device, axis=self.name)
+                if self._move_end is None:
+                    interval = POLL_UNKNOWN_S
+                else:
+                    interval = min(POLL_SLOW_S, max(POLL_FAST_S, (self._move_end - now) / 2.0))
+                if self._wake.wait(min(interval, deadline - now)):
+                    raise self._comm(f"wait for {what} interrupted by stop/shutdown")
+        except DriverError:
+            self._stop_quietly()
+            raise
+
+    def _stop_quietly(self) -> None:
+        try:
+            self._command(R.Command.STOP)
+        except DriverError as exc:
+            logger.warning("%s: stop after error not sent: %s", self.device, exc)
+
+    def stop(self) -> None:
+        self._wake.set()
+        self._command(R.Command.STOP)
+        self._move_end = None
+
+    def position(self) -> float:
+        return self._poll()[2]
+
+    def status(self) -> AxisStatus:
+        st, fault, pos = self._poll()
+        is_fault = bool(st & R.ST_FAULT)
+        return AxisStatus(position=pos, in_position=bool(st & R.ST_IN_POSITION), homed=bool(st & R.ST_HOMED),
+                          enabled=bool(st & R.ST_ENABLED), fault=is_fault,
+                          fault_text=f"{fault}: {R.fault_text(fault)}" if is_fault else "")
+
+    def _shutdown(self) -> None:
+        self._wake.set()
+        if self._client is not None:
+            for cmd in (R.Command.STOP, R.Command.DISABLE):
+                try:
+                    self._command(cmd)
+                except DriverError as exc:
+                    logger.warning("%s: %s at shutdown not sent: %s", self.device, cmd.name, exc)
+                    break
+        self._close()

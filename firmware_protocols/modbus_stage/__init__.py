@@ -1,0 +1,1 @@
+"""Modbus rotary-stage controller: register map (registers.py, REGISTERS.md) and emulator."""
