@@ -51,7 +51,9 @@ def five_point(ref: Features, cur: Features, intrinsics: Intrinsics) -> Relative
                                    threshold=ESSENTIAL_THRESHOLD_PX)
     if E is None or mask is None or E.shape != (3, 3):
         raise DegenerateGeometryError(f"5pt: no unique essential matrix from {len(pr)} matches")
-    res = cv2.recoverPose(E, pr, pc, intrinsics.K, RECOVER_POSE_DISTANCE, mask=mask.copy())
+    # distanceThresh must be a keyword: positionally OpenCV 5 binds the overload without it (R=...),
+    # keeping the default 50 x baseline that drops every point of a 3 m scene seen after 40 mm.
+    res = cv2.recoverPose(E, pr, pc, intrinsics.K, distanceThresh=RECOVER_POSE_DISTANCE, mask=mask.copy())
     n_inl, R, t, mask2 = res[:4]      # (retval, R, t, mask[, triangulatedPoints])
     inl = np.asarray(mask2).reshape(-1) > 0
     if int(n_inl) < 5:
