@@ -9,8 +9,9 @@ Frames: estimates are T_cur_ref (X_cur = R X_ref + t); motions are T_ee_new (new
 current ee frame, drivers/rig.py). Free of daemon state-machine concerns: errors become an
 Outcome.FAILED result with the reason and the rig stopped; the caller maps the rest.
 
-Twin truth: when the rig offers ``true_error_to_reference()`` (drivers/sim/twin_rig.py) its
-result fills the records' true_error_mm/deg; it is never used to decide anything.
+Twin truth: when the rig offers ``true_T_world_cam()``/``true_error_to()`` (drivers/sim/twin_rig.py)
+the true camera pose at the reference image is kept in ``ReferenceData.meta["true_T_world_cam"]``
+and the records' true_error_mm/deg are measured against it; truth never decides anything.
 """
 from __future__ import annotations
 
@@ -125,6 +126,7 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
     try:
         frame = _capture(rig, config, observer, "reference")
         positions = rig.axis_positions()
+        truth = rig.true_T_world_cam() if hasattr(rig, "true_T_world_cam") else None   # twin only
         rig.move_relative(_translation(config.aux_translation_m), timeout=config.move_timeout_s)
         aux = _capture(rig, config, observer, "reference-aux")
         rig.move_axes(positions, timeout=config.move_timeout_s)
@@ -149,21 +151,25 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
         axis_positions=dict(positions), features=feat, aux_features=feat_aux, planes=planes,
         depth=SparseDepth(depth.idx, depth.depth, depth.source),
         meta={"time": time.time(), "aux_baseline_cam_m": aux_baseline.tolist(),
-              "aux_t_dir_cam": t_dir.tolist(), "timestamp": frame.timestamp},
+              "aux_t_dir_cam": t_dir.tolist(), "timestamp": frame.timestamp,
+              **({} if truth is None else {"true_T_world_cam": truth.to_dict()})},
     )
     observer.on_reference(reference)
     return reference
 
 
-def _true_error(rig: Rig) -> tuple[float | None, float | None]:
-    """(mm, deg) of the camera's remaining error to the reference pose, when the rig knows it."""
+def _true_error(rig: Rig, reference: ReferenceData) -> tuple[float | None, float | None]:
+    """(mm, deg) of the camera's remaining error to the reference pose, when the rig knows it:
+    the twin's ``true_error_to(T_world_cam_ref)`` against the true pose stored at reference
+    capture, or a rig's own ``true_error_to_reference()`` (metres, radians)."""
+    truth = reference.meta.get("true_T_world_cam")
+    if truth is not None and hasattr(rig, "true_error_to"):
+        mm, deg = rig.true_error_to(Pose.from_dict(truth))
+        return float(mm), float(deg)
     fn = getattr(rig, "true_error_to_reference", None)
     if fn is None:
         return None, None
-    err = fn()
-    if isinstance(err, Pose):
-        return float(np.linalg.norm(err.t)) * 1e3, math.degrees(err.rotation_angle())
-    metres, radians = err
+    metres, radians = fn()
     return float(metres) * 1e3, math.degrees(float(radians))
 
 
@@ -242,7 +248,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             step_compute = time.perf_counter() - t0
             compute_s += step_compute
             afd_px = _afd(reference.image, frame.image) if (config.afd_every_iteration or decision.stop) else math.nan
-            err_mm, err_deg = _true_error(rig)
+            err_mm, err_deg = _true_error(rig, reference)
             positions = rig.axis_positions()          # where this image was taken
             aborting = not decision.stop and observer.should_abort()
             motion_s = 0.0
