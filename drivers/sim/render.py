@@ -65,7 +65,7 @@ def _normalized(intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
         x = (uv[:, 0] - K[0, 2] - K[0, 1] * (uv[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
         return np.stack([x, (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-    out = cv2.undistortPointsIter(uv.reshape(-1, 1, 2).astype(np.float64), intr.K, intr.dist, None, None, crit)
+    out = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), intr.K, intr.dist, criteria=crit)
     return out.reshape(-1, 2)
 
 

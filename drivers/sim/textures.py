@@ -180,9 +180,9 @@ def apply_changes(alb: np.ndarray, height: np.ndarray, texel_m: float, changes: 
             alb[y0:y1, x0:x1] = sub * (1 - mask) + bare * mask
             height[y0:y1, x0:x1] -= 0.0008 * mask[..., 0]
         else:
-            shift = rng.uniform(0.5, 0.8)
-            stain = np.array([0.45, 0.38, 0.30], np.float32) * (1 + 0.2 * fbm(mask.shape[:2], rng, 15, 3)[..., None])
-            alb[y0:y1, x0:x1] = sub * (1 - mask) + (sub * shift * 0.5 + stain * 0.5) * mask
+            # A brown stain (water, soot): darker and browner, with a mottled inside.
+            stain = np.array([0.24, 0.16, 0.10], np.float32) * (1 + 0.3 * fbm(mask.shape[:2], rng, 15, 3)[..., None])
+            alb[y0:y1, x0:x1] = sub * (1 - mask) + (sub * 0.35 + stain * 0.65) * mask
             height[y0:y1, x0:x1] += 0.0003 * mask[..., 0]
 
 

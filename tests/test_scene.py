@@ -1,0 +1,134 @@
+"""Scene files: the shipped scenes load; every error names the file and the key path."""
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from drivers.errors import DriverConfigError
+from drivers.sim.scene import SCENES_DIR, SceneError, load_scene, parse_scene, shipped_scene
+
+
+@pytest.fixture(scope="module")
+def ci_doc() -> dict:
+    return tomllib.loads(shipped_scene("ci_small").read_text())
+
+
+def test_all_shipped_scenes_load_and_are_consistent():
+    names = sorted(p.stem for p in SCENES_DIR.glob("*.toml"))
+    assert "ci_small" in names
+    for n in names:
+        sc = load_scene(shipped_scene(n))
+        assert sc.name == n
+        assert len(sc.primitive_names) == len(set(sc.primitive_names))
+        sc.rig.chain.check_limits(sc.poses.reference)
+        T = sc.T_world_cam_at(sc.poses.reference)
+        # Every plane centre lies in front of the reference camera.
+        for p in sc.planes:
+            assert T.inverse().apply(p.center)[2] > 0.5
+
+
+def test_ci_scene_values(ci_doc):
+    sc = parse_scene(ci_doc, source="ci.toml")
+    K = sc.camera.intrinsics.K
+    assert sc.camera.intrinsics.width == 640 and sc.camera.intrinsics.height == 427
+    assert K[0, 0] == pytest.approx(320 / math.tan(math.radians(25)))
+    assert K[0, 2] == pytest.approx(319.5)
+    assert sc.label_of("back_wall") == 1 and sc.label_of("column") == len(sc.planes) + 1
+    side = sc.planes[1]                                     # given by its corners
+    np.testing.assert_allclose(side.corners()[0], [-1.2, -1.2, 3.0], atol=1e-12)
+    floor = sc.planes[2]                                    # given by size + normal
+    np.testing.assert_allclose(floor.normal, [0, -1, 0], atol=1e-12)
+    assert np.linalg.norm(floor.u) == pytest.approx(3.4)
+    assert sc.rig.motion["x"].speed == pytest.approx(0.025)
+    assert sc.rig.motion["yaw"].speed == pytest.approx(math.radians(6))
+    assert math.degrees(sc.T_ee_cam.rotation_angle()) == pytest.approx(np.linalg.norm([1.5, -2.0, 0.8]))
+
+
+def test_light_placement_follows_the_clock_protocol(ci_doc):
+    sc = parse_scene(ci_doc, source="ci.toml")
+    base = sc.lighting("reference")
+    tgt = base.target
+    front = base.with_(direction=0, distance_m=7.0).position() - tgt
+    np.testing.assert_allclose(front, [0, 0, -7.0], atol=1e-12)             # towards the viewer
+    noon = base.with_(direction=12, distance_m=5.0).position() - tgt
+    three = base.with_(direction=3, distance_m=5.0).position() - tgt
+    assert np.linalg.norm(noon) == pytest.approx(5.0)
+    assert noon[1] == pytest.approx(-5.0 * math.sin(math.radians(60)))      # above (y is down)
+    assert three[0] == pytest.approx(5.0 * math.sin(math.radians(60)))      # viewer's right
+    assert three[1] == pytest.approx(0.0, abs=1e-12)
+    six = base.with_(direction=6, distance_m=5.0).position() - tgt
+    assert six[1] > 4.0
+
+
+def _set(path):
+    """Setter for a nested key path like ('planes', 2, 'size_m')."""
+    def apply(doc, value):
+        d = doc
+        for k in path[:-1]:
+            d = d[k]
+        if value is KeyError:
+            del d[path[-1]]
+        else:
+            d[path[-1]] = value
+    return apply
+
+
+@pytest.mark.parametrize("path,value,message", [
+    (("planes", 2, "size_m"), [1.0], "scene.toml: planes[2].size_m: expected 2 numbers"),
+    (("camera", "focal"), 3, "scene.toml: camera.focal: unknown key"),
+    (("camera", "width"), "640", "scene.toml: camera.width: expected an integer"),
+    (("camera", "hfov_deg"), 200.0, "scene.toml: camera.hfov_deg: 200.0 out of range"),
+    (("lights", "reference", "distance_m"), KeyError, "scene.toml: lights.reference.distance_m: missing"),
+    (("lights", "inspection", "direction"), 13, "scene.toml: lights.inspection.direction: expected 1..12"),
+    (("planes", 0, "texture"), {"procedural": "marble"}, "scene.toml: planes[0].texture.procedural: expected one of"),
+    (("planes", 0, "texture"), {"image": "nope.png"}, "scene.toml: planes[0].texture.image: file not found"),
+    (("planes", 0, "albedo"), 1.5, "scene.toml: planes[0].albedo: 1.5 out of range"),
+    (("planes", 1, "corners_m"), [[0, 0, 3], [1, 0, 3], [1, 1, 3], [0, 1.2, 3]],
+     "scene.toml: planes[1].corners_m: corners are not a parallelogram"),
+    (("planes", 3, "name"), "back_wall", "scene.toml: planes[3].name: duplicate name 'back_wall'"),
+    (("objects", 0, "type"), "cone", "scene.toml: objects[0].type: expected one of sphere, cylinder, box"),
+    (("objects", 0, "radius_m"), -0.1, "scene.toml: objects[0].radius_m: -0.1 out of range"),
+    (("rig", "axes", 0, "speed_deg_s"), 3, "scene.toml: rig.axes[0].speed_deg_s: not valid for a linear axis"),
+    (("rig", "axes", 1, "gear"), 3, "scene.toml: rig: axes[1].gear: unknown key"),
+    (("rig", "axes", 2, "limits_mm"), [5, -5], "scene.toml: rig: axes[2].limits_mm: low must be below high"),
+    (("poses", "reference_mm_deg", "w"), 0.0, "scene.toml: poses.reference_mm_deg.w: unknown axis"),
+    (("poses", "reference_mm_deg", "x"), 900.0, "scene.toml: poses.reference_mm_deg: axis x: target 900 mm outside"),
+    (("hand_eye", "t_mm"), [1, 2], "scene.toml: hand_eye.t_mm: expected 3 numbers"),
+    (("changes", 0, "target"), "roof", "scene.toml: changes[0].target: no plane or object named 'roof'"),
+    (("changes", 1, "kind"), "paint", "scene.toml: changes[1].kind: expected one of remove, alter"),
+    (("scene", "colour"), 1, "scene.toml: scene.colour: unknown key"),
+])
+def test_errors_name_the_key_path(ci_doc, path, value, message):
+    doc = copy.deepcopy(ci_doc)
+    _set(path)(doc, value)
+    with pytest.raises(SceneError) as ei:
+        parse_scene(doc, source="scene.toml", base_dir=SCENES_DIR)
+    msg = str(ei.value)
+    assert msg.startswith(message), msg
+    assert "\n" not in msg
+    assert isinstance(ei.value, DriverConfigError)
+
+
+def test_file_level_errors(tmp_path):
+    bad = tmp_path / "broken.toml"
+    bad.write_text("[camera\nwidth = 3\n")
+    with pytest.raises(SceneError, match=r"^broken.toml: not valid TOML"):
+        load_scene(bad)
+    with pytest.raises(SceneError, match=r"missing.toml: cannot read scene file"):
+        load_scene(tmp_path / "missing.toml")
+    with pytest.raises(SceneError, match=r"no shipped scene 'nope' \(have: .*ci_small"):
+        shipped_scene("nope")
+
+
+def test_image_texture_relative_to_scene_file(tmp_path, ci_doc):
+    import cv2
+    img = (np.random.default_rng(0).random((32, 48, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "tex.png"), img)
+    doc = copy.deepcopy(ci_doc)
+    doc["planes"][0]["texture"] = {"image": "tex.png", "tile_m": [0.48, 0.32]}
+    sc = parse_scene(doc, source="s.toml", base_dir=tmp_path)
+    assert sc.planes[0].surface.texture.path == tmp_path / "tex.png"
