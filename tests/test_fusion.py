@@ -1,0 +1,104 @@
+"""Fusion of plane poses and the joint refinement, on exact multi-plane geometry."""
+import numpy as np
+import pytest
+
+from estimation.errors import DegenerateGeometryError
+from estimation.fusion import (PlaneCorrespondences, Seed, fuse_plane_poses, rank_seeds, refine_joint, spread)
+from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
+from estimation.homography_pose import decompose_homography, plane_homography
+from estimation.types import PlanePose
+
+F = 1000.0
+K = np.array([[F, 0, 400], [0, F, 300], [0, 0, 1]])
+PLANES = [(np.array([0, 0, 1.0]), 3.0), (np.array([0.64, 0, 0.77]), 3.1), (np.array([0, 1.0, -0.05]), 0.6)]
+
+
+def _corr(R, t, rng, noise_px=0.0, count=150):
+    out, truth = [], []
+    for n, d in PLANES:
+        n = n / np.linalg.norm(n)
+        x = np.c_[rng.uniform(-0.35, 0.35, (count, 2)), np.ones(count)]
+        x = x[(x @ n) > 0.1]
+        X = x * (d / (x @ n))[:, None]
+        Xc = X @ R.T + t
+        xc = Xc[:, :2] / Xc[:, 2:3] + rng.normal(0, noise_px / F, (X.shape[0], 2))
+        out.append(PlaneCorrespondences(x[:, :2], xc, np.zeros(3)))
+        truth.append((n, d))
+    return out, truth
+
+
+def _pose(R, t=np.zeros(3), n_inliers=100, sp=0.5):
+    return PlanePose(1, 1, R, t, t, np.array([0, 0, 1.0]), n_inliers, sp, 0.0)
+
+
+def test_fusion_rejects_the_plane_whose_rotation_disagrees():
+    R = rotvec_to_R(np.radians([0.5, 1.0, -0.2]))
+    jitter = [rotvec_to_R(np.radians(v)) for v in ([0.02, 0, 0], [0, -0.03, 0], [0, 0, 0.01])]
+    planes = [_pose(J @ R) for J in jitter] + [_pose(rotvec_to_R(np.radians([3.0, 0, 0])) @ R, n_inliers=250)]
+    fused = fuse_plane_poses(planes)
+    assert [p.weight > 0 for p in fused.planes] == [True, True, True, False]
+    assert "from the consensus" in fused.planes[3].rejected_reason
+    assert rotation_error_deg(fused.R_cur_ref, R) < 0.03
+
+
+def test_fusion_weights_are_inliers_times_spread():
+    R = np.eye(3)
+    fused = fuse_plane_poses([_pose(R, n_inliers=100, sp=0.5), _pose(R, n_inliers=40, sp=0.25)])
+    assert [p.weight for p in fused.planes] == [50.0, 10.0]
+
+
+def test_spread_counts_the_grid_cells_covered():
+    pts = np.array([[10.0, 10.0], [790.0, 590.0]])
+    assert spread(pts, None, 800, 600) == pytest.approx(2 / 64)
+    cells = np.zeros((8, 8), bool)
+    cells[0, 0] = cells[7, 7] = True
+    assert spread(pts, cells, 800, 600) == 1.0
+
+
+def test_joint_refinement_recovers_rotation_and_translation_direction():
+    rng = np.random.default_rng(0)
+    R = rotvec_to_R(np.radians([0.7, -1.2, 0.3]))
+    t = np.array([0.08, 0.01, 0.03])
+    corr, _ = _corr(R, t, rng, noise_px=0.3)
+    R0 = rotvec_to_R(np.radians([0.3, 0.2, -0.2])) @ R            # 0.4 deg off
+    t0 = t / np.linalg.norm(t) + np.array([0.1, -0.1, 0.05])
+    res = refine_joint(R0, t0 / np.linalg.norm(t0), corr, F, 1.0)
+    assert not res.pure_rotation
+    assert rotation_error_deg(res.R_cur_ref, R) < 0.03
+    assert direction_error_deg(res.t_cur_ref, t) < 1.0
+    assert np.linalg.norm(res.t_cur_ref) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_joint_refinement_keeps_a_pure_rotation_at_zero_translation():
+    rng = np.random.default_rng(1)
+    R = rotvec_to_R(np.radians([0.01, -0.02, 0.005]))
+    corr, _ = _corr(R, np.zeros(3), rng, noise_px=0.3)
+    res = refine_joint(np.eye(3), np.array([1.0, 0, 0]), corr, F, 1.0)
+    assert res.pure_rotation and np.all(res.t_cur_ref == 0)
+    assert rotation_error_deg(res.R_cur_ref, R) < 0.003
+    assert res.delta_chi2 < res.threshold_chi2
+
+
+def test_seed_ranking_prefers_the_true_decomposition_over_the_wrong_one():
+    rng = np.random.default_rng(2)
+    R = rotvec_to_R(np.radians([0.5, 1.5, 0.0]))
+    t = np.array([0.1, 0.0, 0.02])
+    corr, truth = _corr(R, t, rng, noise_px=0.5)
+    n, d = truth[0]
+    pr = corr[0].x_ref @ K[:2, :2].T + K[:2, 2]
+    pc = corr[0].x_cur @ K[:2, :2].T + K[:2, 2]
+    hyps = decompose_homography(plane_homography(K, R, t, n, d), K, pr, pc)
+    assert len(hyps) == 4
+    seeds = [Seed(h.R_cur_ref, h.t_over_d / np.linalg.norm(h.t_over_d), str(i)) for i, h in enumerate(hyps)]
+    ranking = rank_seeds(seeds, corr, F, 1.0)
+    err = [rotation_error_deg(h.R_cur_ref, R) + direction_error_deg(h.t_over_d, t) for h in hyps]
+    assert sorted(err)[1] > 1.0                       # the other decompositions are far off
+    best = ranking.refined[ranking.best]
+    # whichever seed wins (a wrong one may converge to the truth in the short refinement)
+    assert rotation_error_deg(best.R_cur_ref, R) < 0.05
+    assert direction_error_deg(best.t_cur_ref, t) < 1.0
+
+
+def test_fusion_of_nothing_is_a_typed_error():
+    with pytest.raises(DegenerateGeometryError, match="no plane pose"):
+        fuse_plane_poses([])

@@ -1,0 +1,93 @@
+"""i2PE end to end on rendered planar scenes with exact ground truth (tests/planar_scene.py)."""
+import numpy as np
+import pytest
+
+from estimation.errors import InputError
+from estimation.features import extract_features
+from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
+from estimation.i2pe import PoseConfig, estimate_pose
+from estimation.types import View
+from planar_scene import building, default_intrinsics, light_from, render
+
+INTR = default_intrinsics(640, 427)
+SCENE = building(0)
+LIGHT_REF = light_from(0, 60)
+
+
+def _pair(R, t, light=LIGHT_REF, gain=1.0, gamma=1.0, planes=True):
+    a, la = render(SCENE, INTR, np.eye(3), np.zeros(3), LIGHT_REF, seed=1)
+    b, lb = render(SCENE, INTR, R, t, light, gain=gain, gamma=gamma, seed=2)
+    fa, fb = extract_features(a, INTR), extract_features(b, INTR)
+    return View(a, fa, planes=la if planes else None), View(b, fb, planes=lb if planes else None)
+
+
+@pytest.fixture(scope="module")
+def moved():
+    R = rotvec_to_R(np.radians([0.6, -1.2, 0.3]))
+    t = np.array([0.08, 0.01, 0.03])
+    return R, t, _pair(R, t)
+
+
+def test_motion_under_the_same_light_is_recovered(moved):
+    R, t, (ref, cur) = moved
+    pose = estimate_pose(ref, cur, INTR)
+    assert pose.planes >= 3
+    assert not pose.pure_rotation
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
+    assert direction_error_deg(pose.t_cur_ref, t) < 2.0
+    assert np.linalg.norm(pose.t_cur_ref) == pytest.approx(1.0)
+
+
+def test_inliers_keep_keypoint_identities(moved):
+    R, t, (ref, cur) = moved
+    pose = estimate_pose(ref, cur, INTR)
+    assert len(pose.inlier_ref_idx) == len(pose.inlier_cur_idx) > 100
+    # identities: the same reference keypoint is never paired twice
+    assert len(np.unique(pose.inlier_ref_idx)) == len(pose.inlier_ref_idx)
+    assert pose.inlier_ref_idx.max() < len(ref.features) and pose.inlier_cur_idx.max() < len(cur.features)
+
+
+def test_baselines_answer_on_the_same_pair(moved):
+    R, t, (ref, cur) = moved
+    for method in ("5pt", "deh"):
+        pose = estimate_pose(ref, cur, INTR, method=method)
+        assert pose.method == method and pose.planes == 0
+        assert rotation_error_deg(pose.R_cur_ref, R) < 1.0
+
+
+def test_pure_rotation_reads_zero_translation():
+    R = rotvec_to_R(np.radians([0.02, -0.03, 0.01]))
+    ref, cur = _pair(R, np.zeros(3))
+    pose = estimate_pose(ref, cur, INTR)
+    assert pose.pure_rotation and np.all(pose.t_cur_ref == 0)
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.01
+
+
+LIT_R = rotvec_to_R(np.radians([0.3, 0.8, 0.0]))
+LIT_T = np.array([0.05, 0.0, 0.02])
+
+
+def test_lighting_change_plane_restriction_beats_the_five_point_baseline():
+    ref, cur = _pair(LIT_R, LIT_T, light=light_from(120, 40), gain=0.8, gamma=1.2)
+    err = rotation_error_deg(estimate_pose(ref, cur, INTR).R_cur_ref, LIT_R)
+    err_5pt = rotation_error_deg(estimate_pose(ref, cur, INTR, method="5pt").R_cur_ref, LIT_R)
+    assert err < 0.1
+    assert err < err_5pt / 5.0          # measured: 0.027 vs 0.70 deg
+
+
+def test_lighting_change_with_the_fallback_plane_source():
+    ref, cur = _pair(LIT_R, LIT_T, light=light_from(120, 40), gain=0.8, gamma=1.2, planes=False)
+    pose = estimate_pose(ref, cur, INTR)
+    assert pose.diagnostics["plane_source"] == "fallback"
+    err_5pt = rotation_error_deg(estimate_pose(ref, cur, INTR, method="5pt").R_cur_ref, LIT_R)
+    assert rotation_error_deg(pose.R_cur_ref, LIT_R) < min(0.3, err_5pt / 2.0)   # measured 0.24 vs 0.70
+
+
+def test_bad_input_is_a_typed_error(moved):
+    _, _, (ref, cur) = moved
+    with pytest.raises(InputError, match="unknown method 'sift'"):
+        estimate_pose(ref, cur, INTR, method="sift")
+    with pytest.raises(InputError, match="does not match intrinsics"):
+        estimate_pose(ref, cur, default_intrinsics(800, 600))
+    with pytest.raises(InputError, match="plane_source"):
+        PoseConfig(plane_source="magic")
