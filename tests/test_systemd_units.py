@@ -1,0 +1,336 @@
+"""The systemd units: `systemd-analyze verify` clean, security exposure, sysusers/tmpfiles, and
+the sandbox itself (MemoryDenyWriteExecute, the system-call filter and the address families)
+checked against the daemon's real native-code workload.
+
+verify needs every ExecStart= binary to exist, so the units are verified as temporary copies
+whose /usr/local/bin/acr is replaced by this venv's ``acr`` script; nothing else is changed.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+UNITS = REPO / "systemd"
+INSTALLED_ACR = "/usr/local/bin/acr"
+MAX_EXPOSURE = 3.0          # target of the brief for acr.service
+MAX_CLIENT_EXPOSURE = 1.0   # the inspect client has no devices or network at all
+
+ANALYZE = shutil.which("systemd-analyze")
+needs_analyze = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze is not installed on this machine")
+
+
+def unit_settings(path: Path) -> dict[str, list[str]]:
+    """key -> every value assigned in the unit (repeated keys accumulate, like systemd)."""
+    out: dict[str, list[str]] = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith(("#", ";", "[")) and "=" in line:
+            key, value = line.split("=", 1)
+            out.setdefault(key.strip(), []).append(value.strip())
+    return out
+
+
+@pytest.fixture
+def unit_dir(tmp_path) -> Path:
+    """The units as installed, ExecStart pointed at an existing acr, one site instantiated."""
+    acr = Path(sys.executable).parent / "acr"
+    if not acr.exists():
+        pytest.skip(f"{acr} is missing: install the package (pip install -e .) to verify ExecStart=")
+    d = tmp_path / "units"
+    d.mkdir()
+    for name in ("acr.service", "acr-inspect@.service", "acr-inspect@.timer"):
+        text = (UNITS / name).read_text()
+        (d / name).write_text(text.replace(INSTALLED_ACR, str(acr)))
+    (d / "acr-inspect@north-wall.service").symlink_to("acr-inspect@.service")
+    (d / "acr-inspect@north-wall.timer").symlink_to("acr-inspect@.timer")
+    dropin = d / "acr-inspect@north-wall.timer.d"
+    dropin.mkdir()
+    (dropin / "schedule.conf").write_text("[Timer]\nOnCalendar=*-*-* 10:00:00\n")
+    return d
+
+
+def analyze(unit_dir: Path, *args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, SYSTEMD_UNIT_PATH=f"{unit_dir}:", SYSTEMD_LOG_COLOR="0")
+    return subprocess.run([ANALYZE, *args], capture_output=True, text=True, env=env, timeout=60)
+
+
+@needs_analyze
+def test_verify_is_clean(unit_dir):
+    units = [str(unit_dir / n) for n in ("acr.service", "acr-inspect@north-wall.service", "acr-inspect@north-wall.timer")]
+    r = analyze(unit_dir, "verify", *units)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.strip() == "" and r.stdout.strip() == ""
+
+
+@needs_analyze
+def test_timer_without_schedule_dropin_is_refused(unit_dir):
+    """The schedule lives only in the per-site drop-in: without one the timer cannot load."""
+    shutil.rmtree(unit_dir / "acr-inspect@north-wall.timer.d")
+    r = analyze(unit_dir, "verify", str(unit_dir / "acr-inspect@north-wall.timer"))
+    assert r.returncode != 0 and "lacks value setting" in r.stderr
+
+
+def exposure(unit_dir: Path, unit: str) -> float:
+    r = analyze(unit_dir, "security", "--offline=true", str(unit_dir / unit))
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d)", r.stdout)
+    assert m, r.stdout[-500:] + r.stderr
+    return float(m.group(1))
+
+
+@needs_analyze
+def test_security_exposure(unit_dir):
+    daemon = exposure(unit_dir, "acr.service")
+    client = exposure(unit_dir, "acr-inspect@north-wall.service")
+    print(f"exposure: acr.service {daemon}, acr-inspect@.service {client}")
+    assert daemon <= MAX_EXPOSURE
+    assert client <= MAX_CLIENT_EXPOSURE
+
+
+def test_daemon_unit_settings():
+    s = unit_settings(UNITS / "acr.service")
+    one = {k: v[-1] for k, v in s.items()}
+    assert (one["Type"], one["NotifyAccess"], one["Restart"]) == ("notify", "main", "on-failure")
+    assert (one["User"], one["Group"]) == ("acr", "acr")
+    assert one["ExecStart"] == f"{INSTALLED_ACR} daemon --config /etc/acr/acr.toml"
+    assert one["WatchdogSec"] == "30s"
+    for key in ("StateDirectory", "LogsDirectory", "RuntimeDirectory", "ConfigurationDirectory"):
+        assert one[key] == "acr"
+    assert one["CapabilityBoundingSet"] == "" and one["NoNewPrivileges"] == "yes"
+    assert set(one["RestrictAddressFamilies"].split()) == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_CAN"}
+    assert {v.split()[0] for v in s["DeviceAllow"]} == {"char-ttyUSB", "char-ttyACM", "char-ttyS", "char-video4linux"}
+    assert one["DevicePolicy"] == "closed" and one["MemoryDenyWriteExecute"] == "yes"
+    client = {k: v[-1] for k, v in unit_settings(UNITS / "acr-inspect@.service").items()}
+    assert client["ExecStart"] == f"{INSTALLED_ACR} inspect %i --wait"
+    assert (client["Type"], client["User"], client["Requires"], client["After"]) == ("oneshot", "acr", "acr.service", "acr.service")
+    timer = {k: v[-1] for k, v in unit_settings(UNITS / "acr-inspect@.timer").items()}
+    assert timer["Persistent"] == "true" and "OnCalendar" not in timer
+
+
+@pytest.mark.skipif(shutil.which("systemd-sysusers") is None or shutil.which("systemd-tmpfiles") is None,
+                    reason="systemd-sysusers/systemd-tmpfiles are not installed")
+def test_sysusers_and_tmpfiles_in_a_scratch_root(tmp_path):
+    root = tmp_path / "root"
+    (root / "etc").mkdir(parents=True)
+    for f in ("passwd", "group", "shadow", "gshadow"):
+        (root / "etc" / f).touch()
+    r = subprocess.run(["systemd-sysusers", f"--root={root}", str(UNITS / "acr.sysusers")],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    user = next(line for line in (root / "etc/passwd").read_text().splitlines() if line.startswith("acr:"))
+    name, _, uid, gid, _, home, shell = user.split(":")
+    group = next(line for line in (root / "etc/group").read_text().splitlines() if line.startswith("acr:"))
+    assert int(uid) < 1000 and group.split(":")[2] == gid           # a system user with its own group
+    assert (home, shell) == ("/var/lib/acr", "/usr/sbin/nologin")
+    if os.geteuid() != 0:
+        pytest.skip("creating root:acr /etc/acr needs root")
+    r = subprocess.run(["systemd-tmpfiles", f"--root={root}", "--create", str(UNITS / "acr.tmpfiles")],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    st = (root / "etc/acr").stat()
+    assert (oct(st.st_mode & 0o777), st.st_uid, st.st_gid) == ("0o750", 0, int(gid))
+
+
+# ---------------------------------------------------------------- the sandbox vs the workload
+
+# The native code the daemon runs, in one process: if this survives the unit's restrictions,
+# the libraries do. (The daemon's own loop is pure Python above these.)
+WORKLOAD = textwrap.dedent("""
+    import ctypes, os, socket, sys
+    from pathlib import Path
+    import numpy as np
+    out, tests = Path(sys.argv[1]), sys.argv[2]
+    rng = np.random.default_rng(0)
+    a = rng.random((300, 300)); np.linalg.svd(a @ a.T)                       # OpenBLAS threads
+    import cv2
+    img = (rng.random((240, 320)) * 255).astype(np.uint8)
+    kp, des = cv2.SIFT_create(200).detectAndCompute(cv2.GaussianBlur(img, (5, 5), 1.0), None)
+    cv2.findHomography(np.float32(rng.random((20, 2))), np.float32(rng.random((20, 2))), cv2.USAC_MAGSAC, 3.0)
+    cv2.imdecode(cv2.imencode(".png", img)[1], cv2.IMREAD_UNCHANGED)
+    import onnx, onnx.helper as oh, onnxruntime as ort
+    T = onnx.TensorProto.FLOAT
+    g = oh.make_graph([oh.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]), oh.make_node("Relu", ["c"], ["y"])],
+                      "g", [oh.make_tensor_value_info("x", T, [1, 1, 32, 32])], [oh.make_tensor_value_info("y", T, [1, 2, 32, 32])],
+                      [oh.make_tensor("w", T, [2, 1, 3, 3], rng.random(18).astype(np.float32).tolist())])
+    model = oh.make_model(g, opset_imports=[oh.make_opsetid("", 17)]); model.ir_version = 8
+    opts = ort.SessionOptions(); opts.intra_op_num_threads = 2
+    sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    assert sess.run(None, {"x": rng.random((1, 1, 32, 32)).astype(np.float32)})[0].shape == (1, 2, 32, 32)
+    import can
+    with can.Bus(interface="virtual", channel="acr-sandbox") as b1, can.Bus(interface="virtual", channel="acr-sandbox") as b2:
+        b1.send(can.Message(arbitration_id=0x601, data=[0x40, 0x41, 0x60, 0, 0, 0, 0, 0], is_extended_id=False))
+        assert b2.recv(1.0) is not None
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()   # SocketCAN where the kernel has it
+    except OSError:
+        pass
+    import serial
+    master, slave = os.openpty()
+    with serial.Serial(os.ttyname(slave), 115200, timeout=0.2) as s:
+        s.write(b"ping"); assert os.read(master, 16) == b"ping"
+    CMP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int))
+    arr = (ctypes.c_int * 5)(5, 1, 4, 2, 3)
+    ctypes.CDLL(None).qsort(arr, 5, ctypes.sizeof(ctypes.c_int), CMP(lambda p, q: p[0] - q[0]))  # libffi closure
+    assert list(arr) == [1, 2, 3, 4, 5]
+    sys.path.insert(0, tests)
+    from test_recorder import run_inspection
+    from test_store import make_reference
+    from daemon.recorder import RerunRecorder
+    from daemon.sdnotify import Notifier
+    from daemon.store import ReferenceStore
+    rec = RerunRecorder(out / "logs", "north-wall", image_max_side=64)
+    run_inspection(rec, n_iter=2)
+    store = ReferenceStore(out / "store"); store.save_reference(make_reference()); store.load_reference("north-wall")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM); srv.bind(str(out / "notify"))
+    Notifier({"NOTIFY_SOCKET": str(out / "notify")}).ready("ok"); assert srv.recv(64) == b"READY=1\\nSTATUS=ok"
+    print("workload ok")
+""")
+
+# systemd 252's MemoryDenyWriteExecute=yes is this seccomp filter (src/shared/seccomp-util.c):
+# mmap with PROT_WRITE|PROT_EXEC, mprotect/pkey_mprotect with PROT_EXEC and shmat with SHM_EXEC
+# fail with EPERM. Newer systemd may use prctl(PR_SET_MDWE), which refuses the same gains.
+MDWE_C = r"""
+#include <errno.h>
+#include <linux/audit.h>
+#include <linux/filter.h>
+#include <linux/seccomp.h>
+#include <stddef.h>
+#include <stdio.h>
+#include <sys/mman.h>
+#include <sys/prctl.h>
+#include <sys/shm.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+#if defined(__x86_64__)
+#define ARCH AUDIT_ARCH_X86_64
+#elif defined(__aarch64__)
+#define ARCH AUDIT_ARCH_AARCH64
+#else
+#error "unsupported architecture"
+#endif
+#define ARG2 (offsetof(struct seccomp_data, args) + 2 * sizeof(__u64))
+#define DENY BPF_STMT(BPF_RET | BPF_K, SECCOMP_RET_ERRNO | (EPERM & SECCOMP_RET_DATA))
+#define ALLOW BPF_STMT(BPF_RET | BPF_K, SECCOMP_RET_ALLOW)
+#define IS(nr, skip) BPF_JUMP(BPF_JMP | BPF_JEQ | BPF_K, nr, 0, skip)
+#define ARG2_HAS(bits) BPF_STMT(BPF_LD | BPF_W | BPF_ABS, ARG2), BPF_STMT(BPF_ALU | BPF_AND | BPF_K, bits), \
+                       BPF_JUMP(BPF_JMP | BPF_JEQ | BPF_K, bits, 0, 1), DENY, ALLOW
+int main(int argc, char **argv) {
+    struct sock_filter f[] = {
+        BPF_STMT(BPF_LD | BPF_W | BPF_ABS, offsetof(struct seccomp_data, arch)),
+        BPF_JUMP(BPF_JMP | BPF_JEQ | BPF_K, ARCH, 1, 0), ALLOW,
+        BPF_STMT(BPF_LD | BPF_W | BPF_ABS, offsetof(struct seccomp_data, nr)),
+        IS(__NR_mmap, 5), ARG2_HAS(PROT_WRITE | PROT_EXEC),
+        BPF_JUMP(BPF_JMP | BPF_JEQ | BPF_K, __NR_mprotect, 1, 0),
+        IS(__NR_pkey_mprotect, 5), ARG2_HAS(PROT_EXEC),
+        IS(__NR_shmat, 5), ARG2_HAS(SHM_EXEC),
+        ALLOW,
+    };
+    struct sock_fprog prog = {sizeof f / sizeof f[0], f};
+    if (argc < 2) return 2;
+    if (prctl(PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) || prctl(PR_SET_SECCOMP, SECCOMP_MODE_FILTER, &prog)) {
+        perror("mdwe: seccomp"); return 2;
+    }
+    execvp(argv[1], argv + 1);
+    perror("mdwe: exec"); return 127;
+}
+"""
+
+# Proves the wrapper really refuses what MemoryDenyWriteExecute refuses (and allows the rest).
+PROBE = textwrap.dedent("""
+    import ctypes, mmap
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.mmap.restype = ctypes.c_void_p
+    libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
+    libc.mprotect.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    FAILED = ctypes.c_void_p(-1).value
+    def mm(prot):
+        return "refused" if libc.mmap(None, 4096, prot, mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS, -1, 0) in (None, FAILED) else "allowed"
+    p = libc.mmap(None, 4096, mmap.PROT_READ | mmap.PROT_WRITE, mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS, -1, 0)
+    print(mm(mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC), mm(mmap.PROT_READ | mmap.PROT_WRITE),
+          "refused" if libc.mprotect(p, 4096, mmap.PROT_READ | mmap.PROT_EXEC) else "allowed",
+          "refused" if libc.mprotect(p, 4096, mmap.PROT_READ) else "allowed")
+""")
+
+
+def _run_workload(tmp_path: Path, prefix: list[str]) -> subprocess.CompletedProcess:
+    script = tmp_path / "workload.py"
+    script.write_text(WORKLOAD)
+    out = tmp_path / "out"
+    out.mkdir()
+    env = dict(os.environ, OMP_NUM_THREADS="2")
+    return subprocess.run([*prefix, sys.executable, str(script), str(out), str(REPO / "tests")],
+                          capture_output=True, text=True, timeout=120, env=env, cwd=REPO)
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None or not sys.platform.startswith("linux"),
+                    reason="needs gcc and Linux seccomp headers to build the MemoryDenyWriteExecute filter")
+def test_workload_survives_memory_deny_write_execute(tmp_path):
+    src = tmp_path / "mdwe.c"
+    src.write_text(MDWE_C)
+    exe = tmp_path / "mdwe"
+    r = subprocess.run(["gcc", "-O2", "-Wall", "-Werror", "-o", str(exe), str(src)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    probe = tmp_path / "probe.py"
+    probe.write_text(PROBE)
+    p = subprocess.run([str(exe), sys.executable, str(probe)], capture_output=True, text=True, timeout=30)
+    assert p.stdout.split() == ["refused", "allowed", "refused", "allowed"], p.stderr
+    w = _run_workload(tmp_path, [str(exe)])
+    assert w.returncode == 0 and "workload ok" in w.stdout, w.stderr[-3000:]
+
+
+def _syscall_groups() -> dict[str, set[str]]:
+    out = subprocess.run([ANALYZE, "syscall-filter"], capture_output=True, text=True, timeout=30).stdout
+    groups: dict[str, set[str]] = {}
+    current = None
+    for line in out.splitlines():
+        if line.startswith("@"):
+            current = line.strip()
+            groups[current] = set()
+        elif current and line.strip() and not line.strip().startswith("#"):
+            groups[current].add(line.strip())
+    return groups
+
+
+def _resolve(groups: dict[str, set[str]], name: str) -> set[str]:
+    res: set[str] = set()
+    for m in groups.get(name, ()):
+        res |= _resolve(groups, m) if m.startswith("@") else {m}
+    return res
+
+
+@needs_analyze
+@pytest.mark.skipif(shutil.which("strace") is None, reason="strace is not installed")
+def test_workload_stays_inside_syscall_filter_and_address_families(tmp_path):
+    trace = tmp_path / "trace.txt"
+    w = _run_workload(tmp_path, ["strace", "-f", "-qq", "-o", str(trace)])
+    if w.returncode != 0 and "ptrace" in w.stderr:
+        pytest.skip(f"strace cannot trace here: {w.stderr.strip().splitlines()[-1]}")
+    assert w.returncode == 0 and "workload ok" in w.stdout, w.stderr[-3000:]
+    groups = _syscall_groups()
+    s = unit_settings(UNITS / "acr.service")
+    allowed = set(_resolve(groups, "@default"))
+    for entry in s["SystemCallFilter"]:
+        names = entry.lstrip("~").split()
+        resolved = set().union(*(_resolve(groups, n) if n.startswith("@") else {n} for n in names))
+        allowed = allowed - resolved if entry.startswith("~") else allowed | resolved
+    used, families = set(), set()
+    for line in trace.read_text().splitlines():
+        m = re.match(r"^\d+\s+([a-z0-9_]+)\((.*)", line)
+        if m:
+            used.add(m.group(1))
+            if m.group(1) == "socket":
+                families.add(m.group(2).split(",")[0])
+    # SQLite (onnxruntime's device-id database under $HOME/.cache) chowns its journal only when
+    # running as root; the unit runs as user acr.
+    explained = {"fchown"} if os.geteuid() == 0 else set()
+    print(f"{len(used)} distinct system calls, socket families {sorted(families)}")
+    assert used - allowed - explained == set()
+    assert families <= set(s["RestrictAddressFamilies"][-1].split())
+    assert "AF_NETLINK" not in families
