@@ -65,6 +65,19 @@ def open_command(path: str | Path) -> str:
     return f"rerun {shlex.quote(str(path))}"
 
 
+def normalize_live_url(url: str) -> str:
+    """'' (off), or a gRPC URL the SDK accepts: rerun://, rerun+http(s)://; plain http(s)://
+    (which daemon/config.py also accepts) gets the rerun+ prefix."""
+    if not url:
+        return ""
+    if url.startswith(("http://", "https://")):
+        url = "rerun+" + url
+    if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        raise ConfigError("recording.live_url", f"'{url}' is not a rerun://, rerun+http:// or "
+                          "rerun+https:// URL (e.g. rerun+http://viewer-host:9876/proxy)")
+    return url
+
+
 def plane_annotation() -> rr.AnnotationContext:
     """Class 0 = no plane (transparent); 1..n = planes, colours spaced by the golden angle."""
     classes = [rr.ClassDescription(info=rr.AnnotationInfo(id=0, label="no plane", color=(0, 0, 0, 0)))]
@@ -84,10 +97,15 @@ def _class_ids(labels: np.ndarray) -> np.ndarray:
 def blueprint(kind: str) -> rrb.Blueprint:
     """Operator layout: the two images with planes and matches, the cameras in 3-D, the
     per-iteration curves and the event log."""
-    second = ("world/cur_cam", "Current") if kind == "inspection" else ("world/aux_cam", "Aux (stage-translated)")
+    if kind == "inspection":
+        second = rrb.Tabs(rrb.Spatial2DView(origin="world/cur_cam", name="Current"),
+                          rrb.Spatial2DView(origin="frames/final", name="Final"),
+                          rrb.Spatial2DView(origin="frames/initial", name="Initial"))
+    else:
+        second = rrb.Spatial2DView(origin="world/aux_cam", name="Aux (stage-translated)")
     top = rrb.Horizontal(
         rrb.Spatial2DView(origin="world/ref_cam", name="Reference"),
-        rrb.Spatial2DView(origin=second[0], name=second[1]),
+        second,
         rrb.Spatial3DView(origin="world", name="Cameras and sparse depth"),
         column_shares=[2, 2, 2],
     )
@@ -133,9 +151,7 @@ class RerunRecorder(InspectionObserver):
             raise ConfigError("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
         if not isinstance(image_max_side, int) or not 16 <= image_max_side <= 16384:
             raise ConfigError("recording.image_max_side", f"{image_max_side!r} is not an integer in 16..16384")
-        if live_url and not live_url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-            raise ConfigError("recording.live_url", f"'{live_url}' is not a rerun://, rerun+http:// or "
-                              "rerun+https:// URL (e.g. rerun+http://viewer-host:9876/proxy)")
+        live_url = normalize_live_url(live_url)
         self.site = validate_site(site)
         self.kind = kind
         self.image_max_side = image_max_side
@@ -158,6 +174,7 @@ class RerunRecorder(InspectionObserver):
         self._closed = False
         self._last_iteration = 0
         self._ref_logged = False
+        self._final_logged = False
         # Two streams with the same recording id rather than one stream with two sinks: an
         # unreachable live viewer makes a tee'd flush wait and fail, and the file must never wait
         # for the network. The file stream is flushed each iteration; the live one never is.
@@ -286,6 +303,7 @@ class RerunRecorder(InspectionObserver):
         self._guard("on_frame", self._frame, role, frame)
 
     def _frame(self, role: str, frame) -> None:
+        self._final_logged = self._final_logged or role == "final"
         self._at(self._last_iteration)
         small, _ = self._scaled(np.asarray(frame.image))
         self._log(f"frames/{role}", rr.Image(small, color_model="BGR" if small.ndim == 3 else "L"))
@@ -358,7 +376,8 @@ class RerunRecorder(InspectionObserver):
             self._depth(ref, ctx.depth)
         if np.isfinite(rec.scale_m):
             self._log("metrics/scale_m", rr.Scalars(float(rec.scale_m)))
-        self._log("metrics/afd_px", rr.Scalars(float(rec.afd_px)))
+        if np.isfinite(rec.afd_px):      # the procedure may compute AFD only when it stops
+            self._log("metrics/afd_px", rr.Scalars(float(rec.afd_px)))
         self._log("metrics/n_matches", rr.Scalars(float(rec.n_matches)))
         if rec.true_error_mm is not None:
             self._log("metrics/error/position_mm", rr.Scalars(float(rec.true_error_mm)))
@@ -366,8 +385,9 @@ class RerunRecorder(InspectionObserver):
         s_text = f"S={rec.scale_m * 1e3:.1f} mm" if np.isfinite(rec.scale_m) else \
             f"S unknown (drawn {NOMINAL_TRANSLATION_M * 1e3:.0f} mm)"
         rot_deg = np.degrees(T_cur_ref.rotation_angle())
+        afd_text = f"AFD {rec.afd_px:.2f} px" if np.isfinite(rec.afd_px) else "AFD not computed"
         self._log("log", rr.TextLog(
-            f"iteration {rec.index}: {rec.n_matches} matches on {rec.planes} planes, AFD {rec.afd_px:.2f} px, "
+            f"iteration {rec.index}: {rec.n_matches} matches on {rec.planes} planes, {afd_text}, "
             f"{s_text}, rotation {rot_deg:.3f} deg, compute {rec.compute_seconds:.2f} s, motion {rec.motion_seconds:.2f} s"
             + (f" - {rec.note}" if rec.note else ""), level="INFO"))
         self.iterations_logged += 1
@@ -380,8 +400,9 @@ class RerunRecorder(InspectionObserver):
     def _result(self, result: InspectionResult) -> None:
         # After the last iteration, so per-iteration entities keep one entry per iteration.
         self._at(max(self._last_iteration + 1, result.iterations))
-        if result.final_image is not None:
-            self._log_camera("final", result.final_image, None, None)
+        if result.final_image is not None and not self._final_logged:
+            small, _ = self._scaled(np.asarray(result.final_image))
+            self._log("frames/final", rr.Image(small, color_model="BGR" if small.ndim == 3 else "L"))
         level = {Outcome.CONVERGED: "INFO", Outcome.NOT_CONVERGED: "WARN", Outcome.ABORTED: "WARN",
                  Outcome.DIVERGED: "ERROR", Outcome.FAILED: "ERROR"}[result.outcome]
         err = "" if result.final_error_mm is None else \

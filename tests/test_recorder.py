@@ -49,7 +49,7 @@ def column(path: Path, entity: str, name: str) -> list:
 
 
 def run_inspection(observer, n_iter: int = len(AFD), scale_known: bool = True,
-                   outcome: Outcome = Outcome.CONVERGED) -> tuple[InspectionResult, object]:
+                   outcome: Outcome = Outcome.CONVERGED, afd: list[float] = AFD) -> tuple[InspectionResult, object]:
     ref = make_reference(with_depth=True)
     rng = np.random.default_rng(5)
     records = []
@@ -59,7 +59,7 @@ def run_inspection(observer, n_iter: int = len(AFD), scale_known: bool = True,
         R = rotvec_to_R(np.array([0.0, 0.02, 0.0]) / (i + 1))
         t = np.array([1.0, 0.0, 0.1]) / np.linalg.norm([1.0, 0.0, 0.1])
         rec = IterationRecord(i, R, t, 0.05 / (i + 1) if scale_known else float("nan"), 40 - i, 2,
-                              Pose(R, t * 0.05) if i < n_iter - 1 else None, {"x": 0.1 * i}, AFD[i % len(AFD)],
+                              Pose(R, t * 0.05) if i < n_iter - 1 else None, {"x": 0.1 * i}, afd[i % len(afd)],
                               0.3, 1.0, true_error_mm=10.0 / (i + 1), true_error_deg=0.5 / (i + 1))
         records.append(rec)
         cur = make_features(rng, 30, 128, 96)
@@ -67,7 +67,7 @@ def run_inspection(observer, n_iter: int = len(AFD), scale_known: bool = True,
         view = View(ref.image, cur, planes=ref.planes)
         observer.on_frame("iteration", Frame(ref.image, float(i), i + 2))
         observer.on_iteration(IterationContext(rec, ref, view, est, ref.depth))
-    result = InspectionResult("north-wall", "i2acr", outcome, "AFD below 1 px", n_iter, AFD[n_iter - 1],
+    result = InspectionResult("north-wall", "i2acr", outcome, "AFD below 1 px", n_iter, afd[n_iter - 1],
                               tuple(records), {"x": 0.3}, ref.image, 12.0, 1.2, 13.0, time.time(), 0.4, 0.01)
     observer.on_result(result)
     return result, ref
@@ -147,9 +147,31 @@ def test_unknown_scale_and_failed_outcome(tmp_path):
     assert any("S unknown (drawn 100 mm)" in t for t in texts)
 
 
+def test_afd_only_when_computed_and_final_frame_once(tmp_path):
+    """The procedure computes AFD only at the stop (afd_every_iteration off): no NaN points."""
+    rec = RerunRecorder(tmp_path, "north-wall", now=NOW)
+    run_inspection(rec, n_iter=3, afd=[float("nan"), float("nan"), 0.5])
+    verify(rec.path)
+    assert column(rec.path, "/metrics/afd_px", "iteration") == [2]
+    assert column(rec.path, "/metrics/n_matches", "iteration") == [0, 1, 2]
+    assert len(column(rec.path, "/frames/final", "iteration")) == 1
+    texts = [t for b in column(rec.path, "/log", "TextLog:text") for t in b]
+    assert sum("AFD not computed" in t for t in texts) == 2
+
+
+def test_live_url_forms(tmp_path):
+    from daemon.recorder import normalize_live_url
+
+    assert normalize_live_url("") == ""
+    assert normalize_live_url("http://10.0.0.5:9876/proxy") == "rerun+http://10.0.0.5:9876/proxy"
+    assert normalize_live_url("rerun+https://viewer/proxy") == "rerun+https://viewer/proxy"
+    with pytest.raises(ConfigError, match="recording.live_url"):
+        normalize_live_url("ftp://viewer")
+
+
 def test_bad_configuration_refused(tmp_path):
     with pytest.raises(ConfigError, match="recording.live_url"):
-        RerunRecorder(tmp_path, "north-wall", live_url="http://viewer:9876")
+        RerunRecorder(tmp_path, "north-wall", live_url="grpc://viewer:9876")
     with pytest.raises(ConfigError, match="recording.image_max_side"):
         RerunRecorder(tmp_path, "north-wall", image_max_side=4)
     with pytest.raises(StoreError, match="invalid site name"):
