@@ -82,11 +82,11 @@ def main() -> int:
         print(f"idle CPU: {out['idle_cpu_fraction'] * 100:.3f} % of a core over {idle_s:g} s "
               f"(target < {IDLE_CPU_TARGET * 100:g} %)", flush=True)
 
-        client.request("sim_lighting", epoch=0)
+        client.request("sim_lighting", epoch="reference")
         ref = wait_job(client, client.request("reference_capture", site="demo")["job_id"])
         if ref["status"] != "done":
             raise RuntimeError(f"reference capture failed: {ref}")
-        client.request("sim_lighting", epoch=1)
+        client.request("sim_lighting", epoch="inspection")
         rss, per_iter, iters, outcomes, walls = [], [], 0, [], []
         for i in range(n):
             client.request("sim_disturb", seed=i + 1)

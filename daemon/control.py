@@ -53,7 +53,7 @@ REQUESTS: Final[dict[str, dict[str, FieldSpec]]] = {
     "history": {"site": FieldSpec(str), "limit": FieldSpec(int, False)},
     "clear_fault": {},
     "job": {"job_id": FieldSpec(int)},
-    "sim_lighting": {"epoch": FieldSpec(int)},
+    "sim_lighting": {"epoch": FieldSpec(str)},
     "sim_disturb": {"seed": FieldSpec(int)},
 }
 

@@ -7,10 +7,13 @@ daemon's own logic may pass a ``Procedures`` built on an in-test rig.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
 
 from drivers.rig import Rig
 
@@ -19,13 +22,48 @@ from .observer import InspectionObserver
 from .records import InspectionResult, ReferenceData
 
 
-@runtime_checkable
 class TwinControls(Protocol):
     """Controls only a simulated rig has (refused on hardware by the daemon)."""
 
-    def set_lighting_epoch(self, epoch: int) -> None: ...
+    def set_lighting_epoch(self, epoch: str) -> None: ...
 
-    def disturb(self, seed: int) -> Any: ...
+    def disturb(self, seed: int) -> dict: ...
+
+
+@runtime_checkable
+class _TwinLike(Protocol):
+    """What drivers/sim/twin_rig.py's TwinRig (and the emulated rig around it) offer."""
+
+    scene: Any
+
+    def set_epoch(self, epoch: str) -> None: ...
+
+    def disturb(self, seed: int, *, translation_m: float, rotation_rad: float) -> Any: ...
+
+
+# A disturbance when the scene declares none: a few centimetres and degrees, like a rig nudged
+# between monthly visits (the twin's CI scene uses 40 mm / 3 deg).
+DEFAULT_DISTURB_TRANSLATION_M = 0.03
+DEFAULT_DISTURB_ROTATION_RAD = math.radians(2.0)
+
+
+class TwinAdapter:
+    """TwinControls over a twin-like rig: lighting epochs by name, seeded disturbances of the
+    scene's declared size. ``disturb`` returns the motion applied (ee frame), mm and degrees."""
+
+    def __init__(self, rig: _TwinLike) -> None:
+        self.rig = rig
+
+    def set_lighting_epoch(self, epoch: str) -> None:
+        self.rig.set_epoch(epoch)
+
+    def disturb(self, seed: int) -> dict:
+        p = getattr(getattr(self.rig.scene, "poses", None), "perturbation", None)
+        t_m = p.translation_m if p is not None else DEFAULT_DISTURB_TRANSLATION_M
+        r_rad = p.rotation_rad if p is not None else DEFAULT_DISTURB_ROTATION_RAD
+        M = self.rig.disturb(seed, translation_m=t_m, rotation_rad=r_rad)
+        return {"seed": seed, "translation_mm": float(np.linalg.norm(M.t)) * 1e3,
+                "rotation_deg": math.degrees(M.rotation_angle())}
 
 
 @dataclass(frozen=True)
@@ -61,7 +99,7 @@ def _build_rig(config: DaemonConfig) -> Rig:
 
 
 def _twin_controls(rig: Rig | None) -> TwinControls | None:
-    return rig if isinstance(rig, TwinControls) else None
+    return TwinAdapter(rig) if isinstance(rig, _TwinLike) else None
 
 
 def _capture_reference(rig: Rig, site: str, config: DaemonConfig, observer: InspectionObserver) -> ReferenceData:

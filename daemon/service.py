@@ -511,7 +511,10 @@ class Daemon:
         if self.machine.state is not S.IDLE:
             raise BusyError(f"'{req.cmd}' only when idle (state {self.machine.state.value})")
         if req.cmd == "sim_lighting":
-            twin.set_lighting_epoch(req.fields["epoch"])
+            try:
+                twin.set_lighting_epoch(req.fields["epoch"])
+            except Exception as exc:     # the twin's own error names the known epochs
+                raise RequestError(f"sim_lighting: {exc}") from None
             return {"lighting_epoch": req.fields["epoch"]}
         report = twin.disturb(req.fields["seed"])
         return {"disturbed": jsonable(report)}

@@ -19,7 +19,7 @@ from daemon.control import MAX_REQUEST_BYTES, ControlClient, ControlServer, Repl
 from daemon.errors import RequestError
 from daemon.observer import IterationContext
 from daemon.persist import Activity, PersistedState
-from daemon.procedures import Procedures
+from daemon.procedures import DEFAULT_DISTURB_TRANSLATION_M, Procedures, _twin_controls
 from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
 from daemon.service import Daemon
 from daemon.store import ReferenceStore
@@ -53,7 +53,8 @@ BAD = [
     (b'{"cmd": "launch"}\n', "unknown command 'launch'"),
     (b'{"cmd": "inspect"}\n', "missing field 'site'"),
     (b'{"cmd": "inspect", "site": 3}\n', "must be str, got int"),
-    (b'{"cmd": "sim_lighting", "epoch": true}\n', "must be int, got bool"),
+    (b'{"cmd": "sim_lighting", "epoch": 1}\n', "must be str, got int"),
+    (b'{"cmd": "job", "job_id": true}\n', "must be int, got bool"),
     (b'{"cmd": "inspect", "site": "demo", "force": 1}\n', "unknown field 'force'"),
     (b'{"cmd": "inspect", "site": ""}\n', "1-64 characters"),
     (b"\xff\xfe\n", "not valid JSON"),
@@ -151,10 +152,11 @@ class PointRig(Rig):
         self.pos = {"x": 0.0, "y": 0.0}
         self.stops = 0
         self.fail_with: Exception | None = None
-        self.epoch = 0
+        self.epoch = "reference"
+        self.scene = None            # twin-like: TwinAdapter falls back to its default disturbance
 
     def capture(self, timeout=10.0):
-        return Frame(np.full((48, 64), 100 + self.epoch, np.uint8), time.time(), 0)
+        return Frame(np.full((48, 64), 100 + len(self.epoch), np.uint8), time.time(), 0)
 
     def move_relative(self, T_ee_new, timeout=60.0):
         if self.fail_with is not None:
@@ -180,13 +182,17 @@ class PointRig(Rig):
     def _shutdown(self):
         pass
 
-    # twin-only controls (TwinControls protocol)
-    def set_lighting_epoch(self, epoch):
+    # twin-only controls, as drivers/sim/twin_rig.py names them
+    def set_epoch(self, epoch):
+        if epoch not in ("reference", "inspection"):
+            raise ValueError(f"unknown epoch {epoch!r}")
         self.epoch = epoch
 
-    def disturb(self, seed):
-        self.pos = {"x": 0.01 * seed, "y": -0.01 * seed}
-        return dict(self.pos)
+    def disturb(self, seed, *, translation_m, rotation_rad):
+        from estimation.geometry import Pose
+
+        self.pos = {"x": translation_m, "y": 0.0}
+        return Pose(np.eye(3), np.array([translation_m, 0.0, 0.0]))
 
 
 class Gate:
@@ -232,7 +238,7 @@ def _procedures(rig: PointRig, gate: Gate) -> Procedures:
 
     return Procedures(open_store=ReferenceStore, build_rig=lambda cfg: rig, make_recorder=lambda c, s, k: None,
                       capture_reference=capture_reference, run_inspection=run_inspection,
-                      twin_controls=lambda r: r)
+                      twin_controls=_twin_controls)
 
 
 @pytest.fixture
@@ -294,7 +300,7 @@ def test_reference_inspect_and_busy_refusal(daemon_env):
         client.request("inspect", site="wall")
     assert e.value.kind == "busy"
     with pytest.raises(ReplyError, match="refused"):
-        client.request("sim_lighting", epoch=2)
+        client.request("sim_lighting", epoch="inspection")
     assert client.request("sites")["sites"][0]["references"] == 1   # read-only served while busy
     gate.proceed.set()
     job = _wait(client, job_id)
@@ -379,7 +385,12 @@ def test_cli_commands_against_the_daemon(daemon_env, capsys):
     assert out.startswith("state: idle") and "last job 2: inspect wall done" in out
     assert main(["history", "wall", "--socket", sock]) == 0
     assert "converged" in capsys.readouterr().out
-    assert main(["twin", "lighting", "3", "--socket", sock]) == 0 and rig.epoch == 3
+    assert main(["twin", "lighting", "inspection", "--socket", sock]) == 0 and rig.epoch == "inspection"
+    assert main(["twin", "disturb", "4", "--json", "--socket", sock]) == 0
+    assert json.loads(capsys.readouterr().out.split("\n", 1)[1])["disturbed"]["translation_mm"] == \
+        pytest.approx(DEFAULT_DISTURB_TRANSLATION_M * 1e3)
+    assert main(["twin", "lighting", "dusk", "--socket", sock]) == 2
+    assert "unknown epoch 'dusk'" in capsys.readouterr().err
     assert main(["clear-fault", "--socket", sock]) == 2              # not in fault: one line, exit 2
     err = capsys.readouterr().err
     assert err.startswith("acr: error: not in fault") and err.count("\n") == 1

@@ -30,7 +30,8 @@ if not RERUN.exists():
 SITE = "demo"
 # The twin's small CI scene keeps a whole inspection to seconds (drivers/sim/scenes/ci_small.toml).
 E2E_RIG = 'type = "emulated"\nscene = "ci_small"\n'
-AFD_CONVERGED_PX = 2.0      # the paper's real-site AFD is 1-2 px; the twin should do at least as well
+AFD_CONVERGED_PX = 1.0      # the paper's real-site AFD is 1-2 px; the noise-light CI twin reaches ~0.2 px
+FINAL_ERROR_MM = 5.0        # the start is 40 mm off (the CI scene's perturbation): at least 8x closer
 
 
 def write_config(tmp_path: Path) -> Path:
@@ -78,7 +79,7 @@ def wait_job(client, job_id, timeout=180.0, until=None):
 
 
 def capture_reference(client) -> dict:
-    client.request("sim_lighting", epoch=0)
+    client.request("sim_lighting", epoch="reference")
     job = wait_job(client, client.request("reference_capture", site=SITE, note="e2e")["job_id"])
     assert job["status"] == "done", job
     return job
@@ -122,7 +123,7 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
     assert ref.meta["reference_id"] == ref_job["reference_id"] and len(ref.features) >= 100
     assert ref.depth is not None and ref.depth.depth.size > 0
 
-    client.request("sim_lighting", epoch=1)
+    client.request("sim_lighting", epoch="inspection")
     client.request("sim_disturb", seed=1)
     out = subprocess.run([sys.executable, "-m", "daemon.cli", "inspect", SITE, "--wait", "--json",
                           "--socket", str(daemon.socket)], capture_output=True, text=True, timeout=300)
@@ -131,7 +132,7 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
     assert res["converged"] is True and res["outcome"] == "converged"
     assert 1 <= res["iterations"] <= 8
     assert res["afd_px"] < AFD_CONVERGED_PX
-    assert res["final_error_mm"] < 2.0
+    assert res["final_error_mm"] < FINAL_ERROR_MM
     assert set(res["final_axis_positions"]) and all(isinstance(v, float) for v in res["final_axis_positions"].values())
     rec = Path(res["recording"])
     assert rec.parent == tmp_path / "logs" and rec.exists()
@@ -161,7 +162,7 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
 def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     client = daemon.start()
     capture_reference(client)
-    client.request("sim_lighting", epoch=1)
+    client.request("sim_lighting", epoch="inspection")
     client.request("sim_disturb", seed=2)
     job_id = client.request("inspect", site=SITE)["job_id"]
     wait_job(client, job_id, until=lambda j: (j.get("progress") or {}).get("iteration", 0) >= 1)

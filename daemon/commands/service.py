@@ -31,8 +31,8 @@ POLL_S: Final = 0.3
 DEMO_SITE: Final = "demo"
 DEMO_START_TIMEOUT_S: Final = 120.0
 DEMO_STOP_TIMEOUT_S: Final = 30.0
-DEMO_REFERENCE_EPOCH: Final = 0
-DEMO_INSPECTION_EPOCH: Final = 1
+DEMO_REFERENCE_EPOCH: Final = "reference"      # the twin's lighting epochs (drivers/sim/scene.py EPOCHS)
+DEMO_INSPECTION_EPOCH: Final = "inspection"
 DEMO_DISTURB_SEED: Final = 1
 
 
@@ -226,7 +226,8 @@ def cmd_twin(args: argparse.Namespace) -> int:
         _emit(args, r, f"lighting epoch {args.epoch}")
     else:
         r = client.request("sim_disturb", seed=args.seed)
-        _emit(args, r, f"stage disturbed (seed {args.seed}): {r['disturbed']}")
+        d = r["disturbed"]
+        _emit(args, r, f"stage disturbed (seed {args.seed}): {d['translation_mm']:.1f} mm, {d['rotation_deg']:.2f} deg")
     return 0
 
 
@@ -301,14 +302,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     try:
         wait_ready(proc, client, log_path, DEMO_START_TIMEOUT_S)
         client.request("sim_lighting", epoch=DEMO_REFERENCE_EPOCH)
-        say(f"capturing the reference of site '{DEMO_SITE}' under lighting epoch {DEMO_REFERENCE_EPOCH} ...")
+        say(f"capturing the reference of site '{DEMO_SITE}' under the {DEMO_REFERENCE_EPOCH} lighting ...")
         job = wait_job(client, client.request("reference_capture", site=DEMO_SITE, note="acr demo")["job_id"])
         if job["status"] == "failed":
             raise DaemonError(f"reference capture failed: {_job_failed(job)}")
         say(f"  reference {job['reference_id']} stored ({job.get('features')} features)")
         client.request("sim_lighting", epoch=DEMO_INSPECTION_EPOCH)
-        disturbed = client.request("sim_disturb", seed=DEMO_DISTURB_SEED)["disturbed"]
-        say(f"lighting switched to epoch {DEMO_INSPECTION_EPOCH}; stage disturbed: {disturbed}")
+        d = client.request("sim_disturb", seed=DEMO_DISTURB_SEED)["disturbed"]
+        say(f"lighting switched to the {DEMO_INSPECTION_EPOCH} epoch; stage disturbed by "
+            f"{d['translation_mm']:.1f} mm and {d['rotation_deg']:.2f} deg (seed {DEMO_DISTURB_SEED})")
         say(f"inspecting site '{DEMO_SITE}' ...")
         job = wait_job(client, client.request("inspect", site=DEMO_SITE)["job_id"])
         res = _result_json(job)
@@ -365,7 +367,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     twin = sub.add_parser("twin", help="controls of the simulated rig (refused on hardware)")
     twin_sub = twin.add_subparsers(dest="twin_command", metavar="ACTION", required=True)
     p = _common(twin_sub.add_parser("lighting", help="switch the twin's lighting epoch"))
-    p.add_argument("epoch", type=int)
+    p.add_argument("epoch", help="the twin's lighting epoch: reference or inspection")
     p.set_defaults(func=cmd_twin)
     p = _common(twin_sub.add_parser("disturb", help="move the twin's stage by a seeded random offset"))
     p.add_argument("seed", type=int)
