@@ -305,9 +305,11 @@ def _recording(data: Any, src: str) -> RecordingSection:
     )
     t.done()
     # the same rule as daemon/recorder.py, checked here so a bad URL fails at start, not at the first job
-    if section.live_url and not section.live_url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-        raise ConfigError("recording.live_url", f"'{section.live_url}' is not a rerun://, rerun+http:// or "
-                          "rerun+https:// URL", source=src)
+    # (daemon/recorder.py normalize_live_url adds rerun+ to plain http(s))
+    if section.live_url and not section.live_url.startswith(("rerun://", "rerun+http://", "rerun+https://",
+                                                             "http://", "https://")):
+        raise ConfigError("recording.live_url", f"'{section.live_url}' is not a rerun://, rerun+http(s):// or "
+                          "http(s):// URL", source=src)
     return section
 
 
