@@ -167,8 +167,8 @@ def test_off_bus_is_a_lost_heartbeat(rig):
     emu.inject_off_bus()
     with pytest.raises(CommunicationError, match="heartbeat lost") as exc:
         axis.wait_in_position(5.0)
-    # heartbeat 50 ms x 3 misses
-    assert time.monotonic() - t0 < 0.3
+    # heartbeat 50 ms x 3 misses, or an SDO probe (0.2 s timeout) under way when it is missed
+    assert time.monotonic() - t0 < 0.5
     assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
     _assert_stopped(plant)
 
@@ -184,6 +184,21 @@ def test_late_answers_time_out(rig):
     emu.clear_injections()
     time.sleep(emu.config.late_delay_s)                      # the late answer arrives and is dropped
     assert axis.position() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_late_sdo_noticed_during_a_move(rig):
+    """PDOs still flow, SDO answers are late: the probe during the wait reports it and halts."""
+    emu, axis, plant = rig
+    axis.move_to(0.15)
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    emu.inject_late()
+    with pytest.raises(CommunicationError, match="No SDO response") as exc:
+        axis.wait_in_position(5.0)
+    assert time.monotonic() - t0 < 0.25 + 0.2 + 0.05            # probe period + SDO timeout
+    assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
+    _assert_stopped(plant)
+    assert plant.position() < 0.1
 
 
 def test_garbage_pdo_stops_the_axis(rig):

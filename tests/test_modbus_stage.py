@@ -138,7 +138,7 @@ def test_silent_controller_is_a_communication_error(rig):
     time.sleep(0.2)
     t0 = time.monotonic()
     emu.inject_silent()
-    with pytest.raises(CommunicationError, match="no valid answer to read status") as exc:
+    with pytest.raises(CommunicationError, match="no answer to read status within 0.2 s") as exc:
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert "axis pan" in str(exc.value) and "Modbus" in str(exc.value)
@@ -171,7 +171,7 @@ def test_garbage_answers_are_communication_errors(rig):
     time.sleep(0.2)
     t0 = time.monotonic()
     emu.inject_garbage()
-    with pytest.raises(CommunicationError, match="read status"):
+    with pytest.raises(CommunicationError, match="answer to read status"):
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
     # the stop request got through (requests are not corrupted, only answers)

@@ -14,6 +14,7 @@ The SDO client is used from the caller's thread only (it is not thread-safe).
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -42,7 +43,10 @@ STATE_TIMEOUT_S = 0.5
 FIRST_PDO_TIMEOUT_S = 1.0
 #: canopen's notifier blocks this long in recv(); it bounds shutdown(), 1 s by default.
 NOTIFIER_CYCLE_S = 0.25
-TPDO1_BYTES = 6                      # statusword u16 + position actual i32
+TPDO1_BYTES = 6
+#: While waiting for motion, one SDO read per this period: a late SDO server is then seen within
+#: SDO_PROBE_S + sdo_timeout_s (0.55 s by default; brief: faults reported within 1 s).
+SDO_PROBE_S = 0.25                      # statusword u16 + position actual i32
 MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
 
 
@@ -138,6 +142,10 @@ class CiA402Axis(Axis):
         except SdoAbortedError as exc:
             raise self._fault(f"SDO {what} refused", code=exc.code, text=str(exc)) from exc
         except SdoCommunicationError as exc:
+            with self._cond:
+                stored = self._error
+            if stored is not None:          # e.g. the heartbeat was lost meanwhile: the cause
+                raise stored from exc
             raise self._comm(f"SDO {what}: {exc} (timeout {self.settings.sdo_timeout_s:g} s)") from exc
         except can.CanError as exc:
             raise self._comm(f"CAN bus error during SDO {what}: {exc}") from exc
@@ -309,11 +317,19 @@ class CiA402Axis(Axis):
             raise self._fault("drive in fault state", code=code, text=cia.error_text(code))
 
     def _wait(self, predicate: Callable[[], bool], timeout: float, what: str,
-              on_timeout: Callable[[str], DriverError] | None = None) -> None:
-        """Block on TPDO/EMCY/heartbeat notifications until ``predicate`` (called locked) holds."""
+              on_timeout: Callable[[str], DriverError] | None = None, probe: bool = False) -> None:
+        """Block on TPDO/EMCY/heartbeat notifications until ``predicate`` (called locked) holds.
+
+        ``probe``: also read the statusword over SDO every SDO_PROBE_S, so a drive whose SDO
+        server answers late (while its PDOs still flow) is noticed during a long wait too.
+        """
         deadline = time.monotonic() + timeout
+        next_probe = time.monotonic() + SDO_PROBE_S if probe else math.inf
         while True:
             self._raise_pending()
+            if time.monotonic() >= next_probe:
+                self._read(cia.STATUSWORD)
+                next_probe = time.monotonic() + SDO_PROBE_S
             with self._cond:
                 if self._error is None and not (self._sw is not None and self._sw & cia.SW_FAULT):
                     if predicate():
@@ -322,7 +338,7 @@ class CiA402Axis(Axis):
                     if remaining <= 0:
                         make = on_timeout or self._comm
                         raise make(f"timed out after {timeout:g} s waiting for {what}")
-                    self._cond.wait(remaining)
+                    self._cond.wait(min(remaining, max(0.0, next_probe - time.monotonic())))
 
     def _state_locked(self) -> cia.DriveState | None:
         return None if self._sw is None else cia.decode_state(self._sw)
@@ -343,7 +359,7 @@ class CiA402Axis(Axis):
         self._wait(lambda: self._state_locked() is state, STATE_TIMEOUT_S, f"state '{state.value}'")
 
     def _write_cw_and_wait(self, bits: int, timeout: float, what: str,
-                           on_timeout: Callable[[str], DriverError] | None = None) -> None:
+                           on_timeout: Callable[[str], DriverError] | None = None, probe: bool = False) -> None:
         """Write ``self._cw`` over SDO, then wait until the statusword has all ``bits``.
 
         Ordering, not luck: the drive answers the SDO read after it processed the write, and
@@ -357,7 +373,7 @@ class CiA402Axis(Axis):
         if sw & bits == bits and not sw & cia.SW_FAULT:
             return
         self._wait(lambda: self._tpdo_seq > seq and self._sw is not None and self._sw & bits == bits,
-                   timeout, what, on_timeout=on_timeout)
+                   timeout, what, on_timeout=on_timeout, probe=probe)
 
     def _set_mode(self, mode: cia.OpMode) -> None:
         self._write(cia.MODES_OF_OPERATION, int(mode))
@@ -411,7 +427,7 @@ class CiA402Axis(Axis):
             self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_NEW_SET_POINT    # bit 4: start homing
             try:
                 self._write_cw_and_wait(cia.SW_HOMING_ATTAINED | cia.SW_TARGET_REACHED, timeout,
-                                        "homing attained", on_timeout=self._timeout)
+                                        "homing attained", on_timeout=self._timeout, probe=True)
             except DriverError:
                 self._halt_quietly()
                 raise
@@ -451,7 +467,7 @@ class CiA402Axis(Axis):
             self._wait(lambda: self._tpdo_seq >= seq and self._sw is not None
                        and bool(self._sw & cia.SW_TARGET_REACHED) and not self._sw & cia.SW_SET_POINT_ACK,
                        timeout, f"target {self._move_target:.6g} (target reached, statusword bit 10)",
-                       on_timeout=self._timeout)
+                       on_timeout=self._timeout, probe=True)
         except DriverError:
             self._halt_quietly()
             raise

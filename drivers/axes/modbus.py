@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
-from pymodbus.exceptions import ModbusException
+from pymodbus.exceptions import ModbusException, ModbusIOException
 from pymodbus.pdu import ExceptionResponse
 
 from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
@@ -130,8 +130,13 @@ class ModbusAxis(Axis):
         with self._lock:
             try:
                 reply = fn(self._client)
+            except ModbusIOException as exc:
+                if "No response" in str(exc):
+                    raise self._comm(f"no answer to {what} within {self.settings.timeout_s:g} s "
+                                     f"({self.settings.retries} retries)") from exc
+                raise self._comm(f"invalid answer to {what}: {exc}") from exc
             except ModbusException as exc:
-                raise self._comm(f"no valid answer to {what}: {exc}") from exc
+                raise self._comm(f"{what} failed: {exc}") from exc
         if reply is None:
             raise self._comm(f"no answer to {what}")
         if reply.isError():

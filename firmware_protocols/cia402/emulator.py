@@ -60,7 +60,8 @@ class CiA402EmulatorConfig:
     increments_per_unit: float
     revision: int = cia.encode_revision(cia.PROTOCOL_MAJOR, cia.PROTOCOL_MINOR)
     switch_position: float | None = None   # SI plant position of the negative limit switch
-    motion_update_s: float = 0.02          # TPDO period while moving (50 Hz)
+    motion_update_s: float = 0.05          # TPDO period while moving (20 Hz: position display only;
+                                           # arrival and faults are sent at once, on change)
     late_delay_s: float = 1.0              # how late a LATE answer comes
     interface: str = "virtual"
 
@@ -262,7 +263,7 @@ class CiA402Emulator:
         return self._stalled and not self._demand.in_position()
 
     # -- SDO callbacks (notifier thread) ----------------------------------------------------------
-    def _on_sdo_read(self, index: int, subindex: int, od: object) -> int | None:  # noqa: A002
+    def _on_sdo_read(self, index: int, subindex: int, od: object) -> int | None:
         with self._cond:
             if index == cia.STATUSWORD:
                 return self._statusword_locked()
@@ -282,7 +283,7 @@ class CiA402Emulator:
                 return cia.ERROR_REGISTER_GENERIC if self._error_code else 0
         return None
 
-    def _on_sdo_write(self, index: int, subindex: int, od: object, data: bytes) -> None:  # noqa: A002
+    def _on_sdo_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
         if self.injection is Injection.OFF_BUS:
             return
         value = od.decode_raw(data)  # type: ignore[attr-defined]

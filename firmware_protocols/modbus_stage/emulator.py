@@ -318,16 +318,15 @@ class ModbusStageEmulator:
     # -- pymodbus hooks (event-loop thread) ---------------------------------------------------------
     async def _action(self, function_code: int, start_address: int, address: int, count: int,
                       current_registers: list[int], set_values: list[int] | list[bool] | None) -> ExcCodes | None:
-        if self.logic.injection is Injection.LATE:
-            await asyncio.sleep(self.logic.config.late_delay_s)
+        result = None
         if set_values is not None:
             result = self.logic.write(address, [int(v) for v in set_values])
-            if result is not None:
-                return result
-        snap = self.logic.snapshot()
         # pymodbus stores written words after this hook; every read starts from a fresh snapshot
-        current_registers[start_address:start_address + R.BLOCK_SIZE] = snap
-        return None
+        current_registers[start_address:start_address + R.BLOCK_SIZE] = self.logic.snapshot()
+        if self.logic.injection is Injection.LATE:
+            # the request took effect at once (a STOP still stops); only the answer is late
+            await asyncio.sleep(self.logic.config.late_delay_s)
+        return result
 
     def _trace_packet(self, sending: bool, data: bytes) -> bytes:
         if not sending:
