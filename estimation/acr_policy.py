@@ -17,7 +17,7 @@ import numpy as np
 from .errors import DegenerateGeometryError, InputError, TooFewFeaturesError
 from .geometry import Pose, R_to_rotvec, rotvec_to_R
 from .scale import (
-    ScaleEstimate, iteration_scale, scale_from_reference_depth, solve_depth_scale, sparse_depth,
+    ScaleEstimate, iteration_scale, metric_pose_from_reference_depth, scale_from_reference_depth, solve_depth_scale, sparse_depth,
     translation_direction_pure,
 )
 
@@ -170,13 +170,16 @@ class ACRPolicy(abc.ABC):
 class I2ACRConfig:
     """``scale_route``: "eq15" (paper, robust median; "fixed-depth" only when the homogeneous
     system is degenerate), "fixed-depth" always, or "auto" (default: Eq. 15, switching to
-    fixed-depth when Eq. 15 says the step is below AUTO_SWITCH_M)."""
+    fixed-depth when Eq. 15 says the step is below AUTO_SWITCH_M). ``metric_refine``: below
+    AUTO_SWITCH_M (or when the estimator reports a pure rotation) refine the whole metric pose
+    by reprojecting the reference depth (scale.metric_pose_from_reference_depth)."""
 
     stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
     stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD
     max_iterations: int = I2ACR_MAX_ITERATIONS
     scale_route: str = "auto"
     init_translation_m: tuple[float, float, float] = (0.0, 0.04, 0.0)
+    metric_refine: bool = True
 
     def __post_init__(self) -> None:
         if self.scale_route not in ("eq15", "fixed-depth", "auto"):
@@ -232,8 +235,14 @@ class I2ACRPolicy(ACRPolicy):
         S = est.S
         if S < 0:       # the depths say the direction is reversed: S t_dir stays right
             route += ", direction reversed by depth"
-        theta = float(np.linalg.norm(R_to_rotvec(obs.R_cur_ref)))
+        R = np.asarray(obs.R_cur_ref, dtype=np.float64)
         t_m = S * np.asarray(obs.t_dir_cur_ref, dtype=np.float64)
+        if self.config.metric_refine and abs(S) < AUTO_SWITCH_M:
+            R, t_m, n = metric_pose_from_reference_depth(obs.pts_ref, obs.pts_cur, obs.K,
+                                                         self.depth.lookup(obs.ref_idx), R, t_m)
+            S = float(np.linalg.norm(t_m))
+            route += f" + metric refine ({n} pts)"
+        theta = float(np.linalg.norm(R_to_rotvec(R)))
         note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
         if abs(S) < self.config.stop_translation_m and theta < self.config.stop_rotation_rad:
             return Decision(None, S, True, Verdict.CONVERGED, "estimated motion below the stop thresholds; " + note)
@@ -250,7 +259,7 @@ class I2ACRPolicy(ACRPolicy):
         self._best_err = min(self._best_err, err)
         if obs.index >= self.config.max_iterations:
             return Decision(None, S, True, Verdict.NOT_CONVERGED, "iteration cap reached; " + note)
-        A = Pose(obs.R_cur_ref, t_m)
+        A = Pose(R, t_m)
         return Decision(self.camera_to_hand(A), S, False, "", note, A)
 
 

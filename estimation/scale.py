@@ -380,3 +380,42 @@ def translation_direction_pure(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarr
     if ratios.s < 0:
         t = -t
     return t, best
+
+
+# Reprojection threshold of the metric-pose refinement (pixels), and its rounds (our choice).
+PNP_INLIER_PX = 2.0
+PNP_ROUNDS = 3
+
+
+def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_ref: np.ndarray,
+                                     R_cur_ref: np.ndarray, t_cur_ref_m: np.ndarray,
+                                     inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int]:
+    """Metric T_cur_ref by Levenberg-Marquardt on the reprojection error of the reference points
+    X_ref = K^-1 q_ref D_ref into the current image, started at (R_cur_ref, t_cur_ref_m) (our
+    addition, NOTES.md "PnP on the reference's metric geometry"). Near convergence the parallax is
+    proportional to the remaining translation, so depth errors barely matter and no translation
+    direction has to be chosen (a homography near a pure rotation gives none).
+    Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
+    import cv2
+
+    a, b = _check_pairs(pts_ref, pts_cur)
+    D_ref = np.asarray(D_ref, dtype=np.float64).reshape(-1)
+    if D_ref.shape != (len(a),):
+        raise InputError(f"scale: D_ref has {D_ref.size} values for {len(a)} correspondences")
+    ok = _plausible(D_ref)
+    if int(ok.sum()) < 6:
+        raise TooFewFeaturesError(f"scale: {int(ok.sum())} points with reference depth for a metric pose, need 6")
+    X = _rays(a[ok], K) * D_ref[ok][:, None]
+    q = b[ok]
+    K = np.asarray(K, dtype=np.float64)
+    rvec = cv2.Rodrigues(np.asarray(R_cur_ref, dtype=np.float64))[0]
+    tvec = np.asarray(t_cur_ref_m, dtype=np.float64).reshape(3, 1).copy()
+    keep = np.ones(len(X), dtype=bool)
+    for _ in range(PNP_ROUNDS):
+        if int(keep.sum()) < 6:
+            raise TooFewFeaturesError(f"scale: {int(keep.sum())} points reproject within {inlier_px} px")
+        rvec, tvec = cv2.solvePnPRefineLM(X[keep], q[keep], K, None, rvec, tvec)
+        proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
+        keep = np.linalg.norm(proj.reshape(-1, 2) - q, axis=1) <= inlier_px
+    R = cv2.Rodrigues(rvec)[0]
+    return R, tvec.reshape(3), int(keep.sum())

@@ -1,0 +1,123 @@
+"""`acr sim run`: one inspection on the digital twin, with the procedure the daemon uses.
+
+The reference is captured at the scene's reference pose under the reference light; then the light
+switches to the scene's inspection epoch and the rig goes to the scene's start pose (or, with
+``--seed``, a random disturbance of the scene perturbation's size drawn with that seed). Output
+per iteration: estimated R (rotation vector, deg), t direction, S, the commanded T_ee_new, the
+true remaining error (mm, deg) and AFD; at the end the totals. ``--json``: one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from estimation.acr_policy import make_policy
+from estimation.geometry import R_to_rotvec
+
+from ..inspection import InspectionConfig, capture_reference, run_inspection
+from ..observer import InspectionObserver, IterationContext, ObserverGroup
+from ..records import InspectionResult
+
+SITE = "sim"
+
+
+class _Progress(InspectionObserver):
+    """Human-readable progress lines on a stream (stdout without --json, else nothing)."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+
+    def on_iteration(self, ctx: IterationContext) -> None:
+        r = ctx.record
+        rv = np.degrees(R_to_rotvec(r.R_cur_ref))
+        S = "  n/a  " if not math.isfinite(r.scale_m) else f"{r.scale_m * 1e3:7.3f}"
+        cmd = "stop" if r.commanded is None else (
+            f"t_mm=[{', '.join(f'{v * 1e3:.3f}' for v in r.commanded.t)}] "
+            f"rot_deg={math.degrees(r.commanded.rotation_angle()):.4f}")
+        truth = "" if r.true_error_mm is None else f" true {r.true_error_mm:.3f} mm {r.true_error_deg:.4f} deg"
+        afd = "" if not math.isfinite(r.afd_px) else f" AFD {r.afd_px:.3f} px"
+        print(f"iter {r.index}: R_rotvec_deg=[{', '.join(f'{v:.4f}' for v in rv)}] "
+              f"t=[{', '.join(f'{v:.3f}' for v in r.t_cur_ref)}] S_mm={S} -> {cmd};{truth}{afd}",
+              file=self.stream, flush=True)
+
+
+def _summary(result: InspectionResult) -> dict:
+    return {
+        "outcome": result.outcome.value,
+        "converged": result.converged,
+        "reason": result.reason,
+        "iterations": result.iterations,
+        "afd_px": None if not math.isfinite(result.afd_px) else result.afd_px,
+        "final_error_mm": result.final_error_mm,
+        "final_error_deg": result.final_error_deg,
+        "sim_seconds": result.sim_seconds,
+        "compute_seconds": result.compute_seconds,
+        "wall_seconds": result.wall_seconds,
+        "method": result.method,
+        "recording": result.recording,
+        "per_iteration": [r.to_json() for r in result.per_iteration],
+    }
+
+
+def run_sim(scene: str | Path, method: str, seed: int | None, *, recording: str | None = None,
+            progress: InspectionObserver | None = None,
+            config: InspectionConfig = InspectionConfig()) -> tuple[InspectionResult, str]:
+    """Reference capture + one inspection on a fresh TwinRig; returns (result, recording path)."""
+    from drivers.sim.twin_rig import TwinRig
+
+    policy = make_policy(method)          # bad method: a typed error before any rendering
+    rig = TwinRig(scene, seed=0 if seed is None else seed)
+    recorder = None
+    if recording:
+        from ..recorder import RerunRecorder
+
+        recorder = RerunRecorder(recording, SITE, "inspection")
+    observer = ObserverGroup(progress, recorder)
+    with rig:
+        reference = capture_reference(rig, SITE, config, InspectionObserver())
+        rig.set_epoch("inspection")
+        p = rig.scene.poses
+        if seed is not None and p.perturbation is not None:
+            rig.disturb(seed, translation_m=p.perturbation.translation_m, rotation_rad=p.perturbation.rotation_rad)
+        else:
+            rig.go_to_start_pose()
+        result = run_inspection(rig, reference, policy, config, observer)
+    return result, "" if recorder is None else str(recorder.path)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    progress = None if args.json else _Progress(sys.stdout)
+    result, rec_path = run_sim(args.scene, args.method, args.seed, recording=args.recording, progress=progress)
+    summary = _summary(result)
+    summary["recording"] = rec_path
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        err = "n/a" if result.final_error_mm is None else \
+            f"{result.final_error_mm:.3f} mm, {result.final_error_deg:.4f} deg"
+        print(f"{result.outcome.value}: {result.reason}")
+        print(f"iterations {result.iterations}, final AFD {result.afd_px:.3f} px, final true error {err}, "
+              f"simulated time {result.sim_seconds:.1f} s, compute time {result.compute_seconds:.1f} s")
+        if rec_path:
+            print(f"recording {rec_path}")
+    return 0 if result.converged else 1
+
+
+def register(subparsers) -> None:
+    sim = subparsers.add_parser("sim", help="run the ACR loop on the digital twin")
+    sim_sub = sim.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
+    run = sim_sub.add_parser("run", help="capture a reference and run one inspection on a twin scene")
+    run.add_argument("--scene", required=True, help="scene TOML file (drivers/sim/SCENES.md)")
+    run.add_argument("--method", choices=("i2acr", "5pt-acr"), default="i2acr")
+    run.add_argument("--seed", type=int, default=None,
+                     help="seed of the twin's noise and of a random start disturbance (default: the scene's start)")
+    run.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    run.add_argument("--recording", metavar="DIR", default=None,
+                     help="write a Rerun .rrd recording of the inspection into DIR")
+    run.set_defaults(func=_cmd_run)
+    sim.set_defaults(func=lambda args: (sim.print_help(sys.stderr), 2)[1])
