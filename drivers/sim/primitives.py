@@ -182,9 +182,8 @@ class CylinderGeom(Primitive):
                 best = np.where(ok, t, best)
             for zc in (0.0, self.h):
                 t = (np.float32(zc) - oa) / da
-                X = oc + t[:, None] * D
-                rad = X - (X @ a)[:, None] * a
-                ok = (t > tau_min) & (_rowdot(rad, rad) <= self.r ** 2) & (t < best)
+                # Radial distance^2 at the cap plane is A t^2 + 2 B t + C + r^2 (the side quadratic).
+                ok = (t > tau_min) & ((A * t + 2 * B) * t + C <= 0) & (t < best)
                 best = np.where(ok, t, best)
         return best.astype(np.float32)
 

@@ -267,8 +267,19 @@ class Renderer:
         The receiving primitive ``recv`` is skipped: convex primitives cannot shadow themselves
         where the light faces the surface (the cosine already handles the rest)."""
         vis = np.ones(P.shape[0], np.float32)
-        E = P - L.astype(np.float32)
-        enorm = np.linalg.norm(E, axis=1)
+        Lf = L.astype(np.float32)
+        # One light-centred frame for all occluders: each receiver's direction from the light as
+        # (a, b) = (x/z, y/z); an occluder can block it only inside its projected bounding box.
+        zax = np.mean([p.bound_points().mean(axis=0) for p in self.prims], axis=0) - L
+        zax /= np.linalg.norm(zax)
+        xax = np.cross(zax, [0.0, 1.0, 0.0] if abs(zax[1]) < 0.9 else [1.0, 0.0, 0.0])
+        xax /= np.linalg.norm(xax)
+        F = np.stack([xax, np.cross(zax, xax), zax]).astype(np.float32)
+        Ef = F @ (P - Lf).T
+        ez = Ef[2]
+        front = ez > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ea, eb = Ef[0] / ez, Ef[1] / ez
         for j, p in enumerate(self.prims):
             if j == recv:
                 continue
@@ -277,20 +288,17 @@ class Renderer:
                 sl = float(p.n @ (L - p.c))
                 cand = (P @ p.n.astype(np.float32) - np.float32(p.n @ p.c)) * np.float32(sl) < 0
             else:
-                c, rho = p.bounding_sphere()
-                wv = c - L
-                dw = float(np.linalg.norm(wv))
-                if dw <= rho:
-                    cand = np.ones(P.shape[0], bool)
-                else:
-                    cos_a = math.sqrt(max(0.0, 1.0 - (rho / dw) ** 2))
-                    cand = (E @ (wv / dw).astype(np.float32) >= enorm * np.float32(cos_a)) & (enorm >= dw - rho)
+                cand = vis > 0
+            B = (p.bound_points() - L) @ F.T.astype(np.float64)
+            if np.all(B[:, 2] > 1e-6):
+                ba, bb = B[:, 0] / B[:, 2], B[:, 1] / B[:, 2]
+                cand &= front & (ea >= ba.min()) & (ea <= ba.max()) & (eb >= bb.min()) & (eb <= bb.max())
             cand &= vis > 0
             idx = np.nonzero(cand)[0]
             if idx.size == 0:
                 continue
             Ps = P[idx]
-            tau = p.intersect(Ps, L.astype(np.float32) - Ps, SHADOW_EPS)
+            tau = p.intersect(Ps, Lf - Ps, SHADOW_EPS)
             vis[idx[tau < 1.0 - SHADOW_EPS]] = 0.0
         return vis
 
