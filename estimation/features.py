@@ -34,6 +34,8 @@ SIFT_OCTAVE_LAYERS = 3
 SIFT_SIGMA = 1.6
 # Rows of A matched per BLAS block: 2048 x 12k float32 distances = 98 MB, fits the rig's memory.
 MATCH_BLOCK_ROWS = 2048
+# Guided matching: the ratio test's rival is sought in a disc this many times the search radius.
+GUIDED_RATIO_RADIUS_FACTOR = 3.0
 # RootSIFT: epsilon of the L1 normalisation (Arandjelovic & Zisserman 2012 use L1 then sqrt).
 ROOTSIFT_EPS = 1e-7
 
@@ -267,17 +269,24 @@ def _predict(predict_b: Callable[[np.ndarray], np.ndarray] | np.ndarray, pts: np
 
 def match_features_guided(fa: Features, fb: Features, predict_b: Callable[[np.ndarray], np.ndarray] | np.ndarray,
                           radius_px: float, config: MatchConfig = MatchConfig(ratio=0.9),
-                          subset_a: np.ndarray | None = None, subset_b: np.ndarray | None = None) -> Matches:
+                          subset_a: np.ndarray | None = None, subset_b: np.ndarray | None = None,
+                          ratio_radius_px: float | None = None) -> Matches:
     """Matching restricted to B keypoints within ``radius_px`` of where A's keypoints are predicted.
 
     ``predict_b``: 3x3 homography on undistorted full-res pixels (``points``) a -> b, or a function
-    (N,2) -> (N,2). The ratio test runs among the candidates of each A keypoint (a lone
-    candidate passes it: the geometric prior is then the only test); the mutual check keeps a pair
-    only if A is also the best A among those predicted near that B. Global indices returned.
+    (N,2) -> (N,2). The best candidate is taken within ``radius_px``; the ratio test compares it
+    with the second best within ``ratio_radius_px`` (default GUIDED_RATIO_RADIUS_FACTOR x radius):
+    with the ratio taken inside the small disc alone, lone candidates passed by default and on
+    FGCD side-light pairs most guided matches were chance. A candidate with no rival in the wide
+    disc passes. The mutual check keeps a pair only if A is also the best A predicted within
+    ``radius_px`` of that B. Global indices returned.
     """
     _check_pair(fa, fb)
     if not radius_px > 0:
         raise InputError(f"guided matching: radius_px must be > 0, got {radius_px}")
+    outer = GUIDED_RATIO_RADIUS_FACTOR * radius_px if ratio_radius_px is None else float(ratio_radius_px)
+    if outer < radius_px:
+        raise InputError(f"guided matching: ratio_radius_px {outer} must be >= radius_px {radius_px}")
     ia = _subset(len(fa), subset_a, "subset_a")
     ib = _subset(len(fb), subset_b, "subset_b")
     if ia.size == 0 or ib.size == 0:
@@ -287,33 +296,38 @@ def match_features_guided(fa: Features, fb: Features, predict_b: Callable[[np.nd
     ia, pred = ia[ok], pred[ok]
     if ia.size == 0:
         return Matches.empty()
-    pairs = cKDTree(pred).sparse_distance_matrix(cKDTree(fb.points[ib]), float(radius_px), output_type="ndarray")
+    pairs = cKDTree(pred).sparse_distance_matrix(cKDTree(fb.points[ib]), outer, output_type="ndarray")
     if pairs.size == 0:
         return Matches.empty()
     pa = ia[pairs["i"].astype(np.int64)]
     pb = ib[pairs["j"].astype(np.int64)]
+    inner = pairs["v"] <= radius_px
     diff = fa.descriptors[pa] - fb.descriptors[pb]
     dist = np.sqrt(np.einsum("ij,ij->i", diff, diff)).astype(np.float32)
-    # Best and second best per A: sort by (a, distance); the group's first row is the best.
+    # Sort by (a, distance): per A the rows run from the best descriptor to the worst.
     order = np.lexsort((dist, pa))
-    pa, pb, dist = pa[order], pb[order], dist[order]
+    pa, pb, dist, inner = pa[order], pb[order], dist[order], inner[order]
     first = np.ones(pa.size, bool)
     first[1:] = pa[1:] != pa[:-1]
+    group = np.cumsum(first) - 1
     starts = np.flatnonzero(first)
-    has_second = np.zeros(starts.size, bool)
-    second = np.full(starts.size, np.inf, np.float32)
-    nxt = starts + 1
-    inb = nxt < pa.size
-    inb[inb] &= ~first[nxt[inb]]
-    has_second[:] = inb
-    second[inb] = dist[nxt[inb]]
-    keep = dist[starts] < config.ratio * second
-    keep |= ~has_second
-    cand_a, cand_b, cand_d = pa[starts[keep]], pb[starts[keep]], dist[starts[keep]]
+    ends = np.r_[starts[1:], pa.size]
+    inner_rows = np.flatnonzero(inner)
+    g_in, pos = np.unique(group[inner_rows], return_index=True)
+    best_row = inner_rows[pos]                        # best inner candidate of group g_in
+    s0 = starts[g_in]
+    # Rival: the group's best row if that is not ours (then it beats ours), else the next row.
+    rival = np.where(best_row == s0, s0 + 1, s0)
+    has_rival = rival < ends[g_in]
+    second = np.full(best_row.size, np.inf, np.float32)
+    second[has_rival] = dist[rival[has_rival]]
+    keep = (dist[best_row] < config.ratio * second) | ~has_rival
+    sel = best_row[keep]
+    cand_a, cand_b, cand_d = pa[sel], pb[sel], dist[sel]
     if config.mutual and cand_a.size:
-        # Among all candidate pairs, the best A for each B (same candidate sets, reverse direction).
-        order_b = np.lexsort((dist, pb))
-        pb_s, pa_s = pb[order_b], pa[order_b]
+        # Among the inner candidate pairs, the best A for each B.
+        rows_b = inner_rows[np.lexsort((dist[inner_rows], pb[inner_rows]))]
+        pb_s, pa_s = pb[rows_b], pa[rows_b]
         first_b = np.ones(pb_s.size, bool)
         first_b[1:] = pb_s[1:] != pb_s[:-1]
         lut = np.full(len(fb), -1, np.int64)

@@ -204,3 +204,24 @@ def test_mask_restricts_detection(pair):
     mask[:, :500] = 1
     f = extract_features(a, config=FeatureConfig(working_max_side=720), mask=mask)
     assert f.keypoints[:, 0].max() < 505
+
+
+def _feat(points, desc):
+    p = np.asarray(points, np.float64)
+    z = np.zeros(len(p), np.float32)
+    return Features(p, p.copy(), np.asarray(desc, np.float32), z, z, z, 100, 100)
+
+
+def test_guided_ratio_rival_sought_in_the_wider_disc():
+    d = np.eye(128, dtype=np.float32)[:3]
+    fa = _feat([[50, 50]], d[:1])
+    # B: a candidate 2 px from the prediction, a same-looking rival 6 px away, a distinct one 8 px away.
+    fb = _feat([[52, 50], [56, 50], [50, 58]], np.r_[d[:1] * 0.99 + 0.01, d[:1], d[2:3]])
+    assert len(match_features_guided(fa, fb, np.eye(3), radius_px=3.0)) == 0      # rival at 6 <= 9 px
+    only_inner = match_features_guided(fa, fb, np.eye(3), radius_px=3.0, ratio_radius_px=3.0)
+    assert only_inner.idx_b.tolist() == [0]                                         # lone inner candidate passes
+    fb2 = _feat([[52, 50], [50, 58]], np.r_[d[:1], d[2:3]])
+    m = match_features_guided(fa, fb2, np.eye(3), radius_px=3.0)
+    assert m.idx_b.tolist() == [0] and m.distance[0] == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(InputError, match="ratio_radius_px"):
+        match_features_guided(fa, fb, np.eye(3), radius_px=3.0, ratio_radius_px=1.0)

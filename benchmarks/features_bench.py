@@ -1,0 +1,112 @@
+"""Feature figures: extraction time at 5760x3840 and 1920x1280, matching 12k x 12k (ours vs
+cv2.BFMatcher knn), guided matching, two-view plane segmentation time, and on real photographs
+(FGCD dataset, Feng et al., ICCV 2015: same-pose pairs under 7 lightings) how many matches
+survive between light k=1 and k=2..7 with RootSIFT vs SIFT and ratio 0.8 vs 0.7.
+
+    .venv/bin/python benchmarks/features_bench.py [--speed] [--fgcd]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
+
+FGCD = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "fgcd-dev"
+# A match between two same-pose images is correct when it moved less than this (pixels).
+CORRECT_PX = 3.0
+# Guided within 3 px: a chance match lands within 1 px with probability (1/3)^2; subtracted.
+CHANCE_1PX = 1.0 / 9.0
+
+
+def texture(rng, h, w):
+    t = np.zeros((h, w), np.float32)
+    for cell, amp in ((6, 1.0), (16, 0.6), (48, 0.4)):
+        t += amp * cv2.resize(rng.random((h // cell, w // cell)).astype(np.float32), (w, h),
+                              interpolation=cv2.INTER_CUBIC)
+    return (30 + 200 * (t - t.min()) / (t.max() - t.min())).astype(np.uint8)
+
+
+def timed(fn, repeat=3):
+    best, out = np.inf, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def speed() -> None:
+    rng = np.random.default_rng(0)
+    for w, h in ((1920, 1280), (5760, 3840)):
+        img = texture(rng, h, w)
+        dt, f = timed(lambda: extract_features(img))
+        print(f"extract_features {w}x{h} (working 1920, max 12000): {dt:.2f} s, {len(f)} keypoints")
+    H = np.array([[1.01, 0.02, 5], [-0.01, 0.99, 3], [1e-6, 0, 1]]) @ np.diag([3.0, 3.0, 1.0]) @ np.linalg.inv(np.diag([3.0, 3.0, 1.0]))
+    img2 = cv2.warpPerspective(img, H, (w, h))
+    f2 = extract_features(img2)
+    dt, m = timed(lambda: match_features(f, f2))
+    print(f"match_features {len(f)} x {len(f2)}: {dt:.2f} s, {len(m)} matches")
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    dt, _ = timed(lambda: bf.knnMatch(f.descriptors, f2.descriptors, k=2), repeat=1)
+    print(f"cv2.BFMatcher.knnMatch k=2 (no mutual check) same sizes: {dt:.2f} s")
+    dt, g = timed(lambda: match_features_guided(f, f2, H, radius_px=8.0))
+    print(f"match_features_guided {len(f)} x {len(f2)}, radius 8 px: {dt:.3f} s, {len(g)} matches")
+
+
+def fgcd() -> None:
+    groups = sorted(FGCD.glob("Db-*"))
+    if not groups:
+        print(f"FGCD images not found under {FGCD}")
+        return
+    variants = [("rootsift", True, 0.8), ("rootsift", True, 0.7), ("sift", False, 0.8), ("sift", False, 0.7)]
+    print("FGCD (Feng et al., ICCV 2015), observation 1, light 1 vs light k; matches (correct < 3 px), "
+          "mutual NN; summed over", len(groups), "groups; 'guided': identity prediction, 3 px, ratio 0.9 "
+          "(correct < 1 px minus the 1/9 expected by chance)")
+    table = {}
+    for name, root, _ in variants[::2]:
+        cfg = FeatureConfig(root_sift=root)
+        feats = {g: [extract_features(cv2.imread(str(g / f"1-{k}.png"), cv2.IMREAD_COLOR), config=cfg) for k in range(1, 8)]
+                 for g in groups}
+        for _, r2, ratio in [v for v in variants if v[1] == root]:
+            row = []
+            for k in range(2, 8):
+                tot = ok = 0
+                for g in groups:
+                    fa, fb = feats[g][0], feats[g][k - 1]
+                    m = match_features(fa, fb, MatchConfig(ratio=ratio))
+                    d = np.linalg.norm(fa.keypoints[m.idx_a] - fb.keypoints[m.idx_b], axis=1)
+                    tot += len(m)
+                    ok += int((d < CORRECT_PX).sum())
+                row.append((tot, ok))
+            table[(name, ratio)] = row
+        # Guided by the true (identity) pose, as near convergence: candidates within 3 px, ratio 0.9.
+        row = []
+        for k in range(2, 8):
+            tot = ok = 0
+            for g in groups:
+                fa, fb = feats[g][0], feats[g][k - 1]
+                m = match_features_guided(fa, fb, np.eye(3), radius_px=CORRECT_PX)
+                d = np.linalg.norm(fa.keypoints[m.idx_a] - fb.keypoints[m.idx_b], axis=1)
+                tot += len(m)
+                ok += int((d < 1.0).sum())
+            row.append((tot, ok - round(tot * CHANCE_1PX)))
+        table[(name, "guided")] = row
+    print(f"{'variant':<18}" + "".join(f"{'k=' + str(k):>14}" for k in range(2, 8)))
+    for (name, ratio), row in table.items():
+        print(f"{name + ' r=' + str(ratio):<18}" + "".join(f"{f'{t}({o})':>14}" for t, o in row))
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--speed", action="store_true")
+    ap.add_argument("--fgcd", action="store_true")
+    a = ap.parse_args()
+    if a.speed or not (a.speed or a.fgcd):
+        speed()
+    if a.fgcd or not (a.speed or a.fgcd):
+        fgcd()
