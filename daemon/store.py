@@ -364,12 +364,15 @@ class ReferenceStore:
 
     def _bundle_dir(self, site: str, bundle_id: str | None) -> tuple[Path, str]:
         site_dir = self._site_dir(site)
+        from_pointer = bundle_id is None
         if bundle_id is None:
             bundle_id = self.current_id(site)
             if bundle_id is None:
-                raise StoreError(f"site '{site}' has no reference", hint="capture one with `acr reference SITE`")
+                raise StoreError(f"site '{site}' has no reference", hint="capture one with `acr reference capture SITE`")
         path = site_dir / "references" / _validate_id(bundle_id)
         if not path.is_dir():
+            if from_pointer:
+                raise CorruptBundleError(str(site_dir / "current"), "content", f"names {bundle_id}, which is not in references/")
             raise StoreError(f"site '{site}' has no reference {bundle_id}", hint="`acr history SITE` lists the ids")
         return path, bundle_id
 
@@ -429,7 +432,8 @@ class ReferenceStore:
 
     def list_sites(self) -> list[str]:
         return sorted(p.name for p in self.root.iterdir()
-                      if p.is_dir() and SITE_NAME.fullmatch(p.name) and (p / "references").is_dir())
+                      if p.is_dir() and SITE_NAME.fullmatch(p.name)
+                      and ((p / "references").is_dir() or (p / "results").is_dir()))
 
     def _info(self, site: str, bundle_id: str, current: str | None) -> ReferenceInfo:
         path = self._site_dir(site) / "references" / bundle_id
@@ -457,7 +461,7 @@ class ReferenceStore:
 
     def site_info(self, site: str) -> SiteInfo:
         site_dir = self._site_dir(site)
-        if not (site_dir / "references").is_dir():
+        if not (site_dir / "references").is_dir() and not (site_dir / "results").is_dir():
             raise StoreError(f"unknown site '{site}'", hint="`acr sites` lists the known sites")
         hist = self.history(site)
         res = self.results(site)

@@ -288,6 +288,27 @@ def test_kill_9_mid_write_leaves_old_bundle(tmp_path):
     assert fresh.save_reference(make_reference(seed=2)).startswith("000002-")
 
 
+def test_pointer_to_a_missing_bundle_is_corruption(tmp_path):
+    store = ReferenceStore(tmp_path)
+    store.save_reference(make_reference())
+    (tmp_path / "north-wall" / "current").write_text("000009-20260101T000000Z\n")
+    with pytest.raises(CorruptBundleError, match="current: content failed: names 000009-20260101T000000Z"):
+        store.load_reference("north-wall")
+    (tmp_path / "north-wall" / "current").write_text("../../etc/passwd\n")
+    with pytest.raises(CorruptBundleError, match="not a bundle id"):
+        store.load_reference("north-wall")
+
+
+def test_site_with_only_results_is_listed(tmp_path):
+    store = ReferenceStore(tmp_path)
+    store.save_result("apse", replace(make_result(site="apse"), outcome=Outcome.FAILED, final_image=None))
+    assert store.list_sites() == ["apse"]
+    info = store.site_info("apse")
+    assert (info.current, info.references, info.results, info.last_result.reference_id) == (None, 0, 1, "")
+    with pytest.raises(StoreError, match="unknown site 'nave'"):
+        store.site_info("nave")
+
+
 def test_interrupted_first_save_gets_a_pointer_on_recover(tmp_path):
     store = ReferenceStore(tmp_path)
     rid = store.save_reference(make_reference())
