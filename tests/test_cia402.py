@@ -173,6 +173,20 @@ def test_off_bus_is_a_lost_heartbeat(rig):
     _assert_stopped(plant)
 
 
+@pytest.mark.parametrize("command,message", [(0x80, "left NMT OPERATIONAL"), (0x82, "drive rebooted")])
+def test_nmt_state_change_reported(rig, command, message):
+    """The drive drops to pre-operational (PDOs stop) or reboots: seen in its heartbeat."""
+    emu, axis, plant = rig
+    axis.move_to(0.1)
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    emu.inject_nmt(command)
+    with pytest.raises(CommunicationError, match=message):
+        axis.wait_in_position(5.0)
+    assert time.monotonic() - t0 < 3 * 0.05 + 0.1          # two heartbeats at most
+    _assert_stopped(plant)                                  # the drive's own reaction
+
+
 def test_late_answers_time_out(rig):
     emu, axis, plant = rig
     emu.inject_late()

@@ -145,8 +145,8 @@ def test_silent_controller_is_a_communication_error(rig):
     _assert_stopped(plant)
 
 
-def test_late_answer_times_out(tcp_rig):
-    emu, axis, plant = tcp_rig
+def test_late_answer_times_out(rig):
+    emu, axis, plant = rig
     emu.inject_late()
     t0 = time.monotonic()
     with pytest.raises(CommunicationError, match="read status"):
@@ -154,7 +154,11 @@ def test_late_answer_times_out(tcp_rig):
     assert 0.19 < time.monotonic() - t0 < 0.5
     emu.clear_injections()
     time.sleep(emu.logic.config.late_delay_s)
-    # the late answer carries an old transaction id: refused, then the next request is answered
+    if axis.settings.transport == "rtu":
+        # no transaction id in RTU: the late answer must be flushed, never taken for this one
+        assert axis.position() == pytest.approx(0.0, abs=1e-6)
+        return
+    # TCP: the late answer carries an old transaction id and is refused
     for _ in range(2):
         try:
             assert axis.position() == pytest.approx(0.0, abs=1e-6)

@@ -46,7 +46,9 @@ NOTIFIER_CYCLE_S = 0.25
 TPDO1_BYTES = 6
 #: While waiting for motion, one SDO read per this period: a late SDO server is then seen within
 #: SDO_PROBE_S + sdo_timeout_s (0.55 s by default; brief: faults reported within 1 s).
-SDO_PROBE_S = 0.25                      # statusword u16 + position actual i32
+SDO_PROBE_S = 0.25
+NMT_BOOTUP = 0                       # CiA 301 heartbeat state byte values
+NMT_OPERATIONAL = 5                      # statusword u16 + position actual i32
 MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
 
 
@@ -121,6 +123,7 @@ class CiA402Axis(Axis):
         self._tpdo_seq = 0
         self._error: DriverError | None = None
         self._last_heartbeat = 0.0
+        self._not_operational = 0
         self._watch_stop = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._cw = 0
@@ -281,6 +284,17 @@ class CiA402Axis(Axis):
     def _on_heartbeat(self, state: int) -> None:
         with self._cond:
             self._last_heartbeat = time.monotonic()
+            if self._watchdog is None:          # still connecting: any NMT state is expected
+                return
+            if state == NMT_BOOTUP:
+                self._store_locked(self._comm("drive rebooted (boot-up message): its configuration is lost"))
+            elif state != NMT_OPERATIONAL:
+                self._not_operational += 1
+                # one heartbeat may have been sent just before our NMT start reached the drive
+                if self._not_operational >= 2:
+                    self._store_locked(self._comm(f"drive left NMT OPERATIONAL (heartbeat state {state})"))
+            else:
+                self._not_operational = 0
 
     def _store_locked(self, error: DriverError) -> None:
         if self._error is None:             # the first cause wins; later ones are consequences
@@ -483,8 +497,16 @@ class CiA402Axis(Axis):
             logger.warning("%s: halt after error not sent: %s", self.device, exc)
 
     def stop(self) -> None:
-        """Halt (controlword bit 8) and wait until the drive reports standstill."""
-        self._require_enabled()
+        """Halt (controlword bit 8) and wait until the drive reports standstill.
+
+        A drive that is not in 'operation enabled' (fault, disabled) is not moving: nothing to do.
+        """
+        if self._node is None:
+            raise self._comm("not connected: call enable()")
+        with self._cond:
+            state = self._state_locked()
+        if state is not cia.DriveState.OPERATION_ENABLED:
+            return
         self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
         self._write_cw_and_wait(cia.SW_TARGET_REACHED, STATE_TIMEOUT_S, "standstill after halt")
         self._cw = cia.CW_ENABLE_OPERATION_CMD

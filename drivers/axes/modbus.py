@@ -131,6 +131,9 @@ class ModbusAxis(Axis):
             try:
                 reply = fn(self._client)
             except ModbusIOException as exc:
+                # RTU frames carry no transaction id; an answer arriving after its timeout is
+                # dropped by pymodbus's serial send(), which discards waiting input before each
+                # request (tests/test_modbus_stage.py::test_late_answer_times_out guards it).
                 if "No response" in str(exc):
                     raise self._comm(f"no answer to {what} within {self.settings.timeout_s:g} s "
                                      f"({self.settings.retries} retries)") from exc

@@ -196,6 +196,15 @@ class CiA402Emulator:
             self.plant.stop()
             self._cond.notify_all()
 
+    def inject_nmt(self, command: int) -> None:
+        """The drive changes NMT state by itself: 0x80 pre-operational (its PDOs stop), 0x82 reset
+        communication (boot-up message, then pre-operational, as after a brown-out)."""
+        assert self.node is not None
+        self.node.nmt.send_command(command)
+        if command in (0x81, 0x82):
+            self.node.nmt.send_command(0x80)
+        self._nmt_changed()
+
     def inject_late(self) -> None:
         with self._cond:
             self.injection = Injection.LATE
@@ -305,7 +314,17 @@ class CiA402Emulator:
 
     # -- NMT and RPDO ----------------------------------------------------------------------------
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._nmt_changed()
+
+    def _nmt_changed(self) -> None:
         assert self.node is not None
+        if self.node.nmt.state != "OPERATIONAL":
+            # abort connection option (0x6007) of this drive: quick stop when PDOs end
+            with self._cond:
+                if self._state is cia.DriveState.OPERATION_ENABLED and self._active_locked():
+                    self._stop_motion_locked()
+                    self._cond.notify_all()
+            return
         if self.node.nmt.state == "OPERATIONAL":
             # PDO configuration is read from our own object dictionary (the master may have
             # remapped it over SDO while pre-operational).
@@ -319,7 +338,9 @@ class CiA402Emulator:
                 self._cond.notify_all()
 
     def _on_rpdo(self, pdo_map: canopen.pdo.PdoMap) -> None:
-        if self.injection is Injection.OFF_BUS or len(pdo_map.data) * 8 != pdo_map.length:
+        assert self.node is not None
+        if (self.injection is Injection.OFF_BUS or self.node.nmt.state != "OPERATIONAL"
+                or len(pdo_map.data) * 8 != pdo_map.length):
             return
         values = {var.od.index: int(var.raw) for var in pdo_map}
         with self._cond:
