@@ -376,8 +376,9 @@ class RerunRecorder(InspectionObserver):
             self._depth(ref, ctx.depth)
         if np.isfinite(rec.scale_m):
             self._log("metrics/scale_m", rr.Scalars(float(rec.scale_m)))
-        if np.isfinite(rec.afd_px):      # the procedure may compute AFD only when it stops
-            self._log("metrics/afd_px", rr.Scalars(float(rec.afd_px)))
+        # One AFD entry per iteration, NaN (a gap in the plot) where the procedure skipped it
+        # (afd_every_iteration off): readers count iterations on this entity.
+        self._log("metrics/afd_px", rr.Scalars(float(rec.afd_px)))
         self._log("metrics/n_matches", rr.Scalars(float(rec.n_matches)))
         if rec.true_error_mm is not None:
             self._log("metrics/error/position_mm", rr.Scalars(float(rec.true_error_mm)))

@@ -148,11 +148,14 @@ def test_unknown_scale_and_failed_outcome(tmp_path):
 
 
 def test_afd_only_when_computed_and_final_frame_once(tmp_path):
-    """The procedure computes AFD only at the stop (afd_every_iteration off): no NaN points."""
+    """The procedure computes AFD only at the stop (afd_every_iteration off): NaN entries keep
+    one AFD entry per iteration."""
     rec = RerunRecorder(tmp_path, "north-wall", now=NOW)
     run_inspection(rec, n_iter=3, afd=[float("nan"), float("nan"), 0.5])
     verify(rec.path)
-    assert column(rec.path, "/metrics/afd_px", "iteration") == [2]
+    assert column(rec.path, "/metrics/afd_px", "iteration") == [0, 1, 2]
+    afd = np.concatenate(column(rec.path, "/metrics/afd_px", "Scalars:scalars"))
+    assert np.isnan(afd[:2]).all() and afd[2] == 0.5
     assert column(rec.path, "/metrics/n_matches", "iteration") == [0, 1, 2]
     assert len(column(rec.path, "/frames/final", "iteration")) == 1
     texts = [t for b in column(rec.path, "/log", "TextLog:text") for t in b]
