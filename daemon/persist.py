@@ -53,8 +53,11 @@ class Activity:
         )
 
 
-def atomic_write_json(path: Path, data: dict) -> None:
-    """Replace ``path`` with ``data`` so that a crash leaves the old or the new file, whole."""
+def atomic_write_json(path: Path, data: dict, *, durable: bool = True) -> None:
+    """Replace ``path`` with ``data`` so that a crash leaves the old or the new file, whole.
+
+    ``durable=False`` skips the directory fsync: after a power cut the rename may be lost and
+    the old (whole) file found instead. Used for progress updates, whose loss costs only detail."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     payload = json.dumps(data, indent=1, sort_keys=True).encode()
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o640)
@@ -64,6 +67,8 @@ def atomic_write_json(path: Path, data: dict) -> None:
     finally:
         os.close(fd)
     os.replace(tmp, path)
+    if not durable:
+        return
     dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
     try:
         os.fsync(dfd)
@@ -91,9 +96,11 @@ class PersistedState:
             log.warning("persisted state %s unreadable (%s); kept as %s", self.path, exc, aside)
             return None
 
-    def save(self, activity: Activity) -> None:
+    def save(self, activity: Activity, *, durable: bool = True) -> None:
+        """``durable=False`` for progress within a job (see atomic_write_json): the job's start
+        and end are always saved durably, so a crash always finds the job that was running."""
         stamped = Activity(**{**asdict(activity), "written": time.time(), "pid": os.getpid()})
-        atomic_write_json(self.path, stamped.to_json())
+        atomic_write_json(self.path, stamped.to_json(), durable=durable)
 
     def clear(self) -> None:
         self.save(Activity())

@@ -230,6 +230,7 @@ class Daemon:
         self._last_watchdog = 0.0
         self._shut_down = False
         self.hook_seconds_total = 0.0
+        self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
 
     # ================================================================= thread-safe entry points
     def request_stop(self, reason: str) -> None:
@@ -427,6 +428,8 @@ class Daemon:
                 pending.answer(self._read_only(req))
             elif req.cmd in JOB_COMMANDS:
                 job = self._accept_job(req, busy=busy)
+                if not busy:
+                    self._publish_job(job, time.time())   # visible to `job` before the reply arrives
                 pending.answer({"job_id": job.job_id, "status": "queued" if busy else "accepted"})
                 if not busy:
                     self._run_job(job)     # the reply is sent first: clients poll status meanwhile
@@ -528,10 +531,7 @@ class Daemon:
         started = time.time()
         self._abort.clear()
         self.machine.transition(target, f"{job.kind} {job.site} (job {job.job_id})")
-        with self._lock:
-            self._job = {"job_id": job.job_id, "kind": job.kind, "site": job.site, "started": started,
-                         "status": "running", "progress": {"phase": None, "iteration": 0, "S_m": None,
-                                                           "afd_px": None, "n_matches": None}}
+        self._publish_job(job, started)
         own = _JobObserver(self, job)
         observer: _TimedGroup | None = None
         t_job = time.perf_counter()
@@ -584,6 +584,12 @@ class Daemon:
                     while len(self._jobs) > JOBS_KEPT:
                         self._jobs.popitem(last=False)
 
+    def _publish_job(self, job: _Job, started: float) -> None:
+        with self._lock:
+            self._job = {"job_id": job.job_id, "kind": job.kind, "site": job.site, "started": started,
+                         "status": "running", "progress": {"phase": None, "iteration": 0, "S_m": None,
+                                                           "afd_px": None, "n_matches": None}}
+
     def _capture(self, job: _Job, observer: InspectionObserver) -> dict:
         assert self.rig is not None and self.store is not None
         ref = self.procedures.capture_reference(self.rig, job.site, self.config, observer)
@@ -596,13 +602,26 @@ class Daemon:
 
     def _inspect(self, job: _Job, observer: InspectionObserver) -> dict:
         assert self.rig is not None and self.store is not None
-        reference = self.store.load_reference(job.site)
+        reference = self._reference(job.site)
         result = self.procedures.run_inspection(self.rig, reference, self.config, observer)
         if self.recorder is not None and not result.recording:
             result = dataclasses.replace(result, recording=self._recording_path())
         result_id = self.store.save_result(job.site, result, reference.meta.get("reference_id"))
         return {"reference_id": reference.meta.get("reference_id"), "result_id": result_id,
                 "result": result_summary(result)}
+
+    def _reference(self, site: str):
+        """The site's current reference, verified at its first load and kept while it stays
+        current (decoding and checking a bundle costs ~70 ms at 640 px, seconds at full size)."""
+        assert self.store is not None
+        current = self.store.current_id(site)
+        cached = self._ref_cache
+        if cached is not None and cached[0] == site and cached[1] == current:
+            return cached[2]
+        self._ref_cache = None
+        reference = self.store.load_reference(site)
+        self._ref_cache = (site, reference.meta.get("reference_id"), reference)
+        return reference
 
     def _state_after_failed_result(self, record: dict) -> DaemonState:
         """A FAILED result caused by a driver error may still need FAULT (motion timeout, ...)."""
@@ -628,11 +647,12 @@ class Daemon:
             log.error("could not store the failed result of job %d: %s", job.job_id, store_exc)
             return None
 
-    def _save_activity(self, job: _Job, started: float, iteration: int) -> None:
-        positions = self._safe_positions({})
+    def _save_activity(self, job: _Job, started: float, iteration: int, *, positions: dict | None = None,
+                       durable: bool = True) -> None:
+        positions = self._safe_positions({}) if positions is None else dict(positions)
         self.persist.save(Activity(activity="inspecting" if job.kind == "inspect" else "capturing_reference",
                                    site=job.site, job_id=job.job_id, started=started, iteration=iteration,
-                                   recording=self._recording_path(), axis_positions=positions))
+                                   recording=self._recording_path(), axis_positions=positions), durable=durable)
 
     def _recording_path(self) -> str:
         return str(getattr(self.recorder, "path", "") or "")
@@ -679,7 +699,7 @@ class Daemon:
                 started = self._job["started"]
             else:
                 started = time.time()
-        self._save_activity(job, started, iteration=r.index)
+        self._save_activity(job, started, iteration=r.index, positions=r.axis_positions, durable=False)
         self._between_steps()
 
     def _between_steps(self) -> None:
