@@ -118,6 +118,16 @@ def test_drive_software_limit_is_a_second_guard(rig):
     assert plant.target() == 0.0
 
 
+def test_sdo_abort_code_is_kept(rig):
+    emu, axis, plant = rig
+    with pytest.raises(DeviceFault) as exc:
+        axis._write(cia.MODES_OF_OPERATION, 3)                # profile velocity: not supported
+    assert exc.value.code == 0x06090030 and "0x6060" in str(exc.value)
+    with pytest.raises(DeviceFault) as exc:
+        axis._write(cia.STATUSWORD, 0)                        # read-only object
+    assert exc.value.code == 0x06010002
+
+
 def _assert_stopped(plant: AxisPlant) -> None:
     time.sleep(0.05)                  # the halt may still be on its way to the drive
     p = plant.position()
@@ -171,6 +181,13 @@ def test_off_bus_is_a_lost_heartbeat(rig):
     assert time.monotonic() - t0 < 0.5
     assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
     _assert_stopped(plant)
+    with pytest.raises(CommunicationError):
+        axis.enable()                                        # still silent
+    emu.clear_injections()                                   # back on the bus
+    axis.enable()
+    axis.move_to(0.0)
+    axis.wait_in_position(5.0)
+    assert plant.position() == pytest.approx(0.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("command,message", [(0x80, "left NMT OPERATIONAL"), (0x82, "drive rebooted")])
@@ -185,6 +202,10 @@ def test_nmt_state_change_reported(rig, command, message):
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < 3 * 0.05 + 0.1          # two heartbeats at most
     _assert_stopped(plant)                                  # the drive's own reaction
+    axis.enable()                                           # reconnects and reconfigures
+    axis.move_to(0.0)
+    axis.wait_in_position(5.0)
+    assert plant.position() == pytest.approx(0.0, abs=1e-9)
 
 
 def test_late_answers_time_out(rig):

@@ -261,6 +261,10 @@ class CiA402Axis(Axis):
             except Exception as exc:  # noqa: BLE001 - shutting down: report, never mask the cause
                 logger.warning("%s: disconnect failed: %s", self.device, exc)
         self._network = self._node = None
+        with self._cond:
+            self._error = None
+            self._sw = None
+            self._not_operational = 0
 
     # -- notifier-thread callbacks: store, notify, never raise ------------------------------------
     def _on_tpdo(self, pdo_map: Any) -> None:
@@ -397,7 +401,16 @@ class CiA402Axis(Axis):
 
     # -- Axis ----------------------------------------------------------------------------------------
     def enable(self) -> None:
-        """Connect if needed, reset a fault, profile position mode, Operation enabled."""
+        """Connect if needed, reset a fault, profile position mode, Operation enabled.
+
+        After a communication error (lost heartbeat, reboot, NMT state lost) the connection is
+        rebuilt: the drive may have lost its configuration, so it is configured again.
+        """
+        with self._cond:
+            lost = isinstance(self._error, CommunicationError)
+        if lost:
+            logger.info("%s: reconnecting after: %s", self.device, self._error)
+            self._disconnect()
         self.connect()
         with self._cond:
             self._error = None
