@@ -13,9 +13,10 @@ Entities (world = the reference camera frame, RDF: x right, y down, z forward, m
 - ``world/aux_cam``: the reference's aux camera at its known stage translation (hand-eye taken
   as identity, as in drivers/rig.py); ``world/depth``: sparse depth points, reference frame.
 - ``metrics/*``: Scalars (S_i, AFD, remaining error on the twin, matches); ``log``: TextLog.
-Images are downscaled to ``image_max_side``; the 2-D positions logged beside an image are in
-that image's pixels (full-resolution pixel * display_scale, pixel-centre convention), and its
-Pinhole is the full-resolution intrinsics scaled the same way, so 2-D and 3-D views agree.
+Images are downscaled to ``image_max_side`` (the one place where coordinates are not full
+resolution: a viewer overlays points on the image it shows). The 2-D positions logged beside an
+image are in that image's pixels ((full-res + 0.5) * f - 0.5, f = shown width / full width), and
+its Pinhole is the full-resolution K scaled the same way (Intrinsics.scaled), so 2-D and 3-D agree.
 """
 from __future__ import annotations
 
@@ -141,8 +142,9 @@ def recording_name(site: str, kind: str, when: _dt.datetime) -> str:
 
 class RerunRecorder(InspectionObserver):
     """One .rrd recording of one inspection (kind='inspection') or reference capture
-    (kind='reference'). Hooks never raise (ObserverGroup would log it; we log ourselves and
-    stop recording rather than disturb the inspection)."""
+    (kind='reference'). Hooks never raise: a failing log call is logged with its traceback and
+    the recording goes on with the next hook. ``log_event`` takes the daemon's state
+    transitions and faults; ``path`` is the file; ``open_command(path)`` the viewer command."""
 
     def __init__(self, logs_dir: str | Path, site: str, kind: str = "inspection", *,
                  image_max_side: int = DEFAULT_IMAGE_MAX_SIDE, live_url: str = "",
@@ -263,12 +265,17 @@ class RerunRecorder(InspectionObserver):
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _scaled(self, image: np.ndarray) -> tuple[np.ndarray, float]:
-        h, w = image.shape[:2]
+    def _display_size(self, h: int, w: int) -> tuple[int, int]:
         f = min(1.0, self.image_max_side / max(h, w))
-        if f < 1.0:
-            image = cv2.resize(image, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
-        return image, f
+        return max(1, round(h * f)), max(1, round(w * f))
+
+    def _scaled(self, image: np.ndarray) -> tuple[np.ndarray, float]:
+        """The image as shown and its scale: shown width / full width (what Intrinsics.scaled uses)."""
+        h, w = image.shape[:2]
+        hs, ws = self._display_size(h, w)
+        if (hs, ws) != (h, w):
+            image = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
+        return image, ws / w
 
     def _log_camera(self, entity: str, image: np.ndarray, intr: Intrinsics | None,
                     planes: PlaneSegmentation | None, static: bool = False) -> float:
@@ -276,7 +283,7 @@ class RerunRecorder(InspectionObserver):
         small, f = self._scaled(image)
         h, w = small.shape[:2]
         if intr is not None:
-            K = intr.scaled(w / intr.width).K if intr.width != w else intr.K
+            K = intr.scaled(w / intr.width).K if intr.width != w else intr.K   # = f when image is full-res
             self._log(entity, rr.Pinhole(image_from_camera=K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
                                             image_plane_distance=FRUSTUM_DEPTH_M), static=static)
         color = "BGR" if small.ndim == 3 else "L"
@@ -356,7 +363,7 @@ class RerunRecorder(InspectionObserver):
         T_ref_cur = T_cur_ref.inverse()
         self._log("world/cur_cam", rr.Transform3D(translation=T_ref_cur.t, mat3x3=T_ref_cur.R))
         f_cur = self._log_camera("world/cur_cam", view.image, ref.intrinsics, view.planes)
-        f_ref = min(1.0, self.image_max_side / max(ref.image.shape[:2]))
+        f_ref = self._display_size(*ref.image.shape[:2])[1] / ref.image.shape[1]
         if est is not None and len(est.inlier_ref_idx):
             ri = np.asarray(est.inlier_ref_idx, dtype=np.int64)
             ci = np.asarray(est.inlier_cur_idx, dtype=np.int64)

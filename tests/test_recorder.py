@@ -105,6 +105,16 @@ def test_images_are_downscaled_to_max_side(tmp_path):
     assert fmt[0][0]["width"] == 64 and fmt[0][0]["height"] == 48
     pin = column(rec.path, "/world/cur_cam", "Pinhole:resolution")
     np.testing.assert_allclose(np.asarray(pin[0]).reshape(2), [64, 48])
+    # matches sit on the shown image: (full-res + 0.5) * 0.5 - 0.5, coloured by their plane
+    ref = make_reference(with_depth=True)
+    xy = np.asarray(column(rec.path, "/world/ref_cam/matches", "Points2D:positions")[0], dtype=np.float64)
+    np.testing.assert_allclose(xy, (ref.features.keypoints[:25] + 0.5) * 0.5 - 0.5, atol=1e-4)
+    cls = np.asarray(column(rec.path, "/world/ref_cam/matches", "Points2D:class_ids")[0])
+    expected = ref.planes.label_of(ref.features.keypoints[:25])          # plane ids 1, 2 (0 off the label grid)
+    assert set(expected) == {0, 1, 2}
+    np.testing.assert_array_equal(cls, expected)
+    K = np.asarray(column(rec.path, "/world/cur_cam", "Pinhole:image_from_camera")[0], dtype=np.float64).reshape(3, 3)
+    np.testing.assert_allclose(K.T if K[2, 0] != 0 else K, ref.intrinsics.scaled(0.5).K, atol=1e-4)
 
 
 def test_reference_capture_recording_closes_on_reference(tmp_path):
