@@ -89,6 +89,66 @@ def _blocks(shape: tuple[int, int], texel_m: float, block_m: tuple[float, float]
     return joint.astype(np.float32), lut[key]
 
 
+def _mural(shape: tuple[int, int], texel_m: float, rng: np.random.Generator, cells: float,
+           grain: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A painted wall: warm plaster with stains, painted figures (isolated blobs of flat pigment
+    with dark outlines and brush details), ornamental borders, flaking and cracks."""
+    h, w = shape
+    n = fbm(shape, rng, cells)
+    stain = fbm(shape, rng, cells * 0.5, octaves=3)
+    col = _PLASTER[None, None, :] * (1.0 + 0.10 * n[..., None] + 0.06 * grain[..., None])
+    col = col * (1.0 - 0.12 * np.clip(stain, 0, None)[..., None] * np.array([0.6, 0.9, 1.3], np.float32))
+    outline = np.zeros(shape, np.float32)
+    pigments = _MURAL_PALETTE[[1, 2, 3, 4, 6, 7]]
+    # Figures: thresholded smooth noise gives isolated shapes; each layer one pigment.
+    for k in range(5):
+        f = fbm(shape, rng, cells * rng.uniform(1.0, 2.0), octaves=4)
+        thr = rng.uniform(0.50, 0.65)          # ~10% cover per layer (fbm std ~0.5)
+        cover = np.clip((f - thr) / 0.01, 0.0, 1.0)
+        band = np.clip(1.0 - np.abs(f - thr) / 0.012, 0.0, 1.0)
+        pig = pigments[rng.integers(len(pigments))] * (1.0 + 0.12 * fbm(shape, rng, cells * 6, 2)[..., None])
+        col = col * (1 - cover[..., None]) + pig * cover[..., None]
+        outline = np.maximum(outline, band)
+    # Brush details inside the figures: short dark strokes and dots.
+    detail = np.zeros(shape, np.uint8)
+    for _ in range(int(h * w * texel_m * texel_m * 250)):
+        cx, cy = int(rng.uniform(0, w)), int(rng.uniform(0, h))
+        ax = int(rng.uniform(0.004, 0.02) / texel_m) + 1
+        cv2.ellipse(detail, (cx, cy), (ax, max(1, ax // 3)), float(rng.uniform(0, 180)), 0.0,
+                    float(rng.uniform(90, 360)), 255, max(1, int(0.002 / texel_m)), cv2.LINE_AA)
+    outline = np.maximum(outline, detail.astype(np.float32) / 255.0 * (outline > -1))
+    col = col * (1 - 0.8 * outline[..., None]) + _MURAL_PALETTE[5][None, None, :] * 0.8 * outline[..., None]
+    # Ornamental borders along the top and bottom: a red band with a repeated rosette motif.
+    bh = max(4, int(0.09 / texel_m))
+    orn = np.zeros(shape, np.uint8)
+    band_mask = np.zeros(shape, np.float32)
+    step = max(6, int(0.12 / texel_m))
+    for y0 in (int(0.03 / texel_m), h - int(0.03 / texel_m) - bh):
+        if y0 < 0 or y0 + bh > h:
+            continue
+        band_mask[y0:y0 + bh] = 1.0
+        yc = y0 + bh // 2
+        for x in range(step // 2, w, step):
+            r = bh // 3
+            cv2.circle(orn, (x, yc), r, 255, max(1, r // 5), cv2.LINE_AA)
+            pts = np.array([[x - step // 2, yc], [x, yc - r], [x + step // 2, yc], [x, yc + r]], np.int32)
+            cv2.polylines(orn, [pts], True, 160, max(1, r // 6), cv2.LINE_AA)
+            cv2.circle(orn, (x, yc), max(1, r // 3), 220, -1, cv2.LINE_AA)
+    o = orn.astype(np.float32)[..., None] / 255.0
+    red = _MURAL_PALETTE[1][None, None, :] * (1.0 + 0.1 * grain[..., None])
+    ochre = _MURAL_PALETTE[2][None, None, :]
+    bm = band_mask[..., None]
+    col = col * (1 - bm) + (red * (1 - o) + ochre * o) * bm
+    crack = _cracks(shape, rng, max(3, int(max(h, w) * texel_m * 6)), texel_m)
+    # Flaked paint: plaster shows through where a noise field is high.
+    flake = np.clip((fbm(shape, rng, cells * 3) - 0.45) / 0.05, 0.0, 1.0)
+    col = col * (1 - flake[..., None]) + _PLASTER[None, None, :] * (0.9 + 0.1 * grain[..., None]) * flake[..., None]
+    alb = col * (1 - 0.7 * crack[..., None])
+    height = (0.0008 * n + 0.0003 * grain - 0.0012 * crack - 0.0004 * flake + 0.0002 * outline
+              + 0.0003 * o[..., 0])
+    return alb, height
+
+
 def _procedural(name: str, shape: tuple[int, int], texel_m: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(albedo HxWx3, height HxW metres) of a named procedural texture."""
     rng = np.random.default_rng(seed)
@@ -122,24 +182,7 @@ def _procedural(name: str, shape: tuple[int, int], texel_m: float, seed: int) ->
         alb = np.where(ii[..., None] == 1, np.float32(0.8), np.float32(0.2)) * np.ones(3, np.float32)
         height = np.zeros(shape, np.float32)
     elif name == "mural":
-        n = fbm(shape, rng, cells)
-        # Painted regions: the arg-max of a few smooth noise fields gives blob-shaped areas of
-        # flat pigment with sharp outlines, like figures and ornaments in a mural.
-        k = 6
-        fields = np.stack([fbm(shape, rng, cells * 1.5, octaves=4) for _ in range(k)])
-        region = np.argmax(fields, axis=0)
-        top2 = np.sort(fields, axis=0)[-2:]
-        outline = np.clip(1.0 - (top2[1] - top2[0]) / 0.025, 0.0, 1.0)
-        pal = _MURAL_PALETTE[rng.permutation(len(_MURAL_PALETTE))[:k]]
-        pal[0] = _MURAL_PALETTE[0]
-        col = pal[region] * (1.0 + 0.10 * n[..., None] + 0.10 * grain[..., None])
-        col = col * (1 - 0.85 * outline[..., None])
-        crack = _cracks(shape, rng, max(3, int(size_m * 6)), texel_m)
-        # Flaked paint: plaster shows through where a noise field is high.
-        flake = np.clip((fbm(shape, rng, cells * 3) - 0.45) / 0.05, 0.0, 1.0)
-        col = col * (1 - flake[..., None]) + _PLASTER[None, None, :] * (0.9 + 0.1 * grain[..., None]) * flake[..., None]
-        alb = col * (1 - 0.7 * crack[..., None])
-        height = 0.0008 * n + 0.0003 * grain - 0.0012 * crack - 0.0004 * flake + 0.0002 * (1 - outline)
+        alb, height = _mural(shape, texel_m, rng, cells, grain)
     else:
         raise ValueError(f"unknown procedural texture {name!r}")
     return np.clip(alb, 0.0, 1.0).astype(np.float32), height.astype(np.float32)
