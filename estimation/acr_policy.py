@@ -25,6 +25,11 @@ from .scale import (
 # "small enough"): 0.5 mm is ~0.2 px of parallax at 4 m and f = 1600 px, 0.02 deg ~ 0.5 px.
 I2ACR_STOP_TRANSLATION_M = 0.5e-3
 I2ACR_STOP_ROTATION_RAD = math.radians(0.02)
+# ... unless ``stop_image_px`` is set (default): then both thresholds are what moves the image by
+# this many pixels (rotation: px / f; translation: px x median reference depth / f), whatever the
+# resolution. AFD is a mean keypoint displacement, so 0.2 px keeps the final AFD under the 0.3 px
+# target; on the twin at 1920x1280 (f = 2060 px, 2.8 m) 0.02 deg alone left AFD 0.37 px.
+I2ACR_STOP_IMAGE_PX = 0.2
 I2ACR_MAX_ITERATIONS = 10
 # Divergence guard: the remaining error (translation + rotation x scene depth) grew this much
 # over the best seen, this many estimates in a row; or a step larger than the rig could need.
@@ -176,6 +181,7 @@ class I2ACRConfig:
 
     stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
     stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD
+    stop_image_px: float | None = I2ACR_STOP_IMAGE_PX
     max_iterations: int = I2ACR_MAX_ITERATIONS
     scale_route: str = "auto"
     init_translation_m: tuple[float, float, float] = (0.0, 0.04, 0.0)
@@ -184,7 +190,8 @@ class I2ACRConfig:
     def __post_init__(self) -> None:
         if self.scale_route not in ("eq15", "fixed-depth", "auto"):
             raise InputError(f"i2acr: scale_route must be 'eq15', 'fixed-depth' or 'auto', got '{self.scale_route}'")
-        if self.stop_translation_m <= 0 or self.stop_rotation_rad <= 0 or self.max_iterations < 0:
+        if self.stop_translation_m <= 0 or self.stop_rotation_rad <= 0 or self.max_iterations < 0 or \
+                (self.stop_image_px is not None and self.stop_image_px <= 0):
             raise InputError("i2acr: stop thresholds must be positive and max_iterations >= 0 (0: estimate only)")
         if float(np.linalg.norm(self.init_translation_m)) <= 1e-4:
             raise InputError("i2acr: init_translation_m must be longer than 0.1 mm")
@@ -212,6 +219,14 @@ class I2ACRPolicy(ACRPolicy):
 
     def set_depth(self, depth: DepthMap) -> None:
         self.depth = depth
+
+    def stop_thresholds(self, K: np.ndarray) -> tuple[float, float]:
+        """(translation m, rotation rad) below which the estimated motion counts as converged."""
+        px = self.config.stop_image_px
+        if px is None or self.depth is None:
+            return self.config.stop_translation_m, self.config.stop_rotation_rad
+        f = float(np.asarray(K)[0, 0])
+        return px * float(np.median(self.depth.depth)) / f, px / f
 
     def scale(self, obs: Observation) -> tuple[ScaleEstimate, str]:
         if self.depth is None:
@@ -244,7 +259,8 @@ class I2ACRPolicy(ACRPolicy):
             route += f" + metric refine ({n} pts)"
         theta = float(np.linalg.norm(R_to_rotvec(R)))
         note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
-        if abs(S) < self.config.stop_translation_m and theta < self.config.stop_rotation_rad:
+        stop_t, stop_r = self.stop_thresholds(obs.K)
+        if abs(S) < stop_t and theta < stop_r:
             return Decision(None, S, True, Verdict.CONVERGED, "estimated motion below the stop thresholds; " + note)
         if abs(S) > MAX_STEP_TRANSLATION_M or theta > MAX_STEP_ROTATION_RAD:
             return Decision(None, S, True, Verdict.DIVERGED, "estimated motion beyond what the rig needs; " + note)

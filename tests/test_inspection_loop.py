@@ -5,6 +5,7 @@ the loop tested on its own; the twin tests live at the end of the file."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,7 +19,7 @@ from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, make_policy
 from estimation.camera_model import Intrinsics
 from estimation.errors import InputError
 from estimation.features import FeatureConfig
-from estimation.geometry import Pose, rotation_error_deg, rotvec_to_R
+from estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R
 
 
 def texture(seed: int, size: int = 2048) -> np.ndarray:
@@ -209,3 +210,50 @@ def test_estimation_error_ends_as_failed_with_reason_and_rig_stopped():
 def test_bad_inspection_config_is_typed():
     with pytest.raises(InputError, match="depth_route"):
         InspectionConfig(depth_route="guess")
+
+
+# --------------------------------------------------------------------------- on the twin
+CI_SCENE = Path(__file__).resolve().parent.parent / "drivers" / "sim" / "scenes" / "ci_small.toml"
+TWIN_CONFIG = InspectionConfig(reference_planes=False, afd_every_iteration=False)
+
+
+def _twin(seed=0):
+    from drivers.sim.twin_rig import TwinRig
+
+    return TwinRig(CI_SCENE, seed=seed)
+
+
+def test_twin_estimate_sign_matches_a_known_ee_motion():
+    """Move the twin's ee by D: the estimate must be T_cur_ref = X^-1 D^-1 X (X = true T_ee_cam)."""
+    rig = _twin()
+    ref = capture_reference(rig, "ci", TWIN_CONFIG, Recorder())
+    D = Pose(rotvec_to_R(np.radians([0.3, -0.8, 0.2])), [0.03, -0.01, 0.015])
+    rig.move_relative(D)
+    result = run_inspection(rig, ref, I2ACRPolicy(I2ACRConfig(max_iterations=0)), TWIN_CONFIG, Recorder())
+    rec = result.per_iteration[0]
+    X = rig.scene.T_ee_cam
+    expected = X.inverse() @ D.inverse() @ X
+    est_t = rec.t_cur_ref * rec.scale_m
+    # A sign or frame error gives -1 here (or the inverse's rotation); 640 px images under the
+    # same light leave ~10% on the first, largest step.
+    assert float(est_t @ expected.t) / float(expected.t @ expected.t) == pytest.approx(1.0, abs=0.2)
+    assert direction_error_deg(est_t, expected.t) < 15.0
+    assert rotation_error_deg(rec.R_cur_ref, expected.R) < 0.2
+    assert rotation_error_deg(rec.R_cur_ref, expected.R.T) > 1.0
+    # The command is the estimate itself (hand-eye taken as identity), not its inverse.
+    np.testing.assert_allclose(rec.commanded.t if rec.commanded else est_t, est_t, atol=1e-12)
+
+
+def test_twin_round_trip_converges_under_changed_light():
+    rig = _twin(seed=1)
+    ref = capture_reference(rig, "ci", TWIN_CONFIG, Recorder())
+    rig.set_epoch("inspection")
+    rig.go_to_start_pose()                     # the scene's perturbation: 40 mm, 3 deg
+    obs = Recorder()
+    result = run_inspection(rig, ref, make_policy("i2acr"), TWIN_CONFIG, obs)
+    assert result.outcome is Outcome.CONVERGED, result.reason
+    assert result.iterations <= 6
+    assert result.per_iteration[0].true_error_mm == pytest.approx(40.0, abs=1.0)
+    assert result.final_error_mm < 3.0 and result.final_error_deg < 0.06
+    assert result.afd_px < 0.5
+    assert 0 < result.sim_seconds < 60
