@@ -247,3 +247,43 @@ def test_bad_inputs(two_view):
         PlaneConfig(source="planercnn")
     with pytest.raises(InputError, match="erosion_px"):
         PlaneConfig(erosion_px=-1)
+
+
+def test_parallel_planes_at_similar_depth_merge_documented_limit():
+    """Pure translation b: H = K (I - b n^T / d) K^-1. Fronto-parallel planes at 4.0 and 4.1 m
+    differ by f |b| (1/4.0 - 1/4.1) = 0.95 px < the 1.5 px inlier threshold: one plane;
+    at 3.0 and 4.0 m (13 px apart) they separate."""
+    rng = np.random.default_rng(6)
+    b = np.array([0.12, 0.0, 0.0])
+    n = np.array([0.0, 0.0, 1.0])
+
+    def pairs(d, left):
+        x = rng.uniform(0, W / 2, 300) + (0 if left else W / 2)
+        p = np.c_[x, rng.uniform(0, H, 300)]
+        Hm = K @ (np.eye(3) - np.outer(b, n) / d) @ np.linalg.inv(K)
+        q = np.c_[p, np.ones(300)] @ Hm.T
+        return p, q[:, :2] / q[:, 2:] + rng.normal(0, 0.2, (300, 2))
+
+    cfg = PlaneConfig()
+    thr = cfg.inlier_threshold(W, H)
+    for d2, expected in ((4.1, 1), (3.0, 2)):
+        (p1, q1), (p2, q2) = pairs(4.0, True), pairs(d2, False)
+        models = fit_homographies(np.r_[p1, p2], np.r_[q1, q2], thr, cfg)
+        assert models.n_models == expected, d2
+
+
+def test_two_view_with_lens_distortion(two_view):
+    """Same scene seen through a distorting lens: labels stay on the distorted pixel grid."""
+    _, img, lab, aux, _, _ = two_view
+    dist = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    intr = Intrinsics(K, W, H, dist)
+    ys, xs = np.mgrid[0:H, 0:W]
+    grid = np.c_[xs.ravel(), ys.ravel()].astype(np.float64).reshape(-1, 1, 2)
+    g = cv2.undistortImagePoints(grid, K, dist, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6))
+    mx, my = (g.reshape(H, W, 2)[..., i].astype(np.float32) for i in (0, 1))
+    d_img, d_aux = (cv2.remap(x, mx, my, cv2.INTER_CUBIC) for x in (img, aux))
+    d_lab = cv2.remap(lab, mx, my, cv2.INTER_NEAREST)
+    fv, fa = extract_features(d_img, intr), extract_features(d_aux, intr)
+    seg = make_plane_source(PlaneConfig(erosion_px=0.0)).segment(View(d_img, fv, aux=View(d_aux, fa)), intr)
+    ious = [best_iou(d_lab, seg, k)[0] for k in (1, 2, 3)]
+    assert min(ious) >= 0.8, ious               # measured: 0.90, 0.95, 0.92 (0.87-0.90 ignoring the distortion)

@@ -50,10 +50,13 @@ class TwoViewPlaneSource(PlaneSource):
 
 
 def segment_two_view(image, aux_image, feat, feat_aux, intrinsics: Intrinsics,
-                     config: PlaneConfig) -> tuple[PlaneSegmentation, HomographyModels]:
-    """Un-eroded segmentation of ``image`` and the homographies (view -> aux, undistorted px)."""
+                     config: PlaneConfig, matches: Matches | None = None) -> tuple[PlaneSegmentation, HomographyModels]:
+    """Un-eroded segmentation of ``image`` and the homographies: ``models.H[k]`` maps undistorted
+    full-res pixels of the view to the aux image on the plane labelled k + 1 (the aux camera
+    shares K and the distortion). ``matches`` (idx_a -> feat, idx_b -> feat_aux) are computed
+    with AUX_MATCH when not given."""
     w, h = intrinsics.width, intrinsics.height
-    m = match_features(feat, feat_aux, AUX_MATCH)
+    m = match_features(feat, feat_aux, AUX_MATCH) if matches is None else matches
     thr = config.inlier_threshold(w, h)
     models = fit_homographies(feat.points[m.idx_a], feat_aux.points[m.idx_b], thr, config)
     s = label_scale(w, h, config.label_max_side)
