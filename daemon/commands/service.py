@@ -63,8 +63,8 @@ def _emit(args: argparse.Namespace, obj: dict, text: str) -> None:
 def _progress_line(job: dict) -> str:
     p = job.get("progress") or {}
     parts = [str(p.get("phase") or job.get("status", ""))]
-    if p.get("iteration"):
-        parts.append(f"iteration {p['iteration']}")
+    if p.get("afd_px") is not None or p.get("iteration"):
+        parts.append(f"iteration {p.get('iteration', 0)}")
     if p.get("S_m") is not None:
         parts.append(f"S = {p['S_m'] * 1e3:.1f} mm")
     if p.get("afd_px") is not None:
@@ -148,8 +148,8 @@ def summary_text(res: dict) -> str:
     if res.get("final_error_mm") is not None:
         lines.append(f"remaining error (twin): {res['final_error_mm']:.2f} mm, {res['final_error_deg']:.3f} deg")
     if res.get("wall_seconds") is not None:
-        lines.append(f"time: {res['wall_seconds']:.1f} s wall, {res.get('sim_seconds', 0):.1f} s rig, "
-                     f"{res.get('compute_seconds', 0):.1f} s compute")
+        rig = f", {res['sim_seconds']:.1f} s simulated rig time" if res.get("sim_seconds") else ""
+        lines.append(f"time: {res['wall_seconds']:.1f} s wall{rig}, {res.get('compute_seconds', 0):.1f} s estimation")
     if res.get("error"):
         lines.append(f"error: {res.get('error_kind')}: {res['error']}")
     if res.get("recording"):
