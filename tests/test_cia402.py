@@ -290,6 +290,24 @@ def test_config_rotary_units():
     assert axis.limits.high == pytest.approx(3.141592653589793 / 2)
 
 
+def test_eds_agrees_with_objects_module():
+    """The wire definition is declared once: the EDS defaults match objects.py."""
+    import canopen
+    od = canopen.import_od(str(cia.EDS_PATH), NODE)
+    for name in ("CONTROLWORD", "STATUSWORD", "MODES_OF_OPERATION", "MODES_OF_OPERATION_DISPLAY", "POSITION_ACTUAL",
+                 "TARGET_POSITION", "PROFILE_VELOCITY", "PROFILE_ACCELERATION", "PROFILE_DECELERATION",
+                 "HOMING_METHOD", "HOMING_SPEEDS", "HOMING_ACCELERATION", "SOFTWARE_POSITION_LIMIT",
+                 "FOLLOWING_ERROR_WINDOW", "ERROR_CODE", "HEARTBEAT_PRODUCER", "IDENTITY", "HOME_OFFSET"):
+        assert getattr(cia, name) in od, name
+    assert od[cia.IDENTITY][cia.IDENTITY_VENDOR].default == cia.VENDOR_ID
+    assert od[cia.IDENTITY][cia.IDENTITY_PRODUCT].default == cia.PRODUCT_CODE
+    assert od[cia.IDENTITY][cia.IDENTITY_REVISION].default == cia.encode_revision(cia.PROTOCOL_MAJOR, cia.PROTOCOL_MINOR)
+    assert tuple(od[cia.RPDO1_MAP][i].default for i in (1, 2)) == cia.RPDO1_MAPPING
+    assert tuple(od[cia.TPDO1_MAP][i].default for i in (1, 2)) == cia.TPDO1_MAPPING
+    assert od[cia.TPDO1_COMM][1].default == 0x180 + NODE and od[cia.RPDO1_COMM][1].default == 0x200 + NODE
+    assert od[cia.HOMING_METHOD].default in cia.SUPPORTED_HOMING_METHODS
+
+
 # -- scripted byte transcripts (canopen's test_sdo.py style) -------------------------------------
 class Script:
     """The other end of a virtual channel: asserts each frame the driver sends, answers it."""

@@ -231,16 +231,13 @@ class CiA402Emulator:
         return increments / self._k + self._zero
 
     def _param(self, index: int, sub: int = 0) -> int:
+        """A parameter as the master last wrote it over SDO, else the EDS default."""
         assert self.node is not None
-        try:
-            data = self.node.data_store[index][sub]
-        except KeyError:
-            obj = self.node.object_dictionary[index]
-            obj = obj[sub] if not isinstance(obj, canopen.objectdictionary.ODVariable) else obj
-            return int(obj.default)
         obj = self.node.object_dictionary[index]
-        obj = obj[sub] if not isinstance(obj, canopen.objectdictionary.ODVariable) else obj
-        return int(obj.decode_raw(data))
+        if not isinstance(obj, canopen.objectdictionary.ODVariable):
+            obj = obj[sub]
+        data = self.node.data_store.get(index, {}).get(sub)
+        return int(obj.default) if data is None else int(obj.decode_raw(data))
 
     def _statusword_locked(self) -> int:
         sw = cia.STATE_BITS[self._state] | cia.SW_REMOTE
