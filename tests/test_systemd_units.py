@@ -313,13 +313,26 @@ def test_workload_stays_inside_syscall_filter_and_address_families(tmp_path):
     if w.returncode != 0 and "ptrace" in w.stderr:
         pytest.skip(f"strace cannot trace here: {w.stderr.strip().splitlines()[-1]}")
     assert w.returncode == 0 and "workload ok" in w.stdout, w.stderr[-3000:]
+    used, families, outside, refused_families = check_trace(trace)
+    print(f"{len(used)} distinct system calls, socket families {sorted(families)}")
+    assert outside == set()
+    assert refused_families == set()
+    assert "AF_NETLINK" not in families
+
+
+def allowed_syscalls(unit: Path = UNITS / "acr.service") -> set[str]:
+    """What the unit's SystemCallFilter= lines allow (plus systemd's always-allowed @default)."""
     groups = _syscall_groups()
-    s = unit_settings(UNITS / "acr.service")
     allowed = set(_resolve(groups, "@default"))
-    for entry in s["SystemCallFilter"]:
+    for entry in unit_settings(unit)["SystemCallFilter"]:
         names = entry.lstrip("~").split()
         resolved = set().union(*(_resolve(groups, n) if n.startswith("@") else {n} for n in names))
         allowed = allowed - resolved if entry.startswith("~") else allowed | resolved
+    return allowed
+
+
+def check_trace(trace: Path, unit: Path = UNITS / "acr.service") -> tuple[set[str], set[str], set[str], set[str]]:
+    """(system calls used, socket families, calls outside the filter, families outside the unit's)."""
     used, families = set(), set()
     for line in trace.read_text().splitlines():
         m = re.match(r"^\d+\s+([a-z0-9_]+)\((.*)", line)
@@ -330,7 +343,30 @@ def test_workload_stays_inside_syscall_filter_and_address_families(tmp_path):
     # SQLite (onnxruntime's device-id database under $HOME/.cache) chowns its journal only when
     # running as root; the unit runs as user acr.
     explained = {"fchown"} if os.geteuid() == 0 else set()
-    print(f"{len(used)} distinct system calls, socket families {sorted(families)}")
-    assert used - allowed - explained == set()
-    assert families <= set(s["RestrictAddressFamilies"][-1].split())
-    assert "AF_NETLINK" not in families
+    permitted = set(unit_settings(unit)["RestrictAddressFamilies"][-1].split())
+    return used, families, used - allowed_syscalls(unit) - explained, families - permitted
+
+
+def main(argv: list[str]) -> int:
+    """Run any command (e.g. `.venv/bin/acr demo`) under the MemoryDenyWriteExecute filter and
+    strace, then check its system calls and socket families against acr.service."""
+    import tempfile
+
+    if not argv:
+        print("usage: python tests/test_systemd_units.py COMMAND [ARGS...]", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        (tmp / "mdwe.c").write_text(MDWE_C)
+        subprocess.run(["gcc", "-O2", "-o", str(tmp / "mdwe"), str(tmp / "mdwe.c")], check=True)
+        trace = tmp / "trace.txt"
+        rc = subprocess.run(["strace", "-f", "-qq", "-o", str(trace), str(tmp / "mdwe"), *argv]).returncode
+        used, families, outside, bad_families = check_trace(trace)
+    print(f"exit code {rc} under MemoryDenyWriteExecute; {len(used)} distinct system calls; "
+          f"socket families {sorted(families)}; outside SystemCallFilter: {sorted(outside) or 'none'}; "
+          f"outside RestrictAddressFamilies: {sorted(bad_families) or 'none'}")
+    return 1 if rc or outside or bad_families else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
