@@ -59,3 +59,9 @@ class BusyError(DaemonError):
     """The daemon is running an inspection (or reference capture) and cannot start another."""
 
     default_hint = "wait for it (`acr status`) or stop it with `acr abort`"
+
+
+class NotifyError(DaemonError):
+    """A notification could not be delivered to $NOTIFY_SOCKET (daemon/sdnotify.py)."""
+
+    default_hint = "check NotifyAccess= and that the service manager is still running"

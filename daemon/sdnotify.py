@@ -10,17 +10,13 @@ import os
 import socket
 from collections.abc import Mapping
 
-from .errors import DaemonError
+from .errors import NotifyError
+
+__all__ = ["Notifier", "NotifyError", "notify", "watchdog_interval"]
 
 # systemd reads assignments up to its datagram buffer; a status line beyond this is cut to keep
 # the datagram small (sd_notify has no length limit, but journal lines should stay short).
 MAX_STATUS_CHARS = 1000
-
-
-class NotifyError(DaemonError):
-    """A notification could not be delivered to $NOTIFY_SOCKET."""
-
-    default_hint = "check NotifyAccess= and that the service manager is still running"
 
 
 class Notifier:

@@ -108,6 +108,9 @@ def test_corrupt_byte_is_refused_naming_the_member(tmp_path, member):
         store.load_reference("north-wall")
     assert err.value.check == "checksum" and err.value.path == str(path)
     assert member in str(err.value)
+    # one line for the CLI, ending with the hint of what to do
+    assert "\n" not in str(err.value) and str(err.value).endswith(f"(hint: {err.value.hint})")
+    assert "acr history SITE" in err.value.hint
     # never repaired: the bad byte is still there and loading still refuses
     assert path.read_bytes() == bytes(data)
     with pytest.raises(CorruptBundleError):
