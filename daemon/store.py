@@ -104,7 +104,12 @@ def _sha256(data: bytes) -> str:
 
 def _write_bundle(parent: Path, bundle_id: str, members: dict[str, bytes]) -> Path:
     """Write ``members`` plus a manifest as parent/<bundle_id>, atomically. Returns the path."""
-    parent.mkdir(parents=True, exist_ok=True)
+    if not parent.is_dir():
+        # A new site: the new directory entries must be durable too, or a crash could lose
+        # the whole site although its bundle was fsynced.
+        parent.mkdir(parents=True, exist_ok=True)
+        _fsync_dir(parent.parent)
+        _fsync_dir(parent.parent.parent)
     final = parent / bundle_id
     tmp = parent / f"{TMP_PREFIX}{bundle_id}-{os.getpid()}-{secrets.token_hex(4)}"
     tmp.mkdir()
