@@ -159,6 +159,7 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
     assert check_store_intact(tmp_path / "state") == (1, 1)
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")     # the killed recording, on purpose
 def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     client = daemon.start()
     capture_reference(client)
@@ -170,6 +171,10 @@ def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     daemon.proc.wait()
     persisted = json.loads((tmp_path / "state" / STATE_FILE).read_text())
     assert persisted["activity"] == "inspecting" and persisted["site"] == SITE
+    # the killed inspection's recording was flushed after every iteration: it lacks only the
+    # footer a clean close writes (`rrd verify` says so), and every completed iteration reads back
+    killed_rec = Path(persisted["recording"])
+    assert set(range(persisted["iteration"] + 1)) <= set(rrd_iterations(killed_rec))
 
     client = daemon.start()                              # same directories: recovery at start
     st = client.request("status")
@@ -184,3 +189,26 @@ def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     assert daemon.stop() == 0
     n_ref, n_res = check_store_intact(tmp_path / "state")
     assert (n_ref, n_res) == (1, 2)
+
+
+def test_sigterm_during_inspection_aborts_and_stops_cleanly(daemon, tmp_path):
+    client = daemon.start()
+    capture_reference(client)
+    client.request("sim_lighting", epoch="inspection")
+    client.request("sim_disturb", seed=3)
+    job_id = client.request("inspect", site=SITE)["job_id"]
+    wait_job(client, job_id, until=lambda j: (j.get("progress") or {}).get("phase") == "iterating")
+    t0 = time.monotonic()
+    daemon.proc.send_signal(signal.SIGTERM)
+    assert daemon.proc.wait(timeout=60) == 0
+    stop_s = time.monotonic() - t0
+    assert stop_s < 30.0                                  # at most one estimation step to finish
+    assert not daemon.socket.exists()
+    persisted = json.loads((tmp_path / "state" / STATE_FILE).read_text())
+    assert persisted["activity"] == "idle"               # nothing left to recover
+    store = ReferenceStore(tmp_path / "state" / "store")
+    results = store.results(SITE)
+    assert [r.outcome for r in results] == ["aborted"]
+    log = daemon.log.read_text()
+    assert "stopping: SIGTERM" in log or "-> stopping" in log
+    check_store_intact(tmp_path / "state")
