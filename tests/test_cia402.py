@@ -5,6 +5,7 @@ Each test uses its own virtual channel. The plant is the physical truth the driv
 from __future__ import annotations
 
 import itertools
+import threading
 import time
 
 import can
@@ -12,7 +13,7 @@ import pytest
 
 from drivers.axes.cia402 import CiA402Axis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
-                            LimitError)
+                            LimitError, MotionTimeout)
 from drivers.sim.plant import AxisPlant, PlantLimits, trapezoid_duration
 from firmware_protocols.cia402 import objects as cia
 from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
@@ -116,6 +117,17 @@ def test_drive_software_limit_is_a_second_guard(rig):
         axis.wait_in_position(1.0)
     assert exc.value.code == cia.ERR_SOFTWARE_LIMIT
     assert plant.target() == 0.0
+
+
+def test_motion_timeout_halts(rig):
+    emu, axis, plant = rig
+    axis.move_to(0.2)
+    t0 = time.monotonic()
+    with pytest.raises(MotionTimeout, match="target 0.2"):
+        axis.wait_in_position(0.3)
+    assert 0.3 <= time.monotonic() - t0 < 0.4
+    _assert_stopped(plant)
+    assert 0.0 < plant.position() < 0.02
 
 
 def test_sdo_abort_code_is_kept(rig):
@@ -333,7 +345,6 @@ def test_transcript_identity_and_version_refusal():
     channel = f"cia402-script-{next(_channels)}"
     script = Script(channel)
     axis = CiA402Axis.from_config("x", section(channel))
-    import threading
     errors: list[BaseException] = []
 
     def run() -> None:

@@ -10,7 +10,7 @@ import pytest
 
 from drivers.axes.modbus import ModbusAxis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
-                            LimitError)
+                            LimitError, MotionTimeout)
 from drivers.sim.plant import AxisPlant, PlantLimits, trapezoid_duration
 from firmware_protocols.modbus_stage import registers as R
 from firmware_protocols.modbus_stage.emulator import (ModbusStageConfig, ModbusStageEmulator,
@@ -117,6 +117,17 @@ def test_injected_fault_named_and_stopped(rig):
     axis.move_to(0.0)
     axis.wait_in_position(5.0)
     assert plant.position() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_motion_timeout_stops(tcp_rig):
+    emu, axis, plant = tcp_rig
+    axis.move_to(math.radians(80.0))
+    t0 = time.monotonic()
+    with pytest.raises(MotionTimeout, match="target 80.000 deg"):
+        axis.wait_in_position(0.3)
+    assert 0.3 <= time.monotonic() - t0 < 0.45
+    _assert_stopped(plant)
+    assert 0.0 < math.degrees(plant.position()) < 10.0
 
 
 def test_stall_is_a_following_error(tcp_rig):

@@ -448,20 +448,17 @@ class CiA402Axis(Axis):
         """Run the configured homing method; the drive's zero is then its home reference."""
         self._require_enabled()
         self._set_mode(cia.OpMode.HOMING)
+        self._cw = cia.CW_ENABLE_OPERATION_CMD
+        self._write(cia.CONTROLWORD, self._cw)
+        self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_NEW_SET_POINT    # bit 4: start homing
         try:
-            self._cw = cia.CW_ENABLE_OPERATION_CMD
-            self._write(cia.CONTROLWORD, self._cw)
-            self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_NEW_SET_POINT    # bit 4: start homing
-            try:
-                self._write_cw_and_wait(cia.SW_HOMING_ATTAINED | cia.SW_TARGET_REACHED, timeout,
-                                        "homing attained", on_timeout=self._timeout, probe=True)
-            except DriverError:
-                self._halt_quietly()
-                raise
-        finally:
-            self._cw = cia.CW_ENABLE_OPERATION_CMD
-            if self._error is None:
-                self._write(cia.CONTROLWORD, self._cw)
+            self._write_cw_and_wait(cia.SW_HOMING_ATTAINED | cia.SW_TARGET_REACHED, timeout,
+                                    "homing attained", on_timeout=self._timeout, probe=True)
+        except DriverError:
+            self._halt_quietly()       # mode stays 6 here; enable() selects profile position again
+            raise
+        self._cw = cia.CW_ENABLE_OPERATION_CMD
+        self._write(cia.CONTROLWORD, self._cw)
         self._set_mode(cia.OpMode.PROFILE_POSITION)
 
     def _timeout(self, message: str) -> MotionTimeout:
