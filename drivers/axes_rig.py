@@ -26,6 +26,11 @@ from .rig import Frame, MoveReport, Rig
 
 log = logging.getLogger(__name__)
 
+# How long stop() waits for the axes' stop commands, which run in parallel: a healthy drive
+# answers in milliseconds; a dead one blocks until its own reply timeout (0.3 s by default),
+# and must not delay the others.
+STOP_WAIT_S = 1.0
+
 
 def _with_axis(exc: DriverError, axis: str) -> DriverError:
     """The same error, naming ``axis`` if the driver did not (message and code kept)."""
@@ -51,6 +56,7 @@ class AxesRig(Rig):
         self.chain = chain
         self.camera = camera
         self._pool = cf.ThreadPoolExecutor(max_workers=2 * len(self.axes), thread_name_prefix="axis-wait")
+        self._stop_pool = cf.ThreadPoolExecutor(max_workers=2 * len(self.axes), thread_name_prefix="axis-stop")
 
     # -- preparation ----------------------------------------------------------------------
     def enable_all(self) -> None:
@@ -138,8 +144,10 @@ class AxesRig(Rig):
                 exc = fut.exception()
                 if exc is None:
                     continue
-                self.stop()
                 name = futures[fut]
+                # The failing driver has already halted its own axis (both drivers do on
+                # error); stop everything, but do not wait on the one that may be dead.
+                self._stop_axes(dont_wait={name})
                 if isinstance(exc, DriverError):
                     raise _with_axis(exc, name) from None
                 raise DeviceFault(f"{what} failed: {type(exc).__name__}: {exc}", axis=name) from exc
@@ -150,11 +158,27 @@ class AxesRig(Rig):
                                     axis=names[0])
 
     def stop(self) -> None:
-        for n, ax in self.axes.items():
-            try:
-                ax.stop()
-            except Exception:                  # never raises: this is the shutdown path
-                log.exception("axis %s: stop failed", n)
+        """Stop every axis (in parallel, waiting at most STOP_WAIT_S); never raises."""
+        self._stop_axes(dont_wait=set())
+
+    @staticmethod
+    def _stop_one(name: str, ax: Axis) -> None:
+        try:
+            ax.stop()
+        except Exception:                      # never raises: this is the shutdown path
+            log.exception("axis %s: stop failed", name)
+
+    def _stop_axes(self, dont_wait: set[str]) -> None:
+        try:
+            futures = {self._stop_pool.submit(self._stop_one, n, ax): n for n, ax in self.axes.items()}
+        except RuntimeError:                   # pool already shut down: stop one by one
+            for n, ax in self.axes.items():
+                self._stop_one(n, ax)
+            return
+        wait_for = [f for f, n in futures.items() if n not in dont_wait]
+        _, late = cf.wait(wait_for, timeout=STOP_WAIT_S)
+        for f in late:
+            log.error("axis %s: stop not confirmed within %.1f s", futures[f], STOP_WAIT_S)
 
     def _shutdown(self) -> None:
         for n, ax in self.axes.items():
@@ -167,3 +191,4 @@ class AxesRig(Rig):
         except Exception:
             log.exception("camera: shutdown failed")
         self._pool.shutdown(wait=False, cancel_futures=True)
+        self._stop_pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,203 @@
+"""The emulated rig: the REAL drivers talking to device emulators on virtual buses.
+
+What runs (the daemon's default rig, ``[rig] type = "emulated"``):
+- the twin's ``VirtualStage`` on ``time.monotonic``: one plant per axis, with the scene's speeds,
+  positioning errors and the true camera pose;
+- per linear axis a CiA 402 drive emulator on one python-can ``virtual`` channel (node ids
+  1, 2, ...) and a ``CiA402Axis``; per rotary axis a Modbus TCP stage controller emulator on
+  127.0.0.1 (ephemeral port) and a ``ModbusAxis``;
+- the trigger board emulator on a pty and a ``TriggerBoard`` opened with pyserial; each pulse
+  snapshots the stage's true T_world_cam and the twin renderer draws the image
+  (``TwinFrameSource``);
+- an ``AxesRig`` over those drivers: images follow the stage positions.
+
+The drives' encoders count from the plant's zero (absolute encoders; no homing run needed).
+Every limit and guard stays on (STYLE.md: no test mode that switches safety off).
+
+Frames: ``world`` (scene), ``base`` (rig base), ``ee`` (end effector), ``cam`` (camera).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimation.geometry import Pose, rotvec_to_R
+from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
+from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
+from firmware_protocols.trigger.emulator import TriggerBoardEmulator
+
+from .axes.cia402 import CiA402Axis
+from .axes.modbus import ModbusAxis
+from .axes_rig import AxesRig
+from .axis import Axis, AxisKind
+from .camera import TriggeredCamera, TwinFrameSource
+from .errors import LimitError
+from .sim.render import Renderer
+from .sim.scene import EPOCHS, Scene, SceneError, load_scene, shipped_scene
+from .sim.stage import VirtualStage
+from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
+
+log = logging.getLogger(__name__)
+
+INCREMENTS_PER_MM = 1000              # 1 um per increment, a typical linear-encoder resolution
+# Heartbeat 200 ms: a drive that drops off the bus is noticed after 3 periods (0.6 s), inside
+# the 1 s fault budget. Measured (benchmarks/rig_bench.py): 100 ms cost 1.7-2.3 % of a core
+# while holding (emulators included), 200 ms 1.1 %.
+HEARTBEAT_MS = 200
+# Drive TPDO period while moving: arrival is signalled by the statusword edge (event-driven), so
+# the periodic position only feeds displays; 20 Hz instead of the emulator's 50 Hz default
+# cuts the drivers' CPU while waiting for a move (benchmarks/rig_bench.py).
+TPDO_PERIOD_MOVING_S = 0.05
+DEFAULT_SCENE = "ci_small"
+# A disturbance when the scene declares none: a few cm and degrees, inside the default limits.
+DEFAULT_DISTURB_TRANSLATION_M = 0.02
+DEFAULT_DISTURB_ROTATION_RAD = math.radians(2.0)
+
+
+def _random_unit(rng: np.random.Generator) -> np.ndarray:
+    # The same draws as TwinRig.disturb, so a seed gives the same disturbance on both rigs.
+    v = rng.standard_normal(3)
+    return v / np.linalg.norm(v)
+
+
+class EmulatedRig(AxesRig):
+    """See the module docstring. ``seed``: positioning errors and sensor noise (None: fresh)."""
+
+    def __init__(self, scene: Scene | str | Path = DEFAULT_SCENE, *, seed: int | None = None,
+                 trigger_reply_timeout_s: float = DEFAULT_REPLY_TIMEOUT_S) -> None:
+        if not isinstance(scene, Scene):
+            p = Path(scene)
+            scene = load_scene(p if p.suffix == ".toml" else shipped_scene(str(scene)))
+        self.scene = scene
+        self._seed = seed
+        self._epoch = "reference"
+        self.stage = VirtualStage(scene, time.monotonic, seed=seed)
+        self.renderer = Renderer(scene)
+        self.channel = f"acr-emulated-{uuid.uuid4().hex[:8]}"
+        self.emulators: dict[str, CiA402Emulator | ModbusStageEmulator] = {}
+        self.trigger_emulator: TriggerBoardEmulator | None = None
+        axes: dict[str, Axis] = {}
+        camera = None
+        try:
+            node = 0
+            for j in scene.rig.chain.joints:
+                motion = scene.rig.motion[j.name]
+                plant = self.stage.plant(j.name)
+                if j.kind is AxisKind.LINEAR:
+                    node += 1
+                    emu = CiA402Emulator(self.channel, node, plant,
+                                         CiA402EmulatorConfig(increments_per_unit=INCREMENTS_PER_MM * 1e3,
+                                                              motion_update_s=TPDO_PERIOD_MOVING_S)).start()
+                    self.emulators[j.name] = emu
+                    axes[j.name] = CiA402Axis.from_config(j.name, {
+                        "interface": "virtual", "channel": self.channel, "node_id": node, "kind": "linear",
+                        "increments_per_mm": INCREMENTS_PER_MM,
+                        "travel_min_mm": j.limits.low * 1e3, "travel_max_mm": j.limits.high * 1e3,
+                        "speed_mm_s": motion.speed * 1e3, "accel_mm_s2": motion.accel * 1e3,
+                        "heartbeat_ms": HEARTBEAT_MS})
+                else:
+                    emu = ModbusStageEmulator(plant, "127.0.0.1", 0, device_id=1).start()
+                    self.emulators[j.name] = emu
+                    axes[j.name] = ModbusAxis.from_config(j.name, {
+                        "transport": "tcp", "host": "127.0.0.1", "port": emu.port, "device_id": 1,
+                        "travel_min_deg": math.degrees(j.limits.low), "travel_max_deg": math.degrees(j.limits.high),
+                        "speed_deg_s": math.degrees(motion.speed), "accel_deg_s2": math.degrees(motion.accel)})
+            source = TwinFrameSource(self._render, self.stage.T_world_cam, lambda: self._epoch)
+            self.trigger_emulator = TriggerBoardEmulator(source.on_trigger)
+            try:
+                board = TriggerBoard(self.trigger_emulator.port, reply_timeout_s=trigger_reply_timeout_s,
+                                     device=f"trigger board {self.trigger_emulator.port} (emulated)")
+            except BaseException:
+                source.shutdown()
+                raise
+            camera = TriggeredCamera(board, source, scene.camera.intrinsics, exposure_s=scene.camera.exposure_s,
+                                     device="camera (twin)")
+            super().__init__(axes, scene.rig.chain, camera)
+            self.enable_all()
+        except BaseException:
+            self._release(axes, camera)
+            raise
+
+    def _render(self, T_world_cam: Pose, epoch: str, count: int) -> np.ndarray:
+        seed = None if self._seed is None else int(np.random.SeedSequence([self._seed, count]).generate_state(1)[0])
+        return self.renderer.render(T_world_cam, epoch, seed).image
+
+    # -- twin-only controls, delegated to the twin objects ---------------------------------
+    @property
+    def epoch(self) -> str:
+        return self._epoch
+
+    def set_epoch(self, epoch: str) -> None:
+        if epoch not in EPOCHS:
+            raise SceneError(f"{self.scene.name}: unknown epoch {epoch!r} (expected one of {', '.join(EPOCHS)})")
+        self._epoch = epoch
+
+    def set_lighting_epoch(self, epoch: int) -> None:
+        """The daemon's control: epoch index into drivers.sim.scene.EPOCHS (0 reference, 1 inspection)."""
+        if isinstance(epoch, bool) or not isinstance(epoch, int) or not 0 <= epoch < len(EPOCHS):
+            raise SceneError(f"lighting epoch {epoch!r} outside 0..{len(EPOCHS) - 1} ({', '.join(EPOCHS)})")
+        self.set_epoch(EPOCHS[epoch])
+
+    def disturb(self, seed: int, *, translation_m: float | None = None, rotation_rad: float | None = None,
+                timeout: float = 60.0) -> Pose:
+        """Drive (through the real drivers) to the reference pose moved by a random end-effector
+        motion M = T_ee_ref_ee_new, |t| = translation_m, angle rotation_rad; returns M.
+        Defaults: the scene's perturbation, else DEFAULT_DISTURB_*."""
+        pert = self.scene.poses.perturbation
+        if translation_m is None:
+            translation_m = pert.translation_m if pert else DEFAULT_DISTURB_TRANSLATION_M
+        if rotation_rad is None:
+            rotation_rad = pert.rotation_rad if pert else DEFAULT_DISTURB_ROTATION_RAD
+        rng = np.random.default_rng(seed)
+        M = Pose(rotvec_to_R(_random_unit(rng) * rotation_rad), _random_unit(rng) * translation_m)
+        ref = self.scene.poses.reference
+        res = self.chain.inverse(self.chain.forward(ref) @ M, initial=ref)
+        if res.residual is not None:
+            raise LimitError(f"disturbance (seed {seed}) not reachable by the chain", device="emulated rig")
+        self.move_axes(res.positions, timeout=timeout)
+        return M
+
+    def go_to_reference_pose(self, timeout: float = 60.0) -> None:
+        self.move_axes(dict(self.scene.poses.reference), timeout=timeout)
+
+    def true_T_world_cam(self) -> Pose:
+        """The stage's true camera pose (X_world = R X_cam + t), from the physical positions."""
+        return self.stage.T_world_cam()
+
+    def reference_T_world_cam(self) -> Pose:
+        return self.scene.T_world_cam_at(self.scene.poses.reference)
+
+    def true_error_to(self, T_world_cam_ref: Pose) -> tuple[float, float]:
+        """(translation mm, rotation deg) between the true camera pose and T_world_cam_ref."""
+        d = T_world_cam_ref.inverse() @ self.stage.T_world_cam()
+        return float(np.linalg.norm(d.t) * 1e3), math.degrees(d.rotation_angle())
+
+    # -- shutdown -------------------------------------------------------------------------
+    def _release(self, axes: dict[str, Axis], camera: Any) -> None:
+        for n, ax in axes.items():
+            try:
+                ax.shutdown()
+            except Exception:
+                log.exception("axis %s: shutdown failed", n)
+        if camera is not None:
+            try:
+                camera.shutdown()
+            except Exception:
+                log.exception("camera: shutdown failed")
+        for n, emu in self.emulators.items():
+            try:
+                emu.stop()
+            except Exception:
+                log.exception("emulator of axis %s: stop failed", n)
+        if self.trigger_emulator is not None:
+            self.trigger_emulator.close()
+
+    def _shutdown(self) -> None:
+        super()._shutdown()
+        self._release({}, None)
