@@ -3,7 +3,7 @@ cv2.BFMatcher knn), guided matching, two-view plane segmentation time, and on re
 (FGCD dataset, Feng et al., ICCV 2015: same-pose pairs under 7 lightings) how many matches
 survive between light k=1 and k=2..7 with RootSIFT vs SIFT and ratio 0.8 vs 0.7.
 
-    .venv/bin/python benchmarks/features_bench.py [--speed] [--fgcd]
+    .venv/bin/python benchmarks/features_bench.py [--speed] [--planes] [--fgcd]
 """
 from __future__ import annotations
 
@@ -58,6 +58,36 @@ def speed() -> None:
     print(f"match_features_guided {len(f)} x {len(f2)}, radius 8 px: {dt:.3f} s, {len(g)} matches")
 
 
+def planes_speed() -> None:
+    """Two-view segmentation time at 5760x3840 given both images' features: two planes (left,
+    right half) whose aux images differ by two known homographies (12 and 36 px shifts)."""
+    from estimation.camera_model import Intrinsics
+    from estimation.planes import PlaneConfig, segment_two_view
+
+    rng = np.random.default_rng(1)
+    w, h = 5760, 3840
+    tex = [texture(rng, h // 3, w // 3) for _ in range(2)]
+    tex = [cv2.resize(t, (w, h), interpolation=cv2.INTER_CUBIC) for t in tex]
+    Hs = [np.array([[1, 0, -12.0], [0, 1, 0], [0, 0, 1]]), np.array([[1.01, 0, -36.0], [0, 1.0, 2], [0, 0, 1]])]
+    left = np.zeros((h, w), bool)
+    left[:, : w // 2] = True
+    view = np.where(left, tex[0], tex[1]).astype(np.uint8)
+    # aux(x') = plane texture at H^-1 x': warpPerspective(src, H) gives dst(x) = src(H^-1 x).
+    aux_parts = [cv2.warpPerspective(t, Hm, (w, h)) for t, Hm in zip(tex, Hs)]
+    left_aux = cv2.warpPerspective(left.astype(np.uint8), Hs[0], (w, h)) > 0
+    aux = np.where(left_aux, aux_parts[0], aux_parts[1]).astype(np.uint8)
+    K = np.array([[6000.0, 0, w / 2 - 0.5], [0, 6000.0, h / 2 - 0.5], [0, 0, 1]])
+    intr = Intrinsics(K, w, h)
+    fv, fa = extract_features(view, intr), extract_features(aux, intr)
+    dt, (seg, models) = timed(lambda: segment_two_view(view, aux, fv, fa, intr, PlaneConfig()), repeat=2)
+    lab = cv2.resize(seg.labels, (w, h), interpolation=cv2.INTER_NEAREST)
+    ious = []
+    for gt in (left, ~left):
+        ious.append(max((np.logical_and(gt, lab == j).sum() / np.logical_or(gt, lab == j).sum()) for j in seg.plane_ids()))
+    print(f"segment_two_view {w}x{h} ({len(fv)} x {len(fa)} features, labels {seg.labels.shape[1]}x{seg.labels.shape[0]}): "
+          f"{dt:.2f} s incl. matching, {models.n_models} models, IoU {', '.join(f'{i:.3f}' for i in ious)}")
+
+
 def fgcd() -> None:
     groups = sorted(FGCD.glob("Db-*"))
     if not groups:
@@ -105,8 +135,12 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--speed", action="store_true")
     ap.add_argument("--fgcd", action="store_true")
+    ap.add_argument("--planes", action="store_true")
     a = ap.parse_args()
-    if a.speed or not (a.speed or a.fgcd):
+    everything = not (a.speed or a.fgcd or a.planes)
+    if a.speed or everything:
         speed()
-    if a.fgcd or not (a.speed or a.fgcd):
+    if a.planes or everything:
+        planes_speed()
+    if a.fgcd or everything:
         fgcd()

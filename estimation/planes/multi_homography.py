@@ -128,18 +128,17 @@ def _merge(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px:
 
 
 def seed_labels(keypoints_full: np.ndarray, assignment: np.ndarray, width: int, height: int,
-                scale: float, config: PlaneConfig) -> np.ndarray:
+                scale: float, config: PlaneConfig, hulls: list[np.ndarray] | None = None) -> np.ndarray:
     """Label image by nearest inlier keypoint, limited to each model's convex hull (dilated by
     the seed reach) and to ``seed_reach_frac`` of the diagonal from any inlier."""
     shape = label_shape(width, height, scale)
     labels = np.zeros(shape, np.int16)
     if not np.any(assignment > 0):
         return labels
-    xy = (np.asarray(keypoints_full, np.float64) + 0.5) * scale - 0.5
     reach = config.seed_reach_frac * float(np.hypot(*shape))
     seeds = np.full(shape, 255, np.uint8)
     seed_label = np.zeros(shape, np.int16)
-    pix = np.clip(np.rint(xy).astype(np.int64), 0, [shape[1] - 1, shape[0] - 1])
+    pix = label_pixels(keypoints_full, scale, shape)
     inl = np.flatnonzero(assignment > 0)
     seeds[pix[inl, 1], pix[inl, 0]] = 0
     seed_label[pix[inl, 1], pix[inl, 0]] = assignment[inl]
@@ -150,26 +149,37 @@ def seed_labels(keypoints_full: np.ndarray, assignment: np.ndarray, width: int, 
     cell_to_label[nearest[ys, xs]] = seed_label[ys, xs]
     labels = cell_to_label[nearest]
     labels[dist > reach] = 0
-    hulls = model_hulls(pix, assignment, shape, reach)
+    if hulls is None:
+        hulls = model_hulls(pix, assignment, shape, reach)
     for k in range(1, int(assignment.max()) + 1):
         labels[(labels == k) & (hulls[k - 1] == 0)] = 0
     return labels
 
 
+def label_pixels(keypoints_full: np.ndarray, scale: float, shape: tuple[int, int]) -> np.ndarray:
+    """(N,2) full-res pixels -> integer label-image pixels (same convention as label_of)."""
+    xy = (np.asarray(keypoints_full, np.float64) + 0.5) * scale - 0.5
+    return np.clip(np.rint(xy).astype(np.int64), 0, [shape[1] - 1, shape[0] - 1])
+
+
+def model_hulls_full(keypoints_full: np.ndarray, assignment: np.ndarray, shape: tuple[int, int],
+                     scale: float, config: PlaneConfig) -> list[np.ndarray]:
+    reach = config.seed_reach_frac * float(np.hypot(*shape))
+    return model_hulls(label_pixels(keypoints_full, scale, shape), assignment, shape, reach)
+
+
 def model_hulls(pix: np.ndarray, assignment: np.ndarray, shape: tuple[int, int], dilate_px: float) -> list[np.ndarray]:
-    """Per model, the convex hull of its inlier pixels dilated by ``dilate_px`` (uint8 masks)."""
+    """Per model, the convex hull of its inlier pixels dilated by ``dilate_px`` (uint8 masks).
+    Dilation by a distance transform: a 185 px elliptic kernel in cv2.dilate cost 0.25 s per model."""
     out = []
-    kernel = None
-    if dilate_px >= 1:
-        r = int(round(dilate_px))
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     for k in range(1, int(assignment.max()) + 1):
         m = np.zeros(shape, np.uint8)
         pts = pix[assignment == k].astype(np.int32)
         if pts.shape[0] >= 3:
             cv2.fillConvexPoly(m, cv2.convexHull(pts), 1)
-        if kernel is not None:
-            m = cv2.dilate(m, kernel)
+        if dilate_px > 0 and m.any():
+            d = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            m = (d <= dilate_px).astype(np.uint8)
         out.append(m)
     return out
 
