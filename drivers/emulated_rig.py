@@ -138,12 +138,6 @@ class EmulatedRig(AxesRig):
             raise SceneError(f"{self.scene.name}: unknown epoch {epoch!r} (expected one of {', '.join(EPOCHS)})")
         self._epoch = epoch
 
-    def set_lighting_epoch(self, epoch: int) -> None:
-        """The daemon's control: epoch index into drivers.sim.scene.EPOCHS (0 reference, 1 inspection)."""
-        if isinstance(epoch, bool) or not isinstance(epoch, int) or not 0 <= epoch < len(EPOCHS):
-            raise SceneError(f"lighting epoch {epoch!r} outside 0..{len(EPOCHS) - 1} ({', '.join(EPOCHS)})")
-        self.set_epoch(EPOCHS[epoch])
-
     def disturb(self, seed: int, *, translation_m: float | None = None, rotation_rad: float | None = None,
                 timeout: float = 60.0) -> Pose:
         """Drive (through the real drivers) to the reference pose moved by a random end-effector

@@ -13,7 +13,6 @@ import pytest
 from drivers.emulated_rig import EmulatedRig
 from drivers.errors import CommunicationError, DeviceFault, DriverConfigError, DriverError, LimitError
 from drivers.factory import build_rig
-from drivers.sim.scene import EPOCHS
 from estimation.geometry import Pose, rotvec_to_R
 from firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
 
@@ -78,14 +77,14 @@ def test_capture_is_rendered_at_the_stage_pose(clean):
 def test_lighting_epoch_changes_the_image(clean):
     rig = clean
     a = rig.capture(timeout=15.0)
-    rig.set_lighting_epoch(EPOCHS.index("inspection"))
+    rig.set_epoch("inspection")
     try:
         b = rig.capture(timeout=15.0)
     finally:
         rig.set_epoch("reference")
     assert np.mean(np.abs(a.image.astype(int) - b.image.astype(int))) > 3.0
-    with pytest.raises(DriverError, match="lighting epoch 7 outside 0..1"):
-        rig.set_lighting_epoch(7)
+    with pytest.raises(DriverError, match="unknown epoch 'dusk'"):
+        rig.set_epoch("dusk")
 
 
 def test_limits_refused_before_any_axis_moves(clean):
@@ -230,3 +229,25 @@ def test_factory_hardware_rig_against_the_emulators(tmp_path):
         assert pyaw.position() == pytest.approx(math.radians(1.0), abs=2e-5)
         assert rep.reached_positions["x"] == pytest.approx(0.002, abs=2e-6)
         assert frame.sequence == 1 and int(frame.image[0, 0, 0]) == 77
+
+
+def test_documented_hardware_example_passes_validation_and_fails_only_at_the_bus(tmp_path):
+    """drivers/RIG_CONFIG.md's full example: every key is accepted; the first error is the
+    missing CAN interface (no can0 here), naming the axis and the device."""
+    import re
+    import tomllib
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "drivers" / "RIG_CONFIG.md").read_text()
+    block = next(b for b in re.findall(r"```toml\n(.*?)```", doc, re.S) if 'type = "hardware"' in b)
+    section = tomllib.loads(block)["rig"]
+    (tmp_path / "camera").mkdir()
+    (tmp_path / "camera" / "K.json").write_text('{"K": [[3000, 0, 2999.5], [0, 3000, 1999.5], [0, 0, 1]], '
+                                                 '"width": 6000, "height": 4000}')
+    section["camera"]["folder"] = str(tmp_path)
+    with TriggerBoardEmulator() as trig:
+        section["trigger"]["port"] = trig.port
+        with pytest.raises(CommunicationError) as ei:
+            build_rig(section, base_dir=tmp_path)
+    assert ei.value.axis == "x" and "socketcan:can0 node 1" in str(ei.value)
+    assert "cannot open CAN interface" in str(ei.value)
