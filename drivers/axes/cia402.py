@@ -116,6 +116,10 @@ class CiA402Axis(Axis):
         self.device = f"CANopen {settings.interface}:{settings.channel} node {settings.node_id}"
         self._k = settings.increments_per_unit
         self._cond = threading.Condition()
+        # stop() may come from another thread while one waits (AxesRig stops all axes at once):
+        # SDO transfers and RPDO sends are serialised; state is under self._cond.
+        self._io_lock = threading.RLock()
+        self._halted = False
         self._network: canopen.Network | None = None
         self._node: canopen.RemoteNode | None = None
         self._sw: int | None = None
@@ -141,7 +145,8 @@ class CiA402Axis(Axis):
     def _sdo(self, what: str, fn: Callable[[], Any]) -> Any:
         """Run one SDO transfer; canopen's errors become ours, the abort code kept."""
         try:
-            return fn()
+            with self._io_lock:             # canopen's SDO client is not thread-safe
+                return fn()
         except SdoAbortedError as exc:
             raise self._fault(f"SDO {what} refused", code=exc.code, text=str(exc)) from exc
         except SdoCommunicationError as exc:
@@ -364,10 +369,11 @@ class CiA402Axis(Axis):
     def _send_rpdo(self) -> None:
         assert self._node is not None
         rpdo = self._node.rpdo[1]
-        rpdo[cia.CONTROLWORD].raw = self._cw
-        rpdo[cia.TARGET_POSITION].raw = self._target_inc
         try:
-            rpdo.transmit()
+            with self._io_lock:
+                rpdo[cia.CONTROLWORD].raw = self._cw
+                rpdo[cia.TARGET_POSITION].raw = self._target_inc
+                rpdo.transmit()
         except can.CanError as exc:
             raise self._comm(f"cannot send RPDO1: {exc}") from exc
 
@@ -469,6 +475,7 @@ class CiA402Axis(Axis):
         self._wait(lambda: self._sw is not None and not self._sw & cia.SW_SET_POINT_ACK,
                    STATE_TIMEOUT_S, "set-point acknowledge to clear")
         self._target_inc = round(position * self._k)
+        self._halted = False
         base = cia.CW_ENABLE_OPERATION_CMD | cia.CW_CHANGE_IMMEDIATELY
         self._cw = base | cia.CW_NEW_SET_POINT
         self._move_target = position
@@ -495,12 +502,17 @@ class CiA402Axis(Axis):
         except DriverError:
             self._halt_quietly()
             raise
+        if self._halted:            # bit 10 under halt means standstill, not arrival
+            with self._cond:
+                at = self._actual_inc / self._k
+            raise self._timeout(f"move to {self._move_target:.6g} halted at {at:.6g} before reaching it")
 
     def _halt_quietly(self) -> None:
         """Best-effort halt after an error (one RPDO, no SDO): the error being raised matters more."""
         if self._node is None:
             return
         self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
+        self._halted = True
         try:
             self._send_rpdo()
         except CommunicationError as exc:
@@ -518,6 +530,7 @@ class CiA402Axis(Axis):
         if state is not cia.DriveState.OPERATION_ENABLED:
             return
         self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
+        self._halted = True
         self._write_cw_and_wait(cia.SW_TARGET_REACHED, STATE_TIMEOUT_S, "standstill after halt")
         self._cw = cia.CW_ENABLE_OPERATION_CMD
         self._send_rpdo()

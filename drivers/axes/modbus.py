@@ -276,7 +276,8 @@ class ModbusAxis(Axis):
                 else:
                     interval = min(POLL_SLOW_S, max(POLL_FAST_S, (self._move_end - now) / 2.0))
                 if self._wake.wait(min(interval, deadline - now)):
-                    raise self._comm(f"wait for {what} interrupted by stop/shutdown")
+                    raise MotionTimeout(f"{what} not reached: stopped (stop() or shutdown()) while waiting",
+                                        device=self.device, axis=self.name)
         except DriverError:
             self._stop_quietly()
             raise
