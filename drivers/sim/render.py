@@ -36,6 +36,7 @@ SHADOW_EPS = 1e-4
 RENDER_THREADS = 2
 _GAMMA_LUT_BITS = 16
 _LOOKUP_COLS = 2048
+_SHADOW_TILE_PX = 32
 
 
 @dataclass(frozen=True)
@@ -137,13 +138,13 @@ class Renderer:
             Dw = self._rays[r0:r1] @ R.T
             t, lab = self._trace_rect(O, Dw, r0, boxes)
             radiance[r0:r1] = self._shade(O, Dw.reshape(-1, 3), t.ravel(), lab.ravel(), L, lighting, chg,
-                                          1.0 / self.intr.K[0, 0]).reshape(r1 - r0, w, 3)
+                                          1.0 / self.intr.K[0, 0], image_width=w).reshape(r1 - r0, w, 3)
             depth[r0:r1] = t
             labels[r0:r1] = lab
 
         self._run(band, self.threads)
         if cam.supersample > 1:
-            self._supersample_edges(radiance, labels, R, O, L, lighting, chg, cam.supersample)
+            self._supersample_edges(radiance, labels, R, O, L, lighting, chg, cam.supersample, boxes)
         image = self._sensor(radiance, seed)
         return Rendering(image, depth, labels, T_world_cam, lighting, chg)
 
@@ -193,18 +194,34 @@ class Renderer:
             sub_l[better] = i + 1
         return tbest, lab
 
-    def _trace_flat(self, O: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _trace_flat(self, O: np.ndarray, D: np.ndarray, uv: np.ndarray | None = None,
+                    boxes=None) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest hit of each ray; with pixel positions ``uv`` only rays inside each
+        primitive's screen box are tested."""
         tbest = np.full(D.shape[0], INF, np.float32)
         lab = np.zeros(D.shape[0], np.int16)
         for i, p in enumerate(self.prims):
-            t = p.intersect(O, D, NEAR_M)
-            better = t < tbest
-            tbest[better] = t[better]
-            lab[better] = i + 1
+            if uv is None:
+                sel = slice(None)
+            else:
+                x0, x1, y0, y1 = boxes[i]
+                sel = np.nonzero((uv[:, 0] >= x0 - 1) & (uv[:, 0] <= x1) & (uv[:, 1] >= y0 - 1) & (uv[:, 1] <= y1))[0]
+                if sel.size == 0:
+                    continue
+            t = p.intersect(O, D[sel], NEAR_M)
+            cur = tbest[sel]
+            better = t < cur
+            cur[better] = t[better]
+            tbest[sel] = cur
+            lb = lab[sel]
+            lb[better] = i + 1
+            lab[sel] = lb
         return tbest, lab
 
-    def _shade(self, O, D, t, lab, L, lighting: Lighting, changed: bool, px_m_per_m: float) -> np.ndarray:
-        """Linear radiance (N,3) of rays D (N,3) from O hitting primitive lab-1 at depth t."""
+    def _shade(self, O, D, t, lab, L, lighting: Lighting, changed: bool, px_m_per_m: float,
+               image_width: int | None = None) -> np.ndarray:
+        """Linear radiance (N,3) of rays D (N,3) from O hitting primitive lab-1 at depth t.
+        ``image_width``: the rays are a raster image of that width (enables tiled shadow culling)."""
         out = np.empty((D.shape[0], 3), np.float32)
         out[:] = np.asarray(self.scene.background, np.float32)
         Lf = L.astype(np.float32)
@@ -223,9 +240,11 @@ class Renderer:
             dlen = np.sqrt(DT[0] * DT[0] + DT[1] * DT[1] + DT[2] * DT[2])
             ndot = nT[0] * DT[0] + nT[1] * DT[1] + nT[2] * DT[2]
             # Pixel footprint on the surface (m): depth / fx, stretched by obliquity.
-            cos_v = float(np.median(np.abs(ndot) / dlen))
+            # (medians over a subsample: the level only needs a typical footprint)
+            sl = slice(None, None, max(1, idx.size // 4096))
+            cos_v = float(np.median(np.abs(ndot[sl]) / dlen[sl]))
             mip = self.texture(i, changed)
-            fp = float(np.median(t[idx])) * px_m_per_m / math.sqrt(max(cos_v, 0.2))
+            fp = float(np.median(t[idx][sl])) * px_m_per_m / math.sqrt(max(cos_v, 0.2))
             lvl = max(0, int(math.floor(math.log2(max(fp / mip.maps.texel_m, 1e-6)))))
             A, G, texel = mip.level(lvl)
             mx = np.mod(s / texel - 0.5, A.shape[1]).astype(np.float32)
@@ -251,7 +270,8 @@ class Renderer:
             E *= lit
             cand = np.nonzero(lit)[0]
             if cand.size:
-                E[cand] *= self._visibility(P[cand], i, L)
+                pix = None if image_width is None else idx[cand]
+                E[cand] *= self._visibility(P[cand], i, L, pix, image_width)
             diff = np.maximum(cos_l, 0.0) * E + np.float32(lighting.ambient)
             rad = col * (diff * np.float32(sf.albedo))[:, None]
             if sf.specular > 0:
@@ -262,7 +282,8 @@ class Renderer:
             out[idx] = rad * color
         return out
 
-    def _visibility(self, P: np.ndarray, recv: int, L: np.ndarray) -> np.ndarray:
+    def _visibility(self, P: np.ndarray, recv: int, L: np.ndarray, pix: np.ndarray | None = None,
+                    width: int | None = None) -> np.ndarray:
         """1 where the segment P -> L (world, (N,3)) is free, 0 where another primitive blocks it.
         The receiving primitive ``recv`` is skipped: convex primitives cannot shadow themselves
         where the light faces the surface (the cosine already handles the rest)."""
@@ -280,29 +301,58 @@ class Renderer:
         front = ez > 0
         with np.errstate(divide="ignore", invalid="ignore"):
             ea, eb = Ef[0] / ez, Ef[1] / ez
+        tiles = self._tile_boxes(pix, width, ea, eb, front) if pix is not None else None
         for j, p in enumerate(self.prims):
             if j == recv:
                 continue
-            if isinstance(p, PlaneGeom):
+            B = (p.bound_points() - L) @ F.T.astype(np.float64)
+            boxed = bool(np.all(B[:, 2] > 1e-6))
+            if boxed:
+                ba, bb = B[:, 0] / B[:, 2], B[:, 1] / B[:, 2]
+                a0, a1, b0, b1 = ba.min(), ba.max(), bb.min(), bb.max()
+            if boxed and tiles is not None:
+                # Coarse: only receivers in image tiles whose light-space box meets the occluder's.
+                order, counts, tmin_a, tmax_a, tmin_b, tmax_b = tiles
+                hit_t = (tmax_a >= a0) & (tmin_a <= a1) & (tmax_b >= b0) & (tmin_b <= b1)
+                if not hit_t.any():
+                    continue
+                sub = order[np.repeat(hit_t, counts)]
+            else:
+                sub = np.arange(P.shape[0])
+            keep = vis[sub] > 0
+            if boxed:
+                keep &= front[sub] & (ea[sub] >= a0) & (ea[sub] <= a1) & (eb[sub] >= b0) & (eb[sub] <= b1)
+            sub = sub[keep]
+            if isinstance(p, PlaneGeom) and sub.size:
                 # The segment crosses the plane only if P and L lie on opposite sides of it.
                 sl = float(p.n @ (L - p.c))
-                cand = (P @ p.n.astype(np.float32) - np.float32(p.n @ p.c)) * np.float32(sl) < 0
-            else:
-                cand = vis > 0
-            B = (p.bound_points() - L) @ F.T.astype(np.float64)
-            if np.all(B[:, 2] > 1e-6):
-                ba, bb = B[:, 0] / B[:, 2], B[:, 1] / B[:, 2]
-                cand &= front & (ea >= ba.min()) & (ea <= ba.max()) & (eb >= bb.min()) & (eb <= bb.max())
-            cand &= vis > 0
-            idx = np.nonzero(cand)[0]
-            if idx.size == 0:
+                sub = sub[(P[sub] @ p.n.astype(np.float32) - np.float32(p.n @ p.c)) * np.float32(sl) < 0]
+            if sub.size == 0:
                 continue
-            Ps = P[idx]
+            Ps = P[sub]
             tau = p.intersect(Ps, Lf - Ps, SHADOW_EPS)
-            vis[idx[tau < 1.0 - SHADOW_EPS]] = 0.0
+            vis[sub[tau < 1.0 - SHADOW_EPS]] = 0.0
         return vis
 
-    def _supersample_edges(self, radiance, labels, R, O, L, lighting, chg, k: int) -> None:
+    @staticmethod
+    def _tile_boxes(pix: np.ndarray, width: int, ea: np.ndarray, eb: np.ndarray, front: np.ndarray):
+        """Group receivers by TILE_PX image tiles: (order, counts, min/max of ea and eb per tile)."""
+        ntx = -(-width // _SHADOW_TILE_PX)
+        tid = ((pix // width) // _SHADOW_TILE_PX) * ntx + (pix % width) // _SHADOW_TILE_PX
+        order = np.argsort(tid, kind="stable")
+        ts = tid[order]
+        starts = np.flatnonzero(np.concatenate([[True], ts[1:] != ts[:-1]]))
+        counts = np.diff(np.concatenate([starts, [ts.size]]))
+        fa = front[order]
+        a, b = ea[order], eb[order]
+        big = np.float32(np.inf)
+        tmin_a = np.minimum.reduceat(np.where(fa, a, big), starts)
+        tmax_a = np.maximum.reduceat(np.where(fa, a, -big), starts)
+        tmin_b = np.minimum.reduceat(np.where(fa, b, big), starts)
+        tmax_b = np.maximum.reduceat(np.where(fa, b, -big), starts)
+        return order, counts, tmin_a, tmax_a, tmin_b, tmax_b
+
+    def _supersample_edges(self, radiance, labels, R, O, L, lighting, chg, k: int, boxes) -> None:
         """Replace the radiance of pixels on label edges by the mean of k x k sub-pixel rays."""
         lab = labels
         edge = np.zeros(lab.shape, bool)
@@ -325,7 +375,7 @@ class Renderer:
             xy = _normalized(self.intr, uv)
             Dc = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1).astype(np.float32)
             Dw = Dc @ R.T
-            t, lb = self._trace_flat(O, Dw)
+            t, lb = self._trace_flat(O, Dw, uv, boxes)
             rad = self._shade(O, Dw, t, lb, L, lighting, chg, 1.0 / (self.intr.K[0, 0] * k))
             results[q] = rad.reshape(sel.size, k * k, 3).mean(axis=1)
 
