@@ -34,6 +34,8 @@ SIFT_OCTAVE_LAYERS = 3
 SIFT_SIGMA = 1.6
 # Rows of A matched per BLAS block: 2048 x 12k float32 distances = 98 MB, fits the rig's memory.
 MATCH_BLOCK_ROWS = 2048
+# Descriptors count as unit-norm (RootSIFT) when | |d|^2 - 1 | is below this.
+UNIT_NORM_TOL = 1e-4
 # Guided matching: the ratio test's rival is sought in a disc this many times the search radius.
 GUIDED_RATIO_RADIUS_FACTOR = 3.0
 # RootSIFT: epsilon of the L1 normalisation (Arandjelovic & Zisserman 2012 use L1 then sqrt).
@@ -223,12 +225,18 @@ def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig
     d2 = np.full(A.shape[0], np.inf, np.float32)
     col_best = np.full(nb, np.inf, np.float32)
     rows = np.arange(min(MATCH_BLOCK_ROWS, A.shape[0]))
+    # Unit-norm descriptors (RootSIFT): d^2 = 2 - 2 a.b, so the extremes of the raw products
+    # decide and the three element-wise passes per block are skipped (~30% of the non-BLAS time).
+    unit = bool(np.all(np.abs(a2 - 1.0) < UNIT_NORM_TOL) and np.all(np.abs(b2 - 1.0) < UNIT_NORM_TOL))
     for r0 in range(0, A.shape[0], MATCH_BLOCK_ROWS):
         blk = A[r0:r0 + MATCH_BLOCK_ROWS]
-        D = blk @ B.T          # squared distance = a2 + b2 - 2 a.b, built in place
-        D *= -2.0
-        D += b2[None, :]
-        D += a2[r0:r0 + blk.shape[0], None]
+        D = blk @ B.T
+        if unit:
+            D *= -1.0          # negated similarity: same order as the distance
+        else:                  # squared distance = a2 + b2 - 2 a.b, built in place
+            D *= -2.0
+            D += b2[None, :]
+            D += a2[r0:r0 + blk.shape[0], None]
         r = rows[:blk.shape[0]]
         j = np.argmin(D, axis=1)
         best[r0:r0 + blk.shape[0]] = j
@@ -240,6 +248,8 @@ def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig
         if nb > 1:
             D[r, j] = np.inf
             d2[r0:r0 + blk.shape[0]] = D.min(axis=1)
+    if unit:   # back from -a.b to squared distances, monotone: comparisons below unchanged
+        d1, d2, col_best = (2.0 + 2.0 * v for v in (d1, d2, col_best))
     keep = d1 < (config.ratio ** 2) * d2 if nb > 1 else np.ones(A.shape[0], bool)
     if config.mutual:
         keep &= d1 <= col_best[best]

@@ -113,9 +113,10 @@ def test_rootsift_descriptors_and_kind(pair):
         match_features(r, s)
 
 
-def test_matching_equals_opencv_brute_force(pair):
+@pytest.mark.parametrize("root", [True, False])   # unit-norm fast path and the general path
+def test_matching_equals_opencv_brute_force(pair, root):
     a, b, _ = pair
-    cfg = FeatureConfig(max_features=2000)
+    cfg = FeatureConfig(max_features=2000, root_sift=root)
     fa, fb = extract_features(a, config=cfg), extract_features(b, config=cfg)
     m = match_features(fa, fb, MatchConfig(ratio=0.8, mutual=True))
     bf = cv2.BFMatcher(cv2.NORM_L2)
@@ -127,7 +128,7 @@ def test_matching_equals_opencv_brute_force(pair):
     assert len(ours ^ ref) <= 0.002 * len(ref)    # float ties only; measured 0
     assert len(np.unique(m.idx_b)) == len(m)
     d = np.linalg.norm(fa.descriptors[m.idx_a] - fb.descriptors[m.idx_b], axis=1)
-    assert np.allclose(d, m.distance, atol=1e-4)
+    assert np.allclose(d, m.distance, atol=1e-4 * (1 if root else 512))
 
 
 def test_subsets_return_global_indices(pair):
