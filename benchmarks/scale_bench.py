@@ -38,9 +38,49 @@ def best_time(fn, repeats):
     return best
 
 
+def twin_depth_routes(scene_path: str) -> None:
+    """Reference depth on the twin by both routes against the renderer's exact depth: 'ref-aux'
+    (the reference's own aux pair, same light) and 'init' (the paper's I0/I_init pair under the
+    inspection light, then Eq. 14 through the (ref, I0) estimate)."""
+    from daemon.inspection import InspectionConfig, _init_depth, _ref_view, capture_reference
+    from daemon.observer import InspectionObserver
+    from drivers.sim.twin_rig import TwinRig
+    from estimation.acr_policy import I2ACRPolicy
+    from estimation.geometry import Pose
+
+    print(f"\nReference depth routes on the twin ({scene_path}), error vs exact rendered depth")
+    print("| route | light at I0 | points | median rel. error | median abs rel. error |")
+    print("|---|---|---|---|---|")
+    cfg = InspectionConfig(reference_planes=False, afd_every_iteration=False)
+    for epoch in ("reference", "inspection"):
+        rig = TwinRig(scene_path, seed=0)
+        ref = capture_reference(rig, "bench", cfg, InspectionObserver())
+        T_w_ref = Pose.from_dict(ref.meta["true_T_world_cam"])
+        exact = rig.renderer.render(T_w_ref, "reference", 0).depth
+        kp = lambda idx: ref.features.keypoints[idx]
+
+        def err(idx, D):
+            p = np.round(kp(idx)).astype(int)
+            p[:, 0] = np.clip(p[:, 0], 0, exact.shape[1] - 1)
+            p[:, 1] = np.clip(p[:, 1], 0, exact.shape[0] - 1)
+            rel = D / exact[p[:, 1], p[:, 0]] - 1
+            return len(D), float(np.median(rel)), float(np.median(np.abs(rel)))
+
+        if epoch == "reference":
+            n, med, mad = err(ref.depth.idx, ref.depth.depth)
+            print(f"| ref-aux | (reference light) | {n} | {100 * med:.2f}% | {100 * mad:.2f}% |")
+        rig.set_epoch(epoch)
+        rig.go_to_start_pose()
+        depth, *_ = _init_depth(rig, ref, _ref_view(ref), I2ACRPolicy(), "i2pe", cfg, InspectionObserver())
+        n, med, mad = err(depth.idx, depth.depth)
+        print(f"| init (Eq. 14) | {epoch} | {n} | {100 * med:.2f}% | {100 * mad:.2f}% |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--twin", metavar="SCENE", default=None,
+                    help="also compare the reference-depth routes on this twin scene")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     print("| N | arrow (ms) | dense SVD oracle (ms) |")
@@ -68,6 +108,8 @@ def main() -> None:
             pa, pb, R, t, D = synth(2000, trial_rng)
             errs.append(abs(fn(pa, pb, R, t, D) / 0.06 - 1))
         print(f"| {label} | {100 * np.median(errs):.3f}% | {100 * np.max(errs):.3f}% |")
+    if args.twin:
+        twin_depth_routes(args.twin)
 
 
 if __name__ == "__main__":

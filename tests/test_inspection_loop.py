@@ -257,3 +257,19 @@ def test_twin_round_trip_converges_under_changed_light():
     assert result.final_error_mm < 3.0 and result.final_error_deg < 0.06
     assert result.afd_px < 0.5
     assert 0 < result.sim_seconds < 60
+
+
+def test_paper_init_route_gives_metric_reference_depth_and_converges():
+    """depth_route='init' (Eqs. 13-14): I0, a known 40 mm translation, I_init; then the loop."""
+    rig = TinyPlaneRig(HAND_EYE, seed=4)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    rig.disturb(Pose(rotvec_to_R(np.radians([0.5, -1.0, 0.5])), [0.03, 0.02, -0.02]))
+    obs = Recorder()
+    cfg = InspectionConfig(features=FEATURES, reference_planes=False, afd_every_iteration=False, depth_route="init")
+    policy = I2ACRPolicy()
+    result = run_inspection(rig, ref, policy, cfg, obs)
+    assert obs.roles[:2] == ["initial", "init"]
+    assert policy.depth.source == "init"
+    assert np.median(policy.depth.depth) == pytest.approx(3.0, rel=0.02)     # the wall, ref camera frame
+    assert result.outcome is Outcome.CONVERGED, result.reason
+    assert result.final_error_mm < 1.0
