@@ -5,6 +5,9 @@ construction, flushed after every iteration, closed by ``on_result`` (inspection
 ``on_reference`` (reference capture) or ``close()``. Optionally the same stream is also sent live
 to a remote viewer (``live_url``, a ``rerun+http://host:9876/proxy`` URL; off by default).
 
+A recording whose process was killed has no footer; ``finish_interrupted_recordings(logs_dir)``
+(daemon start-up) rewrites such files so that `rerun rrd verify` accepts them.
+
 Timelines: ``iteration`` (sequence: the ACR iteration index) and ``wall_time`` (timestamp).
 Entities (world = the reference camera frame, RDF: x right, y down, z forward, metres):
 - ``world/ref_cam``: Pinhole at the identity; ``image``, ``planes``, ``matches`` below it.
@@ -23,8 +26,13 @@ from __future__ import annotations
 import colorsys
 import datetime as _dt
 import logging
+import os
+import shutil
+import subprocess
+import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import cv2
@@ -57,6 +65,8 @@ FLUSH_TIMEOUT_S = 2.0
 # Plane labels get distinct colours up to this id; higher ids reuse the palette cyclically.
 ANNOTATED_PLANES = 32
 MATCH_RADIUS_PX = 2.0
+# `rerun rrd merge` of one recording (tens of MB at most) takes well under a second.
+REPAIR_TIMEOUT_S = 120.0
 
 
 def open_command(path: str | Path) -> str:
@@ -118,6 +128,60 @@ def blueprint(kind: str) -> rrb.Blueprint:
         column_shares=[1, 1, 1, 2],
     )
     return rrb.Blueprint(rrb.Vertical(top, bottom, row_shares=[3, 2]), collapse_panels=True)
+
+
+def _has_footer(path: Path) -> bool:
+    """A finished .rrd ends with a footer (manifest); a killed writer leaves none."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")     # RerunWarning "no footer": the very thing we test
+        try:
+            RrdReader(str(path)).store()
+        except (RuntimeError, ValueError, OSError):
+            return False
+    return True
+
+
+def finish_interrupted_recordings(logs_dir: str | Path, *, rerun_cli: str | Path | None = None) -> list[Path]:
+    """Call at daemon start-up, before any recorder exists. A recording whose process was killed
+    has every flushed iteration but no footer, and `rerun rrd verify` refuses it. Each such file
+    is rewritten with `rerun rrd merge --continue-on-error` (adds the footer, keeps the blueprint,
+    drops a torn last message) and replaced atomically. Returns the files finished."""
+    logs = Path(logs_dir)
+    if not logs.is_dir():
+        return []
+    for stale in logs.glob(".tmp-*.partial"):
+        stale.unlink()
+    cli = Path(rerun_cli) if rerun_cli else Path(sys.executable).parent / "rerun"
+    if not cli.exists():
+        cli = Path(shutil.which("rerun") or cli)
+    finished = []
+    for path in sorted(logs.glob("*.rrd")):
+        if _has_footer(path):
+            continue
+        if not cli.exists():
+            log.warning("recorder: %s has no footer and the rerun CLI is missing (%s); left as is", path, cli)
+            continue
+        tmp = logs / f".tmp-{path.stem}.partial"
+        r = subprocess.run([str(cli), "rrd", "merge", "--continue-on-error", str(path), "-o", str(tmp)],
+                           capture_output=True, text=True, timeout=REPAIR_TIMEOUT_S)
+        if r.returncode != 0 or not tmp.exists() or not _has_footer(tmp):
+            tmp.unlink(missing_ok=True)
+            log.warning("recorder: could not finish interrupted recording %s: %s", path,
+                        (r.stderr.strip().splitlines() or ["no output"])[-1])
+            continue
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        fd = os.open(logs, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        log.warning("recorder: finished interrupted recording %s (footer added)", path)
+        finished.append(path)
+    return finished
 
 
 def _connect_quietly(stream: rr.RecordingStream, url: str) -> None:

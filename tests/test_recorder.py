@@ -259,3 +259,49 @@ def test_live_stream_reaches_a_viewer_on_loopback(tmp_path):
             if line.endswith("/metrics/afd_px - data columns: [Scalars:scalars]")]
     assert sum(rows) == 3
     verify(rec.path)    # the file is complete as well
+
+
+KILLED_WRITER = """
+import sys, time
+sys.path.insert(0, {tests!r})
+from daemon.recorder import RerunRecorder
+from test_recorder import run_inspection
+rec = RerunRecorder({logs!r}, "north-wall", image_max_side=64)
+def hang(result):                      # killed before the recording is closed
+    open({marker!r}, "w").close()
+    time.sleep(60)
+rec.on_result = hang
+run_inspection(rec, n_iter=3)
+"""
+
+
+def test_recording_of_a_killed_daemon_is_finished_at_startup(tmp_path):
+    import os
+    import signal
+
+    from daemon.recorder import finish_interrupted_recordings
+
+    logs, marker = tmp_path / "logs", tmp_path / "marker"
+    good = RerunRecorder(logs, "apse", now=NOW)
+    run_inspection(good, n_iter=1)
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER.format(
+        tests=str(Path(__file__).resolve().parent), logs=str(logs), marker=str(marker))])
+    try:
+        deadline = time.monotonic() + 30
+        while not marker.exists():
+            assert proc.poll() is None and time.monotonic() < deadline, "writer did not reach on_result"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(10)
+    killed = next(p for p in logs.glob("north-wall-*.rrd"))
+    refused = subprocess.run([str(RERUN), "rrd", "verify", str(killed)], capture_output=True, text=True, timeout=60)
+    assert refused.returncode != 0 and "footer" in refused.stderr
+    good_bytes = good.path.read_bytes()
+    assert finish_interrupted_recordings(logs, rerun_cli=RERUN) == [killed]
+    verify(killed)
+    assert column(killed, "/metrics/afd_px", "iteration") == [0, 1, 2]     # every flushed iteration kept
+    assert len(RrdReader(str(killed)).blueprints()) == 1
+    assert good.path.read_bytes() == good_bytes                           # finished files are untouched
+    assert finish_interrupted_recordings(logs, rerun_cli=RERUN) == []
+    assert not list(logs.glob(".tmp-*"))
