@@ -34,7 +34,7 @@ from daemon.inspection import InspectionConfig, capture_reference, run_inspectio
 from daemon.observer import InspectionObserver  # noqa: E402
 from drivers.sim.scene import parse_scene  # noqa: E402
 from drivers.sim.twin_rig import TwinRig  # noqa: E402
-from estimation.acr_policy import make_policy  # noqa: E402
+from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, make_policy  # noqa: E402
 
 BASE_SCENE = REPO / "drivers" / "sim" / "scenes" / "ci_small.toml"
 OUT = REPO / "benchmarks" / "results" / "table1"
@@ -70,15 +70,21 @@ def scene_dicts(width: int, height: int, n_scenes: int) -> list[tuple[str, str, 
     return [out[i] for i in order][:n_scenes]
 
 
-def run_one(scene, run: int, config: InspectionConfig) -> list[dict]:
+def _policy(method: str, stop_px: float | None):
+    if method == "i2acr" and stop_px is not None:
+        return I2ACRPolicy(I2ACRConfig(stop_image_px=stop_px))
+    return make_policy(method)
+
+
+def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px: float | None = None) -> list[dict]:
     rig = TwinRig(scene, seed=run)
     reference = capture_reference(rig, scene.name, config, InspectionObserver())
     rows = []
-    for method in METHODS:
+    for method in methods:
         rig.set_epoch("inspection")
         rig.disturb(1000 + run, translation_m=PERTURB_MM * 1e-3, rotation_rad=math.radians(PERTURB_DEG))
         t0 = time.perf_counter()
-        res = run_inspection(rig, reference, make_policy(method), config, InspectionObserver())
+        res = run_inspection(rig, reference, _policy(method, stop_px), config, InspectionObserver())
         rows.append({
             "scene": scene.name, "run": run, "method": method, "outcome": res.outcome.value,
             "reason": res.reason, "iterations": res.iterations, "afd_px": res.afd_px,
@@ -144,7 +150,12 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--width", type=int, default=1920)
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of " + ",".join(METHODS))
+    ap.add_argument("--stop-px", type=float, default=None, help="i2ACR stop_image_px (default: the policy's)")
     args = ap.parse_args()
+    methods = tuple(m for m in args.methods.split(",") if m)
+    if not set(methods) <= set(METHODS):
+        ap.error(f"--methods: unknown method in {args.methods!r}")
     if args.quick:
         args.scenes, args.runs, args.width = 2, 1, 640
     height = int(round(args.width * 2 / 3))
@@ -157,7 +168,7 @@ def main() -> None:
     for name, light, d in scene_dicts(args.width, height, args.scenes):
         scene = parse_scene(d, source=name, base_dir=BASE_SCENE.parent)
         for run in range(args.runs):
-            rows.extend(run_one(scene, run, config))
+            rows.extend(run_one(scene, run, config, methods, args.stop_px))
             (args.out / "results.json").write_text(json.dumps(rows, indent=1))
     md = table(rows)
     (args.out / "table.md").write_text(

@@ -8,7 +8,8 @@ import pytest
 from estimation.errors import DegenerateGeometryError, InputError
 from estimation.geometry import rotvec_to_R
 from estimation.scale import (
-    iteration_scale, reference_depth, scale_from_reference_depth, solve_depth_scale, sparse_depth,
+    iteration_scale, metric_pose_from_reference_depth, reference_depth, scale_from_reference_depth,
+    solve_depth_scale, sparse_depth,
     translation_direction_pure,
 )
 
@@ -120,3 +121,23 @@ def test_bad_inputs_are_typed_errors():
     r = solve_depth_scale(pa, pb, K, R, t)
     with pytest.raises(InputError, match="positive"):
         sparse_depth(r, -1.0)
+
+
+def test_metric_pose_from_reference_depth_near_convergence():
+    """A 0.8 mm, 0.01 deg remaining motion: no translation direction given (pure-rotation start),
+    2% depth noise, 0.3 px pixel noise; LM on the reprojection recovers the metric T_cur_ref."""
+    rng = np.random.default_rng(10)
+    R = rotvec_to_R(np.radians([0.006, -0.008, 0.002]))
+    t = np.array([0.5e-3, -0.6e-3, 0.2e-3])
+    pa, pb, R, t_dir, Da, _ = synth(2000, rng, S=float(np.linalg.norm(t)), noise_px=0.3, R=R, t=t)
+    D_noisy = Da * (1 + rng.normal(0, 0.02, Da.shape))
+    R_est, t_est, n = metric_pose_from_reference_depth(pa, pb, K, D_noisy, np.eye(3), np.zeros(3))
+    assert n > 1900
+    # Far points make a small translation and a small rotation nearly interchangeable (0.2 mm at
+    # 4 m is 0.08 px): what must be right is the motion of the image, and the order of t.
+    assert np.linalg.norm(t_est - t) < 0.35e-3
+    X = np.column_stack([(pa - K[:2, 2]) / K[0, 0], np.ones(len(pa))]) * Da[:, None]
+    proj = lambda R_, t_: (X @ R_.T + t_) @ K.T
+    q_est, q_true = proj(R_est, t_est), proj(R, t)
+    diff = q_est[:, :2] / q_est[:, 2:] - q_true[:, :2] / q_true[:, 2:]
+    assert np.mean(np.linalg.norm(diff, axis=1)) < 0.05
