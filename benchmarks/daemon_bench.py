@@ -88,6 +88,7 @@ def main() -> int:
             raise RuntimeError(f"reference capture failed: {ref}")
         client.request("sim_lighting", epoch="inspection")
         rss, per_iter, iters, outcomes, walls = [], [], 0, [], []
+        parts = {"daemon_hooks": [], "recorder_and_other_observers": [], "outside_procedure": []}
         for i in range(n):
             client.request("sim_disturb", seed=i + 1)
             job = wait_job(client, client.request("inspect", site="demo")["job_id"])
@@ -96,6 +97,9 @@ def main() -> int:
             k = max(1, len(res.get("trace", [])))
             outside = job["job_seconds"] - (res.get("wall_seconds") or 0.0)
             per_iter.append(((job.get("observer_seconds") or 0.0) + outside) / k)
+            parts["daemon_hooks"].append(job["daemon_hook_seconds"] / k)
+            parts["recorder_and_other_observers"].append(((job.get("observer_seconds") or 0.0) - job["daemon_hook_seconds"]) / k)
+            parts["outside_procedure"].append(outside / k)
             iters += k
             outcomes.append(res.get("outcome", job["status"]))
             walls.append(res.get("wall_seconds"))
@@ -108,12 +112,15 @@ def main() -> int:
             rss_first_mib=rss[0] / 2**20, rss_after_warmup_mib=base / 2**20, rss_last_mib=rss[-1] / 2**20,
             rss_growth_after_warmup=(rss[-1] - base) / base, rss_mib=[r / 2**20 for r in rss],
             outcomes=outcomes, inspection_wall_s=walls, estimates=iters,
+            overhead_parts_ms_mean={k: 1e3 * sum(v) / len(v) for k, v in parts.items()},
         )
     finally:
         code = stop_daemon(proc)
         out["exit_code"] = code
     print(f"overhead: {out['overhead_per_iteration_s_mean'] * 1e3:.1f} ms/iteration mean, "
           f"{out['overhead_per_iteration_s_max'] * 1e3:.1f} ms max (target <= {OVERHEAD_TARGET_S * 1e3:g} ms)")
+    print("overhead parts (ms/iteration, mean): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in out["overhead_parts_ms_mean"].items()))
     print(f"RSS: {out['rss_first_mib']:.1f} MiB first, {out['rss_after_warmup_mib']:.1f} after {WARMUP}, "
           f"{out['rss_last_mib']:.1f} last: growth {out['rss_growth_after_warmup'] * 100:+.2f} % "
           f"(target <= {RSS_GROWTH_TARGET * 100:g} %)")

@@ -75,6 +75,7 @@ class Procedures:
     run_inspection: Callable[[Rig, ReferenceData, DaemonConfig, InspectionObserver], InspectionResult]
     twin_controls: Callable[[Rig | None], TwinControls | None]
     validate: Callable[[DaemonConfig], None] = lambda config: None
+    finish_recordings: Callable[[DaemonConfig], list] = lambda config: []   # recordings of a killed daemon
 
 
 def _open_store(root: Path):
@@ -90,6 +91,12 @@ def _make_recorder(config: DaemonConfig, site: str, kind: str):
 
     return RerunRecorder(config.daemon.logs_dir, site, kind, image_max_side=config.recording.image_max_side,
                          live_url=config.recording.live_url)
+
+
+def _finish_recordings(config: DaemonConfig) -> list:
+    from .recorder import finish_interrupted_recordings
+
+    return finish_interrupted_recordings(config.daemon.logs_dir)
 
 
 def _build_rig(config: DaemonConfig) -> Rig:
@@ -195,4 +202,4 @@ def _validate(config: DaemonConfig) -> None:
 def default_procedures() -> Procedures:
     return Procedures(open_store=_open_store, build_rig=_build_rig, make_recorder=_make_recorder,
                       capture_reference=_capture_reference, run_inspection=_run_inspection,
-                      twin_controls=_twin_controls, validate=_validate)
+                      twin_controls=_twin_controls, validate=_validate, finish_recordings=_finish_recordings)

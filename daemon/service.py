@@ -341,10 +341,11 @@ class Daemon:
             p.mkdir(parents=True, exist_ok=True)
         self.store = self.procedures.open_store(d.state_dir / "store")
         removed = self.store.recover()
+        finished = self.procedures.finish_recordings(self.config)    # before any recorder exists
         previous = self.persist.load()
         self.procedures.validate(self.config)          # procedure/policy options fail at start, not at the first job
         self.rig = WatchedRig(self.procedures.build_rig(self.config))
-        self._recover(previous, removed)
+        self._recover(previous, removed, finished)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: classify(e).kind,
                                     max_clients=d.max_clients, timeout=d.client_timeout_s)
         self.server.start()
@@ -352,7 +353,7 @@ class Daemon:
         self.notifier.ready(status=f"idle; socket {d.socket_path}")
         self._feed_watchdog(force=True)
 
-    def _recover(self, previous: Activity | None, removed: list) -> None:
+    def _recover(self, previous: Activity | None, removed: list, finished: list) -> None:
         """After a crash or power loss: record what was interrupted; make the stages safe."""
         if previous is None or previous.activity == "idle":
             self.persist.clear()
@@ -360,7 +361,8 @@ class Daemon:
         what = f"{previous.activity} of site '{previous.site}' (job {previous.job_id}, pid {previous.pid})"
         log.warning("recovering: the previous daemon was interrupted during %s", what)
         info: dict = {"interrupted": previous.activity, "site": previous.site, "job_id": previous.job_id,
-                      "iteration": previous.iteration, "removed_partial_writes": [str(p) for p in removed]}
+                      "iteration": previous.iteration, "removed_partial_writes": [str(p) for p in removed],
+                      "finished_recordings": [str(p) for p in finished]}
         assert self.rig is not None and self.store is not None
         try:
             self.rig.stop()

@@ -159,7 +159,6 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
     assert check_store_intact(tmp_path / "state") == (1, 1)
 
 
-@pytest.mark.filterwarnings("ignore:RRD file has no footer")     # the killed recording, on purpose
 def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     client = daemon.start()
     capture_reference(client)
@@ -171,17 +170,21 @@ def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     daemon.proc.wait()
     persisted = json.loads((tmp_path / "state" / STATE_FILE).read_text())
     assert persisted["activity"] == "inspecting" and persisted["site"] == SITE
-    # the killed inspection's recording was flushed after every iteration: it lacks only the
-    # footer a clean close writes (`rrd verify` says so), and every completed iteration reads back
     killed_rec = Path(persisted["recording"])
-    assert set(range(persisted["iteration"] + 1)) <= set(rrd_iterations(killed_rec))
 
     client = daemon.start()                              # same directories: recovery at start
     st = client.request("status")
     assert st["state"] == "idle"
     assert st["recovered"]["interrupted"] == "inspecting" and st["recovered"]["job_id"] == job_id
+    # the killed recording (flushed per iteration, no footer) was finished at start: it verifies
+    # and holds every iteration completed before the kill
+    assert st["recovered"]["finished_recordings"] == [str(killed_rec)]
+    verify = subprocess.run([str(RERUN), "rrd", "verify", str(killed_rec)], capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stderr
+    assert set(range(persisted["iteration"] + 1)) <= set(rrd_iterations(killed_rec))
     results = client.request("history", site=SITE)["results"]
     assert [r["outcome"] for r in results] == ["aborted"]
+    assert results[0]["path"] and st["recovered"]["result_id"] == results[0]["id"]
     assert results[0]["iterations"] >= 1
     # the daemon still works after recovery: a new inspection runs to the end
     job = wait_job(client, client.request("inspect", site=SITE)["job_id"])
