@@ -25,10 +25,10 @@ from .scale import (
 # "small enough"): 0.5 mm is ~0.2 px of parallax at 4 m and f = 1600 px, 0.02 deg ~ 0.5 px.
 I2ACR_STOP_TRANSLATION_M = 0.5e-3
 I2ACR_STOP_ROTATION_RAD = math.radians(0.02)
-# ... unless ``stop_image_px`` is set (default): then both thresholds are what moves the image by
-# this many pixels (rotation: px / f; translation: px x median reference depth / f), whatever the
-# resolution. AFD is a mean keypoint displacement, so 0.2 px keeps the final AFD under the 0.3 px
-# target; on the twin at 1920x1280 (f = 2060 px, 2.8 m) 0.02 deg alone left AFD 0.37 px.
+# ... unless ``stop_image_px`` is set (default): then the loop stops when the estimated motion
+# moves the matched reference keypoints (at their metric depth) by less than this on average:
+# the AFD this motion would leave, whatever the resolution. On the twin at 1920x1280 0.02 deg
+# alone left AFD 0.37 px; separate worst-case bounds (px / f for rotation) cost an extra step.
 I2ACR_STOP_IMAGE_PX = 0.2
 I2ACR_MAX_ITERATIONS = 10
 # Divergence guard: the remaining error (translation + rotation x scene depth) grew this much
@@ -220,13 +220,26 @@ class I2ACRPolicy(ACRPolicy):
     def set_depth(self, depth: DepthMap) -> None:
         self.depth = depth
 
-    def stop_thresholds(self, K: np.ndarray) -> tuple[float, float]:
-        """(translation m, rotation rad) below which the estimated motion counts as converged."""
+    def predicted_displacement_px(self, obs: Observation, R: np.ndarray, t_m: np.ndarray) -> float:
+        """Mean image motion (px) of the inlier reference keypoints with known depth under
+        T_cur_ref = [R | t_m]: the AFD that this remaining motion amounts to."""
+        D = self.depth.lookup(obs.ref_idx) if self.depth is not None else np.full(len(obs.ref_idx), np.nan)
+        ok = np.isfinite(D) & (D > 0)
+        if not ok.any():
+            return math.inf
+        K = np.asarray(obs.K, dtype=np.float64)
+        q = np.asarray(obs.pts_ref, dtype=np.float64)[ok]
+        X = np.column_stack([q, np.ones(len(q))]) @ np.linalg.inv(K).T * D[ok][:, None]
+        x = (X @ np.asarray(R).T + np.asarray(t_m)) @ K.T
+        return float(np.mean(np.linalg.norm(x[:, :2] / x[:, 2:] - q, axis=1)))
+
+    def converged(self, obs: Observation, R: np.ndarray, t_m: np.ndarray) -> tuple[bool, str]:
         px = self.config.stop_image_px
-        if px is None or self.depth is None:
-            return self.config.stop_translation_m, self.config.stop_rotation_rad
-        f = float(np.asarray(K)[0, 0])
-        return px * float(np.median(self.depth.depth)) / f, px / f
+        if px is None:
+            S, theta = float(np.linalg.norm(t_m)), float(np.linalg.norm(R_to_rotvec(R)))
+            return S < self.config.stop_translation_m and theta < self.config.stop_rotation_rad, ""
+        d = self.predicted_displacement_px(obs, R, t_m)
+        return d < px, f", predicted displacement {d:.3f} px"
 
     def scale(self, obs: Observation) -> tuple[ScaleEstimate, str]:
         if self.depth is None:
@@ -259,8 +272,9 @@ class I2ACRPolicy(ACRPolicy):
             route += f" + metric refine ({n} pts)"
         theta = float(np.linalg.norm(R_to_rotvec(R)))
         note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
-        stop_t, stop_r = self.stop_thresholds(obs.K)
-        if abs(S) < stop_t and theta < stop_r:
+        done, why = self.converged(obs, R, t_m)
+        note += why
+        if done:
             return Decision(None, S, True, Verdict.CONVERGED, "estimated motion below the stop thresholds; " + note)
         if abs(S) > MAX_STEP_TRANSLATION_M or theta > MAX_STEP_ROTATION_RAD:
             return Decision(None, S, True, Verdict.DIVERGED, "estimated motion beyond what the rig needs; " + note)
