@@ -30,6 +30,10 @@ log = logging.getLogger(__name__)
 # answers in milliseconds; a dead one blocks until its own reply timeout (0.3 s by default),
 # and must not delay the others.
 STOP_WAIT_S = 1.0
+STOP_ATTEMPTS = 2
+# The drivers raise their own MotionTimeout (naming device and target) at the deadline; the rig
+# waits this much longer so that the more specific error wins over its own.
+WAIT_GRACE_S = 0.05
 
 
 def _with_axis(exc: DriverError, axis: str) -> DriverError:
@@ -139,7 +143,7 @@ class AxesRig(Rig):
         pending = set(futures)
         while pending:
             remaining = deadline - time.monotonic()
-            done, pending = cf.wait(pending, timeout=max(0.0, remaining) + 0.05, return_when=cf.FIRST_EXCEPTION)
+            done, pending = cf.wait(pending, timeout=max(0.0, remaining) + WAIT_GRACE_S, return_when=cf.FIRST_EXCEPTION)
             for fut in done:
                 exc = fut.exception()
                 if exc is None:
@@ -151,7 +155,7 @@ class AxesRig(Rig):
                 if isinstance(exc, DriverError):
                     raise _with_axis(exc, name) from None
                 raise DeviceFault(f"{what} failed: {type(exc).__name__}: {exc}", axis=name) from exc
-            if pending and time.monotonic() >= deadline + 0.05:
+            if pending and time.monotonic() >= deadline + WAIT_GRACE_S:
                 self.stop()
                 names = sorted(futures[f] for f in pending)
                 raise MotionTimeout(f"{what} not finished within {timeout:.3g} s by axes {', '.join(names)}",
@@ -163,10 +167,14 @@ class AxesRig(Rig):
 
     @staticmethod
     def _stop_one(name: str, ax: Axis) -> None:
-        try:
-            ax.stop()
-        except Exception:                      # never raises: this is the shutdown path
-            log.exception("axis %s: stop failed", name)
+        # A second attempt: stop() runs while the axis' waiter thread may be talking to the same
+        # drive (the CiA 402 SDO client is not thread-safe), so one failure can be a collision.
+        for attempt in range(STOP_ATTEMPTS):
+            try:
+                ax.stop()
+                return
+            except Exception:                  # never raises: this is the shutdown path
+                log.exception("axis %s: stop failed (attempt %d of %d)", name, attempt + 1, STOP_ATTEMPTS)
 
     def _stop_axes(self, dont_wait: set[str]) -> None:
         try:

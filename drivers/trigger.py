@@ -13,7 +13,7 @@ import logging
 import select
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import serial
 
@@ -63,7 +63,6 @@ class LinkStats:
     retries: int = 0
     timeouts: int = 0
     requests: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class _BadReply(Exception):
