@@ -191,3 +191,40 @@ def test_sphere_depth_and_distortion_ground_truth(ci_doc):
     assert np.all(out.labels[vi[ok], ui[ok]] == lab)
     dz = np.abs(out.depth[vi[ok], ui[ok]] - X[ok, 2])
     assert np.median(dz) < 2e-3 and dz.max() < 1e-2
+
+
+def test_column_and_box_pixels_lie_on_their_surfaces(ci):
+    sc, r = ci
+    T = _pose(sc)
+    out = r.render(T, "reference", seed=0)
+    K = sc.camera.intrinsics.K
+    col, blk = sc.objects[0], sc.objects[1]
+
+    def points(label):
+        vs, us = np.nonzero(out.labels == label)
+        rays = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones_like(us, float)], 1)
+        return T.apply(rays * out.depth[vs, us][:, None].astype(float))
+
+    P = points(sc.label_of("column"))
+    q = P - col.base
+    z = q @ col.axis
+    rad = np.linalg.norm(q - z[:, None] * col.axis, axis=1)
+    assert P.shape[0] > 5000
+    assert np.abs(rad - col.radius).max() < 2e-4 and z.min() > -1e-4 and z.max() < col.height + 1e-4
+    B = blk.T_world_box.inverse().apply(points(sc.label_of("block")))
+    m = np.max(np.abs(B) / (blk.size / 2), axis=1)
+    assert np.abs(m - 1.0).max() < 1e-4
+    # Visible points of the column's side project onto its label.
+    ang = np.linspace(-1.0, 1.0, 40)
+    cam_dir = T.t - col.base
+    e1 = np.cross(col.axis, cam_dir)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(e1, col.axis)
+    hs = np.linspace(0.2, 1.6, 30)
+    X = np.array([col.base + h * col.axis + col.radius * (np.sin(a) * e1 + np.cos(a) * e2) for a in ang for h in hs])
+    Xc = T.inverse().apply(X)
+    uv = (Xc @ K.T)[:, :2] / Xc[:, 2:3]
+    ui, vi = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    inside = (ui >= 0) & (ui < 640) & (vi >= 0) & (vi < 427)
+    assert inside.sum() > 500
+    assert np.mean(out.labels[vi[inside], ui[inside]] == sc.label_of("column")) > 0.99
