@@ -25,6 +25,7 @@ from .errors import DriverConfigError, DriverError
 from .kinematics import KinematicChain
 from .rig import Rig
 from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
+from .virtual_axis import VirtualAxis
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,7 @@ AXIS_DRIVERS: dict[str, Callable[[str, dict], Axis]] = {
     "cia402": CiA402Axis.from_config,
     "modbus-tcp": _modbus("tcp"),
     "modbus-rtu": _modbus("rtu"),
+    "twin": VirtualAxis.from_config,       # simulated axis, no device (drivers/virtual_axis.py)
 }
 
 def _sub(section: Mapping, key: str, path: str) -> dict:

@@ -1,8 +1,8 @@
 """AxesRig composition: IK, limits before motion, concurrent waits, fault -> all stopped.
 
-The axes here are a minimal Axis over the shared AxisPlant (the motion model the device
-emulators use); the same rig over the real CiA 402 / Modbus drivers and protocol emulators is
-tested in tests/test_emulated_rig.py.
+The axes here are VirtualAxis (driver = "twin": the Axis interface over the shared AxisPlant);
+the same rig over the real CiA 402 / Modbus drivers and protocol emulators is tested in
+tests/test_emulated_rig.py.
 """
 from __future__ import annotations
 
@@ -15,68 +15,29 @@ import numpy as np
 import pytest
 
 from drivers.axes_rig import AxesRig
-from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
+from drivers.axis import AxisKind
 from drivers.camera import Camera
-from drivers.errors import DeviceFault, LimitError, MotionTimeout
+from drivers.errors import DeviceFault, DriverConfigError, LimitError, MotionTimeout
 from drivers.kinematics import KinematicChain
-from drivers.sim.plant import AxisPlant, PlantLimits
+from drivers.sim.plant import PlantLimits
+from drivers.virtual_axis import VirtualAxis
 from estimation.camera_model import Intrinsics
 from estimation.geometry import Pose, rotvec_to_R
 
 
-class PlantAxis(Axis):
+class CountingAxis(VirtualAxis):
+    """VirtualAxis that counts stop() calls and can be told to fail them."""
+
     def __init__(self, spec, speed: float) -> None:
-        super().__init__(spec.name, spec.kind, spec.limits)
-        self.plant = AxisPlant(spec.name, PlantLimits(speed, speed * 10, 0.01), spec.home)
-        self._cond = threading.Condition()
-        self._fault = ""
-        self.stalled = False
+        super().__init__(spec.name, spec.kind, spec.limits, PlantLimits(speed, speed * 10, 0.01), spec.home)
         self.stops = 0
         self.stop_raises = False
 
-    def enable(self) -> None: ...
-
-    def home(self, timeout: float) -> None: ...
-
-    def _start_move(self, position: float) -> None:
-        self.plant.command_move(position)
-
-    def position(self) -> float:
-        return self.plant.position()
-
-    def wait_in_position(self, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while True:
-                if self._fault:
-                    raise DeviceFault("drive in fault", code=0x4210, text=self._fault, device="test drive")
-                rem = self.plant.remaining_seconds()
-                if rem == 0.0 and not self.stalled:
-                    return
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise MotionTimeout("not in position", axis=self.name)
-                self._cond.wait(min(rem, left) if rem > 0 else left)
-
-    def inject_fault(self, text: str) -> None:
-        with self._cond:
-            self._fault = text
-            self.plant.stop()
-            self._cond.notify_all()
-
     def stop(self) -> None:
         self.stops += 1
-        self.plant.stop()
-        with self._cond:
-            self._cond.notify_all()
+        super().stop()
         if self.stop_raises:
             raise RuntimeError("bus gone")
-
-    def status(self) -> AxisStatus:
-        return AxisStatus(self.position(), self.plant.in_position(), True, True, bool(self._fault), self._fault)
-
-    def _shutdown(self) -> None:
-        self.stop()
 
 
 class NoCamera(Camera):
@@ -89,8 +50,10 @@ class NoCamera(Camera):
 
 
 def _rig(chain: KinematicChain, speed: float = 0.2) -> AxesRig:
-    axes = {j.name: PlantAxis(j, speed if j.kind is AxisKind.LINEAR else speed * 5) for j in chain.joints}
-    return AxesRig(axes, chain, NoCamera())
+    axes = {j.name: CountingAxis(j, speed if j.kind is AxisKind.LINEAR else speed * 5) for j in chain.joints}
+    rig = AxesRig(axes, chain, NoCamera())
+    rig.enable_all()
+    return rig
 
 
 def test_move_relative_reaches_forward_composed_pose():
@@ -136,7 +99,7 @@ def test_fault_during_move_stops_all_and_names_axis():
         with pytest.raises(DeviceFault) as ei:
             rig.move_axes({"x": 0.02, "y": 0.02, "z": 0.02}, timeout=5.0)
         dt = time.monotonic() - t0
-        assert ei.value.axis == "z" and ei.value.code == 0x4210
+        assert ei.value.axis == "z" and ei.value.device == "virtual axis z"
         assert "axis z" in str(ei.value) and "motor over temperature" in str(ei.value)
         assert dt < 0.4
         for n in ("x", "y"):
@@ -147,7 +110,7 @@ def test_fault_during_move_stops_all_and_names_axis():
 def test_stalled_axis_times_out_naming_it_and_everything_stops():
     chain = KinematicChain.default()
     with _rig(chain) as rig:
-        rig.axes["pitch"].stalled = True
+        rig.axes["pitch"].inject_stall()
         t0 = time.monotonic()
         with pytest.raises(MotionTimeout, match="axis pitch"):
             rig.move_axes({"pitch": 0.01, "x": 0.001}, timeout=0.3)
@@ -166,3 +129,19 @@ def test_stop_never_raises_and_stops_the_others(caplog):
     assert "axis x: stop failed (attempt 2 of 2)" in caplog.text
     rig.shutdown()
     rig.shutdown()                                            # idempotent
+
+
+def test_virtual_axis_from_config_and_unknown_key():
+    ax = VirtualAxis.from_config("pan", {"kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
+                                         "speed_deg_s": 90, "accel_deg_s2": 900, "position_deg": 5})
+    assert ax.limits.high == pytest.approx(math.radians(30)) and ax.position() == pytest.approx(math.radians(5))
+    with pytest.raises(DriverConfigError, match=r"\[pan\] unknown option 'speed'"):
+        VirtualAxis.from_config("pan", {"kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
+                                        "speed_deg_s": 90, "accel_deg_s2": 900, "speed": 1})
+    ax.enable()
+    t0 = time.monotonic()
+    ax.move_to(math.radians(10))
+    ax.wait_in_position(2.0)
+    dt = time.monotonic() - t0
+    expect = 2 * math.sqrt(math.radians(5) / math.radians(900))     # triangular profile
+    assert ax.position() == pytest.approx(math.radians(10)) and expect <= dt < expect + 0.05

@@ -1,0 +1,120 @@
+"""A virtual axis: the Axis interface over an AxisPlant on time.monotonic, no device behind it.
+
+For ``[rig.axes.<name>] driver = "twin"``: an axis the rig does not physically have yet (bench
+set-ups, a stage with a missing rotary unit), moving with the configured trapezoid. Positions
+are SI (m or rad). ``inject_fault`` / ``inject_stall`` play the faults of a real drive.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+from .axes.config import UNIT_NAME, UNIT_SCALE, SectionReader
+from .axis import Axis, AxisKind, AxisStatus, TravelLimits
+from .errors import DeviceFault, DriverConfigError, MotionTimeout
+from .sim.plant import AxisPlant, PlantLimits
+
+
+class VirtualAxis(Axis):
+    @classmethod
+    def from_config(cls, name: str, section: dict[str, Any]) -> "VirtualAxis":
+        r = SectionReader(name, section)
+        kind = r.kind()
+        u, k = UNIT_NAME[kind], UNIT_SCALE[kind]
+        lo = r.number(f"travel_min_{u}", lo=-1e6, hi=1e6) * k
+        hi = r.number(f"travel_max_{u}", lo=-1e6, hi=1e6) * k
+        speed = r.number(f"speed_{u}_s", lo=1e-3, hi=1e5) * k
+        accel = r.number(f"accel_{u}_s2", lo=1e-3, hi=1e6) * k
+        settle = r.number("settle_s", 0.0, lo=0.0, hi=10.0)
+        start = r.number(f"position_{u}", 0.0, lo=-1e6, hi=1e6) * k
+        r.finish()
+        if not lo < hi:
+            raise DriverConfigError(f"[{name}] option 'travel_min_{u}' must be below 'travel_max_{u}'")
+        if not lo <= start <= hi:
+            raise DriverConfigError(f"[{name}] option 'position_{u}' outside the travel limits")
+        return cls(name, kind, TravelLimits(lo, hi), PlantLimits(speed, accel, settle), start)
+
+    def __init__(self, name: str, kind: AxisKind, limits: TravelLimits, plant_limits: PlantLimits,
+                 position: float = 0.0) -> None:
+        super().__init__(name, kind, limits)
+        self.device = f"virtual axis {name}"
+        self.plant = AxisPlant(name, plant_limits, position)
+        self._cond = threading.Condition()
+        self._enabled = False
+        self._homed = False
+        self._fault = ""
+        self._stalled = False
+
+    def _raise_fault(self) -> None:
+        if self._fault:
+            raise DeviceFault("axis in fault", text=self._fault, device=self.device, axis=self.name)
+
+    def enable(self) -> None:
+        with self._cond:
+            self._fault = ""
+            self._stalled = False
+            self._enabled = True
+
+    def home(self, timeout: float) -> None:
+        """The current position becomes the reference (like homing on the current position)."""
+        with self._cond:
+            self._raise_fault()
+            self._homed = True
+
+    def _start_move(self, position: float) -> None:
+        with self._cond:
+            self._raise_fault()
+            if not self._enabled:
+                raise DeviceFault("axis not enabled: call enable()", device=self.device, axis=self.name)
+            if not self._stalled:
+                self.plant.command_move(position)
+            self._target = position
+            self._cond.notify_all()
+
+    def wait_in_position(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                self._raise_fault()
+                remaining = self.plant.remaining_seconds()
+                if remaining == 0.0 and not self._stalled:
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise MotionTimeout(f"not in position within {timeout:g} s", device=self.device, axis=self.name)
+                # Sleep until the profile should end (or a fault / stop notifies): no spinning.
+                self._cond.wait(min(remaining, left) if remaining > 0 else left)
+
+    def stop(self) -> None:
+        with self._cond:
+            self.plant.stop()
+            self._cond.notify_all()
+
+    def position(self) -> float:
+        return self.plant.position()
+
+    def status(self) -> AxisStatus:
+        with self._cond:
+            return AxisStatus(self.plant.position(), self.plant.in_position() and not self._stalled, self._homed,
+                              self._enabled, bool(self._fault), self._fault)
+
+    # -- fault injection --------------------------------------------------------------------
+    def inject_fault(self, text: str = "injected fault") -> None:
+        with self._cond:
+            self._fault = text
+            self._enabled = False
+            self.plant.stop()
+            self._cond.notify_all()
+
+    def inject_stall(self) -> None:
+        """The mechanism blocks where it is: the axis never comes into position."""
+        with self._cond:
+            self._stalled = True
+            self.plant.stop()
+            self._cond.notify_all()
+
+    def _shutdown(self) -> None:
+        self.stop()
+        with self._cond:
+            self._enabled = False
