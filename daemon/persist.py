@@ -17,6 +17,7 @@ from typing import Final
 log = logging.getLogger(__name__)
 
 STATE_FILE: Final = "daemon-state.json"
+PROGRESS_FILE: Final = "daemon-progress.json"
 SCHEMA: Final = 1
 ACTIVITIES: Final = ("idle", "capturing_reference", "inspecting")
 
@@ -53,21 +54,22 @@ class Activity:
         )
 
 
-def atomic_write_json(path: Path, data: dict, *, durable: bool = True) -> None:
+def atomic_write_json(path: Path, data: dict, *, sync: bool = True) -> None:
     """Replace ``path`` with ``data`` so that a crash leaves the old or the new file, whole.
 
-    ``durable=False`` skips the directory fsync: after a power cut the rename may be lost and
-    the old (whole) file found instead. Used for progress updates, whose loss costs only detail."""
+    ``sync=False`` (progress only) skips both fsyncs: after a power cut the file may be old,
+    empty or missing, and readers must treat it as optional."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     payload = json.dumps(data, indent=1, sort_keys=True).encode()
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o640)
     try:
         os.write(fd, payload)
-        os.fsync(fd)
+        if sync:
+            os.fsync(fd)
     finally:
         os.close(fd)
     os.replace(tmp, path)
-    if not durable:
+    if not sync:
         return
     dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
     try:
@@ -77,30 +79,54 @@ def atomic_write_json(path: Path, data: dict, *, durable: bool = True) -> None:
 
 
 class PersistedState:
-    """Reads and writes ``<state_dir>/daemon-state.json``. Owned by the daemon's main loop."""
+    """``<state_dir>/daemon-state.json`` (the job, written durably at its start and end) and
+    ``daemon-progress.json`` (its last iteration, written cheaply every iteration: two fsyncs
+    per iteration cost ~18 ms here, more than the daemon's whole overhead budget). A crash always
+    finds the job; the progress file adds detail when it survived and names the same job."""
 
     def __init__(self, state_dir: Path) -> None:
         self.path = Path(state_dir) / STATE_FILE
+        self.progress_path = Path(state_dir) / PROGRESS_FILE
 
     def load(self) -> Activity | None:
-        """The last persisted activity; None when there is none or it was unreadable."""
+        """The last persisted activity (with its progress merged in); None when there is none
+        or it was unreadable."""
         try:
             raw = self.path.read_bytes()
         except FileNotFoundError:
             return None
         try:
-            return Activity.from_json(json.loads(raw))
+            activity = Activity.from_json(json.loads(raw))
         except (ValueError, TypeError, KeyError) as exc:
             aside = self.path.with_name(self.path.name + ".corrupt")
             os.replace(self.path, aside)
             log.warning("persisted state %s unreadable (%s); kept as %s", self.path, exc, aside)
             return None
+        if activity.activity == "idle":
+            return activity
+        try:
+            progress = Activity.from_json(json.loads(self.progress_path.read_bytes()))
+        except FileNotFoundError:
+            return activity
+        except (ValueError, TypeError, KeyError) as exc:     # torn by a power cut: only detail lost
+            log.warning("progress file %s unreadable (%s); ignored", self.progress_path, exc)
+            return activity
+        if progress.job_id == activity.job_id and progress.iteration >= activity.iteration:
+            return progress
+        return activity
 
-    def save(self, activity: Activity, *, durable: bool = True) -> None:
-        """``durable=False`` for progress within a job (see atomic_write_json): the job's start
-        and end are always saved durably, so a crash always finds the job that was running."""
-        stamped = Activity(**{**asdict(activity), "written": time.time(), "pid": os.getpid()})
-        atomic_write_json(self.path, stamped.to_json(), durable=durable)
+    def save(self, activity: Activity) -> None:
+        """Durable: the start and the end of every job."""
+        atomic_write_json(self.path, self._stamped(activity).to_json(), sync=True)
+
+    def save_progress(self, activity: Activity) -> None:
+        """Cheap, not durable: the job's progress after each iteration."""
+        atomic_write_json(self.progress_path, self._stamped(activity).to_json(), sync=False)
+
+    @staticmethod
+    def _stamped(activity: Activity) -> Activity:
+        return Activity(**{**asdict(activity), "written": time.time(), "pid": os.getpid()})
 
     def clear(self) -> None:
         self.save(Activity())
+        self.progress_path.unlink(missing_ok=True)

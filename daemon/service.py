@@ -652,9 +652,13 @@ class Daemon:
     def _save_activity(self, job: _Job, started: float, iteration: int, *, positions: dict | None = None,
                        durable: bool = True) -> None:
         positions = self._safe_positions({}) if positions is None else dict(positions)
-        self.persist.save(Activity(activity="inspecting" if job.kind == "inspect" else "capturing_reference",
-                                   site=job.site, job_id=job.job_id, started=started, iteration=iteration,
-                                   recording=self._recording_path(), axis_positions=positions), durable=durable)
+        activity = Activity(activity="inspecting" if job.kind == "inspect" else "capturing_reference",
+                            site=job.site, job_id=job.job_id, started=started, iteration=iteration,
+                            recording=self._recording_path(), axis_positions=positions)
+        if durable:
+            self.persist.save(activity)
+        else:
+            self.persist.save_progress(activity)
 
     def _recording_path(self) -> str:
         return str(getattr(self.recorder, "path", "") or "")

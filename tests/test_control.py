@@ -438,3 +438,20 @@ def test_sd_notify_ready_status_watchdog_stopping(daemon_env, tmp_path):
     assert any(m.startswith("STATUS=capturing_reference") for m in statuses)
     assert any(m.startswith("STOPPING=1") for m in msgs)
     assert msgs.index(next(m for m in msgs if m.startswith("READY=1"))) < len(msgs) - 1
+
+
+def test_persisted_state_progress_and_damage(tmp_path):
+    ps = PersistedState(tmp_path)
+    assert ps.load() is None
+    ps.save(Activity("inspecting", "wall", 7, 100.0, recording="/x.rrd"))
+    ps.save_progress(Activity("inspecting", "wall", 7, 100.0, iteration=3, recording="/x.rrd"))
+    got = ps.load()
+    assert (got.activity, got.job_id, got.iteration, got.recording) == ("inspecting", 7, 3, "/x.rrd")
+    ps.save_progress(Activity("inspecting", "wall", 6, 90.0, iteration=9))    # another job's progress
+    assert ps.load().iteration == 0
+    ps.progress_path.write_bytes(b'{"schema": 1, "activ')                      # torn by a power cut
+    assert ps.load().job_id == 7                                               # the job survives
+    ps.path.write_bytes(b"\x00\x00garbage")
+    assert ps.load() is None and (tmp_path / "daemon-state.json.corrupt").exists()
+    ps.clear()
+    assert ps.load().activity == "idle" and not ps.progress_path.exists()

@@ -21,7 +21,7 @@ import pytest
 
 from daemon.commands.service import SIM_CONFIG, start_daemon, stop_daemon, wait_ready
 from daemon.control import MAX_REQUEST_BYTES, ControlClient
-from daemon.persist import STATE_FILE
+from daemon.persist import STATE_FILE, PersistedState
 from daemon.store import ReferenceStore
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -168,9 +168,9 @@ def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     wait_job(client, job_id, until=lambda j: (j.get("progress") or {}).get("iteration", 0) >= 1)
     os.kill(daemon.proc.pid, signal.SIGKILL)
     daemon.proc.wait()
-    persisted = json.loads((tmp_path / "state" / STATE_FILE).read_text())
-    assert persisted["activity"] == "inspecting" and persisted["site"] == SITE
-    killed_rec = Path(persisted["recording"])
+    persisted = PersistedState(tmp_path / "state").load()       # what the restart will read
+    assert persisted.activity == "inspecting" and persisted.site == SITE and persisted.iteration >= 1
+    killed_rec = Path(persisted.recording)
 
     client = daemon.start()                              # same directories: recovery at start
     st = client.request("status")
@@ -181,11 +181,11 @@ def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     assert st["recovered"]["finished_recordings"] == [str(killed_rec)]
     verify = subprocess.run([str(RERUN), "rrd", "verify", str(killed_rec)], capture_output=True, text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr
-    assert set(range(persisted["iteration"] + 1)) <= set(rrd_iterations(killed_rec))
+    assert set(range(persisted.iteration + 1)) <= set(rrd_iterations(killed_rec))
     results = client.request("history", site=SITE)["results"]
     assert [r["outcome"] for r in results] == ["aborted"]
     assert results[0]["path"] and st["recovered"]["result_id"] == results[0]["id"]
-    assert results[0]["iterations"] >= 1
+    assert results[0]["iterations"] == persisted.iteration
     # the daemon still works after recovery: a new inspection runs to the end
     job = wait_job(client, client.request("inspect", site=SITE)["job_id"])
     assert job["status"] == "done" and job["result"]["outcome"] in ("converged", "not_converged")
