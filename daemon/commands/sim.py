@@ -46,8 +46,19 @@ class _Progress(InspectionObserver):
               file=self.stream, flush=True)
 
 
+def _finite(v):
+    """JSON has no NaN: unknown numbers become null."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    return v
+
+
 def _summary(result: InspectionResult) -> dict:
-    return {
+    return _finite({
         "outcome": result.outcome.value,
         "converged": result.converged,
         "reason": result.reason,
@@ -61,7 +72,7 @@ def _summary(result: InspectionResult) -> dict:
         "method": result.method,
         "recording": result.recording,
         "per_iteration": [r.to_json() for r in result.per_iteration],
-    }
+    })
 
 
 def run_sim(scene: str | Path, method: str, seed: int | None, *, recording: str | None = None,
@@ -96,7 +107,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     summary = _summary(result)
     summary["recording"] = rec_path
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary, allow_nan=False))
     else:
         err = "n/a" if result.final_error_mm is None else \
             f"{result.final_error_mm:.3f} mm, {result.final_error_deg:.4f} deg"
