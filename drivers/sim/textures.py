@@ -100,15 +100,20 @@ def _mural(shape: tuple[int, int], texel_m: float, rng: np.random.Generator, cel
     col = col * (1.0 - 0.12 * np.clip(stain, 0, None)[..., None] * np.array([0.6, 0.9, 1.3], np.float32))
     outline = np.zeros(shape, np.float32)
     pigments = _MURAL_PALETTE[[1, 2, 3, 4, 6, 7]]
-    # Figures: thresholded smooth noise gives isolated shapes; each layer one pigment.
+    pmod = (1.0 + 0.12 * fbm(shape, rng, cells * 6, 2)).ravel()
+    colf, outf = col.reshape(-1, 3), outline.ravel()
+    # Figures: thresholded smooth noise gives isolated shapes; each layer one pigment. Only the
+    # ~10% of texels near or above the threshold are touched (speed).
     for k in range(5):
-        f = fbm(shape, rng, cells * rng.uniform(1.0, 2.0), octaves=4)
+        f = fbm(shape, rng, cells * rng.uniform(1.0, 2.0), octaves=4).ravel()
         thr = rng.uniform(0.50, 0.65)          # ~10% cover per layer (fbm std ~0.5)
-        cover = np.clip((f - thr) / 0.01, 0.0, 1.0)
-        band = np.clip(1.0 - np.abs(f - thr) / 0.012, 0.0, 1.0)
-        pig = pigments[rng.integers(len(pigments))] * (1.0 + 0.12 * fbm(shape, rng, cells * 6, 2)[..., None])
-        col = col * (1 - cover[..., None]) + pig * cover[..., None]
-        outline = np.maximum(outline, band)
+        fi = np.flatnonzero(f > thr - 0.012)
+        fv = f[fi]
+        cover = np.clip((fv - thr) / 0.01, 0.0, 1.0)[:, None]
+        band = np.clip(1.0 - np.abs(fv - thr) / 0.012, 0.0, 1.0)
+        pig = pigments[rng.integers(len(pigments))][None, :] * pmod[fi][:, None]
+        colf[fi] = colf[fi] * (1 - cover) + pig * cover
+        outf[fi] = np.maximum(outf[fi], band)
     # Brush details inside the figures: short dark strokes and dots.
     detail = np.zeros(shape, np.uint8)
     for _ in range(int(h * w * texel_m * texel_m * 250)):
@@ -116,8 +121,10 @@ def _mural(shape: tuple[int, int], texel_m: float, rng: np.random.Generator, cel
         ax = int(rng.uniform(0.004, 0.02) / texel_m) + 1
         cv2.ellipse(detail, (cx, cy), (ax, max(1, ax // 3)), float(rng.uniform(0, 180)), 0.0,
                     float(rng.uniform(90, 360)), 255, max(1, int(0.002 / texel_m)), cv2.LINE_AA)
-    outline = np.maximum(outline, detail.astype(np.float32) / 255.0 * (outline > -1))
-    col = col * (1 - 0.8 * outline[..., None]) + _MURAL_PALETTE[5][None, None, :] * 0.8 * outline[..., None]
+    np.maximum(outline, detail.astype(np.float32) / 255.0, out=outline)
+    oi = np.flatnonzero(outf > 0)
+    ov = outf[oi][:, None]
+    colf[oi] = colf[oi] * (1 - 0.8 * ov) + _MURAL_PALETTE[5][None, :] * 0.8 * ov
     # Ornamental borders along the top and bottom: a red band with a repeated rosette motif.
     bh = max(4, int(0.09 / texel_m))
     orn = np.zeros(shape, np.uint8)
@@ -137,12 +144,15 @@ def _mural(shape: tuple[int, int], texel_m: float, rng: np.random.Generator, cel
     o = orn.astype(np.float32)[..., None] / 255.0
     red = _MURAL_PALETTE[1][None, None, :] * (1.0 + 0.1 * grain[..., None])
     ochre = _MURAL_PALETTE[2][None, None, :]
-    bm = band_mask[..., None]
-    col = col * (1 - bm) + (red * (1 - o) + ochre * o) * bm
+    rows = np.flatnonzero(band_mask[:, 0] > 0)
+    col[rows] = red[rows] * (1 - o[rows]) + ochre * o[rows]
     crack = _cracks(shape, rng, max(3, int(max(h, w) * texel_m * 6)), texel_m)
     # Flaked paint: plaster shows through where a noise field is high.
     flake = np.clip((fbm(shape, rng, cells * 3) - 0.45) / 0.05, 0.0, 1.0)
-    col = col * (1 - flake[..., None]) + _PLASTER[None, None, :] * (0.9 + 0.1 * grain[..., None]) * flake[..., None]
+    fi = np.flatnonzero(flake > 0)
+    fl = flake.ravel()[fi][:, None]
+    colf = col.reshape(-1, 3)
+    colf[fi] = colf[fi] * (1 - fl) + _PLASTER[None, :] * (0.9 + 0.1 * grain.ravel()[fi][:, None]) * fl
     alb = col * (1 - 0.7 * crack[..., None])
     height = (0.0008 * n + 0.0003 * grain - 0.0012 * crack - 0.0004 * flake + 0.0002 * outline
               + 0.0003 * o[..., 0])
