@@ -246,6 +246,20 @@ def test_nmt_state_change_reported(rig, command, message):
     assert plant.position() == pytest.approx(0.0, abs=1e-9)
 
 
+def test_tpdo_silence_is_a_pdo_timeout(rig):
+    emu, axis, plant = rig
+    axis.move_to(0.15)
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    emu.inject_pdo_silence()
+    with pytest.raises(CommunicationError, match="TPDO1 timeout") as exc:
+        axis.wait_in_position(5.0)
+    # 3 x event timer (2 x 50 ms), counted from the last TPDO (sent <= 50 ms before the injection)
+    assert 0.3 - 0.05 - 0.01 < time.monotonic() - t0 < 0.3 + 0.1
+    assert "axis x" in str(exc.value)
+    _assert_stopped(plant)                                     # the halt RPDO still gets through
+
+
 def test_late_answers_time_out(rig):
     emu, axis, plant = rig
     emu.inject_late()

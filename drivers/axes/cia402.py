@@ -47,6 +47,9 @@ TPDO1_BYTES = 6
 #: While waiting for motion, one SDO read per this period: a late SDO server is then seen within
 #: SDO_PROBE_S + sdo_timeout_s (0.55 s by default; brief: faults reported within 1 s).
 SDO_PROBE_S = 0.25
+#: TPDO1's event timer is this many heartbeat periods; PDO_MISSES of them missing is a timeout.
+TPDO_EVENT_TIMER_HEARTBEATS = 2
+PDO_MISSES = 3
 NMT_BOOTUP = 0                       # CiA 301 heartbeat state byte values
 NMT_OPERATIONAL = 5                      # statusword u16 + position actual i32
 MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
@@ -127,6 +130,7 @@ class CiA402Axis(Axis):
         self._tpdo_seq = 0
         self._error: DriverError | None = None
         self._last_heartbeat = 0.0
+        self._last_tpdo = 0.0
         self._not_operational = 0
         self._watch_stop = threading.Event()
         self._watchdog: threading.Thread | None = None
@@ -230,7 +234,7 @@ class CiA402Axis(Axis):
         tpdo.add_variable(cia.STATUSWORD)
         tpdo.add_variable(cia.POSITION_ACTUAL)
         tpdo.trans_type = cia.PDO_TRANSMISSION_EVENT
-        tpdo.event_timer = 2 * s.heartbeat_ms
+        tpdo.event_timer = TPDO_EVENT_TIMER_HEARTBEATS * s.heartbeat_ms
         tpdo.enabled = True
         self._sdo("write TPDO1 mapping", tpdo.save)
         tpdo.add_callback(self._on_tpdo)
@@ -244,7 +248,7 @@ class CiA402Axis(Axis):
         self._cw = self._read(cia.CONTROLWORD)
         self._target_inc = self._read(cia.POSITION_ACTUAL)
         with self._cond:
-            self._last_heartbeat = time.monotonic()
+            self._last_heartbeat = self._last_tpdo = time.monotonic()
             seq = self._tpdo_seq
         node.nmt.state = "OPERATIONAL"
         self._watch_stop.clear()
@@ -281,6 +285,7 @@ class CiA402Axis(Axis):
             self._sw = int.from_bytes(data[0:2], "little")
             self._actual_inc = int.from_bytes(data[2:6], "little", signed=True)
             self._tpdo_seq += 1
+            self._last_tpdo = time.monotonic()
             self._cond.notify_all()
 
     def _on_emcy(self, entry: EmcyError) -> None:
@@ -311,17 +316,23 @@ class CiA402Axis(Axis):
         self._cond.notify_all()
 
     def _watch_heartbeat(self) -> None:
-        period = self.settings.heartbeat_ms / 1000.0
-        limit = HEARTBEAT_MISSES * period
+        """Heartbeat consumer and TPDO1 freshness (its event timer makes it periodic)."""
+        hb_limit = HEARTBEAT_MISSES * self.settings.heartbeat_ms / 1000.0
+        pdo_limit = PDO_MISSES * TPDO_EVENT_TIMER_HEARTBEATS * self.settings.heartbeat_ms / 1000.0
         with self._cond:
             while not self._watch_stop.is_set():
-                silent = time.monotonic() - self._last_heartbeat
-                if silent > limit:
-                    self._store_locked(self._comm(f"heartbeat lost: none for {silent * 1000:.0f} ms "
+                now = time.monotonic()
+                hb_silent, pdo_silent = now - self._last_heartbeat, now - self._last_tpdo
+                if hb_silent > hb_limit:
+                    self._store_locked(self._comm(f"heartbeat lost: none for {hb_silent * 1000:.0f} ms "
                                                   f"(producer period {self.settings.heartbeat_ms} ms)"))
-                    self._cond.wait(limit)
+                    self._cond.wait(hb_limit)
+                elif pdo_silent > pdo_limit:
+                    self._store_locked(self._comm(f"TPDO1 timeout: none for {pdo_silent * 1000:.0f} ms "
+                                                  f"(event timer {pdo_limit / PDO_MISSES * 1000:.0f} ms)"))
+                    self._cond.wait(hb_limit)
                 else:
-                    self._cond.wait(limit - silent + 1e-3)
+                    self._cond.wait(min(hb_limit - hb_silent, pdo_limit - pdo_silent) + 1e-3)
 
     # -- waiting -----------------------------------------------------------------------------------
     def _raise_pending(self) -> None:

@@ -51,6 +51,7 @@ class Injection(enum.Enum):
     OFF_BUS = "off bus"
     LATE = "late answers"
     GARBAGE = "garbage answers"
+    PDO_SILENT = "TPDOs stop"      # heartbeat and SDO go on (a mapping lost in a firmware bug)
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,8 @@ class _EmulatorNetwork(canopen.Network):
             t = threading.Timer(self._emulator.config.late_delay_s, self._send_late, (can_id, bytes(data)))
             t.daemon = True
             t.start()
+            return
+        if mode is Injection.PDO_SILENT and 0x180 <= can_id - node_id <= 0x480 and (can_id - node_id) % 0x100 == 0x80:
             return
         if mode is Injection.GARBAGE:
             if can_id == 0x580 + node_id:
@@ -204,6 +207,10 @@ class CiA402Emulator:
         if command in (0x81, 0x82):
             self.node.nmt.send_command(0x80)
         self._nmt_changed()
+
+    def inject_pdo_silence(self) -> None:
+        with self._cond:
+            self.injection = Injection.PDO_SILENT
 
     def inject_late(self) -> None:
         with self._cond:
