@@ -19,7 +19,8 @@ event-driven TPDO; SDO/RPDO/NMT callbacks arrive on the network's notifier threa
 Fault injection (``inject_*``): drop off the bus (heartbeat and every answer stop; the drive's
 communication-loss reaction stops the axis), enter a fault (EMCY + 0x603F), stall (the mechanism
 stops while the demand position runs on, until the following error trips), late answers (SDO
-responses delayed), garbage (malformed SDO responses and short TPDOs).
+responses delayed), garbage (malformed SDO responses and short TPDOs), PDO silence (TPDOs stop,
+heartbeat and SDO go on) and an NMT change of its own (``inject_nmt``: pre-operational, reboot).
 """
 from __future__ import annotations
 
