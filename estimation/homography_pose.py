@@ -253,3 +253,64 @@ def transfer_error_px(H_cur_ref: np.ndarray, points_ref_px: np.ndarray, points_c
         pred = q[:, :2] / q[:, 2:3]
     e = np.linalg.norm(pred - np.asarray(points_cur_px, np.float64).reshape(-1, 2), axis=1)
     return np.where(np.isfinite(e), e, np.inf)
+
+
+# Rotation-only RANSAC (2-point): samples drawn per batch, and the cap on batches. At 1.5%
+# inliers (FGCD side light, loose ratio) P(clean pair) = 2.3e-4: 20 000 samples find one with
+# probability 0.99.
+ROTATION_RANSAC_BATCH = 2000
+ROTATION_RANSAC_SAMPLES = 20000
+
+
+@dataclass(frozen=True)
+class RotationFit:
+    """Pure rotation R_cur_ref (X_cur = R X_ref) from bearing correspondences, and its inliers."""
+
+    R_cur_ref: np.ndarray
+    inliers: np.ndarray
+
+
+def _bearings(x: np.ndarray) -> np.ndarray:
+    b = np.c_[x, np.ones(x.shape[0])]
+    return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+
+def _kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Batched R minimising sum |B_i - R A_i|^2: A, B (..., N, 3) -> (..., 3, 3)."""
+    M = np.swapaxes(B, -1, -2) @ A
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(U.shape[:-1])
+    D[..., 2] = d
+    return (U * D[..., None, :]) @ Vt
+
+
+def rotation_ransac(x_ref: np.ndarray, x_cur: np.ndarray, threshold_rad: float, seed: int = 0) -> RotationFit:
+    """2-point RANSAC for a pure rotation on normalised coordinates (K^-1 x), then Kabsch on the
+    inliers. The coarse model when matches are too few and too polluted for homographies
+    (near convergence the motion is nearly a pure rotation, and 2 points need far fewer clean
+    samples than the 4 of a homography)."""
+    br, bc = _bearings(np.asarray(x_ref, np.float64)), _bearings(np.asarray(x_cur, np.float64))
+    n = br.shape[0]
+    if n < 2:
+        raise TooFewFeaturesError(f"rotation: {n} correspondences, need >= 2")
+    rng = np.random.default_rng(seed)
+    best_count, best_R = -1, np.eye(3)
+    for _ in range(ROTATION_RANSAC_SAMPLES // ROTATION_RANSAC_BATCH):
+        i = rng.integers(0, n, size=(ROTATION_RANSAC_BATCH, 2))
+        ok = i[:, 0] != i[:, 1]
+        i = i[ok]
+        Rs = _kabsch(br[i], bc[i])                                    # (S,3,3)
+        pred = np.einsum("sij,nj->sni", Rs, br)                        # (S,N,3)
+        err = np.linalg.norm(pred - bc[None], axis=2)
+        counts = (err < threshold_rad).sum(axis=1)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count, best_R = int(counts[k]), Rs[k]
+    inl = np.linalg.norm(br @ best_R.T - bc, axis=1) < threshold_rad
+    for _ in range(3):
+        if inl.sum() < 2:
+            break
+        best_R = _kabsch(br[inl], bc[inl])
+        inl = np.linalg.norm(br @ best_R.T - bc, axis=1) < threshold_rad
+    return RotationFit(best_R, inl)

@@ -27,8 +27,8 @@ from .errors import DegenerateGeometryError, EstimationError, InputError, TooFew
 from .features import MatchConfig, match_features, match_features_guided
 from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
                      rank_seeds, refine_joint, rotation_consensus, spread)
-from .homography_pose import (decompose_homography, fit_homography, normalise_points, select_hypothesis,
-                              transfer_error_px)
+from .homography_pose import (decompose_homography, fit_homography, normalise_points, rotation_ransac,
+                              select_hypothesis, transfer_error_px)
 from .plane_matching import PlaneMatchConfig, match_planes
 from .planes import PlaneConfig, make_plane_source, segment_pair
 from .types import Matches, PlanePose, PlaneSegmentation, RelativePose, View
@@ -52,6 +52,11 @@ class PoseConfig:
     and its (looser) ratio, NOTES.md "coarse pose first, then guided matching".
     ``guided_rounds``: guided-matching + refit rounds (the second starts from the joint model).
     ``final_inlier_px_at_1920``: a correspondence is an inlier of the final model within this.
+    Coarse path (when the matches support no homography): ``coarse_ratio`` (loose Lowe ratio:
+    FGCD side light leaves ~2% correct matches at 0.95, measured), 2-point rotation RANSAC with
+    ``coarse_rotation_px_at_1920`` (rotation-only model error from parallax near convergence),
+    at least ``coarse_min_inliers`` (8: random 2-point consensus at 1.5% inliers stays < 4), then
+    guided matching within ``coarse_radius_px_at_1920`` of K R K^-1's prediction.
     """
 
     match: MatchConfig = MatchConfig(ratio=0.8, mutual=True)
@@ -65,6 +70,10 @@ class PoseConfig:
     guided_ratio: float = 0.9
     final_inlier_px_at_1920: float = 2.0
     joint_refinement: bool = True
+    coarse_ratio: float = 0.95
+    coarse_rotation_px_at_1920: float = 6.0
+    coarse_min_inliers: int = 8
+    coarse_radius_px_at_1920: float = 12.0
 
     def __post_init__(self) -> None:
         if self.plane_source not in ("auto", "two-view", "learned", "fallback"):
@@ -150,32 +159,18 @@ def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> Relativ
     side = max(intr.width, intr.height) / 1920.0
     fr, fc = ref.features, cur.features
     m = match_features(fr, fc, config.match)
-    if len(m) < config.min_plane_inliers:
-        raise TooFewFeaturesError(f"i2pe: {len(m)} SIFT matches between ref and cur, need >= {config.min_plane_inliers}")
-    seg_ref, seg_cur = _segmentations(ref, cur, intr, m, config)
-    pm = match_planes(seg_ref, seg_cur, fr, fc, m, config.plane_match)
-    lab_ref_all = seg_ref.label_of(fr.keypoints)
-    lab_cur_all = seg_cur.label_of(fc.keypoints)
-    lr, lc = lab_ref_all[m.idx_a], lab_cur_all[m.idx_b]
-    diag: dict = {"plane_matching_refused": list(pm.refused), "plane_source": seg_ref.source}
-    planes: list[_Plane] = []
+    diag: dict = {}
     thr = config.homography_px_at_1920 * side
-    for pair in pm.pairs:
-        sel = (lr == pair.ref_plane) & (lc == pair.cur_plane)
-        p = _Plane(pair.ref_plane, pair.cur_plane, np.flatnonzero(lab_ref_all == pair.ref_plane),
-                   np.flatnonzero(lab_cur_all == pair.cur_plane), m.idx_a[sel], m.idx_b[sel])
-        if not _fit(p, fr, fc, intr, thr, config):
-            diag.setdefault("planes_skipped", []).append(f"plane {pair.ref_plane}->{pair.cur_plane}: too few inliers")
-            continue
-        p.cells = _region_cells(seg_ref, pair.ref_plane)
-        planes.append(p)
-    if not planes:
-        # No plane pair supports a homography: the whole image as one region (De-H-like).
-        p = _Plane(0, 0, np.arange(len(fr)), np.arange(len(fc)), m.idx_a, m.idx_b)
-        if not _fit(p, fr, fc, intr, thr, config):
-            raise TooFewFeaturesError(f"i2pe: no plane and no single homography with >= {config.min_plane_inliers} inliers")
-        planes.append(p)
-        diag["whole_image_fallback"] = True
+    try:
+        if len(m) < config.min_plane_inliers:
+            raise TooFewFeaturesError(f"{len(m)} SIFT matches between ref and cur, need >= {config.min_plane_inliers}")
+        planes = _planes(ref, cur, intr, m, config, thr, diag)
+    except TooFewFeaturesError as exc:
+        # Too few correct matches for homographies (strong side light): a coarse pure rotation
+        # from loosely matched features, then guided matching around its prediction.
+        diag["coarse_rotation"] = f"standard path failed ({exc})"
+        m = _coarse_rotation_matches(fr, fc, intr, config, side, diag)
+        planes = _planes(ref, cur, intr, m, config, thr, diag)
 
     # Seeds: every visible decomposition of every plane, ranked by a short joint refinement.
     seeds = [Seed(h.R_cur_ref, _unit(h.t_over_d), f"plane {p.ref_plane}") for p in planes for h in p.hyps if h.visible]
@@ -225,6 +220,57 @@ def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> Relativ
     return RelativePose(R, t if not pure else np.zeros(3), "i2pe", len(m), len(active),
                         time.perf_counter() - t_start, ir.astype(np.int64), ic.astype(np.int64),
                         pure_rotation=bool(pure), per_plane=fused.planes, diagnostics=diag)
+
+
+def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConfig, thr: float,
+            diag: dict) -> list["_Plane"]:
+    """Plane pairs with a fitted homography and its decompositions (whole image if none)."""
+    fr, fc = ref.features, cur.features
+    seg_ref, seg_cur = _segmentations(ref, cur, intr, m, config)
+    pm = match_planes(seg_ref, seg_cur, fr, fc, m, config.plane_match)
+    lab_ref_all = seg_ref.label_of(fr.keypoints)
+    lab_cur_all = seg_cur.label_of(fc.keypoints)
+    lr, lc = lab_ref_all[m.idx_a], lab_cur_all[m.idx_b]
+    diag.update(plane_matching_refused=list(pm.refused), plane_source=seg_ref.source)
+    planes: list[_Plane] = []
+    for pair in pm.pairs:
+        sel = (lr == pair.ref_plane) & (lc == pair.cur_plane)
+        p = _Plane(pair.ref_plane, pair.cur_plane, np.flatnonzero(lab_ref_all == pair.ref_plane),
+                   np.flatnonzero(lab_cur_all == pair.cur_plane), m.idx_a[sel], m.idx_b[sel])
+        if not _fit(p, fr, fc, intr, thr, config):
+            diag.setdefault("planes_skipped", []).append(f"plane {pair.ref_plane}->{pair.cur_plane}: too few inliers")
+            continue
+        p.cells = _region_cells(seg_ref, pair.ref_plane)
+        planes.append(p)
+    if not planes:
+        # No plane pair supports a homography: the whole image as one region (De-H-like).
+        p = _Plane(0, 0, np.arange(len(fr)), np.arange(len(fc)), m.idx_a, m.idx_b)
+        if not _fit(p, fr, fc, intr, thr, config):
+            raise TooFewFeaturesError(f"i2pe: no plane and no single homography with >= {config.min_plane_inliers} inliers")
+        planes.append(p)
+        diag["whole_image_fallback"] = True
+    return planes
+
+
+def _coarse_rotation_matches(fr, fc, intr: Intrinsics, config: PoseConfig, side: float, diag: dict) -> Matches:
+    """Loose matches -> 2-point rotation RANSAC -> guided matches around K R K^-1 (all features)."""
+    loose = match_features(fr, fc, MatchConfig(ratio=config.coarse_ratio, mutual=True))
+    if len(loose) < 2:
+        raise TooFewFeaturesError(f"i2pe: {len(loose)} SIFT matches even at ratio {config.coarse_ratio}")
+    f_px = float(intr.K[0, 0])
+    rot = rotation_ransac(normalise_points(fr.points[loose.idx_a], intr.K),
+                          normalise_points(fc.points[loose.idx_b], intr.K),
+                          config.coarse_rotation_px_at_1920 * side / f_px)
+    n_inl = int(rot.inliers.sum())
+    diag["coarse_rotation_inliers"] = n_inl
+    if n_inl < config.coarse_min_inliers:
+        raise TooFewFeaturesError(f"i2pe: too few correct SIFT matches for any model ({n_inl} fit the best "
+                                  f"rotation of {len(loose)} loose matches, need >= {config.coarse_min_inliers})")
+    H = intr.K @ rot.R_cur_ref @ np.linalg.inv(intr.K)
+    g = match_features_guided(fr, fc, H / H[2, 2], config.coarse_radius_px_at_1920 * side,
+                              MatchConfig(ratio=config.guided_ratio, mutual=True))
+    diag["coarse_guided_matches"] = len(g)
+    return g
 
 
 def _fit(p: _Plane, fr, fc, intr: Intrinsics, thr: float, config: PoseConfig) -> bool:
