@@ -266,6 +266,8 @@ def test_transcript_raw_tcp_frames(tcp_rig):
         assert exchange("01 02 00 00 00 09 01 10 00 0c 00 01 02 00 09") == "01 02 00 00 00 03 01 90 03"
         # writing the read-only status register -> exception 2 (illegal data address)
         assert exchange("01 03 00 00 00 09 01 10 00 02 00 01 02 00 00") == "01 03 00 00 00 03 01 90 02"
+        # FC 6 to COMMAND := STOP (5): the normal reply echoes the request
+        assert exchange("01 05 00 00 00 06 01 06 00 0c 00 05") == "01 05 00 00 00 06 01 06 00 0c 00 05"
         # status: enabled | in position (0x0005), no fault, actual position 0
         assert exchange("01 04 00 00 00 06 01 03 00 02 00 04") == "01 04 00 00 00 0b 01 03 08 00 05 00 00 00 00 00 00"
 

@@ -79,6 +79,7 @@ class StageLogic:
         self._stalled = False
         self._fault = R.FAULT_NONE
         self._moves = 0
+        self._last_command = int(R.Command.NONE)
         self._params = {R.TARGET_POSITION.address: 0, R.SPEED.address: 10_000, R.ACCELERATION.address: 40_000,
                         R.LIMIT_MIN.address: -(1 << 31), R.LIMIT_MAX.address: (1 << 31) - 1,
                         R.FOLLOWING_WINDOW.address: 500}
@@ -150,6 +151,8 @@ class StageLogic:
                 regs[reg.address:reg.address + 2] = R.to_words(self._params[reg.address], reg.signed)
             regs[R.FOLLOWING_WINDOW.address] = self._params[R.FOLLOWING_WINDOW.address]
             regs[R.MOVE_COUNT.address] = self._moves & 0xFFFF
+            # the last accepted command reads back, so an FC 6 reply (pymodbus re-reads) echoes it
+            regs[R.COMMAND.address] = self._last_command
             return regs
 
     # -- writes -------------------------------------------------------------------------------------
@@ -177,7 +180,10 @@ class StageLogic:
             self._params.update(updates)
             if command is None:
                 return None
-            return self._command_locked(command)
+            result = self._command_locked(command)
+            if result is None:
+                self._last_command = command
+            return result
 
     def _command_locked(self, command: int) -> ExcCodes | None:
         try:
