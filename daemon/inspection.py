@@ -49,6 +49,8 @@ DEFAULT_AUX_TRANSLATION_M = (0.04, 0.0, 0.0)
 AUX_MATCH = MatchConfig(ratio=0.7, mutual=True)
 POSE_METHOD_OF_POLICY = {"i2acr": "i2pe", "5pt-acr": "5pt"}
 DEPTH_ROUTES = ("ref-aux", "init")
+# Policies stop themselves (iteration caps); this only guards against one that never does.
+LOOP_GUARD_ITERATIONS = 1000
 
 
 @dataclass(frozen=True)
@@ -234,7 +236,9 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                 compute_s += c
                 policy.set_depth(depth)
         observer.on_phase("iterating", policy.name)
-        for index in range(10_000):
+        reason = f"the loop guard of {LOOP_GUARD_ITERATIONS} iterations ended it"
+        outcome = Outcome.NOT_CONVERGED
+        for index in range(LOOP_GUARD_ITERATIONS):
             frame = first_frame if first_frame is not None else _capture(rig, config, observer, "iteration")
             first_frame = None
             last_image = frame.image
@@ -282,11 +286,9 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     except BaseException:
         rig.stop()          # a bug or an interrupt: never leave the stage moving
         raise
-    final_mm, final_deg = (None, None)
-    if records:
-        final_mm, final_deg = records[-1].true_error_mm, records[-1].true_error_deg
-        if last_image is not None:
-            observer.on_frame("final", Frame(last_image, time.time(), -1))
+    final_mm, final_deg = _true_error(rig, reference)     # where the rig ended, twin only
+    if last_image is not None:
+        observer.on_frame("final", Frame(last_image, time.time(), -1))
     try:
         final_positions = rig.axis_positions()
     except DriverError:
