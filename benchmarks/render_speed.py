@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/render_speed.py [scene] [--frames N] [--threads T]
 
 Prints the first-frame time (textures built and cached), then the median of N further frames at
-slightly different poses under both epochs. Target (issue 3): 1920x1280 in <= 2 s on the
-project machine (2 cores). The machine's load average is printed too: other jobs slow it.
+slightly different poses under both epochs, wall and CPU time. Target (issue 3): 1920x1280 in
+<= 2 s on the project machine (2 cores). The load average is printed too: other jobs slow the
+wall time, the CPU time much less.
 """
 from __future__ import annotations
 
@@ -33,18 +34,23 @@ def main() -> None:
     r.render(T0, "reference", seed=0)
     first = time.perf_counter() - t
     rng = np.random.default_rng(0)
-    times = []
+    times, cpus = [], []
     for k in range(a.frames):
         T = T0 @ Pose(rotvec_to_R(rng.normal(size=3) * 0.01), rng.normal(size=3) * 0.01)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r.render(T, "inspection" if k % 2 else "reference", seed=k)
         times.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
     w, h = sc.camera.intrinsics.width, sc.camera.intrinsics.height
     print(f"scene {a.scene} {w}x{h}, {len(r.prims)} primitives, threads {a.threads}, "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"first frame (builds textures): {first:.2f} s")
     print(f"per frame: median {statistics.median(times):.2f} s, min {min(times):.2f} s, max {max(times):.2f} s "
           f"over {a.frames} frames")
+    # CPU seconds of this process (all threads): what the frame costs on an otherwise idle machine
+    # (wall time there is about cpu / threads when the threads overlap well).
+    print(f"cpu per frame: median {statistics.median(cpus):.2f} s "
+          f"(idle-machine estimate with {a.threads} threads: {statistics.median(cpus) / a.threads:.2f} s)")
 
 
 if __name__ == "__main__":

@@ -228,3 +228,16 @@ def test_column_and_box_pixels_lie_on_their_surfaces(ci):
     inside = (ui >= 0) & (ui < 640) & (vi >= 0) & (vi < 427)
     assert inside.sum() > 500
     assert np.mean(out.labels[vi[inside], ui[inside]] == sc.label_of("column")) > 0.99
+
+
+def test_shared_texture_cache_builds_each_texture_once(ci_doc):
+    from drivers.sim.render import TextureCache
+    doc = _tiny_doc(ci_doc)
+    sc = parse_scene(doc, source="tiny")
+    cache = TextureCache()
+    a, b = Renderer(sc, textures=cache), Renderer(sc, textures=cache)
+    T = sc.T_world_cam_at(sc.poses.reference)
+    ia = a.render(T, "inspection", seed=3).image
+    assert all(a.texture(i, True) is b.texture(i, True) for i in range(len(a.prims)))
+    assert a.texture(0, True) is not a.texture(0, False)          # the changed wall differs
+    assert np.array_equal(ia, b.render(T, "inspection", seed=3).image)

@@ -82,30 +82,42 @@ def _lookup(src: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
     return out.reshape(rows * _LOOKUP_COLS, -1)[:n]
 
 
-class Renderer:
-    """Renders one scene; caches its rays and textures (thread-safe, reusable for many frames)."""
+class TextureCache:
+    """Built textures keyed by (texture spec, surface size, changes): share one between the
+    Renderers of runs over the same scene to build each texture once. Thread-safe."""
 
-    def __init__(self, scene: Scene, *, threads: int = RENDER_THREADS) -> None:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._maps: dict[tuple, MipTexture] = {}
+
+    def get(self, spec, surface_m: tuple[float, float], changes: tuple) -> MipTexture:
+        key = (spec, tuple(surface_m), changes)
+        with self._lock:
+            if key not in self._maps:
+                self._maps[key] = MipTexture(build_texture(spec, surface_m, list(changes) or None))
+            return self._maps[key]
+
+
+class Renderer:
+    """Renders one scene; caches its rays and textures (thread-safe, reusable for many frames).
+    ``textures``: a TextureCache shared with other renderers (default: a private one)."""
+
+    def __init__(self, scene: Scene, *, threads: int = RENDER_THREADS, textures: TextureCache | None = None) -> None:
         self.scene = scene
         self.prims: list[Primitive] = build_primitives(scene)
         self.intr = scene.camera.intrinsics
         self.threads = max(1, int(threads))
         self._rays = _ray_grid(self.intr)
-        self._tex: dict[tuple[int, bool], MipTexture] = {}
-        self._tex_lock = threading.Lock()
+        self._textures = textures if textures is not None else TextureCache()
         self._changes = {i: [c for c in scene.changes if c.target == p.name] for i, p in enumerate(self.prims)}
         lut_x = np.linspace(0.0, 1.0, 2 ** _GAMMA_LUT_BITS)
         self._gamma_lut = np.round(255.0 * lut_x ** (1.0 / scene.camera.gamma)).astype(np.uint8)
 
     # -- textures -------------------------------------------------------------------------
     def texture(self, i: int, changed: bool) -> MipTexture:
-        key = (i, bool(changed and self._changes[i]))
-        with self._tex_lock:
-            if key not in self._tex:
-                p = self.prims[i]
-                self._tex[key] = MipTexture(build_texture(p.surface_spec.texture, p.surface_m,
-                                                          self._changes[i] if key[1] else None))
-            return self._tex[key]
+        p = self.prims[i]
+        chg = tuple(self._changes[i]) if changed else ()
+        return self._textures.get(p.surface_spec.texture, p.surface_m, chg)
 
     # -- public ---------------------------------------------------------------------------
     def render(self, T_world_cam: Pose, epoch: str | Lighting = "reference", seed: int | None = None,

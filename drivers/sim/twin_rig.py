@@ -33,7 +33,8 @@ def _random_unit(rng: np.random.Generator) -> np.ndarray:
 
 class TwinRig(Rig):
     """Rig implementation on the twin. ``seed`` fixes positioning errors, sensor noise and
-    disturbances (None: fresh randomness). Starts at the scene's reference pose, reference epoch."""
+    disturbances (None: fresh randomness). Starts at the scene's reference pose, reference epoch.
+    ``renderer``: reuse one (its textures are built once), e.g. across the runs of a benchmark."""
 
     def __init__(self, scene: Scene | str | Path, *, seed: int | None = None,
                  renderer: Renderer | None = None) -> None:
