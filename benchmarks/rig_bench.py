@@ -17,7 +17,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import resource
 import threading
 import time
@@ -114,14 +113,8 @@ def bench_moves(rig: EmulatedRig, n: int) -> dict:
             "target_ms": 100.0, "ok": max(over) < 100.0}
 
 
-def bench_cpu(rig: EmulatedRig, hold_s: float) -> dict:
-    time.sleep(0.5)
-    w = CpuWindow(rig)
-    time.sleep(hold_s)
-    hold = w.result()
-    # waiting for a long move (the first 0.2 s, the command traffic, is excluded)
-    targets = {"x": 0.05, "y": -0.04, "z": 0.05, "yaw": math.radians(10), "pitch": math.radians(-8),
-               "roll": math.radians(8)}
+def _cpu_during_move(rig: EmulatedRig, targets: dict[str, float]) -> dict:
+    """CPU while the owner waits for a move (the first 0.2 s, the command traffic, excluded)."""
     done = threading.Event()
     result = {}
 
@@ -133,14 +126,27 @@ def bench_cpu(rig: EmulatedRig, hold_s: float) -> dict:
 
     th = threading.Thread(target=measure, name="bench-measure")
     th.start()
-    rig.move_axes(targets, timeout=20.0)
+    rig.move_axes(targets, timeout=30.0)
     done.set()
     th.join()
-    rig.move_axes({n: 0.0 for n in rig.axes}, timeout=20.0)
-    wait = result["wait"]
-    return {"hold_percent_core": hold, "wait_percent_core": wait, "target_percent": 2.0,
-            "ok_driver_threads": hold["driver_threads"] < 2.0 and wait["driver_threads"] < 2.0,
-            "ok_whole_process": hold["process"] < 2.0 and wait["process"] < 2.0}
+    rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
+    return result["wait"]
+
+
+def bench_cpu(rig: EmulatedRig, hold_s: float) -> dict:
+    time.sleep(0.5)
+    w = CpuWindow(rig)
+    time.sleep(hold_s)
+    hold = w.result()
+    short = _cpu_during_move(rig, {"x": 0.05, "y": -0.04, "z": 0.05, "yaw": math.radians(10),
+                                   "pitch": math.radians(-8), "roll": math.radians(8)})        # ~2.5 s
+    long = _cpu_during_move(rig, {"x": 0.15, "y": -0.12, "z": 0.15, "yaw": math.radians(25),
+                                  "pitch": math.radians(-18), "roll": math.radians(18)})      # ~6.5 s
+    waits = (short, long)
+    return {"hold_percent_core": hold, "wait_percent_core": short, "wait_long_move_percent_core": long,
+            "target_percent": 2.0,
+            "ok_driver_threads": hold["driver_threads"] < 2.0 and all(w["driver_threads"] < 2.0 for w in waits),
+            "ok_whole_process": hold["process"] < 2.0 and all(w["process"] < 2.0 for w in waits)}
 
 
 def _recover(rig: EmulatedRig) -> None:
@@ -217,7 +223,8 @@ def main() -> None:
     print(f"start {res['start_s']:.2f} s")
     print(f"move overhead over emulated motion time: median {m['overhead_ms_median']:.1f} ms, "
           f"max {m['overhead_ms_max']:.1f} ms (target < 100) {'OK' if m['ok'] else 'FAIL'}")
-    for label, key in (("holding", "hold_percent_core"), ("waiting for a move", "wait_percent_core")):
+    for label, key in (("holding", "hold_percent_core"), ("waiting for a 2.5 s move", "wait_percent_core"),
+                       ("waiting for a 6.5 s move", "wait_long_move_percent_core")):
         x = c[key]
         print(f"CPU {label}: drivers {x['driver_threads']:.2f} %, emulators {x['emulator_threads']:.2f} %, "
               f"whole process {x['process']:.2f} % of a core over {x['window_s']:.1f} s (target < 2)")

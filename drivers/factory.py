@@ -21,7 +21,7 @@ from .axes.modbus import ModbusAxis
 from .axes_rig import AxesRig
 from .axis import Axis
 from .camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
-from .errors import DriverConfigError, DriverError
+from .errors import DriverConfigError
 from .kinematics import KinematicChain
 from .rig import Rig
 from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
