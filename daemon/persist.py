@@ -127,6 +127,6 @@ class PersistedState:
     def _stamped(activity: Activity) -> Activity:
         return Activity(**{**asdict(activity), "written": time.time(), "pid": os.getpid()})
 
-    def clear(self) -> None:
-        self.save(Activity())
+    def clear(self, *, sync: bool = True) -> None:
+        atomic_write_json(self.path, self._stamped(Activity()).to_json(), sync=sync)
         self.progress_path.unlink(missing_ok=True)

@@ -372,7 +372,9 @@ class Daemon:
         except Exception as exc:       # recorded, and the daemon starts in FAULT below
             info["safe_pose_error"] = str(exc)
             log.error("recovery: could not make the stages safe: %s", exc)
-        if previous.activity == "inspecting":
+        if previous.activity == "inspecting" and self._result_stored(previous):
+            info["result_already_stored"] = True     # finished, but the idle state was lost
+        elif previous.activity == "inspecting":
             result = InspectionResult(
                 site=previous.site, method=self.config.policy.method, outcome=Outcome.ABORTED,
                 reason=(f"interrupted after iteration {previous.iteration} by a daemon crash or power loss "
@@ -392,6 +394,14 @@ class Daemon:
         self.persist.clear()
         if "safe_pose_error" in info:
             self._enter_fault(RuntimeError(info["safe_pose_error"]), "recovery")
+
+    def _result_stored(self, previous: Activity) -> bool:
+        assert self.store is not None
+        try:
+            # one job at a time: a result of this site started after the job did is the job's
+            return any(r.started >= previous.started for r in self.store.results(previous.site))
+        except DaemonError:
+            return False
 
     def _safe_positions(self, fallback: dict[str, float]) -> dict[str, float]:
         try:
@@ -569,7 +579,9 @@ class Daemon:
             record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds,
                           observer_seconds=None if observer is None else observer.seconds,
                           job_seconds=time.perf_counter() - t_job)
-            self.persist.clear()
+            # not durable (saves ~18 ms a job): if a power cut loses it, recovery finds this job's
+            # result already stored (started after the job) and records nothing twice
+            self.persist.clear(sync=False)
             # the state changes before the job reads as finished: a client that sees "done"
             # and sends the next request finds the daemon idle
             try:

@@ -455,3 +455,21 @@ def test_persisted_state_progress_and_damage(tmp_path):
     assert ps.load() is None and (tmp_path / "daemon-state.json.corrupt").exists()
     ps.clear()
     assert ps.load().activity == "idle" and not ps.progress_path.exists()
+
+
+def test_recovery_does_not_duplicate_a_stored_result(tmp_path, daemon_env):
+    """The job finished and stored its result, but the (non-durable) idle state was lost."""
+    state_dir = tmp_path / "state"
+    state_dir.mkdir()
+    store = ReferenceStore(state_dir / "store")
+    rig = PointRig()
+    ref = _procedures(rig, Gate()).capture_reference(rig, "wall", None, type("O", (), {"on_phase": lambda *a: None})())
+    store.save_reference(ref)
+    job_start = time.time() - 10
+    store.save_result("wall", InspectionResult("wall", "i2acr", Outcome.CONVERGED, "stop rule", 2, 0.5, (), {},
+                                               None, 0, 0, 5.0, job_start + 0.05))
+    PersistedState(state_dir).save(Activity("inspecting", "wall", 3, job_start, iteration=2))
+    d, client, rig, gate = daemon_env(rig=rig)
+    st = client.request("status")
+    assert st["recovered"]["result_already_stored"] is True and "result_id" not in st["recovered"]
+    assert [r["outcome"] for r in client.request("history", site="wall")["results"]] == ["converged"]
