@@ -241,3 +241,15 @@ def test_shared_texture_cache_builds_each_texture_once(ci_doc):
     assert all(a.texture(i, True) is b.texture(i, True) for i in range(len(a.prims)))
     assert a.texture(0, True) is not a.texture(0, False)          # the changed wall differs
     assert np.array_equal(ia, b.render(T, "inspection", seed=3).image)
+
+
+def test_exposure_scales_the_signal(ci_doc):
+    lo = parse_scene(_tiny_doc(ci_doc, exposure_s=0.01, supersample=1), source="tiny")
+    hi = parse_scene(_tiny_doc(ci_doc, exposure_s=0.02, supersample=1), source="tiny")
+    T = lo.T_world_cam_at(lo.poses.reference)
+    a = Renderer(lo).render(T, "reference", seed=0).image.astype(float)
+    b = Renderer(hi).render(T, "reference", seed=0).image.astype(float)
+    ok = (b > 20) & (b < 250)
+    # Half the exposure: half the linear signal, i.e. (1/2)^(1/gamma) of the encoded value.
+    ratio = np.median(a[ok] / b[ok])
+    assert ratio == pytest.approx(0.5 ** (1 / 2.2), abs=0.02)

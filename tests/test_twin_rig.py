@@ -88,8 +88,22 @@ def test_simulated_time_is_the_slowest_profile_plus_settle(scene):
     assert rep.seconds == pytest.approx(max(tx, tyaw), rel=1e-12)
     assert rig.elapsed_seconds() == pytest.approx(max(tx, tyaw), rel=1e-12)
     assert rep.reached_positions["x"] == pytest.approx(0.05, abs=1e-12)
+    # Only x moves now: the time is x's alone (idle axes add no settle), and the other axes keep
+    # their positions exactly (no new positioning error drawn for them).
+    q = rig.stage.positions()
+    rep2 = rig.move_axes({"x": 0.0})
+    assert rep2.seconds == pytest.approx(tx, rel=1e-12)
+    assert all(rig.stage.positions()[n] == q[n] for n in q if n != "x")
     with pytest.raises(MotionTimeout):
         rig.move_axes({"x": -0.15}, timeout=1.0)
+
+
+def test_idle_axes_keep_their_error_on_a_real_stage(scene):
+    rig = TwinRig(scene, seed=2)                            # with repeatability and backlash
+    rig.move_axes({"x": 0.01, "y": 0.01})
+    y_before = rig.stage.positions()["y"]
+    rig.move_relative(Pose(np.eye(3), [0.005, 0.0, 0.0]))   # pure x motion of the ee
+    assert rig.stage.positions()["y"] == y_before
 
 
 def test_start_pose_perturbation_and_true_error(scene):

@@ -37,6 +37,8 @@ RENDER_THREADS = 2
 _GAMMA_LUT_BITS = 16
 _LOOKUP_COLS = 2048
 _SHADOW_TILE_PX = 32
+# Exposure at which ``gain`` is specified: the sensor signal scales with exposure_s / this.
+REFERENCE_EXPOSURE_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -396,7 +398,7 @@ class Renderer:
 
     def _sensor(self, radiance: np.ndarray, seed: int | None) -> np.ndarray:
         cam = self.scene.camera
-        v = radiance * np.float32(cam.gain)
+        v = radiance * np.float32(cam.gain * cam.exposure_s / REFERENCE_EXPOSURE_S)
         if cam.read_noise > 0 or cam.shot_noise > 0:
             rng = np.random.default_rng(seed)
             std = np.sqrt(np.float32(cam.read_noise ** 2) + np.float32(cam.shot_noise ** 2) * np.maximum(v, 0))

@@ -121,7 +121,9 @@ class VirtualStage:
                 raise KinematicsError(f"no axis named {n!r} (axes: {', '.join(self.names)})", axis=n)
         full.update({n: float(v) for n, v in positions.items()})
         self.chain.check_limits(full)
-        return max(self._plants[n].command_move(full[n]) for n in positions) if positions else 0.0
+        # An axis already commanded to its target is left alone: no new error, no settle time.
+        moving = [n for n in positions if abs(full[n] - self._plants[n].commanded()) > _SAME_TARGET_TOL]
+        return max((self._plants[n].command_move(full[n]) for n in moving), default=0.0)
 
     def teleport(self, positions: Mapping[str, float]) -> None:
         """Set axes to exact positions without motion (twin set-up); limits checked first."""
