@@ -132,3 +132,14 @@ def test_image_texture_relative_to_scene_file(tmp_path, ci_doc):
     doc["planes"][0]["texture"] = {"image": "tex.png", "tile_m": [0.48, 0.32]}
     sc = parse_scene(doc, source="s.toml", base_dir=tmp_path)
     assert sc.planes[0].surface.texture.path == tmp_path / "tex.png"
+
+
+def test_paper_light_sweep_is_the_13_by_13_grid(ci_doc):
+    from drivers.sim.scene import paper_light_sweep
+    sc = parse_scene(ci_doc, source="ci.toml")
+    grid = paper_light_sweep(sc.lighting("reference"))
+    assert len(grid) == 169
+    assert {d for d, _, _ in grid} == set(range(13)) and {r for _, r, _ in grid} == set(float(k) for k in range(1, 14))
+    for d, r, lt in grid:
+        assert np.linalg.norm(lt.position() - lt.target) == pytest.approx(r)
+        assert lt.ambient == sc.lighting("reference").ambient

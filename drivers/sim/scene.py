@@ -152,6 +152,16 @@ class Lighting:
         return Lighting(**d)
 
 
+PAPER_DIRECTIONS = tuple(range(1, 13)) + (0,)          # 1..12 o'clock and front (i2acr.tex 4.3)
+PAPER_DISTANCES_M = tuple(float(d) for d in range(1, 14))   # 1..13 m, standing for intensity
+
+
+def paper_light_sweep(base: Lighting) -> list[tuple[int, float, Lighting]]:
+    """The paper's 13 x 13 lighting grid around ``base`` (its target, ambient, power, angles):
+    (direction, distance_m, Lighting) for every direction (0 = front) and distance."""
+    return [(d, r, base.with_(direction=d, distance_m=r)) for d in PAPER_DIRECTIONS for r in PAPER_DISTANCES_M]
+
+
 @dataclass(frozen=True)
 class CameraSpec:
     intrinsics: Intrinsics
