@@ -33,7 +33,7 @@ from drivers.rig import Rig
 
 from .config import DaemonConfig
 from .control import ControlServer, Request
-from .errors import BusyError, DaemonError, RequestError, StoreError
+from .errors import BusyError, ConfigError, DaemonError, RequestError, StoreError
 from .faults import classify
 from .observer import InspectionObserver, IterationContext, ObserverGroup
 from .persist import Activity, PersistedState
@@ -345,6 +345,7 @@ class Daemon:
         previous = self.persist.load()
         self.procedures.validate(self.config)          # procedure/policy options fail at start, not at the first job
         self.rig = WatchedRig(self.procedures.build_rig(self.config))
+        self._check_safe_pose()
         self._recover(previous, removed, finished)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: classify(e).kind,
                                     max_clients=d.max_clients, timeout=d.client_timeout_s)
@@ -352,6 +353,14 @@ class Daemon:
         self.machine.transition(S.IDLE, "started")
         self.notifier.ready(status=f"idle; socket {d.socket_path}")
         self._feed_watchdog(force=True)
+
+    def _check_safe_pose(self) -> None:
+        assert self.rig is not None
+        axes = set(self.rig.axis_positions())
+        for name in self.config.daemon.safe_pose:
+            if name not in axes:
+                raise ConfigError(f"daemon.safe_pose.{name}", f"not an axis of the rig (axes: {', '.join(sorted(axes))})",
+                                  source=str(self.config.source))
 
     def _recover(self, previous: Activity | None, removed: list, finished: list) -> None:
         """After a crash or power loss: record what was interrupted; make the stages safe."""

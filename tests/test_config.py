@@ -26,6 +26,7 @@ def test_shipped_configs_load(tmp_path):
     hw = load_config(REPO / "config" / "example-hardware.toml", env={})
     assert hw.rig["type"] == "hardware"
     assert hw.daemon.safe_pose               # hardware declares where to go after a crash
+    assert set(hw.daemon.safe_pose) == {a["name"] for a in hw.rig["chain"]["axes"]}
 
 
 def test_defaults_and_units(tmp_path):

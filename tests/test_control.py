@@ -473,3 +473,14 @@ def test_recovery_does_not_duplicate_a_stored_result(tmp_path, daemon_env):
     st = client.request("status")
     assert st["recovered"]["result_already_stored"] is True and "result_id" not in st["recovered"]
     assert [r["outcome"] for r in client.request("history", site="wall")["results"]] == ["converged"]
+
+
+def test_safe_pose_must_name_rig_axes(tmp_path):
+    from daemon.errors import ConfigError
+
+    cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {}}, "daemon": {"safe_pose": {"pan_deg": 0}}},
+                       tmp_path / "acr.toml", env={})
+    rig = PointRig()
+    with pytest.raises(ConfigError, match=r"daemon.safe_pose.pan.*not an axis of the rig \(axes: x, y\)"):
+        Daemon(cfg, procedures=_procedures(rig, Gate())).run()
+    assert not cfg.daemon.socket_path.exists()
