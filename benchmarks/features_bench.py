@@ -3,7 +3,7 @@ cv2.BFMatcher knn), guided matching, two-view plane segmentation time, and on re
 (FGCD dataset, Feng et al., ICCV 2015: same-pose pairs under 7 lightings) how many matches
 survive between light k=1 and k=2..7 with RootSIFT vs SIFT and ratio 0.8 vs 0.7.
 
-    .venv/bin/python benchmarks/features_bench.py [--speed] [--planes] [--fgcd]
+    .venv/bin/python benchmarks/features_bench.py [--speed] [--planes] [--twin] [--fgcd]
 """
 from __future__ import annotations
 
@@ -88,6 +88,38 @@ def planes_speed() -> None:
           f"{dt:.2f} s incl. matching, {models.n_models} models, IoU {', '.join(f'{i:.3f}' for i in ious)}")
 
 
+def twin_planes(scene_name: str = "heritage_default", baselines_m=(0.04, 0.12)) -> None:
+    """Two-view segmentation on a rendered twin scene (drivers/sim) against its exact labels:
+    aux camera translated along its x axis by each baseline, same light; best IoU per primitive
+    covering >= 1% of the image (objects are not planar: listed for information)."""
+    from drivers.sim.render import Renderer
+    from drivers.sim.scene import load_scene, shipped_scene
+    from estimation.geometry import Pose
+    from estimation.planes import PlaneConfig, segment_two_view
+
+    sc = load_scene(shipped_scene(scene_name))
+    r = Renderer(sc)
+    T = sc.T_world_cam_at(sc.poses.reference)
+    a = r.render(T, "reference", seed=1)
+    intr = r.intr
+    fa = extract_features(a.image, intr)
+    for base in baselines_m:
+        b = r.render(T @ Pose(np.eye(3), np.array([base, 0.0, 0.0])), "reference", seed=2)
+        fb = extract_features(b.image, intr)
+        seg, models = segment_two_view(a.image, b.image, fa, fb, intr, PlaneConfig())
+        lab = cv2.resize(seg.labels, (intr.width, intr.height), interpolation=cv2.INTER_NEAREST)
+        rows = []
+        for k, name in enumerate(sc.primitive_names, 1):
+            gt = a.labels == k
+            if gt.mean() < 0.01:
+                continue
+            iou = max((np.logical_and(gt, lab == j).sum() / np.logical_or(gt, lab == j).sum()
+                       for j in seg.plane_ids()), default=0.0)
+            rows.append(f"{name}{'' if k <= len(sc.planes) else '*'} {iou:.2f}")
+        print(f"twin {scene_name} {intr.width}x{intr.height}, aux baseline {base * 1000:.0f} mm: {models.n_models} models; "
+              f"best IoU per primitive (* = not planar): {', '.join(rows)}")
+
+
 def fgcd() -> None:
     groups = sorted(FGCD.glob("Db-*"))
     if not groups:
@@ -136,11 +168,14 @@ if __name__ == "__main__":
     ap.add_argument("--speed", action="store_true")
     ap.add_argument("--fgcd", action="store_true")
     ap.add_argument("--planes", action="store_true")
+    ap.add_argument("--twin", action="store_true")
     a = ap.parse_args()
-    everything = not (a.speed or a.fgcd or a.planes)
+    everything = not (a.speed or a.fgcd or a.planes or a.twin)
     if a.speed or everything:
         speed()
     if a.planes or everything:
         planes_speed()
+    if a.twin or everything:
+        twin_planes()
     if a.fgcd or everything:
         fgcd()

@@ -94,7 +94,7 @@ def test_two_view_segmentation_matches_true_planes(two_view):
     got = [best_iou(lab, seg, k) for k in (1, 2, 3)]
     assert len({j for _, j in got}) == 3                      # three distinct labels
     for iou, _ in got:
-        assert iou >= 0.8                                     # measured: 0.93, 0.99, 0.97
+        assert iou >= 0.8                                     # measured: 0.95, 0.99, 0.97
     # Keypoint lookup agrees with the truth for almost all keypoints inside a plane.
     lk = seg.label_of(fv.keypoints)
     mapping = {j: k for k, (_, j) in zip((1, 2, 3), got)}
@@ -121,7 +121,7 @@ def test_two_view_homographies_are_the_true_plane_homographies(two_view):
             pts = np.c_[xs[inside], ys[inside], np.ones(inside.sum())]
             x, y = pts @ Hm.T, pts @ Ht.T
             errs.append(np.max(np.linalg.norm(x[:, :2] / x[:, 2:] - y[:, :2] / y[:, 2:], axis=1)))
-        assert min(errs) < 0.6, errs                           # measured: 0.10, 0.11, 0.41 px
+        assert min(errs) < 0.6, errs                           # measured: 0.11, 0.11, 0.23 px
         found.add(int(np.argmin(errs)))
     assert found == {0, 1, 2}
 
@@ -212,7 +212,7 @@ def test_fallback_clusters_ref_cur_matches_in_both_images():
     for true_lab, seg in ((lab_ref, seg_r), (lab_cur, seg_c)):
         got = [best_iou(true_lab, seg, k) for k in (1, 2, 3)]
         assert [j for _, j in got] == [j for _, j in [best_iou(lab_ref, seg_r, k) for k in (1, 2, 3)]]
-        assert min(i for i, _ in got) >= 0.8                   # measured: ref 0.93 0.97 0.93, cur 0.94 0.98 0.90
+        assert min(i for i, _ in got) >= 0.8                   # measured: ref 0.94 0.98 0.93, cur 0.94 0.98 0.90
     via_source = make_plane_source(cfg).segment(View(ref, fr), INTR, partner=View(cur, fc), matches=m)
     assert np.array_equal(via_source.labels, seg_r.labels)
     with pytest.raises(InputError, match="partner and matches"):
@@ -286,4 +286,4 @@ def test_two_view_with_lens_distortion(two_view):
     fv, fa = extract_features(d_img, intr), extract_features(d_aux, intr)
     seg = make_plane_source(PlaneConfig(erosion_px=0.0)).segment(View(d_img, fv, aux=View(d_aux, fa)), intr)
     ious = [best_iou(d_lab, seg, k)[0] for k in (1, 2, 3)]
-    assert min(ious) >= 0.8, ious               # measured: 0.90, 0.95, 0.92 (0.87-0.90 ignoring the distortion)
+    assert min(ious) >= 0.8, ious               # measured: 0.92, 0.95, 0.92

@@ -34,6 +34,11 @@ class PlaneConfig:
     ``refine_rounds``: reassignment + refit + merge rounds (Progressive-X-like polishing).
     ``merge_factor``: two models merge when the median transfer error of one's inliers under
     the other is below merge_factor * inlier threshold.
+    ``spatial_weight``/``spatial_neighbours``/``spatial_rounds``: Potts weight on the k-NN graph of
+    the matches when assigning them to models (PEARL / Graph-Cut RANSAC's spatial coherence:
+    neighbouring keypoints usually lie on the same plane), 0 = per-match best residual only.
+    ``proposals``/``proposal_patch``: homographies fitted to this many seeded neighbourhoods of
+    ``proposal_patch`` matches, added to the sequential USAC models as candidates.
     Region growing (label image, at label resolution):
     ``photo_window_px``: box window of the photometric warp residual (two-view only).
     ``photo_ratio``: a pixel takes the photometrically best model only if its residual is below
@@ -55,6 +60,11 @@ class PlaneConfig:
     merge_factor: float = 1.0
     usac_max_iters: int = 5000
     usac_confidence: float = 0.999
+    spatial_weight: float = 0.5
+    spatial_neighbours: int = 8
+    spatial_rounds: int = 5
+    proposals: int = 200
+    proposal_patch: int = 16
     photo_window_px: int = 11
     photo_ratio: float = 0.6
     seed_reach_frac: float = 0.08

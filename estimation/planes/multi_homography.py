@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .base import PlaneConfig, label_shape
 
@@ -72,11 +73,14 @@ def fit_homographies(p: np.ndarray, q: np.ndarray, threshold_px: float, config: 
             break
         models.append(H)
         remaining = np.setdiff1d(remaining, inl, assume_unique=True)
+    if config.spatial_weight > 0 and n >= config.min_model_inliers:
+        models = models + _local_proposals(p, q, threshold_px, config)
+    nbrs = _neighbours(p, config.spatial_neighbours)
     assignment = np.zeros(n, np.int64)
     for _ in range(config.refine_rounds):
         if not models:
             break
-        assignment = _assign(models, p, q, threshold_px)
+        assignment = _assign_smooth(models, p, q, threshold_px, nbrs, config)
         refit = []
         for k in range(len(models)):
             idx = np.flatnonzero(assignment == k + 1)
@@ -84,14 +88,73 @@ def fit_homographies(p: np.ndarray, q: np.ndarray, threshold_px: float, config: 
             if H is not None:
                 refit.append(H)
         models = _merge(refit, p, q, threshold_px, config)
-    assignment = _assign(models, p, q, threshold_px) if models else np.zeros(n, np.int64)
+    assignment = _assign_smooth(models, p, q, threshold_px, nbrs, config) if models else np.zeros(n, np.int64)
     # Order planes by support (label 1 = most inliers) and drop those left too small.
     counts = np.array([(assignment == k + 1).sum() for k in range(len(models))], np.int64)
     order = [k for k in np.argsort(-counts, kind="stable") if counts[k] >= config.min_model_inliers]
-    models = [models[k] for k in order]
-    assignment = _assign(models, p, q, threshold_px) if models else np.zeros(n, np.int64)
+    models = [models[k] for k in order[: config.max_models]]
+    assignment = _assign_smooth(models, p, q, threshold_px, nbrs, config) if models else np.zeros(n, np.int64)
     log.debug("multi-homography: %d pairs -> %d models, %d inliers", n, len(models), int((assignment > 0).sum()))
     return HomographyModels(tuple(models), assignment)
+
+
+def _neighbours(p: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) indices of each pair's k nearest other pairs in the first image (-1 padding)."""
+    n = p.shape[0]
+    if n < 2 or k <= 0:
+        return np.full((n, 0), -1, np.int64)
+    kk = min(k + 1, n)
+    _, idx = cKDTree(p).query(p, kk)
+    return np.asarray(idx, np.int64).reshape(n, kk)[:, 1:]
+
+
+def _local_proposals(p: np.ndarray, q: np.ndarray, threshold_px: float, config: PlaneConfig) -> list[np.ndarray]:
+    """Homographies of small image neighbourhoods (PEARL-style proposals): a straddling global
+    model cannot hide a plane whose local patches all propose it. Seeded: reproducible."""
+    n = p.shape[0]
+    k = min(config.proposal_patch, n)
+    rng = np.random.default_rng(0)
+    seeds = rng.choice(n, size=min(config.proposals, n), replace=False)
+    _, patch = cKDTree(p).query(p[seeds], k)
+    props, masks = [], []
+    for idx in np.asarray(patch).reshape(len(seeds), k):
+        H = _fit_lsq(p[idx], q[idx])
+        if H is None:
+            continue
+        inl = transfer_error(H, p, q) < threshold_px
+        if inl.sum() >= config.min_model_inliers:
+            props.append((int(inl.sum()), H, inl))
+    kept: list[tuple[np.ndarray, np.ndarray]] = []
+    for _, H, inl in sorted(props, key=lambda x: -x[0]):
+        # Keep distinct hypotheses only (inlier sets overlapping < 50%).
+        if all((inl & m).sum() < 0.5 * min(inl.sum(), m.sum()) for _, m in kept):
+            kept.append((H, inl))
+    return [H for H, _ in kept[: config.max_models * 3]]
+
+
+def _assign_smooth(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px: float,
+                   nbrs: np.ndarray, config: PlaneConfig) -> np.ndarray:
+    """Labels minimising a truncated-quadratic data term plus a Potts term on the k-NN graph
+    (ICM from the per-pair best): cost_k = min(e^2 / thr^2, 1) + w * (share of neighbours with
+    another label); label 0 (outlier) costs 1 + its Potts term."""
+    err = np.stack([transfer_error(H, p, q) for H in models], axis=1)
+    data = np.minimum((err / threshold_px) ** 2, 1.0)
+    data = np.c_[np.ones(p.shape[0]), data]                 # column 0 = outlier
+    data[:, 1:][err >= threshold_px] = np.inf               # never assign beyond the threshold
+    lab = np.argmin(data, axis=1)
+    w = config.spatial_weight
+    if w <= 0 or nbrs.shape[1] == 0:
+        return lab.astype(np.int64)
+    kn = nbrs.shape[1]
+    for _ in range(config.spatial_rounds):
+        onehot = np.zeros((p.shape[0], len(models) + 1))
+        np.add.at(onehot, (np.repeat(np.arange(p.shape[0]), kn), lab[nbrs].ravel()), 1.0)
+        cost = data + w * (1.0 - onehot / kn)
+        new = np.argmin(cost, axis=1)
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    return lab.astype(np.int64)
 
 
 def _assign(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px: float) -> np.ndarray:
