@@ -11,7 +11,8 @@ What runs (the daemon's default rig, ``[rig] type = "emulated"``):
   (``TwinFrameSource``);
 - an ``AxesRig`` over those drivers: images follow the stage positions.
 
-The drives' encoders count from the plant's zero (absolute encoders; no homing run needed).
+The drives' encoders count from the plant's zero (absolute encoders; no homing run needed) and,
+as on the twin, do not see the stage's positioning error (``_EncoderView``).
 Every limit and guard stays on (STYLE.md: no test mode that switches safety off).
 
 Frames: ``world`` (scene), ``base`` (rig base), ``ee`` (end effector), ``cam`` (camera).
@@ -40,7 +41,7 @@ from .camera import TriggeredCamera, TwinFrameSource
 from .errors import LimitError
 from .sim.render import Renderer
 from .sim.scene import EPOCHS, Scene, SceneError, load_scene, shipped_scene
-from .sim.stage import VirtualStage
+from .sim.stage import StagePlant, VirtualStage
 from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,21 @@ def _random_unit(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+class _EncoderView:
+    """A StagePlant as the drive's motor encoder sees it: the positioning error (repeatability,
+    backlash) stays invisible, as on the twin, so the controller cannot read the truth off the
+    drives; the renderer uses the physical pose."""
+
+    def __init__(self, plant: StagePlant) -> None:
+        self._plant = plant
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._plant, name)
+
+    def position(self) -> float:
+        return self._plant.encoder_position()
+
+
 class EmulatedRig(AxesRig):
     """See the module docstring. ``seed``: positioning errors and sensor noise (None: fresh)."""
 
@@ -88,7 +104,7 @@ class EmulatedRig(AxesRig):
             node = 0
             for j in scene.rig.chain.joints:
                 motion = scene.rig.motion[j.name]
-                plant = self.stage.plant(j.name)
+                plant = _EncoderView(self.stage.plant(j.name))
                 if j.kind is AxisKind.LINEAR:
                     node += 1
                     emu = CiA402Emulator(self.channel, node, plant,

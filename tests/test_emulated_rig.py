@@ -58,6 +58,14 @@ def test_moves_drive_the_stage_plants(clean):
         assert abs(phys[n] - target) < m.backlash / 2 + 5 * m.repeatability + (1e-6 if j.kind.value == "linear" else 2e-5)
     T1 = rig.chain.forward(rep.reached_positions)
     assert np.linalg.norm(T1.t - (T0 @ T_ee_new).t) < 2e-5
+    # the drives report the encoder (target to one increment), not the load: the stage's
+    # positioning error stays invisible to the controller, as on the twin
+    for n in ("x", "y", "z"):
+        plant = rig.stage.plant(n)
+        assert rep.reached_positions[n] == pytest.approx(plant.encoder_position(), abs=1.01e-6)
+        assert phys[n] - rep.reached_positions[n] == pytest.approx(plant.positioning_error(), abs=1.01e-6)
+    # backlash/2 = 5 um plus 5 um sigma: the difference is visible on at least one axis
+    assert max(abs(rig.stage.plant(n).positioning_error()) for n in ("x", "y", "z")) > 2e-6
 
 
 def test_capture_is_rendered_at_the_stage_pose(clean):
