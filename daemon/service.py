@@ -230,6 +230,7 @@ class Daemon:
         self._last_watchdog = 0.0
         self._shut_down = False
         self.hook_seconds_total = 0.0
+        self._is_twin = False
         self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
 
     # ================================================================= thread-safe entry points
@@ -284,7 +285,7 @@ class Daemon:
             pid=os.getpid(), uptime_s=time.time() - self._started,
             config=str(self.config.source), socket=str(self.config.daemon.socket_path),
             logs_dir=str(self.config.daemon.logs_dir), state_dir=str(self.config.daemon.state_dir),
-            rig={"type": str(self.config.rig.get("type", "")), "twin": self._twin() is not None},
+            rig={"type": str(self.config.rig.get("type", "")), "twin": self._is_twin},
             sites=sorted(self.config.sites),
         )
         return jsonable(out)
@@ -346,6 +347,7 @@ class Daemon:
         self.procedures.validate(self.config)          # procedure/policy options fail at start, not at the first job
         self.rig = WatchedRig(self.procedures.build_rig(self.config))
         self._check_safe_pose()
+        self._is_twin = self._twin() is not None       # read by status() on I/O threads
         self._recover(previous, removed, finished)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: classify(e).kind,
                                     max_clients=d.max_clients, timeout=d.client_timeout_s)
