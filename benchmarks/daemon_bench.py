@@ -62,17 +62,21 @@ def main() -> int:
     ap.add_argument("--inspections", type=int, default=None)
     ap.add_argument("--idle-seconds", type=float, default=None)
     ap.add_argument("--scene", default="ci_small", help="twin scene of the emulated rig")
+    ap.add_argument("--no-recording", action="store_true", help="[recording] enabled = false (isolates the recorder)")
+    ap.add_argument("--out", default="daemon_bench.json", help="file name under benchmarks/results/")
     args = ap.parse_args()
     n = args.inspections or (10 if args.quick else 50)
     idle_s = args.idle_seconds or (10.0 if args.quick else 30.0)
 
     work = Path(tempfile.mkdtemp(prefix="acr-bench-"))
     text = re.sub(r"\[rig\]\n(?:(?!\[).*\n)*", f'[rig]\ntype = "emulated"\nscene = "{args.scene}"\n\n', SIM_CONFIG.read_text())
+    if args.no_recording:
+        text = text.replace("[recording]\nenabled = true", "[recording]\nenabled = false")
     config = work / "bench.toml"
     config.write_text(text)
     proc, sock, log = start_daemon(config, work)
     client = ControlClient(sock, timeout=60)
-    out: dict = {"inspections": n, "scene": args.scene, "workdir": str(work)}
+    out: dict = {"inspections": n, "scene": args.scene, "workdir": str(work), "recording": not args.no_recording}
     try:
         wait_ready(proc, client, log, 120)
         time.sleep(2.0)                                   # let start-up settle before the idle window
@@ -126,7 +130,7 @@ def main() -> int:
           f"(target <= {RSS_GROWTH_TARGET * 100:g} %)")
     results = REPO / "benchmarks" / "results"
     results.mkdir(parents=True, exist_ok=True)
-    (results / "daemon_bench.json").write_text(json.dumps(out, indent=1))
+    (results / args.out).write_text(json.dumps(out, indent=1))
     ok = (out["idle_cpu_fraction"] < IDLE_CPU_TARGET and out["overhead_per_iteration_s_mean"] <= OVERHEAD_TARGET_S
           and out["rss_growth_after_warmup"] <= RSS_GROWTH_TARGET)
     print("all targets met" if ok else "TARGET MISSED")
