@@ -67,13 +67,13 @@ def test_labels_match_projected_plane_to_a_fraction_of_a_pixel(ci):
 
 
 def test_depth_is_the_camera_z_of_the_plane(ci):
+    from drivers.sim.render import plane_params_cam
     sc, r = ci
     T = _pose(sc)
     out = r.render(T, "reference", seed=0)
     K = sc.camera.intrinsics.K
-    wall = sc.planes[0]
-    n_c = T.R.T @ wall.normal
-    d_c = n_c @ T.inverse().apply(wall.center)
+    n_c, d_c = plane_params_cam(sc, T)[1]
+    assert len(plane_params_cam(sc, T)) == len(sc.planes)
     vs, us = np.nonzero(out.labels == 1)
     rays = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones_like(us, float)], 1)
     z = d_c / (rays @ n_c)

@@ -53,6 +53,17 @@ class Rendering:
     changed: bool              # whether the scene's surface changes were applied
 
 
+def plane_params_cam(scene: Scene, T_world_cam: Pose) -> dict[int, tuple[np.ndarray, float]]:
+    """Ground-truth plane of every plane label in the camera frame: label -> (n_cam, d) with
+    n_cam . X_cam = d for points X_cam on the plane, n_cam the unit front normal (v x u), d in m."""
+    T_cam_world = T_world_cam.inverse()
+    out = {}
+    for i, p in enumerate(scene.planes):
+        n_cam = T_cam_world.R @ p.normal
+        out[i + 1] = (n_cam, float(n_cam @ T_cam_world.apply(p.center[None])[0]))
+    return out
+
+
 def _ray_grid(intr: Intrinsics) -> np.ndarray:
     """HxWx3 float32 camera-frame rays (x, y, 1) through every pixel centre, undistorted."""
     w, h = intr.width, intr.height
