@@ -45,6 +45,31 @@ def rss_bytes(pid: int) -> int:
     return int(m.group(1)) * 1024
 
 
+RIG_ALONE = """
+import os, sys, time
+sys.path.insert(0, {repo!r})
+from drivers.emulated_rig import EmulatedRig
+def cpu():
+    f = open(f"/proc/{{os.getpid()}}/stat").read().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+rig = EmulatedRig({scene!r}, seed=1)
+time.sleep(2.0)
+c0, t0 = cpu(), time.monotonic()
+time.sleep({idle})
+print((cpu() - c0) / (time.monotonic() - t0))
+rig.shutdown()
+"""
+
+
+def rig_alone_idle_cpu(scene: str, idle_s: float) -> float:
+    """Idle CPU of the emulated devices + drivers alone (no daemon), to separate the daemon's own."""
+    import subprocess
+
+    code = RIG_ALONE.format(repo=str(REPO), scene=scene, idle=idle_s)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=idle_s + 120)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def wait_job(client: ControlClient, job_id: int, timeout: float = 600.0) -> dict:
     deadline = time.monotonic() + timeout
     while True:
@@ -64,6 +89,8 @@ def main() -> int:
     ap.add_argument("--scene", default="ci_small", help="twin scene of the emulated rig")
     ap.add_argument("--no-recording", action="store_true", help="[recording] enabled = false (isolates the recorder)")
     ap.add_argument("--out", default="daemon_bench.json", help="file name under benchmarks/results/")
+    ap.add_argument("--rig-alone", action="store_true",
+                    help="also measure the emulated rig's idle CPU without the daemon (separates the daemon's own)")
     args = ap.parse_args()
     n = args.inspections or (10 if args.quick else 50)
     idle_s = args.idle_seconds or (10.0 if args.quick else 30.0)
@@ -85,6 +112,12 @@ def main() -> int:
         out["idle_cpu_fraction"] = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - t0)
         print(f"idle CPU: {out['idle_cpu_fraction'] * 100:.3f} % of a core over {idle_s:g} s "
               f"(target < {IDLE_CPU_TARGET * 100:g} %)", flush=True)
+        if args.rig_alone:
+            out["rig_alone_idle_cpu_fraction"] = rig_alone_idle_cpu(args.scene, idle_s)
+            out["daemon_own_idle_cpu_fraction"] = out["idle_cpu_fraction"] - out["rig_alone_idle_cpu_fraction"]
+            print(f"  of which the emulated rig alone (device emulators + drivers, no daemon): "
+                  f"{out['rig_alone_idle_cpu_fraction'] * 100:.3f} %; the daemon's own: "
+                  f"{out['daemon_own_idle_cpu_fraction'] * 100:.3f} %", flush=True)
 
         client.request("sim_lighting", epoch="reference")
         ref = wait_job(client, client.request("reference_capture", site="demo")["job_id"])
