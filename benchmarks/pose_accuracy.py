@@ -69,8 +69,8 @@ def run_methods(ref: View, cur: View, intr: Intrinsics, R: np.ndarray, t: np.nda
 
 def fgcd_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
     rows = []
-    dbs = sorted(FGCD.glob("Db-*"))
-    ks = (3, 5, 7) if quick else (2, 3, 4, 5, 6, 7)
+    dbs = sorted(FGCD.glob("Db-*"))[:3 if quick else None]
+    ks = (3, 6) if quick else (2, 3, 4, 5, 6, 7)
     for db in dbs:
         ref_img = cv2.imread(str(db / "1-1.png"))
         h, w = ref_img.shape[:2]
@@ -80,7 +80,7 @@ def fgcd_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
         ref = View(ref_img, extract_features(ref_img, intr))
         for k in ks:
             img = cv2.imread(str(db / f"1-{k}.png"))
-            for light_diff in (True, False):
+            for light_diff in ((True, False) if not quick or k == ks[0] else (True,)):
                 R = random_rotation(rng, 2.0)
                 H = K @ R @ np.linalg.inv(K)
                 src = img if light_diff else ref_img
@@ -97,8 +97,6 @@ def fgcd_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
                              "results": res})
                 progress(f"fgcd {db.name} k={k} light_diff={light_diff}: " +
                          ", ".join(f"{m} {v['rot']:.3f}" for m, v in res.items()))
-            if not light_diff and quick:
-                pass
     return rows
 
 
@@ -108,7 +106,7 @@ def render_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
     light_ref = light_from(0, 60)
     ref_img, ref_lab = render(scene, intr, np.eye(3), np.zeros(3), light_ref, seed=1)
     ref = View(ref_img, extract_features(ref_img, intr), planes=ref_lab)
-    azimuths = (60, 180) if quick else (0, 30, 60, 90, 120, 150, 180, 210, 240, 270, 300, 330)
+    azimuths = (150,) if quick else (0, 30, 60, 90, 120, 150, 180, 210, 240, 270, 300, 330)
     # motion "distance": (translation m, rotation deg); "near" = near convergence
     motions = [("near", 0.0015, 0.04), ("30mm", 0.03, 0.5), ("100mm", 0.1, 2.0)]
     if quick:

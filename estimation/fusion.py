@@ -157,6 +157,8 @@ class JointResult:
     rms_px: float
     delta_chi2: float
     threshold_chi2: float
+    rms_rotation_px: float = float("nan")     # inlier RMS of the pure-rotation model
+    rms_full_px: float = float("nan")         # inlier RMS of the model with translation
 
 
 # IRLS Levenberg-Marquardt: iterations and convergence (relative cost change, parameter step).
@@ -286,11 +288,15 @@ def refine_joint(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
     delta = float((np.sum(r_rot[inl] ** 2) - np.sum(r_full[inl] ** 2)) / sigma ** 2)
     dof = 2 + 3 * K
     thr = float(chi2.ppf(1.0 - TRANSLATION_TEST_ALPHA, dof))
+    rms_r = float(np.sqrt(np.mean(np.sum(r_rot[inl] ** 2, axis=1))))
+    rms_f = float(np.sqrt(np.mean(np.sum(r_full[inl] ** 2, axis=1))))
+    # Known limit: side light shifts SIFT keypoints systematically, which this test reads as
+    # parallax (measured on FGCD same-pose pairs under side light: rotation-only RMS 1.2-3.5x the
+    # full model's, as large as a real 30 mm step gives), so such pairs often get a spurious t.
     if delta <= thr or n_pts < dof + 4:
-        rms = float(np.sqrt(np.mean(np.sum(r_rot[inl] ** 2, axis=1))))
-        return JointResult(R_rot, np.zeros(3), tuple(np.zeros(3) for _ in planes), True, rms, delta, thr)
-    rms = float(np.sqrt(np.mean(np.sum(r_full[inl] ** 2, axis=1))))
-    return replace(full, rms_px=rms, delta_chi2=delta, threshold_chi2=thr)
+        return JointResult(R_rot, np.zeros(3), tuple(np.zeros(3) for _ in planes), True, rms_r, delta, thr,
+                           rms_r, rms_f)
+    return replace(full, rms_px=rms_f, delta_chi2=delta, threshold_chi2=thr, rms_rotation_px=rms_r, rms_full_px=rms_f)
 
 
 def rotvec_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from .baselines import deh, five_point
@@ -70,6 +71,7 @@ class PoseConfig:
     guided_ratio: float = 0.9
     final_inlier_px_at_1920: float = 2.0
     joint_refinement: bool = True
+    ecc_refinement: bool = False
     coarse_ratio: float = 0.95
     coarse_rotation_px_at_1920: float = 6.0
     coarse_min_inliers: int = 8
@@ -152,6 +154,7 @@ class _Plane:
     inl: np.ndarray | None = None
     hyps: list = field(default_factory=list)
     cells: np.ndarray | None = None
+    seg_ref: PlaneSegmentation | None = None
 
 
 def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> RelativePose:
@@ -202,8 +205,11 @@ def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> Relativ
         corr = [_corr(p, fr, fc, intr, ms[k]) for k, p in enumerate(active)]
         joint = refine_joint(R, t, corr, f_px, huber)
         R, t, ms, pure = joint.R_cur_ref, joint.t_cur_ref, list(joint.m), joint.pure_rotation
+    if config.ecc_refinement and config.joint_refinement and active:
+        R, t, ms, pure, joint = _ecc_stage(ref, cur, intr, active, R, t, ms, f_px, huber, side, diag) or (R, t, ms, pure, joint)
     if joint is not None:
-        diag.update(joint_rms_px=joint.rms_px, translation_delta_chi2=joint.delta_chi2,
+        diag.update(joint_rms_px=joint.rms_px, rms_rotation_px=joint.rms_rotation_px, rms_full_px=joint.rms_full_px,
+                    translation_delta_chi2=joint.delta_chi2,
                     translation_threshold_chi2=joint.threshold_chi2)
     # Final inliers under the returned model, keypoint identities kept for the scale estimate.
     fin = config.final_inlier_px_at_1920 * side
@@ -241,6 +247,7 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
             diag.setdefault("planes_skipped", []).append(f"plane {pair.ref_plane}->{pair.cur_plane}: too few inliers")
             continue
         p.cells = _region_cells(seg_ref, pair.ref_plane)
+        p.seg_ref = seg_ref
         planes.append(p)
     if not planes:
         # No plane pair supports a homography: the whole image as one region (De-H-like).
@@ -271,6 +278,40 @@ def _coarse_rotation_matches(fr, fc, intr: Intrinsics, config: PoseConfig, side:
                               MatchConfig(ratio=config.guided_ratio, mutual=True))
     diag["coarse_guided_matches"] = len(g)
     return g
+
+
+def _ecc_stage(ref: View, cur: View, intr: Intrinsics, active: list, R, t, ms, f_px: float, huber: float,
+               side: float, diag: dict):
+    """ECC per plane from the joint model's homography; the joint model refitted on the ECC
+    virtual correspondences plus the feature inliers. None when no plane's ECC is trusted."""
+    from .ecc_refine import ECC_ERODE_PX, ECC_MAX_SIDE, local_normalise, refine_plane_ecc
+
+    scale = min(1.0, ECC_MAX_SIDE / float(max(intr.width, intr.height)))
+    ref_ln, cur_ln = local_normalise(ref.image, scale), local_normalise(cur.image, scale)
+    wh = (ref_ln.shape[1], ref_ln.shape[0])
+    rng = np.random.default_rng(0)
+    corr, n_ok = [], 0
+    for k, p in enumerate(active):
+        G = R + np.outer(t, ms[k])
+        H = intr.K @ G @ np.linalg.inv(intr.K)
+        base = _corr(p, ref.features, cur.features, intr, ms[k])
+        res = None
+        if p.seg_ref is not None:
+            mask = cv2.resize((p.seg_ref.labels == p.ref_plane).astype(np.uint8), wh, interpolation=cv2.INTER_NEAREST)
+            mask = cv2.erode(mask, np.ones((2 * ECC_ERODE_PX + 1,) * 2, np.uint8))
+            res = refine_plane_ecc(ref_ln, cur_ln, scale, mask, H / H[2, 2], side, rng)
+        if res is None:
+            corr.append(base)
+            continue
+        n_ok += 1
+        xr = normalise_points(res.x_ref_px, intr.K)
+        xc = normalise_points(res.x_cur_px, intr.K)
+        corr.append(PlaneCorrespondences(np.r_[base.x_ref, xr], np.r_[base.x_cur, xc], ms[k]))
+    diag["ecc_planes"] = n_ok
+    if n_ok == 0:
+        return None
+    joint = refine_joint(R, t, corr, f_px, huber)
+    return joint.R_cur_ref, joint.t_cur_ref, list(joint.m), joint.pure_rotation, joint
 
 
 def _fit(p: _Plane, fr, fc, intr: Intrinsics, thr: float, config: PoseConfig) -> bool:

@@ -96,3 +96,17 @@ def test_robust_fit_ignores_outliers_and_recovers_the_plane_pose():
 def test_too_few_matches_is_a_typed_error():
     with pytest.raises(TooFewFeaturesError, match="need >= 8"):
         fit_homography(np.zeros((5, 2)), np.zeros((5, 2)), 2.0)
+
+
+def test_rotation_ransac_finds_a_pure_rotation_among_95_percent_outliers():
+    from estimation.homography_pose import rotation_ransac
+
+    rng = np.random.default_rng(5)
+    R = rotvec_to_R(np.radians([0.5, -1.0, 0.3]))
+    x = np.c_[rng.uniform(-0.3, 0.3, (600, 2)), np.ones(600)]
+    y = x @ R.T
+    xc = y[:, :2] / y[:, 2:3] + rng.normal(0, 0.2 / 900, (600, 2))
+    xc[30:] = rng.uniform(-0.3, 0.3, (570, 2))                  # 95% outliers
+    fit = rotation_ransac(x[:, :2], xc, 2.0 / 900)
+    assert fit.inliers[:30].all() and fit.inliers[30:].sum() <= 3
+    assert rotation_error_deg(fit.R_cur_ref, R) < 0.02
