@@ -253,3 +253,15 @@ def test_exposure_scales_the_signal(ci_doc):
     # Half the exposure: half the linear signal, i.e. (1/2)^(1/gamma) of the encoded value.
     ratio = np.median(a[ok] / b[ok])
     assert ratio == pytest.approx(0.5 ** (1 / 2.2), abs=0.02)
+
+
+def test_vignetting_darkens_corners_only(ci_doc):
+    flat = parse_scene(_tiny_doc(ci_doc, supersample=1), source="tiny")
+    vig = parse_scene(_tiny_doc(ci_doc, supersample=1, vignetting=0.3, blur_px=0.5), source="tiny")
+    T = flat.T_world_cam_at(flat.poses.reference)
+    a = Renderer(flat).render(T, "reference", seed=0).image.astype(float)
+    b = Renderer(vig).render(T, "reference", seed=0).image.astype(float)
+    centre = (slice(65, 85), slice(90, 110))
+    corner = (slice(0, 12), slice(0, 12))
+    assert abs(np.median(b[centre] / np.maximum(a[centre], 1))) == pytest.approx(1.0, abs=0.03)
+    assert np.median(b[corner] / np.maximum(a[corner], 1)) < 0.92

@@ -123,6 +123,13 @@ class Renderer:
         self._rays = _ray_grid(self.intr)
         self._textures = textures if textures is not None else TextureCache()
         self._changes = {i: [c for c in scene.changes if c.target == p.name] for i, p in enumerate(self.prims)}
+        self._vignette = None
+        if scene.camera.vignetting > 0:
+            # Smooth radial fall-off (cos^4-like), 1 at the centre, 1 - vignetting at the corners.
+            h, w = self.intr.height, self.intr.width
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            r2 = ((xx - self.intr.K[0, 2]) ** 2 + (yy - self.intr.K[1, 2]) ** 2) / np.float32((w / 2) ** 2 + (h / 2) ** 2)
+            self._vignette = (1.0 - np.float32(scene.camera.vignetting) * r2)[..., None].astype(np.float32)
         lut_x = np.linspace(0.0, 1.0, 2 ** _GAMMA_LUT_BITS)
         self._gamma_lut = np.round(255.0 * lut_x ** (1.0 / scene.camera.gamma)).astype(np.uint8)
 
@@ -409,7 +416,11 @@ class Renderer:
 
     def _sensor(self, radiance: np.ndarray, seed: int | None) -> np.ndarray:
         cam = self.scene.camera
+        if cam.blur_px > 0:
+            radiance = cv2.GaussianBlur(radiance, (0, 0), cam.blur_px)
         v = radiance * np.float32(cam.gain * cam.exposure_s / REFERENCE_EXPOSURE_S)
+        if self._vignette is not None:
+            v *= self._vignette
         if cam.read_noise > 0 or cam.shot_noise > 0:
             rng = np.random.default_rng(seed)
             std = np.sqrt(np.float32(cam.read_noise ** 2) + np.float32(cam.shot_noise ** 2) * np.maximum(v, 0))

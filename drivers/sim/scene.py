@@ -173,6 +173,8 @@ class CameraSpec:
     shot_noise: float = 0.004      # std at full scale of signal-dependent noise (sqrt law)
     supersample: int = 3           # edge pixels get supersample^2 rays (1: off)
     color: bool = True
+    blur_px: float = 0.0           # optical blur (Gaussian sigma, px) before the sensor
+    vignetting: float = 0.0        # relative fall-off of the signal at the image corners
 
 
 @dataclass(frozen=True)
@@ -471,7 +473,8 @@ def _camera(r: _Reader) -> CameraSpec:
                      readout_s=r.num("readout_s", 0.08, lo=0.0, hi=60.0), gain=r.num("gain", 0.8, lo=0.0, lo_open=True),
                      gamma=r.num("gamma", 2.2, lo=0.1, hi=10.0), read_noise=r.num("read_noise", 0.002, lo=0.0, hi=1.0),
                      shot_noise=r.num("shot_noise", 0.004, lo=0.0, hi=1.0),
-                     supersample=r.int_("supersample", 3, lo=1, hi=8), color=r.raw("color", True))
+                     supersample=r.int_("supersample", 3, lo=1, hi=8), color=r.raw("color", True),
+                     blur_px=r.num("blur_px", 0.0, lo=0.0, hi=10.0), vignetting=r.num("vignetting", 0.0, lo=0.0, hi=0.9))
     if not isinstance(cam.color, bool):
         raise r.err("color", "expected true or false")
     r.done()
