@@ -16,11 +16,6 @@ from .scene import BoxSpec, CylinderSpec, PlaneSpec, SphereSpec, Surface
 INF = np.float32(np.inf)
 
 
-def _dot(A: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Row-wise dot of A (N,3) or (3,) with v (3,)."""
-    return A @ v.astype(A.dtype) if A.ndim == 2 else np.float32(A @ v)
-
-
 def _rowdot(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", A, B)
 
@@ -33,6 +28,8 @@ def _perp_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Primitive:
+    """Base of the intersectable shapes (all convex, except planes, which are two-sided)."""
+
     surface_spec: Surface
     name: str
     surface_m: tuple[float, float]   # extent of the texture domain (columns x rows), metres

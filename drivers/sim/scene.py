@@ -20,7 +20,7 @@ from estimation.camera_model import Intrinsics
 from estimation.errors import InputError
 from estimation.geometry import Pose, rotvec_to_R
 from ..axis import AxisKind
-from ..errors import DriverConfigError
+from ..errors import DriverConfigError, LimitError
 from ..kinematics import KinematicChain
 
 EPOCHS = ("reference", "inspection")
@@ -492,8 +492,6 @@ def _rig(r: _Reader) -> RigSpec:
         chain_d = KinematicChain.default_config() | {k: v for k, v in chain_d.items()}
     try:
         chain = KinematicChain.from_config(chain_d, source=f"{r.src}: rig", extra_axis_keys=_MOTION_KEYS)
-    except SceneError:
-        raise
     except DriverConfigError as exc:
         raise SceneError(str(exc)) from None
     T_world_base = Pose(rotvec_to_R(np.radians(r.vec("base_rotvec_deg", 3, [0.0, 0.0, 0.0]))),
@@ -527,9 +525,7 @@ def _positions(r: _Reader, key: str, chain: KinematicChain) -> dict[str, float]:
         out[name] = chain.joint(name).from_edge_units(t.num(name))
     try:
         chain.check_limits(out)
-    except DriverConfigError as exc:
-        raise r.err(key, str(exc)) from None
-    except Exception as exc:  # LimitError is a DriverError, not a config error
+    except LimitError as exc:       # a pose outside the travel limits is a scene-file error here
         raise r.err(key, str(exc)) from None
     return out
 
