@@ -484,3 +484,31 @@ def test_safe_pose_must_name_rig_axes(tmp_path):
     with pytest.raises(ConfigError, match=r"daemon.safe_pose.pan.*not an axis of the rig \(axes: x, y\)"):
         Daemon(cfg, procedures=_procedures(rig, Gate())).run()
     assert not cfg.daemon.socket_path.exists()
+
+
+def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
+    """daemon/inspection.py turns driver errors into a FAILED result; the daemon still sees the
+    error class through WatchedRig and goes to FAULT for a motion timeout."""
+    import dataclasses
+
+    from drivers.errors import DriverError, MotionTimeout
+
+    d, client, rig, gate = daemon_env()
+    _wait(client, client.request("reference_capture", site="wall")["job_id"])
+    inner = d.procedures.run_inspection
+
+    def catching(rig_, ref, config, observer):
+        try:
+            return inner(rig_, ref, config, observer)
+        except DriverError as exc:
+            rig_.stop()
+            return InspectionResult(ref.site, "test", Outcome.FAILED, f"{type(exc).__name__}: {exc}", 0, float("nan"),
+                                    (), {}, None, 0, 0, 0, time.time())
+
+    d.procedures = dataclasses.replace(d.procedures, run_inspection=catching)
+    rig.fail_with = MotionTimeout("x did not reach its target within 60 s", axis="x")
+    job = _wait(client, client.request("inspect", site="wall")["job_id"])
+    assert job["status"] == "done" and job["result"]["outcome"] == "failed"
+    assert job["error_kind"] == "motion_timeout"
+    st = client.request("status")
+    assert st["state"] == "fault" and "did not reach" in st["fault"]["error"]
