@@ -108,7 +108,7 @@ def twin_planes(scene_name: str = "heritage_default", baselines_m=(0.04, 0.12)) 
         fb = extract_features(b.image, intr)
         seg, models = segment_two_view(a.image, b.image, fa, fb, intr, PlaneConfig())
         lab = cv2.resize(seg.labels, (intr.width, intr.height), interpolation=cv2.INTER_NEAREST)
-        rows = []
+        rows, ious = [], []
         for k, name in enumerate(sc.primitive_names, 1):
             gt = a.labels == k
             if gt.mean() < 0.01:
@@ -116,7 +116,11 @@ def twin_planes(scene_name: str = "heritage_default", baselines_m=(0.04, 0.12)) 
             iou = max((np.logical_and(gt, lab == j).sum() / np.logical_or(gt, lab == j).sum()
                        for j in seg.plane_ids()), default=0.0)
             rows.append(f"{name}{'' if k <= len(sc.planes) else '*'} {iou:.2f}")
-        print(f"twin {scene_name} {intr.width}x{intr.height}, aux baseline {base * 1000:.0f} mm: {models.n_models} models; "
+            ious.append(iou)
+        # Purity: share of the labelled area whose region's dominant true primitive it is.
+        purity = sum(np.bincount(a.labels[lab == j]).max() for j in seg.plane_ids()) / max(1, int((lab > 0).sum()))
+        print(f"twin {scene_name} {intr.width}x{intr.height}, aux baseline {base * 1000:.0f} mm: {models.n_models} models, "
+              f"coverage {(lab > 0).mean():.2f}, purity {purity:.3f}, mean best IoU {np.mean(ious):.3f}; "
               f"best IoU per primitive (* = not planar): {', '.join(rows)}")
 
 

@@ -121,7 +121,7 @@ def test_two_view_homographies_are_the_true_plane_homographies(two_view):
             pts = np.c_[xs[inside], ys[inside], np.ones(inside.sum())]
             x, y = pts @ Hm.T, pts @ Ht.T
             errs.append(np.max(np.linalg.norm(x[:, :2] / x[:, 2:] - y[:, :2] / y[:, 2:], axis=1)))
-        assert min(errs) < 0.6, errs                           # measured: 0.11, 0.11, 0.23 px
+        assert min(errs) < 0.6, errs                           # measured: 0.08, 0.11, 0.21 px
         found.add(int(np.argmin(errs)))
     assert found == {0, 1, 2}
 

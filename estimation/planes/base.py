@@ -60,7 +60,7 @@ class PlaneConfig:
     merge_factor: float = 1.0
     usac_max_iters: int = 5000
     usac_confidence: float = 0.999
-    spatial_weight: float = 0.5
+    spatial_weight: float = 1.0
     spatial_neighbours: int = 8
     spatial_rounds: int = 5
     proposals: int = 200
