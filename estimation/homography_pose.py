@@ -296,17 +296,23 @@ def rotation_ransac(x_ref: np.ndarray, x_cur: np.ndarray, threshold_rad: float, 
         raise TooFewFeaturesError(f"rotation: {n} correspondences, need >= 2")
     rng = np.random.default_rng(seed)
     best_count, best_R = -1, np.eye(3)
-    for _ in range(ROTATION_RANSAC_SAMPLES // ROTATION_RANSAC_BATCH):
+    # |R b_r - b_c|^2 = 2 - 2 b_c^T R b_r for unit bearings, and b_c^T R b_r = vec(R) . vec(b_c b_r^T):
+    # one matrix product scores every sampled rotation on every correspondence.
+    P = (bc[:, :, None] * br[:, None, :]).reshape(n, 9)
+    min_dot = 1.0 - 0.5 * threshold_rad ** 2
+    drawn, needed = 0, ROTATION_RANSAC_SAMPLES
+    while drawn < min(needed, ROTATION_RANSAC_SAMPLES):
         i = rng.integers(0, n, size=(ROTATION_RANSAC_BATCH, 2))
-        ok = i[:, 0] != i[:, 1]
-        i = i[ok]
+        drawn += ROTATION_RANSAC_BATCH
+        i = i[i[:, 0] != i[:, 1]]
         Rs = _kabsch(br[i], bc[i])                                    # (S,3,3)
-        pred = np.einsum("sij,nj->sni", Rs, br)                        # (S,N,3)
-        err = np.linalg.norm(pred - bc[None], axis=2)
-        counts = (err < threshold_rad).sum(axis=1)
+        counts = (Rs.reshape(-1, 9) @ P.T > min_dot).sum(axis=1)
         k = int(np.argmax(counts))
         if counts[k] > best_count:
             best_count, best_R = int(counts[k]), Rs[k]
+            w = best_count / n
+            # samples for a clean pair with 99% confidence (standard RANSAC bound)
+            needed = int(np.ceil(np.log(0.01) / np.log(max(1e-12, 1.0 - w * w)))) if w < 1 else 1
     inl = np.linalg.norm(br @ best_R.T - bc, axis=1) < threshold_rad
     for _ in range(3):
         if inl.sum() < 2:
@@ -314,3 +320,27 @@ def rotation_ransac(x_ref: np.ndarray, x_cur: np.ndarray, threshold_rad: float, 
         best_R = _kabsch(br[inl], bc[inl])
         inl = np.linalg.norm(br @ best_R.T - bc, axis=1) < threshold_rad
     return RotationFit(best_R, inl)
+
+
+def normal_from_aux(H_aux_ref: np.ndarray, K: np.ndarray, aux_baseline: np.ndarray) -> np.ndarray | None:
+    """Plane normal (ref frame) from the homography ref -> aux of a known pure translation.
+
+    The aux camera sits at ``aux_baseline`` in the ref frame with the same orientation
+    (X_aux = X_ref - b), so G = K^-1 H K = s (I - b m^T) with m = n / d; the middle singular
+    value of I + u v^T is 1, which fixes s. Returns n (unit, pointing away from the camera) or
+    None when the baseline is zero or the homography carries no plane information.
+    """
+    b = np.asarray(aux_baseline, np.float64).reshape(3)
+    nb = float(b @ b)
+    if nb < 1e-18:
+        return None
+    G = np.linalg.inv(K) @ np.asarray(H_aux_ref, np.float64) @ K
+    G = G / np.linalg.svd(G, compute_uv=False)[1]
+    if np.linalg.det(G) < 0:
+        G = -G
+    m = -(G - np.eye(3)).T @ b / nb
+    nm = float(np.linalg.norm(m))
+    if nm < 1e-12:
+        return None
+    n = m / nm
+    return n if n[2] > 0 else -n

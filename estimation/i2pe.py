@@ -28,8 +28,8 @@ from .errors import DegenerateGeometryError, EstimationError, InputError, TooFew
 from .features import MatchConfig, match_features, match_features_guided
 from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
                      rank_seeds, refine_joint, rotation_consensus, spread)
-from .homography_pose import (decompose_homography, fit_homography, normalise_points, rotation_ransac,
-                              select_hypothesis, transfer_error_px)
+from .homography_pose import (decompose_homography, fit_homography, normal_from_aux, normalise_points,
+                              rotation_ransac, select_hypothesis, transfer_error_px)
 from .plane_matching import PlaneMatchConfig, match_planes
 from .planes import PlaneConfig, make_plane_source, segment_pair
 from .types import Matches, PlanePose, PlaneSegmentation, RelativePose, View
@@ -155,6 +155,7 @@ class _Plane:
     hyps: list = field(default_factory=list)
     cells: np.ndarray | None = None
     seg_ref: PlaneSegmentation | None = None
+    prior_normal: np.ndarray | None = None      # from the ref aux pair, ref frame
 
 
 def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> RelativePose:
@@ -249,6 +250,7 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
         p.cells = _region_cells(seg_ref, pair.ref_plane)
         p.seg_ref = seg_ref
         planes.append(p)
+    _aux_normals(ref, intr, planes, lab_ref_all, thr, config, diag)
     if not planes:
         # No plane pair supports a homography: the whole image as one region (De-H-like).
         p = _Plane(0, 0, np.arange(len(fr)), np.arange(len(fc)), m.idx_a, m.idx_b)
@@ -257,6 +259,27 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
         planes.append(p)
         diag["whole_image_fallback"] = True
     return planes
+
+
+def _aux_normals(ref: View, intr: Intrinsics, planes: list, lab_ref_all: np.ndarray, thr: float,
+                 config: PoseConfig, diag: dict) -> None:
+    """Each plane's normal from the ref <-> aux homography when the aux baseline is known."""
+    if ref.aux is None or ref.aux_baseline is None or not planes:
+        return
+    m = match_features(ref.features, ref.aux.features, config.match)
+    lab = lab_ref_all[m.idx_a]
+    n_found = 0
+    for p in planes:
+        sel = lab == p.ref_plane
+        if sel.sum() < config.min_plane_inliers:
+            continue
+        try:
+            f = fit_homography(ref.features.points[m.idx_a[sel]], ref.aux.features.points[m.idx_b[sel]], thr)
+        except EstimationError:
+            continue
+        p.prior_normal = normal_from_aux(f.H_cur_ref, intr.K, ref.aux_baseline)
+        n_found += p.prior_normal is not None
+    diag["aux_normals"] = n_found
 
 
 def _coarse_rotation_matches(fr, fc, intr: Intrinsics, config: PoseConfig, side: float, diag: dict) -> Matches:
@@ -359,7 +382,7 @@ def _select_and_fuse(planes: list[_Plane], fr, fc, intr: Intrinsics, diag: dict,
         consensus = rotation_consensus([[h.R_cur_ref for h in p.hyps if h.visible] for p in planes], weights)
     out = []
     for p in planes:
-        sel = select_hypothesis(p.hyps, consensus_R=consensus)
+        sel = select_hypothesis(p.hyps, consensus_R=consensus, prior_normal_ref=p.prior_normal)
         if sel.index is None:
             vis = [i for i, h in enumerate(p.hyps) if h.visible] or list(range(len(p.hyps)))
             # Refused (one plane, or no consensus): a rig faces the facade it inspects, so take

@@ -110,3 +110,15 @@ def test_rotation_ransac_finds_a_pure_rotation_among_95_percent_outliers():
     fit = rotation_ransac(x[:, :2], xc, 2.0 / 900)
     assert fit.inliers[:30].all() and fit.inliers[30:].sum() <= 3
     assert rotation_error_deg(fit.R_cur_ref, R) < 0.02
+
+
+def test_aux_pair_homography_gives_the_plane_normal():
+    from estimation.homography_pose import normal_from_aux
+
+    n = np.array([0.3, -0.1, 1.0])
+    n /= np.linalg.norm(n)
+    b = np.array([0.05, 0.0, 0.0])                   # aux camera 50 mm to the right
+    H = plane_homography(K, np.eye(3), -b, n, 2.5)   # X_aux = X_ref - b
+    est = normal_from_aux(3.7 * H, K, b)             # any scale of H
+    np.testing.assert_allclose(est, n, atol=1e-9)
+    assert normal_from_aux(H, K, np.zeros(3)) is None

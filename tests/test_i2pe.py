@@ -91,3 +91,14 @@ def test_bad_input_is_a_typed_error(moved):
         estimate_pose(ref, cur, default_intrinsics(800, 600))
     with pytest.raises(InputError, match="plane_source"):
         PoseConfig(plane_source="magic")
+
+
+def test_aux_pair_gives_each_plane_its_normal(moved):
+    R, t, (ref, cur) = moved
+    b = np.array([0.05, 0.0, 0.0])
+    aux_img, aux_lab = render(SCENE, INTR, np.eye(3), -b, LIGHT_REF, seed=3)     # X_aux = X_ref - b
+    ref_aux = View(ref.image, ref.features, aux=View(aux_img, extract_features(aux_img, INTR)), aux_baseline=b,
+                   planes=ref.planes)
+    pose = estimate_pose(ref_aux, cur, INTR)
+    assert pose.diagnostics["aux_normals"] >= 3
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
