@@ -83,6 +83,13 @@ def _normalized(intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 2)
 
 
+def _soa(x: np.ndarray) -> np.ndarray:
+    """(N,3) -> (3,N) contiguous; a broadcast constant (a plane's normal) stays (3,1)."""
+    if x.ndim == 2 and x.shape[0] > 0 and x.strides[0] == 0:
+        return np.ascontiguousarray(x[0][:, None])
+    return np.ascontiguousarray(x.T)
+
+
 def _lookup(src: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
     """Bilinear, wrapping lookup of src (HxWxC) at N texel coordinates -> (N, C)."""
     n = mx.size
@@ -268,7 +275,7 @@ class Renderer:
             n, es, et, s, tt = p.surface(P)
             sf = p.surface_spec
             # Structure of arrays from here: (3, n) rows are contiguous.
-            PT, nT, DT = np.ascontiguousarray(P.T), np.ascontiguousarray(n.T), np.ascontiguousarray(Di.T)
+            PT, nT, DT = np.ascontiguousarray(P.T), _soa(n), np.ascontiguousarray(Di.T)
             dlen = np.sqrt(DT[0] * DT[0] + DT[1] * DT[1] + DT[2] * DT[2])
             ndot = nT[0] * DT[0] + nT[1] * DT[1] + nT[2] * DT[2]
             # Pixel footprint on the surface (m): depth / fx, stretched by obliquity.
@@ -286,7 +293,7 @@ class Renderer:
             flip = np.where(ndot > 0, np.float32(-1.0), np.float32(1.0))
             if sf.relief > 0:
                 g = _lookup(G, mx, my) * np.float32(sf.relief)
-                esT, etT = np.ascontiguousarray(es.T), np.ascontiguousarray(et.T)
+                esT, etT = _soa(es), _soa(et)
                 g0, g1 = np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])
                 npT = nT - g0 * esT - g1 * etT
                 npT *= flip / np.sqrt(npT[0] * npT[0] + npT[1] * npT[1] + npT[2] * npT[2])
