@@ -308,6 +308,8 @@ def rotvec_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
 # rank a handful of (R, t) hypotheses, and cheap (the full refinement follows on all points).
 SEED_POINTS_PER_PLANE = 150
 SEED_MAX_NFEV = 15
+# A seed wins outright only if every other costs more than best / 0.75 (ORB-SLAM2's 0.75 ratio).
+SEED_CLEAR_WINNER_RATIO = 0.75
 
 
 @dataclass(frozen=True)
@@ -350,7 +352,22 @@ def rank_seeds(seeds: list[Seed], planes: list[PlaneCorrespondences], focal_px: 
         res, cost, _ = _refine_full(s.R_cur_ref, s.t_cur_ref, subs, focal_px, huber_px, SEED_MAX_NFEV)
         costs.append(cost)
         refined.append(res)
-    return SeedRanking(int(np.argmin(costs)), tuple(costs), tuple(refined))
+    c = np.array(costs)
+    best = int(np.argmin(c))
+    # No clear winner (ORB-SLAM2's rule, on costs): two planes of similar normal leave the
+    # decomposition ambiguous; the rig faces the surfaces it inspects, so among the near-best
+    # seeds take the one whose plane normals point most along the optical axis.
+    near = np.flatnonzero(c <= c[best] / SEED_CLEAR_WINNER_RATIO)
+    if near.size > 1:
+        weights = np.array([p.x_ref.shape[0] for p in sub], np.float64)
+        best = int(max(near, key=lambda i: _facing(refined[i], weights)))
+    return SeedRanking(best, tuple(costs), tuple(refined))
+
+
+def _facing(res: JointResult, weights: np.ndarray) -> float:
+    """Point-weighted mean |n_z| of the planes' normals (1 for planes without one)."""
+    f = [abs(m[2]) / np.linalg.norm(m) if np.linalg.norm(m) > 0 else 1.0 for m in res.m]
+    return float(np.average(f, weights=weights))
 
 
 def m_linear(R: np.ndarray, t: np.ndarray, p: PlaneCorrespondences) -> np.ndarray:
