@@ -12,6 +12,13 @@ inliers x spread with outlier planes rejected (estimation/fusion.py). Then what 
 the accuracy is lost to (too few correct matches under a new light): guided matching inside each
 plane with its homography as the prior multiplies the matches, and one (R, t) is refined jointly
 over all planes with their normals, pure rotation competing with translation.
+
+When the matches support no homography at all (strong side light: ~2% correct matches on the
+FGCD pairs), a coarse pure rotation from loosely matched features (2-point RANSAC) seeds guided
+matching over the whole image, and the plane path runs on those matches. ``ecc_refinement``
+(off by default) adds ECC per plane on locally normalised images (estimation/ecc_refine.py);
+measured on the rendered building (640 px): translation direction 1.48 -> 0.23 deg and 0.44 ->
+0.21 deg under side light, but 0.015 -> 0.15 deg without a lighting change, so not yet default.
 """
 from __future__ import annotations
 
