@@ -27,9 +27,11 @@ I2ACR_STOP_TRANSLATION_M = 0.5e-3
 I2ACR_STOP_ROTATION_RAD = math.radians(0.02)
 # ... unless ``stop_image_px`` is set (default): then the loop stops when the estimated motion
 # moves the matched reference keypoints (at their metric depth) by less than this on average:
-# the AFD this motion would leave, whatever the resolution. On the twin at 1920x1280 0.02 deg
-# alone left AFD 0.37 px; separate worst-case bounds (px / f for rotation) cost an extra step.
-I2ACR_STOP_IMAGE_PX = 0.2
+# the AFD this motion would leave, whatever the resolution. Measured on the twin at 1920x1280
+# (benchmarks/table1.py, 3 scenes): 0.2 px took 3-4 motions for final AFD 0.13-0.36 px; 0.35 px
+# took 2-3 motions for AFD 0.20-0.36 px (the residual is then set by the stage's backlash and
+# repeatability, ~0.005 deg, and by the estimate under a changed light, not by the threshold).
+I2ACR_STOP_IMAGE_PX = 0.35
 I2ACR_MAX_ITERATIONS = 10
 # Divergence guard: the remaining error (translation + rotation x scene depth) grew this much
 # over the best seen, this many estimates in a row; or a step larger than the rig could need.
