@@ -25,7 +25,7 @@ from estimation.camera_model import Intrinsics
 from estimation.geometry import Pose
 from .primitives import INF, PlaneGeom, Primitive, build_primitives
 from .scene import Lighting, Scene
-from .textures import MipTexture, build_texture
+from .textures import ALBEDO_SCALE, GRAD_SCALE, MipTexture, build_texture
 
 # Rays start this far (m) in front of the camera centre: nothing is closer than a lens.
 NEAR_M = 1e-3
@@ -284,15 +284,15 @@ class Renderer:
             cos_v = float(np.median(np.abs(ndot[sl]) / dlen[sl]))
             mip = self.texture(i, changed)
             fp = float(np.median(t[idx][sl])) * px_m_per_m / math.sqrt(max(cos_v, 0.2))
-            lvl = max(0, int(math.floor(math.log2(max(fp / mip.maps.texel_m, 1e-6)))))
+            lvl = max(0, int(math.floor(math.log2(max(fp / mip.texel_m, 1e-6)))))
             A, G, texel = mip.level(lvl)
             mx = np.mod(s / texel - 0.5, A.shape[1]).astype(np.float32)
             my = np.mod(tt / texel - 0.5, A.shape[0]).astype(np.float32)
-            col = _lookup(A, mx, my)
+            col = _lookup(A, mx, my).astype(np.float32) * np.float32(1.0 / ALBEDO_SCALE)
             # Two-sided planes: shade the side the camera sees.
             flip = np.where(ndot > 0, np.float32(-1.0), np.float32(1.0))
             if sf.relief > 0:
-                g = _lookup(G, mx, my) * np.float32(sf.relief)
+                g = _lookup(G, mx, my).astype(np.float32) * np.float32(sf.relief / GRAD_SCALE)
                 esT, etT = _soa(es), _soa(et)
                 g0, g1 = np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])
                 npT = nT - g0 * esT - g1 * etT

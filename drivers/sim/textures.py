@@ -263,20 +263,30 @@ def build_texture(spec: TextureSpec, surface_m: tuple[float, float],
     return TextureMaps(np.ascontiguousarray(np.clip(alb, 0, 1).astype(np.float32)), grad, texel, tile)
 
 
+# Textures are kept quantised (half the memory of float32; cv2.remap has no float16): reflectance
+# as uint16 of [0, 1], height gradients as int16 in units of 1/GRAD_SCALE (|slope| <= 4).
+ALBEDO_SCALE = 65535.0
+GRAD_SCALE = 8192.0
+
+
 class MipTexture:
-    """A texture and its image pyramid (box-filtered by cv2.pyrDown) against minification aliasing."""
+    """A texture and its image pyramid (box-filtered by cv2.pyrDown) against minification
+    aliasing, quantised (ALBEDO_SCALE, GRAD_SCALE). ``level(k)`` returns the raw levels."""
 
     def __init__(self, maps: TextureMaps) -> None:
-        self.maps = maps
+        self.texel_m = maps.texel_m
+        self.tile_m = maps.tile_m
+        a = np.clip(maps.albedo * ALBEDO_SCALE + 0.5, 0, ALBEDO_SCALE).astype(np.uint16)
+        g = np.clip(np.round(maps.grad * GRAD_SCALE), -32767, 32767).astype(np.int16)
         # Built eagerly: render threads read the levels concurrently.
-        levels = [(maps.albedo, maps.grad)]
+        levels = [(a, g)]
         while min(levels[-1][0].shape[:2]) >= 16:
             a, g = levels[-1]
             levels.append((cv2.pyrDown(a), cv2.pyrDown(g)))
         self._levels = tuple(levels)
 
     def level(self, k: int) -> tuple[np.ndarray, np.ndarray, float]:
-        """(albedo, grad, texel_m) at pyramid level k (clamped to what exists)."""
+        """(albedo uint16, grad int16, texel_m) at pyramid level k (clamped to what exists)."""
         k = max(0, min(k, len(self._levels) - 1))
         a, g = self._levels[k]
-        return a, g, self.maps.tile_m[0] / a.shape[1]
+        return a, g, self.tile_m[0] / a.shape[1]
