@@ -7,6 +7,8 @@ Datasets:
   H = K R K^-1 with an ASSUMED K (f = 1.2 x width, principal point at the centre: the
   images are crops, their intrinsics are not published). "no light diff": 1-k against itself
   warped. True translation is zero, so only rotation is measured there.
+- "twin": the digital twin's building_a (drivers/sim renderer: point light of the paper's
+  o'clock sweep, shadows, specular, vignetting, blur), planes from its exact labels.
 - "render": the building of tests/planar_scene.py (4 planes with relief, exact geometry) under
   a reference light and 12 other light directions x motion sizes ("distance" of the current
   camera from the reference pose); "near": the near-convergence regime (< 2 mm, < 0.05 deg).
@@ -130,6 +132,45 @@ def render_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
     return rows
 
 
+def twin_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
+    """The twin's heritage-like building (drivers/sim, building_a) under the paper's light sweep."""
+    from drivers.sim.render import Renderer
+    from drivers.sim.scene import load_scene, shipped_scene
+    from estimation.geometry import Pose
+    from estimation.types import PlaneSegmentation
+
+    scene = load_scene(shipped_scene("building_a"))
+    rend = Renderer(scene)
+    intr = scene.camera.intrinsics
+    n_planes = len(scene.planes)
+    base = scene.lighting("reference")
+    T_world_ref = scene.T_world_cam_at(scene.poses.reference)
+
+    def view(T_world_cam, light, seed):
+        r = rend.render(T_world_cam, light, seed=seed)
+        lab = np.where(r.labels <= n_planes, r.labels, 0).astype(np.int16)
+        return View(r.image, extract_features(r.image, intr), planes=PlaneSegmentation(lab, 1.0, "ground-truth"))
+
+    ref = view(T_world_ref, base, 1)
+    directions = (3, 9) if quick else (1, 3, 5, 7, 9, 11)
+    motions = [("near", 0.0015, 0.04), ("100mm", 0.1, 2.0)] if quick else \
+        [("near", 0.0015, 0.04), ("30mm", 0.03, 0.5), ("100mm", 0.1, 2.0)]
+    rows = []
+    for name, tm, rd in motions:
+        for dr in directions + (None,):
+            R = random_rotation(rng, rd)
+            t = rng.normal(0, 1, 3)
+            t = t / np.linalg.norm(t) * tm * rng.uniform(0.5, 1.0)
+            T_world_cur = T_world_ref @ Pose(R, t).inverse()          # T_cur_ref = (R, t)
+            light = base if dr is None else base.with_(direction=dr, distance_m=6.0)
+            cur = view(T_world_cur, light, 7)
+            res = run_methods(ref, cur, intr, R, t, methods)
+            rows.append({"dataset": "twin", "case": f"{name} dir={dr}", "light_diff": dr is not None, "light": dr,
+                         "motion": name, "results": res})
+            progress(f"twin {name} dir={dr}: " + ", ".join(f"{m} {v['rot']:.3f}/{v['tdir']:.2f}" for m, v in res.items()))
+    return rows
+
+
 def summarise(rows: list[dict], methods) -> list[dict]:
     groups = {}
     for r in rows:
@@ -163,9 +204,9 @@ def table_md(summary: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def heat_map(rows: list[dict], method: str, path: Path) -> None:
+def heat_map(rows: list[dict], method: str, path: Path, dataset: str = "render") -> None:
     """Rotation error over light direction (columns) x motion distance (rows), log colour scale."""
-    rs = [r for r in rows if r["dataset"] == "render"]
+    rs = [r for r in rows if r["dataset"] == dataset]
     motions = list(dict.fromkeys(r["motion"] for r in rs))
     lights = list(dict.fromkeys(r["light"] for r in rs))
     cell, top, left = 70, 40, 90
@@ -183,7 +224,7 @@ def heat_map(rows: list[dict], method: str, path: Path) -> None:
             cv2.putText(img, "fail" if not np.isfinite(e) else f"{e:.3f}", (x0 + 4, y0 + cell // 2),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
     for j, li in enumerate(lights):
-        cv2.putText(img, "same" if li is None else f"az{li}", (left + j * cell + 4, top - 10),
+        cv2.putText(img, "same" if li is None else (f"az{li}" if dataset == "render" else f"{li}h"), (left + j * cell + 4, top - 10),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
     cv2.putText(img, f"{method}: rotation error (deg), light direction x motion; colour log10 0.001..10",
                 (5, img.shape[0] - 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
@@ -194,7 +235,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a small subset (< 1 min)")
     ap.add_argument("--name", default=None, help="results sub-directory (default quick/full)")
-    ap.add_argument("--datasets", default="fgcd,render")
+    ap.add_argument("--datasets", default="fgcd,render", help="comma list of fgcd, render, twin")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(2026)
     t0 = time.perf_counter()
@@ -204,15 +245,18 @@ def main(argv=None) -> int:
         rows += fgcd_cases(args.quick, rng, METHODS)
     if "render" in sets:
         rows += render_cases(args.quick, rng, METHODS)
+    if "twin" in sets:
+        rows += twin_cases(args.quick, rng, METHODS)
     summary = summarise(rows, METHODS)
     out = REPO / "benchmarks" / "results" / (args.name or ("pose_accuracy_quick" if args.quick else "pose_accuracy"))
     out.mkdir(parents=True, exist_ok=True)
     md = table_md(summary)
     (out / "table.md").write_text(md + "\n")
     (out / "results.json").write_text(json.dumps({"rows": rows, "summary": summary}, indent=1, default=float))
-    if any(r["dataset"] == "render" for r in rows):
-        for m in METHODS:
-            heat_map(rows, m, out / f"heat_{m}.png")
+    for ds in ("render", "twin"):
+        if any(r["dataset"] == ds for r in rows):
+            for m in METHODS:
+                heat_map(rows, m, out / f"heat_{ds}_{m}.png", ds)
     print(md)
     print(f"\n{len(rows)} pairs in {time.perf_counter() - t0:.0f} s; results in {out}")
     return 0
