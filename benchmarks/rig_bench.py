@@ -153,8 +153,7 @@ def _recover(rig: EmulatedRig) -> None:
     for emu in rig.emulators.values():
         emu.clear_injections()
     rig.trigger_emulator.set_fault(TriggerFault.NONE)
-    time.sleep(0.4)          # the CiA 402 emulator accepts enable() once its demand settled
-    rig.enable_all()
+    rig.enable_all()         # waits for a settling drive itself (no sleep)
     rig.move_axes({n: 0.0 for n in rig.axes}, timeout=20.0)
 
 

@@ -30,7 +30,6 @@ log = logging.getLogger(__name__)
 # answers in milliseconds; a dead one blocks until its own reply timeout (0.3 s by default),
 # and must not delay the others.
 STOP_WAIT_S = 1.0
-STOP_ATTEMPTS = 2
 # The drivers raise their own MotionTimeout (naming device and target) at the deadline; the rig
 # waits this much longer so that the more specific error wins over its own.
 WAIT_GRACE_S = 0.05
@@ -167,14 +166,13 @@ class AxesRig(Rig):
 
     @staticmethod
     def _stop_one(name: str, ax: Axis) -> None:
-        # A second attempt: stop() runs while the axis' waiter thread may be talking to the same
-        # drive (the CiA 402 SDO client is not thread-safe), so one failure can be a collision.
-        for attempt in range(STOP_ATTEMPTS):
-            try:
-                ax.stop()
-                return
-            except Exception:                  # never raises: this is the shutdown path
-                log.exception("axis %s: stop failed (attempt %d of %d)", name, attempt + 1, STOP_ATTEMPTS)
+        # One attempt: the drivers' stop() is safe while the axis' waiter thread talks to the
+        # same drive (CiA402Axis serialises SDO/RPDO under its axis lock; ModbusAxis its client),
+        # so a failure here is the device's, and retrying would only delay the other axes.
+        try:
+            ax.stop()
+        except Exception:                      # never raises: this is the shutdown path
+            log.exception("axis %s: stop failed", name)
 
     def _stop_axes(self, dont_wait: set[str]) -> None:
         try:

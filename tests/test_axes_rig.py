@@ -124,9 +124,8 @@ def test_stop_never_raises_and_stops_the_others(caplog):
     rig.axes["x"].stop_raises = True
     with caplog.at_level(logging.ERROR):
         rig.stop()
-    assert rig.axes["x"].stops == 2                          # retried once
-    assert all(ax.stops == 1 for n, ax in rig.axes.items() if n != "x")
-    assert "axis x: stop failed (attempt 2 of 2)" in caplog.text
+    assert all(ax.stops == 1 for ax in rig.axes.values())    # no retry: the drivers' stop is thread-safe
+    assert "axis x: stop failed" in caplog.text
     rig.shutdown()
     rig.shutdown()                                            # idempotent
 

@@ -156,6 +156,108 @@ def test_stop_from_another_thread_ends_the_wait(rig):
     assert plant.position() == pytest.approx(0.0, abs=1e-9)
 
 
+def test_stop_races_a_probing_wait_many_times(rig, monkeypatch):
+    """stop() from one thread while another thread's wait probes over SDO, again and again.
+
+    The waiter probes every 2 ms (instead of SDO_PROBE_S) so that stop()'s SDO write and read
+    overlap its probes; an unserialised SDO client mixes up the two transfers' answers."""
+    import random
+
+    import drivers.axes.cia402 as driver
+    monkeypatch.setattr(driver, "SDO_PROBE_S", 0.002)
+    emu, axis, plant = rig
+    rnd = random.Random(7)
+    for i in range(25):
+        target = 0.2 if i % 2 == 0 else -0.04
+        axis.move_to(target)
+        outcome: list[BaseException | None] = []
+
+        def wait() -> None:
+            try:
+                axis.wait_in_position(5.0)
+                outcome.append(None)
+            except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+                outcome.append(exc)
+        t = threading.Thread(target=wait)
+        t.start()
+        time.sleep(rnd.uniform(0.0, 0.03))
+        t0 = time.monotonic()
+        axis.stop()                                   # must not raise (no retry in AxesRig)
+        t.join(2.0)
+        assert not t.is_alive() and time.monotonic() - t0 < 0.3, f"iteration {i}"
+        assert isinstance(outcome[0], MotionTimeout) and "halted at" in str(outcome[0]), f"iteration {i}: {outcome}"
+        assert not plant.is_moving() and abs(plant.position() - target) > 1e-3
+        assert axis.position() == pytest.approx(plant.position(), abs=1e-6)
+    axis.move_to(0.0)                                 # and the axis still moves afterwards
+    axis.wait_in_position(5.0)
+    assert plant.position() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_mode_switch_waits_for_standstill(rig):
+    """A mode change in Operation enabled is accepted only with 'target reached' (CiA 402); the
+    drive refuses it mid-move with abort 0x08000022 and the driver waits instead of failing."""
+    emu, axis, plant = rig
+    axis.move_to(0.01)                                # 0.1 mm ... 10 mm at 50 mm/s: ~0.45 s
+    with pytest.raises(DeviceFault) as exc:
+        axis._write(cia.MODES_OF_OPERATION, int(cia.OpMode.HOMING))
+    assert exc.value.code == 0x08000022
+    t0 = time.monotonic()
+    axis.home(3.0)                                    # waits for the end of the move, then homes
+    assert time.monotonic() - t0 >= trapezoid_duration(0.01, SPEED, ACCEL) - 0.1
+    assert plant.position() == pytest.approx(0.01, abs=1e-9) and axis.position() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_enable_right_after_a_stop_needs_no_sleep():
+    """The settle time after a halt: enable() and home() wait for standstill themselves."""
+    channel = f"cia402-settle-{next(_channels)}"
+    plant = AxisPlant("x", PlantLimits(max_speed=0.5, max_accel=2.0, settle_s=0.2), 0.0)
+    with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M)):
+        with CiA402Axis.from_config("x", section(channel)) as axis:
+            axis.enable()
+            axis.move_to(0.1)
+            time.sleep(0.1)
+            axis.stop()
+            axis._halt_quietly()                      # a second halt at standstill: no new settling
+            axis.enable()
+            t0 = time.monotonic()
+            axis.home(2.0)
+            assert time.monotonic() - t0 < 0.3
+            axis.enable()
+            axis.move_to(0.01)
+            axis.wait_in_position(3.0)
+            assert axis.position() == pytest.approx(0.01, abs=1e-6)
+
+
+def test_arrival_tpdo_never_waits_for_the_event_timer():
+    """'Target reached' is sent when it becomes true, also when the motion ends while a periodic
+    TPDO is being sent: no arrival is late by the event timer (2 heartbeats = 400 ms here).
+
+    Each TPDO takes 4 ms to send (a slow drive CPU) and one goes out every 10 ms, so the end of
+    most moves falls into a send."""
+    channel = f"cia402-arrival-{next(_channels)}"
+    plant = AxisPlant("x", PlantLimits(max_speed=0.5, max_accel=2.0), 0.0)
+    with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, motion_update_s=0.01)) as emu:
+        send = emu.network.send_message
+
+        def slow_send(can_id: int, data: bytes, remote: bool = False) -> None:
+            if can_id == 0x180 + NODE:
+                time.sleep(0.004)
+            send(can_id, data, remote)
+        emu.network.send_message = slow_send
+        with CiA402Axis.from_config("x", section(channel, heartbeat_ms=200)) as axis:
+            axis.enable()
+            late = []
+            pos = 0.0
+            for i in range(30):
+                target = 0.0005 * (1 + i % 7) * (1 if i % 2 == 0 else -1) + pos
+                t0 = time.monotonic()
+                axis.move_to(target)
+                axis.wait_in_position(3.0)
+                late.append(time.monotonic() - t0 - trapezoid_duration(target - pos, SPEED, ACCEL))
+                pos = target
+            assert max(late) < 0.15, [round(x, 3) for x in late]
+
+
 def test_sdo_abort_code_is_kept(rig):
     emu, axis, plant = rig
     with pytest.raises(DeviceFault) as exc:

@@ -34,9 +34,8 @@ def clean(rig):
     for emu in rig.emulators.values():
         emu.clear_injections()
     rig.trigger_emulator.set_fault(TriggerFault.NONE)
-    # The CiA 402 emulator refuses the mode switch of enable() until its demand generator has
-    # settled (settle_s after the stop): wait it out, then re-enable (clears the faults).
-    time.sleep(0.4)
+    # Re-enable at once (clears the faults): enable() waits for standstill itself where a drive
+    # is still settling after its halt.
     rig.enable_all()
 
 

@@ -9,7 +9,14 @@ with sleeps, its op_mode setter only logs a refused mode switch, and homing() re
 instead of raising (NOTES.md). Here every wait blocks on ``self._cond``, which the network's
 notifier thread signals on each TPDO, EMCY or heartbeat; errors found on that thread are stored and
 re-raised on the caller's thread (with canopen's ``Network.check()`` for the notifier itself).
-The SDO client is used from the caller's thread only (it is not thread-safe).
+
+Threads: ``stop()`` may come from another thread while one waits on the axis (AxesRig stops all
+axes at once). canopen's SDO client is not thread-safe, so ``self._io_lock`` (the axis lock) is
+held for every SDO transfer and RPDO send and for every change of the command state (controlword,
+target, halt, move bookkeeping), never while blocking on ``self._cond`` (lock order: io, then
+cond). A halt therefore cannot be overwritten by a concurrent move hand-shake, and the halt bit
+stays set until the next move: on a real drive, clearing it in profile position mode resumes
+the interrupted positioning.
 """
 from __future__ import annotations
 
@@ -41,6 +48,11 @@ HEARTBEAT_MISSES = 3
 STATE_TIMEOUT_S = 0.5
 #: Time for the first TPDO after NMT start (event-driven TPDOs are sent on entering OPERATIONAL).
 FIRST_PDO_TIMEOUT_S = 1.0
+#: A mode change waits for standstill: a halted drive decelerates (halt deceleration 0x6085)
+#: and settles; the emulated stage settles within 0.3 s.
+MODE_SWITCH_WAIT_S = 2.0
+#: A halted move counts as arrived when the drive stopped this close to the target (increments).
+ARRIVAL_TOLERANCE_INC = 1
 #: canopen's notifier blocks this long in recv(); it bounds shutdown(), 1 s by default.
 NOTIFIER_CYCLE_S = 0.25
 TPDO1_BYTES = 6
@@ -119,8 +131,7 @@ class CiA402Axis(Axis):
         self.device = f"CANopen {settings.interface}:{settings.channel} node {settings.node_id}"
         self._k = settings.increments_per_unit
         self._cond = threading.Condition()
-        # stop() may come from another thread while one waits (AxesRig stops all axes at once):
-        # SDO transfers and RPDO sends are serialised; state is under self._cond.
+        # The axis lock (module docstring): SDO, RPDO and the command state below it.
         self._io_lock = threading.RLock()
         self._halted = False
         self._network: canopen.Network | None = None
@@ -245,8 +256,9 @@ class CiA402Axis(Axis):
         rpdo.trans_type = cia.PDO_TRANSMISSION_EVENT
         rpdo.enabled = True
         self._sdo("write RPDO1 mapping", rpdo.save)
-        self._cw = self._read(cia.CONTROLWORD)
-        self._target_inc = self._read(cia.POSITION_ACTUAL)
+        with self._io_lock:
+            self._cw = self._read(cia.CONTROLWORD)
+            self._target_inc = self._read(cia.POSITION_ACTUAL)
         with self._cond:
             self._last_heartbeat = self._last_tpdo = time.monotonic()
             seq = self._tpdo_seq
@@ -259,8 +271,6 @@ class CiA402Axis(Axis):
 
     def _disconnect(self) -> None:
         self._watch_stop.set()
-        with self._cond:
-            self._cond.notify_all()
         if self._watchdog is not None:
             self._watchdog.join(timeout=2.0)
             self._watchdog = None
@@ -316,23 +326,28 @@ class CiA402Axis(Axis):
         self._cond.notify_all()
 
     def _watch_heartbeat(self) -> None:
-        """Heartbeat consumer and TPDO1 freshness (its event timer makes it periodic)."""
+        """Heartbeat consumer and TPDO1 freshness (its event timer makes it periodic).
+
+        Sleeps on its own event until the next possible deadline rather than on ``self._cond``,
+        which every TPDO and heartbeat notifies: one wake-up per deadline, not per frame.
+        """
         hb_limit = HEARTBEAT_MISSES * self.settings.heartbeat_ms / 1000.0
         pdo_limit = PDO_MISSES * TPDO_EVENT_TIMER_HEARTBEATS * self.settings.heartbeat_ms / 1000.0
-        with self._cond:
-            while not self._watch_stop.is_set():
+        delay = 0.0
+        while not self._watch_stop.wait(delay):
+            with self._cond:
                 now = time.monotonic()
                 hb_silent, pdo_silent = now - self._last_heartbeat, now - self._last_tpdo
                 if hb_silent > hb_limit:
                     self._store_locked(self._comm(f"heartbeat lost: none for {hb_silent * 1000:.0f} ms "
                                                   f"(producer period {self.settings.heartbeat_ms} ms)"))
-                    self._cond.wait(hb_limit)
+                    delay = hb_limit
                 elif pdo_silent > pdo_limit:
                     self._store_locked(self._comm(f"TPDO1 timeout: none for {pdo_silent * 1000:.0f} ms "
                                                   f"(event timer {pdo_limit / PDO_MISSES * 1000:.0f} ms)"))
-                    self._cond.wait(hb_limit)
+                    delay = hb_limit
                 else:
-                    self._cond.wait(min(hb_limit - hb_silent, pdo_limit - pdo_silent) + 1e-3)
+                    delay = min(hb_limit - hb_silent, pdo_limit - pdo_silent) + 1e-3
 
     # -- waiting -----------------------------------------------------------------------------------
     def _raise_pending(self) -> None:
@@ -378,6 +393,7 @@ class CiA402Axis(Axis):
         return None if self._sw is None else cia.decode_state(self._sw)
 
     def _send_rpdo(self) -> None:
+        """Send ``self._cw`` and ``self._target_inc`` in RPDO1 (callers hold ``self._io_lock``)."""
         assert self._node is not None
         rpdo = self._node.rpdo[1]
         try:
@@ -388,31 +404,65 @@ class CiA402Axis(Axis):
         except can.CanError as exc:
             raise self._comm(f"cannot send RPDO1: {exc}") from exc
 
+    def _send_cw(self, cw: int) -> None:
+        with self._io_lock:
+            self._cw = cw
+            self._send_rpdo()
+
     def _command(self, cw: int, state: cia.DriveState) -> None:
-        self._cw = cw
-        self._send_rpdo()
+        self._send_cw(cw)
         self._wait(lambda: self._state_locked() is state, STATE_TIMEOUT_S, f"state '{state.value}'")
 
-    def _write_cw_and_wait(self, bits: int, timeout: float, what: str,
-                           on_timeout: Callable[[str], DriverError] | None = None, probe: bool = False) -> None:
-        """Write ``self._cw`` over SDO, then wait until the statusword has all ``bits``.
+    def _write_cw_read_sw(self, cw: int) -> tuple[int, int]:
+        """Write controlword ``cw`` over SDO, read the statusword back: (statusword, TPDO count).
 
         Ordering, not luck: the drive answers the SDO read after it processed the write, and
         the notifier delivers frames in order, so the read shows the new state and every TPDO
         counted after the read is newer than the command (a TPDO counted before may be stale).
         """
-        self._write(cia.CONTROLWORD, self._cw)
-        sw = self._read(cia.STATUSWORD)
-        with self._cond:
-            seq = self._tpdo_seq
+        with self._io_lock:
+            self._cw = cw
+            self._write(cia.CONTROLWORD, cw)
+            sw = self._read(cia.STATUSWORD)
+            with self._cond:
+                return sw, self._tpdo_seq
+
+    def _wait_sw_bits(self, sw: int, seq: int, bits: int, timeout: float, what: str,
+                      on_timeout: Callable[[str], DriverError] | None = None, probe: bool = False) -> None:
+        """Wait until a statusword newer than (``sw``, TPDO ``seq``) has all ``bits``."""
         if sw & bits == bits and not sw & cia.SW_FAULT:
             return
         self._wait(lambda: self._tpdo_seq > seq and self._sw is not None and self._sw & bits == bits,
                    timeout, what, on_timeout=on_timeout, probe=probe)
 
+    def _wait_standstill(self, timeout: float, what: str) -> None:
+        """Block until the drive is not in Operation enabled or reports 'target reached'.
+
+        CiA 402 accepts a mode change in Operation enabled only at standstill (the emulator
+        refuses it otherwise with SDO abort 0x08000022): after a halt or at the end of a move
+        the drive may still be decelerating or settling.
+        """
+        with self._io_lock:
+            sw = self._read(cia.STATUSWORD)
+            with self._cond:
+                seq = self._tpdo_seq
+        enabled = cia.DriveState.OPERATION_ENABLED
+        if cia.decode_state(sw) is not enabled or sw & cia.SW_TARGET_REACHED:
+            return
+        self._wait(lambda: self._tpdo_seq > seq and self._sw is not None
+                   and (cia.decode_state(self._sw) is not enabled or bool(self._sw & cia.SW_TARGET_REACHED)),
+                   timeout, what, on_timeout=self._timeout, probe=True)
+
     def _set_mode(self, mode: cia.OpMode) -> None:
-        self._write(cia.MODES_OF_OPERATION, int(mode))
-        shown = self._read(cia.MODES_OF_OPERATION_DISPLAY)   # canopen's p402 setter would only log
+        with self._io_lock:
+            shown = self._read(cia.MODES_OF_OPERATION_DISPLAY)
+        if shown == mode:
+            return
+        self._wait_standstill(MODE_SWITCH_WAIT_S, f"standstill (target reached) before switching to mode "
+                                                  f"{mode.name.lower()}")
+        with self._io_lock:
+            self._write(cia.MODES_OF_OPERATION, int(mode))
+            shown = self._read(cia.MODES_OF_OPERATION_DISPLAY)   # canopen's p402 setter would only log
         if shown != mode:
             raise self._fault(f"drive refused mode {mode.name.lower()} ({int(mode)}): 0x6061 shows {shown}")
 
@@ -421,7 +471,8 @@ class CiA402Axis(Axis):
         """Connect if needed, reset a fault, profile position mode, Operation enabled.
 
         After a communication error (lost heartbeat, reboot, NMT state lost) the connection is
-        rebuilt: the drive may have lost its configuration, so it is configured again.
+        rebuilt: the drive may have lost its configuration, so it is configured again. A drive
+        still moving or settling (after a halt) is waited for before the mode is changed.
         """
         with self._cond:
             lost = isinstance(self._error, CommunicationError)
@@ -435,10 +486,9 @@ class CiA402Axis(Axis):
         with self._cond:
             state = self._state_locked()
         if state in (S.FAULT, S.FAULT_REACTION_ACTIVE):
-            self._cw = cia.CW_DISABLE_VOLTAGE
-            self._send_rpdo()
-            self._cw = cia.CW_FAULT_RESET             # rising edge of bit 7
-            self._send_rpdo()
+            with self._io_lock:
+                self._send_cw(cia.CW_DISABLE_VOLTAGE)
+                self._send_cw(cia.CW_FAULT_RESET)          # rising edge of bit 7
             deadline = time.monotonic() + STATE_TIMEOUT_S
             with self._cond:
                 while self._state_locked() is not S.SWITCH_ON_DISABLED and self._error is None:
@@ -452,7 +502,8 @@ class CiA402Axis(Axis):
             self._command(cia.CW_SHUTDOWN, S.READY_TO_SWITCH_ON)
             self._command(cia.CW_SWITCH_ON_CMD, S.SWITCHED_ON)
             self._command(cia.CW_ENABLE_OPERATION_CMD, S.OPERATION_ENABLED)
-        self._move_seq = None
+        with self._io_lock:
+            self._move_seq = None
 
     def _require_enabled(self) -> None:
         self._raise_pending()
@@ -465,17 +516,24 @@ class CiA402Axis(Axis):
         """Run the configured homing method; the drive's zero is then its home reference."""
         self._require_enabled()
         self._set_mode(cia.OpMode.HOMING)
-        self._cw = cia.CW_ENABLE_OPERATION_CMD
-        self._write(cia.CONTROLWORD, self._cw)
-        self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_NEW_SET_POINT    # bit 4: start homing
+        with self._io_lock:
+            self._halted = False
+            self._move_seq = None
+            self._cw = cia.CW_ENABLE_OPERATION_CMD
+            self._write(cia.CONTROLWORD, self._cw)
+        # bit 4: start homing
+        sw, seq = self._write_cw_read_sw(cia.CW_ENABLE_OPERATION_CMD | cia.CW_NEW_SET_POINT)
         try:
-            self._write_cw_and_wait(cia.SW_HOMING_ATTAINED | cia.SW_TARGET_REACHED, timeout,
-                                    "homing attained", on_timeout=self._timeout, probe=True)
+            self._wait_sw_bits(sw, seq, cia.SW_HOMING_ATTAINED | cia.SW_TARGET_REACHED, timeout,
+                               "homing attained", on_timeout=self._timeout, probe=True)
         except DriverError:
             self._halt_quietly()       # mode stays 6 here; enable() selects profile position again
             raise
-        self._cw = cia.CW_ENABLE_OPERATION_CMD
-        self._write(cia.CONTROLWORD, self._cw)
+        with self._io_lock:
+            if self._halted:           # stop() from another thread ended the homing run
+                raise self._timeout("homing halted (stop()) before it was attained")
+            self._cw = cia.CW_ENABLE_OPERATION_CMD
+            self._write(cia.CONTROLWORD, self._cw)
         self._set_mode(cia.OpMode.PROFILE_POSITION)
 
     def _timeout(self, message: str) -> MotionTimeout:
@@ -485,54 +543,62 @@ class CiA402Axis(Axis):
         self._require_enabled()
         self._wait(lambda: self._sw is not None and not self._sw & cia.SW_SET_POINT_ACK,
                    STATE_TIMEOUT_S, "set-point acknowledge to clear")
-        self._target_inc = round(position * self._k)
-        self._halted = False
-        base = cia.CW_ENABLE_OPERATION_CMD | cia.CW_CHANGE_IMMEDIATELY
-        self._cw = base | cia.CW_NEW_SET_POINT
-        self._move_target = position
-        self._send_rpdo()
+        base = cia.CW_ENABLE_OPERATION_CMD | cia.CW_CHANGE_IMMEDIATELY      # halt bit cleared
+        with self._io_lock:
+            self._target_inc = round(position * self._k)
+            self._halted = False
+            self._move_seq = None
+            self._move_target = position
+            self._send_cw(base | cia.CW_NEW_SET_POINT)
         try:
             self._wait(lambda: self._sw is not None and bool(self._sw & cia.SW_SET_POINT_ACK),
                        STATE_TIMEOUT_S, "set-point acknowledge (statusword bit 12)")
         finally:
-            with self._cond:
-                self._move_seq = self._tpdo_seq
-            self._cw = base
-            self._send_rpdo()
+            with self._io_lock:
+                with self._cond:
+                    self._move_seq = self._tpdo_seq
+                if not self._halted:    # a concurrent stop()'s halt must not be overwritten
+                    self._send_cw(base)
 
     def wait_in_position(self, timeout: float) -> None:
-        if self._move_seq is None:
+        with self._io_lock:
+            seq, target = self._move_seq, self._move_target
+        if seq is None:
             self._raise_pending()
             return
-        seq = self._move_seq
         try:
             self._wait(lambda: self._tpdo_seq >= seq and self._sw is not None
                        and bool(self._sw & cia.SW_TARGET_REACHED) and not self._sw & cia.SW_SET_POINT_ACK,
-                       timeout, f"target {self._move_target:.6g} (target reached, statusword bit 10)",
+                       timeout, f"target {target:.6g} (target reached, statusword bit 10)",
                        on_timeout=self._timeout, probe=True)
         except DriverError:
             self._halt_quietly()
             raise
-        if self._halted:            # bit 10 under halt means standstill, not arrival
-            with self._cond:
-                at = self._actual_inc / self._k
-            raise self._timeout(f"move to {self._move_target:.6g} halted at {at:.6g} before reaching it")
+        with self._io_lock:
+            halted = self._halted
+        with self._cond:
+            at_inc = self._actual_inc
+        # bit 10 under halt means standstill, not arrival (unless the halt came after arrival)
+        if halted and abs(at_inc - round(target * self._k)) > ARRIVAL_TOLERANCE_INC:
+            raise self._timeout(f"move to {target:.6g} halted at {at_inc / self._k:.6g} before reaching it")
 
     def _halt_quietly(self) -> None:
         """Best-effort halt after an error (one RPDO, no SDO): the error being raised matters more."""
         if self._node is None:
             return
-        self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
-        self._halted = True
         try:
-            self._send_rpdo()
+            with self._io_lock:
+                self._halted = True
+                self._send_cw(cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT)
         except CommunicationError as exc:
             logger.warning("%s: halt after error not sent: %s", self.device, exc)
 
     def stop(self) -> None:
         """Halt (controlword bit 8) and wait until the drive reports standstill.
 
-        A drive that is not in 'operation enabled' (fault, disabled) is not moving: nothing to do.
+        Safe from another thread while one waits on this axis (that wait then raises
+        MotionTimeout). The halt bit stays set until the next move or homing run. A drive that
+        is not in 'operation enabled' (fault, disabled) is not moving: nothing to do.
         """
         if self._node is None:
             raise self._comm("not connected: call enable()")
@@ -540,12 +606,10 @@ class CiA402Axis(Axis):
             state = self._state_locked()
         if state is not cia.DriveState.OPERATION_ENABLED:
             return
-        self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
-        self._halted = True
-        self._write_cw_and_wait(cia.SW_TARGET_REACHED, STATE_TIMEOUT_S, "standstill after halt")
-        self._cw = cia.CW_ENABLE_OPERATION_CMD
-        self._send_rpdo()
-        self._move_seq = None
+        with self._io_lock:
+            self._halted = True
+            sw, seq = self._write_cw_read_sw(cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT)
+        self._wait_sw_bits(sw, seq, cia.SW_TARGET_REACHED, STATE_TIMEOUT_S, "standstill after halt")
 
     def position(self) -> float:
         if self._node is None:
@@ -556,14 +620,13 @@ class CiA402Axis(Axis):
     def status(self) -> AxisStatus:
         if self._node is None:
             raise self._comm("not connected: call enable()")
-        sw = self._read(cia.STATUSWORD)
-        pos = self._read(cia.POSITION_ACTUAL) / self._k
+        with self._io_lock:
+            sw = self._read(cia.STATUSWORD)
+            pos = self._read(cia.POSITION_ACTUAL) / self._k
+            code = self._read(cia.ERROR_CODE) if sw & cia.SW_FAULT else 0
         state = cia.decode_state(sw)
         fault = bool(sw & cia.SW_FAULT)
-        text = ""
-        if fault:
-            code = self._read(cia.ERROR_CODE)
-            text = f"0x{code:04X}: {cia.error_text(code)}"
+        text = f"0x{code:04X}: {cia.error_text(code)}" if fault else ""
         enabled = state is cia.DriveState.OPERATION_ENABLED
         return AxisStatus(position=pos, in_position=enabled and bool(sw & cia.SW_TARGET_REACHED),
                           homed=bool(sw & cia.SW_HOMED), enabled=enabled, fault=fault, fault_text=text)
@@ -571,11 +634,11 @@ class CiA402Axis(Axis):
     def _shutdown(self) -> None:
         if self._node is not None:
             try:
-                self._cw = cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT
-                self._send_rpdo()
-                self._cw = cia.CW_SHUTDOWN            # to Ready to switch on: power stage off
-                self._send_rpdo()
-                self._node.nmt.state = "PRE-OPERATIONAL"
+                with self._io_lock:
+                    self._halted = True
+                    self._send_cw(cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT)
+                    self._send_cw(cia.CW_SHUTDOWN)        # to Ready to switch on: power stage off
+                    self._node.nmt.state = "PRE-OPERATIONAL"
             except (DriverError, can.CanError) as exc:
                 logger.warning("%s: shutdown commands not sent: %s", self.device, exc)
         self._disconnect()

@@ -305,8 +305,11 @@ class CiA402Emulator:
             if index == cia.MODES_OF_OPERATION:
                 if value not in (int(m) for m in cia.OpMode):
                     raise SdoAbortedError(SDO_ABORT_VALUE_RANGE)
-                if self._state is cia.DriveState.OPERATION_ENABLED and (self._homing or not self._demand.in_position()):
-                    raise SdoAbortedError(SDO_ABORT_STATE)   # no mode switch mid-motion
+                # CiA 402: the mode may change in Operation enabled only at standstill, i.e. with
+                # 'target reached' (statusword bit 10) set; the same bit the master waits for.
+                if (value != self._mode and self._state is cia.DriveState.OPERATION_ENABLED
+                        and not self._statusword_locked() & cia.SW_TARGET_REACHED):
+                    raise SdoAbortedError(SDO_ABORT_STATE)
                 self._mode = int(value)
             elif index == cia.HOMING_METHOD and value not in cia.SUPPORTED_HOMING_METHODS:
                 raise SdoAbortedError(SDO_ABORT_VALUE_RANGE)
@@ -395,7 +398,9 @@ class CiA402Emulator:
 
     def _operation_bits_locked(self, cw: int, rising: int) -> None:
         if cw & cia.CW_HALT:
-            self._stop_motion_locked()
+            # a repeated halt at standstill changes nothing (it does not restart the settling)
+            if self._homing or self._demand.is_moving() or self.plant.is_moving():
+                self._stop_motion_locked()
             return
         if not rising & cia.CW_NEW_SET_POINT:
             return
@@ -511,6 +516,12 @@ class CiA402Emulator:
         self._last_sw = sw
         return frames
 
+    def _sw_unsent_locked(self) -> bool:
+        """The statusword differs from the last one put in a TPDO, and TPDOs can go out."""
+        assert self.node is not None
+        return (self.injection is not Injection.OFF_BUS and self.node.nmt.state == "OPERATIONAL"
+                and self._statusword_locked() != self._last_sw)
+
     def _run(self) -> None:
         next_event = time.monotonic()
         while True:
@@ -522,13 +533,16 @@ class CiA402Emulator:
                 if self._active_locked():
                     timeout = min(timeout, max(0.0, self._next_periodic - now),
                                   max(self._demand.remaining_seconds(), self.plant.remaining_seconds()) + 1e-3)
-                if not self._tx_now:
+                # A statusword change since the last TPDO (e.g. 'target reached' becoming true
+                # just after a periodic send, once the motion ended) is sent now, not at the
+                # event timer: checked before sleeping, not only after waking.
+                if not self._tx_now and not self._sw_unsent_locked():
                     self._cond.wait(timeout)
                 if not self._running:
                     return
                 self._update_locked()
                 now = time.monotonic()
-                changed = self._statusword_locked() != self._last_sw
+                changed = self._sw_unsent_locked()
                 periodic = self._active_locked() and now >= self._next_periodic
                 timer_due = now >= next_event
                 send = self._tx_now or changed or periodic or timer_due
