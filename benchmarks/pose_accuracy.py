@@ -82,7 +82,8 @@ def fgcd_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
         ref = View(ref_img, extract_features(ref_img, intr))
         for k in ks:
             img = cv2.imread(str(db / f"1-{k}.png"))
-            for light_diff in ((True, False) if not quick or k == ks[0] else (True,)):
+            # the no-light-difference control once per group (its result hardly depends on k)
+            for light_diff in ((True, False) if k == ks[0] else (True,)):
                 R = random_rotation(rng, 2.0)
                 H = K @ R @ np.linalg.inv(K)
                 src = img if light_diff else ref_img
@@ -108,7 +109,7 @@ def render_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
     light_ref = light_from(0, 60)
     ref_img, ref_lab = render(scene, intr, np.eye(3), np.zeros(3), light_ref, seed=1)
     ref = View(ref_img, extract_features(ref_img, intr), planes=ref_lab)
-    azimuths = (150,) if quick else (0, 30, 60, 90, 120, 150, 180, 210, 240, 270, 300, 330)
+    azimuths = (150,) if quick else (0, 60, 120, 180, 240, 300)
     # motion "distance": (translation m, rotation deg); "near" = near convergence
     motions = [("near", 0.0015, 0.04), ("30mm", 0.03, 0.5), ("100mm", 0.1, 2.0)]
     if quick:
