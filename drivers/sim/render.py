@@ -170,6 +170,7 @@ class Renderer:
 
         radiance = np.empty((h, w, 3), np.float32)
         depth = np.empty((h, w), np.float32)
+        shadow = np.zeros((h, w), bool)          # cast-shadow mask: its edges are supersampled too
         labels = np.empty((h, w), np.int16)
 
         def band(k: int) -> None:
@@ -177,13 +178,14 @@ class Renderer:
             Dw = self._rays[r0:r1] @ R.T
             t, lab = self._trace_rect(O, Dw, r0, boxes)
             radiance[r0:r1] = self._shade(O, Dw.reshape(-1, 3), t.ravel(), lab.ravel(), L, lighting, chg,
-                                          1.0 / self.intr.K[0, 0], image_width=w).reshape(r1 - r0, w, 3)
+                                          1.0 / self.intr.K[0, 0], image_width=w,
+                                          shadow_out=shadow[r0:r1].reshape(-1)).reshape(r1 - r0, w, 3)
             depth[r0:r1] = t
             labels[r0:r1] = lab
 
         self._run(band, self.threads)
         if cam.supersample > 1:
-            self._supersample_edges(radiance, labels, R, O, L, lighting, chg, cam.supersample, boxes)
+            self._supersample_edges(radiance, labels, shadow, R, O, L, lighting, chg, cam.supersample, boxes)
         image = self._sensor(radiance, seed)
         return Rendering(image, depth, labels, T_world_cam, lighting, chg)
 
@@ -258,7 +260,7 @@ class Renderer:
         return tbest, lab
 
     def _shade(self, O, D, t, lab, L, lighting: Lighting, changed: bool, px_m_per_m: float,
-               image_width: int | None = None) -> np.ndarray:
+               image_width: int | None = None, shadow_out: np.ndarray | None = None) -> np.ndarray:
         """Linear radiance (N,3) of rays D (N,3) from O hitting primitive lab-1 at depth t.
         ``image_width``: the rays are a raster image of that width (enables tiled shadow culling)."""
         out = np.empty((D.shape[0], 3), np.float32)
@@ -310,7 +312,10 @@ class Renderer:
             cand = np.nonzero(lit)[0]
             if cand.size:
                 pix = None if image_width is None else idx[cand]
-                E[cand] *= self._visibility(P[cand], i, L, pix, image_width)
+                vis = self._visibility(P[cand], i, L, pix, image_width)
+                E[cand] *= vis
+                if shadow_out is not None:
+                    shadow_out[idx[cand[vis == 0]]] = True
             diff = np.maximum(cos_l, 0.0) * E + np.float32(lighting.ambient)
             rad = col * (diff * np.float32(sf.albedo))[:, None]
             if sf.specular > 0:
@@ -391,14 +396,17 @@ class Renderer:
         tmax_b = np.maximum.reduceat(np.where(fa, b, -big), starts)
         return order, counts, tmin_a, tmax_a, tmin_b, tmax_b
 
-    def _supersample_edges(self, radiance, labels, R, O, L, lighting, chg, k: int, boxes) -> None:
-        """Replace the radiance of pixels on label edges by the mean of k x k sub-pixel rays."""
-        lab = labels
-        edge = np.zeros(lab.shape, bool)
-        edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
-        edge[:, :-1] |= lab[:, 1:] != lab[:, :-1]
-        edge[1:, :] |= lab[1:, :] != lab[:-1, :]
-        edge[:-1, :] |= lab[1:, :] != lab[:-1, :]
+    def _supersample_edges(self, radiance, labels, shadow, R, O, L, lighting, chg, k: int, boxes) -> None:
+        """Replace the radiance of pixels on label or cast-shadow edges by the mean of k x k
+        sub-pixel rays."""
+        edge = np.zeros(labels.shape, bool)
+        for m in (labels, shadow):
+            dx = m[:, 1:] != m[:, :-1]
+            dy = m[1:, :] != m[:-1, :]
+            edge[:, 1:] |= dx
+            edge[:, :-1] |= dx
+            edge[1:, :] |= dy
+            edge[:-1, :] |= dy
         ys, xs = np.nonzero(edge)
         if ys.size == 0:
             return
