@@ -19,7 +19,6 @@ from typing import Callable, Mapping
 import numpy as np
 
 from estimation.geometry import Pose
-from ..errors import LimitError
 from ..kinematics import KinematicChain, KinematicsError
 from .plant import AxisPlant, PlantLimits
 from .scene import AxisMotion, Scene
@@ -113,8 +112,9 @@ class VirtualStage:
         return {n: p.encoder_position() for n, p in self._plants.items()}
 
     def command(self, positions: Mapping[str, float]) -> float:
-        """Check all targets against the limits (LimitError before anything moves), start every
-        axis, and return the time until the slowest is in position (profile + settle)."""
+        """Check all targets against the limits (drivers.errors.LimitError before anything
+        moves), start every axis that must move, and return the time until the slowest is in
+        position (profile + settle)."""
         full = {n: self._plants[n].commanded() for n in self.names}
         for n in positions:
             if n not in self._plants:
@@ -147,5 +147,3 @@ class VirtualStage:
         """True camera pose: T_world_base @ T_base_ee(physical q) @ T_ee_cam."""
         return self.T_world_base @ self.T_base_ee() @ self.T_ee_cam
 
-
-__all__ = ["LimitError", "StagePlant", "VirtualStage"]
