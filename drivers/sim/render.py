@@ -280,21 +280,28 @@ class Renderer:
             PT, nT, DT = np.ascontiguousarray(P.T), _soa(n), np.ascontiguousarray(Di.T)
             dlen = np.sqrt(DT[0] * DT[0] + DT[1] * DT[1] + DT[2] * DT[2])
             ndot = nT[0] * DT[0] + nT[1] * DT[1] + nT[2] * DT[2]
-            # Pixel footprint on the surface (m): depth / fx, stretched by obliquity.
-            # (medians over a subsample: the level only needs a typical footprint)
-            sl = slice(None, None, max(1, idx.size // 4096))
-            cos_v = float(np.median(np.abs(ndot[sl]) / dlen[sl]))
+            # Mip level per pixel from its footprint on the surface (m): depth / fx, stretched by
+            # obliquity; one lookup per level present (usually one or two per primitive).
             mip = self.texture(i, changed)
-            fp = float(np.median(t[idx][sl])) * px_m_per_m / math.sqrt(max(cos_v, 0.2))
-            lvl = max(0, int(math.floor(math.log2(max(fp / mip.texel_m, 1e-6)))))
-            A, G, texel = mip.level(lvl)
-            mx = np.mod(s / texel - 0.5, A.shape[1]).astype(np.float32)
-            my = np.mod(tt / texel - 0.5, A.shape[0]).astype(np.float32)
-            col = _lookup(A, mx, my).astype(np.float32) * np.float32(1.0 / ALBEDO_SCALE)
+            cos_v = np.maximum(np.abs(ndot) / dlen, np.float32(0.2))
+            fp = t[idx] * np.float32(px_m_per_m / mip.texel_m) / np.sqrt(cos_v)
+            lvl = np.clip(np.floor(np.log2(np.maximum(fp, np.float32(1e-6)))), 0, 15).astype(np.int8)
+            col = np.empty((idx.size, 3), np.float32)
+            g = np.empty((idx.size, 2), np.float32) if sf.relief > 0 else None
+            levels = np.flatnonzero(np.bincount(lvl))
+            for lv in levels:
+                sel = slice(None) if levels.size == 1 else np.flatnonzero(lvl == lv)
+                A, G, texel = mip.level(int(lv))
+                mx = np.mod(s[sel] / texel - 0.5, A.shape[1]).astype(np.float32)
+                my = np.mod(tt[sel] / texel - 0.5, A.shape[0]).astype(np.float32)
+                col[sel] = _lookup(A, mx, my)
+                if g is not None:
+                    g[sel] = _lookup(G, mx, my)
+            col *= np.float32(1.0 / ALBEDO_SCALE)
             # Two-sided planes: shade the side the camera sees.
             flip = np.where(ndot > 0, np.float32(-1.0), np.float32(1.0))
             if sf.relief > 0:
-                g = _lookup(G, mx, my).astype(np.float32) * np.float32(sf.relief / GRAD_SCALE)
+                g *= np.float32(sf.relief / GRAD_SCALE)
                 esT, etT = _soa(es), _soa(et)
                 g0, g1 = np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])
                 npT = nT - g0 * esT - g1 * etT
