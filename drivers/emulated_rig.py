@@ -33,6 +33,7 @@ from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorCon
 from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
 from firmware_protocols.trigger.emulator import TriggerBoardEmulator
 
+from .axes.can_network import CanNetworkPool
 from .axes.cia402 import CiA402Axis
 from .axes.modbus import ModbusAxis
 from .axes_rig import AxesRig
@@ -52,9 +53,10 @@ INCREMENTS_PER_MM = 1000              # 1 um per increment, a typical linear-enc
 # while holding (emulators included), 200 ms 1.1 %.
 HEARTBEAT_MS = 200
 # Drive TPDO period while moving: arrival is signalled by the statusword edge (event-driven), so
-# the periodic position only feeds displays; 20 Hz instead of the emulator's 50 Hz default
-# cuts the drivers' CPU while waiting for a move (benchmarks/rig_bench.py).
-TPDO_PERIOD_MOVING_S = 0.05
+# the periodic position only feeds displays; 10 Hz instead of the emulator's 20 Hz default
+# halves the bus traffic while waiting for a move (benchmarks/rig_bench.py). The drive's
+# following-error check runs at this period too: a stall is still seen well inside 1 s.
+TPDO_PERIOD_MOVING_S = 0.1
 DEFAULT_SCENE = "ci_small"
 # A disturbance when the scene declares none: a few cm and degrees, inside the default limits.
 DEFAULT_DISTURB_TRANSLATION_M = 0.02
@@ -100,6 +102,7 @@ class EmulatedRig(AxesRig):
         self.trigger_emulator: TriggerBoardEmulator | None = None
         axes: dict[str, Axis] = {}
         camera = None
+        networks = CanNetworkPool()            # the CiA 402 drivers share one bus and notifier
         try:
             node = 0
             for j in scene.rig.chain.joints:
@@ -116,7 +119,7 @@ class EmulatedRig(AxesRig):
                         "increments_per_mm": INCREMENTS_PER_MM,
                         "travel_min_mm": j.limits.low * 1e3, "travel_max_mm": j.limits.high * 1e3,
                         "speed_mm_s": motion.speed * 1e3, "accel_mm_s2": motion.accel * 1e3,
-                        "heartbeat_ms": HEARTBEAT_MS})
+                        "heartbeat_ms": HEARTBEAT_MS}, networks)
                 else:
                     emu = ModbusStageEmulator(plant, "127.0.0.1", 0, device_id=1).start()
                     self.emulators[j.name] = emu

@@ -15,6 +15,7 @@ from typing import Callable, Mapping
 from estimation.camera_model import load_camera_file
 from estimation.errors import InputError
 
+from .axes.can_network import CanNetworkPool
 from .axes.cia402 import CiA402Axis
 from .axes.config import SectionReader
 from .axes.modbus import ModbusAxis
@@ -32,8 +33,8 @@ log = logging.getLogger(__name__)
 DEFAULT_SCENE = "ci_small"          # the shipped CI scene (drivers/sim/scenes/ci_small.toml)
 
 
-def _modbus(transport: str) -> Callable[[str, dict], Axis]:
-    def build(name: str, section: dict) -> Axis:
+def _modbus(transport: str) -> Callable[[str, dict, CanNetworkPool], Axis]:
+    def build(name: str, section: dict, networks: CanNetworkPool) -> Axis:
         if "transport" in section:
             raise DriverConfigError(f"[rig.axes.{name}] option 'transport' is implied by driver = "
                                     f"'modbus-{transport}'")
@@ -41,11 +42,13 @@ def _modbus(transport: str) -> Callable[[str, dict], Axis]:
     return build
 
 
-AXIS_DRIVERS: dict[str, Callable[[str, dict], Axis]] = {
+# Builders get the rig's CAN network pool: CiA 402 axes on one channel share one bus.
+AXIS_DRIVERS: dict[str, Callable[[str, dict, CanNetworkPool], Axis]] = {
     "cia402": CiA402Axis.from_config,
     "modbus-tcp": _modbus("tcp"),
     "modbus-rtu": _modbus("rtu"),
-    "twin": VirtualAxis.from_config,       # simulated axis, no device (drivers/virtual_axis.py)
+    # simulated axis, no device (drivers/virtual_axis.py)
+    "twin": lambda name, section, networks: VirtualAxis.from_config(name, section),
 }
 
 def _sub(section: Mapping, key: str, path: str) -> dict:
@@ -132,6 +135,7 @@ def _build_axes(section: dict, chain: KinematicChain, opened: list) -> dict[str,
         if name not in chain.names:
             raise DriverConfigError(f"[rig.axes.{name}] not an axis of [rig.chain] (axes: {', '.join(chain.names)})")
     axes: dict[str, Axis] = {}
+    networks = CanNetworkPool()
     for name in chain.names:
         path = f"rig.axes.{name}"
         sub = _sub(section, name, "rig.axes")
@@ -139,7 +143,7 @@ def _build_axes(section: dict, chain: KinematicChain, opened: list) -> dict[str,
         if driver not in AXIS_DRIVERS:
             raise DriverConfigError(f"[{path}] option 'driver' = {driver!r} not one of {', '.join(AXIS_DRIVERS)}")
         try:
-            ax = AXIS_DRIVERS[driver](name, {k: v for k, v in sub.items() if k != "driver"})
+            ax = AXIS_DRIVERS[driver](name, {k: v for k, v in sub.items() if k != "driver"}, networks)
         except DriverConfigError as exc:
             raise _rekey(exc, name, path) from None
         spec = chain.joint(name)

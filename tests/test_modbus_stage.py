@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from drivers.axes.modbus import ModbusAxis
+from drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
 from drivers.sim.plant import AxisPlant, PlantLimits, trapezoid_duration
@@ -162,7 +162,8 @@ def test_stall_is_a_following_error(tcp_rig):
     emu.inject_stall()
     with pytest.raises(DeviceFault) as exc:
         axis.wait_in_position(5.0)
-    assert time.monotonic() - t0 < 0.2                 # 0.5 deg window at 30 deg/s + one poll
+    # the 0.5 deg window at 30 deg/s (17 ms), then at most one slow poll period
+    assert time.monotonic() - t0 < 0.017 + POLL_SLOW_S + 0.05
     assert exc.value.code == R.FAULT_FOLLOWING_ERROR
     _assert_stopped(plant)
 

@@ -37,6 +37,7 @@ from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, 
                             FirmwareVersionError, MotionTimeout)
 from firmware_protocols.cia402 import objects as cia
 
+from .can_network import CanNetworkPool, SharedCanNetwork
 from .config import UNIT_NAME, UNIT_SCALE, SectionReader
 
 logger = logging.getLogger(__name__)
@@ -122,12 +123,19 @@ class CiA402Axis(Axis):
     """One CiA 402 drive (profile position mode) as an Axis. Call ``enable()`` first."""
 
     @classmethod
-    def from_config(cls, name: str, section: dict[str, Any]) -> "CiA402Axis":
-        return cls(name, read_settings(name, section))
+    def from_config(cls, name: str, section: dict[str, Any],
+                    networks: CanNetworkPool | None = None) -> "CiA402Axis":
+        """``networks``: the rig's pool, so that axes on one channel share one bus and notifier."""
+        settings = read_settings(name, section)
+        bus = None if networks is None else networks.get(settings.interface, settings.channel, settings.bitrate,
+                                                          NOTIFIER_CYCLE_S, axis=name)
+        return cls(name, settings, bus)
 
-    def __init__(self, name: str, settings: CiA402Settings) -> None:
+    def __init__(self, name: str, settings: CiA402Settings, bus: SharedCanNetwork | None = None) -> None:
         super().__init__(name, settings.kind, settings.limits)
         self.settings = settings
+        # Without a pool the axis has a network of its own.
+        self._bus = bus or SharedCanNetwork(settings.interface, settings.channel, settings.bitrate, NOTIFIER_CYCLE_S)
         self.device = f"CANopen {settings.interface}:{settings.channel} node {settings.node_id}"
         self._k = settings.increments_per_unit
         self._cond = threading.Condition()
@@ -139,6 +147,7 @@ class CiA402Axis(Axis):
         self._sw: int | None = None
         self._actual_inc = 0
         self._tpdo_seq = 0
+        self._fresh_waiters = 0               # waits whose predicate counts TPDOs (see _wait)
         self._error: DriverError | None = None
         self._last_heartbeat = 0.0
         self._last_tpdo = 0.0
@@ -192,15 +201,14 @@ class CiA402Axis(Axis):
         if self._network is not None:
             return
         s = self.settings
-        net = canopen.Network()
-        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         try:
-            kwargs: dict[str, Any] = {"interface": s.interface, "channel": s.channel}
-            if s.interface != "virtual":
-                kwargs["bitrate"] = s.bitrate
-            net.connect(**kwargs)
+            net = self._bus.acquire()
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise self._comm(f"cannot open CAN interface: {exc}") from exc
+        if s.node_id in net:
+            self._bus.release()
+            raise DriverConfigError(f"[{self.name}] option 'node_id' = {s.node_id} is used by another axis "
+                                    f"on {s.interface}:{s.channel}")
         node = canopen.RemoteNode(s.node_id, str(cia.EDS_PATH))
         node.sdo.RESPONSE_TIMEOUT = s.sdo_timeout_s
         net.add_node(node)
@@ -267,16 +275,26 @@ class CiA402Axis(Axis):
         self._watchdog = threading.Thread(target=self._watch_heartbeat, name=f"hb-watch-{self.name}", daemon=True)
         self._watchdog.start()
         self._wait(lambda: self._tpdo_seq > seq, FIRST_PDO_TIMEOUT_S, "first TPDO1 after NMT start",
-                   on_timeout=self._comm)
+                   on_timeout=self._comm, fresh=True)
 
     def _disconnect(self) -> None:
         self._watch_stop.set()
         if self._watchdog is not None:
             self._watchdog.join(timeout=2.0)
             self._watchdog = None
-        if self._network is not None:
+        net, node = self._network, self._node
+        if net is not None and node is not None:
+            # Leave the shared network: our node's subscriptions (canopen's remove_network does
+            # not drop the TPDO's), then our reference; the last user closes the bus.
+            tpdo = node.tpdo[1]
             try:
-                self._network.disconnect()
+                net.unsubscribe(tpdo.cob_id, tpdo.on_message)
+            except (KeyError, ValueError, TypeError):
+                pass                            # never subscribed (connect failed before the mapping)
+            if net.nodes.get(node.id) is node:
+                del net[node.id]
+            try:
+                self._bus.release()
             except Exception as exc:  # noqa: BLE001 - shutting down: report, never mask the cause
                 logger.warning("%s: disconnect failed: %s", self.device, exc)
         self._network = self._node = None
@@ -292,11 +310,14 @@ class CiA402Axis(Axis):
             if len(data) != TPDO1_BYTES:
                 self._store_locked(self._comm(f"malformed TPDO1: {len(data)} bytes {data.hex()}, expected {TPDO1_BYTES}"))
                 return
-            self._sw = int.from_bytes(data[0:2], "little")
+            sw = int.from_bytes(data[0:2], "little")
+            changed = sw != self._sw
+            self._sw = sw
             self._actual_inc = int.from_bytes(data[2:6], "little", signed=True)
             self._tpdo_seq += 1
             self._last_tpdo = time.monotonic()
-            self._cond.notify_all()
+            if changed or self._fresh_waiters:
+                self._cond.notify_all()
 
     def _on_emcy(self, entry: EmcyError) -> None:
         if entry.code & 0xFF00 == 0:        # error reset / no error
@@ -366,14 +387,30 @@ class CiA402Axis(Axis):
             raise self._fault("drive in fault state", code=code, text=cia.error_text(code))
 
     def _wait(self, predicate: Callable[[], bool], timeout: float, what: str,
-              on_timeout: Callable[[str], DriverError] | None = None, probe: bool = False) -> None:
+              on_timeout: Callable[[str], DriverError] | None = None, probe: bool = False,
+              fresh: bool = False) -> None:
         """Block on TPDO/EMCY/heartbeat notifications until ``predicate`` (called locked) holds.
 
         ``probe``: also read the statusword over SDO every SDO_PROBE_S, so a drive whose SDO
         server answers late (while its PDOs still flow) is noticed during a long wait too.
+        ``fresh``: the predicate counts TPDOs (``self._tpdo_seq``), so every TPDO must wake it;
+        otherwise only a changed statusword (or an error) does (the periodic position-only
+        TPDOs of a move would wake every waiter 20 times a second for nothing).
         """
         deadline = time.monotonic() + timeout
         next_probe = time.monotonic() + SDO_PROBE_S if probe else math.inf
+        if fresh:
+            with self._cond:
+                self._fresh_waiters += 1
+        try:
+            self._wait_loop(predicate, deadline, timeout, what, on_timeout, next_probe)
+        finally:
+            if fresh:
+                with self._cond:
+                    self._fresh_waiters -= 1
+
+    def _wait_loop(self, predicate: Callable[[], bool], deadline: float, timeout: float, what: str,
+                   on_timeout: Callable[[str], DriverError] | None, next_probe: float) -> None:
         while True:
             self._raise_pending()
             if time.monotonic() >= next_probe:
@@ -433,7 +470,7 @@ class CiA402Axis(Axis):
         if sw & bits == bits and not sw & cia.SW_FAULT:
             return
         self._wait(lambda: self._tpdo_seq > seq and self._sw is not None and self._sw & bits == bits,
-                   timeout, what, on_timeout=on_timeout, probe=probe)
+                   timeout, what, on_timeout=on_timeout, probe=probe, fresh=True)
 
     def _wait_standstill(self, timeout: float, what: str) -> None:
         """Block until the drive is not in Operation enabled or reports 'target reached'.
@@ -451,7 +488,7 @@ class CiA402Axis(Axis):
             return
         self._wait(lambda: self._tpdo_seq > seq and self._sw is not None
                    and (cia.decode_state(self._sw) is not enabled or bool(self._sw & cia.SW_TARGET_REACHED)),
-                   timeout, what, on_timeout=self._timeout, probe=True)
+                   timeout, what, on_timeout=self._timeout, probe=True, fresh=True)
 
     def _set_mode(self, mode: cia.OpMode) -> None:
         with self._io_lock:

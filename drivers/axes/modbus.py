@@ -5,10 +5,12 @@ or an undecodable answer is a CommunicationError, a Modbus exception response a 
 the exception code, a set fault bit a DeviceFault with the controller's fault code and text; each
 names the device and the axis. pymodbus clients are not thread-safe: one lock serialises them.
 
-Modbus has no unsolicited frames, so waiting means polling; the poll interval follows the
-predicted remaining profile time (the controller's trapezoidal profile, REGISTERS.md): slow
-(100 ms) early in a long move, 10 ms near its end, nothing while holding. The sleep is an
-``Event.wait`` that ``stop()`` and ``shutdown()`` cut short: blocking, never spinning.
+Modbus has no unsolicited frames, so waiting means polling; the poll interval is half the
+predicted remaining profile time (the controller's trapezoidal profile, REGISTERS.md), clamped
+to [10 ms, 250 ms]: slow while cruising, 10 ms just before the predicted end, then every 30 ms
+while the stage settles (its settle time is the controller's, unknown here); nothing while
+holding. The sleep is an ``Event.wait`` that ``stop()`` and ``shutdown()`` cut short: blocking,
+never spinning.
 """
 from __future__ import annotations
 
@@ -35,10 +37,15 @@ logger = logging.getLogger(__name__)
 
 MDEG_PER_RAD = 180.0 / math.pi * R.UNITS_PER_DEGREE
 MIN_PROTOCOL_MINOR = 1                  # the protocol 2.x minor this driver needs
-#: Poll bounds while waiting: 100 ms bounds how late a fault is seen (brief: < 1 s); 10 ms bounds
-#: how late arrival is seen (brief: in position within the motion time + 100 ms).
-POLL_SLOW_S = 0.1
+#: Poll bounds while waiting: 250 ms bounds how late a fault is seen (brief: < 1 s, with the
+#: 0.3 s reply timeout of a silent controller); 10 ms how late the predicted end is seen. Each
+#: poll costs the driver ~0.2 ms of CPU: 10 Hz while cruising was most of its 0.3 % of a core.
+POLL_SLOW_S = 0.25
 POLL_FAST_S = 0.01
+POLL_FRACTION = 0.5                     # of the predicted remaining time
+#: After the predicted profile end: settling (0.2-0.3 s on the emulated stages); 30 ms keeps the
+#: arrival within the brief's 100 ms while polling 3x less than at POLL_FAST_S.
+POLL_SETTLING_S = 0.03
 POLL_UNKNOWN_S = 0.05                   # homing: the end cannot be predicted
 EXCEPTION_TEXTS = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
                    4: "device failure (not possible in the present state)", 5: "acknowledge",
@@ -271,16 +278,27 @@ class ModbusAxis(Axis):
                 now = time.monotonic()
                 if now >= deadline:
                     raise MotionTimeout(f"{what} not reached within {timeout:g} s", device=self.device, axis=self.name)
-                if self._move_end is None:
-                    interval = POLL_UNKNOWN_S
-                else:
-                    interval = min(POLL_SLOW_S, max(POLL_FAST_S, (self._move_end - now) / 2.0))
+                interval = self._poll_interval(now)
                 if self._wake.wait(min(interval, deadline - now)):
                     raise MotionTimeout(f"{what} not reached: stopped (stop() or shutdown()) while waiting",
                                         device=self.device, axis=self.name)
+        except CommunicationError:
+            # The controller does not answer (or garbles): a STOP would wait out another reply
+            # timeout before the error reaches the caller (the rig stops the other axes only
+            # then). Send it from a helper thread; the error is raised at once.
+            threading.Thread(target=self._stop_quietly, name=f"modbus-stop-{self.name}", daemon=True).start()
+            raise
         except DriverError:
             self._stop_quietly()
             raise
+
+    def _poll_interval(self, now: float) -> float:
+        end = self._move_end
+        if end is None:
+            return POLL_UNKNOWN_S
+        if now >= end:
+            return POLL_SETTLING_S
+        return min(POLL_SLOW_S, max(POLL_FAST_S, (end - now) * POLL_FRACTION))
 
     def _stop_quietly(self) -> None:
         try:
