@@ -306,10 +306,11 @@ def rotvec_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
 
 # Seeds are compared on at most this many correspondences per plane (random, seeded): enough to
 # rank a handful of (R, t) hypotheses, and cheap (the full refinement follows on all points).
-SEED_POINTS_PER_PLANE = 150
+SEED_POINTS_PER_PLANE = 300
 SEED_MAX_NFEV = 15
-# A seed wins outright only if every other costs more than best / 0.75 (ORB-SLAM2's 0.75 ratio).
-SEED_CLEAR_WINNER_RATIO = 0.75
+# Seeds whose cost exceeds the best by less than this chi-square (99.9% for 2 dof: the
+# translation direction) are tied.
+SEED_TIE_CHI2 = 13.8
 
 
 @dataclass(frozen=True)
@@ -346,18 +347,22 @@ def rank_seeds(seeds: list[Seed], planes: list[PlaneCorrespondences], focal_px: 
         n = p.x_ref.shape[0]
         idx = rng.choice(n, size=min(n, SEED_POINTS_PER_PLANE), replace=False)
         sub.append(PlaneCorrespondences(p.x_ref[idx], p.x_cur[idx], p.m_init))
-    costs, refined = [], []
+    costs, refined, resid = [], [], []
     for s in seeds:
         subs = [replace(p, m_init=m_linear(s.R_cur_ref, s.t_cur_ref, p)) for p in sub]
-        res, cost, _ = _refine_full(s.R_cur_ref, s.t_cur_ref, subs, focal_px, huber_px, SEED_MAX_NFEV)
+        res, cost, r = _refine_full(s.R_cur_ref, s.t_cur_ref, subs, focal_px, huber_px, SEED_MAX_NFEV)
         costs.append(cost)
         refined.append(res)
+        resid.append(r)
     c = np.array(costs)
     best = int(np.argmin(c))
-    # No clear winner (ORB-SLAM2's rule, on costs): two planes of similar normal leave the
-    # decomposition ambiguous; the rig faces the surfaces it inspects, so among the near-best
-    # seeds take the one whose plane normals point most along the optical axis.
-    near = np.flatnonzero(c <= c[best] / SEED_CLEAR_WINNER_RATIO)
+    # No clear winner: two planes of similar normal leave the decomposition ambiguous. The cost
+    # gap is read in units of the noise (2 x Huber cost ~ chi-square for the inliers; sigma^2 from
+    # the best seed's median squared residual, chi-square(2) median = 1.386 sigma^2); within
+    # SEED_TIE_CHI2 the seeds are tied, and as the rig faces the surfaces it inspects, the one
+    # whose plane normals point most along the optical axis wins.
+    sigma2 = float(np.median(np.sum(resid[best] ** 2, axis=1))) / 1.386 + 1e-12
+    near = np.flatnonzero(2.0 * (c - c[best]) / sigma2 <= SEED_TIE_CHI2)
     if near.size > 1:
         weights = np.array([p.x_ref.shape[0] for p in sub], np.float64)
         best = int(max(near, key=lambda i: _facing(refined[i], weights)))
