@@ -258,6 +258,69 @@ def test_arrival_tpdo_never_waits_for_the_event_timer():
             assert max(late) < 0.15, [round(x, 3) for x in late]
 
 
+def test_axes_on_one_channel_share_one_network():
+    """Two drives on one channel: one bus and notifier for both (CanNetworkPool); one axis
+    losing its drive and reconnecting leaves the other moving; the last shutdown closes the bus."""
+    from drivers.axes.can_network import CanNetworkPool
+
+    channel = f"cia402-shared-{next(_channels)}"
+    plants = [AxisPlant(n, PlantLimits(max_speed=0.5, max_accel=2.0), 0.0) for n in ("x", "y")]
+    emus = [CiA402Emulator(channel, node, p, CiA402EmulatorConfig(INC_PER_M)).start()
+            for node, p in zip((1, 2), plants)]
+    pool = CanNetworkPool()
+    try:
+        x = CiA402Axis.from_config("x", section(channel, node_id=1), pool)
+        y = CiA402Axis.from_config("y", section(channel, node_id=2), pool)
+        x.enable()
+        y.enable()
+        assert x._network is y._network and pool.get("virtual", channel, 500_000, 0.25).users == 2
+        with pytest.raises(DriverConfigError, match=r"\[z\] option 'node_id' = 2 is used by another axis"):
+            CiA402Axis.from_config("z", section(channel, node_id=2), pool).connect()
+        x.move_to(0.02)
+        y.move_to(-0.02)
+        x.wait_in_position(3.0)
+        y.wait_in_position(3.0)
+        assert plants[0].position() == pytest.approx(0.02, abs=1e-9)
+        assert plants[1].position() == pytest.approx(-0.02, abs=1e-9)
+        # x's drive drops off the bus during a move of both; y is not disturbed
+        x.move_to(0.0)
+        y.move_to(0.02)
+        emus[0].inject_off_bus()
+        with pytest.raises(CommunicationError, match="node 1: heartbeat lost"):
+            x.wait_in_position(3.0)
+        emus[0].clear_injections()
+        x.enable()                                   # leaves and rejoins the shared network
+        y.wait_in_position(3.0)
+        assert plants[1].position() == pytest.approx(0.02, abs=1e-9)
+        x.move_to(0.01)
+        x.wait_in_position(3.0)
+        assert plants[0].position() == pytest.approx(0.01, abs=1e-9)
+        bus = x._network.bus
+        x.shutdown()
+        y.move_to(0.0)                               # the bus stays open for y
+        y.wait_in_position(3.0)
+        assert plants[1].position() == pytest.approx(0.0, abs=1e-9)
+        y.shutdown()
+        assert pool.get("virtual", channel, 500_000, 0.25).users == 0
+        with pytest.raises(can.CanOperationError):
+            bus.send(can.Message(arbitration_id=0x601, data=bytes(8)))     # closed
+    finally:
+        for e in emus:
+            e.stop()
+
+
+def test_one_channel_one_bitrate():
+    from drivers.axes.can_network import CanNetworkPool
+
+    pool = CanNetworkPool()
+    a = pool.get("socketcan", "can0", 500_000, 0.25, axis="x")
+    assert pool.get("socketcan", "can0", 500_000, 0.25, axis="y") is a
+    assert pool.get("socketcan", "can1", 250_000, 0.25, axis="z") is not a
+    with pytest.raises(DriverConfigError, match=r"\[y\] option 'bitrate' = 250000 but another axis on socketcan:can0 uses 500000"):
+        pool.get("socketcan", "can0", 250_000, 0.25, axis="y")
+    assert a.users == 0                                # nothing opened before an axis connects
+
+
 def test_sdo_abort_code_is_kept(rig):
     emu, axis, plant = rig
     with pytest.raises(DeviceFault) as exc:
