@@ -129,16 +129,18 @@ def fgcd() -> None:
     if not groups:
         print(f"FGCD images not found under {FGCD}")
         return
-    variants = [("rootsift", True, 0.8), ("rootsift", True, 0.7), ("sift", False, 0.8), ("sift", False, 0.7)]
+    variants = [("rootsift", True, 0.8), ("rootsift", True, 0.7), ("sift", False, 0.8), ("sift", False, 0.7),
+                ("rootsift+clahe", True, 0.8), ("rootsift+clahe", True, 0.7),
+                ("rootsift+local", True, 0.8), ("rootsift+local", True, 0.7)]
     print("FGCD (Feng et al., ICCV 2015), observation 1, light 1 vs light k; matches (correct < 3 px), "
           "mutual NN; summed over", len(groups), "groups; 'guided': identity prediction, 3 px, ratio 0.9 "
           "(correct < 1 px minus the 1/9 expected by chance)")
     table = {}
     for name, root, _ in variants[::2]:
-        cfg = FeatureConfig(root_sift=root)
+        cfg = FeatureConfig(root_sift=root, normalise=name.split("+")[1] if "+" in name else "none")
         feats = {g: [extract_features(cv2.imread(str(g / f"1-{k}.png"), cv2.IMREAD_COLOR), config=cfg) for k in range(1, 8)]
                  for g in groups}
-        for _, r2, ratio in [v for v in variants if v[1] == root]:
+        for _, _, ratio in [v for v in variants if v[0] == name]:
             row = []
             for k in range(2, 8):
                 tot = ok = 0

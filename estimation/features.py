@@ -29,6 +29,15 @@ log = logging.getLogger(__name__)
 # Iterative undistortion: OpenCV's default is a fixed 5 iterations, which leaves tenths of a
 # pixel at the corners of a wide lens; iterate to 1e-6 px or 50 rounds (measured: converges in < 20).
 UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
+# Photometric normalisation before SIFT (FeatureConfig.normalise). CLAHE: OpenCV's usual clip
+# 2.0 on an 8x8 tile grid. "local": (I - mean) / (std + LOCAL_NORM_FLOOR) in a Gaussian window
+# of LOCAL_NORM_SIGMA_PX working pixels, mapped to 128 +- LOCAL_NORM_GAIN grey levels.
+NORMALISATIONS = ("none", "clahe", "local")
+CLAHE_CLIP = 2.0
+CLAHE_TILES = 8
+LOCAL_NORM_SIGMA_PX = 15.0
+LOCAL_NORM_FLOOR = 4.0
+LOCAL_NORM_GAIN = 40.0
 # Lowe's values (3 layers per octave, sigma 1.6), OpenCV's defaults.
 SIFT_OCTAVE_LAYERS = 3
 SIFT_SIGMA = 1.6
@@ -51,6 +60,11 @@ class FeatureConfig:
     ``max_features``: keep the strongest N (0 = unlimited). ``contrast_threshold``: OpenCV's
     contrastThreshold (default 0.04; 0.02 keeps weak texture of shaded facades).
     ``min_features``: fewer detections raise TooFewFeaturesError (8 = two homography samples).
+    ``normalise``: photometric normalisation of the working image before SIFT: "none", "clahe"
+    (CLAHE_CLIP, CLAHE_TILES) or "local" (zero-mean, unit-deviation in a LOCAL_NORM_SIGMA_PX
+    Gaussian window). Measured on FGCD light 1 vs 2..7 (benchmarks/features_bench.py --fgcd):
+    both raise the correct matches by 30-50% on most lightings; off by default until the pose
+    pipeline has been measured with it.
     """
 
     working_max_side: int = 1920
@@ -59,12 +73,16 @@ class FeatureConfig:
     contrast_threshold: float = 0.02
     edge_threshold: float = 10.0
     min_features: int = 8
+    normalise: str = "none"
+
 
     def __post_init__(self) -> None:
         if self.working_max_side < 64:
             raise InputError(f"features: working_max_side must be >= 64, got {self.working_max_side}")
         if self.max_features < 0:
             raise InputError(f"features: max_features must be >= 0, got {self.max_features}")
+        if self.normalise not in NORMALISATIONS:
+            raise InputError(f"features: normalise must be one of {', '.join(NORMALISATIONS)}, got '{self.normalise}'")
         if not 0.0 < self.contrast_threshold < 1.0:
             raise InputError(f"features: contrast_threshold must be in (0, 1), got {self.contrast_threshold}")
 
@@ -103,6 +121,18 @@ def to_grey_u8(image: np.ndarray) -> np.ndarray:
         image = np.zeros(image.shape, np.uint8) if top == 0 else \
             cv2.convertScaleAbs(image, alpha=255.0 / top)
     return np.ascontiguousarray(image)
+
+
+def normalise_image(grey: np.ndarray, mode: str) -> np.ndarray:
+    """Photometric normalisation of a grey uint8 image (see FeatureConfig.normalise)."""
+    if mode == "clahe":
+        return cv2.createCLAHE(CLAHE_CLIP, (CLAHE_TILES, CLAHE_TILES)).apply(grey)
+    if mode == "local":
+        f = grey.astype(np.float32)
+        mean = cv2.GaussianBlur(f, (0, 0), LOCAL_NORM_SIGMA_PX)
+        sd = np.sqrt(cv2.GaussianBlur((f - mean) ** 2, (0, 0), LOCAL_NORM_SIGMA_PX))
+        return np.clip(128.0 + LOCAL_NORM_GAIN * (f - mean) / (sd + LOCAL_NORM_FLOOR), 0, 255).astype(np.uint8)
+    return grey
 
 
 def working_scale(width: int, height: int, working_max_side: int) -> float:
@@ -146,6 +176,7 @@ def extract_features(image: np.ndarray, intrinsics: Intrinsics | None = None,
         raise InputError(f"image: size {w}x{h} does not match intrinsics {intrinsics.width}x{intrinsics.height}")
     s = working_scale(w, h, config.working_max_side)
     work = grey if s == 1.0 else cv2.resize(grey, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    work = normalise_image(work, config.normalise)
     work_mask = None
     if mask is not None:
         mask = np.asarray(mask)

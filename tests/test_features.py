@@ -226,3 +226,15 @@ def test_guided_ratio_rival_sought_in_the_wider_disc():
     assert m.idx_b.tolist() == [0] and m.distance[0] == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(InputError, match="ratio_radius_px"):
         match_features_guided(fa, fb, np.eye(3), radius_px=3.0, ratio_radius_px=1.0)
+
+
+def test_photometric_normalisation_options(pair):
+    a = pair[0][:480, :720]
+    # Dim, unevenly lit copy: a left-to-right ramp of gain 0.1 .. 0.6.
+    ramp = np.linspace(0.1, 0.6, a.shape[1])[None, :]
+    dim = np.clip(a * ramp, 0, 255).astype(np.uint8)
+    counts = {mode: len(extract_features(dim, config=FeatureConfig(max_features=0, normalise=mode)))
+              for mode in ("none", "clahe", "local")}
+    assert counts["clahe"] > 1.3 * counts["none"] and counts["local"] > 1.3 * counts["none"], counts  # measured 2310, 4056, 4307
+    with pytest.raises(InputError, match="normalise"):
+        FeatureConfig(normalise="histeq")
