@@ -37,6 +37,10 @@ I2ACR_MAX_ITERATIONS = 10
 # over the best seen, this many estimates in a row; or a step larger than the rig could need.
 DIVERGENCE_GROWTH = 1.5
 DIVERGENCE_PATIENCE = 2
+# ... counted only above this remaining error (m, translation + rotation x scene depth): near the
+# noise floor (~0.5 mm at 2.8 m on the twin, stage backlash) estimates fluctuate by 1.5x and the
+# guard tripped on a converging run (table1 site2-varied).
+DIVERGENCE_FLOOR_M = 5e-3
 MAX_STEP_TRANSLATION_M = 1.0
 MAX_STEP_ROTATION_RAD = math.radians(30.0)
 # Below this step the homogeneous system (Eq. 15) is biased upward: the parallax filter keeps
@@ -282,7 +286,7 @@ class I2ACRPolicy(ACRPolicy):
             return Decision(None, S, True, Verdict.DIVERGED, "estimated motion beyond what the rig needs; " + note)
         depth_scale = float(np.median(self.depth.depth)) if self.depth is not None else 1.0
         err = abs(S) + theta * depth_scale
-        if err > DIVERGENCE_GROWTH * self._best_err:
+        if err > DIVERGENCE_GROWTH * self._best_err and err > DIVERGENCE_FLOOR_M:
             self._grew += 1
             if self._grew >= DIVERGENCE_PATIENCE:
                 return Decision(None, S, True, Verdict.DIVERGED, "remaining error grew twice in a row; " + note)
