@@ -185,3 +185,16 @@ def test_bad_config_and_method_are_typed_errors():
     with pytest.raises(InputError, match="reference depth"):
         I2ACRPolicy().decide(Observation(0, np.eye(3), np.array([1.0, 0, 0]), np.zeros((3, 2)),
                                          np.zeros((3, 2)), np.arange(3), K))
+
+
+def test_divergence_guard_ignores_growth_near_the_noise_floor():
+    """Remaining errors of 0.6 -> 1.2 -> 2.4 mm (estimate noise near convergence) are not divergence."""
+    rng = np.random.default_rng(6)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    policy = I2ACRPolicy(I2ACRConfig(stop_image_px=0.01))
+    policy.set_depth(ref_depth(rig)[0])
+    verdicts = []
+    for i, mm in enumerate((0.6, 1.2, 2.4)):
+        rig.T_w_ee = rig.T_w_camref @ Pose(np.eye(3), [mm * 1e-3, 0.0, 0.0])
+        verdicts.append(policy.decide(rig.observation(i)).verdict)
+    assert verdicts == ["", "", ""]
