@@ -4,7 +4,7 @@ What runs (the daemon's default rig, ``[rig] type = "emulated"``):
 - the twin's ``VirtualStage`` on ``time.monotonic``: one plant per axis, with the scene's speeds,
   positioning errors and the true camera pose;
 - per linear axis a CiA 402 drive emulator on one python-can ``virtual`` channel (node ids
-  1, 2, ...) and a ``CiA402Axis``; per rotary axis a Modbus TCP stage controller emulator on
+  1, 2, ...) and a ``CiA402Axis`` (the drivers share one bus, ``CanNetworkPool``); per rotary axis a Modbus TCP stage controller emulator on
   127.0.0.1 (ephemeral port) and a ``ModbusAxis``;
 - the trigger board emulator on a pty and a ``TriggerBoard`` opened with pyserial; each pulse
   snapshots the stage's true T_world_cam and the twin renderer draws the image
