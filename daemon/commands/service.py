@@ -97,13 +97,13 @@ def _job_failed(job: dict) -> str:
 
 # ------------------------------------------------------------------------ commands
 def cmd_daemon(args: argparse.Namespace) -> int:
-    from daemon.service import Daemon
+    from daemon.service import run_daemon
 
     # journald reads stderr: transitions and jobs at INFO unless -v asked for more
     root = logging.getLogger()
     if root.level > logging.INFO:
         root.setLevel(logging.INFO)
-    return Daemon(load_config(args.config)).run()
+    return run_daemon(load_config(args.config))
 
 
 def cmd_status(args: argparse.Namespace) -> int:
