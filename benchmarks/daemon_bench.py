@@ -70,6 +70,35 @@ def rig_alone_idle_cpu(scene: str, idle_s: float) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def rerun_streams_rss(n: int, shared: bool) -> list[float]:
+    """RSS (MiB) after each of ``n`` recordings of 5 images (640x427) + scalars, written the way
+    daemon/recorder.py does (a new RecordingStream + FileSink per recording, disconnect) or
+    through one long-lived stream with a new FileSink each time (``shared``)."""
+    import gc
+
+    import numpy as np
+    import rerun as rr
+
+    img = (np.random.default_rng(0).random((427, 640, 3)) * 255).astype(np.uint8)
+    out_dir = Path(tempfile.mkdtemp(prefix="acr-rrd-"))
+    one = rr.RecordingStream("acr-bench", recording_id="shared") if shared else None
+    rss = []
+    for i in range(n):
+        rec = one if shared else rr.RecordingStream("acr-bench", recording_id=f"r{i}")
+        rec.set_sinks(rr.FileSink(str(out_dir / f"{i}.rrd")))
+        for k in range(5):
+            rec.set_time("iteration", sequence=k)
+            rec.log("cam/image", rr.Image(img))
+            rec.log("metrics/afd_px", rr.Scalars(float(k)))
+        rec.flush(timeout_sec=5.0)
+        if not shared:
+            rec.disconnect()
+            del rec
+            gc.collect()
+        rss.append(rss_bytes(os.getpid()) / 2**20)
+    return rss
+
+
 def wait_job(client: ControlClient, job_id: int, timeout: float = 600.0) -> dict:
     deadline = time.monotonic() + timeout
     while True:
@@ -91,7 +120,16 @@ def main() -> int:
     ap.add_argument("--out", default="daemon_bench.json", help="file name under benchmarks/results/")
     ap.add_argument("--rig-alone", action="store_true",
                     help="also measure the emulated rig's idle CPU without the daemon (separates the daemon's own)")
+    ap.add_argument("--rerun-streams", type=int, default=0, metavar="N",
+                    help="only measure rerun-sdk's RSS over N recordings (per-recording vs one long-lived stream)")
     args = ap.parse_args()
+    if args.rerun_streams:
+        for shared in (False, True):
+            r = rerun_streams_rss(args.rerun_streams, shared)
+            per = (r[-1] - r[min(4, len(r) - 1)]) / max(1, len(r) - 5)
+            print(f"{'one long-lived stream' if shared else 'a stream per recording'}: RSS {r[0]:.1f} -> "
+                  f"{r[-1]:.1f} MiB over {len(r)} recordings ({per:+.2f} MiB per recording after 5)")
+        return 0
     n = args.inspections or (10 if args.quick else 50)
     idle_s = args.idle_seconds or (10.0 if args.quick else 30.0)
 
