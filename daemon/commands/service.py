@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from daemon.config import SOCKET_NAME, load_config
-from daemon.control import ControlClient, NotRunningError, ReplyError
+from daemon.control import ControlClient, NotRunningError
 from daemon.errors import DaemonError
 
 REPO: Final = Path(__file__).resolve().parents[2]
