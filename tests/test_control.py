@@ -512,3 +512,20 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
     assert job["error_kind"] == "motion_timeout"
     st = client.request("status")
     assert st["state"] == "fault" and "did not reach" in st["fault"]["error"]
+
+
+class HardwareLikeRig(PointRig):
+    """No twin controls: what a hardware rig looks like to the daemon."""
+
+    set_epoch = None
+    disturb = None
+
+
+def test_sim_controls_refused_on_a_rig_without_them(daemon_env):
+    d, client, rig, gate = daemon_env(rig=HardwareLikeRig())
+    assert client.request("status")["rig"]["twin"] is False
+    for cmd, fields in (("sim_lighting", {"epoch": "inspection"}), ("sim_disturb", {"seed": 1})):
+        with pytest.raises(ReplyError, match="works only on the twin/emulated rig") as e:
+            client.request(cmd, **fields)
+        assert e.value.kind == "request"
+    assert client.request("status")["state"] == "idle"
