@@ -32,6 +32,7 @@ import numpy as np
 from .baselines import deh, five_point
 from .camera_model import Intrinsics
 from .errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
+from .geometry import direction_error_deg, rotation_error_deg
 from .features import MatchConfig, match_features, match_features_guided
 from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
                      rank_seeds, refine_joint, rotation_consensus, spread)
@@ -184,7 +185,7 @@ def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> Relativ
         planes = _planes(ref, cur, intr, m, config, thr, diag)
 
     # Seeds: every visible decomposition of every plane, ranked by a short joint refinement.
-    seeds = [Seed(h.R_cur_ref, _unit(h.t_over_d), f"plane {p.ref_plane}") for p in planes for h in p.hyps if h.visible]
+    seeds = _dedupe([Seed(h.R_cur_ref, _unit(h.t_over_d), f"plane {p.ref_plane}") for p in planes for h in p.hyps if h.visible])
     f_px, huber = float(intr.K[0, 0]), max(1.0, HUBER_PX_AT_1920 * side)
     corr0 = [_corr(p, fr, fc, intr, np.zeros(3)) for p in planes]
     ranking = rank_seeds(seeds, corr0, f_px, huber) if seeds else None
@@ -369,6 +370,21 @@ def _guided(p: _Plane, fr, fc, H: np.ndarray, config: PoseConfig, side: float, i
     if ok.sum() < config.min_plane_inliers or ok.sum() < p.inl.sum():
         return
     p.idx_ref, p.idx_cur, p.inl = g.idx_a, g.idx_b, ok
+
+
+# Seeds closer than this (rotation deg, translation direction deg) converge to the same model:
+# refining one of them is enough (each costs a short joint refinement).
+SEED_DUPLICATE_DEG = (0.05, 2.0)
+
+
+def _dedupe(seeds: list[Seed]) -> list[Seed]:
+    out: list[Seed] = []
+    for s in seeds:
+        if not any(rotation_error_deg(s.R_cur_ref, o.R_cur_ref) < SEED_DUPLICATE_DEG[0] and
+                   (not np.any(s.t_cur_ref) or not np.any(o.t_cur_ref) or
+                    direction_error_deg(s.t_cur_ref, o.t_cur_ref) < SEED_DUPLICATE_DEG[1]) for o in out):
+            out.append(s)
+    return out
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
