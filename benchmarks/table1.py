@@ -10,6 +10,8 @@ Per scene and run: one reference capture, then for each method the same disturbe
     .venv/bin/python benchmarks/table1.py --quick            # < 1 min: 2 scenes x 1 run, 640x427
     .venv/bin/python benchmarks/table1.py                    # 8 scenes x 5 runs at 1920x1280
     .venv/bin/python benchmarks/table1.py --scenes 8 --runs 1 --width 1280
+    .venv/bin/python benchmarks/table1.py --methods i2acr --stop-px 0.25   # one method, another stop
+    .venv/bin/python benchmarks/table1.py --afd-floor     # AFD at the exact pose, light changed
 
 Writes benchmarks/results/table1/{table.md,results.json,convergence_*.png}.
 """
@@ -143,6 +145,24 @@ def plot(rows: list[dict], light: str, path: Path) -> None:
     cv2.imwrite(str(path), img)
 
 
+def afd_floor(width: int, height: int) -> None:
+    """AFD at the exact reference pose: light changed vs sensor noise only (no motion at all)."""
+    from estimation.metrics import afd
+
+    print("| scene | AFD, same pose, light changed (px) | AFD, same pose, same light (px) |")
+    print("|---|---|---|")
+    for name, light, d in scene_dicts(width, height, 8):
+        if light != "varied":
+            continue
+        rig = TwinRig(parse_scene(d, source=name, base_dir=BASE_SCENE.parent), seed=0)
+        a = rig.capture().image
+        rig.set_epoch("inspection")
+        b = rig.capture().image
+        rig.set_epoch("reference")
+        c = rig.capture().image
+        print(f"| {name} | {afd(a, b):.3f} | {afd(a, c):.3f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="2 scenes x 1 run at 640x427 (< 1 min)")
@@ -152,6 +172,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of " + ",".join(METHODS))
     ap.add_argument("--stop-px", type=float, default=None, help="i2ACR stop_image_px (default: the policy's)")
+    ap.add_argument("--afd-floor", action="store_true", help="only measure the AFD floor of the varied-light scenes")
     args = ap.parse_args()
     methods = tuple(m for m in args.methods.split(",") if m)
     if not set(methods) <= set(METHODS):
@@ -161,6 +182,9 @@ def main() -> None:
     height = int(round(args.width * 2 / 3))
     if args.width == 640:
         height = 427
+    if args.afd_floor:
+        afd_floor(args.width, height)
+        return
     config = InspectionConfig(afd_every_iteration=False, reference_planes=False)
     args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
