@@ -100,6 +100,7 @@ class FusedPose:
     R_cur_ref: np.ndarray
     t_cur_ref: np.ndarray
     planes: tuple[PlanePose, ...]
+    consensus_used: bool = True        # False: the given consensus agreed with no plane
 
 
 def fuse_plane_poses(planes: list[PlanePose], consensus_R: np.ndarray | None = None) -> FusedPose:
@@ -123,6 +124,9 @@ def fuse_plane_poses(planes: list[PlanePose], consensus_R: np.ndarray | None = N
         R_c = rotation_mean([Rs[i] for i in np.flatnonzero(agree)], w[agree])
     agree = np.array([rotation_error_deg(R, R_c) <= FUSION_REJECT_DEG for R in Rs])
     if not agree.any():
+        if consensus_R is not None:
+            # The given consensus (a ranked seed) agrees with no plane: distrust it, use the medoid.
+            return replace(fuse_plane_poses(planes), consensus_used=False)
         raise DegenerateGeometryError(f"fusion: no plane within {FUSION_REJECT_DEG} deg of the consensus rotation")
     out = []
     for i, p in enumerate(planes):

@@ -193,6 +193,9 @@ def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> Relativ
     plane_poses = _select_and_fuse(planes, fr, fc, intr, diag, consensus)
     fused = fuse_plane_poses(plane_poses, consensus)
     keep = [i for i, pp in enumerate(fused.planes) if pp.weight > 0]
+    if ranking is not None and not fused.consensus_used:
+        diag["seed_rejected"] = "the best seed agrees with no plane; starting from the fused planes"
+        ranking = None
     if ranking is not None:
         best = ranking.refined[ranking.best]
         R, t = best.R_cur_ref, best.t_cur_ref

@@ -102,3 +102,12 @@ def test_seed_ranking_prefers_the_true_decomposition_over_the_wrong_one():
 def test_fusion_of_nothing_is_a_typed_error():
     with pytest.raises(DegenerateGeometryError, match="no plane pose"):
         fuse_plane_poses([])
+
+
+def test_a_consensus_no_plane_agrees_with_is_not_trusted():
+    R = rotvec_to_R(np.radians([0.5, 1.0, -0.2]))
+    planes = [_pose(R), _pose(rotvec_to_R(np.radians([0.02, 0, 0])) @ R)]
+    fused = fuse_plane_poses(planes, consensus_R=rotvec_to_R(np.radians([5.0, 0, 0])) @ R)
+    assert not fused.consensus_used
+    assert rotation_error_deg(fused.R_cur_ref, R) < 0.03
+    assert all(p.weight > 0 for p in fused.planes)
