@@ -84,13 +84,22 @@ def _open_store(root: Path):
     return ReferenceStore(root)
 
 
-def _make_recorder(config: DaemonConfig, site: str, kind: str):
-    if not config.recording.enabled:
-        return None
-    from .recorder import RerunRecorder
+class _SharedRecorderFactory:
+    """make_recorder of the real daemon: every recording goes through one long-lived rerun
+    stream (created on first use), since rerun-sdk 0.41 keeps ~2 MiB per stream ever opened."""
 
-    return RerunRecorder(config.daemon.logs_dir, site, kind, image_max_side=config.recording.image_max_side,
-                         live_url=config.recording.live_url)
+    def __init__(self) -> None:
+        self._stream = None
+
+    def __call__(self, config: DaemonConfig, site: str, kind: str):
+        if not config.recording.enabled:
+            return None
+        from .recorder import RerunRecorder, SharedStream
+
+        if self._stream is None:
+            self._stream = SharedStream()
+        return RerunRecorder(config.daemon.logs_dir, site, kind, image_max_side=config.recording.image_max_side,
+                             live_url=config.recording.live_url, stream=self._stream)
 
 
 def _finish_recordings(config: DaemonConfig) -> list:
@@ -200,6 +209,6 @@ def _validate(config: DaemonConfig) -> None:
 
 
 def default_procedures() -> Procedures:
-    return Procedures(open_store=_open_store, build_rig=_build_rig, make_recorder=_make_recorder,
+    return Procedures(open_store=_open_store, build_rig=_build_rig, make_recorder=_SharedRecorderFactory(),
                       capture_reference=_capture_reference, run_inspection=_run_inspection,
                       twin_controls=_twin_controls, validate=_validate, finish_recordings=_finish_recordings)

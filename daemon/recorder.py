@@ -5,6 +5,12 @@ construction, flushed after every iteration, closed by ``on_result`` (inspection
 ``on_reference`` (reference capture) or ``close()``. Optionally the same stream is also sent live
 to a remote viewer (``live_url``, a ``rerun+http://host:9876/proxy`` URL; off by default).
 
+In the daemon all recordings go through one ``SharedStream`` (one rerun RecordingStream for the
+daemon's lifetime, its file sink switched per recording): rerun-sdk 0.41 keeps about 2 MiB per
+RecordingStream ever created, so a stream per inspection grew the daemon without bound. A
+stream's recording id is fixed, so each finished file is relabelled to its own id (its file
+stem) off the caller's thread; opening two recordings in the viewer keeps them apart.
+
 A recording whose process was killed has no footer; ``finish_interrupted_recordings(logs_dir)``
 (daemon start-up) rewrites such files so that `rerun rrd verify` accepts them.
 
@@ -67,6 +73,8 @@ ANNOTATED_PLANES = 32
 MATCH_RADIUS_PX = 2.0
 # `rerun rrd merge` of one recording (tens of MB at most) takes well under a second.
 REPAIR_TIMEOUT_S = 120.0
+# Recording id of the daemon's long-lived stream: a file carries it only until it is relabelled.
+SHARED_STREAM_ID = "acr-daemon-stream"
 
 
 def open_command(path: str | Path) -> str:
@@ -130,6 +138,57 @@ def blueprint(kind: str) -> rrb.Blueprint:
     return rrb.Blueprint(rrb.Vertical(top, bottom, row_shares=[3, 2]), collapse_panels=True)
 
 
+def _rerun_cli(rerun_cli: str | Path | None = None) -> Path:
+    cli = Path(rerun_cli) if rerun_cli else Path(sys.executable).parent / "rerun"
+    return cli if cli.exists() else Path(shutil.which("rerun") or cli)
+
+
+def _replace_durably(tmp: Path, path: Path) -> None:
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def blueprint_file(logs_dir: Path, kind: str) -> Path:
+    """The operator layout of ``kind`` as an .rbl beside the recordings (merged into relabelled files)."""
+    path = Path(logs_dir) / f".blueprint-{kind}.rbl"
+    blueprint(kind).save(APPLICATION_ID, str(path))
+    return path
+
+
+def relabel_recording(path: Path, recording_id: str, cli: Path, blueprint_rbl: Path | None = None) -> bool:
+    """Rewrite ``path`` with ``recording_id``: `rerun rrd route --recording-id` (metadata only;
+    rerun 0.41's route panics on a file that also holds a blueprint store, so the shared stream
+    writes none), then `rerun rrd merge` with ``blueprint_rbl`` to put the layout back.
+    Atomic: on failure the file is left as it was (valid, with the shared id)."""
+    routed = path.parent / f".tmp-{path.stem}-route.partial"
+    merged = path.parent / f".tmp-{path.stem}.partial"
+    steps = [[str(cli), "rrd", "route", "--recording-id", recording_id, str(path), "-o", str(routed)]]
+    if blueprint_rbl is not None:
+        steps.append([str(cli), "rrd", "merge", str(routed), str(blueprint_rbl), "-o", str(merged)])
+    out = merged if blueprint_rbl is not None else routed
+    try:
+        for cmd in steps:
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=REPAIR_TIMEOUT_S)
+            if r.returncode != 0:
+                err = [ln for ln in r.stderr.strip().splitlines() if "panicked" in ln or "rror" in ln]
+                log.warning("recorder: could not relabel %s (rrd %s): %s", path, cmd[2], (err or ["no output"])[0])
+                return False
+        _replace_durably(out, path)
+        return True
+    except (OSError, subprocess.SubprocessError) as exc:
+        log.warning("recorder: could not relabel %s: %s", path, exc)
+        return False
+    finally:
+        routed.unlink(missing_ok=True)
+        merged.unlink(missing_ok=True)
+
+
 def _has_footer(path: Path) -> bool:
     """A finished .rrd ends with a footer (manifest); a killed writer leaves none."""
     from rerun.chunk import RrdReader
@@ -143,22 +202,39 @@ def _has_footer(path: Path) -> bool:
     return True
 
 
+def _recording_ids(path: Path) -> list[str]:
+    from rerun.chunk import RrdReader
+
+    try:
+        return [r.recording_id for r in RrdReader(str(path)).recordings()]
+    except (RuntimeError, ValueError, OSError):
+        return []
+
+
+def _kind_of(path: Path) -> str:
+    """<site>-<kind>-<time>[-n].rrd (recording_name)."""
+    return "reference" if "-reference-" in path.name else "inspection"
+
+
 def finish_interrupted_recordings(logs_dir: str | Path, *, rerun_cli: str | Path | None = None) -> list[Path]:
     """Call at daemon start-up, before any recorder exists. A recording whose process was killed
     has every flushed iteration but no footer, and `rerun rrd verify` refuses it. Each such file
     is rewritten with `rerun rrd merge --continue-on-error` (adds the footer, keeps the blueprint,
-    drops a torn last message) and replaced atomically. Returns the files finished."""
+    drops a torn last message) and replaced atomically; a file still carrying the shared stream's
+    id (stopped before its relabelling) gets its own. Returns the files changed."""
     logs = Path(logs_dir)
     if not logs.is_dir():
         return []
     for stale in logs.glob(".tmp-*.partial"):
         stale.unlink()
-    cli = Path(rerun_cli) if rerun_cli else Path(sys.executable).parent / "rerun"
-    if not cli.exists():
-        cli = Path(shutil.which("rerun") or cli)
+    cli = _rerun_cli(rerun_cli)
     finished = []
     for path in sorted(logs.glob("*.rrd")):
         if _has_footer(path):
+            if _recording_ids(path) == [SHARED_STREAM_ID] and \
+                    relabel_recording(path, path.stem, cli, blueprint_file(logs, _kind_of(path))):
+                log.warning("recorder: relabelled %s (the daemon stopped before it was)", path)
+                finished.append(path)
             continue
         if not cli.exists():
             log.warning("recorder: %s has no footer and the rerun CLI is missing (%s); left as is", path, cli)
@@ -171,14 +247,9 @@ def finish_interrupted_recordings(logs_dir: str | Path, *, rerun_cli: str | Path
             log.warning("recorder: could not finish interrupted recording %s: %s", path,
                         (r.stderr.strip().splitlines() or ["no output"])[-1])
             continue
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        fd = os.open(logs, os.O_RDONLY | os.O_DIRECTORY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        _replace_durably(tmp, path)
+        if _recording_ids(path) == [SHARED_STREAM_ID]:
+            relabel_recording(path, path.stem, cli, blueprint_file(logs, _kind_of(path)))
         log.warning("recorder: finished interrupted recording %s (footer added)", path)
         finished.append(path)
     return finished
@@ -200,6 +271,55 @@ def _disconnect_quietly(stream: rr.RecordingStream, url: str, connecting: thread
         log.warning("recorder: live viewer %s: %s", url, exc)
 
 
+class SharedStream:
+    """The daemon's one file RecordingStream, lent to one RerunRecorder at a time. ``acquire``
+    points it at a new file; ``release`` (after the recorder disconnected it) relabels that file
+    to its own recording id in a background thread (~0.2 s of `rerun rrd route`, so the
+    inspection does not wait; non-daemon, so interpreter exit waits for it). ``wait`` joins
+    the relabelling (tests, shutdown)."""
+
+    def __init__(self, rerun_cli: str | Path | None = None) -> None:
+        self._cli = _rerun_cli(rerun_cli)
+        self._stream: rr.RecordingStream | None = None     # created on first use
+        self._holder: Path | None = None
+        self._kind = ""
+        self._lock = threading.Lock()
+        self._relabels: list[threading.Thread] = []
+        self._blueprints: dict[tuple[Path, str], Path] = {}
+
+    def acquire(self, path: Path, kind: str) -> rr.RecordingStream:
+        with self._lock:
+            if self._holder is not None:
+                raise StoreError(f"{path}: the recording stream is still writing {self._holder}")
+            if self._stream is None:
+                self._stream = rr.RecordingStream(APPLICATION_ID, recording_id=SHARED_STREAM_ID)
+            key = (path.parent, kind)
+            if key not in self._blueprints:
+                self._blueprints[key] = blueprint_file(path.parent, kind)
+            self._holder = path
+            self._kind = kind
+            self._stream.set_sinks(rr.FileSink(str(path)))
+            return self._stream
+
+    def release(self, path: Path, recording_id: str) -> None:
+        with self._lock:
+            if self._holder != path:
+                return
+            self._holder = None
+            rbl = self._blueprints[(path.parent, self._kind)]
+            t = threading.Thread(target=relabel_recording, args=(path, recording_id, self._cli, rbl),
+                                 name="rerun-relabel", daemon=False)
+            self._relabels = [r for r in self._relabels if r.is_alive()] + [t]
+            t.start()
+
+    def wait(self, timeout: float = REPAIR_TIMEOUT_S) -> bool:
+        """Join pending relabelling; False if some is still running after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        for t in list(self._relabels):
+            t.join(max(0.0, deadline - time.monotonic()))
+        return not any(t.is_alive() for t in self._relabels)
+
+
 def recording_name(site: str, kind: str, when: _dt.datetime) -> str:
     return f"{site}-{kind}-{when:%Y%m%dT%H%M%SZ}"
 
@@ -212,7 +332,7 @@ class RerunRecorder(InspectionObserver):
 
     def __init__(self, logs_dir: str | Path, site: str, kind: str = "inspection", *,
                  image_max_side: int = DEFAULT_IMAGE_MAX_SIDE, live_url: str = "",
-                 now: _dt.datetime | None = None) -> None:
+                 now: _dt.datetime | None = None, stream: SharedStream | None = None) -> None:
         if kind not in KINDS:
             raise ConfigError("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
         if not isinstance(image_max_side, int) or not 16 <= image_max_side <= 16384:
@@ -244,8 +364,12 @@ class RerunRecorder(InspectionObserver):
         # Two streams with the same recording id rather than one stream with two sinks: an
         # unreachable live viewer makes a tee'd flush wait and fail, and the file must never wait
         # for the network. The file stream is flushed each iteration; the live one never is.
-        self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=path.stem)
-        self._rec.set_sinks(rr.FileSink(str(path)))
+        self._shared = stream
+        if stream is not None:
+            self._rec = stream.acquire(path, kind)
+        else:
+            self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=path.stem)
+            self._rec.set_sinks(rr.FileSink(str(path)))
         self._streams = [self._rec]
         self._live_connect: threading.Thread | None = None
         if live_url:
@@ -256,14 +380,27 @@ class RerunRecorder(InspectionObserver):
                                                   name="rerun-live-connect", daemon=True)
             self._live_connect.start()
             self._streams.append(live)
+        try:
+            self._start(kind, path, when)
+        except Exception:
+            self._streams = [self._rec]
+            self._closed = True
+            self._rec.disconnect()
+            if self._shared is not None:
+                self._shared.release(path, path.stem)
+            raise
+        log.info("recording %s", path)
+
+    def _start(self, kind: str, path: Path, when: _dt.datetime) -> None:
         for stream in self._streams:
             stream.send_recording_name(path.stem)
-            stream.send_blueprint(blueprint(kind))
+            stream.send_recording_start_time_nanos(int(when.timestamp() * 1e9))
+            if stream is not self._rec or self._shared is None:   # the shared file gets it at relabelling
+                stream.send_blueprint(blueprint(kind))
         self._log("world", rr.ViewCoordinates.RDF, static=True)
         self._log("world", plane_annotation(), static=True)
         self._log("world/ref_cam", rr.Transform3D(translation=[0.0, 0.0, 0.0], mat3x3=np.eye(3)), static=True)
         self._event(f"{kind} recording of site {self.site} started", "INFO")
-        log.info("recording %s", path)
 
     # ---------------------------------------------------------------- plumbing
 
@@ -317,11 +454,17 @@ class RerunRecorder(InspectionObserver):
                 self._rec.disconnect()      # drops the sink: the file gets its footer
             except Exception:
                 log.exception("recorder: closing %s failed", self.path)
+            if self._shared is not None:
+                self._shared.release(self.path, self.path.stem)
             for live in self._streams[1:]:
                 # An unreachable viewer makes disconnect wait for a last connection attempt
                 # (about 5 s in rerun 0.41): do it off the inspection's thread.
                 threading.Thread(target=_disconnect_quietly, args=(live, self.live_url, self._live_connect),
                                  name="rerun-live-close", daemon=True).start()
+
+    def wait_finished(self, timeout: float = REPAIR_TIMEOUT_S) -> bool:
+        """After close: wait until the file carries its own recording id (shared stream only)."""
+        return self._shared is None or self._shared.wait(timeout)
 
     def __enter__(self) -> "RerunRecorder":
         return self

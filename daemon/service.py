@@ -567,6 +567,8 @@ class Daemon:
                 self.config, job.site, "inspection" if job.kind == "inspect" else "reference")
             observer = _TimedGroup(own, self.recorder)
             record["recording"] = self._recording_path()
+            # the transition that started the job came before its recording existed
+            self._record_event(f"state -> {target.value}: {job.kind} {job.site} (job {job.job_id})", "INFO")
             self._save_activity(job, started, iteration=0)
             if job.kind == "reference_capture":
                 record.update(self._capture(job, observer))
@@ -582,9 +584,15 @@ class Daemon:
             if job.kind == "inspect":
                 record["result_id"] = self._store_failed(job, started, exc)
             next_state = decision.state
+            self._record_event(f"fault [{decision.kind}]: {record['error']}"[:300], "ERROR")
             if decision.kind == "internal":
                 log.debug("traceback of job %d", job.job_id, exc_info=True)
         finally:
+            # the closing transition comes after the recording is closed: announce it in the file
+            self._record_event(f"job {job.job_id} {record.get('status', 'failed')}; next state {next_state.value}"
+                               + (f" ({record.get('error_kind')}: {record.get('error')})"[:300]
+                                  if next_state is S.FAULT else ""),
+                               "ERROR" if next_state is S.FAULT else "INFO")
             self._close_recorder()
             self.hook_seconds_total += own.hook_seconds
             record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds,
@@ -744,6 +752,14 @@ class Daemon:
     # ----------------------------------------------------------------- notify, watchdog, shutdown
     def _on_transition(self, tr: Transition, machine: StateMachine) -> None:
         self.notifier.status(f"{tr.target}: {tr.reason}")
+        self._record_event(f"state {tr.source} -> {tr.target}: {tr.reason}",
+                           "ERROR" if tr.target == S.FAULT.value else "INFO")
+
+    def _record_event(self, text: str, level: str) -> None:
+        """Into the open recording, if any (its log_event never raises)."""
+        log_event = getattr(self.recorder, "log_event", None)
+        if log_event is not None:
+            log_event(text, level)
 
     def _feed_watchdog(self, force: bool = False) -> None:
         """Only the owner loop feeds it, and only while the control server still accepts."""

@@ -305,3 +305,111 @@ def test_recording_of_a_killed_daemon_is_finished_at_startup(tmp_path):
     assert good.path.read_bytes() == good_bytes                           # finished files are untouched
     assert finish_interrupted_recordings(logs, rerun_cli=RERUN) == []
     assert not list(logs.glob(".tmp-*"))
+
+
+def texts_of(path: Path) -> list[str]:
+    texts = column(path, "/log", "TextLog:text")
+    return [t for batch in texts for t in (batch if isinstance(batch, list) else [batch])]
+
+
+def test_shared_stream_writes_separate_recordings_with_their_own_ids(tmp_path):
+    from daemon.recorder import SHARED_STREAM_ID, SharedStream
+
+    shared = SharedStream()
+    paths = []
+    for n_iter in (4, 2):
+        rec = RerunRecorder(tmp_path, "north-wall", image_max_side=64, now=NOW, stream=shared)
+        run_inspection(ObserverGroup(rec), n_iter=n_iter)
+        assert rec.closed and rec.wait_finished(60)
+        paths.append(rec.path)
+    assert [p.name for p in paths] == ["north-wall-inspection-20261214T043005Z.rrd",
+                                       "north-wall-inspection-20261214T043005Z-1.rrd"]
+    for path, n_iter in zip(paths, (4, 2)):
+        verify(path)
+        reader = RrdReader(str(path))
+        # relabelled: the viewer opens the two files as two recordings, not one merged
+        assert [r.recording_id for r in reader.recordings()] == [path.stem] != [SHARED_STREAM_ID]
+        assert len(reader.blueprints()) == 1
+        assert column(path, "/metrics/afd_px", "iteration") == list(range(n_iter))   # nothing of the other file
+        assert sum("result: converged" in t for t in texts_of(path)) == 1
+    assert not list(tmp_path.glob(".tmp-*"))
+    with pytest.raises(StoreError, match="still writing"):      # one recording at a time per stream
+        a = RerunRecorder(tmp_path, "apse", now=NOW, stream=shared)
+        RerunRecorder(tmp_path, "apse", now=NOW, stream=shared)
+    a.close()
+
+
+def test_unrelabelled_file_gets_its_own_id_at_start_up(tmp_path):
+    from daemon.recorder import SHARED_STREAM_ID, SharedStream, finish_interrupted_recordings
+
+    # a daemon stopped between close and relabelling: the file still carries the shared id
+    rec = RerunRecorder(tmp_path, "north-wall", image_max_side=64, now=NOW, stream=SharedStream(rerun_cli="/nonexistent"))
+    run_inspection(rec, n_iter=2)
+    rec.wait_finished(60)
+    assert [r.recording_id for r in RrdReader(str(rec.path)).recordings()] == [SHARED_STREAM_ID]
+    assert finish_interrupted_recordings(tmp_path) == [rec.path]
+    reader = RrdReader(str(rec.path))
+    assert [r.recording_id for r in reader.recordings()] == [rec.path.stem]
+    assert len(reader.blueprints()) == 1
+    assert column(rec.path, "/metrics/afd_px", "iteration") == [0, 1]
+    verify(rec.path)
+
+
+def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
+    import dataclasses
+    import threading
+
+    from daemon.config import parse_config
+    from daemon.control import ControlClient
+    from daemon.procedures import _SharedRecorderFactory
+    from daemon.service import Daemon
+    from drivers.errors import MotionTimeout
+    from test_control import Gate, PointRig, _procedures, _wait
+
+    class FailingRig(PointRig):
+        fail = False
+
+        def move_relative(self, T_ee_new, timeout=60.0):
+            if self.fail:
+                raise MotionTimeout("x did not reach its target in 1 s", axis="x")
+            return super().move_relative(T_ee_new, timeout)
+
+    rig = FailingRig()
+    factory = _SharedRecorderFactory()
+    procs = dataclasses.replace(_procedures(rig, Gate()), make_recorder=factory)
+    cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {"note": "n"}},
+                        "daemon": {"client_timeout_s": 2.0, "logs_dir": str(tmp_path / "logs")},
+                        "recording": {"enabled": True}}, tmp_path / "acr.toml", env={})
+    d = Daemon(cfg, procedures=procs)
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        client = ControlClient(cfg.daemon.socket_path, timeout=10)
+        deadline = time.monotonic() + 5
+        while True:
+            try:
+                if client.request("status")["state"] == "idle":
+                    break
+            except Exception:
+                pass
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert _wait(client, client.request("reference_capture", site="wall")["job_id"])["status"] == "done"
+        job = _wait(client, client.request("inspect", site="wall")["job_id"])
+        assert job["status"] == "done"
+        factory._stream.wait(60)
+        texts = texts_of(Path(job["recording"]))
+        jid = job["job_id"]
+        assert f"state -> inspecting: inspect wall (job {jid})" in texts
+        assert "state inspecting -> inspecting/approach: approach" in texts
+        assert "state inspecting/approach -> inspecting/iterating: iterating" in texts
+        assert f"job {jid} done; next state idle" in texts
+        rig.fail = True
+        job = _wait(client, client.request("inspect", site="wall")["job_id"])
+        assert client.request("status")["state"] == "fault"
+        factory._stream.wait(60)
+        texts = texts_of(Path(job["recording"]))
+        assert any(s.startswith(f"job {job['job_id']} ") and "next state fault (motion" in s for s in texts), texts
+    finally:
+        d.request_stop("test end")
+        t.join(10)
