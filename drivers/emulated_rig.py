@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from estimation.geometry import Pose, rotvec_to_R
+from estimation.geometry import Pose
 from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
 from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
 from firmware_protocols.trigger.emulator import TriggerBoardEmulator
@@ -39,10 +39,11 @@ from .axes.modbus import ModbusAxis
 from .axes_rig import AxesRig
 from .axis import Axis, AxisKind
 from .camera import TriggeredCamera, TwinFrameSource
-from .errors import LimitError
+
 from .sim.render import Renderer
-from .sim.scene import EPOCHS, Scene, SceneError, load_scene, shipped_scene
+from .sim.scene import Scene, load_scene, shipped_scene
 from .sim.stage import StagePlant, VirtualStage
+from .sim.truth import camera_error, check_epoch, disturbed_positions, random_disturbance
 from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
@@ -61,12 +62,6 @@ DEFAULT_SCENE = "ci_small"
 # A disturbance when the scene declares none: a few cm and degrees, inside the default limits.
 DEFAULT_DISTURB_TRANSLATION_M = 0.02
 DEFAULT_DISTURB_ROTATION_RAD = math.radians(2.0)
-
-
-def _random_unit(rng: np.random.Generator) -> np.ndarray:
-    # The same draws as TwinRig.disturb, so a seed gives the same disturbance on both rigs.
-    v = rng.standard_normal(3)
-    return v / np.linalg.norm(v)
 
 
 class _EncoderView:
@@ -153,9 +148,7 @@ class EmulatedRig(AxesRig):
         return self._epoch
 
     def set_epoch(self, epoch: str) -> None:
-        if epoch not in EPOCHS:
-            raise SceneError(f"{self.scene.name}: unknown epoch {epoch!r} (expected one of {', '.join(EPOCHS)})")
-        self._epoch = epoch
+        self._epoch = check_epoch(self.scene, epoch)
 
     def disturb(self, seed: int, *, translation_m: float | None = None, rotation_rad: float | None = None,
                 timeout: float = 60.0) -> Pose:
@@ -167,13 +160,9 @@ class EmulatedRig(AxesRig):
             translation_m = pert.translation_m if pert else DEFAULT_DISTURB_TRANSLATION_M
         if rotation_rad is None:
             rotation_rad = pert.rotation_rad if pert else DEFAULT_DISTURB_ROTATION_RAD
-        rng = np.random.default_rng(seed)
-        M = Pose(rotvec_to_R(_random_unit(rng) * rotation_rad), _random_unit(rng) * translation_m)
-        ref = self.scene.poses.reference
-        res = self.chain.inverse(self.chain.forward(ref) @ M, initial=ref)
-        if res.residual is not None:
-            raise LimitError(f"disturbance (seed {seed}) not reachable by the chain", device="emulated rig")
-        self.move_axes(res.positions, timeout=timeout)
+        M = random_disturbance(seed, translation_m, rotation_rad)
+        self.move_axes(disturbed_positions(self.chain, self.scene.poses.reference, M, seed=seed,
+                                           device="emulated rig"), timeout=timeout)
         return M
 
     def go_to_reference_pose(self, timeout: float = 60.0) -> None:
@@ -188,8 +177,7 @@ class EmulatedRig(AxesRig):
 
     def true_error_to(self, T_world_cam_ref: Pose) -> tuple[float, float]:
         """(translation mm, rotation deg) between the true camera pose and T_world_cam_ref."""
-        d = T_world_cam_ref.inverse() @ self.stage.T_world_cam()
-        return float(np.linalg.norm(d.t) * 1e3), math.degrees(d.rotation_angle())
+        return camera_error(T_world_cam_ref, self.stage.T_world_cam())
 
     # -- shutdown -------------------------------------------------------------------------
     def _release(self, axes: dict[str, Axis], camera: Any) -> None:

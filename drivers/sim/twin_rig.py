@@ -10,25 +10,20 @@ every capture by the camera's exposure plus readout (from the scene).
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
 from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose, rotvec_to_R
-from ..errors import LimitError, MotionTimeout
+from estimation.geometry import Pose
+from ..errors import MotionTimeout
 from ..rig import Frame, MoveReport, Rig
 from .plant import SimClock
 from .render import Renderer
-from .scene import EPOCHS, Scene, SceneError, load_scene
+from .scene import Scene, load_scene
 from .stage import VirtualStage
-
-
-def _random_unit(rng: np.random.Generator) -> np.ndarray:
-    v = rng.standard_normal(3)
-    return v / np.linalg.norm(v)
+from .truth import camera_error, check_epoch, disturbed_positions, random_disturbance
 
 
 class TwinRig(Rig):
@@ -106,9 +101,7 @@ class TwinRig(Rig):
         return self._epoch
 
     def set_epoch(self, epoch: str) -> None:
-        if epoch not in EPOCHS:
-            raise SceneError(f"{self.scene.name}: unknown epoch {epoch!r} (expected one of {', '.join(EPOCHS)})")
-        self._epoch = epoch
+        self._epoch = check_epoch(self.scene, epoch)
 
     def go_to_reference_pose(self) -> None:
         """Teleport to the scene's reference axis positions (no simulated time)."""
@@ -129,14 +122,9 @@ class TwinRig(Rig):
     def disturb(self, seed: int, *, translation_m: float, rotation_rad: float) -> Pose:
         """Teleport to the reference pose moved by a random end-effector motion M (returned:
         T_ee_ref_ee_new) with |t| = translation_m and rotation angle rotation_rad."""
-        rng = np.random.default_rng(seed)
-        M = Pose(rotvec_to_R(_random_unit(rng) * rotation_rad), _random_unit(rng) * translation_m)
-        chain = self.stage.chain
-        T_base_target = chain.forward(self.scene.poses.reference) @ M
-        res = chain.inverse(T_base_target, initial=self.scene.poses.reference)
-        if res.residual is not None:
-            raise LimitError(f"disturbance (seed {seed}) not reachable by the chain", device="twin")
-        self.stage.teleport(res.positions)
+        M = random_disturbance(seed, translation_m, rotation_rad)
+        self.stage.teleport(disturbed_positions(self.stage.chain, self.scene.poses.reference, M,
+                                                seed=seed, device="twin"))
         return M
 
     def true_T_world_cam(self) -> Pose:
@@ -148,5 +136,4 @@ class TwinRig(Rig):
 
     def true_error_to(self, T_world_cam_ref: Pose) -> tuple[float, float]:
         """(translation mm, rotation deg) between the true camera pose and T_world_cam_ref."""
-        d = T_world_cam_ref.inverse() @ self.stage.T_world_cam()
-        return float(np.linalg.norm(d.t) * 1e3), math.degrees(d.rotation_angle())
+        return camera_error(T_world_cam_ref, self.stage.T_world_cam())
