@@ -99,7 +99,7 @@ class _SharedRecorderFactory:
         if self._stream is None:
             self._stream = SharedStream()
         return RerunRecorder(config.daemon.logs_dir, site, kind, image_max_side=config.recording.image_max_side,
-                             live_url=config.recording.live_url, stream=self._stream)
+                             live_url=config.recording.live_url, stream=self._stream, close_on_result=False)
 
 
 def _finish_recordings(config: DaemonConfig) -> list:

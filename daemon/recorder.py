@@ -2,14 +2,18 @@
 
 One ``RerunRecorder`` is one recording: ``<logs_dir>/<site>-<kind>-<UTC time>.rrd``, opened at
 construction, flushed after every iteration, closed by ``on_result`` (inspection),
-``on_reference`` (reference capture) or ``close()``. Optionally the same stream is also sent live
-to a remote viewer (``live_url``, a ``rerun+http://host:9876/proxy`` URL; off by default).
+``on_reference`` (reference capture) or ``close()`` (only ``close()`` with
+``close_on_result=False``: the daemon, whose last transitions follow the result). Optionally
+the same stream is also sent live to a remote viewer (``live_url``, a
+``rerun+http://host:9876/proxy`` URL; off by default).
 
 In the daemon all recordings go through one ``SharedStream`` (one rerun RecordingStream for the
 daemon's lifetime, its file sink switched per recording): rerun-sdk 0.41 keeps about 2 MiB per
 RecordingStream ever created, so a stream per inspection grew the daemon without bound. A
 stream's recording id is fixed, so each finished file is relabelled to its own id (its file
-stem) off the caller's thread; opening two recordings in the viewer keeps them apart.
+stem) off the caller's thread and gets the blueprint merged back (`rerun rrd route` + `rrd
+merge`; rerun 0.41's route cannot take a file holding a blueprint); opening two recordings in the
+viewer keeps them apart. Live viewing still opens a stream per recording (off by default).
 
 A recording whose process was killed has no footer; ``finish_interrupted_recordings(logs_dir)``
 (daemon start-up) rewrites such files so that `rerun rrd verify` accepts them.
@@ -332,7 +336,8 @@ class RerunRecorder(InspectionObserver):
 
     def __init__(self, logs_dir: str | Path, site: str, kind: str = "inspection", *,
                  image_max_side: int = DEFAULT_IMAGE_MAX_SIDE, live_url: str = "",
-                 now: _dt.datetime | None = None, stream: SharedStream | None = None) -> None:
+                 now: _dt.datetime | None = None, stream: SharedStream | None = None,
+                 close_on_result: bool = True) -> None:
         if kind not in KINDS:
             raise ConfigError("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
         if not isinstance(image_max_side, int) or not 16 <= image_max_side <= 16384:
@@ -365,6 +370,9 @@ class RerunRecorder(InspectionObserver):
         # unreachable live viewer makes a tee'd flush wait and fail, and the file must never wait
         # for the network. The file stream is flushed each iteration; the live one never is.
         self._shared = stream
+        # The daemon closes the recording itself after the job, so that its last state
+        # transitions (job done, next state) still reach the file.
+        self._close_on_result = close_on_result
         if stream is not None:
             self._rec = stream.acquire(path, kind)
         else:
@@ -526,7 +534,7 @@ class RerunRecorder(InspectionObserver):
 
     def on_reference(self, reference: ReferenceData) -> None:
         self._guard("on_reference", self._reference, reference)
-        if self.kind == "reference":
+        if self.kind == "reference" and self._close_on_result:
             self.close()
 
     def _reference(self, ref: ReferenceData) -> None:
@@ -610,11 +618,15 @@ class RerunRecorder(InspectionObserver):
 
     def on_result(self, result: InspectionResult) -> None:
         self._guard("on_result", self._result, result)
-        self.close()
+        if self._close_on_result:
+            self.close()
+        else:
+            self._guard("on_result", self._flush)
 
     def _result(self, result: InspectionResult) -> None:
         # After the last iteration, so per-iteration entities keep one entry per iteration.
-        self._at(max(self._last_iteration + 1, result.iterations))
+        self._last_iteration = max(self._last_iteration + 1, result.iterations)
+        self._at(self._last_iteration)       # later events (the daemon's last transitions) land here too
         if result.final_image is not None and not self._final_logged:
             small, _ = self._scaled(np.asarray(result.final_image))
             self._log("frames/final", rr.Image(small, color_model="BGR" if small.ndim == 3 else "L"))

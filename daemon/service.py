@@ -589,7 +589,8 @@ class Daemon:
                 log.debug("traceback of job %d", job.job_id, exc_info=True)
         finally:
             # the closing transition comes after the recording is closed: announce it in the file
-            self._record_event(f"job {job.job_id} {record.get('status', 'failed')}; next state {next_state.value}"
+            after = S.STOPPING if self._stop.is_set() else next_state
+            self._record_event(f"job {job.job_id} {record.get('status', 'failed')}; next state {after.value}"
                                + (f" ({record.get('error_kind')}: {record.get('error')})"[:300]
                                   if next_state is S.FAULT else ""),
                                "ERROR" if next_state is S.FAULT else "INFO")

@@ -376,7 +376,14 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
 
     rig = FailingRig()
     factory = _SharedRecorderFactory()
-    procs = dataclasses.replace(_procedures(rig, Gate()), make_recorder=factory)
+    base = _procedures(rig, Gate())
+
+    def run_inspection(rig_, ref, config, observer):   # as daemon/inspection.py: the result goes to observers
+        result = base.run_inspection(rig_, ref, config, observer)
+        observer.on_result(result)
+        return result
+
+    procs = dataclasses.replace(base, make_recorder=factory, run_inspection=run_inspection)
     cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {"note": "n"}},
                         "daemon": {"client_timeout_s": 2.0, "logs_dir": str(tmp_path / "logs")},
                         "recording": {"enabled": True}}, tmp_path / "acr.toml", env={})
@@ -404,12 +411,14 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
         assert "state inspecting -> inspecting/approach: approach" in texts
         assert "state inspecting/approach -> inspecting/iterating: iterating" in texts
         assert f"job {jid} done; next state idle" in texts
+        assert texts.index(f"job {jid} done; next state idle") > max(i for i, t in enumerate(texts) if t.startswith("result:"))
         rig.fail = True
         job = _wait(client, client.request("inspect", site="wall")["job_id"])
         assert client.request("status")["state"] == "fault"
         factory._stream.wait(60)
         texts = texts_of(Path(job["recording"]))
         assert any(s.startswith(f"job {job['job_id']} ") and "next state fault (motion" in s for s in texts), texts
+        assert any(s.startswith("fault [motion_timeout]: axis x: x did not reach its target in 1 s") for s in texts), texts
     finally:
         d.request_stop("test end")
         t.join(10)
