@@ -71,9 +71,10 @@ def rig_alone_idle_cpu(scene: str, idle_s: float) -> float:
 
 
 def rerun_streams_rss(n: int, shared: bool) -> list[float]:
-    """RSS (MiB) after each of ``n`` recordings of 5 images (640x427) + scalars, written the way
-    daemon/recorder.py does (a new RecordingStream + FileSink per recording, disconnect) or
-    through one long-lived stream with a new FileSink each time (``shared``)."""
+    """RSS (MiB) after each of ``n`` recordings of 5 images (640x427) + scalars, written with a
+    new RecordingStream + FileSink per recording, disconnect (what daemon/recorder.py did before
+    its SharedStream), or through one long-lived stream with a new FileSink each time
+    (``shared``: what the daemon does now, before its background relabelling)."""
     import gc
 
     import numpy as np
