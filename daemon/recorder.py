@@ -278,8 +278,9 @@ def _disconnect_quietly(stream: rr.RecordingStream, url: str, connecting: thread
 class SharedStream:
     """The daemon's one file RecordingStream, lent to one RerunRecorder at a time. ``acquire``
     points it at a new file; ``release`` (after the recorder disconnected it) relabels that file
-    to its own recording id in a background thread (~0.2 s of `rerun rrd route`, so the
-    inspection does not wait; non-daemon, so interpreter exit waits for it). ``wait`` joins
+    to its own recording id and merges the blueprint in, in a background thread (~0.1-0.2 s of
+    `rerun rrd route` + `rrd merge`, which the inspection does not wait for; non-daemon, so
+    interpreter exit waits for it). ``wait`` joins
     the relabelling (tests, shutdown)."""
 
     def __init__(self, rerun_cli: str | Path | None = None) -> None:
