@@ -35,7 +35,7 @@ UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
 NORMALISATIONS = ("none", "clahe", "local")
 CLAHE_CLIP = 2.0
 CLAHE_TILES = 8
-LOCAL_NORM_SIGMA_PX = 15.0
+LOCAL_NORM_SIGMA_PX = 8.0
 LOCAL_NORM_FLOOR = 4.0
 LOCAL_NORM_GAIN = 40.0
 # Lowe's values (3 layers per octave, sigma 1.6), OpenCV's defaults.
@@ -63,8 +63,14 @@ class FeatureConfig:
     ``normalise``: photometric normalisation of the working image before SIFT: "none", "clahe"
     (CLAHE_CLIP, CLAHE_TILES) or "local" (zero-mean, unit-deviation in a LOCAL_NORM_SIGMA_PX
     Gaussian window). Measured on FGCD light 1 vs 2..7 (benchmarks/features_bench.py --fgcd):
-    both raise the correct matches by 30-50% on most lightings; off by default until the pose
-    pipeline has been measured with it.
+    both raise the correct matches by 30-50% on most lightings. In the pose pipeline
+    (benchmarks/pose_accuracy.py, both views extracted with it) "local" with an 8 px window cut
+    i2PE's FGCD failures from 6.7 % to 0, its median from 0.041 to 0.033 deg and the rendered
+    translation-direction error from 2.2 to 0.8 deg (CLAHE: FGCD failures stayed 6.7 %; a 15 px
+    window did worse than 8), but the twin under side light got worse (0.22 -> 0.27 deg, 25 %
+    failures), tests/test_i2pe.py's lit pair 0.019 -> 0.054 deg, and the 5-point baseline gained
+    more than i2PE on FGCD (0.17 -> 0.12 deg). So it stays off by default; i2PE re-runs SIFT
+    with it when no model is found (PoseConfig.retry_normalise).
     """
 
     working_max_side: int = 1920

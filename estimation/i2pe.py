@@ -24,22 +24,24 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .baselines import deh, five_point
 from .camera_model import Intrinsics
 from .errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
 from .geometry import direction_error_deg, rotation_error_deg
-from .features import MatchConfig, match_features, match_features_guided
+from .features import NORMALISATIONS, FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
 from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
                      rank_seeds, refine_joint, rotation_consensus, spread)
 from .homography_pose import (decompose_homography, fit_homography, normal_from_aux, normalise_points,
                               rotation_ransac, select_hypothesis, transfer_error_px)
 from .plane_matching import PlaneMatchConfig, match_planes
 from .planes import PlaneConfig, make_plane_source, segment_pair
+from .planes.merge import merge_excess_px
 from .types import Matches, PlanePose, PlaneSegmentation, RelativePose, View
 
 log = logging.getLogger(__name__)
@@ -66,6 +68,14 @@ class PoseConfig:
     ``coarse_rotation_px_at_1920`` (rotation-only model error from parallax near convergence),
     at least ``coarse_min_inliers`` (8: random 2-point consensus at 1.5% inliers stays < 4), then
     guided matching within ``coarse_radius_px_at_1920`` of K R K^-1's prediction.
+    ``merge_px_at_1920``: plane pairs one homography explains within this RMS excess are merged
+    before decomposing (estimation/planes/merge.py; 0 = never, the default). Measured at 1.0
+    with local-normalised features (benchmarks/pose_accuracy.py): twin under side light 0.27 ->
+    0.10 deg median, failures 25 -> 8 %, translation direction 71 -> 12 deg; but it also merges
+    the rendered building's distinct planes (no light change: 0.002 -> 0.057 deg) and with
+    plain SIFT it does not help the twin, so it is off. ``retry_normalise``: when even
+    the coarse path finds no model, SIFT is re-run on both images with this photometric
+    normalisation ("none" = refuse at once).
     """
 
     match: MatchConfig = MatchConfig(ratio=0.8, mutual=True)
@@ -79,6 +89,8 @@ class PoseConfig:
     guided_ratio: float = 0.9
     final_inlier_px_at_1920: float = 2.0
     joint_refinement: bool = True
+    merge_px_at_1920: float = 0.0
+    retry_normalise: str = "local"
     ecc_refinement: bool = False
     coarse_ratio: float = 0.95
     coarse_rotation_px_at_1920: float = 6.0
@@ -92,6 +104,10 @@ class PoseConfig:
             raise InputError(f"pose: min_plane_inliers must be >= 8, got {self.min_plane_inliers}")
         if self.guided_rounds < 0:
             raise InputError(f"pose: guided_rounds must be >= 0, got {self.guided_rounds}")
+        if self.merge_px_at_1920 < 0:
+            raise InputError(f"pose: merge_px_at_1920 must be >= 0, got {self.merge_px_at_1920}")
+        if self.retry_normalise not in NORMALISATIONS:
+            raise InputError(f"pose: retry_normalise must be one of {', '.join(NORMALISATIONS)}, got '{self.retry_normalise}'")
 
 
 def _check_view(view: View, intr: Intrinsics, name: str) -> None:
@@ -167,6 +183,44 @@ class _Plane:
 
 
 def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> RelativePose:
+    try:
+        return _i2pe_features(ref, cur, intr, config)
+    except TooFewFeaturesError as exc:
+        if config.retry_normalise == "none":
+            raise
+        first = str(exc)
+    # Too few correct matches for any model (FGCD light 1 vs 3: ~7 matches fit a rotation):
+    # local normalisation before SIFT finds more of them (benchmarks/pose_accuracy.py: FGCD
+    # failures 2 of 30 -> 0). Only here, because as a default it cost accuracy elsewhere (the
+    # twin's side light, tests/test_i2pe.py's lit pair). The aux view is dropped (its features
+    # are not normalised); inliers are mapped back to the caller's keypoints.
+    t0 = time.perf_counter()
+    fcfg = FeatureConfig(normalise=config.retry_normalise)
+    ref2 = View(ref.image, extract_features(ref.image, intr, fcfg), planes=ref.planes)
+    cur2 = View(cur.image, extract_features(cur.image, intr, fcfg), planes=cur.planes)
+    pose = _i2pe_features(ref2, cur2, intr, config)
+    ir = _nearest_keypoint(ref.features.keypoints, ref2.features.keypoints[pose.inlier_ref_idx])
+    ic = _nearest_keypoint(cur.features.keypoints, cur2.features.keypoints[pose.inlier_cur_idx])
+    ok = (ir >= 0) & (ic >= 0)
+    diag = dict(pose.diagnostics, renormalised=f"{config.retry_normalise} features after: {first}",
+                renormalised_inliers_kept=f"{int(ok.sum())} of {ok.size}")
+    return replace(pose, seconds=pose.seconds + time.perf_counter() - t0, inlier_ref_idx=ir[ok],
+                   inlier_cur_idx=ic[ok], diagnostics=diag)
+
+
+# A renormalised keypoint is the caller's keypoint when within this many full-res pixels.
+RENORMALISED_KEYPOINT_PX = 1.0
+
+
+def _nearest_keypoint(keypoints: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Index of the nearest keypoint within RENORMALISED_KEYPOINT_PX, -1 if none."""
+    if len(keypoints) == 0 or len(query) == 0:
+        return np.full(len(query), -1, np.int64)
+    d, idx = cKDTree(keypoints).query(query, distance_upper_bound=RENORMALISED_KEYPOINT_PX)
+    return np.where(np.isfinite(d), idx, -1).astype(np.int64)
+
+
+def _i2pe_features(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> RelativePose:
     t_start = time.perf_counter()
     side = max(intr.width, intr.height) / 1920.0
     fr, fc = ref.features, cur.features
@@ -261,6 +315,8 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
         p.cells = _region_cells(seg_ref, pair.ref_plane)
         p.seg_ref = seg_ref
         planes.append(p)
+    if config.merge_px_at_1920 > 0:
+        planes = _merge_planes(planes, fr, fc, intr, thr, config, diag)
     _aux_normals(ref, intr, planes, lab_ref_all, thr, config, diag)
     if not planes:
         # No plane pair supports a homography: the whole image as one region (De-H-like).
@@ -269,6 +325,36 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
             raise TooFewFeaturesError(f"i2pe: no plane and no single homography with >= {config.min_plane_inliers} inliers")
         planes.append(p)
         diag["whole_image_fallback"] = True
+    return planes
+
+
+def _merge_planes(planes: list["_Plane"], fr, fc, intr: Intrinsics, thr: float, config: PoseConfig,
+                  diag: dict) -> list["_Plane"]:
+    """Merge plane pairs whose homographies one homography explains within merge_px (planes/merge.py), closest first."""
+    lim = config.merge_px_at_1920 * max(intr.width, intr.height) / 1920.0
+    while len(planes) > 1:
+        best = None
+        for i in range(len(planes)):
+            for j in range(i + 1, len(planes)):
+                a, b = planes[i], planes[j]
+                g = merge_excess_px(fr.points[a.idx_ref[a.inl]], fc.points[a.idx_cur[a.inl]],
+                                    fr.points[b.idx_ref[b.inl]], fc.points[b.idx_cur[b.inl]])
+                if g <= lim and (best is None or g < best[0]):
+                    best = (g, i, j)
+        if best is None:
+            break
+        g, i, j = best
+        a, b = planes[i], planes[j]
+        if b.inl.sum() > a.inl.sum():
+            a, b = b, a
+        # The union's candidates and correspondences; the bigger plane names the region.
+        u = _Plane(a.ref_plane, a.cur_plane, np.union1d(a.ia, b.ia), np.union1d(a.ib, b.ib),
+                   np.r_[a.idx_ref, b.idx_ref], np.r_[a.idx_cur, b.idx_cur],
+                   cells=a.cells | b.cells, seg_ref=a.seg_ref, prior_normal=a.prior_normal)
+        if not _fit(u, fr, fc, intr, thr, config):
+            break
+        diag.setdefault("merged_planes", []).append(f"{b.ref_plane} into {a.ref_plane} ({g:.2f} px)")
+        planes = [p for k, p in enumerate(planes) if k not in (i, j)] + [u]
     return planes
 
 

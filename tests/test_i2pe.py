@@ -102,3 +102,41 @@ def test_aux_pair_gives_each_plane_its_normal(moved):
     pose = estimate_pose(ref_aux, cur, INTR)
     assert pose.diagnostics["aux_normals"] >= 3
     assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
+
+
+def test_no_model_retries_with_normalised_features():
+    from estimation.errors import TooFewFeaturesError
+    from estimation.i2pe import _nearest_keypoint
+
+    ref, cur = _pair(LIT_R, LIT_T, light=light_from(120, 40), gain=0.8, gamma=1.2)
+    # The current image at 1/8 of its contrast: 40 keypoints, no homography, no rotation.
+    dim = np.clip(30 + cur.image.astype(np.float32) / 8, 0, 255).astype(np.uint8)
+    dim_view = View(dim, extract_features(dim, INTR), planes=cur.planes)
+    with pytest.raises(TooFewFeaturesError):
+        estimate_pose(ref, dim_view, INTR, config=PoseConfig(retry_normalise="none"))
+    pose = estimate_pose(ref, dim_view, INTR)
+    assert "renormalised" in pose.diagnostics
+    assert rotation_error_deg(pose.R_cur_ref, LIT_R) < 0.15          # measured 0.069
+    # inliers index the caller's features (mapped back from the renormalised ones)
+    assert len(pose.inlier_ref_idx) == len(pose.inlier_cur_idx) >= 4
+    assert pose.inlier_cur_idx.max() < len(dim_view.features) and pose.inlier_ref_idx.max() < len(ref.features)
+    kp = np.array([[10.0, 10.0], [50.0, 50.0]])
+    assert list(_nearest_keypoint(kp, np.array([[10.5, 10.0], [30.0, 30.0]]))) == [0, -1]
+    with pytest.raises(InputError, match="retry_normalise"):
+        PoseConfig(retry_normalise="gamma")
+
+
+def test_plane_merge_under_a_pure_rotation_leaves_one_plane(moved):
+    R = rotvec_to_R(np.radians([0.02, -0.03, 0.01]))
+    ref, cur = _pair(R, np.zeros(3))
+    plain = estimate_pose(ref, cur, INTR)
+    merged = estimate_pose(ref, cur, INTR, config=PoseConfig(merge_px_at_1920=1.0))
+    # every plane induces K R K^-1: one homography explains them all
+    assert plain.planes >= 3 and merged.planes == 1
+    assert len(merged.diagnostics["merged_planes"]) >= plain.planes - 1     # measured: 4 planes -> 1
+    assert merged.pure_rotation and rotation_error_deg(merged.R_cur_ref, R) < 0.01
+    # the 100 mm motion of the fixture keeps its distinct planes apart
+    Rm, tm, (ref_m, cur_m) = moved
+    assert estimate_pose(ref_m, cur_m, INTR, config=PoseConfig(merge_px_at_1920=1.0)).planes >= 2
+    with pytest.raises(InputError, match="merge_px"):
+        PoseConfig(merge_px_at_1920=-1.0)

@@ -287,3 +287,41 @@ def test_two_view_with_lens_distortion(two_view):
     seg = make_plane_source(PlaneConfig(erosion_px=0.0)).segment(View(d_img, fv, aux=View(d_aux, fa)), intr)
     ious = [best_iou(d_lab, seg, k)[0] for k in (1, 2, 3)]
     assert min(ious) >= 0.8, ious               # measured: 0.92, 0.95, 0.92
+
+
+def _plane_points(rng, n, normal, d, R, t, x0, x1, shift=(0.0, 0.0), noise_px=0.3):
+    """Correspondences (ref px, cur px) of a plane n.X = d seen from ref and cur = (R, t)."""
+    xy = np.c_[rng.uniform(x0, x1, n), rng.uniform(50, H - 50, n)]
+    ray = np.linalg.solve(K, np.c_[xy, np.ones(n)].T).T
+    X = ray * (d / (ray @ np.asarray(normal, float)))[:, None]
+    q = (X @ R.T + t) @ K.T
+    cur = q[:, :2] / q[:, 2:3] + rng.normal(0, noise_px, (n, 2)) + np.asarray(shift)
+    return xy, cur
+
+
+def test_merge_excess_separates_parallel_planes_from_distinct_ones():
+    from estimation.geometry import rotvec_to_R
+    from estimation.planes.merge import merge_excess_px
+
+    rng = np.random.default_rng(3)
+    R, t = rotvec_to_R(np.radians([0.2, -0.3, 0.1])), np.array([0.03, 0.0, 0.0])
+    # Two parallel planes 10 cm apart at 4.4 m, one shifted 0.5 px as a light change does:
+    # one homography explains both within half a pixel.
+    a = _plane_points(rng, 200, [0, 0, 1], 4.4, R, t, 50, W / 2)
+    b = _plane_points(rng, 200, [0, 0, 1], 4.5, R, t, W / 2, W - 50, shift=(0.5, 0.0))
+    e_par = merge_excess_px(*a, *b)
+    assert e_par < 0.3
+    # A wall turned 40 deg, 1 m nearer, beside the facade: a 300 mm step is not explained by one
+    # homography. Documented limit: under a 100 mm step the union homography bends over the two
+    # side-by-side regions and leaves < 1 px (so the 1 px default merges them).
+    n = np.array([np.sin(np.radians(40)), 0, np.cos(np.radians(40))])
+    excess = {}
+    for step in (0.1, 0.3):
+        t2 = np.array([step, 0.0, 0.0])
+        a2 = _plane_points(rng, 200, [0, 0, 1], 4.4, R, t2, 50, W / 2)
+        b2 = _plane_points(rng, 200, n, 3.4, R, t2, W / 2, W - 50)
+        excess[step] = merge_excess_px(*a2, *b2)
+    assert excess[0.3] > 1.5
+    assert 0.5 < excess[0.1] < 1.0
+    # Too few points for a homography: never merged.
+    assert merge_excess_px(a[0][:4], a[1][:4], *b) == float("inf")
