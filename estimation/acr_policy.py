@@ -17,7 +17,7 @@ import numpy as np
 from .errors import DegenerateGeometryError, InputError, TooFewFeaturesError
 from .geometry import Pose, R_to_rotvec, rotvec_to_R
 from .scale import (
-    ScaleEstimate, iteration_scale, metric_pose_from_reference_depth, scale_from_reference_depth, solve_depth_scale, sparse_depth,
+    ScaleEstimate, iteration_scale, metric_pose_from_reference_depth, metric_pose_pnp, scale_from_reference_depth, solve_depth_scale, sparse_depth,
     translation_direction_pure,
 )
 
@@ -47,6 +47,9 @@ MAX_STEP_ROTATION_RAD = math.radians(30.0)
 # points whose parallax is mostly noise (point-rig test: 1.4 mm estimated for 0.48 mm true, with
 # 0.3 px noise at 4 m); the fixed-depth route stays unbiased there (our measurement).
 AUTO_SWITCH_M = 5e-3
+# A PnP pose for a large step is used only if this share of the pose's inliers reprojects within
+# PNP_INLIER_PX (our choice: below it the reference depth or the matches are in doubt).
+PNP_MIN_INLIER_FRACTION = 0.5
 # 5pt-ACR, as flybirdtian/ACR_Python CameraRelocation/ACRBisection.py does it (NOTES.md).
 FIVEPT_INIT_S_M = 30e-3
 FIVEPT_INIT_ANGLE_BOUND_RAD = math.radians(5.0)
@@ -183,7 +186,12 @@ class I2ACRConfig:
     system is degenerate), "fixed-depth" always, or "auto" (default: Eq. 15, switching to
     fixed-depth when Eq. 15 says the step is below AUTO_SWITCH_M). ``metric_refine``: below
     AUTO_SWITCH_M (or when the estimator reports a pure rotation) refine the whole metric pose
-    by reprojecting the reference depth (scale.metric_pose_from_reference_depth)."""
+    by reprojecting the reference depth (scale.metric_pose_from_reference_depth).
+    ``pnp_large_steps``: above AUTO_SWITCH_M the step comes from RANSAC PnP on the reference
+    depth (scale.metric_pose_pnp) when it explains at least PNP_MIN_INLIER_FRACTION of the
+    pose's inliers (our addition; A/B in the commit that added it, on the benchmarks/table1.py
+    scenes at 640x427: first-step error after a 40 mm / 3 deg disturbance under a varied
+    light 34.5 -> 3.2 mm on the worst site, mean final error 2.39 -> 2.00 mm)."""
 
     stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
     stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD
@@ -192,6 +200,7 @@ class I2ACRConfig:
     scale_route: str = "auto"
     init_translation_m: tuple[float, float, float] = (0.0, 0.04, 0.0)
     metric_refine: bool = True
+    pnp_large_steps: bool = True
 
     def __post_init__(self) -> None:
         if self.scale_route not in ("eq15", "fixed-depth", "auto"):
@@ -264,6 +273,20 @@ class I2ACRPolicy(ACRPolicy):
         return scale_from_reference_depth(obs.pts_ref, obs.pts_cur, obs.K, obs.R_cur_ref, obs.t_dir_cur_ref,
                                           D_ref), "fixed-depth"
 
+    def _pnp_cross_check(self, obs: Observation, R: np.ndarray, t_m: np.ndarray, S: float,
+                         route: str) -> tuple[np.ndarray, np.ndarray, float, str]:
+        """For a large step, the metric pose from RANSAC PnP on the reference depth replaces the
+        decomposition's (R, S t) when it explains at least as many inliers: it has no two-fold
+        ambiguity and needs no translation direction (under a changed light the decomposition's
+        direction was seen reversed, the depths then giving a negative S)."""
+        try:
+            R_p, t_p, n = metric_pose_pnp(obs.pts_ref, obs.pts_cur, obs.K, self.depth.lookup(obs.ref_idx))
+        except (TooFewFeaturesError, DegenerateGeometryError):
+            return R, t_m, S, route + ", PnP found nothing"
+        if n < PNP_MIN_INLIER_FRACTION * len(obs.ref_idx):
+            return R, t_m, S, route + f", PnP refused ({n} inliers)"
+        return R_p, t_p, float(np.linalg.norm(t_p)), route + f" -> PnP on reference depth ({n} pts)"
+
     def _decide(self, obs: Observation) -> Decision:
         est, route = self.scale(obs)
         S = est.S
@@ -276,6 +299,8 @@ class I2ACRPolicy(ACRPolicy):
                                                          self.depth.lookup(obs.ref_idx), R, t_m)
             S = float(np.linalg.norm(t_m))
             route += f" + metric refine ({n} pts)"
+        elif self.config.pnp_large_steps:
+            R, t_m, S, route = self._pnp_cross_check(obs, R, t_m, S, route)
         theta = float(np.linalg.norm(R_to_rotvec(R)))
         note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
         done, why = self.converged(obs, R, t_m)

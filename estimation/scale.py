@@ -385,6 +385,7 @@ def translation_direction_pure(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarr
 # Reprojection threshold of the metric-pose refinement (pixels), and its rounds (our choice).
 PNP_INLIER_PX = 2.0
 PNP_ROUNDS = 3
+PNP_RANSAC_ITERATIONS = 300   # EPnP minimal sets; ~1e-6 miss rate at 50 % outliers (our choice)
 
 
 def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_ref: np.ndarray,
@@ -419,3 +420,37 @@ def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K
         keep = np.linalg.norm(proj.reshape(-1, 2) - q, axis=1) <= inlier_px
     R = cv2.Rodrigues(rvec)[0]
     return R, tvec.reshape(3), int(keep.sum())
+
+
+def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_ref: np.ndarray,
+                    inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int]:
+    """Metric T_cur_ref from scratch: RANSAC PnP of the reference points X_ref = K^-1 q_ref D_ref
+    against their current pixels, then the LM refinement above. Unlike the homography
+    decomposition it needs no translation direction and has no two-fold ambiguity, so it serves
+    as the cross-check for large steps (NOTES.md: "PnP on the reference's metric geometry").
+    Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
+    import cv2
+
+    a, b = _check_pairs(pts_ref, pts_cur)
+    D_ref = np.asarray(D_ref, dtype=np.float64).reshape(-1)
+    if D_ref.shape != (len(a),):
+        raise InputError(f"scale: D_ref has {D_ref.size} values for {len(a)} correspondences")
+    ok = _plausible(D_ref)
+    if int(ok.sum()) < 6:
+        raise TooFewFeaturesError(f"scale: {int(ok.sum())} points with reference depth for a metric pose, need 6")
+    X = _rays(a[ok], K) * D_ref[ok][:, None]
+    K = np.asarray(K, dtype=np.float64)
+    found, rvec, tvec, inl = cv2.solvePnPRansac(X, b[ok], K, None, iterationsCount=PNP_RANSAC_ITERATIONS,
+                                                reprojectionError=inlier_px, confidence=0.999,
+                                                flags=cv2.SOLVEPNP_EPNP)
+    if not found or inl is None or len(inl) < 6:
+        raise DegenerateGeometryError("scale: RANSAC PnP on the reference depth found no consistent pose")
+    inl = inl.reshape(-1)
+    R0 = cv2.Rodrigues(rvec)[0]
+    # Refine on the RANSAC inliers only (LM over the outliers would be pulled away), then count
+    # every point that the refined pose reprojects within inlier_px.
+    R, t, _ = metric_pose_from_reference_depth(a[ok][inl], b[ok][inl], K, D_ref[ok][inl], R0,
+                                               tvec.reshape(3), inlier_px)
+    proj = (X @ R.T + t) @ K.T
+    n = int(np.sum(np.linalg.norm(proj[:, :2] / proj[:, 2:] - b[ok], axis=1) <= inlier_px))
+    return R, t, n

@@ -198,3 +198,23 @@ def test_divergence_guard_ignores_growth_near_the_noise_floor():
         rig.T_w_ee = rig.T_w_camref @ Pose(np.eye(3), [mm * 1e-3, 0.0, 0.0])
         verdicts.append(policy.decide(rig.observation(i)).verdict)
     assert verdicts == ["", "", ""]
+
+
+def test_pnp_cross_check_corrects_a_wrong_translation_direction_on_a_large_step():
+    """Regression (twin, varied light): the decomposition's translation direction came out wrong on
+    the first, large step and the depths gave a negative S; the PnP cross-check on the reference
+    depth must still command the true camera motion."""
+    rng = np.random.default_rng(13)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.2)
+    depth = ref_depth(rig)[0]
+    rig.move(Pose(rotvec_to_R([0.02, -0.03, 0.01]), [0.03, -0.02, 0.02]))
+    obs = rig.observation(0)
+    wrong = Observation(obs.index, obs.R_cur_ref, rotvec_to_R([0.0, 0.9, 0.0]) @ -obs.t_dir_cur_ref,
+                        obs.pts_ref, obs.pts_cur, obs.ref_idx, obs.K)
+    for pnp, ok in ((False, False), (True, True)):
+        policy = I2ACRPolicy(I2ACRConfig(pnp_large_steps=pnp))
+        policy.set_depth(depth)
+        d = policy.decide(wrong)
+        err_m = np.linalg.norm(d.camera_motion.t - rig.true_T_cur_ref().t)
+        assert bool(err_m < 2e-3) is ok, (pnp, err_m, d.reason)
+    assert "PnP on reference depth" in d.reason

@@ -2,13 +2,14 @@
 recovered through Eqs. 13-15, outlier robustness, and the sign of the translation direction."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
-from estimation.errors import DegenerateGeometryError, InputError
+from estimation.errors import DegenerateGeometryError, InputError, TooFewFeaturesError
 from estimation.geometry import rotvec_to_R
 from estimation.scale import (
-    iteration_scale, metric_pose_from_reference_depth, reference_depth, scale_from_reference_depth,
+    iteration_scale, metric_pose_from_reference_depth, metric_pose_pnp, reference_depth, scale_from_reference_depth,
     solve_depth_scale, sparse_depth,
     translation_direction_pure,
 )
@@ -141,3 +142,23 @@ def test_metric_pose_from_reference_depth_near_convergence():
     q_est, q_true = proj(R_est, t_est), proj(R, t)
     diff = q_est[:, :2] / q_est[:, 2:] - q_true[:, :2] / q_true[:, 2:]
     assert np.mean(np.linalg.norm(diff, axis=1)) < 0.05
+
+
+def test_metric_pose_pnp_recovers_a_large_step_without_any_direction():
+    """A 40 mm, 3 deg step (the first ACR iteration) with 1% depth noise, 0.3 px noise and 25%
+    outliers: RANSAC PnP on the reference depth gets the metric T_cur_ref with no direction given."""
+    rng = np.random.default_rng(11)
+    R = rotvec_to_R(np.radians([1.5, -2.0, 1.2]))
+    t = np.array([0.025, -0.028, 0.012])
+    pa, pb, R, _, Da, _ = synth(1500, rng, S=float(np.linalg.norm(t)), noise_px=0.3, outliers=0.25, R=R, t=t)
+    R_est, t_est, n = metric_pose_pnp(pa, pb, K, Da * (1 + rng.normal(0, 0.01, Da.shape)))
+    assert 0.65 * 1500 < n < 0.8 * 1500          # the inliers, not the outliers
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(R_est @ R.T)[0])) < 0.02
+    assert np.linalg.norm(t_est - t) < 0.8e-3    # < 2% of the step
+
+
+def test_metric_pose_pnp_refuses_without_depth():
+    rng = np.random.default_rng(12)
+    pa, pb, *_ = synth(50, rng)
+    with pytest.raises(TooFewFeaturesError):
+        metric_pose_pnp(pa, pb, K, np.full(50, np.nan))
