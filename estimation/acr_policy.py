@@ -191,7 +191,9 @@ class I2ACRConfig:
     depth (scale.metric_pose_pnp) when it explains at least PNP_MIN_INLIER_FRACTION of the
     pose's inliers (our addition; A/B in the commit that added it, on the benchmarks/table1.py
     scenes at 640x427: first-step error after a 40 mm / 3 deg disturbance under a varied
-    light 34.5 -> 3.2 mm on the worst site, mean final error 2.39 -> 2.00 mm)."""
+    light 34.5 -> 3.2 mm on the worst site, mean final error 2.39 -> 2.00 mm; at 1920x1280 the
+    same worst case 34.1 -> 3.9 mm and one motion fewer there, mean motions 2.25 either way, mean
+    final error 0.69 -> 0.90 mm, within the spread of the stop rule's ~1 mm floor)."""
 
     stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
     stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD
