@@ -388,6 +388,20 @@ PNP_ROUNDS = 3
 PNP_RANSAC_ITERATIONS = 300   # EPnP minimal sets; ~1e-6 miss rate at 50 % outliers (our choice)
 
 
+def _reference_points(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray,
+                      D_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Metric reference points X_ref = K^-1 q_ref D_ref and their current pixels, for the
+    plausible depths only; TooFewFeaturesError below 6."""
+    a, b = _check_pairs(pts_ref, pts_cur)
+    D_ref = np.asarray(D_ref, dtype=np.float64).reshape(-1)
+    if D_ref.shape != (len(a),):
+        raise InputError(f"scale: D_ref has {D_ref.size} values for {len(a)} correspondences")
+    ok = _plausible(D_ref)
+    if int(ok.sum()) < 6:
+        raise TooFewFeaturesError(f"scale: {int(ok.sum())} points with reference depth for a metric pose, need 6")
+    return _rays(a[ok], K) * D_ref[ok][:, None], b[ok]
+
+
 def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_ref: np.ndarray,
                                      R_cur_ref: np.ndarray, t_cur_ref_m: np.ndarray,
                                      inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int]:
@@ -397,18 +411,16 @@ def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K
     proportional to the remaining translation, so depth errors barely matter and no translation
     direction has to be chosen (a homography near a pure rotation gives none).
     Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
+    X, q = _reference_points(pts_ref, pts_cur, K, D_ref)
+    return _refine_metric_pose(X, q, np.asarray(K, dtype=np.float64), R_cur_ref, t_cur_ref_m, inlier_px)
+
+
+def _refine_metric_pose(X: np.ndarray, q: np.ndarray, K: np.ndarray, R_cur_ref: np.ndarray,
+                        t_cur_ref_m: np.ndarray, inlier_px: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """LM on the reprojection of X (reference frame, metres) onto q, re-selecting the points
+    within inlier_px each round; returns (R_cur_ref, t_cur_ref in metres, inliers)."""
     import cv2
 
-    a, b = _check_pairs(pts_ref, pts_cur)
-    D_ref = np.asarray(D_ref, dtype=np.float64).reshape(-1)
-    if D_ref.shape != (len(a),):
-        raise InputError(f"scale: D_ref has {D_ref.size} values for {len(a)} correspondences")
-    ok = _plausible(D_ref)
-    if int(ok.sum()) < 6:
-        raise TooFewFeaturesError(f"scale: {int(ok.sum())} points with reference depth for a metric pose, need 6")
-    X = _rays(a[ok], K) * D_ref[ok][:, None]
-    q = b[ok]
-    K = np.asarray(K, dtype=np.float64)
     rvec = cv2.Rodrigues(np.asarray(R_cur_ref, dtype=np.float64))[0]
     tvec = np.asarray(t_cur_ref_m, dtype=np.float64).reshape(3, 1).copy()
     keep = np.ones(len(X), dtype=bool)
@@ -431,16 +443,9 @@ def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_r
     Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
     import cv2
 
-    a, b = _check_pairs(pts_ref, pts_cur)
-    D_ref = np.asarray(D_ref, dtype=np.float64).reshape(-1)
-    if D_ref.shape != (len(a),):
-        raise InputError(f"scale: D_ref has {D_ref.size} values for {len(a)} correspondences")
-    ok = _plausible(D_ref)
-    if int(ok.sum()) < 6:
-        raise TooFewFeaturesError(f"scale: {int(ok.sum())} points with reference depth for a metric pose, need 6")
-    X = _rays(a[ok], K) * D_ref[ok][:, None]
+    X, q = _reference_points(pts_ref, pts_cur, K, D_ref)
     K = np.asarray(K, dtype=np.float64)
-    found, rvec, tvec, inl = cv2.solvePnPRansac(X, b[ok], K, None, iterationsCount=PNP_RANSAC_ITERATIONS,
+    found, rvec, tvec, inl = cv2.solvePnPRansac(X, q, K, None, iterationsCount=PNP_RANSAC_ITERATIONS,
                                                 reprojectionError=inlier_px, confidence=0.999,
                                                 flags=cv2.SOLVEPNP_EPNP)
     if not found or inl is None or len(inl) < 6:
@@ -449,8 +454,7 @@ def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_r
     R0 = cv2.Rodrigues(rvec)[0]
     # Refine on the RANSAC inliers only (LM over the outliers would be pulled away), then count
     # every point that the refined pose reprojects within inlier_px.
-    R, t, _ = metric_pose_from_reference_depth(a[ok][inl], b[ok][inl], K, D_ref[ok][inl], R0,
-                                               tvec.reshape(3), inlier_px)
+    R, t, _ = _refine_metric_pose(X[inl], q[inl], K, R0, tvec.reshape(3), inlier_px)
     proj = (X @ R.T + t) @ K.T
-    n = int(np.sum(np.linalg.norm(proj[:, :2] / proj[:, 2:] - b[ok], axis=1) <= inlier_px))
+    n = int(np.sum(np.linalg.norm(proj[:, :2] / proj[:, 2:] - q, axis=1) <= inlier_px))
     return R, t, n
