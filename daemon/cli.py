@@ -27,28 +27,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:      # group not installed in this build
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
+    from daemon.errors import DaemonError
     from drivers.errors import DriverError
     from estimation.errors import EstimationError
 
-    types: list[type[BaseException]] = [EstimationError, DriverError]
-    try:
-        from daemon.errors import DaemonError
-
-        types.append(DaemonError)
-    except ModuleNotFoundError:
-        pass
-    return tuple(types)
+    return (EstimationError, DriverError, DaemonError)
 
 
 def main(argv: list[str] | None = None) -> int:
