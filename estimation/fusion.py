@@ -405,39 +405,38 @@ def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
     sizes = [p.x_ref.shape[0] for p in planes]
     xr_all = np.concatenate([p.x_ref for p in planes])
     xc_all = np.concatenate([p.x_cur for p in planes])
-    splits = np.cumsum(sizes)[:-1]
     p0 = np.concatenate([np.zeros(3), t_init] + [p.m_init for p in planes])
-
-    def res_full(p: np.ndarray) -> np.ndarray:
-        R = rotvec_to_R(p[:3]) @ R0
-        t = p[3:6]
-        out = []
-        for k, (xr, xc) in enumerate(zip(np.split(xr_all, splits), np.split(xc_all, splits))):
-            G = R + np.outer(t, p[6 + 3 * k:9 + 3 * k])
-            out.append((focal_px * (_project(G, xr) - xc)).ravel())
-        out.append([GAUGE_WEIGHT * (t @ t - 1.0)])
-        return np.concatenate(out)
 
     xh_all = np.c_[xr_all, np.ones(xr_all.shape[0])]
     plane_of = np.repeat(np.arange(K), sizes)
+    n2 = 2 * xr_all.shape[0]
+    # Columns of each residual row's plane vector m_k in the Jacobian (one scatter, no loop).
+    m_rows = np.arange(n2)[:, None]
+    m_cols = 6 + 3 * np.repeat(plane_of, 2)[:, None] + np.arange(3)[None, :]
+
+    def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rx = R x, mx = m_k . x and q = G_k x = Rx + mx t for every point at once."""
+        R = rotvec_to_R(p[:3]) @ R0
+        Rx = xh_all @ R.T
+        mx = np.einsum("ij,ij->i", xh_all, p[6:].reshape(K, 3)[plane_of])
+        return Rx, mx, Rx + mx[:, None] * p[3:6]
+
+    def res_full(p: np.ndarray) -> np.ndarray:
+        t = p[3:6]
+        q = model(p)[2]
+        r = focal_px * (q[:, :2] / q[:, 2:3] - xc_all)
+        return np.r_[r.ravel(), GAUGE_WEIGHT * (t @ t - 1.0)]
 
     def jac_full(p: np.ndarray) -> np.ndarray:
-        R = rotvec_to_R(p[:3]) @ R0
         t = p[3:6]
-        M = p[6:].reshape(K, 3)
-        Rx = xh_all @ R.T
-        mx = np.einsum("ij,ij->i", xh_all, M[plane_of])
-        q = Rx + mx[:, None] * t
+        Rx, mx, q = model(p)
         D = _dproj(q, focal_px)                                     # (N,2,3)
-        J = np.zeros((2 * xr_all.shape[0] + 1, 6 + 3 * K))
-        J[:-1, 0:3] = np.einsum("nij,njk->nik", D, _drot(Rx, p[:3])).reshape(-1, 3)
+        J = np.zeros((n2 + 1, 6 + 3 * K))
+        # d/dw of D exp(w) R0 x = -D [Rx]_x J_l(w); a row d^T [v]_x is (d x v)^T.
+        J[:-1, 0:3] = -np.cross(D, Rx[:, None, :]).reshape(-1, 3) @ _left_jacobian(p[:3])
         J[:-1, 3:6] = (D * mx[:, None, None]).reshape(-1, 3)
-        Dt = np.einsum("nij,j->ni", D, t)                           # (N,2): d r / d (m . x)
-        blk = (Dt[:, :, None] * xh_all[:, None, :]).reshape(-1, 3)  # (2N,3)
-        rows = np.repeat(plane_of, 2)
-        for k in range(K):
-            sel = rows == k
-            J[:-1][sel, 6 + 3 * k:9 + 3 * k] = blk[sel]
+        Dt = D @ t                                                  # (N,2): d r / d (m . x)
+        J[m_rows, m_cols] = (Dt[:, :, None] * xh_all[:, None, :]).reshape(-1, 3)
         J[-1, 3:6] = GAUGE_WEIGHT * 2.0 * t
         return J
 

@@ -121,9 +121,28 @@ def erode(seg: PlaneSegmentation, radius_px: float) -> PlaneSegmentation:
     # Distance to the nearest pixel of a *different* label (or none): erodes each region on its own.
     for k in seg.plane_ids():
         inside = (seg.labels == k).astype(np.uint8)
-        dist = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        out[(inside > 0) & (dist > r)] = k
+        sl = bbox_slices(inside, 1)
+        if sl is None:
+            continue
+        dist = cv2.distanceTransform(inside[sl], cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        out[sl][(inside[sl] > 0) & (dist > r)] = k
     return replace(seg, labels=out)
+
+
+def bbox_slices(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+    """Bounding box of the nonzero pixels grown by ``pad`` (clipped to the image), None if empty.
+
+    Why: an exact distance transform restricted to this box equals the full one inside it (the
+    nearest zero pixel of a point in the box, clamped to the box, is a zero of the 1-px ring or
+    no farther), and the regions are much smaller than the image (1920 px pose: 66 full-image
+    transforms were 0.19 s of 0.97 s).
+    """
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    h, w = mask.shape
+    return (slice(max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)),
+            slice(max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)))
 
 
 def resolution_check(view: View, intrinsics: Intrinsics) -> tuple[int, int]:

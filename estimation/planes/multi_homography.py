@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .base import PlaneConfig, label_shape
+from .base import PlaneConfig, bbox_slices, label_shape
 
 log = logging.getLogger(__name__)
 
@@ -240,9 +240,12 @@ def model_hulls(pix: np.ndarray, assignment: np.ndarray, shape: tuple[int, int],
         pts = pix[assignment == k].astype(np.int32)
         if pts.shape[0] >= 3:
             cv2.fillConvexPoly(m, cv2.convexHull(pts), 1)
-        if dilate_px > 0 and m.any():
-            d = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-            m = (d <= dilate_px).astype(np.uint8)
+        sl = bbox_slices(m, int(np.ceil(dilate_px)) + 1) if dilate_px > 0 else None
+        if sl is not None:
+            # Pixels beyond the grown box are farther than dilate_px from the hull.
+            d = cv2.distanceTransform(1 - m[sl], cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            m = np.zeros(shape, np.uint8)
+            m[sl] = d <= dilate_px
         out.append(m)
     return out
 
@@ -262,8 +265,11 @@ def clean_labels(labels: np.ndarray, config: PlaneConfig) -> np.ndarray:
     out = np.zeros_like(lab)
     for k in range(1, int(lab.max()) + 1):
         m = (lab == k).astype(np.uint8)
-        n, comp, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
+        sl = bbox_slices(m, 0)      # the components lie inside the region's box
+        if sl is None:
+            continue
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(m[sl], connectivity=4)
         keep = np.zeros(n, bool)
         keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
-        out[keep[comp]] = k
+        out[sl][keep[comp]] = k
     return out
