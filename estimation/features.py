@@ -41,8 +41,9 @@ LOCAL_NORM_GAIN = 40.0
 # Lowe's values (3 layers per octave, sigma 1.6), OpenCV's defaults.
 SIFT_OCTAVE_LAYERS = 3
 SIFT_SIGMA = 1.6
-# Rows of A matched per BLAS block: 2048 x 12k float32 distances = 98 MB, fits the rig's memory.
-MATCH_BLOCK_ROWS = 2048
+# Rows of A matched per BLAS block: 512 x 12k float32 distances = 25 MB; smaller blocks keep the
+# four passes after the product closer to cache (1920 px, 7.5k x 7.6k: 2048 rows 0.131 s, 512 0.096 s).
+MATCH_BLOCK_ROWS = 512
 # Descriptors count as unit-norm (RootSIFT) when | |d|^2 - 1 | is below this.
 UNIT_NORM_TOL = 1e-4
 # Guided matching: the ratio test's rival is sought in a disc this many times the search radius.

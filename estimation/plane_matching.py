@@ -23,6 +23,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .planes.base import bbox_slices
 from .types import Features, Matches, PlaneSegmentation
 
 # Enumerate every one-to-one assignment up to this many (8 planes in each image: 40320, ~50 ms).
@@ -91,8 +92,13 @@ def plane_distances(seg: PlaneSegmentation, ids: list[int]) -> np.ndarray:
     trees = []
     for pa in ids:
         m = (lab == pa).astype(np.uint8)
-        ys, xs = np.nonzero(m & (1 - cv2.erode(m, cross)))
-        trees.append(cKDTree(np.c_[xs, ys]) if xs.size else None)
+        sl = bbox_slices(m, 1)
+        if sl is None:
+            trees.append(None)
+            continue
+        c = m[sl]
+        ys, xs = np.nonzero(c & (1 - cv2.erode(c, cross)))
+        trees.append(cKDTree(np.c_[xs + sl[1].start, ys + sl[0].start]))
     for a in range(n):
         for b in range(a + 1, n):
             if trees[a] is None or trees[b] is None:
