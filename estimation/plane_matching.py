@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -232,7 +233,11 @@ def match_planes(seg_ref: PlaneSegmentation, seg_cur: PlaneSegmentation, feat_re
     if H == 0 or M == 0:
         refused.append(f"no planes to match (ref has {H}, cur has {M})")
         return PlaneMatching((), 0.0, C, tuple(refused), tuple(ref_ids), tuple(cur_ids))
-    D_ref, D_cur = plane_distances(seg_ref, ref_ids), plane_distances(seg_cur, cur_ids)
+    # The two views on the rig's two cores (the KD-tree queries and erosions release the GIL).
+    with ThreadPoolExecutor(2) as pool:
+        f_ref = pool.submit(plane_distances, seg_ref, ref_ids)
+        D_cur = plane_distances(seg_cur, cur_ids)
+        D_ref = f_ref.result()
     swapped = H > M
     if swapped:
         refused.append(f"ref has more planes than cur ({H} > {M}): matched with roles swapped")
