@@ -15,6 +15,7 @@ the residual differs, i.e. not at all for identical homographies.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -116,14 +117,25 @@ def _local_proposals(p: np.ndarray, q: np.ndarray, threshold_px: float, config: 
     rng = np.random.default_rng(0)
     seeds = rng.choice(n, size=min(config.proposals, n), replace=False)
     _, patch = cKDTree(p).query(p[seeds], k)
-    props, masks = [], []
-    for idx in np.asarray(patch).reshape(len(seeds), k):
-        H = _fit_lsq(p[idx], q[idx])
-        if H is None:
-            continue
-        inl = transfer_error(H, p, q) < threshold_px
-        if inl.sum() >= config.min_model_inliers:
-            props.append((int(inl.sum()), H, inl))
+    patches = np.asarray(patch).reshape(len(seeds), k)
+
+    def fit(rows: np.ndarray) -> list:
+        out = []
+        for idx in rows:
+            H = _fit_lsq(p[idx], q[idx])
+            if H is None:
+                continue
+            inl = transfer_error(H, p, q) < threshold_px
+            if inl.sum() >= config.min_model_inliers:
+                out.append((int(inl.sum()), H, inl))
+        return out
+
+    # Half the patches on a second thread (findHomography releases the GIL); seed order kept.
+    half = len(patches) // 2
+    with ThreadPoolExecutor(2) as pool:
+        first = pool.submit(fit, patches[:half])
+        rest = fit(patches[half:])
+        props = first.result() + rest
     kept: list[tuple[np.ndarray, np.ndarray]] = []
     for _, H, inl in sorted(props, key=lambda x: -x[0]):
         # Keep distinct hypotheses only (inlier sets overlapping < 50%).
