@@ -261,31 +261,44 @@ def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig
     best = np.empty(A.shape[0], np.int64)
     d1 = np.empty(A.shape[0], np.float32)
     d2 = np.full(A.shape[0], np.inf, np.float32)
-    col_best = np.full(nb, np.inf, np.float32)
-    rows = np.arange(min(MATCH_BLOCK_ROWS, A.shape[0]))
     # Unit-norm descriptors (RootSIFT): d^2 = 2 - 2 a.b, so the extremes of the raw products
-    # decide and the three element-wise passes per block are skipped (~30% of the non-BLAS time).
+    # decide and the element-wise passes per block are skipped (~30% of the non-BLAS time).
     unit = bool(np.all(np.abs(a2 - 1.0) < UNIT_NORM_TOL) and np.all(np.abs(b2 - 1.0) < UNIT_NORM_TOL))
-    for r0 in range(0, A.shape[0], MATCH_BLOCK_ROWS):
-        blk = A[r0:r0 + MATCH_BLOCK_ROWS]
-        D = blk @ B.T
-        if unit:
-            D *= -1.0          # negated similarity: same order as the distance
-        else:                  # squared distance = a2 + b2 - 2 a.b, built in place
-            D *= -2.0
+
+    def blocks(r_start: int, r_stop: int) -> np.ndarray:
+        """Rows [r_start, r_stop) block by block; returns these rows' column minima."""
+        col = np.full(nb, np.inf, np.float32)
+        for r0 in range(r_start, r_stop, MATCH_BLOCK_ROWS):
+            blk = A[r0:min(r0 + MATCH_BLOCK_ROWS, r_stop)]
+            D = blk @ B.T
+            sl = slice(r0, r0 + blk.shape[0])
+            r = np.arange(blk.shape[0])
+            if unit:                 # similarities: the largest is the nearest
+                j = np.argmax(D, axis=1)
+                best[sl] = j
+                d1[sl] = -D[r, j]
+                if config.mutual:
+                    np.minimum(col, -D.max(axis=0), out=col)
+                if nb > 1:
+                    D[r, j] = -np.inf
+                    d2[sl] = -D.max(axis=1)
+                continue
+            D *= -2.0                # squared distance = a2 + b2 - 2 a.b, built in place
             D += b2[None, :]
-            D += a2[r0:r0 + blk.shape[0], None]
-        r = rows[:blk.shape[0]]
-        j = np.argmin(D, axis=1)
-        best[r0:r0 + blk.shape[0]] = j
-        d1[r0:r0 + blk.shape[0]] = D[r, j]
-        if config.mutual:
-            # Column minima only (a column argmin on a row-major block costs 3x more): a row's
-            # best is mutual when it equals its column's minimum (same float, same element).
-            np.minimum(col_best, D.min(axis=0), out=col_best)
-        if nb > 1:
-            D[r, j] = np.inf
-            d2[r0:r0 + blk.shape[0]] = D.min(axis=1)
+            D += a2[sl, None]
+            j = np.argmin(D, axis=1)
+            best[sl] = j
+            d1[sl] = D[r, j]
+            if config.mutual:
+                # Column minima only (a column argmin on a row-major block costs 3x more): a
+                # row's best is mutual when it equals its column's minimum (same float, same element).
+                np.minimum(col, D.min(axis=0), out=col)
+            if nb > 1:
+                D[r, j] = np.inf
+                d2[sl] = D.min(axis=1)
+        return col
+
+    col_best = blocks(0, A.shape[0])
     if unit:   # back from -a.b to squared distances, monotone: comparisons below unchanged
         d1, d2, col_best = (2.0 + 2.0 * v for v in (d1, d2, col_best))
     keep = d1 < (config.ratio ** 2) * d2 if nb > 1 else np.ones(A.shape[0], bool)
