@@ -237,14 +237,13 @@ def _dproj(q: np.ndarray, focal_px: float) -> np.ndarray:
     return focal_px * D
 
 
-def _drot(Rx: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(N,3,3) derivative of exp(w) R0 x wrt w, given Rx = exp(w) R0 x: -[Rx]_x J_l(w)."""
-    Jl = _left_jacobian(w)
-    S = np.zeros((Rx.shape[0], 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -Rx[:, 2], Rx[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = Rx[:, 2], -Rx[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -Rx[:, 1], Rx[:, 0]
-    return -S @ Jl
+def _cross_rows(D: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(N,2,3) rows d x v_n: d^T [v]_x = (d x v)^T, so -D [v]_x J_l is the rotation Jacobian."""
+    C = np.empty_like(D)
+    C[:, :, 0] = D[:, :, 1] * v[:, None, 2] - D[:, :, 2] * v[:, None, 1]
+    C[:, :, 1] = D[:, :, 2] * v[:, None, 0] - D[:, :, 0] * v[:, None, 2]
+    C[:, :, 2] = D[:, :, 0] * v[:, None, 1] - D[:, :, 1] * v[:, None, 0]
+    return C
 
 
 def _project(G: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -274,7 +273,7 @@ def refine_joint(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
 
     def jac_rot(w: np.ndarray) -> np.ndarray:
         q = xh_all @ (rotvec_to_R(w) @ R0).T
-        return np.einsum("nij,njk->nik", _dproj(q, focal_px), _drot(q, w)).reshape(-1, 3)
+        return -_cross_rows(_dproj(q, focal_px), q).reshape(-1, 3) @ _left_jacobian(w)
 
     w_rot, _, fun_rot = robust_lm(res_rot, jac_rot, np.zeros(3), huber_px)
     R_rot = rotvec_to_R(w_rot) @ R0
@@ -420,12 +419,18 @@ def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
     m_rows = np.arange(n2)[:, None]
     m_cols = 6 + 3 * np.repeat(plane_of, 2)[:, None] + np.arange(3)[None, :]
 
+    last: dict = {}
+
     def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rx = R x, mx = m_k . x and q = G_k x = Rx + mx t for every point at once."""
-        R = rotvec_to_R(p[:3]) @ R0
-        Rx = xh_all @ R.T
-        mx = np.einsum("ij,ij->i", xh_all, p[6:].reshape(K, 3)[plane_of])
-        return Rx, mx, Rx + mx[:, None] * p[3:6]
+        """Rx = R x, mx = m_k . x and q = G_k x = Rx + mx t for every point at once. The LM
+        takes the Jacobian where it last evaluated the residuals: the last result is reused."""
+        key = p.tobytes()
+        if last.get("key") != key:
+            R = rotvec_to_R(p[:3]) @ R0
+            Rx = xh_all @ R.T
+            mx = np.einsum("ij,ij->i", xh_all, p[6:].reshape(K, 3)[plane_of])
+            last.update(key=key, out=(Rx, mx, Rx + mx[:, None] * p[3:6]))
+        return last["out"]
 
     def res_full(p: np.ndarray) -> np.ndarray:
         t = p[3:6]
@@ -439,11 +444,7 @@ def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
         D = _dproj(q, focal_px)                                     # (N,2,3)
         J = np.zeros((n2 + 1, 6 + 3 * K))
         # d/dw of D exp(w) R0 x = -D [Rx]_x J_l(w); a row d^T [v]_x is (d x v)^T.
-        C = np.empty_like(D)                                        # D x Rx, row by row
-        C[:, :, 0] = D[:, :, 1] * Rx[:, None, 2] - D[:, :, 2] * Rx[:, None, 1]
-        C[:, :, 1] = D[:, :, 2] * Rx[:, None, 0] - D[:, :, 0] * Rx[:, None, 2]
-        C[:, :, 2] = D[:, :, 0] * Rx[:, None, 1] - D[:, :, 1] * Rx[:, None, 0]
-        J[:-1, 0:3] = -C.reshape(-1, 3) @ _left_jacobian(p[:3])
+        J[:-1, 0:3] = -_cross_rows(D, Rx).reshape(-1, 3) @ _left_jacobian(p[:3])
         J[:-1, 3:6] = (D * mx[:, None, None]).reshape(-1, 3)
         Dt = D @ t                                                  # (N,2): d r / d (m . x)
         J[m_rows, m_cols] = (Dt[:, :, None] * xh_all[:, None, :]).reshape(-1, 3)
