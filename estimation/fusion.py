@@ -388,13 +388,14 @@ def m_linear(R: np.ndarray, t: np.ndarray, p: PlaneCorrespondences) -> np.ndarra
     a = np.cross(xc, xr @ R.T)                # (N,3): the rotation part
     b = np.cross(xc, np.broadcast_to(t, (n, 3)))
     # a + b (xr . m) = 0  ->  rows: b_j xr^T m = -a_j for j = 0..2
-    A = (b[:, :, None] * xr[:, None, :]).reshape(-1, 3)
-    # Normal equations (3x3): the rows are O(1) and well spread, 5x faster than lstsq's SVD.
-    AtA = A.T @ A
-    rhs = -(A.T @ a.reshape(-1))
+    # Normal equations (3x3), the rows b_nj xr_n never formed: A^T A = sum |b_n|^2 xr xr^T and
+    # A^T(-a) = -sum (b_n . a_n) xr_n (rows O(1) and well spread; 5x faster than lstsq's SVD).
+    AtA = (xr * np.einsum("ij,ij->i", b, b)[:, None]).T @ xr
+    rhs = -(np.einsum("ij,ij->i", b, a) @ xr)
     try:
         return np.linalg.solve(AtA, rhs)
     except np.linalg.LinAlgError:
+        A = (b[:, :, None] * xr[:, None, :]).reshape(-1, 3)
         m, *_ = np.linalg.lstsq(A, -a.reshape(-1), rcond=None)
         return m
 
