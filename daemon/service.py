@@ -73,6 +73,11 @@ class _Pending:
         self.done.set()
 
 
+# How long a finished job waits for its recording's final rewrite (~0.1-0.2 s measured); well
+# under WatchdogSec=30 s of acr.service, since the main loop feeds the watchdog.
+RELABEL_WAIT_S = 10.0
+
+
 @dataclass(frozen=True)
 class _Job:
     job_id: int
@@ -699,6 +704,14 @@ class Daemon:
         recorder, self.recorder = self.recorder, None
         if recorder is not None:
             recorder.close()
+            # The file is rewritten once more (its own recording id, the blueprint) and replaced:
+            # wait for that before the job reads as done, so that a client opening the recording
+            # never races the replacement (seen: `rerun rrd verify` read a manifest of the old
+            # file and chunks of the new one).
+            wait = getattr(recorder, "wait_finished", None)
+            if wait is not None and not wait(RELABEL_WAIT_S):
+                log.warning("recording %s: relabelling still running; it keeps the shared id until the next start",
+                            getattr(recorder, "path", "?"))
 
     def _enter_fault(self, exc: BaseException, where: str) -> None:
         decision = classify(exc)
