@@ -11,6 +11,8 @@ import time
 import can
 import pytest
 
+from axis_helpers import stop_while_waiting
+
 from drivers.axes.cia402 import CiA402Axis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
@@ -134,20 +136,8 @@ def test_stop_from_another_thread_ends_the_wait(rig):
     """AxesRig stops every axis from its own threads while another thread waits on this one."""
     emu, axis, plant = rig
     axis.move_to(0.2)
-    errors: list[BaseException] = []
-
-    def wait() -> None:
-        try:
-            axis.wait_in_position(5.0)
-        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
-            errors.append(exc)
-    t = threading.Thread(target=wait)
-    t.start()
-    time.sleep(0.2)
-    t0 = time.monotonic()
-    axis.stop()
-    t.join(2.0)
-    assert time.monotonic() - t0 < 0.3
+    errors, elapsed = stop_while_waiting(axis)
+    assert elapsed < 0.3
     assert len(errors) == 1 and isinstance(errors[0], MotionTimeout) and "halted at" in str(errors[0])
     _assert_stopped(plant)
     assert axis.position() == pytest.approx(plant.position(), abs=1e-6)

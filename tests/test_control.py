@@ -252,16 +252,7 @@ def daemon_env(tmp_path):
         d = Daemon(cfg, procedures=_procedures(rig, gate), notifier=notifier)
         t = threading.Thread(target=d.run, daemon=True)
         t.start()
-        client = ControlClient(cfg.daemon.socket_path, timeout=10)
-        deadline = time.monotonic() + 5
-        while True:
-            try:
-                if client.request("status")["state"] == "idle":
-                    break
-            except Exception:
-                pass
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
         started.append((d, t))
         return d, client, rig, gate
 
@@ -271,6 +262,19 @@ def daemon_env(tmp_path):
         d.request_stop("test end")
         t.join(10)
         assert not t.is_alive()
+
+
+def _wait_idle(client, timeout=5.0):
+    """Poll status until the daemon (still starting, socket maybe not yet bound) is idle."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if client.request("status")["state"] == "idle":
+                return client
+        except Exception:
+            pass
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
 
 
 def _wait(client, job_id, timeout=10.0):

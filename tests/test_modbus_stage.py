@@ -8,6 +8,8 @@ import time
 
 import pytest
 
+from axis_helpers import stop_while_waiting
+
 from drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
@@ -133,20 +135,8 @@ def test_motion_timeout_stops(tcp_rig):
 def test_stop_from_another_thread_ends_the_wait(rig):
     emu, axis, plant = rig
     axis.move_to(math.radians(80.0))
-    errors: list[BaseException] = []
-
-    def wait() -> None:
-        try:
-            axis.wait_in_position(5.0)
-        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
-            errors.append(exc)
-    t = threading.Thread(target=wait)
-    t.start()
-    time.sleep(0.2)
-    t0 = time.monotonic()
-    axis.stop()
-    t.join(2.0)
-    assert time.monotonic() - t0 < 0.3
+    errors, elapsed = stop_while_waiting(axis)
+    assert elapsed < 0.3
     assert len(errors) == 1 and isinstance(errors[0], MotionTimeout) and "stopped" in str(errors[0])
     _assert_stopped(plant)
     axis.move_to(0.0)

@@ -364,7 +364,7 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
     from daemon.procedures import _SharedRecorderFactory
     from daemon.service import Daemon
     from drivers.errors import MotionTimeout
-    from test_control import Gate, PointRig, _procedures, _wait
+    from test_control import Gate, PointRig, _procedures, _wait, _wait_idle
 
     class FailingRig(PointRig):
         fail = False
@@ -391,16 +391,7 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
     try:
-        client = ControlClient(cfg.daemon.socket_path, timeout=10)
-        deadline = time.monotonic() + 5
-        while True:
-            try:
-                if client.request("status")["state"] == "idle":
-                    break
-            except Exception:
-                pass
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
         assert _wait(client, client.request("reference_capture", site="wall")["job_id"])["status"] == "done"
         job = _wait(client, client.request("inspect", site="wall")["job_id"])
         assert job["status"] == "done"

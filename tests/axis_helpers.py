@@ -1,0 +1,24 @@
+"""Helpers shared by the axis-driver tests (CiA 402 and Modbus)."""
+from __future__ import annotations
+
+import threading
+import time
+
+
+def stop_while_waiting(axis, wait_s: float = 5.0, after_s: float = 0.2) -> tuple[list[BaseException], float]:
+    """Start ``axis.wait_in_position`` on another thread, call ``axis.stop()`` after ``after_s``;
+    returns what the waiting thread raised and how long it took to end after the stop."""
+    errors: list[BaseException] = []
+
+    def wait() -> None:
+        try:
+            axis.wait_in_position(wait_s)
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            errors.append(exc)
+    t = threading.Thread(target=wait)
+    t.start()
+    time.sleep(after_s)
+    t0 = time.monotonic()
+    axis.stop()
+    t.join(2.0)
+    return errors, time.monotonic() - t0
