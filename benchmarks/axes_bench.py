@@ -30,7 +30,8 @@ from drivers.axes.cia402 import CiA402Axis
 from drivers.axes.modbus import ModbusAxis
 from drivers.axis import Axis
 from drivers.errors import DriverError
-from drivers.sim.plant import AxisPlant, PlantLimits, trapezoid_duration
+from twin.plant import AxisPlant
+from firmware_protocols.motion_profile import MotionLimits, trapezoid_duration
 from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
 from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator, ModbusStageRtuEmulator
 
@@ -103,7 +104,7 @@ def cpu_percent(fn: Callable[[], None], axis: Axis) -> tuple[float, float, float
 
 
 def run_setup(setup: Setup, moves: int, hold_s: float) -> dict:
-    plant = AxisPlant("bench", PlantLimits(max_speed=10.0, max_accel=50.0), 0.0)
+    plant = AxisPlant("bench", MotionLimits(max_speed=10.0, max_accel=50.0), 0.0)
     emu, axis = setup.make(plant)
     out: dict = {"latency_ms": [], "moves": []}
     try:
@@ -137,7 +138,7 @@ def run_setup(setup: Setup, moves: int, hold_s: float) -> dict:
 
 
 def run_fault(setup: Setup, fault: str) -> dict:
-    plant = AxisPlant("bench", PlantLimits(max_speed=10.0, max_accel=50.0), 0.0)
+    plant = AxisPlant("bench", MotionLimits(max_speed=10.0, max_accel=50.0), 0.0)
     emu, axis = setup.make(plant)
     try:
         axis.enable()

@@ -89,11 +89,11 @@ def planes_speed() -> None:
 
 
 def twin_planes(scene_name: str = "heritage_default", baselines_m=(0.04, 0.12)) -> None:
-    """Two-view segmentation on a rendered twin scene (drivers/sim) against its exact labels:
+    """Two-view segmentation on a rendered twin scene (twin/) against its exact labels:
     aux camera translated along its x axis by each baseline, same light; best IoU per primitive
     covering >= 1% of the image (objects are not planar: listed for information)."""
-    from drivers.sim.render import Renderer
-    from drivers.sim.scene import load_scene, shipped_scene
+    from twin.render import Renderer
+    from twin.scene import load_scene, shipped_scene
     from estimation.geometry import Pose
     from estimation.planes import PlaneConfig, segment_two_view
 

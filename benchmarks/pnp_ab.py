@@ -7,8 +7,8 @@ import sys, math, json
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent)); sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import table1
-from drivers.sim.scene import parse_scene
-from drivers.sim.twin_rig import TwinRig
+from twin.scene import parse_scene
+from twin.twin_rig import TwinRig
 from daemon.inspection import InspectionConfig, capture_reference, run_inspection
 from daemon.observer import InspectionObserver
 from estimation.acr_policy import I2ACRPolicy, I2ACRConfig

@@ -7,7 +7,7 @@ Datasets:
   H = K R K^-1 with an ASSUMED K (f = 1.2 x width, principal point at the centre: the
   images are crops, their intrinsics are not published). "no light diff": 1-k against itself
   warped. True translation is zero, so only rotation is measured there.
-- "twin": the digital twin's building_a (drivers/sim renderer: point light of the paper's
+- "twin": the digital twin's building_a (twin/ renderer: point light of the paper's
   o'clock sweep, shadows, specular, vignetting, blur), planes from its exact labels.
 - "render": the building of tests/planar_scene.py (4 planes with relief, exact geometry) under
   a reference light and 12 other light directions x motion sizes ("distance" of the current
@@ -134,9 +134,9 @@ def render_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
 
 
 def twin_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
-    """The twin's heritage-like building (drivers/sim, building_a) under the paper's light sweep."""
-    from drivers.sim.render import Renderer
-    from drivers.sim.scene import load_scene, shipped_scene
+    """The twin's heritage-like building (twin/, building_a) under the paper's light sweep."""
+    from twin.render import Renderer
+    from twin.scene import load_scene, shipped_scene
     from estimation.geometry import Pose
     from estimation.types import PlaneSegmentation
 

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from drivers.sim.render import Renderer
-from drivers.sim.scene import load_scene, shipped_scene
+from twin.render import Renderer
+from twin.scene import load_scene, shipped_scene
 from estimation.geometry import Pose, rotvec_to_R
 
 

@@ -44,7 +44,7 @@ def twin_depth_routes(scene_path: str) -> None:
     inspection light, then Eq. 14 through the (ref, I0) estimate)."""
     from daemon.inspection import InspectionConfig, _init_depth, _ref_view, capture_reference
     from daemon.observer import InspectionObserver
-    from drivers.sim.twin_rig import TwinRig
+    from twin.twin_rig import TwinRig
     from estimation.acr_policy import I2ACRPolicy
     from estimation.geometry import Pose
 

@@ -1,7 +1,7 @@
 """The paper's Table 1 on the twin: 5pt-ACR vs i2ACR, constant and varied light.
 
 Eight scenes (four constant-light, four varied-light) derived from the twin's CI scene
-(drivers/sim/scenes/ci_small.toml): each "site" changes texture seeds, the unknown hand-eye
+(twin/scenes/ci_small.toml): each "site" changes texture seeds, the unknown hand-eye
 (2-4 deg, 50-100 mm) and, for varied light, the inspection light (side light from another
 o'clock direction and distance). Stage repeatability is the scene's (5 um / 0.002 deg).
 Per scene and run: one reference capture, then for each method the same disturbed start
@@ -34,11 +34,11 @@ sys.path.insert(0, str(REPO))
 
 from daemon.inspection import InspectionConfig, capture_reference, run_inspection  # noqa: E402
 from daemon.observer import InspectionObserver  # noqa: E402
-from drivers.sim.scene import parse_scene  # noqa: E402
-from drivers.sim.twin_rig import TwinRig  # noqa: E402
+from twin.scene import parse_scene  # noqa: E402
+from twin.twin_rig import TwinRig  # noqa: E402
 from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, make_policy  # noqa: E402
 
-BASE_SCENE = REPO / "drivers" / "sim" / "scenes" / "ci_small.toml"
+BASE_SCENE = REPO / "twin" / "scenes" / "ci_small.toml"
 OUT = REPO / "benchmarks" / "results" / "table1"
 METHODS = ("5pt-acr", "i2acr")
 # Site variations: texture seed offset, hand-eye (rotvec deg, t mm), varied inspection light.

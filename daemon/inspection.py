@@ -9,7 +9,7 @@ Frames: estimates are T_cur_ref (X_cur = R X_ref + t); motions are T_ee_new (new
 current ee frame, drivers/rig.py). Free of daemon state-machine concerns: errors become an
 Outcome.FAILED result with the reason and the rig stopped; the caller maps the rest.
 
-Twin truth: when the rig offers ``true_T_world_cam()``/``true_error_to()`` (drivers/sim/twin_rig.py)
+Twin truth: when the rig offers ``true_T_world_cam()``/``true_error_to()`` (twin/twin_rig.py)
 the true camera pose at the reference image is kept in ``ReferenceData.meta["true_T_world_cam"]``
 and the records' true_error_mm/deg are measured against it; truth never decides anything.
 """

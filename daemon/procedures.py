@@ -32,7 +32,7 @@ class TwinControls(Protocol):
 
 @runtime_checkable
 class _TwinLike(Protocol):
-    """What drivers/sim/twin_rig.py's TwinRig (and the emulated rig around it) offer."""
+    """What twin/twin_rig.py's TwinRig (and the emulated rig around it) offer."""
 
     scene: Any
 

@@ -4,9 +4,8 @@
 one ``FrameSource``:
 - ``V4L2Source``: an OpenCV/V4L2 device read by a thread that keeps only the latest frame;
 - ``HotFolderSource``: files written by a tethered-DSLR tool (gphoto2 --capture-tethered, or a
-  vendor tool) into a folder; a new file counts once its size and mtime stop changing;
-- ``TwinFrameSource``: the digital twin's renderer, rendering the virtual stage's true camera
-  pose T_world_cam (X_world = R X_cam + t) at the trigger instant.
+  vendor tool) into a folder; a new file counts once its size and mtime stop changing.
+The digital twin's frame source lives in ``twin/camera.py``.
 
 A frame carries the trigger's board timestamp and count. Every source accepts only an image
 taken after the trigger: one that does not arrive in time is a CaptureError, never a stale image.
@@ -16,7 +15,6 @@ from __future__ import annotations
 import abc
 import logging
 import os
-import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -27,7 +25,6 @@ import cv2
 import numpy as np
 
 from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose
 
 from .errors import CaptureError, DriverConfigError
 from .rig import Frame
@@ -280,76 +277,3 @@ class HotFolderSource(FrameSource):
 
 
 # -- digital twin -------------------------------------------------------------------------
-class TwinFrameSource(FrameSource):
-    """Renders the twin's scene at the true camera pose of the trigger instant.
-
-    Wire ``on_trigger`` as the trigger board emulator's callback: it snapshots
-    ``true_T_world_cam()`` (camera -> world, X_world = R X_cam + t) and the lighting epoch at the
-    pulse, and a worker thread renders ``render(T_world_cam, epoch, seed)`` with seed = the
-    trigger count. Only the image of the awaited count is returned.
-    """
-
-    def __init__(self, render: Callable[[Pose, int, int], np.ndarray], true_T_world_cam: Callable[[], Pose],
-                 epoch: Callable[[], int], *, seed_offset: int = 0) -> None:
-        self.name = "twin renderer"
-        self._render = render
-        self._pose = true_T_world_cam
-        self._epoch = epoch
-        self._seed_offset = int(seed_offset)
-        self._cond = threading.Condition()
-        self._done: dict[int, np.ndarray] = {}
-        self._failed: dict[int, str] = {}
-        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
-        self._stopped = False
-        self.poses: dict[int, Pose] = {}         # T_world_cam per trigger count (the latest few)
-        self._thread = threading.Thread(target=self._run, name="twin-render", daemon=True)
-        self._thread.start()
-
-    def on_trigger(self, count: int, board_time_s: float) -> None:
-        T_world_cam = self._pose()
-        epoch = self._epoch()
-        with self._cond:
-            self.poses[count] = T_world_cam
-            for old in [c for c in self.poses if c < count - 8]:
-                del self.poses[old]
-        self._jobs.put((count, T_world_cam, epoch))
-
-    def _run(self) -> None:
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            count, T_world_cam, epoch = job
-            try:
-                image = self._render(T_world_cam, epoch, count + self._seed_offset)
-                with self._cond:
-                    self._done = {c: im for c, im in self._done.items() if c > count - 4}
-                    self._done[count] = image
-                    self._cond.notify_all()
-            except Exception as exc:     # stored and raised on the capturing thread
-                log.exception("twin render failed")
-                with self._cond:
-                    self._failed[count] = f"{type(exc).__name__}: {exc}"
-                    self._cond.notify_all()
-
-    def wait_frame(self, token: object, trigger: TriggerResult, deadline: float) -> np.ndarray:
-        with self._cond:
-            while True:
-                if trigger.count in self._done:
-                    return self._done.pop(trigger.count)
-                if trigger.count in self._failed:
-                    raise CaptureError(f"render of trigger {trigger.count} failed: {self._failed.pop(trigger.count)}",
-                                       device=self.name)
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self._stopped:
-                    raise CaptureError(f"no image for trigger {trigger.count} before the deadline", device=self.name)
-                self._cond.wait(remaining)
-
-    def shutdown(self) -> None:
-        with self._cond:
-            if self._stopped:
-                return
-            self._stopped = True
-            self._cond.notify_all()
-        self._jobs.put(None)
-        self._thread.join(timeout=5.0)

@@ -26,11 +26,10 @@ from .errors import DriverConfigError
 from .kinematics import KinematicChain
 from .rig import Rig
 from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
-from .virtual_axis import VirtualAxis
 
 log = logging.getLogger(__name__)
 
-DEFAULT_SCENE = "ci_small"          # the shipped CI scene (drivers/sim/scenes/ci_small.toml)
+DEFAULT_SCENE = "ci_small"          # the shipped CI scene (twin/scenes/ci_small.toml)
 
 
 def _modbus(transport: str) -> Callable[[str, dict, CanNetworkPool], Axis]:
@@ -47,9 +46,15 @@ AXIS_DRIVERS: dict[str, Callable[[str, dict, CanNetworkPool], Axis]] = {
     "cia402": CiA402Axis.from_config,
     "modbus-tcp": _modbus("tcp"),
     "modbus-rtu": _modbus("rtu"),
-    # simulated axis, no device (drivers/virtual_axis.py)
-    "twin": lambda name, section, networks: VirtualAxis.from_config(name, section),
+    # simulated axis, no device (twin/virtual_axis.py)
+    "twin": lambda name, section, networks: _virtual_axis(name, section),
 }
+
+def _virtual_axis(name: str, section: dict) -> Axis:
+    from twin.virtual_axis import VirtualAxis       # the registry is the one door into the twin
+
+    return VirtualAxis.from_config(name, section)
+
 
 def _sub(section: Mapping, key: str, path: str) -> dict:
     if key not in section:
@@ -185,8 +190,8 @@ def _build_hardware(section: dict, base_dir: Path) -> Rig:
 
 
 def resolve_scene(value: str, base_dir: Path) -> Path:
-    """A shipped scene name (drivers/sim/scenes) or a .toml path relative to the config file."""
-    from .sim.scene import SceneError, shipped_scene
+    """A shipped scene name (twin/scenes) or a .toml path relative to the config file."""
+    from twin.scene import SceneError, shipped_scene
 
     if not value.endswith(".toml"):
         try:
@@ -207,8 +212,8 @@ def _sim_options(section: dict, kind: str) -> tuple[Path, int | None, SectionRea
 
 def _build_emulated(section: dict, base_dir: Path) -> Rig:
     """[rig] type = "emulated": scene, seed, trigger_reply_timeout_s."""
-    from .emulated_rig import EmulatedRig
-    from .sim.scene import load_scene
+    from twin.emulated_rig import EmulatedRig
+    from twin.scene import load_scene
 
     scene, seed, r = _sim_options(section, "emulated")
     timeout = r.number("trigger_reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, lo=0.001, hi=10.0)
@@ -218,8 +223,8 @@ def _build_emulated(section: dict, base_dir: Path) -> Rig:
 
 def _build_twin(section: dict, base_dir: Path) -> Rig:
     """[rig] type = "twin": scene, seed (the pure twin on a simulated clock)."""
-    from .sim.scene import load_scene
-    from .sim.twin_rig import TwinRig
+    from twin.scene import load_scene
+    from twin.twin_rig import TwinRig
 
     scene, seed, r = _sim_options(section, "twin")
     r.finish()

@@ -1,6 +1,6 @@
 """The rig interface that the inspection procedure drives (daemon/inspection.py).
 
-Implemented by the pure twin (drivers/sim/twin_rig.py), and by ``AxesRig`` (drivers/axes_rig.py)
+Implemented by the pure twin (twin/twin_rig.py), and by ``AxesRig`` (drivers/axes_rig.py)
 over real or emulated axis drivers and a camera. Frames:
 - ``base``: the fixed rig base; ``ee``: the end effector (the hand); ``cam``: the camera.
 - A motion request is ``T_ee_new``, the desired new end-effector pose expressed in the current

@@ -19,8 +19,8 @@ from drivers.axis import AxisKind
 from drivers.camera import Camera
 from drivers.errors import DeviceFault, DriverConfigError, LimitError, MotionTimeout
 from drivers.kinematics import KinematicChain
-from drivers.sim.plant import PlantLimits
-from drivers.virtual_axis import VirtualAxis
+from firmware_protocols.motion_profile import MotionLimits
+from twin.virtual_axis import VirtualAxis
 from estimation.camera_model import Intrinsics
 from estimation.geometry import Pose, rotvec_to_R
 
@@ -29,7 +29,7 @@ class CountingAxis(VirtualAxis):
     """VirtualAxis that counts stop() calls and can be told to fail them."""
 
     def __init__(self, spec, speed: float) -> None:
-        super().__init__(spec.name, spec.kind, spec.limits, PlantLimits(speed, speed * 10, 0.01), spec.home)
+        super().__init__(spec.name, spec.kind, spec.limits, MotionLimits(speed, speed * 10, 0.01), spec.home)
         self.stops = 0
         self.stop_raises = False
 

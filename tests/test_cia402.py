@@ -16,7 +16,8 @@ from axis_helpers import stop_while_waiting
 from drivers.axes.cia402 import CiA402Axis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
-from drivers.sim.plant import AxisPlant, PlantLimits, trapezoid_duration
+from twin.plant import AxisPlant
+from firmware_protocols.motion_profile import MotionLimits, trapezoid_duration
 from firmware_protocols.cia402 import objects as cia
 from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
 
@@ -40,7 +41,7 @@ def section(channel: str, **overrides: object) -> dict:
 def rig(request):
     """(emulator, axis, plant) on a fresh virtual channel; the axis is enabled."""
     channel = f"cia402-{request.node.name}-{next(_channels)}"
-    plant = AxisPlant("x", PlantLimits(max_speed=0.5, max_accel=2.0), 0.0)
+    plant = AxisPlant("x", MotionLimits(max_speed=0.5, max_accel=2.0), 0.0)
     emu = CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)).start()
     axis = CiA402Axis.from_config("x", section(channel))
     axis.enable()
@@ -79,7 +80,7 @@ def test_homing_current_position_sets_zero_without_moving(rig):
 
 def test_homing_switch_search_moves_to_switch():
     channel = f"cia402-switch-{next(_channels)}"
-    plant = AxisPlant("x", PlantLimits(0.5, 2.0), 0.01)
+    plant = AxisPlant("x", MotionLimits(0.5, 2.0), 0.01)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)):
         with CiA402Axis.from_config("x", section(channel, homing_method=17, homing_speed_mm_s=50)) as axis:
             axis.enable()
@@ -92,7 +93,7 @@ def test_homing_switch_search_moves_to_switch():
 
 def test_homing_without_switch_is_a_device_fault():
     channel = f"cia402-noswitch-{next(_channels)}"
-    plant = AxisPlant("x", PlantLimits(0.5, 2.0), 0.01)
+    plant = AxisPlant("x", MotionLimits(0.5, 2.0), 0.01)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=None)):
         with CiA402Axis.from_config("x", section(channel, homing_method=17)) as axis:
             axis.enable()
@@ -200,7 +201,7 @@ def test_mode_switch_waits_for_standstill(rig):
 def test_enable_right_after_a_stop_needs_no_sleep():
     """The settle time after a halt: enable() and home() wait for standstill themselves."""
     channel = f"cia402-settle-{next(_channels)}"
-    plant = AxisPlant("x", PlantLimits(max_speed=0.5, max_accel=2.0, settle_s=0.2), 0.0)
+    plant = AxisPlant("x", MotionLimits(max_speed=0.5, max_accel=2.0, settle_s=0.2), 0.0)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M)):
         with CiA402Axis.from_config("x", section(channel)) as axis:
             axis.enable()
@@ -225,7 +226,7 @@ def test_arrival_tpdo_never_waits_for_the_event_timer():
     Each TPDO takes 4 ms to send (a slow drive CPU) and one goes out every 10 ms, so the end of
     most moves falls into a send."""
     channel = f"cia402-arrival-{next(_channels)}"
-    plant = AxisPlant("x", PlantLimits(max_speed=0.5, max_accel=2.0), 0.0)
+    plant = AxisPlant("x", MotionLimits(max_speed=0.5, max_accel=2.0), 0.0)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, motion_update_s=0.01)) as emu:
         send = emu.network.send_message
 
@@ -254,7 +255,7 @@ def test_axes_on_one_channel_share_one_network():
     from drivers.axes.can_network import CanNetworkPool
 
     channel = f"cia402-shared-{next(_channels)}"
-    plants = [AxisPlant(n, PlantLimits(max_speed=0.5, max_accel=2.0), 0.0) for n in ("x", "y")]
+    plants = [AxisPlant(n, MotionLimits(max_speed=0.5, max_accel=2.0), 0.0) for n in ("x", "y")]
     emus = [CiA402Emulator(channel, node, p, CiA402EmulatorConfig(INC_PER_M)).start()
             for node, p in zip((1, 2), plants)]
     pool = CanNetworkPool()
@@ -462,7 +463,7 @@ def test_garbage_pdo_stops_the_axis(rig):
                                               (cia.encode_revision(1, 1), "protocol 1.1")])
 def test_version_mismatch_refused_at_connect(revision, message):
     channel = f"cia402-version-{next(_channels)}"
-    plant = AxisPlant("x", PlantLimits(0.5, 2.0))
+    plant = AxisPlant("x", MotionLimits(0.5, 2.0))
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, revision=revision)):
         axis = CiA402Axis.from_config("x", section(channel))
         with pytest.raises(FirmwareVersionError, match=message):
@@ -563,7 +564,7 @@ def test_transcript_identity_and_version_refusal():
 def test_transcript_emulator_sdo_and_rpdo():
     """Raw frames to the emulated drive: statusword upload, mode download, enable over RPDO1."""
     channel = f"cia402-raw-{next(_channels)}"
-    plant = AxisPlant("x", PlantLimits(0.5, 2.0))
+    plant = AxisPlant("x", MotionLimits(0.5, 2.0))
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M)):
         script = Script(channel)
         try:

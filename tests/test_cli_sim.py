@@ -9,7 +9,7 @@ import pytest
 
 from daemon.cli import main
 
-CI_SCENE = Path(__file__).resolve().parent.parent / "drivers" / "sim" / "scenes" / "ci_small.toml"
+CI_SCENE = Path(__file__).resolve().parent.parent / "twin" / "scenes" / "ci_small.toml"
 
 
 def test_sim_run_json_and_recording(tmp_path, capsys):

@@ -182,7 +182,7 @@ class PointRig(Rig):
     def _shutdown(self):
         pass
 
-    # twin-only controls, as drivers/sim/twin_rig.py names them
+    # twin-only controls, as twin/twin_rig.py names them
     def set_epoch(self, epoch):
         if epoch not in ("reference", "inspection"):
             raise ValueError(f"unknown epoch {epoch!r}")

@@ -28,7 +28,7 @@ RERUN = Path(sys.executable).parent / "rerun"
 if not RERUN.exists():
     RERUN = Path(shutil.which("rerun") or "rerun")
 SITE = "demo"
-# The twin's small CI scene keeps a whole inspection to seconds (drivers/sim/scenes/ci_small.toml).
+# The twin's small CI scene keeps a whole inspection to seconds (twin/scenes/ci_small.toml).
 E2E_RIG = 'type = "emulated"\nscene = "ci_small"\n'
 AFD_CONVERGED_PX = 1.0      # the paper's real-site AFD is 1-2 px; the noise-light CI twin reaches ~0.2 px
 FINAL_ERROR_MM = 5.0        # the start is 40 mm off (the CI scene's perturbation): at least 8x closer

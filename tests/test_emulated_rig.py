@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.emulated_rig import EmulatedRig
+from twin.emulated_rig import EmulatedRig
 from drivers.errors import CommunicationError, DeviceFault, DriverConfigError, DriverError, LimitError
 from drivers.factory import build_rig
 from estimation.geometry import Pose, rotvec_to_R
@@ -224,13 +224,14 @@ def _hardware_config(tmp_path, *, channel: str, modbus_port: int, trigger_port: 
 
 def test_factory_hardware_rig_against_the_emulators(tmp_path):
     """type = "hardware" with the real drivers, pointed at emulators instead of devices."""
-    from drivers.sim.plant import AxisPlant, PlantLimits
+    from twin.plant import AxisPlant
+    from firmware_protocols.motion_profile import MotionLimits
     from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
     from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
 
     channel = f"factory-{time.monotonic_ns()}"
-    px = AxisPlant("x", PlantLimits(0.025, 0.06, 0.05))
-    pyaw = AxisPlant("yaw", PlantLimits(math.radians(6), math.radians(20), 0.05))
+    px = AxisPlant("x", MotionLimits(0.025, 0.06, 0.05))
+    pyaw = AxisPlant("yaw", MotionLimits(math.radians(6), math.radians(20), 0.05))
     img = np.full((48, 64, 3), 77, np.uint8)
     on_trigger = lambda count, t: cv2.imwrite(str(tmp_path / "shots" / f"capt{count:04d}.png"), img)  # noqa: E731
     with CiA402Emulator(channel, 5, px, CiA402EmulatorConfig(1e6)), ModbusStageEmulator(pyaw) as mb, \

@@ -213,12 +213,12 @@ def test_bad_inspection_config_is_typed():
 
 
 # --------------------------------------------------------------------------- on the twin
-CI_SCENE = Path(__file__).resolve().parent.parent / "drivers" / "sim" / "scenes" / "ci_small.toml"
+CI_SCENE = Path(__file__).resolve().parent.parent / "twin" / "scenes" / "ci_small.toml"
 TWIN_CONFIG = InspectionConfig(reference_planes=False, afd_every_iteration=False)
 
 
 def _twin(seed=0):
-    from drivers.sim.twin_rig import TwinRig
+    from twin.twin_rig import TwinRig
 
     return TwinRig(CI_SCENE, seed=seed)
 

@@ -13,7 +13,8 @@ from axis_helpers import stop_while_waiting
 from drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
-from drivers.sim.plant import AxisPlant, PlantLimits, trapezoid_duration
+from twin.plant import AxisPlant
+from firmware_protocols.motion_profile import MotionLimits, trapezoid_duration
 from firmware_protocols.modbus_stage import registers as R
 from firmware_protocols.modbus_stage.emulator import (ModbusStageConfig, ModbusStageEmulator,
                                                       ModbusStageRtuEmulator)
@@ -41,7 +42,7 @@ def section(base: dict, **overrides: object) -> dict:
 
 @pytest.fixture(params=["tcp", "rtu"])
 def rig(request):
-    plant = AxisPlant("pan", PlantLimits(max_speed=2.0, max_accel=8.0), 0.0)
+    plant = AxisPlant("pan", MotionLimits(max_speed=2.0, max_accel=8.0), 0.0)
     emu, base = profile(request.param, plant, ModbusStageConfig(index_position=math.radians(INDEX_DEG)))
     axis = ModbusAxis.from_config("pan", section(base))
     axis.enable()
@@ -52,7 +53,7 @@ def rig(request):
 
 @pytest.fixture
 def tcp_rig():
-    plant = AxisPlant("pan", PlantLimits(max_speed=2.0, max_accel=8.0), 0.0)
+    plant = AxisPlant("pan", MotionLimits(max_speed=2.0, max_accel=8.0), 0.0)
     emu, base = profile("tcp", plant, ModbusStageConfig())
     axis = ModbusAxis.from_config("pan", section(base))
     axis.enable()
@@ -211,7 +212,7 @@ def test_garbage_answers_are_communication_errors(rig):
 @pytest.mark.parametrize("version,message", [(R.encode_version(3, 0), "protocol 3.0"),
                                              (R.encode_version(2, 0), "protocol 2.0")])
 def test_version_mismatch_refused(version, message):
-    plant = AxisPlant("pan", PlantLimits(2.0, 8.0))
+    plant = AxisPlant("pan", MotionLimits(2.0, 8.0))
     emu, base = profile("tcp", plant, ModbusStageConfig(protocol_version=version))
     try:
         axis = ModbusAxis.from_config("pan", section(base))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import DriverConfigError
-from drivers.sim.scene import SCENES_DIR, SceneError, load_scene, parse_scene, shipped_scene
+from twin.scene import SCENES_DIR, SceneError, load_scene, parse_scene, shipped_scene
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +135,7 @@ def test_image_texture_relative_to_scene_file(tmp_path, ci_doc):
 
 
 def test_paper_light_sweep_is_the_13_by_13_grid(ci_doc):
-    from drivers.sim.scene import paper_light_sweep
+    from twin.scene import paper_light_sweep
     sc = parse_scene(ci_doc, source="ci.toml")
     grid = paper_light_sweep(sc.lighting("reference"))
     assert len(grid) == 169

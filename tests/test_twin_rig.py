@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from drivers.errors import LimitError, MotionTimeout
-from drivers.sim.plant import trapezoid_duration
-from drivers.sim.render import Renderer
-from drivers.sim.scene import load_scene, shipped_scene
-from drivers.sim.stage import VirtualStage
-from drivers.sim.twin_rig import TwinRig
+from firmware_protocols.motion_profile import trapezoid_duration
+from twin.render import Renderer
+from twin.scene import load_scene, shipped_scene
+from twin.stage import VirtualStage
+from twin.twin_rig import TwinRig
 from estimation.geometry import Pose, rotvec_to_R
 
 

@@ -31,7 +31,7 @@ POLL_S: Final = 0.3
 DEMO_SITE: Final = "demo"
 DEMO_START_TIMEOUT_S: Final = 120.0
 DEMO_STOP_TIMEOUT_S: Final = 30.0
-DEMO_REFERENCE_EPOCH: Final = "reference"      # the twin's lighting epochs (drivers/sim/scene.py EPOCHS)
+DEMO_REFERENCE_EPOCH: Final = "reference"      # the twin's lighting epochs (twin/scene.py EPOCHS)
 DEMO_INSPECTION_EPOCH: Final = "inspection"
 DEMO_DISTURB_SEED: Final = 1
 

@@ -79,7 +79,7 @@ def run_sim(scene: str | Path, method: str, seed: int | None, *, recording: str 
             progress: InspectionObserver | None = None,
             config: InspectionConfig = InspectionConfig()) -> tuple[InspectionResult, str]:
     """Reference capture + one inspection on a fresh TwinRig; returns (result, recording path)."""
-    from drivers.sim.twin_rig import TwinRig
+    from twin.twin_rig import TwinRig
 
     policy = make_policy(method)          # bad method: a typed error before any rendering
     rig = TwinRig(scene, seed=0 if seed is None else seed)
@@ -123,7 +123,7 @@ def register(subparsers) -> None:
     sim = subparsers.add_parser("sim", help="run the ACR loop on the digital twin")
     sim_sub = sim.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
     run = sim_sub.add_parser("run", help="capture a reference and run one inspection on a twin scene")
-    run.add_argument("--scene", required=True, help="scene TOML file (drivers/sim/SCENES.md)")
+    run.add_argument("--scene", required=True, help="scene TOML file (twin/SCENES.md)")
     run.add_argument("--method", choices=("i2acr", "5pt-acr"), default="i2acr")
     run.add_argument("--seed", type=int, default=None,
                      help="seed of the twin's noise and of a random start disturbance (default: the scene's start)")

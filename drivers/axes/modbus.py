@@ -28,7 +28,7 @@ from pymodbus.pdu import ExceptionResponse
 from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
                             FirmwareVersionError, MotionTimeout)
-from drivers.sim.plant import trapezoid_duration
+from firmware_protocols.motion_profile import trapezoid_duration
 from firmware_protocols.modbus_stage import registers as R
 
 from .config import UNIT_SCALE, SectionReader

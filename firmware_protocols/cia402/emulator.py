@@ -1,4 +1,4 @@
-"""A CiA 402 stage drive emulated as a canopen LocalNode, moving an AxisPlant over real time.
+"""A CiA 402 stage drive emulated as a canopen LocalNode, moving a Mechanism over real time.
 
 Usage (the rig composition and the tests)::
 
@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from drivers.sim.plant import AxisPlant
+from ..mechanism import Mechanism
+from ..motion_profile import ProfileGenerator
 from . import objects as cia
 
 logger = logging.getLogger(__name__)
@@ -109,7 +110,7 @@ class _EmulatorNetwork(canopen.Network):
 class CiA402Emulator:
     """The stage drive of PROTOCOL.md on a python-can bus, driving ``plant``."""
 
-    def __init__(self, channel: str, node_id: int, plant: AxisPlant, config: CiA402EmulatorConfig) -> None:
+    def __init__(self, channel: str, node_id: int, plant: Mechanism, config: CiA402EmulatorConfig) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"CANopen node id {node_id} outside 1..127")
         self.channel = channel
@@ -120,7 +121,7 @@ class CiA402Emulator:
         self._k = config.increments_per_unit
         # The demand generator: where the profile says the axis should be. Equal to the plant
         # unless the mechanism stalls; the difference is the following error.
-        self._demand = AxisPlant(f"{plant.name} demand", plant.limits, plant.position())
+        self._demand = ProfileGenerator(f"{plant.name} demand", plant.limits, plant.position())
         self._cond = threading.Condition()
         self._state = cia.DriveState.SWITCH_ON_DISABLED
         self._mode = 0

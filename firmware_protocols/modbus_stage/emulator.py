@@ -39,7 +39,8 @@ from pymodbus.framer import FramerType
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from drivers.sim.plant import AxisPlant
+from ..mechanism import Mechanism
+from ..motion_profile import ProfileGenerator
 from . import registers as R
 
 logger = logging.getLogger(__name__)
@@ -64,14 +65,14 @@ class ModbusStageConfig:
 
 
 class StageLogic:
-    """The controller: register reads and writes against an AxisPlant. Thread-safe."""
+    """The controller: register reads and writes against a Mechanism. Thread-safe."""
 
-    def __init__(self, plant: AxisPlant, config: ModbusStageConfig) -> None:
+    def __init__(self, plant: Mechanism, config: ModbusStageConfig) -> None:
         self.plant = plant
         self.config = config
         self.injection = Injection.NONE
         self._lock = threading.Lock()
-        self._demand = AxisPlant(f"{plant.name} demand", plant.limits, plant.position())
+        self._demand = ProfileGenerator(f"{plant.name} demand", plant.limits, plant.position())
         self._zero = 0.0
         self._enabled = False
         self._homed = False
@@ -311,7 +312,7 @@ class _ServerThread:
 class ModbusStageEmulator:
     """The stage controller on Modbus TCP. ``port=0`` binds an ephemeral port (see ``.port``)."""
 
-    def __init__(self, plant: AxisPlant, host: str = "127.0.0.1", port: int = 0, device_id: int = 1,
+    def __init__(self, plant: Mechanism, host: str = "127.0.0.1", port: int = 0, device_id: int = 1,
                  config: ModbusStageConfig | None = None) -> None:
         if not 1 <= device_id <= 247:
             raise ValueError(f"Modbus device id {device_id} outside 1..247")
@@ -430,7 +431,7 @@ class _PtyLink:
 class ModbusStageRtuEmulator(ModbusStageEmulator):
     """The same controller on Modbus RTU over a pty pair; the driver opens ``client_port``."""
 
-    def __init__(self, plant: AxisPlant, device_id: int = 1, config: ModbusStageConfig | None = None,
+    def __init__(self, plant: Mechanism, device_id: int = 1, config: ModbusStageConfig | None = None,
                  baudrate: int = 115200) -> None:
         super().__init__(plant, device_id=device_id, config=config)
         self.baudrate = baudrate

@@ -12,8 +12,8 @@ import numpy as np
 
 from estimation.geometry import Pose, rotvec_to_R
 
-from ..errors import LimitError
-from ..kinematics import KinematicChain
+from drivers.errors import LimitError
+from drivers.kinematics import KinematicChain
 from .scene import EPOCHS, Scene, SceneError
 
 

@@ -33,18 +33,19 @@ from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorCon
 from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
 from firmware_protocols.trigger.emulator import TriggerBoardEmulator
 
-from .axes.can_network import CanNetworkPool
-from .axes.cia402 import CiA402Axis
-from .axes.modbus import ModbusAxis
-from .axes_rig import AxesRig
-from .axis import Axis, AxisKind
-from .camera import TriggeredCamera, TwinFrameSource
+from drivers.axes.can_network import CanNetworkPool
+from drivers.axes.cia402 import CiA402Axis
+from drivers.axes.modbus import ModbusAxis
+from drivers.axes_rig import AxesRig
+from drivers.axis import Axis, AxisKind
+from drivers.camera import TriggeredCamera
+from .camera import TwinFrameSource
 
-from .sim.render import Renderer
-from .sim.scene import Scene, load_scene, shipped_scene
-from .sim.stage import StagePlant, VirtualStage
-from .sim.truth import camera_error, check_epoch, disturbed_positions, random_disturbance
-from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
+from .render import Renderer
+from .scene import Scene, load_scene, shipped_scene
+from .stage import StagePlant, VirtualStage
+from .truth import camera_error, check_epoch, disturbed_positions, random_disturbance
+from drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
 

@@ -1,8 +1,9 @@
-"""One simulated axis mechanism (the 'plant'): trapezoidal point-to-point motion in SI units.
+"""The stage controllers' point-to-point motion profile: rest-to-rest trapezoid in SI units.
 
-Shared by the pure twin (driven by a simulated clock) and by the device emulators (driven by
-``time.monotonic``): the emulators speak the wire protocol, the plant decides where the axis
-physically is. Thread-safe: emulator threads command it while renderer threads read it.
+Both device contracts (PROTOCOL.md's profile position mode, REGISTERS.md's move command) move an
+axis along this profile. The Modbus driver uses ``trapezoid_duration`` to predict when a move
+ends; the device emulators use ``ProfileGenerator`` as their demand generator; the twin's
+mechanism (``twin/plant.py``) is a ``ProfileGenerator`` too. Pure arithmetic plus a lock: no I/O.
 """
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ from typing import Callable
 
 
 @dataclass(frozen=True)
-class PlantLimits:
-    """Physical limits of the mechanism (SI: m, m/s, m/s^2 or rad, rad/s, rad/s^2)."""
+class MotionLimits:
+    """Physical limits of one axis (SI: m, m/s, m/s^2 or rad, rad/s, rad/s^2)."""
 
     max_speed: float
     max_accel: float
@@ -23,7 +24,9 @@ class PlantLimits:
 
 
 @dataclass(frozen=True)
-class _Segment:
+class ProfileSegment:
+    """One rest-to-rest move: from ``start`` at time ``t0`` to ``target``."""
+
     start: float
     target: float
     t0: float
@@ -44,7 +47,8 @@ def trapezoid_duration(distance: float, speed: float, accel: float) -> float:
     return 2.0 * t_acc + (d - 2.0 * d_acc) / speed
 
 
-def _profile_position(seg: _Segment, t: float) -> float:
+def profile_position(seg: ProfileSegment, t: float) -> float:
+    """Position on ``seg`` at time ``t`` (clamped to the segment's start and end)."""
     tau = min(max(t - seg.t0, 0.0), seg.duration)
     d = seg.target - seg.start
     sign = 1.0 if d >= 0 else -1.0
@@ -70,24 +74,20 @@ def _profile_position(seg: _Segment, t: float) -> float:
     return seg.start + sign * min(s, dist)
 
 
-class AxisPlant:
-    """Where one axis physically is, as a function of its clock.
+class ProfileGenerator:
+    """Where a profile says an axis is, as a function of its clock. Thread-safe.
 
-    ``command_move`` starts a profile from the current position; ``stop`` freezes the axis at
-    its current position (an idealised quick stop). ``error`` is added to every target: the
-    twin uses it for repeatability and backlash (set by the stage model).
+    ``command_move`` starts a profile from the current position; ``stop`` freezes it at the
+    current position (an idealised quick stop); ``set_position`` teleports (homing, disturbance).
     """
 
-    def __init__(self, name: str, limits: PlantLimits, position: float = 0.0,
+    def __init__(self, name: str, limits: MotionLimits, position: float = 0.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.name = name
         self.limits = limits
         self._clock = clock
         self._lock = threading.Lock()
-        self._seg = _Segment(position, position, clock(), limits.max_speed, limits.max_accel, 0.0)
-
-    def _now_position(self, t: float) -> float:
-        return _profile_position(self._seg, t)
+        self._seg = ProfileSegment(position, position, clock(), limits.max_speed, limits.max_accel, 0.0)
 
     def command_move(self, target: float, speed: float | None = None, accel: float | None = None) -> float:
         """Start moving to ``target``; returns the profile duration in seconds (plus settle)."""
@@ -97,25 +97,25 @@ class AxisPlant:
             raise ValueError(f"{self.name}: speed and acceleration must be positive")
         with self._lock:
             t = self._clock()
-            start = self._now_position(t)
+            start = profile_position(self._seg, t)
             dur = trapezoid_duration(target - start, v, a)
-            self._seg = _Segment(start, float(target), t, v, a, dur)
+            self._seg = ProfileSegment(start, float(target), t, v, a, dur)
             return dur + self.limits.settle_s
 
     def stop(self) -> None:
         with self._lock:
             t = self._clock()
-            p = self._now_position(t)
-            self._seg = _Segment(p, p, t, self.limits.max_speed, self.limits.max_accel, 0.0)
+            p = profile_position(self._seg, t)
+            self._seg = ProfileSegment(p, p, t, self.limits.max_speed, self.limits.max_accel, 0.0)
 
     def set_position(self, position: float) -> None:
-        """Teleport (homing reference set, or a disturbance injected by the twin)."""
         with self._lock:
-            self._seg = _Segment(position, position, self._clock(), self.limits.max_speed, self.limits.max_accel, 0.0)
+            self._seg = ProfileSegment(position, position, self._clock(), self.limits.max_speed,
+                                       self.limits.max_accel, 0.0)
 
     def position(self) -> float:
         with self._lock:
-            return self._now_position(self._clock())
+            return profile_position(self._seg, self._clock())
 
     def target(self) -> float:
         with self._lock:
@@ -133,21 +133,3 @@ class AxisPlant:
         """Time until in position (0 when there)."""
         with self._lock:
             return max(0.0, self._seg.t0 + self._seg.duration + self.limits.settle_s - self._clock())
-
-
-class SimClock:
-    """A simulated clock for the pure twin: time advances only when told to."""
-
-    def __init__(self, start: float = 0.0) -> None:
-        self._t = start
-        self._lock = threading.Lock()
-
-    def __call__(self) -> float:
-        with self._lock:
-            return self._t
-
-    def advance(self, seconds: float) -> None:
-        if seconds < 0:
-            raise ValueError("simulated time cannot go backwards")
-        with self._lock:
-            self._t += seconds

@@ -19,8 +19,10 @@ from typing import Callable, Mapping
 import numpy as np
 
 from estimation.geometry import Pose
-from ..kinematics import KinematicChain, KinematicsError
-from .plant import AxisPlant, PlantLimits
+from drivers.kinematics import KinematicChain, KinematicsError
+from firmware_protocols.motion_profile import MotionLimits
+
+from .plant import AxisPlant
 from .scene import AxisMotion, Scene
 
 # Commands closer than this to the previous target keep the previous approach direction
@@ -33,7 +35,7 @@ class StagePlant(AxisPlant):
 
     def __init__(self, name: str, motion: AxisMotion, rng: np.random.Generator, position: float,
                  clock: Callable[[], float]) -> None:
-        super().__init__(name, PlantLimits(motion.speed, motion.accel, motion.settle_s), position, clock)
+        super().__init__(name, MotionLimits(motion.speed, motion.accel, motion.settle_s), position, clock)
         self.motion = motion
         self._rng = rng
         self._err_lock = threading.Lock()

@@ -17,8 +17,8 @@ import numpy as np
 
 from estimation.camera_model import Intrinsics
 from estimation.geometry import Pose
-from ..errors import MotionTimeout
-from ..rig import Frame, MoveReport, Rig
+from drivers.errors import MotionTimeout
+from drivers.rig import Frame, MoveReport, Rig
 from .plant import SimClock
 from .render import Renderer
 from .scene import Scene, load_scene

@@ -10,10 +10,12 @@ import threading
 import time
 from typing import Any
 
-from .axes.config import UNIT_NAME, UNIT_SCALE, SectionReader
-from .axis import Axis, AxisKind, AxisStatus, TravelLimits
-from .errors import DeviceFault, DriverConfigError, MotionTimeout
-from .sim.plant import AxisPlant, PlantLimits
+from drivers.axes.config import UNIT_NAME, UNIT_SCALE, SectionReader
+from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
+from drivers.errors import DeviceFault, DriverConfigError, MotionTimeout
+from firmware_protocols.motion_profile import MotionLimits
+
+from .plant import AxisPlant
 
 
 class VirtualAxis(Axis):
@@ -33,9 +35,9 @@ class VirtualAxis(Axis):
             raise DriverConfigError(f"[{name}] option 'travel_min_{u}' must be below 'travel_max_{u}'")
         if not lo <= start <= hi:
             raise DriverConfigError(f"[{name}] option 'position_{u}' outside the travel limits")
-        return cls(name, kind, TravelLimits(lo, hi), PlantLimits(speed, accel, settle), start)
+        return cls(name, kind, TravelLimits(lo, hi), MotionLimits(speed, accel, settle), start)
 
-    def __init__(self, name: str, kind: AxisKind, limits: TravelLimits, plant_limits: PlantLimits,
+    def __init__(self, name: str, kind: AxisKind, limits: TravelLimits, plant_limits: MotionLimits,
                  position: float = 0.0) -> None:
         super().__init__(name, kind, limits)
         self.device = f"virtual axis {name}"

@@ -1,4 +1,4 @@
-"""The twin's scene file (TOML, documented in drivers/sim/SCENES.md) loaded into frozen dataclasses.
+"""The twin's scene file (TOML, documented in twin/SCENES.md) loaded into frozen dataclasses.
 
 Frames: ``world`` is the scene frame (metres; by convention x right, y down, z into the scene, like
 a camera at home); ``base`` the rig base (T_world_base from [rig]); ``ee`` the end effector;
@@ -19,9 +19,9 @@ import numpy as np
 from estimation.camera_model import Intrinsics
 from estimation.errors import InputError
 from estimation.geometry import Pose, rotvec_to_R
-from ..axis import AxisKind
-from ..errors import DriverConfigError, LimitError
-from ..kinematics import KinematicChain
+from drivers.axis import AxisKind
+from drivers.errors import DriverConfigError, LimitError
+from drivers.kinematics import KinematicChain
 
 EPOCHS = ("reference", "inspection")
 PROCEDURAL_TEXTURES = ("mural", "stone", "brick", "plaster", "wood", "checker")
@@ -631,7 +631,7 @@ SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 
 
 def shipped_scene(name: str) -> Path:
-    """Path of a scene shipped in drivers/sim/scenes (``name`` without .toml)."""
+    """Path of a scene shipped in twin/scenes (``name`` without .toml)."""
     p = SCENES_DIR / f"{name}.toml"
     if not p.is_file():
         have = ", ".join(sorted(q.stem for q in SCENES_DIR.glob("*.toml")))
