@@ -55,7 +55,16 @@ REQUESTS: Final[dict[str, dict[str, FieldSpec]]] = {
     "job": {"job_id": FieldSpec(int)},
     "sim_lighting": {"epoch": FieldSpec(str)},
     "sim_disturb": {"seed": FieldSpec(int)},
+    # commissioning (daemon/rig_control.py): values keyed <axis>_<unit>, e.g. {"x_mm": 5.0}
+    "rig_status": {},
+    "rig_positions": {},
+    "rig_home": {"timeout_s": FieldSpec(float, False)},
+    "rig_move": {"targets": FieldSpec(dict), "timeout_s": FieldSpec(float, False)},
+    "rig_jog": {"steps": FieldSpec(dict), "timeout_s": FieldSpec(float, False)},
+    "rig_capture": {"timeout_s": FieldSpec(float, False)},
+    "trigger_ping": {},
 }
+TIMEOUT_S_MAX: Final = 3600.0               # longest manual motion or capture a request may ask for
 
 
 @dataclass(frozen=True)
@@ -105,8 +114,12 @@ def parse_request(line: bytes) -> Request:
                 raise RequestError(f"{cmd}: missing field '{name}'")
             continue
         value = data[name]
+        if fs.type is float and isinstance(value, int) and not isinstance(value, bool):
+            data[name] = value = float(value)        # JSON writes 60.0 as 60 in some clients
         if isinstance(value, bool) or not isinstance(value, fs.type):
             raise RequestError(f"{cmd}: field '{name}' must be {fs.type.__name__}, got {type(value).__name__}")
+    if "timeout_s" in data and not 0.0 < data["timeout_s"] <= TIMEOUT_S_MAX:
+        raise RequestError(f"{cmd}: field 'timeout_s' must be in (0, {TIMEOUT_S_MAX:g}] seconds")
     if "site" in data and not 0 < len(data["site"]) <= SITE_MAX_CHARS:
         raise RequestError(f"{cmd}: field 'site' must be 1-{SITE_MAX_CHARS} characters")
     if len(data.get("note", "")) > NOTE_MAX_CHARS:

@@ -61,6 +61,15 @@ class BusyError(DaemonError):
     default_hint = "wait for it (`acr status`) or stop it with `acr abort`"
 
 
+class RigCommandError(DaemonError):
+    """A commissioning request (daemon/rig_control.py) failed in the rig's drivers; ``kind`` is
+    the driver error's class as daemon/faults.py names it ("limit", "device_fault", ...)."""
+
+    def __init__(self, message: str, *, kind: str, hint: str | None = None) -> None:
+        self.kind = kind
+        super().__init__(message, hint=hint)
+
+
 class NotifyError(DaemonError):
     """A notification could not be delivered to $NOTIFY_SOCKET (daemon/sdnotify.py)."""
 

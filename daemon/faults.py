@@ -12,7 +12,7 @@ from typing import Final
 
 from drivers.errors import (
     CaptureError, CommunicationError, DeviceFault, DriverConfigError, DriverError, FirmwareVersionError,
-    LimitError, MotionTimeout,
+    LimitError, MotionTimeout, NotSupportedError,
 )
 from estimation.errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
 
@@ -34,6 +34,7 @@ FAULT_TABLE: Final[tuple[tuple[type[BaseException], FaultDecision], ...]] = (
     # refused before anything moved: the rig is where it was
     (LimitError, FaultDecision(IDLE, "limit", "a target lies outside the travel limits; nothing moved. "
                                               "Check the stage position and the reference of this site")),
+    (NotSupportedError, FaultDecision(IDLE, "unsupported", "this rig has no such function; nothing moved")),
     (MotionTimeout, FaultDecision(FAULT, "motion_timeout", "an axis did not reach its target; check for an "
                                   "obstruction or a stalled drive, then `acr clear-fault`")),
     (DeviceFault, FaultDecision(FAULT, "device_fault", "a drive reports a fault (code above); fix it at the "

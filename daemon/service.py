@@ -39,6 +39,7 @@ from .observer import InspectionObserver, IterationContext, ObserverGroup
 from .persist import Activity, PersistedState
 from .procedures import Procedures, default_procedures
 from .records import InspectionResult, Outcome
+from .rig_control import RIG_COMMANDS, RIG_READ, RigCommands, refusal, reply_budget_s
 from .sdnotify import Notifier
 from .states import OBSERVER_PHASES, DaemonState, StateMachine, Transition
 
@@ -137,6 +138,15 @@ class WatchedRig(Rig):
     def axis_positions(self):
         return self._watch(self.inner.axis_positions)
 
+    def axes_report(self):
+        return self._watch(self.inner.axes_report)
+
+    def home(self, timeout: float = 120.0):
+        return self._watch(self.inner.home, timeout)
+
+    def ping_trigger(self):
+        return self._watch(self.inner.ping_trigger)
+
     def stop(self) -> None:
         self.inner.stop()
 
@@ -231,6 +241,7 @@ class Daemon:
         self.store = None
         self.recorder = None                        # the running job's recording (one per job)
         self.server: ControlServer | None = None
+        self.rig_commands: RigCommands | None = None
         self._watchdog_s = self.notifier.watchdog_interval()
         self._last_watchdog = 0.0
         self._shut_down = False
@@ -260,9 +271,12 @@ class Daemon:
         if req.cmd in JOB_COMMANDS | {"sim_lighting", "sim_disturb"} and state in (S.INSPECTING, S.CAPTURING_REFERENCE):
             if not (req.cmd == "inspect" and self.config.daemon.queue_inspections):
                 raise BusyError(f"busy: {state.value} (job {self._current_job_id()}); '{req.cmd}' refused")
+        refused = refusal(req.cmd, state, self._current_job_id()) if req.cmd in RIG_COMMANDS else None
+        if refused is not None:
+            raise refused
         pending = _Pending(req)
         self._requests.put(pending)
-        if not pending.done.wait(REPLY_TIMEOUT_S):
+        if not pending.done.wait(REPLY_TIMEOUT_S + reply_budget_s(req)):
             pending.cancelled = True
             raise DaemonError(f"the daemon did not answer '{req.cmd}' within {REPLY_TIMEOUT_S:g} s",
                               hint="it may be in a long motion; retry, see `acr status`")
@@ -354,7 +368,8 @@ class Daemon:
         self._check_safe_pose()
         self._is_twin = self._twin() is not None       # read by status() on I/O threads
         self._recover(previous, removed, finished)
-        self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: classify(e).kind,
+        self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault)
+        self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: getattr(e, "kind", "") or classify(e).kind,
                                     max_clients=d.max_clients, timeout=d.client_timeout_s)
         self.server.start()
         self.machine.transition(S.IDLE, "started")
@@ -463,6 +478,14 @@ class Daemon:
                     self._run_job(job)     # the reply is sent first: clients poll status meanwhile
             elif req.cmd == "clear_fault":
                 pending.answer(self._clear_fault())
+            elif req.cmd in RIG_COMMANDS:
+                # the state may have changed since handle() checked it (a job started meanwhile)
+                refused = refusal(req.cmd, self.machine.state, self._current_job_id())
+                if refused is not None:
+                    raise refused
+                if busy and req.cmd not in RIG_READ:
+                    raise BusyError(f"'{req.cmd}' refused while a job runs")
+                pending.answer(self.rig_commands.serve(req))
             elif req.cmd in ("sim_lighting", "sim_disturb"):
                 if busy:
                     raise BusyError(f"'{req.cmd}' refused while a job runs")

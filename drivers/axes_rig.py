@@ -22,7 +22,7 @@ from .axis import Axis, AxisKind
 from .camera import Camera
 from .errors import DeviceFault, DriverConfigError, DriverError, LimitError, MotionTimeout
 from .kinematics import LIMIT_TOL_M, LIMIT_TOL_RAD, KinematicChain
-from .rig import Frame, MoveReport, Rig
+from .rig import AxisReport, Frame, MoveReport, Rig, TriggerPing
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,25 @@ class AxesRig(Rig):
         """Home every axis (concurrently), one deadline; any failure stops all and raises."""
         self._run_all({n: (lambda ax=ax, t=timeout: ax.home(t)) for n, ax in self.axes.items()}, timeout,
                       what="homing")
+
+    def home(self, timeout: float = 120.0) -> None:
+        self.home_all(timeout)
+
+    def axes_report(self) -> list[AxisReport]:
+        out = []
+        for n, ax in self.axes.items():
+            try:
+                st = ax.status()
+            except DriverError as exc:
+                raise _with_axis(exc, n) from None
+            j = self.chain.joint(n).limits
+            out.append(AxisReport(n, ax.kind is AxisKind.LINEAR, st.position,
+                                  (max(j.low, ax.limits.low), min(j.high, ax.limits.high)), st.homed, st.enabled,
+                                  st.fault_text or ("fault" if st.fault else ""), getattr(ax, "device", "")))
+        return out
+
+    def ping_trigger(self) -> TriggerPing:
+        return self.camera.ping_trigger()
 
     # -- Rig ------------------------------------------------------------------------------
     def capture(self, timeout: float = 10.0) -> Frame:

@@ -26,8 +26,8 @@ import numpy as np
 
 from estimation.camera_model import Intrinsics
 
-from .errors import CaptureError, DriverConfigError
-from .rig import Frame
+from .errors import CaptureError, DriverConfigError, NotSupportedError
+from .rig import Frame, TriggerPing
 from .trigger import DEFAULT_PULSE_US, TriggerBoard, TriggerResult
 
 log = logging.getLogger(__name__)
@@ -70,6 +70,10 @@ class Camera(abc.ABC):
     @property
     @abc.abstractmethod
     def intrinsics(self) -> Intrinsics: ...
+
+    def ping_trigger(self) -> TriggerPing:
+        """Ping the trigger board that fires this camera; NotSupportedError without one."""
+        raise NotSupportedError(f"{type(self).__name__} has no trigger board")
 
     @abc.abstractmethod
     def _shutdown(self) -> None: ...
@@ -117,6 +121,15 @@ class TriggeredCamera(Camera):
                                f"{self._intrinsics.width}x{self._intrinsics.height}", device=self.device)
         return Frame(image=image, timestamp=trig.board_time_s, sequence=trig.count, exposure_s=self.exposure_s,
                      meta={"source": self.source.name, "host_time_s": trig.host_time_s})
+
+    def ping_trigger(self) -> TriggerPing:
+        board = self.trigger_board
+        t0 = time.monotonic()
+        version = board.ping()
+        round_trip = time.monotonic() - t0
+        st = board.status()
+        return TriggerPing(board.device, f"{version.protocol_major}.{version.protocol_minor}", version.firmware_build,
+                           round_trip, st.trigger_count, st.uptime_s, st.output_fault)
 
     def _shutdown(self) -> None:
         try:

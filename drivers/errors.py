@@ -47,5 +47,9 @@ class CaptureError(DriverError):
     """A frame did not arrive in time, or arrived unusable (never a stale image)."""
 
 
+class NotSupportedError(DriverError):
+    """The rig (or its camera) has no such function, e.g. no trigger board or no homing."""
+
+
 class FirmwareVersionError(DriverError):
     """The device speaks a protocol version this driver does not support."""

@@ -16,6 +16,8 @@ import numpy as np
 
 from estimation.geometry import Pose
 
+from .errors import NotSupportedError
+
 
 @dataclass(frozen=True)
 class Frame:
@@ -26,6 +28,34 @@ class Frame:
     sequence: int                     # trigger sequence number
     exposure_s: float = 0.0
     meta: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class AxisReport:
+    """One axis as the commissioning commands show it. SI units (m or rad); ``limits`` are the
+    travel limits a target must respect (the chain's and the drive's, whichever is tighter)."""
+
+    name: str
+    linear: bool                           # False: rotary
+    position: float                        # measured, m or rad
+    limits: tuple[float, float]            # m or rad
+    homed: bool | None = None              # None: the device does not say
+    enabled: bool | None = None
+    fault: str = ""                        # the device's fault text ("" = no fault)
+    device: str = ""
+
+
+@dataclass(frozen=True)
+class TriggerPing:
+    """The trigger board's answer to a ping, and its status."""
+
+    device: str
+    protocol: str                          # "major.minor"
+    firmware_build: int
+    round_trip_s: float                    # ping request to reply, host clock
+    trigger_count: int
+    uptime_s: float
+    output_fault: bool
 
 
 @dataclass(frozen=True)
@@ -73,6 +103,19 @@ class Rig(abc.ABC):
     def elapsed_seconds(self) -> float:
         """Rig time consumed so far (simulated on the twin: motion + capture). Wall rigs: 0."""
         return 0.0
+
+    # -- commissioning (acr rig ..., acr trigger ping); optional per rig ---------------------
+    def axes_report(self) -> list[AxisReport]:
+        """Every axis: position, travel limits and what its device says (SI units)."""
+        raise NotSupportedError(f"{type(self).__name__} cannot report its axes")
+
+    def home(self, timeout: float = 120.0) -> None:
+        """Run every axis' homing (the drive's configured method); MotionTimeout after ``timeout``."""
+        raise NotSupportedError(f"{type(self).__name__} cannot home")
+
+    def ping_trigger(self) -> TriggerPing:
+        """Ping the trigger board (version, round trip); NotSupportedError without one."""
+        raise NotSupportedError(f"{type(self).__name__} has no trigger board")
 
     @abc.abstractmethod
     def _shutdown(self) -> None: ...

@@ -18,7 +18,8 @@ import numpy as np
 from estimation.camera_model import Intrinsics
 from estimation.geometry import Pose
 from drivers.errors import MotionTimeout
-from drivers.rig import Frame, MoveReport, Rig
+from drivers.axis import AxisKind
+from drivers.rig import AxisReport, Frame, MoveReport, Rig
 from .plant import SimClock
 from .render import Renderer
 from .scene import Scene, load_scene
@@ -80,6 +81,15 @@ class TwinRig(Rig):
 
     def elapsed_seconds(self) -> float:
         return self.clock()
+
+    def axes_report(self) -> list[AxisReport]:
+        q = self.stage.encoder_positions()
+        return [AxisReport(j.name, j.kind is AxisKind.LINEAR, q[j.name], (j.limits.low, j.limits.high), True, True,
+                           "", "twin") for j in self.stage.chain.joints]
+
+    def home(self, timeout: float = 120.0) -> None:
+        """The twin has no reference switches: homing drives every axis to the chain's home."""
+        self._execute({j.name: j.home for j in self.stage.chain.joints}, timeout, None)
 
     def _shutdown(self) -> None:
         pass        # nothing to release: no threads or devices outside a render call
