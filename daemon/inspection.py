@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 DEFAULT_AUX_TRANSLATION_M = (0.04, 0.0, 0.0)
 # Same light, small known translation: a strict ratio keeps the depth pair clean.
 AUX_MATCH = MatchConfig(ratio=0.7, mutual=True)
-POSE_METHOD_OF_POLICY = {"i2acr": "i2pe", "5pt-acr": "5pt"}
+POSE_METHOD_OF_POLICY = {"i2acr": "i2pe", "i2acr-he": "i2pe", "5pt-acr": "5pt"}
 DEPTH_ROUTES = ("ref-aux", "init")
 # Policies stop themselves (iteration caps); this only guards against one that never does.
 LOOP_GUARD_ITERATIONS = 1000
@@ -193,7 +193,8 @@ def _init_depth(rig: Rig, reference: ReferenceData, ref_view: View, policy: I2AC
     feat0 = extract_features(f0.image, intr, config.features)
     feat_init = extract_features(f_init.image, intr, config.features)
     S_init = float(np.linalg.norm(policy.initialization_motion().t))
-    depth0, _ = _pair_depth(feat0, feat_init, intr, S_init, "init")
+    depth0, t_dir0 = _pair_depth(feat0, feat_init, intr, S_init, "init")
+    policy.add_translation_pair(policy.initialization_motion().t, -t_dir0)   # X_init = X_0 + t_dir S
     est = estimate_pose(ref_view, View(f0.image, feat0), intr, method, config.pose)
     if est.pure_rotation:
         raise TooFewFeaturesError("init: the reference and I0 differ by a pure rotation; no parallax for Eq. 14")
@@ -235,6 +236,9 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                 depth, first_frame, _, c = _init_depth(rig, reference, ref_view, policy, method, config, observer)
                 compute_s += c
                 policy.set_depth(depth)
+            aux_dir = reference.meta.get("aux_t_dir_cam")
+            if aux_dir is not None:        # X_aux = X_ref + t_dir S: the camera moved by -t_dir S
+                policy.add_translation_pair(reference.aux_translation_ee, -np.asarray(aux_dir, dtype=np.float64))
         observer.on_phase("iterating", policy.name)
         reason = f"the loop guard of {LOOP_GUARD_ITERATIONS} iterations ended it"
         outcome = Outcome.NOT_CONVERGED
@@ -263,6 +267,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                 n_matches=est.n_matches, planes=est.planes, commanded=None if aborting else decision.T_ee_new,
                 axis_positions=positions, afd_px=afd_px, compute_seconds=step_compute,
                 motion_seconds=motion_s, true_error_mm=err_mm, true_error_deg=err_deg,
+                hand_eye=policy.hand_eye_state(),
                 note=("aborted before the motion; " if aborting else "") + decision.reason)
             records.append(record)
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
@@ -300,6 +305,6 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         final_axis_positions=final_positions, final_image=last_image,
         sim_seconds=rig.elapsed_seconds() - sim0, compute_seconds=compute_s,
         wall_seconds=time.perf_counter() - wall0, started=started,
-        final_error_mm=final_mm, final_error_deg=final_deg)
+        final_error_mm=final_mm, final_error_deg=final_deg, hand_eye=policy.hand_eye_report())
     observer.on_result(result)
     return result

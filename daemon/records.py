@@ -72,6 +72,7 @@ class IterationRecord:
     true_error_mm: float | None = None     # twin only: remaining camera position error
     true_error_deg: float | None = None    # twin only: remaining camera rotation error
     note: str = ""
+    hand_eye: dict | None = None           # i2acr-he: the X this motion used, its sigma, the estimate
 
     def to_json(self) -> dict:
         d = {
@@ -91,6 +92,8 @@ class IterationRecord:
         if self.true_error_mm is not None:
             d["true_error_mm"] = float(self.true_error_mm)
             d["true_error_deg"] = float(self.true_error_deg)
+        if self.hand_eye is not None:
+            d["hand_eye"] = self.hand_eye
         return d
 
 
@@ -112,6 +115,7 @@ class InspectionResult:
     final_error_mm: float | None = None    # twin only
     final_error_deg: float | None = None   # twin only
     recording: str = ""
+    hand_eye: dict | None = None           # i2acr-he: which X each motion used, what was learned
 
     @property
     def converged(self) -> bool:
@@ -135,4 +139,5 @@ class InspectionResult:
             "final_axis_positions": {k: float(v) for k, v in self.final_axis_positions.items()},
             "recording": self.recording,
             "per_iteration": [r.to_json() for r in self.per_iteration],
+            **({} if self.hand_eye is None else {"hand_eye": self.hand_eye}),
         }

@@ -160,6 +160,22 @@ class ACRPolicy(abc.ABC):
     def learn_hand_eye(self) -> None:
         """Hook for online hand-eye learning from ``self.history`` (not implemented: X = I)."""
 
+    def add_translation_pair(self, t_ee_m: np.ndarray, t_cam_dir: np.ndarray) -> None:
+        """Hook: a pure stage translation t_ee_m (ee frame, metres) and the direction of the
+        camera translation it caused (old camera frame), for hand-eye learners; ignored here."""
+
+    def hand_eye_state(self) -> dict | None:
+        """The hand-eye behind the latest motion (JSON-ready), None for policies with X = I."""
+        return None
+
+    def hand_eye_report(self) -> dict | None:
+        """For the result: which X the run used and what it learned; None when X = I throughout."""
+        return None
+
+    def observe_metric_pose(self, obs: Observation, T_cur_ref: Pose) -> None:
+        """Hook: the metric T_cur_ref of ``obs`` before the stop rule (hand-eye learners pair it
+        with the previous step, estimation/hand_eye_policy.py)."""
+
     def camera_to_hand(self, T_cur_new: Pose) -> Pose:
         """B = X A X^-1: camera motion T_cur_new to end-effector motion T_ee_new."""
         X = self.hand_eye()
@@ -303,6 +319,7 @@ class I2ACRPolicy(ACRPolicy):
             route += f" + metric refine ({n} pts)"
         elif self.config.pnp_large_steps:
             R, t_m, S, route = self._pnp_cross_check(obs, R, t_m, S, route)
+        self.observe_metric_pose(obs, Pose(R, t_m))
         theta = float(np.linalg.norm(R_to_rotvec(R)))
         note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
         done, why = self.converged(obs, R, t_m)

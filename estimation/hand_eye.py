@@ -1,0 +1,264 @@
+"""Hand-eye X = T_ee_cam from the motion pairs of an inspection (pure computation).
+
+Frames: X = T_ee_cam maps camera points to end-effector points. A hand motion B = T_ee_old_ee_new
+(the new ee pose in the old ee frame, as commanded) and the camera motion it causes
+A = T_cam_old_cam_new satisfy B = X A X^-1 (NOTES.md "Frames and the hand motion"), i.e.
+
+    R_B = R_X R_A R_X^T          (so rotvec(R_B) = R_X rotvec(R_A))
+    t_B = R_X t_A + (I - R_B) t_X
+
+A pure stage translation (the reference's aux pair, the paper's init step) is a pair with
+R_B = I: it fixes R_X on one direction (R_X t_A = t_B) whatever t_X, and its camera-side
+translation is known only as a direction. Rotation is thus observable from one translation pair
+and one rotating step; t_X only through (I - R_B), i.e. in proportion to the rotations made,
+which is also exactly how much a wrong t_X costs a hand motion (B = X A X^-1 has t_X only as
+(I - R_B) t_X).
+
+The estimator is a robust least squares on all pairs (scipy), with a weak prior on X (identity
+and 0.5 m unless a previous inspection's estimate is handed in), so an unobserved component of
+t_X stays at the prior instead of being invented. The covariance from the Jacobian gives the
+uncertainty; ``usable_hand_eye`` decides from it whether the estimate may drive the next motion
+and says why not. ``remount`` compares a stored estimate with the one learned from the current
+pairs alone. ``calibrate_opencv`` wraps cv2.calibrateHandEye on the same pairs, for the benchmark
+(benchmarks/hand_eye_bench.py measures both).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from .errors import DegenerateGeometryError, InputError
+from .geometry import Pose, R_to_rotvec, rotvec_to_R
+
+# Noise of one pair (1 sigma), our figures for the twin's pose estimates at 640-1920 px: the
+# translation direction of a 40 mm pure translation at ~3 m (~0.3 deg), the rotation of a metric
+# step estimate (~0.01 deg), and its metric translation (~0.3 mm plus 1 % of the step).
+TRANSLATION_DIR_SIGMA_RAD = math.radians(0.3)
+ROTATION_SIGMA_RAD = math.radians(0.01)
+TRANSLATION_SIGMA_M = 0.3e-3
+TRANSLATION_SIGMA_FRACTION = 0.01
+# The prior when nothing was learned before (our choice): a camera is mounted within ~30 deg
+# and ~0.5 m of the flange on any rig this controller drives.
+PRIOR_ROTATION_SIGMA_RAD = math.radians(30.0)
+PRIOR_TRANSLATION_SIGMA_M = 0.5
+# Robust loss (Cauchy) in units of the pairs' sigmas: a pair far beyond ~3 sigma stops pulling (with a
+# handful of pairs a soft-L1 loss still let one 2-deg-wrong step pull R_X by 0.5 deg, tests).
+ROBUST_SCALE = 3.0
+# An estimate drives a motion only if its rotation is known to this (1 sigma, largest direction):
+# a rotation error e makes a step of length L miss by ~e L, X = I misses by |R_X| L; 1 deg on a
+# 40 mm step is 0.7 mm, one more motion's worth of the stop rule at most (our choice).
+USE_MAX_ROTATION_SIGMA_RAD = math.radians(1.0)
+# Remount: the stored and the newly learned rotation (or translation) differ by more than this
+# many combined sigmas and by more than the floor (a remount moves a camera by more than that).
+REMOUNT_SIGMAS = 5.0
+REMOUNT_MIN_ROTATION_RAD = math.radians(0.5)
+REMOUNT_MIN_TRANSLATION_M = 10e-3
+# A remount on translation alone is judged only where t_X is known to this (1 sigma).
+REMOUNT_MAX_TRANSLATION_SIGMA_M = 5e-3
+
+
+@dataclass(frozen=True)
+class TranslationPair:
+    """A pure stage translation: ``t_ee_m`` the hand translation (ee frame, metres) and
+    ``t_cam_dir`` the direction of the camera's translation in the old camera frame (t of
+    A = T_cam_old_cam_new, any length). R_X t_cam_dir is parallel to t_ee_m."""
+
+    t_ee_m: np.ndarray
+    t_cam_dir: np.ndarray
+    sigma_rad: float = TRANSLATION_DIR_SIGMA_RAD
+
+
+@dataclass(frozen=True)
+class MotionPair:
+    """One executed step: ``B`` = T_ee_old_ee_new commanded, ``A`` = T_cam_old_cam_new observed
+    with metric translation. B = X A X^-1."""
+
+    B: Pose
+    A: Pose
+    sigma_rot_rad: float = ROTATION_SIGMA_RAD
+    sigma_t_m: float = TRANSLATION_SIGMA_M
+
+
+@dataclass(frozen=True)
+class HandEyeEstimate:
+    """X = T_ee_cam with its uncertainty. ``cov``: 6x6 on (rotation perturbation, t_X) with
+    R_X = exp(d) R_hat; ``sigma_rot_rad``/``sigma_t_m``: the largest 1-sigma of each block.
+    ``rms``: RMS of the data residuals in sigmas (1 = the pairs are as noisy as assumed)."""
+
+    X: Pose
+    cov: np.ndarray
+    n_translation_pairs: int
+    n_motion_pairs: int
+    rms: float
+    method: str = "lsq"
+    residuals: tuple[float, ...] = field(default=())     # per pair, in sigmas (RMS of its rows)
+
+    @property
+    def sigma_rot_rad(self) -> float:
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.cov[:3, :3]).max(), 0.0)))
+
+    @property
+    def sigma_t_m(self) -> float:
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.cov[3:, 3:]).max(), 0.0)))
+
+    def to_dict(self) -> dict:
+        return {"X": self.X.to_dict(), "cov": np.asarray(self.cov).tolist(),
+                "n_translation_pairs": self.n_translation_pairs, "n_motion_pairs": self.n_motion_pairs,
+                "rms": float(self.rms), "method": self.method,
+                "sigma_rot_deg": math.degrees(self.sigma_rot_rad), "sigma_t_mm": self.sigma_t_m * 1e3}
+
+    @staticmethod
+    def from_dict(d: dict) -> "HandEyeEstimate":
+        """Inverse of ``to_dict``; InputError naming the field when it is malformed."""
+        try:
+            cov = np.asarray(d["cov"], dtype=np.float64)
+            est = HandEyeEstimate(Pose.from_dict(d["X"]), cov, int(d["n_translation_pairs"]),
+                                  int(d["n_motion_pairs"]), float(d["rms"]), str(d.get("method", "lsq")))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"hand-eye estimate: malformed field ({exc})") from None
+        if cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or not np.all(np.isfinite(est.X.matrix())):
+            raise InputError("hand-eye estimate: X and a finite 6x6 cov required")
+        return est
+
+
+def prior_from(estimate: HandEyeEstimate | None) -> tuple[Pose, np.ndarray]:
+    """(X, 6x6 cov) of the prior: a stored estimate's, else identity with the wide default."""
+    if estimate is not None:
+        return estimate.X, np.asarray(estimate.cov, dtype=np.float64)
+    return Pose.identity(), np.diag([PRIOR_ROTATION_SIGMA_RAD ** 2] * 3 + [PRIOR_TRANSLATION_SIGMA_M ** 2] * 3)
+
+
+def _unit(v: np.ndarray, what: str) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64).reshape(3)
+    n = float(np.linalg.norm(v))
+    if not np.isfinite(n) or n < 1e-12:
+        raise InputError(f"hand-eye: {what} must be a finite non-zero 3-vector")
+    return v / n
+
+
+def _pair_sigma_t(p: MotionPair) -> float:
+    return p.sigma_t_m + TRANSLATION_SIGMA_FRACTION * float(np.linalg.norm(p.A.t))
+
+
+def _residual_blocks(R_X: np.ndarray, t_X: np.ndarray, translations: list[TranslationPair],
+                     motions: list[MotionPair]) -> list[np.ndarray]:
+    """Per pair, its residual rows in sigmas."""
+    out = []
+    for p in translations:
+        out.append((R_X @ _unit(p.t_cam_dir, "t_cam_dir") - _unit(p.t_ee_m, "t_ee_m")) / p.sigma_rad)
+    for p in motions:
+        r_rot = (R_X @ R_to_rotvec(p.A.R) - R_to_rotvec(p.B.R)) / p.sigma_rot_rad
+        r_t = (R_X @ p.A.t + (np.eye(3) - p.B.R) @ t_X - p.B.t) / _pair_sigma_t(p)
+        out.append(np.concatenate([r_rot, r_t]))
+    return out
+
+
+def estimate_hand_eye(translations: list[TranslationPair], motions: list[MotionPair],
+                      prior: HandEyeEstimate | None = None) -> HandEyeEstimate:
+    """X = T_ee_cam from the pairs (robust least squares around the prior, see the module doc).
+
+    Raises InputError on malformed pairs, DegenerateGeometryError when there are no pairs.
+    """
+    if not translations and not motions:
+        raise DegenerateGeometryError("hand-eye: no motion pairs")
+    X0, P0 = prior_from(prior)
+    try:
+        W0 = np.linalg.cholesky(np.linalg.inv(P0)).T        # W0^T W0 = P0^-1
+    except np.linalg.LinAlgError:
+        raise InputError("hand-eye: the prior's covariance is not positive definite") from None
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return rotvec_to_R(x[:3]) @ X0.R, X0.t + x[3:]
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        R_X, t_X = unpack(x)
+        return np.concatenate(_residual_blocks(R_X, t_X, translations, motions) + [W0 @ x])
+
+    sol = least_squares(fun, np.zeros(6), loss="cauchy", f_scale=ROBUST_SCALE, method="trf", x_scale="jac")
+    R_X, t_X = unpack(sol.x)
+    blocks = _residual_blocks(R_X, t_X, translations, motions)
+    data = np.concatenate(blocks)
+    J = sol.jac
+    try:
+        cov = np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        raise DegenerateGeometryError("hand-eye: singular normal matrix") from None
+    # The pairs noisier than assumed: widen the covariance (never narrow it below the model's).
+    dof = len(data) - 6
+    rms = float(np.sqrt(np.mean(data ** 2)))
+    if dof > 0:
+        cov = cov * max(1.0, float(data @ data) / dof)
+    return HandEyeEstimate(Pose(R_X, t_X), 0.5 * (cov + cov.T), len(translations), len(motions), rms,
+                           residuals=tuple(float(np.sqrt(np.mean(b ** 2))) for b in blocks))
+
+
+def usable_hand_eye(est: HandEyeEstimate | None) -> tuple[bool, str]:
+    """Whether ``est`` may map the next camera motion to a hand motion, and why (not)."""
+    if est is None:
+        return False, "no hand-eye estimate yet"
+    s = est.sigma_rot_rad
+    if s > USE_MAX_ROTATION_SIGMA_RAD:
+        return False, (f"hand-eye rotation known only to {math.degrees(s):.2f} deg "
+                       f"(limit {math.degrees(USE_MAX_ROTATION_SIGMA_RAD):.2f} deg)")
+    return True, f"hand-eye rotation known to {math.degrees(s):.3f} deg, translation to {est.sigma_t_m * 1e3:.1f} mm"
+
+
+@dataclass(frozen=True)
+class RemountVerdict:
+    """Whether the stored X and the one learned from this inspection's pairs disagree."""
+
+    remounted: bool
+    rotation_change_rad: float
+    translation_change_m: float
+    reason: str
+
+
+def remount(stored: HandEyeEstimate, fresh: HandEyeEstimate) -> RemountVerdict:
+    """Compare a stored X with one learned without it (``fresh``: no prior from ``stored``).
+
+    A change counts when it exceeds REMOUNT_SIGMAS combined sigmas and the floor; translation
+    only where both know t_X to REMOUNT_MAX_TRANSLATION_SIGMA_M. Refuses (remounted False,
+    reason says so) while the fresh rotation is not yet determined.
+    """
+    dR = float(np.linalg.norm(R_to_rotvec(fresh.X.R @ stored.X.R.T)))
+    dt = float(np.linalg.norm(fresh.X.t - stored.X.t))
+    if fresh.sigma_rot_rad > USE_MAX_ROTATION_SIGMA_RAD:
+        return RemountVerdict(False, dR, dt, "not judged: this inspection's pairs do not determine the rotation yet")
+    s_rot = math.hypot(fresh.sigma_rot_rad, stored.sigma_rot_rad)
+    if dR > max(REMOUNT_SIGMAS * s_rot, REMOUNT_MIN_ROTATION_RAD):
+        return RemountVerdict(True, dR, dt, f"hand-eye rotation changed by {math.degrees(dR):.2f} deg "
+                              f"({dR / s_rot:.1f} sigma)")
+    s_t = math.hypot(fresh.sigma_t_m, stored.sigma_t_m)
+    if max(fresh.sigma_t_m, stored.sigma_t_m) <= REMOUNT_MAX_TRANSLATION_SIGMA_M and \
+            dt > max(REMOUNT_SIGMAS * s_t, REMOUNT_MIN_TRANSLATION_M):
+        return RemountVerdict(True, dR, dt, f"hand-eye translation changed by {dt * 1e3:.1f} mm ({dt / s_t:.1f} sigma)")
+    return RemountVerdict(False, dR, dt, f"consistent: rotation {math.degrees(dR):.2f} deg, "
+                          f"translation {dt * 1e3:.1f} mm apart")
+
+
+def motion_pairs_to_stations(motions: list[MotionPair]) -> tuple[list[Pose], list[Pose]]:
+    """Chain consecutive pairs into absolute stations for cv2: T_base_ee_k (base = ee_0) and
+    T_cam_k_target (target = cam_0). Pairs must be consecutive (one inspection's steps)."""
+    T_base_ee, T_cam_target = [Pose.identity()], [Pose.identity()]
+    for p in motions:
+        T_base_ee.append(T_base_ee[-1] @ p.B)
+        T_cam_target.append(p.A.inverse() @ T_cam_target[-1])
+    return T_base_ee, T_cam_target
+
+
+def calibrate_opencv(motions: list[MotionPair], method: int = cv2.CALIB_HAND_EYE_PARK) -> Pose:
+    """cv2.calibrateHandEye on consecutive motion pairs (it needs >= 2 with non-parallel axes and
+    cannot use pure translations). Returns X = T_ee_cam (OpenCV's cam2gripper)."""
+    if len(motions) < 2:
+        raise DegenerateGeometryError(f"cv2.calibrateHandEye: {len(motions)} motion pairs, needs 2")
+    T_base_ee, T_cam_target = motion_pairs_to_stations(motions)
+    R, t = cv2.calibrateHandEye([p.R for p in T_base_ee], [p.t.reshape(3, 1) for p in T_base_ee],
+                                [p.R for p in T_cam_target], [p.t.reshape(3, 1) for p in T_cam_target],
+                                method=method)
+    if R is None or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+        raise DegenerateGeometryError("cv2.calibrateHandEye returned no solution")
+    return Pose(np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3))
