@@ -144,17 +144,33 @@ def _pair_sigma_t(p: MotionPair) -> float:
     return p.sigma_t_m + TRANSLATION_SIGMA_FRACTION * float(np.linalg.norm(p.A.t))
 
 
-def _residual_blocks(R_X: np.ndarray, t_X: np.ndarray, translations: list[TranslationPair],
-                     motions: list[MotionPair]) -> list[np.ndarray]:
-    """Per pair, its residual rows in sigmas."""
-    out = []
-    for p in translations:
-        out.append((R_X @ _unit(p.t_cam_dir, "t_cam_dir") - _unit(p.t_ee_m, "t_ee_m")) / p.sigma_rad)
-    for p in motions:
-        r_rot = (R_X @ R_to_rotvec(p.A.R) - R_to_rotvec(p.B.R)) / p.sigma_rot_rad
-        r_t = (R_X @ p.A.t + (np.eye(3) - p.B.R) @ t_X - p.B.t) / _pair_sigma_t(p)
-        out.append(np.concatenate([r_rot, r_t]))
-    return out
+class _Rows:
+    """The pairs as stacked constants (computed once per estimate, not per residual call)."""
+
+    def __init__(self, translations: list[TranslationPair], motions: list[MotionPair]) -> None:
+        self.n_t, self.n_m = len(translations), len(motions)
+        self.d_cam = np.array([_unit(p.t_cam_dir, "t_cam_dir") for p in translations]).reshape(-1, 3)
+        self.d_ee = np.array([_unit(p.t_ee_m, "t_ee_m") for p in translations]).reshape(-1, 3)
+        self.w_t = np.array([1.0 / p.sigma_rad for p in translations])
+        self.rv_A = np.array([R_to_rotvec(p.A.R) for p in motions]).reshape(-1, 3)
+        self.rv_B = np.array([R_to_rotvec(p.B.R) for p in motions]).reshape(-1, 3)
+        self.w_rot = np.array([1.0 / p.sigma_rot_rad for p in motions])
+        self.t_A = np.array([p.A.t for p in motions]).reshape(-1, 3)
+        self.t_B = np.array([p.B.t for p in motions]).reshape(-1, 3)
+        self.I_RB = np.array([np.eye(3) - p.B.R for p in motions]).reshape(-1, 3, 3)
+        self.w_tr = np.array([1.0 / _pair_sigma_t(p) for p in motions])
+
+    def blocks(self, R_X: np.ndarray, t_X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Residuals in sigmas: translation pairs (n_t,3), motion rotations and translations (n_m,3)."""
+        r_t = (self.d_cam @ R_X.T - self.d_ee) * self.w_t[:, None]
+        r_rot = (self.rv_A @ R_X.T - self.rv_B) * self.w_rot[:, None]
+        r_tr = (self.t_A @ R_X.T + self.I_RB @ t_X - self.t_B) * self.w_tr[:, None]
+        return r_t, r_rot, r_tr
+
+    def per_pair(self, R_X: np.ndarray, t_X: np.ndarray) -> tuple[float, ...]:
+        r_t, r_rot, r_tr = self.blocks(R_X, t_X)
+        m = np.concatenate([r_rot, r_tr], axis=1)
+        return tuple(float(np.sqrt(np.mean(r ** 2))) for r in list(r_t) + list(m))
 
 
 def estimate_hand_eye(translations: list[TranslationPair], motions: list[MotionPair],
@@ -174,14 +190,15 @@ def estimate_hand_eye(translations: list[TranslationPair], motions: list[MotionP
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return rotvec_to_R(x[:3]) @ X0.R, X0.t + x[3:]
 
+    rows = _Rows(translations, motions)
+
     def fun(x: np.ndarray) -> np.ndarray:
         R_X, t_X = unpack(x)
-        return np.concatenate(_residual_blocks(R_X, t_X, translations, motions) + [W0 @ x])
+        return np.concatenate([b.ravel() for b in rows.blocks(R_X, t_X)] + [W0 @ x])
 
-    sol = least_squares(fun, np.zeros(6), loss="cauchy", f_scale=ROBUST_SCALE, method="trf", x_scale="jac")
+    sol = least_squares(fun, np.zeros(6), loss="cauchy", f_scale=ROBUST_SCALE, method="trf")
     R_X, t_X = unpack(sol.x)
-    blocks = _residual_blocks(R_X, t_X, translations, motions)
-    data = np.concatenate(blocks)
+    data = np.concatenate([b.ravel() for b in rows.blocks(R_X, t_X)])
     J = sol.jac
     try:
         cov = np.linalg.inv(J.T @ J)
@@ -193,7 +210,7 @@ def estimate_hand_eye(translations: list[TranslationPair], motions: list[MotionP
     if dof > 0:
         cov = cov * max(1.0, float(data @ data) / dof)
     return HandEyeEstimate(Pose(R_X, t_X), 0.5 * (cov + cov.T), len(translations), len(motions), rms,
-                           residuals=tuple(float(np.sqrt(np.mean(b ** 2))) for b in blocks))
+                           residuals=rows.per_pair(R_X, t_X))
 
 
 def usable_hand_eye(est: HandEyeEstimate | None) -> tuple[bool, str]:
