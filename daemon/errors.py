@@ -19,15 +19,22 @@ class DaemonError(Exception):
 
 
 class ConfigError(DaemonError):
-    """A config value is missing, malformed, out of bounds or unknown. ``key`` names it."""
+    """A config value is missing, malformed, out of bounds or unknown. ``key`` names it.
+
+    The message is drivers/config_reader.py's one format (``[policy] option 'x' = 3: ...``);
+    build one with ``ConfigError.at`` or let a ConfigReader raise it (``error=ConfigError``)."""
 
     default_hint = "fix the key in the config file; `acr daemon --help` names the file"
 
-    def __init__(self, key: str, problem: str, *, source: str = "", hint: str | None = None) -> None:
+    def __init__(self, message: str, key: str = "", *, hint: str | None = None) -> None:
         self.key = key
-        self.source = source
-        where = f"{source}: " if source else ""
-        super().__init__(f"{where}config key '{key}': {problem}", hint=hint)
+        super().__init__(message, hint=hint)
+
+    @classmethod
+    def at(cls, key: str, problem: str, *, source: str = "", hint: str | None = None) -> "ConfigError":
+        from drivers.config_reader import config_message
+
+        return cls(config_message(key, problem, source=source), key, hint=hint)
 
 
 class StoreError(DaemonError):

@@ -128,32 +128,12 @@ def _run_inspection(rig: Rig, reference: ReferenceData, config: DaemonConfig,
                     observer: InspectionObserver) -> InspectionResult:
     from . import inspection
 
-    return inspection.run_inspection(rig, reference, make_policy(config), inspection_config(config), observer)
-
-
-def _options(cls, values: dict, key: str, source: str):
-    """A dataclass from scalar options by field name; ConfigError names the key."""
-    import dataclasses
-
-    from estimation.errors import EstimationError
-
-    from .errors import ConfigError
-
-    scalar = {f.name: f for f in dataclasses.fields(cls) if f.type in ("int", "float", "bool", "str")}
-    for k, v in values.items():
-        if k not in scalar:
-            raise ConfigError(f"{key}.{k}", f"unknown key (known keys here: {', '.join(sorted(scalar))})", source=source)
-        want = {"int": int, "float": (int, float), "bool": bool, "str": str}[scalar[k].type]
-        if (isinstance(v, bool) and scalar[k].type != "bool") or not isinstance(v, want):
-            raise ConfigError(f"{key}.{k}", f"expected {scalar[k].type}, got {type(v).__name__}", source=source)
-    try:
-        return cls(**{k: (float(v) if scalar[k].type == "float" else v) for k, v in values.items()})
-    except (EstimationError, ValueError) as exc:
-        raise ConfigError(key, str(exc), source=source) from None
+    return inspection.run_inspection(rig, reference, _make_policy(config), inspection_config(config), observer)
 
 
 def inspection_config(config: DaemonConfig):
-    """daemon/inspection.py's InspectionConfig from [estimation]; ConfigError names the key."""
+    """daemon/inspection.py's InspectionConfig from [estimation] (read and bounded by
+    daemon/config.py); a value the estimation dataclasses refuse is a ConfigError."""
     from estimation.errors import EstimationError
     from estimation.features import FeatureConfig
     from estimation.i2pe import PoseConfig
@@ -162,50 +142,36 @@ def inspection_config(config: DaemonConfig):
     from .errors import ConfigError
 
     e, src = config.estimation, str(config.source)
-    kw = {"pose_method": e.pose_method, "depth_route": e.depth_route, "aux_translation_m": e.aux_translation_m,
-          "reference_planes": e.reference_planes, "afd_every_iteration": e.afd_every_iteration,
-          "capture_timeout_s": e.capture_timeout_s, "move_timeout_s": e.move_timeout_s}
-    kw = {k: v for k, v in kw.items() if v is not None}
-    if e.features:
-        kw["features"] = _options(FeatureConfig, e.features, "estimation.features", src)
-    if e.pose:
-        kw["pose"] = _options(PoseConfig, e.pose, "estimation.pose", src)
+    parts = {"features": (FeatureConfig, e.features), "pose": (PoseConfig, e.pose)}
+    kw = dict(e.inspection)
+    for name, (cls, values) in parts.items():
+        if values:
+            try:
+                kw[name] = cls(**values)
+            except EstimationError as exc:
+                raise ConfigError.at(f"estimation.{name}", str(exc), source=src) from None
     try:
         return inspection.InspectionConfig(**kw)
     except EstimationError as exc:
-        raise ConfigError("estimation", str(exc), source=src) from None
+        raise ConfigError.at("estimation", str(exc), source=src) from None
 
 
-def make_policy(config: DaemonConfig):
-    """A fresh policy (policies keep per-inspection history) from [policy]; unset keys keep the
-    policy's own defaults."""
+def _make_policy(config: DaemonConfig):
+    """A fresh policy from [policy] (estimation.acr_policy.make_policy); ConfigError on a bad value."""
     from estimation import acr_policy
-
-    p = config.policy
-    if p.method == "i2acr":
-        kw = {"max_iterations": p.max_iterations, "stop_translation_m": p.stop_translation_m,
-              "stop_rotation_rad": p.stop_rotation_rad, "scale_route": p.scale_route,
-              "init_translation_m": p.init_translation_m}
-        return acr_policy.I2ACRPolicy(_checked(acr_policy.I2ACRConfig, kw, config))
-    kw = {"max_steps": p.max_iterations, "stop_S_m": p.stop_translation_m, "stop_angle_rad": p.stop_rotation_rad,
-          "init_S_m": p.init_step_m, "init_angle_bound_rad": p.init_angle_bound_rad}
-    return acr_policy.FivePointACRPolicy(_checked(acr_policy.FivePointACRConfig, kw, config))
-
-
-def _checked(cls, kw: dict, config: DaemonConfig):
     from estimation.errors import EstimationError
 
     from .errors import ConfigError
 
     try:
-        return cls(**{k: v for k, v in kw.items() if v is not None})
+        return acr_policy.make_policy(config.policy)
     except EstimationError as exc:
-        raise ConfigError("policy", str(exc), source=str(config.source)) from None
+        raise ConfigError.at("policy", str(exc), source=str(config.source)) from None
 
 
 def _validate(config: DaemonConfig) -> None:
     inspection_config(config)
-    make_policy(config)
+    _make_policy(config)
 
 
 def default_procedures() -> Procedures:

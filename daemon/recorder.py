@@ -96,7 +96,7 @@ def normalize_live_url(url: str) -> str:
     if url.startswith(("http://", "https://")):
         url = "rerun+" + url
     if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-        raise ConfigError("recording.live_url", f"'{url}' is not a rerun://, rerun+http:// or "
+        raise ConfigError.at("recording.live_url", f"'{url}' is not a rerun://, rerun+http:// or "
                           "rerun+https:// URL (e.g. rerun+http://viewer-host:9876/proxy)")
     return url
 
@@ -340,9 +340,9 @@ class RerunRecorder(InspectionObserver):
                  now: _dt.datetime | None = None, stream: SharedStream | None = None,
                  close_on_result: bool = True) -> None:
         if kind not in KINDS:
-            raise ConfigError("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
+            raise ConfigError.at("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
         if not isinstance(image_max_side, int) or not 16 <= image_max_side <= 16384:
-            raise ConfigError("recording.image_max_side", f"{image_max_side!r} is not an integer in 16..16384")
+            raise ConfigError.at("recording.image_max_side", f"{image_max_side!r} is not an integer in 16..16384")
         live_url = normalize_live_url(live_url)
         self.site = validate_site(site)
         self.kind = kind

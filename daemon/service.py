@@ -381,7 +381,7 @@ class Daemon:
         axes = set(self.rig.axis_positions())
         for name in self.config.daemon.safe_pose:
             if name not in axes:
-                raise ConfigError(f"daemon.safe_pose.{name}", f"not an axis of the rig (axes: {', '.join(sorted(axes))})",
+                raise ConfigError.at(f"daemon.safe_pose.{name}", f"not an axis of the rig (axes: {', '.join(sorted(axes))})",
                                   source=str(self.config.source))
 
     def _recover(self, previous: Activity | None, removed: list, finished: list) -> None:

@@ -1,26 +1,27 @@
 """Build the rig from the daemon config's [rig] table (drivers/RIG_CONFIG.md documents it).
 
 ``type`` picks the builder and every sub-table maps to a driver class through an explicit dict
-(Klipper style, STYLE.md): [rig.axes.<name>] ``driver`` -> AXIS_DRIVERS, [rig.camera] ``source``
+(Klipper style): [rig.axes.<name>] ``driver`` -> AXIS_DRIVERS, [rig.camera] ``source``
 -> CAMERA_SOURCES. Every option is read once with its bounds; an unknown key is a
-DriverConfigError naming its key path (``[rig.camera] unknown option 'fps'``). Devices opened
+DriverConfigError naming its key path (``[rig.camera] option 'fps' = 30: unknown option ...``),
+read with the one config reader (drivers/config_reader.py). Devices opened
 before a failure are shut down again, so a bad config never leaves a drive enabled.
 """
 from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable
 
 from estimation.camera_model import load_camera_file
 from estimation.errors import InputError
 
 from .axes.can_network import CanNetworkPool
 from .axes.cia402 import CiA402Axis
-from .axes.config import SectionReader
 from .axes.modbus import ModbusAxis
 from .axes_rig import AxesRig
 from .axis import Axis
+from .config_reader import ConfigReader, config_message
 from .camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
 from .errors import DriverConfigError
 from .kinematics import KinematicChain
@@ -56,15 +57,6 @@ def _virtual_axis(name: str, section: dict) -> Axis:
     return VirtualAxis.from_config(name, section)
 
 
-def _sub(section: Mapping, key: str, path: str) -> dict:
-    if key not in section:
-        raise DriverConfigError(f"[{path}] missing table '{key}'")
-    v = section[key]
-    if not isinstance(v, dict):
-        raise DriverConfigError(f"[{path}.{key}] must be a table, got {type(v).__name__}")
-    return v
-
-
 def _rekey(exc: DriverConfigError, name: str, path: str) -> DriverConfigError:
     """Driver modules name their section by the axis name; say where it is in the daemon config."""
     msg = str(exc)
@@ -76,24 +68,24 @@ CAMERA_COMMON_KEYS = ("source", "intrinsics", "pulse_us", "exposure_s")
 
 
 def _v4l2(section: dict, base_dir: Path) -> FrameSource:
-    r = SectionReader("rig.camera", section)
+    r = ConfigReader(section, "rig.camera")
     # ``device``: a /dev/video index, or a path / URL string.
     if isinstance(section.get("device"), str):
-        device: int | str = r.string("device")
+        device: int | str = r.getstr("device")
     else:
-        device = r.integer("device", 0, lo=0, hi=255)
-    width = r.integer("width", 0, lo=0, hi=20000)
-    height = r.integer("height", 0, lo=0, hi=20000)
-    r.finish()
+        device = r.getint("device", 0, minval=0, maxval=255)
+    width = r.getint("width", 0, minval=0, maxval=20000)
+    height = r.getint("height", 0, minval=0, maxval=20000)
+    r.check_unknown()
     return V4L2Source(device, width=width, height=height)
 
 
 def _hot_folder(section: dict, base_dir: Path) -> FrameSource:
-    r = SectionReader("rig.camera", section)
-    folder = base_dir / r.string("folder")
-    poll_ms = r.number("poll_ms", 50.0, lo=5.0, hi=1000.0)
-    stable = r.integer("stable_polls", 2, lo=1, hi=100)
-    r.finish()
+    r = ConfigReader(section, "rig.camera")
+    folder = base_dir / r.getstr("folder")
+    poll_ms = r.getfloat("poll_ms", 50.0, minval=5.0, maxval=1000.0)
+    stable = r.getint("stable_polls", 2, minval=1, maxval=100)
+    r.check_unknown()
     return HotFolderSource(folder, poll_s=poll_ms / 1000.0, stable_polls=stable)
 
 
@@ -106,74 +98,67 @@ CAMERA_SOURCES: dict[str, Callable[[dict, Path], FrameSource]] = {
 
 
 def build_trigger(section: dict, path: str = "rig.trigger") -> TriggerBoard:
-    r = SectionReader(path, section)
-    port = r.string("port")
-    baud = r.integer("baud", 115200, lo=1200, hi=4_000_000)
-    timeout = r.number("reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, lo=0.001, hi=10.0)
-    r.finish()
+    r = ConfigReader(section, path)
+    port = r.getstr("port")
+    baud = r.getint("baud", 115200, minval=1200, maxval=4_000_000)
+    timeout = r.getfloat("reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, minval=0.001, maxval=10.0)
+    r.check_unknown()
     return TriggerBoard(port, baudrate=baud, reply_timeout_s=timeout)
 
 
-def _build_camera(section: dict, trigger_section: dict, base_dir: Path, opened: list) -> TriggeredCamera:
-    r = SectionReader("rig.camera", {k: v for k, v in section.items() if k in CAMERA_COMMON_KEYS})
-    source_name = r.string("source", choices=tuple(CAMERA_SOURCES) + ("twin",))
+def _build_camera(section: ConfigReader, trigger_section: ConfigReader, base_dir: Path,
+                  opened: list) -> TriggeredCamera:
+    r = section
+    source_name = r.getchoice("source", tuple(CAMERA_SOURCES) + ("twin",))
     if source_name == "twin":
-        raise DriverConfigError("[rig.camera] option 'source' = 'twin' needs rig type 'emulated' or 'twin'")
-    k_path = base_dir / r.string("intrinsics")
-    pulse_us = r.integer("pulse_us", 1000, lo=1, hi=1_000_000)
-    exposure_s = r.number("exposure_s", 0.0, lo=0.0, hi=60.0)
+        raise r.error("source", "needs rig type 'emulated' or 'twin'", source_name)
+    k_path = base_dir / r.getstr("intrinsics")
+    pulse_us = r.getint("pulse_us", 1000, minval=1, maxval=1_000_000)
+    exposure_s = r.getfloat("exposure_s", 0.0, minval=0.0, maxval=60.0)
     try:
         intr = load_camera_file(k_path).intrinsics
     except InputError as exc:
-        raise DriverConfigError(f"[rig.camera] option 'intrinsics': {exc}") from None
-    r.finish()
-    source = CAMERA_SOURCES[source_name]({k: v for k, v in section.items() if k not in CAMERA_COMMON_KEYS},
-                                         base_dir)
+        raise r.error("intrinsics", str(exc), r.get("intrinsics")) from None
+    source = CAMERA_SOURCES[source_name](dict(r.without(*CAMERA_COMMON_KEYS).data), base_dir)
     opened.append(source)
-    trigger = build_trigger(trigger_section)
+    trigger = build_trigger(dict(trigger_section.data))
     opened.append(trigger)
     return TriggeredCamera(trigger, source, intr, pulse_us=pulse_us, exposure_s=exposure_s)
 
 
-def _build_axes(section: dict, chain: KinematicChain, opened: list) -> dict[str, Axis]:
-    for name in section:
+def _build_axes(section: ConfigReader, chain: KinematicChain, opened: list) -> dict[str, Axis]:
+    for name in section.options():
         if name not in chain.names:
-            raise DriverConfigError(f"[rig.axes.{name}] not an axis of [rig.chain] (axes: {', '.join(chain.names)})")
+            raise section.error(name, f"not an axis of [rig.chain] (axes: {', '.join(chain.names)})", section.get(name))
     axes: dict[str, Axis] = {}
     networks = CanNetworkPool()
     for name in chain.names:
-        path = f"rig.axes.{name}"
-        sub = _sub(section, name, "rig.axes")
-        driver = sub.get("driver")
-        if driver not in AXIS_DRIVERS:
-            raise DriverConfigError(f"[{path}] option 'driver' = {driver!r} not one of {', '.join(AXIS_DRIVERS)}")
+        sub = section.getsection(name)
+        driver = sub.getchoice("driver", AXIS_DRIVERS)
         try:
-            ax = AXIS_DRIVERS[driver](name, {k: v for k, v in sub.items() if k != "driver"}, networks)
+            ax = driver(name, dict(sub.without("driver").data), networks)
         except DriverConfigError as exc:
-            raise _rekey(exc, name, path) from None
+            raise _rekey(exc, name, sub.path) from None
         spec = chain.joint(name)
         if ax.kind is not spec.kind:
-            raise DriverConfigError(f"[{path}] driver kind '{ax.kind.value}' but [rig.chain] says '{spec.kind.value}'")
+            raise sub.error("kind", f"does not match [rig.chain], which says '{spec.kind.value}'", ax.kind.value)
         axes[name] = ax
         opened.append(ax)
     return axes
 
 
 def _build_hardware(section: dict, base_dir: Path) -> Rig:
-    tables = ("chain", "axes", "camera", "trigger")
-    r = SectionReader("rig", {k: v for k, v in section.items() if k not in tables})
-    r.string("type")
-    home = r.string("home_on_start", "no", choices=("yes", "no")) == "yes"
-    home_timeout = r.number("home_timeout_s", 120.0, lo=1.0, hi=3600.0)
-    r.finish()
-    try:
-        chain = KinematicChain.from_config(_sub(section, "chain", "rig"), source="[rig.chain]")
-    except DriverConfigError as exc:
-        raise DriverConfigError(str(exc)) from None
+    r = ConfigReader(section, "rig")
+    r.getstr("type")
+    home = r.getchoice("home_on_start", ("yes", "no"), "no") == "yes"
+    home_timeout = r.getfloat("home_timeout_s", 120.0, minval=1.0, maxval=3600.0)
+    chain = KinematicChain.from_config(r.getsection("chain"))
+    axes_section, camera_section, trigger_section = r.getsection("axes"), r.getsection("camera"), r.getsection("trigger")
+    r.check_unknown()
     opened: list = []
     try:
-        axes = _build_axes(_sub(section, "axes", "rig"), chain, opened)
-        camera = _build_camera(_sub(section, "camera", "rig"), _sub(section, "trigger", "rig"), base_dir, opened)
+        axes = _build_axes(axes_section, chain, opened)
+        camera = _build_camera(camera_section, trigger_section, base_dir, opened)
         rig = AxesRig(axes, chain, camera)
         opened = [rig]
         rig.enable_all()
@@ -197,16 +182,16 @@ def resolve_scene(value: str, base_dir: Path) -> Path:
         try:
             return shipped_scene(value)
         except SceneError as exc:
-            raise DriverConfigError(f"[rig] option 'scene': {exc}") from None
+            raise DriverConfigError(config_message("rig.scene", str(exc), value=value)) from None
     p = Path(value)
     return p if p.is_absolute() else base_dir / p
 
 
-def _sim_options(section: dict, kind: str) -> tuple[Path, int | None, SectionReader]:
-    r = SectionReader("rig", section)
-    r.string("type", choices=(kind,))
-    scene = r.string("scene", DEFAULT_SCENE)
-    seed = r.integer("seed", -1, lo=-1, hi=2**31 - 1)           # -1: fresh randomness
+def _sim_options(section: dict, kind: str) -> tuple[Path, int | None, ConfigReader]:
+    r = ConfigReader(section, "rig")
+    r.getchoice("type", (kind,))
+    scene = r.getstr("scene", DEFAULT_SCENE)
+    seed = r.getint("seed", -1, minval=-1, maxval=2**31 - 1)           # -1: fresh randomness
     return Path(scene), (None if seed < 0 else seed), r
 
 
@@ -216,8 +201,8 @@ def _build_emulated(section: dict, base_dir: Path) -> Rig:
     from twin.scene import load_scene
 
     scene, seed, r = _sim_options(section, "emulated")
-    timeout = r.number("trigger_reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, lo=0.001, hi=10.0)
-    r.finish()
+    timeout = r.getfloat("trigger_reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, minval=0.001, maxval=10.0)
+    r.check_unknown()
     return EmulatedRig(load_scene(resolve_scene(str(scene), base_dir)), seed=seed, trigger_reply_timeout_s=timeout)
 
 
@@ -227,7 +212,7 @@ def _build_twin(section: dict, base_dir: Path) -> Rig:
     from twin.twin_rig import TwinRig
 
     scene, seed, r = _sim_options(section, "twin")
-    r.finish()
+    r.check_unknown()
     return TwinRig(load_scene(resolve_scene(str(scene), base_dir)), seed=seed)
 
 
@@ -240,9 +225,5 @@ RIG_TYPES: dict[str, Callable[[dict, Path], Rig]] = {
 
 def build_rig(section: dict, *, base_dir: str | Path) -> Rig:
     """The Rig described by the [rig] table; DriverConfigError names the bad key path."""
-    if not isinstance(section, dict):
-        raise DriverConfigError(f"[rig] must be a table, got {type(section).__name__}")
-    kind = section.get("type")
-    if kind not in RIG_TYPES:
-        raise DriverConfigError(f"[rig] option 'type' = {kind!r} not one of {', '.join(RIG_TYPES)}")
-    return RIG_TYPES[kind](section, Path(base_dir))
+    build = ConfigReader(section, "rig").getchoice("type", RIG_TYPES)
+    return build(section, Path(base_dir))

@@ -32,6 +32,7 @@ from scipy.optimize import least_squares
 
 from estimation.geometry import Pose, rotvec_to_R, R_to_rotvec
 from .axis import AxisKind, TravelLimits
+from .config_reader import ConfigReader
 from .errors import DriverConfigError, DriverError, LimitError
 
 # A residual below these is "executed exactly" (float64 round-off of a 6-axis closed form is
@@ -46,10 +47,8 @@ LIMIT_TOL_M = 1e-9
 LIMIT_TOL_RAD = 1e-9
 _AXIS_UNIT_NORM_TOL = 1e-6
 
-_AXIS_KEYS_COMMON = {"name", "type", "axis", "offset_mm"}
 _AXIS_KEYS_LINEAR = {"limits_mm", "home_mm"}
 _AXIS_KEYS_ROTARY = {"limits_deg", "home_deg"}
-_CHAIN_KEYS = {"axes", "ee_offset_mm"}
 
 
 class KinematicsError(DriverError):
@@ -96,63 +95,27 @@ class InverseResult:
     residual: Pose | None
 
 
-def _vec3(v: object, key: str, source: str) -> np.ndarray:
-    if not isinstance(v, (list, tuple)) or len(v) != 3 or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-        raise DriverConfigError(f"{source}: {key}: expected 3 numbers")
-    a = np.asarray(v, dtype=np.float64)
-    if not np.all(np.isfinite(a)):
-        raise DriverConfigError(f"{source}: {key}: expected finite numbers")
-    return a
-
-
-def _number(v: object, key: str, source: str) -> float:
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-        raise DriverConfigError(f"{source}: {key}: expected a finite number")
-    return float(v)
-
-
-def _parse_joint(d: object, i: int, source: str, extra_keys: frozenset[str]) -> JointSpec:
-    p = f"axes[{i}]"
-    if not isinstance(d, Mapping):
-        raise DriverConfigError(f"{source}: {p}: expected a table")
-    for key in ("name", "type", "axis"):
-        if key not in d:
-            raise DriverConfigError(f"{source}: {p}.{key}: missing")
-    name = d["name"]
-    if not isinstance(name, str) or not name:
-        raise DriverConfigError(f"{source}: {p}.name: expected a non-empty string")
-    kind_s = d["type"]
-    if kind_s not in ("linear", "rotary"):
-        raise DriverConfigError(f"{source}: {p}.type: expected 'linear' or 'rotary', got {kind_s!r}")
-    kind = AxisKind(kind_s)
+def _parse_joint(r: ConfigReader, extra_keys: frozenset[str]) -> JointSpec:
+    name = r.getstr("name", allow_empty=False)
+    kind = r.getchoice("type", {k.value: k for k in AxisKind})
     own = _AXIS_KEYS_LINEAR if kind is AxisKind.LINEAR else _AXIS_KEYS_ROTARY
     other = _AXIS_KEYS_ROTARY if kind is AxisKind.LINEAR else _AXIS_KEYS_LINEAR
-    for key in d:
+    for key in r.options():
         if key in other:
-            raise DriverConfigError(f"{source}: {p}.{key}: not valid for a {kind_s} axis "
-                                    f"(use {sorted(own)})")
-        if key not in _AXIS_KEYS_COMMON | own | extra_keys:
-            raise DriverConfigError(f"{source}: {p}.{key}: unknown key")
-    axis = _vec3(d["axis"], f"{p}.axis", source)
+            raise r.error(key, f"not valid for a {kind.value} axis (use {', '.join(sorted(own))})", r.get(key))
+    axis = np.asarray(r.getfloatlist("axis", count=3))
     n = float(np.linalg.norm(axis))
     if abs(n - 1.0) > _AXIS_UNIT_NORM_TOL:
-        raise DriverConfigError(f"{source}: {p}.axis: expected a unit vector, norm is {n:.6g}")
+        raise r.error("axis", f"expected a unit vector, norm is {n:.6g}", r.get("axis"))
     axis = axis / n
-    offset = _vec3(d.get("offset_mm", [0, 0, 0]), f"{p}.offset_mm", source) * 1e-3
+    offset = np.asarray(r.getfloatlist("offset_mm", (0.0, 0.0, 0.0), count=3)) * 1e-3
     unit = "mm" if kind is AxisKind.LINEAR else "deg"
-    lk = f"limits_{unit}"
-    if lk not in d:
-        raise DriverConfigError(f"{source}: {p}.{lk}: missing")
-    lim = d[lk]
-    if not isinstance(lim, (list, tuple)) or len(lim) != 2:
-        raise DriverConfigError(f"{source}: {p}.{lk}: expected 2 numbers [low, high]")
-    lo, hi = (_number(x, f"{p}.{lk}", source) for x in lim)
+    lo, hi = r.getfloatlist(f"limits_{unit}", count=2)
     if not lo < hi:
-        raise DriverConfigError(f"{source}: {p}.{lk}: low must be below high, got [{lo}, {hi}]")
-    home_e = _number(d.get(f"home_{unit}", 0.0), f"{p}.home_{unit}", source)
-    if not lo <= home_e <= hi:
-        raise DriverConfigError(f"{source}: {p}.home_{unit}: {home_e} outside limits [{lo}, {hi}]")
+        raise r.error(f"limits_{unit}", "low must be below high", (lo, hi))
+    home_e = r.getfloat(f"home_{unit}", 0.0, minval=lo, maxval=hi)
+    r.accessed.update(extra_keys)           # read by the caller (e.g. the scene's speeds)
+    r.check_unknown()
     conv = (lambda v: v * 1e-3) if kind is AxisKind.LINEAR else math.radians
     return JointSpec(name, kind, axis, offset, TravelLimits(conv(lo), conv(hi)), conv(home_e))
 
@@ -202,27 +165,24 @@ class KinematicChain:
 
     # -- construction ---------------------------------------------------------------------
     @staticmethod
-    def from_config(d: Mapping, *, source: str = "kinematics",
-                    extra_axis_keys: Iterable[str] = ()) -> "KinematicChain":
-        """Parse a chain section. ``extra_axis_keys``: per-axis keys a caller parses itself
-        (e.g. the scene's speeds); any other unknown key raises DriverConfigError naming it."""
-        if not isinstance(d, Mapping):
-            raise DriverConfigError(f"{source}: expected a table")
-        for key in d:
-            if key not in _CHAIN_KEYS:
-                raise DriverConfigError(f"{source}: {key}: unknown key")
-        if "axes" not in d:
-            raise DriverConfigError(f"{source}: axes: missing")
-        axes = d["axes"]
-        if not isinstance(axes, (list, tuple)) or not axes:
-            raise DriverConfigError(f"{source}: axes: expected a non-empty array of tables")
+    def from_config(d: Mapping | ConfigReader, *, extra_axis_keys: Iterable[str] = ()) -> "KinematicChain":
+        """Parse a chain section (a table, or a ConfigReader naming its key path).
+        ``extra_axis_keys``: per-axis keys a caller parses itself (e.g. the scene's speeds);
+        any other unknown key raises DriverConfigError naming it."""
+        r = d if isinstance(d, ConfigReader) else ConfigReader(d, "chain")
+        if not r.has("axes"):
+            raise r.error("axes", "missing")
+        joint_readers = r.getsections("axes")
+        if not joint_readers:
+            raise r.error("axes", "expected a non-empty array of tables", r.get("axes"))
         extra = frozenset(extra_axis_keys)
-        joints = [_parse_joint(a, i, source, extra) for i, a in enumerate(axes)]
-        ee = _vec3(d.get("ee_offset_mm", [0, 0, 0]), "ee_offset_mm", source) * 1e-3
+        joints = [_parse_joint(j, extra) for j in joint_readers]
+        ee = np.asarray(r.getfloatlist("ee_offset_mm", (0.0, 0.0, 0.0), count=3)) * 1e-3
+        r.check_unknown()
         names = [j.name for j in joints]
         for i, n in enumerate(names):
             if n in names[:i]:
-                raise DriverConfigError(f"{source}: axes[{i}].name: duplicate axis name {n!r}")
+                raise joint_readers[i].error("name", "duplicate axis name", n)
         return KinematicChain(joints, ee)
 
     @staticmethod
@@ -248,7 +208,7 @@ class KinematicChain:
 
     @staticmethod
     def default() -> "KinematicChain":
-        return KinematicChain.from_config(KinematicChain.default_config(), source="default kinematics")
+        return KinematicChain.from_config(KinematicChain.default_config())
 
     # -- queries --------------------------------------------------------------------------
     @property

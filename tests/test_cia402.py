@@ -265,7 +265,7 @@ def test_axes_on_one_channel_share_one_network():
         x.enable()
         y.enable()
         assert x._network is y._network and pool.get("virtual", channel, 500_000, 0.25).users == 2
-        with pytest.raises(DriverConfigError, match=r"\[z\] option 'node_id' = 2 is used by another axis"):
+        with pytest.raises(DriverConfigError, match=r"\[z\] option 'node_id' = 2: used by another axis"):
             CiA402Axis.from_config("z", section(channel, node_id=2), pool).connect()
         x.move_to(0.02)
         y.move_to(-0.02)
@@ -307,7 +307,7 @@ def test_one_channel_one_bitrate():
     a = pool.get("socketcan", "can0", 500_000, 0.25, axis="x")
     assert pool.get("socketcan", "can0", 500_000, 0.25, axis="y") is a
     assert pool.get("socketcan", "can1", 250_000, 0.25, axis="z") is not a
-    with pytest.raises(DriverConfigError, match=r"\[y\] option 'bitrate' = 250000 but another axis on socketcan:can0 uses 500000"):
+    with pytest.raises(DriverConfigError, match=r"\[y\] option 'bitrate' = 250000: another axis on socketcan:can0 uses 500000"):
         pool.get("socketcan", "can0", 250_000, 0.25, axis="y")
     assert a.users == 0                                # nothing opened before an axis connects
 
@@ -479,11 +479,11 @@ def test_no_drive_on_the_bus():
 
 
 @pytest.mark.parametrize("key,value,message", [
-    ("node_id", 128, "'node_id' = 128 outside"),
-    ("interface", "usb", "'interface'"),
-    ("speed_mm", 3.0, "unknown option 'speed_mm'"),
-    ("homing_method", 1, "'homing_method' = 1"),
-    ("travel_max_mm", -60, "must be below"),
+    ("node_id", 128, r"^\[x\] option 'node_id' = 128: must be <= 127$"),
+    ("interface", "usb", r"^\[x\] option 'interface' = 'usb': not one of "),
+    ("speed_mm", 3.0, r"^\[x\] option 'speed_mm' = 3: unknown option"),
+    ("homing_method", 1, r"^\[x\] option 'homing_method' = 1: not one of "),
+    ("travel_max_mm", -60, r"^\[x\] option 'travel_min_mm' = -?\d+: must be below travel_max_mm$"),
 ])
 def test_bad_config_names_the_key(key, value, message):
     with pytest.raises(DriverConfigError, match=message):

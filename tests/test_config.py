@@ -50,20 +50,20 @@ def test_systemd_directories_win(tmp_path):
 
 
 @pytest.mark.parametrize("data, key, words", [
-    ({"rig": {"type": "emulated"}, "deamon": {}}, "deamon", "unknown key"),
-    ({"rig": {"type": "emulated"}, "daemon": {"queue_inspection": True}}, "daemon.queue_inspection", "unknown key"),
-    ({"rig": {"type": "emulated"}, "daemon": {"queue_inspections": 1}}, "daemon.queue_inspections", "expected boolean"),
-    ({"rig": {"type": "emulated"}, "daemon": {"max_clients": True}}, "daemon.max_clients", "boolean"),
-    ({"rig": {"type": "emulated"}, "daemon": {"max_clients": 0}}, "daemon.max_clients", "outside"),
+    ({"rig": {"type": "emulated"}, "deamon": {}}, "deamon", "unknown option"),
+    ({"rig": {"type": "emulated"}, "daemon": {"queue_inspection": True}}, "daemon.queue_inspection", "unknown option"),
+    ({"rig": {"type": "emulated"}, "daemon": {"queue_inspections": 1}}, "daemon.queue_inspections", "expected true or false"),
+    ({"rig": {"type": "emulated"}, "daemon": {"max_clients": True}}, "daemon.max_clients", "expected an integer"),
+    ({"rig": {"type": "emulated"}, "daemon": {"max_clients": 0}}, "daemon.max_clients", "= 0: must be >= 1"),
     ({"rig": {"type": "emulated"}, "daemon": {"safe_pose": {"x": 0}}}, "daemon.safe_pose.x", "unit"),
     ({"rig": {"type": "emulated"}, "policy": {"method": "i2pe"}}, "policy.method", "not one of"),
     ({"rig": {"type": "emulated"}, "policy": {"method": "5pt-acr", "scale_route": "eq15"}}, "policy.scale_route", "i2acr"),
-    ({"rig": {"type": "emulated"}, "policy": {"stop_translation_mm": -1}}, "policy.stop_translation_mm", "outside"),
+    ({"rig": {"type": "emulated"}, "policy": {"stop_translation_mm": -1}}, "policy.stop_translation_mm", "[policy] option 'stop_translation_mm' = -1: must be >= 0.001"),
     ({"rig": {"type": "emulated"}, "policy": {"init_translation_mm": [0, 40]}}, "policy.init_translation_mm", "3 numbers"),
     ({"rig": {"type": "emulated"}, "recording": {"live_url": "ftp://x"}}, "recording.live_url", "rerun"),
-    ({"rig": {"type": "emulated"}, "recording": {"image_max_side": "big"}}, "recording.image_max_side", "expected integer"),
+    ({"rig": {"type": "emulated"}, "recording": {"image_max_side": "big"}}, "recording.image_max_side", "= 'big': expected an integer"),
     ({"rig": {"type": "emulated"}, "sites": {"bad name": {}}}, "sites.bad name", "site names"),
-    ({"rig": {"type": "emulated"}, "sites": {"a": {"notes": "x"}}}, "sites.a.notes", "unknown key"),
+    ({"rig": {"type": "emulated"}, "sites": {"a": {"notes": "x"}}}, "sites.a.notes", "[sites.a] option 'notes' = 'x': unknown option"),
     ({"rig": {"type": "emulated"}, "sites": {"a": {"schedule": "monthly; rm -rf"}}}, "sites.a.schedule", "OnCalendar"),
     ({"daemon": {}}, "rig", "missing"),
 ])

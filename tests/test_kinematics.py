@@ -103,16 +103,16 @@ def test_check_limits_names_the_axis():
 
 
 @pytest.mark.parametrize("mutate,pattern", [
-    (lambda c: c.__setitem__("speed", 1), r"kinematics: speed: unknown key"),
-    (lambda c: c["axes"][2].__setitem__("limit_mm", [0, 1]), r"axes\[2\]\.limit_mm: unknown key"),
-    (lambda c: c["axes"][3].__setitem__("limits_mm", [0, 1]), r"axes\[3\]\.limits_mm: not valid for a rotary axis"),
-    (lambda c: c["axes"][1].pop("limits_mm"), r"axes\[1\]\.limits_mm: missing"),
-    (lambda c: c["axes"][0].__setitem__("axis", [1, 0]), r"axes\[0\]\.axis: expected 3 numbers"),
-    (lambda c: c["axes"][0].__setitem__("axis", [1, 1, 0]), r"axes\[0\]\.axis: expected a unit vector"),
-    (lambda c: c["axes"][4].__setitem__("type", "prismatic"), r"axes\[4\]\.type: expected 'linear' or 'rotary'"),
-    (lambda c: c["axes"][5].__setitem__("name", "x"), r"axes\[5\]\.name: duplicate axis name 'x'"),
-    (lambda c: c["axes"][0].__setitem__("home_mm", 500), r"axes\[0\]\.home_mm: 500.* outside limits"),
-    (lambda c: c.__setitem__("ee_offset_mm", "0"), r"ee_offset_mm: expected 3 numbers"),
+    (lambda c: c.__setitem__("speed", 1), r"^\[chain\] option 'speed' = 1: unknown option"),
+    (lambda c: c["axes"][2].__setitem__("limit_mm", [0, 1]), r"^\[chain\.axes\[2\]\] option 'limit_mm' = \[0, 1\]: unknown option"),
+    (lambda c: c["axes"][3].__setitem__("limits_mm", [0, 1]), r"^\[chain\.axes\[3\]\] option 'limits_mm' = \[0, 1\]: not valid for a rotary axis"),
+    (lambda c: c["axes"][1].pop("limits_mm"), r"^\[chain\.axes\[1\]\] option 'limits_mm': missing$"),
+    (lambda c: c["axes"][0].__setitem__("axis", [1, 0]), r"^\[chain\.axes\[0\]\] option 'axis' = \[1, 0\]: expected 3 numbers$"),
+    (lambda c: c["axes"][0].__setitem__("axis", [1, 1, 0]), r"^\[chain\.axes\[0\]\] option 'axis' = \[1, 1, 0\]: expected a unit vector"),
+    (lambda c: c["axes"][4].__setitem__("type", "prismatic"), r"^\[chain\.axes\[4\]\] option 'type' = 'prismatic': not one of linear, rotary$"),
+    (lambda c: c["axes"][5].__setitem__("name", "x"), r"^\[chain\.axes\[5\]\] option 'name' = 'x': duplicate axis name$"),
+    (lambda c: c["axes"][0].__setitem__("home_mm", 500), r"^\[chain\.axes\[0\]\] option 'home_mm' = 500: must be <= 200$"),
+    (lambda c: c.__setitem__("ee_offset_mm", "0"), r"^\[chain\] option 'ee_offset_mm' = '0': expected 3 numbers$"),
 ])
 def test_config_errors_name_the_key(mutate, pattern):
     cfg = copy.deepcopy(KinematicChain.default_config())
@@ -124,7 +124,7 @@ def test_config_errors_name_the_key(mutate, pattern):
 def test_extra_axis_keys_are_left_to_the_caller():
     cfg = copy.deepcopy(KinematicChain.default_config())
     cfg["axes"][0]["speed_mm_s"] = 20
-    with pytest.raises(DriverConfigError, match="speed_mm_s: unknown key"):
+    with pytest.raises(DriverConfigError, match=r"\[chain\.axes\[0\]\] option 'speed_mm_s' = 20: unknown option"):
         KinematicChain.from_config(cfg)
     chain = KinematicChain.from_config(cfg, extra_axis_keys={"speed_mm_s"})
     assert chain.names == ["x", "y", "z", "yaw", "pitch", "roll"]

@@ -233,11 +233,11 @@ def test_nothing_listening():
 
 
 @pytest.mark.parametrize("overrides,message", [
-    (dict(serial_port="/dev/ttyUSB0"), "unknown option 'serial_port'"),
-    (dict(device_id=0), "'device_id' = 0 outside"),
-    (dict(transport="udp"), "'transport'"),
-    (dict(travel_min_deg=100), "must be below"),
-    (dict(speed_deg_s="fast"), "'speed_deg_s' must be a number"),
+    (dict(serial_port="/dev/ttyUSB0"), r"^\[pan\] option 'serial_port' = '/dev/ttyUSB0': unknown option"),
+    (dict(device_id=0), r"^\[pan\] option 'device_id' = 0: must be >= 1$"),
+    (dict(transport="udp"), r"^\[pan\] option 'transport' = 'udp': not one of tcp, rtu$"),
+    (dict(travel_min_deg=100), r"^\[pan\] option 'travel_min_deg' = 100: must be below travel_max_deg$"),
+    (dict(speed_deg_s="fast"), r"^\[pan\] option 'speed_deg_s' = 'fast': expected a number$"),
 ])
 def test_bad_config_names_the_key(overrides, message):
     with pytest.raises(DriverConfigError, match=message):

@@ -3,8 +3,8 @@
 Frames: ``world`` is the scene frame (metres; by convention x right, y down, z into the scene, like
 a camera at home); ``base`` the rig base (T_world_base from [rig]); ``ee`` the end effector;
 ``cam`` the OpenCV camera (x right, y down, z forward). Every problem raises SceneError with a
-one-line message naming the file and the key path, e.g. "scene.toml: planes[2].size_m: expected
-2 numbers".
+one-line message naming the file and the key path, in the one config reader's format
+(drivers/config_reader.py), e.g. "scene.toml: [planes[2]] option 'size_m' = [1]: expected 2 numbers".
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from estimation.camera_model import Intrinsics
 from estimation.errors import InputError
 from estimation.geometry import Pose, rotvec_to_R
 from drivers.axis import AxisKind
+from drivers.config_reader import REQUIRED, ConfigReader, config_message
 from drivers.errors import DriverConfigError, LimitError
 from drivers.kinematics import KinematicChain
 
@@ -261,223 +262,154 @@ class Scene:
 
 
 # --------------------------------------------------------------------------- parsing helpers
-class _Reader:
-    """Typed access to a TOML table with key paths in every message; tracks used keys."""
-
-    def __init__(self, d: Mapping, path: str, src: str) -> None:
-        if not isinstance(d, Mapping):
-            raise SceneError(f"{src}: {path}: expected a table")
-        self.d, self.path, self.src = d, path, src
-        self.used: set[str] = set()
-
-    def k(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def err(self, key: str, msg: str) -> SceneError:
-        return SceneError(f"{self.src}: {self.k(key)}: {msg}")
-
-    def has(self, key: str) -> bool:
-        return key in self.d
-
-    def raw(self, key: str, default: Any = ...) -> Any:
-        self.used.add(key)
-        if key not in self.d:
-            if default is ...:
-                raise self.err(key, "missing")
-            return default
-        return self.d[key]
-
-    def num(self, key: str, default: Any = ..., lo: float = -math.inf, hi: float = math.inf,
-            lo_open: bool = False) -> float:
-        v = self.raw(key, default)
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-            raise self.err(key, "expected a finite number")
-        if v < lo or v > hi or (lo_open and v <= lo):
-            rng = f"({lo}, {hi}]" if lo_open else f"[{lo}, {hi}]"
-            raise self.err(key, f"{v} out of range {rng}")
-        return float(v)
-
-    def int_(self, key: str, default: Any = ..., lo: int = -2**62, hi: int = 2**62) -> int:
-        v = self.raw(key, default)
-        if not isinstance(v, int) or isinstance(v, bool):
-            raise self.err(key, "expected an integer")
-        if not lo <= v <= hi:
-            raise self.err(key, f"{v} out of range [{lo}, {hi}]")
-        return int(v)
-
-    def str_(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
-        v = self.raw(key, default)
-        if not isinstance(v, str):
-            raise self.err(key, "expected a string")
-        if choices is not None and v not in choices:
-            raise self.err(key, f"expected one of {', '.join(choices)}, got {v!r}")
-        return v
-
-    def vec(self, key: str, n: int, default: Any = ..., lo: float = -math.inf) -> np.ndarray:
-        v = self.raw(key, default)
-        if not isinstance(v, (list, tuple)) or len(v) != n or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
-            raise self.err(key, f"expected {n} numbers")
-        a = np.asarray(v, dtype=np.float64)
-        if np.any(a < lo):
-            raise self.err(key, f"values must be >= {lo}")
-        return a
-
-    def table(self, key: str, default: Any = ...) -> "_Reader":
-        v = self.raw(key, default)
-        return _Reader(v, self.k(key), self.src)
-
-    def tables(self, key: str) -> list["_Reader"]:
-        v = self.raw(key, [])
-        if not isinstance(v, list):
-            raise self.err(key, "expected an array of tables")
-        return [_Reader(x, f"{self.k(key)}[{i}]", self.src) for i, x in enumerate(v)]
-
-    def done(self) -> None:
-        """Unknown keys are errors (CONTRIBUTING: never silently ignore a typo)."""
-        for key in self.d:
-            if key not in self.used:
-                raise self.err(key, "unknown key")
+def _scene_error(message: str, key: str) -> Exception:
+    return SceneError(message)
 
 
-def _surface(r: _Reader, base_dir: Path | None) -> Surface:
-    tex = r.raw("texture")
-    tp = r.k("texture")
-    if isinstance(tex, str):
-        tex = {"procedural": tex}
-    t = _Reader(tex, tp, r.src)
+def _reader(d: Any, path: str, src: str) -> ConfigReader:
+    return ConfigReader(d, path, source=src, error=_scene_error)
+
+
+def _vec(r: ConfigReader, key: str, n: int, default: Any = REQUIRED, minval: float | None = None) -> np.ndarray:
+    """An array of ``n`` finite numbers as a float vector."""
+    return np.asarray(r.getfloatlist(key, default, count=n, minval=minval), dtype=np.float64)
+
+
+def _surface(r: ConfigReader, base_dir: Path | None) -> Surface:
+    tex = r.get("texture")
+    t = r.child({"procedural": tex} if isinstance(tex, str) else tex, "texture")
     tile = None
     if t.has("tile_m"):
-        tile = tuple(float(x) for x in t.vec("tile_m", 2))
+        tile = tuple(float(x) for x in _vec(t, "tile_m", 2))
         if min(tile) <= 0:
-            raise t.err("tile_m", "sizes must be positive")
-    texel = t.num("texel_mm", 1.5, lo=0.05, hi=100.0) * 1e-3
-    tint = tuple(float(x) for x in t.vec("tint", 3, [1.0, 1.0, 1.0], lo=0.0))
+            raise t.error("tile_m", "sizes must be positive")
+    texel = t.getfloat("texel_mm", 1.5, minval=0.05, maxval=100.0) * 1e-3
+    tint = tuple(float(x) for x in _vec(t, "tint", 3, [1.0, 1.0, 1.0], minval=0.0))
     if t.has("procedural") == t.has("image"):
-        raise t.err("procedural", "give exactly one of 'procedural' (a name) or 'image' (a path)")
+        raise t.error("procedural", "give exactly one of 'procedural' (a name) or 'image' (a path)")
     if t.has("procedural"):
-        spec = TextureSpec(name=t.str_("procedural", choices=PROCEDURAL_TEXTURES),
-                           seed=t.int_("seed", 0, lo=0), tile_m=tile, texel_m=texel, tint=tint)
+        spec = TextureSpec(name=t.getchoice("procedural", PROCEDURAL_TEXTURES),
+                           seed=t.getint("seed", 0, minval=0), tile_m=tile, texel_m=texel, tint=tint)
     else:
-        rel = t.str_("image")
+        rel = t.getstr("image")
         p = Path(rel) if Path(rel).is_absolute() or base_dir is None else base_dir / rel
         if not p.is_file():
-            raise t.err("image", f"file not found: {p}")
+            raise t.error("image", f"file not found: {p}")
         spec = TextureSpec(path=p, tile_m=tile, texel_m=texel, tint=tint)
-    t.done()
-    return Surface(spec, albedo=r.num("albedo", 0.8, lo=0.0, hi=1.0), relief=r.num("relief", 0.0, lo=0.0, hi=50.0),
-                   specular=r.num("specular", 0.0, lo=0.0, hi=1.0), shininess=r.num("shininess", 30.0, lo=1.0, hi=10000.0))
+    t.check_unknown()
+    return Surface(spec, albedo=r.getfloat("albedo", 0.8, minval=0.0, maxval=1.0), relief=r.getfloat("relief", 0.0, minval=0.0, maxval=50.0),
+                   specular=r.getfloat("specular", 0.0, minval=0.0, maxval=1.0), shininess=r.getfloat("shininess", 30.0, minval=1.0, maxval=10000.0))
 
 
-def _plane(r: _Reader, base_dir: Path | None) -> PlaneSpec:
-    name = r.str_("name")
+def _plane(r: ConfigReader, base_dir: Path | None) -> PlaneSpec:
+    name = r.getstr("name")
     forms = [k for k in ("u_m", "corners_m", "size_m") if r.has(k)]
     if len(forms) != 1:
-        raise r.err("u_m", "give exactly one of u_m+v_m, corners_m, or size_m+normal")
+        raise r.error("u_m", "give exactly one of u_m+v_m, corners_m, or size_m+normal")
     if forms[0] == "u_m":
-        c, u, v = r.vec("center_m", 3), r.vec("u_m", 3), r.vec("v_m", 3)
+        c, u, v = _vec(r, "center_m", 3), _vec(r, "u_m", 3), _vec(r, "v_m", 3)
     elif forms[0] == "corners_m":
-        raw = r.raw("corners_m")
+        raw = r.get("corners_m")
         if not isinstance(raw, list) or len(raw) != 4:
-            raise r.err("corners_m", "expected 4 corners of 3 numbers")
+            raise r.error("corners_m", "expected 4 corners of 3 numbers")
         try:
             P = np.asarray(raw, dtype=np.float64)
         except (TypeError, ValueError):
-            raise r.err("corners_m", "expected 4 corners of 3 numbers") from None
+            raise r.error("corners_m", "expected 4 corners of 3 numbers") from None
         if P.shape != (4, 3) or not np.all(np.isfinite(P)):
-            raise r.err("corners_m", "expected 4 corners of 3 numbers")
+            raise r.error("corners_m", "expected 4 corners of 3 numbers")
         if np.linalg.norm((P[0] + P[2]) - (P[1] + P[3])) > 2 * CORNER_TOLERANCE_M:
-            raise r.err("corners_m", f"corners are not a parallelogram (tolerance {CORNER_TOLERANCE_M * 1e3} mm)")
+            raise r.error("corners_m", f"corners are not a parallelogram (tolerance {CORNER_TOLERANCE_M * 1e3} mm)")
         c, u, v = P.mean(axis=0), P[1] - P[0], P[3] - P[0]
     else:
-        size = r.vec("size_m", 2)
+        size = _vec(r, "size_m", 2)
         if np.any(size <= 0):
-            raise r.err("size_m", "sizes must be positive")
-        c = r.vec("center_m", 3)
-        n = r.vec("normal", 3)
-        up = r.vec("up", 3, [0.0, -1.0, 0.0])
+            raise r.error("size_m", "sizes must be positive")
+        c = _vec(r, "center_m", 3)
+        n = _vec(r, "normal", 3)
+        up = _vec(r, "up", 3, [0.0, -1.0, 0.0])
         if np.linalg.norm(n) < 1e-9:
-            raise r.err("normal", "expected a non-zero vector")
+            raise r.error("normal", "expected a non-zero vector")
         n = n / np.linalg.norm(n)
         ud = np.cross(up, n)
         if np.linalg.norm(ud) < 1e-6:
-            raise r.err("up", "must not be parallel to normal")
+            raise r.error("up", "must not be parallel to normal")
         ud /= np.linalg.norm(ud)
         vd = np.cross(ud, n)
         u, v = ud * size[0], vd * size[1]
     if np.linalg.norm(np.cross(u, v)) < 1e-9:
-        raise r.err(forms[0], "edges are degenerate (zero area)")
+        raise r.error(forms[0], "edges are degenerate (zero area)")
     return PlaneSpec(name, c, u, v, _surface(r, base_dir))
 
 
-def _object(r: _Reader, base_dir: Path | None) -> SphereSpec | CylinderSpec | BoxSpec:
-    kind = r.str_("type", choices=("sphere", "cylinder", "box"))
-    name = r.str_("name")
+def _object(r: ConfigReader, base_dir: Path | None) -> SphereSpec | CylinderSpec | BoxSpec:
+    kind = r.getchoice("type", ("sphere", "cylinder", "box"))
+    name = r.getstr("name")
     if kind == "sphere":
-        c = r.vec("center_m", 3)
-        rad = r.num("radius_m", lo=0.0, lo_open=True)
+        c = _vec(r, "center_m", 3)
+        rad = r.getfloat("radius_m", above=0.0)
         return SphereSpec(name, c, rad, _surface(r, base_dir))
     if kind == "cylinder":
-        base = r.vec("base_m", 3)
-        ax = r.vec("axis", 3)
+        base = _vec(r, "base_m", 3)
+        ax = _vec(r, "axis", 3)
         if np.linalg.norm(ax) < 1e-9:
-            raise r.err("axis", "expected a non-zero vector")
-        return CylinderSpec(name, base, ax / np.linalg.norm(ax), r.num("height_m", lo=0.0, lo_open=True),
-                            r.num("radius_m", lo=0.0, lo_open=True), _surface(r, base_dir))
-    c = r.vec("center_m", 3)
-    size = r.vec("size_m", 3)
+            raise r.error("axis", "expected a non-zero vector")
+        return CylinderSpec(name, base, ax / np.linalg.norm(ax), r.getfloat("height_m", above=0.0),
+                            r.getfloat("radius_m", above=0.0), _surface(r, base_dir))
+    c = _vec(r, "center_m", 3)
+    size = _vec(r, "size_m", 3)
     if np.any(size <= 0):
-        raise r.err("size_m", "sizes must be positive")
-    rv = np.radians(r.vec("rotvec_deg", 3, [0.0, 0.0, 0.0]))
+        raise r.error("size_m", "sizes must be positive")
+    rv = np.radians(_vec(r, "rotvec_deg", 3, [0.0, 0.0, 0.0]))
     return BoxSpec(name, Pose(rotvec_to_R(rv), c), size, _surface(r, base_dir))
 
 
-def _lighting(r: _Reader, common: dict) -> Lighting:
-    d = r.raw("direction")
+def _lighting(r: ConfigReader, common: dict) -> Lighting:
+    d = r.get("direction")
     if d == "front":
         direction = 0
     elif isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= 12:
         direction = d
     else:
-        raise r.err("direction", f"expected 1..12 (o'clock) or \"front\", got {d!r}")
-    lt = Lighting(direction=direction, distance_m=r.num("distance_m", lo=0.0, lo_open=True),
-                  ambient=r.num("ambient", 0.15, lo=0.0, hi=10.0),
-                  power=r.num("power", STANDARD_DISTANCE_M ** 2, lo=0.0),
-                  side_angle_deg=r.num("side_angle_deg", common["side_angle_deg"], lo=0.0, hi=89.0),
-                  color=tuple(float(x) for x in r.vec("color", 3, [1.0, 1.0, 1.0], lo=0.0)),
+        raise r.error("direction", "expected 1..12 (o'clock) or \"front\"", d)
+    lt = Lighting(direction=direction, distance_m=r.getfloat("distance_m", above=0.0),
+                  ambient=r.getfloat("ambient", 0.15, minval=0.0, maxval=10.0),
+                  power=r.getfloat("power", STANDARD_DISTANCE_M ** 2, minval=0.0),
+                  side_angle_deg=r.getfloat("side_angle_deg", common["side_angle_deg"], minval=0.0, maxval=89.0),
+                  color=tuple(float(x) for x in _vec(r, "color", 3, [1.0, 1.0, 1.0], minval=0.0)),
                   target=common["target"], up=common["up"], front=common["front"])
-    r.done()
+    r.check_unknown()
     return lt
 
 
-def _camera(r: _Reader) -> CameraSpec:
-    w, h = r.int_("width", lo=16, hi=20000), r.int_("height", lo=16, hi=20000)
+def _camera(r: ConfigReader) -> CameraSpec:
+    w, h = r.getint("width", minval=16, maxval=20000), r.getint("height", minval=16, maxval=20000)
     if r.has("hfov_deg"):
         for k in ("fx", "fy"):
             if r.has(k):
-                raise r.err(k, "give either hfov_deg or fx/fy, not both")
-        fx = fy = (w / 2.0) / math.tan(math.radians(r.num("hfov_deg", lo=1.0, hi=170.0)) / 2.0)
+                raise r.error(k, "give either hfov_deg or fx/fy, not both")
+        fx = fy = (w / 2.0) / math.tan(math.radians(r.getfloat("hfov_deg", minval=1.0, maxval=170.0)) / 2.0)
     else:
-        fx, fy = r.num("fx", lo=0.0, lo_open=True), r.num("fy", lo=0.0, lo_open=True)
-    cx = r.num("cx", (w - 1) / 2.0)
-    cy = r.num("cy", (h - 1) / 2.0)
-    dist = r.raw("dist", [])
+        fx, fy = r.getfloat("fx", above=0.0), r.getfloat("fy", above=0.0)
+    cx = r.getfloat("cx", (w - 1) / 2.0)
+    cy = r.getfloat("cy", (h - 1) / 2.0)
+    dist = r.get("dist", [])
     if not isinstance(dist, list) or len(dist) not in (0, 4, 5, 8) or not all(
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in dist):
-        raise r.err("dist", "expected 0, 4, 5 or 8 numbers (OpenCV order k1 k2 p1 p2 [k3 [k4 k5 k6]])")
+        raise r.error("dist", "expected 0, 4, 5 or 8 numbers (OpenCV order k1 k2 p1 p2 [k3 [k4 k5 k6]])")
     try:
         intr = Intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), w, h, np.asarray(dist, dtype=np.float64))
     except InputError as exc:
-        raise r.err("fx", str(exc)) from None
-    cam = CameraSpec(intr, exposure_s=r.num("exposure_s", 0.02, lo=0.0, hi=60.0),
-                     readout_s=r.num("readout_s", 0.08, lo=0.0, hi=60.0), gain=r.num("gain", 0.8, lo=0.0, lo_open=True),
-                     gamma=r.num("gamma", 2.2, lo=0.1, hi=10.0), read_noise=r.num("read_noise", 0.002, lo=0.0, hi=1.0),
-                     shot_noise=r.num("shot_noise", 0.004, lo=0.0, hi=1.0),
-                     supersample=r.int_("supersample", 3, lo=1, hi=8), color=r.raw("color", True),
-                     blur_px=r.num("blur_px", 0.0, lo=0.0, hi=10.0), vignetting=r.num("vignetting", 0.0, lo=0.0, hi=0.9))
+        raise r.error("fx", str(exc)) from None
+    cam = CameraSpec(intr, exposure_s=r.getfloat("exposure_s", 0.02, minval=0.0, maxval=60.0),
+                     readout_s=r.getfloat("readout_s", 0.08, minval=0.0, maxval=60.0), gain=r.getfloat("gain", 0.8, above=0.0),
+                     gamma=r.getfloat("gamma", 2.2, minval=0.1, maxval=10.0), read_noise=r.getfloat("read_noise", 0.002, minval=0.0, maxval=1.0),
+                     shot_noise=r.getfloat("shot_noise", 0.004, minval=0.0, maxval=1.0),
+                     supersample=r.getint("supersample", 3, minval=1, maxval=8), color=r.get("color", True),
+                     blur_px=r.getfloat("blur_px", 0.0, minval=0.0, maxval=10.0), vignetting=r.getfloat("vignetting", 0.0, minval=0.0, maxval=0.9))
     if not isinstance(cam.color, bool):
-        raise r.err("color", "expected true or false")
-    r.done()
+        raise r.error("color", "expected true or false")
+    r.check_unknown()
     return cam
 
 
@@ -486,127 +418,124 @@ _MOTION_KEYS = {"speed_mm_s", "speed_deg_s", "accel_mm_s2", "accel_deg_s2", "set
 _MOTION_DEFAULTS = {AxisKind.LINEAR: (20.0, 50.0, 0.005, 0.01), AxisKind.ROTARY: (5.0, 15.0, 0.002, 0.005)}
 
 
-def _rig(r: _Reader) -> RigSpec:
-    chain_d = {k: r.raw(k) for k in ("axes", "ee_offset_mm") if r.has(k)}
+def _rig(r: ConfigReader) -> RigSpec:
+    chain_d = {k: r.get(k) for k in ("axes", "ee_offset_mm") if r.has(k)}
     if "axes" not in chain_d:
         chain_d = KinematicChain.default_config() | {k: v for k, v in chain_d.items()}
-    try:
-        chain = KinematicChain.from_config(chain_d, source=f"{r.src}: rig", extra_axis_keys=_MOTION_KEYS)
-    except DriverConfigError as exc:
-        raise SceneError(str(exc)) from None
-    T_world_base = Pose(rotvec_to_R(np.radians(r.vec("base_rotvec_deg", 3, [0.0, 0.0, 0.0]))),
-                        r.vec("base_t_m", 3, [0.0, 0.0, 0.0]))
+    chain = KinematicChain.from_config(_reader(chain_d, r.path, r.source), extra_axis_keys=_MOTION_KEYS)
+    T_world_base = Pose(rotvec_to_R(np.radians(_vec(r, "base_rotvec_deg", 3, [0.0, 0.0, 0.0]))),
+                        _vec(r, "base_t_m", 3, [0.0, 0.0, 0.0]))
     motion = {}
     axes_raw = chain_d["axes"]
     for i, (j, a) in enumerate(zip(chain.joints, axes_raw)):
-        ar = _Reader(a, f"rig.axes[{i}]", r.src)
+        ar = _reader(a, f"{r.path}.axes[{i}]", r.source)
         u = j.edge_unit
         allowed = {f"speed_{u}_s", f"accel_{u}_s2", f"repeatability_{u}", f"backlash_{u}", "settle_s"}
         for key in a:
             if key in _MOTION_KEYS and key not in allowed:
-                raise ar.err(key, f"not valid for a {j.kind.value} axis (use {', '.join(sorted(allowed))})")
+                raise ar.error(key, f"not valid for a {j.kind.value} axis (use {', '.join(sorted(allowed))})", a[key])
         sp, ac, rep, bl = _MOTION_DEFAULTS[j.kind]
         conv = j.from_edge_units
         motion[j.name] = AxisMotion(
-            speed=conv(ar.num(f"speed_{u}_s", sp, lo=0.0, lo_open=True)),
-            accel=conv(ar.num(f"accel_{u}_s2", ac, lo=0.0, lo_open=True)),
-            settle_s=ar.num("settle_s", 0.2, lo=0.0, hi=60.0),
-            repeatability=conv(ar.num(f"repeatability_{u}", rep, lo=0.0)),
-            backlash=conv(ar.num(f"backlash_{u}", bl, lo=0.0)))
+            speed=conv(ar.getfloat(f"speed_{u}_s", sp, above=0.0)),
+            accel=conv(ar.getfloat(f"accel_{u}_s2", ac, above=0.0)),
+            settle_s=ar.getfloat("settle_s", 0.2, minval=0.0, maxval=60.0),
+            repeatability=conv(ar.getfloat(f"repeatability_{u}", rep, minval=0.0)),
+            backlash=conv(ar.getfloat(f"backlash_{u}", bl, minval=0.0)))
     return RigSpec(chain, T_world_base, motion)
 
 
-def _positions(r: _Reader, key: str, chain: KinematicChain) -> dict[str, float]:
-    t = r.table(key)
+def _positions(r: ConfigReader, key: str, chain: KinematicChain) -> dict[str, float]:
+    t = r.getsection(key)
     out = chain.home_positions()
-    for name in t.d:
+    for name in t.options():
         if name not in chain.names:
-            raise t.err(name, f"unknown axis (axes: {', '.join(chain.names)})")
-        out[name] = chain.joint(name).from_edge_units(t.num(name))
+            raise t.error(name, f"unknown axis (axes: {', '.join(chain.names)})")
+        out[name] = chain.joint(name).from_edge_units(t.getfloat(name))
     try:
         chain.check_limits(out)
     except LimitError as exc:       # a pose outside the travel limits is a scene-file error here
-        raise r.err(key, str(exc)) from None
+        raise r.error(key, str(exc)) from None
     return out
 
 
-def _poses(r: _Reader, chain: KinematicChain) -> PosesSpec:
+def _poses(r: ConfigReader, chain: KinematicChain) -> PosesSpec:
     ref = _positions(r, "reference_mm_deg", chain) if r.has("reference_mm_deg") else chain.home_positions()
     start = _positions(r, "start_mm_deg", chain) if r.has("start_mm_deg") else None
     pert = None
     if r.has("perturbation"):
         if start is not None:
-            raise r.err("perturbation", "give either start_mm_deg or perturbation, not both")
-        p = r.table("perturbation")
-        pert = Perturbation(seed=p.int_("seed", 0, lo=0), translation_m=p.num("translation_mm", lo=0.0) * 1e-3,
-                            rotation_rad=math.radians(p.num("rotation_deg", lo=0.0, hi=45.0)))
-        p.done()
-    r.done()
+            raise r.error("perturbation", "give either start_mm_deg or perturbation, not both")
+        p = r.getsection("perturbation")
+        pert = Perturbation(seed=p.getint("seed", 0, minval=0), translation_m=p.getfloat("translation_mm", minval=0.0) * 1e-3,
+                            rotation_rad=math.radians(p.getfloat("rotation_deg", minval=0.0, maxval=45.0)))
+        p.check_unknown()
+    r.check_unknown()
     return PosesSpec(ref, start, pert)
 
 
-def _change(r: _Reader, names: list[str]) -> ChangeSpec:
-    tgt = r.str_("target")
+def _change(r: ConfigReader, names: list[str]) -> ChangeSpec:
+    tgt = r.getstr("target")
     if tgt not in names:
-        raise r.err("target", f"no plane or object named {tgt!r}")
-    size = r.vec("size_m", 2)
+        raise r.error("target", f"no plane or object named {tgt!r}")
+    size = _vec(r, "size_m", 2)
     if np.any(size <= 0):
-        raise r.err("size_m", "sizes must be positive")
-    ch = ChangeSpec(tgt, r.str_("kind", choices=("remove", "alter")),
-                    tuple(float(x) for x in r.vec("center_m", 2)), tuple(float(x) for x in size), r.int_("seed", 0, lo=0))
-    r.done()
+        raise r.error("size_m", "sizes must be positive")
+    ch = ChangeSpec(tgt, r.getchoice("kind", ("remove", "alter")),
+                    tuple(float(x) for x in _vec(r, "center_m", 2)), tuple(float(x) for x in size), r.getint("seed", 0, minval=0))
+    r.check_unknown()
     return ch
 
 
 # --------------------------------------------------------------------------- entry points
 def parse_scene(d: Mapping, *, source: str = "scene", base_dir: Path | None = None) -> Scene:
     """Build a Scene from an already-parsed TOML document (``source`` names it in messages)."""
-    top = _Reader(d, "", source)
-    meta = top.table("scene", {})
-    name = meta.str_("name", source)
-    desc = meta.str_("description", "")
-    bg = tuple(float(x) for x in meta.vec("background_rgb", 3, [0.05, 0.06, 0.08], lo=0.0))
-    meta.done()
+    top = _reader(d, "", source)
+    meta = top.getsection("scene", {})
+    name = meta.getstr("name", source)
+    desc = meta.getstr("description", "")
+    bg = tuple(float(x) for x in _vec(meta, "background_rgb", 3, [0.05, 0.06, 0.08], minval=0.0))
+    meta.check_unknown()
 
     planes = []
-    for pr in top.tables("planes"):
+    for pr in top.getsections("planes"):
         planes.append(_plane(pr, base_dir))
-        pr.done()
+        pr.check_unknown()
     objects = []
-    for orr in top.tables("objects"):
+    for orr in top.getsections("objects"):
         objects.append(_object(orr, base_dir))
-        orr.done()
+        orr.check_unknown()
     names = [p.name for p in planes] + [o.name for o in objects]
     for i, n in enumerate(names):
         if n in names[:i]:
             key = f"planes[{i}]" if i < len(planes) else f"objects[{i - len(planes)}]"
-            raise SceneError(f"{source}: {key}.name: duplicate name {n!r}")
+            raise SceneError(config_message(f"{key}.name", "duplicate name", value=n, source=source))
     if not names:
-        raise SceneError(f"{source}: planes: a scene needs at least one plane or object")
+        raise top.error("planes", "a scene needs at least one plane or object")
 
-    lr = top.table("lights")
+    lr = top.getsection("lights")
     default_target = np.mean([p.center for p in planes], axis=0) if planes else np.zeros(3)
-    common = {"target": lr.vec("target_m", 3, default_target.tolist()), "up": lr.vec("up", 3, [0.0, -1.0, 0.0]),
-              "front": lr.vec("front", 3, [0.0, 0.0, -1.0]),
-              "side_angle_deg": lr.num("side_angle_deg", DEFAULT_SIDE_ANGLE_DEG, lo=0.0, hi=89.0)}
+    common = {"target": _vec(lr, "target_m", 3, default_target.tolist()), "up": _vec(lr, "up", 3, [0.0, -1.0, 0.0]),
+              "front": _vec(lr, "front", 3, [0.0, 0.0, -1.0]),
+              "side_angle_deg": lr.getfloat("side_angle_deg", DEFAULT_SIDE_ANGLE_DEG, minval=0.0, maxval=89.0)}
     if np.linalg.norm(np.cross(common["up"], common["front"])) < 1e-6:
-        raise lr.err("up", "must not be parallel to front")
-    lights = {ep: _lighting(lr.table(ep), common) for ep in EPOCHS}
-    lr.done()
+        raise lr.error("up", "must not be parallel to front")
+    lights = {ep: _lighting(lr.getsection(ep), common) for ep in EPOCHS}
+    lr.check_unknown()
 
-    camera = _camera(top.table("camera"))
-    rr = top.table("rig", {})
+    camera = _camera(top.getsection("camera"))
+    rr = top.getsection("rig", {})
     rig = _rig(rr)
-    rr.done()
-    he = top.table("hand_eye", {})
-    T_ee_cam = Pose(rotvec_to_R(np.radians(he.vec("rotvec_deg", 3, [0.0, 0.0, 0.0]))),
-                    he.vec("t_mm", 3, [0.0, 0.0, 0.0]) * 1e-3)
-    he.done()
-    poses = _poses(top.table("poses", {}), rig.chain)
+    rr.check_unknown()
+    he = top.getsection("hand_eye", {})
+    T_ee_cam = Pose(rotvec_to_R(np.radians(_vec(he, "rotvec_deg", 3, [0.0, 0.0, 0.0]))),
+                    _vec(he, "t_mm", 3, [0.0, 0.0, 0.0]) * 1e-3)
+    he.check_unknown()
+    poses = _poses(top.getsection("poses", {}), rig.chain)
     changes = []
-    for cr in top.tables("changes"):
+    for cr in top.getsections("changes"):
         changes.append(_change(cr, names))
-    top.done()
+    top.check_unknown()
     return Scene(name=name, path=None, description=desc, background=bg, planes=tuple(planes),
                  objects=tuple(objects), lights=lights, camera=camera, rig=rig, T_ee_cam=T_ee_cam,
                  poses=poses, changes=tuple(changes))

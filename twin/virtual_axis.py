@@ -10,9 +10,10 @@ import threading
 import time
 from typing import Any
 
-from drivers.axes.config import UNIT_NAME, UNIT_SCALE, SectionReader
+from drivers.axes.config import UNIT_NAME, UNIT_SCALE, read_kind
 from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
-from drivers.errors import DeviceFault, DriverConfigError, MotionTimeout
+from drivers.config_reader import ConfigReader
+from drivers.errors import DeviceFault, MotionTimeout
 from firmware_protocols.motion_profile import MotionLimits
 
 from .plant import AxisPlant
@@ -21,20 +22,20 @@ from .plant import AxisPlant
 class VirtualAxis(Axis):
     @classmethod
     def from_config(cls, name: str, section: dict[str, Any]) -> "VirtualAxis":
-        r = SectionReader(name, section)
-        kind = r.kind()
+        r = ConfigReader(section, name)
+        kind = read_kind(r)
         u, k = UNIT_NAME[kind], UNIT_SCALE[kind]
-        lo = r.number(f"travel_min_{u}", lo=-1e6, hi=1e6) * k
-        hi = r.number(f"travel_max_{u}", lo=-1e6, hi=1e6) * k
-        speed = r.number(f"speed_{u}_s", lo=1e-3, hi=1e5) * k
-        accel = r.number(f"accel_{u}_s2", lo=1e-3, hi=1e6) * k
-        settle = r.number("settle_s", 0.0, lo=0.0, hi=10.0)
-        start = r.number(f"position_{u}", 0.0, lo=-1e6, hi=1e6) * k
-        r.finish()
+        lo = r.getfloat(f"travel_min_{u}", minval=-1e6, maxval=1e6) * k
+        hi = r.getfloat(f"travel_max_{u}", minval=-1e6, maxval=1e6) * k
+        speed = r.getfloat(f"speed_{u}_s", minval=1e-3, maxval=1e5) * k
+        accel = r.getfloat(f"accel_{u}_s2", minval=1e-3, maxval=1e6) * k
+        settle = r.getfloat("settle_s", 0.0, minval=0.0, maxval=10.0)
+        start = r.getfloat(f"position_{u}", 0.0, minval=-1e6, maxval=1e6) * k
+        r.check_unknown()
         if not lo < hi:
-            raise DriverConfigError(f"[{name}] option 'travel_min_{u}' must be below 'travel_max_{u}'")
+            raise r.error(f"travel_min_{u}", f"must be below travel_max_{u}", lo / k)
         if not lo <= start <= hi:
-            raise DriverConfigError(f"[{name}] option 'position_{u}' outside the travel limits")
+            raise r.error(f"position_{u}", "outside the travel limits", start / k)
         return cls(name, kind, TravelLimits(lo, hi), MotionLimits(speed, accel, settle), start)
 
     def __init__(self, name: str, kind: AxisKind, limits: TravelLimits, plant_limits: MotionLimits,

@@ -5,6 +5,8 @@ switches to the scene's inspection epoch and the rig goes to the scene's start p
 ``--seed``, a random disturbance of the scene perturbation's size drawn with that seed). Output
 per iteration: estimated R (rotation vector, deg), t direction, S, the commanded T_ee_new, the
 true remaining error (mm, deg) and AFD; at the end the totals. ``--json``: one JSON object.
+The policy and the estimation options come from a daemon config's [policy] and [estimation]
+(``--config``, default the shipped config/sim.toml), so `acr sim run` runs what the daemon runs.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.acr_policy import make_policy
+from estimation.acr_policy import POLICIES, PolicySettings, make_policy
 from estimation.geometry import R_to_rotvec
 
 from ..inspection import InspectionConfig, capture_reference, run_inspection
@@ -75,13 +77,14 @@ def _summary(result: InspectionResult) -> dict:
     })
 
 
-def run_sim(scene: str | Path, method: str, seed: int | None, *, recording: str | None = None,
-            progress: InspectionObserver | None = None,
+def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int | None, *,
+            recording: str | None = None, progress: InspectionObserver | None = None,
             config: InspectionConfig = InspectionConfig()) -> tuple[InspectionResult, str]:
-    """Reference capture + one inspection on a fresh TwinRig; returns (result, recording path)."""
+    """Reference capture + one inspection on a fresh TwinRig; returns (result, recording path).
+    ``policy_settings``: a method name (its defaults) or a config's [policy]."""
     from twin.twin_rig import TwinRig
 
-    policy = make_policy(method)          # bad method: a typed error before any rendering
+    policy = make_policy(policy_settings)          # bad method: a typed error before any rendering
     rig = TwinRig(scene, seed=0 if seed is None else seed)
     recorder = None
     if recording:
@@ -101,9 +104,25 @@ def run_sim(scene: str | Path, method: str, seed: int | None, *, recording: str 
     return result, "" if recorder is None else str(recorder.path)
 
 
+def _settings(args: argparse.Namespace) -> tuple[PolicySettings, InspectionConfig]:
+    """[policy] and [estimation] of --config; a --method other than the config's runs with that
+    method's own defaults (the config's policy keys describe its own method)."""
+    from ..config import load_config
+    from ..procedures import inspection_config
+    from .service import SIM_CONFIG
+
+    cfg = load_config(args.config or SIM_CONFIG, env={})
+    policy = cfg.policy
+    if args.method is not None and args.method != policy.method:
+        policy = PolicySettings(method=args.method)
+    return policy, inspection_config(cfg)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     progress = None if args.json else _Progress(sys.stdout)
-    result, rec_path = run_sim(args.scene, args.method, args.seed, recording=args.recording, progress=progress)
+    policy, config = _settings(args)
+    result, rec_path = run_sim(args.scene, policy, args.seed, recording=args.recording, progress=progress,
+                               config=config)
     summary = _summary(result)
     summary["recording"] = rec_path
     if args.json:
@@ -124,7 +143,10 @@ def register(subparsers) -> None:
     sim_sub = sim.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
     run = sim_sub.add_parser("run", help="capture a reference and run one inspection on a twin scene")
     run.add_argument("--scene", required=True, help="scene TOML file (twin/SCENES.md)")
-    run.add_argument("--method", choices=("i2acr", "5pt-acr"), default="i2acr")
+    run.add_argument("--method", choices=tuple(POLICIES), default=None,
+                     help="ACR method (default: the config's [policy] method)")
+    run.add_argument("--config", metavar="FILE", default=None,
+                     help="daemon config whose [policy] and [estimation] to use (default: config/sim.toml)")
     run.add_argument("--seed", type=int, default=None,
                      help="seed of the twin's noise and of a random start disturbance (default: the scene's start)")
     run.add_argument("--json", action="store_true", help="one JSON object on stdout")

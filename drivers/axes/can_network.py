@@ -17,6 +17,7 @@ from typing import Any
 
 import canopen
 
+from drivers.config_reader import config_message
 from drivers.errors import DriverConfigError
 
 
@@ -87,6 +88,6 @@ class CanNetworkPool:
                 net = self._networks[(interface, channel)] = SharedCanNetwork(interface, channel, bitrate,
                                                                               notifier_cycle_s)
             elif net.bitrate != bitrate and interface != "virtual":
-                raise DriverConfigError(f"[{axis}] option 'bitrate' = {bitrate} but another axis on "
-                                        f"{interface}:{channel} uses {net.bitrate}")
+                raise DriverConfigError(config_message(f"{axis}.bitrate", f"another axis on {interface}:{channel} "
+                                                       f"uses {net.bitrate}", value=bitrate))
             return net

@@ -37,8 +37,10 @@ from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, 
                             FirmwareVersionError, MotionTimeout)
 from firmware_protocols.cia402 import objects as cia
 
+from drivers.config_reader import ConfigReader, config_message
+
 from .can_network import CanNetworkPool, SharedCanNetwork
-from .config import UNIT_NAME, UNIT_SCALE, SectionReader
+from .config import UNIT_NAME, UNIT_SCALE, read_kind
 
 logger = logging.getLogger(__name__)
 
@@ -87,35 +89,34 @@ class CiA402Settings:
 
 
 def read_settings(name: str, section: dict[str, Any]) -> CiA402Settings:
-    r = SectionReader(name, section)
-    kind = r.kind()
+    r = ConfigReader(section, name)
+    kind = read_kind(r)
     u, scale = UNIT_NAME[kind], UNIT_SCALE[kind]
     settings = CiA402Settings(
-        interface=r.string("interface", choices=INTERFACES),
-        channel=r.string("channel"),
-        bitrate=r.integer("bitrate", 500_000, lo=10_000, hi=1_000_000),
-        node_id=r.integer("node_id", lo=1, hi=127),
+        interface=r.getchoice("interface", INTERFACES),
+        channel=r.getstr("channel"),
+        bitrate=r.getint("bitrate", 500_000, minval=10_000, maxval=1_000_000),
+        node_id=r.getint("node_id", minval=1, maxval=127),
         kind=kind,
-        increments_per_unit=r.number(f"increments_per_{u}", lo=1e-3, hi=1e9) / scale,
-        limits=TravelLimits(r.number(f"travel_min_{u}", lo=-1e6, hi=1e6) * scale,
-                            r.number(f"travel_max_{u}", lo=-1e6, hi=1e6) * scale),
-        speed=r.number(f"speed_{u}_s", lo=1e-3, hi=1e5) * scale,
-        accel=r.number(f"accel_{u}_s2", lo=1e-3, hi=1e6) * scale,
-        homing_method=r.integer("homing_method", int(cia.HomingMethod.CURRENT_POSITION), lo=-128, hi=127),
-        homing_speed=r.number(f"homing_speed_{u}_s", 1.0, lo=1e-3, hi=1e5) * scale,
-        following_window=r.number(f"following_error_window_{u}", 1.0, lo=1e-6, hi=1e6) * scale,
-        heartbeat_ms=r.integer("heartbeat_ms", 100, lo=10, hi=1000),
-        sdo_timeout_s=r.number("sdo_timeout_s", 0.3, lo=0.01, hi=5.0),
+        increments_per_unit=r.getfloat(f"increments_per_{u}", minval=1e-3, maxval=1e9) / scale,
+        limits=TravelLimits(r.getfloat(f"travel_min_{u}", minval=-1e6, maxval=1e6) * scale,
+                            r.getfloat(f"travel_max_{u}", minval=-1e6, maxval=1e6) * scale),
+        speed=r.getfloat(f"speed_{u}_s", minval=1e-3, maxval=1e5) * scale,
+        accel=r.getfloat(f"accel_{u}_s2", minval=1e-3, maxval=1e6) * scale,
+        homing_method=r.getint("homing_method", int(cia.HomingMethod.CURRENT_POSITION), minval=-128, maxval=127),
+        homing_speed=r.getfloat(f"homing_speed_{u}_s", 1.0, minval=1e-3, maxval=1e5) * scale,
+        following_window=r.getfloat(f"following_error_window_{u}", 1.0, minval=1e-6, maxval=1e6) * scale,
+        heartbeat_ms=r.getint("heartbeat_ms", 100, minval=10, maxval=1000),
+        sdo_timeout_s=r.getfloat("sdo_timeout_s", 0.3, minval=0.01, maxval=5.0),
     )
-    r.finish()
+    r.check_unknown()
     if settings.homing_method not in cia.SUPPORTED_HOMING_METHODS:
-        raise DriverConfigError(f"[{name}] option 'homing_method' = {settings.homing_method} not one of "
-                                f"{sorted(cia.SUPPORTED_HOMING_METHODS)}")
+        raise r.error("homing_method", f"not one of {sorted(cia.SUPPORTED_HOMING_METHODS)}", settings.homing_method)
     if not settings.limits.low < settings.limits.high:
-        raise DriverConfigError(f"[{name}] option 'travel_min_{u}' must be below 'travel_max_{u}'")
+        raise r.error(f"travel_min_{u}", f"must be below travel_max_{u}", settings.limits.low / scale)
     for key, value in (("travel_min", settings.limits.low), ("travel_max", settings.limits.high)):
         if abs(value * settings.increments_per_unit) >= 2**31:
-            raise DriverConfigError(f"[{name}] option '{key}_{u}' does not fit the drive's int32 increments")
+            raise r.error(f"{key}_{u}", "does not fit the drive's int32 increments", value / scale)
     return settings
 
 
@@ -207,8 +208,8 @@ class CiA402Axis(Axis):
             raise self._comm(f"cannot open CAN interface: {exc}") from exc
         if s.node_id in net:
             self._bus.release()
-            raise DriverConfigError(f"[{self.name}] option 'node_id' = {s.node_id} is used by another axis "
-                                    f"on {s.interface}:{s.channel}")
+            raise DriverConfigError(config_message(f"{self.name}.node_id", f"used by another axis on "
+                                                   f"{s.interface}:{s.channel}", value=s.node_id))
         node = canopen.RemoteNode(s.node_id, str(cia.EDS_PATH))
         node.sdo.RESPONSE_TIMEOUT = s.sdo_timeout_s
         net.add_node(node)

@@ -31,7 +31,9 @@ from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, 
 from firmware_protocols.motion_profile import trapezoid_duration
 from firmware_protocols.modbus_stage import registers as R
 
-from .config import UNIT_SCALE, SectionReader
+from drivers.config_reader import ConfigReader
+
+from .config import UNIT_SCALE
 
 logger = logging.getLogger(__name__)
 
@@ -75,34 +77,34 @@ class ModbusSettings:
 
 
 def read_settings(name: str, section: dict[str, Any]) -> ModbusSettings:
-    r = SectionReader(name, section)
+    r = ConfigReader(section, name)
     deg = UNIT_SCALE[AxisKind.ROTARY]
-    transport = r.string("transport", choices=("tcp", "rtu"))
+    transport = r.getchoice("transport", ("tcp", "rtu"))
     host, port, serial_port, baudrate, parity = "", 0, "", 0, "N"
     if transport == "tcp":
-        host = r.string("host")
-        port = r.integer("port", 502, lo=1, hi=65535)
+        host = r.getstr("host")
+        port = r.getint("port", 502, minval=1, maxval=65535)
     else:
-        serial_port = r.string("serial_port")
-        baudrate = r.integer("baudrate", 115200, lo=1200, hi=4_000_000)
-        parity = r.string("parity", "N", choices=("N", "E", "O"))
+        serial_port = r.getstr("serial_port")
+        baudrate = r.getint("baudrate", 115200, minval=1200, maxval=4_000_000)
+        parity = r.getchoice("parity", ("N", "E", "O"), "N")
     s = ModbusSettings(
         transport=transport, host=host, port=port, serial_port=serial_port, baudrate=baudrate, parity=parity,
-        device_id=r.integer("device_id", 1, lo=1, hi=247),
-        limits=TravelLimits(r.number("travel_min_deg", lo=-2e6, hi=2e6) * deg,
-                            r.number("travel_max_deg", lo=-2e6, hi=2e6) * deg),
-        speed=r.number("speed_deg_s", lo=1e-3, hi=2e6) * deg,
-        accel=r.number("accel_deg_s2", lo=1e-3, hi=2e6) * deg,
-        following_window=r.number("following_error_window_deg", 0.5, lo=0.001, hi=65.0) * deg,
-        timeout_s=r.number("timeout_s", 0.3, lo=0.01, hi=10.0),
-        retries=r.integer("retries", 0, lo=0, hi=3),
+        device_id=r.getint("device_id", 1, minval=1, maxval=247),
+        limits=TravelLimits(r.getfloat("travel_min_deg", minval=-2e6, maxval=2e6) * deg,
+                            r.getfloat("travel_max_deg", minval=-2e6, maxval=2e6) * deg),
+        speed=r.getfloat("speed_deg_s", minval=1e-3, maxval=2e6) * deg,
+        accel=r.getfloat("accel_deg_s2", minval=1e-3, maxval=2e6) * deg,
+        following_window=r.getfloat("following_error_window_deg", 0.5, minval=0.001, maxval=65.0) * deg,
+        timeout_s=r.getfloat("timeout_s", 0.3, minval=0.01, maxval=10.0),
+        retries=r.getint("retries", 0, minval=0, maxval=3),
     )
-    r.finish()
+    r.check_unknown()
     if not s.limits.low < s.limits.high:
-        raise DriverConfigError(f"[{name}] option 'travel_min_deg' must be below 'travel_max_deg'")
+        raise r.error("travel_min_deg", "must be below travel_max_deg", s.limits.low / deg)
     for key, value in (("travel_min_deg", s.limits.low), ("travel_max_deg", s.limits.high)):
         if abs(value * MDEG_PER_RAD) >= 2**31:
-            raise DriverConfigError(f"[{name}] option '{key}' does not fit the controller's int32 millidegrees")
+            raise r.error(key, "does not fit the controller's int32 millidegrees", value / deg)
     return s
 
 
