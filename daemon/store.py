@@ -11,6 +11,8 @@ Layout under ``root``::
         planes.png                      16-bit PNG of plane labels (scale in bundle.json), optional
         depth.npz                       sparse depth (idx, depth), optional
     <site>/results/<id>/                one inspection result: result.json, final.png, manifest.json
+    rig.hand_eye/<id>/                  the rig's hand-eye X = T_ee_cam, learned or calibrated:
+                                        hand_eye.json, manifest.json (the '.' keeps it apart from sites)
 
 Ids are ``<6-digit sequence>-<UTC time>`` so history sorts by the order of saving even if the
 rig computer's clock jumps back (no RTC). A bundle is written in a temporary directory
@@ -56,6 +58,8 @@ TMP_PREFIX = ".tmp-"
 MANIFEST = "manifest.json"
 REQUIRED_REFERENCE_MEMBERS = ("bundle.json", "image.png", "aux_image.png", "features.npz", "aux_features.npz")
 REQUIRED_RESULT_MEMBERS = ("result.json",)
+HAND_EYE_DIR = "rig.hand_eye"
+HAND_EYE_MEMBER = "hand_eye.json"
 # 16-bit PNG holds labels 0..65535; PlaneSegmentation uses int16, so 32767 planes at most.
 MAX_PLANE_LABEL = np.iinfo(np.int16).max
 
@@ -527,6 +531,40 @@ class ReferenceStore:
         image = _unpng(m["final.png"], path / "final.png") if "final.png" in m else None
         return doc, image
 
+    # -------------------------------------------------------------- the rig's hand-eye
+
+    def save_hand_eye(self, doc: dict) -> str:
+        """Store one hand-eye record (JSON: the estimate, how and where it was obtained) as the
+        newest; returns its id. Earlier records stay (history of the mount)."""
+        if not isinstance(doc, dict) or "X" not in doc or "cov" not in doc:
+            raise StoreError("hand-eye record must be an object with 'X' and 'cov'")
+        doc = {**doc, "saved_utc": _utc_now().isoformat(timespec="seconds"), "software_version": software_version()}
+        try:
+            data = json.dumps(doc, indent=1, allow_nan=False).encode()
+        except (TypeError, ValueError) as exc:
+            raise StoreError(f"hand-eye record is not plain finite JSON: {exc}") from None
+        parent = self.root / HAND_EYE_DIR
+        he_id = self._next_id(parent)
+        _write_bundle(parent, he_id, {HAND_EYE_MEMBER: data})
+        log.info("stored hand-eye %s (%s)", he_id, doc.get("source", ""))
+        return he_id
+
+    def load_hand_eye(self) -> tuple[str, dict] | None:
+        """(id, record) of the newest hand-eye record, verified; None when none was stored.
+        A corrupt newest record raises CorruptBundleError (never an older one in its place)."""
+        ids = self._ids(self.root / HAND_EYE_DIR)
+        if not ids:
+            return None
+        path = self.root / HAND_EYE_DIR / ids[-1]
+        data = _read_verified(path, (HAND_EYE_MEMBER,))[HAND_EYE_MEMBER]
+        try:
+            doc = json.loads(data)
+        except ValueError as exc:
+            raise CorruptBundleError(str(path / HAND_EYE_MEMBER), "content", str(exc)) from None
+        if not isinstance(doc, dict):
+            raise CorruptBundleError(str(path / HAND_EYE_MEMBER), "content", "not a JSON object")
+        return ids[-1], doc
+
     # -------------------------------------------------------------- crash recovery
 
     def recover(self) -> list[Path]:
@@ -534,7 +572,7 @@ class ReferenceStore:
         was interrupted after its rename at its newest bundle. Returns what was removed."""
         removed: list[Path] = []
         for site_dir in sorted(self.root.iterdir()):
-            if not site_dir.is_dir() or not SITE_NAME.fullmatch(site_dir.name):
+            if not site_dir.is_dir() or not (SITE_NAME.fullmatch(site_dir.name) or site_dir.name == HAND_EYE_DIR):
                 continue
             for parent in (site_dir, site_dir / "references", site_dir / "results"):
                 if not parent.is_dir():

@@ -122,6 +122,8 @@ class HandEyeEstimate:
             raise InputError(f"hand-eye estimate: malformed field ({exc})") from None
         if cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or not np.all(np.isfinite(est.X.matrix())):
             raise InputError("hand-eye estimate: X and a finite 6x6 cov required")
+        if np.abs(est.X.R.T @ est.X.R - np.eye(3)).max() > 1e-6 or np.linalg.det(est.X.R) < 0:
+            raise InputError("hand-eye estimate: X's R is not a rotation")
         return est
 
 
