@@ -62,6 +62,8 @@ REQUESTS: Final[dict[str, dict[str, FieldSpec]]] = {
     "rig_move": {"targets": FieldSpec(dict), "timeout_s": FieldSpec(float, False)},
     "rig_jog": {"steps": FieldSpec(dict), "timeout_s": FieldSpec(float, False)},
     "rig_capture": {"timeout_s": FieldSpec(float, False)},
+    "rig_calibrate_hand_eye": {"rotation_deg": FieldSpec(float, False), "translation_mm": FieldSpec(list, False),
+                               "timeout_s": FieldSpec(float, False)},
     "trigger_ping": {},
 }
 TIMEOUT_S_MAX: Final = 3600.0               # longest manual motion or capture a request may ask for

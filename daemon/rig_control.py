@@ -33,7 +33,7 @@ from .states import DaemonState
 
 RIG_READ: Final = frozenset({"rig_status", "rig_positions"})
 RIG_DIAGNOSE: Final = frozenset({"trigger_ping"})
-RIG_ACT: Final = frozenset({"rig_home", "rig_move", "rig_jog", "rig_capture"})
+RIG_ACT: Final = frozenset({"rig_home", "rig_move", "rig_jog", "rig_capture", "rig_calibrate_hand_eye"})
 RIG_COMMANDS: Final = RIG_READ | RIG_DIAGNOSE | RIG_ACT
 
 # Default bounds of one manual motion: the inspection procedure's move timeout
@@ -41,6 +41,8 @@ RIG_COMMANDS: Final = RIG_READ | RIG_DIAGNOSE | RIG_ACT
 DEFAULT_MOVE_TIMEOUT_S: Final = 120.0
 DEFAULT_HOME_TIMEOUT_S: Final = 120.0
 DEFAULT_CAPTURE_TIMEOUT_S: Final = 30.0     # a rendered twin frame takes seconds on a loaded 2-core machine
+# Eight motions, nine captures and SIFT on each: ~35 s on the twin at 640 px on a loaded 2-core machine.
+DEFAULT_CALIBRATION_TIMEOUT_S: Final = 900.0
 LINEAR_UNITS: Final = ("mm", "m")
 ROTARY_UNITS: Final = ("deg", "rad")
 SATURATED: Final = 255          # uint8 full scale
@@ -69,6 +71,8 @@ def reply_budget_s(req: Request) -> float:
         return float(req.fields.get("timeout_s", DEFAULT_MOVE_TIMEOUT_S))
     if req.cmd == "rig_capture":
         return float(req.fields.get("timeout_s", DEFAULT_CAPTURE_TIMEOUT_S))
+    if req.cmd == "rig_calibrate_hand_eye":
+        return float(req.fields.get("timeout_s", DEFAULT_CALIBRATION_TIMEOUT_S))
     return 0.0
 
 
@@ -132,10 +136,12 @@ def image_summary(image: np.ndarray) -> dict:
 class RigCommands:
     """Serves RIG_COMMANDS on the owner thread. ``on_fault(exc, where)`` puts the daemon in FAULT."""
 
-    def __init__(self, rig: Rig, rig_type: str, on_fault: Callable[[BaseException, str], None]) -> None:
+    def __init__(self, rig: Rig, rig_type: str, on_fault: Callable[[BaseException, str], None],
+                 calibrate_hand_eye: Callable[[dict], dict] | None = None) -> None:
         self.rig = rig
         self.rig_type = rig_type
         self.on_fault = on_fault
+        self.calibrate_hand_eye = calibrate_hand_eye     # daemon/hand_eye_calibration.py, bound by the service
 
     def serve(self, req: Request) -> dict:
         handler = getattr(self, "_" + req.cmd)
@@ -191,6 +197,11 @@ class RigCommands:
             raise RequestError("rig_capture: the frame could not be encoded as PNG")
         return {**image_summary(frame.image), "sequence": frame.sequence, "timestamp_s": frame.timestamp,
                 "exposure_s": frame.exposure_s, "format": "png", "data_b64": base64.b64encode(data).decode("ascii")}
+
+    def _rig_calibrate_hand_eye(self, fields: dict) -> dict:
+        if self.calibrate_hand_eye is None:
+            raise RequestError("rig_calibrate_hand_eye: this daemon has no reference store to keep the result in")
+        return self.calibrate_hand_eye(fields)
 
     def _trigger_ping(self, fields: dict) -> dict:
         p = self.rig.ping_trigger()

@@ -368,7 +368,8 @@ class Daemon:
         self._check_safe_pose()
         self._is_twin = self._twin() is not None       # read by status() on I/O threads
         self._recover(previous, removed, finished)
-        self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault)
+        self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault,
+                                        self._calibrate_hand_eye)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: getattr(e, "kind", "") or classify(e).kind,
                                     max_clients=d.max_clients, timeout=d.client_timeout_s)
         self.server.start()
@@ -671,6 +672,15 @@ class Daemon:
         result_id = self.store.save_result(job.site, result, reference.meta.get("reference_id"))
         return {"reference_id": reference.meta.get("reference_id"), "result_id": result_id,
                 "result": result_summary(result)}
+
+    def _calibrate_hand_eye(self, fields: dict) -> dict:
+        from .hand_eye_calibration import calibrate_and_store
+        from .procedures import inspection_config
+
+        assert self.rig is not None and self.store is not None
+        reply = calibrate_and_store(self.rig, self.store, inspection_config(self.config).features, fields)
+        self._record_event(f"hand-eye calibrated: {reply['hand_eye_id']} ({reply['report']['reason']})", "INFO")
+        return reply
 
     def _reference(self, site: str):
         """The site's current reference, verified at its first load and kept while it stays

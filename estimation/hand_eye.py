@@ -109,7 +109,8 @@ class HandEyeEstimate:
         return {"X": self.X.to_dict(), "cov": np.asarray(self.cov).tolist(),
                 "n_translation_pairs": self.n_translation_pairs, "n_motion_pairs": self.n_motion_pairs,
                 "rms": float(self.rms), "method": self.method,
-                "sigma_rot_deg": math.degrees(self.sigma_rot_rad), "sigma_t_mm": self.sigma_t_m * 1e3}
+                "sigma_rot_deg": math.degrees(self.sigma_rot_rad), "sigma_t_mm": self.sigma_t_m * 1e3,
+                "rotvec_deg": np.degrees(self.X.rotvec()).tolist(), "t_mm": (self.X.t * 1e3).tolist()}
 
     @staticmethod
     def from_dict(d: dict) -> "HandEyeEstimate":

@@ -115,6 +115,19 @@ def cmd_capture(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate_hand_eye(args: argparse.Namespace) -> int:
+    fields = {"rotation_deg": float(args.rotation_deg), "translation_mm": [float(args.translation_mm), 0.0, 0.0],
+              "timeout_s": float(args.timeout_s)}
+    r = _rig_client(args, args.timeout_s).request("rig_calibrate_hand_eye", **fields)
+    rv = ", ".join(f"{v:.3f}" for v in r["rotvec_deg"])
+    t = ", ".join(f"{v:.1f}" for v in r["t_mm"])
+    skipped = "".join(f"\n  skipped: rotation about {s['rotation_about']}: {s['reason']}" for s in r["report"]["skipped"])
+    _emit(args, r, f"hand-eye {r['hand_eye_id']} stored: T_ee_cam rotation vector [{rv}] deg, "
+                   f"t [{t}] mm; 1 sigma {r['sigma_rot_deg']:.3f} deg, {r['sigma_t_mm']:.1f} mm "
+                   f"({len(r['report']['motions'])} rotations, {r['report']['reason']}){skipped}")
+    return 0
+
+
 def cmd_ping(args: argparse.Namespace) -> int:
     r = _client(args).request("trigger_ping")
     _emit(args, r, f"{r['device']}: protocol {r['protocol']}, firmware build {r['firmware_build']}, "
@@ -145,6 +158,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout-s", type=float, default=CAPTURE_DEFAULT_TIMEOUT_S, help="capture deadline (s)")
     p.set_defaults(func=cmd_capture)
 
+    p = _common(rig_sub.add_parser("calibrate-hand-eye", help="learn the hand-eye X = T_ee_cam from planned "
+                                   "motions in front of any textured static scene, and store it for the policy"))
+    p.add_argument("--rotation-deg", type=float, default=4.0, help="rotation about each ee axis (0.5-15, default 4)")
+    p.add_argument("--translation-mm", type=float, default=30.0,
+                   help="the pure translation along ee x that gives the depth (5-200, default 30)")
+    p.add_argument("--timeout-s", type=float, default=900.0, help="bound of the whole calibration (default 900)")
+    p.set_defaults(func=cmd_calibrate_hand_eye)
     trig = sub.add_parser("trigger", help="the camera trigger board, through the daemon")
     trig_sub = trig.add_subparsers(dest="trigger_command", metavar="ACTION", required=True)
     _common(trig_sub.add_parser("ping", help="board version and round trip")).set_defaults(func=cmd_ping)
