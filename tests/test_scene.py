@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import DriverConfigError
-from twin.scene import SCENES_DIR, SceneError, load_scene, parse_scene, shipped_scene
+from twin.scene import SCENES_DIR, SPLITS, SceneError, load_scene, parse_scene, shipped_scene, shipped_scene_names
 
 
 @pytest.fixture(scope="module")
@@ -18,11 +18,11 @@ def ci_doc() -> dict:
 
 
 def test_all_shipped_scenes_load_and_are_consistent():
-    names = sorted(p.stem for p in SCENES_DIR.glob("*.toml"))
-    assert "ci_small" in names
+    names = shipped_scene_names()
+    assert "ci_small" in names and "validation/chapel_niche" in names
     for n in names:
         sc = load_scene(shipped_scene(n))
-        assert sc.name == n
+        assert sc.name == n.split("/")[-1]
         assert len(sc.primitive_names) == len(set(sc.primitive_names))
         sc.rig.chain.check_limits(sc.poses.reference)
         T = sc.T_world_cam_at(sc.poses.reference)
@@ -122,6 +122,47 @@ def test_file_level_errors(tmp_path):
         load_scene(tmp_path / "missing.toml")
     with pytest.raises(SceneError, match=r"no shipped scene 'nope' \(have: .*ci_small"):
         shipped_scene("nope")
+
+
+def test_split_halves_are_disjoint_and_each_scene_has_small_changes():
+    halves = {h: shipped_scene_names(h) for h in SPLITS}
+    stems = {h: {n.split("/")[1] for n in ns} for h, ns in halves.items()}
+    assert len(halves["tune"]) >= 6 and len(halves["validation"]) >= 6
+    assert not stems["tune"] & stems["validation"]
+    top = {n for n in shipped_scene_names() if "/" not in n}
+    assert not top & (stems["tune"] | stems["validation"])
+    for n in halves["tune"] + halves["validation"]:
+        sc = load_scene(shipped_scene(n))
+        intr = sc.camera.intrinsics
+        assert (intr.width, intr.height) == (1920, 1280), n
+        assert len(sc.changes) >= 2, n
+        T_cam_world = sc.T_world_cam_at(sc.poses.reference).inverse()
+        planes = {p.name: p for p in sc.planes}
+        for c in sc.changes:
+            if c.target not in planes:
+                continue
+            p = planes[c.target]
+            # inside the plane's texture domain, 3-20 px at the reference pose (hand-computed
+            # scale fx / z at the change's own point)
+            col, row = c.center_m
+            assert 0 < col < np.linalg.norm(p.u) and 0 < row < np.linalg.norm(p.v), (n, c.target)
+            X = p.center - p.u / 2 - p.v / 2 + p.u / np.linalg.norm(p.u) * col + p.v / np.linalg.norm(p.v) * row
+            z = T_cam_world.apply(X)[2]
+            px = np.asarray(c.size_m) * intr.K[0, 0] / z
+            assert 2.5 <= px.min() and px.max() <= 21.0, (n, c.target, px)
+
+
+def test_sub_folder_names_resolve_and_unsafe_names_refuse():
+    from drivers.factory import resolve_scene
+
+    p = shipped_scene("validation/chapel_niche")
+    assert p == SCENES_DIR / "validation" / "chapel_niche.toml"
+    assert resolve_scene("validation/chapel_niche", SCENES_DIR) == p
+    for bad in ("../scenes/ci_small", "validation/../ci_small", "/ci_small", "validation/", "tune/nope"):
+        with pytest.raises(SceneError, match=r"^no shipped scene"):
+            shipped_scene(bad)
+    with pytest.raises(SceneError, match=r"^no shipped scene folder 'nope' \(have: tune, validation\)"):
+        shipped_scene_names("nope")
 
 
 def test_image_texture_relative_to_scene_file(tmp_path, ci_doc):

@@ -559,10 +559,31 @@ def load_scene(path: str | Path) -> Scene:
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 
 
+SPLITS = ("tune", "validation")
+
+
+def shipped_scene_names(folder: str | None = None) -> list[str]:
+    """Names ``shipped_scene`` accepts: top-level scenes and ``sub/name`` for scenes in sub-folders
+    (``folder``: only the scenes of that sub-folder, e.g. "validation"; see scenes/SPLIT.md)."""
+    root = SCENES_DIR / folder if folder else SCENES_DIR
+    if folder is not None and (not _safe_name(folder) or not root.is_dir()):
+        raise SceneError(f"no shipped scene folder {folder!r} (have: {', '.join(_folders())})")
+    return sorted(q.relative_to(SCENES_DIR).with_suffix("").as_posix() for q in root.rglob("*.toml"))
+
+
+def _folders() -> list[str]:
+    return sorted(q.name for q in SCENES_DIR.iterdir() if q.is_dir() and any(q.glob("*.toml")))
+
+
+def _safe_name(name: str) -> bool:
+    parts = name.split("/")
+    return all(part and part not in (".", "..") and "\\" not in part for part in parts)
+
+
 def shipped_scene(name: str) -> Path:
-    """Path of a scene shipped in twin/scenes (``name`` without .toml)."""
+    """Path of a scene shipped in twin/scenes (``name`` without .toml; ``folder/name`` for a
+    scene of a sub-folder, e.g. ``validation/chapel_niche``)."""
     p = SCENES_DIR / f"{name}.toml"
-    if not p.is_file():
-        have = ", ".join(sorted(q.stem for q in SCENES_DIR.glob("*.toml")))
-        raise SceneError(f"no shipped scene {name!r} (have: {have})")
+    if not _safe_name(name) or not p.is_file():
+        raise SceneError(f"no shipped scene {name!r} (have: {', '.join(shipped_scene_names())})")
     return p
