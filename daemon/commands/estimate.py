@@ -1,9 +1,15 @@
-"""`acr estimate pose`: relative pose T_cur_ref between a reference and a current image.
+"""`acr estimate pose`: relative pose T_cur_ref between a reference and a current image;
+`acr estimate changes`: the change map of a current image against a reference.
 
 Contract (kept stable for scripts): ``--json`` prints ONE JSON object on stdout with "R" (3x3,
 X_cur = R X_ref + t), "t" (unit or zeros), "method", "n_matches", "planes", "seconds" (the pose
 estimate, features excluded) plus "total_seconds", "pure_rotation", "n_inliers". Every bad input
 raises estimation.errors.InputError/TooFewFeaturesError; daemon/cli.py turns it into one line.
+
+`acr estimate changes` writes DIR/change_map.png (255 = changed), DIR/change_prob.png (0-255),
+DIR/regions.json, all in CUR's pixel frame and size; ``--json`` prints regions.json's object
+plus "out". Without --intrinsics a plausible K is assumed (f = ASSUMED_FOCAL_PER_WIDTH x width,
+centred); K serves the mm^2 areas (with --distance-m) and the size check.
 """
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ import cv2
 import numpy as np
 
 from estimation.camera_model import Intrinsics, load_camera_file
+from estimation.changes import detect_changes
 from estimation.errors import InputError
 from estimation.geometry import R_to_rotvec
 from estimation.i2pe import METHODS, estimate_pose
@@ -34,7 +41,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--method", default="i2pe", help=f"one of {', '.join(METHODS)} (default i2pe)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run_pose)
+    c = sub.add_parser("changes", help="change map of CUR against REF (binary, probability, regions)")
+    c.add_argument("--ref", required=True, help="reference image")
+    c.add_argument("--cur", required=True, help="current (relocalized) image")
+    c.add_argument("--intrinsics", help="K.json of the current camera (default: an assumed K)")
+    c.add_argument("--distance-m", type=float, help="distance to the surface (m): region areas in mm^2")
+    c.add_argument("--out", required=True, help="output folder (created)")
+    c.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    c.set_defaults(func=run_changes)
     est.set_defaults(func=lambda a: (est.print_help(), 2)[1])
+
+
+# An uncalibrated camera: a normal lens (horizontal field of view ~45 deg), as for FGCD's crops.
+ASSUMED_FOCAL_PER_WIDTH = 1.2
 
 
 def read_image(path: str, what: str) -> np.ndarray:
@@ -84,4 +103,63 @@ def run_pose(args: argparse.Namespace) -> int:
               f"[{pose.t_cur_ref[0]:+.4f} {pose.t_cur_ref[1]:+.4f} {pose.t_cur_ref[2]:+.4f}]"
               f"{' (pure rotation)' if pose.pure_rotation else ''}; {pose.n_matches} matches, "
               f"{len(pose.inlier_ref_idx)} inliers, {pose.planes} planes, {out['total_seconds']:.2f} s")
+    return 0
+
+
+def assumed_intrinsics(width: int, height: int) -> Intrinsics:
+    f = ASSUMED_FOCAL_PER_WIDTH * width
+    return Intrinsics(np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]]), width, height)
+
+
+def _out_dir(path: str) -> Path:
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out '{out}': exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out '{out}': cannot create the folder ({exc.strerror})") from None
+    return out
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", img)
+    try:
+        if not ok:
+            raise OSError("encoding failed")
+        path.write_bytes(buf.tobytes())
+    except OSError as exc:
+        raise InputError(f"'{path}': cannot write ({getattr(exc, 'strerror', None) or exc})") from None
+
+
+def run_changes(args: argparse.Namespace) -> int:
+    if args.distance_m is not None and not 0.01 <= args.distance_m <= 1000:
+        raise InputError(f"--distance-m {args.distance_m}: expected 0.01-1000 m")
+    ref = read_image(args.ref, "ref")
+    cur = read_image(args.cur, "cur")
+    h, w = cur.shape[:2]
+    if args.intrinsics is not None:
+        intr = load_camera_file(args.intrinsics).intrinsics
+        if (w, h) != (intr.width, intr.height):
+            raise InputError(f"cur image '{args.cur}': size {w}x{h} does not match the intrinsics file "
+                             f"({intr.width}x{intr.height})")
+    else:
+        intr = assumed_intrinsics(w, h)
+    res = detect_changes(ref, cur, depth_m=args.distance_m, K=intr.K)
+    out = _out_dir(args.out)
+    _write_png(out / "change_map.png", res.changed.astype(np.uint8) * 255)
+    _write_png(out / "change_prob.png", np.round(res.probability * 255).astype(np.uint8))
+    doc = res.regions_json()
+    doc["intrinsics"] = "file" if args.intrinsics is not None else "assumed"
+    try:
+        (out / "regions.json").write_text(json.dumps(doc, indent=1))
+    except OSError as exc:
+        raise InputError(f"'{out / 'regions.json'}': cannot write ({exc.strerror})") from None
+    if args.json:
+        print(json.dumps({**doc, "out": str(out)}))
+    else:
+        area = sum(r.area_px for r in res.regions)
+        print(f"{len(res.regions)} changed regions, {area:.0f} px ({100 * res.changed_fraction():.3f} % of the "
+              f"image), comparable {100 * float(res.comparable.mean()):.1f} %, {res.seconds:.2f} s; "
+              f"written to {out}/change_map.png, change_prob.png, regions.json")
     return 0

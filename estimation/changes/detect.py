@@ -1,0 +1,243 @@
+"""``detect_changes``: change probability, binary map and regions between a reference and the
+relocalized current image, in the current image's full-resolution pixel frame (README.md here)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..types import PlaneSegmentation
+from .align import PlaneWarp, align, register_homography
+from .cues import chroma_dissimilarity, colour_gains, structure_dissimilarity
+from .regions import ChangeRegion, extract_regions
+
+# Working resolution (longest side, px): 1920 keeps a 3 px change at 5760 px one working pixel
+# and the whole detector within its time budget (README.md: Time).
+WORK_MAX_SIDE = 1920
+# Sensor limits (8-bit levels): at or above SATURATED a channel is clipped (highlights); below
+# DARK the signal is noise (shadow cores). Both are "cannot be compared".
+SATURATED = 250
+DARK = 8
+
+
+@dataclass(frozen=True)
+class ChangeConfig:
+    """Parameters (tuned on FGCD Db-1/Db-2 and twin/scenes/tune/, see README.md here).
+
+    Scales are in working pixels (WORK_MAX_SIDE). ``structure_scale``/``chroma_scale``: cue
+    values that count as one unit of evidence; the probability is a logistic of the summed
+    evidence with ``slope`` around 1. ``min_area_px``: smallest reported region (full-res px).
+    """
+
+    ln_sigma: float = 3.0
+    ncc_sigma: float = 6.0
+    ln_floor: float = 4.0
+    chroma_sigma: float = 2.0
+    chroma_eps: float = 10.0
+    shift_px: int = 1
+    structure_scale: float = 0.5
+    chroma_scale: float = 0.08
+    slope: float = 4.0
+    threshold: float = 0.5
+    fine_sigma: float = 1.0
+    fine_evidence: float = 1.5
+    open_px: int = 1
+    min_area_px: float = 12.0
+    work_max_side: int = WORK_MAX_SIDE
+
+    def __post_init__(self) -> None:
+        for name in ("ln_sigma", "ncc_sigma", "chroma_sigma", "chroma_eps", "structure_scale", "chroma_scale",
+                     "slope"):
+            if not float(getattr(self, name)) > 0:
+                raise InputError(f"changes: {name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.threshold < 1.0:
+            raise InputError(f"changes: threshold must be in (0, 1), got {self.threshold}")
+        if not 0 <= self.shift_px <= 4 or not 0 <= self.open_px <= 4:
+            raise InputError("changes: shift_px and open_px must be 0..4")
+        if self.work_max_side < 64:
+            raise InputError(f"changes: work_max_side must be >= 64, got {self.work_max_side}")
+
+
+@dataclass(frozen=True)
+class ChangeResult:
+    """Maps in the current image's full-resolution frame (H x W of CUR).
+
+    ``probability``: float32 in [0, 1] (0 where not comparable); ``changed``: bool;
+    ``comparable``: bool (False: outside the warped reference, plane borders, saturated, dark);
+    ``ref_aligned``: the reference warped into the current frame (uint8, like CUR);
+    ``H_cur_ref``: the global homography (full-res px, x_cur ~ H x_ref).
+    """
+
+    probability: np.ndarray
+    changed: np.ndarray
+    comparable: np.ndarray
+    ref_aligned: np.ndarray
+    regions: list[ChangeRegion]
+    H_cur_ref: np.ndarray
+    planes_warped: int
+    seconds: float
+    diagnostics: dict = field(default_factory=dict)
+
+    def changed_fraction(self) -> float:
+        return float(self.changed.mean())
+
+    def regions_json(self) -> dict:
+        return {"regions": [r.to_json() for r in self.regions], "n_regions": len(self.regions),
+                "changed_fraction": round(self.changed_fraction(), 6),
+                "comparable_fraction": round(float(self.comparable.mean()), 6),
+                "H_cur_ref": np.asarray(self.H_cur_ref).tolist(), "planes_warped": self.planes_warped,
+                "seconds": round(self.seconds, 4)}
+
+
+def _check_image(img: np.ndarray, what: str) -> np.ndarray:
+    if not isinstance(img, np.ndarray) or img.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"changes: {what} image must be a uint8 or uint16 numpy array")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., :3]
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+        raise InputError(f"changes: {what} image must be HxW or HxWx3, got shape {img.shape}")
+    if min(img.shape[:2]) < 32:
+        raise InputError(f"changes: {what} image too small ({img.shape[1]}x{img.shape[0]}), need >= 32x32")
+    if img.dtype == np.uint16:
+        top = float(img.max())
+        img = cv2.convertScaleAbs(img, alpha=255.0 / top) if top > 0 else np.zeros(img.shape, np.uint8)
+    return np.ascontiguousarray(img)
+
+
+def _resize(img: np.ndarray, s: float) -> np.ndarray:
+    if s == 1.0:
+        return img
+    return cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_AREA)
+
+
+def _bgr(img: np.ndarray) -> np.ndarray:
+    return img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+
+
+def _mm2_per_px(depth_m, K: np.ndarray | None, shape_full: tuple[int, int], work_shape: tuple[int, int]) -> np.ndarray | None:
+    """Surface area (mm^2) of one full-res pixel at working resolution, fronto-parallel: (Z/fx)(Z/fy)."""
+    if depth_m is None or K is None:
+        return None
+    K = np.asarray(K, np.float64)
+    if np.isscalar(depth_m):
+        Z = np.full(work_shape, float(depth_m), np.float32)
+    else:
+        d = np.asarray(depth_m, np.float32)
+        if d.shape != shape_full:
+            raise InputError(f"changes: depth map shape {d.shape} does not match the current image {shape_full}")
+        Z = cv2.resize(d, (work_shape[1], work_shape[0]), interpolation=cv2.INTER_NEAREST)
+    Z = np.where(np.isfinite(Z) & (Z > 0), Z, np.nan)
+    return (Z / K[0, 0]) * (Z / K[1, 1]) * 1e6
+
+
+def _drop_small(binary: np.ndarray, min_area: float) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    keep[0] = False
+    return keep[lab]
+
+
+def _evidence(rg, cg, rb, cb, gains, config: ChangeConfig, ncc_sigma: float, chroma_sigma: float) -> np.ndarray:
+    """Summed evidence: structure / structure_scale + chroma / chroma_scale (1 = the threshold's
+    neighbourhood of the logistic)."""
+    ev = structure_dissimilarity(rg, cg, config.ln_sigma, ncc_sigma, config.ln_floor, config.shift_px) \
+        / config.structure_scale
+    if gains is not None:
+        ev += chroma_dissimilarity(rb, cb, gains, config.chroma_eps, chroma_sigma, config.shift_px) / config.chroma_scale
+    return ev
+
+
+def _refine_extent(binary, rg, cg, rb, cb, gains, comparable, config: ChangeConfig) -> np.ndarray:
+    """Outlines at a finer scale: the windowed cues spread a change by about their window, so each
+    detected region keeps only the pixels whose evidence at ``fine_sigma`` also passes, within a
+    margin of the coarse region (computed on each region's padded box only)."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return binary
+    pad = int(np.ceil(3 * max(config.ncc_sigma, config.ln_sigma))) + config.shift_px + 2
+    h, w = binary.shape
+    out = np.zeros_like(binary)
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    for k in range(1, n):
+        x, y, bw, bh, _ = stats[k]
+        x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(w, x + bw + pad), min(h, y + bh + pad)
+        sl = (slice(y0, y1), slice(x0, x1))
+        ev = _evidence(rg[sl], cg[sl], rb[sl], cb[sl], None if gains is None else gains[sl], config,
+                       config.fine_sigma, min(config.chroma_sigma, config.fine_sigma / 2))
+        near = cv2.dilate((lab[sl] == k).astype(np.uint8), grow) > 0
+        keep = near & (ev >= config.fine_evidence) & comparable[sl]
+        keep = cv2.morphologyEx(keep.astype(np.uint8), cv2.MORPH_CLOSE, grow) > 0
+        out[sl] |= keep & near
+    return out
+
+
+def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | None = None,
+                   ref_planes: PlaneSegmentation | None = None, plane_warps: list[PlaneWarp] | tuple = (),
+                   depth_m: np.ndarray | float | None = None, K: np.ndarray | None = None,
+                   config: ChangeConfig = ChangeConfig()) -> ChangeResult:
+    """Changes of ``cur`` against ``ref`` (BGR or grey, uint8/uint16, sizes may differ).
+
+    Geometry, most specific first: ``plane_warps`` (per reference plane of ``ref_planes``,
+    H_cur_ref each) over ``H_cur_ref`` (global, full-res px, x_cur ~ H x_ref); with neither, one
+    homography from SIFT matches. ``depth_m`` (current-frame Z in metres: HxW of CUR or one
+    number) and ``K`` (current camera) give region areas in mm^2. Raises InputError on bad
+    input, TooFewFeaturesError when no homography can be found.
+    """
+    t0 = time.perf_counter()
+    ref = _check_image(ref, "reference")
+    cur = _check_image(cur, "current")
+    if (ref.ndim == 3) != (cur.ndim == 3):
+        ref, cur = _bgr(ref), _bgr(cur)
+    if ref_planes is not None and ref_planes.labels.ndim != 2:
+        raise InputError("changes: reference plane labels must be a 2-D array")
+    H = register_homography(ref, cur) if H_cur_ref is None else np.asarray(H_cur_ref, np.float64)
+    h_full, w_full = cur.shape[:2]
+    s = min(1.0, config.work_max_side / float(max(h_full, w_full)))
+    cur_w = _resize(cur, s)
+    ref_w = _resize(ref, s)
+    al = align(ref_w, cur_w.shape[:2], s, H, ref_planes, plane_warps)
+    t_align = time.perf_counter() - t0
+    rb = _bgr(al.ref_in_cur).astype(np.float32)
+    cb = _bgr(cur_w).astype(np.float32)
+    rg, cg = rb.mean(axis=2), cb.mean(axis=2)
+    bad = (rb.max(axis=2) >= SATURATED) | (cb.max(axis=2) >= SATURATED) | (rg < DARK) | (cg < DARK)
+    bad = cv2.dilate(bad.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    comparable = al.valid & ~al.border & ~bad
+    if not comparable.any():
+        raise InputError("changes: no pixel of the images can be compared (no overlap, or saturated/dark)")
+    regions_lab = np.zeros(cg.shape, np.int16)
+    if ref_planes is not None and al.per_plane:
+        lab_ref = cv2.resize(ref_planes.labels.astype(np.int16), (ref_w.shape[1], ref_w.shape[0]),
+                             interpolation=cv2.INTER_NEAREST)
+        S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
+        regions_lab = cv2.warpPerspective(lab_ref, S @ H @ np.linalg.inv(S), (cg.shape[1], cg.shape[0]),
+                                          flags=cv2.INTER_NEAREST)
+    colour = bool(np.ptp(rb - rg[..., None]) > 0 or np.ptp(cb - cg[..., None]) > 0)   # grey: structure only
+    gains = colour_gains(rb, cb, regions_lab, comparable, config.chroma_eps) if colour else None
+    evidence = _evidence(rg, cg, rb, cb, gains, config, config.ncc_sigma, config.chroma_sigma)
+    prob = 1.0 / (1.0 + np.exp(-config.slope * (evidence - 1.0)))
+    prob = np.where(comparable, prob, 0.0).astype(np.float32)
+    binary = prob >= config.threshold
+    if config.open_px:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.open_px + 1, 2 * config.open_px + 1))
+        binary = cv2.morphologyEx(binary.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
+    binary = _refine_extent(_drop_small(binary, config.min_area_px * s * s), rg, cg, rb, cb, gains, comparable, config)
+    binary = _drop_small(binary, config.min_area_px * s * s)
+    mm2 = _mm2_per_px(depth_m, K, (h_full, w_full), binary.shape)
+    regions = extract_regions(binary, prob, s, H, mm2)
+    full = (w_full, h_full)
+    up = (lambda x, interp: x if s == 1.0 else cv2.resize(x, full, interpolation=interp))
+    prob_full = up(prob, cv2.INTER_LINEAR)
+    changed_full = up(binary.astype(np.uint8), cv2.INTER_NEAREST) > 0
+    comparable_full = up(comparable.astype(np.uint8), cv2.INTER_NEAREST) > 0
+    if s == 1.0:
+        ref_aligned = al.ref_in_cur
+    else:
+        ref_aligned = cv2.warpPerspective(ref, H, full, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return ChangeResult(prob_full, changed_full, comparable_full, ref_aligned, regions, H, al.per_plane,
+                        time.perf_counter() - t0, {"align_seconds": t_align, "work_scale": s})

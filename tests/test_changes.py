@@ -1,0 +1,142 @@
+"""Change detector (estimation/changes/): oracles on synthetic images, known/new, real FGCD."""
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from estimation.changes import ChangeRegion, classify_regions, detect_changes
+from estimation.errors import InputError
+
+W, H = 480, 360
+# A known change: a 24 x 30 px patch of different pigment and texture at (300, 120).
+PATCH = (300, 120, 24, 30)
+
+
+def _texture(seed: int, shape=(H, W)) -> np.ndarray:
+    """Mural-like colour texture: smooth colour fields times fine grain (BGR float 0..1)."""
+    rng = np.random.default_rng(seed)
+    fields = cv2.resize(rng.uniform(0.25, 0.85, (6, 8, 3)).astype(np.float32), shape[::-1],
+                        interpolation=cv2.INTER_CUBIC)
+    grain = cv2.GaussianBlur(rng.standard_normal(shape).astype(np.float32), (0, 0), 1.2)
+    grain = grain / grain.std()
+    return np.clip(fields * (1 + 0.18 * grain[..., None]), 0.02, 1.0)
+
+
+def _shade(albedo: np.ndarray, gain: float, tilt: float, tint=(1.0, 1.0, 1.0), bias: float = 0.0) -> np.ndarray:
+    """Illumination: gain, a linear shading ramp across the image, a light colour, an ambient bias."""
+    ramp = np.linspace(1 - tilt, 1 + tilt, albedo.shape[1], dtype=np.float32)[None, :, None]
+    img = albedo * gain * ramp * np.asarray(tint, np.float32)[None, None, :] + bias
+    return np.clip(img * 255 + np.random.default_rng(7).normal(0, 1.0, img.shape), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def albedo():
+    return _texture(1)
+
+
+def _changed(albedo):
+    a = albedo.copy()
+    x, y, w, h = PATCH
+    a[y:y + h, x:x + w] = _texture(2, (h, w)) * np.array([0.3, 0.5, 0.9], np.float32)   # a reddish stain
+    return a
+
+
+H_SHIFT = np.array([[1.0, 0.002, 1.5], [-0.001, 1.0, -1.0], [0, 0, 1.0]])   # x_cur ~ H x_ref
+
+
+def _warp(img):
+    return cv2.warpPerspective(img, H_SHIFT, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_pasted_change_under_new_light_is_found_with_its_area(albedo):
+    ref = _shade(albedo, 0.8, 0.0)
+    cur = _warp(_shade(_changed(albedo), 0.55, 0.35, tint=(0.9, 1.0, 1.1), bias=0.02))
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
+    assert len(res.regions) == 1, [r.to_json() for r in res.regions]
+    r = res.regions[0]
+    x, y, w, h = PATCH
+    cx, cy = H_SHIFT[:2] @ np.array([x + (w - 1) / 2, y + (h - 1) / 2, 1.0])
+    assert np.hypot(r.centroid_cur_px[0] - cx, r.centroid_cur_px[1] - cy) < 2.0
+    assert r.area_px == pytest.approx(w * h, rel=0.25)
+    truth = np.zeros((H, W), np.uint8)
+    truth[y:y + h, x:x + w] = 1
+    truth = _warp(truth) > 0
+    tp = (res.changed & truth).sum()
+    assert 2 * tp / (res.changed.sum() + truth.sum()) > 0.8
+    assert res.changed.shape == (H, W) and res.probability.dtype == np.float32
+
+
+def test_sift_fallback_finds_the_same_change(albedo):
+    ref = _shade(albedo, 0.8, 0.0)
+    cur = _warp(_shade(_changed(albedo), 0.6, 0.3))
+    res = detect_changes(ref, cur)
+    assert np.abs(res.H_cur_ref - H_SHIFT).max() < 0.05
+    assert len(res.regions) == 1 and res.regions[0].area_px == pytest.approx(PATCH[2] * PATCH[3], rel=0.3)
+
+
+def test_pure_illumination_change_gives_no_region(albedo):
+    ref = _shade(albedo, 0.8, 0.0)
+    cur = _warp(_shade(albedo, 0.45, 0.4, tint=(1.1, 1.0, 0.85), bias=0.03))
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
+    assert res.regions == [] and not res.changed.any()
+
+
+def test_area_in_mm2_from_depth(albedo):
+    ref = _shade(albedo, 0.8, 0.0)
+    cur = _warp(_shade(_changed(albedo), 0.6, 0.2))
+    f = 600.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT, depth_m=3.0, K=K)
+    r = res.regions[0]
+    assert r.area_mm2 == pytest.approx(r.area_px * (3000.0 / f) ** 2, rel=1e-6)   # 5 mm per px
+
+
+def test_bad_inputs_are_one_line_input_errors(albedo):
+    ref = _shade(albedo, 0.8, 0.0)
+    with pytest.raises(InputError, match="current image must be"):
+        detect_changes(ref, ref.astype(np.float32))
+    with pytest.raises(InputError, match="too small"):
+        detect_changes(ref, ref[:10, :10])
+    with pytest.raises(InputError, match="invertible"):
+        detect_changes(ref, ref, H_cur_ref=np.zeros((3, 3)))
+
+
+def _region(poly, rid=1):
+    p = np.asarray(poly, np.float64)
+    return ChangeRegion(rid, p, p, 100.0, None, tuple(p.mean(axis=0)), 0.9)
+
+
+def test_known_and_new_across_inspections():
+    last_month = [_region([[10, 10], [30, 10], [30, 30], [10, 30]]), _region([[200, 50], [204, 50], [204, 54]], 2)]
+    now = [_region([[12, 11], [31, 11], [31, 29], [12, 29]]),          # the same stain, re-outlined
+           _region([[100, 100], [120, 100], [120, 120]], 2),           # somewhere else: new
+           _region([[206, 52], [210, 52], [210, 56]], 3)]              # 2 px off a tiny old one
+    out = classify_regions(now, last_month)
+    assert [r.status for r in out] == ["known", "new", "known"]
+    assert [r.status for r in classify_regions(now, [])] == ["new"] * 3
+
+
+FGCD = Path(os.environ.get("ACR_FGCD_DIR", Path(__file__).resolve().parents[1] / "../shared/data/fgcd-dev"))
+
+
+@pytest.mark.skipif(not (FGCD / "Db-3" / "GT.png").is_file(), reason=f"FGCD data absent ({FGCD})")
+def test_real_fgcd_group_beats_the_oracle_threshold_difference():
+    """Db-3 (validation half), environment light vs a side light: F1 above the plain difference
+    with its best threshold for this very pair (oracle), both inside mask.png."""
+    g = FGCD / "Db-3"
+    ref, cur = cv2.imread(str(g / "1-1.png")), cv2.imread(str(g / "2-4.png"))
+    gt = cv2.imread(str(g / "GT.png"), 0) > 127
+    mask = cv2.imread(str(g / "mask.png"), 0) > 127
+    H_ = __import__("estimation.changes", fromlist=["x"]).register_homography(
+        cv2.imread(str(g / "1-1.png")), cv2.imread(str(g / "2-1.png")))
+    res = detect_changes(ref, cur, H_cur_ref=H_)
+    tp = (res.changed & gt & mask).sum()
+    f1 = 2 * tp / ((res.changed & mask).sum() + (gt & mask).sum())
+    diff = np.abs(res.ref_aligned.astype(np.float32).mean(2) - cur.astype(np.float32).mean(2))[mask]
+    g_ = gt[mask]
+    o = np.argsort(-diff)
+    tpc = np.cumsum(g_[o])
+    base = np.max(2 * tpc / (np.arange(1, len(o) + 1) + g_.sum()))
+    assert f1 > base, (f1, base)
