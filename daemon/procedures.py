@@ -72,7 +72,8 @@ class Procedures:
     build_rig: Callable[[DaemonConfig], Rig]
     make_recorder: Callable[[DaemonConfig, str, str], InspectionObserver | None]   # (config, site, kind)
     capture_reference: Callable[[Rig, str, DaemonConfig, InspectionObserver], ReferenceData]
-    run_inspection: Callable[[Rig, ReferenceData, DaemonConfig, InspectionObserver], InspectionResult]
+    # (rig, reference, config, observer, the rig's stored hand-eye estimate or None)
+    run_inspection: Callable[[Rig, ReferenceData, DaemonConfig, InspectionObserver, Any], InspectionResult]
     twin_controls: Callable[[Rig | None], TwinControls | None]
     validate: Callable[[DaemonConfig], None] = lambda config: None
     finish_recordings: Callable[[DaemonConfig], list] = lambda config: []   # recordings of a killed daemon
@@ -124,11 +125,14 @@ def _capture_reference(rig: Rig, site: str, config: DaemonConfig, observer: Insp
     return inspection.capture_reference(rig, site, inspection_config(config), observer)
 
 
-def _run_inspection(rig: Rig, reference: ReferenceData, config: DaemonConfig,
-                    observer: InspectionObserver) -> InspectionResult:
+def _run_inspection(rig: Rig, reference: ReferenceData, config: DaemonConfig, observer: InspectionObserver,
+                    hand_eye=None) -> InspectionResult:
+    """``hand_eye``: the rig's stored HandEyeEstimate (daemon/hand_eye.py), or None."""
     from . import inspection
 
-    return inspection.run_inspection(rig, reference, _make_policy(config), inspection_config(config), observer)
+    policy = _make_policy(config)
+    policy.seed_hand_eye(hand_eye)
+    return inspection.run_inspection(rig, reference, policy, inspection_config(config), observer)
 
 
 def inspection_config(config: DaemonConfig):

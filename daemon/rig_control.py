@@ -141,7 +141,7 @@ class RigCommands:
         self.rig = rig
         self.rig_type = rig_type
         self.on_fault = on_fault
-        self.calibrate_hand_eye = calibrate_hand_eye     # daemon/hand_eye_calibration.py, bound by the service
+        self.calibrate_hand_eye = calibrate_hand_eye     # daemon/hand_eye.py, bound by the service
 
     def serve(self, req: Request) -> dict:
         handler = getattr(self, "_" + req.cmd)

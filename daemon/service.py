@@ -665,16 +665,23 @@ class Daemon:
 
     def _inspect(self, job: _Job, observer: InspectionObserver) -> dict:
         assert self.rig is not None and self.store is not None
+        from .hand_eye import keep_learned_hand_eye, load_stored_hand_eye
+
         reference = self._reference(job.site)
-        result = self.procedures.run_inspection(self.rig, reference, self.config, observer)
+        stored, problem = load_stored_hand_eye(self.store)
+        if problem:
+            self._record_event(problem, "WARNING")
+        result = self.procedures.run_inspection(self.rig, reference, self.config, observer, stored)
         if self.recorder is not None and not result.recording:
             result = dataclasses.replace(result, recording=self._recording_path())
         result_id = self.store.save_result(job.site, result, reference.meta.get("reference_id"))
+        for note in keep_learned_hand_eye(self.store, result, result_id):
+            self._record_event(note, "WARNING" if "remount" in note else "INFO")
         return {"reference_id": reference.meta.get("reference_id"), "result_id": result_id,
                 "result": result_summary(result)}
 
     def _calibrate_hand_eye(self, fields: dict) -> dict:
-        from .hand_eye_calibration import calibrate_and_store
+        from .hand_eye import calibrate_and_store
         from .procedures import inspection_config
 
         assert self.rig is not None and self.store is not None

@@ -166,6 +166,10 @@ class ACRPolicy(abc.ABC):
         """Hook: a pure stage translation t_ee_m (ee frame, metres) and the direction of the
         camera translation it caused (old camera frame), for hand-eye learners; ignored here."""
 
+    def seed_hand_eye(self, estimate) -> None:
+        """Hook: a hand-eye estimate (estimation.hand_eye.HandEyeEstimate) kept from an earlier
+        inspection or a calibration of this rig; ignored by policies that take X = I."""
+
     def hand_eye_state(self) -> dict | None:
         """The hand-eye behind the latest motion (JSON-ready), None for policies with X = I."""
         return None
@@ -408,10 +412,20 @@ def _given(**kw: object) -> dict:
     return {k: v for k, v in kw.items() if v is not None}
 
 
-def _i2acr(s: PolicySettings) -> ACRPolicy:
-    return I2ACRPolicy(I2ACRConfig(**_given(
+def _i2acr_config(s: PolicySettings) -> I2ACRConfig:
+    return I2ACRConfig(**_given(
         max_iterations=s.max_iterations, stop_translation_m=s.stop_translation_m, stop_rotation_rad=s.stop_rotation_rad,
-        scale_route=s.scale_route, init_translation_m=s.init_translation_m)))
+        scale_route=s.scale_route, init_translation_m=s.init_translation_m))
+
+
+def _i2acr(s: PolicySettings) -> ACRPolicy:
+    return I2ACRPolicy(_i2acr_config(s))
+
+
+def _i2acr_he(s: PolicySettings) -> ACRPolicy:
+    from .hand_eye_policy import I2ACRHandEyePolicy     # it subclasses I2ACRPolicy: imported when asked for
+
+    return I2ACRHandEyePolicy(_i2acr_config(s))
 
 
 def _five_point(s: PolicySettings) -> ACRPolicy:
@@ -434,6 +448,7 @@ class PolicyEntry:
 # The methods by name (Klipper style: an explicit dict; a new method is one entry).
 POLICIES: dict[str, PolicyEntry] = {
     "i2acr": PolicyEntry(_i2acr, ("scale_route", "init_translation_m")),
+    "i2acr-he": PolicyEntry(_i2acr_he, ("scale_route", "init_translation_m")),
     "5pt-acr": PolicyEntry(_five_point, ("init_step_m", "init_angle_bound_rad")),
 }
 

@@ -65,6 +65,13 @@ class I2ACRHandEyePolicy(I2ACRPolicy):
         self._last_step: tuple[Pose, Pose] | None = None    # (E_i, B_i) of the last commanded step
         self._error = ""
 
+    def seed_hand_eye(self, estimate: HandEyeEstimate | None) -> None:
+        """The stored X of this rig (before any pair of this inspection)."""
+        self.stored = estimate
+        self.estimate = estimate
+        if self.translations or self.motions:
+            self._update()
+
     # -- pairs --------------------------------------------------------------------------------
     def add_translation_pair(self, t_ee_m: np.ndarray, t_cam_dir: np.ndarray) -> None:
         """A pure stage translation t_ee_m (ee frame, metres) seen as the camera translation

@@ -213,7 +213,7 @@ def _procedures(rig: PointRig, gate: Gate) -> Procedures:
         return ReferenceData(site, f.image, f.image, np.array([0.0, 0.04, 0.0]), rig_.intrinsics,
                              rig_.axis_positions(), _features(20, 1), _features(20, 2))
 
-    def run_inspection(rig_, ref, config, observer):
+    def run_inspection(rig_, ref, config, observer, hand_eye=None):
         started = time.time()
         observer.on_phase("approach")
         rig_.move_axes(ref.axis_positions)
@@ -262,6 +262,22 @@ def daemon_env(tmp_path):
         d.request_stop("test end")
         t.join(10)
         assert not t.is_alive()
+
+
+def serve_daemon(data: dict, tmp_path: Path):
+    """Generator for a fixture: a Daemon with the real procedures on ``data`` (a config dict)
+    in a thread; yields (daemon, idle client, socket path) and stops it at the end."""
+    from daemon.procedures import default_procedures
+
+    cfg = parse_config(data, tmp_path / "acr.toml", env={})
+    d = Daemon(cfg, procedures=default_procedures())
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=90), timeout=120)
+    yield d, client, str(cfg.daemon.socket_path)
+    d.request_stop("test end")
+    t.join(30)
+    assert not t.is_alive()
 
 
 def _wait_idle(client, timeout=5.0):
@@ -501,9 +517,9 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
     _wait(client, client.request("reference_capture", site="wall")["job_id"])
     inner = d.procedures.run_inspection
 
-    def catching(rig_, ref, config, observer):
+    def catching(rig_, ref, config, observer, hand_eye=None):
         try:
-            return inner(rig_, ref, config, observer)
+            return inner(rig_, ref, config, observer, hand_eye)
         except DriverError as exc:
             rig_.stop()
             return InspectionResult(ref.site, "test", Outcome.FAILED, f"{type(exc).__name__}: {exc}", 0, float("nan"),

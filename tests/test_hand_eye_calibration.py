@@ -3,20 +3,16 @@ from __future__ import annotations
 
 import json
 import math
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from daemon.cli import main
-from daemon.config import parse_config
-from daemon.control import ControlClient, ReplyError
-from daemon.procedures import default_procedures
-from daemon.service import Daemon
+from daemon.control import ReplyError
 from estimation.geometry import R_to_rotvec
 from estimation.hand_eye import HandEyeEstimate
-from test_control import _wait_idle
+from test_control import serve_daemon
 from twin.scene import load_scene
 
 SCENE = Path(__file__).resolve().parents[1] / "twin" / "scenes" / "ci_small.toml"
@@ -24,17 +20,8 @@ SCENE = Path(__file__).resolve().parents[1] / "twin" / "scenes" / "ci_small.toml
 
 @pytest.fixture
 def twin_daemon(tmp_path):
-    data = {"rig": {"type": "twin", "scene": "ci_small", "seed": 2}, "sites": {"wall": {}},
-            "recording": {"enabled": False}, "daemon": {"client_timeout_s": 5.0}}
-    cfg = parse_config(data, tmp_path / "acr.toml", env={})
-    d = Daemon(cfg, procedures=default_procedures())
-    t = threading.Thread(target=d.run, daemon=True)
-    t.start()
-    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=90), timeout=120)
-    yield d, client, str(cfg.daemon.socket_path)
-    d.request_stop("test end")
-    t.join(30)
-    assert not t.is_alive()
+    yield from serve_daemon({"rig": {"type": "twin", "scene": "ci_small", "seed": 2}, "sites": {"wall": {}},
+                             "recording": {"enabled": False}, "daemon": {"client_timeout_s": 5.0}}, tmp_path)
 
 
 @pytest.mark.slow            # ~35 s alone on 2 cores: 8 motions, 9 renders, 5 SIFT passes

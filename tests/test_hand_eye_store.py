@@ -55,3 +55,42 @@ def test_malformed_estimate_names_the_problem():
     d["cov"] = [[1.0]]
     with pytest.raises(Exception, match="6x6 cov"):
         HandEyeEstimate.from_dict(d)
+
+
+def _result(hand_eye: dict | None):
+    from daemon.records import InspectionResult, Outcome
+
+    return InspectionResult("north", "i2acr-he", Outcome.CONVERGED, "", 2, 0.2, (), {}, None, 1.0, 1.0, 1.0, 0.0,
+                            hand_eye=hand_eye)
+
+
+def test_learned_hand_eye_is_kept_with_a_floor_and_seeds_the_next(tmp_path):
+    """An i2acr-he result with a usable estimate learned from pairs is stored (sigma floored at
+    0.1 deg / 3 mm) and is what the next inspection loads; a remount is reported; a result
+    without pairs, or unusable, stores nothing."""
+    from daemon.hand_eye import keep_learned_hand_eye, load_stored_hand_eye
+
+    store = ReferenceStore(tmp_path)
+    assert load_stored_hand_eye(store) == (None, "")
+    final = {**_estimate(2.0).to_dict(), "n_motion_pairs": 0}
+    assert keep_learned_hand_eye(store, _result({"final": final, "final_usable": True}), "r1") == []
+    assert keep_learned_hand_eye(store, _result({"final": _estimate(2.0).to_dict(), "final_usable": False}), "r1") == []
+    assert keep_learned_hand_eye(store, _result(None), "r1") == []
+    assert store.load_hand_eye() is None
+    notes = keep_learned_hand_eye(store, _result({"final": _estimate(2.0).to_dict(), "final_usable": True,
+                                                  "remounted": True, "remount_reason": "rotation changed by 2 deg"}), "r2")
+    assert "remount detected in north/r2: rotation changed by 2 deg" in notes[0] and "learned in north/r2" in notes[1]
+    est, problem = load_stored_hand_eye(store)
+    assert problem == "" and np.allclose(est.X.matrix(), _estimate(2.0).X.matrix())
+    assert np.degrees(est.sigma_rot_rad) == pytest.approx(np.hypot(np.degrees(np.sqrt(1e-5)), 0.1), rel=1e-6)
+    assert est.sigma_t_m == pytest.approx(np.hypot(1e-2, 3e-3), rel=1e-6)
+
+
+def test_corrupt_stored_hand_eye_is_reported_not_used(tmp_path):
+    from daemon.hand_eye import load_stored_hand_eye
+
+    store = ReferenceStore(tmp_path)
+    he_id = store.save_hand_eye({**_estimate(2.0).to_dict(), "source": "learned"})
+    (tmp_path / HAND_EYE_DIR / he_id / "hand_eye.json").write_text("{}")
+    est, problem = load_stored_hand_eye(store)
+    assert est is None and "checksum failed" in problem and "learning it again" in problem

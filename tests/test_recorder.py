@@ -378,8 +378,8 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
     factory = _SharedRecorderFactory()
     base = _procedures(rig, Gate())
 
-    def run_inspection(rig_, ref, config, observer):   # as daemon/inspection.py: the result goes to observers
-        result = base.run_inspection(rig_, ref, config, observer)
+    def run_inspection(rig_, ref, config, observer, hand_eye=None):   # as daemon/inspection.py: the result goes to observers
+        result = base.run_inspection(rig_, ref, config, observer, hand_eye)
         observer.on_result(result)
         return result
 

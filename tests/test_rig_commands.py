@@ -18,11 +18,10 @@ from daemon.cli import main
 from daemon.config import parse_config
 from daemon.control import ControlClient, ReplyError
 from daemon.errors import RequestError
-from daemon.procedures import default_procedures
 from daemon.rig_control import edge_positions, si_values
 from daemon.service import Daemon
 from drivers.rig import AxisReport
-from test_control import Gate, PointRig, _procedures, _wait, _wait_idle
+from test_control import Gate, PointRig, _procedures, _wait, _wait_idle, serve_daemon
 
 LINEAR = {"x": True, "yaw": False}
 
@@ -43,17 +42,8 @@ def test_values_at_the_edge_carry_their_unit():
 
 @pytest.fixture
 def emulated(tmp_path):
-    data = {"rig": {"type": "emulated", "scene": "ci_small", "seed": 3}, "sites": {"wall": {}},
-            "recording": {"enabled": False}, "daemon": {"client_timeout_s": 5.0}}
-    cfg = parse_config(data, tmp_path / "acr.toml", env={})
-    d = Daemon(cfg, procedures=default_procedures())
-    t = threading.Thread(target=d.run, daemon=True)
-    t.start()
-    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=90), timeout=120)
-    yield d, client, str(cfg.daemon.socket_path)
-    d.request_stop("test end")
-    t.join(30)
-    assert not t.is_alive()
+    yield from serve_daemon({"rig": {"type": "emulated", "scene": "ci_small", "seed": 3}, "sites": {"wall": {}},
+                             "recording": {"enabled": False}, "daemon": {"client_timeout_s": 5.0}}, tmp_path)
 
 
 def test_rig_commands_on_the_emulated_rig(emulated, tmp_path, capsys):

@@ -74,6 +74,7 @@ def _summary(result: InspectionResult) -> dict:
         "method": result.method,
         "recording": result.recording,
         "per_iteration": [r.to_json() for r in result.per_iteration],
+        **({} if result.hand_eye is None else {"hand_eye": result.hand_eye}),
     })
 
 

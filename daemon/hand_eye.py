@@ -1,5 +1,11 @@
-"""Hand-eye calibration on purpose (``acr rig calibrate-hand-eye``): planned stage motions in front
-of any textured, static scene, under one light.
+"""The rig's hand-eye X = T_ee_cam in the daemon: calibration on purpose and the learned one kept.
+
+Kept: an i2acr-he inspection starts from the newest stored estimate (``load_stored_hand_eye``)
+and, when it ends with a usable one, stores it (``keep_learned_hand_eye``), with a remount the
+policy detected reported; other policies leave the store alone.
+
+Calibration (``acr rig calibrate-hand-eye``): planned stage motions in front of any textured,
+static scene, under one light.
 
 From the home pose h (where the rig stands): image I_h; one pure translation of the end effector
 (``translation_m``, ee frame) gives a translation pair and the metric depth of I_h's keypoints
@@ -28,7 +34,8 @@ from estimation.geometry import Pose, rotvec_to_R
 from estimation.hand_eye import HandEyeEstimate, MotionPair, TranslationPair, estimate_hand_eye, usable_hand_eye
 from estimation.scale import metric_pose_pnp
 
-from .errors import DaemonError
+from .errors import CorruptBundleError, DaemonError, StoreError
+from .records import InspectionResult
 from .inspection import AUX_MATCH, _pair_depth
 
 log = logging.getLogger(__name__)
@@ -39,6 +46,10 @@ log = logging.getLogger(__name__)
 CALIBRATION_TRANSLATION_M = (0.03, 0.0, 0.0)
 CALIBRATION_ROTATION_RAD = math.radians(4.0)
 MIN_ROTATIONS = 2
+# A kept estimate never claims better than this (1 sigma): a mount settles and creeps between
+# monthly inspections, so one inspection's posterior must not freeze the next (our choice).
+KEPT_MIN_ROTATION_SIGMA_RAD = math.radians(0.1)
+KEPT_MIN_TRANSLATION_SIGMA_M = 3e-3
 
 
 class HandEyeCalibrationError(DaemonError):
@@ -149,3 +160,43 @@ def calibrate_and_store(rig: Rig, store, features: FeatureConfig, fields: dict) 
     doc = {**est.to_dict(), "source": "calibrated", "report": report}
     he_id = store.save_hand_eye(doc)
     return {"hand_eye_id": he_id, **doc}
+
+
+def load_stored_hand_eye(store) -> tuple[HandEyeEstimate | None, str]:
+    """(newest stored estimate or None, a problem to report or ""). A corrupt or malformed
+    record is reported and not used: X is then learned again (nothing is deleted)."""
+    try:
+        found = store.load_hand_eye()
+        if found is None:
+            return None, ""
+        he_id, doc = found
+        return HandEyeEstimate.from_dict(doc), ""
+    except (CorruptBundleError, StoreError) as exc:
+        return None, f"stored hand-eye not used ({exc.message}); learning it again"
+    except EstimationError as exc:
+        return None, f"stored hand-eye {he_id} not used ({exc}); learning it again"
+
+
+def keep_learned_hand_eye(store, result: InspectionResult, result_id: str) -> list[str]:
+    """Store the estimate an i2acr-he inspection ended with, when usable and learned from pairs
+    of this run; returns event notes (the remount, the stored id)."""
+    he = result.hand_eye
+    if not he or "final" not in he:
+        return []
+    notes = []
+    if he.get("remounted"):
+        notes.append(f"hand-eye remount detected in {result.site}/{result_id}: {he.get('remount_reason', '')}")
+    final = he["final"]
+    if not he.get("final_usable") or int(final.get("n_motion_pairs", 0)) == 0:
+        return notes
+    est = HandEyeEstimate.from_dict(final)
+    floor = np.diag([KEPT_MIN_ROTATION_SIGMA_RAD ** 2] * 3 + [KEPT_MIN_TRANSLATION_SIGMA_M ** 2] * 3)
+    kept = HandEyeEstimate(est.X, np.asarray(est.cov) + floor, est.n_translation_pairs, est.n_motion_pairs,
+                           est.rms, est.method)
+    try:
+        he_id = store.save_hand_eye({**kept.to_dict(), "source": "learned", "site": result.site,
+                                     "result_id": result_id, "remounted": bool(he.get("remounted"))})
+    except StoreError as exc:
+        return notes + [f"learned hand-eye not stored: {exc.message}"]
+    return notes + [f"hand-eye {he_id} learned in {result.site}/{result_id} "
+                    f"({math.degrees(kept.sigma_rot_rad):.2f} deg, {kept.sigma_t_m * 1e3:.1f} mm)"]
