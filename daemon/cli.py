@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "daemon.commands.estimate",   # acr estimate pose
     "daemon.commands.sim",        # acr sim run
     "daemon.commands.service",    # acr daemon / status / inspect / reference / sites / history / abort / demo
+    "daemon.commands.camera",     # acr camera calibrate|board
     "daemon.commands.rig",        # acr rig status|positions|home|jog|move|capture, acr trigger ping
 )
 

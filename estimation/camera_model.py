@@ -2,7 +2,9 @@
 
 K.json: {"K": 3x3, "width": W, "height": H} plus optional "dist" (OpenCV coefficients),
 "aux_baseline_ref" and "aux_baseline_cur": where each auxiliary camera's centre sits, in
-metres, in the frame of the camera of its main image (same orientation, X_aux = X_img - baseline).
+metres, in the frame of the camera of its main image (same orientation, X_aux = X_img - baseline);
+"rms_px" (the calibration's RMS reprojection error) and "calibration" (an object saying how it
+was made: `acr camera calibrate` writes board, images, corners) are kept for the record.
 """
 from __future__ import annotations
 
@@ -122,10 +124,15 @@ def load_camera_file(path: str | Path) -> CameraFile:
         d = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"{p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    known = {"K", "width", "height", "dist", "aux_baseline_ref", "aux_baseline_cur"}
+    known = {"K", "width", "height", "dist", "aux_baseline_ref", "aux_baseline_cur", "rms_px", "calibration"}
     if isinstance(d, dict):
         unknown = sorted(set(d) - known)
         if unknown:
             raise InputError(f"{p}: unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
+        rms = d.get("rms_px", 0.0)
+        if isinstance(rms, bool) or not isinstance(rms, (int, float)) or not 0.0 <= rms < 1e6:
+            raise InputError(f"{p}: 'rms_px' must be a non-negative number of pixels")
+        if not isinstance(d.get("calibration", {}), dict):
+            raise InputError(f"{p}: 'calibration' must be an object")
     intr = Intrinsics.from_dict(d, source=str(p))
     return CameraFile(intr, _baseline(d, "aux_baseline_ref", str(p)), _baseline(d, "aux_baseline_cur", str(p)))
