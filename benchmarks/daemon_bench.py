@@ -26,7 +26,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from daemon.commands.service import SIM_CONFIG, start_daemon, stop_daemon, wait_ready  # noqa: E402
+from daemon.profiles import profile_path  # noqa: E402
+from daemon.commands.service import start_daemon, stop_daemon, wait_ready  # noqa: E402
 from daemon.control import ControlClient  # noqa: E402
 
 OVERHEAD_TARGET_S = 0.050
@@ -135,7 +136,7 @@ def main() -> int:
     idle_s = args.idle_seconds or (10.0 if args.quick else 30.0)
 
     work = Path(tempfile.mkdtemp(prefix="acr-bench-"))
-    text = re.sub(r"\[rig\]\n(?:(?!\[).*\n)*", f'[rig]\ntype = "emulated"\nscene = "{args.scene}"\n\n', SIM_CONFIG.read_text())
+    text = re.sub(r"\[rig\]\n(?:(?!\[).*\n)*", f'[rig]\ntype = "emulated"\nscene = "{args.scene}"\n\n', profile_path().read_text())
     if args.no_recording:
         text = text.replace("[recording]\nenabled = true", "[recording]\nenabled = false")
     config = work / "bench.toml"

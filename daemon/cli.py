@@ -11,6 +11,8 @@ import importlib
 import logging
 import sys
 
+from daemon.journal import configure_logging
+
 # Order is the order of ``acr --help``.
 COMMAND_MODULES = (
     "daemon.commands.estimate",   # acr estimate pose
@@ -44,8 +46,8 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    # the daemon logs at INFO to the journal (daemon/journal.py); commands at WARNING
+    configure_logging(args.verbose, daemon=args.command == "daemon")
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return EXIT_USER_ERROR

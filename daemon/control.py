@@ -82,6 +82,12 @@ class NotRunningError(DaemonError):
     default_hint = "start it: `acr daemon --config FILE` (or `systemctl start acr`), or pass --socket PATH"
 
 
+class AccessDeniedError(DaemonError):
+    """The socket exists but this user may not connect to it (not in the daemon's group)."""
+
+    default_hint = "join group acr (`sudo usermod -aG acr $USER`, then log in again)"
+
+
 class ReplyError(DaemonError):
     """The daemon answered a request with an error; ``kind`` is its machine-readable class."""
 
@@ -342,7 +348,10 @@ class ControlClient:
             try:
                 s.connect(str(self.path))
             except (FileNotFoundError, ConnectionRefusedError) as exc:
-                raise NotRunningError(f"no daemon at {self.path} ({exc.strerror})") from None
+                raise NotRunningError(f"the daemon is not running: no daemon at {os.path.normpath(self.path)} "
+                                      f"({exc.strerror})") from None
+            except PermissionError:
+                raise AccessDeniedError(f"no permission to use the daemon's socket {self.path}") from None
             try:
                 s.sendall(payload)
             except (BrokenPipeError, ConnectionResetError):

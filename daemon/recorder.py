@@ -82,9 +82,15 @@ SHARED_STREAM_ID = "acr-daemon-stream"
 
 
 def open_command(path: str | Path) -> str:
-    """The shell command that opens a recording in the Rerun viewer."""
+    """The shell command that opens a recording in the Rerun viewer: ``rerun FILE`` when the
+    ``rerun`` on $PATH is this environment's, else this environment's viewer by absolute path
+    (a venv that is not activated)."""
     import shlex
 
+    cli = _rerun_cli()
+    on_path = shutil.which("rerun")
+    if cli.exists() and (on_path is None or Path(on_path).resolve() != cli.resolve()):
+        return f"{shlex.quote(str(cli.absolute()))} {shlex.quote(str(path))}"
     return f"rerun {shlex.quote(str(path))}"
 
 

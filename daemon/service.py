@@ -16,6 +16,7 @@ stopped (or sent to ``daemon.safe_pose``), and ``store.recover()`` removes half-
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -30,11 +31,13 @@ from pathlib import Path
 from typing import Any, Final
 
 from drivers.rig import Rig
+from estimation.geometry import rotation_angle
 
 from .config import DaemonConfig
 from .control import ControlServer, Request
 from .errors import BusyError, ConfigError, DaemonError, RequestError, StoreError
 from .faults import classify
+from .health import HealthMonitor
 from .observer import InspectionObserver, IterationContext, ObserverGroup
 from .persist import Activity, PersistedState
 from .procedures import Procedures, default_procedures
@@ -75,7 +78,7 @@ class _Pending:
 
 
 # How long a finished job waits for its recording's final rewrite (~0.1-0.2 s measured); well
-# under WatchdogSec=30 s of acr.service, since the main loop feeds the watchdog.
+# under WatchdogSec=30 s of acr.service (daemon/health.py feeds it while the owner progresses).
 RELABEL_WAIT_S = 10.0
 
 
@@ -107,6 +110,33 @@ def result_summary(result: InspectionResult) -> dict:
     return jsonable(d)
 
 
+def package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("acr")
+    except PackageNotFoundError:     # running from a checkout that was never installed
+        return "(not installed)"
+
+
+def iteration_line(job_id: int, r) -> str:
+    """The journal line of one ACR iteration (IterationRecord ``r``)."""
+    s = f"S {r.scale_m * 1e3:.1f} mm" if math.isfinite(r.scale_m) else "S unknown"
+    afd = f"AFD {r.afd_px:.2f} px" if math.isfinite(r.afd_px) else "AFD not computed"
+    rot_deg = math.degrees(rotation_angle(r.R_cur_ref))
+    return (f"job {job_id} iteration {r.index}: {s}, rotation {rot_deg:.3f} deg, {afd}, "
+            f"{r.planes} planes, {r.n_matches} matches" + (f" ({r.note})" if r.note else ""))
+
+
+def result_line(job_id: int, site: str, record: dict) -> str:
+    """The journal line of one inspection result (``record["result"]`` from result_summary)."""
+    res = record["result"]
+    afd = "-" if res.get("afd_px") is None else f"{res['afd_px']:.2f} px"
+    return (f"job {job_id} result {record.get('result_id')} of {site}: {res['outcome']} after "
+            f"{res['iterations']} iterations, AFD {afd}, {res.get('wall_seconds') or 0.0:.1f} s"
+            + (f" ({res['reason']})" if res.get("reason") else ""))
+
+
 class WatchedRig(Rig):
     """The rig as the daemon hands it to the procedure: remembers the last driver error.
 
@@ -115,8 +145,9 @@ class WatchedRig(Rig):
     Everything else, including twin-only methods, goes to the wrapped rig.
     """
 
-    def __init__(self, inner: Rig) -> None:
+    def __init__(self, inner: Rig, health: HealthMonitor | None = None) -> None:
         self.inner = inner
+        self.health = health
         self.last_error: BaseException | None = None
 
     def _watch(self, fn, *args, **kw):
@@ -126,14 +157,21 @@ class WatchedRig(Rig):
             self.last_error = exc
             raise
 
+    def _waiting(self, what: str, timeout: float):
+        """The health thread keeps feeding the watchdog through this bounded wait."""
+        return contextlib.nullcontext() if self.health is None else self.health.waiting(what, timeout)
+
     def capture(self, timeout: float = 10.0):
-        return self._watch(self.inner.capture, timeout)
+        with self._waiting("capture", timeout):
+            return self._watch(self.inner.capture, timeout)
 
     def move_relative(self, T_ee_new, timeout: float = 60.0):
-        return self._watch(self.inner.move_relative, T_ee_new, timeout)
+        with self._waiting("move", timeout):
+            return self._watch(self.inner.move_relative, T_ee_new, timeout)
 
     def move_axes(self, positions, timeout: float = 60.0):
-        return self._watch(self.inner.move_axes, positions, timeout)
+        with self._waiting("move", timeout):
+            return self._watch(self.inner.move_axes, positions, timeout)
 
     def axis_positions(self):
         return self._watch(self.inner.axis_positions)
@@ -142,7 +180,8 @@ class WatchedRig(Rig):
         return self._watch(self.inner.axes_report)
 
     def home(self, timeout: float = 120.0):
-        return self._watch(self.inner.home, timeout)
+        with self._waiting("homing", timeout):
+            return self._watch(self.inner.home, timeout)
 
     def ping_trigger(self):
         return self._watch(self.inner.ping_trigger)
@@ -242,8 +281,7 @@ class Daemon:
         self.recorder = None                        # the running job's recording (one per job)
         self.server: ControlServer | None = None
         self.rig_commands: RigCommands | None = None
-        self._watchdog_s = self.notifier.watchdog_interval()
-        self._last_watchdog = 0.0
+        self.health = HealthMonitor(self.notifier, server_alive=lambda: self.server is None or self.server.alive())
         self._shut_down = False
         self.hook_seconds_total = 0.0
         self._is_twin = False
@@ -337,6 +375,7 @@ class Daemon:
     def run(self) -> int:
         """Start, serve until SIGTERM/SIGINT (or a fatal start-up error), shut down. Exit code."""
         self._install_signals()
+        self.health.start()        # EXTEND_TIMEOUT_USEC while starting (homing), then the watchdog
         try:
             self._start()
         except BaseException as exc:
@@ -364,7 +403,7 @@ class Daemon:
         finished = self.procedures.finish_recordings(self.config)    # before any recorder exists
         previous = self.persist.load()
         self.procedures.validate(self.config)          # procedure/policy options fail at start, not at the first job
-        self.rig = WatchedRig(self.procedures.build_rig(self.config))
+        self.rig = WatchedRig(self.procedures.build_rig(self.config), self.health)
         self._check_safe_pose()
         self._is_twin = self._twin() is not None       # read by status() on I/O threads
         self._recover(previous, removed, finished)
@@ -375,7 +414,21 @@ class Daemon:
         self.server.start()
         self.machine.transition(S.IDLE, "started")
         self.notifier.ready(status=f"idle; socket {d.socket_path}")
-        self._feed_watchdog(force=True)
+        self.health.ready()
+        log.info("%s", self._banner())
+
+    def _banner(self) -> str:
+        """One start-up line: what runs, on which config, with which rig and axes."""
+        assert self.rig is not None
+        rig = self.config.rig
+        kind = str(rig.get("type", "?")) + (f", scene {rig['scene']}" if rig.get("scene") else "")
+        try:
+            axes = ", ".join(self.rig.axis_positions()) or "none"
+        except Exception as exc:      # the rig answered at start (safe pose check); say so if not now
+            axes = f"unreadable ({exc})"
+        return (f"acr {package_version()} ready: config {self.config.source}; rig {kind}; axes {axes}; "
+                f"sites {', '.join(sorted(self.config.sites)) or 'none'}; method {self.config.policy.method}; "
+                f"socket {self.config.daemon.socket_path}")
 
     def _check_safe_pose(self) -> None:
         assert self.rig is not None
@@ -601,9 +654,13 @@ class Daemon:
             self._save_activity(job, started, iteration=0)
             if job.kind == "reference_capture":
                 record.update(self._capture(job, observer))
+                log.info("job %d: reference %s of %s stored (%s features, %s planes)", job.job_id,
+                         record.get("reference_id"), job.site, record.get("features"), record.get("planes"))
             else:
                 record.update(self._inspect(job, observer))
                 next_state = self._state_after_failed_result(record)
+                log.log(logging.INFO if record["result"]["outcome"] == Outcome.CONVERGED.value else logging.WARNING,
+                        "%s", result_line(job.job_id, job.site, record))
             record["status"] = "done"
         except Exception as exc:
             decision = classify(exc)
@@ -791,6 +848,7 @@ class Daemon:
             else:
                 started = time.time()
         self._save_activity(job, started, iteration=r.index, positions=r.axis_positions, durable=False)
+        log.info("%s", iteration_line(job.job_id, r))
         self._between_steps()
 
     def _between_steps(self) -> None:
@@ -815,18 +873,9 @@ class Daemon:
         if log_event is not None:
             log_event(text, level)
 
-    def _feed_watchdog(self, force: bool = False) -> None:
-        """Only the owner loop feeds it, and only while the control server still accepts."""
-        if self._watchdog_s is None:
-            return
-        now = time.monotonic()
-        if not force and now - self._last_watchdog < self._watchdog_s:
-            return
-        if self.server is not None and not self.server.alive():
-            log.error("control server thread died: no watchdog ping (systemd will restart us)")
-            return
-        self._last_watchdog = now
-        self.notifier.watchdog()
+    def _feed_watchdog(self) -> None:
+        """The owner made progress: the health thread keeps pinging systemd (daemon/health.py)."""
+        self.health.beat()
 
     def _shutdown(self, reason: str) -> None:
         """The one shutdown path: idempotent, each step isolated from the others."""
@@ -843,6 +892,7 @@ class Daemon:
             ("close recorder", self._close_recorder),
             ("close socket", lambda: self.server.close() if self.server is not None else None),
             ("persist", self.persist.clear),
+            ("health thread", self.health.close),
         )
         for name, step in steps:
             try:

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from daemon.commands.service import SIM_CONFIG, start_daemon, stop_daemon, wait_ready
+from daemon.profiles import profile_path
+from daemon.commands.service import start_daemon, stop_daemon, wait_ready
 from daemon.control import MAX_REQUEST_BYTES, ControlClient
 from daemon.persist import STATE_FILE, PersistedState
 from daemon.store import ReferenceStore
@@ -36,7 +37,7 @@ FINAL_ERROR_MM = 5.0        # the start is 40 mm off (the CI scene's perturbatio
 
 def write_config(tmp_path: Path) -> Path:
     """The shipped sim profile with the [rig] table pointed at the CI scene."""
-    text = SIM_CONFIG.read_text()
+    text = profile_path().read_text()
     text = re.sub(r"\[rig\]\n(?:(?!\[).*\n)*", "[rig]\n" + E2E_RIG + "\n", text)
     path = tmp_path / "sim-e2e.toml"
     path.write_text(text)

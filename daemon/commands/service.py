@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
-import shlex
 import signal
 import subprocess
 import sys
@@ -23,9 +21,10 @@ from typing import Any, Final
 from daemon.config import SOCKET_NAME, load_config
 from daemon.control import ControlClient, NotRunningError
 from daemon.errors import DaemonError
+from daemon.profiles import SIM_PROFILE, SOURCE_DIR, profile_path
+from daemon.recorder import open_command
 
-REPO: Final = Path(__file__).resolve().parents[2]
-SIM_CONFIG: Final = REPO / "config" / "sim.toml"
+REPO: Final = Path(__file__).resolve().parents[2]     # a checkout; absent in an installed package
 SYSTEM_SOCKET: Final = Path("/run/acr") / SOCKET_NAME
 POLL_S: Final = 0.3
 DEMO_SITE: Final = "demo"
@@ -49,7 +48,11 @@ def find_socket(args: argparse.Namespace) -> Path:
         return Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0]) / SOCKET_NAME
     if SYSTEM_SOCKET.exists():
         return SYSTEM_SOCKET
-    return load_config(SIM_CONFIG, env={}).daemon.socket_path
+    # a checkout's sim profile keeps its socket in the checkout; an installed one has no fixed
+    # place (`acr demo` runs it in a fresh folder): the system socket is the answer
+    if (SOURCE_DIR / SIM_PROFILE).is_file():
+        return load_config(SOURCE_DIR / SIM_PROFILE, env={}).daemon.socket_path
+    return SYSTEM_SOCKET
 
 
 def _client(args: argparse.Namespace) -> ControlClient:
@@ -99,10 +102,6 @@ def _job_failed(job: dict) -> str:
 def cmd_daemon(args: argparse.Namespace) -> int:
     from daemon.service import run_daemon
 
-    # journald reads stderr: transitions and jobs at INFO unless -v asked for more
-    root = logging.getLogger()
-    if root.level > logging.INFO:
-        root.setLevel(logging.INFO)
     return run_daemon(load_config(args.config))
 
 
@@ -153,7 +152,7 @@ def summary_text(res: dict) -> str:
     if res.get("error"):
         lines.append(f"error: {res.get('error_kind')}: {res['error']}")
     if res.get("recording"):
-        lines.append(f"recording: {res['recording']}\n  open it: rerun {shlex.quote(res['recording'])}")
+        lines.append(f"recording: {res['recording']}\n  open it: {open_command(res['recording'])}")
     return "\n".join(lines)
 
 
@@ -236,9 +235,11 @@ def _demo_workdir(requested: str | None) -> Path:
     if requested:
         d = Path(requested).expanduser().resolve()
     else:
+        # a checkout's logs/ (git-ignored); an installed package has none: a fresh temporary folder
         logs = REPO / "logs"
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        d = logs / f"demo-{stamp}" if os.access(logs, os.W_OK) else Path(tempfile.mkdtemp(prefix="acr-demo-"))
+        in_checkout = (REPO / "pyproject.toml").is_file() and os.access(logs, os.W_OK)
+        d = logs / f"demo-{stamp}" if in_checkout else Path(tempfile.mkdtemp(prefix="acr-demo-"))
     d.mkdir(parents=True, exist_ok=True)
     return d
 
@@ -255,7 +256,7 @@ def start_daemon(config: Path, workdir: Path, *, extra_env: dict | None = None) 
     log_path = workdir / "daemon.log"
     with open(log_path, "ab") as log_file:
         proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "daemon", "--config", str(config)],
-                                stdout=log_file, stderr=subprocess.STDOUT, env=env, cwd=str(REPO),
+                                stdout=log_file, stderr=subprocess.STDOUT, env=env, cwd=str(workdir),
                                 start_new_session=True)
     return proc, runtime / SOCKET_NAME, log_path
 
@@ -292,7 +293,7 @@ def stop_daemon(proc: subprocess.Popen, timeout: float = DEMO_STOP_TIMEOUT_S) ->
 
 def cmd_demo(args: argparse.Namespace) -> int:
     workdir = _demo_workdir(args.workdir)
-    config = Path(args.config) if args.config else SIM_CONFIG
+    config = Path(args.config) if args.config else profile_path()
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else (lambda *a: print(*a, flush=True))
     say(f"acr demo: work directory {workdir}")
     t0 = time.monotonic()
@@ -375,7 +376,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("demo", help="the whole job on the emulated rig: daemon, reference, inspection, summary")
     p.add_argument("--workdir", help="where state, logs and recordings go (default: a new folder under logs/)")
-    p.add_argument("--config", help=f"config to run (default {SIM_CONFIG.relative_to(REPO)})")
+    p.add_argument("--config", help="config to run (default: the shipped sim profile, config/sim.toml)")
     p.add_argument("--json", action="store_true", help="the summary as one JSON object on stdout")
     p.add_argument("--timeout", type=float, default=40.0, help="seconds to wait for each reply")
     p.set_defaults(func=cmd_demo)
