@@ -368,7 +368,7 @@ class ReferenceStore:
         bundle_id = self._next_id(refs)
         _write_bundle(refs, bundle_id, members)
         _replace_pointer(site_dir, bundle_id)
-        log.info("stored reference %s/%s", site_dir.name, bundle_id)
+        log.debug("stored reference %s/%s", site_dir.name, bundle_id)   # the daemon logs the job line
         return bundle_id
 
     def _bundle_dir(self, site: str, bundle_id: str | None) -> tuple[Path, str]:
@@ -501,7 +501,7 @@ class ReferenceStore:
         parent = site_dir / "results"
         result_id = self._next_id(parent)
         _write_bundle(parent, result_id, members)
-        log.info("stored result %s/%s (%s)", site, result_id, result.outcome.value)
+        log.debug("stored result %s/%s (%s)", site, result_id, result.outcome.value)   # the daemon logs the result line
         return result_id
 
     def results(self, site: str) -> list[ResultInfo]:
