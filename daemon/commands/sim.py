@@ -110,9 +110,9 @@ def _settings(args: argparse.Namespace) -> tuple[PolicySettings, InspectionConfi
     method's own defaults (the config's policy keys describe its own method)."""
     from ..config import load_config
     from ..procedures import inspection_config
-    from .service import SIM_CONFIG
+    from ..profiles import profile_path
 
-    cfg = load_config(args.config or SIM_CONFIG, env={})
+    cfg = load_config(args.config or profile_path(), env={})
     policy = cfg.policy
     if args.method is not None and args.method != policy.method:
         policy = PolicySettings(method=args.method)
