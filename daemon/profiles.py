@@ -26,6 +26,6 @@ def profile_path(name: str = SIM_PROFILE) -> Path:
     source = SOURCE_DIR / name
     if source.is_file():
         return source
-    raise ConfigError("--config", f"the shipped profile '{name}' is missing from this installation "
-                      f"(looked in the package's {PACKAGED_DIR}/ and {source})",
+    raise ConfigError(f"the shipped profile '{name}' is missing from this installation "
+                      f"(looked in the package's {PACKAGED_DIR}/ and {source})", "--config",
                       hint="reinstall acr (`pip install .`) or pass --config FILE")
