@@ -1,24 +1,37 @@
-"""The paper's Table 1 on the twin: 5pt-ACR vs i2ACR, constant and varied light.
+"""The paper's Table 1 on the twin: 5pt-ACR vs i2ACR (and any registered ACR method), with the
+twin's TRUE image displacement beside AFD.
 
-Eight scenes (four constant-light, four varied-light) derived from the twin's CI scene
-(twin/scenes/ci_small.toml): each "site" changes texture seeds, the unknown hand-eye
-(2-4 deg, 50-100 mm) and, for varied light, the inspection light (side light from another
-o'clock direction and distance). Stage repeatability is the scene's (5 um / 0.002 deg).
-Per scene and run: one reference capture, then for each method the same disturbed start
-(perturbation seed = run) and one inspection through daemon/inspection.py.
+Scenes (``--split``): ``validation`` (default) or ``tune``: the unseen-site scenes of
+twin/scenes/<split>/ (twin/scenes/SPLIT.md: report validation, tune on tune), each with its own
+lights (``--lights varied``: reference vs inspection epoch; ``constant``: the reference light in
+both) and its own true hand-eye unless ``--hand-eye-deg LO,HI --hand-eye-mm LO,HI`` draws one per
+scene and run (seeded, uniform magnitudes, random directions). ``dev``: the project's own eight
+sites derived from twin/scenes/ci_small.toml (texture seeds, hand-eye 2-4 deg / 25-80 mm, four
+constant-light and four varied-light). Per scene and run: one reference capture (the daemon's
+procedure, daemon/inspection.py), then for each method the same disturbed start (40 mm / 3 deg,
+perturbation seed 1000 + run) and one inspection.
 
-    .venv/bin/python benchmarks/table1.py --quick            # < 1 min: 2 scenes x 1 run, 640x427
-    .venv/bin/python benchmarks/table1.py                    # 8 scenes x 5 runs at 1920x1280
-    .venv/bin/python benchmarks/table1.py --scenes 8 --runs 1 --width 1280
-    .venv/bin/python benchmarks/table1.py --methods i2acr --stop-px 0.25   # one method, another stop
+Measured per inspection: outcome, motions, AFD (the rig's metric), the TRUE image displacement
+(estimation.metrics.image_displacement_px: mean reprojection shift of the reference's visible
+surface, every 16th pixel of its true depth, between the reference pose and the pose reached,
+per iteration and at the end), true remaining error, divergence, internal errors (an exception
+that is not the loop's typed FAILED outcome is caught here and counted), and whether
+"converged" was reported with a true displacement above 1 px. n = scenes x runs per row.
+
+    .venv/bin/python benchmarks/table1.py --quick                  # 2 validation scenes x 1 run, 640x427
+    .venv/bin/python benchmarks/table1.py --split validation --runs 2 --width 1280
+    .venv/bin/python benchmarks/table1.py --split tune --methods i2acr
+    .venv/bin/python benchmarks/table1.py --hand-eye-deg 5,10 --hand-eye-mm 100,150
+    .venv/bin/python benchmarks/table1.py --split dev --lights constant,varied   # the 8 derived sites
     .venv/bin/python benchmarks/table1.py --afd-floor     # AFD at the exact pose, light changed
 
-Writes benchmarks/results/table1/{table.md,results.json,convergence_*.png}.
+Writes benchmarks/results/table1[_<split>]/{table.md,results.json,convergence_*.png}.
 """
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import math
 import sys
@@ -34,14 +47,18 @@ sys.path.insert(0, str(REPO))
 
 from daemon.inspection import InspectionConfig, capture_reference, run_inspection  # noqa: E402
 from daemon.observer import InspectionObserver  # noqa: E402
-from twin.scene import parse_scene  # noqa: E402
+from drivers.rig import Frame  # noqa: E402
+from estimation.acr_policy import POLICIES, I2ACRConfig, I2ACRPolicy, make_policy  # noqa: E402
+from estimation.geometry import Pose, rotvec_to_R  # noqa: E402
+from estimation.metrics import image_displacement_px, points_from_depth  # noqa: E402
+from twin.render import Renderer  # noqa: E402
+from twin.scene import SPLITS, parse_scene, shipped_scene, shipped_scene_names  # noqa: E402
 from twin.twin_rig import TwinRig  # noqa: E402
-from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, make_policy  # noqa: E402
 
 BASE_SCENE = REPO / "twin" / "scenes" / "ci_small.toml"
 OUT = REPO / "benchmarks" / "results" / "table1"
-METHODS = ("5pt-acr", "i2acr")
-# Site variations: texture seed offset, hand-eye (rotvec deg, t mm), varied inspection light.
+METHODS = ("5pt-acr", "i2acr")          # the default; any name of estimation.acr_policy.POLICIES works
+# Site variations of the dev split: texture seed offset, hand-eye (rotvec deg, t mm), varied inspection light.
 SITES = (
     (0, (1.5, -2.0, 0.8), (12.0, -25.0, 40.0), (3, 6.0)),
     (100, (-2.5, 1.0, 1.5), (60.0, 30.0, -20.0), (9, 5.0)),
@@ -49,11 +66,14 @@ SITES = (
     (300, (-1.0, -3.0, -1.5), (30.0, -70.0, 45.0), (11, 6.5)),
 )
 PERTURB_MM, PERTURB_DEG = 40.0, 3.0
+TRUTH_STEP_PX = 16                      # every 16th pixel of the reference's true depth
+CONVERGED_MAX_PX = 1.0                  # issue 9: "converged" never with a true displacement above 1 px
 
 
-def scene_dicts(width: int, height: int, n_scenes: int) -> list[tuple[str, str, dict]]:
+def dev_scene_dicts(width: int, height: int, lights: tuple[str, ...]) -> list[tuple[str, str, dict, Path]]:
+    """The eight sites derived from ci_small (four per light), interleaved constant / varied."""
     base = tomllib.loads(BASE_SCENE.read_text())
-    out = []
+    out = {"constant": [], "varied": []}
     for light in ("constant", "varied"):
         for k, (seed_off, rv, t_mm, (direction, dist)) in enumerate(SITES):
             d = copy.deepcopy(base)
@@ -66,10 +86,51 @@ def scene_dicts(width: int, height: int, n_scenes: int) -> list[tuple[str, str, 
                 d["lights"]["inspection"] = dict(d["lights"]["reference"])
             else:
                 d["lights"]["inspection"] = {"direction": direction, "distance_m": dist, "ambient": 0.08}
-            out.append((d["scene"]["name"], light, d))
-    # Interleave so that a subset covers both lights.
-    order = [i for pair in zip(range(4), range(4, 8)) for i in pair]
-    return [out[i] for i in order][:n_scenes]
+            out[light].append((d["scene"]["name"], light, d, BASE_SCENE.parent))
+    return [x for pair in zip(out["constant"], out["varied"]) for x in pair if x[1] in lights]
+
+
+def split_scene_dicts(split: str, width: int, height: int, lights: tuple[str, ...]) -> list[tuple[str, str, dict, Path]]:
+    """The scenes of one half (twin/scenes/<split>/) at width x height, once per light."""
+    out = []
+    for name in shipped_scene_names(split):
+        path = shipped_scene(name)
+        base = tomllib.loads(path.read_text())
+        base["camera"]["width"], base["camera"]["height"] = width, height
+        for light in lights:
+            d = copy.deepcopy(base)
+            if light == "constant":
+                d["lights"]["inspection"] = dict(d["lights"]["reference"])
+            out.append((f"{name}-{light}", light, d, path.parent))
+    return out
+
+
+def with_random_hand_eye(d: dict, seed: int, deg: tuple[float, float], mm: tuple[float, float]) -> dict:
+    """The scene dict with a seeded true hand-eye: rotation angle uniform in deg, translation
+    length uniform in mm, both about / along uniformly random directions."""
+    rng = np.random.default_rng(seed)
+    unit = lambda: (lambda v: v / np.linalg.norm(v))(rng.standard_normal(3))  # noqa: E731
+    d = copy.deepcopy(d)
+    d["hand_eye"] = {"rotvec_deg": (unit() * rng.uniform(*deg)).tolist(), "t_mm": (unit() * rng.uniform(*mm)).tolist()}
+    return d
+
+
+class TruthObserver(InspectionObserver):
+    """Twin truth per iteration: the true camera pose when each iteration's image was taken."""
+
+    def __init__(self, rig: TwinRig) -> None:
+        self.rig = rig
+        self.T_world_cam: list[Pose] = []
+
+    def on_frame(self, role: str, frame: Frame) -> None:
+        if role in ("iteration", "init"):          # "init" is the first iteration's image on the init route
+            self.T_world_cam.append(self.rig.true_T_world_cam())
+
+
+def displacement_px(X_ref: np.ndarray, T_world_ref: Pose, T_world_cur: Pose, intrinsics) -> float:
+    """True image displacement of the reference points X_ref (reference camera frame) at T_world_cur."""
+    T_cur_ref = T_world_cur.inverse() @ T_world_ref
+    return image_displacement_px(X_ref, T_cur_ref.R, T_cur_ref.t, intrinsics)
 
 
 def _policy(method: str, stop_px: float | None):
@@ -78,83 +139,141 @@ def _policy(method: str, stop_px: float | None):
     return make_policy(method)
 
 
-def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px: float | None = None) -> list[dict]:
-    rig = TwinRig(scene, seed=run)
+def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px: float | None = None,
+            renderer: Renderer | None = None) -> list[dict]:
+    rig = TwinRig(scene, seed=run, renderer=renderer)
     reference = capture_reference(rig, scene.name, config, InspectionObserver())
+    T_world_ref = Pose.from_dict(reference.meta["true_T_world_cam"])
+    intr = scene.camera.intrinsics
+    X_ref = points_from_depth(rig.renderer.render(T_world_ref, "reference", seed=0).depth, intr, TRUTH_STEP_PX)
     rows = []
     for method in methods:
         rig.set_epoch("inspection")
         rig.disturb(1000 + run, translation_m=PERTURB_MM * 1e-3, rotation_rad=math.radians(PERTURB_DEG))
+        start_px = displacement_px(X_ref, T_world_ref, rig.true_T_world_cam(), intr)
+        truth = TruthObserver(rig)
         t0 = time.perf_counter()
-        res = run_inspection(rig, reference, _policy(method, stop_px), config, InspectionObserver())
-        rows.append({
-            "scene": scene.name, "run": run, "method": method, "outcome": res.outcome.value,
-            "reason": res.reason, "iterations": res.iterations, "afd_px": res.afd_px,
-            "final_error_mm": res.final_error_mm, "final_error_deg": res.final_error_deg,
-            "sim_seconds": res.sim_seconds, "compute_seconds": res.compute_seconds,
-            "wall_seconds": time.perf_counter() - t0,
-            "error_mm_per_iteration": [r.true_error_mm for r in res.per_iteration],
-            "error_deg_per_iteration": [r.true_error_deg for r in res.per_iteration],
-        })
-        r = rows[-1]
-        print(f"{scene.name} run {run} {method}: {r['outcome']} it={r['iterations']} AFD={r['afd_px']:.3f} "
-              f"err={r['final_error_mm']:.3f} mm {r['final_error_deg']:.4f} deg sim={r['sim_seconds']:.1f} s "
-              f"compute={r['compute_seconds']:.1f} s", flush=True)
+        row = {"scene": scene.name, "run": run, "method": method, "start_displacement_px": start_px}
+        try:
+            res = run_inspection(rig, reference, _policy(method, stop_px), config, truth)
+        except Exception as exc:        # noqa: BLE001 -- counted: the loop must end typed (issue 9 item 6)
+            row.update({"outcome": "internal_error", "reason": f"{type(exc).__name__}: {exc}", "iterations": 0,
+                        "afd_px": float("nan"), "sim_seconds": float("nan"), "compute_seconds": float("nan"),
+                        "error_mm_per_iteration": [], "error_deg_per_iteration": [], "displacement_px_per_iteration": []})
+            fin_mm, fin_deg = rig.true_error_to(T_world_ref)
+        else:
+            row.update({"outcome": res.outcome.value, "reason": res.reason, "iterations": res.iterations,
+                        "afd_px": res.afd_px, "sim_seconds": res.sim_seconds, "compute_seconds": res.compute_seconds,
+                        "error_mm_per_iteration": [r.true_error_mm for r in res.per_iteration],
+                        "error_deg_per_iteration": [r.true_error_deg for r in res.per_iteration],
+                        "displacement_px_per_iteration": [displacement_px(X_ref, T_world_ref, T, intr)
+                                                          for T in truth.T_world_cam]})
+            fin_mm, fin_deg = res.final_error_mm, res.final_error_deg
+        row.update({"final_error_mm": fin_mm, "final_error_deg": fin_deg,
+                    "final_displacement_px": displacement_px(X_ref, T_world_ref, rig.true_T_world_cam(), intr),
+                    "wall_seconds": time.perf_counter() - t0})
+        rows.append(row)
+        print(f"{scene.name} run {run} {method}: {row['outcome']} motions={row['iterations']} AFD={row['afd_px']:.3f} "
+              f"true disp={row['final_displacement_px']:.3f} px (start {start_px:.1f}) err={fin_mm:.3f} mm "
+              f"{fin_deg:.4f} deg sim={row['sim_seconds']:.1f} s wall={row['wall_seconds']:.0f} s "
+              f"{'' if row['outcome'] == 'converged' else '(' + row['reason'][:90] + ')'}", file=sys.stderr, flush=True)
     return rows
 
 
-def table(rows: list[dict]) -> str:
-    lines = ["| light | method | runs | converged | failed | iterations | AFD (px) | final error (mm / deg) | "
-             "sim time (s) | compute (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+def _med(xs) -> float:
+    xs = [x for x in xs if x is not None and np.isfinite(x)]
+    return float(np.median(xs)) if xs else float("nan")
+
+
+def _worst(xs) -> float:
+    xs = [x for x in xs if x is not None and np.isfinite(x)]
+    return float(np.max(xs)) if xs else float("nan")
+
+
+def summarise(rows: list[dict], methods) -> list[dict]:
+    out = []
     for light in ("constant", "varied"):
-        for method in METHODS:
+        for method in methods:
             rs = [r for r in rows if r["method"] == method and r["scene"].endswith(light)]
             if not rs:
                 continue
-            ok = [r for r in rs if r["outcome"] != "failed"]
-            mean = lambda k: float(np.nanmean([r[k] for r in ok])) if ok else float("nan")
-            lines.append(
-                f"| {light} | {method} | {len(rs)} | {sum(r['outcome'] == 'converged' for r in rs)} | "
-                f"{len(rs) - len(ok)} | {mean('iterations'):.1f} | {mean('afd_px'):.3f} | "
-                f"{mean('final_error_mm'):.3f} / {mean('final_error_deg'):.4f} | {mean('sim_seconds'):.1f} | "
-                f"{mean('compute_seconds'):.1f} |")
+            conv = [r for r in rs if r["outcome"] == "converged"]
+            out.append({
+                "light": light, "method": method, "n": len(rs), "converged": len(conv),
+                "diverged": sum(r["outcome"] == "diverged" for r in rs),
+                "failed": sum(r["outcome"] == "failed" for r in rs),
+                "internal_errors": sum(r["outcome"] == "internal_error" for r in rs),
+                "motions_mean": float(np.mean([r["iterations"] for r in rs])),
+                "afd_median_px": _med(r["afd_px"] for r in rs),
+                "disp_median_px": _med(r["final_displacement_px"] for r in rs),
+                "disp_worst_px": _worst(r["final_displacement_px"] for r in rs),
+                "err_median_mm": _med(r["final_error_mm"] for r in rs),
+                "err_median_deg": _med(r["final_error_deg"] for r in rs),
+                "err_worst_mm": _worst(r["final_error_mm"] for r in rs),
+                "converged_above_1px": sum(r["final_displacement_px"] > CONVERGED_MAX_PX for r in conv),
+                "sim_mean_s": float(np.nanmean([r["sim_seconds"] for r in rs])),
+            })
+    return out
+
+
+def table(summary: list[dict]) -> str:
+    lines = ["| light | method | n | converged | diverged | failed | internal errors | motions (mean) | AFD median (px) | "
+             "TRUE displacement median / worst (px) | true error median (mm / deg) | worst (mm) | "
+             "\"converged\" with true displacement > 1 px | rig time mean (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        lines.append(f"| {s['light']} | {s['method']} | {s['n']} | {s['converged']} | {s['diverged']} | {s['failed']} | "
+                     f"{s['internal_errors']} | {s['motions_mean']:.2f} | {s['afd_median_px']:.3f} | "
+                     f"{s['disp_median_px']:.3f} / {s['disp_worst_px']:.3f} | {s['err_median_mm']:.2f} / "
+                     f"{s['err_median_deg']:.4f} | {s['err_worst_mm']:.2f} | {s['converged_above_1px']} of {s['converged']} | "
+                     f"{s['sim_mean_s']:.1f} |")
     return "\n".join(lines)
 
 
-def plot(rows: list[dict], light: str, path: Path) -> None:
-    """Remaining true position error (log mm) per iteration, one polyline per run (cv2)."""
+def per_scene_table(rows: list[dict]) -> str:
+    lines = ["| scene | run | method | outcome | motions | AFD (px) | true displacement (px) | true error (mm / deg) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['run']} | {r['method']} | {r['outcome']} | {r['iterations']} | {r['afd_px']:.3f} | "
+                     f"{r['final_displacement_px']:.3f} | {r['final_error_mm']:.2f} / {r['final_error_deg']:.4f} |")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], light: str, path: Path, key: str = "displacement_px_per_iteration",
+         unit: str = "px", lo: float = -2.0, hi: float = 2.5) -> None:
+    """One polyline per inspection of ``key`` per iteration, log scale (cv2)."""
     W, H, m = 900, 520, 60
     img = np.full((H, W, 3), 255, np.uint8)
-    rs = [r for r in rows if r["scene"].endswith(light) and r["error_mm_per_iteration"]]
-    max_it = max([len(r["error_mm_per_iteration"]) for r in rs] + [2])
-    lo, hi = -2.0, 2.5       # log10 mm
-    X = lambda i: int(m + (W - 2 * m) * i / (max_it - 1))
-    Y = lambda e: int(H - m - (H - 2 * m) * (np.clip(math.log10(max(e, 1e-3)), lo, hi) - lo) / (hi - lo))
+    rs = [r for r in rows if r["scene"].endswith(light) and r[key]]
+    max_it = max([len(r[key]) for r in rs] + [2])
+    X = lambda i: int(m + (W - 2 * m) * i / (max_it - 1))  # noqa: E731
+    Y = lambda e: int(H - m - (H - 2 * m) * (np.clip(math.log10(max(e, 1e-3)), lo, hi) - lo) / (hi - lo))  # noqa: E731
     cv2.rectangle(img, (m, m), (W - m, H - m), (0, 0, 0), 1)
     for p in range(int(lo), int(hi) + 1):
         cv2.line(img, (m, Y(10.0 ** p)), (W - m, Y(10.0 ** p)), (220, 220, 220), 1)
-        cv2.putText(img, f"1e{p} mm", (2, Y(10.0 ** p) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        cv2.putText(img, f"1e{p} {unit}", (2, Y(10.0 ** p) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
     for i in range(max_it):
         cv2.putText(img, str(i), (X(i) - 4, H - m + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    colors = {"5pt-acr": (40, 40, 220), "i2acr": (200, 90, 20)}
+    palette = [(200, 90, 20), (40, 40, 220), (30, 150, 30), (150, 40, 150)]
+    methods = sorted({r["method"] for r in rs})
     for r in rs:
-        pts = np.array([[X(i), Y(e)] for i, e in enumerate(r["error_mm_per_iteration"]) if e is not None], np.int32)
-        cv2.polylines(img, [pts], False, colors[r["method"]], 1, cv2.LINE_AA)
-    cv2.putText(img, f"{light} light: remaining position error vs iteration (red 5pt-ACR, blue i2ACR)",
-                (m, m - 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        pts = np.array([[X(i), Y(e)] for i, e in enumerate(r[key]) if e is not None], np.int32)
+        cv2.polylines(img, [pts], False, palette[methods.index(r["method"]) % len(palette)], 1, cv2.LINE_AA)
+    legend = ", ".join(f"{['blue', 'red', 'green', 'purple'][i % 4]} {mth}" for i, mth in enumerate(methods))
+    cv2.putText(img, f"{light} light: {key} ({legend})", (m, m - 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     cv2.imwrite(str(path), img)
 
 
-def afd_floor(width: int, height: int) -> None:
+def afd_floor(scenes) -> None:
     """AFD at the exact reference pose: light changed vs sensor noise only (no motion at all)."""
     from estimation.metrics import afd
 
     print("| scene | AFD, same pose, light changed (px) | AFD, same pose, same light (px) |")
     print("|---|---|---|")
-    for name, light, d in scene_dicts(width, height, 8):
+    for name, light, d, base_dir in scenes:
         if light != "varied":
             continue
-        rig = TwinRig(parse_scene(d, source=name, base_dir=BASE_SCENE.parent), seed=0)
+        rig = TwinRig(parse_scene(d, source=name, base_dir=base_dir), seed=0)
         a = rig.capture().image
         rig.set_epoch("inspection")
         b = rig.capture().image
@@ -163,45 +282,83 @@ def afd_floor(width: int, height: int) -> None:
         print(f"| {name} | {afd(a, b):.3f} | {afd(a, c):.3f} |", flush=True)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="2 scenes x 1 run at 640x427 (< 1 min)")
-    ap.add_argument("--scenes", type=int, default=8)
-    ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--width", type=int, default=1920)
-    ap.add_argument("--out", type=Path, default=OUT)
-    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of " + ",".join(METHODS))
+def _range(text: str | None, what: str, ap: argparse.ArgumentParser) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError:
+        ap.error(f"{what}: expected LO,HI (two numbers), got {text!r}")
+    if not 0 <= lo <= hi:
+        ap.error(f"{what}: expected 0 <= LO <= HI, got {text!r}")
+    return lo, hi
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", choices=(*SPLITS, "dev"), default="validation",
+                    help="scene half (twin/scenes/SPLIT.md) or the dev sites derived from ci_small")
+    ap.add_argument("--quick", action="store_true", help="2 scenes x 1 run at 640x427 (a few minutes)")
+    ap.add_argument("--scenes", type=int, default=None, help="only the first N scenes of the split")
+    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--width", type=int, default=1920, help="render width (height = 2/3 of it)")
+    ap.add_argument("--lights", default=None, help="comma list of constant, varied (default: varied; dev: both)")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma list of " + ", ".join(POLICIES))
     ap.add_argument("--stop-px", type=float, default=None, help="i2ACR stop_image_px (default: the policy's)")
+    ap.add_argument("--hand-eye-deg", default=None, metavar="LO,HI", help="draw the true hand-eye rotation angle per scene and run")
+    ap.add_argument("--hand-eye-mm", default=None, metavar="LO,HI", help="draw the true hand-eye translation length per scene and run")
     ap.add_argument("--afd-floor", action="store_true", help="only measure the AFD floor of the varied-light scenes")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     methods = tuple(m for m in args.methods.split(",") if m)
-    if not set(methods) <= set(METHODS):
-        ap.error(f"--methods: unknown method in {args.methods!r}")
+    if not methods or not set(methods) <= set(POLICIES):
+        ap.error(f"--methods: unknown method in {args.methods!r} (known: {', '.join(POLICIES)})")
+    he_deg, he_mm = _range(args.hand_eye_deg, "--hand-eye-deg", ap), _range(args.hand_eye_mm, "--hand-eye-mm", ap)
+    if (he_deg is None) != (he_mm is None):
+        ap.error("--hand-eye-deg and --hand-eye-mm go together")
+    lights = tuple((args.lights or ("constant,varied" if args.split == "dev" else "varied")).split(","))
+    if not set(lights) <= {"constant", "varied"}:
+        ap.error(f"--lights: expected constant and/or varied, got {args.lights!r}")
     if args.quick:
-        args.scenes, args.runs, args.width = 2, 1, 640
-    height = int(round(args.width * 2 / 3))
-    if args.width == 640:
-        height = 427
+        args.scenes, args.runs, args.width = args.scenes or 2, 1, 640
+    height = 427 if args.width == 640 else int(round(args.width * 2 / 3))
+    scenes = (dev_scene_dicts(args.width, height, lights) if args.split == "dev"
+              else split_scene_dicts(args.split, args.width, height, lights))[:args.scenes]
     if args.afd_floor:
-        afd_floor(args.width, height)
-        return
-    config = InspectionConfig(afd_every_iteration=False, reference_planes=False)
-    args.out.mkdir(parents=True, exist_ok=True)
+        afd_floor(scenes)
+        return 0
+    out = args.out or OUT.with_name(f"table1_{args.split}" + ("_quick" if args.quick else ""))
+    out.mkdir(parents=True, exist_ok=True)
+    config = InspectionConfig(afd_every_iteration=False)
     rows: list[dict] = []
     t0 = time.perf_counter()
-    for name, light, d in scene_dicts(args.width, height, args.scenes):
-        scene = parse_scene(d, source=name, base_dir=BASE_SCENE.parent)
+    for k, (name, light, d, base_dir) in enumerate(scenes):
+        renderer = None
         for run in range(args.runs):
-            rows.extend(run_one(scene, run, config, methods, args.stop_px))
-            (args.out / "results.json").write_text(json.dumps(rows, indent=1))
-    md = table(rows)
-    (args.out / "table.md").write_text(
-        f"Table 1 on the twin ({args.scenes} scenes x {args.runs} runs, {args.width}x{height}), "
-        f"{time.perf_counter() - t0:.0f} s wall\n\n{md}\n")
-    for light in ("constant", "varied"):
-        plot(rows, light, args.out / f"convergence_{light}.png")
+            dd = d if he_deg is None else with_random_hand_eye(d, 7919 * k + run, he_deg, he_mm)
+            scene = parse_scene(dd, source=name, base_dir=base_dir)
+            scene = dataclasses.replace(scene, name=name)
+            renderer = renderer or Renderer(scene)       # textures built once per scene
+            print(f"[{k + 1}/{len(scenes)}] {name} run {run + 1}/{args.runs} ({time.perf_counter() - t0:.0f} s)",
+                  file=sys.stderr, flush=True)
+            rows.extend(run_one(scene, run, config, methods, args.stop_px, renderer))
+            (out / "results.json").write_text(json.dumps({"rows": rows}, indent=1, default=float))
+    summary = summarise(rows, methods)
+    md = table(summary)
+    he = "each scene's own" if he_deg is None else f"drawn {he_deg[0]:g}-{he_deg[1]:g} deg / {he_mm[0]:g}-{he_mm[1]:g} mm"
+    title = (f"Table 1 on the twin, split {args.split} ({len(scenes)} scene-lights x {args.runs} runs, "
+             f"{args.width}x{height}, hand-eye {he}, start {PERTURB_MM:g} mm / {PERTURB_DEG:g} deg), "
+             f"{time.perf_counter() - t0:.0f} s wall")
+    (out / "table.md").write_text(f"{title}\n\n{md}\n\nPer inspection:\n\n{per_scene_table(rows)}\n")
+    (out / "results.json").write_text(json.dumps({"title": title, "summary": summary, "rows": rows}, indent=1, default=float))
+    for light in lights:
+        plot(rows, light, out / f"convergence_{light}.png")
+        plot(rows, light, out / f"error_mm_{light}.png", "error_mm_per_iteration", "mm")
+    print(title)
     print(md)
+    print(f"results in {out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
