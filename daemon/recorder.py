@@ -612,6 +612,7 @@ class RerunRecorder(InspectionObserver):
         if rec.true_error_mm is not None:
             self._log("metrics/error/position_mm", rr.Scalars(float(rec.true_error_mm)))
             self._log("metrics/error/rotation_deg", rr.Scalars(float(rec.true_error_deg)))
+        he_text = self._hand_eye(rec.hand_eye)
         s_text = f"S={rec.scale_m * 1e3:.1f} mm" if np.isfinite(rec.scale_m) else \
             f"S unknown (drawn {NOMINAL_TRANSLATION_M * 1e3:.0f} mm)"
         rot_deg = np.degrees(T_cur_ref.rotation_angle())
@@ -619,9 +620,27 @@ class RerunRecorder(InspectionObserver):
         self._log("log", rr.TextLog(
             f"iteration {rec.index}: {rec.n_matches} matches on {rec.planes} planes, {afd_text}, "
             f"{s_text}, rotation {rot_deg:.3f} deg, compute {rec.compute_seconds:.2f} s, motion {rec.motion_seconds:.2f} s"
-            + (f" - {rec.note}" if rec.note else ""), level="INFO"))
+            + he_text + (f" - {rec.note}" if rec.note else ""), level="INFO"))
         self.iterations_logged += 1
         self._flush()
+
+    def _hand_eye(self, he: dict | None) -> str:
+        """i2acr-he: the X this iteration's motion used and the estimate's 1-sigma, as scalars
+        (metrics/hand_eye/*) and a text fragment; nothing for policies with X = I."""
+        if not he:
+            return ""
+        est = he.get("estimate") or {}
+        rv = est.get("rotvec_deg", he["rotvec_deg"])
+        t_mm = est.get("t_mm", he["t_mm"])
+        self._log("metrics/hand_eye/rotation_deg", rr.Scalars(float(np.linalg.norm(rv))))
+        self._log("metrics/hand_eye/translation_mm", rr.Scalars(float(np.linalg.norm(t_mm))))
+        if "sigma_rot_deg" in est:
+            self._log("metrics/hand_eye/sigma_rotation_deg", rr.Scalars(float(est["sigma_rot_deg"])))
+            self._log("metrics/hand_eye/sigma_translation_mm", rr.Scalars(float(est["sigma_t_mm"])))
+        return (f", hand-eye {he['source']} (estimate rotvec [{', '.join(f'{v:.2f}' for v in rv)}] deg, "
+                f"t [{', '.join(f'{v:.0f}' for v in t_mm)}] mm"
+                + (f", 1 sigma {est['sigma_rot_deg']:.2f} deg / {est['sigma_t_mm']:.0f} mm)" if "sigma_rot_deg" in est
+                   else ")"))
 
     def on_result(self, result: InspectionResult) -> None:
         self._guard("on_result", self._result, result)

@@ -49,7 +49,8 @@ def column(path: Path, entity: str, name: str) -> list:
 
 
 def run_inspection(observer, n_iter: int = len(AFD), scale_known: bool = True,
-                   outcome: Outcome = Outcome.CONVERGED, afd: list[float] = AFD) -> tuple[InspectionResult, object]:
+                   outcome: Outcome = Outcome.CONVERGED, afd: list[float] = AFD,
+                   hand_eye: list[dict] | None = None) -> tuple[InspectionResult, object]:
     ref = make_reference(with_depth=True)
     rng = np.random.default_rng(5)
     records = []
@@ -60,7 +61,8 @@ def run_inspection(observer, n_iter: int = len(AFD), scale_known: bool = True,
         t = np.array([1.0, 0.0, 0.1]) / np.linalg.norm([1.0, 0.0, 0.1])
         rec = IterationRecord(i, R, t, 0.05 / (i + 1) if scale_known else float("nan"), 40 - i, 2,
                               Pose(R, t * 0.05) if i < n_iter - 1 else None, {"x": 0.1 * i}, afd[i % len(afd)],
-                              0.3, 1.0, true_error_mm=10.0 / (i + 1), true_error_deg=0.5 / (i + 1))
+                              0.3, 1.0, true_error_mm=10.0 / (i + 1), true_error_deg=0.5 / (i + 1),
+                              hand_eye=None if hand_eye is None else hand_eye[i])
         records.append(rec)
         cur = make_features(rng, 30, 128, 96)
         est = RelativePose(R, t, "i2acr", 30, 2, 0.3, np.arange(25, dtype=np.int64), np.arange(25, dtype=np.int64))
