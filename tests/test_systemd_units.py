@@ -2,8 +2,10 @@
 the sandbox itself (MemoryDenyWriteExecute, the system-call filter and the address families)
 checked against the daemon's real native-code workload.
 
-verify needs every ExecStart= binary to exist, so the units are verified as temporary copies
-whose /usr/local/bin/acr is replaced by this venv's ``acr`` script; nothing else is changed.
+verify needs every ExecStart= binary to exist: the unmodified units are verified in a scratch
+root laid out as systemd/README.md installs them (``verify --root``, with an executable at
+/usr/local/bin/acr and the host's own units for sysinit.target and friends). The security
+figures are taken on copies whose /usr/local/bin/acr is replaced by this venv's ``acr`` script.
 """
 from __future__ import annotations
 
@@ -62,20 +64,72 @@ def analyze(unit_dir: Path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([ANALYZE, *args], capture_output=True, text=True, env=env, timeout=60)
 
 
+UNIT_FILES = ("acr.service", "acr-inspect@.service", "acr-inspect@.timer", "acr-inspect-failed@.service")
+HOST_UNITS = Path("/usr/lib/systemd/system")      # sysinit.target, timers.target, ... for --root
+
+
+@pytest.fixture
+def install_root(tmp_path) -> Path:
+    """A scratch root with the units installed as systemd/README.md does, byte for byte, and an
+    executable at /usr/local/bin/acr (the README's symlink; here a copy of this venv's script,
+    because verify resolves links inside the root)."""
+    acr = Path(sys.executable).parent / "acr"
+    if not acr.exists():
+        pytest.skip(f"{acr} is missing: install the package (pip install -e .) to verify ExecStart=")
+    if not HOST_UNITS.is_dir():
+        pytest.skip(f"{HOST_UNITS} is missing: verify --root needs the system's own units")
+    root = tmp_path / "root"
+    (root / "usr/lib/systemd").mkdir(parents=True)
+    shutil.copytree(HOST_UNITS, root / "usr/lib/systemd/system", symlinks=True)
+    (root / "lib").symlink_to("usr/lib")
+    system = root / "etc/systemd/system"
+    system.mkdir(parents=True)
+    for name in UNIT_FILES:
+        shutil.copy2(UNITS / name, system / name)
+    (root / "usr/local/bin").mkdir(parents=True)
+    shutil.copy2(acr, root / INSTALLED_ACR.lstrip("/"))
+    return root
+
+
+def verify_root(root: Path, *units: str) -> subprocess.CompletedProcess:
+    return subprocess.run([ANALYZE, "verify", f"--root={root}", *units], capture_output=True, text=True,
+                          env=dict(os.environ, SYSTEMD_LOG_COLOR="0"), timeout=120, cwd=root)
+
+
 @needs_analyze
-def test_verify_is_clean(unit_dir):
-    units = [str(unit_dir / n) for n in ("acr.service", "acr-inspect@north-wall.service", "acr-inspect@north-wall.timer")]
-    r = analyze(unit_dir, "verify", *units)
+def test_verify_is_clean_on_the_unmodified_units(install_root):
+    for name in UNIT_FILES:
+        assert (install_root / "etc/systemd/system" / name).read_bytes() == (UNITS / name).read_bytes()
+    r = verify_root(install_root, "acr.service", "acr-inspect@north-wall.service", "acr-inspect@north-wall.timer",
+                    "acr-inspect-failed@north-wall.service")
     assert r.returncode == 0, r.stderr
     assert r.stderr.strip() == "" and r.stdout.strip() == ""
 
 
 @needs_analyze
-def test_timer_without_schedule_dropin_is_refused(unit_dir):
-    """The schedule lives only in the per-site drop-in: without one the timer cannot load."""
-    shutil.rmtree(unit_dir / "acr-inspect@north-wall.timer.d")
-    r = analyze(unit_dir, "verify", str(unit_dir / "acr-inspect@north-wall.timer"))
-    assert r.returncode != 0 and "lacks value setting" in r.stderr
+def test_missing_executable_is_what_verify_reports(install_root):
+    """The check above can fail: without the installed acr, verify names the ExecStart=."""
+    (install_root / INSTALLED_ACR.lstrip("/")).unlink()
+    r = verify_root(install_root, "acr.service")
+    assert r.returncode != 0 and f"Command {INSTALLED_ACR} is not executable" in r.stderr
+
+
+@needs_analyze
+def test_timer_default_is_monthly_and_a_dropin_replaces_it(install_root):
+    timer = unit_settings(UNITS / "acr-inspect@.timer")
+    assert timer["OnCalendar"] == ["*-*-01 10:00:00"]
+    r = subprocess.run([ANALYZE, "calendar", "--iterations=3", timer["OnCalendar"][0]], capture_output=True,
+                       text=True, timeout=30, env=dict(os.environ, SYSTEMD_LOG_COLOR="0"))
+    assert r.returncode == 0, r.stderr
+    elapses = re.findall(r"\w{3} (\d{4})-(\d{2})-(\d{2}) 10:00:00", r.stdout)
+    assert len(elapses) == 3 and all(day == "01" for _, _, day in elapses)
+    months = [int(y) * 12 + int(m) for y, m, _ in elapses]
+    assert [b - a for a, b in zip(months, months[1:])] == [1, 1]       # one a month
+    dropin = install_root / "etc/systemd/system/acr-inspect@north-wall.timer.d"
+    dropin.mkdir()
+    (dropin / "schedule.conf").write_text("[Timer]\nOnCalendar=\nOnCalendar=Mon *-*-1..7 10:00\n")
+    r = verify_root(install_root, "acr-inspect@north-wall.timer")
+    assert r.returncode == 0 and r.stderr.strip() == "", r.stderr
 
 
 def exposure(unit_dir: Path, unit: str) -> float:
@@ -110,8 +164,13 @@ def test_daemon_unit_settings():
     client = {k: v[-1] for k, v in unit_settings(UNITS / "acr-inspect@.service").items()}
     assert client["ExecStart"] == f"{INSTALLED_ACR} inspect %i --wait"
     assert (client["Type"], client["User"], client["Requires"], client["After"]) == ("oneshot", "acr", "acr.service", "acr.service")
+    assert one["RestartPreventExitStatus"] == "78"          # daemon/commands/service.py EXIT_CONFIG
+    assert client["OnFailure"] == "acr-inspect-failed@%i.service"
+    hook = unit_settings(UNITS / "acr-inspect-failed@.service")
+    assert hook["ExecStart"] == [f"{INSTALLED_ACR} history %i --limit 1", f"-{INSTALLED_ACR} status"]
+    assert (hook["SyslogLevel"], hook["User"], hook["Type"]) == (["err"], ["acr"], ["oneshot"])
     timer = {k: v[-1] for k, v in unit_settings(UNITS / "acr-inspect@.timer").items()}
-    assert timer["Persistent"] == "true" and "OnCalendar" not in timer
+    assert timer["Persistent"] == "true" and timer["Unit"] == "acr-inspect@%i.service"
 
 
 @pytest.mark.skipif(shutil.which("systemd-sysusers") is None or shutil.which("systemd-tmpfiles") is None,

@@ -20,13 +20,14 @@ from typing import Any, Final
 
 from daemon.config import SOCKET_NAME, load_config
 from daemon.control import ControlClient, NotRunningError
-from daemon.errors import DaemonError
+from daemon.errors import ConfigError, DaemonError
 from daemon.profiles import SIM_PROFILE, SOURCE_DIR, profile_path
 from daemon.recorder import open_command
 
 REPO: Final = Path(__file__).resolve().parents[2]     # a checkout; absent in an installed package
 SYSTEM_SOCKET: Final = Path("/run/acr") / SOCKET_NAME
 POLL_S: Final = 0.3
+EXIT_CONFIG: Final = 78      # sysexits.h EX_CONFIG: systemd/acr.service RestartPreventExitStatus=78
 DEMO_SITE: Final = "demo"
 DEMO_START_TIMEOUT_S: Final = 120.0
 DEMO_STOP_TIMEOUT_S: Final = 30.0
@@ -100,9 +101,17 @@ def _job_failed(job: dict) -> str:
 
 # ------------------------------------------------------------------------ commands
 def cmd_daemon(args: argparse.Namespace) -> int:
+    """Exit EXIT_CONFIG for a config the daemon cannot run with (acr.service does not restart
+    on it: RestartPreventExitStatus=78); other start-up failures restart (devices may come back)."""
     from daemon.service import run_daemon
+    from drivers.errors import DriverConfigError
 
-    return run_daemon(load_config(args.config))
+    try:
+        config = load_config(args.config)
+        return run_daemon(config)
+    except (ConfigError, DriverConfigError) as exc:
+        print(f"acr: config error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
 
 
 def cmd_status(args: argparse.Namespace) -> int:
