@@ -429,3 +429,16 @@ def main(argv: list[str]) -> int:
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))
+
+
+def test_config_error_exits_78_which_the_unit_does_not_restart(tmp_path, capsys):
+    from daemon.cli import main
+
+    bad = tmp_path / "acr.toml"
+    bad.write_text('[daemon]\nqueue_inspection = true\n[rig]\ntype = "emulated"\n')       # misspelt key
+    assert main(["daemon", "--config", str(bad)]) == 78
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "queue_inspection" in err[0] and err[0].startswith("acr: config error:")
+    assert main(["daemon", "--config", str(tmp_path / "missing.toml")]) == 78
+    restart_prevent = unit_settings(UNITS / "acr.service")["RestartPreventExitStatus"]
+    assert restart_prevent == ["78"]
