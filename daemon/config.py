@@ -74,6 +74,15 @@ class RecordingSection:
 
 
 @dataclass(frozen=True)
+class RetentionSection:
+    """What the daemon deletes (daemon/retention.py): results and inspection recordings older
+    than ``keep_days`` (0: never), except each site's newest ``keep_min_results`` results."""
+
+    keep_days: int
+    keep_min_results: int
+
+
+@dataclass(frozen=True)
 class SiteSection:
     name: str
     note: str
@@ -89,6 +98,7 @@ class DaemonConfig:
     recording: RecordingSection
     rig: dict[str, Any]
     sites: dict[str, SiteSection] = field(default_factory=dict)
+    retention: RetentionSection = field(default_factory=lambda: RetentionSection(keep_days=0, keep_min_results=12))
 
     @property
     def base_dir(self) -> Path:
@@ -248,6 +258,14 @@ def _recording(t: ConfigReader) -> RecordingSection:
     return section
 
 
+def _retention(t: ConfigReader) -> RetentionSection:
+    # defaults keep everything: deleting inspection history is the operator's decision
+    section = RetentionSection(keep_days=t.getint("keep_days", 0, minval=0, maxval=36500),
+                               keep_min_results=t.getint("keep_min_results", 12, minval=1, maxval=100000))
+    t.check_unknown()
+    return section
+
+
 def _sites(top: ConfigReader) -> dict[str, SiteSection]:
     sites: dict[str, SiteSection] = {}
     for name in top.options():
@@ -274,6 +292,7 @@ def parse_config(data: dict, source: Path, env: Mapping[str, str] | None = None)
         estimation=_estimation(top.getsection("estimation", {})),
         policy=_policy(top.getsection("policy", {})),
         recording=_recording(top.getsection("recording", {})),
+        retention=_retention(top.getsection("retention", {})),
         # drivers.factory.build_rig reads [rig] with the same reader (and the drivers' error class)
         rig=dict(top.getsection("rig").data),
         sites=_sites(top.getsection("sites", {})),

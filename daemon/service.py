@@ -42,6 +42,7 @@ from .observer import InspectionObserver, IterationContext, ObserverGroup
 from .persist import Activity, PersistedState
 from .procedures import Procedures, default_procedures
 from .records import InspectionResult, Outcome
+from .retention import apply_retention
 from .rig_control import RIG_COMMANDS, RIG_READ, RigCommands, refusal, reply_budget_s
 from .sdnotify import Notifier
 from .states import OBSERVER_PHASES, DaemonState, StateMachine, Transition
@@ -407,6 +408,7 @@ class Daemon:
         self._check_safe_pose()
         self._is_twin = self._twin() is not None       # read by status() on I/O threads
         self._recover(previous, removed, finished)
+        self._apply_retention()
         self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault,
                                         self._calibrate_hand_eye)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: getattr(e, "kind", "") or classify(e).kind,
@@ -681,6 +683,8 @@ class Daemon:
                                   if next_state is S.FAULT else ""),
                                "ERROR" if next_state is S.FAULT else "INFO")
             self._close_recorder()
+            if job.kind == "inspect":
+                self._apply_retention()
             self.hook_seconds_total += own.hook_seconds
             record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds,
                           observer_seconds=None if observer is None else observer.seconds,
@@ -793,6 +797,13 @@ class Daemon:
             self.persist.save(activity)
         else:
             self.persist.save_progress(activity)
+
+    def _apply_retention(self) -> None:
+        """[retention]: never lets a deletion problem touch the job or the start-up."""
+        try:
+            apply_retention(self.store, self.config.daemon.logs_dir, self.config.retention)
+        except Exception:
+            log.exception("retention failed; nothing more is deleted until the next inspection")
 
     def _recording_path(self) -> str:
         return str(getattr(self.recorder, "path", "") or "")

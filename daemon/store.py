@@ -518,6 +518,18 @@ class ReferenceStore:
                 out.append(ResultInfo(rid, site, "", "", float("nan"), 0, 0.0, str(path), problem=str(exc)))
         return out
 
+    def delete_result(self, site: str, result_id: str) -> None:
+        """Remove one result bundle (retention): renamed to a ``.tmp-`` name first, so a crash
+        mid-removal leaves a leftover that ``recover()`` clears, never half a result."""
+        parent = self._site_dir(site) / "results"
+        path = parent / _validate_id(result_id)
+        if not path.is_dir():
+            raise StoreError(f"site '{site}' has no result {result_id}")
+        doomed = parent / f"{TMP_PREFIX}deleted-{result_id}-{secrets.token_hex(4)}"
+        os.rename(path, doomed)
+        _fsync_dir(parent)
+        shutil.rmtree(doomed)
+
     def load_result(self, site: str, result_id: str) -> tuple[dict, np.ndarray | None]:
         """(result JSON, final image or None), verified."""
         path = self._site_dir(site) / "results" / _validate_id(result_id)
