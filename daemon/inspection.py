@@ -9,8 +9,8 @@ Frames: estimates are T_cur_ref (X_cur = R X_ref + t); motions are T_ee_new (new
 current ee frame, drivers/rig.py). Free of daemon state-machine concerns: errors become an
 Outcome.FAILED result with the reason and the rig stopped; the caller maps the rest.
 
-Twin truth: when the rig offers ``true_T_world_cam()``/``true_error_to()`` (twin/twin_rig.py)
-the true camera pose at the reference image is kept in ``ReferenceData.meta["true_T_world_cam"]``
+Twin truth: when the rig has a ground truth (``Rig.ground_truth()``, drivers/truth.py) the
+true camera pose at the reference image is kept in ``ReferenceData.meta["true_T_world_cam"]``
 and the records' true_error_mm/deg are measured against it; truth never decides anything.
 """
 from __future__ import annotations
@@ -128,7 +128,8 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
     try:
         frame = _capture(rig, config, observer, "reference")
         positions = rig.axis_positions()
-        truth = rig.true_T_world_cam() if hasattr(rig, "true_T_world_cam") else None   # twin only
+        gt = rig.ground_truth()
+        truth = None if gt is None else gt.T_world_cam()      # simulated rigs only
         rig.move_relative(_translation(config.aux_translation_m), timeout=config.move_timeout_s)
         aux = _capture(rig, config, observer, "reference-aux")
         rig.move_axes(positions, timeout=config.move_timeout_s)
@@ -161,18 +162,14 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
 
 
 def _true_error(rig: Rig, reference: ReferenceData) -> tuple[float | None, float | None]:
-    """(mm, deg) of the camera's remaining error to the reference pose, when the rig knows it:
-    the twin's ``true_error_to(T_world_cam_ref)`` against the true pose stored at reference
-    capture, or a rig's own ``true_error_to_reference()`` (metres, radians)."""
+    """(mm, deg) of the camera's remaining error to the true pose stored at reference capture,
+    when the rig has a ground truth (drivers/truth.py); else (None, None)."""
+    gt = rig.ground_truth()
     truth = reference.meta.get("true_T_world_cam")
-    if truth is not None and hasattr(rig, "true_error_to"):
-        mm, deg = rig.true_error_to(Pose.from_dict(truth))
-        return float(mm), float(deg)
-    fn = getattr(rig, "true_error_to_reference", None)
-    if fn is None:
+    if gt is None or truth is None:
         return None, None
-    metres, radians = fn()
-    return float(metres) * 1e3, math.degrees(float(radians))
+    metres, radians = gt.error_to(Pose.from_dict(truth))
+    return metres * 1e3, math.degrees(radians)
 
 
 def _ref_view(reference: ReferenceData) -> View:

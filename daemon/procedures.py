@@ -7,63 +7,16 @@ daemon's own logic may pass a ``Procedures`` built on an in-test rig.
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
-
-import numpy as np
+from typing import Any
 
 from drivers.rig import Rig
 
 from .config import DaemonConfig
 from .observer import InspectionObserver
 from .records import InspectionResult, ReferenceData
-
-
-class TwinControls(Protocol):
-    """Controls only a simulated rig has (refused on hardware by the daemon)."""
-
-    def set_lighting_epoch(self, epoch: str) -> None: ...
-
-    def disturb(self, seed: int) -> dict: ...
-
-
-@runtime_checkable
-class _TwinLike(Protocol):
-    """What twin/twin_rig.py's TwinRig (and the emulated rig around it) offer."""
-
-    scene: Any
-
-    def set_epoch(self, epoch: str) -> None: ...
-
-    def disturb(self, seed: int, *, translation_m: float, rotation_rad: float) -> Any: ...
-
-
-# A disturbance when the scene declares none: a few centimetres and degrees, like a rig nudged
-# between monthly visits (the twin's CI scene uses 40 mm / 3 deg).
-DEFAULT_DISTURB_TRANSLATION_M = 0.03
-DEFAULT_DISTURB_ROTATION_RAD = math.radians(2.0)
-
-
-class TwinAdapter:
-    """TwinControls over a twin-like rig: lighting epochs by name, seeded disturbances of the
-    scene's declared size. ``disturb`` returns the motion applied (ee frame), mm and degrees."""
-
-    def __init__(self, rig: _TwinLike) -> None:
-        self.rig = rig
-
-    def set_lighting_epoch(self, epoch: str) -> None:
-        self.rig.set_epoch(epoch)
-
-    def disturb(self, seed: int) -> dict:
-        p = getattr(getattr(self.rig.scene, "poses", None), "perturbation", None)
-        t_m = p.translation_m if p is not None else DEFAULT_DISTURB_TRANSLATION_M
-        r_rad = p.rotation_rad if p is not None else DEFAULT_DISTURB_ROTATION_RAD
-        M = self.rig.disturb(seed, translation_m=t_m, rotation_rad=r_rad)
-        return {"seed": seed, "translation_mm": float(np.linalg.norm(M.t)) * 1e3,
-                "rotation_deg": math.degrees(M.rotation_angle())}
 
 
 @dataclass(frozen=True)
@@ -74,7 +27,6 @@ class Procedures:
     capture_reference: Callable[[Rig, str, DaemonConfig, InspectionObserver], ReferenceData]
     # (rig, reference, config, observer, the rig's stored hand-eye estimate or None)
     run_inspection: Callable[[Rig, ReferenceData, DaemonConfig, InspectionObserver, Any], InspectionResult]
-    twin_controls: Callable[[Rig | None], TwinControls | None]
     validate: Callable[[DaemonConfig], None] = lambda config: None
     finish_recordings: Callable[[DaemonConfig], list] = lambda config: []   # recordings of a killed daemon
 
@@ -113,10 +65,6 @@ def _build_rig(config: DaemonConfig) -> Rig:
     from drivers.factory import build_rig
 
     return build_rig(config.rig, base_dir=config.base_dir)
-
-
-def _twin_controls(rig: Rig | None) -> TwinControls | None:
-    return TwinAdapter(rig) if isinstance(rig, _TwinLike) else None
 
 
 def _capture_reference(rig: Rig, site: str, config: DaemonConfig, observer: InspectionObserver) -> ReferenceData:
@@ -181,4 +129,4 @@ def _validate(config: DaemonConfig) -> None:
 def default_procedures() -> Procedures:
     return Procedures(open_store=_open_store, build_rig=_build_rig, make_recorder=_SharedRecorderFactory(),
                       capture_reference=_capture_reference, run_inspection=_run_inspection,
-                      twin_controls=_twin_controls, validate=_validate, finish_recordings=_finish_recordings)
+                      validate=_validate, finish_recordings=_finish_recordings)

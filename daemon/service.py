@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from drivers.rig import Rig
+from drivers.truth import GroundTruth
 from estimation.geometry import rotation_angle
 
 from .config import DaemonConfig
@@ -143,7 +144,7 @@ class WatchedRig(Rig):
 
     The procedure turns driver errors into a FAILED result (daemon/inspection.py); the daemon
     still needs the error's class to choose between IDLE and FAULT (daemon/faults.py).
-    Everything else, including twin-only methods, goes to the wrapped rig.
+    The simulated rig's truth and controls come through ``ground_truth()`` (drivers/truth.py).
     """
 
     def __init__(self, inner: Rig, health: HealthMonitor | None = None) -> None:
@@ -197,14 +198,11 @@ class WatchedRig(Rig):
     def elapsed_seconds(self) -> float:
         return self.inner.elapsed_seconds()
 
+    def ground_truth(self) -> GroundTruth | None:
+        return self.inner.ground_truth()
+
     def _shutdown(self) -> None:
         self.inner.shutdown()
-
-    def __getattr__(self, name: str):
-        # only reached for attributes Rig does not define: the twin's truth and controls
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)
 
 
 class _TimedGroup(ObserverGroup):
@@ -626,11 +624,12 @@ class Daemon:
             except Exception as exc:     # the twin's own error names the known epochs
                 raise RequestError(f"sim_lighting: {exc}") from None
             return {"lighting_epoch": req.fields["epoch"]}
-        report = twin.disturb(req.fields["seed"])
-        return {"disturbed": jsonable(report)}
+        d = twin.disturb(req.fields["seed"])
+        return {"disturbed": {"seed": d.seed, "translation_mm": d.translation_m * 1e3,
+                              "rotation_deg": math.degrees(d.rotation_rad)}}
 
-    def _twin(self):
-        return None if self.rig is None else self.procedures.twin_controls(self.rig.inner)
+    def _twin(self) -> GroundTruth | None:
+        return None if self.rig is None else self.rig.ground_truth()
 
     # ----------------------------------------------------------------- jobs
     def _run_job(self, job: _Job) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 from estimation.geometry import Pose
 
 from .errors import NotSupportedError
+from .truth import GroundTruth
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,10 @@ class Rig(abc.ABC):
     def elapsed_seconds(self) -> float:
         """Rig time consumed so far (simulated on the twin: motion + capture). Wall rigs: 0."""
         return 0.0
+
+    def ground_truth(self) -> GroundTruth | None:
+        """The simulated rig's truth and controls (drivers/truth.py); None on hardware."""
+        return None
 
     # -- commissioning (acr rig ..., acr trigger ping); optional per rig ---------------------
     def axes_report(self) -> list[AxisReport]:

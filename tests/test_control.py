@@ -19,13 +19,15 @@ from daemon.control import MAX_REQUEST_BYTES, ControlClient, ControlServer, Repl
 from daemon.errors import RequestError
 from daemon.observer import IterationContext
 from daemon.persist import Activity, PersistedState
-from daemon.procedures import DEFAULT_DISTURB_TRANSLATION_M, Procedures, _twin_controls
+from daemon.procedures import Procedures
 from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
 from daemon.service import Daemon
 from daemon.store import ReferenceStore
 from drivers.errors import DeviceFault, LimitError
 from drivers.rig import Frame, MoveReport, Rig
+from drivers.truth import Disturbance, pose_error
 from estimation.camera_model import Intrinsics
+from estimation.geometry import Pose
 from estimation.types import Features
 
 
@@ -153,7 +155,6 @@ class PointRig(Rig):
         self.stops = 0
         self.fail_with: Exception | None = None
         self.epoch = "reference"
-        self.scene = None            # twin-like: TwinAdapter falls back to its default disturbance
 
     def capture(self, timeout=10.0):
         return Frame(np.full((48, 64), 100 + len(self.epoch), np.uint8), time.time(), 0)
@@ -182,17 +183,36 @@ class PointRig(Rig):
     def _shutdown(self):
         pass
 
-    # twin-only controls, as twin/twin_rig.py names them
-    def set_epoch(self, epoch):
+    def ground_truth(self):
+        return PointTruth(self)
+
+
+POINT_DISTURB_M = 0.03
+
+
+class PointTruth:
+    """PointRig's GroundTruth (drivers/truth.py): lighting epochs and a disturbance along x."""
+
+    def __init__(self, rig: PointRig) -> None:
+        self.rig = rig
+
+    def T_world_cam(self):
+        return Pose(np.eye(3), np.array([self.rig.pos["x"], self.rig.pos["y"], 0.0]))
+
+    def error_to(self, T_world_cam_ref):
+        return pose_error(T_world_cam_ref, self.T_world_cam())
+
+    def set_lighting_epoch(self, epoch):
         if epoch not in ("reference", "inspection"):
             raise ValueError(f"unknown epoch {epoch!r}")
-        self.epoch = epoch
+        self.rig.epoch = epoch
 
-    def disturb(self, seed, *, translation_m, rotation_rad):
-        from estimation.geometry import Pose
+    def disturb(self, seed):
+        self.rig.pos = {"x": POINT_DISTURB_M, "y": 0.0}
+        return Disturbance(seed, Pose(np.eye(3), np.array([POINT_DISTURB_M, 0.0, 0.0])))
 
-        self.pos = {"x": translation_m, "y": 0.0}
-        return Pose(np.eye(3), np.array([translation_m, 0.0, 0.0]))
+    def go_to_start(self):
+        self.disturb(0)
 
 
 class Gate:
@@ -237,8 +257,7 @@ def _procedures(rig: PointRig, gate: Gate) -> Procedures:
                                 rig_.axis_positions(), None, 0, 0, time.time() - started, started)
 
     return Procedures(open_store=ReferenceStore, build_rig=lambda cfg: rig, make_recorder=lambda c, s, k: None,
-                      capture_reference=capture_reference, run_inspection=run_inspection,
-                      twin_controls=_twin_controls)
+                      capture_reference=capture_reference, run_inspection=run_inspection)
 
 
 @pytest.fixture
@@ -408,7 +427,7 @@ def test_cli_commands_against_the_daemon(daemon_env, capsys):
     assert main(["twin", "lighting", "inspection", "--socket", sock]) == 0 and rig.epoch == "inspection"
     assert main(["twin", "disturb", "4", "--json", "--socket", sock]) == 0
     assert json.loads(capsys.readouterr().out.split("\n", 1)[1])["disturbed"]["translation_mm"] == \
-        pytest.approx(DEFAULT_DISTURB_TRANSLATION_M * 1e3)
+        pytest.approx(POINT_DISTURB_M * 1e3)
     assert main(["twin", "lighting", "dusk", "--socket", sock]) == 2
     assert "unknown epoch 'dusk'" in capsys.readouterr().err
     assert main(["clear-fault", "--socket", sock]) == 2              # not in fault: one line, exit 2
@@ -535,10 +554,10 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
 
 
 class HardwareLikeRig(PointRig):
-    """No twin controls: what a hardware rig looks like to the daemon."""
+    """No ground truth: what a hardware rig looks like to the daemon."""
 
-    set_epoch = None
-    disturb = None
+    def ground_truth(self):
+        return None
 
 
 def test_sim_controls_refused_on_a_rig_without_them(daemon_env):

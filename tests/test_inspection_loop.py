@@ -14,6 +14,7 @@ import pytest
 from daemon.inspection import InspectionConfig, capture_reference, run_inspection
 from daemon.observer import InspectionObserver, IterationContext
 from daemon.records import Outcome
+from drivers.truth import pose_error
 from drivers.rig import Frame, MoveReport, Rig
 from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, make_policy
 from estimation.camera_model import Intrinsics
@@ -97,8 +98,33 @@ class TinyPlaneRig(Rig):
         self.T_w_ee = self.T_w_ee @ T_ee
 
     def true_error_to_reference(self) -> tuple[float, float]:
-        T = (self.T_w_ee @ self.X).inverse() @ self.T_w_camref
-        return float(np.linalg.norm(T.t)), T.rotation_angle()
+        """(m, rad) from the camera's true pose to the reference camera pose."""
+        return pose_error(self.T_w_camref, self.T_w_ee @ self.X)
+
+    def ground_truth(self) -> "TinyTruth":
+        return TinyTruth(self)
+
+
+class TinyTruth:
+    """GroundTruth (drivers/truth.py) of TinyPlaneRig: only the true camera pose."""
+
+    def __init__(self, rig: TinyPlaneRig) -> None:
+        self.rig = rig
+
+    def T_world_cam(self) -> Pose:
+        return self.rig.T_w_ee @ self.rig.X
+
+    def error_to(self, T_world_cam_ref: Pose) -> tuple[float, float]:
+        return pose_error(T_world_cam_ref, self.T_world_cam())
+
+    def set_lighting_epoch(self, epoch: str) -> None:
+        raise NotImplementedError("TinyPlaneRig has one light")
+
+    def disturb(self, seed: int):
+        raise NotImplementedError("tests disturb TinyPlaneRig with an explicit motion")
+
+    def go_to_start(self) -> None:
+        raise NotImplementedError("tests disturb TinyPlaneRig with an explicit motion")
 
 
 FEATURES = FeatureConfig(working_max_side=960, max_features=4000)

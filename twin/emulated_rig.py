@@ -44,7 +44,7 @@ from .camera import TwinFrameSource
 from .render import Renderer
 from .scene import Scene, load_scene, shipped_scene
 from .stage import StagePlant, VirtualStage
-from .truth import camera_error, check_epoch, disturbed_positions, random_disturbance
+from .truth import TwinTruth, camera_error, check_epoch, disturbance_size, disturbed_positions, random_disturbance
 from drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
@@ -60,9 +60,6 @@ HEARTBEAT_MS = 200
 # following-error check runs at this period too: a stall is still seen well inside 1 s.
 TPDO_PERIOD_MOVING_S = 0.1
 DEFAULT_SCENE = "ci_small"
-# A disturbance when the scene declares none: a few cm and degrees, inside the default limits.
-DEFAULT_DISTURB_TRANSLATION_M = 0.02
-DEFAULT_DISTURB_ROTATION_RAD = math.radians(2.0)
 
 
 class _EncoderView:
@@ -155,12 +152,10 @@ class EmulatedRig(AxesRig):
                 timeout: float = 60.0) -> Pose:
         """Drive (through the real drivers) to the reference pose moved by a random end-effector
         motion M = T_ee_ref_ee_new, |t| = translation_m, angle rotation_rad; returns M.
-        Defaults: the scene's perturbation, else DEFAULT_DISTURB_*."""
-        pert = self.scene.poses.perturbation
-        if translation_m is None:
-            translation_m = pert.translation_m if pert else DEFAULT_DISTURB_TRANSLATION_M
-        if rotation_rad is None:
-            rotation_rad = pert.rotation_rad if pert else DEFAULT_DISTURB_ROTATION_RAD
+        Defaults: the scene's perturbation, else twin/truth.py's DEFAULT_DISTURBANCE."""
+        size = disturbance_size(self.scene)
+        translation_m = size.translation_m if translation_m is None else translation_m
+        rotation_rad = size.rotation_rad if rotation_rad is None else rotation_rad
         M = random_disturbance(seed, translation_m, rotation_rad)
         self.move_axes(disturbed_positions(self.chain, self.scene.poses.reference, M, seed=seed,
                                            device="emulated rig"), timeout=timeout)
@@ -168,6 +163,20 @@ class EmulatedRig(AxesRig):
 
     def go_to_reference_pose(self, timeout: float = 60.0) -> None:
         self.move_axes(dict(self.scene.poses.reference), timeout=timeout)
+
+    def go_to_start_pose(self, timeout: float = 60.0) -> None:
+        """Drive to the start of inspection: the scene's start positions, its perturbation of the
+        reference, or the reference itself."""
+        p = self.scene.poses
+        if p.start is not None:
+            self.move_axes(dict(p.start), timeout=timeout)
+        elif p.perturbation is not None:
+            self.disturb(p.perturbation.seed, timeout=timeout)
+        else:
+            self.go_to_reference_pose(timeout)
+
+    def ground_truth(self) -> TwinTruth:
+        return TwinTruth(self)
 
     def true_T_world_cam(self) -> Pose:
         """The stage's true camera pose (X_world = R X_cam + t), from the physical positions."""

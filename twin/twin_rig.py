@@ -24,7 +24,7 @@ from .plant import SimClock
 from .render import Renderer
 from .scene import Scene, load_scene
 from .stage import VirtualStage
-from .truth import camera_error, check_epoch, disturbed_positions, random_disturbance
+from .truth import TwinTruth, camera_error, check_epoch, disturbed_positions, random_disturbance
 
 
 class TwinRig(Rig):
@@ -139,6 +139,9 @@ class TwinRig(Rig):
 
     def true_T_world_cam(self) -> Pose:
         return self.stage.T_world_cam()
+
+    def ground_truth(self) -> TwinTruth:
+        return TwinTruth(self)
 
     def reference_T_world_cam(self) -> Pose:
         """True camera pose at the scene's reference axis positions (no positioning error)."""

@@ -2,7 +2,7 @@
 
 The reference is captured at the scene's reference pose under the reference light; then the light
 switches to the scene's inspection epoch and the rig goes to the scene's start pose (or, with
-``--seed``, a random disturbance of the scene perturbation's size drawn with that seed). Output
+``--seed``, a random disturbance of the scene perturbation's size (else the twin's default) drawn with that seed). Output
 per iteration: estimated R (rotation vector, deg), t direction, S, the commanded T_ee_new, the
 true remaining error (mm, deg) and AFD; at the end the totals. ``--json``: one JSON object.
 The policy and the estimation options come from a daemon config's [policy] and [estimation]
@@ -81,12 +81,15 @@ def _summary(result: InspectionResult) -> dict:
 def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int | None, *,
             recording: str | None = None, progress: InspectionObserver | None = None,
             config: InspectionConfig = InspectionConfig()) -> tuple[InspectionResult, str]:
-    """Reference capture + one inspection on a fresh TwinRig; returns (result, recording path).
-    ``policy_settings``: a method name (its defaults) or a config's [policy]."""
-    from twin.twin_rig import TwinRig
+    """Reference capture + one inspection on a fresh twin rig (built by drivers.factory: [rig]
+    type "twin"); returns (result, recording path). ``scene``: a shipped scene name or a .toml
+    path. ``policy_settings``: a method name (its defaults) or a config's [policy]."""
+    from drivers.factory import build_rig
 
     policy = make_policy(policy_settings)          # bad method: a typed error before any rendering
-    rig = TwinRig(scene, seed=0 if seed is None else seed)
+    rig = build_rig({"type": "twin", "scene": str(scene), "seed": 0 if seed is None else seed}, base_dir=Path.cwd())
+    truth = rig.ground_truth()
+    assert truth is not None, "a twin rig has a ground truth"
     recorder = None
     if recording:
         from ..recorder import RerunRecorder
@@ -95,12 +98,11 @@ def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int 
     observer = ObserverGroup(progress, recorder)
     with rig:
         reference = capture_reference(rig, SITE, config, InspectionObserver())
-        rig.set_epoch("inspection")
-        p = rig.scene.poses
-        if seed is not None and p.perturbation is not None:
-            rig.disturb(seed, translation_m=p.perturbation.translation_m, rotation_rad=p.perturbation.rotation_rad)
+        truth.set_lighting_epoch("inspection")
+        if seed is not None:
+            truth.disturb(seed)
         else:
-            rig.go_to_start_pose()
+            truth.go_to_start()
         result = run_inspection(rig, reference, policy, config, observer)
     return result, "" if recorder is None else str(recorder.path)
 
