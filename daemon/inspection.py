@@ -270,7 +270,8 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
             observer.on_iteration(IterationContext(
                 record, reference, cur_view, est,
-                None if depth is None else SparseDepth(depth.idx, depth.depth, depth.source)))
+                None if depth is None else SparseDepth(depth.idx, depth.depth, depth.source),
+                move_pose=None if record.commanded is None else decision.camera_motion))
             if aborting:
                 raise InspectionAborted("aborted before a motion")
             if decision.stop:

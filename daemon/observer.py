@@ -7,6 +7,7 @@ import logging
 from dataclasses import dataclass
 
 from drivers.rig import Frame
+from estimation.geometry import Pose
 from estimation.types import RelativePose, View
 
 from .records import InspectionResult, IterationRecord, ReferenceData, SparseDepth
@@ -23,6 +24,9 @@ class IterationContext:
     cur_view: View
     estimate: RelativePose | None
     depth: SparseDepth | None
+    # The metric T_cur_ref (X_cur = R X_ref + t, metres) the policy moved by, after its scale
+    # refinement; None when the iteration commanded no motion.
+    move_pose: Pose | None = None
 
 
 class InspectionObserver:

@@ -29,6 +29,14 @@ class Procedures:
     run_inspection: Callable[[Rig, ReferenceData, DaemonConfig, InspectionObserver, Any], InspectionResult]
     validate: Callable[[DaemonConfig], None] = lambda config: None
     finish_recordings: Callable[[DaemonConfig], list] = lambda config: []   # recordings of a killed daemon
+    # (recording path, text, iteration) -> added: the interrupted job's entry in its recording
+    mark_interrupted: Callable[[str, str, int], bool] = lambda path, text, iteration: False
+
+
+def _mark_interrupted(path: str, text: str, iteration: int) -> bool:
+    from .recorder import append_entry
+
+    return append_entry(path, text, iteration=iteration, state="aborted at restart")
 
 
 def _open_store(root: Path):
@@ -129,4 +137,5 @@ def _validate(config: DaemonConfig) -> None:
 def default_procedures() -> Procedures:
     return Procedures(open_store=_open_store, build_rig=_build_rig, make_recorder=_SharedRecorderFactory(),
                       capture_reference=_capture_reference, run_inspection=_run_inspection,
-                      validate=_validate, finish_recordings=_finish_recordings)
+                      validate=_validate, finish_recordings=_finish_recordings,
+                      mark_interrupted=_mark_interrupted)

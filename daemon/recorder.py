@@ -79,6 +79,12 @@ MATCH_RADIUS_PX = 2.0
 REPAIR_TIMEOUT_S = 120.0
 # Recording id of the daemon's long-lived stream: a file carries it only until it is relabelled.
 SHARED_STREAM_ID = "acr-daemon-stream"
+# Entities of the state lanes (rr.StateChange: rerun's state timeline view), the motion curves
+# and the recording properties a search over many recordings reads.
+STATES_ENTITY = "states"
+MOTION_ENTITY = "motion/commanded"
+AXES_ENTITY = "axes"
+PROPERTIES_NAME = "acr"
 
 
 def open_command(path: str | Path) -> str:
@@ -128,8 +134,7 @@ def blueprint(kind: str) -> rrb.Blueprint:
     per-iteration curves and the event log."""
     if kind == "inspection":
         second = rrb.Tabs(rrb.Spatial2DView(origin="world/cur_cam", name="Current"),
-                          rrb.Spatial2DView(origin="frames/final", name="Final"),
-                          rrb.Spatial2DView(origin="frames/initial", name="Initial"))
+                          rrb.Spatial2DView(origin="frames/final", name="Final"))
     else:
         second = rrb.Spatial2DView(origin="world/aux_cam", name="Aux (stage-translated)")
     top = rrb.Horizontal(
@@ -142,10 +147,21 @@ def blueprint(kind: str) -> rrb.Blueprint:
         rrb.TimeSeriesView(origin="metrics/afd_px", name="AFD (px)"),
         rrb.TimeSeriesView(origin="metrics/scale_m", name="S_i (m)"),
         rrb.TimeSeriesView(origin="metrics/error", name="Remaining error (twin)"),
-        rrb.TextLogView(origin="log", name="Events"),
-        column_shares=[1, 1, 1, 2],
+        motion_views(),
+        rrb.Tabs(rrb.TextLogView(origin="log", name="Events"),
+                 rrb.StateTimelineView(origin=STATES_ENTITY, name="States")),
+        column_shares=[1, 1, 1, 1, 2],
     )
-    return rrb.Blueprint(rrb.Vertical(top, bottom, row_shares=[3, 2]), collapse_panels=True)
+    # the iteration timeline pinned (wall_time stays available); panels collapsed for the operator
+    return rrb.Blueprint(rrb.Vertical(top, bottom, row_shares=[3, 2]),
+                         rrb.TimePanel(timeline="iteration", state="collapsed"),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+
+
+def motion_views() -> rrb.Tabs:
+    """What the rig was told and where it was: commanded step sizes, axis positions (SI)."""
+    return rrb.Tabs(rrb.TimeSeriesView(origin=MOTION_ENTITY, name="Commanded motion"),
+                    rrb.TimeSeriesView(origin=AXES_ENTITY, name="Axis positions (m, rad)"))
 
 
 def _rerun_cli(rerun_cli: str | Path | None = None) -> Path:
@@ -265,6 +281,47 @@ def finish_interrupted_recordings(logs_dir: str | Path, *, rerun_cli: str | Path
     return finished
 
 
+def append_entry(path: str | Path, text: str, *, iteration: int, state: str = "",
+                 level: str = "WARN", rerun_cli: str | Path | None = None) -> bool:
+    """Add one event (and a state-lane entry) to a finished recording: written as a small file
+    with the same recording id, merged in with `rerun rrd merge`, replaced atomically. The
+    daemon uses it at start for the recording of an interrupted job ("aborted at restart").
+    False (logged) when the file is missing, unreadable or the CLI fails; the file is then as it was."""
+    path = Path(path)
+    cli = _rerun_cli(rerun_cli)
+    ids = _recording_ids(path) if path.is_file() else []
+    if not ids or not cli.exists():
+        log.warning("recorder: cannot add '%s' to %s (%s)", text, path,
+                    "no such recording" if not ids else f"rerun CLI missing: {cli}")
+        return False
+    entry = path.parent / f".tmp-{path.stem}-entry.partial"
+    merged = path.parent / f".tmp-{path.stem}.partial"
+    try:
+        stream = rr.RecordingStream(APPLICATION_ID, recording_id=ids[0])
+        stream.set_sinks(rr.FileSink(str(entry)))
+        stream.set_time("iteration", sequence=int(iteration))
+        stream.set_time("wall_time", timestamp=time.time())
+        stream.log("log", rr.TextLog(text, level=level))
+        if state:
+            stream.log(f"{STATES_ENTITY}/daemon", rr.StateChange(state=state))
+        stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        stream.disconnect()
+        r = subprocess.run([str(cli), "rrd", "merge", str(path), str(entry), "-o", str(merged)],
+                           capture_output=True, text=True, timeout=REPAIR_TIMEOUT_S)
+        if r.returncode != 0 or not _has_footer(merged):
+            log.warning("recorder: could not add an entry to %s: %s", path,
+                        (r.stderr.strip().splitlines() or ["no output"])[-1])
+            return False
+        _replace_durably(merged, path)
+        return True
+    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
+        log.warning("recorder: could not add an entry to %s: %s", path, exc)
+        return False
+    finally:
+        entry.unlink(missing_ok=True)
+        merged.unlink(missing_ok=True)
+
+
 def _connect_quietly(stream: rr.RecordingStream, url: str) -> None:
     try:
         stream.set_sinks(rr.GrpcSink(url))
@@ -373,6 +430,7 @@ class RerunRecorder(InspectionObserver):
         self._last_iteration = 0
         self._ref_logged = False
         self._final_logged = False
+        self._properties: dict[str, str | float | int] = {}
         # Two streams with the same recording id rather than one stream with two sinks: an
         # unreachable live viewer makes a tee'd flush wait and fail, and the file must never wait
         # for the network. The file stream is flushed each iteration; the live one never is.
@@ -416,6 +474,7 @@ class RerunRecorder(InspectionObserver):
         self._log("world", plane_annotation(), static=True)
         self._log("world/ref_cam", rr.Transform3D(translation=[0.0, 0.0, 0.0], mat3x3=np.eye(3)), static=True)
         self._event(f"{kind} recording of site {self.site} started", "INFO")
+        self._set_properties(site=self.site, kind=kind)
 
     # ---------------------------------------------------------------- plumbing
 
@@ -454,6 +513,36 @@ class RerunRecorder(InspectionObserver):
     def log_event(self, text: str, level: str = "INFO") -> None:
         """A state transition or fault from the daemon (levels: TRACE DEBUG INFO WARN ERROR CRITICAL)."""
         self._guard("log_event", self._event, text, level)
+
+    # ---------------------------------------------------------------- state lanes and properties
+
+    def log_state(self, lane: str, state: str) -> None:
+        """One lane of the state timeline (``states/<lane>``: the daemon's state, the phase)."""
+        self._guard("log_state", self._state, lane, state)
+
+    def _state(self, lane: str, state: str) -> None:
+        self._at(self._last_iteration)
+        self._log(f"{STATES_ENTITY}/{lane}", rr.StateChange(state=state))
+
+    def set_properties(self, **values: str | float | int | None) -> None:
+        """Recording properties for search (site, kind, reference_id, result_id, outcome, afd_px,
+        iterations); later values replace earlier ones, None is left out."""
+        self._guard("set_properties", lambda: self._set_properties(**values))
+
+    def _set_properties(self, **values: str | float | int | None) -> None:
+        self._properties.update({k: v for k, v in values.items() if v is not None})
+        for stream in self._streams:
+            stream.send_property(PROPERTIES_NAME, rr.AnyValues(**self._properties))
+
+    def label_reference(self, reference_id: str) -> None:
+        """A reference capture's recording, once the store gave the reference its id."""
+        self._guard("label_reference", self._label_reference, reference_id)
+
+    def _label_reference(self, reference_id: str) -> None:
+        self._set_properties(reference_id=reference_id)
+        for stream in self._streams:
+            stream.send_recording_name(f"{self.path.stem} (reference {reference_id})")
+        self._event(f"stored as reference {reference_id} of site {self.site}", "INFO")
 
     def close(self) -> None:
         """Flush and finish the file (idempotent)."""
@@ -524,6 +613,7 @@ class RerunRecorder(InspectionObserver):
 
     def on_phase(self, phase: str, detail: str = "") -> None:
         self._guard("on_phase", self._event, f"phase: {phase}" + (f" ({detail})" if detail else ""), "INFO")
+        self._guard("on_phase", self._state, "phase", phase)
 
     def on_frame(self, role: str, frame) -> None:
         # Iteration frames arrive again in on_iteration with their features; log them once there.
@@ -579,9 +669,7 @@ class RerunRecorder(InspectionObserver):
             self._reference(ref)
         self._last_iteration = rec.index
         self._at(rec.index)
-        # Camera pose: T_ref_cur = (T_cur_ref)^-1; t_cur_ref is a unit direction, S_i its length.
-        scale = rec.scale_m if np.isfinite(rec.scale_m) else NOMINAL_TRANSLATION_M
-        T_cur_ref = Pose(rec.R_cur_ref, np.asarray(rec.t_cur_ref, dtype=np.float64) * scale)
+        T_cur_ref, pose_text = self._pose_shown(ctx)
         T_ref_cur = T_cur_ref.inverse()
         self._log("world/cur_cam", rr.Transform3D(translation=T_ref_cur.t, mat3x3=T_ref_cur.R))
         f_cur = self._log_camera("world/cur_cam", view.image, ref.intrinsics, view.planes)
@@ -613,6 +701,9 @@ class RerunRecorder(InspectionObserver):
             self._log("metrics/error/position_mm", rr.Scalars(float(rec.true_error_mm)))
             self._log("metrics/error/rotation_deg", rr.Scalars(float(rec.true_error_deg)))
         he_text = self._hand_eye(rec.hand_eye)
+        motion_text = self._motion(rec)
+        if ref.meta.get("reference_id") and "reference_id" not in self._properties:
+            self._set_properties(reference_id=str(ref.meta["reference_id"]))
         s_text = f"S={rec.scale_m * 1e3:.1f} mm" if np.isfinite(rec.scale_m) else \
             f"S unknown (drawn {NOMINAL_TRANSLATION_M * 1e3:.0f} mm)"
         rot_deg = np.degrees(T_cur_ref.rotation_angle())
@@ -620,9 +711,34 @@ class RerunRecorder(InspectionObserver):
         self._log("log", rr.TextLog(
             f"iteration {rec.index}: {rec.n_matches} matches on {rec.planes} planes, {afd_text}, "
             f"{s_text}, rotation {rot_deg:.3f} deg, compute {rec.compute_seconds:.2f} s, motion {rec.motion_seconds:.2f} s"
-            + he_text + (f" - {rec.note}" if rec.note else ""), level="INFO"))
+            + f"; {pose_text}; {motion_text}" + he_text + (f" - {rec.note}" if rec.note else ""), level="INFO"))
         self.iterations_logged += 1
         self._flush()
+
+    def _pose_shown(self, ctx: IterationContext) -> tuple[Pose, str]:
+        """world/cur_cam's T_cur_ref (X_cur = R X_ref + t, metres): the metric pose the policy moved
+        by (after its scale refinement / PnP cross-check) when there was a move; else the raw
+        estimate with its direction scaled by S_i (or NOMINAL_TRANSLATION_M when S is unknown)."""
+        if ctx.move_pose is not None:
+            return ctx.move_pose, "camera: the pose used for the move"
+        rec = ctx.record
+        scale = rec.scale_m if np.isfinite(rec.scale_m) else NOMINAL_TRANSLATION_M
+        return (Pose(rec.R_cur_ref, np.asarray(rec.t_cur_ref, dtype=np.float64) * scale),
+                "camera: the estimate scaled by S (no move)")
+
+    def _motion(self, rec) -> str:
+        """The commanded T_ee_new (new ee pose in the current ee frame) and the axis positions
+        where this iteration's image was taken (SI: m or rad), as curves and a text fragment."""
+        for name, value in rec.axis_positions.items():
+            self._log(f"{AXES_ENTITY}/{name}", rr.Scalars(float(value)))
+        if rec.commanded is None:
+            return "no motion commanded"
+        t_mm = np.asarray(rec.commanded.t, dtype=np.float64) * 1e3
+        rot_deg = float(np.degrees(rec.commanded.rotation_angle()))
+        self._log(f"{MOTION_ENTITY}/translation_mm", rr.Scalars(float(np.linalg.norm(t_mm))))
+        self._log(f"{MOTION_ENTITY}/rotation_deg", rr.Scalars(rot_deg))
+        return (f"commanded T_ee_new t [{', '.join(f'{v:.2f}' for v in t_mm)}] mm, rotation {rot_deg:.3f} deg"
+                + "; axes " + ", ".join(f"{n} {v:.6g}" for n, v in rec.axis_positions.items()))
 
     def _hand_eye(self, he: dict | None) -> str:
         """i2acr-he: the X this iteration's motion used and the estimate's 1-sigma, as scalars
@@ -656,6 +772,8 @@ class RerunRecorder(InspectionObserver):
         if result.final_image is not None and not self._final_logged:
             small, _ = self._scaled(np.asarray(result.final_image))
             self._log("frames/final", rr.Image(small, color_model="BGR" if small.ndim == 3 else "L"))
+        self._set_properties(outcome=result.outcome.value, iterations=int(result.iterations),
+                             afd_px=float(result.afd_px) if np.isfinite(result.afd_px) else None)
         level = {Outcome.CONVERGED: "INFO", Outcome.NOT_CONVERGED: "WARN", Outcome.ABORTED: "WARN",
                  Outcome.DIVERGED: "ERROR", Outcome.FAILED: "ERROR"}[result.outcome]
         err = "" if result.final_error_mm is None else \

@@ -474,6 +474,12 @@ class Daemon:
             except DaemonError as exc:
                 info["result_error"] = str(exc)
                 log.error("recovery: could not store the aborted result: %s", exc)
+        if previous.recording:
+            text = (f"aborted at restart: the {previous.activity.replace('_', ' ')} of job {previous.job_id} was "
+                    f"interrupted after iteration {previous.iteration} by a daemon crash or power loss"
+                    + (f"; recorded as result {info['result_id']}" if info.get("result_id") else ""))
+            info["recording_marked"] = self.procedures.mark_interrupted(previous.recording, text,
+                                                                        previous.iteration + 1)
         with self._lock:
             self._recovered = info
         self.persist.clear()
@@ -652,6 +658,7 @@ class Daemon:
             record["recording"] = self._recording_path()
             # the transition that started the job came before its recording existed
             self._record_event(f"state -> {target.value}: {job.kind} {job.site} (job {job.job_id})", "INFO")
+            self._recorder_call("log_state", "daemon", target.value)
             self._save_activity(job, started, iteration=0)
             if job.kind == "reference_capture":
                 record.update(self._capture(job, observer))
@@ -681,6 +688,7 @@ class Daemon:
                                + (f" ({record.get('error_kind')}: {record.get('error')})"[:300]
                                   if next_state is S.FAULT else ""),
                                "ERROR" if next_state is S.FAULT else "INFO")
+            self._recorder_call("log_state", "daemon", after.value)
             self._close_recorder()
             if job.kind == "inspect":
                 self._apply_retention()
@@ -719,6 +727,7 @@ class Daemon:
         if self._abort.is_set():
             return {"aborted": True, "reference_id": None}
         ref_id = self.store.save_reference(ref, note=job.note)
+        self._recorder_call("label_reference", ref_id)
         return {"reference_id": ref_id, "features": len(ref.features), "aux_features": len(ref.aux_features),
                 "planes": None if ref.planes is None else ref.planes.n_planes,
                 "axis_positions": dict(ref.axis_positions)}
@@ -735,6 +744,7 @@ class Daemon:
         if self.recorder is not None and not result.recording:
             result = dataclasses.replace(result, recording=self._recording_path())
         result_id = self.store.save_result(job.site, result, reference.meta.get("reference_id"))
+        self._recorder_call("set_properties", result_id=result_id, reference_id=reference.meta.get("reference_id"))
         for note in keep_learned_hand_eye(self.store, result, result_id):
             self._record_event(note, "WARNING" if "remount" in note else "INFO")
         return {"reference_id": reference.meta.get("reference_id"), "result_id": result_id,
@@ -876,6 +886,13 @@ class Daemon:
         self.notifier.status(f"{tr.target}: {tr.reason}")
         self._record_event(f"state {tr.source} -> {tr.target}: {tr.reason}",
                            "ERROR" if tr.target == S.FAULT.value else "INFO")
+        self._recorder_call("log_state", "daemon", str(tr.target))
+
+    def _recorder_call(self, method: str, *args, **kw) -> None:
+        """A recorder hook that only RerunRecorder has (in-test recorders may lack it); never raises."""
+        fn = getattr(self.recorder, method, None)
+        if fn is not None:
+            fn(*args, **kw)
 
     def _record_event(self, text: str, level: str) -> None:
         """Into the open recording, if any (its log_event never raises)."""

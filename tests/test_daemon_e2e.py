@@ -183,6 +183,14 @@ def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):
     verify = subprocess.run([str(RERUN), "rrd", "verify", str(killed_rec)], capture_output=True, text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr
     assert set(range(persisted.iteration + 1)) <= set(rrd_iterations(killed_rec))
+    # and it says what happened to it
+    assert st["recovered"]["recording_marked"] is True
+    from rerun.chunk import RrdReader
+
+    texts = [t for ch in RrdReader(str(killed_rec)).stream().to_chunks() if ch.entity_path == "/log"
+             for b in ch.to_record_batch().column("TextLog:text").to_pylist() for t in b]
+    assert texts[-1].startswith(f"aborted at restart: the inspecting of job {job_id} was interrupted after "
+                                f"iteration {persisted.iteration}")
     results = client.request("history", site=SITE)["results"]
     assert [r["outcome"] for r in results] == ["aborted"]
     assert results[0]["path"] and st["recovered"]["result_id"] == results[0]["id"]

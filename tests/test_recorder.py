@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import os
 import shutil
 import subprocess
 import sys
@@ -180,14 +181,14 @@ def test_live_url_forms(tmp_path):
     assert normalize_live_url("") == ""
     assert normalize_live_url("http://10.0.0.5:9876/proxy") == "rerun+http://10.0.0.5:9876/proxy"
     assert normalize_live_url("rerun+https://viewer/proxy") == "rerun+https://viewer/proxy"
-    with pytest.raises(ConfigError, match="recording.live_url"):
+    with pytest.raises(ConfigError, match=r"\[recording\] option .live_url."):
         normalize_live_url("ftp://viewer")
 
 
 def test_bad_configuration_refused(tmp_path):
-    with pytest.raises(ConfigError, match="recording.live_url"):
+    with pytest.raises(ConfigError, match=r"\[recording\] option .live_url."):
         RerunRecorder(tmp_path, "north-wall", live_url="grpc://viewer:9876")
-    with pytest.raises(ConfigError, match="recording.image_max_side"):
+    with pytest.raises(ConfigError, match=r"\[recording\] option .image_max_side."):
         RerunRecorder(tmp_path, "north-wall", image_max_side=4)
     with pytest.raises(StoreError, match="invalid site name"):
         RerunRecorder(tmp_path, "../x")
@@ -210,7 +211,10 @@ def test_unreachable_live_viewer_does_not_stall_or_lose_the_file(tmp_path):
     assert column(rec.path, "/metrics/afd_px", "iteration") == [0, 1]
 
 
-def test_open_command():
+def test_open_command(monkeypatch):
+    import sys
+
+    monkeypatch.setenv("PATH", f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     assert open_command("/var/log/acr/north-wall-inspection-20261214T043005Z.rrd") == \
         "rerun /var/log/acr/north-wall-inspection-20261214T043005Z.rrd"
     assert open_command("/tmp/a b.rrd") == "rerun '/tmp/a b.rrd'"
