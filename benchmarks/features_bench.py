@@ -8,6 +8,7 @@ survive between light k=1 and k=2..7 with RootSIFT vs SIFT and ratio 0.8 vs 0.7.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -16,7 +17,8 @@ import numpy as np
 
 from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
 
-FGCD = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "fgcd-dev"
+# $ACR_FGCD_DIR, default beside the checkout (docs/DATA.md)
+FGCD = Path(os.environ.get("ACR_FGCD_DIR") or Path(__file__).resolve().parents[2] / "shared" / "data" / "fgcd-dev")
 # A match between two same-pose images is correct when it moved less than this (pixels).
 CORRECT_PX = 3.0
 # Guided within 3 px: a chance match lands within 1 px with probability (1/3)^2; subtracted.

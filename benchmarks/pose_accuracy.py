@@ -2,7 +2,7 @@
 
 Datasets:
 - "fgcd": real same-pose pairs of the FGCD dataset (Feng et al., "Fine-Grained Change Detection
-  of Misaligned Scenes with Varied Illuminations", ICCV 2015; /work/shared/data/fgcd-dev):
+  of Misaligned Scenes with Varied Illuminations", ICCV 2015; $ACR_FGCD_DIR, see docs/DATA.md):
   reference 1-1, current 1-k (k = 2..7, other lights) warped by a known camera rotation
   H = K R K^-1 with an ASSUMED K (f = 1.2 x width, principal point at the centre: the
   images are crops, their intrinsics are not published). "no light diff": 1-k against itself
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -39,7 +40,7 @@ from estimation.i2pe import estimate_pose  # noqa: E402
 from estimation.types import View  # noqa: E402
 from planar_scene import building, default_intrinsics, light_from, render  # noqa: E402
 
-FGCD = REPO.parent / "shared" / "data" / "fgcd-dev"
+FGCD = Path(os.environ.get("ACR_FGCD_DIR") or REPO.parent / "shared" / "data" / "fgcd-dev")   # docs/DATA.md
 METHODS = ("i2pe", "5pt", "deh")
 FAIL_DEG = 1.0
 ASSUMED_F_OVER_W = 1.2

@@ -1,4 +1,4 @@
-"""Error class -> daemon state + hint, in one place (STYLE.md: typed errors mapped once).
+"""Error class -> daemon state + hint, in one place (CONTRIBUTING.md: typed errors mapped once).
 
 A job (reference capture or inspection) that raises ends in the state this table gives:
 IDLE when the rig is known to be safe and usable (the scene or the request was the problem),

@@ -3,7 +3,7 @@
 Frames: ``base`` (fixed rig base), ``ee`` (end effector). ``move_relative(T_ee_new)`` moves the
 end effector to T_base_ee_cur @ T_ee_new (T_ee_new: new ee pose in the current ee frame).
 
-Safety order (STYLE.md, one shutdown path): every target is checked against the chain's and the
+Safety order (CONTRIBUTING.md, one shutdown path): every target is checked against the chain's and the
 axis driver's travel limits before any axis moves; then all axes start, and all are waited on
 concurrently against one deadline, so the first fault of any axis is seen at once. Any error
 during a move (fault, lost communication, timeout) stops every axis through ``stop()`` and is

@@ -1,4 +1,4 @@
-"""Typed errors of the driver layer (STYLE.md: config / communication / device fault).
+"""Typed errors of the driver layer (CONTRIBUTING.md: config / communication / device fault).
 
 Every error names the device and, where there is one, the axis; device faults carry the
 device's own code and its readable text. The daemon maps these classes to its states in one

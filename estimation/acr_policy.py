@@ -1,7 +1,7 @@
 """ACR policies: from one relative-pose estimate to the next end-effector motion (pure logic).
 
 Frames: the estimate is T_cur_ref (X_cur = R X_ref + t_dir S). The camera must move so that its
-new pose is the reference one: T_cur_new = [R | S t_dir] (NOTES.md "Frames and the hand motion").
+new pose is the reference one: T_cur_new = [R | S t_dir] (docs/METHOD.md "Frames and the hand motion").
 With the hand-eye X = T_ee_cam, the end-effector motion is T_ee_new = X T_cur_new X^-1; the
 policies take X = I (the paper's X~ = I) and keep every commanded motion with its estimate in a
 history, so an online hand-eye learner can replace ``hand_eye()`` later.
@@ -52,7 +52,7 @@ AUTO_SWITCH_M = 5e-3
 # A PnP pose for a large step is used only if this share of the pose's inliers reprojects within
 # PNP_INLIER_PX (our choice: below it the reference depth or the matches are in doubt).
 PNP_MIN_INLIER_FRACTION = 0.5
-# 5pt-ACR, as flybirdtian/ACR_Python CameraRelocation/ACRBisection.py does it (NOTES.md).
+# 5pt-ACR, as flybirdtian/ACR_Python CameraRelocation/ACRBisection.py does it (docs/METHOD.md).
 FIVEPT_INIT_S_M = 30e-3
 FIVEPT_INIT_ANGLE_BOUND_RAD = math.radians(5.0)
 FIVEPT_STOP_S_M = 0.5e-3

@@ -3,10 +3,10 @@
 Frames: both return T_cur_ref (X_cur = R_cur_ref X_ref + t_cur_ref), unit t, on undistorted
 full-resolution pixels (``Features.points``).
 
-``five_point``: the 5pt-ACR pose as its authors' public code computes it (NOTES.md: SIFT, ratio
+``five_point``: the 5pt-ACR pose as its authors' public code computes it (docs/METHOD.md: SIFT, ratio
 0.7, cv2.findEssentialMat RANSAC prob 0.999 threshold 1.0, cv2.recoverPose over the whole image)
 except that recoverPose gets a large distanceThresh: its default drops points beyond 50 x the
-baseline and flips t at random at rig distances (NOTES.md trap).
+baseline and flips t at random at rig distances (docs/METHOD.md trap).
 ``deh``: one homography over the whole image and its decomposition, selected ORB-SLAM-style.
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ from .features import MatchConfig, match_features
 from .homography_pose import decompose_homography, fit_homography, select_hypothesis
 from .types import Features, RelativePose
 
-# NOTES.md, the baseline's code: Lowe ratio 0.7, RANSAC probability 0.999, threshold 1.0 px.
+# docs/METHOD.md, the baseline's code: Lowe ratio 0.7, RANSAC probability 0.999, threshold 1.0 px.
 BASELINE_RATIO = 0.7
 ESSENTIAL_PROB = 0.999
 ESSENTIAL_THRESHOLD_PX = 1.0

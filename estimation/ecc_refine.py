@@ -4,7 +4,7 @@ Frames: ``H_cur_ref`` maps undistorted full-resolution reference pixels to curre
 ECC (cv2.findTransformECC, MOTION_HOMOGRAPHY) maximises the zero-mean normalised correlation of
 the warped current image with the reference inside the plane's mask; it is invariant to gain and
 bias, and local normalisation (subtract a Gaussian mean, divide by the local standard deviation)
-removes slow shading too (NOTES.md "Where the accuracy is lost"). The result is handed back as
+removes slow shading too (docs/METHOD.md "Where the accuracy is lost"). The result is handed back as
 virtual correspondences (a grid of reference points of the plane and their images under the
 refined H), so the joint refinement treats it like matches. Distortion is ignored here: the
 images are used as they are, so this stage is meant for undistorted (or distortion-free) input.

@@ -5,7 +5,7 @@ Every coordinate returned is in full-resolution pixels of the image handed in (C
 ``Features.points`` are the undistorted keypoints (pinhole pixels of the same K); geometry
 (homographies, poses) uses those.
 
-Matching is exact brute force (NOTES.md: FLANN changes results between runs). The unguided
+Matching is exact brute force (docs/METHOD.md: FLANN changes results between runs). The unguided
 matcher computes the whole distance matrix block by block with one BLAS product per block, so a
 single pass yields both the two nearest neighbours of every A descriptor (ratio test) and the
 nearest neighbour of every B descriptor (mutual check).

@@ -2,7 +2,7 @@
 
 Frames: X = T_ee_cam maps camera points to end-effector points. A hand motion B = T_ee_old_ee_new
 (the new ee pose in the old ee frame, as commanded) and the camera motion it causes
-A = T_cam_old_cam_new satisfy B = X A X^-1 (NOTES.md "Frames and the hand motion"), i.e.
+A = T_cam_old_cam_new satisfy B = X A X^-1 (docs/METHOD.md "Frames and the hand motion"), i.e.
 
     R_B = R_X R_A R_X^T          (so rotvec(R_B) = R_X rotvec(R_A))
     t_B = R_X t_A + (I - R_B) t_X

@@ -9,9 +9,9 @@ n_ref^T X_ref = d_ref (d_ref > 0 its distance, n_ref pointing away from the came
     the brief's K (R - t n^T / d) K^-1 is the same with the normal pointing at the camera).
 
 ``decompose_homography`` returns every hypothesis OpenCV finds (up to 4), each flagged by
-cv2.filterHomographyDecompByVisibleRefpoints (points normalised by K, CV_32FC2: NOTES.md) and
+cv2.filterHomographyDecompByVisibleRefpoints (points normalised by K, CV_32FC2: docs/METHOD.md) and
 scored by triangulation (positive depth in both views, reprojection error). ``select_hypothesis``
-is separate and may refuse, saying why (STYLE.md: ORB-SLAM2's clear-winner rule).
+is separate and may refuse, saying why (CONTRIBUTING.md: ORB-SLAM2's clear-winner rule).
 """
 from __future__ import annotations
 

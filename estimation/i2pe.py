@@ -8,7 +8,7 @@ i2PE: SIFT matches ref <-> cur; plane regions in both images (precomputed ``View
 two-view source when both views carry an aux image, else the fallback clustering of the matches);
 plane pairs by graph matching; per pair a USAC MAGSAC++ homography on the pair's matches only,
 all its decompositions, and a selection by rotation consensus across planes; fusion weighted by
-inliers x spread with outlier planes rejected (estimation/fusion.py). Then what NOTES.md found
+inliers x spread with outlier planes rejected (estimation/fusion.py). Then what docs/METHOD.md found
 the accuracy is lost to (too few correct matches under a new light): guided matching inside each
 plane with its homography as the prior multiplies the matches, and one (R, t) is refined jointly
 over all planes with their normals, pure rotation competing with translation.
@@ -60,7 +60,7 @@ class PoseConfig:
     or a PlaneConfig source name. ``homography_px_at_1920``: MAGSAC++'s maximum threshold (3 px:
     lighting-shifted SIFT keypoints reach 2 px). ``guided_radius_px_at_1920`` and
     ``guided_ratio``: guided matching's search radius around the plane homography's prediction
-    and its (looser) ratio, NOTES.md "coarse pose first, then guided matching".
+    and its (looser) ratio, docs/METHOD.md "coarse pose first, then guided matching".
     ``guided_rounds``: guided-matching + refit rounds (the second starts from the joint model).
     ``final_inlier_px_at_1920``: a correspondence is an inlier of the final model within this.
     Coarse path (when the matches support no homography): ``coarse_ratio`` (loose Lowe ratio:

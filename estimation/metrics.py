@@ -1,7 +1,7 @@
 """Alignment metrics: the paper's average feature distance (AFD, Eq. 21) and, where the true
 relative pose is known (the twin), the true image displacement.
 
-AFD as the baseline's authors compute it (NOTES.md): SIFT on both images, Lowe ratio 0.7, the
+AFD as the baseline's authors compute it (docs/METHOD.md): SIFT on both images, Lowe ratio 0.7, the
 matches that also pass a 2 px RANSAC homography, and the mean L2 distance between matched
 keypoints, in full-resolution pixels. Plain SIFT (not RootSIFT) as in their code.
 """
@@ -14,7 +14,7 @@ from .camera_model import Intrinsics
 from .errors import InputError, TooFewFeaturesError
 from .features import FeatureConfig, MatchConfig, extract_features, match_features
 
-# NOTES.md (baseline code): ratio 0.7 and a 2 px homography RANSAC.
+# docs/METHOD.md (baseline code): ratio 0.7 and a 2 px homography RANSAC.
 AFD_RATIO = 0.7
 AFD_RANSAC_PX = 2.0
 # OpenCV's default SIFT contrast threshold, as the baseline used it.

@@ -9,7 +9,7 @@ the label image's diagonal (cv2.distanceTransform on the label images). The affi
 (up to 8 planes per image), else by IPFP (Leordeanu et al., NIPS 2009) from spectral and
 node-only starts plus a 2-opt polish; pairs with too few matches are dropped and the reason returned. The paper uses
 FGM (MATLAB/C++ only); with < ~20 planes per image any of these solvers is exact in practice
-(NOTES.md); the tests compare IPFP against enumeration.
+(docs/METHOD.md); the tests compare IPFP against enumeration.
 """
 from __future__ import annotations
 

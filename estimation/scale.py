@@ -407,7 +407,7 @@ def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K
                                      inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int]:
     """Metric T_cur_ref by Levenberg-Marquardt on the reprojection error of the reference points
     X_ref = K^-1 q_ref D_ref into the current image, started at (R_cur_ref, t_cur_ref_m) (our
-    addition, NOTES.md "PnP on the reference's metric geometry"). Near convergence the parallax is
+    addition, docs/METHOD.md "PnP on the reference's metric geometry"). Near convergence the parallax is
     proportional to the remaining translation, so depth errors barely matter and no translation
     direction has to be chosen (a homography near a pure rotation gives none).
     Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
@@ -439,7 +439,7 @@ def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_r
     """Metric T_cur_ref from scratch: RANSAC PnP of the reference points X_ref = K^-1 q_ref D_ref
     against their current pixels, then the LM refinement above. Unlike the homography
     decomposition it needs no translation direction and has no two-fold ambiguity, so it serves
-    as the cross-check for large steps (NOTES.md: "PnP on the reference's metric geometry").
+    as the cross-check for large steps (docs/METHOD.md: "PnP on the reference's metric geometry").
     Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
     import cv2
 

@@ -8,7 +8,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
-FGCD = SHARED / "data" / "fgcd-dev"
+FGCD = Path(os.environ.get("ACR_FGCD_DIR") or SHARED / "data" / "fgcd-dev")   # docs/DATA.md
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ What runs (the daemon's default rig, ``[rig] type = "emulated"``):
 
 The drives' encoders count from the plant's zero (absolute encoders; no homing run needed) and,
 as on the twin, do not see the stage's positioning error (``_EncoderView``).
-Every limit and guard stays on (STYLE.md: no test mode that switches safety off).
+Every limit and guard stays on (CONTRIBUTING.md: no test mode that switches safety off).
 
 Frames: ``world`` (scene), ``base`` (rig base), ``ee`` (end effector), ``cam`` (camera).
 """

@@ -1,6 +1,6 @@
 """Axis drivers for the rig's motion stages, one module per protocol.
 
-``AXIS_TYPES`` maps a config section's ``type`` to the driver class (Klipper style, STYLE.md);
+``AXIS_TYPES`` maps a config section's ``type`` to the driver class (Klipper style, CONTRIBUTING.md);
 each class has ``from_config(name, section)`` that reads every option once, with bounds, and
 rejects unknown keys (DriverConfigError naming the key). The section given to ``from_config``
 holds the driver's own options only (the caller removes ``type``). The emulators that speak the
@@ -20,7 +20,7 @@ Emulated rig (each emulator drives an ``AxisPlant``; start before ``enable()``, 
     # RTU: ModbusStageRtuEmulator(plant_pan, device_id=1).start(); {"transport": "rtu",
     #      "serial_port": emu.client_port, ...}
 
-The emulators keep every limit and guard on (STYLE.md: no test mode that switches checks off).
+The emulators keep every limit and guard on (CONTRIBUTING.md: no test mode that switches checks off).
 """
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ config value at the edge.
 
 Why a RemoteNode and our own 402 logic rather than canopen's BaseNode402: its state setter polls
 with sleeps, its op_mode setter only logs a refused mode switch, and homing() returns False
-instead of raising (NOTES.md). Here every wait blocks on ``self._cond``, which the network's
+instead of raising (docs/METHOD.md). Here every wait blocks on ``self._cond``, which the network's
 notifier thread signals on each TPDO, EMCY or heartbeat; errors found on that thread are stored and
 re-raised on the caller's thread (with canopen's ``Network.check()`` for the notifier itself).
 

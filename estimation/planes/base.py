@@ -110,7 +110,7 @@ def erode(seg: PlaneSegmentation, radius_px: float) -> PlaneSegmentation:
     """Shrink every plane region by ``radius_px`` FULL-resolution pixels (also away from each other).
 
     Descriptors near plane borders mix two surfaces whose shading changes differently with
-    the light (NOTES.md): eroding keeps matches on one plane only.
+    the light (docs/METHOD.md): eroding keeps matches on one plane only.
     """
     if radius_px < 0:
         raise InputError(f"erode: radius_px must be >= 0, got {radius_px}")
