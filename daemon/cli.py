@@ -1,8 +1,10 @@
 """The single entry point ``acr``; subcommand groups live in daemon/commands/.
 
 Each command module exposes ``register(subparsers)`` and sets ``func(args) -> int`` on its
-parsers. Errors that users can cause are turned into one line on stderr and exit code 2 here,
-in one place; anything else is a bug and is logged with its traceback at debug level only.
+parsers. Errors that users can cause are turned into one line on stderr here, in one place, with
+the exit code daemon/exit_codes.py gives their class (docs/CLI.md); with ``--json`` the error is
+also one JSON object on stdout. Anything else is a bug and is logged with its traceback at debug
+level only.
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import importlib
 import logging
 import sys
 
+from daemon import exit_codes
 from daemon.journal import configure_logging
 
 # Order is the order of ``acr --help``.
@@ -18,17 +21,30 @@ COMMAND_MODULES = (
     "daemon.commands.estimate",   # acr estimate pose
     "daemon.commands.sim",        # acr sim run
     "daemon.commands.service",    # acr daemon / status / inspect / reference / sites / history / abort / demo
+    "daemon.commands.config",     # acr config check
     "daemon.commands.camera",     # acr camera calibrate|board
     "daemon.commands.rig",        # acr rig status|positions|home|jog|move|capture, acr trigger ping
 )
 
-EXIT_USER_ERROR = 2
-EXIT_INTERNAL_ERROR = 3
+EXIT_USER_ERROR = exit_codes.USAGE
+EXIT_INTERNAL_ERROR = exit_codes.INTERNAL
+
+
+def version() -> str:
+    """The installed distribution's version (pyproject.toml), or 'unknown' when run from a bare tree."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("acr")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="acr", description="i2ACR camera relocalization controller")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
+    parser.add_argument("--version", action="version", version=f"acr {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -54,15 +70,29 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except _user_error_types() as exc:
+        code, kind = exit_codes.code_for(exc)
+        _json_error(args, kind, exc, code)
         print(f"acr: error: {exc}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return code
     except KeyboardInterrupt:
         print("acr: interrupted", file=sys.stderr)
-        return 130
+        return exit_codes.INTERRUPTED
     except Exception as exc:  # a bug: one line for the user, the traceback for the maintainer
         logging.getLogger("acr").debug("internal error", exc_info=True)
+        _json_error(args, "internal", exc, EXIT_INTERNAL_ERROR)
         print(f"acr: internal error: {type(exc).__name__}: {exc} (run with -vv for the traceback)", file=sys.stderr)
         return EXIT_INTERNAL_ERROR
+
+
+def _json_error(args: argparse.Namespace, kind: str, exc: BaseException, code: int) -> None:
+    """With --json, the error as one JSON object on stdout (scripts read stdout only)."""
+    if not getattr(args, "json", False):
+        return
+    import json
+
+    message = getattr(exc, "message", None) or str(exc)
+    print(json.dumps({"ok": False, "error": kind, "message": message, "hint": getattr(exc, "hint", "") or "",
+                      "exit_code": code}))
 
 
 if __name__ == "__main__":

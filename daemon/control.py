@@ -47,7 +47,7 @@ class FieldSpec:
 REQUESTS: Final[dict[str, dict[str, FieldSpec]]] = {
     "status": {},
     "inspect": {"site": FieldSpec(str)},
-    "reference_capture": {"site": FieldSpec(str), "note": FieldSpec(str, False)},
+    "reference_capture": {"site": FieldSpec(str), "note": FieldSpec(str, False), "force": FieldSpec(bool, False)},
     "abort": {},
     "sites": {},
     "history": {"site": FieldSpec(str), "limit": FieldSpec(int, False)},
@@ -76,13 +76,19 @@ class Request:
     id: Any = None
 
 
-class NotRunningError(DaemonError):
+class UnreachableError(DaemonError):
+    """No daemon can be talked to at the socket path (absent, refused, full, no permission, no reply)."""
+
+    default_hint = "`systemctl status acr` (or start it: `acr daemon --config FILE`), or pass --socket PATH"
+
+
+class NotRunningError(UnreachableError):
     """No daemon answers at the socket path."""
 
     default_hint = "start it: `acr daemon --config FILE` (or `systemctl start acr`), or pass --socket PATH"
 
 
-class AccessDeniedError(DaemonError):
+class AccessDeniedError(UnreachableError):
     """The socket exists but this user may not connect to it (not in the daemon's group)."""
 
     default_hint = "join group acr (`sudo usermod -aG acr $USER`, then log in again)"
@@ -124,7 +130,7 @@ def parse_request(line: bytes) -> Request:
         value = data[name]
         if fs.type is float and isinstance(value, int) and not isinstance(value, bool):
             data[name] = value = float(value)        # JSON writes 60.0 as 60 in some clients
-        if isinstance(value, bool) or not isinstance(value, fs.type):
+        if (isinstance(value, bool) and fs.type is not bool) or not isinstance(value, fs.type):
             raise RequestError(f"{cmd}: field '{name}' must be {fs.type.__name__}, got {type(value).__name__}")
     if "timeout_s" in data and not 0.0 < data["timeout_s"] <= TIMEOUT_S_MAX:
         raise RequestError(f"{cmd}: field 'timeout_s' must be in (0, {TIMEOUT_S_MAX:g}] seconds")
@@ -352,6 +358,15 @@ class ControlClient:
                                       f"({exc.strerror})") from None
             except PermissionError:
                 raise AccessDeniedError(f"no permission to use the daemon's socket {self.path}") from None
+            except BlockingIOError:       # AF_UNIX: the listen backlog is full (EAGAIN)
+                raise UnreachableError(f"the daemon at {self.path} accepts no more connections (backlog full)",
+                                       hint="it is overloaded or hung: retry, then `systemctl status acr`") from None
+            except (TimeoutError, socket.timeout):
+                raise UnreachableError(f"connecting to the daemon at {self.path} timed out after {self.timeout:g} s",
+                                       hint="it is overloaded or hung: `systemctl status acr`") from None
+            except (OSError, ValueError) as exc:     # not a socket, path too long, ...
+                why = getattr(exc, "strerror", None) or str(exc)
+                raise UnreachableError(f"cannot connect to {self.path}: {why}") from None
             try:
                 s.sendall(payload)
             except (BrokenPipeError, ConnectionResetError):
@@ -368,8 +383,8 @@ class ControlClient:
                 if len(buf) > MAX_REPLY_BYTES:
                     raise DaemonError(f"reply from {self.path} exceeds {MAX_REPLY_BYTES} bytes")
         except (TimeoutError, socket.timeout):
-            raise DaemonError(f"no reply from the daemon at {self.path} within {self.timeout:g} s",
-                              hint="check `journalctl -u acr`") from None
+            raise UnreachableError(f"no reply from the daemon at {self.path} within {self.timeout:g} s",
+                                   hint="check `journalctl -u acr`") from None
         finally:
             s.close()
         line = buf.split(b"\n", 1)[0]

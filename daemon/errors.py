@@ -68,6 +68,24 @@ class BusyError(DaemonError):
     default_hint = "wait for it (`acr status`) or stop it with `acr abort`"
 
 
+class NotFoundError(DaemonError):
+    """What the request names does not exist: an unknown site, a site without a reference, a job."""
+
+    default_hint = "`acr sites` lists the sites and their references"
+
+
+class FaultStateError(DaemonError):
+    """Refused because the daemon is in fault (a person must look at the rig first)."""
+
+    default_hint = "`acr status` names the fault; fix its cause, then `acr clear-fault`"
+
+
+class ExistsError(DaemonError):
+    """The request would replace stored data (a site's current reference) without --force."""
+
+    default_hint = "pass --force to replace it (the old one stays in `acr history SITE`)"
+
+
 class RigCommandError(DaemonError):
     """A commissioning request (daemon/rig_control.py) failed in the rig's drivers; ``kind`` is
     the driver error's class as daemon/faults.py names it ("limit", "device_fault", ...)."""

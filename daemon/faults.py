@@ -16,7 +16,10 @@ from drivers.errors import (
 )
 from estimation.errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
 
-from .errors import BusyError, ConfigError, CorruptBundleError, DaemonError, RequestError, StoreError
+from .errors import (
+    BusyError, ConfigError, CorruptBundleError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError,
+    StoreError,
+)
 from .inspection import InspectionAborted
 from .states import DaemonState
 
@@ -59,6 +62,9 @@ FAULT_TABLE: Final[tuple[tuple[type[BaseException], FaultDecision], ...]] = (
     (InspectionAborted, FaultDecision(IDLE, "aborted", InspectionAborted.default_hint)),
     (CorruptBundleError, FaultDecision(IDLE, "corrupt_bundle", "the stored reference failed verification; "
                                        "capture the reference again")),
+    (NotFoundError, FaultDecision(IDLE, "not_found", NotFoundError.default_hint)),
+    (FaultStateError, FaultDecision(FAULT, "fault", FaultStateError.default_hint)),
+    (ExistsError, FaultDecision(IDLE, "exists", ExistsError.default_hint)),
     (StoreError, FaultDecision(IDLE, "store", "check the store directory and `acr sites`")),
     (BusyError, FaultDecision(IDLE, "busy", BusyError.default_hint)),
     (RequestError, FaultDecision(IDLE, "request", RequestError.default_hint)),

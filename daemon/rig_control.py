@@ -27,7 +27,7 @@ from drivers.rig import AxisReport, Rig
 
 from .config import POSE_UNITS
 from .control import Request
-from .errors import BusyError, RequestError, RigCommandError
+from .errors import BusyError, FaultStateError, RequestError, RigCommandError
 from .faults import classify
 from .states import DaemonState
 
@@ -48,7 +48,7 @@ ROTARY_UNITS: Final = ("deg", "rad")
 SATURATED: Final = 255          # uint8 full scale
 
 
-def refusal(cmd: str, state: DaemonState, job_id: int | None = None) -> BusyError | None:
+def refusal(cmd: str, state: DaemonState, job_id: int | None = None) -> BusyError | FaultStateError | None:
     """Why ``cmd`` cannot run in ``state`` (None when it can), as the error to raise."""
     if cmd in RIG_READ:
         return None
@@ -56,8 +56,7 @@ def refusal(cmd: str, state: DaemonState, job_id: int | None = None) -> BusyErro
         return BusyError(f"'{cmd}' refused: a job is running ({state.value}, job {job_id})",
                          hint="wait for it (`acr status`) or stop it (`acr abort`)")
     if state is DaemonState.FAULT and cmd in RIG_ACT:
-        return BusyError(f"'{cmd}' refused in fault", hint="`acr status` names the fault; fix its cause, "
-                         "then `acr clear-fault`")
+        return FaultStateError(f"'{cmd}' refused in fault")
     if state not in (DaemonState.IDLE, DaemonState.FAULT):
         return BusyError(f"'{cmd}' refused while {state.value}", hint="retry when the daemon is idle")
     return None

@@ -36,7 +36,9 @@ from estimation.geometry import rotation_angle
 
 from .config import DaemonConfig
 from .control import ControlServer, Request
-from .errors import BusyError, ConfigError, DaemonError, RequestError, StoreError
+from .errors import (
+    BusyError, ConfigError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError, StoreError,
+)
 from .faults import classify
 from .health import HealthMonitor
 from .observer import InspectionObserver, IterationContext, ObserverGroup
@@ -354,7 +356,7 @@ class Daemon:
                 return {"job": self._jobs[job_id]}
             if any(j.job_id == job_id for j in self._queued):
                 return {"job": {"job_id": job_id, "status": "queued"}}
-        raise RequestError(f"no job {job_id} (only the last {JOBS_KEPT} are kept)", hint="`acr history SITE`")
+        raise NotFoundError(f"no job {job_id} (only the last {JOBS_KEPT} are kept)", hint="`acr history SITE`")
 
     def _request_abort(self) -> dict:
         with self._lock:
@@ -580,23 +582,29 @@ class Daemon:
             raise RequestError("history: 'limit' must be >= 1")
         refs = [vars(r) for r in self.store.history(site)]
         results = [vars(r) for r in self.store.results(site)]
-        if not refs and not results:
-            raise StoreError(f"unknown site '{site}'", hint="`acr sites` lists the known sites")
-        return {"site": site, "references": jsonable(refs[-limit:]), "results": jsonable(results[-limit:])}
+        if not refs and not results and site not in self.config.sites:
+            raise NotFoundError(f"unknown site '{site}' (configured: {', '.join(sorted(self.config.sites)) or 'none'})",
+                                hint="`acr sites` lists the known sites")
+        return {"site": site, "configured": site in self.config.sites,
+                "references": jsonable(refs[-limit:]), "results": jsonable(results[-limit:])}
 
     def _accept_job(self, req: Request, *, busy: bool) -> _Job:
         site = req.fields["site"]
         if site not in self.config.sites:
-            raise RequestError(f"unknown site '{site}' (configured: {', '.join(sorted(self.config.sites)) or 'none'})",
-                               hint="add a [sites.NAME] table to the config")
+            raise NotFoundError(f"unknown site '{site}' (configured: {', '.join(sorted(self.config.sites)) or 'none'})",
+                                hint="add a [sites.NAME] table to the config")
         state = self.machine.state
         if state is S.FAULT:
-            raise BusyError(f"in fault: {self._fault['error'] if self._fault else ''}",
-                            hint="fix the cause, then `acr clear-fault`")
-        if req.cmd == "inspect":
-            assert self.store is not None
-            if self.store.current_id(site) is None:
-                raise StoreError(f"site '{site}' has no reference", hint=f"capture one: `acr reference capture {site}`")
+            raise FaultStateError(f"in fault: {self._fault['error'] if self._fault else ''}",
+                                  hint="fix the cause, then `acr clear-fault`")
+        assert self.store is not None
+        current = self.store.current_id(site)
+        if req.cmd == "inspect" and current is None:
+            raise NotFoundError(f"site '{site}' has no reference", hint=f"capture one: `acr reference capture {site}`")
+        if req.cmd == "reference_capture" and current is not None and not req.fields.get("force", False):
+            raise ExistsError(f"site '{site}' has a current reference ({current}); a new capture would replace it",
+                              hint=f"`acr reference capture {site} --force` replaces it (the old one stays in "
+                                   f"`acr history {site}`)")
         if busy and not (req.cmd == "inspect" and self.config.daemon.queue_inspections):
             raise BusyError(f"busy with job {self._current_job_id()}; '{req.cmd}' refused")
         with self._lock:

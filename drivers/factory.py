@@ -18,9 +18,11 @@ from estimation.errors import InputError
 
 from .axes.can_network import CanNetworkPool
 from .axes.cia402 import CiA402Axis
+from .axes.cia402 import read_settings as read_cia402_settings
 from .axes.modbus import ModbusAxis
+from .axes.modbus import read_settings as read_modbus_settings
 from .axes_rig import AxesRig
-from .axis import Axis
+from .axis import Axis, AxisKind
 from .config_reader import ConfigReader, config_message
 from .camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
 from .errors import DriverConfigError
@@ -51,6 +53,22 @@ AXIS_DRIVERS: dict[str, Callable[[str, dict, CanNetworkPool], Axis]] = {
     "twin": lambda name, section, networks: _virtual_axis(name, section),
 }
 
+# The same sections read without opening anything (`acr config check`): the axis kind they give.
+AXIS_CHECKS: dict[str, Callable[[str, dict], AxisKind]] = {
+    "cia402": lambda name, section: read_cia402_settings(name, section).kind,
+    "modbus-tcp": lambda name, section: _modbus_kind(name, section, "tcp"),
+    "modbus-rtu": lambda name, section: _modbus_kind(name, section, "rtu"),
+    "twin": lambda name, section: _virtual_axis(name, section).kind,      # an object in memory, no device
+}
+
+
+def _modbus_kind(name: str, section: dict, transport: str) -> AxisKind:
+    if "transport" in section:
+        raise DriverConfigError(f"[rig.axes.{name}] option 'transport' is implied by driver = 'modbus-{transport}'")
+    read_modbus_settings(name, {**section, "transport": transport})
+    return AxisKind.ROTARY
+
+
 def _virtual_axis(name: str, section: dict) -> Axis:
     from twin.virtual_axis import VirtualAxis       # the registry is the one door into the twin
 
@@ -67,7 +85,8 @@ def _rekey(exc: DriverConfigError, name: str, path: str) -> DriverConfigError:
 CAMERA_COMMON_KEYS = ("source", "intrinsics", "pulse_us", "exposure_s")
 
 
-def _v4l2(section: dict, base_dir: Path) -> FrameSource:
+# Each source reader validates its options and returns the opener (called only by build_rig).
+def _v4l2(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
     r = ConfigReader(section, "rig.camera")
     # ``device``: a /dev/video index, or a path / URL string.
     if isinstance(section.get("device"), str):
@@ -77,19 +96,21 @@ def _v4l2(section: dict, base_dir: Path) -> FrameSource:
     width = r.getint("width", 0, minval=0, maxval=20000)
     height = r.getint("height", 0, minval=0, maxval=20000)
     r.check_unknown()
-    return V4L2Source(device, width=width, height=height)
+    return lambda: V4L2Source(device, width=width, height=height)
 
 
-def _hot_folder(section: dict, base_dir: Path) -> FrameSource:
+def _hot_folder(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
     r = ConfigReader(section, "rig.camera")
     folder = base_dir / r.getstr("folder")
     poll_ms = r.getfloat("poll_ms", 50.0, minval=5.0, maxval=1000.0)
     stable = r.getint("stable_polls", 2, minval=1, maxval=100)
     r.check_unknown()
-    return HotFolderSource(folder, poll_s=poll_ms / 1000.0, stable_polls=stable)
+    if not folder.is_dir():      # created by the tethering tool's setup, never by acr
+        raise r.error("folder", f"{folder} is not an existing directory", r.get("folder"))
+    return lambda: HotFolderSource(folder, poll_s=poll_ms / 1000.0, stable_polls=stable)
 
 
-CAMERA_SOURCES: dict[str, Callable[[dict, Path], FrameSource]] = {
+CAMERA_SOURCES: dict[str, Callable[[dict, Path], Callable[[], FrameSource]]] = {
     "v4l2": _v4l2,
     "hot-folder": _hot_folder,
     # "twin" exists only inside the emulated rig (rig type "emulated"): it renders the
@@ -97,17 +118,18 @@ CAMERA_SOURCES: dict[str, Callable[[dict, Path], FrameSource]] = {
 }
 
 
-def build_trigger(section: dict, path: str = "rig.trigger") -> TriggerBoard:
+def trigger_opener(section: dict, path: str = "rig.trigger") -> Callable[[], TriggerBoard]:
     r = ConfigReader(section, path)
     port = r.getstr("port")
     baud = r.getint("baud", 115200, minval=1200, maxval=4_000_000)
     timeout = r.getfloat("reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, minval=0.001, maxval=10.0)
     r.check_unknown()
-    return TriggerBoard(port, baudrate=baud, reply_timeout_s=timeout)
+    return lambda: TriggerBoard(port, baudrate=baud, reply_timeout_s=timeout)
 
 
 def _build_camera(section: ConfigReader, trigger_section: ConfigReader, base_dir: Path,
-                  opened: list) -> TriggeredCamera:
+                  opened: list, *, dry: bool = False) -> TriggeredCamera | None:
+    """The camera (``dry``: every option and the K.json checked, nothing opened, None)."""
     r = section
     source_name = r.getchoice("source", tuple(CAMERA_SOURCES) + ("twin",))
     if source_name == "twin":
@@ -119,11 +141,31 @@ def _build_camera(section: ConfigReader, trigger_section: ConfigReader, base_dir
         intr = load_camera_file(k_path).intrinsics
     except InputError as exc:
         raise r.error("intrinsics", str(exc), r.get("intrinsics")) from None
-    source = CAMERA_SOURCES[source_name](dict(r.without(*CAMERA_COMMON_KEYS).data), base_dir)
+    open_source = CAMERA_SOURCES[source_name](dict(r.without(*CAMERA_COMMON_KEYS).data), base_dir)
+    open_trigger = trigger_opener(dict(trigger_section.data))
+    if dry:
+        return None
+    source = open_source()
     opened.append(source)
-    trigger = build_trigger(dict(trigger_section.data))
+    trigger = open_trigger()
     opened.append(trigger)
     return TriggeredCamera(trigger, source, intr, pulse_us=pulse_us, exposure_s=exposure_s)
+
+
+def _check_axes(section: ConfigReader, chain: KinematicChain) -> None:
+    """Every [rig.axes.<name>] read as _build_axes reads it; no bus or device is opened."""
+    for name in section.options():
+        if name not in chain.names:
+            raise section.error(name, f"not an axis of [rig.chain] (axes: {', '.join(chain.names)})", section.get(name))
+    for name in chain.names:
+        sub = section.getsection(name)
+        check = sub.getchoice("driver", AXIS_CHECKS)
+        try:
+            kind = check(name, dict(sub.without("driver").data))
+        except DriverConfigError as exc:
+            raise _rekey(exc, name, sub.path) from None
+        if kind is not chain.joint(name).kind:
+            raise sub.error("kind", f"does not match [rig.chain], which says '{chain.joint(name).kind.value}'", kind.value)
 
 
 def _build_axes(section: ConfigReader, chain: KinematicChain, opened: list) -> dict[str, Axis]:
@@ -147,7 +189,8 @@ def _build_axes(section: ConfigReader, chain: KinematicChain, opened: list) -> d
     return axes
 
 
-def _build_hardware(section: dict, base_dir: Path) -> Rig:
+def _build_hardware(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | None:
+    """``dry``: validate every option (and read K.json), open nothing, return None."""
     r = ConfigReader(section, "rig")
     r.getstr("type")
     home = r.getchoice("home_on_start", ("yes", "no"), "no") == "yes"
@@ -155,6 +198,10 @@ def _build_hardware(section: dict, base_dir: Path) -> Rig:
     chain = KinematicChain.from_config(r.getsection("chain"))
     axes_section, camera_section, trigger_section = r.getsection("axes"), r.getsection("camera"), r.getsection("trigger")
     r.check_unknown()
+    if dry:
+        _check_axes(axes_section, chain)
+        _build_camera(camera_section, trigger_section, base_dir, [], dry=True)
+        return None
     opened: list = []
     try:
         axes = _build_axes(axes_section, chain, opened)
@@ -195,28 +242,36 @@ def _sim_options(section: dict, kind: str) -> tuple[Path, int | None, ConfigRead
     return Path(scene), (None if seed < 0 else seed), r
 
 
-def _build_emulated(section: dict, base_dir: Path) -> Rig:
-    """[rig] type = "emulated": scene, seed, trigger_reply_timeout_s."""
-    from twin.emulated_rig import EmulatedRig
+def _build_emulated(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | None:
+    """[rig] type = "emulated": scene, seed, trigger_reply_timeout_s (``dry``: read the scene only)."""
     from twin.scene import load_scene
 
     scene, seed, r = _sim_options(section, "emulated")
     timeout = r.getfloat("trigger_reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, minval=0.001, maxval=10.0)
     r.check_unknown()
-    return EmulatedRig(load_scene(resolve_scene(str(scene), base_dir)), seed=seed, trigger_reply_timeout_s=timeout)
+    loaded = load_scene(resolve_scene(str(scene), base_dir))
+    if dry:
+        return None
+    from twin.emulated_rig import EmulatedRig
+
+    return EmulatedRig(loaded, seed=seed, trigger_reply_timeout_s=timeout)
 
 
-def _build_twin(section: dict, base_dir: Path) -> Rig:
-    """[rig] type = "twin": scene, seed (the pure twin on a simulated clock)."""
+def _build_twin(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | None:
+    """[rig] type = "twin": scene, seed (the pure twin on a simulated clock; ``dry``: read the scene)."""
     from twin.scene import load_scene
-    from twin.twin_rig import TwinRig
 
     scene, seed, r = _sim_options(section, "twin")
     r.check_unknown()
-    return TwinRig(load_scene(resolve_scene(str(scene), base_dir)), seed=seed)
+    loaded = load_scene(resolve_scene(str(scene), base_dir))
+    if dry:
+        return None
+    from twin.twin_rig import TwinRig
+
+    return TwinRig(loaded, seed=seed)
 
 
-RIG_TYPES: dict[str, Callable[[dict, Path], Rig]] = {
+RIG_TYPES: dict[str, Callable[..., Rig | None]] = {
     "twin": _build_twin,
     "emulated": _build_emulated,
     "hardware": _build_hardware,
@@ -226,4 +281,13 @@ RIG_TYPES: dict[str, Callable[[dict, Path], Rig]] = {
 def build_rig(section: dict, *, base_dir: str | Path) -> Rig:
     """The Rig described by the [rig] table; DriverConfigError names the bad key path."""
     build = ConfigReader(section, "rig").getchoice("type", RIG_TYPES)
-    return build(section, Path(base_dir))
+    rig = build(section, Path(base_dir))
+    assert rig is not None
+    return rig
+
+
+def check_rig(section: dict, *, base_dir: str | Path) -> None:
+    """Validate the [rig] table exactly as build_rig reads it, opening no device, bus, port or
+    emulator and creating nothing (files it names, K.json and scenes, are read)."""
+    build = ConfigReader(section, "rig").getchoice("type", RIG_TYPES)
+    build(section, Path(base_dir), dry=True)

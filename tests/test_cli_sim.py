@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from daemon import exit_codes
 from daemon.cli import main
 
 CI_SCENE = Path(__file__).resolve().parent.parent / "twin" / "scenes" / "ci_small.toml"
@@ -42,17 +43,17 @@ def test_bad_scene_file_is_one_line_naming_the_key(tmp_path, capsys):
     p = _bad_scene(tmp_path, "width = 640", "width = -640")
     rc = main(["sim", "run", "--scene", str(p)])
     err = capsys.readouterr().err.strip()
-    assert rc == 2
+    assert rc == exit_codes.CONFIG
     assert len(err.splitlines()) == 1 and err.startswith("acr: error:")
     assert "width" in err
 
 
 def test_unknown_scene_key_and_missing_file(tmp_path, capsys):
     p = _bad_scene(tmp_path, "hfov_deg = 50.0", "hfov_deg = 50.0\nfocal_mm = 35")
-    assert main(["sim", "run", "--scene", str(p)]) == 2
+    assert main(["sim", "run", "--scene", str(p)]) == exit_codes.CONFIG
     err = capsys.readouterr().err
     assert "focal_mm" in err and err.count("\n") == 1
-    assert main(["sim", "run", "--scene", str(tmp_path / "nope.toml")]) == 2
+    assert main(["sim", "run", "--scene", str(tmp_path / "nope.toml")]) == exit_codes.CONFIG
     assert "nope.toml" in capsys.readouterr().err
 
 

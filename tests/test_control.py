@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from daemon import exit_codes
 from daemon.config import parse_config
 from daemon.control import MAX_REQUEST_BYTES, ControlClient, ControlServer, ReplyError, parse_request
 from daemon.errors import RequestError
@@ -438,7 +439,7 @@ def test_cli_commands_against_the_daemon(daemon_env, capsys):
 def test_cli_without_daemon(tmp_path, capsys):
     from daemon.cli import main
 
-    assert main(["status", "--socket", str(tmp_path / "none.sock")]) == 2
+    assert main(["status", "--socket", str(tmp_path / "none.sock")]) == exit_codes.NOT_RUNNING
     err = capsys.readouterr().err
     assert "no daemon at" in err and "acr daemon --config" in err
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from daemon import profiles
+from daemon import exit_codes
 from daemon.cli import main
 from daemon.recorder import open_command
 
@@ -63,7 +64,7 @@ def test_status_without_a_daemon_says_so_without_blaming_a_file(monkeypatch, tmp
     monkeypatch.delenv("ACR_SOCKET", raising=False)
     monkeypatch.setattr(svc, "SOURCE_DIR", tmp_path / "no-checkout")      # as installed: no config/
     monkeypatch.setattr(svc, "SYSTEM_SOCKET", tmp_path / "run" / "control.sock")
-    assert main(["status"]) == 2
+    assert main(["status"]) == exit_codes.NOT_RUNNING
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "the daemon is not running" in err
     assert str(tmp_path / "run" / "control.sock") in err and "sim.toml" not in err
@@ -108,7 +109,7 @@ def test_a_user_without_access_to_the_socket_gets_one_line(tmp_path):
         code, err = _run_as("nobody", ["status", "--socket", str(path)])
     finally:
         listener.close()
-    assert code == 2, err
+    assert code == exit_codes.NOT_RUNNING, err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "no permission to use the daemon's socket" in lines[0], err
     assert "group acr" in lines[0] and "internal error" not in lines[0]

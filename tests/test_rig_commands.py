@@ -106,7 +106,7 @@ def test_rig_commands_on_the_emulated_rig(emulated, tmp_path, capsys):
     assert e.value.kind == "capture" and client.request("status")["state"] == "fault"
     with pytest.raises(ReplyError, match="'rig_jog' refused in fault") as e:
         client.request("rig_jog", steps={"x_mm": 1.0})
-    assert e.value.kind == "busy"
+    assert e.value.kind == "fault"
     assert "x_mm" in client.request("rig_positions")["positions"]
     assert client.request("trigger_ping")["protocol"].startswith("1.")
     client.request("clear_fault")

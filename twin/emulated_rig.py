@@ -90,6 +90,7 @@ class EmulatedRig(AxesRig):
         self._epoch = "reference"
         self.stage = VirtualStage(scene, time.monotonic, seed=seed)
         self.renderer = Renderer(scene)
+        self.renderer.build_textures()         # the first trigger must not wait for them
         self.channel = f"acr-emulated-{uuid.uuid4().hex[:8]}"
         self.emulators: dict[str, CiA402Emulator | ModbusStageEmulator] = {}
         self.trigger_emulator: TriggerBoardEmulator | None = None

@@ -146,6 +146,15 @@ class Renderer:
         chg = tuple(self._changes[i]) if changed else ()
         return self._textures.get(p.surface_spec.texture, p.surface_m, chg)
 
+    def build_textures(self) -> None:
+        """Build every texture now, plain and with the scene's changes: a device that must answer
+        a trigger within a deadline (the emulated rig) must not pay for it at its first frame
+        (ci_small: ~6 CPU s; 19 s measured at the first frame on a loaded 2-core machine)."""
+        for i in range(len(self.prims)):
+            self.texture(i, False)
+            if self._changes[i]:
+                self.texture(i, True)
+
     # -- public ---------------------------------------------------------------------------
     def render(self, T_world_cam: Pose, epoch: str | Lighting = "reference", seed: int | None = None,
                *, changed: bool | None = None) -> Rendering:

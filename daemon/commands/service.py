@@ -20,6 +20,7 @@ from typing import Any, Final
 
 from daemon.config import SOCKET_NAME, load_config
 from daemon.control import ControlClient, NotRunningError
+from daemon import exit_codes
 from daemon.errors import ConfigError, DaemonError
 from daemon.profiles import SIM_PROFILE, SOURCE_DIR, profile_path
 from daemon.recorder import open_command
@@ -133,7 +134,7 @@ def cmd_status(args: argparse.Namespace) -> int:
                      + (f"; recorded as result {r['result_id']}" if r.get("result_id") else ""))
     lines.append(f"rig: {st['rig']['type']}; sites: {', '.join(st['sites']) or 'none'}; pid {st['pid']}")
     _emit(args, st, "\n".join(lines))
-    return 0
+    return exit_codes.FAULT if st["state"] == "fault" else exit_codes.OK
 
 
 def _result_json(job: dict) -> dict:
@@ -175,16 +176,26 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     job = wait_job(client, reply["job_id"], show=True)
     res = _result_json(job)
     _emit(args, res, summary_text(res))
-    return 0 if res.get("converged") else 1
+    return job_exit_code(job, res)
+
+
+def job_exit_code(job: dict, res: dict | None = None) -> int:
+    """0 converged (or a reference stored); a failed job by its error kind; else not converged."""
+    if job.get("status") == "failed":
+        return exit_codes.code_for_kind(job.get("error_kind", ""))
+    if res is not None and not res.get("converged"):
+        return exit_codes.NOT_CONVERGED
+    return exit_codes.OK
 
 
 def cmd_reference(args: argparse.Namespace) -> int:
     client = _client(args)
-    reply = client.request("reference_capture", site=args.site, **({"note": args.note} if args.note else {}))
+    reply = client.request("reference_capture", site=args.site, **({"note": args.note} if args.note else {}),
+                           **({"force": True} if args.force else {}))
     job = wait_job(client, reply["job_id"], show=True)
     if job["status"] == "failed":
         _emit(args, job, f"reference capture of {args.site} failed: {_job_failed(job)}")
-        return 1
+        return job_exit_code(job)
     _emit(args, job, f"reference {job.get('reference_id')} of {args.site} stored "
                      f"({job.get('features')} features, {job.get('planes')} planes)")
     return 0
@@ -204,6 +215,10 @@ def cmd_sites(args: argparse.Namespace) -> int:
 
 def cmd_history(args: argparse.Namespace) -> int:
     h = _client(args).request("history", site=args.site, limit=args.limit)
+    if not h["references"] and not h["results"]:
+        _emit(args, h, f"site {args.site} is configured but has no references or results yet "
+                       f"(capture one: acr reference capture {args.site})")
+        return exit_codes.OK
     lines = [f"references of {args.site}:"]
     lines += [f"  {r['id']}{' *' if r['current'] else '  '} {r['saved_utc']}  {r['note']}"
               + (f"  PROBLEM: {r['problem']}" if r.get("problem") else "") for r in h["references"]]
@@ -313,7 +328,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         wait_ready(proc, client, log_path, DEMO_START_TIMEOUT_S)
         client.request("sim_lighting", epoch=DEMO_REFERENCE_EPOCH)
         say(f"capturing the reference of site '{DEMO_SITE}' under the {DEMO_REFERENCE_EPOCH} lighting ...")
-        job = wait_job(client, client.request("reference_capture", site=DEMO_SITE, note="acr demo")["job_id"])
+        job = wait_job(client, client.request("reference_capture", site=DEMO_SITE, note="acr demo",
+                                              force=True)["job_id"])
         if job["status"] == "failed":
             raise DaemonError(f"reference capture failed: {_job_failed(job)}")
         say(f"  reference {job['reference_id']} stored ({job.get('features')} features)")
@@ -333,7 +349,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=1))
     else:
         print("\n" + summary_text(res) + f"\ndemo took {res['demo_seconds']:.0f} s; everything is in {workdir}")
-    return 0 if res.get("converged") else 1
+    return job_exit_code(job, res)
 
 
 # ------------------------------------------------------------------------ parsers
@@ -362,6 +378,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = _common(ref_sub.add_parser("capture", help="capture and store the reference of SITE (waits)"))
     p.add_argument("site")
     p.add_argument("--note", default="", help="operator note stored with the reference")
+    p.add_argument("--force", action="store_true", help="replace the site's current reference (kept in history)")
     p.set_defaults(func=cmd_reference)
 
     _common(sub.add_parser("sites", help="configured and stored sites")).set_defaults(func=cmd_sites)

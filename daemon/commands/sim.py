@@ -21,6 +21,7 @@ import numpy as np
 from estimation.acr_policy import POLICIES, PolicySettings, make_policy
 from estimation.geometry import R_to_rotvec
 
+from .. import exit_codes
 from ..inspection import InspectionConfig, capture_reference, run_inspection
 from ..observer import InspectionObserver, IterationContext, ObserverGroup
 from ..records import InspectionResult
@@ -124,7 +125,10 @@ def _settings(args: argparse.Namespace) -> tuple[PolicySettings, InspectionConfi
 def _cmd_run(args: argparse.Namespace) -> int:
     progress = None if args.json else _Progress(sys.stdout)
     policy, config = _settings(args)
-    result, rec_path = run_sim(args.scene, policy, args.seed, recording=args.recording, progress=progress,
+    from drivers.factory import resolve_scene       # a shipped scene name, as configs accept, or a file
+
+    scene = resolve_scene(args.scene, Path.cwd())
+    result, rec_path = run_sim(scene, policy, args.seed, recording=args.recording, progress=progress,
                                config=config)
     summary = _summary(result)
     summary["recording"] = rec_path
@@ -138,14 +142,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
               f"simulated time {result.sim_seconds:.1f} s, compute time {result.compute_seconds:.1f} s")
         if rec_path:
             print(f"recording {rec_path}")
-    return 0 if result.converged else 1
+    return exit_codes.OK if result.converged else exit_codes.NOT_CONVERGED
 
 
 def register(subparsers) -> None:
     sim = subparsers.add_parser("sim", help="run the ACR loop on the digital twin")
     sim_sub = sim.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
     run = sim_sub.add_parser("run", help="capture a reference and run one inspection on a twin scene")
-    run.add_argument("--scene", required=True, help="scene TOML file (twin/SCENES.md)")
+    run.add_argument("--scene", required=True,
+                     help="a shipped scene name (e.g. ci_small, tune/corner_niche) or a scene TOML file (twin/SCENES.md)")
     run.add_argument("--method", choices=tuple(POLICIES), default=None,
                      help="ACR method (default: the config's [policy] method)")
     run.add_argument("--config", metavar="FILE", default=None,

@@ -1,0 +1,50 @@
+"""`acr config check FILE`: the whole config validated as `acr daemon` would read it, without
+touching hardware or creating anything.
+
+Read: every section through the daemon's reader (daemon/config.py), the procedure and policy
+options (daemon/procedures.py, as at start), and the [rig] table through the rig factory's dry
+run (drivers/factory.py check_rig: every option, the K.json it names, the scene of a simulated
+rig), which opens no bus, serial port, camera or emulator. No directory is created: the ones the
+daemon would create are listed, with whether they exist.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+from drivers.factory import check_rig
+
+from ..config import load_config
+from ..procedures import default_procedures
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    cfg = load_config(args.file, env=os.environ)
+    default_procedures().validate(cfg)
+    check_rig(cfg.rig, base_dir=cfg.base_dir)
+    d = cfg.daemon
+    dirs = {name: {"path": os.path.normpath(p), "exists": p.is_dir()}
+            for name, p in (("state_dir", d.state_dir), ("logs_dir", d.logs_dir), ("runtime_dir", d.runtime_dir))}
+    rig = {k: v for k, v in cfg.rig.items() if isinstance(v, (str, int, float, bool))}
+    summary = {"ok": True, "config": str(cfg.source), "rig": rig, "sites": sorted(cfg.sites),
+               "policy": cfg.policy.method, "directories": dirs}
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        lines = [f"{cfg.source}: valid",
+                 f"  rig: {', '.join(f'{k} = {v}' for k, v in rig.items())}",
+                 f"  sites: {', '.join(sorted(cfg.sites)) or 'none'}; policy {cfg.policy.method}"]
+        lines += [f"  {name}: {v['path']}" + ("" if v["exists"] else " (does not exist yet: the daemon creates it)")
+                  for name, v in dirs.items()]
+        print("\n".join(lines))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    cfg = sub.add_parser("config", help="check a daemon config file")
+    cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    p = cfg_sub.add_parser("check", help="validate FILE as `acr daemon` reads it; touches no hardware, creates nothing")
+    p.add_argument("file", metavar="FILE", help="the TOML config (e.g. config/sim.toml, /etc/acr/acr.toml)")
+    p.add_argument("--json", action="store_true", help="the summary as one JSON object")
+    p.set_defaults(func=cmd_check)

@@ -1,0 +1,68 @@
+"""The exit codes of ``acr`` (documented in docs/CLI.md), decided in one place.
+
+A local error maps by its class; an error the daemon sent back (``ReplyError``) by its kind,
+the machine-readable name daemon/faults.py gives every error class. The first matching entry
+wins, so specific classes come first.
+"""
+from __future__ import annotations
+
+from typing import Final
+
+OK: Final = 0
+NOT_CONVERGED: Final = 1      # the inspection ran to its end and did not converge
+USAGE: Final = 2              # bad command line or request (argparse uses 2 too), bad input file, target outside limits
+INTERNAL: Final = 3           # a bug: the message asks for -vv and the journal
+NOT_RUNNING: Final = 4        # no daemon answers at the socket (absent, refused, no permission, full, no reply)
+NOT_FOUND: Final = 5          # unknown site, no reference, unknown job
+BUSY: Final = 6               # a job is running, the queue is full, the daemon is starting or stopping
+FAULT: Final = 7              # the daemon is in fault, or a device failed (drive, camera, trigger board)
+FAILED: Final = 8             # the work ran and failed (no pose, too few features, aborted)
+EXISTS: Final = 9             # would replace stored data (a current reference): --force to replace
+CONFIG: Final = 78            # EX_CONFIG (sysexits.h): a config or scene file is wrong; systemd's acr.service
+                              # does not restart on it (RestartPreventExitStatus=78)
+INTERRUPTED: Final = 130      # Ctrl-C
+
+# Reply kinds (daemon/faults.py FAULT_TABLE, control.py, rig_control.py) -> code.
+KIND_CODES: Final[dict[str, int]] = {
+    "request": USAGE, "limit": USAGE, "unsupported": USAGE, "estimation_input": USAGE,
+    "not_found": NOT_FOUND,
+    "busy": BUSY,
+    "fault": FAULT, "motion_timeout": FAULT, "device_fault": FAULT, "communication": FAULT, "capture": FAULT,
+    "firmware": FAULT, "driver": FAULT,
+    "config": CONFIG, "driver_config": CONFIG,
+    "exists": EXISTS,
+    "internal": INTERNAL,
+    "too_few_features": FAILED, "degenerate": FAILED, "estimation": FAILED, "aborted": FAILED,
+    "corrupt_bundle": FAILED, "store": FAILED, "daemon": FAILED,
+}
+
+MEANING: Final[dict[int, str]] = {
+    OK: "success", NOT_CONVERGED: "not converged", USAGE: "usage or bad input", INTERNAL: "internal error (a bug)",
+    NOT_RUNNING: "daemon not running or unreachable", NOT_FOUND: "not found", BUSY: "busy", FAULT: "fault",
+    FAILED: "failed", EXISTS: "exists (use --force)", CONFIG: "config error", INTERRUPTED: "interrupted",
+}
+
+
+def code_for_kind(kind: str) -> int:
+    return KIND_CODES.get(kind, FAILED)
+
+
+def code_for(exc: BaseException) -> tuple[int, str]:
+    """(exit code, error kind) of an exception that reached the CLI."""
+    from drivers.errors import DriverConfigError, DriverError
+    from estimation.errors import EstimationError
+
+    from .control import ReplyError, UnreachableError
+    from .errors import ConfigError, DaemonError
+    from .faults import classify
+
+    if isinstance(exc, ReplyError):
+        return code_for_kind(exc.kind), exc.kind
+    if isinstance(exc, UnreachableError):
+        return NOT_RUNNING, "not_running"
+    if isinstance(exc, (ConfigError, DriverConfigError)):
+        return CONFIG, "config"
+    if isinstance(exc, (DaemonError, DriverError, EstimationError)):
+        kind = getattr(exc, "kind", "") or classify(exc).kind
+        return code_for_kind(kind), kind
+    return INTERNAL, "internal"

@@ -1,0 +1,146 @@
+"""The CLI contract (docs/CLI.md): distinct exit codes, --json errors on stdout, --version,
+`acr status` in fault, history of a configured site without data, scene names for `acr sim run`,
+reference replacement only with --force, and one clear line for every socket connect error (permission denied: tests/test_packaging.py)."""
+from __future__ import annotations
+
+import json
+import re
+import socket
+import threading
+from pathlib import Path
+
+import pytest
+
+from daemon import exit_codes
+from daemon.cli import main
+from daemon.commands import sim as sim_command
+from daemon.errors import DaemonError
+from drivers.errors import DeviceFault
+from test_control import _wait, daemon_env  # noqa: F401  (daemon_env is a fixture)
+from twin.scene import shipped_scene
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "CLI.md"
+
+
+def test_exit_codes_are_distinct_and_documented():
+    named = [exit_codes.OK, exit_codes.NOT_CONVERGED, exit_codes.USAGE, exit_codes.INTERNAL, exit_codes.NOT_RUNNING,
+             exit_codes.NOT_FOUND, exit_codes.BUSY, exit_codes.FAULT, exit_codes.FAILED, exit_codes.EXISTS,
+             exit_codes.CONFIG, exit_codes.INTERRUPTED]
+    assert len(set(named)) == len(named)
+    assert set(exit_codes.KIND_CODES.values()) <= set(named)
+    rows = dict(re.findall(r"^\| (\d+) \| ([^|]+) \|", DOC.read_text(), re.M))
+    assert {int(k) for k in rows} == set(named)            # the table in docs/CLI.md is complete
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert re.fullmatch(r"acr \d+\.\d+\.\d+\S*\n", capsys.readouterr().out)
+
+
+def _one_line(err: str) -> str:
+    assert err.count("\n") == 1 and err.startswith("acr: error: ") and "internal error" not in err, err
+    return err
+
+
+def test_socket_connect_errors_are_one_line_exit_4(tmp_path, capsys):
+    def run(path: Path, *extra: str) -> str:
+        assert main(["status", "--socket", str(path), "--timeout", "0.5", *extra]) == exit_codes.NOT_RUNNING
+        return _one_line(capsys.readouterr().err)
+
+    assert "no daemon at" in run(tmp_path / "absent.sock")
+    stale = socket.socket(socket.AF_UNIX)                    # bound, never listening: refused
+    stale.bind(str(tmp_path / "stale.sock"))
+    assert "Connection refused" in run(tmp_path / "stale.sock")
+    assert "Connection refused" in run(tmp_path)              # a directory
+    assert "cannot connect" in run(tmp_path / ("x" * 120 + ".sock"))     # over the AF_UNIX path limit
+    full = socket.socket(socket.AF_UNIX)                      # backlog 0 and nobody accepting
+    full.bind(str(tmp_path / "full.sock"))
+    full.listen(0)
+    first = socket.socket(socket.AF_UNIX)
+    first.connect(str(tmp_path / "full.sock"))
+    assert "backlog full" in run(tmp_path / "full.sock")
+    silent = socket.socket(socket.AF_UNIX)                    # accepts, never answers
+    silent.bind(str(tmp_path / "silent.sock"))
+    silent.listen(4)
+    accepted = []
+    t = threading.Thread(target=lambda: accepted.append(silent.accept()), daemon=True)
+    t.start()
+    assert "no reply from the daemon" in run(tmp_path / "silent.sock")
+    # --json: the error as one object on stdout as well
+    assert main(["status", "--json", "--socket", str(tmp_path / "absent.sock")]) == exit_codes.NOT_RUNNING
+    cap = capsys.readouterr()
+    err = json.loads(cap.out)
+    assert err["ok"] is False and err["error"] == "not_running" and err["exit_code"] == exit_codes.NOT_RUNNING
+    assert "no daemon at" in err["message"] and err["hint"]
+    for s in (stale, full, first, silent):
+        s.close()
+
+
+def test_exit_codes_against_a_daemon(daemon_env, capsys):  # noqa: F811
+    d, client, rig, gate = daemon_env()
+    sock = ["--socket", str(d.config.daemon.socket_path)]
+    # a configured site without data is not "unknown"; an unconfigured one is not found
+    assert main(["history", "wall", *sock]) == exit_codes.OK
+    assert "configured but has no references" in capsys.readouterr().out
+    assert main(["history", "nowhere", *sock]) == exit_codes.NOT_FOUND
+    assert "unknown site 'nowhere'" in _one_line(capsys.readouterr().err)
+    assert main(["inspect", "wall", *sock]) == exit_codes.NOT_FOUND            # no reference yet
+    assert "has no reference" in capsys.readouterr().err
+    # a reference capture never replaces the current one silently
+    assert main(["reference", "capture", "wall", *sock]) == exit_codes.OK
+    first = client.request("sites")["sites"][0]["current"]
+    capsys.readouterr()
+    assert main(["reference", "capture", "wall", "--json", *sock]) == exit_codes.EXISTS
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["error"] == "exists" and "--force" in _one_line(cap.err)
+    assert client.request("sites")["sites"][0]["current"] == first
+    assert main(["reference", "capture", "wall", "--force", *sock]) == exit_codes.OK
+    assert client.request("sites")["sites"][0]["current"] != first
+    capsys.readouterr()
+    # busy while a job runs
+    gate.proceed.clear()
+    job_id = client.request("inspect", site="wall")["job_id"]
+    assert gate.at_iteration.wait(5)
+    assert main(["inspect", "wall", *sock]) == exit_codes.BUSY
+    assert main(["rig", "jog", "x_mm=1", *sock]) == exit_codes.BUSY
+    capsys.readouterr()
+    gate.proceed.set()
+    _wait(client, job_id)
+    # a device fault: the job fails (exit 7), status exits 7, new jobs are refused with 7
+    rig.fail_with = DeviceFault("following error", code=0x8611, text="following error", axis="x")
+    assert main(["inspect", "wall", "--wait", *sock]) == exit_codes.FAULT
+    assert main(["status", *sock]) == exit_codes.FAULT
+    assert "fault: device_fault" in capsys.readouterr().out
+    assert main(["inspect", "wall", *sock]) == exit_codes.FAULT
+    assert "in fault" in _one_line(capsys.readouterr().err)
+    rig.fail_with = None
+    assert main(["clear-fault", *sock]) == exit_codes.OK
+    assert main(["status", *sock]) == exit_codes.OK
+    assert main(["inspect", "wall", "--wait", *sock]) == exit_codes.OK          # the in-test run converges
+    assert main(["history", "wall", "--limit", "0", *sock]) == exit_codes.USAGE  # a bad request field
+    capsys.readouterr()
+
+
+def test_config_errors_exit_78(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[daemon]\nstate_dir = "s"\nfoo = 1\n[rig]\ntype = "twin"\n')
+    assert main(["status", "--config", str(bad)]) == exit_codes.CONFIG
+    assert "foo" in _one_line(capsys.readouterr().err)
+
+
+def test_sim_run_accepts_scene_names(monkeypatch, capsys):
+    seen = []
+
+    def fake_run_sim(scene, *args, **kw):
+        seen.append(scene)
+        raise DaemonError("stop here")
+
+    monkeypatch.setattr(sim_command, "run_sim", fake_run_sim)
+    assert main(["sim", "run", "--scene", "ci_small"]) == exit_codes.FAILED
+    assert main(["sim", "run", "--scene", "tune/cave_faces"]) == exit_codes.FAILED
+    assert seen == [shipped_scene("ci_small"), shipped_scene("tune/cave_faces")]
+    capsys.readouterr()
+    assert main(["sim", "run", "--scene", "no_such_scene"]) == exit_codes.CONFIG
+    assert "no_such_scene" in _one_line(capsys.readouterr().err)
