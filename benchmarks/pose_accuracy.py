@@ -1,26 +1,45 @@
-"""Relative-pose accuracy under lighting change: i2PE vs 5-point vs De-H (paper Table 2 / Fig. 6).
+"""Relative-pose accuracy under lighting change, measured as the rig does it (issue 9).
 
-Datasets:
-- "fgcd": real same-pose pairs of the FGCD dataset (Feng et al., "Fine-Grained Change Detection
-  of Misaligned Scenes with Varied Illuminations", ICCV 2015; $ACR_FGCD_DIR, see docs/DATA.md):
-  reference 1-1, current 1-k (k = 2..7, other lights) warped by a known camera rotation
-  H = K R K^-1 with an ASSUMED K (f = 1.2 x width, principal point at the centre: the
-  images are crops, their intrinsics are not published). "no light diff": 1-k against itself
-  warped. True translation is zero, so only rotation is measured there.
-- "twin": the digital twin's building_a (twin/ renderer: point light of the paper's
-  o'clock sweep, shadows, specular, vignetting, blur), planes from its exact labels.
-- "render": the building of tests/planar_scene.py (4 planes with relief, exact geometry) under
-  a reference light and 12 other light directions x motion sizes ("distance" of the current
-  camera from the reference pose); "near": the near-convergence regime (< 2 mm, < 0.05 deg).
-Failures: error > 1 deg or no answer (a typed refusal counts as a failure).
+Methods (columns):
+- ``i2pe``: estimation.i2pe with the planes the rig has: the reference built by the daemon's own
+  capture procedure on the twin (daemon/inspection.py: reference + aux image after the known stage
+  translation, two-view planes), the current image alone, the rig's PoseConfig; on FGCD, which
+  has no aux pair, i2PE's fallback planes (matches of the pair). Never true labels.
+- ``i2pe (oracle planes)``: the same with the renderer's TRUE plane labels in both images
+  (twin only; an oracle input, reported only under that heading).
+- ``5pt``: OpenCV 5-point + RANSAC + recoverPose (estimation/baselines.py); ``deh``: De-H.
+- ``poselib``: the peer a user would pick: RootSIFT matches (the project's matcher) and PoseLib's
+  LO-RANSAC 5-point with its non-linear refinement (``poselib.estimate_relative_pose``; the
+  ``bench`` extra of pyproject.toml; the column is skipped with a note when it is not installed).
 
-Usage: .venv/bin/python benchmarks/pose_accuracy.py [--quick] [--name NAME]
-Writes benchmarks/results/NAME/{table.md, results.json, heat_<method>.png} and prints the table.
+Datasets (``--datasets``; each on the half ``--split tune|validation``, default validation,
+twin/scenes/SPLIT.md):
+- ``render``: the split's twin scenes; per scene the paper's light sweep (13 directions: 1..12
+  o'clock and front, x 3 distances) with a random 30-100 mm / 1-3 deg motion per cell, and the
+  same pairs (same motion) without light change.
+- ``near``: near convergence, 0.05-0.3 deg and 2-8 mm, light changed (random sweep cell).
+- ``fgcd``: the split's FGCD groups (Feng et al., ICCV 2015; $ACR_FGCD_DIR, see docs/DATA.md): ``fgcd same-pose`` 1-1 vs 1-k (k = 2..7), true pose the identity
+  (pure rotation: the 5-point is degenerate there, it is reported anyway); ``fgcd warped`` the
+  current image warped by a known rotation H = K R K^-1 with an ASSUMED K (f = 1.2 w, centred;
+  the crops' intrinsics are not published); ``fgcd motion`` the two observations 1-k vs 2-k,
+  whose true pose is unknown: agreement with a REGISTRATION, NOT GROUND TRUTH (one homography
+  fitted by RANSAC on the RootSIFT matches of all seven lightings pooled, changed pixels of
+  GT.png excluded, decomposed with the assumed K; the wall-facing solution).
+
+Failures: error > 1 deg or no answer (a typed refusal counts as one). Medians count failures
+as +inf ("median rot err") and over answered pairs only ("answered").
+
+    .venv/bin/python benchmarks/pose_accuracy.py --quick                  # a few minutes
+    .venv/bin/python benchmarks/pose_accuracy.py --split validation       # all datasets, 1920x1280
+    .venv/bin/python benchmarks/pose_accuracy.py --split tune --datasets render,near --width 1280
+
+Writes benchmarks/results/pose_accuracy_<split>[_quick]/{table.md, results.json, heat_*.png}.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -30,175 +49,274 @@ import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))      # the planar renderer lives with the tests
+sys.path.insert(0, str(REPO))
 
+from daemon.inspection import InspectionConfig, _ref_view, capture_reference  # noqa: E402
+from daemon.observer import InspectionObserver  # noqa: E402
 from estimation.camera_model import Intrinsics  # noqa: E402
 from estimation.errors import EstimationError  # noqa: E402
-from estimation.features import extract_features  # noqa: E402
-from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R  # noqa: E402
+from estimation.features import extract_features, match_features  # noqa: E402
+from estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R  # noqa: E402
 from estimation.i2pe import estimate_pose  # noqa: E402
-from estimation.types import View  # noqa: E402
-from planar_scene import building, default_intrinsics, light_from, render  # noqa: E402
+from estimation.types import PlaneSegmentation, View  # noqa: E402
+from table1 import split_scene_dicts  # noqa: E402
+from twin.scene import PAPER_DIRECTIONS, SPLITS, parse_scene  # noqa: E402
+from twin.twin_rig import TwinRig  # noqa: E402
 
-FGCD = Path(os.environ.get("ACR_FGCD_DIR") or REPO.parent / "shared" / "data" / "fgcd-dev")   # docs/DATA.md
-METHODS = ("i2pe", "5pt", "deh")
+FGCD_SPLIT = {"tune": ("Db-1", "Db-2"), "validation": ("Db-3", "Db-4", "Db-5")}   # twin/scenes/SPLIT.md
 FAIL_DEG = 1.0
 ASSUMED_F_OVER_W = 1.2
+SWEEP_DISTANCES_M = (3.0, 6.0, 10.0)      # three of the paper's 1..13 m (intensity)
+ORACLE = "i2pe (oracle planes)"
+PEER = "poselib"
+GT_DILATE_PX = 15                          # margin around FGCD's changed pixels
 
 
 def progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    w = rng.normal(0, 1, 3)
-    return rotvec_to_R(w / np.linalg.norm(w) * np.radians(rng.uniform(0.2, 1.0) * max_deg))
+def fgcd_dir() -> Path:
+    """$ACR_FGCD_DIR, else ../shared/data/fgcd-dev beside the repository (docs/DATA.md)."""
+    return Path(os.environ.get("ACR_FGCD_DIR") or REPO.parent / "shared" / "data" / "fgcd-dev")
 
 
-def run_methods(ref: View, cur: View, intr: Intrinsics, R: np.ndarray, t: np.ndarray | None, methods) -> dict:
+def poselib_or_none():
+    try:
+        import poselib
+    except ImportError:
+        return None
+    return poselib
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.standard_normal(3)
+    return v / np.linalg.norm(v)
+
+
+def random_motion(rng: np.random.Generator, mm: tuple[float, float], deg: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """T_cur_ref (R, t metres) with |t| uniform in mm and the rotation angle uniform in deg."""
+    return rotvec_to_R(_unit(rng) * math.radians(rng.uniform(*deg))), _unit(rng) * rng.uniform(*mm) * 1e-3
+
+
+def peer_pose(poselib, ref: View, cur: View, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """RootSIFT matches + PoseLib LO-RANSAC 5-point: T_cur_ref (R, unit t)."""
+    m = match_features(ref.features, cur.features)
+    if len(m) < 5:
+        raise EstimationError(f"poselib: {len(m)} matches")
+    K = intr.K
+    cam = {"model": "PINHOLE", "width": intr.width, "height": intr.height,
+           "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    pose, info = poselib.estimate_relative_pose(ref.features.points[m.idx_a], cur.features.points[m.idx_b], cam, cam,
+                                                {"max_epipolar_error": 1.0 * intr.width / 1920, "seed": 0}, {})
+    if info.get("num_inliers", 0) < 5:
+        raise EstimationError("poselib: no model")
+    t = np.asarray(pose.t, np.float64)
+    return np.asarray(pose.R, np.float64), t / max(np.linalg.norm(t), 1e-12)
+
+
+def run_methods(ref: View, cur: View, intr: Intrinsics, R: np.ndarray | None, t: np.ndarray | None, methods,
+                config: InspectionConfig, oracle: tuple[PlaneSegmentation, PlaneSegmentation] | None = None,
+                poselib=None) -> dict:
+    """Each method's rotation / translation-direction error against (R, t) (T_cur_ref; t None or
+    zero: rotation only)."""
     out = {}
     for m in methods:
         t0 = time.perf_counter()
         try:
-            p = estimate_pose(ref, cur, intr, method=m)
-            rot = rotation_error_deg(p.R_cur_ref, R)
-            tdir = direction_error_deg(p.t_cur_ref, t) if t is not None and np.any(t) else float("nan")
-            out[m] = {"rot": rot, "tdir": tdir, "ok": True, "pure": bool(p.pure_rotation)}
+            if m == "i2pe":
+                p = estimate_pose(ref, cur, intr, "i2pe", config.pose)
+                Re, te = p.R_cur_ref, p.t_cur_ref
+            elif m == ORACLE:
+                if oracle is None:
+                    continue
+                p = estimate_pose(View(ref.image, ref.features, planes=oracle[0]),
+                                  View(cur.image, cur.features, planes=oracle[1]), intr, "i2pe", config.pose)
+                Re, te = p.R_cur_ref, p.t_cur_ref
+            elif m == PEER:
+                Re, te = peer_pose(poselib, ref, cur, intr)
+            else:
+                p = estimate_pose(ref, cur, intr, m)
+                Re, te = p.R_cur_ref, p.t_cur_ref
+            rot = rotation_error_deg(Re, R)
+            tdir = direction_error_deg(te, t) if t is not None and np.any(t) and np.any(te) else float("nan")
+            out[m] = {"rot": float(rot), "tdir": float(tdir), "ok": True}
         except EstimationError as exc:
-            out[m] = {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc)}
+            out[m] = {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc)[:200]}
         out[m]["seconds"] = time.perf_counter() - t0
     return out
 
 
-def fgcd_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
-    rows = []
-    dbs = sorted(FGCD.glob("Db-*"))[:3 if quick else None]
-    ks = (3, 6) if quick else (2, 3, 4, 5, 6, 7)
-    for db in dbs:
-        ref_img = cv2.imread(str(db / "1-1.png"))
-        h, w = ref_img.shape[:2]
-        f = ASSUMED_F_OVER_W * w
-        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
-        intr = Intrinsics(K, w, h)
-        ref = View(ref_img, extract_features(ref_img, intr))
-        for k in ks:
-            img = cv2.imread(str(db / f"1-{k}.png"))
-            # the no-light-difference control once per group (its result hardly depends on k)
-            for light_diff in ((True, False) if k == ks[0] else (True,)):
-                R = random_rotation(rng, 2.0)
-                H = K @ R @ np.linalg.inv(K)
-                src = img if light_diff else ref_img
-                cur_img = cv2.warpPerspective(src, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-                try:
-                    cur = View(cur_img, extract_features(cur_img, intr))
-                except EstimationError as exc:
-                    res = {m: {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc)} for m in methods}
-                else:
-                    r_ref = ref if light_diff else View(ref_img, ref.features)
-                    res = run_methods(r_ref, cur, intr, R, None, methods)
-                rows.append({"dataset": "fgcd", "case": f"{db.name} 1-1 vs 1-{k}" if light_diff else f"{db.name} 1-1 warped",
-                             "light_diff": light_diff, "light": k, "motion_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(R)[0]))),
-                             "results": res})
-                progress(f"fgcd {db.name} k={k} light_diff={light_diff}: " +
-                         ", ".join(f"{m} {v['rot']:.3f}" for m, v in res.items()))
-    return rows
+def _fmt(res: dict) -> str:
+    return ", ".join(f"{m} {v['rot']:.3f}/{v['tdir']:.1f}" for m, v in res.items())
 
 
-def render_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
-    intr = default_intrinsics(640, 427) if quick else default_intrinsics(1280, 853)
-    scene = building(0)
-    light_ref = light_from(0, 60)
-    ref_img, ref_lab = render(scene, intr, np.eye(3), np.zeros(3), light_ref, seed=1)
-    ref = View(ref_img, extract_features(ref_img, intr), planes=ref_lab)
-    azimuths = (150,) if quick else (0, 60, 120, 180, 240, 300)
-    # motion "distance": (translation m, rotation deg); "near" = near convergence
-    motions = [("near", 0.0015, 0.04), ("30mm", 0.03, 0.5), ("100mm", 0.1, 2.0)]
-    if quick:
-        motions = [motions[0], motions[2]]
+# -- twin datasets ---------------------------------------------------------------------------------
+def twin_cases(split: str, width: int, sets: set[str], directions, distances, n_near: int, n_scenes: int | None,
+               methods, poselib, config: InspectionConfig) -> list[dict]:
+    height = 427 if width == 640 else int(round(width * 2 / 3))
     rows = []
-    for name, tm, rd in motions:
-        for az in azimuths + (None,):
-            R = random_rotation(rng, rd) if rd else np.eye(3)
-            t = rng.normal(0, 1, 3)
-            t = t / np.linalg.norm(t) * tm * rng.uniform(0.5, 1.0)
-            if az is None:       # no lighting difference: same light, same exposure
-                img, lab = render(scene, intr, R, t, light_ref, seed=7)
+    scenes = split_scene_dicts(split, width, height, ("varied",))[:n_scenes]
+    for k, (name, _, d, base_dir) in enumerate(scenes):
+        scene = parse_scene(d, source=name, base_dir=base_dir)
+        rig = TwinRig(scene, seed=k)
+        reference = capture_reference(rig, scene.name, config, InspectionObserver())
+        T_world_ref = Pose.from_dict(reference.meta["true_T_world_cam"])
+        intr = reference.intrinsics
+        n_planes = len(scene.planes)
+        ref_view = _ref_view(reference)
+
+        def planes_of(labels):
+            return PlaneSegmentation(np.where(labels <= n_planes, labels, 0).astype(np.int16), 1.0, "ground-truth")
+
+        ref_oracle = planes_of(rig.renderer.render(T_world_ref, "reference", seed=0).labels)
+        base = scene.lighting("reference")
+        rng = np.random.default_rng(1000 + k)
+
+        def one(R, t, light, seed, dataset, case, light_diff, cell):
+            T_world_cur = T_world_ref @ Pose(R, t).inverse()         # T_cur_ref = (R, t)
+            r = rig.renderer.render(T_world_cur, light, seed=seed)
+            try:
+                cur = View(r.image, extract_features(r.image, intr, config.features))
+            except EstimationError as exc:
+                res = {m: {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc), "seconds": 0.0}
+                       for m in methods if m != ORACLE}
             else:
-                img, lab = render(scene, intr, R, t, light_from(az, 35), gain=rng.uniform(0.7, 1.2),
-                                  gamma=rng.uniform(0.8, 1.25), seed=7)
-            cur = View(img, extract_features(img, intr), planes=lab)
-            res = run_methods(ref, cur, intr, R, t, methods)
-            rows.append({"dataset": "render", "case": f"{name} az={az}", "light_diff": az is not None, "light": az,
-                         "motion": name, "results": res})
-            progress(f"render {name} az={az}: " + ", ".join(f"{m} {v['rot']:.3f}/{v['tdir']:.2f}" for m, v in res.items()))
+                res = run_methods(ref_view, cur, intr, R, t, methods, config, (ref_oracle, planes_of(r.labels)), poselib)
+            rows.append({"dataset": dataset, "scene": name, "case": case, "light_diff": light_diff, "cell": cell,
+                         "motion_mm": float(np.linalg.norm(t) * 1e3),
+                         "motion_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(R)[0]))), "results": res})
+            progress(f"[{k + 1}/{len(scenes)}] {dataset} {name} {case}: {_fmt(res)}")
+
+        if "render" in sets:
+            for dist in distances:
+                for dr in directions:
+                    R, t = random_motion(rng, (30.0, 100.0), (1.0, 3.0))
+                    seed = int(rng.integers(1 << 30))
+                    cell = ("front" if dr == 0 else f"{dr}h", dist)
+                    one(R, t, base.with_(direction=dr, distance_m=dist), seed, "render", f"{cell[0]} {dist:g} m", True, cell)
+                    one(R, t, base, seed, "render", f"{cell[0]} {dist:g} m same light", False, cell)
+        if "near" in sets:
+            for i in range(n_near):
+                R, t = random_motion(rng, (2.0, 8.0), (0.05, 0.3))
+                dr, dist = int(rng.choice(directions)), float(rng.choice(distances))
+                one(R, t, base.with_(direction=dr, distance_m=dist), int(rng.integers(1 << 30)), "near",
+                    f"near {i} dir {dr} {dist:g} m", True, None)
     return rows
 
 
-def twin_cases(quick: bool, rng: np.random.Generator, methods) -> list[dict]:
-    """The twin's heritage-like building (twin/, building_a) under the paper's light sweep."""
-    from twin.render import Renderer
-    from twin.scene import load_scene, shipped_scene
-    from estimation.geometry import Pose
-    from estimation.types import PlaneSegmentation
+# -- FGCD --------------------------------------------------------------------------------------------
+def _assumed_intrinsics(img: np.ndarray) -> Intrinsics:
+    h, w = img.shape[:2]
+    f = ASSUMED_F_OVER_W * w
+    return Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]]), w, h)
 
-    scene = load_scene(shipped_scene("building_a"))
-    rend = Renderer(scene)
-    intr = scene.camera.intrinsics
-    n_planes = len(scene.planes)
-    base = scene.lighting("reference")
-    T_world_ref = scene.T_world_cam_at(scene.poses.reference)
 
-    def view(T_world_cam, light, seed):
-        r = rend.render(T_world_cam, light, seed=seed)
-        lab = np.where(r.labels <= n_planes, r.labels, 0).astype(np.int16)
-        return View(r.image, extract_features(r.image, intr), planes=PlaneSegmentation(lab, 1.0, "ground-truth"))
+def registration(db: Path, intr: Intrinsics, views1: dict, views2: dict) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Registration of observation 2 to 1 (NOT ground truth): one RANSAC homography on the pooled
+    RootSIFT matches of all lightings, matches on changed pixels (GT.png, dilated) excluded,
+    decomposed with the assumed K; the solution whose plane faces the camera. Returns
+    (R_cur_ref, t over d (ref frame units), info), ref = observation 1, cur = observation 2."""
+    gt = cv2.imread(str(db / "GT.png"), cv2.IMREAD_GRAYSCALE)
+    changed = cv2.dilate((gt > 0).astype(np.uint8), np.ones((2 * GT_DILATE_PX + 1,) * 2, np.uint8)) > 0 \
+        if gt is not None else np.zeros((intr.height, intr.width), bool)
+    pa, pb = [], []
+    for k in views1:
+        m = match_features(views1[k].features, views2[k].features)
+        a, b = views1[k].features.points[m.idx_a], views2[k].features.points[m.idx_b]
+        kp = views2[k].features.keypoints[m.idx_b]
+        ok = ~changed[np.clip(kp[:, 1].round().astype(int), 0, intr.height - 1),
+                      np.clip(kp[:, 0].round().astype(int), 0, intr.width - 1)]
+        pa.append(a[ok])
+        pb.append(b[ok])
+    pa, pb = np.concatenate(pa), np.concatenate(pb)
+    cv2.setRNGSeed(0)
+    H, mask = cv2.findHomography(pa, pb, cv2.RANSAC, 1.5)
+    inl = int(mask.sum())
+    resid = np.linalg.norm(cv2.perspectiveTransform(pa[mask.ravel() > 0].reshape(-1, 1, 2), H).reshape(-1, 2)
+                           - pb[mask.ravel() > 0], axis=1)
+    _, Rs, ts, ns = cv2.decomposeHomographyMat(H, intr.K)
+    # OpenCV's H = R + t n^T / d with n^T X_ref = d > 0: a wall in front of the reference camera
+    # has n along +z; the solution whose normal is closest to the optical axis
+    i = int(np.argmax([float(n.ravel()[2]) for n in ns]))
+    return np.asarray(Rs[i]), np.asarray(ts[i]).ravel(), {"matches": int(len(pa)), "inliers": inl,
+                                                           "median_residual_px": float(np.median(resid))}
 
-    ref = view(T_world_ref, base, 1)
-    directions = (3, 9) if quick else (1, 3, 5, 7, 9, 11)
-    motions = [("near", 0.0015, 0.04), ("100mm", 0.1, 2.0)] if quick else \
-        [("near", 0.0015, 0.04), ("30mm", 0.03, 0.5), ("100mm", 0.1, 2.0)]
+
+def fgcd_cases(split: str, quick: bool, methods, poselib, config: InspectionConfig, sets: set[str]) -> list[dict]:
     rows = []
-    for name, tm, rd in motions:
-        for dr in directions + (None,):
-            R = random_rotation(rng, rd)
-            t = rng.normal(0, 1, 3)
-            t = t / np.linalg.norm(t) * tm * rng.uniform(0.5, 1.0)
-            T_world_cur = T_world_ref @ Pose(R, t).inverse()          # T_cur_ref = (R, t)
-            light = base if dr is None else base.with_(direction=dr, distance_m=6.0)
-            cur = view(T_world_cur, light, 7)
-            res = run_methods(ref, cur, intr, R, t, methods)
-            rows.append({"dataset": "twin", "case": f"{name} dir={dr}", "light_diff": dr is not None, "light": dr,
-                         "motion": name, "results": res})
-            progress(f"twin {name} dir={dr}: " + ", ".join(f"{m} {v['rot']:.3f}/{v['tdir']:.2f}" for m, v in res.items()))
+    rng = np.random.default_rng(2026)
+    ks = (2, 5) if quick else (2, 3, 4, 5, 6, 7)
+    groups = FGCD_SPLIT[split][:1 if quick else None]
+    meth = [m for m in methods if m != ORACLE]
+    for db_name in groups:
+        db = fgcd_dir() / db_name
+        imgs = {(o, k): cv2.imread(str(db / f"{o}-{k}.png")) for o in (1, 2) for k in range(1, 8)}
+        intr = _assumed_intrinsics(imgs[(1, 1)])
+        views = {key: View(im, extract_features(im, intr, config.features)) for key, im in imgs.items()}
+        ref = views[(1, 1)]
+        if "fgcd" in sets:
+            for k in ks:
+                res = run_methods(ref, views[(1, k)], intr, np.eye(3), None, meth, config, poselib=poselib)
+                rows.append({"dataset": "fgcd same-pose (identity)", "scene": db_name, "case": f"1-1 vs 1-{k}",
+                             "light_diff": True, "results": res})
+                progress(f"fgcd same-pose {db_name} 1-{k}: {_fmt(res)}")
+                for light_diff in ((True, False) if k == ks[0] else (True,)):
+                    R = rotvec_to_R(_unit(rng) * math.radians(rng.uniform(0.4, 2.0)))
+                    H = intr.K @ R @ np.linalg.inv(intr.K)
+                    src = imgs[(1, k)] if light_diff else imgs[(1, 1)]
+                    warped = cv2.warpPerspective(src, H, (intr.width, intr.height), flags=cv2.INTER_LINEAR,
+                                                 borderMode=cv2.BORDER_REFLECT)
+                    try:
+                        cur = View(warped, extract_features(warped, intr, config.features))
+                        res = run_methods(ref, cur, intr, R, None, meth, config, poselib=poselib)
+                    except EstimationError as exc:
+                        res = {m: {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc), "seconds": 0.0}
+                               for m in meth}
+                    rows.append({"dataset": "fgcd warped (assumed K)", "scene": db_name,
+                                 "case": f"1-1 vs 1-{k if light_diff else 1} warped", "light_diff": light_diff,
+                                 "results": res})
+                    progress(f"fgcd warped {db_name} 1-{k} light_diff={light_diff}: {_fmt(res)}")
+        if "fgcd-motion" in sets or "fgcd" in sets:
+            R_reg, t_reg, info = registration(db, intr, {k: views[(1, k)] for k in range(1, 8)},
+                                              {k: views[(2, k)] for k in range(1, 8)})
+            progress(f"fgcd registration {db_name}: {info}, rotation {np.degrees(np.linalg.norm(cv2.Rodrigues(R_reg)[0])):.3f} deg, "
+                     f"|t/d| {np.linalg.norm(t_reg):.4f}")
+            for k in ks:
+                res = run_methods(views[(1, 1)], views[(2, k)], intr, R_reg, t_reg, meth, config, poselib=poselib)
+                rows.append({"dataset": "fgcd motion (vs registration, not ground truth)", "scene": db_name,
+                             "case": f"1-1 vs 2-{k}", "light_diff": k != 1, "registration": info, "results": res})
+                progress(f"fgcd motion {db_name} 1-1 vs 2-{k}: {_fmt(res)}")
     return rows
 
 
+# -- summary ----------------------------------------------------------------------------------------
 def summarise(rows: list[dict], methods) -> list[dict]:
-    groups = {}
+    groups: dict[tuple[str, bool], list[dict]] = {}
     for r in rows:
-        key = (r["dataset"] + (" near" if r.get("motion") == "near" else ""), r["light_diff"])
-        groups.setdefault(key, []).append(r)
+        groups.setdefault((r["dataset"], r["light_diff"]), []).append(r)
     out = []
-    for (ds, ld), rs in sorted(groups.items()):
+    for (ds, ld), rs in groups.items():
         for m in methods:
-            rot = np.array([r["results"][m]["rot"] for r in rs])
-            tdir = np.array([r["results"][m]["tdir"] for r in rs])
-            fail = np.array([not r["results"][m]["ok"] or not rot_ok for r, rot_ok in zip(rs, rot <= FAIL_DEG)])
-            ok_rot = rot[np.isfinite(rot)]
-            ok_t = tdir[np.isfinite(tdir)]
-            secs = np.array([r["results"][m]["seconds"] for r in rs])
-            out.append({"dataset": ds, "light_diff": ld, "method": m, "n": len(rs),
-                        # median over all cases, failures counted as +inf (a refusal is no answer)
+            rr = [r["results"][m] for r in rs if m in r["results"]]
+            if not rr:
+                continue
+            rot = np.array([x["rot"] for x in rr])
+            tdir = np.array([x["tdir"] for x in rr])
+            fail = np.array([not x["ok"] or not (x["rot"] <= FAIL_DEG) for x in rr])
+            ok_rot, ok_t = rot[np.isfinite(rot)], tdir[np.isfinite(tdir)]
+            out.append({"dataset": ds, "light_diff": ld, "method": m, "n": len(rr),
                         "median_rot_deg": float(np.median(np.where(np.isfinite(rot), rot, np.inf))),
                         "median_rot_answered": float(np.median(ok_rot)) if ok_rot.size else float("nan"),
                         "median_tdir_deg": float(np.median(ok_t)) if ok_t.size else float("nan"),
-                        "failures": float(fail.mean()), "median_seconds": float(np.median(secs))})
+                        "failures": float(fail.mean()),
+                        "median_seconds": float(np.median([x["seconds"] for x in rr]))})
     return out
 
 
 def table_md(summary: list[dict]) -> str:
-    lines = ["| dataset | light diff | method | n | median rot err (deg) | median rot, answered | median t-dir err (deg) | failures (>1 deg or none) | median s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| dataset | light diff | method | n | median rot err (deg) | median rot, answered | "
+             "median t-dir err (deg) | failures (>1 deg or none) | median s |", "|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(f"| {s['dataset']} | {'yes' if s['light_diff'] else 'no'} | {s['method']} | {s['n']} | "
                      f"{s['median_rot_deg']:.4f} | {s['median_rot_answered']:.4f} | {s['median_tdir_deg']:.3f} | "
@@ -206,61 +324,81 @@ def table_md(summary: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def heat_map(rows: list[dict], method: str, path: Path, dataset: str = "render") -> None:
-    """Rotation error over light direction (columns) x motion distance (rows), log colour scale."""
-    rs = [r for r in rows if r["dataset"] == dataset]
-    motions = list(dict.fromkeys(r["motion"] for r in rs))
-    lights = list(dict.fromkeys(r["light"] for r in rs))
-    cell, top, left = 70, 40, 90
-    img = np.full((top + cell * len(motions) + 60, left + cell * len(lights), 3), 255, np.uint8)
-    lo, hi = np.log10(0.001), np.log10(10.0)
-    for i, mo in enumerate(motions):
-        cv2.putText(img, mo, (5, top + i * cell + cell // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-        for j, li in enumerate(lights):
-            r = next(x for x in rs if x["motion"] == mo and x["light"] == li)
-            e = r["results"][method]["rot"]
-            v = 255 if not np.isfinite(e) else int(np.clip((np.log10(max(e, 1e-3)) - lo) / (hi - lo) * 255, 0, 255))
+def heat_map(rows: list[dict], method: str, path: Path) -> None:
+    """Median (over scenes) rotation error per light direction (columns) x distance (rows), light
+    changed; log colour 0.001..10 deg; 'fail' when the median pair failed."""
+    rs = [r for r in rows if r["dataset"] == "render" and r["light_diff"] and method in r["results"]]
+    if not rs:
+        return
+    dirs = list(dict.fromkeys(r["cell"][0] for r in rs))
+    dists = sorted({r["cell"][1] for r in rs})
+    cell, top, left = 64, 40, 70
+    img = np.full((top + cell * len(dists) + 50, left + cell * len(dirs), 3), 255, np.uint8)
+    lo, hi = math.log10(0.001), math.log10(10.0)
+    for i, dist in enumerate(dists):
+        cv2.putText(img, f"{dist:g} m", (5, top + i * cell + cell // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        for j, dr in enumerate(dirs):
+            es = [r["results"][method]["rot"] for r in rs if tuple(r["cell"]) == (dr, dist)]
+            e = float(np.median([x if np.isfinite(x) else np.inf for x in es])) if es else float("nan")
+            v = 255 if not np.isfinite(e) else int(np.clip((math.log10(max(e, 1e-3)) - lo) / (hi - lo) * 255, 0, 255))
             colour = cv2.applyColorMap(np.array([[v]], np.uint8), cv2.COLORMAP_JET)[0, 0].tolist()
             x0, y0 = left + j * cell, top + i * cell
             cv2.rectangle(img, (x0, y0), (x0 + cell - 2, y0 + cell - 2), colour, -1)
-            cv2.putText(img, "fail" if not np.isfinite(e) else f"{e:.3f}", (x0 + 4, y0 + cell // 2),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    for j, li in enumerate(lights):
-        cv2.putText(img, "same" if li is None else (f"az{li}" if dataset == "render" else f"{li}h"), (left + j * cell + 4, top - 10),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.putText(img, f"{method}: rotation error (deg), light direction x motion; colour log10 0.001..10",
-                (5, img.shape[0] - 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+            cv2.putText(img, "fail" if not np.isfinite(e) else f"{e:.3f}", (x0 + 3, y0 + cell // 2),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1)
+    for j, dr in enumerate(dirs):
+        cv2.putText(img, dr, (left + j * cell + 4, top - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    cv2.putText(img, f"{method}: median rotation error (deg) over scenes, light changed; log colour 0.001..10",
+                (5, img.shape[0] - 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
     cv2.imwrite(str(path), img)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="a small subset (< 1 min)")
-    ap.add_argument("--name", default=None, help="results sub-directory (default quick/full)")
-    ap.add_argument("--datasets", default="fgcd,render", help="comma list of fgcd, render, twin")
+    ap.add_argument("--split", choices=SPLITS, default="validation")
+    ap.add_argument("--quick", action="store_true", help="2 scenes, 4 directions x 1 distance, 640x427, 1 FGCD group")
+    ap.add_argument("--datasets", default="render,near,fgcd", help="comma list of render, near, fgcd, fgcd-motion")
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--scenes", type=int, default=None, help="only the first N scenes of the split")
+    ap.add_argument("--directions", default=None, help="comma list of o'clock directions (0 = front; default all 13)")
+    ap.add_argument("--distances", default=None, help="comma list of light distances m (default 3,6,10)")
+    ap.add_argument("--near", type=int, default=6, help="near-convergence pairs per scene")
+    ap.add_argument("--name", default=None, help="results sub-directory")
     args = ap.parse_args(argv)
-    rng = np.random.default_rng(2026)
+    sets = set(args.datasets.split(","))
+    if not sets <= {"render", "near", "fgcd", "fgcd-motion"}:
+        ap.error(f"--datasets: unknown dataset in {args.datasets!r}")
+    directions = PAPER_DIRECTIONS if args.directions is None else tuple(int(x) for x in args.directions.split(","))
+    distances = SWEEP_DISTANCES_M if args.distances is None else tuple(float(x) for x in args.distances.split(","))
+    if args.quick:
+        args.width, args.scenes, args.near = 640, args.scenes or 2, 2
+        directions, distances = (0, 3, 6, 9) if args.directions is None else directions, distances[1:2] if args.distances is None else distances
+    poselib = poselib_or_none()
+    methods = ["i2pe", ORACLE, "5pt", "deh"] + ([PEER] if poselib is not None else [])
+    notes = [] if poselib is not None else ["poselib is not installed (pip install -e '.[bench]'): its column is skipped"]
+    config = InspectionConfig()
     t0 = time.perf_counter()
-    rows = []
-    sets = args.datasets.split(",")
-    if "fgcd" in sets and FGCD.is_dir():
-        rows += fgcd_cases(args.quick, rng, METHODS)
-    if "render" in sets:
-        rows += render_cases(args.quick, rng, METHODS)
-    if "twin" in sets:
-        rows += twin_cases(args.quick, rng, METHODS)
-    summary = summarise(rows, METHODS)
-    out = REPO / "benchmarks" / "results" / (args.name or ("pose_accuracy_quick" if args.quick else "pose_accuracy"))
+    rows: list[dict] = []
+    if sets & {"render", "near"}:
+        rows += twin_cases(args.split, args.width, sets, directions, distances, args.near, args.scenes, methods, poselib, config)
+    if sets & {"fgcd", "fgcd-motion"}:
+        if fgcd_dir().is_dir():
+            rows += fgcd_cases(args.split, args.quick, methods, poselib, config, sets)
+        else:
+            notes.append(f"FGCD not found at {fgcd_dir()} (set ACR_FGCD_DIR): skipped")
+    summary = summarise(rows, methods)
+    out = REPO / "benchmarks" / "results" / (args.name or f"pose_accuracy_{args.split}{'_quick' if args.quick else ''}")
     out.mkdir(parents=True, exist_ok=True)
-    md = table_md(summary)
+    title = (f"Pose accuracy, split {args.split}, twin {args.width} px wide, {len(rows)} pairs, "
+             f"{time.perf_counter() - t0:.0f} s wall. i2pe: the rig's plane source; '{ORACLE}': TRUE labels (oracle).")
+    md = "\n".join([title, ""] + [f"Note: {n}" for n in notes] + ["", table_md(summary)])
     (out / "table.md").write_text(md + "\n")
-    (out / "results.json").write_text(json.dumps({"rows": rows, "summary": summary}, indent=1, default=float))
-    for ds in ("render", "twin"):
-        if any(r["dataset"] == ds for r in rows):
-            for m in METHODS:
-                heat_map(rows, m, out / f"heat_{ds}_{m}.png", ds)
+    (out / "results.json").write_text(json.dumps({"title": title, "notes": notes, "summary": summary, "rows": rows},
+                                                 indent=1, default=float))
+    for m in methods:
+        heat_map(rows, m, out / f"heat_{m.split()[0]}{'_oracle' if m == ORACLE else ''}.png")
     print(md)
-    print(f"\n{len(rows)} pairs in {time.perf_counter() - t0:.0f} s; results in {out}")
+    print(f"\nresults in {out}")
     return 0
 
 

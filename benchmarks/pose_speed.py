@@ -3,8 +3,10 @@
 Each case runs in its own subprocess so that its peak RSS (resource.getrusage ru_maxrss) is its
 own. Timed: SIFT of the current image + estimate_pose (what one ACR iteration costs); not
 timed: reading images and the reference features (stored with the reference). Images: the
-planar building of tests/planar_scene.py rendered at 1920x1280 and resized (bicubic) to the
-case size, so that every size sees the same scene.
+twin's detail-rich ``heritage_default`` (mural, carved frieze, brick and stone wings, columns,
+stele; textures at 0.8 mm per texel so that 5760 px still sees texture detail) RENDERED at each
+size (not an upscale), reference light vs a 4 o'clock side light after a 60 mm / 1.2 deg motion;
+rendered once per size in a separate subprocess and cached in benchmarks/results/pose_speed/.
 
 Usage: .venv/bin/python benchmarks/pose_speed.py [--repeat N] [--methods i2pe,5pt]
 Targets: 5760x3840 <= 3 s and <= 1.5 GB peak; 1920x1280 <= 1 s.
@@ -25,29 +27,48 @@ REPO = Path(__file__).resolve().parents[1]
 SIZES = ((5760, 3840), (1920, 1280))
 TARGET_S = {(5760, 3840): 3.0, (1920, 1280): 1.0}
 TARGET_RSS_GB = 1.5
+SCENE = "heritage_default"
+TEXEL_MM = 0.8
+CACHE = REPO / "benchmarks" / "results" / "pose_speed"
 
 
-def _images(width: int, height: int, cache: Path):
+def render_pair(width: int, height: int) -> None:
+    """Render and cache the reference / current images of SCENE at width x height."""
+    import tomllib
+
     import cv2
 
-    sys.path.insert(0, str(REPO / "tests"))
-    from estimation.geometry import rotvec_to_R
-    from planar_scene import building, default_intrinsics, light_from, render
+    sys.path.insert(0, str(REPO))
+    from estimation.geometry import Pose, rotvec_to_R
+    from twin.render import Renderer
+    from twin.scene import parse_scene, shipped_scene
 
-    base = default_intrinsics(1920, 1280)
-    a_path, b_path = cache / "ref_1920.png", cache / "cur_1920.png"
-    if not a_path.exists():
-        scene = building(0)
-        a, _ = render(scene, base, np.eye(3), np.zeros(3), light_from(0, 60), seed=1)
-        b, _ = render(scene, base, rotvec_to_R(np.radians([0.5, -1.0, 0.2])), np.array([0.06, 0.01, 0.02]),
-                      light_from(150, 35), gain=0.85, gamma=1.1, seed=2)
-        cv2.imwrite(str(a_path), a)
-        cv2.imwrite(str(b_path), b)
-    a, b = cv2.imread(str(a_path), cv2.IMREAD_GRAYSCALE), cv2.imread(str(b_path), cv2.IMREAD_GRAYSCALE)
-    if (width, height) != (1920, 1280):
-        a = cv2.resize(a, (width, height), interpolation=cv2.INTER_CUBIC)
-        b = cv2.resize(b, (width, height), interpolation=cv2.INTER_CUBIC)
-    return a, b, default_intrinsics(width, height)
+    path = shipped_scene(SCENE)
+    d = tomllib.loads(path.read_text())
+    d["camera"]["width"], d["camera"]["height"] = width, height
+    for surf in d["planes"] + d["objects"]:
+        if isinstance(surf.get("texture"), dict) and "procedural" in surf["texture"]:
+            surf["texture"]["texel_mm"] = TEXEL_MM
+    scene = parse_scene(d, source=path.name, base_dir=path.parent)
+    r = Renderer(scene)
+    T_ref = scene.T_world_cam_at(scene.poses.reference)
+    T_cur = T_ref @ Pose(rotvec_to_R(np.radians([0.5, -1.0, 0.2])), np.array([0.05, 0.01, 0.03])).inverse()
+    a = r.render(T_ref, "reference", seed=1).image
+    b = r.render(T_cur, scene.lighting("reference").with_(direction=4, distance_m=5.0), seed=2).image
+    CACHE.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(CACHE / f"ref_{width}.png"), a)
+    cv2.imwrite(str(CACHE / f"cur_{width}.png"), b)
+    (CACHE / f"intrinsics_{width}.json").write_text(json.dumps(scene.camera.intrinsics.to_dict()))
+
+
+def _images(width: int, height: int):
+    import cv2
+
+    from estimation.camera_model import Intrinsics
+
+    a = cv2.imread(str(CACHE / f"ref_{width}.png"), cv2.IMREAD_GRAYSCALE)
+    b = cv2.imread(str(CACHE / f"cur_{width}.png"), cv2.IMREAD_GRAYSCALE)
+    return a, b, Intrinsics.from_dict(json.loads((CACHE / f"intrinsics_{width}.json").read_text()))
 
 
 def run_case(width: int, height: int, method: str, repeat: int) -> dict:
@@ -55,9 +76,7 @@ def run_case(width: int, height: int, method: str, repeat: int) -> dict:
     from estimation.i2pe import estimate_pose
     from estimation.types import View
 
-    cache = REPO / "benchmarks" / "results" / "pose_speed"
-    cache.mkdir(parents=True, exist_ok=True)
-    a, b, intr = _images(width, height, cache)
+    a, b, intr = _images(width, height)
     ref = View(a, extract_features(a, intr))           # precomputed with the reference
     times, pose_times = [], []
     for _ in range(repeat):
@@ -79,13 +98,23 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--methods", default="i2pe,5pt")
     ap.add_argument("--case", nargs=3, metavar=("W", "H", "METHOD"), help=argparse.SUPPRESS)
+    ap.add_argument("--render", nargs=2, metavar=("W", "H"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.render:
+        render_pair(int(args.render[0]), int(args.render[1]))
+        return 0
     if args.case:
         w, h, m = int(args.case[0]), int(args.case[1]), args.case[2]
         print(json.dumps(run_case(w, h, m, args.repeat)))
         return 0
     rows = []
     for w, h in SIZES:
+        if not (CACHE / f"intrinsics_{w}.json").exists():
+            print(f"rendering {SCENE} at {w}x{h} (once) ...", file=sys.stderr, flush=True)
+            p = subprocess.run([sys.executable, __file__, "--render", str(w), str(h)], capture_output=True, text=True, cwd=REPO)
+            if p.returncode != 0:
+                print(p.stderr, file=sys.stderr)
+                return 1
         for m in args.methods.split(","):
             print(f"running {w}x{h} {m} ...", file=sys.stderr, flush=True)
             p = subprocess.run([sys.executable, __file__, "--case", str(w), str(h), m, "--repeat", str(args.repeat)],
@@ -96,14 +125,14 @@ def main(argv=None) -> int:
             r = json.loads(p.stdout.strip().splitlines()[-1])
             r["target_s"] = TARGET_S[(w, h)]
             rows.append(r)
-    lines = ["| size | method | wall s (SIFT cur + pose) | pose only s | cur SIFT s | peak RSS GB | target s | matches | planes |",
+    lines = [f"One pose ({SCENE} rendered at each size, n = {args.repeat} repeats, median), peak RSS per case", "",
+             "| size | method | wall s (SIFT cur + pose) | pose only s | cur SIFT s | peak RSS GB | target s | matches | planes |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['size']} | {r['method']} | {r['wall_s']:.2f} | {r['pose_only_s']:.2f} | {r['features_s']:.2f} | "
                      f"{r['peak_rss_gb']:.2f} | {r['target_s']:.1f} | {r['n_matches']} | {r['planes']} |")
     md = "\n".join(lines)
-    out = REPO / "benchmarks" / "results" / "pose_speed"
-    out.mkdir(parents=True, exist_ok=True)
+    out = CACHE
     (out / "table.md").write_text(md + "\n")
     (out / "results.json").write_text(json.dumps(rows, indent=1))
     print(md)
