@@ -18,7 +18,8 @@ twin/scenes/SPLIT.md):
   o'clock and front, x 3 distances) with a random 30-100 mm / 1-3 deg motion per cell, and the
   same pairs (same motion) without light change.
 - ``near``: near convergence, 0.05-0.3 deg and 2-8 mm, light changed (random sweep cell).
-- ``fgcd``: the split's FGCD groups (Feng et al., ICCV 2015; $ACR_FGCD_DIR, see docs/DATA.md): ``fgcd same-pose`` 1-1 vs 1-k (k = 2..7), true pose the identity
+- ``fgcd``: the split's FGCD groups (Feng et al., ICCV 2015; $ACR_FGCD_DIR, docs/DATA.md):
+  ``fgcd same-pose`` 1-1 vs 1-k (k = 2..7), true pose the identity
   (pure rotation: the 5-point is degenerate there, it is reported anyway); ``fgcd warped`` the
   current image warped by a known rotation H = K R K^-1 with an ASSUMED K (f = 1.2 w, centred;
   the crops' intrinsics are not published); ``fgcd motion`` the two observations 1-k vs 2-k,
