@@ -16,7 +16,8 @@ a dead control-server thread (``server_alive``).
 
 During start-up (before READY=1: opening devices, homing with ``home_on_start``) the thread
 sends ``EXTEND_TIMEOUT_USEC`` so that a long homing run does not trip ``TimeoutStartSec``;
-homing is bounded by ``rig.home_timeout_s`` in the drivers.
+homing is bounded by ``rig.home_timeout_s`` in the drivers, and the extensions stop after
+``start_budget_s`` so that a start-up hung elsewhere still times out.
 """
 from __future__ import annotations
 
@@ -37,13 +38,15 @@ WAIT_GRACE_S: Final = 5.0
 # sent every EXTEND_EVERY_S, so one missed message never lets the start time out.
 EXTEND_S: Final = 30.0
 EXTEND_EVERY_S: Final = 10.0
+# Opening devices and buses before homing; the daemon adds rig.home_timeout_s to it.
+START_BUDGET_S: Final = 300.0
 
 
 class HealthMonitor:
     """Feeds the watchdog for the owner thread (see the module docstring). Thread-safe."""
 
     def __init__(self, notifier: Notifier, *, server_alive: Callable[[], bool] = lambda: True,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 start_budget_s: float = START_BUDGET_S, clock: Callable[[], float] = time.monotonic) -> None:
         self.notifier = notifier
         self.interval_s = notifier.watchdog_interval()     # half of WatchdogSec; None: no watchdog
         self.server_alive = server_alive
@@ -52,6 +55,7 @@ class HealthMonitor:
         self._last_beat = clock()
         self._wait: tuple[str, float] | None = None        # (what, deadline) of the owner's wait
         self._starting = True
+        self._start_deadline = clock() + start_budget_s
         self._stop = threading.Event()
         self._wake = threading.Event()                      # ready() and close() end a sleep early
         self._thread: threading.Thread | None = None
@@ -118,7 +122,7 @@ class HealthMonitor:
             with self._lock:
                 starting = self._starting
             try:
-                if starting:
+                if starting and self._clock() < self._start_deadline:
                     self.notifier.notify(EXTEND_TIMEOUT_USEC=int(EXTEND_S * 1e6))
                     self.extensions += 1
                 elif self.interval_s is not None:

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
+from drivers.factory import HOME_TIMEOUT_DEFAULT_S
 from drivers.rig import Rig
 from drivers.truth import GroundTruth
 from estimation.geometry import rotation_angle
@@ -40,7 +41,7 @@ from .errors import (
     BusyError, ConfigError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError, StoreError,
 )
 from .faults import classify
-from .health import HealthMonitor
+from .health import START_BUDGET_S, HealthMonitor
 from .observer import InspectionObserver, IterationContext, ObserverGroup
 from .persist import Activity, PersistedState
 from .procedures import Procedures, default_procedures
@@ -112,6 +113,15 @@ def result_summary(result: InspectionResult) -> dict:
     d["trace"] = [{"iteration": r["iteration"], "afd_px": r["afd_px"], "S_m": r["S_m"],
                    "true_error_mm": r.get("true_error_mm")} for r in per]
     return jsonable(d)
+
+
+def _home_timeout_s(config: DaemonConfig) -> float:
+    """The rig's homing bound when it homes at start (drivers/factory.py's keys and default)."""
+    rig = config.rig
+    if rig.get("home_on_start") != "yes":
+        return 0.0
+    value = rig.get("home_timeout_s", HOME_TIMEOUT_DEFAULT_S)
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else HOME_TIMEOUT_DEFAULT_S
 
 
 def package_version() -> str:
@@ -282,7 +292,8 @@ class Daemon:
         self.recorder = None                        # the running job's recording (one per job)
         self.server: ControlServer | None = None
         self.rig_commands: RigCommands | None = None
-        self.health = HealthMonitor(self.notifier, server_alive=lambda: self.server is None or self.server.alive())
+        self.health = HealthMonitor(self.notifier, server_alive=lambda: self.server is None or self.server.alive(),
+                                    start_budget_s=START_BUDGET_S + _home_timeout_s(config))
         self._shut_down = False
         self.hook_seconds_total = 0.0
         self._is_twin = False

@@ -32,6 +32,8 @@ from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
 
+HOME_TIMEOUT_DEFAULT_S = 120.0      # [rig] home_timeout_s (the daemon's start-up budget adds it)
+
 DEFAULT_SCENE = "ci_small"          # the shipped CI scene (twin/scenes/ci_small.toml)
 
 
@@ -194,7 +196,7 @@ def _build_hardware(section: dict, base_dir: Path, *, dry: bool = False) -> Rig 
     r = ConfigReader(section, "rig")
     r.getstr("type")
     home = r.getchoice("home_on_start", ("yes", "no"), "no") == "yes"
-    home_timeout = r.getfloat("home_timeout_s", 120.0, minval=1.0, maxval=3600.0)
+    home_timeout = r.getfloat("home_timeout_s", HOME_TIMEOUT_DEFAULT_S, minval=1.0, maxval=3600.0)
     chain = KinematicChain.from_config(r.getsection("chain"))
     axes_section, camera_section, trigger_section = r.getsection("axes"), r.getsection("camera"), r.getsection("trigger")
     r.check_unknown()

@@ -178,3 +178,41 @@ def test_health_rules_with_a_fake_clock():
     dead = HealthMonitor(Notifier({"NOTIFY_SOCKET": "/x", "WATCHDOG_USEC": "30000000"}),
                          server_alive=lambda: False, clock=clock)
     assert dead.healthy() == (False, "the control server thread died")
+
+
+def test_start_up_extensions_stop_after_the_budget():
+    """EXTEND_TIMEOUT_USEC only within the start-up budget: a start hung elsewhere still times out."""
+    import socket as _s
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = f"{d}/notify.sock"
+        sock = _s.socket(_s.AF_UNIX, _s.SOCK_DGRAM)
+        sock.bind(path)
+        sock.settimeout(0.1)
+        clock = FakeClock()
+        h = HealthMonitor(Notifier({"NOTIFY_SOCKET": path}), start_budget_s=50.0, clock=clock)
+        h.start()
+        try:
+            assert sock.recv(256) == b"EXTEND_TIMEOUT_USEC=30000000"
+            clock.t += 51.0                              # budget spent, still not ready
+            h._wake.set()
+            time.sleep(0.3)
+            n = h.extensions
+            h._wake.set()
+            time.sleep(0.3)
+            assert h.extensions == n == 1
+        finally:
+            h.close()
+            sock.close()
+
+
+def test_daemon_start_budget_includes_homing(tmp_path):
+    from daemon.health import START_BUDGET_S
+    from daemon.service import _home_timeout_s
+
+    cfg = parse_config({"rig": {"type": "hardware", "home_on_start": "yes", "home_timeout_s": 900}},
+                       tmp_path / "acr.toml", env={})
+    assert _home_timeout_s(cfg) == 900.0
+    cfg = parse_config({"rig": {"type": "emulated"}}, tmp_path / "acr.toml", env={})
+    assert _home_timeout_s(cfg) == 0.0 and START_BUDGET_S == 300.0
