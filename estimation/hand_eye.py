@@ -34,27 +34,44 @@ from scipy.optimize import least_squares
 from .errors import DegenerateGeometryError, InputError
 from .geometry import Pose, R_to_rotvec, rotvec_to_R
 
-# Noise of one pair (1 sigma), our figures for the twin's pose estimates at 640-1920 px: the
-# translation direction of a 40 mm pure translation at ~3 m (~0.3 deg), the rotation of a metric
-# step estimate (~0.01 deg), and its metric translation (~0.3 mm plus 1 % of the step).
+# Noise of one pair (1 sigma), measured on the twin's tune scenes at 640x427 under the inspection
+# light (against the true camera motions): the reference's aux direction (40 mm at ~3 m) 0.2 deg,
+# almost all of it along the optical axis; a step's rotation 0.05 deg on the first (3 deg) step,
+# 0.01 deg later; its metric translation 3.1 mm on a 46 mm first step, 0.7 mm on a 9 mm one.
 TRANSLATION_DIR_SIGMA_RAD = math.radians(0.3)
-ROTATION_SIGMA_RAD = math.radians(0.01)
-TRANSLATION_SIGMA_M = 0.3e-3
-TRANSLATION_SIGMA_FRACTION = 0.01
+# ... except along the optical axis, where a lateral translation's direction is weak (the focus of
+# expansion lies far outside the image): 0.2 deg at 3 m, 1.7 deg on a 9 m facade (tune scenes).
+TRANSLATION_DIR_AXIAL_SIGMA_RAD = math.radians(3.0)
+ROTATION_SIGMA_RAD = math.radians(0.04)
+TRANSLATION_SIGMA_M = 0.5e-3
+TRANSLATION_SIGMA_FRACTION = 0.06
 # The prior when nothing was learned before (our choice): a camera is mounted within ~30 deg
 # and ~0.5 m of the flange on any rig this controller drives.
 PRIOR_ROTATION_SIGMA_RAD = math.radians(30.0)
 PRIOR_TRANSLATION_SIGMA_M = 0.5
 # Robust loss (Cauchy) in units of the pairs' sigmas: a pair far beyond ~3 sigma stops pulling (with a
-# handful of pairs a soft-L1 loss still let one 2-deg-wrong step pull R_X by 0.5 deg, tests).
+# handful of pairs, one step 2 deg wrong pulled R_X by 3.9 deg in plain least squares, 0.9 deg with
+# soft L1, 0.8 deg with Cauchy (0.2 deg without that step; tests/test_hand_eye.py).
 ROBUST_SCALE = 3.0
-# An estimate drives a motion only if its rotation is known to this (1 sigma, largest direction):
-# a rotation error e makes a step of length L miss by ~e L, X = I misses by |R_X| L; 1 deg on a
-# 40 mm step is 0.7 mm, one more motion's worth of the stop rule at most (our choice).
-USE_MAX_ROTATION_SIGMA_RAD = math.radians(1.0)
-# Remount: the stored and the newly learned rotation (or translation) differ by more than this
-# many combined sigmas and by more than the floor (a remount moves a camera by more than that).
-REMOUNT_SIGMAS = 5.0
+# An estimate drives a motion only if its rotation is known (1 sigma, largest direction) to
+# USE_MAX_ROTATION_SIGMA_RAD, or to USE_SIGMA_FRACTION of its own angle (at least 2 sigma away from
+# X = I, so more likely better than i2ACR's X = I) within USE_CAP_ROTATION_SIGMA_RAD. A rotation
+# error e makes a step of length L miss by ~e L, X = I by |R_X| L (2-10 deg on the rigs of issue
+# 11); one 3 deg step fixes its axis to ~0.04/3 rad ~ 0.8 deg, so after the first step sigma is
+# 0.8-2.5 deg (synthetic, tests) and the relative rule is what admits it (our choice).
+USE_MAX_ROTATION_SIGMA_RAD = math.radians(0.5)
+USE_SIGMA_FRACTION = 0.5
+USE_CAP_ROTATION_SIGMA_RAD = math.radians(3.0)
+# ... and only if the pairs agree with it (RMS of their residuals, in sigmas) and it is a mount
+# the prior allows (within 2 prior sigmas): on a site where the estimates themselves were off by
+# 10-15 mm per step (tune/palace_wings, 9 m away) the fit put t_X at 1.3 m with residuals ~10 sigma.
+USE_MAX_RMS = 3.0
+USE_MAX_PRIOR_SIGMAS = 2.0
+# Remount: the stored and the newly learned rotation differ by more than this Mahalanobis
+# distance under both covariances (chi-square, 3 dof, p = 1e-4 if the covariances were exact;
+# they are not: the twin's pairs were up to ~2x noisier than assumed) and by more than the floor
+# (a remount moves a camera by more than that); translation likewise where t_X is known.
+REMOUNT_CHI2 = 21.1
 REMOUNT_MIN_ROTATION_RAD = math.radians(0.5)
 REMOUNT_MIN_TRANSLATION_M = 10e-3
 # A remount on translation alone is judged only where t_X is known to this (1 sigma).
@@ -69,7 +86,8 @@ class TranslationPair:
 
     t_ee_m: np.ndarray
     t_cam_dir: np.ndarray
-    sigma_rad: float = TRANSLATION_DIR_SIGMA_RAD
+    sigma_rad: float = TRANSLATION_DIR_SIGMA_RAD                 # camera x and y components
+    sigma_axial_rad: float = TRANSLATION_DIR_AXIAL_SIGMA_RAD     # the optical-axis component
 
 
 @dataclass(frozen=True)
@@ -154,7 +172,8 @@ class _Rows:
         self.n_t, self.n_m = len(translations), len(motions)
         self.d_cam = np.array([_unit(p.t_cam_dir, "t_cam_dir") for p in translations]).reshape(-1, 3)
         self.d_ee = np.array([_unit(p.t_ee_m, "t_ee_m") for p in translations]).reshape(-1, 3)
-        self.w_t = np.array([1.0 / p.sigma_rad for p in translations])
+        self.w_t = np.array([[1.0 / p.sigma_rad, 1.0 / p.sigma_rad, 1.0 / p.sigma_axial_rad]
+                             for p in translations]).reshape(-1, 3)
         self.rv_A = np.array([R_to_rotvec(p.A.R) for p in motions]).reshape(-1, 3)
         self.rv_B = np.array([R_to_rotvec(p.B.R) for p in motions]).reshape(-1, 3)
         self.w_rot = np.array([1.0 / p.sigma_rot_rad for p in motions])
@@ -165,7 +184,7 @@ class _Rows:
 
     def blocks(self, R_X: np.ndarray, t_X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Residuals in sigmas: translation pairs (n_t,3), motion rotations and translations (n_m,3)."""
-        r_t = (self.d_cam @ R_X.T - self.d_ee) * self.w_t[:, None]
+        r_t = (self.d_ee @ R_X - self.d_cam) * self.w_t          # camera frame: R_X^T d_ee - d_cam
         r_rot = (self.rv_A @ R_X.T - self.rv_B) * self.w_rot[:, None]
         r_tr = (self.t_A @ R_X.T + self.I_RB @ t_X - self.t_B) * self.w_tr[:, None]
         return r_t, r_rot, r_tr
@@ -221,9 +240,15 @@ def usable_hand_eye(est: HandEyeEstimate | None) -> tuple[bool, str]:
     if est is None:
         return False, "no hand-eye estimate yet"
     s = est.sigma_rot_rad
-    if s > USE_MAX_ROTATION_SIGMA_RAD:
+    limit = min(max(USE_MAX_ROTATION_SIGMA_RAD, USE_SIGMA_FRACTION * est.X.rotation_angle()), USE_CAP_ROTATION_SIGMA_RAD)
+    if s > limit:
         return False, (f"hand-eye rotation known only to {math.degrees(s):.2f} deg "
-                       f"(limit {math.degrees(USE_MAX_ROTATION_SIGMA_RAD):.2f} deg)")
+                       f"(limit {math.degrees(limit):.2f} deg for an estimate of {math.degrees(est.X.rotation_angle()):.1f} deg)")
+    if est.rms > USE_MAX_RMS:
+        return False, f"the pairs disagree with the hand-eye fit (residual RMS {est.rms:.1f} sigma, limit {USE_MAX_RMS:.1f})"
+    angle, dist = est.X.rotation_angle(), float(np.linalg.norm(est.X.t))
+    if angle > USE_MAX_PRIOR_SIGMAS * PRIOR_ROTATION_SIGMA_RAD or dist > USE_MAX_PRIOR_SIGMAS * PRIOR_TRANSLATION_SIGMA_M:
+        return False, f"implausible hand-eye ({math.degrees(angle):.1f} deg, {dist * 1e3:.0f} mm)"
     return True, f"hand-eye rotation known to {math.degrees(s):.3f} deg, translation to {est.sigma_t_m * 1e3:.1f} mm"
 
 
@@ -240,24 +265,27 @@ class RemountVerdict:
 def remount(stored: HandEyeEstimate, fresh: HandEyeEstimate) -> RemountVerdict:
     """Compare a stored X with one learned without it (``fresh``: no prior from ``stored``).
 
-    A change counts when it exceeds REMOUNT_SIGMAS combined sigmas and the floor; translation
-    only where both know t_X to REMOUNT_MAX_TRANSLATION_SIGMA_M. Refuses (remounted False,
-    reason says so) while the fresh rotation is not yet determined.
+    A change counts when its Mahalanobis distance under both covariances exceeds REMOUNT_CHI2
+    and it exceeds the floor; translation only where both know t_X to
+    REMOUNT_MAX_TRANSLATION_SIGMA_M. Refuses (remounted False, reason says so) while the fresh
+    rotation is not yet determined.
     """
-    dR = float(np.linalg.norm(R_to_rotvec(fresh.X.R @ stored.X.R.T)))
-    dt = float(np.linalg.norm(fresh.X.t - stored.X.t))
-    if fresh.sigma_rot_rad > USE_MAX_ROTATION_SIGMA_RAD:
-        return RemountVerdict(False, dR, dt, "not judged: this inspection's pairs do not determine the rotation yet")
-    s_rot = math.hypot(fresh.sigma_rot_rad, stored.sigma_rot_rad)
-    if dR > max(REMOUNT_SIGMAS * s_rot, REMOUNT_MIN_ROTATION_RAD):
-        return RemountVerdict(True, dR, dt, f"hand-eye rotation changed by {math.degrees(dR):.2f} deg "
-                              f"({dR / s_rot:.1f} sigma)")
-    s_t = math.hypot(fresh.sigma_t_m, stored.sigma_t_m)
-    if max(fresh.sigma_t_m, stored.sigma_t_m) <= REMOUNT_MAX_TRANSLATION_SIGMA_M and \
-            dt > max(REMOUNT_SIGMAS * s_t, REMOUNT_MIN_TRANSLATION_M):
-        return RemountVerdict(True, dR, dt, f"hand-eye translation changed by {dt * 1e3:.1f} mm ({dt / s_t:.1f} sigma)")
-    return RemountVerdict(False, dR, dt, f"consistent: rotation {math.degrees(dR):.2f} deg, "
-                          f"translation {dt * 1e3:.1f} mm apart")
+    dr = R_to_rotvec(fresh.X.R @ stored.X.R.T)
+    dt = fresh.X.t - stored.X.t
+    dR, dT = float(np.linalg.norm(dr)), float(np.linalg.norm(dt))
+    if fresh.sigma_rot_rad > USE_CAP_ROTATION_SIGMA_RAD:
+        return RemountVerdict(False, dR, dT, "not judged: this inspection's pairs do not determine the rotation yet")
+    m2_rot = float(dr @ np.linalg.solve(fresh.cov[:3, :3] + stored.cov[:3, :3], dr))
+    if m2_rot > REMOUNT_CHI2 and dR > REMOUNT_MIN_ROTATION_RAD:
+        return RemountVerdict(True, dR, dT, f"hand-eye rotation changed by {math.degrees(dR):.2f} deg "
+                              f"(Mahalanobis {math.sqrt(m2_rot):.1f})")
+    if max(fresh.sigma_t_m, stored.sigma_t_m) <= REMOUNT_MAX_TRANSLATION_SIGMA_M:
+        m2_t = float(dt @ np.linalg.solve(fresh.cov[3:, 3:] + stored.cov[3:, 3:], dt))
+        if m2_t > REMOUNT_CHI2 and dT > REMOUNT_MIN_TRANSLATION_M:
+            return RemountVerdict(True, dR, dT, f"hand-eye translation changed by {dT * 1e3:.1f} mm "
+                                  f"(Mahalanobis {math.sqrt(m2_t):.1f})")
+    return RemountVerdict(False, dR, dT, f"consistent: rotation {math.degrees(dR):.2f} deg, "
+                          f"translation {dT * 1e3:.1f} mm apart")
 
 
 def motion_pairs_to_stations(motions: list[MotionPair]) -> tuple[list[Pose], list[Pose]]:

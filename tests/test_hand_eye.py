@@ -46,31 +46,31 @@ def synthetic_pairs(X: Pose, rng, n_motions: int, noise: float = 1.0, step_m: fl
 
 
 def test_one_translation_and_one_step_give_the_rotation():
-    """Aux translation + one 3 deg step (20 seeds): rotation of an 8.4 deg X within 0.8 deg on
-    every seed, 0.35 deg on average (the aux direction's 0.3 deg noise sets it), and the
-    reported sigma covers the error (< 3 sigma)."""
-    errs = []
+    """Aux translation + one 3 deg step (20 seeds): rotation of an 8.4 deg X within 2.5 deg on
+    every seed, 1 deg on average (a 3 deg rotation with 0.04 deg noise fixes its axis to ~0.8
+    deg), and the reported sigma covers the error (< 3 sigma)."""
+    errs, usable = [], 0
     for seed in range(20):
         rng = np.random.default_rng(seed)
         tr, mo = synthetic_pairs(X_TRUE, rng, 1)
         est = estimate_hand_eye(tr, mo)
         err = _rot_err_deg(est.X.R, X_TRUE.R)
         errs.append(err)
-        assert err < 0.8, (seed, err)
+        assert err < 2.5, (seed, err)
         assert err < 3 * math.degrees(est.sigma_rot_rad), (seed, err, math.degrees(est.sigma_rot_rad))
-        assert usable_hand_eye(est)[0]
-    assert float(np.mean(errs)) < 0.35
+        usable += usable_hand_eye(est)[0]
+    assert float(np.mean(errs)) < 1.0
+    assert usable >= 17            # the rest: a step axis close to the aux direction, refused
 
 
 def test_three_steps_give_the_translation():
-    """Three steps about non-parallel axes: t_X (161 mm) within 15 mm, rotation within 0.3 deg
-    (a 3 deg rotation with 0.01 deg noise fixes its axis to ~0.2 deg)."""
+    """Three steps about non-parallel axes: t_X (161 mm) within 20 mm, rotation within 1 deg."""
     for seed in range(10):
         rng = np.random.default_rng(100 + seed)
         tr, mo = synthetic_pairs(X_TRUE, rng, 3)
         est = estimate_hand_eye(tr, mo)
-        assert _rot_err_deg(est.X.R, X_TRUE.R) < 0.3
-        assert float(np.linalg.norm(est.X.t - X_TRUE.t)) < 15e-3, (seed, est.X.t)
+        assert _rot_err_deg(est.X.R, X_TRUE.R) < 1.0
+        assert float(np.linalg.norm(est.X.t - X_TRUE.t)) < 20e-3, (seed, est.X.t)
         assert float(np.linalg.norm(est.X.t - X_TRUE.t)) < 4 * est.sigma_t_m
 
 
@@ -85,29 +85,30 @@ def test_a_translation_alone_does_not_determine_the_rotation():
 
 
 def test_robust_to_one_bad_step():
-    """Four steps, one with its camera rotation 2 deg off (a wrong estimate): rotation still
-    within 0.3 deg (a soft-L1 loss was pulled to 0.53 deg)."""
+    """Four steps, one with its camera rotation 2 deg off (a wrong estimate): rotation within
+    1 deg (plain least squares: 3.9 deg; without the bad step 0.2 deg)."""
     rng = np.random.default_rng(7)
     tr, mo = synthetic_pairs(X_TRUE, rng, 4)
     bad = mo[1]
     mo[1] = MotionPair(bad.B, Pose(rotvec_to_R(np.radians([2.0, 0.0, 0.0])) @ bad.A.R, bad.A.t))
     est = estimate_hand_eye(tr, mo)
-    assert _rot_err_deg(est.X.R, X_TRUE.R) < 0.3
+    assert _rot_err_deg(est.X.R, X_TRUE.R) < 1.0
     assert max(est.residuals) == est.residuals[2]          # the bad pair stands out (aux pair is index 0)
 
 
 def test_remount_flips_on_a_changed_x():
-    """X learned once, then pairs of the same mount (consistent) and of a camera remounted by
-    1.5 deg / 20 mm (remounted), each judged from one aux translation + two steps."""
+    """X learned once, then pairs of the same mount (consistent, 7 seeds) and of a camera
+    remounted by 5 deg / 30 mm (remounted), each judged from one aux translation + two steps
+    (with the nominal pair noise, changes below ~4 deg are not separable after two steps)."""
     stored = estimate_hand_eye(*synthetic_pairs(X_TRUE, np.random.default_rng(1), 4))
-    same = estimate_hand_eye(*synthetic_pairs(X_TRUE, np.random.default_rng(2), 2))
-    v = remount(stored, same)
-    assert not v.remounted, v.reason
-    X_new = Pose(rotvec_to_R(np.radians([0.0, 1.5, 0.0])) @ X_TRUE.R, X_TRUE.t + np.array([0.02, 0.0, 0.0]))
+    for seed in range(2, 9):
+        v = remount(stored, estimate_hand_eye(*synthetic_pairs(X_TRUE, np.random.default_rng(seed), 2)))
+        assert not v.remounted, v.reason
+    X_new = Pose(rotvec_to_R(np.radians([0.0, 5.0, 0.0])) @ X_TRUE.R, X_TRUE.t + np.array([0.03, 0.0, 0.0]))
     moved = estimate_hand_eye(*synthetic_pairs(X_new, np.random.default_rng(3), 2))
     v = remount(stored, moved)
     assert v.remounted and "rotation changed by" in v.reason, v.reason
-    assert abs(math.degrees(v.rotation_change_rad) - 1.5) < 0.5
+    assert abs(math.degrees(v.rotation_change_rad) - 5.0) < 1.5
 
 
 def test_prior_carries_the_unobserved_part():
