@@ -25,16 +25,16 @@ import numpy as np
 from drivers.errors import DriverError
 from drivers.rig import Frame, Rig
 from estimation.acr_policy import (
-    ACRPolicy, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
+    ACRPolicy, Decision, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
-from estimation.errors import EstimationError, InputError, TooFewFeaturesError
+from estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
 from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
 from estimation.geometry import Pose
 from estimation.i2pe import PoseConfig, estimate_pose
 from estimation.metrics import afd
 from estimation.planes import PlaneConfig, TwoViewPlaneSource
 from estimation.scale import reference_depth, solve_depth_scale
-from estimation.types import RelativePose, View
+from estimation.types import Features, RelativePose, View
 
 from .errors import DaemonError
 from .observer import InspectionObserver, IterationContext
@@ -205,18 +205,46 @@ def _init_depth(rig: Rig, reference: ReferenceData, ref_view: View, policy: I2AC
 
 def _afd(a: np.ndarray, b: np.ndarray) -> float:
     try:
-        return afd(a, b)
-    except TooFewFeaturesError:
+        with numerical_errors("afd"):
+            return afd(a, b)
+    except EstimationError:
         return float("nan")
+
+
+def _no_features(image: np.ndarray) -> Features:
+    """An empty feature set for an image whose features could not be extracted (a failed iteration)."""
+    h, w = image.shape[:2]
+    z2, z = np.zeros((0, 2)), np.zeros(0, np.float32)
+    return Features(z2, z2, np.zeros((0, 128), np.float32), z, z, z, w, h)
+
+
+def _estimate(policy: ACRPolicy, index: int, frame: Frame, reference: ReferenceData, ref_view: View, method: str,
+              config: InspectionConfig) -> tuple[View, RelativePose | None, Decision]:
+    """Features, T_cur_ref and the policy's decision for one frame. A typed estimation error
+    (OpenCV's included, estimation/errors.py) is not the end: the policy decides whether to
+    estimate again from a fresh capture or stop safely (ACRPolicy.failed_estimate)."""
+    intr = reference.intrinsics
+    cur_view = View(frame.image, _no_features(frame.image))
+    try:
+        feat = extract_features(frame.image, intr, config.features)
+        cur_view = View(frame.image, feat)
+        est = estimate_pose(ref_view, cur_view, intr, method, config.pose)
+        obs = Observation(index, est.R_cur_ref, est.t_cur_ref, reference.features.points[est.inlier_ref_idx],
+                          feat.points[est.inlier_cur_idx], est.inlier_ref_idx, intr.K, est.pure_rotation)
+        return cur_view, est, policy.decide(obs)
+    except EstimationError as exc:
+        failure = f"{type(exc).__name__}: {exc}"
+        log.warning("iteration %d of %s: no estimate (%s)", index, reference.site, failure)
+        return cur_view, None, policy.failed_estimate(index, failure)
 
 
 def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config: InspectionConfig,
                    observer: InspectionObserver) -> InspectionResult:
-    """The ACR loop. Never raises for estimation or driver errors: they end it as FAILED."""
+    """The ACR loop. Never raises for estimation or driver errors: a failed estimate is a failed
+    iteration (the policy estimates again or stops safely), a driver error ends it as FAILED."""
     started, wall0 = time.time(), time.perf_counter()
     sim0 = rig.elapsed_seconds()
     method = config.pose_method or POSE_METHOD_OF_POLICY.get(policy.name, "i2pe")
-    intr = reference.intrinsics
     ref_view = _ref_view(reference)
     records: list[IterationRecord] = []
     compute_s = 0.0
@@ -244,12 +272,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             first_frame = None
             last_image = frame.image
             t0 = time.perf_counter()
-            feat = extract_features(frame.image, intr, config.features)
-            cur_view = View(frame.image, feat)
-            est = estimate_pose(ref_view, cur_view, intr, method, config.pose)
-            obs = Observation(index, est.R_cur_ref, est.t_cur_ref, reference.features.points[est.inlier_ref_idx],
-                              feat.points[est.inlier_cur_idx], est.inlier_ref_idx, intr.K, est.pure_rotation)
-            decision = policy.decide(obs)
+            cur_view, est, decision = _estimate(policy, index, frame, reference, ref_view, method, config)
             step_compute = time.perf_counter() - t0
             compute_s += step_compute
             afd_px = _afd(reference.image, frame.image) if (config.afd_every_iteration or decision.stop) else math.nan
@@ -257,15 +280,21 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             positions = rig.axis_positions()          # where this image was taken
             aborting = not decision.stop and observer.should_abort()
             motion_s = 0.0
-            if not decision.stop and not aborting:
+            if decision.T_ee_new is not None and not decision.stop and not aborting:
                 motion_s = _move(rig, decision.T_ee_new, config, observer)
+            unc = decision.uncertainty
             record = IterationRecord(
-                index=index, R_cur_ref=est.R_cur_ref, t_cur_ref=est.t_cur_ref, scale_m=decision.scale_m,
-                n_matches=est.n_matches, planes=est.planes, commanded=None if aborting else decision.T_ee_new,
+                index=index, R_cur_ref=np.eye(3) if est is None else est.R_cur_ref,
+                t_cur_ref=np.zeros(3) if est is None else est.t_cur_ref, scale_m=decision.scale_m,
+                n_matches=0 if est is None else est.n_matches, planes=0 if est is None else est.planes,
+                commanded=None if aborting else decision.T_ee_new,
                 axis_positions=positions, afd_px=afd_px, compute_seconds=step_compute,
                 motion_seconds=motion_s, true_error_mm=err_mm, true_error_deg=err_deg,
                 hand_eye=policy.hand_eye_state(),
-                note=("aborted before the motion; " if aborting else "") + decision.reason)
+                note=("aborted before the motion; " if aborting else "") + decision.reason, failed=est is None,
+                **({} if unc is None else dict(
+                    displacement_px=unc.displacement_px, displacement_sigma_px=unc.displacement_sigma_px,
+                    sigma_translation_m=unc.sigma_translation_m, sigma_rotation_rad=unc.sigma_rotation_rad)))
             records.append(record)
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
             observer.on_iteration(IterationContext(
@@ -275,9 +304,11 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             if aborting:
                 raise InspectionAborted("aborted before a motion")
             if decision.stop:
-                outcome = {Verdict.CONVERGED: Outcome.CONVERGED, Verdict.DIVERGED: Outcome.DIVERGED}.get(
-                    decision.verdict, Outcome.NOT_CONVERGED)
+                outcome = {Verdict.CONVERGED: Outcome.CONVERGED, Verdict.DIVERGED: Outcome.DIVERGED,
+                           Verdict.FAILED: Outcome.FAILED}.get(decision.verdict, Outcome.NOT_CONVERGED)
                 reason = decision.reason
+                if outcome is Outcome.FAILED:
+                    rig.stop()      # nothing was commanded; the one stop path all the same
                 break
     except _Aborted as exc:
         rig.stop()

@@ -7,6 +7,7 @@ fields whose names carry the unit (``_mm``, ``_deg``, ``_px``, ``_s``).
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,6 +74,13 @@ class IterationRecord:
     true_error_deg: float | None = None    # twin only: remaining camera rotation error
     note: str = ""
     hand_eye: dict | None = None           # i2acr-he: the X this motion used, its sigma, the estimate
+    failed: bool = False                   # no estimate (a typed estimation error, in ``note``)
+    # The estimated remaining motion's uncertainty (estimation.acr_policy.MotionUncertainty):
+    # predicted image displacement and its sigma (px), translation (m) and rotation (rad) sigma.
+    displacement_px: float = math.nan
+    displacement_sigma_px: float = math.nan
+    sigma_translation_m: float = math.nan
+    sigma_rotation_rad: float = math.nan
 
     def to_json(self) -> dict:
         d = {
@@ -88,6 +96,11 @@ class IterationRecord:
             "compute_seconds": float(self.compute_seconds),
             "motion_seconds": float(self.motion_seconds),
             "note": self.note,
+            "failed": self.failed,
+            "predicted_displacement_px": _finite(self.displacement_px),
+            "predicted_displacement_sigma_px": _finite(self.displacement_sigma_px),
+            "sigma_translation_mm": _finite(self.sigma_translation_m * 1e3),
+            "sigma_rotation_deg": _finite(math.degrees(self.sigma_rotation_rad)),
         }
         if self.true_error_mm is not None:
             d["true_error_mm"] = float(self.true_error_mm)
@@ -121,6 +134,15 @@ class InspectionResult:
     def converged(self) -> bool:
         return self.outcome is Outcome.CONVERGED
 
+    @property
+    def remaining(self) -> tuple[float, float]:
+        """(px, sigma px): the last estimate's predicted image displacement of the remaining
+        motion and its uncertainty, nan when no estimate carried one."""
+        for r in reversed(self.per_iteration):
+            if np.isfinite(r.displacement_px):
+                return r.displacement_px, r.displacement_sigma_px
+        return math.nan, math.nan
+
     def to_json(self) -> dict:
         return {
             "site": self.site,
@@ -130,6 +152,8 @@ class InspectionResult:
             "reason": self.reason,
             "iterations": self.iterations,
             "afd_px": float(self.afd_px),
+            "remaining_displacement_px": _finite(self.remaining[0]),
+            "remaining_displacement_sigma_px": _finite(self.remaining[1]),
             "final_error_mm": self.final_error_mm,
             "final_error_deg": self.final_error_deg,
             "sim_seconds": float(self.sim_seconds),
@@ -141,3 +165,8 @@ class InspectionResult:
             "per_iteration": [r.to_json() for r in self.per_iteration],
             **({} if self.hand_eye is None else {"hand_eye": self.hand_eye}),
         }
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no nan: unknown values are null."""
+    return float(x) if np.isfinite(x) else None

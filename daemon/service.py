@@ -111,7 +111,9 @@ def result_summary(result: InspectionResult) -> dict:
     d = result.to_json()
     per = d.pop("per_iteration")
     d["trace"] = [{"iteration": r["iteration"], "afd_px": r["afd_px"], "S_m": r["S_m"],
-                   "true_error_mm": r.get("true_error_mm")} for r in per]
+                   "predicted_displacement_px": r["predicted_displacement_px"],
+                   "predicted_displacement_sigma_px": r["predicted_displacement_sigma_px"],
+                   "failed": r["failed"], "true_error_mm": r.get("true_error_mm")} for r in per]
     return jsonable(d)
 
 

@@ -12,12 +12,13 @@ import abc
 import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .errors import DegenerateGeometryError, InputError, TooFewFeaturesError
+from .errors import DegenerateGeometryError, InputError, numerical_errors, TooFewFeaturesError
 from .geometry import Pose, R_to_rotvec, rotvec_to_R
+from .pose_uncertainty import metric_pose_covariance
 from .scale import (
     ScaleEstimate, iteration_scale, metric_pose_from_reference_depth, metric_pose_pnp, scale_from_reference_depth, solve_depth_scale, sparse_depth,
     translation_direction_pure,
@@ -43,8 +44,30 @@ DIVERGENCE_PATIENCE = 2
 # noise floor (~0.5 mm at 2.8 m on the twin, stage backlash) estimates fluctuate by 1.5x and the
 # guard tripped on a converging run (table1 site2-varied).
 DIVERGENCE_FLOOR_M = 5e-3
-MAX_STEP_TRANSLATION_M = 1.0
-MAX_STEP_ROTATION_RAD = math.radians(30.0)
+# The largest camera step i2ACR commands (config [policy] max_step_mm / max_step_deg): 3x the
+# largest disturbance the rig is expected to see (40-50 mm and 3 deg between inspections, the
+# issue-9 sites; hand-eye offsets up to 100 mm turn 3 deg into ~5 mm more). The unseen-site runs
+# of issue 9 commanded 407 and 242 mm for 45 and 31 mm disturbances: those are refused.
+MAX_STEP_TRANSLATION_M = 0.15
+MAX_STEP_ROTATION_RAD = math.radians(10.0)
+# "converged" needs the stop threshold to hold at this many sigmas of the remaining motion's
+# uncertainty (estimation/pose_uncertainty.py), not only at the estimate (our choice: ~98 %
+# one-sided for a Gaussian).
+STOP_CONFIDENCE_SIGMAS = 2.0
+# A step is commanded only if the 2-sigma uncertainty of the image displacement it predicts is
+# below this fraction of that displacement, or below the floor (px): a step whose whole
+# uncertainty moves the image by a pixel or two is harmless however relative, the next iteration
+# measures it again. Judged in the image, not in metres: far from the wall a translation and a
+# rotation that move the image alike are barely told apart (the synthetic rig near convergence:
+# 2 sigma 8.5 mm for a 0.8 mm step, yet 0.4 px in the image). Our choice.
+STEP_SUPPORT_FRACTION = 0.5
+STEP_SIGMA_FLOOR_PX = 2.0
+# Samples of the pose's covariance used to propagate it to the predicted image displacement.
+UNCERTAINTY_SAMPLES = 64
+# Iterations in a row without a motion (a failed estimate, or a step refused as implausible or
+# unsupported, each followed by a fresh capture) before a policy stops safely. A fresh image
+# changes only the sensor noise and small vibrations, so more retries rarely help (our choice).
+MAX_REESTIMATES = 2
 # Below this step the homogeneous system (Eq. 15) is biased upward: the parallax filter keeps
 # points whose parallax is mostly noise (point-rig test: 1.4 mm estimated for 0.48 mm true, with
 # 0.3 px noise at 4 m); the fixed-depth route stays unbiased there (our measurement).
@@ -67,6 +90,7 @@ class Verdict:
     CONVERGED = "converged"
     NOT_CONVERGED = "not_converged"
     DIVERGED = "diverged"
+    FAILED = "failed"
 
 
 @dataclass(frozen=True)
@@ -89,8 +113,25 @@ class Observation:
 
 
 @dataclass(frozen=True)
+class MotionUncertainty:
+    """Uncertainty of an estimated remaining motion T_cur_ref (metric): RMS lengths of its
+    translation (m) and rotation (rad) errors, and the image displacement (px, full resolution)
+    it predicts for the reference's keypoints with depth, with that displacement's sigma."""
+
+    sigma_translation_m: float
+    sigma_rotation_rad: float
+    displacement_px: float
+    displacement_sigma_px: float
+    n_points: int
+
+    def upper_px(self, sigmas: float) -> float:
+        return self.displacement_px + sigmas * self.displacement_sigma_px
+
+
+@dataclass(frozen=True)
 class Decision:
-    """A policy's answer: a motion T_ee_new (new ee pose in the current ee frame) or a stop."""
+    """A policy's answer: a motion T_ee_new (new ee pose in the current ee frame), a stop, or
+    neither (T_ee_new None and stop False): no motion, estimate again from a fresh capture."""
 
     T_ee_new: Pose | None
     scale_m: float                      # S_i used (metres); the guess for 5pt-ACR
@@ -98,6 +139,11 @@ class Decision:
     verdict: str = ""                   # a Verdict value when stop
     reason: str = ""
     camera_motion: Pose | None = None   # T_cur_new before the hand-eye mapping
+    uncertainty: MotionUncertainty | None = None
+
+    @property
+    def reestimate(self) -> bool:
+        return self.T_ee_new is None and not self.stop
 
 
 @dataclass(frozen=True)
@@ -129,6 +175,7 @@ class DepthMap:
         return out
 
 
+@numerical_errors("depth")
 def pure_translation_depth(pts_a: np.ndarray, pts_b: np.ndarray, idx_a: np.ndarray, K: np.ndarray,
                            translation_m: float, source: str) -> tuple[DepthMap, np.ndarray]:
     """Depth of view a's keypoints from a pure stage translation a -> b of known length.
@@ -152,8 +199,11 @@ class ACRPolicy(abc.ABC):
 
     name: str = ""
 
+    max_reestimates: int = MAX_REESTIMATES
+
     def __init__(self) -> None:
         self.history: list[HistoryEntry] = []
+        self._no_motion = 0
 
     def hand_eye(self) -> Pose:
         """T_ee_cam used to map camera motions to hand motions; identity until learned."""
@@ -191,12 +241,30 @@ class ACRPolicy(abc.ABC):
     def needs_depth(self) -> bool:
         return False
 
+    @numerical_errors("policy")
     def decide(self, obs: Observation) -> Decision:
         decision = self._decide(obs)
         if decision.T_ee_new is not None:
+            self._no_motion = 0
             self.history.append(HistoryEntry(obs, decision))
             self.learn_hand_eye()
+        elif decision.reestimate:
+            decision = self._without_motion(decision)
         return decision
+
+    def failed_estimate(self, index: int, reason: str) -> Decision:
+        """Iteration ``index`` produced no estimate (a typed estimation error, ``reason``):
+        estimate again from a fresh capture, or stop safely (Verdict.FAILED) after
+        ``max_reestimates`` iterations in a row without a motion."""
+        return self._without_motion(Decision(None, math.nan, False, "", f"estimate failed: {reason}"))
+
+    def _without_motion(self, decision: Decision) -> Decision:
+        self._no_motion += 1
+        if self._no_motion > self.max_reestimates:
+            return replace(decision, stop=True, verdict=Verdict.FAILED,
+                           reason=f"stopped safely, {self._no_motion} iterations in a row without a safe motion; "
+                                  + decision.reason)
+        return replace(decision, reason=decision.reason + "; estimating again from a fresh capture")
 
     @abc.abstractmethod
     def _decide(self, obs: Observation) -> Decision: ...
@@ -215,7 +283,10 @@ class I2ACRConfig:
     scenes at 640x427: first-step error after a 40 mm / 3 deg disturbance under a varied
     light 34.5 -> 3.2 mm on the worst site, mean final error 2.39 -> 2.00 mm; at 1920x1280 the
     same worst case 34.1 -> 3.9 mm and one motion fewer there, mean motions 2.25 either way, mean
-    final error 0.69 -> 0.90 mm, within the spread of the stop rule's ~1 mm floor)."""
+    final error 0.69 -> 0.90 mm, within the spread of the stop rule's ~1 mm floor).
+    ``max_step_m``/``max_step_rad``: a larger camera step is never commanded (re-estimated, then
+    the policy stops safely). ``stop_confidence_sigmas``: "converged" needs the stop threshold
+    to hold this many sigmas above the estimated remaining motion (0: the estimate alone)."""
 
     stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
     stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD
@@ -225,8 +296,13 @@ class I2ACRConfig:
     init_translation_m: tuple[float, float, float] = (0.0, 0.04, 0.0)
     metric_refine: bool = True
     pnp_large_steps: bool = True
+    max_step_m: float = MAX_STEP_TRANSLATION_M
+    max_step_rad: float = MAX_STEP_ROTATION_RAD
+    stop_confidence_sigmas: float = STOP_CONFIDENCE_SIGMAS
 
     def __post_init__(self) -> None:
+        if not (self.max_step_m > 0 and self.max_step_rad > 0 and self.stop_confidence_sigmas >= 0):
+            raise InputError("i2acr: max_step_m and max_step_rad must be positive, stop_confidence_sigmas >= 0")
         if self.scale_route not in ("eq15", "fixed-depth", "auto"):
             raise InputError(f"i2acr: scale_route must be 'eq15', 'fixed-depth' or 'auto', got '{self.scale_route}'")
         if self.stop_translation_m <= 0 or self.stop_rotation_rad <= 0 or self.max_iterations < 0 or \
@@ -272,13 +348,56 @@ class I2ACRPolicy(ACRPolicy):
         x = (X @ np.asarray(R).T + np.asarray(t_m)) @ K.T
         return float(np.mean(np.linalg.norm(x[:, :2] / x[:, 2:] - q, axis=1)))
 
-    def converged(self, obs: Observation, R: np.ndarray, t_m: np.ndarray) -> tuple[bool, str]:
+    def uncertainty(self, obs: Observation, R: np.ndarray, t_m: np.ndarray) -> MotionUncertainty | None:
+        """Uncertainty of the remaining motion T_cur_ref = [R | t_m] from the reprojection fit of
+        the reference's metric points (estimation/pose_uncertainty.py), propagated to the
+        predicted image displacement by sampling; None when too few points carry depth."""
+        if self.depth is None:
+            return None
+        try:
+            cov = metric_pose_covariance(obs.pts_ref, obs.pts_cur, obs.K, self.depth.lookup(obs.ref_idx), R, t_m)
+        except (TooFewFeaturesError, DegenerateGeometryError):
+            return None
+        d = self.predicted_displacement_px(obs, R, t_m)
+        ds = [self.predicted_displacement_px(obs, Rs, ts) for Rs, ts in
+              cov.samples(R, t_m, UNCERTAINTY_SAMPLES, seed=obs.index)]
+        # The spread of the samples around the estimate (not their own mean): a displacement
+        # is a length, so its samples are biased upward near zero and that is uncertainty too.
+        sd = float(np.sqrt(np.mean((np.asarray(ds) - d) ** 2)))
+        return MotionUncertainty(cov.sigma_translation_m, cov.sigma_rotation_rad, d, sd, cov.n_points)
+
+    def converged(self, obs: Observation, R: np.ndarray, t_m: np.ndarray,
+                  unc: MotionUncertainty | None = None) -> tuple[bool, str]:
+        """Whether the remaining motion [R | t_m] (T_cur_ref, metres) is below the stop
+        thresholds at ``stop_confidence_sigmas`` of its uncertainty; and a note saying why."""
+        k = self.config.stop_confidence_sigmas
+        if unc is None and k > 0:
+            return False, ", no uncertainty for the remaining motion: convergence not supported"
         px = self.config.stop_image_px
         if px is None:
             S, theta = float(np.linalg.norm(t_m)), float(np.linalg.norm(R_to_rotvec(R)))
-            return S < self.config.stop_translation_m and theta < self.config.stop_rotation_rad, ""
-        d = self.predicted_displacement_px(obs, R, t_m)
-        return d < px, f", predicted displacement {d:.3f} px"
+            sS, sT = (0.0, 0.0) if unc is None else (unc.sigma_translation_m, unc.sigma_rotation_rad)
+            return S + k * sS < self.config.stop_translation_m and theta + k * sT < self.config.stop_rotation_rad, \
+                f", sigma {sS * 1e3:.3f} mm / {math.degrees(sT):.4f} deg"
+        if unc is None:
+            d = self.predicted_displacement_px(obs, R, t_m)
+            return d < px, f", predicted displacement {d:.3f} px"
+        return unc.upper_px(k) < px, \
+            f", predicted displacement {unc.displacement_px:.3f} +- {unc.displacement_sigma_px:.3f} px"
+
+    def step_refused(self, S: float, theta: float, unc: MotionUncertainty | None) -> str:
+        """Why a camera step of S metres and theta radians must not be commanded ("" if it may):
+        beyond the configured largest plausible step, or not supported by its own uncertainty."""
+        c = self.config
+        if abs(S) > c.max_step_m or theta > c.max_step_rad:
+            return (f"step {abs(S) * 1e3:.1f} mm / {math.degrees(theta):.2f} deg beyond the largest plausible "
+                    f"(max_step {c.max_step_m * 1e3:.0f} mm / {math.degrees(c.max_step_rad):.1f} deg)")
+        if unc is None:
+            return "step without an uncertainty (too few points with reference depth)"
+        if 2 * unc.displacement_sigma_px > max(STEP_SUPPORT_FRACTION * unc.displacement_px, STEP_SIGMA_FLOOR_PX):
+            return (f"step not supported by its uncertainty (image displacement {unc.displacement_px:.2f} px, "
+                    f"2 sigma {2 * unc.displacement_sigma_px:.2f} px)")
+        return ""
 
     def scale(self, obs: Observation) -> tuple[ScaleEstimate, str]:
         if self.depth is None:
@@ -327,26 +446,30 @@ class I2ACRPolicy(ACRPolicy):
             R, t_m, S, route = self._pnp_cross_check(obs, R, t_m, S, route)
         self.observe_metric_pose(obs, Pose(R, t_m))
         theta = float(np.linalg.norm(R_to_rotvec(R)))
+        unc = self.uncertainty(obs, R, t_m)
         note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
-        done, why = self.converged(obs, R, t_m)
+        done, why = self.converged(obs, R, t_m, unc)
         note += why
         if done:
-            return Decision(None, S, True, Verdict.CONVERGED, "estimated motion below the stop thresholds; " + note)
-        if abs(S) > MAX_STEP_TRANSLATION_M or theta > MAX_STEP_ROTATION_RAD:
-            return Decision(None, S, True, Verdict.DIVERGED, "estimated motion beyond what the rig needs; " + note)
+            return Decision(None, S, True, Verdict.CONVERGED, "estimated motion below the stop thresholds; " + note,
+                            uncertainty=unc)
         depth_scale = float(np.median(self.depth.depth)) if self.depth is not None else 1.0
         err = abs(S) + theta * depth_scale
         if err > DIVERGENCE_GROWTH * self._best_err and err > DIVERGENCE_FLOOR_M:
             self._grew += 1
             if self._grew >= DIVERGENCE_PATIENCE:
-                return Decision(None, S, True, Verdict.DIVERGED, "remaining error grew twice in a row; " + note)
+                return Decision(None, S, True, Verdict.DIVERGED, "remaining error grew twice in a row; " + note,
+                                uncertainty=unc)
         else:
             self._grew = 0
         self._best_err = min(self._best_err, err)
+        refused = self.step_refused(S, theta, unc)
+        if refused:
+            return Decision(None, S, False, "", f"{refused}, not commanded; " + note, uncertainty=unc)
         if obs.index >= self.config.max_iterations:
-            return Decision(None, S, True, Verdict.NOT_CONVERGED, "iteration cap reached; " + note)
+            return Decision(None, S, True, Verdict.NOT_CONVERGED, "iteration cap reached; " + note, uncertainty=unc)
         A = Pose(R, t_m)
-        return Decision(self.camera_to_hand(A), S, False, "", note, A)
+        return Decision(self.camera_to_hand(A), S, False, "", note, A, unc)
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .camera_model import Intrinsics
-from .errors import DegenerateGeometryError, TooFewFeaturesError
+from .errors import DegenerateGeometryError, numerical_errors, TooFewFeaturesError
 from .features import MatchConfig, match_features
 from .homography_pose import decompose_homography, fit_homography, select_hypothesis
 from .types import Features, RelativePose
@@ -42,6 +42,7 @@ def _matched(ref: Features, cur: Features, what: str) -> tuple[np.ndarray, np.nd
     return ref.points[m.idx_a], cur.points[m.idx_b], m.idx_a, m.idx_b
 
 
+@numerical_errors("5pt")
 def five_point(ref: Features, cur: Features, intrinsics: Intrinsics) -> RelativePose:
     """5-point + RANSAC + recoverPose over all matches: T_cur_ref with unit t."""
     t0 = time.perf_counter()
@@ -63,6 +64,7 @@ def five_point(ref: Features, cur: Features, intrinsics: Intrinsics) -> Relative
                         time.perf_counter() - t0, ia[inl], ib[inl])
 
 
+@numerical_errors("deh")
 def deh(ref: Features, cur: Features, intrinsics: Intrinsics) -> RelativePose:
     """One homography over the whole image, decomposed: T_cur_ref with unit t or zeros.
 

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .camera_model import Intrinsics
-from .errors import InputError, TooFewFeaturesError
+from .errors import InputError, numerical_errors, TooFewFeaturesError
 from .types import Features, Matches
 
 log = logging.getLogger(__name__)
@@ -169,6 +169,7 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(d).astype(np.float32)
 
 
+@numerical_errors("features")
 def extract_features(image: np.ndarray, intrinsics: Intrinsics | None = None,
                      config: FeatureConfig = FeatureConfig(), mask: np.ndarray | None = None) -> Features:
     """SIFT (or RootSIFT) of a full-resolution image; coordinates reported at full resolution.
@@ -241,6 +242,7 @@ def _check_pair(fa: Features, fb: Features) -> None:
         raise InputError(f"matching: descriptor kinds differ ({fa.descriptor} vs {fb.descriptor})")
 
 
+@numerical_errors("matching")
 def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig(),
                    subset_a: np.ndarray | None = None, subset_b: np.ndarray | None = None) -> Matches:
     """Exact nearest-neighbour matching A -> B with ratio test and optional mutual check.
@@ -329,6 +331,7 @@ def _predict(predict_b: Callable[[np.ndarray], np.ndarray] | np.ndarray, pts: np
     return out
 
 
+@numerical_errors("guided matching")
 def match_features_guided(fa: Features, fb: Features, predict_b: Callable[[np.ndarray], np.ndarray] | np.ndarray,
                           radius_px: float, config: MatchConfig = MatchConfig(ratio=0.9),
                           subset_a: np.ndarray | None = None, subset_b: np.ndarray | None = None,

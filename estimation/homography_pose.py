@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import DegenerateGeometryError, InputError, TooFewFeaturesError
+from .errors import DegenerateGeometryError, InputError, numerical_errors, TooFewFeaturesError
 from .geometry import orthonormalize, rotation_error_deg
 
 log = logging.getLogger(__name__)
@@ -138,6 +138,7 @@ def _triangulate_score(R: np.ndarray, t: np.ndarray, xr: np.ndarray, xc: np.ndar
     return float(front.mean()), float(np.median(err))
 
 
+@numerical_errors("homography decomposition")
 def decompose_homography(H_cur_ref: np.ndarray, K: np.ndarray, points_ref_px: np.ndarray,
                          points_cur_px: np.ndarray) -> list[HomographyHypothesis]:
     """Every decomposition of H_cur_ref with visibility and triangulation scores.
@@ -220,6 +221,7 @@ class HomographyFit:
     threshold_px: float
 
 
+@numerical_errors("homography")
 def fit_homography(points_ref_px: np.ndarray, points_cur_px: np.ndarray, threshold_px: float,
                    max_iters: int = 5000, confidence: float = 0.999, seed: int = 0) -> HomographyFit:
     """USAC MAGSAC++ homography, then a least-squares polish on its inliers (OpenCV's method 0).

@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from .baselines import deh, five_point
 from .camera_model import Intrinsics
-from .errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
+from .errors import DegenerateGeometryError, EstimationError, InputError, numerical_errors, TooFewFeaturesError
 from .geometry import direction_error_deg, rotation_error_deg
 from .features import NORMALISATIONS, FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
 from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
@@ -119,6 +119,7 @@ def _check_view(view: View, intr: Intrinsics, name: str) -> None:
         raise InputError(f"{name} features: extracted from a {f.image_width}x{f.image_height} image, view is {w}x{h}")
 
 
+@numerical_errors("pose")
 def estimate_pose(ref: View, cur: View, intrinsics: Intrinsics, method: str = "i2pe",
                   config: PoseConfig = PoseConfig()) -> RelativePose:
     """Relative pose T_cur_ref between two views (X_cur = R X_ref + t, t unit or zeros).

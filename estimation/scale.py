@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import skew
-from .errors import DegenerateGeometryError, InputError, TooFewFeaturesError
+from .errors import DegenerateGeometryError, InputError, numerical_errors, TooFewFeaturesError
 
 # Correspondences farther than this from their epipolar line (pixels, image b) are dropped
 # before solving: 20% outliers pulled the null vector by several percent in scale_bench.py.
@@ -200,6 +200,7 @@ def dense_system(rows: np.ndarray) -> np.ndarray:
     return A
 
 
+@numerical_errors("depth/scale")
 def solve_depth_scale(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, R_b_a: np.ndarray,
                       t_dir_b_a: np.ndarray, *, max_epipolar_px: float | None = DEFAULT_MAX_EPIPOLAR_PX,
                       min_parallax_px: float | None = DEFAULT_MIN_PARALLAX_PX,
@@ -256,6 +257,7 @@ def _plausible(D: np.ndarray) -> np.ndarray:
     return np.isfinite(D) & (D >= MIN_DEPTH_M) & (D <= MAX_DEPTH_M)
 
 
+@numerical_errors("reference depth")
 def reference_depth(ratios_ref_0: DepthScaleRatios, ref_idx: np.ndarray, cur0_idx: np.ndarray,
                     depth0_idx: np.ndarray, depth0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 14: D_ref = D0 * d_ref / d0 at reference keypoints matched in both pairs.
@@ -347,6 +349,7 @@ def scale_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.n
     return ScaleEstimate(S, n, mad / max(abs(S), 1e-300))
 
 
+@numerical_errors("pure translation")
 def translation_direction_pure(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, *,
                                max_epipolar_px: float = DEFAULT_MAX_EPIPOLAR_PX, iterations: int = 200,
                                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -388,7 +391,7 @@ PNP_ROUNDS = 3
 PNP_RANSAC_ITERATIONS = 300   # EPnP minimal sets; ~1e-6 miss rate at 50 % outliers (our choice)
 
 
-def _reference_points(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray,
+def reference_points(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray,
                       D_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Metric reference points X_ref = K^-1 q_ref D_ref and their current pixels, for the
     plausible depths only; TooFewFeaturesError below 6."""
@@ -402,6 +405,7 @@ def _reference_points(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray,
     return _rays(a[ok], K) * D_ref[ok][:, None], b[ok]
 
 
+@numerical_errors("metric pose")
 def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_ref: np.ndarray,
                                      R_cur_ref: np.ndarray, t_cur_ref_m: np.ndarray,
                                      inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int]:
@@ -411,11 +415,11 @@ def metric_pose_from_reference_depth(pts_ref: np.ndarray, pts_cur: np.ndarray, K
     proportional to the remaining translation, so depth errors barely matter and no translation
     direction has to be chosen (a homography near a pure rotation gives none).
     Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
-    X, q = _reference_points(pts_ref, pts_cur, K, D_ref)
-    return _refine_metric_pose(X, q, np.asarray(K, dtype=np.float64), R_cur_ref, t_cur_ref_m, inlier_px)
+    X, q = reference_points(pts_ref, pts_cur, K, D_ref)
+    return refine_metric_pose(X, q, np.asarray(K, dtype=np.float64), R_cur_ref, t_cur_ref_m, inlier_px)
 
 
-def _refine_metric_pose(X: np.ndarray, q: np.ndarray, K: np.ndarray, R_cur_ref: np.ndarray,
+def refine_metric_pose(X: np.ndarray, q: np.ndarray, K: np.ndarray, R_cur_ref: np.ndarray,
                         t_cur_ref_m: np.ndarray, inlier_px: float) -> tuple[np.ndarray, np.ndarray, int]:
     """LM on the reprojection of X (reference frame, metres) onto q, re-selecting the points
     within inlier_px each round; returns (R_cur_ref, t_cur_ref in metres, inliers)."""
@@ -434,6 +438,7 @@ def _refine_metric_pose(X: np.ndarray, q: np.ndarray, K: np.ndarray, R_cur_ref: 
     return R, tvec.reshape(3), int(keep.sum())
 
 
+@numerical_errors("PnP")
 def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_ref: np.ndarray,
                     inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int]:
     """Metric T_cur_ref from scratch: RANSAC PnP of the reference points X_ref = K^-1 q_ref D_ref
@@ -443,7 +448,7 @@ def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_r
     Returns (R_cur_ref, t_cur_ref in metres, inliers used)."""
     import cv2
 
-    X, q = _reference_points(pts_ref, pts_cur, K, D_ref)
+    X, q = reference_points(pts_ref, pts_cur, K, D_ref)
     K = np.asarray(K, dtype=np.float64)
     found, rvec, tvec, inl = cv2.solvePnPRansac(X, q, K, None, iterationsCount=PNP_RANSAC_ITERATIONS,
                                                 reprojectionError=inlier_px, confidence=0.999,
@@ -454,7 +459,7 @@ def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_r
     R0 = cv2.Rodrigues(rvec)[0]
     # Refine on the RANSAC inliers only (LM over the outliers would be pulled away), then count
     # every point that the refined pose reprojects within inlier_px.
-    R, t, _ = _refine_metric_pose(X[inl], q[inl], K, R0, tvec.reshape(3), inlier_px)
+    R, t, _ = refine_metric_pose(X[inl], q[inl], K, R0, tvec.reshape(3), inlier_px)
     proj = (X @ R.T + t) @ K.T
     n = int(np.sum(np.linalg.norm(proj[:, :2] / proj[:, 2:] - q, axis=1) <= inlier_px))
     return R, t, n

@@ -99,7 +99,8 @@ def test_i2acr_converges_in_few_iterations_with_unknown_hand_eye():
     iters = []
     for k in range(5):
         rig = PointRig(rng, hand_eye(rng, deg=3.0, mm=80.0))
-        policy = I2ACRPolicy()
+        # Disturbances of N(0, 50 mm) per axis reach 172 mm: above the default largest step.
+        policy = I2ACRPolicy(I2ACRConfig(max_step_m=0.3))
         policy.set_depth(ref_depth(rig)[0])
         disturbance = Pose(rotvec_to_R(rng.normal(0, 0.04, 3)), rng.normal(0, 0.05, 3))
         n, d = run(policy, rig, disturbance, rot_noise_rad=math.radians(0.003), dir_noise_rad=math.radians(0.05))

@@ -229,7 +229,10 @@ def test_estimation_error_ends_as_failed_with_reason_and_rig_stopped():
     rig.blind = True
     result = run_inspection(rig, ref, make_policy("i2acr"), CONFIG, Recorder())
     assert result.outcome is Outcome.FAILED
-    assert "TooFewFeaturesError" in result.reason
+    assert "TooFewFeaturesError" in result.reason and "stopped safely" in result.reason
+    # Each failed estimate is a failed iteration, estimated again from a fresh capture; nothing moved.
+    assert [r.failed for r in result.per_iteration] == [True] * 3
+    assert all(r.commanded is None for r in result.per_iteration) and result.iterations == 0
     assert rig.stopped == 1
 
 

@@ -39,11 +39,15 @@ class _Progress(InspectionObserver):
         r = ctx.record
         rv = np.degrees(R_to_rotvec(r.R_cur_ref))
         S = "  n/a  " if not math.isfinite(r.scale_m) else f"{r.scale_m * 1e3:7.3f}"
-        cmd = "stop" if r.commanded is None else (
+        cmd = "no motion" if r.commanded is None else (
             f"t_mm=[{', '.join(f'{v * 1e3:.3f}' for v in r.commanded.t)}] "
             f"rot_deg={math.degrees(r.commanded.rotation_angle()):.4f}")
         truth = "" if r.true_error_mm is None else f" true {r.true_error_mm:.3f} mm {r.true_error_deg:.4f} deg"
         afd = "" if not math.isfinite(r.afd_px) else f" AFD {r.afd_px:.3f} px"
+        if math.isfinite(r.displacement_px):
+            afd += f" predicted {r.displacement_px:.3f} +- {r.displacement_sigma_px:.3f} px"
+        if r.failed:
+            afd += f" ({r.note})"
         print(f"iter {r.index}: R_rotvec_deg=[{', '.join(f'{v:.4f}' for v in rv)}] "
               f"t=[{', '.join(f'{v:.3f}' for v in r.t_cur_ref)}] S_mm={S} -> {cmd};{truth}{afd}",
               file=self.stream, flush=True)

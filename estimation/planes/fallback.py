@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from ..camera_model import Intrinsics
-from ..errors import InputError
+from ..errors import InputError, numerical_errors
 from ..types import Matches, PlaneSegmentation, View
 from .base import PlaneConfig, PlaneSource, erode, label_scale, label_shape
 from .multi_homography import HomographyModels, clean_labels, fit_homographies, seed_labels
@@ -25,6 +25,7 @@ class FallbackPlaneSource(PlaneSource):
     def __init__(self, config: PlaneConfig) -> None:
         self.config = config
 
+    @numerical_errors("fallback planes")
     def segment(self, view: View, intrinsics: Intrinsics, *, partner: View | None = None,
                 matches: Matches | None = None) -> PlaneSegmentation:
         if partner is None or matches is None:

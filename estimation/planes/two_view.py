@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from ..camera_model import Intrinsics
-from ..errors import InputError
+from ..errors import InputError, numerical_errors
 from ..features import MatchConfig, match_features, to_grey_u8, undistort_pixels
 from ..types import Matches, PlaneSegmentation, View
 from .base import PlaneConfig, PlaneSource, erode, label_scale, label_shape, resolution_check
@@ -38,6 +38,7 @@ class TwoViewPlaneSource(PlaneSource):
     def __init__(self, config: PlaneConfig) -> None:
         self.config = config
 
+    @numerical_errors("two-view planes")
     def segment(self, view: View, intrinsics: Intrinsics, *, partner: View | None = None,
                 matches: Matches | None = None) -> PlaneSegmentation:
         if view.aux is None:
