@@ -15,10 +15,7 @@ over all planes with their normals, pure rotation competing with translation.
 
 When the matches support no homography at all (strong side light: ~2% correct matches on the
 FGCD pairs), a coarse pure rotation from loosely matched features (2-point RANSAC) seeds guided
-matching over the whole image, and the plane path runs on those matches. ``ecc_refinement``
-(off by default) adds ECC per plane on locally normalised images (estimation/ecc_refine.py);
-measured on the rendered building (640 px): translation direction 1.48 -> 0.23 deg and 0.44 ->
-0.21 deg under side light, but 0.015 -> 0.15 deg without a lighting change, so not yet default.
+matching over the whole image, and the plane path runs on those matches.
 """
 from __future__ import annotations
 
@@ -26,13 +23,12 @@ import logging
 import time
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .baselines import deh, five_point
 from .camera_model import Intrinsics
-from .errors import DegenerateGeometryError, EstimationError, InputError, numerical_errors, TooFewFeaturesError
+from .errors import EstimationError, InputError, numerical_errors, TooFewFeaturesError
 from .geometry import direction_error_deg, rotation_error_deg
 from .features import NORMALISATIONS, FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
 from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
@@ -91,7 +87,6 @@ class PoseConfig:
     joint_refinement: bool = True
     merge_px_at_1920: float = 0.0
     retry_normalise: str = "local"
-    ecc_refinement: bool = False
     coarse_ratio: float = 0.95
     coarse_rotation_px_at_1920: float = 6.0
     coarse_min_inliers: int = 8
@@ -272,8 +267,6 @@ def _i2pe_features(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -
         corr = [_corr(p, fr, fc, intr, ms[k]) for k, p in enumerate(active)]
         joint = refine_joint(R, t, corr, f_px, huber)
         R, t, ms, pure = joint.R_cur_ref, joint.t_cur_ref, list(joint.m), joint.pure_rotation
-    if config.ecc_refinement and config.joint_refinement and active:
-        R, t, ms, pure, joint = _ecc_stage(ref, cur, intr, active, R, t, ms, f_px, huber, side, diag) or (R, t, ms, pure, joint)
     if joint is not None:
         diag.update(joint_rms_px=joint.rms_px, rms_rotation_px=joint.rms_rotation_px, rms_full_px=joint.rms_full_px,
                     translation_delta_chi2=joint.delta_chi2,
@@ -399,40 +392,6 @@ def _coarse_rotation_matches(fr, fc, intr: Intrinsics, config: PoseConfig, side:
                               MatchConfig(ratio=config.guided_ratio, mutual=True))
     diag["coarse_guided_matches"] = len(g)
     return g
-
-
-def _ecc_stage(ref: View, cur: View, intr: Intrinsics, active: list, R, t, ms, f_px: float, huber: float,
-               side: float, diag: dict):
-    """ECC per plane from the joint model's homography; the joint model refitted on the ECC
-    virtual correspondences plus the feature inliers. None when no plane's ECC is trusted."""
-    from .ecc_refine import ECC_ERODE_PX, ECC_MAX_SIDE, local_normalise, refine_plane_ecc
-
-    scale = min(1.0, ECC_MAX_SIDE / float(max(intr.width, intr.height)))
-    ref_ln, cur_ln = local_normalise(ref.image, scale), local_normalise(cur.image, scale)
-    wh = (ref_ln.shape[1], ref_ln.shape[0])
-    rng = np.random.default_rng(0)
-    corr, n_ok = [], 0
-    for k, p in enumerate(active):
-        G = R + np.outer(t, ms[k])
-        H = intr.K @ G @ np.linalg.inv(intr.K)
-        base = _corr(p, ref.features, cur.features, intr, ms[k])
-        res = None
-        if p.seg_ref is not None:
-            mask = cv2.resize((p.seg_ref.labels == p.ref_plane).astype(np.uint8), wh, interpolation=cv2.INTER_NEAREST)
-            mask = cv2.erode(mask, np.ones((2 * ECC_ERODE_PX + 1,) * 2, np.uint8))
-            res = refine_plane_ecc(ref_ln, cur_ln, scale, mask, H / H[2, 2], side, rng)
-        if res is None:
-            corr.append(base)
-            continue
-        n_ok += 1
-        xr = normalise_points(res.x_ref_px, intr.K)
-        xc = normalise_points(res.x_cur_px, intr.K)
-        corr.append(PlaneCorrespondences(np.r_[base.x_ref, xr], np.r_[base.x_cur, xc], ms[k]))
-    diag["ecc_planes"] = n_ok
-    if n_ok == 0:
-        return None
-    joint = refine_joint(R, t, corr, f_px, huber)
-    return joint.R_cur_ref, joint.t_cur_ref, list(joint.m), joint.pure_rotation, joint
 
 
 def _fit(p: _Plane, fr, fc, intr: Intrinsics, thr: float, config: PoseConfig) -> bool:
