@@ -214,7 +214,8 @@ def _estimation(t: ConfigReader) -> EstimationSection:
 
 # [policy] keys that only some methods read -> their PolicySettings field
 POLICY_METHOD_KEYS: Final = {"scale_route": "scale_route", "init_translation_mm": "init_translation_m",
-                             "init_step_mm": "init_step_m", "init_angle_bound_deg": "init_angle_bound_rad"}
+                             "init_step_mm": "init_step_m", "init_angle_bound_deg": "init_angle_bound_rad",
+                             "max_step_mm": "max_step_m", "max_step_deg": "max_step_rad"}
 
 
 def _scaled(v: float | None, factor: float) -> float | None:
@@ -238,6 +239,8 @@ def _policy(t: ConfigReader) -> PolicySettings:
         init_translation_m=_vector_mm(t, "init_translation_mm", 0.1e-3, 0.5),
         init_step_m=_scaled(t.getfloat("init_step_mm", None, minval=0.1, maxval=500.0), mm),
         init_angle_bound_rad=_scaled(t.getfloat("init_angle_bound_deg", None, minval=0.01, maxval=45.0), deg),
+        max_step_m=_scaled(t.getfloat("max_step_mm", None, minval=1.0, maxval=2000.0), mm),
+        max_step_rad=_scaled(t.getfloat("max_step_deg", None, minval=0.1, maxval=90.0), deg),
     )
     t.check_unknown()
     return section

@@ -529,6 +529,8 @@ class PolicySettings:
     init_translation_m: tuple[float, float, float] | None = None   # i2acr: the known init step (ee frame)
     init_step_m: float | None = None             # 5pt-acr: first guessed S
     init_angle_bound_rad: float | None = None    # 5pt-acr
+    max_step_m: float | None = None              # i2acr: the largest camera step it commands
+    max_step_rad: float | None = None
 
 
 def _given(**kw: object) -> dict:
@@ -538,7 +540,8 @@ def _given(**kw: object) -> dict:
 def _i2acr_config(s: PolicySettings) -> I2ACRConfig:
     return I2ACRConfig(**_given(
         max_iterations=s.max_iterations, stop_translation_m=s.stop_translation_m, stop_rotation_rad=s.stop_rotation_rad,
-        scale_route=s.scale_route, init_translation_m=s.init_translation_m))
+        scale_route=s.scale_route, init_translation_m=s.init_translation_m, max_step_m=s.max_step_m,
+        max_step_rad=s.max_step_rad))
 
 
 def _i2acr(s: PolicySettings) -> ACRPolicy:
@@ -570,8 +573,8 @@ class PolicyEntry:
 
 # The methods by name (Klipper style: an explicit dict; a new method is one entry).
 POLICIES: dict[str, PolicyEntry] = {
-    "i2acr": PolicyEntry(_i2acr, ("scale_route", "init_translation_m")),
-    "i2acr-he": PolicyEntry(_i2acr_he, ("scale_route", "init_translation_m")),
+    "i2acr": PolicyEntry(_i2acr, ("scale_route", "init_translation_m", "max_step_m", "max_step_rad")),
+    "i2acr-he": PolicyEntry(_i2acr_he, ("scale_route", "init_translation_m", "max_step_m", "max_step_rad")),
     "5pt-acr": PolicyEntry(_five_point, ("init_step_m", "init_angle_bound_rad")),
 }
 

@@ -60,6 +60,8 @@ def test_systemd_directories_win(tmp_path):
     ({"rig": {"type": "emulated"}, "policy": {"method": "5pt-acr", "scale_route": "eq15"}}, "policy.scale_route", "i2acr"),
     ({"rig": {"type": "emulated"}, "policy": {"stop_translation_mm": -1}}, "policy.stop_translation_mm", "[policy] option 'stop_translation_mm' = -1: must be >= 0.001"),
     ({"rig": {"type": "emulated"}, "policy": {"init_translation_mm": [0, 40]}}, "policy.init_translation_mm", "3 numbers"),
+    ({"rig": {"type": "emulated"}, "policy": {"method": "5pt-acr", "max_step_mm": 100}}, "policy.max_step_mm", "i2acr"),
+    ({"rig": {"type": "emulated"}, "policy": {"max_step_deg": 0}}, "policy.max_step_deg", "must be >= 0.1"),
     ({"rig": {"type": "emulated"}, "recording": {"live_url": "ftp://x"}}, "recording.live_url", "rerun"),
     ({"rig": {"type": "emulated"}, "recording": {"image_max_side": "big"}}, "recording.image_max_side", "= 'big': expected an integer"),
     ({"rig": {"type": "emulated"}, "sites": {"bad name": {}}}, "sites.bad name", "site names"),
@@ -87,3 +89,14 @@ def test_file_errors(tmp_path):
 def test_socket_path_too_long(tmp_path):
     with pytest.raises(ConfigError, match="107 bytes"):
         cfg({**MINIMAL, "daemon": {"runtime_dir": "/tmp/" + "x" * 120}}, tmp_path)
+
+
+def test_max_step_reaches_the_policy(tmp_path):
+    """[policy] max_step_mm / max_step_deg (issue 9: no wild moves) become the i2ACR policy's bound."""
+    from estimation.acr_policy import make_policy
+
+    c = cfg({**MINIMAL, "policy": {"max_step_mm": 80.0, "max_step_deg": 4.0}}, tmp_path)
+    p = make_policy(c.policy)
+    assert p.config.max_step_m == pytest.approx(0.08)
+    assert p.config.max_step_rad == pytest.approx(math.radians(4.0))
+    assert make_policy(cfg(MINIMAL, tmp_path).policy).config.max_step_m == pytest.approx(0.15)
