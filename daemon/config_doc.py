@@ -76,6 +76,8 @@ DESCRIPTIONS: Final = {
     "policy.init_translation_mm": "i2acr: the known first step [x, y, z], ee frame",
     "policy.init_step_mm": "5pt-acr: the first guessed step",
     "policy.init_angle_bound_deg": "5pt-acr: bound of the first rotation guess",
+    "policy.max_step_mm": "i2acr: the largest camera step commanded (3x the largest expected disturbance); a larger estimate is re-measured, then the job stops safely",
+    "policy.max_step_deg": "i2acr: the largest camera rotation commanded (as max_step_mm)",
     "recording.enabled": "write a recording per job",
     "recording.image_max_side": "longest side of the images shown in recordings",
     "recording.live_url": "also stream to a Rerun viewer (rerun+http://host:9876/proxy); \"\": off",
