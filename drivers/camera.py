@@ -19,13 +19,14 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
 import cv2
 import numpy as np
 
 from estimation.camera_model import Intrinsics
 
+from .camera_settings import apply_capture_properties
 from .errors import CaptureError, DriverConfigError, NotSupportedError
 from .rig import Frame, TriggerPing
 from .trigger import DEFAULT_PULSE_US, TriggerBoard, TriggerResult
@@ -155,6 +156,7 @@ class V4L2Source(FrameSource):
     """
 
     def __init__(self, device: int | str, *, width: int = 0, height: int = 0,
+                 controls: Mapping[str, float] | None = None,
                  open_capture: Callable[[], "cv2.VideoCapture"] | None = None) -> None:
         self.name = f"video device {device}"
         if open_capture is None:
@@ -167,6 +169,9 @@ class V4L2Source(FrameSource):
         self._cap = open_capture()
         if not self._cap.isOpened():
             raise CaptureError("cannot open the video device", device=self.name)
+        # exposure, gain, white balance, focus lock: set, read back, refusals logged
+        self.settings = apply_capture_properties(self._cap, controls or {})
+        self.settings.log_refused(self.name)
         self._cond = threading.Condition()
         self._latest: _Grabbed | None = None
         self._error: str = ""

@@ -25,6 +25,7 @@ from .axes_rig import AxesRig
 from .axis import Axis, AxisKind
 from .config_reader import ConfigReader, config_message
 from .camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
+from .camera_settings import V4L2_CONTROLS
 from .errors import DriverConfigError
 from .kinematics import KinematicChain
 from .rig import Rig
@@ -97,8 +98,10 @@ def _v4l2(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
         device = r.getint("device", 0, minval=0, maxval=255)
     width = r.getint("width", 0, minval=0, maxval=20000)
     height = r.getint("height", 0, minval=0, maxval=20000)
+    # the driver's own units (v4l2-ctl --list-ctrls); absent = left as the device has it
+    controls = {k: r.getfloat(k, minval=-1e6, maxval=1e6) for k in V4L2_CONTROLS if r.has(k)}
     r.check_unknown()
-    return lambda: V4L2Source(device, width=width, height=height)
+    return lambda: V4L2Source(device, width=width, height=height, controls=controls)
 
 
 def _hot_folder(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
@@ -112,9 +115,51 @@ def _hot_folder(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
     return lambda: HotFolderSource(folder, poll_s=poll_ms / 1000.0, stable_polls=stable)
 
 
+def _gphoto2(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
+    r = ConfigReader(section, "rig.camera")
+    port = r.getstr("port", "")                    # e.g. "usb:001,004"; "" = the first camera found
+    keep = r.getboolean("keep_on_card", False)
+    settings = _string_table(r, "settings")        # libgphoto2 config names: iso, shutterspeed, aperture, ...
+    r.check_unknown()
+
+    def open_source() -> FrameSource:
+        from .camera_dslr import GPhoto2Source
+
+        return GPhoto2Source(port=port, settings=settings, keep_on_card=keep)
+    return open_source
+
+
+def _genicam(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
+    r = ConfigReader(section, "rig.camera")
+    cti = base_dir / r.getstr("cti")                # the camera maker's GenTL producer (.cti)
+    serial = r.getstr("serial_number", "")
+    trigger_source = r.getstr("trigger_source", "Line1")
+    features = _string_table(r, "features")        # GenICam SFNC names: ExposureTime, Gain, ...
+    r.check_unknown()
+
+    def open_source() -> FrameSource:
+        from .camera_genicam import GenICamSource
+
+        return GenICamSource(cti, serial_number=serial, trigger_source=trigger_source, features=features)
+    return open_source
+
+
+def _string_table(r: ConfigReader, option: str) -> dict[str, str | float | bool]:
+    table = r.get(option, {})
+    if not isinstance(table, dict):
+        raise r.error(option, "must be a table of name = value", table)
+    for k, v in table.items():
+        if not isinstance(v, (str, int, float, bool)):
+            raise r.error(f"{option}.{k}", "must be a string, number or boolean", v)
+    return dict(table)
+
+
 CAMERA_SOURCES: dict[str, Callable[[dict, Path], Callable[[], FrameSource]]] = {
     "v4l2": _v4l2,
     "hot-folder": _hot_folder,
+    "gphoto2": _gphoto2,        # extra "dslr": pip install 'acr[dslr]'
+    "genicam": _genicam,        # extra "genicam": pip install 'acr[genicam]'
+
     # "twin" exists only inside the emulated rig (rig type "emulated"): it renders the
     # emulated stage, which a hardware rig does not have.
 }
