@@ -153,10 +153,13 @@ def _fmt(res: dict) -> str:
 
 
 # -- twin datasets ---------------------------------------------------------------------------------
+def _save(rows: list[dict], path: Path) -> None:
+    path.write_text(json.dumps({"rows": rows}, default=float))
+
+
 def twin_cases(split: str, width: int, sets: set[str], directions, distances, n_near: int, n_scenes: int | None,
-               methods, poselib, config: InspectionConfig) -> list[dict]:
+               methods, poselib, config: InspectionConfig, rows: list[dict], partial: Path) -> None:
     height = 427 if width == 640 else int(round(width * 2 / 3))
-    rows = []
     scenes = split_scene_dicts(split, width, height, ("varied",))[:n_scenes]
     for k, (name, _, d, base_dir) in enumerate(scenes):
         scene = parse_scene(d, source=name, base_dir=base_dir)
@@ -188,6 +191,7 @@ def twin_cases(split: str, width: int, sets: set[str], directions, distances, n_
                          "motion_mm": float(np.linalg.norm(t) * 1e3),
                          "motion_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(R)[0]))), "results": res})
             progress(f"[{k + 1}/{len(scenes)}] {dataset} {name} {case}: {_fmt(res)}")
+            _save(rows, partial)
 
         if "render" in sets:
             for dist in distances:
@@ -203,7 +207,6 @@ def twin_cases(split: str, width: int, sets: set[str], directions, distances, n_
                 dr, dist = int(rng.choice(directions)), float(rng.choice(distances))
                 one(R, t, base.with_(direction=dr, distance_m=dist), int(rng.integers(1 << 30)), "near",
                     f"near {i} dir {dr} {dist:g} m", True, None)
-    return rows
 
 
 # -- FGCD --------------------------------------------------------------------------------------------
@@ -244,8 +247,8 @@ def registration(db: Path, intr: Intrinsics, views1: dict, views2: dict) -> tupl
                                                            "median_residual_px": float(np.median(resid))}
 
 
-def fgcd_cases(split: str, quick: bool, methods, poselib, config: InspectionConfig, sets: set[str]) -> list[dict]:
-    rows = []
+def fgcd_cases(split: str, quick: bool, methods, poselib, config: InspectionConfig, sets: set[str],
+               rows: list[dict], partial: Path) -> None:
     rng = np.random.default_rng(2026)
     ks = (2, 5) if quick else (2, 3, 4, 5, 6, 7)
     groups = FGCD_SPLIT[split][:1 if quick else None]
@@ -288,7 +291,7 @@ def fgcd_cases(split: str, quick: bool, methods, poselib, config: InspectionConf
                 rows.append({"dataset": "fgcd motion (vs registration, not ground truth)", "scene": db_name,
                              "case": f"1-1 vs 2-{k}", "light_diff": k != 1, "registration": info, "results": res})
                 progress(f"fgcd motion {db_name} 1-1 vs 2-{k}: {_fmt(res)}")
-    return rows
+        _save(rows, partial)
 
 
 # -- summary ----------------------------------------------------------------------------------------
@@ -365,6 +368,7 @@ def main(argv=None) -> int:
     ap.add_argument("--distances", default=None, help="comma list of light distances m (default 3,6,10)")
     ap.add_argument("--near", type=int, default=6, help="near-convergence pairs per scene")
     ap.add_argument("--name", default=None, help="results sub-directory")
+    ap.add_argument("--from-partial", action="store_true", help="only summarise the pairs in NAME/partial.json")
     args = ap.parse_args(argv)
     sets = set(args.datasets.split(","))
     if not sets <= {"render", "near", "fgcd", "fgcd-motion"}:
@@ -378,18 +382,24 @@ def main(argv=None) -> int:
     methods = ["i2pe", ORACLE, "5pt", "deh"] + ([PEER] if poselib is not None else [])
     notes = [] if poselib is not None else ["poselib is not installed (pip install -e '.[bench]'): its column is skipped"]
     config = InspectionConfig()
+    out = REPO / "benchmarks" / "results" / (args.name or f"pose_accuracy_{args.split}{'_quick' if args.quick else ''}")
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rows: list[dict] = []
+    # rows grow as pairs finish; partial.json is rewritten after each one (--from-partial reads it)
+    rows: list[dict] = json.loads((out / "partial.json").read_text())["rows"] if args.from_partial else []
+    if args.from_partial:
+        methods = [m for m in methods if any(m in r["results"] for r in rows)]
+        notes.append("summary of the pairs that finished (partial.json)")
+        sets = set()
     if sets & {"render", "near"}:
-        rows += twin_cases(args.split, args.width, sets, directions, distances, args.near, args.scenes, methods, poselib, config)
+        twin_cases(args.split, args.width, sets, directions, distances, args.near, args.scenes, methods, poselib, config,
+                   rows, out / "partial.json")
     if sets & {"fgcd", "fgcd-motion"}:
         if fgcd_dir().is_dir():
-            rows += fgcd_cases(args.split, args.quick, methods, poselib, config, sets)
+            fgcd_cases(args.split, args.quick, methods, poselib, config, sets, rows, out / "partial.json")
         else:
             notes.append(f"FGCD not found at {fgcd_dir()} (set ACR_FGCD_DIR): skipped")
     summary = summarise(rows, methods)
-    out = REPO / "benchmarks" / "results" / (args.name or f"pose_accuracy_{args.split}{'_quick' if args.quick else ''}")
-    out.mkdir(parents=True, exist_ok=True)
     title = (f"Pose accuracy, split {args.split}, twin {args.width} px wide, {len(rows)} pairs, "
              f"{time.perf_counter() - t0:.0f} s wall. i2pe: the rig's plane source; '{ORACLE}': TRUE labels (oracle).")
     md = "\n".join([title, ""] + [f"Note: {n}" for n in notes] + ["", table_md(summary)])

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -78,19 +79,21 @@ def run_case(width: int, height: int, method: str, repeat: int) -> dict:
 
     a, b, intr = _images(width, height)
     ref = View(a, extract_features(a, intr))           # precomputed with the reference
-    times, pose_times = [], []
+    times, pose_times, cpu_times = [], [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         cur = View(b, extract_features(b, intr))
         t1 = time.perf_counter()
         pose = estimate_pose(ref, cur, intr, method=method)
         t2 = time.perf_counter()
         times.append(t2 - t0)
         pose_times.append(t2 - t1)
+        cpu_times.append(time.process_time() - c0)       # all threads: what it costs on a busy machine
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2      # KiB on Linux
     return {"size": f"{width}x{height}", "method": method, "wall_s": float(np.median(times)),
             "pose_only_s": float(np.median(pose_times)), "features_s": float(np.median(times) - np.median(pose_times)),
-            "peak_rss_gb": rss_gb, "n_matches": pose.n_matches, "planes": pose.planes}
+            "peak_rss_gb": rss_gb, "cpu_s": float(np.median(cpu_times)),
+            "load_average": os.getloadavg()[0], "n_matches": pose.n_matches, "planes": pose.planes}
 
 
 def main(argv=None) -> int:
@@ -126,11 +129,11 @@ def main(argv=None) -> int:
             r["target_s"] = TARGET_S[(w, h)]
             rows.append(r)
     lines = [f"One pose ({SCENE} rendered at each size, n = {args.repeat} repeats, median), peak RSS per case", "",
-             "| size | method | wall s (SIFT cur + pose) | pose only s | cur SIFT s | peak RSS GB | target s | matches | planes |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| size | method | wall s (SIFT cur + pose) | pose only s | cur SIFT s | CPU s (all threads) | load average | "
+             "peak RSS GB | target s | matches | planes |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['size']} | {r['method']} | {r['wall_s']:.2f} | {r['pose_only_s']:.2f} | {r['features_s']:.2f} | "
-                     f"{r['peak_rss_gb']:.2f} | {r['target_s']:.1f} | {r['n_matches']} | {r['planes']} |")
+                     f"{r['cpu_s']:.2f} | {r['load_average']:.1f} | {r['peak_rss_gb']:.2f} | {r['target_s']:.1f} | {r['n_matches']} | {r['planes']} |")
     md = "\n".join(lines)
     out = CACHE
     (out / "table.md").write_text(md + "\n")
