@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.errors import DriverError
+from drivers.errors import DriverError, MotionAborted
 from drivers.rig import Frame, Rig
 from estimation.acr_policy import (
     ACRPolicy, Decision, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
@@ -310,9 +310,9 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                 if outcome is Outcome.FAILED:
                     rig.stop()      # nothing was commanded; the one stop path all the same
                 break
-    except _Aborted as exc:
+    except (_Aborted, MotionAborted) as exc:
         rig.stop()
-        outcome, reason = Outcome.ABORTED, exc.message
+        outcome, reason = Outcome.ABORTED, getattr(exc, "message", None) or str(exc)
     except (EstimationError, DriverError) as exc:
         rig.stop()
         outcome, reason = Outcome.FAILED, f"{type(exc).__name__}: {exc}"

@@ -20,15 +20,16 @@ from estimation.geometry import Pose
 
 from .axis import Axis, AxisKind
 from .camera import Camera
-from .errors import DeviceFault, DriverConfigError, DriverError, LimitError, MotionTimeout
+from .errors import DeviceFault, DriverConfigError, DriverError, LimitError, MotionAborted, MotionTimeout
 from .kinematics import LIMIT_TOL_M, LIMIT_TOL_RAD, KinematicChain
 from .rig import AxisReport, Frame, MoveReport, Rig, TriggerPing
 
 log = logging.getLogger(__name__)
 
-# How long stop() waits for the axes' stop commands, which run in parallel: a healthy drive
-# answers in milliseconds; a dead one blocks until its own reply timeout (0.3 s by default),
-# and must not delay the others.
+# How long stop() waits for the axes' stop commands, which run in parallel, beyond the longest
+# deceleration ramp: a healthy drive answers in milliseconds and reports standstill at the end
+# of its ramp plus its settle time; a dead one blocks until its own reply timeout (0.3 s by
+# default), and must not delay the others.
 STOP_WAIT_S = 1.0
 # The drivers raise their own MotionTimeout (naming device and target) at the deadline; the rig
 # waits this much longer so that the more specific error wins over its own.
@@ -60,6 +61,25 @@ class AxesRig(Rig):
         self.camera = camera
         self._pool = cf.ThreadPoolExecutor(max_workers=2 * len(self.axes), thread_name_prefix="axis-wait")
         self._stop_pool = cf.ThreadPoolExecutor(max_workers=2 * len(self.axes), thread_name_prefix="axis-stop")
+        # completed by interrupt(): a Future, so that the waits below block on it together with
+        # the axes' futures (no polling), and completing it is safe from a signal handler
+        self._interrupted: cf.Future = cf.Future()
+
+    # -- interruption (any thread) ----------------------------------------------------------
+    def interrupt(self, reason: str) -> None:
+        try:
+            self._interrupted.set_result(reason)
+        except cf.InvalidStateError:
+            pass                               # already interrupted: the first reason stays
+
+    def clear_interrupt(self) -> None:
+        if self._interrupted.done():
+            self._interrupted = cf.Future()
+
+    def _raise_if_interrupted(self, what: str) -> None:
+        if self._interrupted.done():
+            self.stop()
+            raise MotionAborted(f"{what} interrupted ({self._interrupted.result()}); all axes stopped")
 
     # -- preparation ----------------------------------------------------------------------
     def enable_all(self) -> None:
@@ -69,6 +89,21 @@ class AxesRig(Rig):
             except DriverError as exc:
                 self.stop()
                 raise _with_axis(exc, ax.name) from None
+
+    def rearm(self) -> None:
+        """Fault reset and enable every axis (the drivers reconnect after a lost connection:
+        CiA 402 fault reset + the enable sequence, Modbus CLEAR_FAULT + ENABLE), then read each
+        back: enabled and not in fault, or DeviceFault naming the axis that refuses."""
+        self.clear_interrupt()
+        self.enable_all()
+        for n, ax in self.axes.items():
+            try:
+                st = ax.status()
+            except DriverError as exc:
+                raise _with_axis(exc, n) from None
+            if st.fault or not st.enabled:
+                raise DeviceFault(f"still {'in fault' if st.fault else 'disabled'} after reset and enable"
+                                  + (f": {st.fault_text}" if st.fault_text else ""), axis=n)
 
     def home_all(self, timeout: float = 60.0) -> None:
         """Home every axis (concurrently), one deadline; any failure stops all and raises."""
@@ -138,6 +173,7 @@ class AxesRig(Rig):
 
     def _move(self, targets: dict[str, float], timeout: float) -> MoveReport:
         self._check(targets)                       # nothing has moved yet
+        self._raise_if_interrupted("move")
         t0 = time.monotonic()
         deadline = t0 + timeout
         for n, v in targets.items():
@@ -159,10 +195,17 @@ class AxesRig(Rig):
         deadline = time.monotonic() + timeout if deadline is None else deadline
         futures = {self._pool.submit(fn): n for n, fn in jobs.items()}  # type: ignore[arg-type]
         pending = set(futures)
+        interrupted = self._interrupted
         while pending:
             remaining = deadline - time.monotonic()
-            done, pending = cf.wait(pending, timeout=max(0.0, remaining) + WAIT_GRACE_S, return_when=cf.FIRST_EXCEPTION)
-            for fut in done:
+            done, pending = cf.wait(pending | {interrupted}, timeout=max(0.0, remaining) + WAIT_GRACE_S,
+                                    return_when=cf.FIRST_COMPLETED)
+            pending.discard(interrupted)
+            if interrupted.done():
+                # stop() halts every axis and waits for standstill; the waiters then end
+                # (MotionTimeout "halted") and their errors are not the news
+                self._raise_if_interrupted(what)
+            for fut in done - {interrupted}:
                 exc = fut.exception()
                 if exc is None:
                     continue
@@ -180,7 +223,8 @@ class AxesRig(Rig):
                                     axis=names[0])
 
     def stop(self) -> None:
-        """Stop every axis (in parallel, waiting at most STOP_WAIT_S); never raises."""
+        """Stop every axis in parallel and wait for their standstill (at most the longest ramp
+        plus STOP_WAIT_S); never raises."""
         self._stop_axes(dont_wait=set())
 
     @staticmethod
@@ -201,9 +245,10 @@ class AxesRig(Rig):
                 self._stop_one(n, ax)
             return
         wait_for = [f for f, n in futures.items() if n not in dont_wait]
-        _, late = cf.wait(wait_for, timeout=STOP_WAIT_S)
+        limit = STOP_WAIT_S + max((ax.stopping_seconds() for ax in self.axes.values()), default=0.0)
+        _, late = cf.wait(wait_for, timeout=limit)
         for f in late:
-            log.error("axis %s: stop not confirmed within %.1f s", futures[f], STOP_WAIT_S)
+            log.error("axis %s: stop not confirmed within %.1f s", futures[f], limit)
 
     def _shutdown(self) -> None:
         for n, ax in self.axes.items():

@@ -79,7 +79,13 @@ class Axis(abc.ABC):
         """Block (no spinning) until in position; MotionTimeout or DeviceFault otherwise."""
 
     @abc.abstractmethod
-    def stop(self) -> None: ...
+    def stop(self) -> None:
+        """Ramp to standstill and return once the drive reports it (at most ``stopping_seconds``
+        plus the drive's settle time later)."""
+
+    def stopping_seconds(self) -> float:
+        """The longest ramp to standstill at this axis' configured speed and deceleration (s)."""
+        return 0.0
 
     @abc.abstractmethod
     def status(self) -> AxisStatus: ...

@@ -43,6 +43,10 @@ class MotionTimeout(DriverError):
     """A move did not reach 'in position' before its deadline."""
 
 
+class MotionAborted(DriverError):
+    """A move was interrupted on request (operator abort, shutdown); every axis was stopped."""
+
+
 class CaptureError(DriverError):
     """A frame did not arrive in time, or arrived unusable (never a stale image)."""
 

@@ -96,6 +96,19 @@ class Rig(abc.ABC):
     def stop(self) -> None:
         """Stop all motion now (safe to call from the shutdown path, never raises)."""
 
+    def interrupt(self, reason: str) -> None:
+        """Thread-safe (any thread, a signal handler): make the move in progress, and any move
+        started before ``clear_interrupt``, stop all axes and raise MotionAborted. Rigs whose
+        moves are instantaneous (the pure twin) have nothing to interrupt."""
+
+    def clear_interrupt(self) -> None:
+        """Owner thread, before a new job: moves are allowed again."""
+
+    def rearm(self) -> None:
+        """After a fault whose cause was removed: reset and re-enable every device, verify it,
+        or raise the DriverError of the first axis that refuses (named). Rigs without devices
+        (the pure twin) have nothing to re-arm."""
+
     @property
     @abc.abstractmethod
     def intrinsics(self):

@@ -21,7 +21,10 @@ class Mechanism(Protocol):
         """Start moving to ``target``; returns the time until in position (s)."""
 
     def stop(self) -> None:
-        """Stop at the current position."""
+        """Decelerate to standstill (the controller's stop ramp)."""
+
+    def freeze(self) -> None:
+        """Stop dead where it is (the mechanism blocks)."""
 
     def set_position(self, position: float) -> None:
         """Set the position without motion."""

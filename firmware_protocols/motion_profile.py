@@ -74,11 +74,51 @@ def profile_position(seg: ProfileSegment, t: float) -> float:
     return seg.start + sign * min(s, dist)
 
 
+def profile_velocity(seg: ProfileSegment, t: float) -> float:
+    """Signed velocity on ``seg`` at time ``t`` (0 before its start and after its end)."""
+    tau = t - seg.t0
+    if tau <= 0.0 or tau >= seg.duration:
+        return 0.0
+    d = seg.target - seg.start
+    sign = 1.0 if d >= 0 else -1.0
+    a, v = seg.accel, seg.speed
+    t_acc = v / a
+    if 2.0 * 0.5 * a * t_acc * t_acc >= abs(d):  # triangular
+        speed = a * min(tau, seg.duration - tau)
+    else:
+        speed = min(a * tau, v, a * (seg.duration - tau))
+    return sign * speed
+
+
+def stopping_segment(seg: ProfileSegment, t: float, decel: float) -> ProfileSegment:
+    """The ramp to standstill from where ``seg`` is at ``t``, decelerating at ``decel``.
+
+    Expressed as the second half of a triangular rest-to-rest segment whose peak (velocity v0)
+    is now: it starts v0/decel seconds ago, v0^2/(2 decel) behind, and ends as far ahead. So the
+    one ``profile_position`` serves moves and stops alike.
+    """
+    p = profile_position(seg, t)
+    v0 = profile_velocity(seg, t)
+    if v0 == 0.0 or decel <= 0.0:
+        return ProfileSegment(p, p, t, seg.speed, seg.accel, 0.0)
+    sign = 1.0 if v0 > 0 else -1.0
+    t_ramp = abs(v0) / decel
+    half = 0.5 * decel * t_ramp * t_ramp
+    return ProfileSegment(p - sign * half, p + sign * half, t - t_ramp, abs(v0), decel, 2.0 * t_ramp)
+
+
+def stopping_time(limits: MotionLimits) -> float:
+    """The longest ramp to standstill of an axis with these limits (from full speed), s."""
+    return limits.max_speed / limits.max_accel
+
+
 class ProfileGenerator:
     """Where a profile says an axis is, as a function of its clock. Thread-safe.
 
-    ``command_move`` starts a profile from the current position; ``stop`` freezes it at the
-    current position (an idealised quick stop); ``set_position`` teleports (homing, disturbance).
+    ``command_move`` starts a profile from the current position; ``stop`` ramps down to
+    standstill at the segment's deceleration (a controller's stop / CiA 402 halt: the axis keeps
+    moving for up to ``stopping_time``); ``freeze`` stops it dead where it is (a blocked
+    mechanism); ``set_position`` teleports (homing, disturbance).
     """
 
     def __init__(self, name: str, limits: MotionLimits, position: float = 0.0,
@@ -103,10 +143,20 @@ class ProfileGenerator:
             return dur + self.limits.settle_s
 
     def stop(self) -> None:
+        """Decelerate to standstill (at the running segment's acceleration) from where it is."""
+        with self._lock:
+            self._seg = stopping_segment(self._seg, self._clock(), self._seg.accel)
+
+    def freeze(self) -> None:
+        """Stop dead at the current position (a blocked mechanism; no deceleration ramp)."""
         with self._lock:
             t = self._clock()
             p = profile_position(self._seg, t)
             self._seg = ProfileSegment(p, p, t, self.limits.max_speed, self.limits.max_accel, 0.0)
+
+    def velocity(self) -> float:
+        with self._lock:
+            return profile_velocity(self._seg, self._clock())
 
     def set_position(self, position: float) -> None:
         with self._lock:

@@ -11,7 +11,7 @@ import time
 import can
 import pytest
 
-from axis_helpers import stop_while_waiting
+from axis_helpers import assert_stopped, stop_while_waiting
 
 from drivers.axes.cia402 import CiA402Axis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
@@ -129,7 +129,7 @@ def test_motion_timeout_halts(rig):
     with pytest.raises(MotionTimeout, match="target 0.2"):
         axis.wait_in_position(0.3)
     assert 0.3 <= time.monotonic() - t0 < 0.4
-    _assert_stopped(plant)
+    assert_stopped(plant)
     assert 0.0 < plant.position() < 0.02
 
 
@@ -140,7 +140,7 @@ def test_stop_from_another_thread_ends_the_wait(rig):
     errors, elapsed = stop_while_waiting(axis)
     assert elapsed < 0.3
     assert len(errors) == 1 and isinstance(errors[0], MotionTimeout) and "halted at" in str(errors[0])
-    _assert_stopped(plant)
+    assert_stopped(plant)
     assert axis.position() == pytest.approx(plant.position(), abs=1e-6)
     axis.move_to(0.0)                                       # the halt does not stick
     axis.wait_in_position(5.0)
@@ -322,12 +322,6 @@ def test_sdo_abort_code_is_kept(rig):
     assert exc.value.code == 0x06010002
 
 
-def _assert_stopped(plant: AxisPlant) -> None:
-    time.sleep(0.05)                  # the halt may still be on its way to the drive
-    p = plant.position()
-    time.sleep(0.05)
-    assert not plant.is_moving() and plant.position() == p
-
 
 def test_injected_fault_reports_emcy_code_and_stops(rig):
     emu, axis, plant = rig
@@ -340,7 +334,7 @@ def test_injected_fault_reports_emcy_code_and_stops(rig):
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert exc.value.code == 0x4310 and "temperature" in str(exc.value)
     assert "axis x" in str(exc.value) and f"node {NODE}" in str(exc.value)
-    _assert_stopped(plant)
+    assert_stopped(plant)
     assert 0.0 < plant.position() < 0.1
     # fault reset through enable(), then the axis moves again
     axis.enable()
@@ -360,7 +354,7 @@ def test_stall_trips_following_error(rig):
     # 0.5 mm window at up to 50 mm/s: trips within ~10 ms plus one update period
     assert time.monotonic() - t0 < 0.2
     assert exc.value.code == cia.ERR_FOLLOWING_ERROR and "following error" in str(exc.value)
-    _assert_stopped(plant)
+    assert_stopped(plant)
 
 
 def test_off_bus_is_a_lost_heartbeat(rig):
@@ -374,7 +368,7 @@ def test_off_bus_is_a_lost_heartbeat(rig):
     # heartbeat 50 ms x 3 misses, or an SDO probe (0.2 s timeout) under way when it is missed
     assert time.monotonic() - t0 < 0.5
     assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
-    _assert_stopped(plant)
+    assert_stopped(plant)
     with pytest.raises(CommunicationError):
         axis.enable()                                        # still silent
     emu.clear_injections()                                   # back on the bus
@@ -395,7 +389,7 @@ def test_nmt_state_change_reported(rig, command, message):
     with pytest.raises(CommunicationError, match=message):
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < 3 * 0.05 + 0.1          # two heartbeats at most
-    _assert_stopped(plant)                                  # the drive's own reaction
+    assert_stopped(plant)                                  # the drive's own reaction
     axis.enable()                                           # reconnects and reconfigures
     axis.move_to(0.0)
     axis.wait_in_position(5.0)
@@ -413,7 +407,7 @@ def test_tpdo_silence_is_a_pdo_timeout(rig):
     # 3 x event timer (2 x 50 ms), counted from the last TPDO (sent <= 50 ms before the injection)
     assert 0.3 - 0.05 - 0.01 < time.monotonic() - t0 < 0.3 + 0.1
     assert "axis x" in str(exc.value)
-    _assert_stopped(plant)                                     # the halt RPDO still gets through
+    assert_stopped(plant)                                     # the halt RPDO still gets through
 
 
 def test_late_answers_time_out(rig):
@@ -440,7 +434,7 @@ def test_late_sdo_noticed_during_a_move(rig):
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < 0.25 + 0.2 + 0.05            # probe period + SDO timeout
     assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
-    _assert_stopped(plant)
+    assert_stopped(plant)
     assert plant.position() < 0.1
 
 
@@ -454,7 +448,7 @@ def test_garbage_pdo_stops_the_axis(rig):
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert f"node {NODE}" in str(exc.value)
-    _assert_stopped(plant)                                   # the halt RPDO still got through
+    assert_stopped(plant)                                   # the halt RPDO still got through
     with pytest.raises(CommunicationError):
         axis._read(cia.STATUSWORD)                           # garbage SDO answers too
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from axis_helpers import stop_while_waiting
+from axis_helpers import assert_stopped, stop_while_waiting
 
 from drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
@@ -96,12 +96,6 @@ def test_controller_limit_refuses_with_exception_code(tcp_rig):
     assert plant.target() == 0.0
 
 
-def _assert_stopped(plant: AxisPlant) -> None:
-    time.sleep(0.02)
-    p = plant.position()
-    time.sleep(0.05)
-    assert not plant.is_moving() and plant.position() == p
-
 
 def test_injected_fault_named_and_stopped(rig):
     emu, axis, plant = rig
@@ -114,7 +108,7 @@ def test_injected_fault_named_and_stopped(rig):
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert exc.value.code == R.FAULT_OVERTEMPERATURE and "over-temperature" in str(exc.value)
     assert "axis pan" in str(exc.value) and "device 1" in str(exc.value)
-    _assert_stopped(plant)
+    assert_stopped(plant)
     assert 0.0 < math.degrees(plant.position()) < 60.0
     axis.enable()                                       # clears the fault
     axis.move_to(0.0)
@@ -129,7 +123,7 @@ def test_motion_timeout_stops(tcp_rig):
     with pytest.raises(MotionTimeout, match="target 80.000 deg"):
         axis.wait_in_position(0.3)
     assert 0.3 <= time.monotonic() - t0 < 0.45
-    _assert_stopped(plant)
+    assert_stopped(plant)
     assert 0.0 < math.degrees(plant.position()) < 10.0
 
 
@@ -139,7 +133,7 @@ def test_stop_from_another_thread_ends_the_wait(rig):
     errors, elapsed = stop_while_waiting(axis)
     assert elapsed < 0.3
     assert len(errors) == 1 and isinstance(errors[0], MotionTimeout) and "stopped" in str(errors[0])
-    _assert_stopped(plant)
+    assert_stopped(plant)
     axis.move_to(0.0)
     axis.wait_in_position(5.0)
     assert plant.position() == pytest.approx(0.0, abs=1e-9)
@@ -156,7 +150,7 @@ def test_stall_is_a_following_error(tcp_rig):
     # the 0.5 deg window at 30 deg/s (17 ms), then at most one slow poll period
     assert time.monotonic() - t0 < 0.017 + POLL_SLOW_S + 0.05
     assert exc.value.code == R.FAULT_FOLLOWING_ERROR
-    _assert_stopped(plant)
+    assert_stopped(plant)
 
 
 def test_silent_controller_is_a_communication_error(rig):
@@ -169,7 +163,7 @@ def test_silent_controller_is_a_communication_error(rig):
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert "axis pan" in str(exc.value) and "Modbus" in str(exc.value)
-    _assert_stopped(plant)
+    assert_stopped(plant)
 
 
 def test_late_answer_times_out(rig):
@@ -206,7 +200,7 @@ def test_garbage_answers_are_communication_errors(rig):
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
     # the stop request got through (requests are not corrupted, only answers)
-    _assert_stopped(plant)
+    assert_stopped(plant)
 
 
 @pytest.mark.parametrize("version,message", [(R.encode_version(3, 0), "protocol 3.0"),

@@ -14,7 +14,7 @@ from drivers.axes.config import UNIT_NAME, UNIT_SCALE, read_kind
 from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
 from drivers.config_reader import ConfigReader
 from drivers.errors import DeviceFault, MotionTimeout
-from firmware_protocols.motion_profile import MotionLimits
+from firmware_protocols.motion_profile import MotionLimits, stopping_time
 
 from .plant import AxisPlant
 
@@ -90,9 +90,16 @@ class VirtualAxis(Axis):
                 self._cond.wait(min(remaining, left) if remaining > 0 else left)
 
     def stop(self) -> None:
+        """Ramp down (the plant's deceleration) and return at standstill."""
         with self._cond:
             self.plant.stop()
             self._cond.notify_all()
+            deadline = time.monotonic() + stopping_time(self.plant.limits)
+            while self.plant.is_moving() and (left := deadline - time.monotonic()) > 0:
+                self._cond.wait(min(left, self.plant.remaining_seconds()))
+
+    def stopping_seconds(self) -> float:
+        return stopping_time(self.plant.limits)
 
     def position(self) -> float:
         return self.plant.position()
@@ -114,7 +121,7 @@ class VirtualAxis(Axis):
         """The mechanism blocks where it is: the axis never comes into position."""
         with self._cond:
             self._stalled = True
-            self.plant.stop()
+            self.plant.freeze()
             self._cond.notify_all()
 
     def _shutdown(self) -> None:

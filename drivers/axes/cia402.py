@@ -49,6 +49,10 @@ INTERFACES = ("socketcan", "pcan", "slcan", "kvaser", "ixxat", "vector", "gs_usb
 HEARTBEAT_MISSES = 3
 #: A 402 state transition or a set-point acknowledge takes a few drive cycles; 0.5 s is generous.
 STATE_TIMEOUT_S = 0.5
+# A halted drive reports standstill ('target reached' under halt) after its deceleration ramp
+# (speed / accel) and its own settle time, unknown here: this much beyond the ramp (the shipped
+# scenes settle in 0.2 s).
+STANDSTILL_MARGIN_S = 1.0
 #: Time for the first TPDO after NMT start (event-driven TPDOs are sent on entering OPERATIONAL).
 FIRST_PDO_TIMEOUT_S = 1.0
 #: A mode change waits for standstill: a halted drive decelerates (halt deceleration 0x6085)
@@ -632,7 +636,8 @@ class CiA402Axis(Axis):
             logger.warning("%s: halt after error not sent: %s", self.device, exc)
 
     def stop(self) -> None:
-        """Halt (controlword bit 8) and wait until the drive reports standstill.
+        """Halt (controlword bit 8: the drive ramps down at its profile deceleration) and wait
+        until it reports standstill.
 
         Safe from another thread while one waits on this axis (that wait then raises
         MotionTimeout). The halt bit stays set until the next move or homing run. A drive that
@@ -647,7 +652,11 @@ class CiA402Axis(Axis):
         with self._io_lock:
             self._halted = True
             sw, seq = self._write_cw_read_sw(cia.CW_ENABLE_OPERATION_CMD | cia.CW_HALT)
-        self._wait_sw_bits(sw, seq, cia.SW_TARGET_REACHED, STATE_TIMEOUT_S, "standstill after halt")
+        self._wait_sw_bits(sw, seq, cia.SW_TARGET_REACHED, self.stopping_seconds() + STANDSTILL_MARGIN_S,
+                           "standstill after halt")
+
+    def stopping_seconds(self) -> float:
+        return self.settings.speed / self.settings.accel
 
     def position(self) -> float:
         if self._node is None:

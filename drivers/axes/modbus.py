@@ -48,7 +48,10 @@ POLL_FRACTION = 0.5                     # of the predicted remaining time
 #: After the predicted profile end: settling (0.2-0.3 s on the emulated stages); 30 ms keeps the
 #: arrival within the brief's 100 ms while polling 3x less than at POLL_FAST_S.
 POLL_SETTLING_S = 0.03
-POLL_UNKNOWN_S = 0.05                   # homing: the end cannot be predicted
+POLL_UNKNOWN_S = 0.05
+# The stage reports standstill (moving bit clear) at the end of its deceleration ramp
+# (speed / accel): this much beyond it before stop() gives up.
+STANDSTILL_MARGIN_S = 1.0                   # homing: the end cannot be predicted
 EXCEPTION_TEXTS = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
                    4: "device failure (not possible in the present state)", 5: "acknowledge",
                    6: "device busy", 11: "gateway target failed to respond"}
@@ -309,9 +312,26 @@ class ModbusAxis(Axis):
             logger.warning("%s: stop after error not sent: %s", self.device, exc)
 
     def stop(self) -> None:
+        """STOP (the controller ramps down at its acceleration) and wait until the moving bit
+        clears, at most the ramp plus STANDSTILL_MARGIN_S; a waiter on this axis then raises."""
         self._wake.set()
         self._command(R.Command.STOP)
         self._move_end = None
+        deadline = time.monotonic() + self.stopping_seconds() + STANDSTILL_MARGIN_S
+        pause = threading.Event()          # never set: a bounded sleep between polls
+        while True:
+            st, fault, _ = self._poll()
+            self._check_fault(st, fault)
+            if not st & R.ST_MOVING:
+                return
+            now = time.monotonic()
+            if now >= deadline:
+                raise MotionTimeout(f"still moving {self.stopping_seconds() + STANDSTILL_MARGIN_S:.2g} s after STOP",
+                                    device=self.device, axis=self.name)
+            pause.wait(min(POLL_SETTLING_S, deadline - now))
+
+    def stopping_seconds(self) -> float:
+        return self.settings.speed / self.settings.accel
 
     def position(self) -> float:
         return self._poll()[2]

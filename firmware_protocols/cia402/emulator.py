@@ -198,7 +198,7 @@ class CiA402Emulator:
         """The mechanism blocks: the plant stops, the demand runs on until the following error trips."""
         with self._cond:
             self._stalled = True
-            self.plant.stop()
+            self.plant.freeze()
             self._cond.notify_all()
 
     def inject_nmt(self, command: int) -> None:
@@ -457,8 +457,13 @@ class CiA402Emulator:
         self._homed = True
 
     def _stop_motion_locked(self) -> None:
+        """Halt, quick stop, disable, fault and communication-loss reactions: the axis ramps to
+        standstill (motion_profile.stopping_segment) and the demand follows the same ramp."""
         self.plant.stop()
-        self._demand.set_position(self.plant.position())
+        if self._stalled:
+            self._demand.set_position(self.plant.position())
+        else:
+            self._demand.stop()
         self._homing = False
 
     def _enter_fault_locked(self, code: int) -> None:

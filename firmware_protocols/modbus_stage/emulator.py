@@ -115,8 +115,16 @@ class StageLogic:
         self._fault = code
         self._enabled = False
         self._homing = False
+        self._stop_motion_locked()
+
+    def _stop_motion_locked(self) -> None:
+        """STOP, DISABLE, faults and a hung controller: the stage ramps to standstill
+        (motion_profile.stopping_segment) and the demand follows the same ramp."""
         self.plant.stop()
-        self._demand.set_position(self.plant.position())
+        if self._stalled:
+            self._demand.set_position(self.plant.position())
+        else:
+            self._demand.stop()
 
     def status_word(self) -> int:
         with self._lock:
@@ -197,13 +205,11 @@ class StageLogic:
             self._fault = R.FAULT_NONE
             return None
         if cmd is R.Command.STOP:
-            self.plant.stop()
-            self._demand.set_position(self.plant.position())
+            self._stop_motion_locked()
             self._homing = False
             return None
         if cmd is R.Command.DISABLE:
-            self.plant.stop()
-            self._demand.set_position(self.plant.position())
+            self._stop_motion_locked()
             self._enabled = False
             return None
         if self._fault:
@@ -244,13 +250,12 @@ class StageLogic:
     def inject_stall(self) -> None:
         with self._lock:
             self._stalled = True
-            self.plant.stop()
+            self.plant.freeze()
 
     def inject_silent(self) -> None:
         with self._lock:
             self.injection = Injection.SILENT
-            self.plant.stop()                   # a hung controller de-energises the stage
-            self._demand.set_position(self.plant.position())
+            self._stop_motion_locked()          # a hung controller de-energises the stage
             self._enabled = False
 
     def set_injection(self, injection: Injection) -> None:
