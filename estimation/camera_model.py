@@ -17,6 +17,19 @@ import numpy as np
 
 from .errors import InputError
 
+# Plausibility bounds of a K.json (refused outside, with the value named): a camera sees between
+# ~0.1 deg (f = 1000 image widths, a long telephoto on a small sensor) and ~175 deg (f = 0.02
+# widths, a fisheye) across; images up to 100k px a side.
+FOCAL_MIN_WIDTHS = 0.02
+FOCAL_MAX_WIDTHS = 1000.0
+SIDE_MAX_PX = 100_000
+# OpenCV calibrations of real lenses, the rational model's k4-k6 included, stay within +-100;
+# 1e6 made undistortion run for 22 s and 2 GB (issue 13).
+DIST_COEFF_MAX = 100.0
+# An auxiliary baseline below 0.1 mm gives no depth; above 10 m it is not a stage translation.
+BASELINE_MIN_M = 1e-4
+BASELINE_MAX_M = 10.0
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -33,11 +46,26 @@ class Intrinsics:
             raise InputError(f"intrinsics: K must be a finite 3x3 matrix, got shape {K.shape}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1.0) > 1e-9:
             raise InputError("intrinsics: K needs positive focal lengths and K[2][2] == 1")
-        if int(self.width) <= 0 or int(self.height) <= 0:
-            raise InputError(f"intrinsics: width and height must be positive, got {self.width}x{self.height}")
+        if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0:
+            raise InputError("intrinsics: K must be upper triangular ([[fx, s, cx], [0, fy, cy], [0, 0, 1]])")
+        if not 0 < int(self.width) <= SIDE_MAX_PX or not 0 < int(self.height) <= SIDE_MAX_PX:
+            raise InputError(f"intrinsics: width and height must be 1-{SIDE_MAX_PX} px, got {self.width}x{self.height}")
+        side = max(int(self.width), int(self.height))
+        for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+            if not FOCAL_MIN_WIDTHS * side <= f <= FOCAL_MAX_WIDTHS * side:
+                raise InputError(f"intrinsics: {name} = {f:.6g} px is not a camera's focal length for a {side} px "
+                                 f"image (expected {FOCAL_MIN_WIDTHS:g}-{FOCAL_MAX_WIDTHS:g} x {side} px)")
+        if abs(K[0, 1]) > K[0, 0]:
+            raise InputError(f"intrinsics: skew K[0][1] = {K[0, 1]:.6g} larger than fx")
+        if not -int(self.width) <= K[0, 2] <= 2 * int(self.width) or not -int(self.height) <= K[1, 2] <= 2 * int(self.height):
+            raise InputError(f"intrinsics: principal point ({K[0, 2]:.6g}, {K[1, 2]:.6g}) far outside the "
+                             f"{self.width}x{self.height} image")
         dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
         if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
             raise InputError(f"intrinsics: dist must have 4, 5, 8, 12 or 14 finite coefficients, got {dist.size}")
+        if dist.size and float(np.max(np.abs(dist))) > DIST_COEFF_MAX:
+            raise InputError(f"intrinsics: distortion coefficient {float(dist[np.argmax(np.abs(dist))]):.6g} outside "
+                             f"+-{DIST_COEFF_MAX:g} (not a real lens)")
         object.__setattr__(self, "K", K.copy())
         object.__setattr__(self, "dist", dist.copy())
         object.__setattr__(self, "width", int(self.width))
@@ -89,6 +117,8 @@ class Intrinsics:
             dist = np.asarray(d.get("dist", []), dtype=np.float64)
         except (TypeError, ValueError) as exc:
             raise InputError(f"{source}: malformed value ({exc})") from None
+        if isinstance(w, bool) or isinstance(h, bool):
+            raise InputError(f"{source}: 'width' and 'height' must be integers")
         return Intrinsics(K, w, h, dist)
 
 
@@ -110,20 +140,32 @@ def _baseline(d: dict, key: str, source: str) -> np.ndarray | None:
         raise InputError(f"{source}: '{key}' must be a 3-vector in metres") from None
     if not np.all(np.isfinite(b)):
         raise InputError(f"{source}: '{key}' must be finite")
+    if not BASELINE_MIN_M <= float(np.linalg.norm(b)) <= BASELINE_MAX_M:
+        raise InputError(f"{source}: '{key}' is {float(np.linalg.norm(b)):.6g} m long "
+                         f"(a baseline is {BASELINE_MIN_M:g}-{BASELINE_MAX_M:g} m)")
     return b
+
+
+MAX_FILE_BYTES = 1 << 20        # a K.json is a few hundred bytes
 
 
 def load_camera_file(path: str | Path) -> CameraFile:
     """Read K.json; every problem raises InputError with a one-line message naming it."""
     p = Path(path)
     try:
+        if p.stat().st_size > MAX_FILE_BYTES:
+            raise InputError(f"{p}: {p.stat().st_size} bytes is not an intrinsics file (at most {MAX_FILE_BYTES})")
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise InputError(f"{p}: cannot read intrinsics file ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{p}: not a text file (K.json is UTF-8 JSON)") from None
     try:
         d = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"{p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except (ValueError, RecursionError) as exc:      # 5000-digit integers, deep nesting
+        raise InputError(f"{p}: not a usable JSON document ({str(exc)[:80]})") from None
     known = {"K", "width", "height", "dist", "aux_baseline_ref", "aux_baseline_cur", "rms_px", "calibration"}
     if isinstance(d, dict):
         unknown = sorted(set(d) - known)

@@ -89,6 +89,9 @@ def run_pose(args: argparse.Namespace) -> int:
         raise InputError("--ref-aux and --cur-aux must be given together")
     cam = load_camera_file(args.intrinsics)
     intr = cam.intrinsics
+    for flag, image, key in (("--ref-aux", args.ref_aux, "aux_baseline_ref"), ("--cur-aux", args.cur_aux, "aux_baseline_cur")):
+        if image is not None and getattr(cam, key) is None:
+            raise InputError(f"{flag} given but {args.intrinsics} has no '{key}' (the aux camera's offset, metres)")
     ref = _view(args.ref, "ref", intr, args.ref_aux, cam.aux_baseline_ref)
     cur = _view(args.cur, "cur", intr, args.cur_aux, cam.aux_baseline_cur)
     pose = estimate_pose(ref, cur, intr, method=args.method)
