@@ -43,7 +43,8 @@ def server(tmp_path):
             raise RuntimeError("handler bug")
         return {"echo": req.cmd, **req.fields}
 
-    srv = ControlServer(tmp_path / "c.sock", handler, kind_of=lambda e: "request", max_clients=2, timeout=0.5)
+    srv = ControlServer(tmp_path / "c.sock", handler, kind_of=lambda e: "request", workers=2, timeout=0.5,
+                        max_connections=2)
     srv.start()
     yield srv, ControlClient(tmp_path / "c.sock", timeout=5.0), calls
     srv.close()
@@ -113,11 +114,13 @@ def test_connections_are_bounded_and_socket_mode(server):
     for s in idle:
         s.connect(str(srv.path))
     time.sleep(0.1)
-    r = client.raw(b'{"cmd": "status"}\n')              # a third client while two hold their slots
-    assert r["ok"] is False and r["error"] == "busy"
+    # a third client while two idle ones hold both slots: the oldest idle one makes room
+    assert client.request("status")["echo"] == "status"
+    assert srv.evicted == 1
+    assert idle[0].recv(16) == b""                       # closed by the server
     for s in idle:
         s.close()
-    time.sleep(0.7)                                      # their threads time out / see EOF
+    time.sleep(0.7)                                      # the other one times out (idle)
     assert client.request("status")["ok"] is True
 
 
