@@ -56,6 +56,20 @@ class CorruptBundleError(StoreError):
         super().__init__(f"{path}: {check} failed: {detail}", hint=hint)
 
 
+class DiskError(StoreError):
+    """A write failed for lack of space or a read-only file system. ``path`` names the file,
+    ``errno_name`` the cause ('ENOSPC', 'EROFS', 'EDQUOT', ...)."""
+
+    default_hint = "free space on (or remount read-write) the file system holding it; nothing stored was lost"
+
+    def __init__(self, path: str, exc: OSError, *, hint: str | None = None) -> None:
+        import errno as _errno
+
+        self.path = path
+        self.errno_name = _errno.errorcode.get(exc.errno or 0, "EIO")
+        super().__init__(f"cannot write {path}: {exc.strerror or exc} ({self.errno_name})", hint=hint)
+
+
 class RequestError(DaemonError):
     """A control-socket request is malformed or unknown (bad JSON, unknown command, bad field)."""
 
@@ -93,6 +107,12 @@ class RigCommandError(DaemonError):
     def __init__(self, message: str, *, kind: str, hint: str | None = None) -> None:
         self.kind = kind
         super().__init__(message, hint=hint)
+
+
+class InstanceLockedError(BusyError):
+    """Another daemon holds the lock of this state directory."""
+
+    default_hint = "one daemon per state directory: stop the other one (`acr status` names its pid)"
 
 
 class NotifyError(DaemonError):

@@ -12,12 +12,12 @@ from typing import Final
 
 from drivers.errors import (
     CaptureError, CommunicationError, DeviceFault, DriverConfigError, DriverError, FirmwareVersionError,
-    LimitError, MotionTimeout, NotSupportedError,
+    LimitError, MotionAborted, MotionTimeout, NotSupportedError,
 )
 from estimation.errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
 
 from .errors import (
-    BusyError, ConfigError, CorruptBundleError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError,
+    BusyError, ConfigError, CorruptBundleError, DaemonError, DiskError, ExistsError, FaultStateError, NotFoundError, RequestError,
     StoreError,
 )
 from .inspection import InspectionAborted
@@ -38,6 +38,8 @@ FAULT_TABLE: Final[tuple[tuple[type[BaseException], FaultDecision], ...]] = (
     (LimitError, FaultDecision(IDLE, "limit", "a target lies outside the travel limits; nothing moved. "
                                               "Check the stage position and the reference of this site")),
     (NotSupportedError, FaultDecision(IDLE, "unsupported", "this rig has no such function; nothing moved")),
+    # stopped on request (abort, shutdown): every axis ramped to standstill, nothing is wrong
+    (MotionAborted, FaultDecision(IDLE, "aborted", InspectionAborted.default_hint)),
     (MotionTimeout, FaultDecision(FAULT, "motion_timeout", "an axis did not reach its target; check for an "
                                   "obstruction or a stalled drive, then `acr clear-fault`")),
     (DeviceFault, FaultDecision(FAULT, "device_fault", "a drive reports a fault (code above); fix it at the "
@@ -65,6 +67,8 @@ FAULT_TABLE: Final[tuple[tuple[type[BaseException], FaultDecision], ...]] = (
     (NotFoundError, FaultDecision(IDLE, "not_found", NotFoundError.default_hint)),
     (FaultStateError, FaultDecision(FAULT, "fault", FaultStateError.default_hint)),
     (ExistsError, FaultDecision(IDLE, "exists", ExistsError.default_hint)),
+    # a full or read-only disk: the daemon keeps answering; jobs fail at their first write
+    (DiskError, FaultDecision(IDLE, "disk", DiskError.default_hint)),
     (StoreError, FaultDecision(IDLE, "store", "check the store directory and `acr sites`")),
     (BusyError, FaultDecision(IDLE, "busy", BusyError.default_hint)),
     (RequestError, FaultDecision(IDLE, "request", RequestError.default_hint)),

@@ -6,17 +6,27 @@ A file that does not parse (disk damage) is kept aside as ``*.corrupt`` and trea
 """
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import logging
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Final
+from typing import Any, Callable, Final
+
+from .errors import DiskError, InstanceLockedError
 
 log = logging.getLogger(__name__)
 
 STATE_FILE: Final = "daemon-state.json"
+LOCK_FILE: Final = "daemon.lock"
+# errors of a write that a person fixes at the disk (space, quota, read-only mount, I/O):
+# reported as DiskError naming the file, never as an internal error
+DISK_ERRNOS: Final = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO, errno.EACCES, errno.EPERM,
+                                errno.EFBIG, errno.ENOTDIR, errno.EISDIR})
 PROGRESS_FILE: Final = "daemon-progress.json"
 SCHEMA: Final = 1
 ACTIVITIES: Final = ("idle", "capturing_reference", "inspecting")
@@ -40,18 +50,56 @@ class Activity:
         return {"schema": SCHEMA, **asdict(self)}
 
     @staticmethod
-    def from_json(d: dict) -> "Activity":
+    def from_json(d: Any) -> "Activity":
+        """Schema and activity must be right; any other field that is damaged (wrong type, not
+        finite, absurd) falls back to its default with a warning: the crash record is kept."""
         if not isinstance(d, dict) or d.get("schema") != SCHEMA:
             raise ValueError(f"schema {d.get('schema') if isinstance(d, dict) else None!r} != {SCHEMA}")
         if d.get("activity") not in ACTIVITIES:
-            raise ValueError(f"unknown activity {d.get('activity')!r}")
-        return Activity(
-            activity=str(d["activity"]), site=str(d.get("site", "")), job_id=int(d.get("job_id", 0)),
-            started=float(d.get("started", 0.0)), pid=int(d.get("pid", 0)),
-            iteration=int(d.get("iteration", 0)), recording=str(d.get("recording", "")),
-            axis_positions={str(k): float(v) for k, v in dict(d.get("axis_positions", {})).items()},
-            written=float(d.get("written", 0.0)),
-        )
+            raise ValueError(f"unknown activity {str(d.get('activity'))[:40]!r}")
+        fields: dict[str, Any] = {"activity": d["activity"]}
+        for name, read in _FIELD_READERS.items():
+            if name not in d:
+                continue
+            try:
+                fields[name] = read(d[name])
+            except (ValueError, TypeError, OverflowError) as exc:
+                log.warning("persisted state: field %r unreadable (%s); default used", name, exc)
+        return Activity(**fields)
+
+
+def _finite(v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"not a finite number: {str(v)[:40]}")
+    return float(v)
+
+
+def _count(v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**53:
+        raise ValueError(f"not a count: {str(v)[:40]}")
+    return v
+
+
+def _text(v: Any) -> str:
+    if not isinstance(v, str) or len(v) > 4096:
+        raise ValueError("not a short string")
+    return v
+
+
+def _positions(v: Any) -> dict[str, float]:
+    if not isinstance(v, dict) or len(v) > 64:
+        raise ValueError("not a table of axis positions")
+    return {_text(k): _finite(x) for k, x in v.items()}
+
+
+_FIELD_READERS: Final[dict[str, Callable[[Any], Any]]] = {
+    "site": _text, "job_id": _count, "started": _finite, "pid": _count, "iteration": _count,
+    "recording": _text, "axis_positions": _positions, "written": _finite,
+}
+
+
+def _disk_error(path: Path, exc: OSError) -> OSError | DiskError:
+    return DiskError(str(path), exc) if exc.errno in DISK_ERRNOS else exc
 
 
 def atomic_write_json(path: Path, data: dict, *, sync: bool = True) -> None:
@@ -61,21 +109,33 @@ def atomic_write_json(path: Path, data: dict, *, sync: bool = True) -> None:
     empty or missing, and readers must treat it as optional."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     payload = json.dumps(data, indent=1, sort_keys=True).encode()
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o640)
     try:
-        os.write(fd, payload)
-        if sync:
-            os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o640)
+        try:
+            view = memoryview(payload)
+            while view:                          # a short write (nearly full disk) is not the end
+                view = view[os.write(fd, view):]
+            if sync:
+                os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)          # never a .tmp left behind by a failed write
+        except OSError:
+            pass
+        raise _disk_error(path, exc) from None
     if not sync:
         return
-    dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
     try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+        dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError as exc:
+        raise _disk_error(path.parent, exc) from None
 
 
 class PersistedState:
@@ -95,25 +155,35 @@ class PersistedState:
             raw = self.path.read_bytes()
         except FileNotFoundError:
             return None
+        except OSError as exc:                   # a directory, unreadable: set aside, start clean
+            return self._set_aside(exc)
         try:
             activity = Activity.from_json(json.loads(raw))
-        except (ValueError, TypeError, KeyError) as exc:
-            aside = self.path.with_name(self.path.name + ".corrupt")
-            os.replace(self.path, aside)
-            log.warning("persisted state %s unreadable (%s); kept as %s", self.path, exc, aside)
-            return None
+        except (ValueError, TypeError, KeyError, RecursionError) as exc:
+            return self._set_aside(exc)
         if activity.activity == "idle":
             return activity
         try:
             progress = Activity.from_json(json.loads(self.progress_path.read_bytes()))
         except FileNotFoundError:
             return activity
-        except (ValueError, TypeError, KeyError) as exc:     # torn by a power cut: only detail lost
+        except (OSError, ValueError, TypeError, KeyError, RecursionError) as exc:   # torn by a power cut: only detail lost
             log.warning("progress file %s unreadable (%s); ignored", self.progress_path, exc)
             return activity
         if progress.job_id == activity.job_id and progress.iteration >= activity.iteration:
             return progress
         return activity
+
+    def _set_aside(self, exc: BaseException) -> None:
+        aside = self.path.with_name(self.path.name + ".corrupt")
+        try:
+            if aside.is_dir() and not aside.is_symlink():
+                aside = aside.with_name(f"{aside.name}.{int(time.time())}")
+            os.replace(self.path, aside)
+        except OSError as move_exc:
+            raise _disk_error(self.path, move_exc) from None
+        log.warning("persisted state %s unreadable (%s); kept as %s", self.path, exc, aside)
+        return None
 
     def save(self, activity: Activity) -> None:
         """Durable: the start and the end of every job."""
@@ -129,4 +199,47 @@ class PersistedState:
 
     def clear(self, *, sync: bool = True) -> None:
         atomic_write_json(self.path, self._stamped(Activity()).to_json(), sync=sync)
-        self.progress_path.unlink(missing_ok=True)
+        try:
+            self.progress_path.unlink(missing_ok=True)
+        except IsADirectoryError:
+            log.warning("progress file %s is a directory; left alone", self.progress_path)
+
+
+class InstanceLock:
+    """``<state_dir>/daemon.lock`` held with flock(LOCK_EX) for the daemon's lifetime; the kernel
+    drops it when the process dies (kill -9 included), so a stale file never blocks a start."""
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path = path
+        self._fd = fd
+
+    @classmethod
+    def acquire(cls, state_dir: Path) -> "InstanceLock":
+        """Take the lock before anything else is opened or written; InstanceLockedError names the
+        holder's pid when another daemon has it."""
+        state_dir = Path(state_dir)
+        path = state_dir / LOCK_FILE
+        try:
+            state_dir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o640)
+        except OSError as exc:
+            raise _disk_error(path, exc) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise InstanceLockedError(f"another acr daemon (pid {holder}) uses the state directory {state_dir}") from None
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError:
+            pass                                  # the pid is for people; the lock is what counts
+        return cls(path, fd)
+
+    def release(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)                    # closing the fd drops the flock
+            self._fd = -1

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
+from drivers.errors import DriverError
 from drivers.factory import HOME_TIMEOUT_DEFAULT_S
 from drivers.rig import Rig
 from drivers.truth import GroundTruth
@@ -43,7 +44,7 @@ from .errors import (
 from .faults import classify
 from .health import START_BUDGET_S, HealthMonitor
 from .observer import InspectionObserver, IterationContext, ObserverGroup
-from .persist import Activity, PersistedState
+from .persist import Activity, InstanceLock, PersistedState
 from .procedures import Procedures, default_procedures
 from .records import InspectionResult, Outcome
 from .retention import apply_retention
@@ -53,6 +54,10 @@ from .states import OBSERVER_PHASES, DaemonState, StateMachine, Transition
 
 log = logging.getLogger(__name__)
 
+# SIGQUIT would dump core without stopping the rig: it stops the daemon like SIGTERM. SIGHUP
+# (reload) and SIGUSR1/2 default to an exit that leaves a motion running: logged and ignored.
+STOP_SIGNALS: Final = (signal.SIGTERM, signal.SIGINT, signal.SIGQUIT)
+IGNORED_SIGNALS: Final = (signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2)
 TICK_S: Final = 0.5               # owner loop wake-up when idle: watchdog + stop checks (idle CPU ~0)
 REPLY_TIMEOUT_S: Final = 30.0     # an I/O thread waits this long for the owner's answer
 JOBS_KEPT: Final = 32             # finished jobs answerable by `job` (bounded: the daemon runs for months)
@@ -205,6 +210,15 @@ class WatchedRig(Rig):
     def stop(self) -> None:
         self.inner.stop()
 
+    def interrupt(self, reason: str) -> None:
+        self.inner.interrupt(reason)
+
+    def clear_interrupt(self) -> None:
+        self.inner.clear_interrupt()
+
+    def rearm(self) -> None:
+        self._watch(self.inner.rearm)
+
     @property
     def intrinsics(self):
         return self.inner.intrinsics
@@ -300,14 +314,23 @@ class Daemon:
         self.hook_seconds_total = 0.0
         self._is_twin = False
         self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
+        self._instance_lock: InstanceLock | None = None
+        self._recovery_done = False                 # the crash record was acted on (safe to clear)
 
     # ================================================================= thread-safe entry points
     def request_stop(self, reason: str) -> None:
-        """From a signal handler or any thread: only sets Events (the owner does the work)."""
+        """From a signal handler or any thread: only sets Events (the owner does the work) and
+        interrupts a move in progress (the owner, blocked in it, then stops every axis)."""
         if not self._stop.is_set():
             self._stop_reason = reason
         self._abort.set()
         self._stop.set()
+        self._interrupt_rig(f"stopping: {reason}")
+
+    def _interrupt_rig(self, reason: str) -> None:
+        rig = self.rig
+        if rig is not None:
+            rig.interrupt(reason)        # thread-safe: completes a Future the move waits on
 
     def handle(self, req: Request) -> dict:
         """Called on a control I/O thread for every valid request."""
@@ -378,6 +401,7 @@ class Daemon:
             self._queued.clear()
         if running:
             self._abort.set()
+            self._interrupt_rig("abort requested by a control client")
             log.warning("abort requested by a control client")
         return {"aborting": running, "dropped_queued": dropped}
 
@@ -387,8 +411,12 @@ class Daemon:
 
     # ================================================================= owner thread
     def run(self) -> int:
-        """Start, serve until SIGTERM/SIGINT (or a fatal start-up error), shut down. Exit code."""
+        """Start, serve until SIGTERM/SIGINT (or a fatal start-up error), shut down. Exit code.
+
+        The instance lock comes first: a second daemon on the same state directory stops there,
+        before it opens a bus, a file or the socket of the running one (InstanceLockedError)."""
         self._install_signals()
+        self._instance_lock = InstanceLock.acquire(self.config.daemon.state_dir)
         self.health.start()        # EXTEND_TIMEOUT_USEC while starting (homing), then the watchdog
         try:
             self._start()
@@ -405,8 +433,11 @@ class Daemon:
     def _install_signals(self) -> None:
         if threading.current_thread() is not threading.main_thread():
             return          # tests run the daemon on a thread and stop it with request_stop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in STOP_SIGNALS:
             signal.signal(sig, lambda signum, frame: self.request_stop(signal.Signals(signum).name))
+        for sig in IGNORED_SIGNALS:
+            signal.signal(sig, lambda signum, frame: log.warning(
+                "%s ignored (no reload: restart the service to apply a new config)", signal.Signals(signum).name))
 
     def _start(self) -> None:
         d = self.config.daemon
@@ -425,7 +456,7 @@ class Daemon:
         self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault,
                                         self._calibrate_hand_eye)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: getattr(e, "kind", "") or classify(e).kind,
-                                    max_clients=d.max_clients, timeout=d.client_timeout_s)
+                                    workers=d.max_clients, timeout=d.client_timeout_s)
         self.server.start()
         self.machine.transition(S.IDLE, "started")
         self.notifier.ready(status=f"idle; socket {d.socket_path}")
@@ -457,6 +488,7 @@ class Daemon:
         """After a crash or power loss: record what was interrupted; make the stages safe."""
         if previous is None or previous.activity == "idle":
             self.persist.clear()
+            self._recovery_done = True
             return
         what = f"{previous.activity} of site '{previous.site}' (job {previous.job_id}, pid {previous.pid})"
         log.warning("recovering: the previous daemon was interrupted during %s", what)
@@ -498,6 +530,7 @@ class Daemon:
         with self._lock:
             self._recovered = info
         self.persist.clear()
+        self._recovery_done = True
         if "safe_pose_error" in info:
             self._enter_fault(RuntimeError(info["safe_pose_error"]), "recovery")
 
@@ -630,13 +663,25 @@ class Daemon:
         return job
 
     def _clear_fault(self) -> dict:
+        """Re-arm the rig (reset + enable + verify every drive) and only then leave FAULT; an
+        axis that refuses keeps the daemon in FAULT and is named in the error."""
         if self.machine.state is not S.FAULT:
             raise RequestError(f"not in fault (state {self.machine.state.value})", hint="nothing to clear")
+        assert self.rig is not None
+        try:
+            self.rig.rearm()
+        except DriverError as exc:
+            decision = classify(exc)
+            with self._lock:
+                if self._fault is not None:
+                    self._fault = dict(self._fault, rearm_error=str(exc))
+            raise DaemonError(f"clear-fault: the rig did not re-arm: {exc}",
+                              hint=f"the daemon stays in fault; {decision.hint}") from None
         with self._lock:
             cleared = self._fault
             self._fault = None
-        self.machine.transition(S.IDLE, "fault cleared by the operator")
-        return {"cleared": cleared}
+        self.machine.transition(S.IDLE, "fault cleared by the operator; every drive reset, enabled and verified")
+        return {"cleared": cleared, "rearmed": True}
 
     def _sim_control(self, req: Request) -> dict:
         twin = self._twin()
@@ -663,6 +708,8 @@ class Daemon:
         target = S.INSPECTING if job.kind == "inspect" else S.CAPTURING_REFERENCE
         started = time.time()
         self._abort.clear()
+        if self.rig is not None and not self._stop.is_set():
+            self.rig.clear_interrupt()
         self.machine.transition(target, f"{job.kind} {job.site} (job {job.job_id})")
         self._publish_job(job, started)
         own = _JobObserver(self, job)
@@ -675,7 +722,10 @@ class Daemon:
         try:
             self.recorder = self.procedures.make_recorder(
                 self.config, job.site, "inspection" if job.kind == "inspect" else "reference")
-            observer = _TimedGroup(own, self.recorder)
+            # the recorder first: its per-iteration flush is on disk before the daemon's hook
+            # persists that iteration (a kill -9 in between left a state naming an iteration
+            # the recording did not hold)
+            observer = _TimedGroup(self.recorder, own)
             record["recording"] = self._recording_path()
             # the transition that started the job came before its recording existed
             self._record_event(f"state -> {target.value}: {job.kind} {job.site} (job {job.job_id})", "INFO")
@@ -939,8 +989,10 @@ class Daemon:
             ("shut down rig", lambda: self.rig.shutdown() if self.rig is not None else None),
             ("close recorder", self._close_recorder),
             ("close socket", lambda: self.server.close() if self.server is not None else None),
-            ("persist", self.persist.clear),
+            # a start that failed before recovery keeps the crash record for the next start
+            ("persist", lambda: self.persist.clear() if self._recovery_done else None),
             ("health thread", self.health.close),
+            ("release the instance lock", lambda: self._instance_lock.release() if self._instance_lock else None),
         )
         for name, step in steps:
             try:
