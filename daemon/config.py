@@ -46,8 +46,8 @@ class DaemonSection:
     queue_inspections: bool          # False: a second inspection request is refused (BusyError)
     max_queue: int                   # queued inspections kept when queue_inspections is true
     safe_pose: dict[str, float]      # axis -> SI position to return to after a crash ({} = just stop)
-    max_clients: int                 # concurrent control connections (bounded threads)
-    client_timeout_s: float          # per-connection read/write timeout
+    max_clients: int                 # control requests handled at once (worker threads; connections: control.MAX_CONNECTIONS)
+    client_timeout_s: float          # one request's deadline from its first byte; also the idle timeout
 
     @property
     def socket_path(self) -> Path:

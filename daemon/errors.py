@@ -6,6 +6,8 @@ to do, kept in ``hint`` as well so the control socket can send it as a separate 
 """
 from __future__ import annotations
 
+import errno
+
 
 class DaemonError(Exception):
     """Base class of every error a user of the daemon can cause or fix."""
@@ -63,11 +65,20 @@ class DiskError(StoreError):
     default_hint = "free space on (or remount read-write) the file system holding it; nothing stored was lost"
 
     def __init__(self, path: str, exc: OSError, *, hint: str | None = None) -> None:
-        import errno as _errno
-
         self.path = path
-        self.errno_name = _errno.errorcode.get(exc.errno or 0, "EIO")
+        self.errno_name = errno.errorcode.get(exc.errno or 0, "EIO")
         super().__init__(f"cannot write {path}: {exc.strerror or exc} ({self.errno_name})", hint=hint)
+
+
+# errors of a write that a person fixes at the disk (space, quota, read-only mount, I/O,
+# permissions, a directory where a file belongs): a DiskError naming the file, never "internal"
+DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO, errno.EACCES, errno.EPERM,
+                         errno.EFBIG, errno.ENOTDIR, errno.EISDIR})
+
+
+def disk_error(path: object, exc: OSError) -> OSError | DiskError:
+    """``exc`` as the DiskError naming ``path`` when a person can fix it at the disk, else as is."""
+    return DiskError(str(path), exc) if exc.errno in DISK_ERRNOS else exc
 
 
 class RequestError(DaemonError):

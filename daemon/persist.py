@@ -6,7 +6,6 @@ A file that does not parse (disk damage) is kept aside as ``*.corrupt`` and trea
 """
 from __future__ import annotations
 
-import errno
 import fcntl
 import json
 import logging
@@ -17,16 +16,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Final
 
-from .errors import DiskError, InstanceLockedError
+from .errors import InstanceLockedError, disk_error
 
 log = logging.getLogger(__name__)
 
 STATE_FILE: Final = "daemon-state.json"
 LOCK_FILE: Final = "daemon.lock"
-# errors of a write that a person fixes at the disk (space, quota, read-only mount, I/O):
-# reported as DiskError naming the file, never as an internal error
-DISK_ERRNOS: Final = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO, errno.EACCES, errno.EPERM,
-                                errno.EFBIG, errno.ENOTDIR, errno.EISDIR})
 PROGRESS_FILE: Final = "daemon-progress.json"
 SCHEMA: Final = 1
 ACTIVITIES: Final = ("idle", "capturing_reference", "inspecting")
@@ -98,9 +93,6 @@ _FIELD_READERS: Final[dict[str, Callable[[Any], Any]]] = {
 }
 
 
-def _disk_error(path: Path, exc: OSError) -> OSError | DiskError:
-    return DiskError(str(path), exc) if exc.errno in DISK_ERRNOS else exc
-
 
 def atomic_write_json(path: Path, data: dict, *, sync: bool = True) -> None:
     """Replace ``path`` with ``data`` so that a crash leaves the old or the new file, whole.
@@ -125,7 +117,7 @@ def atomic_write_json(path: Path, data: dict, *, sync: bool = True) -> None:
             tmp.unlink(missing_ok=True)          # never a .tmp left behind by a failed write
         except OSError:
             pass
-        raise _disk_error(path, exc) from None
+        raise disk_error(path, exc) from None
     if not sync:
         return
     try:
@@ -135,7 +127,7 @@ def atomic_write_json(path: Path, data: dict, *, sync: bool = True) -> None:
         finally:
             os.close(dfd)
     except OSError as exc:
-        raise _disk_error(path.parent, exc) from None
+        raise disk_error(path.parent, exc) from None
 
 
 class PersistedState:
@@ -181,7 +173,7 @@ class PersistedState:
                 aside = aside.with_name(f"{aside.name}.{int(time.time())}")
             os.replace(self.path, aside)
         except OSError as move_exc:
-            raise _disk_error(self.path, move_exc) from None
+            raise disk_error(self.path, move_exc) from None
         log.warning("persisted state %s unreadable (%s); kept as %s", self.path, exc, aside)
         return None
 
@@ -223,7 +215,7 @@ class InstanceLock:
             state_dir.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o640)
         except OSError as exc:
-            raise _disk_error(path, exc) from None
+            raise disk_error(path, exc) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -315,6 +315,7 @@ class Daemon:
         self._is_twin = False
         self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
         self._instance_lock: InstanceLock | None = None
+        self._manual: str | None = None             # the commissioning command moving the rig, if any
         self._recovery_done = False                 # the crash record was acted on (safe to clear)
 
     # ================================================================= thread-safe entry points
@@ -397,13 +398,28 @@ class Daemon:
     def _request_abort(self) -> dict:
         with self._lock:
             running = self._job is not None
+            manual = self._manual
             dropped = len(self._queued)
             self._queued.clear()
         if running:
             self._abort.set()
+        if running or manual:
             self._interrupt_rig("abort requested by a control client")
             log.warning("abort requested by a control client")
-        return {"aborting": running, "dropped_queued": dropped}
+        return {"aborting": running or manual is not None, "dropped_queued": dropped}
+
+    def _manual_motion(self, req: Request) -> dict:
+        """A commissioning command that may move (owner thread): `acr abort` interrupts it."""
+        assert self.rig_commands is not None and self.rig is not None
+        if not self._stop.is_set():
+            self.rig.clear_interrupt()
+        with self._lock:
+            self._manual = req.cmd
+        try:
+            return self.rig_commands.serve(req)
+        finally:
+            with self._lock:
+                self._manual = None
 
     def _current_job_id(self) -> int | None:
         with self._lock:
@@ -593,7 +609,10 @@ class Daemon:
                     raise refused
                 if busy and req.cmd not in RIG_READ:
                     raise BusyError(f"'{req.cmd}' refused while a job runs")
-                pending.answer(self.rig_commands.serve(req))
+                if req.cmd in RIG_READ:
+                    pending.answer(self.rig_commands.serve(req))
+                else:
+                    pending.answer(self._manual_motion(req))
             elif req.cmd in ("sim_lighting", "sim_disturb"):
                 if busy:
                     raise BusyError(f"'{req.cmd}' refused while a job runs")

@@ -46,7 +46,7 @@ from estimation.camera_model import Intrinsics
 from estimation.errors import EstimationError
 from estimation.types import Features, PlaneSegmentation
 
-from .errors import CorruptBundleError, StoreError
+from .errors import CorruptBundleError, StoreError, disk_error
 from .records import InspectionResult, ReferenceData, SparseDepth
 
 log = logging.getLogger(__name__)
@@ -107,7 +107,15 @@ def _sha256(data: bytes) -> str:
 
 
 def _write_bundle(parent: Path, bundle_id: str, members: dict[str, bytes]) -> Path:
-    """Write ``members`` plus a manifest as parent/<bundle_id>, atomically. Returns the path."""
+    """Write ``members`` plus a manifest as parent/<bundle_id>, atomically. Returns the path.
+    A full or read-only disk raises DiskError naming the file; nothing half-written stays."""
+    try:
+        return _write_bundle_io(parent, bundle_id, members)
+    except OSError as exc:
+        raise disk_error(getattr(exc, "filename", None) or parent, exc) from None
+
+
+def _write_bundle_io(parent: Path, bundle_id: str, members: dict[str, bytes]) -> Path:
     if not parent.is_dir():
         # A new site: the new directory entries must be durable too, or a crash could lose
         # the whole site although its bundle was fsynced.
@@ -141,9 +149,16 @@ def _write_bundle(parent: Path, bundle_id: str, members: dict[str, bytes]) -> Pa
 
 def _replace_pointer(site_dir: Path, bundle_id: str) -> None:
     tmp = site_dir / f"{TMP_PREFIX}current-{os.getpid()}-{secrets.token_hex(4)}"
-    _write_file(tmp, (bundle_id + "\n").encode())
-    os.replace(tmp, site_dir / "current")
-    _fsync_dir(site_dir)
+    try:
+        _write_file(tmp, (bundle_id + "\n").encode())
+        os.replace(tmp, site_dir / "current")
+        _fsync_dir(site_dir)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise disk_error(site_dir / "current", exc) from None
 
 
 def _read_verified(bundle_dir: Path, required: tuple[str, ...]) -> dict[str, bytes]:
@@ -465,7 +480,11 @@ class ReferenceStore:
     def history(self, site: str) -> list[ReferenceInfo]:
         """Every reference of ``site``, oldest first."""
         refs = self._site_dir(site) / "references"
-        current = self.current_id(site)
+        try:
+            current = self.current_id(site)
+        except CorruptBundleError as exc:      # history is where the hint sends the operator
+            log.warning("%s", exc)
+            current = None
         return [self._info(site, i, current) for i in self._ids(refs)]
 
     def site_info(self, site: str) -> SiteInfo:
