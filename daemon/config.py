@@ -33,6 +33,9 @@ SITE_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 ONCALENDAR_RE: Final = re.compile(r"^[A-Za-z0-9*,.:/~ _+-]{1,128}$")
 # safe_pose keys: <axis>_<unit>; the unit converts to SI.
 POSE_UNITS: Final[Mapping[str, float]] = {"mm": 1e-3, "m": 1.0, "deg": math.pi / 180.0, "rad": 1.0}
+# No camera stage travels 10 m, and no rotary axis needs more than one turn either way.
+SAFE_POSE_MAX_M: Final = 10.0
+SAFE_POSE_MAX_RAD: Final = 2 * math.pi
 
 DEFAULT_DIRS: Final = {"state_dir": "state", "logs_dir": "logs", "runtime_dir": "run"}
 ENV_DIRS: Final = {"state_dir": "STATE_DIRECTORY", "logs_dir": "LOGS_DIRECTORY", "runtime_dir": "RUNTIME_DIRECTORY"}
@@ -129,7 +132,10 @@ def _safe_pose(t: ConfigReader) -> dict[str, float]:
             raise r.error(key, f"name the unit: <axis>_{'|'.join(POSE_UNITS)}")
         if axis in pose:
             raise r.error(key, f"axis '{axis}' given twice")
-        pose[axis] = r.getfloat(key) * POSE_UNITS[unit]
+        # bounded at load (1e9 mm was accepted): the rig's own travel limits refuse the rest
+        # before anything moves (AxesRig checks every target first)
+        bound = SAFE_POSE_MAX_M if unit in ("mm", "m") else SAFE_POSE_MAX_RAD
+        pose[axis] = r.getfloat(key, minval=-bound / POSE_UNITS[unit], maxval=bound / POSE_UNITS[unit]) * POSE_UNITS[unit]
     r.check_unknown()
     return pose
 

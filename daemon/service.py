@@ -788,7 +788,10 @@ class Daemon:
                           job_seconds=time.perf_counter() - t_job)
             # not durable (saves ~18 ms a job): if a power cut loses it, recovery finds this job's
             # result already stored (started after the job) and records nothing twice
-            self.persist.clear(sync=False)
+            try:
+                self.persist.clear(sync=False)
+            except (DaemonError, OSError) as exc:   # a full disk must not leave the job 'running'
+                log.error("job %d: the persisted state could not be cleared: %s", job.job_id, exc)
             # the state changes before the job reads as finished: a client that sees "done"
             # and sends the next request finds the daemon idle
             try:
@@ -874,9 +877,11 @@ class Daemon:
     def _store_failed(self, job: _Job, started: float, exc: BaseException) -> str | None:
         """An inspection that raised is still a result (FAILED), so history shows it."""
         assert self.store is not None
+        kind = classify(exc).kind
         result = InspectionResult(
-            site=job.site, method=self.config.policy.method, outcome=Outcome.FAILED,
-            reason=f"{classify(exc).kind}: {getattr(exc, 'message', None) or exc}", iterations=0,
+            site=job.site, method=self.config.policy.method,
+            outcome=Outcome.ABORTED if kind == "aborted" else Outcome.FAILED,
+            reason=f"{kind}: {getattr(exc, 'message', None) or exc}", iterations=0,
             afd_px=float("nan"), per_iteration=(), final_axis_positions=self._safe_positions({}),
             final_image=None, sim_seconds=0.0, compute_seconds=0.0, wall_seconds=time.time() - started,
             started=started, recording=self._recording_path())

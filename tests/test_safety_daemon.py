@@ -1,0 +1,472 @@
+"""The daemon under hostile conditions (issue 13): abort and shutdown during a move on the
+emulated rig, 100 slow and idle clients, strict JSON, a second instance, a failed start after a
+crash, a damaged crash record, a full disk (a small tmpfs), signals, and clear-fault re-arming
+the drives after an injected fault. The in-test daemon and rig come from test_control.py."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from test_control import Gate, PointRig, _procedures, _wait, _wait_idle, daemon_env  # noqa: F401 (fixture)
+
+from daemon.config import parse_config
+from daemon.control import ControlClient, ReplyError
+from daemon.errors import DiskError, InstanceLockedError
+from daemon.persist import STATE_FILE, Activity, InstanceLock, PersistedState, atomic_write_json
+from daemon.procedures import Procedures, _twin_controls
+from daemon.records import InspectionResult, Outcome
+from daemon.service import Daemon
+from daemon.store import ReferenceStore
+from drivers.errors import DriverError
+from firmware_protocols.motion_profile import stopping_time
+
+REPO = Path(__file__).resolve().parent.parent
+STANDSTILL_MARGIN_S = 0.1      # issue 13: standstill within the deceleration time + 100 ms
+ANSWER_S = 1.0                 # issue 13: status and abort answer within 1 s with 100 bad clients
+
+
+def _config(tmp_path: Path, extra: dict | None = None, state_dir: Path | None = None):
+    daemon = {"client_timeout_s": 2.0, **(extra or {})}
+    if state_dir is not None:
+        daemon["state_dir"] = str(state_dir)
+    return parse_config({"rig": {"type": "test"}, "sites": {"wall": {"note": "n"}}, "daemon": daemon},
+                        tmp_path / "acr.toml", env={})
+
+
+def _run(d: Daemon) -> threading.Thread:
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    return t
+
+
+# ----------------------------------------------------------------------------- motion
+def _moving_procedures(rig, targets: dict[str, float], moved: threading.Event) -> Procedures:
+    """An 'inspection' that is one long move of every axis (no rendering): abort it mid-way."""
+
+    def capture_reference(rig_, site, config, observer):
+        raise AssertionError("not used")
+
+    def run_inspection(rig_, ref, config, observer):
+        started = time.time()
+        moved.set()
+        rig_.move_axes(targets, timeout=60.0)
+        return InspectionResult(ref.site, "test", Outcome.CONVERGED, "moved", 0, 0.0, (), rig_.axis_positions(),
+                                None, 0, 0, time.time() - started, started)
+
+    return Procedures(open_store=ReferenceStore, build_rig=lambda cfg: rig, make_recorder=lambda c, s, k: None,
+                      capture_reference=capture_reference, run_inspection=run_inspection,
+                      twin_controls=_twin_controls)
+
+
+@pytest.fixture(scope="module")
+def emulated_rig():
+    from twin.emulated_rig import EmulatedRig
+
+    r = EmulatedRig(seed=7)
+    yield r
+    r.shutdown()
+
+
+def _standstill_seconds(rig, t0: float, bound_s: float) -> dict[str, float]:
+    stopped: dict[str, float] = {}
+    deadline = t0 + bound_s + 2.0
+    while len(stopped) < len(rig.axes) and time.monotonic() < deadline:
+        for n in rig.axes:
+            if n not in stopped and not rig.stage.plant(n).is_moving():
+                stopped[n] = time.monotonic() - t0
+        time.sleep(0.005)
+    return stopped
+
+
+def _seed_reference(state_dir: Path, rig) -> None:
+    from test_control import _features
+    from daemon.records import ReferenceData
+    import numpy as np
+
+    img = np.full((48, 64), 100, np.uint8)
+    ReferenceStore(state_dir / "store").save_reference(ReferenceData(
+        "wall", img, img, np.array([0.0, 0.04, 0.0]), PointRig().intrinsics,
+        {n: 0.0 for n in rig.axes}, _features(20, 1), _features(20, 2)))
+
+
+@pytest.mark.parametrize("how", ["abort", "sigterm"])
+def test_abort_and_shutdown_during_a_move_stop_every_axis_within_the_ramp(tmp_path, emulated_rig, how):
+    """`acr abort` over the socket, or SIGTERM (its handler calls request_stop), during a move of
+    all six axes: every axis is at standstill within its deceleration time + 100 ms."""
+    rig = emulated_rig
+    rig.clear_interrupt()
+    rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
+    targets = {n: (0.08 if rig.axes[n].kind.value == "linear" else 0.3) for n in rig.axes}
+    moved = threading.Event()
+    cfg = _config(tmp_path)
+    _seed_reference(cfg.daemon.state_dir, rig)
+    procedures = replace(_moving_procedures(rig, targets, moved), build_rig=lambda c: _NoShutdown(rig))
+    d = Daemon(cfg, procedures=procedures)
+    t = _run(d)
+    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
+    job_id = client.request("inspect", site="wall")["job_id"]
+    assert moved.wait(10)
+    time.sleep(0.8)                                # every axis at cruise speed
+    assert all(rig.stage.plant(n).is_moving() for n in rig.axes)
+    ramps = {n: stopping_time(rig.stage.plant(n).limits) for n in rig.axes}
+    t0 = time.monotonic()
+    if how == "abort":
+        reply = client.request("abort")
+        assert reply["aborting"] is True
+        assert time.monotonic() - t0 < ANSWER_S
+    else:
+        d.request_stop("SIGTERM")
+    stopped = _standstill_seconds(rig, t0, max(ramps.values()))
+    assert set(stopped) == set(rig.axes), f"still moving: {set(rig.axes) - set(stopped)}"
+    late = {n: round(s - ramps[n], 3) for n, s in stopped.items() if s > ramps[n] + STANDSTILL_MARGIN_S}
+    assert not late, f"seconds beyond the ramp: {late}"
+    positions = rig.stage.positions()
+    assert all(abs(positions[n] - targets[n]) > 1e-3 for n in rig.axes)   # really cut short
+    if how == "abort":
+        job = _wait(client, job_id)
+        # (the real procedure turns MotionAborted into an ABORTED result; this one lets it through)
+        assert job["status"] == "failed" and job["error_kind"] == "aborted", job
+        assert client.request("status")["state"] == "idle"
+        d.request_stop("test end")
+    t.join(15)
+    assert not t.is_alive()
+    results = ReferenceStore(cfg.daemon.state_dir / "store").results("wall")
+    assert [r.outcome for r in results] == ["aborted"]
+
+
+class _NoShutdown:
+    """The module's emulated rig, handed to one daemon without letting it shut the rig down."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+
+    def shutdown(self) -> None:
+        self.inner.stop()
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+# ----------------------------------------------------------------------------- socket
+def test_100_slow_and_idle_clients_do_not_starve_status_or_abort(daemon_env):
+    d, client, rig, gate = daemon_env({"client_timeout_s": 5.0})
+    idle = []
+    for _ in range(50):
+        s = socket.socket(socket.AF_UNIX)
+        s.connect(str(d.config.daemon.socket_path))
+        idle.append(s)
+    slow = []
+    for _ in range(50):
+        s = socket.socket(socket.AF_UNIX)
+        s.connect(str(d.config.daemon.socket_path))
+        s.sendall(b'{"cmd": "st')               # and then one byte now and then
+        slow.append(s)
+    stop = threading.Event()
+
+    def trickle():
+        while not stop.wait(0.3):
+            for s in slow:
+                try:
+                    s.sendall(b" ")
+                except OSError:
+                    pass
+
+    tr = threading.Thread(target=trickle, daemon=True)
+    tr.start()
+    try:
+        worst = 0.0
+        for _ in range(5):
+            for cmd in ("status", "abort"):
+                t0 = time.monotonic()
+                assert client.request(cmd)["ok"] is True
+                worst = max(worst, time.monotonic() - t0)
+        assert worst < ANSWER_S, worst
+        # the CLI too (a new process: its start-up is not the daemon's answer time)
+        out = subprocess.run([sys.executable, "-m", "daemon.cli", "status", "--json", "--socket",
+                              str(d.config.daemon.socket_path)], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and json.loads(out.stdout)["state"] == "idle", out.stderr
+        # the slow ones are cut at their request deadline (5 s from the first byte), not served forever
+        time.sleep(5.5)
+        answers = []
+        for s in slow[:5]:
+            s.settimeout(2.0)
+            try:
+                answers.append(s.recv(4096))
+            except OSError:
+                answers.append(b"")
+        assert all(b"incomplete" in a or a == b"" for a in answers), answers
+    finally:
+        stop.set()
+        for s in idle + slow:
+            s.close()
+
+
+STRICT = [
+    (b'{"cmd": "status", "cmd": "abort"}\n', "twice"),
+    (b'{"cmd": "status", "id": ' + b"[" * 50 + b"]" * 50 + b"}\n", "nested deeper"),
+    (b'{"cmd": "job", "job_id": ' + b"9" * 5000 + b"}\n", "character limit"),
+    (b'{"cmd": "sim_disturb", "seed": -1}\n', "outside"),
+    (b'{"cmd": "job", "job_id": 0}\n', "outside"),
+    (b'{"cmd": "history", "site": "wall", "limit": NaN}\n', "not JSON"),
+    (b'{"cmd": "history", "site": "wall", "limit": 1e400}\n', "out of range"),
+    (b'{"cmd": "status", "id": {"a": 1}}\n', "'id'"),
+]
+
+
+@pytest.mark.parametrize("payload, words", STRICT)
+def test_strict_json_refuses_what_json_loads_accepts(daemon_env, payload, words):
+    d, client, rig, gate = daemon_env()
+    reply = client.raw(payload)
+    assert reply["ok"] is False and reply["error"] == "request", reply
+    assert words in reply["message"]
+    assert client.request("status")["state"] == "idle"
+
+
+# ----------------------------------------------------------------------------- one instance
+def test_second_instance_stops_at_the_lock_before_touching_anything(tmp_path, daemon_env):
+    d, client, rig, gate = daemon_env()
+    state = d.config.daemon.state_dir / STATE_FILE
+    before = state.read_bytes()
+    built = []
+    procs = _procedures(PointRig(), Gate())
+    second = Daemon(d.config, procedures=replace(procs, build_rig=lambda cfg: built.append(1) or PointRig()))
+    t0 = time.monotonic()
+    with pytest.raises(InstanceLockedError, match=f"pid {os.getpid()}"):
+        second.run()
+    assert time.monotonic() - t0 < 1.0
+    assert built == []                                    # no rig (no bus) was opened
+    assert state.read_bytes() == before                   # nothing written
+    assert client.request("status")["state"] == "idle"   # the first one still serves its socket
+
+
+def test_lock_is_released_by_the_kernel_when_the_holder_dies(tmp_path):
+    code = ("import sys, time; sys.path.insert(0, %r); from daemon.persist import InstanceLock; "
+            "InstanceLock.acquire(%r); print('locked', flush=True); time.sleep(60)") % (str(REPO), str(tmp_path))
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "locked"
+        with pytest.raises(InstanceLockedError, match=f"pid {p.pid}"):
+            InstanceLock.acquire(tmp_path)
+    finally:
+        p.kill()
+        p.wait()
+    InstanceLock.acquire(tmp_path).release()              # kill -9 left the file; the lock is gone
+
+
+# ----------------------------------------------------------------------------- crash record
+def _interrupted(state_dir: Path, **fields) -> None:
+    state_dir.mkdir(parents=True, exist_ok=True)
+    act = Activity(activity="inspecting", site="wall", job_id=7, started=time.time() - 5, pid=4242, iteration=2)
+    doc = {**act.to_json(), **fields}
+    atomic_write_json(state_dir / STATE_FILE, doc)
+
+
+def test_failed_start_keeps_the_crash_record(tmp_path):
+    cfg = _config(tmp_path)
+    rig = PointRig()
+    gate = Gate()
+    _interrupted(cfg.daemon.state_dir)
+
+    def broken(cfg_):
+        raise DriverError("bus down", device="can0")
+
+    procs = _procedures(rig, gate)
+    bad = Daemon(cfg, procedures=replace(procs, build_rig=broken))
+    with pytest.raises(DriverError, match="bus down"):
+        bad.run()
+    assert PersistedState(cfg.daemon.state_dir).load().activity == "inspecting"   # kept
+    good = Daemon(cfg, procedures=procs)
+    t = _run(good)
+    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
+    st = client.request("status")
+    assert st["recovered"]["interrupted"] == "inspecting" and st["recovered"]["job_id"] == 7
+    results = client.request("history", site="wall")["results"]
+    assert [r["outcome"] for r in results] == ["aborted"] and results[0]["iterations"] == 2
+    good.request_stop("test end")
+    t.join(10)
+
+
+@pytest.mark.parametrize("damage, kept", [
+    ({"job_id": 1e400}, {"iteration": 2, "site": "wall"}),
+    ({"iteration": "two"}, {"job_id": 7, "site": "wall"}),
+    ({"axis_positions": {"x": "nan?"}}, {"job_id": 7, "iteration": 2}),
+    ({"started": None, "pid": -3}, {"job_id": 7, "iteration": 2}),
+])
+def test_one_bad_field_does_not_discard_the_crash_record(tmp_path, damage, kept):
+    state_dir = tmp_path / "state"
+    _interrupted(state_dir)
+    path = state_dir / STATE_FILE
+    doc = json.loads(path.read_text())
+    doc.update(damage)
+    path.write_text(json.dumps(doc).replace("Infinity", "1e400"))
+    act = PersistedState(state_dir).load()
+    assert act is not None and act.activity == "inspecting"
+    for k, v in kept.items():
+        assert getattr(act, k) == v
+
+
+def test_state_file_that_is_a_directory_is_set_aside(tmp_path):
+    state_dir = tmp_path / "state"
+    (state_dir / STATE_FILE).mkdir(parents=True)
+    ps = PersistedState(state_dir)
+    assert ps.load() is None
+    assert (state_dir / (STATE_FILE + ".corrupt")).is_dir()
+    ps.clear()
+    assert ps.load().activity == "idle"
+
+
+# ----------------------------------------------------------------------------- disks that fill
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    mnt = tmp_path / "tmpfs"
+    mnt.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def _fill(mnt: Path) -> Path:
+    filler = mnt / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
+    try:
+        while True:
+            os.write(fd, b"\0" * 4096)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    return filler
+
+
+def test_atomic_write_on_a_full_disk_names_the_file_and_leaves_nothing(small_tmpfs):
+    filler = _fill(small_tmpfs)
+    with pytest.raises(DiskError, match="ENOSPC") as exc:
+        atomic_write_json(small_tmpfs / STATE_FILE, {"pad": "x" * 100_000})
+    assert exc.value.path == str(small_tmpfs / STATE_FILE)
+    assert sorted(p.name for p in small_tmpfs.iterdir()) == ["filler"]       # no .tmp left
+    filler.unlink()
+    atomic_write_json(small_tmpfs / STATE_FILE, {"ok": 1})
+    assert json.loads((small_tmpfs / STATE_FILE).read_text()) == {"ok": 1}
+
+
+def test_full_state_disk_fails_the_job_by_name_and_the_daemon_keeps_answering(tmp_path, small_tmpfs):
+    cfg = _config(tmp_path, state_dir=small_tmpfs / "state")
+    rig, gate = PointRig(), Gate()
+    d = Daemon(cfg, procedures=_procedures(rig, gate))
+    t = _run(d)
+    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
+    ref = _wait(client, client.request("reference_capture", site="wall")["job_id"])
+    assert ref["status"] == "done"
+    filler = _fill(small_tmpfs)
+    job = client.request("reference_capture", site="wall")
+    job = _wait(client, job["job_id"])
+    assert job["status"] == "failed" and job["error_kind"] == "disk", job
+    assert "ENOSPC" in job["error"] and str(small_tmpfs) in job["error"]
+    st = client.request("status")
+    assert st["state"] == "idle"                                  # refused work, kept answering
+    assert client.request("history", site="wall")["references"][0]["id"] == ref["reference_id"]
+    filler.unlink()                                               # space is back
+    again = _wait(client, client.request("reference_capture", site="wall")["job_id"])
+    assert again["status"] == "done"
+    d.request_stop("test end")
+    t.join(10)
+    assert not t.is_alive()
+    assert not list((small_tmpfs / "state").rglob("*.tmp")) and not list((small_tmpfs / "state").rglob(".tmp-*"))
+    # the next start succeeds
+    d2 = Daemon(cfg, procedures=_procedures(rig, gate))
+    t2 = _run(d2)
+    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
+    assert len(client.request("history", site="wall")["references"]) == 2
+    d2.request_stop("test end")
+    t2.join(10)
+
+
+# ----------------------------------------------------------------------------- signals
+_SIGNAL_DAEMON = """
+import sys, threading
+sys.path.insert(0, {tests!r}); sys.path.insert(0, {repo!r})
+from pathlib import Path
+from test_control import Gate, PointRig, _procedures
+from daemon.config import parse_config
+from daemon.service import Daemon
+cfg = parse_config({{"rig": {{"type": "test"}}, "sites": {{"wall": {{}}}}, "daemon": {{}}}}, Path({cfg!r}), env={{}})
+sys.exit(Daemon(cfg, procedures=_procedures(PointRig(), Gate())).run())
+"""
+
+
+def test_sighup_and_sigusr1_are_ignored_sigquit_stops_cleanly(tmp_path):
+    code = _SIGNAL_DAEMON.format(tests=str(REPO / "tests"), repo=str(REPO), cfg=str(tmp_path / "acr.toml"))
+    p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
+    try:
+        client = _wait_idle(ControlClient(tmp_path / "run" / "control.sock", timeout=10), timeout=60)
+        for sig in (signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2):
+            p.send_signal(sig)
+            time.sleep(0.2)
+            assert p.poll() is None, f"{sig.name} ended the daemon"
+            assert client.request("status")["state"] == "idle"
+        p.send_signal(signal.SIGQUIT)
+        assert p.wait(timeout=20) == 0
+        err = p.stderr.read()
+        assert "SIGHUP ignored" in err
+        assert not (tmp_path / "run" / "control.sock").exists()
+        assert json.loads((tmp_path / "state" / STATE_FILE).read_text())["activity"] == "idle"
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+# ----------------------------------------------------------------------------- re-arm
+def test_clear_fault_rearms_the_drives(tmp_path, emulated_rig):
+    """A fault injected during a move: FAULT; with the cause removed, clear-fault resets and
+    re-enables the drive and the next move runs (no restart); with the cause still there it
+    refuses, naming the axis."""
+    rig = emulated_rig
+    rig.clear_interrupt()
+    rig.enable_all()
+    rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
+    moved = threading.Event()
+    cfg = _config(tmp_path)
+    _seed_reference(cfg.daemon.state_dir, rig)
+    targets = {"x": 0.02}
+    procs = _moving_procedures(rig, targets, moved)
+    d = Daemon(cfg, procedures=replace(procs, build_rig=lambda c: _NoShutdown(rig)))
+    t = _run(d)
+    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
+    try:
+        job_id = client.request("inspect", site="wall")["job_id"]
+        assert moved.wait(10)
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        rig.emulators["x"].inject_off_bus()
+        job = _wait(client, job_id)
+        assert time.monotonic() - t0 < 1.5
+        assert client.request("status")["state"] == "fault"
+        with pytest.raises(ReplyError, match="axis x"):
+            client.request("clear_fault")                  # still off the bus: refused, named
+        assert client.request("status")["state"] == "fault"
+        rig.emulators["x"].clear_injections()
+        reply = client.request("clear_fault")
+        assert reply["rearmed"] is True
+        assert client.request("status")["state"] == "idle"
+        moved.clear()
+        job = _wait(client, client.request("inspect", site="wall")["job_id"], timeout=30)
+        assert job["status"] == "done" and job["result"]["outcome"] == "converged", job
+        assert abs(rig.axis_positions()["x"] - 0.02) < 1e-5
+    finally:
+        d.request_stop("test end")
+        t.join(15)
