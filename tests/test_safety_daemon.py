@@ -56,7 +56,7 @@ def _moving_procedures(rig, targets: dict[str, float], moved: threading.Event) -
     def capture_reference(rig_, site, config, observer):
         raise AssertionError("not used")
 
-    def run_inspection(rig_, ref, config, observer):
+    def run_inspection(rig_, ref, config, observer, hand_eye=None):
         started = time.time()
         moved.set()
         rig_.move_axes(targets, timeout=60.0)
