@@ -5,6 +5,7 @@ the drives after an injected fault. The in-test daemon and rig come from test_co
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -27,7 +28,7 @@ from daemon.procedures import Procedures, _twin_controls
 from daemon.records import InspectionResult, Outcome
 from daemon.service import Daemon
 from daemon.store import ReferenceStore
-from drivers.errors import DriverError
+from drivers.errors import DriverError, MotionAborted
 from firmware_protocols.motion_profile import stopping_time
 
 REPO = Path(__file__).resolve().parent.parent
@@ -97,6 +98,45 @@ def _seed_reference(state_dir: Path, rig) -> None:
     ReferenceStore(state_dir / "store").save_reference(ReferenceData(
         "wall", img, img, np.array([0.0, 0.04, 0.0]), PointRig().intrinsics,
         {n: 0.0 for n in rig.axes}, _features(20, 1), _features(20, 2)))
+
+
+def test_interrupt_during_a_move_stops_every_axis_within_the_ramp(emulated_rig):
+    rig = emulated_rig
+    rig.clear_interrupt()
+    rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
+    targets = {n: (0.08 if rig.axes[n].kind.value == "linear" else math.radians(20)) for n in rig.axes}
+    errors: list[BaseException] = []
+
+    def move() -> None:
+        try:
+            rig.move_axes(targets, timeout=30.0)
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            errors.append(exc)
+
+    t = threading.Thread(target=move)
+    t.start()
+    time.sleep(0.8)                                       # every axis at cruise speed
+    assert all(rig.stage.plant(n).is_moving() for n in rig.axes)
+    ramps = {n: stopping_time(rig.stage.plant(n).limits) for n in rig.axes}
+    t_int = time.monotonic()
+    rig.interrupt("test abort")
+    stopped = _standstill_seconds(rig, t_int, max(ramps.values()))
+    t.join(10.0)
+    assert not t.is_alive()
+    assert len(errors) == 1 and isinstance(errors[0], MotionAborted), errors
+    assert "test abort" in str(errors[0])
+    assert set(stopped) == set(rig.axes), f"still moving: {set(rig.axes) - set(stopped)}"
+    for n, s in stopped.items():
+        assert s <= ramps[n] + STANDSTILL_MARGIN_S, (n, s, ramps[n])
+    # short of the targets: the moves were really cut, not run to the end
+    positions = rig.stage.positions()
+    assert all(abs(positions[n] - targets[n]) > 1e-3 for n in rig.axes)
+    # a later move is refused until the interrupt is cleared, then works
+    with pytest.raises(MotionAborted):
+        rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
+    rig.clear_interrupt()
+    rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
+    assert all(abs(v) < 1e-4 for v in rig.axis_positions().values())
 
 
 @pytest.mark.parametrize("how", ["abort", "sigterm"])
