@@ -37,6 +37,7 @@ import colorsys
 import datetime as _dt
 import logging
 import os
+import signal
 import shutil
 import subprocess
 import sys
@@ -187,6 +188,23 @@ def blueprint_file(logs_dir: Path, kind: str) -> Path:
     return path
 
 
+def run_bounded(cmd: list[str], timeout: float) -> subprocess.CompletedProcess:
+    """Run ``cmd`` in its own process group with a deadline; on timeout the whole group is
+    killed (the ``rerun`` entry point is a Python wrapper whose native child would otherwise
+    be orphaned and keep half a core busy) and TimeoutExpired raised."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except BaseException:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
 def relabel_recording(path: Path, recording_id: str, cli: Path, blueprint_rbl: Path | None = None) -> bool:
     """Rewrite ``path`` with ``recording_id``: `rerun rrd route --recording-id` (metadata only;
     rerun 0.41's route panics on a file that also holds a blueprint store, so the shared stream
@@ -200,7 +218,7 @@ def relabel_recording(path: Path, recording_id: str, cli: Path, blueprint_rbl: P
     out = merged if blueprint_rbl is not None else routed
     try:
         for cmd in steps:
-            r = subprocess.run(cmd, capture_output=True, text=True, timeout=REPAIR_TIMEOUT_S)
+            r = run_bounded(cmd, REPAIR_TIMEOUT_S)
             if r.returncode != 0:
                 err = [ln for ln in r.stderr.strip().splitlines() if "panicked" in ln or "rror" in ln]
                 log.warning("recorder: could not relabel %s (rrd %s): %s", path, cmd[2], (err or ["no output"])[0])
@@ -252,33 +270,52 @@ def finish_interrupted_recordings(logs_dir: str | Path, *, rerun_cli: str | Path
     if not logs.is_dir():
         return []
     for stale in logs.glob(".tmp-*.partial"):
-        stale.unlink()
+        try:
+            stale.unlink()
+        except OSError as exc:
+            log.warning("recorder: cannot remove %s: %s", stale, exc)
     cli = _rerun_cli(rerun_cli)
     finished = []
     for path in sorted(logs.glob("*.rrd")):
-        if _has_footer(path):
-            if _recording_ids(path) == [SHARED_STREAM_ID] and \
-                    relabel_recording(path, path.stem, cli, blueprint_file(logs, _kind_of(path))):
-                log.warning("recorder: relabelled %s (the daemon stopped before it was)", path)
+        if path.is_symlink() or not path.is_file():      # a directory named x.rrd hung rerun 120 s
+            log.warning("recorder: %s is not a regular file; left alone", path)
+            continue
+        try:
+            if _finish_one(path, logs, cli):
                 finished.append(path)
-            continue
-        if not cli.exists():
-            log.warning("recorder: %s has no footer and the rerun CLI is missing (%s); left as is", path, cli)
-            continue
-        tmp = logs / f".tmp-{path.stem}.partial"
-        r = subprocess.run([str(cli), "rrd", "merge", "--continue-on-error", str(path), "-o", str(tmp)],
-                           capture_output=True, text=True, timeout=REPAIR_TIMEOUT_S)
-        if r.returncode != 0 or not tmp.exists() or not _has_footer(tmp):
-            tmp.unlink(missing_ok=True)
-            log.warning("recorder: could not finish interrupted recording %s: %s", path,
-                        (r.stderr.strip().splitlines() or ["no output"])[-1])
-            continue
-        _replace_durably(tmp, path)
-        if _recording_ids(path) == [SHARED_STREAM_ID]:
-            relabel_recording(path, path.stem, cli, blueprint_file(logs, _kind_of(path)))
-        log.warning("recorder: finished interrupted recording %s (footer added)", path)
-        finished.append(path)
+        except (OSError, subprocess.SubprocessError) as exc:   # full disk, rerun hung: recording only
+            log.warning("recorder: could not finish interrupted recording %s: %s", path, exc)
     return finished
+
+
+def _finish_one(path: Path, logs: Path, cli: Path) -> bool:
+    """One file of finish_interrupted_recordings; True when it was changed."""
+    if _has_footer(path):
+        if _recording_ids(path) == [SHARED_STREAM_ID] and \
+                relabel_recording(path, path.stem, cli, blueprint_file(logs, _kind_of(path))):
+            log.warning("recorder: relabelled %s (the daemon stopped before it was)", path)
+            return True
+        return False
+    if not cli.exists():
+        log.warning("recorder: %s has no footer and the rerun CLI is missing (%s); left as is", path, cli)
+        return False
+    tmp = logs / f".tmp-{path.stem}.partial"
+    try:
+        r = run_bounded([str(cli), "rrd", "merge", "--continue-on-error", str(path), "-o", str(tmp)],
+                        REPAIR_TIMEOUT_S)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if r.returncode != 0 or not tmp.exists() or not _has_footer(tmp):
+        tmp.unlink(missing_ok=True)
+        log.warning("recorder: could not finish interrupted recording %s: %s", path,
+                    (r.stderr.strip().splitlines() or ["no output"])[-1])
+        return False
+    _replace_durably(tmp, path)
+    if _recording_ids(path) == [SHARED_STREAM_ID]:
+        relabel_recording(path, path.stem, cli, blueprint_file(logs, _kind_of(path)))
+    log.warning("recorder: finished interrupted recording %s (footer added)", path)
+    return True
 
 
 def append_entry(path: str | Path, text: str, *, iteration: int, state: str = "",
@@ -306,8 +343,7 @@ def append_entry(path: str | Path, text: str, *, iteration: int, state: str = ""
             stream.log(f"{STATES_ENTITY}/daemon", rr.StateChange(state=state))
         stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
         stream.disconnect()
-        r = subprocess.run([str(cli), "rrd", "merge", str(path), str(entry), "-o", str(merged)],
-                           capture_output=True, text=True, timeout=REPAIR_TIMEOUT_S)
+        r = run_bounded([str(cli), "rrd", "merge", str(path), str(entry), "-o", str(merged)], REPAIR_TIMEOUT_S)
         if r.returncode != 0 or not _has_footer(merged):
             log.warning("recorder: could not add an entry to %s: %s", path,
                         (r.stderr.strip().splitlines() or ["no output"])[-1])

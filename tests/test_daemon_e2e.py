@@ -32,7 +32,6 @@ SITE = "demo"
 # The twin's small CI scene keeps a whole inspection to seconds (twin/scenes/ci_small.toml).
 E2E_RIG = 'type = "emulated"\nscene = "ci_small"\n'
 AFD_CONVERGED_PX = 1.0      # the paper's real-site AFD is 1-2 px; the noise-light CI twin reaches ~0.2 px
-E2E_CAPTURE_TIMEOUT_S = 60.0
 FINAL_ERROR_MM = 5.0        # the start is 40 mm off (the CI scene's perturbation): at least 8x closer
 
 
@@ -40,9 +39,6 @@ def write_config(tmp_path: Path) -> Path:
     """The shipped sim profile with the [rig] table pointed at the CI scene."""
     text = profile_path().read_text()
     text = re.sub(r"\[rig\]\n(?:(?!\[).*\n)*", "[rig]\n" + E2E_RIG + "\n", text)
-    # the first frame builds the renderer's texture cache (4.6 s CPU; 14 s wall measured on the
-    # shared 2-core machine under load): more than the 10 s default capture timeout
-    text = text.replace("[estimation]\n", f"[estimation]\ncapture_timeout_s = {E2E_CAPTURE_TIMEOUT_S}\n", 1)
     path = tmp_path / "sim-e2e.toml"
     path.write_text(text)
     return path

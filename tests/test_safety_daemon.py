@@ -104,7 +104,7 @@ def test_interrupt_during_a_move_stops_every_axis_within_the_ramp(emulated_rig):
     rig = emulated_rig
     rig.clear_interrupt()
     rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
-    targets = {n: (0.08 if rig.axes[n].kind.value == "linear" else math.radians(20)) for n in rig.axes}
+    targets = {n: (0.08 if rig.axes[n].kind.value == "linear" else math.radians(15)) for n in rig.axes}
     errors: list[BaseException] = []
 
     def move() -> None:
@@ -510,3 +510,26 @@ def test_clear_fault_rearms_the_drives(tmp_path, emulated_rig):
     finally:
         d.request_stop("test end")
         t.join(15)
+
+
+# ----------------------------------------------------------------------------- child processes
+def test_bounded_subprocess_kills_its_whole_group_on_timeout():
+    from daemon.recorder import run_bounded
+
+    t0 = time.monotonic()
+    with pytest.raises(subprocess.TimeoutExpired):
+        run_bounded(["sh", "-c", "sleep 31.7 & sleep 31.7 & wait"], 0.5)
+    assert time.monotonic() - t0 < 5.0
+    out = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert "sleep 31.7" not in out                               # no orphaned grandchild
+
+
+def test_a_directory_named_rrd_does_not_hang_start_up(tmp_path):
+    from daemon.recorder import finish_interrupted_recordings
+
+    (tmp_path / "x.rrd").mkdir()
+    (tmp_path / ".tmp-y.partial").mkdir()
+    t0 = time.monotonic()
+    assert finish_interrupted_recordings(tmp_path) == []
+    assert time.monotonic() - t0 < 2.0
+    assert (tmp_path / "x.rrd").is_dir()                       # left alone, not deleted
