@@ -24,7 +24,7 @@ from daemon.config import parse_config
 from daemon.control import ControlClient, ReplyError
 from daemon.errors import DiskError, InstanceLockedError
 from daemon.persist import STATE_FILE, Activity, InstanceLock, PersistedState, atomic_write_json
-from daemon.procedures import Procedures, _twin_controls
+from daemon.procedures import Procedures
 from daemon.records import InspectionResult, Outcome
 from daemon.service import Daemon
 from daemon.store import ReferenceStore
@@ -65,8 +65,7 @@ def _moving_procedures(rig, targets: dict[str, float], moved: threading.Event) -
                                 None, 0, 0, time.time() - started, started)
 
     return Procedures(open_store=ReferenceStore, build_rig=lambda cfg: rig, make_recorder=lambda c, s, k: None,
-                      capture_reference=capture_reference, run_inspection=run_inspection,
-                      twin_controls=_twin_controls)
+                      capture_reference=capture_reference, run_inspection=run_inspection)
 
 
 @pytest.fixture(scope="module")
@@ -412,7 +411,7 @@ def test_full_state_disk_fails_the_job_by_name_and_the_daemon_keeps_answering(tm
     ref = _wait(client, client.request("reference_capture", site="wall")["job_id"])
     assert ref["status"] == "done"
     filler = _fill(small_tmpfs)
-    job = client.request("reference_capture", site="wall")
+    job = client.request("reference_capture", site="wall", force=True)
     job = _wait(client, job["job_id"])
     assert job["status"] == "failed" and job["error_kind"] == "disk", job
     assert "ENOSPC" in job["error"] and str(small_tmpfs) in job["error"]
@@ -420,7 +419,7 @@ def test_full_state_disk_fails_the_job_by_name_and_the_daemon_keeps_answering(tm
     assert st["state"] == "idle"                                  # refused work, kept answering
     assert client.request("history", site="wall")["references"][0]["id"] == ref["reference_id"]
     filler.unlink()                                               # space is back
-    again = _wait(client, client.request("reference_capture", site="wall")["job_id"])
+    again = _wait(client, client.request("reference_capture", site="wall", force=True)["job_id"])
     assert again["status"] == "done"
     d.request_stop("test end")
     t.join(10)
