@@ -199,6 +199,11 @@ def test_round_trip_converges_on_tiny_rig(method):
     assert obs.roles[-1] == "final" and obs.results == [result]
     errors = [r.true_error_mm for r in result.per_iteration]
     assert errors[-1] < 0.05 * errors[0]
+    px, sigma = result.remaining      # "converged" holds at 2 sigma of the remaining motion's uncertainty
+    assert 0 <= px + 2 * sigma < 0.35 and sigma > 0
+    j = result.to_json()
+    assert j["remaining_displacement_px"] == pytest.approx(px)
+    assert j["per_iteration"][0]["predicted_displacement_px"] > 10 * px
 
 
 def test_abort_stops_with_aborted_outcome():

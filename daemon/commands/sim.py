@@ -71,6 +71,8 @@ def _summary(result: InspectionResult) -> dict:
         "reason": result.reason,
         "iterations": result.iterations,
         "afd_px": None if not math.isfinite(result.afd_px) else result.afd_px,
+        "remaining_displacement_px": result.remaining[0],
+        "remaining_displacement_sigma_px": result.remaining[1],
         "final_error_mm": result.final_error_mm,
         "final_error_deg": result.final_error_deg,
         "sim_seconds": result.sim_seconds,
