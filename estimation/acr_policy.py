@@ -387,13 +387,17 @@ class I2ACRPolicy(ACRPolicy):
 
     def step_refused(self, S: float, theta: float, unc: MotionUncertainty | None) -> str:
         """Why a camera step of S metres and theta radians must not be commanded ("" if it may):
-        beyond the configured largest plausible step, or not supported by its own uncertainty."""
+        beyond the configured largest plausible step, or not supported by its own uncertainty.
+        Without an uncertainty (fewer than 8 points with reference depth fit the pose) the bound
+        alone applies: the rotation still comes from every plane's matches, and the next
+        iteration measures again (tune/limestone_below at 640 px: 3 points with depth, a 33.9 mm
+        / 3.00 deg step for a true 38.4 mm / 3.00 deg)."""
         c = self.config
         if abs(S) > c.max_step_m or theta > c.max_step_rad:
             return (f"step {abs(S) * 1e3:.1f} mm / {math.degrees(theta):.2f} deg beyond the largest plausible "
                     f"(max_step {c.max_step_m * 1e3:.0f} mm / {math.degrees(c.max_step_rad):.1f} deg)")
         if unc is None:
-            return "step without an uncertainty (too few points with reference depth)"
+            return ""
         if 2 * unc.displacement_sigma_px > max(STEP_SUPPORT_FRACTION * unc.displacement_px, STEP_SIGMA_FLOOR_PX):
             return (f"step not supported by its uncertainty (image displacement {unc.displacement_px:.2f} px, "
                     f"2 sigma {2 * unc.displacement_sigma_px:.2f} px)")

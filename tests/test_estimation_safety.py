@@ -142,6 +142,6 @@ def test_step_support_rule_in_image_pixels():
     assert "not supported by its uncertainty" in policy.step_refused(0.02, 0.01, bad)
     big = MotionUncertainty(0.01, 0.001, 40.0, 9.9, 100)         # 19.8 < 20
     assert policy.step_refused(0.1, 0.05, big) == ""
-    assert "no uncertainty" in policy.step_refused(0.02, 0.01, None) or \
-        "without an uncertainty" in policy.step_refused(0.02, 0.01, None)
+    assert policy.step_refused(0.02, 0.01, None) == ""                  # the bound alone applies
+    assert "beyond the largest plausible" in policy.step_refused(0.2, 0.01, None)
     assert "beyond the largest plausible" in policy.step_refused(0.02, math.radians(11.0), ok)
