@@ -49,7 +49,9 @@ from daemon.inspection import InspectionConfig, capture_reference, run_inspectio
 from daemon.observer import InspectionObserver  # noqa: E402
 from drivers.rig import Frame  # noqa: E402
 from estimation.acr_policy import POLICIES, I2ACRConfig, I2ACRPolicy, make_policy  # noqa: E402
-from estimation.geometry import Pose, rotvec_to_R  # noqa: E402
+from daemon.hand_eye import KEPT_MIN_ROTATION_SIGMA_RAD, KEPT_MIN_TRANSLATION_SIGMA_M  # noqa: E402
+from estimation.geometry import Pose, R_to_rotvec, rotvec_to_R  # noqa: E402
+from estimation.hand_eye import HandEyeEstimate  # noqa: E402
 from estimation.metrics import image_displacement_px, points_from_depth  # noqa: E402
 from twin.render import Renderer  # noqa: E402
 from twin.scene import SPLITS, parse_scene, shipped_scene, shipped_scene_names  # noqa: E402
@@ -57,6 +59,9 @@ from twin.twin_rig import TwinRig  # noqa: E402
 
 BASE_SCENE = REPO / "twin" / "scenes" / "ci_small.toml"
 OUT = REPO / "benchmarks" / "results" / "table1"
+# "i2acr-he-stored": i2acr-he seeded with the X the preceding i2acr-he inspection of the same
+# scene and run ended with (as the daemon keeps it): "X learned in a previous inspection".
+STORED_HE, STORED_HE_BASE = "i2acr-he-stored", "i2acr-he"
 METHODS = ("5pt-acr", "i2acr")          # the default; any name of estimation.acr_policy.POLICIES works
 # Site variations of the dev split: texture seed offset, hand-eye (rotvec deg, t mm), varied inspection light.
 SITES = (
@@ -147,6 +152,7 @@ def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px:
     intr = scene.camera.intrinsics
     X_ref = points_from_depth(rig.renderer.render(T_world_ref, "reference", seed=0).depth, intr, TRUTH_STEP_PX)
     rows = []
+    learned = None              # the X the i2acr-he inspection ended with, kept as the daemon keeps it
     for method in methods:
         rig.set_epoch("inspection")
         rig.disturb(1000 + run, translation_m=PERTURB_MM * 1e-3, rotation_rad=math.radians(PERTURB_DEG))
@@ -155,7 +161,12 @@ def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px:
         t0 = time.perf_counter()
         row = {"scene": scene.name, "run": run, "method": method, "start_displacement_px": start_px}
         try:
-            res = run_inspection(rig, reference, _policy(method, stop_px), config, truth)
+            policy = _policy(STORED_HE_BASE if method == STORED_HE else method, stop_px)
+            if method == STORED_HE:
+                if learned is None:
+                    raise ValueError(f"{STORED_HE} needs {STORED_HE_BASE} before it in --methods, with a usable result")
+                policy.seed_hand_eye(learned)
+            res = run_inspection(rig, reference, policy, config, truth)
         except Exception as exc:        # noqa: BLE001 -- counted: the loop must end typed (issue 9 item 6)
             row.update({"outcome": "internal_error", "reason": f"{type(exc).__name__}: {exc}", "iterations": 0,
                         "afd_px": float("nan"), "sim_seconds": float("nan"), "compute_seconds": float("nan"),
@@ -169,6 +180,10 @@ def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px:
                         "displacement_px_per_iteration": [displacement_px(X_ref, T_world_ref, T, intr)
                                                           for T in truth.T_world_cam]})
             fin_mm, fin_deg = res.final_error_mm, res.final_error_deg
+            if res.hand_eye is not None:
+                row.update(hand_eye_row(res.hand_eye, scene.T_ee_cam))
+                if method == STORED_HE_BASE:
+                    learned = kept_hand_eye(res.hand_eye)
         row.update({"final_error_mm": fin_mm, "final_error_deg": fin_deg,
                     "final_displacement_px": displacement_px(X_ref, T_world_ref, rig.true_T_world_cam(), intr),
                     "wall_seconds": time.perf_counter() - t0})
@@ -178,6 +193,26 @@ def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px:
               f"{fin_deg:.4f} deg sim={row['sim_seconds']:.1f} s wall={row['wall_seconds']:.0f} s "
               f"{'' if row['outcome'] == 'converged' else '(' + row['reason'][:90] + ')'}", file=sys.stderr, flush=True)
     return rows
+
+
+def hand_eye_row(he: dict, X_true: Pose) -> dict:
+    """Per i2acr-he inspection: which X each motion used, and the final estimate's true error."""
+    out = {"hand_eye_sources": [u["source"] for u in he["uses"]], "remounted": bool(he.get("remounted"))}
+    if "final" in he:
+        X = Pose.from_dict(he["final"]["X"])
+        out.update(hand_eye_err_deg=math.degrees(float(np.linalg.norm(R_to_rotvec(X.R @ X_true.R.T)))),
+                   hand_eye_err_mm=float(np.linalg.norm(X.t - X_true.t)) * 1e3,
+                   hand_eye_sigma_deg=he["final"]["sigma_rot_deg"])
+    return out
+
+
+def kept_hand_eye(he: dict):
+    """The estimate the daemon would store after this inspection (daemon/hand_eye.py), or None."""
+    if not he.get("final_usable") or not he["final"].get("n_motion_pairs"):
+        return None
+    est = HandEyeEstimate.from_dict(he["final"])
+    floor = np.diag([KEPT_MIN_ROTATION_SIGMA_RAD ** 2] * 3 + [KEPT_MIN_TRANSLATION_SIGMA_M ** 2] * 3)
+    return dataclasses.replace(est, cov=np.asarray(est.cov) + floor)
 
 
 def _med(xs) -> float:
@@ -212,6 +247,9 @@ def summarise(rows: list[dict], methods) -> list[dict]:
                 "err_worst_mm": _worst(r["final_error_mm"] for r in rs),
                 "converged_above_1px": sum(r["final_displacement_px"] > CONVERGED_MAX_PX for r in conv),
                 "sim_mean_s": float(np.nanmean([r["sim_seconds"] for r in rs])),
+                "err_mean_mm": float(np.nanmean([r["final_error_mm"] for r in rs])),
+                "he_err_median_deg": _med(r.get("hand_eye_err_deg") for r in rs),
+                "he_err_median_mm": _med(r.get("hand_eye_err_mm") for r in rs),
             })
     return out
 
@@ -219,14 +257,17 @@ def summarise(rows: list[dict], methods) -> list[dict]:
 def table(summary: list[dict]) -> str:
     lines = ["| light | method | n | converged | diverged | failed | internal errors | motions (mean) | AFD median (px) | "
              "TRUE displacement median / worst (px) | true error median (mm / deg) | worst (mm) | "
-             "\"converged\" with true displacement > 1 px | rig time mean (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "\"converged\" with true displacement > 1 px | rig time mean (s) | true error mean (mm) | "
+             "learned X true error median (deg / mm) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(f"| {s['light']} | {s['method']} | {s['n']} | {s['converged']} | {s['diverged']} | {s['failed']} | "
                      f"{s['internal_errors']} | {s['motions_mean']:.2f} | {s['afd_median_px']:.3f} | "
                      f"{s['disp_median_px']:.3f} / {s['disp_worst_px']:.3f} | {s['err_median_mm']:.2f} / "
                      f"{s['err_median_deg']:.4f} | {s['err_worst_mm']:.2f} | {s['converged_above_1px']} of {s['converged']} | "
-                     f"{s['sim_mean_s']:.1f} |")
+                     f"{s['sim_mean_s']:.1f} | {s['err_mean_mm']:.2f} | "
+                     + ("-" if not math.isfinite(s['he_err_median_deg']) else
+                        f"{s['he_err_median_deg']:.2f} / {s['he_err_median_mm']:.0f}") + " |")
     return "\n".join(lines)
 
 
@@ -311,7 +352,7 @@ def main(argv=None) -> int:
     ap.add_argument("--afd-floor", action="store_true", help="only measure the AFD floor of the varied-light scenes")
     args = ap.parse_args(argv)
     methods = tuple(m for m in args.methods.split(",") if m)
-    if not methods or not set(methods) <= set(POLICIES):
+    if not methods or not set(methods) <= set(POLICIES) | {STORED_HE}:
         ap.error(f"--methods: unknown method in {args.methods!r} (known: {', '.join(POLICIES)})")
     he_deg, he_mm = _range(args.hand_eye_deg, "--hand-eye-deg", ap), _range(args.hand_eye_mm, "--hand-eye-mm", ap)
     if (he_deg is None) != (he_mm is None):
