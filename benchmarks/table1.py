@@ -208,7 +208,7 @@ def hand_eye_row(he: dict, X_true: Pose) -> dict:
 
 def kept_hand_eye(he: dict):
     """The estimate the daemon would store after this inspection (daemon/hand_eye.py), or None."""
-    if not he.get("final_usable") or not he["final"].get("n_motion_pairs"):
+    if not he.get("final_consistent") or not he["final"].get("n_motion_pairs"):
         return None
     est = HandEyeEstimate.from_dict(he["final"])
     floor = np.diag([KEPT_MIN_ROTATION_SIGMA_RAD ** 2] * 3 + [KEPT_MIN_TRANSLATION_SIGMA_M ** 2] * 3)

@@ -178,8 +178,9 @@ def load_stored_hand_eye(store) -> tuple[HandEyeEstimate | None, str]:
 
 
 def keep_learned_hand_eye(store, result: InspectionResult, result_id: str) -> list[str]:
-    """Store the estimate an i2acr-he inspection ended with, when usable and learned from pairs
-    of this run; returns event notes (the remount, the stored id)."""
+    """Store the estimate an i2acr-he inspection ended with, when learned from pairs of this run
+    and consistent with them (usable or not yet: the next inspection adds its pairs to it);
+    returns event notes (the remount, the stored id)."""
     he = result.hand_eye
     if not he or "final" not in he:
         return []
@@ -187,7 +188,7 @@ def keep_learned_hand_eye(store, result: InspectionResult, result_id: str) -> li
     if he.get("remounted"):
         notes.append(f"hand-eye remount detected in {result.site}/{result_id}: {he.get('remount_reason', '')}")
     final = he["final"]
-    if not he.get("final_usable") or int(final.get("n_motion_pairs", 0)) == 0:
+    if not he.get("final_consistent") or int(final.get("n_motion_pairs", 0)) == 0:
         return notes
     est = HandEyeEstimate.from_dict(final)
     floor = np.diag([KEPT_MIN_ROTATION_SIGMA_RAD ** 2] * 3 + [KEPT_MIN_TRANSLATION_SIGMA_M ** 2] * 3)

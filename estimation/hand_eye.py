@@ -235,6 +235,17 @@ def estimate_hand_eye(translations: list[TranslationPair], motions: list[MotionP
                            residuals=rows.per_pair(R_X, t_X))
 
 
+def consistent_hand_eye(est: HandEyeEstimate) -> tuple[bool, str]:
+    """Whether the pairs agree with ``est`` and it is a plausible mount (worth keeping as the next
+    inspection's prior even while too uncertain to drive a motion), and why (not)."""
+    if est.rms > USE_MAX_RMS:
+        return False, f"the pairs disagree with the hand-eye fit (residual RMS {est.rms:.1f} sigma, limit {USE_MAX_RMS:.1f})"
+    angle, dist = est.X.rotation_angle(), float(np.linalg.norm(est.X.t))
+    if angle > USE_MAX_PRIOR_SIGMAS * PRIOR_ROTATION_SIGMA_RAD or dist > USE_MAX_PRIOR_SIGMAS * PRIOR_TRANSLATION_SIGMA_M:
+        return False, f"implausible hand-eye ({math.degrees(angle):.1f} deg, {dist * 1e3:.0f} mm)"
+    return True, "consistent"
+
+
 def usable_hand_eye(est: HandEyeEstimate | None) -> tuple[bool, str]:
     """Whether ``est`` may map the next camera motion to a hand motion, and why (not)."""
     if est is None:
@@ -244,11 +255,9 @@ def usable_hand_eye(est: HandEyeEstimate | None) -> tuple[bool, str]:
     if s > limit:
         return False, (f"hand-eye rotation known only to {math.degrees(s):.2f} deg "
                        f"(limit {math.degrees(limit):.2f} deg for an estimate of {math.degrees(est.X.rotation_angle()):.1f} deg)")
-    if est.rms > USE_MAX_RMS:
-        return False, f"the pairs disagree with the hand-eye fit (residual RMS {est.rms:.1f} sigma, limit {USE_MAX_RMS:.1f})"
-    angle, dist = est.X.rotation_angle(), float(np.linalg.norm(est.X.t))
-    if angle > USE_MAX_PRIOR_SIGMAS * PRIOR_ROTATION_SIGMA_RAD or dist > USE_MAX_PRIOR_SIGMAS * PRIOR_TRANSLATION_SIGMA_M:
-        return False, f"implausible hand-eye ({math.degrees(angle):.1f} deg, {dist * 1e3:.0f} mm)"
+    ok, why = consistent_hand_eye(est)
+    if not ok:
+        return False, why
     return True, f"hand-eye rotation known to {math.degrees(s):.3f} deg, translation to {est.sigma_t_m * 1e3:.1f} mm"
 
 

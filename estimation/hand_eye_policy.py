@@ -23,7 +23,8 @@ from .acr_policy import I2ACRConfig, I2ACRPolicy, Observation
 from .errors import EstimationError
 from .geometry import Pose
 from .hand_eye import (
-    HandEyeEstimate, MotionPair, RemountVerdict, TranslationPair, estimate_hand_eye, remount, usable_hand_eye,
+    HandEyeEstimate, MotionPair, RemountVerdict, TranslationPair, consistent_hand_eye, estimate_hand_eye, remount,
+    usable_hand_eye,
 )
 
 
@@ -145,4 +146,7 @@ class I2ACRHandEyePolicy(I2ACRPolicy):
         if self.estimate is not None:
             d["final"] = self.estimate.to_dict()
             d["final_usable"] = usable_hand_eye(self.estimate)[0]
+            d["final_consistent"] = consistent_hand_eye(self.estimate)[0]
+        if self.stored is not None:
+            d["stored_sigma_rot_deg"] = math.degrees(self.stored.sigma_rot_rad)
         return d

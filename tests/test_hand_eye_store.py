@@ -65,19 +65,19 @@ def _result(hand_eye: dict | None):
 
 
 def test_learned_hand_eye_is_kept_with_a_floor_and_seeds_the_next(tmp_path):
-    """An i2acr-he result with a usable estimate learned from pairs is stored (sigma floored at
-    0.1 deg / 3 mm) and is what the next inspection loads; a remount is reported; a result
-    without pairs, or unusable, stores nothing."""
+    """An i2acr-he result with a consistent estimate learned from pairs is stored (sigma floored
+    at 0.1 deg / 3 mm) and is what the next inspection loads; a remount is reported; a result
+    without pairs, or inconsistent, stores nothing."""
     from daemon.hand_eye import keep_learned_hand_eye, load_stored_hand_eye
 
     store = ReferenceStore(tmp_path)
     assert load_stored_hand_eye(store) == (None, "")
     final = {**_estimate(2.0).to_dict(), "n_motion_pairs": 0}
-    assert keep_learned_hand_eye(store, _result({"final": final, "final_usable": True}), "r1") == []
-    assert keep_learned_hand_eye(store, _result({"final": _estimate(2.0).to_dict(), "final_usable": False}), "r1") == []
+    assert keep_learned_hand_eye(store, _result({"final": final, "final_consistent": True}), "r1") == []
+    assert keep_learned_hand_eye(store, _result({"final": _estimate(2.0).to_dict(), "final_consistent": False}), "r1") == []
     assert keep_learned_hand_eye(store, _result(None), "r1") == []
     assert store.load_hand_eye() is None
-    notes = keep_learned_hand_eye(store, _result({"final": _estimate(2.0).to_dict(), "final_usable": True,
+    notes = keep_learned_hand_eye(store, _result({"final": _estimate(2.0).to_dict(), "final_consistent": True,
                                                   "remounted": True, "remount_reason": "rotation changed by 2 deg"}), "r2")
     assert "remount detected in north/r2: rotation changed by 2 deg" in notes[0] and "learned in north/r2" in notes[1]
     est, problem = load_stored_hand_eye(store)
