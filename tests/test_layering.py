@@ -93,6 +93,12 @@ def layering_violations(root: Path, twin: tuple[str, ...] = ("twin",)) -> list[s
     return out
 
 
+def _write_tree(root: Path, files: dict[str, str]) -> None:
+    for rel, text in files.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(text)
+
+
 def test_the_tree_keeps_its_layering():
     assert layering_violations(REPO) == []
 
@@ -109,9 +115,7 @@ def test_the_checker_sees_each_kind_of_violation(tmp_path):
         "tests/test_x.py": "from twin.twin_rig import TwinRig\n",
         "twin/stage.py": "from drivers.kinematics import KinematicChain\nfrom .plant import AxisPlant\n",
     }
-    for rel, text in files.items():
-        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / rel).write_text(text)
+    _write_tree(tmp_path, files)
     door = "only drivers/factory.py's registry, tests and benchmarks may"
     assert layering_violations(tmp_path) == [
         f"daemon/inspection.py:2: imports the twin (twin.truth; {door})",
@@ -135,9 +139,7 @@ def test_the_old_twin_address_counts_as_the_twin(tmp_path):
         "firmware_protocols/modbus_stage/emulator.py": "from drivers.sim.plant import AxisPlant\n",
         "daemon/commands/sim.py": "def run():\n    from drivers.sim.twin_rig import TwinRig\n",
     }
-    for rel, text in files.items():
-        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / rel).write_text(text)
+    _write_tree(tmp_path, files)
     found = layering_violations(tmp_path, twin=OLD_TWIN)
     assert [v.split(":")[0] for v in found] == ["daemon/commands/sim.py", "drivers/axes/modbus.py",
                                                 "firmware_protocols/modbus_stage/emulator.py"]
