@@ -4,6 +4,7 @@ Each test uses its own virtual channel. The plant is the physical truth the driv
 """
 from __future__ import annotations
 
+import math
 import itertools
 import threading
 import time
@@ -17,7 +18,7 @@ from drivers.axes.cia402 import CiA402Axis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
 from twin.plant import AxisPlant
-from firmware_protocols.motion_profile import MotionLimits, trapezoid_duration
+from firmware_protocols.motion_profile import MotionLimits
 from firmware_protocols.cia402 import objects as cia
 from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
 
@@ -58,7 +59,9 @@ def test_enable_move_reaches_target_in_profile_time(rig):
     axis.move_to(0.02)
     axis.wait_in_position(5.0)
     elapsed = time.monotonic() - t0
-    expected = trapezoid_duration(0.02, SPEED, ACCEL)          # 0.65 s
+    # by hand: 20 mm at 50 mm/s, 200 mm/s^2 reaches cruise (d > v^2/a = 12.5 mm): d/v + v/a
+    expected = 0.02 / 0.05 + 0.05 / 0.2                          # 0.65 s
+    assert (SPEED, ACCEL) == (0.05, 0.2)
     assert expected <= elapsed + 0.02 and elapsed < expected + 0.1
     assert axis.position() == pytest.approx(0.02, abs=1e-6)
     assert plant.position() == pytest.approx(0.02, abs=1e-9)
@@ -86,7 +89,8 @@ def test_homing_switch_search_moves_to_switch():
             axis.enable()
             t0 = time.monotonic()
             axis.home(3.0)
-            assert time.monotonic() - t0 >= trapezoid_duration(0.015, 0.05, ACCEL) - 0.02
+            # 15 mm at 50 mm/s, 200 mm/s^2: d/v + v/a = 0.3 + 0.25 s
+            assert time.monotonic() - t0 >= 0.55 - 0.02
             assert plant.position() == pytest.approx(-0.005, abs=1e-9)
             assert axis.position() == pytest.approx(0.0, abs=1e-6)
 
@@ -194,7 +198,8 @@ def test_mode_switch_waits_for_standstill(rig):
     assert exc.value.code == 0x08000022
     t0 = time.monotonic()
     axis.home(3.0)                                    # waits for the end of the move, then homes
-    assert time.monotonic() - t0 >= trapezoid_duration(0.01, SPEED, ACCEL) - 0.1
+    # 10 mm < v^2/a = 12.5 mm: triangular, 2 sqrt(d/a) = 2 sqrt(0.05) = 0.447 s
+    assert time.monotonic() - t0 >= 2 * math.sqrt(0.01 / 0.2) - 0.1
     assert plant.position() == pytest.approx(0.01, abs=1e-9) and axis.position() == pytest.approx(0.0, abs=1e-6)
 
 
@@ -244,7 +249,8 @@ def test_arrival_tpdo_never_waits_for_the_event_timer():
                 t0 = time.monotonic()
                 axis.move_to(target)
                 axis.wait_in_position(3.0)
-                late.append(time.monotonic() - t0 - trapezoid_duration(target - pos, SPEED, ACCEL))
+                # 0.5 .. 3.5 mm, all below v^2/a = 12.5 mm: triangular profiles, 2 sqrt(d/a)
+                late.append(time.monotonic() - t0 - 2 * math.sqrt(abs(target - pos) / ACCEL))
                 pos = target
             assert max(late) < 0.15, [round(x, 3) for x in late]
 

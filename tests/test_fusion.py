@@ -79,7 +79,7 @@ def test_joint_refinement_keeps_a_pure_rotation_at_zero_translation():
     assert res.delta_chi2 < res.threshold_chi2
 
 
-def test_seed_ranking_prefers_the_true_decomposition_over_the_wrong_one():
+def _decomposition_seeds():
     rng = np.random.default_rng(2)
     R = rotvec_to_R(np.radians([0.5, 1.5, 0.0]))
     t = np.array([0.1, 0.0, 0.02])
@@ -90,11 +90,36 @@ def test_seed_ranking_prefers_the_true_decomposition_over_the_wrong_one():
     hyps = decompose_homography(plane_homography(K, R, t, n, d), K, pr, pc)
     assert len(hyps) == 4
     seeds = [Seed(h.R_cur_ref, h.t_over_d / np.linalg.norm(h.t_over_d), str(i)) for i, h in enumerate(hyps)]
-    ranking = rank_seeds(seeds, corr, F, 1.0)
     err = [rotation_error_deg(h.R_cur_ref, R) + direction_error_deg(h.t_over_d, t) for h in hyps]
+    return R, t, corr, seeds, err
+
+
+def test_every_decomposition_of_a_small_motion_refines_to_the_truth():
+    """On three planes and a small motion the short refinement brings all four decompositions of
+    plane 0 to the same minimum (their costs tie); whichever wins, the pose is the true one."""
+    R, t, corr, seeds, err = _decomposition_seeds()
     assert sorted(err)[1] > 1.0                       # the other decompositions are far off
+    ranking = rank_seeds(seeds, corr, F, 1.0)
+    assert max(ranking.costs) - min(ranking.costs) < 1e-9 * min(ranking.costs)
     best = ranking.refined[ranking.best]
-    # whichever seed wins (a wrong one may converge to the truth in the short refinement)
+    assert rotation_error_deg(best.R_cur_ref, R) < 0.05
+    assert direction_error_deg(best.t_cur_ref, t) < 1.0
+
+
+@pytest.mark.parametrize("true_first", [True, False])
+def test_seed_ranking_prefers_the_true_decomposition_over_seeds_it_cannot_rescue(true_first):
+    """Seeds 90 and 120 deg off stay in their own basin (cost orders of magnitude above): the
+    ranking must pick the true decomposition, wherever it sits in the list."""
+    R, t, corr, seeds, err = _decomposition_seeds()
+    true_seed = seeds[int(np.argmin(err))]
+    wrong = [Seed(rotvec_to_R(np.radians(rv)) @ R, np.array([0.0, 1.0, 0.0]), f"wrong {rv}")
+             for rv in ([0.0, 90.0, 0.0], [120.0, 30.0, 0.0])]
+    order = [true_seed, *wrong] if true_first else [*wrong, true_seed]
+    ti = 0 if true_first else len(wrong)
+    ranking = rank_seeds(order, corr, F, 1.0)
+    assert ranking.best == ti
+    assert min(c for i, c in enumerate(ranking.costs) if i != ti) > 5.0 * ranking.costs[ti]
+    best = ranking.refined[ranking.best]
     assert rotation_error_deg(best.R_cur_ref, R) < 0.05
     assert direction_error_deg(best.t_cur_ref, t) < 1.0
 

@@ -16,7 +16,7 @@ from daemon.observer import InspectionObserver, IterationContext
 from daemon.records import Outcome
 from drivers.truth import pose_error
 from drivers.rig import Frame, MoveReport, Rig
-from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, make_policy
+from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, PolicySettings, make_policy
 from estimation.camera_model import Intrinsics
 from estimation.errors import InputError
 from estimation.features import FeatureConfig
@@ -206,6 +206,26 @@ def test_round_trip_converges_on_tiny_rig(method):
     assert j["per_iteration"][0]["predicted_displacement_px"] > 10 * px
 
 
+def test_five_point_acr_runs_through_the_procedure_with_its_guessed_steps():
+    """5pt-ACR (the baseline) through run_inspection: its pose from the 5-point method, its
+    first motion exactly the guessed S (30 mm, FIVEPT_INIT_S_M) along the estimated direction,
+    and the bisection bringing the camera closer than it started."""
+    rig = TinyPlaneRig(Pose.identity(), seed=5)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    rig.disturb(Pose(rotvec_to_R(np.radians([0.0, 0.3, 0.0])), [0.025, 0.0, 0.01]))
+    start_m, _ = rig.true_error_to_reference()
+    policy = make_policy(PolicySettings(method="5pt-acr", max_iterations=6))
+    result = run_inspection(rig, ref, policy, CONFIG, Recorder())
+    assert result.method == "5pt-acr" and result.outcome is not Outcome.FAILED, result.reason
+    first = result.per_iteration[0]
+    assert first.scale_m == pytest.approx(0.030) and first.commanded is not None
+    assert np.linalg.norm(first.commanded.t) == pytest.approx(0.030, abs=1e-9)
+    np.testing.assert_allclose(first.commanded.t / 0.030, first.t_cur_ref, atol=1e-9)
+    guesses = [r.scale_m for r in result.per_iteration]
+    assert all(b in (a, a / 2) for a, b in zip(guesses, guesses[1:]))     # S only ever halves
+    assert result.final_error_mm < 0.7 * start_m * 1e3             # 26.9 -> 15.3 mm in 6 steps
+
+
 def test_abort_stops_with_aborted_outcome():
     rig = TinyPlaneRig(HAND_EYE, seed=2)
     ref = capture_reference(rig, "wall", CONFIG, Recorder())
@@ -263,8 +283,9 @@ def test_twin_estimate_sign_matches_a_known_ee_motion():
     ref = capture_reference(rig, "ci", TWIN_CONFIG, Recorder())
     D = Pose(rotvec_to_R(np.radians([0.3, -0.8, 0.2])), [0.03, -0.01, 0.015])
     rig.move_relative(D)
-    result = run_inspection(rig, ref, I2ACRPolicy(I2ACRConfig(max_iterations=0)), TWIN_CONFIG, Recorder())
+    result = run_inspection(rig, ref, I2ACRPolicy(I2ACRConfig(max_iterations=1)), TWIN_CONFIG, Recorder())
     rec = result.per_iteration[0]
+    assert rec.commanded is not None                       # one motion was commanded
     X = rig.scene.T_ee_cam
     expected = X.inverse() @ D.inverse() @ X
     est_t = rec.t_cur_ref * rec.scale_m
@@ -274,8 +295,11 @@ def test_twin_estimate_sign_matches_a_known_ee_motion():
     assert direction_error_deg(est_t, expected.t) < 15.0
     assert rotation_error_deg(rec.R_cur_ref, expected.R) < 0.2
     assert rotation_error_deg(rec.R_cur_ref, expected.R.T) > 1.0
-    # The command is the estimate itself (hand-eye taken as identity), not its inverse.
-    np.testing.assert_allclose(rec.commanded.t if rec.commanded else est_t, est_t, atol=1e-12)
+    # The command is the camera motion itself (hand-eye taken as identity), not its inverse:
+    # T_ee_new = T_cur_ref ~ X^-1 D^-1 X (the metric step may come from PnP, so not est_t exactly).
+    cmd = rec.commanded
+    assert float(cmd.t @ expected.t) / float(expected.t @ expected.t) == pytest.approx(1.0, abs=0.2)
+    assert rotation_error_deg(cmd.R, expected.R) < 0.2 and rotation_error_deg(cmd.R, expected.R.T) > 1.0
 
 
 def test_twin_round_trip_converges_under_changed_light():

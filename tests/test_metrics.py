@@ -62,3 +62,28 @@ def test_points_from_depth_reproject_onto_their_pixels(dist):
     np.testing.assert_allclose(X[:, 2], 3.5)
     v, u = np.mgrid[120:960:40, 0:1280:40]
     np.testing.assert_allclose(project_px(X, intr), np.c_[u.ravel(), v.ravel()], atol=1e-6)
+
+
+def _texture(h: int, w: int, seed: int) -> np.ndarray:
+    """Blob texture with corners at many scales (SIFT-friendly), uint8."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for sigma in (1.5, 3.0, 6.0):
+        img += cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), sigma) * sigma
+    img = (img - img.min()) / (img.max() - img.min())
+    return (img * 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("dx, dy, working_max_side", [(7, -4, 1920), (12, 5, 320)])
+def test_afd_of_a_known_shift_is_its_length(dx, dy, working_max_side):
+    """AFD (Eq. 21) of an image and its copy shifted by (dx, dy) px is sqrt(dx^2 + dy^2), also
+    when SIFT runs on a downscaled copy (the distances are in full-resolution pixels)."""
+    from estimation.metrics import afd
+
+    big = _texture(480 + 40, 640 + 40, seed=3)
+    a = big[20:500, 20:660]
+    b = big[20 - dy:500 - dy, 20 - dx:660 - dx]           # content moves by (+dx, +dy)
+    assert afd(a, b, working_max_side=working_max_side) == pytest.approx(math.hypot(dx, dy), abs=0.05)
+    assert afd(a, a, working_max_side=working_max_side) == pytest.approx(0.0, abs=1e-9)

@@ -14,7 +14,7 @@ from drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
 from twin.plant import AxisPlant
-from firmware_protocols.motion_profile import MotionLimits, trapezoid_duration
+from firmware_protocols.motion_profile import MotionLimits
 from firmware_protocols.modbus_stage import registers as R
 from firmware_protocols.modbus_stage.emulator import (ModbusStageConfig, ModbusStageEmulator,
                                                       ModbusStageRtuEmulator)
@@ -72,7 +72,9 @@ def test_home_and_move_in_profile_time(rig):
     axis.move_to(math.radians(20.0))
     axis.wait_in_position(5.0)
     elapsed = time.monotonic() - t0
-    expected = trapezoid_duration(math.radians(20.0), math.radians(SPEED_DEG_S), math.radians(ACCEL_DEG_S2))
+    # by hand: 20 deg at 30 deg/s, 120 deg/s^2 reaches cruise (d > v^2/a = 7.5 deg): d/v + v/a s
+    expected = 20.0 / 30.0 + 30.0 / 120.0                       # 0.91667 s
+    assert (SPEED_DEG_S, ACCEL_DEG_S2) == (30.0, 120.0)
     assert expected - 0.005 <= elapsed < expected + 0.1
     assert math.degrees(axis.position()) == pytest.approx(20.0, abs=0.001)
     assert math.degrees(plant.position()) == pytest.approx(15.0, abs=0.001)

@@ -30,12 +30,24 @@ def test_every_state_has_a_row_and_stopping_is_terminal():
     assert set(PHASE_TRANSITIONS) == {None, *P}
 
 
+# The lifecycle written out by hand (STATES.md's prose), independent of the table under test:
+# a job starts only from idle, any non-terminal state can fault or stop, a fault is left only to
+# idle (acr clear-fault), nothing leaves stopping.
+ALLOWED_BY_HAND = {
+    ("starting", "idle"), ("starting", "fault"), ("starting", "stopping"),
+    ("idle", "capturing_reference"), ("idle", "inspecting"), ("idle", "fault"), ("idle", "stopping"),
+    ("capturing_reference", "idle"), ("capturing_reference", "fault"), ("capturing_reference", "stopping"),
+    ("inspecting", "idle"), ("inspecting", "fault"), ("inspecting", "stopping"),
+    ("fault", "idle"), ("fault", "stopping"),
+}
+
+
 @pytest.mark.parametrize("src", list(S))
 @pytest.mark.parametrize("dst", list(S))
-def test_transition_allowed_exactly_when_in_table(src, dst):
+def test_transition_allowed_exactly_when_the_lifecycle_says(src, dst):
     m = StateMachine()
-    m._state = src   # place the machine; the table decides the rest
-    if dst in TRANSITIONS[src]:
+    m._state = src   # place the machine; the machine decides the rest
+    if (src.value, dst.value) in ALLOWED_BY_HAND:
         tr = m.transition(dst, "test")
         assert m.state is dst and tr.source == src.value and tr.target == dst.value
     else:

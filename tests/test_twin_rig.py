@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from drivers.errors import LimitError, MotionTimeout
-from firmware_protocols.motion_profile import trapezoid_duration
 from twin.render import Renderer
 from twin.scene import load_scene, shipped_scene
 from twin.stage import VirtualStage
@@ -83,10 +82,13 @@ def test_simulated_time_is_the_slowest_profile_plus_settle(scene):
     rig = TwinRig(_ideal(scene), seed=0)
     mx, myaw = scene.rig.motion["x"], scene.rig.motion["yaw"]
     rep = rig.move_axes({"x": 0.05, "yaw": math.radians(2.0)})
-    tx = trapezoid_duration(0.05, mx.speed, mx.accel) + mx.settle_s
-    tyaw = trapezoid_duration(math.radians(2.0), myaw.speed, myaw.accel) + myaw.settle_s
-    assert rep.seconds == pytest.approx(max(tx, tyaw), rel=1e-12)
-    assert rig.elapsed_seconds() == pytest.approx(max(tx, tyaw), rel=1e-12)
+    # ci_small by hand: x 50 mm at 25 mm/s, 60 mm/s^2 reaches cruise (d > v^2/a = 10.4 mm), so
+    # T = d/v + v/a + settle = 2 + 0.41667 + 0.2 s; yaw 2 deg at 6 deg/s, 20 deg/s^2 (d > 1.8 deg):
+    # 0.33333 + 0.3 + 0.3 = 0.93333 s. The slower one sets the time.
+    assert (mx.speed, mx.accel, mx.settle_s) == pytest.approx((0.025, 0.06, 0.2))
+    assert (math.degrees(myaw.speed), math.degrees(myaw.accel), myaw.settle_s) == pytest.approx((6.0, 20.0, 0.3))
+    assert rep.seconds == pytest.approx(2.0 + 0.025 / 0.06 + 0.2, rel=1e-12)
+    assert rig.elapsed_seconds() == pytest.approx(2.0 + 0.025 / 0.06 + 0.2, rel=1e-12)
     assert rep.reached_positions["x"] == pytest.approx(0.05, abs=1e-12)
     # Only x moves now: the time is x's alone (idle axes add no settle), and the other axes keep
     # their positions exactly (no new positioning error drawn for them).
