@@ -116,8 +116,11 @@ def test_images_are_downscaled_to_max_side(tmp_path):
     expected = ref.planes.label_of(ref.features.keypoints[:25])          # plane ids 1, 2 (0 off the label grid)
     assert set(expected) == {0, 1, 2}
     np.testing.assert_array_equal(cls, expected)
-    K = np.asarray(column(rec.path, "/world/cur_cam", "Pinhole:image_from_camera")[0], dtype=np.float64).reshape(3, 3)
-    np.testing.assert_allclose(K.T if K[2, 0] != 0 else K, ref.intrinsics.scaled(0.5).K, atol=1e-4)
+    # Rerun stores Mat3x3 column-major: the flat nine values are K's columns
+    flat = np.asarray(column(rec.path, "/world/cur_cam", "Pinhole:image_from_camera")[0], dtype=np.float64)
+    K = flat.reshape(3, 3).T
+    np.testing.assert_allclose(K, ref.intrinsics.scaled(0.5).K, atol=1e-4)
+    assert K[0, 2] > 0 and K[2, 0] == 0                 # the principal point in the last column
 
 
 def test_reference_capture_recording_closes_on_reference(tmp_path):
