@@ -239,9 +239,9 @@ def _procedures(rig: PointRig, gate: Gate) -> Procedures:
 
     def run_inspection(rig_, ref, config, observer, hand_eye=None):
         started = time.time()
-        observer.on_phase("approach")
+        observer.on_phase("initialization", "ref-aux")      # the phases daemon/inspection.py emits
         rig_.move_axes(ref.axis_positions)
-        observer.on_phase("iterating")
+        observer.on_phase("iterating", "test")
         records = []
         for i in range(1, 4):
             gate.at_iteration.set()
@@ -256,7 +256,6 @@ def _procedures(rig: PointRig, gate: Gate) -> Procedures:
                                   4.0 / i, 0.0, 0.0)
             records.append(rec)
             observer.on_iteration(IterationContext(rec, ref, None, None, None))
-        observer.on_phase("final capture")
         return InspectionResult(ref.site, "test", Outcome.CONVERGED, "stop rule", 3, 4.0 / 3, tuple(records),
                                 rig_.axis_positions(), None, 0, 0, time.time() - started, started)
 
@@ -353,8 +352,7 @@ def test_reference_inspect_and_busy_refusal(daemon_env):
     hist = client.request("history", site="wall")
     assert [r["outcome"] for r in hist["results"]] == ["converged"]
     targets = [t["to"] for t in client.request("status")["transitions"]]
-    assert targets[-5:] == ["inspecting", "inspecting/approach", "inspecting/iterating",
-                            "inspecting/final_capture", "idle"]
+    assert targets[-4:] == ["inspecting", "inspecting/initialization", "inspecting/iterating", "idle"]
 
 
 def test_abort_queue_and_fault_clear(daemon_env):
@@ -534,24 +532,24 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
     error class through WatchedRig and goes to FAULT for a motion timeout."""
     import dataclasses
 
-    from drivers.errors import DriverError, MotionTimeout
+    from drivers.errors import MotionTimeout
 
     d, client, rig, gate = daemon_env()
     _wait(client, client.request("reference_capture", site="wall")["job_id"])
-    inner = d.procedures.run_inspection
 
-    def catching(rig_, ref, config, observer, hand_eye=None):
-        try:
-            return inner(rig_, ref, config, observer, hand_eye)
-        except DriverError as exc:
-            rig_.stop()
-            return InspectionResult(ref.site, "test", Outcome.FAILED, f"{type(exc).__name__}: {exc}", 0, float("nan"),
-                                    (), {}, None, 0, 0, 0, time.time())
+    def real_procedure(rig_, ref, config, observer, hand_eye=None):
+        # the procedure itself (daemon/inspection.py) maps the driver error to a FAILED result;
+        # the paper's init route moves before it looks at an image, so PointRig's motion fails
+        from daemon.inspection import InspectionConfig, run_inspection
+        from estimation.acr_policy import make_policy
 
-    d.procedures = dataclasses.replace(d.procedures, run_inspection=catching)
+        return run_inspection(rig_, ref, make_policy("i2acr"), InspectionConfig(depth_route="init"), observer)
+
+    d.procedures = dataclasses.replace(d.procedures, run_inspection=real_procedure)
     rig.fail_with = MotionTimeout("x did not reach its target within 60 s", axis="x")
     job = _wait(client, client.request("inspect", site="wall")["job_id"])
     assert job["status"] == "done" and job["result"]["outcome"] == "failed"
+    assert job["result"]["reason"].startswith("MotionTimeout: ") and rig.stops >= 1
     assert job["error_kind"] == "motion_timeout"
     st = client.request("status")
     assert st["state"] == "fault" and "did not reach" in st["fault"]["error"]
