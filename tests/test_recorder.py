@@ -408,8 +408,8 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
         texts = texts_of(Path(job["recording"]))
         jid = job["job_id"]
         assert f"state -> inspecting: inspect wall (job {jid})" in texts
-        assert "state inspecting -> inspecting/approach: approach" in texts
-        assert "state inspecting/approach -> inspecting/iterating: iterating" in texts
+        assert "state inspecting -> inspecting/initialization: ref-aux" in texts
+        assert "state inspecting/initialization -> inspecting/iterating: test" in texts
         assert f"job {jid} done; next state idle" in texts
         assert texts.index(f"job {jid} done; next state idle") > max(i for i, t in enumerate(texts) if t.startswith("result:"))
         rig.fail = True

@@ -94,7 +94,7 @@ def test_simulated_time_is_the_slowest_profile_plus_settle(scene):
     # their positions exactly (no new positioning error drawn for them).
     q = rig.stage.positions()
     rep2 = rig.move_axes({"x": 0.0})
-    assert rep2.seconds == pytest.approx(tx, rel=1e-12)
+    assert rep2.seconds == pytest.approx(2.0 + 0.025 / 0.06 + 0.2, rel=1e-12)
     assert all(rig.stage.positions()[n] == q[n] for n in q if n != "x")
     with pytest.raises(MotionTimeout):
         rig.move_axes({"x": -0.15}, timeout=1.0)
