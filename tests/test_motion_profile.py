@@ -57,6 +57,14 @@ def test_generator_on_a_manual_clock():
     gen.command_move(0.0, speed=1.0)                         # capped at the limit speed
     now[0] = 10.75 + 0.1
     assert gen.position() == pytest.approx(0.02 - 0.001, abs=1e-12)
+    # stop at 0.02 m/s: a ramp at 0.2 m/s^2 of 0.1 s and v^2 / 2a = 1 mm
     gen.stop()
+    now[0] = 10.85 + 0.05
+    assert gen.position() == pytest.approx(0.019 - (0.02 * 0.05 - 0.5 * A * 0.05 ** 2), abs=1e-12)   # 18.25 mm
     now[0] = 20.0
-    assert gen.position() == pytest.approx(0.019, abs=1e-12) and gen.target() == pytest.approx(0.019)
+    assert gen.position() == pytest.approx(0.018, abs=1e-12) and gen.target() == pytest.approx(0.018)
+    gen.command_move(0.03)
+    now[0] = 20.1
+    gen.freeze()                                             # dead stop where it is: 18 + 1 mm
+    now[0] = 30.0
+    assert gen.position() == pytest.approx(0.019, abs=1e-12)
