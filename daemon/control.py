@@ -281,7 +281,7 @@ class ControlServer:
         self._wake_r, self._wake_w = os.pipe2(os.O_CLOEXEC | os.O_NONBLOCK)
         self._thread = threading.Thread(target=self._io_loop, name="control-io", daemon=True)
         self._thread.start()
-        log.info("control socket listening at %s", self.path)
+        log.debug("control socket listening at %s", self.path)   # the start-up banner names it
 
     def alive(self) -> bool:
         """True while the I/O thread runs (the watchdog is fed only then)."""
