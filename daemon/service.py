@@ -42,6 +42,7 @@ from .errors import (
     BusyError, ConfigError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError, StoreError,
 )
 from .faults import classify
+from .inspection import InspectionAborted
 from .health import START_BUDGET_S, HealthMonitor
 from .observer import InspectionObserver, IterationContext, ObserverGroup
 from .persist import Activity, InstanceLock, PersistedState
@@ -817,8 +818,8 @@ class Daemon:
     def _capture(self, job: _Job, observer: InspectionObserver) -> dict:
         assert self.rig is not None and self.store is not None
         ref = self.procedures.capture_reference(self.rig, job.site, self.config, observer)
-        if self._abort.is_set():
-            return {"aborted": True, "reference_id": None}
+        if self._abort.is_set():       # a late abort: nothing is stored, and the job says so
+            raise InspectionAborted("aborted after the captures; no reference stored")
         ref_id = self.store.save_reference(ref, note=job.note)
         self._recorder_call("label_reference", ref_id)
         return {"reference_id": ref_id, "features": len(ref.features), "aux_features": len(ref.aux_features),

@@ -410,8 +410,8 @@ def test_tpdo_silence_is_a_pdo_timeout(rig):
     emu.inject_pdo_silence()
     with pytest.raises(CommunicationError, match="TPDO1 timeout") as exc:
         axis.wait_in_position(5.0)
-    # 3 x event timer (2 x 50 ms), counted from the last TPDO (sent <= 50 ms before the injection)
-    assert 0.3 - 0.05 - 0.01 < time.monotonic() - t0 < 0.3 + 0.1
+    # PDO_MISSES (2) x event timer (2 x 50 ms), counted from the last TPDO (sent <= 50 ms before the injection)
+    assert 0.2 - 0.05 - 0.01 < time.monotonic() - t0 < 0.2 + 0.1
     assert "axis x" in str(exc.value)
     assert_stopped(plant)                                     # the halt RPDO still gets through
 

@@ -168,6 +168,7 @@ def test_abort_and_shutdown_during_a_move_stop_every_axis_within_the_ramp(tmp_pa
     stopped = _standstill_seconds(rig, t0, max(ramps.values()))
     assert set(stopped) == set(rig.axes), f"still moving: {set(rig.axes) - set(stopped)}"
     late = {n: round(s - ramps[n], 3) for n, s in stopped.items() if s > ramps[n] + STANDSTILL_MARGIN_S}
+    print(f"STANDSTILL {how}: beyond the ramp (s) " + ", ".join(f"{n} {s - ramps[n]:+.3f}" for n, s in stopped.items()))
     assert not late, f"seconds beyond the ramp: {late}"
     positions = rig.stage.positions()
     assert all(abs(positions[n] - targets[n]) > 1e-3 for n in rig.axes)   # really cut short
@@ -229,6 +230,7 @@ def test_100_slow_and_idle_clients_do_not_starve_status_or_abort(daemon_env):
                 t0 = time.monotonic()
                 assert client.request(cmd)["ok"] is True
                 worst = max(worst, time.monotonic() - t0)
+        print(f"SLOW CLIENTS: worst status/abort answer {worst * 1e3:.0f} ms with 100 slow/idle clients")
         assert worst < ANSWER_S, worst
         # the CLI too (a new process: its start-up is not the daemon's answer time)
         out = subprocess.run([sys.executable, "-m", "daemon.cli", "status", "--json", "--socket",
@@ -532,3 +534,103 @@ def test_a_directory_named_rrd_does_not_hang_start_up(tmp_path):
     assert finish_interrupted_recordings(tmp_path) == []
     assert time.monotonic() - t0 < 2.0
     assert (tmp_path / "x.rrd").is_dir()                       # left alone, not deleted
+
+
+# ----------------------------------------------------------------------------- the fault matrix
+CIA402_SWITCHES = {
+    "off_bus": lambda e: e.inject_off_bus(), "fault": lambda e: e.inject_fault(),
+    "stall": lambda e: e.inject_stall(), "nmt_preop": lambda e: e.inject_nmt(0x80),
+    "nmt_reset": lambda e: e.inject_nmt(0x82), "pdo_silence": lambda e: e.inject_pdo_silence(),
+    "late": lambda e: e.inject_late(), "garbage": lambda e: e.inject_garbage(),
+}
+MODBUS_SWITCHES = {
+    "silent": lambda e: e.inject_silent(), "fault": lambda e: e.inject_fault(), "stall": lambda e: e.inject_stall(),
+    "late": lambda e: e.inject_late(), "garbage": lambda e: e.inject_garbage(),
+}
+FAULT_STOP_S = 1.0            # issue 13: every emulator fault stopped (and named) within 1 s
+MATRIX = [("x", "cia402", s, w) for s in CIA402_SWITCHES for w in ("motion", "rest")] + \
+         [("yaw", "modbus", s, w) for s in MODBUS_SWITCHES for w in ("motion", "rest")]
+
+
+@pytest.fixture(scope="module")
+def matrix_daemon(tmp_path_factory, emulated_rig):
+    rig = emulated_rig
+    rig.clear_interrupt()
+    rig.enable_all()
+    tmp = tmp_path_factory.mktemp("matrix")
+    cfg = _config(tmp)
+    _seed_reference(cfg.daemon.state_dir, rig)
+    targets: dict[str, float] = {}
+    moved = threading.Event()
+    procs = replace(_moving_procedures(rig, targets, moved), build_rig=lambda c: _NoShutdown(rig))
+    d = Daemon(cfg, procedures=procs)
+    t = _run(d)
+    client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
+    yield d, client, rig, targets, moved
+    d.request_stop("test end")
+    t.join(15)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("axis, protocol, switch, when", MATRIX)
+def test_fault_matrix(matrix_daemon, axis, protocol, switch, when):
+    """Every emulator fault switch on a CiA 402 (x) and a Modbus (yaw) axis, during a move and
+    at rest: the faulty move ends within FAULT_STOP_S with the axis named and every axis at
+    standstill; then the cause is removed, `clear-fault` re-arms (when in fault) and the next
+    motion job succeeds without a restart. 'late' answers are slow, not faults: the move may
+    finish; the daemon must just stay usable."""
+    d, client, rig, targets, moved = matrix_daemon
+    for e in rig.emulators.values():             # whatever an earlier case left behind
+        e.clear_injections()
+    if client.request("status")["state"] == "fault":
+        client.request("clear_fault")
+    emu = rig.emulators[axis]
+    inject = (CIA402_SWITCHES if protocol == "cia402" else MODBUS_SWITCHES)[switch]
+    targets.clear()
+    targets.update({axis: 0.0})
+    job = _wait(client, client.request("inspect", site="wall")["job_id"], timeout=30)   # at the start
+    far = 0.08 if protocol == "cia402" else math.radians(15)
+    targets.clear()
+    targets.update({axis: far if abs(rig.axis_positions()[axis]) < far / 2 else 0.0})
+    moved.clear()
+    if when == "rest":
+        inject(emu)
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        job_id = client.request("inspect", site="wall")["job_id"]
+    else:
+        job_id = client.request("inspect", site="wall")["job_id"]
+        assert moved.wait(10)
+        time.sleep(0.4)
+        t0 = time.monotonic()
+        inject(emu)
+    job = _wait(client, job_id, timeout=30)
+    ended_s = time.monotonic() - t0
+    plants_still = all(not rig.stage.plant(n).is_moving() for n in rig.axes) or \
+        not _standstill_seconds(rig, time.monotonic(), 1.0) == {}
+    state = client.request("status")["state"]
+    print(f"MATRIX {protocol} {axis} {switch} {when}: {job['status']} {job.get('error_kind', '')} "
+          f"ended {ended_s:.2f} s state {state}")
+    if switch != "late":
+        assert job["status"] == "failed", job
+        assert f"axis {axis}" in job.get("error", ""), job
+        if when == "motion":
+            assert ended_s < FAULT_STOP_S + stopping_time(rig.stage.plant(axis).limits), ended_s
+    assert plants_still
+    emu.clear_injections()
+    time.sleep(0.3)
+    if client.request("status")["state"] == "fault":
+        deadline = time.monotonic() + 10
+        while True:                              # a rebooting drive may need a moment
+            try:
+                assert client.request("clear_fault")["rearmed"] is True
+                break
+            except ReplyError:
+                assert time.monotonic() < deadline
+                time.sleep(0.5)
+    assert client.request("status")["state"] == "idle"
+    targets.clear()
+    targets.update({axis: 0.0})
+    job = _wait(client, client.request("inspect", site="wall")["job_id"], timeout=30)
+    assert job["status"] == "done" and job["result"]["outcome"] == "converged", job
+    assert abs(rig.axis_positions()[axis]) < 1e-4

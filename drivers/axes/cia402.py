@@ -68,7 +68,9 @@ TPDO1_BYTES = 6
 SDO_PROBE_S = 0.25
 #: TPDO1's event timer is this many heartbeat periods; PDO_MISSES of them missing is a timeout.
 TPDO_EVENT_TIMER_HEARTBEATS = 2
-PDO_MISSES = 3
+# 2, not 3: with the emulated rig's 200 ms heartbeat, 3 x 400 ms took 1.2 s to stop a
+# PDO-silent drive, over issue 13's 1 s target; 2 misses (0.8 s) still ride out one lost TPDO.
+PDO_MISSES = 2
 NMT_BOOTUP = 0                       # CiA 301 heartbeat state byte values
 NMT_OPERATIONAL = 5                      # statusword u16 + position actual i32
 MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
