@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,13 +41,26 @@ def k_errors(K: np.ndarray, K_true: np.ndarray) -> dict[str, float]:
     return {k: float(abs(K[i, j] - K_true[i, j]) / K_true[i, j]) for k, (i, j) in names.items()}
 
 
-def evaluate(images: list[np.ndarray], K_true: np.ndarray, dist_model: str) -> dict:
+def distortion_error_px(intr, truth) -> float:
+    """Largest difference, over a 17 x 13 grid of the image, between the pixels undistorted with
+    the estimated and with the true model (both mapped through the true K): what the
+    calibration's distortion would misplace a point by."""
+    xs, ys = np.meshgrid(np.linspace(0, truth.width - 1, 17), np.linspace(0, truth.height - 1, 13))
+    pts = np.stack([xs.ravel(), ys.ravel()], axis=1).reshape(-1, 1, 2)
+    est = cv2.undistortPoints(pts, intr.K, intr.dist, P=truth.K)
+    true = cv2.undistortPoints(pts, truth.K, truth.dist, P=truth.K)
+    return float(np.max(np.linalg.norm((est - true).reshape(-1, 2), axis=1)))
+
+
+def evaluate(images: list[np.ndarray], truth, dist_model: str) -> dict:
     t0 = time.perf_counter()
     res = calibrate(images, BOARD, dist_model=dist_model)
+    K_true = truth.K
     err = k_errors(res.intrinsics.K, K_true)
     return {"n_images": len(images), "n_used": len(res.views_used), "corners": res.corners,
             "rms_px": res.rms_px, "K": res.intrinsics.K.tolist(), "dist": res.intrinsics.dist.tolist(),
             "rel_err": err, "max_rel_err": max(err.values()), "seconds": time.perf_counter() - t0,
+            "distortion_err_px": distortion_error_px(res.intrinsics, truth),
             "rejected": [list(r) for r in res.rejected]}
 
 
@@ -71,16 +85,17 @@ def main(argv: list[str] | None = None) -> int:
     rows = {}
     for name, seed in (("tuning", args.seed), ("validation", args.seed + 1000)):
         print(f"{name} set (seed {seed}): rendering {args.views} views ...", file=sys.stderr)
-        rows[name] = evaluate(render_views(args.views, seed, out, renderer), K_true, args.dist_model)
+        rows[name] = evaluate(render_views(args.views, seed, out, renderer), scene.camera.intrinsics, args.dist_model)
     results = REPO / "benchmarks" / "results"
     results.mkdir(parents=True, exist_ok=True)
-    lines = ["| set | n images (used) | corners | RMS px | fx err | fy err | cx err | cy err | max | target |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| set | n images (used) | corners | RMS px | fx err | fy err | cx err | cy err | max | target | distortion err px |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         e = r["rel_err"]
         lines.append(f"| {name} | {r['n_images']} ({r['n_used']}) | {r['corners']} | {r['rms_px']:.3f} | "
                      f"{100 * e['fx']:.3f} % | {100 * e['fy']:.3f} % | {100 * e['cx']:.3f} % | {100 * e['cy']:.3f} % | "
-                     f"{100 * r['max_rel_err']:.3f} % | {'met' if r['max_rel_err'] <= TARGET_K_REL else 'MISSED'} |")
+                     f"{100 * r['max_rel_err']:.3f} % | {'met' if r['max_rel_err'] <= TARGET_K_REL else 'MISSED'} | "
+                     f"{r['distortion_err_px']:.2f} |")
     table = "\n".join(lines)
     header = (f"ChArUco calibration on the twin ({SCENE}, {scene.camera.intrinsics.width}x{scene.camera.intrinsics.height}, true fx "
               f"{K_true[0, 0]:.2f} px, distortion {scene.camera.intrinsics.dist.tolist() or 'none'}; "
