@@ -98,8 +98,6 @@ def main() -> None:
     print("|---|---|---|")
     for label, fn in (
         ("Eq. 15 robust, paper system", lambda pa, pb, R, t, D: iteration_scale(solve_depth_scale(pa, pb, K, R, t), D).S),
-        ("Eq. 15 robust, residual system",
-         lambda pa, pb, R, t, D: iteration_scale(solve_depth_scale(pa, pb, K, R, t, system="residual"), D).S),
         ("fixed reference depth", lambda pa, pb, R, t, D: scale_from_reference_depth(pa, pb, K, R, t, D).S),
     ):
         errs = []

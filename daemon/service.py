@@ -312,7 +312,6 @@ class Daemon:
         self.health = HealthMonitor(self.notifier, server_alive=lambda: self.server is None or self.server.alive(),
                                     start_budget_s=START_BUDGET_S + _home_timeout_s(config))
         self._shut_down = False
-        self.hook_seconds_total = 0.0
         self._is_twin = False
         self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
         self._instance_lock: InstanceLock | None = None
@@ -783,7 +782,6 @@ class Daemon:
             self._close_recorder()
             if job.kind == "inspect":
                 self._apply_retention()
-            self.hook_seconds_total += own.hook_seconds
             record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds,
                           observer_seconds=None if observer is None else observer.seconds,
                           job_seconds=time.perf_counter() - t_job)

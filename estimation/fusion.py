@@ -302,11 +302,6 @@ def refine_joint(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
     return replace(full, rms_px=rms_f, delta_chi2=delta, threshold_chi2=thr, rms_rotation_px=rms_r, rms_full_px=rms_f)
 
 
-def rotvec_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    """Rotation vector of R_a R_b^T (for diagnostics)."""
-    return R_to_rotvec(R_a @ np.asarray(R_b).T)
-
-
 # Seeds are compared on at most this many correspondences per plane (random, seeded): enough to
 # rank a handful of (R, t) hypotheses, and cheap (the full refinement follows on all points).
 SEED_POINTS_PER_PLANE = 300

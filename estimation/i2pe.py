@@ -37,7 +37,6 @@ from .homography_pose import (decompose_homography, fit_homography, normal_from_
                               rotation_ransac, select_hypothesis, transfer_error_px)
 from .plane_matching import PlaneMatchConfig, match_planes
 from .planes import PlaneConfig, make_plane_source, segment_pair
-from .planes.merge import merge_excess_px
 from .types import Matches, PlanePose, PlaneSegmentation, RelativePose, View
 
 log = logging.getLogger(__name__)
@@ -64,14 +63,8 @@ class PoseConfig:
     ``coarse_rotation_px_at_1920`` (rotation-only model error from parallax near convergence),
     at least ``coarse_min_inliers`` (8: random 2-point consensus at 1.5% inliers stays < 4), then
     guided matching within ``coarse_radius_px_at_1920`` of K R K^-1's prediction.
-    ``merge_px_at_1920``: plane pairs one homography explains within this RMS excess are merged
-    before decomposing (estimation/planes/merge.py; 0 = never, the default). Measured at 1.0
-    with local-normalised features (benchmarks/pose_accuracy.py): twin under side light 0.27 ->
-    0.10 deg median, failures 25 -> 8 %, translation direction 71 -> 12 deg; but it also merges
-    the rendered building's distinct planes (no light change: 0.002 -> 0.057 deg) and with
-    plain SIFT it does not help the twin, so it is off. ``retry_normalise``: when even
-    the coarse path finds no model, SIFT is re-run on both images with this photometric
-    normalisation ("none" = refuse at once).
+    ``retry_normalise``: when even the coarse path finds no model, SIFT is re-run on both images
+    with this photometric normalisation ("none" = refuse at once).
     """
 
     match: MatchConfig = MatchConfig(ratio=0.8, mutual=True)
@@ -85,7 +78,6 @@ class PoseConfig:
     guided_ratio: float = 0.9
     final_inlier_px_at_1920: float = 2.0
     joint_refinement: bool = True
-    merge_px_at_1920: float = 0.0
     retry_normalise: str = "local"
     coarse_ratio: float = 0.95
     coarse_rotation_px_at_1920: float = 6.0
@@ -99,8 +91,6 @@ class PoseConfig:
             raise InputError(f"pose: min_plane_inliers must be >= 8, got {self.min_plane_inliers}")
         if self.guided_rounds < 0:
             raise InputError(f"pose: guided_rounds must be >= 0, got {self.guided_rounds}")
-        if self.merge_px_at_1920 < 0:
-            raise InputError(f"pose: merge_px_at_1920 must be >= 0, got {self.merge_px_at_1920}")
         if self.retry_normalise not in NORMALISATIONS:
             raise InputError(f"pose: retry_normalise must be one of {', '.join(NORMALISATIONS)}, got '{self.retry_normalise}'")
 
@@ -309,8 +299,6 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
         p.cells = _region_cells(seg_ref, pair.ref_plane)
         p.seg_ref = seg_ref
         planes.append(p)
-    if config.merge_px_at_1920 > 0:
-        planes = _merge_planes(planes, fr, fc, intr, thr, config, diag)
     _aux_normals(ref, intr, planes, lab_ref_all, thr, config, diag)
     if not planes:
         # No plane pair supports a homography: the whole image as one region (De-H-like).
@@ -319,36 +307,6 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
             raise TooFewFeaturesError(f"i2pe: no plane and no single homography with >= {config.min_plane_inliers} inliers")
         planes.append(p)
         diag["whole_image_fallback"] = True
-    return planes
-
-
-def _merge_planes(planes: list["_Plane"], fr, fc, intr: Intrinsics, thr: float, config: PoseConfig,
-                  diag: dict) -> list["_Plane"]:
-    """Merge plane pairs whose homographies one homography explains within merge_px (planes/merge.py), closest first."""
-    lim = config.merge_px_at_1920 * max(intr.width, intr.height) / 1920.0
-    while len(planes) > 1:
-        best = None
-        for i in range(len(planes)):
-            for j in range(i + 1, len(planes)):
-                a, b = planes[i], planes[j]
-                g = merge_excess_px(fr.points[a.idx_ref[a.inl]], fc.points[a.idx_cur[a.inl]],
-                                    fr.points[b.idx_ref[b.inl]], fc.points[b.idx_cur[b.inl]])
-                if g <= lim and (best is None or g < best[0]):
-                    best = (g, i, j)
-        if best is None:
-            break
-        g, i, j = best
-        a, b = planes[i], planes[j]
-        if b.inl.sum() > a.inl.sum():
-            a, b = b, a
-        # The union's candidates and correspondences; the bigger plane names the region.
-        u = _Plane(a.ref_plane, a.cur_plane, np.union1d(a.ia, b.ia), np.union1d(a.ib, b.ib),
-                   np.r_[a.idx_ref, b.idx_ref], np.r_[a.idx_cur, b.idx_cur],
-                   cells=a.cells | b.cells, seg_ref=a.seg_ref, prior_normal=a.prior_normal)
-        if not _fit(u, fr, fc, intr, thr, config):
-            break
-        diag.setdefault("merged_planes", []).append(f"{b.ref_plane} into {a.ref_plane} ({g:.2f} px)")
-        planes = [p for k, p in enumerate(planes) if k not in (i, j)] + [u]
     return planes
 
 
@@ -472,12 +430,3 @@ def _select_and_fuse(planes: list[_Plane], fr, fc, intr: Intrinsics, diag: dict,
                              spread(pts, p.cells, intr.width, intr.height), 0.0, ""))
         diag.setdefault("selection", []).append(reason)
     return out
-
-
-def _m_init(pp: PlanePose, t_unit: np.ndarray) -> np.ndarray:
-    """Plane vector m = n / d scaled for the fused unit t: t m^T ~ (t/d) n^T of this plane."""
-    if not np.any(t_unit) or not np.any(pp.t_over_d):
-        return np.zeros(3)
-    s = float(np.linalg.norm(pp.t_over_d))
-    sign = 1.0 if pp.t_over_d @ t_unit >= 0 else -1.0
-    return sign * s * pp.normal_ref

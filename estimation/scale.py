@@ -180,16 +180,6 @@ def _smallest_arrow_eigvec(B: np.ndarray, c: np.ndarray, z: float) -> tuple[np.n
     return y / np.linalg.norm(y), lam
 
 
-def _rows(u_a: np.ndarray, u_b: np.ndarray, R: np.ndarray, t: np.ndarray, system: str) -> np.ndarray:
-    if system == "paper":
-        return _blocks(u_a, u_b, R, t)
-    if system == "residual":
-        v = u_b @ R
-        w = np.broadcast_to(R.T @ t, u_a.shape)
-        return np.stack([u_a, -v, w], axis=2)      # (N, 3 rows xyz, 3 columns D_a, D_b, S)
-    raise InputError(f"scale: unknown system '{system}' (known: paper, residual)")
-
-
 def dense_system(rows: np.ndarray) -> np.ndarray:
     """The stacked 3N x (2N+1) matrix (test oracle only: O(N^2) memory)."""
     n = len(rows)
@@ -204,11 +194,10 @@ def dense_system(rows: np.ndarray) -> np.ndarray:
 def solve_depth_scale(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, R_b_a: np.ndarray,
                       t_dir_b_a: np.ndarray, *, max_epipolar_px: float | None = DEFAULT_MAX_EPIPOLAR_PX,
                       min_parallax_px: float | None = DEFAULT_MIN_PARALLAX_PX,
-                      system: str = "paper", method: str = "arrow") -> DepthScaleRatios:
+                      method: str = "arrow") -> DepthScaleRatios:
     """Depth/scale ratios for matched undistorted pixels (N,2) of views a and b under T_b_a.
 
-    ``system``: "paper" stacks the appendix's Gram blocks G_i (as published); "residual" stacks
-    the residual rows [u_a, -v, w] (same minimiser without noise, better conditioned).
+    The system stacks the appendix's Gram blocks G_i (as published).
     ``method``: "arrow" (O(N)) or "dense" (SVD oracle, small N only). ``max_epipolar_px`` and
     ``min_parallax_px`` (None: off) select the correspondences used; the others get nan ratios.
     """
@@ -223,7 +212,7 @@ def solve_depth_scale(pts_a: np.ndarray, pts_b: np.ndarray, K: np.ndarray, R_b_a
     if int(used.sum()) < MIN_CORRESPONDENCES:
         raise TooFewFeaturesError(f"scale: {int(used.sum())} correspondences consistent with the pose, "
                                   f"need {MIN_CORRESPONDENCES}")
-    rows = _rows(_rays(a[used], K), _rays(b[used], K), R, t, system)
+    rows = _blocks(_rays(a[used], K), _rays(b[used], K), R, t)
     if method == "arrow":
         y, _ = _smallest_arrow_eigvec(*_arrow_parts(rows))
         xs = np.column_stack([y[0:-1:2], y[1:-1:2], np.full(len(rows), y[-1])])

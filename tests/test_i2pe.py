@@ -124,19 +124,3 @@ def test_no_model_retries_with_normalised_features():
     assert list(_nearest_keypoint(kp, np.array([[10.5, 10.0], [30.0, 30.0]]))) == [0, -1]
     with pytest.raises(InputError, match="retry_normalise"):
         PoseConfig(retry_normalise="gamma")
-
-
-def test_plane_merge_under_a_pure_rotation_leaves_one_plane(moved):
-    R = rotvec_to_R(np.radians([0.02, -0.03, 0.01]))
-    ref, cur = _pair(R, np.zeros(3))
-    plain = estimate_pose(ref, cur, INTR)
-    merged = estimate_pose(ref, cur, INTR, config=PoseConfig(merge_px_at_1920=1.0))
-    # every plane induces K R K^-1: one homography explains them all
-    assert plain.planes >= 3 and merged.planes == 1
-    assert len(merged.diagnostics["merged_planes"]) >= plain.planes - 1     # measured: 4 planes -> 1
-    assert merged.pure_rotation and rotation_error_deg(merged.R_cur_ref, R) < 0.01
-    # the 100 mm motion of the fixture keeps its distinct planes apart
-    Rm, tm, (ref_m, cur_m) = moved
-    assert estimate_pose(ref_m, cur_m, INTR, config=PoseConfig(merge_px_at_1920=1.0)).planes >= 2
-    with pytest.raises(InputError, match="merge_px"):
-        PoseConfig(merge_px_at_1920=-1.0)

@@ -38,13 +38,12 @@ def _y(r):
     return np.concatenate([r.d_a, r.d_b, [r.s]])
 
 
-@pytest.mark.parametrize("system", ["paper", "residual"])
 @pytest.mark.parametrize("noise_px", [0.0, 0.5])
-def test_arrow_solver_agrees_with_dense_oracle(system, noise_px):
+def test_arrow_solver_agrees_with_dense_oracle(noise_px):
     rng = np.random.default_rng(3)
     pa, pb, R, t, _, _ = synth(150, rng, noise_px=noise_px)
-    fast = solve_depth_scale(pa, pb, K, R, t, system=system, max_epipolar_px=None)
-    dense = solve_depth_scale(pa, pb, K, R, t, system=system, method="dense", max_epipolar_px=None)
+    fast = solve_depth_scale(pa, pb, K, R, t, max_epipolar_px=None)
+    dense = solve_depth_scale(pa, pb, K, R, t, method="dense", max_epipolar_px=None)
     rel = np.max(np.abs(_y(fast) - _y(dense))) / np.max(np.abs(_y(dense)))
     assert rel < 1e-8
     assert fast.residual == pytest.approx(dense.residual, rel=1e-4, abs=1e-9)
@@ -61,11 +60,10 @@ def test_known_scale_gives_exact_depths_without_noise():
     assert est.S == pytest.approx(0.1, rel=1e-9)
 
 
-@pytest.mark.parametrize("system", ["paper", "residual"])
-def test_scale_within_half_percent_with_noise_and_outliers(system):
+def test_scale_within_half_percent_with_noise_and_outliers():
     rng = np.random.default_rng(5)
     pa, pb, R, t, Da, _ = synth(3000, rng, S=0.06, noise_px=0.5, outliers=0.2)
-    r = solve_depth_scale(pa, pb, K, R, t, system=system)
+    r = solve_depth_scale(pa, pb, K, R, t)
     est = iteration_scale(r, Da)
     assert abs(est.S / 0.06 - 1) < 0.005
     assert est.n_used > 2000

@@ -30,7 +30,7 @@ PROCEDURAL_TEXTURES = ("mural", "stone", "brick", "plaster", "wood", "checker")
 # or parallelogram; anything else is a typo in the file).
 CORNER_TOLERANCE_M = 1e-3
 # Light power that gives irradiance 1.0 at 7 m: the paper's "standard environment" is front
-# light at 7 m (i2acr.tex, section 4.3), so exposure is set for that.
+# light at 7 m (Tian et al., i2ACR, section 4.3), so exposure is set for that.
 STANDARD_DISTANCE_M = 7.0
 DEFAULT_SIDE_ANGLE_DEG = 60.0
 MAX_TEXTURE_PX = 4096
@@ -153,7 +153,7 @@ class Lighting:
         return Lighting(**d)
 
 
-PAPER_DIRECTIONS = tuple(range(1, 13)) + (0,)          # 1..12 o'clock and front (i2acr.tex 4.3)
+PAPER_DIRECTIONS = tuple(range(1, 13)) + (0,)          # 1..12 o'clock and front (Tian et al., i2ACR, 4.3)
 PAPER_DISTANCES_M = tuple(float(d) for d in range(1, 14))   # 1..13 m, standing for intensity
 
 
