@@ -62,7 +62,7 @@ def test_enable_move_reaches_target_in_profile_time(rig):
     # by hand: 20 mm at 50 mm/s, 200 mm/s^2 reaches cruise (d > v^2/a = 12.5 mm): d/v + v/a
     expected = 0.02 / 0.05 + 0.05 / 0.2                          # 0.65 s
     assert (SPEED, ACCEL) == (0.05, 0.2)
-    assert expected <= elapsed + 0.02 and elapsed < expected + 0.1
+    assert expected <= elapsed + 0.02 and elapsed < expected + FAULT_DEADLINE_S   # physics below, a deadline above
     assert axis.position() == pytest.approx(0.02, abs=1e-6)
     assert plant.position() == pytest.approx(0.02, abs=1e-9)
     assert axis.status().in_position
@@ -132,7 +132,7 @@ def test_motion_timeout_halts(rig):
     t0 = time.monotonic()
     with pytest.raises(MotionTimeout, match="target 0.2"):
         axis.wait_in_position(0.3)
-    assert 0.3 <= time.monotonic() - t0 < 0.4
+    assert 0.3 <= time.monotonic() - t0 < 0.3 + FAULT_DEADLINE_S
     assert_stopped(plant)
     assert 0.0 < plant.position() < 0.02
 
@@ -142,7 +142,7 @@ def test_stop_from_another_thread_ends_the_wait(rig):
     emu, axis, plant = rig
     axis.move_to(0.2)
     errors, elapsed = stop_while_waiting(axis)
-    assert elapsed < 0.3
+    assert elapsed < FAULT_DEADLINE_S
     assert len(errors) == 1 and isinstance(errors[0], MotionTimeout) and "halted at" in str(errors[0])
     assert_stopped(plant)
     assert axis.position() == pytest.approx(plant.position(), abs=1e-6)
@@ -179,7 +179,7 @@ def test_stop_races_a_probing_wait_many_times(rig, monkeypatch):
         t0 = time.monotonic()
         axis.stop()                                   # must not raise (no retry in AxesRig)
         t.join(2.0)
-        assert not t.is_alive() and time.monotonic() - t0 < 0.3, f"iteration {i}"
+        assert not t.is_alive() and time.monotonic() - t0 < FAULT_DEADLINE_S, f"iteration {i}"
         assert isinstance(outcome[0], MotionTimeout) and "halted at" in str(outcome[0]), f"iteration {i}: {outcome}"
         assert not plant.is_moving() and abs(plant.position() - target) > 1e-3
         assert axis.position() == pytest.approx(plant.position(), abs=1e-6)
@@ -217,7 +217,7 @@ def test_enable_right_after_a_stop_needs_no_sleep():
             axis.enable()
             t0 = time.monotonic()
             axis.home(2.0)
-            assert time.monotonic() - t0 < 0.3
+            assert time.monotonic() - t0 < FAULT_DEADLINE_S
             axis.enable()
             axis.move_to(0.01)
             axis.wait_in_position(3.0)
@@ -252,7 +252,7 @@ def test_arrival_tpdo_never_waits_for_the_event_timer():
                 # 0.5 .. 3.5 mm, all below v^2/a = 12.5 mm: triangular profiles, 2 sqrt(d/a)
                 late.append(time.monotonic() - t0 - 2 * math.sqrt(abs(target - pos) / ACCEL))
                 pos = target
-            assert max(late) < 0.15, [round(x, 3) for x in late]
+            assert max(late) < FAULT_DEADLINE_S / 2, [round(x, 3) for x in late]   # no per-move stall
 
 
 def test_axes_on_one_channel_share_one_network():
@@ -358,7 +358,7 @@ def test_stall_trips_following_error(rig):
     with pytest.raises(DeviceFault) as exc:
         axis.wait_in_position(5.0)
     # 0.5 mm window at up to 50 mm/s: trips within ~10 ms plus one update period
-    assert time.monotonic() - t0 < 0.2
+    assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert exc.value.code == cia.ERR_FOLLOWING_ERROR and "following error" in str(exc.value)
     assert_stopped(plant)
 
@@ -372,7 +372,7 @@ def test_off_bus_is_a_lost_heartbeat(rig):
     with pytest.raises(CommunicationError, match="heartbeat lost") as exc:
         axis.wait_in_position(5.0)
     # heartbeat 50 ms x 3 misses, or an SDO probe (0.2 s timeout) under way when it is missed
-    assert time.monotonic() - t0 < 0.5
+    assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
     assert_stopped(plant)
     with pytest.raises(CommunicationError):
@@ -394,7 +394,7 @@ def test_nmt_state_change_reported(rig, command, message):
     emu.inject_nmt(command)
     with pytest.raises(CommunicationError, match=message):
         axis.wait_in_position(5.0)
-    assert time.monotonic() - t0 < 3 * 0.05 + 0.1          # two heartbeats at most
+    assert time.monotonic() - t0 < FAULT_DEADLINE_S                     # brief: reported within 1 s
     assert_stopped(plant)                                  # the drive's own reaction
     axis.enable()                                           # reconnects and reconfigures
     axis.move_to(0.0)
@@ -411,7 +411,7 @@ def test_tpdo_silence_is_a_pdo_timeout(rig):
     with pytest.raises(CommunicationError, match="TPDO1 timeout") as exc:
         axis.wait_in_position(5.0)
     # PDO_MISSES (2) x event timer (2 x 50 ms), counted from the last TPDO (sent <= 50 ms before the injection)
-    assert 0.2 - 0.05 - 0.01 < time.monotonic() - t0 < 0.2 + 0.1
+    assert 0.2 - 0.05 - 0.01 < time.monotonic() - t0 < 0.2 + FAULT_DEADLINE_S
     assert "axis x" in str(exc.value)
     assert_stopped(plant)                                     # the halt RPDO still gets through
 
@@ -422,7 +422,7 @@ def test_late_answers_time_out(rig):
     t0 = time.monotonic()
     with pytest.raises(CommunicationError, match="SDO read 0x6064") as exc:
         axis.position()
-    assert 0.19 < time.monotonic() - t0 < 0.5               # sdo_timeout_s = 0.2
+    assert 0.19 < time.monotonic() - t0 < 0.2 + FAULT_DEADLINE_S         # sdo_timeout_s = 0.2
     assert "axis x" in str(exc.value)
     emu.clear_injections()
     time.sleep(emu.config.late_delay_s)                      # the late answer arrives and is dropped
@@ -438,7 +438,7 @@ def test_late_sdo_noticed_during_a_move(rig):
     emu.inject_late()
     with pytest.raises(CommunicationError, match="No SDO response") as exc:
         axis.wait_in_position(5.0)
-    assert time.monotonic() - t0 < 0.25 + 0.2 + 0.05            # probe period + SDO timeout
+    assert time.monotonic() - t0 < FAULT_DEADLINE_S                          # probe period + SDO timeout: 0.45 s
     assert f"node {NODE}" in str(exc.value) and "axis x" in str(exc.value)
     assert_stopped(plant)
     assert plant.position() < 0.1

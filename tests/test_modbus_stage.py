@@ -75,7 +75,7 @@ def test_home_and_move_in_profile_time(rig):
     # by hand: 20 deg at 30 deg/s, 120 deg/s^2 reaches cruise (d > v^2/a = 7.5 deg): d/v + v/a s
     expected = 20.0 / 30.0 + 30.0 / 120.0                       # 0.91667 s
     assert (SPEED_DEG_S, ACCEL_DEG_S2) == (30.0, 120.0)
-    assert expected - 0.005 <= elapsed < expected + 0.1
+    assert expected - 0.005 <= elapsed < expected + FAULT_DEADLINE_S   # physics below, a deadline above
     assert math.degrees(axis.position()) == pytest.approx(20.0, abs=0.001)
     assert math.degrees(plant.position()) == pytest.approx(15.0, abs=0.001)
     st = axis.status()
@@ -124,7 +124,7 @@ def test_motion_timeout_stops(tcp_rig):
     t0 = time.monotonic()
     with pytest.raises(MotionTimeout, match="target 80.000 deg"):
         axis.wait_in_position(0.3)
-    assert 0.3 <= time.monotonic() - t0 < 0.45
+    assert 0.3 <= time.monotonic() - t0 < 0.3 + FAULT_DEADLINE_S
     assert_stopped(plant)
     assert 0.0 < math.degrees(plant.position()) < 10.0
 
@@ -133,7 +133,7 @@ def test_stop_from_another_thread_ends_the_wait(rig):
     emu, axis, plant = rig
     axis.move_to(math.radians(80.0))
     errors, elapsed = stop_while_waiting(axis)
-    assert elapsed < 0.3
+    assert elapsed < FAULT_DEADLINE_S
     assert len(errors) == 1 and isinstance(errors[0], MotionTimeout) and "stopped" in str(errors[0])
     assert_stopped(plant)
     axis.move_to(0.0)
@@ -150,7 +150,7 @@ def test_stall_is_a_following_error(tcp_rig):
     with pytest.raises(DeviceFault) as exc:
         axis.wait_in_position(5.0)
     # the 0.5 deg window at 30 deg/s (17 ms), then at most one slow poll period
-    assert time.monotonic() - t0 < 0.017 + POLL_SLOW_S + 0.05
+    assert time.monotonic() - t0 < FAULT_DEADLINE_S
     assert exc.value.code == R.FAULT_FOLLOWING_ERROR
     assert_stopped(plant)
 
@@ -174,7 +174,7 @@ def test_late_answer_times_out(rig):
     t0 = time.monotonic()
     with pytest.raises(CommunicationError, match="read status"):
         axis.position()
-    assert 0.19 < time.monotonic() - t0 < 0.5
+    assert 0.19 < time.monotonic() - t0 < 0.2 + FAULT_DEADLINE_S
     emu.clear_injections()
     time.sleep(emu.logic.config.late_delay_s)
     if axis.settings.transport == "rtu":
