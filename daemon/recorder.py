@@ -400,9 +400,13 @@ class SharedStream:
             key = (path.parent, kind)
             if key not in self._blueprints:
                 self._blueprints[key] = blueprint_file(path.parent, kind)
+            try:
+                self._stream.set_sinks(rr.FileSink(str(path)))
+            except RuntimeError:           # no space for the file: no recording, a fresh stream next time
+                self._stream = None
+                raise
             self._holder = path
             self._kind = kind
-            self._stream.set_sinks(rr.FileSink(str(path)))
             return self._stream
 
     def release(self, path: Path, recording_id: str) -> None:
@@ -415,6 +419,14 @@ class SharedStream:
                                  name="rerun-relabel", daemon=False)
             self._relabels = [r for r in self._relabels if r.is_alive()] + [t]
             t.start()
+
+    def abandon(self, path: Path) -> None:
+        """The stream's sink cannot write (full disk): drop it; the next acquire makes a new one."""
+        with self._lock:
+            if self._holder != path:
+                return
+            self._holder = None
+            self._stream = None
 
     def wait(self, timeout: float = REPAIR_TIMEOUT_S) -> bool:
         """Join pending relabelling; False if some is still running after ``timeout``."""
@@ -463,6 +475,7 @@ class RerunRecorder(InspectionObserver):
         self.iterations_logged = 0
         self._lock = threading.Lock()
         self._closed = False
+        self._broken = False          # a flush timed out (full disk, stalled sink): recording off
         self._last_iteration = 0
         self._ref_logged = False
         self._final_logged = False
@@ -531,7 +544,7 @@ class RerunRecorder(InspectionObserver):
 
     def _guard(self, what: str, fn, *args) -> None:
         with self._lock:
-            if self._closed:
+            if self._closed or self._broken:
                 return
             try:
                 fn(*args)
@@ -539,8 +552,14 @@ class RerunRecorder(InspectionObserver):
                 log.exception("recorder: %s failed; recording %s continues without it", what, self.path)
 
     def _flush(self) -> None:
-        """Flush the file stream (the live stream sends on its own and is never waited for)."""
-        self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        """Flush the file stream (the live stream sends on its own and is never waited for).
+        A flush that times out (a full logs folder: rerun keeps retrying the write) turns the
+        recording off for the rest of the job: one FLUSH_TIMEOUT_S lost, never the daemon."""
+        try:
+            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as exc:
+            self._broken = True
+            log.error("recorder: %s stopped (%s); the disk may be full; the job goes on unrecorded", self.path, exc)
 
     def _event(self, text: str, level: str) -> None:
         self._at(self._last_iteration)
@@ -586,16 +605,25 @@ class RerunRecorder(InspectionObserver):
             if self._closed:
                 return
             self._closed = True
-            try:
-                self._flush()
-            except Exception:
-                log.exception("recorder: flushing %s failed", self.path)
-            try:
-                self._rec.disconnect()      # drops the sink: the file gets its footer
-            except Exception:
-                log.exception("recorder: closing %s failed", self.path)
-            if self._shared is not None:
-                self._shared.release(self.path, self.path.stem)
+            if not self._broken:
+                try:
+                    self._flush()
+                except Exception:
+                    log.exception("recorder: flushing %s failed", self.path)
+            if self._broken:
+                # rerun 0.41's disconnect waits for ever on a sink that cannot write (measured on
+                # a full tmpfs): let a daemon thread wait, and give the stream up
+                threading.Thread(target=_disconnect_quietly, args=(self._rec, str(self.path), None),
+                                 name="rerun-broken-close", daemon=True).start()
+                if self._shared is not None:
+                    self._shared.abandon(self.path)
+            else:
+                try:
+                    self._rec.disconnect()      # drops the sink: the file gets its footer
+                except Exception:
+                    log.exception("recorder: closing %s failed", self.path)
+                if self._shared is not None:
+                    self._shared.release(self.path, self.path.stem)
             for live in self._streams[1:]:
                 # An unreachable viewer makes disconnect wait for a last connection attempt
                 # (about 5 s in rerun 0.41): do it off the inspection's thread.

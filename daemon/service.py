@@ -739,8 +739,13 @@ class Daemon:
         record: dict = {"job_id": job.job_id, "kind": job.kind, "site": job.site, "started": started}
         next_state = S.IDLE
         try:
-            self.recorder = self.procedures.make_recorder(
-                self.config, job.site, "inspection" if job.kind == "inspect" else "reference")
+            try:
+                self.recorder = self.procedures.make_recorder(
+                    self.config, job.site, "inspection" if job.kind == "inspect" else "reference")
+            except Exception as exc:       # a full logs folder stops recording, never the job
+                log.error("job %d: no recording (%s: %s); the job runs without one",
+                          job.job_id, type(exc).__name__, exc)
+                self.recorder = None
             # the recorder first: its per-iteration flush is on disk before the daemon's hook
             # persists that iteration (a kill -9 in between left a state naming an iteration
             # the recording did not hold)

@@ -634,3 +634,28 @@ def test_fault_matrix(matrix_daemon, axis, protocol, switch, when):
     job = _wait(client, client.request("inspect", site="wall")["job_id"], timeout=30)
     assert job["status"] == "done" and job["result"]["outcome"] == "converged", job
     assert abs(rig.axis_positions()[axis]) < 1e-4
+
+
+def test_full_logs_folder_stops_the_recording_not_the_job(small_tmpfs):
+    """rerun 0.41 on a full disk: every flush times out and disconnect waits for ever. The
+    recorder turns itself off after the first timed-out flush, closes in bounded time, and the
+    shared stream works again (a new file) once space is back."""
+    from daemon.recorder import FLUSH_TIMEOUT_S, RerunRecorder, SharedStream
+
+    shared = SharedStream()
+    rec = RerunRecorder(small_tmpfs, "wall", "inspection", stream=shared)
+    filler = _fill(small_tmpfs)
+    t0 = time.monotonic()
+    for i in range(5):
+        rec.on_phase("iterating", f"step {i}")
+        rec.log_event("x" * 20000, "INFO")
+        rec._guard("flush", rec._flush)
+    rec.close()
+    assert time.monotonic() - t0 < 2 * FLUSH_TIMEOUT_S + 2.0       # one timed-out flush, not five
+    filler.unlink()
+    rec2 = RerunRecorder(small_tmpfs, "wall", "inspection", stream=shared,
+                         now=__import__("datetime").datetime(2030, 1, 1))
+    rec2.log_event("space is back", "INFO")
+    rec2.close()
+    assert rec2.wait_finished(60)
+    assert rec2.path.is_file() and rec2.path.stat().st_size > 0
