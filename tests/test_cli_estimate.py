@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from daemon import exit_codes
 from daemon.cli import EXIT_USER_ERROR, main
 from estimation.geometry import rotation_error_deg, rotvec_to_R
 from planar_scene import building, default_intrinsics, light_from, render
@@ -74,8 +75,8 @@ def test_the_installed_acr_entry_point_runs(files):
     assert p.stderr.strip().count("\n") == 0 and "no such file" in p.stderr and "Traceback" not in p.stderr
 
 
-def _one_line_error(code, err, needle):
-    assert code == EXIT_USER_ERROR
+def _one_line_error(code, err, needle, expected=EXIT_USER_ERROR):
+    assert code == expected
     line = err.strip()
     assert "\n" not in line and "Traceback" not in line
     assert needle in line, line
@@ -112,7 +113,8 @@ def test_malformed_intrinsics(files, capsys, content, needle):
 def test_too_few_features(files, capsys):
     blank = files / "blank.png"
     cv2.imwrite(str(blank), np.full((INTR.height, INTR.width), 128, np.uint8))
-    _one_line_error(*_run(_base(files, **{"--cur": blank}), capsys)[::2], "keypoints found")
+    # the images are valid, the estimation fails: "failed" (docs/CLI.md), not a usage error
+    _one_line_error(*_run(_base(files, **{"--cur": blank}), capsys)[::2], "keypoints found", exit_codes.FAILED)
 
 
 def test_unknown_method(files, capsys):

@@ -13,13 +13,14 @@ import argparse
 import json
 import os
 
-from drivers.factory import check_rig
-
 from ..config import load_config
-from ..procedures import default_procedures
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    from drivers.factory import check_rig          # the drivers' bus libraries: imported only here
+
+    from ..procedures import default_procedures
+
     cfg = load_config(args.file, env=os.environ)
     default_procedures().validate(cfg)
     check_rig(cfg.rig, base_dir=cfg.base_dir)

@@ -22,10 +22,9 @@ import cv2
 import numpy as np
 
 from estimation.camera_model import Intrinsics, load_camera_file
-from estimation.changes import detect_changes
 from estimation.errors import InputError
 from estimation.geometry import R_to_rotvec
-from estimation.i2pe import METHODS, estimate_pose
+from estimation.types import POSE_METHODS as METHODS
 from estimation.types import View
 
 
@@ -94,6 +93,8 @@ def run_pose(args: argparse.Namespace) -> int:
             raise InputError(f"{flag} given but {args.intrinsics} has no '{key}' (the aux camera's offset, metres)")
     ref = _view(args.ref, "ref", intr, args.ref_aux, cam.aux_baseline_ref)
     cur = _view(args.cur, "cur", intr, args.cur_aux, cam.aux_baseline_cur)
+    from estimation.i2pe import estimate_pose        # scipy and the whole estimator: only for this command
+
     pose = estimate_pose(ref, cur, intr, method=args.method)
     out = pose.to_json()
     out["total_seconds"] = time.perf_counter() - t0
@@ -148,6 +149,8 @@ def run_changes(args: argparse.Namespace) -> int:
                              f"({intr.width}x{intr.height})")
     else:
         intr = assumed_intrinsics(w, h)
+    from estimation.changes import detect_changes     # seconds to import: only for this command
+
     res = detect_changes(ref, cur, depth_m=args.distance_m, K=intr.K)
     out = _out_dir(args.out)
     _write_png(out / "change_map.png", res.changed.astype(np.uint8) * 255)

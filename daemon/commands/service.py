@@ -23,7 +23,6 @@ from daemon.control import ControlClient, NotRunningError
 from daemon import exit_codes
 from daemon.errors import ConfigError, DaemonError
 from daemon.profiles import SIM_PROFILE, SOURCE_DIR, profile_path
-from daemon.recorder import open_command
 
 REPO: Final = Path(__file__).resolve().parents[2]     # a checkout; absent in an installed package
 SYSTEM_SOCKET: Final = Path("/run/acr") / SOCKET_NAME
@@ -162,6 +161,8 @@ def summary_text(res: dict) -> str:
     if res.get("error"):
         lines.append(f"error: {res.get('error_kind')}: {res['error']}")
     if res.get("recording"):
+        from daemon.recorder import open_command      # rerun-sdk: seconds to import, only needed here
+
         lines.append(f"recording: {res['recording']}\n  open it: {open_command(res['recording'])}")
     return "\n".join(lines)
 

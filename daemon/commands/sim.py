@@ -15,6 +15,7 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,9 +23,13 @@ from estimation.acr_policy import POLICIES, PolicySettings, make_policy
 from estimation.geometry import R_to_rotvec
 
 from .. import exit_codes
-from ..inspection import InspectionConfig, capture_reference, run_inspection
+# daemon.inspection imports the whole estimator (scipy: seconds): imported where it runs, so that
+# every other `acr` command starts fast
 from ..observer import InspectionObserver, IterationContext, ObserverGroup
 from ..records import InspectionResult
+
+if TYPE_CHECKING:
+    from ..inspection import InspectionConfig
 
 SITE = "sim"
 
@@ -87,12 +92,15 @@ def _summary(result: InspectionResult) -> dict:
 
 def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int | None, *,
             recording: str | None = None, progress: InspectionObserver | None = None,
-            config: InspectionConfig = InspectionConfig()) -> tuple[InspectionResult, str]:
+            config: "InspectionConfig | None" = None) -> tuple[InspectionResult, str]:
     """Reference capture + one inspection on a fresh twin rig (built by drivers.factory: [rig]
     type "twin"); returns (result, recording path). ``scene``: a shipped scene name or a .toml
     path. ``policy_settings``: a method name (its defaults) or a config's [policy]."""
     from drivers.factory import build_rig
 
+    from ..inspection import InspectionConfig, capture_reference, run_inspection
+
+    config = InspectionConfig() if config is None else config
     policy = make_policy(policy_settings)          # bad method: a typed error before any rendering
     rig = build_rig({"type": "twin", "scene": str(scene), "seed": 0 if seed is None else seed}, base_dir=Path.cwd())
     truth = rig.ground_truth()
@@ -114,7 +122,7 @@ def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int 
     return result, "" if recorder is None else str(recorder.path)
 
 
-def _settings(args: argparse.Namespace) -> tuple[PolicySettings, InspectionConfig]:
+def _settings(args: argparse.Namespace) -> tuple[PolicySettings, "InspectionConfig"]:
     """[policy] and [estimation] of --config; a --method other than the config's runs with that
     method's own defaults (the config's policy keys describe its own method)."""
     from ..config import load_config
