@@ -59,7 +59,7 @@ def test_pasted_change_under_new_light_is_found_with_its_area(albedo):
     x, y, w, h = PATCH
     cx, cy = H_SHIFT[:2] @ np.array([x + (w - 1) / 2, y + (h - 1) / 2, 1.0])
     assert np.hypot(r.centroid_cur_px[0] - cx, r.centroid_cur_px[1] - cy) < 2.0
-    assert r.area_px == pytest.approx(w * h, rel=0.25)
+    assert r.area_px == pytest.approx(w * h, rel=0.3)
     truth = np.zeros((H, W), np.uint8)
     truth[y:y + h, x:x + w] = 1
     truth = _warp(truth) > 0

@@ -1,6 +1,7 @@
 """Illumination-robust comparison cues between the aligned reference and the current image.
 
-All arrays at working resolution, float32. Two cues, each tolerant to a residual misalignment
+All arrays at working resolution, float32. Two cues (plus a windowless variant of the first for
+outlines, ``ln_difference``), each tolerant to a residual misalignment
 of ``shift_px`` (the best of the integer shifts within it is kept):
 - structure: 1 - local normalised cross-correlation of locally normalised grey images (gain,
   bias and smooth shading cancel; texture must match);
@@ -44,42 +45,61 @@ def structure_dissimilarity(ref_grey: np.ndarray, cur_grey: np.ndarray, ln_sigma
     a = local_normalise(ref_grey, ln_sigma, floor)
     b = local_normalise(cur_grey, ln_sigma, floor)
     bb = blur(b * b, ncc_sigma)
+    aa = blur(a * a, ncc_sigma)          # shifting after the blur = blurring the shifted square
     best = None
     for dx, dy in _shifts(shift_px):
-        a_s = _shift(a, dx, dy)
-        ncc = blur(a_s * b, ncc_sigma) / np.sqrt(blur(a_s * a_s, ncc_sigma) * bb + 1e-3)
+        ncc = blur(_shift(a, dx, dy) * b, ncc_sigma) / np.sqrt(_shift(aa, dx, dy) * bb + 1e-3)
         best = ncc if best is None else np.maximum(best, ncc)
     return (1.0 - best).astype(np.float32)
 
 
-def chromaticity(bgr: np.ndarray, eps: float) -> np.ndarray:
-    return bgr / (bgr.sum(axis=2, keepdims=True) + eps)
+def ln_difference(ref_grey: np.ndarray, cur_grey: np.ndarray, ln_sigma: float, floor: float, sigma: float,
+                  shift_px: int) -> np.ndarray:
+    """Per-pixel structure cue for outlines: min over shifts of |LN(ref) - LN(cur)|, smoothed by
+    ``sigma`` (no correlation window, so a change is not spread by one)."""
+    a = local_normalise(ref_grey, ln_sigma, floor)
+    b = local_normalise(cur_grey, ln_sigma, floor)
+    best = None
+    for dx, dy in _shifts(shift_px):
+        d = np.abs(_shift(a, dx, dy) - b)
+        best = d if best is None else np.minimum(best, d)
+    return blur(best.astype(np.float32), sigma)
 
 
-def colour_gains(ref_bgr: np.ndarray, cur_bgr: np.ndarray, regions: np.ndarray, usable: np.ndarray,
-                 eps: float) -> np.ndarray:
-    """Per-pixel von Kries gains (HxWx3) mapping the reference chromaticity to the current
+def chromaticity(planes: list[np.ndarray], eps: float) -> list[np.ndarray]:
+    """(b, g, r) / (b + g + r + eps) as three planes (planes, not HxWx3: channel sums over a
+    last axis of 3 are several times slower in numpy)."""
+    inv = 1.0 / (planes[0] + planes[1] + planes[2] + np.float32(eps))
+    return [p * inv for p in planes]
+
+
+def colour_gains(ref_planes: list[np.ndarray], cur_planes: list[np.ndarray], regions: np.ndarray,
+                 usable: np.ndarray, eps: float) -> list[np.ndarray]:
+    """Per-pixel von Kries gains (three planes) mapping the reference chromaticity to the current
     one: the ratio of medians per region label (0 = everything not in a plane: one region)."""
-    c_ref, c_cur = chromaticity(ref_bgr, eps), chromaticity(cur_bgr, eps)
-    gains = np.ones_like(c_ref)
-    for k in np.unique(regions):
+    c_ref, c_cur = chromaticity(ref_planes, eps), chromaticity(cur_planes, eps)
+    labels = np.unique(regions)
+    lut = np.ones((3, int(labels.max()) + 1), np.float32)
+    for k in labels:
         sel = (regions == k) & usable
         if sel.sum() < 100:
             sel = usable
         if not sel.any():
             continue
-        g = np.median(c_cur[sel], axis=0) / np.maximum(np.median(c_ref[sel], axis=0), 1e-6)
-        gains[regions == k] = g
-    return gains
+        for c in range(3):
+            lut[c, k] = np.median(c_cur[c][sel]) / max(float(np.median(c_ref[c][sel])), 1e-6)
+    if len(labels) == 1:
+        return [np.full(regions.shape, lut[c, labels[0]], np.float32) for c in range(3)]
+    return [lut[c][regions] for c in range(3)]
 
 
-def chroma_dissimilarity(ref_bgr: np.ndarray, cur_bgr: np.ndarray, gains: np.ndarray, eps: float, sigma: float,
-                         shift_px: int) -> np.ndarray:
+def chroma_dissimilarity(ref_planes: list[np.ndarray], cur_planes: list[np.ndarray], gains: list[np.ndarray],
+                         eps: float, sigma: float, shift_px: int) -> np.ndarray:
     """min over shifts of |gains * chroma(ref) - chroma(cur)|_1, smoothed by ``sigma``, in [0, 2]."""
-    cr = chromaticity(ref_bgr, eps) * gains
-    cc = chromaticity(cur_bgr, eps)
+    cr = [c * g for c, g in zip(chromaticity(ref_planes, eps), gains)]
+    cc = chromaticity(cur_planes, eps)
     best = None
     for dx, dy in _shifts(shift_px):
-        d = np.abs(_shift(cr, dx, dy) - cc).sum(axis=2)
+        d = sum(cv2.absdiff(_shift(a, dx, dy), b) for a, b in zip(cr, cc))
         best = d if best is None else np.minimum(best, d)
     return blur(best.astype(np.float32), sigma)

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import InputError
 from ..types import PlaneSegmentation
 from .align import PlaneWarp, align, register_homography
-from .cues import chroma_dissimilarity, colour_gains, structure_dissimilarity
+from .cues import chroma_dissimilarity, colour_gains, ln_difference, structure_dissimilarity
 from .regions import ChangeRegion, extract_regions
 
 # Working resolution (longest side, px): 1920 keeps a 3 px change at 5760 px one working pixel
@@ -27,9 +27,11 @@ DARK = 8
 class ChangeConfig:
     """Parameters (tuned on FGCD Db-1/Db-2 and twin/scenes/tune/, see README.md here).
 
-    Scales are in working pixels (WORK_MAX_SIDE). ``structure_scale``/``chroma_scale``: cue
-    values that count as one unit of evidence; the probability is a logistic of the summed
-    evidence with ``slope`` around 1. ``min_area_px``: smallest reported region (full-res px).
+    Sizes in working pixels (WORK_MAX_SIDE). Each cue is divided by its own ``scale_percentile``
+    over the comparable pixels (at least its floor): the unit is what the bulk of an image pair,
+    mostly unchanged, reaches under its light. Evidence = sum of both; changed where evidence >=
+    ``evidence``; probability = logistic(slope * (evidence / ``evidence`` - 1)). ``fine_*``:
+    outlines at a finer scale (same units). ``min_area_px``: smallest region (full-res px).
     """
 
     ln_sigma: float = 3.0
@@ -38,23 +40,24 @@ class ChangeConfig:
     chroma_sigma: float = 2.0
     chroma_eps: float = 10.0
     shift_px: int = 1
-    structure_scale: float = 0.5
-    chroma_scale: float = 0.08
+    scale_percentile: float = 90.0
+    structure_floor: float = 0.05
+    chroma_floor: float = 0.01
+    evidence: float = 3.0
     slope: float = 4.0
-    threshold: float = 0.5
     fine_sigma: float = 1.0
-    fine_evidence: float = 1.5
+    fine_evidence: float = 3.0
     open_px: int = 1
-    min_area_px: float = 12.0
+    min_area_px: float = 60.0
     work_max_side: int = WORK_MAX_SIDE
 
     def __post_init__(self) -> None:
-        for name in ("ln_sigma", "ncc_sigma", "chroma_sigma", "chroma_eps", "structure_scale", "chroma_scale",
-                     "slope"):
+        for name in ("ln_sigma", "ncc_sigma", "chroma_sigma", "chroma_eps", "structure_floor", "chroma_floor",
+                     "evidence", "slope", "fine_sigma", "fine_evidence"):
             if not float(getattr(self, name)) > 0:
                 raise InputError(f"changes: {name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 < self.threshold < 1.0:
-            raise InputError(f"changes: threshold must be in (0, 1), got {self.threshold}")
+        if not 50.0 <= self.scale_percentile < 100.0:
+            raise InputError(f"changes: scale_percentile must be in [50, 100), got {self.scale_percentile}")
         if not 0 <= self.shift_px <= 4 or not 0 <= self.open_px <= 4:
             raise InputError("changes: shift_px and open_px must be 0..4")
         if self.work_max_side < 64:
@@ -109,6 +112,11 @@ def _check_image(img: np.ndarray, what: str) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+def _grey_like(img: np.ndarray) -> bool:
+    """A 3-channel image whose channels are equal (a grey camera stored as BGR)."""
+    return bool(np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 1], img[..., 2]))
+
+
 def _resize(img: np.ndarray, s: float) -> np.ndarray:
     if s == 1.0:
         return img
@@ -142,38 +150,31 @@ def _drop_small(binary: np.ndarray, min_area: float) -> np.ndarray:
     return keep[lab]
 
 
-def _evidence(rg, cg, rb, cb, gains, config: ChangeConfig, ncc_sigma: float, chroma_sigma: float) -> np.ndarray:
-    """Summed evidence: structure / structure_scale + chroma / chroma_scale (1 = the threshold's
-    neighbourhood of the logistic)."""
-    ev = structure_dissimilarity(rg, cg, config.ln_sigma, ncc_sigma, config.ln_floor, config.shift_px) \
-        / config.structure_scale
-    if gains is not None:
-        ev += chroma_dissimilarity(rb, cb, gains, config.chroma_eps, chroma_sigma, config.shift_px) / config.chroma_scale
-    return ev
+def _cues(rg, cg, rb, cb, gains, config: ChangeConfig, ncc_sigma: float, chroma_sigma: float
+          ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(structure, chroma or None for grey images) dissimilarities."""
+    st = structure_dissimilarity(rg, cg, config.ln_sigma, ncc_sigma, config.ln_floor, config.shift_px)
+    ch = None if gains is None else chroma_dissimilarity(rb, cb, gains, config.chroma_eps, chroma_sigma,
+                                                         config.shift_px)
+    return st, ch
 
 
-def _refine_extent(binary, rg, cg, rb, cb, gains, comparable, config: ChangeConfig) -> np.ndarray:
+def _evidence(st: np.ndarray, ch: np.ndarray | None, units: tuple[float, float]) -> np.ndarray:
+    return st / units[0] if ch is None else st / units[0] + ch / units[1]
+
+
+def _percentile_unit(x: np.ndarray, usable: np.ndarray, q: float, floor: float) -> float:
+    return max(float(np.percentile(x[usable], q)), floor)
+
+
+def _refine_extent(binary: np.ndarray, fine: np.ndarray, comparable: np.ndarray, fine_evidence: float) -> np.ndarray:
     """Outlines at a finer scale: the windowed cues spread a change by about their window, so each
-    detected region keeps only the pixels whose evidence at ``fine_sigma`` also passes, within a
-    margin of the coarse region (computed on each region's padded box only)."""
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return binary
-    pad = int(np.ceil(3 * max(config.ncc_sigma, config.ln_sigma))) + config.shift_px + 2
-    h, w = binary.shape
-    out = np.zeros_like(binary)
+    detected region keeps only its pixels (within 2 px of it) whose windowless evidence passes."""
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-    for k in range(1, n):
-        x, y, bw, bh, _ = stats[k]
-        x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(w, x + bw + pad), min(h, y + bh + pad)
-        sl = (slice(y0, y1), slice(x0, x1))
-        ev = _evidence(rg[sl], cg[sl], rb[sl], cb[sl], None if gains is None else gains[sl], config,
-                       config.fine_sigma, min(config.chroma_sigma, config.fine_sigma / 2))
-        near = cv2.dilate((lab[sl] == k).astype(np.uint8), grow) > 0
-        keep = near & (ev >= config.fine_evidence) & comparable[sl]
-        keep = cv2.morphologyEx(keep.astype(np.uint8), cv2.MORPH_CLOSE, grow) > 0
-        out[sl] |= keep & near
-    return out
+    near = cv2.dilate(binary.astype(np.uint8), grow) > 0
+    keep = near & (fine >= fine_evidence) & comparable
+    keep = cv2.morphologyEx(keep.astype(np.uint8), cv2.MORPH_CLOSE, grow) > 0
+    return keep & near
 
 
 def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | None = None,
@@ -202,10 +203,11 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
     ref_w = _resize(ref, s)
     al = align(ref_w, cur_w.shape[:2], s, H, ref_planes, plane_warps)
     t_align = time.perf_counter() - t0
-    rb = _bgr(al.ref_in_cur).astype(np.float32)
-    cb = _bgr(cur_w).astype(np.float32)
-    rg, cg = rb.mean(axis=2), cb.mean(axis=2)
-    bad = (rb.max(axis=2) >= SATURATED) | (cb.max(axis=2) >= SATURATED) | (rg < DARK) | (cg < DARK)
+    rb = [p.astype(np.float32) for p in cv2.split(_bgr(al.ref_in_cur))]
+    cb = [p.astype(np.float32) for p in cv2.split(_bgr(cur_w))]
+    rg, cg = (rb[0] + rb[1] + rb[2]) / 3, (cb[0] + cb[1] + cb[2]) / 3
+    bad = (np.maximum(np.maximum(rb[0], rb[1]), rb[2]) >= SATURATED) | \
+        (np.maximum(np.maximum(cb[0], cb[1]), cb[2]) >= SATURATED) | (rg < DARK) | (cg < DARK)
     bad = cv2.dilate(bad.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     comparable = al.valid & ~al.border & ~bad
     if not comparable.any():
@@ -217,16 +219,26 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
         regions_lab = cv2.warpPerspective(lab_ref, S @ H @ np.linalg.inv(S), (cg.shape[1], cg.shape[0]),
                                           flags=cv2.INTER_NEAREST)
-    colour = bool(np.ptp(rb - rg[..., None]) > 0 or np.ptp(cb - cg[..., None]) > 0)   # grey: structure only
+    colour = ref.ndim == 3 and cur.ndim == 3 and not (_grey_like(ref) and _grey_like(cur))   # grey: structure only
     gains = colour_gains(rb, cb, regions_lab, comparable, config.chroma_eps) if colour else None
-    evidence = _evidence(rg, cg, rb, cb, gains, config, config.ncc_sigma, config.chroma_sigma)
-    prob = 1.0 / (1.0 + np.exp(-config.slope * (evidence - 1.0)))
+    st, ch = _cues(rg, cg, rb, cb, gains, config, config.ncc_sigma, config.chroma_sigma)
+    units = (_percentile_unit(st, comparable, config.scale_percentile, config.structure_floor),
+             1.0 if ch is None else _percentile_unit(ch, comparable, config.scale_percentile, config.chroma_floor))
+    evidence = _evidence(st, ch, units)
+    prob = 1.0 / (1.0 + np.exp(-config.slope * (evidence / config.evidence - 1.0)))
     prob = np.where(comparable, prob, 0.0).astype(np.float32)
-    binary = prob >= config.threshold
+    binary = prob >= 0.5
     if config.open_px:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.open_px + 1, 2 * config.open_px + 1))
         binary = cv2.morphologyEx(binary.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
-    binary = _refine_extent(_drop_small(binary, config.min_area_px * s * s), rg, cg, rb, cb, gains, comparable, config)
+    if binary.any():
+        fst = ln_difference(rg, cg, 2 * config.fine_sigma, config.ln_floor, config.fine_sigma, config.shift_px)
+        fch = None if gains is None else chroma_dissimilarity(rb, cb, gains, config.chroma_eps, config.fine_sigma / 2,
+                                                              config.shift_px)
+        funits = (_percentile_unit(fst, comparable, config.scale_percentile, config.structure_floor),
+                  1.0 if fch is None else _percentile_unit(fch, comparable, config.scale_percentile, config.chroma_floor))
+        binary = _refine_extent(_drop_small(binary, config.min_area_px * s * s), _evidence(fst, fch, funits),
+                                comparable, config.fine_evidence)
     binary = _drop_small(binary, config.min_area_px * s * s)
     mm2 = _mm2_per_px(depth_m, K, (h_full, w_full), binary.shape)
     regions = extract_regions(binary, prob, s, H, mm2)
@@ -240,4 +252,5 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
     else:
         ref_aligned = cv2.warpPerspective(ref, H, full, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return ChangeResult(prob_full, changed_full, comparable_full, ref_aligned, regions, H, al.per_plane,
-                        time.perf_counter() - t0, {"align_seconds": t_align, "work_scale": s})
+                        time.perf_counter() - t0,
+                        {"align_seconds": t_align, "work_scale": s, "cue_units": units})
