@@ -20,6 +20,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from drivers.errors import DriverError, MotionAborted
@@ -27,6 +28,8 @@ from drivers.rig import Frame, Rig
 from estimation.acr_policy import (
     ACRPolicy, Decision, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
+from estimation.changes import ChangeConfig, ChangeResult, detect_changes, plane_warps_from_matches
+from estimation.changes.regions import depth_from_sparse
 from estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
 from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
 from estimation.geometry import Pose
@@ -67,6 +70,8 @@ class InspectionConfig:
     pose_method: str = ""
     depth_route: str = "ref-aux"
     reference_planes: bool = True
+    change_detection: bool = True
+    changes: ChangeConfig = ChangeConfig()
     afd_every_iteration: bool = True
     capture_timeout_s: float = 10.0
     move_timeout_s: float = 120.0
@@ -238,6 +243,27 @@ def _estimate(policy: ACRPolicy, index: int, frame: Frame, reference: ReferenceD
         return cur_view, None, policy.failed_estimate(index, failure)
 
 
+def final_changes(reference: ReferenceData, image: np.ndarray, cur_points: np.ndarray,
+                  est: RelativePose, config: InspectionConfig) -> ChangeResult | None:
+    """The change map of the final image: per-plane warps fitted to the final estimate's inliers
+    (reference planes), areas in mm^2 from the reference's sparse depth mapped into the final
+    image. None (logged) when the geometry does not allow it."""
+    x_ref = reference.features.points[est.inlier_ref_idx]
+    x_cur = cur_points[est.inlier_cur_idx]
+    try:
+        H, warps = plane_warps_from_matches(x_ref, x_cur, reference.planes)
+        depth = None
+        if reference.depth is not None and len(reference.depth.idx) >= 3:
+            pts = reference.features.points[np.asarray(reference.depth.idx, dtype=np.int64)]
+            pts_cur = cv2.perspectiveTransform(pts.reshape(-1, 1, 2), H).reshape(-1, 2)
+            depth = depth_from_sparse(pts_cur, np.asarray(reference.depth.depth), image.shape[:2])
+        return detect_changes(reference.image, image, H_cur_ref=H, ref_planes=reference.planes, plane_warps=warps,
+                              depth_m=depth, K=reference.intrinsics.K, config=config.changes)
+    except EstimationError as exc:
+        log.warning("change map of %s not computed: %s", reference.site, exc)
+        return None
+
+
 def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config: InspectionConfig,
                    observer: InspectionObserver) -> InspectionResult:
     """The ACR loop. Never raises for estimation or driver errors: a failed estimate is a failed
@@ -251,6 +277,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     last_image: np.ndarray | None = None
     outcome, reason = Outcome.FAILED, ""
     first_frame: Frame | None = None
+    last: tuple[np.ndarray, RelativePose] | None = None      # the final image's points and estimate
     try:
         if policy.needs_depth:
             observer.on_phase("initialization", config.depth_route)
@@ -296,6 +323,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                     displacement_px=unc.displacement_px, displacement_sigma_px=unc.displacement_sigma_px,
                     sigma_translation_m=unc.sigma_translation_m, sigma_rotation_rad=unc.sigma_rotation_rad)))
             records.append(record)
+            last = None if est is None else (cur_view.features.points, est)   # the change map needs an estimate
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
             observer.on_iteration(IterationContext(
                 record, reference, cur_view, est,
@@ -327,6 +355,12 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         final_positions = rig.axis_positions()
     except DriverError:
         final_positions = {}
+    changes = None
+    if config.change_detection and last is not None and outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
+        observer.on_phase("changes", "final image against the reference")
+        changes = final_changes(reference, last_image, last[0], last[1], config)
+        if changes is not None:
+            observer.on_changes(reference, last_image, changes)
     result = InspectionResult(
         site=reference.site, method=policy.name, outcome=outcome, reason=reason,
         iterations=sum(1 for r in records if r.commanded is not None),
@@ -334,6 +368,8 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         final_axis_positions=final_positions, final_image=last_image,
         sim_seconds=rig.elapsed_seconds() - sim0, compute_seconds=compute_s,
         wall_seconds=time.perf_counter() - wall0, started=started,
-        final_error_mm=final_mm, final_error_deg=final_deg, hand_eye=policy.hand_eye_report())
+        final_error_mm=final_mm, final_error_deg=final_deg, hand_eye=policy.hand_eye_report(),
+        changes=None if changes is None else changes.regions_json(),
+        change_map=None if changes is None else changes.changed)
     observer.on_result(result)
     return result

@@ -44,6 +44,9 @@ class InspectionObserver:
 
     def on_result(self, result: InspectionResult) -> None: ...
 
+    def on_changes(self, reference: ReferenceData, final_image, changes) -> None:
+        """The change map (estimation.changes.ChangeResult) of the final image, before on_result."""
+
     def should_abort(self) -> bool:
         return False
 
@@ -75,6 +78,9 @@ class ObserverGroup(InspectionObserver):
 
     def on_result(self, result: InspectionResult) -> None:
         self._each("on_result", result)
+
+    def on_changes(self, reference: ReferenceData, final_image, changes) -> None:
+        self._each("on_changes", reference, final_image, changes)
 
     def should_abort(self) -> bool:
         return any(o.should_abort() for o in self.observers)

@@ -78,6 +78,10 @@ ANNOTATED_PLANES = 32
 MATCH_RADIUS_PX = 2.0
 # `rerun rrd merge` of one recording (tens of MB at most) takes well under a second.
 REPAIR_TIMEOUT_S = 120.0
+# Outline colours of changed regions by status (RGB): new red, known amber, unclassified white.
+REGION_COLOURS = {"new": (230, 40, 40), "known": (240, 180, 30), "": (255, 255, 255)}
+# Change map overlay: class 1 = changed, drawn half transparent over the probability.
+CHANGE_CLASS = rr.AnnotationContext([(1, "changed", (230, 40, 40, 160))])
 # Recording id of the daemon's long-lived stream: a file carries it only until it is relabelled.
 SHARED_STREAM_ID = "acr-daemon-stream"
 # Entities of the state lanes (rr.StateChange: rerun's state timeline view), the motion curves
@@ -154,7 +158,9 @@ def blueprint(kind: str) -> rrb.Blueprint:
         column_shares=[1, 1, 1, 1, 2],
     )
     # the iteration timeline pinned (wall_time stays available); panels collapsed for the operator
-    return rrb.Blueprint(rrb.Vertical(top, bottom, row_shares=[3, 2]),
+    main = rrb.Vertical(top, bottom, row_shares=[3, 2], name="Inspection")
+    root = main if kind != "inspection" else rrb.Tabs(main, changes_view(), active_tab=0)
+    return rrb.Blueprint(root,
                          rrb.TimePanel(timeline="iteration", state="collapsed"),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
 
@@ -163,6 +169,20 @@ def motion_views() -> rrb.Tabs:
     """What the rig was told and where it was: commanded step sizes, axis positions (SI)."""
     return rrb.Tabs(rrb.TimeSeriesView(origin=MOTION_ENTITY, name="Commanded motion"),
                     rrb.TimeSeriesView(origin=AXES_ENTITY, name="Axis positions (m, rad)"))
+
+
+def changes_view() -> rrb.Container:
+    """The "Changes" tab: everything in the reference frame at full resolution, the outlines over
+    the reference, the aligned final image and the change map (with the outlines), the difference."""
+    return rrb.Grid(
+        rrb.Spatial2DView(origin="changes", contents=["$origin/reference", "$origin/regions"],
+                          name="Reference + changed regions"),
+        rrb.Spatial2DView(origin="changes", contents=["$origin/current_aligned", "$origin/regions"],
+                          name="Final image, aligned"),
+        rrb.Spatial2DView(origin="changes", contents=["$origin/difference"], name="Difference |ref - final|"),
+        rrb.Spatial2DView(origin="changes", contents=["$origin/probability", "$origin/map", "$origin/regions"],
+                          name="Change probability and map"),
+        grid_columns=2, name="Changes")
 
 
 def _rerun_cli(rerun_cli: str | Path | None = None) -> Path:
@@ -821,6 +841,44 @@ class RerunRecorder(InspectionObserver):
                 f"t [{', '.join(f'{v:.0f}' for v in t_mm)}] mm"
                 + (f", 1 sigma {est['sigma_rot_deg']:.2f} deg / {est['sigma_t_mm']:.0f} mm)" if "sigma_rot_deg" in est
                    else ")"))
+
+    def on_changes(self, reference: ReferenceData, final_image, changes) -> None:
+        self._guard("on_changes", self._changes, reference, np.asarray(final_image), changes)
+
+    def _changes(self, ref: ReferenceData, final: np.ndarray, changes) -> None:
+        """Full resolution, reference frame: the final image and the maps are warped back by
+        H_cur_ref^-1 (the maps live in the final image's frame)."""
+        self._at(self._last_iteration + 1)
+        h, w = ref.image.shape[:2]
+        H_ref_cur = np.linalg.inv(np.asarray(changes.H_cur_ref, np.float64))
+
+        def back(img: np.ndarray, interp: int) -> np.ndarray:
+            return cv2.warpPerspective(img, H_ref_cur, (w, h), flags=interp)
+
+        aligned = back(final, cv2.INTER_LINEAR)
+        color = "BGR" if ref.image.ndim == 3 else "L"
+        self._log("changes/reference", rr.Image(ref.image, color_model=color))
+        self._log("changes/current_aligned", rr.Image(aligned, color_model="BGR" if aligned.ndim == 3 else "L"))
+        grey = (lambda x: x if x.ndim == 2 else cv2.cvtColor(x, cv2.COLOR_BGR2GRAY))
+        self._log("changes/difference", rr.Image(cv2.absdiff(grey(ref.image), grey(aligned)), color_model="L"))
+        prob = back(np.round(changes.probability * 255).astype(np.uint8), cv2.INTER_LINEAR)
+        self._log("changes/probability", rr.Image(prob, color_model="L", draw_order=0.5))
+        self._log("changes/map", CHANGE_CLASS)
+        self._log("changes/map", rr.SegmentationImage(back(changes.changed.astype(np.uint8), cv2.INTER_NEAREST),
+                                                       opacity=0.5, draw_order=1.0))
+        regions = changes.regions
+        if regions:
+            strips = [np.vstack([r.polygon_ref_px, r.polygon_ref_px[:1]]) for r in regions]
+            self._log("changes/regions", rr.LineStrips2D(
+                strips, colors=[REGION_COLOURS.get(r.status, REGION_COLOURS[""]) for r in regions],
+                labels=[f"{r.id}: {r.area_px:.0f} px" + (f", {r.area_mm2:.1f} mm^2" if r.area_mm2 is not None else "")
+                        for r in regions], radii=1.0, draw_order=3.0))
+        else:
+            self._log("changes/regions", rr.Clear(recursive=False))
+        self._log("log", rr.TextLog(
+            f"changes: {len(regions)} regions, {100 * changes.changed_fraction():.3f} % of the image changed, "
+            f"{100 * float(changes.comparable.mean()):.1f} % comparable, {changes.seconds:.2f} s", level="INFO"))
+        self._flush()
 
     def on_result(self, result: InspectionResult) -> None:
         self._guard("on_result", self._result, result)

@@ -129,6 +129,11 @@ class InspectionResult:
     final_error_deg: float | None = None   # twin only
     recording: str = ""
     hand_eye: dict | None = None           # i2acr-he: which X each motion used, what was learned
+    # The change map of the final image against the reference (estimation.changes): regions
+    # (with "new"/"known" once the daemon compared them with the site's history) and the binary
+    # map (bool, final image's frame and size); None when not computed (failed, aborted, off).
+    changes: dict | None = None
+    change_map: np.ndarray | None = None
 
     @property
     def converged(self) -> bool:
@@ -164,6 +169,7 @@ class InspectionResult:
             "recording": self.recording,
             "per_iteration": [r.to_json() for r in self.per_iteration],
             **({} if self.hand_eye is None else {"hand_eye": self.hand_eye}),
+            **({} if self.changes is None else {"changes": self.changes}),
         }
 
 

@@ -831,6 +831,7 @@ class Daemon:
 
     def _inspect(self, job: _Job, observer: InspectionObserver) -> dict:
         assert self.rig is not None and self.store is not None
+        from .change_history import classify_result_changes
         from .hand_eye import keep_learned_hand_eye, load_stored_hand_eye
 
         reference = self._reference(job.site)
@@ -840,6 +841,7 @@ class Daemon:
         result = self.procedures.run_inspection(self.rig, reference, self.config, observer, stored)
         if self.recorder is not None and not result.recording:
             result = dataclasses.replace(result, recording=self._recording_path())
+        result = classify_result_changes(result, self.store.results(job.site), reference.meta.get("reference_id") or "")
         result_id = self.store.save_result(job.site, result, reference.meta.get("reference_id"))
         self._recorder_call("set_properties", result_id=result_id, reference_id=reference.meta.get("reference_id"))
         for note in keep_learned_hand_eye(self.store, result, result_id):

@@ -280,6 +280,7 @@ class ResultInfo:
     started: float
     path: str
     problem: str = ""
+    changes: dict | None = None      # the result's change regions (estimation.changes), if computed
 
 
 @dataclass(frozen=True)
@@ -513,6 +514,8 @@ class ReferenceStore:
         members = {}
         if result.final_image is not None:
             members["final.png"] = _png(_check_image(result.final_image, "final image"), "final image")
+        if result.change_map is not None:
+            members["change_map.png"] = _png(np.asarray(result.change_map, bool).astype(np.uint8) * 255, "change map")
         try:
             members["result.json"] = json.dumps(doc, indent=1, allow_nan=True).encode()
         except (TypeError, ValueError) as exc:
@@ -532,7 +535,8 @@ class ReferenceStore:
             try:
                 doc = json.loads(_read_verified_one(path, "result.json"))
                 out.append(ResultInfo(rid, site, str(doc.get("reference_id", "")), str(doc["outcome"]),
-                                      float(doc["afd_px"]), int(doc["iterations"]), float(doc["started"]), str(path)))
+                                      float(doc["afd_px"]), int(doc["iterations"]), float(doc["started"]), str(path),
+                                      changes=doc.get("changes")))
             except (CorruptBundleError, KeyError, TypeError, ValueError) as exc:
                 out.append(ResultInfo(rid, site, "", "", float("nan"), 0, 0.0, str(path), problem=str(exc)))
         return out

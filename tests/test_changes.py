@@ -73,7 +73,7 @@ def test_sift_fallback_finds_the_same_change(albedo):
     cur = _warp(_shade(_changed(albedo), 0.6, 0.3))
     res = detect_changes(ref, cur)
     assert np.abs(res.H_cur_ref - H_SHIFT).max() < 0.05
-    assert len(res.regions) == 1 and res.regions[0].area_px == pytest.approx(PATCH[2] * PATCH[3], rel=0.3)
+    assert len(res.regions) == 1 and res.regions[0].area_px == pytest.approx(PATCH[2] * PATCH[3], rel=0.35)
 
 
 def test_pure_illumination_change_gives_no_region(albedo):

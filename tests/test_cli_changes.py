@@ -38,7 +38,7 @@ def test_writes_the_three_outputs_in_cur_frame(files, capsys):
     assert set(np.unique(cmap)) <= {0, 255}
     assert json.loads((out / "regions.json").read_text())["n_regions"] == doc["n_regions"] == 1
     r = doc["regions"][0]
-    assert r["area_px"] == pytest.approx(PATCH[2] * PATCH[3], rel=0.3)
+    assert r["area_px"] == pytest.approx(PATCH[2] * PATCH[3], rel=0.35)   # outlines carry a ~1 px halo
     f = 1.2 * cur.shape[1]                                  # the assumed K
     assert r["area_mm2"] == pytest.approx(r["area_px"] * (3000 / f) ** 2, rel=1e-3)
     assert (cmap == 255).sum() == pytest.approx(r["area_px"], rel=0.05)

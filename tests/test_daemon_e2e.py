@@ -142,6 +142,21 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
     assert rrd_iterations(rec) == [r["iteration"] for r in res["trace"]]   # one entry per iteration
     hist = client.request("history", site=SITE)
     assert [r["outcome"] for r in hist["results"]] == ["converged"]
+    # The change map of the final image, stored with the result: the scene's two changes
+    # (twin/scenes/ci_small.toml) are found; the first inspection has no history: all new.
+    ch = res["changes"]
+    assert hist["results"][0]["changes"]["n_regions"] == ch["n_regions"] >= 2
+    assert {r["status"] for r in ch["regions"]} == {"new"} and ch["compared_with_results"] == 0
+    assert all(r["area_mm2"] is not None and r["area_mm2"] > 0 for r in ch["regions"])
+    # A second inspection from another start: the same changes are there again, now "known".
+    client.request("sim_disturb", seed=2)
+    job = wait_job(client, client.request("inspect", site=SITE)["job_id"], timeout=300)
+    assert job["status"] == "done", job
+    second = client.request("history", site=SITE)["results"][-1]["changes"]
+    assert second["compared_with_results"] == 1 and second["n_known"] >= 2
+    text = subprocess.run([sys.executable, "-m", "daemon.cli", "history", SITE, "--socket", str(daemon.socket)],
+                          capture_output=True, text=True, timeout=60).stdout
+    assert re.search(r"changes: \d+ regions \(\d+ new, \d+ known\)", text) and " known " in text
 
     bad = [
         b"{oops\n", b"42\n", b'{"cmd": "fly"}\n', b'{"cmd": "inspect"}\n', b'{"cmd": "inspect", "site": 1}\n',
@@ -157,7 +172,7 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
     assert st["state"] == "idle" and st["fault"] is None
     assert daemon.stop() == 0
     assert not daemon.socket.exists()                     # clean shutdown removes the socket
-    assert check_store_intact(tmp_path / "state") == (1, 1)
+    assert check_store_intact(tmp_path / "state") == (1, 2)
 
 
 def test_kill_during_inspection_then_restart_records_aborted(daemon, tmp_path):

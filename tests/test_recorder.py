@@ -422,3 +422,30 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
     finally:
         d.request_stop("test end")
         t.join(10)
+
+
+def test_change_map_is_logged_at_full_resolution_in_the_reference_frame(tmp_path):
+    from estimation.changes import detect_changes
+
+    rec = RerunRecorder(tmp_path / "logs", "north-wall", image_max_side=64, now=NOW)
+    from test_changes import _shade, _texture
+
+    ref = make_reference(np.random.default_rng(3))
+    ref = replace(ref, image=_shade(_texture(5, ref.image.shape[:2]), 0.8, 0.0))
+    h, w = ref.image.shape[:2]
+    final = np.roll(ref.image, 2, axis=1).copy()            # the final image, 2 px to the right
+    final[10:30, 22:42] = final[10:30, 22:42, ::-1]         # and a change of colour
+    H = np.array([[1.0, 0, 2.0], [0, 1.0, 0], [0, 0, 1.0]])
+    changes = detect_changes(ref.image, final, H_cur_ref=H)
+    rec.on_changes(ref, final, changes)
+    rec.close()
+    assert "verified" in verify(rec.path)
+    for entity in ("reference", "current_aligned", "difference", "probability", "map"):
+        fmt = column(rec.path, f"/changes/{entity}", "Image:format" if entity != "map" else "SegmentationImage:format")
+        assert fmt and fmt[0][0]["width"] == w and fmt[0][0]["height"] == h, entity    # full resolution
+    strips = column(rec.path, "/changes/regions", "LineStrips2D:strips")
+    assert len(strips[0]) == len(changes.regions) >= 1
+    i = int(np.argmax([r.area_px for r in changes.regions]))   # (the roll also changed the first 2 columns)
+    xy = np.asarray(strips[0][i])
+    # outlines in the reference frame: the change sits at columns 20..39 there (22..41 in the final image)
+    assert abs(xy[:, 0].min() - 20) <= 2 and abs(xy[:, 0].max() - 39) <= 2

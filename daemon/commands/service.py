@@ -214,6 +214,19 @@ def cmd_sites(args: argparse.Namespace) -> int:
     return 0
 
 
+def _changes_summary(ch: dict | None) -> str:
+    if not ch:
+        return ""
+    return (f"  changes: {ch.get('n_regions', 0)} regions ({ch.get('n_new', '?')} new, {ch.get('n_known', '?')} known), "
+            f"{100 * float(ch.get('changed_fraction', 0.0)):.3f} % of the image")
+
+
+def _region_line(g: dict) -> str:
+    mm2 = f", {g['area_mm2']:.1f} mm^2" if g.get("area_mm2") is not None else ""
+    cx, cy = g["centroid_cur_px"]
+    return f"      region {g['id']:>3} {g.get('status') or '-':<5} {g['area_px']:>8.0f} px{mm2} at ({cx:.0f}, {cy:.0f}) px"
+
+
 def cmd_history(args: argparse.Namespace) -> int:
     h = _client(args).request("history", site=args.site, limit=args.limit)
     if not h["references"] and not h["results"]:
@@ -224,9 +237,11 @@ def cmd_history(args: argparse.Namespace) -> int:
     lines += [f"  {r['id']}{' *' if r['current'] else '  '} {r['saved_utc']}  {r['note']}"
               + (f"  PROBLEM: {r['problem']}" if r.get("problem") else "") for r in h["references"]]
     lines.append("results:")
-    lines += [f"  {r['id']}  {r['outcome']:<14} {r['iterations']:>3} it  AFD "
-              + ("-" if r["afd_px"] is None else f"{r['afd_px']:.2f} px")
-              + (f"  PROBLEM: {r['problem']}" if r.get("problem") else "") for r in h["results"]]
+    for r in h["results"]:
+        lines.append(f"  {r['id']}  {r['outcome']:<14} {r['iterations']:>3} it  AFD "
+                     + ("-" if r["afd_px"] is None else f"{r['afd_px']:.2f} px") + _changes_summary(r.get("changes"))
+                     + (f"  PROBLEM: {r['problem']}" if r.get("problem") else ""))
+        lines += [_region_line(g) for g in ((r.get("changes") or {}).get("regions") or [])]
     _emit(args, h, "\n".join(lines))
     return 0
 

@@ -46,9 +46,10 @@ class ChangeConfig:
     evidence: float = 3.0
     slope: float = 4.0
     fine_sigma: float = 1.0
-    fine_evidence: float = 3.0
+    fine_evidence: float = 2.0
+    fine_ln_sigma: float = 1.0
     open_px: int = 1
-    min_area_px: float = 60.0
+    min_area_px: float = 8.0
     work_max_side: int = WORK_MAX_SIDE
 
     def __post_init__(self) -> None:
@@ -232,7 +233,7 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.open_px + 1, 2 * config.open_px + 1))
         binary = cv2.morphologyEx(binary.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
     if binary.any():
-        fst = ln_difference(rg, cg, 2 * config.fine_sigma, config.ln_floor, config.fine_sigma, config.shift_px)
+        fst = ln_difference(rg, cg, config.fine_ln_sigma, config.ln_floor, config.fine_sigma, config.shift_px)
         fch = None if gains is None else chroma_dissimilarity(rb, cb, gains, config.chroma_eps, config.fine_sigma / 2,
                                                               config.shift_px)
         funits = (_percentile_unit(fst, comparable, config.scale_percentile, config.structure_floor),

@@ -85,6 +85,21 @@ def extract_regions(binary: np.ndarray, prob: np.ndarray, scale: float, H_cur_re
     return out
 
 
+# Grid step (full-res px) of the nearest-keypoint depth map: depth varies slowly across a facade.
+DEPTH_GRID_PX = 16
+
+
+def depth_from_sparse(points_px: np.ndarray, depth_m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """HxW depth (m) from the nearest of N keypoints (full-res px) with depth, on a coarse grid."""
+    from scipy.spatial import cKDTree
+
+    h, w = shape
+    gy, gx = np.mgrid[0:h:DEPTH_GRID_PX, 0:w:DEPTH_GRID_PX]
+    _, i = cKDTree(np.asarray(points_px, np.float64)).query(np.column_stack([gx.ravel(), gy.ravel()]))
+    coarse = np.asarray(depth_m, np.float32)[i].reshape(gx.shape)
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
 def _raster(polys: list[np.ndarray], origin: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     m = np.zeros(shape, np.uint8)
     if polys:
