@@ -1,0 +1,276 @@
+"""Change detection (estimation/changes/): real FGCD pairs, the twin after a real inspection, time.
+
+(a) FGCD (``$ACR_FGCD_DIR``, default ../shared/data/fgcd-dev; Feng et al., ICCV 2015, github
+flybirdtian/FGCD-Dataset): per group, observation 1 is registered to observation 2 once (one
+homography, the detector's own SIFT registration on the environment-light pair 1-1 / 2-1: the
+camera did not move within an observation), then every one of the 7 x 7 lighting combinations
+(1-i against 2-j) is compared and scored against GT.png inside mask.png (pixel F1). Baseline:
+|grey difference| of the same registered pair with its best global threshold chosen on the
+scored pair itself (ORACLE-tuned: an upper bound for that baseline). Parameters were tuned on
+Db-1 and Db-2 only; Db-3..Db-5 are the validation half.
+(b) twin: every scene of the given folders; reference under the reference light, the rig
+disturbed to the scene's start pose, acr's inspection procedure (i2acr) under the inspection
+light; the result's own change map is scored against the true change mask at the final true
+pose (the inspection image rendered with and without the scene's [[changes]], same light and
+noise; pixels that differ by > TRUTH_LEVEL). F1 over true changes of >= 3 px (equivalent
+diameter; smaller ones are left out of the scoring with a 2 px margin), false-alarm area =
+detected pixels farther than 2 px from any true change, in % of the image.
+(c) time: detect_changes with the homography given (as in the daemon) and with the SIFT fallback
+(as `acr estimate changes`), 1920x1280 and 5760x3840 (an FGCD pair resized), wall and CPU s.
+
+Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--time]
+(no part named: all three; --twin default twin/scenes/validation). Writes benchmarks/results/
+change_bench.md, .json and change_bench_fgcd.png (reference, current, map, ground truth).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+RESULTS = REPO / "benchmarks" / "results"
+TUNE_GROUPS = ("Db-1", "Db-2")
+VALIDATION_GROUPS = ("Db-3", "Db-4", "Db-5")
+# A pixel of the true change mask differs by more than this (8-bit levels, any channel) between
+# the renders with and without the changes (same pose, light and noise: only the change differs).
+TRUTH_LEVEL = 3
+MIN_CHANGE_PX = 3.0
+MARGIN_PX = 2
+
+
+def fgcd_dir() -> Path:
+    return Path(os.environ.get("ACR_FGCD_DIR", REPO / ".." / "shared" / "data" / "fgcd-dev"))
+
+
+def f1(pred: np.ndarray, truth: np.ndarray) -> float:
+    tp = int((pred & truth).sum())
+    return 2 * tp / max(1, int(pred.sum()) + int(truth.sum()))
+
+
+def best_threshold_f1(score: np.ndarray, truth: np.ndarray) -> float:
+    """F1 at the best global threshold of ``score`` (chosen on this very pair: oracle)."""
+    o = np.argsort(-score, kind="stable")
+    t = truth[o]
+    tp = np.cumsum(t)
+    return float(np.max(2 * tp / (np.arange(1, t.size + 1) + t.sum())))
+
+
+def run_fgcd(groups: list[str], combos: list[tuple[int, int]]) -> dict:
+    from estimation.changes import detect_changes, register_homography
+
+    d = fgcd_dir()
+    rows, grid = [], []
+    for g in groups:
+        gd = d / g
+        gt = cv2.imread(str(gd / "GT.png"), cv2.IMREAD_GRAYSCALE) > 127
+        mask = cv2.imread(str(gd / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+        H = register_homography(cv2.imread(str(gd / "1-1.png")), cv2.imread(str(gd / "2-1.png")))
+        for i, j in combos:
+            ref, cur = cv2.imread(str(gd / f"1-{i}.png")), cv2.imread(str(gd / f"2-{j}.png"))
+            res = detect_changes(ref, cur, H_cur_ref=H)
+            diff = np.abs(res.ref_aligned.astype(np.float32).mean(axis=2) - cur.astype(np.float32).mean(axis=2))
+            valid = mask & (cv2.warpPerspective(np.full(ref.shape[:2], 255, np.uint8), H,
+                                                (cur.shape[1], cur.shape[0]), flags=cv2.INTER_NEAREST) > 0)
+            ours = f1(res.changed[valid], gt[valid])
+            base = best_threshold_f1(diff[valid], gt[valid])
+            rows.append({"group": g, "ref_light": i, "cur_light": j, "f1": ours, "baseline_oracle_f1": base,
+                         "seconds": res.seconds})
+            if (i, j) in ((1, 4), (3, 6)):
+                grid.append((g, i, j, ref, cur, res.changed, gt))
+            print(f"  FGCD {g} 1-{i} vs 2-{j}: F1 {ours:.3f}, baseline (oracle threshold) {base:.3f}", flush=True)
+    if grid:
+        _grid_png(grid)
+    return {"rows": rows}
+
+
+def _grid_png(items) -> None:
+    tiles = []
+    for g, i, j, ref, cur, cmap, gt in items:
+        h = 240
+        row = []
+        for img in (ref, cur, cmap, gt):
+            im = img if img.ndim == 3 else cv2.cvtColor(img.astype(np.uint8) * 255, cv2.COLOR_GRAY2BGR)
+            im = cv2.resize(im, (round(im.shape[1] * h / im.shape[0]), h), interpolation=cv2.INTER_AREA)
+            row.append(im)
+        strip = np.hstack(row)
+        cv2.putText(strip, f"{g} 1-{i} / 2-{j}: reference, current, change map, ground truth", (6, 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1, cv2.LINE_AA)
+        tiles.append(strip)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(RESULTS / "change_bench_fgcd.png"), np.vstack(tiles))
+
+
+def summarise_fgcd(rows: list[dict]) -> tuple[list[str], dict]:
+    lines = ["| half | groups | n pairs | F1 ours (mean) | F1 baseline, oracle threshold (mean) | ratio | "
+             "pairs with ratio >= 2 |", "|---|---|---|---|---|---|---|"]
+    summary = {}
+    for half, groups in (("tune", TUNE_GROUPS), ("validation", VALIDATION_GROUPS)):
+        sel = [r for r in rows if r["group"] in groups]
+        if not sel:
+            continue
+        ours = float(np.mean([r["f1"] for r in sel]))
+        base = float(np.mean([r["baseline_oracle_f1"] for r in sel]))
+        n2 = sum(r["f1"] >= 2 * r["baseline_oracle_f1"] for r in sel)
+        summary[half] = {"n": len(sel), "f1": ours, "baseline_oracle_f1": base, "ratio": ours / max(base, 1e-9),
+                         "pairs_ratio_ge_2": n2}
+        lines.append(f"| {half} | {', '.join(g for g in groups if any(r['group'] == g for r in sel))} | {len(sel)} | "
+                     f"{ours:.3f} | {base:.3f} | {ours / max(base, 1e-9):.2f}x | {n2} / {len(sel)} |")
+    lines += ["", "Per lighting combination (validation half, mean over its groups; ref light i rows, cur light j "
+              "columns; ours / baseline-oracle):", "",
+              "| i \\ j | " + " | ".join(str(j) for j in range(1, 8)) + " |", "|---" * 8 + "|"]
+    val = [r for r in rows if r["group"] in VALIDATION_GROUPS]
+    for i in range(1, 8):
+        cells = []
+        for j in range(1, 8):
+            s = [r for r in val if r["ref_light"] == i and r["cur_light"] == j]
+            cells.append("-" if not s else f"{np.mean([r['f1'] for r in s]):.2f} / "
+                                           f"{np.mean([r['baseline_oracle_f1'] for r in s]):.2f}")
+        lines.append(f"| {i} | " + " | ".join(cells) + " |")
+    return lines, summary
+
+
+def true_change_mask(renderer, T_world_cam, seed: int) -> np.ndarray:
+    a = renderer.render(T_world_cam, "inspection", seed, changed=True).image
+    b = renderer.render(T_world_cam, "inspection", seed, changed=False).image
+    d = cv2.absdiff(a, b)
+    return (d.max(axis=2) if d.ndim == 3 else d) > TRUTH_LEVEL
+
+
+def score_twin(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """F1 over true changes >= MIN_CHANGE_PX (smaller ones and their margin not scored) and the
+    false-alarm area (detections farther than MARGIN_PX from any true change)."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(truth.astype(np.uint8), connectivity=8)
+    diam = np.sqrt(4 * stats[:, cv2.CC_STAT_AREA] / np.pi)
+    big = (diam >= MIN_CHANGE_PX)
+    big[0] = False
+    k = np.ones((2 * MARGIN_PX + 1, 2 * MARGIN_PX + 1), np.uint8)
+    small_zone = cv2.dilate((truth & ~big[lab]).astype(np.uint8), k) > 0
+    t = big[lab]
+    scored = ~(small_zone & ~t)
+    near = cv2.dilate(truth.astype(np.uint8), k) > 0
+    return {"f1": f1(pred[scored], t[scored]) if t.any() else float("nan"),
+            "false_alarm_pct": 100.0 * float((pred & ~near).mean()), "true_changes": int(big.sum()),
+            "true_px": int(t.sum()), "detected_px": int(pred.sum())}
+
+
+def run_twin(folders: list[str], seed: int) -> list[dict]:
+    from daemon.inspection import InspectionConfig, capture_reference, run_inspection
+    from daemon.observer import InspectionObserver
+    from estimation.acr_policy import make_policy
+    from twin.scene import load_scene
+    from twin.twin_rig import TwinRig
+
+    rows = []
+    for folder in folders:
+        for path in sorted(Path(folder).glob("*.toml")):
+            scene = load_scene(path)
+            if not scene.changes:
+                continue
+            t0 = time.perf_counter()
+            rig = TwinRig(scene, seed=seed)
+            with rig:
+                config = InspectionConfig()
+                reference = capture_reference(rig, "bench", config, InspectionObserver())
+                rig.set_epoch("inspection")
+                rig.go_to_start_pose()
+                result = run_inspection(rig, reference, make_policy("i2acr"), config, InspectionObserver())
+                row = {"scene": path.stem, "folder": Path(folder).name, "outcome": result.outcome.value,
+                       "final_error_mm": result.final_error_mm, "iterations": result.iterations}
+                if result.change_map is None:
+                    row.update(f1=float("nan"), false_alarm_pct=float("nan"), note="no change map")
+                else:
+                    truth = true_change_mask(rig.renderer, rig.true_T_world_cam(), seed + 1000)
+                    row.update(score_twin(result.change_map, truth))
+                    row["regions"] = result.changes["n_regions"]
+                    row["detector_seconds"] = result.changes["seconds"]
+            row["wall_s"] = time.perf_counter() - t0
+            print(f"  twin {row['folder']}/{row['scene']}: {row['outcome']}, F1 {row.get('f1', float('nan')):.3f}, "
+                  f"false alarms {row.get('false_alarm_pct', float('nan')):.3f} %, "
+                  f"{row.get('true_changes', 0)} true changes, {row['wall_s']:.0f} s", flush=True)
+            rows.append(row)
+    return rows
+
+
+def run_time(repeat: int) -> list[dict]:
+    from estimation.changes import detect_changes, register_homography
+
+    d = fgcd_dir() / "Db-3"
+    ref0, cur0 = cv2.imread(str(d / "1-1.png")), cv2.imread(str(d / "2-4.png"))
+    rows = []
+    for w, h in ((1920, 1280), (5760, 3840)):
+        ref = cv2.resize(ref0, (w, h), interpolation=cv2.INTER_CUBIC)
+        cur = cv2.resize(cur0, (w, h), interpolation=cv2.INTER_CUBIC)
+        H = register_homography(ref, cur)
+        for mode in ("homography given", "SIFT fallback"):
+            walls, cpus = [], []
+            for _ in range(repeat):
+                t0, c0 = time.perf_counter(), time.process_time()
+                detect_changes(ref, cur, H_cur_ref=H if mode == "homography given" else None)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+            rows.append({"size": f"{w}x{h}", "mode": mode, "wall_s": float(np.median(walls)),
+                         "cpu_s": float(np.median(cpus)), "n": repeat})
+            print(f"  time {w}x{h} {mode}: wall {rows[-1]['wall_s']:.2f} s, CPU {rows[-1]['cpu_s']:.2f} s", flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="FGCD: 4 lighting combinations per group; time: 1 repeat")
+    ap.add_argument("--fgcd", action="store_true")
+    ap.add_argument("--twin", nargs="*", help="scene folders (default twin/scenes/validation)")
+    ap.add_argument("--time", action="store_true")
+    ap.add_argument("--groups", default=",".join(TUNE_GROUPS + VALIDATION_GROUPS))
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    everything = not (args.fgcd or args.twin is not None or args.time)
+    out: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    md = ["# Change detection benchmark", "", f"{out['date']}, this machine (2 cores, shared).", ""]
+    if args.fgcd or everything:
+        combos = [(1, 1), (1, 4), (3, 6), (5, 2)] if args.quick else [(i, j) for i in range(1, 8) for j in range(1, 8)]
+        print("FGCD:", flush=True)
+        fg = run_fgcd([g for g in args.groups.split(",") if g], combos)
+        lines, summary = summarise_fgcd(fg["rows"])
+        out["fgcd"] = {"rows": fg["rows"], "summary": summary, "combos": len(combos)}
+        md += ["## (a) FGCD, pixel F1 inside mask.png (baseline threshold ORACLE-tuned per pair; parameters tuned "
+               "on Db-1, Db-2 only: Db-3..5 = validation)", ""] + lines + ["", "Picture grid: change_bench_fgcd.png", ""]
+    if args.twin is not None or everything:
+        folders = args.twin or [str(REPO / "twin" / "scenes" / "validation")]
+        print("twin:", flush=True)
+        rows = run_twin(folders, args.seed)
+        out["twin"] = rows
+        ok = [r for r in rows if np.isfinite(r.get("f1", float("nan")))]
+        md += ["## (b) twin after a real inspection (i2acr, start pose of each scene, inspection light)", "",
+               "| scene | outcome | final error mm | true changes >= 3 px | F1 | false alarms % | regions |",
+               "|---|---|---|---|---|---|---|"]
+        md += [f"| {r['folder']}/{r['scene']} | {r['outcome']} | {r['final_error_mm'] or float('nan'):.2f} | "
+               f"{r.get('true_changes', '-')} | {r.get('f1', float('nan')):.3f} | {r.get('false_alarm_pct', float('nan')):.3f} | "
+               f"{r.get('regions', '-')} |" for r in rows]
+        if ok:
+            md += ["", f"mean over {len(ok)} scenes: F1 {np.mean([r['f1'] for r in ok]):.3f}, false alarms "
+                   f"{np.mean([r['false_alarm_pct'] for r in ok]):.3f} % (max {max(r['false_alarm_pct'] for r in ok):.3f} %)"]
+        md.append("")
+    if args.time or everything:
+        print("time:", flush=True)
+        rows = run_time(1 if args.quick else 3)
+        out["time"] = rows
+        md += ["## (c) time (median of n; machine shared by other jobs)", "", "| size | geometry | wall s | CPU s | n |",
+               "|---|---|---|---|---|"] + [f"| {r['size']} | {r['mode']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['n']} |"
+                                          for r in rows] + [""]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "change_bench.md").write_text("\n".join(md))
+    (RESULTS / "change_bench.json").write_text(json.dumps(out, indent=1, default=float))
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
