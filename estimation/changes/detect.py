@@ -41,8 +41,8 @@ class ChangeConfig:
     chroma_eps: float = 10.0
     shift_px: int = 1
     scale_percentile: float = 90.0
-    structure_floor: float = 0.05
-    chroma_floor: float = 0.01
+    structure_floor: float = 0.15
+    chroma_floor: float = 0.015
     evidence: float = 3.0
     slope: float = 4.0
     fine_sigma: float = 1.0
