@@ -636,26 +636,48 @@ def test_fault_matrix(matrix_daemon, axis, protocol, switch, when):
     assert abs(rig.axis_positions()[axis]) < 1e-4
 
 
+_FULL_LOGS_CHILD = """
+import datetime, os, sys, time
+from pathlib import Path
+from daemon.recorder import FLUSH_TIMEOUT_S, RerunRecorder, SharedStream
+
+mnt = Path(sys.argv[1])
+shared = SharedStream()
+rec = RerunRecorder(mnt, "wall", "inspection", stream=shared)
+filler = mnt / "filler"
+fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
+try:
+    while True:
+        os.write(fd, b"\\0" * 4096)
+except OSError:
+    pass
+finally:
+    os.close(fd)
+t0 = time.monotonic()
+for i in range(5):
+    rec.on_phase("iterating", f"step {i}")
+    rec.log_event("x" * 20000, "INFO")
+    rec._guard("flush", rec._flush)
+rec.close()
+took = time.monotonic() - t0
+filler.unlink()
+rec2 = RerunRecorder(mnt, "wall", "inspection", stream=shared, now=datetime.datetime(2030, 1, 1))
+rec2.log_event("space is back", "INFO")
+rec2.close()
+ok = rec2.wait_finished(60) and rec2.path.is_file() and rec2.path.stat().st_size > 0
+print(f"took={took:.3f} limit={2 * FLUSH_TIMEOUT_S + 2.0:.3f} second_file_ok={ok}", flush=True)
+os._exit(0)   # rerun's own exit hook waits for ever on the stream that hit the full disk
+"""
+
+
 def test_full_logs_folder_stops_the_recording_not_the_job(small_tmpfs):
     """rerun 0.41 on a full disk: every flush times out and disconnect waits for ever. The
     recorder turns itself off after the first timed-out flush, closes in bounded time, and the
-    shared stream works again (a new file) once space is back."""
-    from daemon.recorder import FLUSH_TIMEOUT_S, RerunRecorder, SharedStream
-
-    shared = SharedStream()
-    rec = RerunRecorder(small_tmpfs, "wall", "inspection", stream=shared)
-    filler = _fill(small_tmpfs)
-    t0 = time.monotonic()
-    for i in range(5):
-        rec.on_phase("iterating", f"step {i}")
-        rec.log_event("x" * 20000, "INFO")
-        rec._guard("flush", rec._flush)
-    rec.close()
-    assert time.monotonic() - t0 < 2 * FLUSH_TIMEOUT_S + 2.0       # one timed-out flush, not five
-    filler.unlink()
-    rec2 = RerunRecorder(small_tmpfs, "wall", "inspection", stream=shared,
-                         now=__import__("datetime").datetime(2030, 1, 1))
-    rec2.log_event("space is back", "INFO")
-    rec2.close()
-    assert rec2.wait_finished(60)
-    assert rec2.path.is_file() and rec2.path.stat().st_size > 0
+    shared stream works again (a new file) once space is back. Run in a child process: rerun's
+    exit hook in the process that hit the full disk never returns (an open defect, issue 13)."""
+    r = subprocess.run([sys.executable, "-c", _FULL_LOGS_CHILD, str(small_tmpfs)], capture_output=True,
+                       text=True, timeout=180, cwd=Path(__file__).resolve().parent.parent)
+    assert r.returncode == 0, r.stderr[-2000:]
+    fields = dict(kv.split("=") for kv in r.stdout.split())
+    assert float(fields["took"]) < float(fields["limit"])          # one timed-out flush, not five
+    assert fields["second_file_ok"] == "True"
