@@ -73,6 +73,9 @@ FRUSTUM_DEPTH_M = 0.2
 NOMINAL_TRANSLATION_M = 0.1
 # A flush waits at most this long so that a slow live viewer never stalls an inspection.
 FLUSH_TIMEOUT_S = 2.0
+# Process exit: every healthy recording is closed by then (each one disconnects its file), so
+# rerun's own exit flush has nothing to wait for but a stream stuck on a full logs folder.
+RERUN_SHUTDOWN_S = 2.0
 # Plane labels get distinct colours up to this id; higher ids reuse the palette cyclically.
 ANNOTATED_PLANES = 32
 MATCH_RADIUS_PX = 2.0
@@ -456,6 +459,29 @@ class SharedStream:
         return not any(t.is_alive() for t in self._relabels)
 
 
+def shutdown_rerun(timeout: float = RERUN_SHUTDOWN_S) -> bool:
+    """Call once at process exit, after every recorder is closed. rerun's atexit hook
+    (``rerun_shutdown``) flushes every stream without a bound, and in rerun 0.41 waits for ever
+    on a stream whose file sink hit a full disk (the daemon then ignored SIGTERM at exit): run
+    it on a daemon thread with a deadline and unregister the hook. True when it finished."""
+    t = threading.Thread(target=rr.rerun_shutdown, name="rerun-shutdown", daemon=True)
+    t.start()
+    t.join(timeout)
+    rr.unregister_shutdown()
+    if t.is_alive():
+        log.error("recorder: rerun did not shut down within %g s (a recording stream that could not write); "
+                  "exiting without it", timeout)
+        return False
+    return True
+
+
+def _free_bytes(folder: Path) -> str:
+    try:
+        return f"{shutil.disk_usage(folder).free} bytes free"
+    except OSError as exc:
+        return f"free space unknown: {exc.strerror}"
+
+
 def recording_name(site: str, kind: str, when: _dt.datetime) -> str:
     return f"{site}-{kind}-{when:%Y%m%dT%H%M%SZ}"
 
@@ -496,6 +522,8 @@ class RerunRecorder(InspectionObserver):
         self._lock = threading.Lock()
         self._closed = False
         self._broken = False          # a flush timed out (full disk, stalled sink): recording off
+        # why the recording stopped early, one line naming the file (kind 'disk'); None while it records
+        self.fault: str | None = None
         self._last_iteration = 0
         self._ref_logged = False
         self._final_logged = False
@@ -579,7 +607,9 @@ class RerunRecorder(InspectionObserver):
             self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         except RuntimeError as exc:
             self._broken = True
-            log.error("recorder: %s stopped (%s); the disk may be full; the job goes on unrecorded", self.path, exc)
+            self.fault = (f"disk: {self.path}: the recording stopped, a flush did not complete within "
+                          f"{FLUSH_TIMEOUT_S:g} s ({_free_bytes(self.path.parent)}); the job went on unrecorded")
+            log.error("recorder: %s (%s)", self.fault, exc)
 
     def _event(self, text: str, level: str) -> None:
         self._at(self._last_iteration)

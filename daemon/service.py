@@ -23,6 +23,7 @@ import math
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from collections import OrderedDict, deque
@@ -746,6 +747,7 @@ class Daemon:
                 log.error("job %d: no recording (%s: %s); the job runs without one",
                           job.job_id, type(exc).__name__, exc)
                 self.recorder = None
+                record["recording_error"] = f"recording: none opened in {self.config.daemon.logs_dir}: {exc}"[:300]
             # the recorder first: its per-iteration flush is on disk before the daemon's hook
             # persists that iteration (a kill -9 in between left a state naming an iteration
             # the recording did not hold)
@@ -784,7 +786,9 @@ class Daemon:
                                   if next_state is S.FAULT else ""),
                                "ERROR" if next_state is S.FAULT else "INFO")
             self._recorder_call("log_state", "daemon", after.value)
-            self._close_recorder()
+            fault = getattr(self._close_recorder(), "fault", None)
+            if fault:                          # the job's outcome stands; the recording is short
+                record["recording_error"] = fault
             if job.kind == "inspect":
                 self._apply_retention()
             record.update(finished=time.time(), daemon_hook_seconds=own.hook_seconds,
@@ -918,7 +922,8 @@ class Daemon:
     def _recording_path(self) -> str:
         return str(getattr(self.recorder, "path", "") or "")
 
-    def _close_recorder(self) -> None:
+    def _close_recorder(self) -> InspectionObserver | None:
+        """Close the job's recording; returns it (closed) or None."""
         recorder, self.recorder = self.recorder, None
         if recorder is not None:
             recorder.close()
@@ -930,6 +935,7 @@ class Daemon:
             if wait is not None and not wait(RELABEL_WAIT_S):
                 log.warning("recording %s: relabelling still running; it keeps the shared id until the next start",
                             getattr(recorder, "path", "?"))
+        return recorder
 
     def _enter_fault(self, exc: BaseException, where: str) -> None:
         decision = classify(exc)
@@ -1062,7 +1068,23 @@ def limit_malloc_arenas() -> bool:
         return False
 
 
-def run_daemon(config: DaemonConfig) -> int:
-    """`acr daemon`: run until SIGTERM/SIGINT."""
+def run_daemon(config: DaemonConfig, procedures: Procedures | None = None) -> int:
+    """`acr daemon`: run until SIGTERM/SIGINT; the process exit never waits on a recording
+    stream that could not write (daemon/recorder.py's shutdown_rerun)."""
     limit_malloc_arenas()
-    return Daemon(config).run()
+    code: int | None = None
+    try:
+        code = Daemon(config, procedures=procedures).run()
+        return code
+    finally:
+        if "rerun" in sys.modules:          # never imported when recording is off
+            from .recorder import shutdown_rerun
+
+            if not shutdown_rerun() and code is not None:
+                # The rig is stopped and every file, the socket and the lock are closed: the
+                # interpreter's own teardown would still wait seconds on the stuck stream's
+                # native threads (measured 1.5-2.7 s, no Python frame), so leave now.
+                logging.shutdown()
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)

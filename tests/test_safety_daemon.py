@@ -34,6 +34,7 @@ from firmware_protocols.motion_profile import stopping_time
 REPO = Path(__file__).resolve().parent.parent
 STANDSTILL_MARGIN_S = 0.1      # issue 13: standstill within the deceleration time + 100 ms
 ANSWER_S = 1.0                 # issue 13: status and abort answer within 1 s with 100 bad clients
+SIGTERM_EXIT_S = 5.0           # "exits cleanly on SIGTERM within a few seconds" (issue 13, full logs folder)
 
 
 def _config(tmp_path: Path, extra: dict | None = None, state_dir: Path | None = None):
@@ -670,14 +671,114 @@ os._exit(0)   # rerun's own exit hook waits for ever on the stream that hit the 
 """
 
 
+@pytest.mark.slow
 def test_full_logs_folder_stops_the_recording_not_the_job(small_tmpfs):
     """rerun 0.41 on a full disk: every flush times out and disconnect waits for ever. The
     recorder turns itself off after the first timed-out flush, closes in bounded time, and the
     shared stream works again (a new file) once space is back. Run in a child process: rerun's
-    exit hook in the process that hit the full disk never returns (an open defect, issue 13)."""
+    exit hook in the process that hit the full disk never returns (the daemon bounds it with
+    shutdown_rerun: the next test, in the default run)."""
     r = subprocess.run([sys.executable, "-c", _FULL_LOGS_CHILD, str(small_tmpfs)], capture_output=True,
                        text=True, timeout=180, cwd=Path(__file__).resolve().parent.parent)
     assert r.returncode == 0, r.stderr[-2000:]
     fields = dict(kv.split("=") for kv in r.stdout.split())
     assert float(fields["took"]) < float(fields["limit"])          # one timed-out flush, not five
     assert fields["second_file_ok"] == "True"
+
+
+_FULL_LOGS_DAEMON = """
+import sys, time
+sys.path.insert(0, {tests!r}); sys.path.insert(0, {repo!r})
+from pathlib import Path
+import numpy as np
+from test_control import PointRig, _features
+from daemon.config import parse_config
+from daemon.observer import IterationContext
+from daemon.procedures import default_procedures
+from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
+from daemon.service import run_daemon
+from dataclasses import replace
+from estimation.types import View
+
+import logging; logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+go = Path({go!r})
+rng = np.random.default_rng(1)
+
+def capture_reference(rig, site, config, observer):
+    observer.on_phase("reference")
+    f = rig.capture()
+    return ReferenceData(site, f.image, f.image, np.array([0.0, 0.04, 0.0]), rig.intrinsics,
+                         rig.axis_positions(), _features(20, 1), _features(20, 2))
+
+def run_inspection(rig, ref, config, observer, hand_eye=None):
+    started = time.time()
+    observer.on_phase("iterating", "full logs test")
+    records = []
+    for i in range(1, 7):
+        while i == 2 and not go.exists():      # the test fills the logs folder here
+            observer.should_abort()
+            time.sleep(0.05)
+        # noise does not compress: each iteration writes ~0.9 MB to the recording
+        view = View(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), _features(20, 3))
+        rec = IterationRecord(i, np.eye(3), np.zeros(3), 0.001, 50, 2, None, rig.axis_positions(), 4.0 / i, 0.0, 0.0)
+        records.append(rec)
+        observer.on_iteration(IterationContext(rec, ref, view, None, None))
+    return InspectionResult(ref.site, "test", Outcome.CONVERGED, "stop rule", 6, 4.0 / 6, tuple(records),
+                            rig.axis_positions(), None, 0, 0, time.time() - started, started)
+
+rig = PointRig()
+procs = replace(default_procedures(), build_rig=lambda cfg: rig, validate=lambda cfg: None,
+                capture_reference=capture_reference, run_inspection=run_inspection)
+cfg = parse_config({{"rig": {{"type": "test"}}, "sites": {{"wall": {{}}}},
+                    "daemon": {{"logs_dir": {logs!r}, "client_timeout_s": 2.0}}}}, Path({cfg!r}), env={{}})
+sys.exit(run_daemon(cfg, procedures=procs))
+"""
+
+
+def test_full_logs_folder_mid_inspection_stops_the_recording_not_the_daemon(tmp_path, small_tmpfs):
+    """A whole daemon (child process, real recorder) whose logs folder (a 1 MiB tmpfs) fills
+    during an inspection: `status` keeps answering within ANSWER_S, the job ends converged with
+    its result stored and the recording fault named, and SIGTERM ends the process cleanly in
+    a few seconds (rerun 0.41's exit hook waited for ever on the stream that hit the full disk)."""
+    go = tmp_path / "go"
+    code = _FULL_LOGS_DAEMON.format(tests=str(REPO / "tests"), repo=str(REPO), cfg=str(tmp_path / "acr.toml"),
+                                    logs=str(small_tmpfs), go=str(go))
+    p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        client = _wait_idle(ControlClient(tmp_path / "run" / "control.sock", timeout=10), timeout=60)
+        assert _wait(client, client.request("reference_capture", site="wall")["job_id"], timeout=30)["status"] == "done"
+        job_id = client.request("inspect", site="wall")["job_id"]
+        deadline = time.monotonic() + 30
+        while client.request("job", job_id=job_id)["job"]["progress"]["iteration"] < 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        filler = _fill(small_tmpfs)
+        go.touch()
+        worst, job = 0.0, None
+        deadline = time.monotonic() + 60
+        while job is None:
+            t0 = time.monotonic()
+            st = client.request("status")
+            worst = max(worst, time.monotonic() - t0)
+            last = st.get("last_job") or {}
+            if last.get("job_id") == job_id and last.get("status") in ("done", "failed"):
+                job = last
+            assert time.monotonic() < deadline, st
+            time.sleep(0.1)
+        print(f"FULL LOGS: status worst {worst:.3f} s; job {job['status']}; recording_error {job.get('recording_error')}")
+        assert worst < ANSWER_S
+        assert job["status"] == "done" and job["result"]["outcome"] == "converged", job
+        assert job["recording_error"].startswith("disk:") and str(small_tmpfs) in job["recording_error"], job
+        assert client.request("history", site="wall")["results"][-1]["id"] == job["result_id"]
+        filler.unlink()
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        code = p.wait(timeout=20)
+        exit_s = time.monotonic() - t0
+        err = p.stderr.read()
+        print(f"FULL LOGS: SIGTERM -> exit {exit_s:.2f} s")
+        assert code == 0 and exit_s < SIGTERM_EXIT_S, err[-3000:]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
