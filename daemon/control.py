@@ -20,12 +20,12 @@ waits for its reply.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import errno
 import json
 import logging
 import math
 import os
+import queue
 import re
 import selectors
 import socket
@@ -255,7 +255,12 @@ class ControlServer:
         self._timeout = timeout
         self._max_connections = max_connections
         self._fast = fast_commands
-        self._pool = cf.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="control-worker")
+        # A fixed set of workers started with the server, not a ThreadPoolExecutor: that one
+        # adds a thread whenever a request arrives before the last worker reports idle, so the
+        # daemon's thread count crept up over a soak (40 -> 41 after ~50 inspections).
+        self._n_workers = workers
+        self._work_q: queue.SimpleQueue[tuple[_Conn, Request] | None] = queue.SimpleQueue()
+        self._workers: list[threading.Thread] = []
         self._sock: socket.socket | None = None
         self._wake_r, self._wake_w = -1, -1
         self._thread: threading.Thread | None = None
@@ -279,6 +284,10 @@ class ControlServer:
         sock.setblocking(False)
         self._sock = sock
         self._wake_r, self._wake_w = os.pipe2(os.O_CLOEXEC | os.O_NONBLOCK)
+        self._workers = [threading.Thread(target=self._worker_loop, name=f"control-worker-{i}", daemon=True)
+                         for i in range(self._n_workers)]
+        for w in self._workers:
+            w.start()
         self._thread = threading.Thread(target=self._io_loop, name="control-io", daemon=True)
         self._thread.start()
         log.debug("control socket listening at %s", self.path)   # the start-up banner names it
@@ -314,7 +323,13 @@ class ControlServer:
         self._wake()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        while True:                          # requests not started yet are dropped with their connections
+            try:
+                self._work_q.get_nowait()
+            except queue.Empty:
+                break
+        for _ in self._workers:
+            self._work_q.put(None)
         if self._sock is not None:
             self._sock.close()
             try:
@@ -471,18 +486,21 @@ class ControlServer:
             if req.cmd in self._fast:
                 self._queue_reply(conn, self._answer(req))
                 continue
-            conn.in_flight = True
-            try:
-                self._pool.submit(self._work, conn, req)
-            except RuntimeError:             # closing
-                conn.in_flight = False
+            if self._closed.is_set():
                 self._drop(conn)
                 return
+            conn.in_flight = True
+            self._work_q.put((conn, req))
 
-    def _work(self, conn: _Conn, req: Request) -> None:
-        reply = self._answer(req)
-        self._done.append((conn, reply))
-        self._wake()
+    def _worker_loop(self) -> None:
+        while True:
+            item = self._work_q.get()
+            if item is None or self._closed.is_set():
+                return
+            conn, req = item
+            reply = self._answer(req)
+            self._done.append((conn, reply))
+            self._wake()
 
     def _answer(self, req: Request) -> dict:
         try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import logging
+import threading
 import time
 from typing import Mapping
 
@@ -47,6 +48,18 @@ def _with_axis(exc: DriverError, axis: str) -> DriverError:
     return new
 
 
+def _full_pool(n: int, prefix: str) -> cf.ThreadPoolExecutor:
+    """A ThreadPoolExecutor with all ``n`` threads started now. A lazy one adds a thread when a
+    task is submitted before the last worker reports idle (a race a new move wins under load),
+    so a long-running daemon's thread count crept up; a full pool stays flat."""
+    pool = cf.ThreadPoolExecutor(max_workers=n, thread_name_prefix=prefix)
+    if n > 0:
+        gate = threading.Barrier(n)         # each task holds its thread until all n exist
+        for f in [pool.submit(gate.wait) for _ in range(n)]:
+            f.result()
+    return pool
+
+
 class AxesRig(Rig):
     """One owner thread calls the public methods; waits run on a small pool (one per axis)."""
 
@@ -59,8 +72,8 @@ class AxesRig(Rig):
         self.axes: dict[str, Axis] = {n: axes[n] for n in chain.names}
         self.chain = chain
         self.camera = camera
-        self._pool = cf.ThreadPoolExecutor(max_workers=2 * len(self.axes), thread_name_prefix="axis-wait")
-        self._stop_pool = cf.ThreadPoolExecutor(max_workers=2 * len(self.axes), thread_name_prefix="axis-stop")
+        self._pool = _full_pool(2 * len(self.axes), "axis-wait")
+        self._stop_pool = _full_pool(2 * len(self.axes), "axis-stop")
         # completed by interrupt(): a Future, so that the waits below block on it together with
         # the axes' futures (no polling), and completing it is safe from a signal handler
         self._interrupted: cf.Future = cf.Future()
