@@ -172,6 +172,9 @@ class WatchedRig(Rig):
         self.inner = inner
         self.health = health
         self.last_error: BaseException | None = None
+        # the last positions read or reached: what a failed result records when a device no
+        # longer answers (each read of it would cost its reply timeout)
+        self.known_positions: dict[str, float] = {}
 
     def _watch(self, fn, *args, **kw):
         try:
@@ -190,14 +193,22 @@ class WatchedRig(Rig):
 
     def move_relative(self, T_ee_new, timeout: float = 60.0):
         with self._waiting("move", timeout):
-            return self._watch(self.inner.move_relative, T_ee_new, timeout)
+            return self._reached(self._watch(self.inner.move_relative, T_ee_new, timeout))
 
     def move_axes(self, positions, timeout: float = 60.0):
         with self._waiting("move", timeout):
-            return self._watch(self.inner.move_axes, positions, timeout)
+            return self._reached(self._watch(self.inner.move_axes, positions, timeout))
+
+    def _reached(self, report):
+        reached = getattr(report, "reached_positions", None)
+        if reached:
+            self.known_positions = dict(reached)
+        return report
 
     def axis_positions(self):
-        return self._watch(self.inner.axis_positions)
+        positions = self._watch(self.inner.axis_positions)
+        self.known_positions = dict(positions)
+        return positions
 
     def axes_report(self):
         return self._watch(self.inner.axes_report)
@@ -802,11 +813,16 @@ class Daemon:
                 log.error("job %d: the persisted state could not be cleared: %s", job.job_id, exc)
             # the state changes before the job reads as finished: a client that sees "done"
             # and sends the next request finds the daemon idle
+            fault = False
             try:
                 if self._stop.is_set():
                     pass                       # _shutdown goes to STOPPING from here
                 elif next_state is S.FAULT:
-                    self._enter_fault_record(record)
+                    # FAULT first (nothing moves the rig from here on), the job reads as failed,
+                    # then the fault's own stop: the failing move has stopped every axis already,
+                    # and a second stop of a device that no longer answers costs its reply timeout
+                    self._enter_fault_record(record, stop=False)
+                    fault = True
                 else:
                     self.machine.transition(S.IDLE, f"job {job.job_id} {record['status']}")
             finally:
@@ -815,6 +831,8 @@ class Daemon:
                     self._jobs[job.job_id] = jsonable(record)
                     while len(self._jobs) > JOBS_KEPT:
                         self._jobs.popitem(last=False)
+                if fault:
+                    self._stop_rig_on_fault()
 
     def _publish_job(self, job: _Job, started: float) -> None:
         with self._lock:
@@ -888,11 +906,14 @@ class Daemon:
         """An inspection that raised is still a result (FAILED), so history shows it."""
         assert self.store is not None
         kind = classify(exc).kind
+        # a device that stopped answering would cost its reply timeout per read
+        positions = dict(self.rig.known_positions) if kind == "communication" and self.rig is not None \
+            else self._safe_positions({})
         result = InspectionResult(
             site=job.site, method=self.config.policy.method,
             outcome=Outcome.ABORTED if kind == "aborted" else Outcome.FAILED,
             reason=f"{kind}: {getattr(exc, 'message', None) or exc}", iterations=0,
-            afd_px=float("nan"), per_iteration=(), final_axis_positions=self._safe_positions({}),
+            afd_px=float("nan"), per_iteration=(), final_axis_positions=positions,
             final_image=None, sim_seconds=0.0, compute_seconds=0.0, wall_seconds=time.time() - started,
             started=started, recording=self._recording_path())
         try:
@@ -942,12 +963,16 @@ class Daemon:
         self._enter_fault_record({"error": str(exc), "error_kind": decision.kind, "hint": decision.hint,
                                   "job_id": None, "where": where})
 
-    def _enter_fault_record(self, record: dict) -> None:
+    def _stop_rig_on_fault(self) -> None:
         try:
             assert self.rig is not None
             self.rig.stop()            # a fault leaves nothing moving
         except Exception:
             log.exception("rig.stop() on fault failed")
+
+    def _enter_fault_record(self, record: dict, *, stop: bool = True) -> None:
+        if stop:
+            self._stop_rig_on_fault()
         with self._lock:
             self._fault = {"error": record.get("error", ""), "kind": record.get("error_kind", ""),
                            "hint": record.get("hint", ""), "job_id": record.get("job_id"), "since": time.time()}

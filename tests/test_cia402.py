@@ -410,8 +410,13 @@ def test_tpdo_silence_is_a_pdo_timeout(rig):
     emu.inject_pdo_silence()
     with pytest.raises(CommunicationError, match="TPDO1 timeout") as exc:
         axis.wait_in_position(5.0)
-    # PDO_MISSES (2) x event timer (2 x 50 ms), counted from the last TPDO (sent <= 50 ms before the injection)
-    assert 0.2 - 0.05 - 0.01 < time.monotonic() - t0 < 0.2 + FAULT_DEADLINE_S
+    # PDO_MISSES x event timer (TPDO_EVENT_TIMER_HEARTBEATS x 50 ms), counted from the last TPDO
+    # (sent <= one event timer before the injection)
+    from drivers.axes.cia402 import PDO_MISSES, TPDO_EVENT_TIMER_HEARTBEATS
+
+    timer_s = TPDO_EVENT_TIMER_HEARTBEATS * 0.05
+    limit_s = PDO_MISSES * timer_s
+    assert limit_s - timer_s - 0.01 < time.monotonic() - t0 < limit_s + FAULT_DEADLINE_S
     assert "axis x" in str(exc.value)
     assert_stopped(plant)                                     # the halt RPDO still gets through
 

@@ -616,7 +616,8 @@ def test_fault_matrix(matrix_daemon, axis, protocol, switch, when):
         assert job["status"] == "failed", job
         assert f"axis {axis}" in job.get("error", ""), job
         if when == "motion":
-            assert ended_s < FAULT_STOP_S + stopping_time(rig.stage.plant(axis).limits), ended_s
+            # the faulty axis' own ramp (a fault reaction decelerates) fits inside the 1 s
+            assert ended_s < FAULT_STOP_S, ended_s
     assert plants_still
     emu.clear_injections()
     time.sleep(0.3)

@@ -67,10 +67,12 @@ TPDO1_BYTES = 6
 #: SDO_PROBE_S + sdo_timeout_s (0.55 s by default; brief: faults reported within 1 s).
 SDO_PROBE_S = 0.25
 #: TPDO1's event timer is this many heartbeat periods; PDO_MISSES of them missing is a timeout.
-TPDO_EVENT_TIMER_HEARTBEATS = 2
-# 2, not 3: with the emulated rig's 200 ms heartbeat, 3 x 400 ms took 1.2 s to stop a
-# PDO-silent drive, over issue 13's 1 s target; 2 misses (0.8 s) still ride out one lost TPDO.
-PDO_MISSES = 2
+#: One period, three misses: a PDO-silent drive is seen after 3 periods (0.6 s on the emulated
+#: rig's 200 ms heartbeat, 0.3 s at the 100 ms default), which leaves the rest of issue 13's 1 s
+#: for the stop; one lost TPDO (a 2-period gap) is ridden out with a period of jitter to spare.
+#: (2 periods x 2 misses took 0.8 s to see and 1.42 s to end the job under load.)
+TPDO_EVENT_TIMER_HEARTBEATS = 1
+PDO_MISSES = 3
 NMT_BOOTUP = 0                       # CiA 301 heartbeat state byte values
 NMT_OPERATIONAL = 5                      # statusword u16 + position actual i32
 MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
@@ -252,7 +254,7 @@ class CiA402Axis(Axis):
         self._write(cia.HOMING_METHOD, s.homing_method)
         self._write(cia.HOMING_SPEEDS, max(1, round(s.homing_speed * k)), cia.HOMING_SPEED_SWITCH)
         self._write(cia.HOMING_ACCELERATION, max(1, round(s.accel * k)))
-        # TPDO1: statusword + actual position, on change and on the event timer (2 heartbeats).
+        # TPDO1: statusword + actual position, on change and on the event timer (one heartbeat period).
         self._sdo("read PDO configuration", node.tpdo.read)
         self._sdo("read PDO configuration", node.rpdo.read)
         tpdo = node.tpdo[1]

@@ -39,10 +39,12 @@ logger = logging.getLogger(__name__)
 
 MDEG_PER_RAD = 180.0 / math.pi * R.UNITS_PER_DEGREE
 MIN_PROTOCOL_MINOR = 1                  # the protocol 2.x minor this driver needs
-#: Poll bounds while waiting: 250 ms bounds how late a fault is seen (brief: < 1 s, with the
-#: 0.3 s reply timeout of a silent controller); 10 ms how late the predicted end is seen. Each
-#: poll costs the driver ~0.2 ms of CPU: 10 Hz while cruising was most of its 0.3 % of a core.
-POLL_SLOW_S = 0.25
+#: Poll bounds while waiting: 100 ms bounds how late a fault is seen, so that a silent
+#: controller is seen within 0.1 + 0.3 s (its reply timeout) and the rig's stop still fits issue
+#: 13's 1 s (at 250 ms the job ended 1.74 s after the controller fell silent, under load);
+#: 10 ms how late the predicted end is seen. Each poll costs the driver ~0.2 ms of CPU:
+#: 10 Hz while cruising is ~0.2 % of a core.
+POLL_SLOW_S = 0.1
 POLL_FAST_S = 0.01
 POLL_FRACTION = 0.5                     # of the predicted remaining time
 #: After the predicted profile end: settling (0.2-0.3 s on the emulated stages); 30 ms keeps the
@@ -124,6 +126,8 @@ class ModbusAxis(Axis):
         self.device = settings.device
         self._lock = threading.Lock()
         self._wake = threading.Event()
+        self._stop_helper: threading.Thread | None = None   # the STOP sent after a communication error
+        self._helper_stop_failed = False
         self._client: ModbusTcpClient | ModbusSerialClient | None = None
         self._move_end: float | None = None      # monotonic time the profile should end
         self._move_target: float | None = None
@@ -291,7 +295,9 @@ class ModbusAxis(Axis):
             # The controller does not answer (or garbles): a STOP would wait out another reply
             # timeout before the error reaches the caller (the rig stops the other axes only
             # then). Send it from a helper thread; the error is raised at once.
-            threading.Thread(target=self._stop_quietly, name=f"modbus-stop-{self.name}", daemon=True).start()
+            helper = threading.Thread(target=self._stop_quietly, name=f"modbus-stop-{self.name}", daemon=True)
+            self._stop_helper = helper
+            helper.start()
             raise
         except DriverError:
             self._stop_quietly()
@@ -306,16 +312,26 @@ class ModbusAxis(Axis):
         return min(POLL_SLOW_S, max(POLL_FAST_S, (end - now) * POLL_FRACTION))
 
     def _stop_quietly(self) -> None:
+        self._helper_stop_failed = False
         try:
             self._command(R.Command.STOP)
         except DriverError as exc:
+            self._helper_stop_failed = True
             logger.warning("%s: stop after error not sent: %s", self.device, exc)
 
     def stop(self) -> None:
         """STOP (the controller ramps down at its acceleration) and wait until the moving bit
         clears, at most the ramp plus STANDSTILL_MARGIN_S; a waiter on this axis then raises."""
         self._wake.set()
-        self._command(R.Command.STOP)
+        helper = self._stop_helper
+        if helper is not None and helper.is_alive():
+            # the STOP sent after a communication error is still waiting for its answer: a
+            # second one would queue behind it on the lock and double the reply timeout
+            helper.join(self.settings.timeout_s * (self.settings.retries + 1) + 0.1)
+            if self._helper_stop_failed:
+                raise self._comm("STOP after the communication error not answered")
+        else:
+            self._command(R.Command.STOP)
         self._move_end = None
         deadline = time.monotonic() + self.stopping_seconds() + STANDSTILL_MARGIN_S
         pause = threading.Event()          # never set: a bounded sleep between polls
