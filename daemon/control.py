@@ -27,6 +27,7 @@ import math
 import os
 import queue
 import re
+import select
 import selectors
 import socket
 import stat
@@ -232,6 +233,7 @@ class _Conn:
     inbuf: bytearray = field(default_factory=bytearray)
     outbuf: bytearray = field(default_factory=bytearray)
     in_flight: bool = False               # a worker runs its request; later lines wait (in order)
+    request: "Request | None" = None      # the request in flight (for on_lost)
     closing: bool = False                 # close once outbuf is sent
     events: int = selectors.EVENT_READ
 
@@ -243,14 +245,18 @@ class ControlServer:
     reply of kind ``kind_of(exc)``; anything else is logged and answered as "internal".
     ``timeout``: the deadline of one request from its first byte to its last reply byte, and the
     idle time after which a connection is closed. ``workers``: requests handled concurrently
-    apart from FAST_COMMANDS (each may wait up to the daemon's reply timeout).
+    apart from FAST_COMMANDS (each may wait up to the daemon's reply timeout). ``on_lost(request)``:
+    called on the I/O thread when the client of a request still under way closed its connection
+    (not a half-close): the daemon's dead-man stop of a commissioning motion.
     """
 
     def __init__(self, path: Path, handler: Callable[[Request], dict], *, kind_of: Callable[[BaseException], str],
                  workers: int = 8, timeout: float = 5.0, max_connections: int = MAX_CONNECTIONS,
-                 fast_commands: frozenset[str] = FAST_COMMANDS) -> None:
+                 fast_commands: frozenset[str] = FAST_COMMANDS,
+                 on_lost: Callable[[Request], None] | None = None) -> None:
         self.path = Path(path)
         self._handler = handler
+        self._on_lost = on_lost
         self._kind_of = kind_of
         self._timeout = timeout
         self._max_connections = max_connections
@@ -384,6 +390,7 @@ class ControlServer:
         while self._done:
             conn, reply = self._done.popleft()
             conn.in_flight = False
+            conn.request = None
             if conn.sock.fileno() >= 0:
                 self._queue_reply(conn, reply)
                 self._process(conn)
@@ -445,6 +452,11 @@ class ControlServer:
             return
         if not chunk:                               # EOF: answer what was sent, then close
             conn.closing = True
+            if conn.in_flight and conn.request is not None and self._on_lost is not None and _peer_gone(conn.sock):
+                try:
+                    self._on_lost(conn.request)
+                except Exception:   # the handler's problem must not kill the I/O thread
+                    log.exception("control on_lost handler failed")
             if conn.inbuf.strip() and not conn.in_flight:     # a last line without newline
                 conn.inbuf += b"\n"
                 self._process(conn)
@@ -490,6 +502,7 @@ class ControlServer:
                 self._drop(conn)
                 return
             conn.in_flight = True
+            conn.request = req
             self._work_q.put((conn, req))
 
     def _worker_loop(self) -> None:
@@ -572,6 +585,14 @@ class ControlServer:
                     pass
             conn.events = 0
             conn.sock.close()
+
+
+def _peer_gone(sock: socket.socket) -> bool:
+    """After EOF: True when the peer closed its end completely (POLLHUP), False when it only
+    shut down its sending side (SHUT_WR: it still waits for the reply)."""
+    p = select.poll()
+    p.register(sock.fileno(), select.POLLOUT)
+    return any(ev & (select.POLLHUP | select.POLLERR) for _, ev in p.poll(0))
 
 
 def _encode(reply: dict) -> bytes:

@@ -328,6 +328,8 @@ class Daemon:
         self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
         self._instance_lock: InstanceLock | None = None
         self._manual: str | None = None             # the commissioning command moving the rig, if any
+        self._manual_pending: _Pending | None = None  # ... and its request (the dead-man stop)
+        self._in_flight: dict[int, _Pending] = {}   # id(Request) -> its pending answer (I/O threads)
         self._recovery_done = False                 # the crash record was acted on (safe to clear)
 
     # ================================================================= thread-safe entry points
@@ -363,8 +365,15 @@ class Daemon:
         if refused is not None:
             raise refused
         pending = _Pending(req)
-        self._requests.put(pending)
-        if not pending.done.wait(REPLY_TIMEOUT_S + reply_budget_s(req)):
+        with self._lock:
+            self._in_flight[id(req)] = pending
+        try:
+            self._requests.put(pending)
+            answered = pending.done.wait(REPLY_TIMEOUT_S + reply_budget_s(req))
+        finally:
+            with self._lock:
+                self._in_flight.pop(id(req), None)
+        if not answered:
             pending.cancelled = True
             raise DaemonError(f"the daemon did not answer '{req.cmd}' within {REPLY_TIMEOUT_S:g} s",
                               hint="it may be in a long motion; retry, see `acr status`")
@@ -420,18 +429,38 @@ class Daemon:
             log.warning("abort requested by a control client")
         return {"aborting": running or manual is not None, "dropped_queued": dropped}
 
-    def _manual_motion(self, req: Request) -> dict:
-        """A commissioning command that may move (owner thread): `acr abort` interrupts it."""
+    def _manual_motion(self, pending: _Pending) -> dict:
+        """A commissioning command that may move (owner thread): `acr abort` interrupts it, and
+        so does its client closing the connection before the answer (a dead-man stop)."""
         assert self.rig_commands is not None and self.rig is not None
+        req = pending.request
         if not self._stop.is_set():
             self.rig.clear_interrupt()
         with self._lock:
+            if pending.cancelled:          # the client left before its motion started
+                raise RequestError(f"'{req.cmd}' not started: its control connection was closed")
             self._manual = req.cmd
+            self._manual_pending = pending
         try:
             return self.rig_commands.serve(req)
         finally:
             with self._lock:
                 self._manual = None
+                self._manual_pending = None
+
+    def _connection_lost(self, req: Request) -> None:
+        """From the control I/O thread: the client of ``req`` closed its connection before the
+        answer. A commissioning motion it asked for stops at once (quick stop: nobody watches it
+        any more); a job goes on (an unattended inspection must not depend on a client)."""
+        with self._lock:
+            pending = self._in_flight.get(id(req))
+            if pending is None:
+                return
+            pending.cancelled = True
+            moving = self._manual_pending is pending
+        if moving:
+            log.warning("the control connection of '%s' was lost during the motion: stopping the rig", req.cmd)
+            self._interrupt_rig(f"the control connection of '{req.cmd}' was lost during the motion")
 
     def _current_job_id(self) -> int | None:
         with self._lock:
@@ -484,7 +513,7 @@ class Daemon:
         self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault,
                                         self._calibrate_hand_eye)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: getattr(e, "kind", "") or classify(e).kind,
-                                    workers=d.max_clients, timeout=d.client_timeout_s)
+                                    workers=d.max_clients, timeout=d.client_timeout_s, on_lost=self._connection_lost)
         self.server.start()
         self.machine.transition(S.IDLE, "started")
         self.notifier.ready(status=f"idle; socket {d.socket_path}")
@@ -624,7 +653,7 @@ class Daemon:
                 if req.cmd in RIG_READ:
                     pending.answer(self.rig_commands.serve(req))
                 else:
-                    pending.answer(self._manual_motion(req))
+                    pending.answer(self._manual_motion(pending))
             elif req.cmd in ("sim_lighting", "sim_disturb"):
                 if busy:
                     raise BusyError(f"'{req.cmd}' refused while a job runs")

@@ -185,6 +185,67 @@ def test_abort_and_shutdown_during_a_move_stop_every_axis_within_the_ramp(tmp_pa
     assert [r.outcome for r in results] == ["aborted"]
 
 
+def test_lost_connection_during_a_commissioning_move_stops_the_rig(tmp_path, emulated_rig):
+    """Dead man: the client of `acr rig move` closes its connection mid-move: every axis is at
+    standstill within its ramp + 100 ms, short of its target, the daemon stays idle and moves
+    again. A half-closed client (SHUT_WR: still reading) gets its move and the answer; a job
+    whose client leaves at once runs to its end (unattended inspections need no client)."""
+    rig = emulated_rig
+    rig.clear_interrupt()
+    rig.move_axes({n: 0.0 for n in rig.axes}, timeout=30.0)
+    linear = {n: rig.axes[n].kind.value == "linear" for n in rig.axes}
+    targets = {f"{n}_mm" if linear[n] else f"{n}_deg": (80.0 if linear[n] else 15.0) for n in rig.axes}
+    moved = threading.Event()
+    cfg = _config(tmp_path)
+    _seed_reference(cfg.daemon.state_dir, rig)
+    procedures = replace(_moving_procedures(rig, {n: 0.01 for n in rig.axes}, moved),
+                         build_rig=lambda c: _NoShutdown(rig))
+    d = Daemon(cfg, procedures=procedures)
+    t = _run(d)
+    try:
+        client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=30))
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(str(cfg.daemon.socket_path))
+        s.sendall(json.dumps({"cmd": "rig_move", "targets": targets}).encode() + b"\n")
+        deadline = time.monotonic() + 10
+        while not all(rig.stage.plant(n).is_moving() for n in rig.axes):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        time.sleep(0.8)                                        # every axis at cruise speed
+        ramps = {n: stopping_time(rig.stage.plant(n).limits) for n in rig.axes}
+        t0 = time.monotonic()
+        s.close()
+        stopped = _standstill_seconds(rig, t0, max(ramps.values()))
+        assert set(stopped) == set(rig.axes), f"still moving: {set(rig.axes) - set(stopped)}"
+        print("DEAD MAN: beyond the ramp (s) " + ", ".join(f"{n} {v - ramps[n]:+.3f}" for n, v in stopped.items()))
+        assert all(v <= ramps[n] + STANDSTILL_MARGIN_S for n, v in stopped.items()), stopped
+        positions = rig.stage.positions()
+        assert all(abs(positions[n]) < 0.07 for n in ("x", "y", "z"))          # cut short of 80 mm
+        _wait_idle(client)                                     # not in fault: the rig is fine
+        # a half-closed client still waits for its answer: its move runs to the target
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(str(cfg.daemon.socket_path))
+        s.sendall(json.dumps({"cmd": "rig_move", "targets": {k: 0.0 for k in targets}}).encode() + b"\n")
+        s.shutdown(socket.SHUT_WR)
+        s.settimeout(30)
+        reply = json.loads(s.makefile("rb").readline())
+        s.close()
+        assert reply["ok"] is True, reply
+        assert all(abs(v) < 1e-4 for v in rig.axis_positions().values())
+        # a job's client leaving does not stop the job
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(str(cfg.daemon.socket_path))
+        s.sendall(json.dumps({"cmd": "inspect", "site": "wall"}).encode() + b"\n")
+        s.close()
+        assert moved.wait(10)
+        job = _wait(client, 1, timeout=30)
+        assert job["status"] == "done" and job["result"]["outcome"] == "converged", job
+    finally:
+        d.request_stop("test end")
+        t.join(15)
+    assert not t.is_alive()
+
+
 class _NoShutdown:
     """The module's emulated rig, handed to one daemon without letting it shut the rig down."""
 
@@ -678,7 +739,7 @@ def test_full_logs_folder_stops_the_recording_not_the_job(small_tmpfs):
     recorder turns itself off after the first timed-out flush, closes in bounded time, and the
     shared stream works again (a new file) once space is back. Run in a child process: rerun's
     exit hook in the process that hit the full disk never returns (the daemon bounds it with
-    shutdown_rerun: the next test, in the default run)."""
+    shutdown_rerun: the next test)."""
     r = subprocess.run([sys.executable, "-c", _FULL_LOGS_CHILD, str(small_tmpfs)], capture_output=True,
                        text=True, timeout=180, cwd=Path(__file__).resolve().parent.parent)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -736,6 +797,7 @@ sys.exit(run_daemon(cfg, procedures=procs))
 """
 
 
+@pytest.mark.slow
 def test_full_logs_folder_mid_inspection_stops_the_recording_not_the_daemon(tmp_path, small_tmpfs):
     """A whole daemon (child process, real recorder) whose logs folder (a 1 MiB tmpfs) fills
     during an inspection: `status` keeps answering within ANSWER_S, the job ends converged with
