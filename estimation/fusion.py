@@ -21,6 +21,7 @@ import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from .errors import DegenerateGeometryError
@@ -455,3 +456,67 @@ def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
     rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
     res = JointResult(rotvec_to_R(p[:3]) @ R0, t / max(nt, 1e-12), ms, False, rms, 0.0, 0.0)
     return res, float(cost), r
+
+
+# Reassignment (after the joint refinement): a correspondence belongs to the plane whose
+# G_k = R + t m_k^T predicts it best, if within the inlier threshold. New planes are sought among
+# the correspondences no plane explains: with (R, t) fixed every point fixes one linear function
+# of m (its inverse depth, m . x_ref), so 3 points propose a plane; they are drawn as a point and
+# two of its NEW_PLANE_NEIGHBOURS nearest (surfaces are compact in the image). A wrong match must
+# sit within the threshold of its epipolar line *and* share the depth law of the others to join.
+NEW_PLANE_NEIGHBOURS = 8
+# Draws of the search (a point on a plane holding 10 % of the leftovers is drawn in 200 with
+# probability 1 - 0.9^200; its neighbours then lie mostly on the same plane).
+NEW_PLANE_DRAWS = 200
+
+
+def plane_transfer_errors(R: np.ndarray, t: np.ndarray, ms: list[np.ndarray], x_ref: np.ndarray,
+                          x_cur: np.ndarray, focal_px: float) -> np.ndarray:
+    """(N, K) transfer error in pixels of each correspondence (normalised coordinates, ref -> cur)
+    under each plane's G_k = R + t m_k^T of T_cur_ref (X_cur = R X_ref + t)."""
+    out = np.empty((x_ref.shape[0], len(ms)))
+    for k, m in enumerate(ms):
+        G = R + np.outer(t, m)
+        q = np.c_[x_ref, np.ones(x_ref.shape[0])] @ G.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = focal_px * np.linalg.norm(q[:, :2] / q[:, 2:3] - x_cur, axis=1)
+        out[:, k] = np.where(np.isfinite(e) & (q[:, 2] > 0), e, np.inf)
+    return out
+
+
+def assign_to_planes(errors: np.ndarray, threshold_px: float) -> np.ndarray:
+    """(N,) index of the best plane per correspondence, -1 where none is within the threshold."""
+    if errors.shape[1] == 0:
+        return np.full(errors.shape[0], -1, np.int64)
+    best = np.argmin(errors, axis=1)
+    ok = errors[np.arange(errors.shape[0]), best] < threshold_px
+    return np.where(ok, best, -1).astype(np.int64)
+
+
+def find_plane(R: np.ndarray, t: np.ndarray, x_ref: np.ndarray, x_cur: np.ndarray, focal_px: float,
+               threshold_px: float, min_inliers: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """A plane m (n / d in the ref frame, for the given T_cur_ref with t unit) explaining at least
+    ``min_inliers`` of the correspondences within ``threshold_px``: (m, inlier mask), or None."""
+    n = x_ref.shape[0]
+    if n < min_inliers or not np.any(t):
+        return None
+    rng = np.random.default_rng(seed)
+    k = min(NEW_PLANE_NEIGHBOURS + 1, n)
+    _, nbrs = cKDTree(x_ref).query(x_ref, k)
+    best_inl, best_n = None, 0
+    for _ in range(NEW_PLANE_DRAWS):
+        i = int(rng.integers(n))
+        idx = np.r_[i, rng.choice(nbrs[i, 1:], 2, replace=False)]
+        m = m_linear(R, t, PlaneCorrespondences(x_ref[idx], x_cur[idx], np.zeros(3)))
+        inl = plane_transfer_errors(R, t, [m], x_ref, x_cur, focal_px)[:, 0] < threshold_px
+        if inl.sum() > best_n:
+            best_inl, best_n = inl, int(inl.sum())
+    if best_inl is None or best_n < min_inliers:
+        return None
+    for _ in range(2):      # least-squares refit on the inliers, re-scored
+        m = m_linear(R, t, PlaneCorrespondences(x_ref[best_inl], x_cur[best_inl], np.zeros(3)))
+        inl = plane_transfer_errors(R, t, [m], x_ref, x_cur, focal_px)[:, 0] < threshold_px
+        if inl.sum() < min_inliers:
+            return None
+        best_inl = inl
+    return m, best_inl

@@ -313,8 +313,10 @@ def rotation_ransac(x_ref: np.ndarray, x_cur: np.ndarray, threshold_rad: float, 
         if counts[k] > best_count:
             best_count, best_R = int(counts[k]), Rs[k]
             w = best_count / n
-            # samples for a clean pair with 99% confidence (standard RANSAC bound)
-            needed = int(np.ceil(np.log(0.01) / np.log(max(1e-12, 1.0 - w * w)))) if w < 1 else 1
+            # samples for a clean pair with 99% confidence (standard RANSAC bound); w = 0 (no
+            # sample explains even itself, e.g. 2 coincident bearings) must not divide by log(1)
+            clean = min(1.0 - 1e-12, max(1e-12, 1.0 - w * w))
+            needed = int(min(ROTATION_RANSAC_SAMPLES, np.ceil(np.log(0.01) / np.log(clean)))) if w < 1 else 1
     inl = np.linalg.norm(br @ best_R.T - bc, axis=1) < threshold_rad
     for _ in range(3):
         if inl.sum() < 2:

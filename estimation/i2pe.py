@@ -31,8 +31,9 @@ from .camera_model import Intrinsics
 from .errors import EstimationError, InputError, numerical_errors, TooFewFeaturesError
 from .geometry import direction_error_deg, rotation_error_deg
 from .features import NORMALISATIONS, FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
-from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, m_linear, fuse_plane_poses,
-                     rank_seeds, refine_joint, rotation_consensus, spread)
+from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, assign_to_planes, find_plane,
+                     fuse_plane_poses, m_linear, plane_transfer_errors, rank_seeds, refine_joint,
+                     rotation_consensus, spread)
 from .homography_pose import (decompose_homography, fit_homography, normal_from_aux, normalise_points,
                               rotation_ransac, select_hypothesis, transfer_error_px)
 from .plane_matching import PlaneMatchConfig, match_planes
@@ -63,6 +64,11 @@ class PoseConfig:
     ``coarse_rotation_px_at_1920`` (rotation-only model error from parallax near convergence),
     at least ``coarse_min_inliers`` (8: random 2-point consensus at 1.5% inliers stays < 4), then
     guided matching within ``coarse_radius_px_at_1920`` of K R K^-1's prediction.
+    ``reassign_rounds``: after the guided rounds, rounds of reassigning every correspondence
+    (the planes' and the ref <-> cur matches) to the plane that predicts it best under the joint
+    model, seeking new planes among those none explains (at most ``max_new_planes``), and refining
+    the joint model again: regions that straddle two surfaces or miss one stop limiting it.
+    A correspondence joins a plane within ``reassign_px_at_1920``.
     ``retry_normalise``: when even the coarse path finds no model, SIFT is re-run on both images
     with this photometric normalisation ("none" = refuse at once).
     """
@@ -78,6 +84,9 @@ class PoseConfig:
     guided_ratio: float = 0.9
     final_inlier_px_at_1920: float = 2.0
     joint_refinement: bool = True
+    reassign_rounds: int = 2
+    reassign_px_at_1920: float = 3.0
+    max_new_planes: int = 6
     retry_normalise: str = "local"
     coarse_ratio: float = 0.95
     coarse_rotation_px_at_1920: float = 6.0
@@ -89,6 +98,8 @@ class PoseConfig:
             raise InputError(f"pose: unknown plane_source '{self.plane_source}' (auto, two-view, learned, fallback)")
         if self.min_plane_inliers < 8:
             raise InputError(f"pose: min_plane_inliers must be >= 8, got {self.min_plane_inliers}")
+        if self.reassign_rounds < 0:
+            raise InputError(f"pose: reassign_rounds must be >= 0, got {self.reassign_rounds}")
         if self.guided_rounds < 0:
             raise InputError(f"pose: guided_rounds must be >= 0, got {self.guided_rounds}")
         if self.retry_normalise not in NORMALISATIONS:
@@ -257,6 +268,11 @@ def _i2pe_features(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -
         corr = [_corr(p, fr, fc, intr, ms[k]) for k, p in enumerate(active)]
         joint = refine_joint(R, t, corr, f_px, huber)
         R, t, ms, pure = joint.R_cur_ref, joint.t_cur_ref, list(joint.m), joint.pure_rotation
+    if joint is not None and not pure and config.reassign_rounds > 0:
+        re = _reassign(active, m, R, t, ms, fr, fc, intr, config, side, f_px, huber, diag)
+        if re is not None:
+            active, ms, joint = re
+            R, t, pure = joint.R_cur_ref, joint.t_cur_ref, joint.pure_rotation
     if joint is not None:
         diag.update(joint_rms_px=joint.rms_px, rms_rotation_px=joint.rms_rotation_px, rms_full_px=joint.rms_full_px,
                     translation_delta_chi2=joint.delta_chi2,
@@ -364,6 +380,75 @@ def _fit(p: _Plane, fr, fc, intr: Intrinsics, thr: float, config: PoseConfig) ->
     p.H, p.inl = f.H_cur_ref, f.inliers
     p.hyps = decompose_homography(f.H_cur_ref, intr.K, fr.points[p.idx_ref[f.inliers]], fc.points[p.idx_cur[f.inliers]])
     return True
+
+
+# Ids of planes found during reassignment (no region of a label image): above any label id.
+NEW_PLANE_ID0 = 1000
+
+
+def _reassign(active: list[_Plane], m: Matches, R: np.ndarray, t: np.ndarray, ms: list[np.ndarray], fr, fc,
+              intr: Intrinsics, config: PoseConfig, side: float, f_px: float, huber: float, diag: dict):
+    """Rounds of: every candidate correspondence to the plane predicting it best under T_cur_ref
+    (R, t), new planes among the leftovers, joint refinement. Returns (planes, m_k, JointResult),
+    or None when no plane keeps min_plane_inliers (the model before reassignment stands)."""
+    # Candidates: every plane's correspondences and the plain matches, one per ref and cur feature.
+    ir = np.concatenate([p.idx_ref for p in active] + [m.idx_a])
+    ic = np.concatenate([p.idx_cur for p in active] + [m.idx_b])
+    pairs = np.unique(np.c_[ir, ic], axis=0)
+    ir, ic = pairs[:, 0], pairs[:, 1]
+    xr, xc = normalise_points(fr.points[ir], intr.K), normalise_points(fc.points[ic], intr.K)
+    thr = config.reassign_px_at_1920 * side
+    joint = None
+    ids = [p.ref_plane for p in active]
+    for _ in range(config.reassign_rounds):
+        err = plane_transfer_errors(R, t, ms, xr, xc, f_px)
+        best = err.min(axis=1) if err.shape[1] else np.full(len(ir), np.inf)
+        # One correspondence per feature: the best-explained one.
+        order = np.argsort(best, kind="stable")
+        keep = np.zeros(len(ir), bool)
+        _, first_r = np.unique(ir[order], return_index=True)
+        cand = np.zeros(len(ir), bool)
+        cand[order[first_r]] = True
+        _, first_c = np.unique(ic[order[cand[order]]], return_index=True)
+        keep[order[cand[order]][first_c]] = True
+        lab = np.where(keep, assign_to_planes(err, thr), -1)
+        new_ms = list(ms)
+        if np.any(t):
+            left = np.flatnonzero(keep & (lab < 0))
+            for j in range(config.max_new_planes):
+                found = find_plane(R, t, xr[left], xc[left], f_px, thr, config.min_plane_inliers, seed=j)
+                if found is None:
+                    break
+                mk, inl = found
+                lab[left[inl]] = len(new_ms)
+                new_ms.append(mk)
+                ids.append(NEW_PLANE_ID0 + len(ids))
+                left = left[~inl]
+        counts = np.bincount(lab[lab >= 0], minlength=len(new_ms))
+        kept = [k for k in range(len(new_ms)) if counts[k] >= config.min_plane_inliers]
+        if not kept:
+            break
+        corr = [PlaneCorrespondences(xr[lab == k], xc[lab == k], new_ms[k]) for k in kept]
+        joint = refine_joint(R, t, corr, f_px, huber)
+        R, t = joint.R_cur_ref, joint.t_cur_ref
+        ms = list(joint.m)
+        new_active = []
+        for k in kept:
+            sel = lab == k
+            old = active[k] if k < len(active) else None
+            p = _Plane(ids[k], old.cur_plane if old else ids[k], old.ia if old else np.zeros(0, np.int64),
+                       old.ib if old else np.zeros(0, np.int64), ir[sel], ic[sel])
+            p.inl = np.ones(int(sel.sum()), bool)
+            new_active.append(p)
+        active = new_active
+        ids = [p.ref_plane for p in active]
+        if joint.pure_rotation:
+            break
+    if joint is None:
+        diag["reassignment"] = f"no plane keeps {config.min_plane_inliers} correspondences; model before it kept"
+        return None
+    diag.update(reassigned_planes=len(active), reassigned_inliers=int(sum(p.idx_ref.size for p in active)))
+    return active, ms, joint
 
 
 def _guided(p: _Plane, fr, fc, H: np.ndarray, config: PoseConfig, side: float, intr: Intrinsics, thr: float) -> None:

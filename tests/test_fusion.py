@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from estimation.errors import DegenerateGeometryError
-from estimation.fusion import (PlaneCorrespondences, Seed, fuse_plane_poses, rank_seeds, refine_joint, spread)
+from estimation.fusion import (PlaneCorrespondences, Seed, assign_to_planes, find_plane, fuse_plane_poses,
+                              plane_transfer_errors, rank_seeds, refine_joint, spread)
 from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
 from estimation.homography_pose import decompose_homography, plane_homography
 from estimation.types import PlanePose
@@ -136,3 +137,43 @@ def test_a_consensus_no_plane_agrees_with_is_not_trusted():
     assert not fused.consensus_used
     assert rotation_error_deg(fused.R_cur_ref, R) < 0.03
     assert all(p.weight > 0 for p in fused.planes)
+
+
+def _m_of(n, d, t):
+    """m = n / d scaled for a unit t (G = R + t_unit m^T)."""
+    return n / np.linalg.norm(n) / d * np.linalg.norm(t)
+
+
+def test_reassignment_puts_each_point_on_its_own_plane_and_refuses_outliers():
+    rng = np.random.default_rng(4)
+    R = rotvec_to_R(np.radians([0.5, -1.0, 0.2]))
+    t = np.array([0.06, 0.0, 0.02])
+    corr, truth = _corr(R, t, rng, noise_px=0.2)
+    tu = t / np.linalg.norm(t)
+    ms = [_m_of(n, d, t) for n, d in truth]
+    xr = np.concatenate([c.x_ref for c in corr])
+    xc = np.concatenate([c.x_cur for c in corr])
+    xc[:20] += rng.uniform(0.01, 0.03, (20, 2))                     # 10-30 px off: wrong matches
+    lab = assign_to_planes(plane_transfer_errors(R, tu, ms, xr, xc, F), 1.5)
+    truth_lab = np.repeat(np.arange(3), [c.x_ref.shape[0] for c in corr])
+    assert np.all(lab[:20] == -1)
+    assert np.mean(lab[20:] == truth_lab[20:]) > 0.97
+
+
+def test_find_plane_recovers_a_plane_no_region_held():
+    rng = np.random.default_rng(5)
+    R = rotvec_to_R(np.radians([0.3, 0.8, -0.1]))
+    t = np.array([-0.05, 0.02, 0.01])
+    corr, truth = _corr(R, t, rng, noise_px=0.2)
+    tu = t / np.linalg.norm(t)
+    # Plane 1 mixed with random matches (40 %): the search must find it and refuse the rest.
+    c = corr[1]
+    junk = rng.uniform(-0.3, 0.3, (c.x_ref.shape[0] * 2 // 3, 2))
+    xr = np.r_[c.x_ref, junk]
+    xc = np.r_[c.x_cur, junk + rng.uniform(-0.02, 0.02, junk.shape)]
+    m, inl = find_plane(R, tu, xr, xc, F, 1.0, 15)
+    n_true = c.x_ref.shape[0]
+    assert inl[:n_true].mean() > 0.95 and inl[n_true:].mean() < 0.05
+    m_true = _m_of(*truth[1], t)
+    assert np.linalg.norm(m - m_true) < 0.02 * np.linalg.norm(m_true)
+    assert find_plane(R, tu, junk, junk + rng.uniform(-0.02, 0.02, junk.shape), F, 1.0, 15) is None

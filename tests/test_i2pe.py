@@ -124,3 +124,27 @@ def test_no_model_retries_with_normalised_features():
     assert list(_nearest_keypoint(kp, np.array([[10.5, 10.0], [30.0, 30.0]]))) == [0, -1]
     with pytest.raises(InputError, match="retry_normalise"):
         PoseConfig(retry_normalise="gamma")
+
+
+def test_rotation_ransac_answers_when_no_sample_explains_itself():
+    # Two matches whose angular separation differs (no rotation maps one pair onto the other):
+    # every sample scores 0 inliers, which once divided by log(1) (OverflowError from i2pe's
+    # coarse path on a rendered pair with 2 loose matches).
+    from estimation.homography_pose import rotation_ransac
+    x_ref = np.array([[-0.2, 0.0], [0.2, 0.0]])
+    x_cur = np.array([[-0.05, 0.0], [0.05, 0.0]])
+    fit = rotation_ransac(x_ref, x_cur, 1e-3)
+    assert fit.inliers.sum() == 0
+
+
+def test_reassignment_regroups_the_matches_of_the_fallback_planes(moved):
+    R, t, (ref, cur) = moved
+    bare = (View(ref.image, ref.features), View(cur.image, cur.features))     # fallback planes
+    pose = estimate_pose(*bare, INTR)
+    off = estimate_pose(*bare, INTR, config=PoseConfig(reassign_rounds=0))
+    assert "reassigned_planes" in pose.diagnostics and "reassigned_planes" not in off.diagnostics
+    assert pose.diagnostics["reassigned_planes"] >= 3
+    # Every correspondence of the matches is weighed: at least as many inliers as before.
+    assert pose.inlier_ref_idx.size >= off.inlier_ref_idx.size
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
+    assert direction_error_deg(pose.t_cur_ref, t) < 2.0
