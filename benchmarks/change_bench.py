@@ -20,7 +20,7 @@ detected pixels farther than 2 px from any true change, in % of the image.
 
 Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--time]
 (no part named: all three; --twin default twin/scenes/validation). Writes benchmarks/results/
-change_bench.md, .json and change_bench_fgcd.png (reference, current, map, ground truth).
+change_bench.md and .json (change_bench_TAG.* with --tag) and change_bench_fgcd.png (reference, current, map, ground truth).
 """
 from __future__ import annotations
 
@@ -230,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--time", action="store_true")
     ap.add_argument("--groups", default=",".join(TUNE_GROUPS + VALIDATION_GROUPS))
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--tag", default="", help="results to change_bench_TAG.md/.json (runs side by side)")
     args = ap.parse_args(argv)
     everything = not (args.fgcd or args.twin is not None or args.time)
     out: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
@@ -266,8 +267,9 @@ def main(argv: list[str] | None = None) -> int:
                "|---|---|---|---|---|"] + [f"| {r['size']} | {r['mode']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['n']} |"
                                           for r in rows] + [""]
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "change_bench.md").write_text("\n".join(md))
-    (RESULTS / "change_bench.json").write_text(json.dumps(out, indent=1, default=float))
+    stem = f"change_bench_{args.tag}" if args.tag else "change_bench"
+    (RESULTS / f"{stem}.md").write_text("\n".join(md))
+    (RESULTS / f"{stem}.json").write_text(json.dumps(out, indent=1, default=float))
     print("\n".join(md))
     return 0
 

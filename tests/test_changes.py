@@ -140,3 +140,28 @@ def test_real_fgcd_group_beats_the_oracle_threshold_difference():
     tpc = np.cumsum(g_[o])
     base = np.max(2 * tpc / (np.arange(1, len(o) + 1) + g_.sum()))
     assert f1 > base, (f1, base)
+
+
+def test_cues_in_parallel_strips_equal_the_whole_image():
+    """The strips' halo covers every filter's reach: the same numbers as one pass."""
+    from estimation.changes.cues import in_strips, ln_difference, structure_dissimilarity
+    rng = np.random.default_rng(3)
+    a = cv2.GaussianBlur(rng.uniform(0, 255, (600, 300)).astype(np.float32), (0, 0), 1.5)
+    b = (a * 0.7 + rng.normal(0, 3, a.shape)).astype(np.float32)
+    b[300:310, 100:120] += 40                       # a change across the cut between the strips
+    for fn in (lambda x, y: structure_dissimilarity(x, y, 3.0, 6.0, 4.0, 1),
+               lambda x, y: ln_difference(x, y, 1.0, 4.0, 1.0, 1)):
+        assert np.abs(in_strips(fn, [a, b]) - fn(a, b)).max() < 1e-5
+    st = structure_dissimilarity(a, b, 3.0, 6.0, 4.0, 1)
+    short = in_strips(lambda x, y: structure_dissimilarity(x, y, 3.0, 6.0, 4.0, 1), [a, b], halo=4)
+    assert np.abs(short - st).max() > 1e-2          # a halo short of the filters' reach shows
+
+
+def test_shift_views_move_the_image_with_edge_replication():
+    from estimation.changes.cues import shifted
+    x = np.arange(20, dtype=np.float32).reshape(4, 5)
+    views = list(shifted(x, 1))
+    assert len(views) == 9
+    right_down = views[8]                           # (dx, dy) = (1, 1): view[y, x] = x[y - 1, x - 1]
+    assert right_down[2, 3] == x[1, 2] and right_down[0, 0] == x[0, 0]
+    assert np.array_equal(views[4], x)

@@ -11,12 +11,49 @@ of ``shift_px`` (the best of the integer shifts within it is kept):
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
+
+# The correlation window is applied at half resolution from this sigma (working px) on: a
+# Gaussian that wide passes nothing a 2x decimation (after pyrDown's own sigma-1 kernel) loses,
+# and the window's blurs are most of the detector's time at full resolution.
+DECIMATE_FROM_SIGMA = 4.0
+# The cues are computed in horizontal strips, one per core (numpy and OpenCV release the GIL),
+# each with this many rows of context above and below: the widest chain of filters (local
+# normalisation, two Gaussians of sigma 3 truncated at 4 sigma; the window, sigma 6; a shift)
+# reaches 24 + 24 + 1 px, so each strip's own rows are the same as on the whole image.
+STRIP_HALO = 64
+WORKERS = 2
+# Medians and percentiles over large maps use a regular subsample of about this many pixels
+# (a quantile of 250 000 samples is within ~0.1 % rank of the full map's).
+QUANTILE_SAMPLES = 250_000
 
 
 def blur(x: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+
+
+def sample(x: np.ndarray) -> np.ndarray:
+    """A regular subsample (every k-th row and column) of about QUANTILE_SAMPLES pixels."""
+    k = max(1, int(np.sqrt(x.size / QUANTILE_SAMPLES)))
+    return x if k == 1 else x[::k, ::k]
+
+
+def in_strips(fn: Callable[..., np.ndarray], arrays: list[np.ndarray], halo: int = STRIP_HALO,
+              workers: int = WORKERS) -> np.ndarray:
+    """``fn(*arrays)`` (same-sized 2-D maps in, one map out) computed in ``workers`` horizontal
+    strips in parallel. Strips start on even rows (the window's 2x decimation stays aligned)."""
+    h = arrays[0].shape[0]
+    if workers < 2 or h < 4 * halo:
+        return fn(*arrays)
+    cuts = [0] + [(h * i // workers) // 2 * 2 for i in range(1, workers)] + [h]
+    jobs = [(max(0, a - halo), a, b, min(h, b + halo)) for a, b in zip(cuts[:-1], cuts[1:])]
+    with ThreadPoolExecutor(workers) as pool:
+        outs = list(pool.map(lambda j: fn(*[x[j[0]:j[3]] for x in arrays]), jobs))
+    return np.concatenate([o[a - lo:b - lo] for o, (lo, a, b, _) in zip(outs, jobs)])
 
 
 def local_normalise(grey: np.ndarray, sigma: float, floor: float) -> np.ndarray:
@@ -26,17 +63,39 @@ def local_normalise(grey: np.ndarray, sigma: float, floor: float) -> np.ndarray:
     return d / np.sqrt(blur(d * d, sigma) + floor)
 
 
-def _shifts(r: int) -> list[tuple[int, int]]:
-    return [(dx, dy) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
-
-
-def _shift(x: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """x moved by (dx, dy) px with edge replication (no wrap-around)."""
-    if dx == 0 and dy == 0:
-        return x
+def shifted(x: np.ndarray, r: int) -> Iterator[np.ndarray]:
+    """Views of ``x`` moved by every integer (dx, dy) with |dx|, |dy| <= r (edge replication):
+    view[y, x] = x[y - dy, x - dx]. Views of one padded copy, nothing else is allocated."""
+    if r == 0:
+        yield x
+        return
     h, w = x.shape[:2]
-    M = np.float32([[1, 0, dx], [0, 1, dy]])
-    return cv2.warpAffine(x, M, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    p = cv2.copyMakeBorder(x, r, r, r, r, cv2.BORDER_REPLICATE)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            yield p[r - dy:r - dy + h, r - dx:r - dx + w]
+
+
+class _Window:
+    """A Gaussian window of ``sigma`` px, applied at half resolution when it is wide enough
+    (``down``/``up`` convert between the two grids; pyrDown's pixel i sits on full-res pixel 2i)."""
+
+    def __init__(self, shape: tuple[int, int], sigma: float):
+        self.shape = shape
+        self.half = sigma >= DECIMATE_FROM_SIGMA
+        # pyrDown's 5-tap kernel is a Gaussian of sigma ~1 full-res px; the rest at half resolution.
+        self.sigma = np.sqrt(sigma ** 2 - 1.0) / 2 if self.half else sigma
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        return blur(cv2.pyrDown(x, borderType=cv2.BORDER_REFLECT) if self.half else x, self.sigma)
+
+    def up(self, x: np.ndarray) -> np.ndarray:
+        if not self.half:
+            return x
+        h, w = self.shape
+        M = np.float32([[0.5, 0, 0], [0, 0.5, 0]])      # full-res (x, y) -> half-res (x/2, y/2)
+        return cv2.warpAffine(x, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
 
 
 def structure_dissimilarity(ref_grey: np.ndarray, cur_grey: np.ndarray, ln_sigma: float, ncc_sigma: float,
@@ -44,13 +103,14 @@ def structure_dissimilarity(ref_grey: np.ndarray, cur_grey: np.ndarray, ln_sigma
     """1 - max over shifts of the windowed NCC of the locally normalised images, in [0, 2]."""
     a = local_normalise(ref_grey, ln_sigma, floor)
     b = local_normalise(cur_grey, ln_sigma, floor)
-    bb = blur(b * b, ncc_sigma)
-    aa = blur(a * a, ncc_sigma)          # shifting after the blur = blurring the shifted square
+    win = _Window(b.shape, ncc_sigma)
+    bb = win.apply(b * b)
     best = None
-    for dx, dy in _shifts(shift_px):
-        ncc = blur(_shift(a, dx, dy) * b, ncc_sigma) / np.sqrt(_shift(aa, dx, dy) * bb + 1e-3)
-        best = ncc if best is None else np.maximum(best, ncc)
-    return (1.0 - best).astype(np.float32)
+    for a_s in shifted(a, shift_px):
+        ncc = win.apply(a_s * b)
+        ncc /= np.sqrt(win.apply(a_s * a_s) * bb + np.float32(1e-3))
+        best = ncc if best is None else np.maximum(best, ncc, out=best)
+    return win.up((1.0 - best).astype(np.float32))
 
 
 def ln_difference(ref_grey: np.ndarray, cur_grey: np.ndarray, ln_sigma: float, floor: float, sigma: float,
@@ -60,10 +120,10 @@ def ln_difference(ref_grey: np.ndarray, cur_grey: np.ndarray, ln_sigma: float, f
     a = local_normalise(ref_grey, ln_sigma, floor)
     b = local_normalise(cur_grey, ln_sigma, floor)
     best = None
-    for dx, dy in _shifts(shift_px):
-        d = np.abs(_shift(a, dx, dy) - b)
-        best = d if best is None else np.minimum(best, d)
-    return blur(best.astype(np.float32), sigma)
+    for a_s in shifted(a, shift_px):
+        d = cv2.absdiff(a_s, b)
+        best = d if best is None else np.minimum(best, d, out=best)
+    return blur(best, sigma)
 
 
 def chromaticity(planes: list[np.ndarray], eps: float) -> list[np.ndarray]:
@@ -73,33 +133,37 @@ def chromaticity(planes: list[np.ndarray], eps: float) -> list[np.ndarray]:
     return [p * inv for p in planes]
 
 
-def colour_gains(ref_planes: list[np.ndarray], cur_planes: list[np.ndarray], regions: np.ndarray,
-                 usable: np.ndarray, eps: float) -> list[np.ndarray]:
-    """Per-pixel von Kries gains (three planes) mapping the reference chromaticity to the current
-    one: the ratio of medians per region label (0 = everything not in a plane: one region)."""
-    c_ref, c_cur = chromaticity(ref_planes, eps), chromaticity(cur_planes, eps)
+def colour_gains(c_ref: list[np.ndarray], c_cur: list[np.ndarray], regions: np.ndarray,
+                 usable: np.ndarray) -> list[np.ndarray]:
+    """Per-pixel von Kries gains (three planes) mapping the reference chromaticity ``c_ref`` to
+    the current one ``c_cur``: the ratio of medians per region label (0 = everything not in a
+    plane: one region), over a regular subsample of the usable pixels."""
+    rs, us = sample(regions), sample(usable)
+    cr, cc = [sample(c) for c in c_ref], [sample(c) for c in c_cur]
     labels = np.unique(regions)
     lut = np.ones((3, int(labels.max()) + 1), np.float32)
     for k in labels:
-        sel = (regions == k) & usable
+        sel = (rs == k) & us
         if sel.sum() < 100:
-            sel = usable
+            sel = us
         if not sel.any():
             continue
         for c in range(3):
-            lut[c, k] = np.median(c_cur[c][sel]) / max(float(np.median(c_ref[c][sel])), 1e-6)
+            lut[c, k] = np.median(cc[c][sel]) / max(float(np.median(cr[c][sel])), 1e-6)
     if len(labels) == 1:
         return [np.full(regions.shape, lut[c, labels[0]], np.float32) for c in range(3)]
     return [lut[c][regions] for c in range(3)]
 
 
-def chroma_dissimilarity(ref_planes: list[np.ndarray], cur_planes: list[np.ndarray], gains: list[np.ndarray],
-                         eps: float, sigma: float, shift_px: int) -> np.ndarray:
-    """min over shifts of |gains * chroma(ref) - chroma(cur)|_1, smoothed by ``sigma``, in [0, 2]."""
-    cr = [c * g for c, g in zip(chromaticity(ref_planes, eps), gains)]
-    cc = chromaticity(cur_planes, eps)
+def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: list[np.ndarray],
+                      shift_px: int) -> np.ndarray:
+    """min over shifts of |gains * c_ref - c_cur|_1 (chromaticities), unsmoothed, in [0, 2]."""
+    cr = [c * g for c, g in zip(c_ref, gains)]
+    views = [shifted(c, shift_px) for c in cr]
     best = None
-    for dx, dy in _shifts(shift_px):
-        d = sum(cv2.absdiff(_shift(a, dx, dy), b) for a, b in zip(cr, cc))
-        best = d if best is None else np.minimum(best, d)
-    return blur(best.astype(np.float32), sigma)
+    for a in zip(*views):
+        d = cv2.absdiff(a[0], c_cur[0])
+        for k in (1, 2):
+            d += cv2.absdiff(a[k], c_cur[k])
+        best = d if best is None else np.minimum(best, d, out=best)
+    return best

@@ -11,7 +11,8 @@ import numpy as np
 from ..errors import InputError
 from ..types import PlaneSegmentation
 from .align import PlaneWarp, align, register_homography
-from .cues import chroma_dissimilarity, colour_gains, ln_difference, structure_dissimilarity
+from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, sample,
+                   structure_dissimilarity)
 from .regions import ChangeRegion, extract_regions
 
 # Working resolution (longest side, px): 1920 keeps a 3 px change at 5760 px one working pixel
@@ -151,21 +152,12 @@ def _drop_small(binary: np.ndarray, min_area: float) -> np.ndarray:
     return keep[lab]
 
 
-def _cues(rg, cg, rb, cb, gains, config: ChangeConfig, ncc_sigma: float, chroma_sigma: float
-          ) -> tuple[np.ndarray, np.ndarray | None]:
-    """(structure, chroma or None for grey images) dissimilarities."""
-    st = structure_dissimilarity(rg, cg, config.ln_sigma, ncc_sigma, config.ln_floor, config.shift_px)
-    ch = None if gains is None else chroma_dissimilarity(rb, cb, gains, config.chroma_eps, chroma_sigma,
-                                                         config.shift_px)
-    return st, ch
-
-
 def _evidence(st: np.ndarray, ch: np.ndarray | None, units: tuple[float, float]) -> np.ndarray:
     return st / units[0] if ch is None else st / units[0] + ch / units[1]
 
 
 def _percentile_unit(x: np.ndarray, usable: np.ndarray, q: float, floor: float) -> float:
-    return max(float(np.percentile(x[usable], q)), floor)
+    return max(float(np.percentile(sample(x)[sample(usable)], q)), floor)
 
 
 def _refine_extent(binary: np.ndarray, fine: np.ndarray, comparable: np.ndarray, fine_evidence: float) -> np.ndarray:
@@ -220,9 +212,17 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
         regions_lab = cv2.warpPerspective(lab_ref, S @ H @ np.linalg.inv(S), (cg.shape[1], cg.shape[0]),
                                           flags=cv2.INTER_NEAREST)
-    colour = ref.ndim == 3 and cur.ndim == 3 and not (_grey_like(ref) and _grey_like(cur))   # grey: structure only
-    gains = colour_gains(rb, cb, regions_lab, comparable, config.chroma_eps) if colour else None
-    st, ch = _cues(rg, cg, rb, cb, gains, config, config.ncc_sigma, config.chroma_sigma)
+    colour = ref.ndim == 3 and cur.ndim == 3 and not (_grey_like(ref_w) and _grey_like(cur_w))   # grey: structure only
+    st = in_strips(lambda a, b: structure_dissimilarity(a, b, config.ln_sigma, config.ncc_sigma, config.ln_floor,
+                                                        config.shift_px), [rg, cg])
+    if colour:
+        c_ref, c_cur = chromaticity(rb, config.chroma_eps), chromaticity(cb, config.chroma_eps)
+        gains = colour_gains(c_ref, c_cur, regions_lab, comparable)
+        # One shift search serves both scales: only the smoothing differs.
+        chd = in_strips(lambda *x: chroma_difference(x[0:3], x[3:6], x[6:9], config.shift_px), c_ref + c_cur + gains)
+        ch = blur(chd, config.chroma_sigma)
+    else:
+        chd = ch = None
     units = (_percentile_unit(st, comparable, config.scale_percentile, config.structure_floor),
              1.0 if ch is None else _percentile_unit(ch, comparable, config.scale_percentile, config.chroma_floor))
     evidence = _evidence(st, ch, units)
@@ -233,9 +233,9 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.open_px + 1, 2 * config.open_px + 1))
         binary = cv2.morphologyEx(binary.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
     if binary.any():
-        fst = ln_difference(rg, cg, config.fine_ln_sigma, config.ln_floor, config.fine_sigma, config.shift_px)
-        fch = None if gains is None else chroma_dissimilarity(rb, cb, gains, config.chroma_eps, config.fine_sigma / 2,
-                                                              config.shift_px)
+        fst = in_strips(lambda a, b: ln_difference(a, b, config.fine_ln_sigma, config.ln_floor, config.fine_sigma,
+                                                   config.shift_px), [rg, cg])
+        fch = None if chd is None else blur(chd, config.fine_sigma / 2)
         funits = (_percentile_unit(fst, comparable, config.scale_percentile, config.structure_floor),
                   1.0 if fch is None else _percentile_unit(fch, comparable, config.scale_percentile, config.chroma_floor))
         binary = _refine_extent(_drop_small(binary, config.min_area_px * s * s), _evidence(fst, fch, funits),
