@@ -127,9 +127,10 @@ def ln_difference(ref_grey: np.ndarray, cur_grey: np.ndarray, ln_sigma: float, f
 
 
 def chromaticity(planes: list[np.ndarray], eps: float) -> list[np.ndarray]:
-    """(b, g, r) / (b + g + r + eps) as three planes (planes, not HxWx3: channel sums over a
-    last axis of 3 are several times slower in numpy)."""
-    inv = 1.0 / (planes[0] + planes[1] + planes[2] + np.float32(eps))
+    """(b, g, r) / max(b + g + r, eps) as three planes. No bias added to the sum: with one, a
+    pixel's chromaticity would shrink as it darkens and every cast shadow would read as a
+    colour change. (Planes, not HxWx3: channel sums over a last axis of 3 are slow in numpy.)"""
+    inv = 1.0 / np.maximum(planes[0] + planes[1] + planes[2], np.float32(eps))
     return [p * inv for p in planes]
 
 
@@ -156,8 +157,9 @@ def colour_gains(c_ref: list[np.ndarray], c_cur: list[np.ndarray], regions: np.n
 
 
 def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: list[np.ndarray],
-                      shift_px: int) -> np.ndarray:
-    """min over shifts of |gains * c_ref - c_cur|_1 (chromaticities), unsmoothed, in [0, 2]."""
+                      shift_px: int, weight: np.ndarray | None = None) -> np.ndarray:
+    """min over shifts of |gains * c_ref - c_cur|_1 (chromaticities), unsmoothed, in [0, 2],
+    times ``weight`` (per pixel) if given."""
     cr = [c * g for c, g in zip(c_ref, gains)]
     views = [shifted(c, shift_px) for c in cr]
     best = None
@@ -166,4 +168,4 @@ def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: l
         for k in (1, 2):
             d += cv2.absdiff(a[k], c_cur[k])
         best = d if best is None else np.minimum(best, d, out=best)
-    return best
+    return best if weight is None else best * weight

@@ -40,6 +40,7 @@ class ChangeConfig:
     ln_floor: float = 4.0
     chroma_sigma: float = 2.0
     chroma_eps: float = 10.0
+    chroma_dark_sum: float = 300.0
     shift_px: int = 1
     scale_percentile: float = 90.0
     structure_floor: float = 0.15
@@ -54,7 +55,7 @@ class ChangeConfig:
     work_max_side: int = WORK_MAX_SIDE
 
     def __post_init__(self) -> None:
-        for name in ("ln_sigma", "ncc_sigma", "chroma_sigma", "chroma_eps", "structure_floor", "chroma_floor",
+        for name in ("ln_sigma", "ncc_sigma", "chroma_sigma", "chroma_eps", "chroma_dark_sum", "structure_floor", "chroma_floor",
                      "evidence", "slope", "fine_sigma", "fine_evidence"):
             if not float(getattr(self, name)) > 0:
                 raise InputError(f"changes: {name} must be > 0, got {getattr(self, name)}")
@@ -219,7 +220,12 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         c_ref, c_cur = chromaticity(rb, config.chroma_eps), chromaticity(cb, config.chroma_eps)
         gains = colour_gains(c_ref, c_cur, regions_lab, comparable)
         # One shift search serves both scales: only the smoothing differs.
-        chd = in_strips(lambda *x: chroma_difference(x[0:3], x[3:6], x[6:9], config.shift_px), c_ref + c_cur + gains)
+        # Chromaticity noise grows as 1 / brightness (and faster after the camera's gamma): a
+        # pixel darker than chroma_dark_sum (b + g + r, both images) weighs in proportionally less.
+        dark_w = np.minimum(np.minimum(rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2]) / np.float32(config.chroma_dark_sum),
+                            np.float32(1.0))
+        chd = in_strips(lambda *x: chroma_difference(x[0:3], x[3:6], x[6:9], config.shift_px, x[9]),
+                        c_ref + c_cur + gains + [dark_w])
         ch = blur(chd, config.chroma_sigma)
     else:
         chd = ch = None
