@@ -83,6 +83,19 @@ def test_pure_illumination_change_gives_no_region(albedo):
     assert res.regions == [] and not res.changed.any()
 
 
+@pytest.mark.parametrize("factor, soft_px", [(0.5, 0.0), (0.35, 2.0)])
+def test_cast_shadow_is_not_a_change(albedo, factor, soft_px):
+    """A cast shadow scales all channels alike: neither its inside nor its edge is a change."""
+    yy, xx = np.mgrid[0:H, 0:W]
+    shadow = ((xx - 60) ** 2 / 90.0 ** 2 + (yy - 220) ** 2 / 70.0 ** 2 < 1).astype(np.float32)
+    if soft_px:
+        shadow = cv2.GaussianBlur(shadow, (0, 0), soft_px)
+    lit = _shade(albedo, 0.9, 0.1).astype(np.float32)
+    cur = _warp(np.clip(lit * (1 - (1 - factor) * shadow[..., None]), 0, 255).astype(np.uint8))
+    res = detect_changes(_shade(albedo, 0.8, 0.0), cur, H_cur_ref=H_SHIFT)
+    assert res.regions == [] and not res.changed.any()
+
+
 def test_area_in_mm2_from_depth(albedo):
     ref = _shade(albedo, 0.8, 0.0)
     cur = _warp(_shade(_changed(albedo), 0.6, 0.2))
