@@ -14,8 +14,10 @@ perturbation seed 1000 + run) and one inspection.
 Measured per inspection: outcome, motions, AFD (the rig's metric), the TRUE image displacement
 (estimation.metrics.image_displacement_px: mean reprojection shift of the reference's visible
 surface, every 16th pixel of its true depth, between the reference pose and the pose reached,
-per iteration and at the end), true remaining error, divergence, internal errors (an exception
-that is not the loop's typed FAILED outcome is caught here and counted), and whether
+per iteration and at the end), the loop's own bound of that displacement (the i2ACR stop
+rule's evidence, estimation.acr_policy.MotionUncertainty.bound_px), true remaining error,
+divergence, internal errors (an exception that is not the loop's typed FAILED outcome is caught
+here and counted), and whether
 "converged" was reported with a true displacement above 1 px. n = scenes x runs per row.
 
     .venv/bin/python benchmarks/table1.py --quick                  # 2 validation scenes x 1 run, 640x427
@@ -178,7 +180,12 @@ def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px:
                         "error_mm_per_iteration": [r.true_error_mm for r in res.per_iteration],
                         "error_deg_per_iteration": [r.true_error_deg for r in res.per_iteration],
                         "displacement_px_per_iteration": [displacement_px(X_ref, T_world_ref, T, intr)
-                                                          for T in truth.T_world_cam]})
+                                                          for T in truth.T_world_cam],
+                        "predicted_px_per_iteration": [r.displacement_px for r in res.per_iteration],
+                        "predicted_sigma_px_per_iteration": [r.displacement_sigma_px for r in res.per_iteration],
+                        "note_per_iteration": [r.note for r in res.per_iteration],
+                        "bound_px_per_iteration": [r.displacement_bound_px for r in res.per_iteration],
+                        "remaining_bound_px": res.remaining_bound_px})
             fin_mm, fin_deg = res.final_error_mm, res.final_error_deg
             if res.hand_eye is not None:
                 row.update(hand_eye_row(res.hand_eye, scene.T_ee_cam))
@@ -246,6 +253,11 @@ def summarise(rows: list[dict], methods) -> list[dict]:
                 "err_median_deg": _med(r["final_error_deg"] for r in rs),
                 "err_worst_mm": _worst(r["final_error_mm"] for r in rs),
                 "converged_above_1px": sum(r["final_displacement_px"] > CONVERGED_MAX_PX for r in conv),
+                # the loop's own bound of its remaining true displacement, and how often the truth exceeded it
+                "bound_median_px": _med(r.get("remaining_bound_px") for r in rs),
+                "above_bound": sum(r["final_displacement_px"] > r["remaining_bound_px"] for r in rs
+                                   if np.isfinite(r.get("remaining_bound_px", math.nan))),
+                "with_bound": sum(np.isfinite(r.get("remaining_bound_px", math.nan)) for r in rs),
                 "sim_mean_s": float(np.nanmean([r["sim_seconds"] for r in rs])),
                 "err_mean_mm": float(np.nanmean([r["final_error_mm"] for r in rs])),
                 "he_err_median_deg": _med(r.get("hand_eye_err_deg") for r in rs),
@@ -258,8 +270,8 @@ def table(summary: list[dict]) -> str:
     lines = ["| light | method | n | converged | diverged | failed | internal errors | motions (mean) | AFD median (px) | "
              "TRUE displacement median / worst (px) | true error median (mm / deg) | worst (mm) | "
              "\"converged\" with true displacement > 1 px | rig time mean (s) | true error mean (mm) | "
-             "learned X true error median (deg / mm) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "learned X true error median (deg / mm) | remaining bound median (px) | true displacement above the bound |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(f"| {s['light']} | {s['method']} | {s['n']} | {s['converged']} | {s['diverged']} | {s['failed']} | "
                      f"{s['internal_errors']} | {s['motions_mean']:.2f} | {s['afd_median_px']:.3f} | "
@@ -267,16 +279,19 @@ def table(summary: list[dict]) -> str:
                      f"{s['err_median_deg']:.4f} | {s['err_worst_mm']:.2f} | {s['converged_above_1px']} of {s['converged']} | "
                      f"{s['sim_mean_s']:.1f} | {s['err_mean_mm']:.2f} | "
                      + ("-" if not math.isfinite(s['he_err_median_deg']) else
-                        f"{s['he_err_median_deg']:.2f} / {s['he_err_median_mm']:.0f}") + " |")
+                        f"{s['he_err_median_deg']:.2f} / {s['he_err_median_mm']:.0f}")
+                     + f" | {s['bound_median_px']:.3f} | {s['above_bound']} of {s['with_bound']} |")
     return "\n".join(lines)
 
 
 def per_scene_table(rows: list[dict]) -> str:
-    lines = ["| scene | run | method | outcome | motions | AFD (px) | true displacement (px) | true error (mm / deg) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| scene | run | method | outcome | motions | AFD (px) | true displacement (px) | loop's bound (px) | "
+             "true error (mm / deg) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['scene']} | {r['run']} | {r['method']} | {r['outcome']} | {r['iterations']} | {r['afd_px']:.3f} | "
-                     f"{r['final_displacement_px']:.3f} | {r['final_error_mm']:.2f} / {r['final_error_deg']:.4f} |")
+                     f"{r['final_displacement_px']:.3f} | {r.get('remaining_bound_px', math.nan):.3f} | "
+                     f"{r['final_error_mm']:.2f} / {r['final_error_deg']:.4f} |")
     return "\n".join(lines)
 
 

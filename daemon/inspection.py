@@ -205,7 +205,7 @@ def _init_depth(rig: Rig, reference: ReferenceData, ref_view: View, policy: I2AC
     idx, D = reference_depth(ratios, est.inlier_ref_idx, est.inlier_cur_idx, depth0.idx, depth0.depth)
     if len(idx) < 3:
         raise TooFewFeaturesError(f"init: {len(idx)} reference keypoints with depth (P <= L <= J)")
-    return DepthMap(idx, D, "init"), f_init, motion_s, time.perf_counter() - t0
+    return DepthMap(idx, D, "init", reference.features.points[idx]), f_init, motion_s, time.perf_counter() - t0
 
 
 def _afd(a: np.ndarray, b: np.ndarray) -> float:
@@ -282,8 +282,9 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         if policy.needs_depth:
             observer.on_phase("initialization", config.depth_route)
             if config.depth_route == "ref-aux" and reference.depth is not None:
-                policy.set_depth(DepthMap(np.asarray(reference.depth.idx), np.asarray(reference.depth.depth),
-                                          reference.depth.source))
+                idx = np.asarray(reference.depth.idx, dtype=np.int64)
+                policy.set_depth(DepthMap(idx, np.asarray(reference.depth.depth), reference.depth.source,
+                                          reference.features.points[idx]))
             else:
                 depth, first_frame, _, c = _init_depth(rig, reference, ref_view, policy, method, config, observer)
                 compute_s += c
@@ -321,7 +322,9 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                 note=("aborted before the motion; " if aborting else "") + decision.reason, failed=est is None,
                 **({} if unc is None else dict(
                     displacement_px=unc.displacement_px, displacement_sigma_px=unc.displacement_sigma_px,
-                    sigma_translation_m=unc.sigma_translation_m, sigma_rotation_rad=unc.sigma_rotation_rad)))
+                    sigma_translation_m=unc.sigma_translation_m, sigma_rotation_rad=unc.sigma_rotation_rad,
+                    cross_check_px=unc.cross_check_px, effect_gap_px=unc.effect_gap_px,
+                    displacement_bound_px=unc.displacement_bound_px)))
             records.append(record)
             last = None if est is None else (cur_view.features.points, est)   # the change map needs an estimate
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None

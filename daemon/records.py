@@ -81,6 +81,11 @@ class IterationRecord:
     displacement_sigma_px: float = math.nan
     sigma_translation_m: float = math.nan
     sigma_rotation_rad: float = math.nan
+    # The checks beyond the covariance and the bound of the true displacement that the stop
+    # rule judged (px; MotionUncertainty.cross_check_px / effect_gap_px / bound_px).
+    cross_check_px: float = math.nan
+    effect_gap_px: float = math.nan
+    displacement_bound_px: float = math.nan
 
     def to_json(self) -> dict:
         d = {
@@ -101,6 +106,9 @@ class IterationRecord:
             "predicted_displacement_sigma_px": _finite(self.displacement_sigma_px),
             "sigma_translation_mm": _finite(self.sigma_translation_m * 1e3),
             "sigma_rotation_deg": _finite(math.degrees(self.sigma_rotation_rad)),
+            "cross_check_px": _finite(self.cross_check_px),
+            "effect_gap_px": _finite(self.effect_gap_px),
+            "displacement_bound_px": _finite(self.displacement_bound_px),
         }
         if self.true_error_mm is not None:
             d["true_error_mm"] = float(self.true_error_mm)
@@ -140,6 +148,14 @@ class InspectionResult:
         return self.outcome is Outcome.CONVERGED
 
     @property
+    def remaining_bound_px(self) -> float:
+        """The last estimate's bound of the true remaining image displacement (px), nan if none."""
+        for r in reversed(self.per_iteration):
+            if np.isfinite(r.displacement_px):
+                return r.displacement_bound_px
+        return math.nan
+
+    @property
     def remaining(self) -> tuple[float, float]:
         """(px, sigma px): the last estimate's predicted image displacement of the remaining
         motion and its uncertainty, nan when no estimate carried one."""
@@ -159,6 +175,7 @@ class InspectionResult:
             "afd_px": float(self.afd_px),
             "remaining_displacement_px": _finite(self.remaining[0]),
             "remaining_displacement_sigma_px": _finite(self.remaining[1]),
+            "remaining_displacement_bound_px": _finite(self.remaining_bound_px),
             "final_error_mm": self.final_error_mm,
             "final_error_deg": self.final_error_deg,
             "sim_seconds": float(self.sim_seconds),

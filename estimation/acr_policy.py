@@ -50,10 +50,22 @@ DIVERGENCE_FLOOR_M = 5e-3
 # of issue 9 commanded 407 and 242 mm for 45 and 31 mm disturbances: those are refused.
 MAX_STEP_TRANSLATION_M = 0.15
 MAX_STEP_ROTATION_RAD = math.radians(10.0)
-# "converged" needs the stop threshold to hold at this many sigmas of the remaining motion's
-# uncertainty (estimation/pose_uncertainty.py), not only at the estimate (our choice: ~98 %
-# one-sided for a Gaussian).
+# "converged" means: the evidence bounds the TRUE image displacement of the reference surface
+# below stop_image_px (the change map's need; issue 9 states its target in true displacement).
+# The bound (MotionUncertainty.bound_px) is the estimated displacement plus this many sigmas of
+# the fit's covariance (estimation/pose_uncertainty.py; our choice: ~98 % one-sided for a
+# Gaussian), plus two measured disagreements the covariance cannot see: homography pose vs PnP
+# on the reference depth, and the part of the displacement the last step does not explain.
 STOP_CONFIDENCE_SIGMAS = 2.0
+# The loop stops as not converged ("at the floor of its evidence") once, this many estimates in
+# a row, the part of the bound that a motion cannot remove (everything but the estimated
+# displacement) is above stop_image_px and either at least the estimated displacement (further
+# motions would move the camera by less than the estimates resolve) or the last step did not
+# have its predicted effect (the estimates are wrong by more than the motions they command).
+# On the tune half's cave wall (50 matches under a 3 m side light) the steps after the third
+# were a random walk of 0.8-1.6 px true displacement up to the iteration cap
+# (benchmarks/table1.py --split tune). Our choice.
+FLOOR_PATIENCE = 2
 # A step is commanded only if the 2-sigma uncertainty of the image displacement it predicts is
 # below this fraction of that displacement, or below the floor (px): a step whose whole
 # uncertainty moves the image by a pixel or two is harmless however relative, the next iteration
@@ -62,6 +74,11 @@ STOP_CONFIDENCE_SIGMAS = 2.0
 # 2 sigma 8.5 mm for a 0.8 mm step, yet 0.4 px in the image). Our choice.
 STEP_SUPPORT_FRACTION = 0.5
 STEP_SIGMA_FLOOR_PX = 2.0
+# The share of a commanded step's image displacement that the rig may leave undone with the
+# hand-eye unknown (X = I for i2ACR; 2-10 deg / 50-150 mm on the benchmark): the first steps on the
+# tune half left 0.04-0.52 of it (benchmarks/table1.py --split tune, 640x427). A displacement
+# measured after a step beyond this share of the step's own is the estimates' error, not the rig's.
+EXECUTION_FRACTION = 0.5
 # Samples of the pose's covariance used to propagate it to the predicted image displacement.
 UNCERTAINTY_SAMPLES = 64
 # Iterations in a row without a motion (a failed estimate, or a step refused as implausible or
@@ -116,16 +133,35 @@ class Observation:
 class MotionUncertainty:
     """Uncertainty of an estimated remaining motion T_cur_ref (metric): RMS lengths of its
     translation (m) and rotation (rad) errors, and the image displacement (px, full resolution)
-    it predicts for the reference's keypoints with depth, with that displacement's sigma."""
+    it predicts for the reference's keypoints with depth, with that displacement's sigma from
+    the fit's covariance. Two checks the covariance cannot make (px; nan: not made):
+    ``cross_check_px``, the image shift between two independent estimates of the same motion
+    (inf: the second found none); ``effect_gap_px``, the part of this displacement that the last
+    commanded step should have removed (0 when there was no step or it did);
+    ``displacement_bound_px``: ``bound_px`` at the policy's confidence, as the stop rule judged it."""
 
     sigma_translation_m: float
     sigma_rotation_rad: float
     displacement_px: float
     displacement_sigma_px: float
     n_points: int
+    cross_check_px: float = math.nan
+    effect_gap_px: float = math.nan
+    displacement_bound_px: float = math.nan
 
     def upper_px(self, sigmas: float) -> float:
+        """The displacement at ``sigmas`` of the fit's covariance alone."""
         return self.displacement_px + sigmas * self.displacement_sigma_px
+
+    def floor_px(self, sigmas: float) -> float:
+        """What a motion cannot remove from the bound: ``sigmas`` of the covariance plus the
+        two measured disagreements (each counted when made)."""
+        extra = sum(x for x in (self.cross_check_px, self.effect_gap_px) if not math.isnan(x))
+        return sigmas * self.displacement_sigma_px + extra
+
+    def bound_px(self, sigmas: float) -> float:
+        """Upper bound of the true image displacement the evidence supports (px)."""
+        return self.displacement_px + self.floor_px(sigmas)
 
 
 @dataclass(frozen=True)
@@ -156,11 +192,14 @@ class HistoryEntry:
 
 @dataclass(frozen=True)
 class DepthMap:
-    """Metric depth (metres) at reference keypoint indices; ``source``: "ref-aux" or "init"."""
+    """Metric depth (metres) at reference keypoint indices; ``source``: "ref-aux" or "init";
+    ``pts``: (N,2) undistorted full-resolution reference pixels of those keypoints (None: not
+    known; the policy then judges a remaining motion on each pair's inliers only)."""
 
     idx: np.ndarray
     depth: np.ndarray
     source: str
+    pts: np.ndarray | None = None
 
     def lookup(self, ref_idx: np.ndarray) -> np.ndarray:
         """(P,) depths for the given reference keypoint indices, nan where unknown."""
@@ -191,7 +230,7 @@ def pure_translation_depth(pts_a: np.ndarray, pts_b: np.ndarray, idx_a: np.ndarr
     ok = np.isfinite(D_a) & (D_a > 0)
     if int(ok.sum()) < 3:
         raise TooFewFeaturesError(f"i2acr: {int(ok.sum())} points with depth from the {source} pair")
-    return DepthMap(idx[ok], D_a[ok], source), t_dir
+    return DepthMap(idx[ok], D_a[ok], source, np.asarray(pts_a, dtype=np.float64)[inl][ok]), t_dir
 
 
 class ACRPolicy(abc.ABC):
@@ -323,6 +362,8 @@ class I2ACRPolicy(ACRPolicy):
         self.depth: DepthMap | None = None
         self._best_err = math.inf
         self._grew = 0
+        self._last_step_px: float | None = None     # predicted displacement of the last commanded step
+        self._at_floor = 0
 
     @property
     def needs_depth(self) -> bool:
@@ -335,18 +376,44 @@ class I2ACRPolicy(ACRPolicy):
     def set_depth(self, depth: DepthMap) -> None:
         self.depth = depth
 
-    def predicted_displacement_px(self, obs: Observation, R: np.ndarray, t_m: np.ndarray) -> float:
-        """Mean image motion (px) of the inlier reference keypoints with known depth under
-        T_cur_ref = [R | t_m]: the AFD that this remaining motion amounts to."""
-        D = self.depth.lookup(obs.ref_idx) if self.depth is not None else np.full(len(obs.ref_idx), np.nan)
+    def _surface(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """(N,3) reference-frame points (metres) and their (N,2) reference pixels on which a
+        remaining motion is judged: every reference keypoint with depth when the depth map
+        carries its pixels (the whole reference image, as the issue's true image displacement),
+        else this pair's inliers with depth."""
+        if self.depth is None:
+            return np.zeros((0, 3)), np.zeros((0, 2))
+        if self.depth.pts is not None:
+            q, D = np.asarray(self.depth.pts, dtype=np.float64), np.asarray(self.depth.depth, dtype=np.float64)
+        else:
+            q, D = np.asarray(obs.pts_ref, dtype=np.float64), self.depth.lookup(obs.ref_idx)
         ok = np.isfinite(D) & (D > 0)
-        if not ok.any():
+        q = q[ok]
+        X = np.column_stack([q, np.ones(len(q))]) @ np.linalg.inv(np.asarray(obs.K, dtype=np.float64)).T * D[ok][:, None]
+        return X, q
+
+    def displacement_between_px(self, obs: Observation, a: tuple[np.ndarray, np.ndarray],
+                                b: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+        """Mean image shift (px) of the reference surface (``_surface``) between two poses
+        T_cur_ref a = (R, t_m) and b (default: the identity, i.e. the reference itself): with b
+        None, the AFD that the remaining motion a amounts to; inf without depth."""
+        X, q = self._surface(obs)
+        if not len(X):
             return math.inf
         K = np.asarray(obs.K, dtype=np.float64)
-        q = np.asarray(obs.pts_ref, dtype=np.float64)[ok]
-        X = np.column_stack([q, np.ones(len(q))]) @ np.linalg.inv(K).T * D[ok][:, None]
-        x = (X @ np.asarray(R).T + np.asarray(t_m)) @ K.T
-        return float(np.mean(np.linalg.norm(x[:, :2] / x[:, 2:] - q, axis=1)))
+
+        def project(R, t):
+            x = (X @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(3)) @ K.T
+            return x[:, :2] / x[:, 2:]
+
+        qa = project(*a)
+        qb = q if b is None else project(*b)
+        return float(np.mean(np.linalg.norm(qa - qb, axis=1)))
+
+    def predicted_displacement_px(self, obs: Observation, R: np.ndarray, t_m: np.ndarray) -> float:
+        """Mean image motion (px) of the reference surface under T_cur_ref = [R | t_m]: the
+        AFD that this remaining motion amounts to."""
+        return self.displacement_between_px(obs, (R, t_m))
 
     def uncertainty(self, obs: Observation, R: np.ndarray, t_m: np.ndarray) -> MotionUncertainty | None:
         """Uncertainty of the remaining motion T_cur_ref = [R | t_m] from the reprojection fit of
@@ -366,10 +433,43 @@ class I2ACRPolicy(ACRPolicy):
         sd = float(np.sqrt(np.mean((np.asarray(ds) - d) ** 2)))
         return MotionUncertainty(cov.sigma_translation_m, cov.sigma_rotation_rad, d, sd, cov.n_points)
 
+    def homography_pose(self, obs: Observation) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pose estimator's own T_cur_ref (rotation and direction from the plane homographies)
+        made metric with the fixed-depth scale (well posed however small the step), or None."""
+        if obs.pure_rotation or float(np.linalg.norm(obs.t_dir_cur_ref)) < 1e-12:
+            return np.asarray(obs.R_cur_ref, dtype=np.float64), np.zeros(3)
+        try:
+            est = scale_from_reference_depth(obs.pts_ref, obs.pts_cur, obs.K, obs.R_cur_ref, obs.t_dir_cur_ref,
+                                             self.depth.lookup(obs.ref_idx))
+        except (TooFewFeaturesError, DegenerateGeometryError):
+            return None
+        return np.asarray(obs.R_cur_ref, dtype=np.float64), est.S * np.asarray(obs.t_dir_cur_ref, dtype=np.float64)
+
+    def evidence(self, obs: Observation, R: np.ndarray, t_m: np.ndarray, unc: MotionUncertainty,
+                 pnp: tuple[np.ndarray, np.ndarray] | None) -> MotionUncertainty:
+        """``unc`` with the two checks that do not rest on the fit's own covariance: the image
+        shift between the homography pose (``homography_pose``) and RANSAC PnP on the reference
+        depth (``pnp``, computed here when None), and the part of the current displacement that
+        the last commanded step's prediction does not explain (the step was to leave at most
+        EXECUTION_FRACTION of its displacement)."""
+        if pnp is None:
+            try:
+                R_p, t_p, _ = metric_pose_pnp(obs.pts_ref, obs.pts_cur, obs.K, self.depth.lookup(obs.ref_idx))
+                pnp = (R_p, t_p)
+            except (TooFewFeaturesError, DegenerateGeometryError):
+                pnp = None
+        hom = self.homography_pose(obs)
+        cross = math.inf if pnp is None or hom is None else self.displacement_between_px(obs, hom, pnp)
+        gap = 0.0 if self._last_step_px is None else \
+            max(0.0, unc.displacement_px - EXECUTION_FRACTION * self._last_step_px)
+        unc = replace(unc, cross_check_px=cross, effect_gap_px=gap)
+        return replace(unc, displacement_bound_px=unc.bound_px(self.config.stop_confidence_sigmas))
+
     def converged(self, obs: Observation, R: np.ndarray, t_m: np.ndarray,
                   unc: MotionUncertainty | None = None) -> tuple[bool, str]:
-        """Whether the remaining motion [R | t_m] (T_cur_ref, metres) is below the stop
-        thresholds at ``stop_confidence_sigmas`` of its uncertainty; and a note saying why."""
+        """Whether the evidence puts the remaining motion [R | t_m] (T_cur_ref, metres) below the
+        stop thresholds: with ``stop_image_px``, the bound of its true image displacement
+        (MotionUncertainty.bound_px at ``stop_confidence_sigmas``); and a note saying why."""
         k = self.config.stop_confidence_sigmas
         if unc is None and k > 0:
             return False, ", no uncertainty for the remaining motion: convergence not supported"
@@ -382,8 +482,27 @@ class I2ACRPolicy(ACRPolicy):
         if unc is None:
             d = self.predicted_displacement_px(obs, R, t_m)
             return d < px, f", predicted displacement {d:.3f} px"
-        return unc.upper_px(k) < px, \
-            f", predicted displacement {unc.displacement_px:.3f} +- {unc.displacement_sigma_px:.3f} px"
+        return unc.bound_px(k) < px, \
+            f", predicted displacement {unc.displacement_px:.3f} +- {unc.displacement_sigma_px:.3f} px" \
+            f", homography vs PnP {unc.cross_check_px:.3f} px, last step unexplained {unc.effect_gap_px:.3f} px" \
+            f", bound {unc.bound_px(k):.3f} px"
+
+    def evidence_floor(self, unc: MotionUncertainty | None) -> str:
+        """Why the estimates cannot show convergence here ("" if they may): the part of the bound
+        a motion cannot remove is above stop_image_px, and either it is at least the estimated
+        displacement (a step would move less than the estimates resolve) or the last step did
+        not have its predicted effect (FLOOR_PATIENCE)."""
+        px = self.config.stop_image_px
+        if unc is None or px is None:
+            return ""
+        floor = unc.floor_px(self.config.stop_confidence_sigmas)
+        if floor < px:
+            return ""
+        if floor >= unc.displacement_px:
+            return f"uncertainty {floor:.3f} px above the stop {px:.2f} px and the estimated {unc.displacement_px:.3f} px"
+        if unc.effect_gap_px > 0:
+            return f"uncertainty {floor:.3f} px above the stop {px:.2f} px, the last step left {unc.effect_gap_px:.3f} px unexplained"
+        return ""
 
     def step_refused(self, S: float, theta: float, unc: MotionUncertainty | None) -> str:
         """Why a camera step of S metres and theta radians must not be commanded ("" if it may):
@@ -451,11 +570,13 @@ class I2ACRPolicy(ACRPolicy):
         self.observe_metric_pose(obs, Pose(R, t_m))
         theta = float(np.linalg.norm(R_to_rotvec(R)))
         unc = self.uncertainty(obs, R, t_m)
+        if unc is not None:
+            unc = self.evidence(obs, R, t_m, unc, (R, t_m) if "-> PnP" in route else None)
         note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
         done, why = self.converged(obs, R, t_m, unc)
         note += why
         if done:
-            return Decision(None, S, True, Verdict.CONVERGED, "estimated motion below the stop thresholds; " + note,
+            return Decision(None, S, True, Verdict.CONVERGED, "the evidence puts the remaining motion below the stop; " + note,
                             uncertainty=unc)
         depth_scale = float(np.median(self.depth.depth)) if self.depth is not None else 1.0
         err = abs(S) + theta * depth_scale
@@ -467,12 +588,19 @@ class I2ACRPolicy(ACRPolicy):
         else:
             self._grew = 0
         self._best_err = min(self._best_err, err)
+        floor = self.evidence_floor(unc)
+        self._at_floor = self._at_floor + 1 if floor else 0
+        if self._at_floor >= FLOOR_PATIENCE:
+            return Decision(None, S, True, Verdict.NOT_CONVERGED,
+                            f"at the floor of the evidence {self._at_floor} estimates in a row ({floor}); " + note,
+                            uncertainty=unc)
         refused = self.step_refused(S, theta, unc)
         if refused:
             return Decision(None, S, False, "", f"{refused}, not commanded; " + note, uncertainty=unc)
         if obs.index >= self.config.max_iterations:
             return Decision(None, S, True, Verdict.NOT_CONVERGED, "iteration cap reached; " + note, uncertainty=unc)
         A = Pose(R, t_m)
+        self._last_step_px = None if unc is None else unc.displacement_px
         return Decision(self.camera_to_hand(A), S, False, "", note, A, unc)
 
 

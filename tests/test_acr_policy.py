@@ -198,7 +198,8 @@ def test_divergence_guard_ignores_growth_near_the_noise_floor():
     for i, mm in enumerate((0.6, 1.2, 2.4)):
         rig.T_w_ee = rig.T_w_camref @ Pose(np.eye(3), [mm * 1e-3, 0.0, 0.0])
         verdicts.append(policy.decide(rig.observation(i)).verdict)
-    assert verdicts == ["", "", ""]
+    # (the rig ignores the commands, so the evidence floor may end it as not converged)
+    assert Verdict.DIVERGED not in verdicts and Verdict.CONVERGED not in verdicts, verdicts
 
 
 def test_pnp_cross_check_corrects_a_wrong_translation_direction_on_a_large_step():
@@ -219,3 +220,69 @@ def test_pnp_cross_check_corrects_a_wrong_translation_direction_on_a_large_step(
         err_m = np.linalg.norm(d.camera_motion.t - rig.true_T_cur_ref().t)
         assert bool(err_m < 2e-3) is ok, (pnp, err_m, d.reason)
     assert "PnP on reference depth" in d.reason
+
+
+def true_px(rig: PointRig) -> float:
+    """Oracle: the true image displacement of the wall's points between the reference and now."""
+    P_r, P_c = rig.T_w_camref.inverse().apply(rig.P_w), rig.T_w_cam.inverse().apply(rig.P_w)
+    q_r, q_c = (P_r @ K.T)[:, :2] / (P_r @ K.T)[:, 2:], (P_c @ K.T)[:, :2] / (P_c @ K.T)[:, 2:]
+    return float(np.mean(np.linalg.norm(q_c - q_r, axis=1)))
+
+
+def biased_observation(rig: PointRig, index: int, shift_px: np.ndarray) -> Observation:
+    """Every current keypoint shifted by the same ``shift_px`` (a light change moving the SIFT
+    positions alike), with the homography rotation that sees the same shift: one image's bias,
+    invisible to the covariance and to the cross-check."""
+    o = rig.observation(index)
+    bias = rotvec_to_R([-shift_px[1] / K[1, 1], shift_px[0] / K[0, 0], 0.0])
+    return Observation(index, bias @ o.R_cur_ref, o.t_dir_cur_ref, o.pts_ref, o.pts_cur + shift_px, o.ref_idx, K)
+
+
+def test_convergence_needs_the_homography_pose_and_pnp_to_agree():
+    """The keypoints say "at the reference" (all shifted onto it), the plane homographies see the
+    true 0.05 deg left: the fit alone is below the stop (bound of the covariance 0.0x px), the
+    true displacement is 1.4 px (oracle). The two estimates disagree by that much, so no
+    "converged"; with a consistent homography the same fit does converge."""
+    rng = np.random.default_rng(21)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.1)
+    depth = ref_depth(rig)[0]
+    rig.move(Pose(rotvec_to_R([0.0, math.radians(0.05), 0.0]), [0.0, 0.0, 0.0]))
+    assert true_px(rig) > 1.0
+    o = rig.observation(0)
+    fooled = Observation(0, rig.true_T_cur_ref().R, np.zeros(3), o.pts_ref, rig.project(rig.T_w_camref), o.ref_idx,
+                         K, pure_rotation=True)
+    policy = I2ACRPolicy()
+    policy.set_depth(depth)
+    d = policy.decide(fooled)
+    assert d.uncertainty.upper_px(2.0) < 0.35          # the covariance alone would say converged
+    assert d.verdict != Verdict.CONVERGED, d.reason
+    assert d.uncertainty.cross_check_px > 1.0
+    consistent = Observation(0, np.eye(3), np.zeros(3), o.pts_ref, fooled.pts_cur, o.ref_idx, K, pure_rotation=True)
+    policy = I2ACRPolicy()
+    policy.set_depth(depth)
+    d = policy.decide(consistent)
+    assert d.verdict == Verdict.CONVERGED, d.reason
+    assert d.uncertainty.displacement_bound_px < 0.35
+
+
+def test_no_converged_verdict_while_each_image_carries_its_own_bias():
+    """Each image's keypoints carry a fresh 0.5 px global bias (consistent with its homography, so
+    no single image shows it): the loop follows a random walk of ~0.5-1 px true displacement.
+    A stop rule on the fit alone says "converged" here with 0.76 px left (oracle; seed 30); the
+    step-effect check must withhold it, and the evidence floor must stop the walk before the cap."""
+    rng = np.random.default_rng(30)
+    rig = PointRig(rng, hand_eye(rng, deg=3.0, mm=80.0), noise_px=0.1)
+    policy = I2ACRPolicy()
+    policy.set_depth(ref_depth(rig)[0])
+    rig.move(Pose(rotvec_to_R([0.0, 0.003, 0.001]), [0.004, -0.002, 0.001]))
+    for i in range(I2ACRConfig().max_iterations + 1):
+        shift = rng.normal(0.0, 0.5, 2)
+        d = policy.decide(biased_observation(rig, i, shift))
+        if d.stop:
+            break
+        if d.T_ee_new is not None:
+            rig.move(d.T_ee_new)
+    assert d.stop
+    assert d.verdict != Verdict.CONVERGED or true_px(rig) < 0.35, (true_px(rig), d.reason)
+    assert i < I2ACRConfig().max_iterations, d.reason
+    assert "floor of the evidence" in d.reason
