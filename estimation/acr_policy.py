@@ -59,9 +59,10 @@ MAX_STEP_ROTATION_RAD = math.radians(10.0)
 STOP_CONFIDENCE_SIGMAS = 2.0
 # The loop stops as not converged ("at the floor of its evidence") once, this many estimates in
 # a row, the part of the bound that a motion cannot remove (everything but the estimated
-# displacement) is above stop_image_px and either at least the estimated displacement (further
-# motions would move the camera by less than the estimates resolve) or the last step did not
-# have its predicted effect (the estimates are wrong by more than the motions they command).
+# displacement) is above stop_image_px and either at least the estimated displacement (a motion
+# would move the camera by less than the estimates resolve) or a small last step left more than
+# stop_image_px unexplained (the estimates err by more than the steps they command); no motion
+# is commanded from such an estimate.
 # On the tune half's cave wall (50 matches under a 3 m side light) the steps after the third
 # were a random walk of 0.8-1.6 px true displacement up to the iteration cap
 # (benchmarks/table1.py --split tune). Our choice.
@@ -79,6 +80,10 @@ STEP_SIGMA_FLOOR_PX = 2.0
 # tune half left 0.04-0.52 of it (benchmarks/table1.py --split tune, 640x427). A displacement
 # measured after a step beyond this share of the step's own is the estimates' error, not the rig's.
 EXECUTION_FRACTION = 0.5
+# ... judged for the evidence floor only after steps up to this displacement (px): a first step
+# from a 40 mm / 3 deg start (8-15 px at 640x427 on the tune half) with a hand-eye of 10 deg can
+# leave more than EXECUTION_FRACTION undone; the second steps there were 0.4-4.7 px. Our choice.
+EFFECT_STEP_MAX_PX = 2.0
 # Samples of the pose's covariance used to propagate it to the predicted image displacement.
 UNCERTAINTY_SAMPLES = 64
 # Iterations in a row without a motion (a failed estimate, or a step refused as implausible or
@@ -489,9 +494,10 @@ class I2ACRPolicy(ACRPolicy):
 
     def evidence_floor(self, unc: MotionUncertainty | None) -> str:
         """Why the estimates cannot show convergence here ("" if they may): the part of the bound
-        a motion cannot remove is above stop_image_px, and either it is at least the estimated
-        displacement (a step would move less than the estimates resolve) or the last step did
-        not have its predicted effect (FLOOR_PATIENCE)."""
+        a motion cannot remove is above stop_image_px, and either at least the estimated
+        displacement (a step would move the camera by less than the estimates resolve) or a
+        small last step (EFFECT_STEP_MAX_PX) left more than stop_image_px unexplained (the
+        estimates err by more than the steps they command) (FLOOR_PATIENCE)."""
         px = self.config.stop_image_px
         if unc is None or px is None:
             return ""
@@ -500,8 +506,9 @@ class I2ACRPolicy(ACRPolicy):
             return ""
         if floor >= unc.displacement_px:
             return f"uncertainty {floor:.3f} px above the stop {px:.2f} px and the estimated {unc.displacement_px:.3f} px"
-        if unc.effect_gap_px > 0:
-            return f"uncertainty {floor:.3f} px above the stop {px:.2f} px, the last step left {unc.effect_gap_px:.3f} px unexplained"
+        if unc.effect_gap_px >= px and self._last_step_px is not None and self._last_step_px <= EFFECT_STEP_MAX_PX:
+            return (f"the last step ({self._last_step_px:.3f} px) left {unc.effect_gap_px:.3f} px unexplained, "
+                    f"above the stop {px:.2f} px")
         return ""
 
     def step_refused(self, S: float, theta: float, unc: MotionUncertainty | None) -> str:
@@ -589,11 +596,16 @@ class I2ACRPolicy(ACRPolicy):
             self._grew = 0
         self._best_err = min(self._best_err, err)
         floor = self.evidence_floor(unc)
-        self._at_floor = self._at_floor + 1 if floor else 0
-        if self._at_floor >= FLOOR_PATIENCE:
-            return Decision(None, S, True, Verdict.NOT_CONVERGED,
-                            f"at the floor of the evidence {self._at_floor} estimates in a row ({floor}); " + note,
-                            uncertainty=unc)
+        if floor and obs.index < self.config.max_iterations:
+            # A step the evidence cannot tell from zero (or from noise) is not commanded: a fresh
+            # capture shows whether the floor holds, FLOOR_PATIENCE of them end the loop.
+            self._at_floor += 1
+            if self._at_floor >= FLOOR_PATIENCE:
+                return Decision(None, S, True, Verdict.NOT_CONVERGED,
+                                f"at the floor of the evidence {self._at_floor} estimates in a row ({floor}); " + note,
+                                uncertainty=unc)
+            return Decision(None, S, False, "", f"{floor}, not commanded; " + note, uncertainty=unc)
+        self._at_floor = 0
         refused = self.step_refused(S, theta, unc)
         if refused:
             return Decision(None, S, False, "", f"{refused}, not commanded; " + note, uncertainty=unc)

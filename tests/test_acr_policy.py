@@ -257,6 +257,7 @@ def test_convergence_needs_the_homography_pose_and_pnp_to_agree():
     assert d.uncertainty.upper_px(2.0) < 0.35          # the covariance alone would say converged
     assert d.verdict != Verdict.CONVERGED, d.reason
     assert d.uncertainty.cross_check_px > 1.0
+    assert d.T_ee_new is None and not d.stop        # a step below the evidence floor is not commanded
     consistent = Observation(0, np.eye(3), np.zeros(3), o.pts_ref, fooled.pts_cur, o.ref_idx, K, pure_rotation=True)
     policy = I2ACRPolicy()
     policy.set_depth(depth)

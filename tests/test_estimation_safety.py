@@ -126,7 +126,7 @@ def test_a_region_of_shifted_keypoints_withholds_convergence():
     policy = I2ACRPolicy()
     policy.set_depth(depth)
     d = policy.decide(replace(o, pts_cur=shifted))
-    assert d.verdict != Verdict.CONVERGED and d.T_ee_new is not None, d.reason
+    assert d.verdict != Verdict.CONVERGED, d.reason
     assert d.uncertainty.displacement_sigma_px > 3 * clean.uncertainty.displacement_sigma_px
     assert d.uncertainty.upper_px(2.0) > 0.35
 
