@@ -8,6 +8,7 @@ Methods (columns):
 - ``i2pe (oracle planes)``: the same with the renderer's TRUE plane labels in both images
   (twin only; an oracle input, reported only under that heading).
 - ``5pt``: OpenCV 5-point + RANSAC + recoverPose (estimation/baselines.py); ``deh``: De-H.
+- ``i2pe (no reassignment)`` (``--ablation``): i2pe without the reassignment stage, same pairs.
 - ``poselib``: the peer a user would pick: RootSIFT matches (the project's matcher) and PoseLib's
   LO-RANSAC 5-point with its non-linear refinement (``poselib.estimate_relative_pose``; the
   ``bench`` extra of pyproject.toml; the column is skipped with a note when it is not installed).
@@ -39,6 +40,7 @@ Writes benchmarks/results/pose_accuracy_<split>[_quick]/{table.md, results.json,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -69,6 +71,7 @@ FAIL_DEG = 1.0
 ASSUMED_F_OVER_W = 1.2
 SWEEP_DISTANCES_M = (3.0, 6.0, 10.0)      # three of the paper's 1..13 m (intensity)
 ORACLE = "i2pe (oracle planes)"
+NO_REASSIGN = "i2pe (no reassignment)"
 PEER = "poselib"
 GT_DILATE_PX = 15                          # margin around FGCD's changed pixels
 
@@ -127,6 +130,9 @@ def run_methods(ref: View, cur: View, intr: Intrinsics, R: np.ndarray | None, t:
         try:
             if m == "i2pe":
                 p = estimate_pose(ref, cur, intr, "i2pe", config.pose)
+                Re, te = p.R_cur_ref, p.t_cur_ref
+            elif m == NO_REASSIGN:
+                p = estimate_pose(ref, cur, intr, "i2pe", dataclasses.replace(config.pose, reassign_rounds=0))
                 Re, te = p.R_cur_ref, p.t_cur_ref
             elif m == ORACLE:
                 if oracle is None:
@@ -368,6 +374,8 @@ def main(argv=None) -> int:
     ap.add_argument("--distances", default=None, help="comma list of light distances m (default 3,6,10)")
     ap.add_argument("--near", type=int, default=6, help="near-convergence pairs per scene")
     ap.add_argument("--name", default=None, help="results sub-directory")
+    ap.add_argument("--ablation", action="store_true",
+                    help=f"add the column '{NO_REASSIGN}': i2pe with PoseConfig.reassign_rounds = 0, same pairs")
     ap.add_argument("--from-partial", action="store_true", help="only summarise the pairs in NAME/partial.json")
     args = ap.parse_args(argv)
     sets = set(args.datasets.split(","))
@@ -379,7 +387,7 @@ def main(argv=None) -> int:
         args.width, args.scenes, args.near = 640, args.scenes or 2, 2
         directions, distances = (0, 3, 6, 9) if args.directions is None else directions, distances[1:2] if args.distances is None else distances
     poselib = poselib_or_none()
-    methods = ["i2pe", ORACLE, "5pt", "deh"] + ([PEER] if poselib is not None else [])
+    methods = ["i2pe", ORACLE, "5pt", "deh"] + ([PEER] if poselib is not None else []) + ([NO_REASSIGN] if args.ablation else [])
     notes = [] if poselib is not None else ["poselib is not installed (pip install -e '.[bench]'): its column is skipped"]
     config = InspectionConfig()
     out = REPO / "benchmarks" / "results" / (args.name or f"pose_accuracy_{args.split}{'_quick' if args.quick else ''}")
@@ -406,7 +414,7 @@ def main(argv=None) -> int:
     (out / "table.md").write_text(md + "\n")
     (out / "results.json").write_text(json.dumps({"title": title, "notes": notes, "summary": summary, "rows": rows},
                                                  indent=1, default=float))
-    for m in methods:
+    for m in (x for x in methods if x != NO_REASSIGN):     # its heat map would take i2pe's file name
         heat_map(rows, m, out / f"heat_{m.split()[0]}{'_oracle' if m == ORACLE else ''}.png")
     print(md)
     print(f"\nresults in {out}")
