@@ -468,6 +468,8 @@ NEW_PLANE_NEIGHBOURS = 8
 # Draws of the search (a point on a plane holding 10 % of the leftovers is drawn in 200 with
 # probability 1 - 0.9^200; its neighbours then lie mostly on the same plane).
 NEW_PLANE_DRAWS = 200
+# Draws scored per batch (C x N x 3 doubles: 20k points of a 5760 px pose -> 24 MB).
+NEW_PLANE_CHUNK = 50
 
 
 def plane_transfer_errors(R: np.ndarray, t: np.ndarray, ms: list[np.ndarray], x_ref: np.ndarray,
@@ -503,14 +505,34 @@ def find_plane(R: np.ndarray, t: np.ndarray, x_ref: np.ndarray, x_cur: np.ndarra
     rng = np.random.default_rng(seed)
     k = min(NEW_PLANE_NEIGHBOURS + 1, n)
     _, nbrs = cKDTree(x_ref).query(x_ref, k)
-    best_inl, best_n = None, 0
-    for _ in range(NEW_PLANE_DRAWS):
+    idx = np.empty((NEW_PLANE_DRAWS, 3), np.int64)                      # a point and 2 of its neighbours
+    for s in range(NEW_PLANE_DRAWS):
         i = int(rng.integers(n))
-        idx = np.r_[i, rng.choice(nbrs[i, 1:], 2, replace=False)]
-        m = m_linear(R, t, PlaneCorrespondences(x_ref[idx], x_cur[idx], np.zeros(3)))
-        inl = plane_transfer_errors(R, t, [m], x_ref, x_cur, focal_px)[:, 0] < threshold_px
-        if inl.sum() > best_n:
-            best_inl, best_n = inl, int(inl.sum())
+        idx[s] = np.r_[i, rng.choice(nbrs[i, 1:], 2, replace=False)]
+    # All draws at once: m_linear's normal equations per sample, then every sample's errors.
+    xh = np.c_[x_ref, np.ones(n)]
+    xc_h = np.c_[x_cur, np.ones(n)]
+    a = np.cross(xc_h, xh @ R.T)
+    b = np.cross(xc_h, np.broadcast_to(t, (n, 3)))
+    bb, ba = np.einsum("ij,ij->i", b, b), np.einsum("ij,ij->i", b, a)
+    X = xh[idx]                                                         # (S, 3, 3): rows = points
+    AtA = np.einsum("sp,spi,spj->sij", bb[idx], X, X)
+    rhs = -np.einsum("sp,spi->si", ba[idx], X)
+    ok = np.abs(np.linalg.det(AtA)) > 1e-18
+    if not ok.any():
+        return None
+    ms = np.linalg.solve(AtA[ok], rhs[ok][:, :, None])[:, :, 0]         # (S', 3)
+    Rx = xh @ R.T                                                       # (N, 3)
+    best_inl, best_n = None, 0
+    for c in range(0, ms.shape[0], NEW_PLANE_CHUNK):                    # bounded memory at 5760 px
+        q = Rx[None] + (ms[c:c + NEW_PLANE_CHUNK] @ xh.T)[:, :, None] * t[None, None, :]   # (C, N, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = focal_px * np.linalg.norm(q[..., :2] / q[..., 2:3] - x_cur[None], axis=2)
+        inl = (e < threshold_px) & (q[..., 2] > 0)
+        counts = inl.sum(axis=1)
+        j = int(np.argmax(counts))
+        if counts[j] > best_n:
+            best_inl, best_n = inl[j], int(counts[j])
     if best_inl is None or best_n < min_inliers:
         return None
     for _ in range(2):      # least-squares refit on the inliers, re-scored
