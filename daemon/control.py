@@ -39,7 +39,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from .errors import BusyError, DaemonError, RequestError
+from .errors import (  # noqa: F401 (the client's errors: importers know them from here)
+    AccessDeniedError, BusyError, DaemonError, NotRunningError, ReplyError, RequestError, UnreachableError,
+)
 
 log = logging.getLogger(__name__)
 
@@ -97,32 +99,6 @@ class Request:
     cmd: str
     fields: dict[str, Any]
     id: Any = None
-
-
-class UnreachableError(DaemonError):
-    """No daemon can be talked to at the socket path (absent, refused, full, no permission, no reply)."""
-
-    default_hint = "`systemctl status acr` (or start it: `acr daemon --config FILE`), or pass --socket PATH"
-
-
-class NotRunningError(UnreachableError):
-    """No daemon answers at the socket path."""
-
-    default_hint = "start it: `acr daemon --config FILE` (or `systemctl start acr`), or pass --socket PATH"
-
-
-class AccessDeniedError(UnreachableError):
-    """The socket exists but this user may not connect to it (not in the daemon's group)."""
-
-    default_hint = "join group acr (`sudo usermod -aG acr $USER`, then log in again)"
-
-
-class ReplyError(DaemonError):
-    """The daemon answered a request with an error; ``kind`` is its machine-readable class."""
-
-    def __init__(self, kind: str, message: str, hint: str = "") -> None:
-        self.kind = kind
-        super().__init__(message, hint=hint)
 
 
 _STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')

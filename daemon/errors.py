@@ -130,3 +130,30 @@ class NotifyError(DaemonError):
     """A notification could not be delivered to $NOTIFY_SOCKET (daemon/sdnotify.py)."""
 
     default_hint = "check NotifyAccess= and that the service manager is still running"
+
+
+# ---- the control client's view (daemon/control.py's ControlClient)
+class UnreachableError(DaemonError):
+    """No daemon can be talked to at the socket path (absent, refused, full, no permission, no reply)."""
+
+    default_hint = "`systemctl status acr` (or start it: `acr daemon --config FILE`), or pass --socket PATH"
+
+
+class NotRunningError(UnreachableError):
+    """No daemon answers at the socket path."""
+
+    default_hint = "start it: `acr daemon --config FILE` (or `systemctl start acr`), or pass --socket PATH"
+
+
+class AccessDeniedError(UnreachableError):
+    """The socket exists but this user may not connect to it (not in the daemon's group)."""
+
+    default_hint = "join group acr (`sudo usermod -aG acr $USER`, then log in again)"
+
+
+class ReplyError(DaemonError):
+    """The daemon answered a request with an error; ``kind`` is its machine-readable class."""
+
+    def __init__(self, kind: str, message: str, hint: str = "") -> None:
+        self.kind = kind
+        super().__init__(message, hint=hint)

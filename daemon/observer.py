@@ -33,7 +33,7 @@ class InspectionObserver:
     """Base observer: every hook is a no-op; override what you need."""
 
     def on_phase(self, phase: str, detail: str = "") -> None:
-        """Phase names: 'approach', 'initialization', 'iterating', 'final capture', 'reference'."""
+        """Phase names: 'initialization', 'iterating', 'changes' (inspection), 'reference'."""
 
     def on_frame(self, role: str, frame: Frame) -> None:
         """role: 'reference', 'reference-aux', 'initial', 'init', 'iteration', 'final'."""

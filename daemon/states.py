@@ -33,10 +33,8 @@ class DaemonState(enum.Enum):
 class InspectionPhase(enum.Enum):
     """Sub-phases of INSPECTING, in the order the procedure goes through them."""
 
-    APPROACH = "approach"
     INITIALIZATION = "initialization"
     ITERATING = "iterating"
-    FINAL_CAPTURE = "final_capture"
 
 
 S = DaemonState
@@ -53,23 +51,19 @@ TRANSITIONS: Final[Mapping[DaemonState, frozenset[DaemonState]]] = {
 }
 
 # phase -> phases that may follow, inside one INSPECTING state. None = just entered INSPECTING.
-# Approach and initialization may be skipped (no approach pose; 5pt-ACR has no initialization).
+# Initialization may be skipped (5pt-ACR has no initialization). The inspection has no approach
+# move and no separate final capture (the last iteration's image is the final one): no phases.
 PHASE_TRANSITIONS: Final[Mapping[InspectionPhase | None, frozenset[InspectionPhase]]] = {
-    None: frozenset({P.APPROACH, P.INITIALIZATION, P.ITERATING}),
-    P.APPROACH: frozenset({P.INITIALIZATION, P.ITERATING}),
-    P.INITIALIZATION: frozenset({P.ITERATING, P.FINAL_CAPTURE}),
-    P.ITERATING: frozenset({P.FINAL_CAPTURE}),
-    P.FINAL_CAPTURE: frozenset(),
+    None: frozenset({P.INITIALIZATION, P.ITERATING}),
+    P.INITIALIZATION: frozenset({P.ITERATING}),
+    P.ITERATING: frozenset(),
 }
 
 # The procedure's phase names (daemon/observer.py) -> our phases; 'reference' is the phase of
-# CAPTURING_REFERENCE and has no sub-phase.
+# CAPTURING_REFERENCE and 'changes' (the change map after the loop) stays in ITERATING.
 OBSERVER_PHASES: Final[Mapping[str, InspectionPhase]] = {
-    "approach": P.APPROACH,
     "initialization": P.INITIALIZATION,
     "iterating": P.ITERATING,
-    "final capture": P.FINAL_CAPTURE,
-    "final_capture": P.FINAL_CAPTURE,
 }
 
 HISTORY_LENGTH: Final = 50     # transitions kept for `acr status` (bounded: the daemon runs for months)

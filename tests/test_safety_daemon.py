@@ -702,20 +702,14 @@ def test_fault_matrix(matrix_daemon, axis, protocol, switch, when):
 _FULL_LOGS_CHILD = """
 import datetime, os, sys, time
 from pathlib import Path
+sys.path.insert(0, "tests")
 from daemon.recorder import FLUSH_TIMEOUT_S, RerunRecorder, SharedStream
+from test_safety_daemon import _fill
 
 mnt = Path(sys.argv[1])
 shared = SharedStream()
 rec = RerunRecorder(mnt, "wall", "inspection", stream=shared)
-filler = mnt / "filler"
-fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
-try:
-    while True:
-        os.write(fd, b"\\0" * 4096)
-except OSError:
-    pass
-finally:
-    os.close(fd)
+filler = _fill(mnt)
 t0 = time.monotonic()
 for i in range(5):
     rec.on_phase("iterating", f"step {i}")

@@ -62,20 +62,18 @@ def test_inspection_phases_in_order_and_reset_on_leaving(caplog):
     with caplog.at_level(logging.INFO, logger="daemon.states"):
         m.transition(S.IDLE, "started")
         m.transition(S.INSPECTING, "inspect demo")
-        for ph in (P.APPROACH, P.INITIALIZATION, P.ITERATING):
+        for ph in (P.INITIALIZATION, P.ITERATING):
             m.set_phase(ph)
         assert m.set_phase(P.ITERATING) is None          # repeating a phase is not a transition
-        m.set_phase(P.FINAL_CAPTURE)
         with pytest.raises(IllegalTransitionError):
-            m.set_phase(P.ITERATING)                       # no way back
+            m.set_phase(P.INITIALIZATION)                  # no way back
         m.transition(S.IDLE, "done")
     assert m.phase is None
-    assert seen == ["idle", "inspecting", "inspecting/approach", "inspecting/initialization",
-                    "inspecting/iterating", "inspecting/final_capture", "idle"]
+    assert seen == ["idle", "inspecting", "inspecting/initialization", "inspecting/iterating", "idle"]
     # every transition logged once
-    assert sum("state " in r.getMessage() and "->" in r.getMessage() for r in caplog.records) == 7
+    assert sum("state " in r.getMessage() and "->" in r.getMessage() for r in caplog.records) == 5
     snap = m.snapshot()
-    assert [t.target for t in snap.transitions][-2:] == ["inspecting/final_capture", "idle"]
+    assert [t.target for t in snap.transitions][-2:] == ["inspecting/iterating", "idle"]
 
 
 def test_phase_outside_inspecting_raises_and_listener_failure_does_not_undo():
