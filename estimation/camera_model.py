@@ -170,7 +170,8 @@ def load_camera_file(path: str | Path) -> CameraFile:
     if isinstance(d, dict):
         unknown = sorted(set(d) - known)
         if unknown:
-            raise InputError(f"{p}: unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
+            # repr: a key is any JSON string (a newline in it would break the one-line error)
+            raise InputError(f"{p}: unknown key {unknown[0][:40]!r} (known: {', '.join(sorted(known))})")
         rms = d.get("rms_px", 0.0)
         if isinstance(rms, bool) or not isinstance(rms, (int, float)) or not 0.0 <= rms < 1e6:
             raise InputError(f"{p}: 'rms_px' must be a non-negative number of pixels")

@@ -49,9 +49,10 @@ class Running:
         self.tmp_path = tmp_path
         self.config = write_config(tmp_path)
         self.proc = None
+        self.extra_env: dict | None = None
 
     def start(self) -> ControlClient:
-        self.proc, self.socket, self.log = start_daemon(self.config, self.tmp_path)
+        self.proc, self.socket, self.log = start_daemon(self.config, self.tmp_path, extra_env=self.extra_env)
         self.client = ControlClient(self.socket, timeout=30)
         wait_ready(self.proc, self.client, self.log, 120)
         return self.client

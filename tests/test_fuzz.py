@@ -27,7 +27,11 @@ from estimation.errors import EstimationError, InputError
 
 FUZZ_CASES = 60
 FUZZ_CASES_SLOW = 10_000
-CASE_DEADLINE_S = 2.0          # a single case slower than this is a hang
+# A case that spends more CPU than this is a hang (a loop); one that waits longer than the wall
+# deadline is a hang too (a block). CPU time, because the 10,000-case runs go niced on a shared
+# machine: two single cases took 3.4-3.7 s of wall time there and 10x less on their replay.
+CASE_CPU_DEADLINE_S = 2.0
+CASE_WALL_DEADLINE_S = 30.0
 
 
 def _settings(n: int):
@@ -36,18 +40,20 @@ def _settings(n: int):
 
 
 class _Timed:
-    """Counts cases and fails one that runs past CASE_DEADLINE_S."""
+    """Counts cases and fails one that runs past CASE_CPU_DEADLINE_S or CASE_WALL_DEADLINE_S."""
 
     def __init__(self) -> None:
         self.n = 0
 
     def __enter__(self):
-        self.t0 = time.monotonic()
+        self.t0, self.cpu0 = time.monotonic(), time.process_time()
         return self
 
     def __exit__(self, *exc):
         self.n += 1
-        assert time.monotonic() - self.t0 < CASE_DEADLINE_S, "case exceeded its deadline (a hang)"
+        cpu, wall = time.process_time() - self.cpu0, time.monotonic() - self.t0
+        assert cpu < CASE_CPU_DEADLINE_S, f"case used {cpu:.2f} s of CPU (a hang)"
+        assert wall < CASE_WALL_DEADLINE_S, f"case took {wall:.1f} s (a hang)"
         return False
 
 

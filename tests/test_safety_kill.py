@@ -1,13 +1,20 @@
 """The kill -9 matrix (slow): `acr daemon` (sim profile, emulated rig) killed with SIGKILL in
-each state (idle, capturing a reference, inspecting, stopping) and at moments spread over the
-job's file writes (state file, progress file, bundle, pointer, recording), then restarted on the
-same directories: it starts, records what was interrupted, every stored bundle verifies, no
-temp file is left, and it runs a job afterwards."""
+each state (idle, capturing a reference, inspecting, stopping) and at every file write of a
+job: just before and just after each commit (the rename or replace of the state file, the
+progress file, a reference or result bundle, the `current` pointer, the recording) and in the
+middle of a bundle (a member's and the manifest's fsync). Then restarted on the same
+directories: it starts, records what was interrupted, every stored bundle verifies, no temp
+file is left, and it runs a job afterwards.
+
+The write moments come from a ``sitecustomize`` put on the child's PYTHONPATH (test code, not
+the product's): it wraps os.replace, os.rename and os.fsync and SIGKILLs the process at the
+n-th call on a matching path once the test has created the arm file."""
 from __future__ import annotations
 
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -82,3 +89,102 @@ def test_kill_minus_9_then_restart(tmp_path, moment):
 
 def client_results(r: Running) -> list[dict]:
     return r.client.request("history", site=SITE)["results"]
+
+
+_KILL_HOOK = """
+import os, signal
+_spec = os.environ.get("ACR_TEST_KILL_AT", "")
+_arm = os.environ.get("ACR_TEST_KILL_ARM", "")
+if _spec and _arm:
+    _call, _pattern, _when, _nth = _spec.split("|")
+    _seen = [0]
+
+    def _hit(call, path):
+        if call != _call or _pattern not in str(path) or not os.path.exists(_arm):
+            return False
+        _seen[0] += 1
+        return _seen[0] == int(_nth)
+
+    def _wrap(name, path_of):
+        real = getattr(os, name)
+
+        def wrapped(*args, **kw):
+            hit = _hit(name, path_of(*args))
+            if hit and _when == "before":
+                os.kill(os.getpid(), signal.SIGKILL)
+            out = real(*args, **kw)
+            if hit:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return out
+        setattr(os, name, wrapped)
+
+    _wrap("replace", lambda src, dst, *a: dst)
+    _wrap("rename", lambda src, dst, *a: src)       # the store renames .tmp-ID to ID
+    _wrap("fsync", lambda fd: os.readlink(f"/proc/self/fd/{fd}") if isinstance(fd, int) else fd)
+"""
+
+# (job, os call, path substring, before/after, n-th matching call after the job was asked for)
+WRITES = [
+    ("capture", "replace", "daemon-state.json", "before", 1),      # the job starts: its activity
+    ("capture", "replace", "daemon-state.json", "after", 1),
+    ("capture", "fsync", "/references/.tmp-", "before", 1),       # a bundle's first member
+    ("capture", "fsync", "manifest.json", "before", 1),           # the bundle's last member
+    ("capture", "rename", "/references/.tmp-", "before", 1),      # the bundle's commit
+    ("capture", "rename", "/references/.tmp-", "after", 1),
+    ("capture", "replace", "/current", "before", 1),              # the site's pointer
+    ("capture", "replace", "/current", "after", 1),
+    ("capture", "replace", ".rrd", "before", 1),                  # the recording's relabelling
+    ("capture", "replace", ".rrd", "after", 1),
+    ("capture", "replace", "daemon-state.json", "before", 2),      # the job ends: idle again
+    ("inspect", "replace", "daemon-state.json", "after", 1),
+    ("inspect", "replace", "daemon-progress.json", "after", 1),   # iteration 0's progress
+    ("inspect", "fsync", "/results/.tmp-", "before", 1),
+    ("inspect", "rename", "/results/.tmp-", "before", 1),
+    ("inspect", "rename", "/results/.tmp-", "after", 1),
+    ("inspect", "replace", ".rrd", "before", 1),
+    ("inspect", "replace", "daemon-state.json", "before", 2),
+]
+
+
+@pytest.mark.parametrize("job, call, pattern, when, nth", WRITES,
+                         ids=[f"{j}-{c}-{p.strip('/.')}-{w}-{n}" for j, c, p, w, n in WRITES])
+def test_kill_minus_9_at_every_file_write(tmp_path, job, call, pattern, when, nth):
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(_KILL_HOOK)
+    arm = tmp_path / "arm"
+    r = Running(tmp_path)
+    r.extra_env = {"PYTHONPATH": os.pathsep.join([str(hook), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+                   "ACR_TEST_KILL_AT": f"{call}|{pattern}|{when}|{nth}", "ACR_TEST_KILL_ARM": str(arm)}
+    try:
+        client = r.start()
+        if job == "inspect":
+            capture_reference(client)
+            client.request("sim_lighting", epoch="inspection")
+            client.request("sim_disturb", seed=4)
+        else:
+            client.request("sim_lighting", epoch="reference")
+        arm.touch()
+        if job == "capture":
+            client.request("reference_capture", site=SITE, force=True)
+        else:
+            client.request("inspect", site=SITE)
+        assert r.proc.wait(timeout=300) == -signal.SIGKILL, f"not killed at {call} {pattern} {when} {nth}"
+        arm.unlink()
+        st = _restart_and_check(r)
+        interrupted = (st.get("recovered") or {}).get("interrupted")
+        print(f"KILL {job} {call} {pattern} {when} {nth}: restarted {st['state']}, interrupted {interrupted}")
+        results = client_results(r)
+        if job == "inspect" and interrupted == "inspecting":
+            assert results and results[-1]["outcome"] in ("aborted", "converged", "not_converged"), results
+        client = r.client
+        client.request("sim_lighting", epoch="reference")
+        again = wait_job(client, client.request("reference_capture", site=SITE, force=True)["job_id"])
+        assert again["status"] == "done", again
+        assert r.stop() == 0
+        check_store_intact(tmp_path / "state")
+        assert not [p for p in (tmp_path / "state").rglob(".tmp-*")], "temp files left"
+    finally:
+        if r.proc is not None and r.proc.poll() is None:
+            r.proc.kill()
+            r.proc.wait()
