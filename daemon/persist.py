@@ -140,6 +140,24 @@ class PersistedState:
         self.path = Path(state_dir) / STATE_FILE
         self.progress_path = Path(state_dir) / PROGRESS_FILE
 
+    def remove_stale_temps(self) -> list[Path]:
+        """Call at start, holding the instance lock: a temp file of either state file is then a
+        dead daemon's (killed between its write and its rename: the kill -9 matrix found them
+        left for good). Returns the files removed."""
+        removed = []
+        for target in (self.path, self.progress_path):
+            for tmp in target.parent.glob(f".{target.name}.*.tmp"):
+                if tmp.name == f".{target.name}.{os.getpid()}.tmp":
+                    continue
+                try:
+                    tmp.unlink()
+                    removed.append(tmp)
+                except IsADirectoryError:
+                    log.warning("%s is a directory; left alone", tmp)
+                except OSError as exc:
+                    log.warning("cannot remove the stale temp file %s: %s", tmp, exc)
+        return removed
+
     def load(self) -> Activity | None:
         """The last persisted activity (with its progress merged in); None when there is none
         or it was unreadable."""

@@ -503,6 +503,8 @@ class Daemon:
         self.store = self.procedures.open_store(d.state_dir / "store")
         removed = self.store.recover()
         finished = self.procedures.finish_recordings(self.config)    # before any recorder exists
+        for tmp in self.persist.remove_stale_temps():
+            log.warning("removed %s (a state write a killed daemon left half-done)", tmp)
         previous = self.persist.load()
         self.procedures.validate(self.config)          # procedure/policy options fail at start, not at the first job
         self.rig = WatchedRig(self.procedures.build_rig(self.config), self.health)

@@ -29,8 +29,9 @@ FUZZ_CASES = 60
 FUZZ_CASES_SLOW = 10_000
 # A case that spends more CPU than this is a hang (a loop); one that waits longer than the wall
 # deadline is a hang too (a block). CPU time, because the 10,000-case runs go niced on a shared
-# machine: two single cases took 3.4-3.7 s of wall time there and 10x less on their replay.
-CASE_CPU_DEADLINE_S = 2.0
+# machine: two single cases took 3.4-3.7 s of wall time there and 10x less on their replay, and
+# one bundle case 2.33 s of CPU once (a case takes milliseconds; none repeated it on replay).
+CASE_CPU_DEADLINE_S = 10.0
 CASE_WALL_DEADLINE_S = 30.0
 
 

@@ -418,6 +418,19 @@ def test_one_bad_field_does_not_discard_the_crash_record(tmp_path, damage, kept)
         assert getattr(act, k) == v
 
 
+def test_a_killed_state_write_leaves_no_temp_file_after_the_next_start(tmp_path):
+    """kill -9 between a state file's temp write and its rename (found by the kill -9 matrix):
+    the next start removes the dead daemon's temp files and keeps its own."""
+    ps = PersistedState(tmp_path)
+    dead = [tmp_path / f".{STATE_FILE}.999999.tmp", tmp_path / ".daemon-progress.json.999999.tmp"]
+    for p in dead:
+        p.write_text("{")
+    own = tmp_path / f".{STATE_FILE}.{os.getpid()}.tmp"
+    own.write_text("{")
+    assert sorted(ps.remove_stale_temps()) == sorted(dead)
+    assert not any(p.exists() for p in dead) and own.exists()
+
+
 def test_state_file_that_is_a_directory_is_set_aside(tmp_path):
     state_dir = tmp_path / "state"
     (state_dir / STATE_FILE).mkdir(parents=True)
