@@ -73,6 +73,9 @@ SDO_PROBE_S = 0.25
 #: (2 periods x 2 misses took 0.8 s to see and 1.42 s to end the job under load.)
 TPDO_EVENT_TIMER_HEARTBEATS = 1
 PDO_MISSES = 3
+#: A TPDO timeout with the heartbeats silent for more than this many periods too is the node
+#: gone (named 'heartbeat lost'); with a live heartbeat it is the PDO alone.
+NODE_SILENT_HEARTBEATS = 2
 NMT_BOOTUP = 0                       # CiA 301 heartbeat state byte values
 NMT_OPERATIONAL = 5                      # statusword u16 + position actual i32
 MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
@@ -363,6 +366,7 @@ class CiA402Axis(Axis):
         """
         hb_limit = HEARTBEAT_MISSES * self.settings.heartbeat_ms / 1000.0
         pdo_limit = PDO_MISSES * TPDO_EVENT_TIMER_HEARTBEATS * self.settings.heartbeat_ms / 1000.0
+        period = self.settings.heartbeat_ms / 1000.0
         delay = 0.0
         while not self._watch_stop.wait(delay):
             with self._cond:
@@ -370,6 +374,13 @@ class CiA402Axis(Axis):
                 hb_silent, pdo_silent = now - self._last_heartbeat, now - self._last_tpdo
                 if hb_silent > hb_limit:
                     self._store_locked(self._comm(f"heartbeat lost: none for {hb_silent * 1000:.0f} ms "
+                                                  f"(producer period {self.settings.heartbeat_ms} ms)"))
+                    delay = hb_limit
+                elif pdo_silent > pdo_limit and hb_silent > NODE_SILENT_HEARTBEATS * period:
+                    # the heartbeats stopped too (the PDO limit can equal the heartbeat one): the
+                    # node is gone (off bus, powered down), not only its TPDO
+                    self._store_locked(self._comm(f"heartbeat lost: none for {hb_silent * 1000:.0f} ms, nor a "
+                                                  f"TPDO1 for {pdo_silent * 1000:.0f} ms "
                                                   f"(producer period {self.settings.heartbeat_ms} ms)"))
                     delay = hb_limit
                 elif pdo_silent > pdo_limit:
