@@ -38,6 +38,12 @@ def section(channel: str, **overrides: object) -> dict:
     return s
 
 
+# For tests not about fault timing: a heartbeat and an SDO timeout that ride out a scheduling
+# hiccup of the test machine (a fresh-clone run once saw the emulator silent for 346 ms, failing
+# the 50 ms x 3 heartbeat limit and a 0.2 s SDO in the homing test).
+TOLERANT = dict(heartbeat_ms=200, sdo_timeout_s=0.5)
+
+
 @pytest.fixture
 def rig(request):
     """(emulator, axis, plant) on a fresh virtual channel; the axis is enabled."""
@@ -85,7 +91,7 @@ def test_homing_switch_search_moves_to_switch():
     channel = f"cia402-switch-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(0.5, 2.0), 0.01)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)):
-        with CiA402Axis.from_config("x", section(channel, homing_method=17, homing_speed_mm_s=50)) as axis:
+        with CiA402Axis.from_config("x", section(channel, homing_method=17, homing_speed_mm_s=50, **TOLERANT)) as axis:
             axis.enable()
             t0 = time.monotonic()
             axis.home(3.0)
@@ -99,7 +105,7 @@ def test_homing_without_switch_is_a_device_fault():
     channel = f"cia402-noswitch-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(0.5, 2.0), 0.01)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=None)):
-        with CiA402Axis.from_config("x", section(channel, homing_method=17)) as axis:
+        with CiA402Axis.from_config("x", section(channel, homing_method=17, **TOLERANT)) as axis:
             axis.enable()
             with pytest.raises(DeviceFault) as exc:
                 axis.home(2.0)
