@@ -39,6 +39,17 @@ def _restart_and_check(r: Running) -> dict:
 
 @pytest.mark.parametrize("moment", ["idle", "capturing_early", "capturing_late", "inspecting_0", "inspecting_1",
                                     "stopping"])
+def _recapture_and_stop(r: Running, tmp_path) -> None:
+    """The daemon still works after the recovery: a (re)capture runs to the end, the daemon stops
+    cleanly and every stored bundle verifies."""
+    client = r.client
+    client.request("sim_lighting", epoch="reference")
+    job = wait_job(client, client.request("reference_capture", site=SITE, force=True)["job_id"])
+    assert job["status"] == "done", job
+    assert r.stop() == 0
+    check_store_intact(tmp_path / "state")
+
+
 def test_kill_minus_9_then_restart(tmp_path, moment):
     r = Running(tmp_path)
     try:
@@ -75,12 +86,7 @@ def test_kill_minus_9_then_restart(tmp_path, moment):
             results = client_results(r)
             assert results and results[-1]["outcome"] == "aborted"
         # the daemon still works: a (re)capture runs to the end
-        client = r.client
-        client.request("sim_lighting", epoch="reference")
-        job = wait_job(client, client.request("reference_capture", site=SITE, force=True)["job_id"])
-        assert job["status"] == "done", job
-        assert r.stop() == 0
-        check_store_intact(tmp_path / "state")
+        _recapture_and_stop(r, tmp_path)
     finally:
         if r.proc is not None and r.proc.poll() is None:
             r.proc.kill()
@@ -177,12 +183,7 @@ def test_kill_minus_9_at_every_file_write(tmp_path, job, call, pattern, when, nt
         results = client_results(r)
         if job == "inspect" and interrupted == "inspecting":
             assert results and results[-1]["outcome"] in ("aborted", "converged", "not_converged"), results
-        client = r.client
-        client.request("sim_lighting", epoch="reference")
-        again = wait_job(client, client.request("reference_capture", site=SITE, force=True)["job_id"])
-        assert again["status"] == "done", again
-        assert r.stop() == 0
-        check_store_intact(tmp_path / "state")
+        _recapture_and_stop(r, tmp_path)
         assert not [p for p in (tmp_path / "state").rglob(".tmp-*")], "temp files left"
     finally:
         if r.proc is not None and r.proc.poll() is None:
