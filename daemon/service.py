@@ -452,6 +452,8 @@ class Daemon:
         """From the control I/O thread: the client of ``req`` closed its connection before the
         answer. A commissioning motion it asked for stops at once (quick stop: nobody watches it
         any more); a job goes on (an unattended inspection must not depend on a client)."""
+        if req.cmd in JOB_COMMANDS:      # received whole: it runs, whether or not it has started
+            return
         with self._lock:
             pending = self._in_flight.get(id(req))
             if pending is None:

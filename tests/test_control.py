@@ -570,3 +570,21 @@ def test_sim_controls_refused_on_a_rig_without_them(daemon_env):
             client.request(cmd, **fields)
         assert e.value.kind == "request"
     assert client.request("status")["state"] == "idle"
+
+
+def test_a_lost_connection_cancels_a_motion_request_but_not_a_job(tmp_path):
+    """A job request received whole runs even if its client closes before the owner thread picks
+    it up (unattended inspections need no client); a commissioning motion not yet started is
+    cancelled. Deterministic twin of the race a fresh-clone CI run hit in test_safety_daemon."""
+    from daemon.service import _Pending
+
+    cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {}}}, tmp_path / "acr.toml", env={})
+    d = Daemon(cfg, procedures=_procedures(PointRig(), Gate()))
+    for line, cancelled in ((b'{"cmd": "inspect", "site": "wall"}', False),
+                            (b'{"cmd": "reference_capture", "site": "wall"}', False),
+                            (b'{"cmd": "rig_move", "targets": {"x_mm": 1.0}}', True)):
+        req = parse_request(line)
+        pending = _Pending(req)
+        d._in_flight[id(req)] = pending
+        d._connection_lost(req)
+        assert pending.cancelled is cancelled, line

@@ -16,20 +16,6 @@ from daemon.service import iteration_line, result_line
 from estimation.geometry import rotvec_to_R
 
 
-@pytest.fixture
-def restore_logging():
-    root = logging.getLogger()
-    saved = (list(root.handlers), root.level, {n: logging.getLogger(n).level for n in LIBRARY_LOGGERS})
-    yield
-    for h in list(root.handlers):
-        root.removeHandler(h)
-    for h in saved[0]:
-        root.addHandler(h)
-    root.setLevel(saved[1])
-    for n, lvl in saved[2].items():
-        logging.getLogger(n).setLevel(lvl)
-
-
 def test_syslog_priorities():
     assert [syslog_priority(x) for x in (logging.CRITICAL, logging.ERROR, logging.WARNING, logging.INFO,
                                          logging.DEBUG, 25, 5)] == [2, 3, 4, 6, 7, 6, 7]
@@ -45,7 +31,7 @@ def test_journal_detected_by_journal_stream_of_this_stderr_or_invocation_id(tmp_
         assert stderr_is_journal({"INVOCATION_ID": "0123abcd"}, f)                       # under systemd
 
 
-def test_daemon_logging_prefixes_priorities_and_mutes_libraries(tmp_path, restore_logging):
+def test_daemon_logging_prefixes_priorities_and_mutes_libraries(tmp_path):
     with open(tmp_path / "journal", "w+") as f:
         st = os.fstat(f.fileno())
         configure_logging(0, daemon=True, env={"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}, stream=f)
@@ -66,7 +52,7 @@ def test_daemon_logging_prefixes_priorities_and_mutes_libraries(tmp_path, restor
     assert any("ValueError: boom" in ln for ln in lines[4:])
 
 
-def test_terminal_logging_and_verbosity(restore_logging):
+def test_terminal_logging_and_verbosity():
     buf = io.StringIO()
     configure_logging(0, daemon=False, env={}, stream=buf)
     logging.getLogger("daemon.x").info("hidden")
