@@ -102,9 +102,9 @@ class HealthMonitor:
 
     def healthy(self) -> tuple[bool, str]:
         """(feed the watchdog?, why not)."""
-        now = self._clock()
         with self._lock:
             last, wait = self._last_beat, self._wait
+            now = self._clock()        # read after the state: never older than the beat it judges
         if not self.server_alive():
             return False, "the control server thread died"
         if wait is not None:
