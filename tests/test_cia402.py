@@ -44,17 +44,29 @@ def section(channel: str, **overrides: object) -> dict:
 TOLERANT = dict(heartbeat_ms=200, sdo_timeout_s=0.5)
 
 
-@pytest.fixture
-def rig(request):
+def _enabled_axis(request, **overrides):
     """(emulator, axis, plant) on a fresh virtual channel; the axis is enabled."""
     channel = f"cia402-{request.node.name}-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(max_speed=0.5, max_accel=2.0), 0.0)
     emu = CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)).start()
-    axis = CiA402Axis.from_config("x", section(channel))
+    axis = CiA402Axis.from_config("x", section(channel, **overrides))
     axis.enable()
     yield emu, axis, plant
     axis.shutdown()
     emu.stop()
+
+
+@pytest.fixture
+def rig(request):
+    """An enabled axis with TOLERANT timings: for tests not about fault timing."""
+    yield from _enabled_axis(request, **TOLERANT)
+
+
+@pytest.fixture
+def tight_rig(request):
+    """An enabled axis with the 50 ms heartbeat and 0.2 s SDO timeout the fault-timing tests
+    compute their deadlines from."""
+    yield from _enabled_axis(request)
 
 
 def test_enable_move_reaches_target_in_profile_time(rig):
@@ -214,7 +226,7 @@ def test_enable_right_after_a_stop_needs_no_sleep():
     channel = f"cia402-settle-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(max_speed=0.5, max_accel=2.0, settle_s=0.2), 0.0)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M)):
-        with CiA402Axis.from_config("x", section(channel)) as axis:
+        with CiA402Axis.from_config("x", section(channel, **TOLERANT)) as axis:
             axis.enable()
             axis.move_to(0.1)
             time.sleep(0.1)
@@ -272,8 +284,8 @@ def test_axes_on_one_channel_share_one_network():
             for node, p in zip((1, 2), plants)]
     pool = CanNetworkPool()
     try:
-        x = CiA402Axis.from_config("x", section(channel, node_id=1), pool)
-        y = CiA402Axis.from_config("y", section(channel, node_id=2), pool)
+        x = CiA402Axis.from_config("x", section(channel, node_id=1, **TOLERANT), pool)
+        y = CiA402Axis.from_config("y", section(channel, node_id=2, **TOLERANT), pool)
         x.enable()
         y.enable()
         assert x._network is y._network and pool.get("virtual", channel, 500_000, 0.25).users == 2
@@ -369,8 +381,8 @@ def test_stall_trips_following_error(rig):
     assert_stopped(plant)
 
 
-def test_off_bus_is_a_lost_heartbeat(rig):
-    emu, axis, plant = rig
+def test_off_bus_is_a_lost_heartbeat(tight_rig):
+    emu, axis, plant = tight_rig
     axis.move_to(0.1)
     time.sleep(0.1)
     t0 = time.monotonic()
@@ -391,9 +403,9 @@ def test_off_bus_is_a_lost_heartbeat(rig):
 
 
 @pytest.mark.parametrize("command,message", [(0x80, "left NMT OPERATIONAL"), (0x82, "drive rebooted")])
-def test_nmt_state_change_reported(rig, command, message):
+def test_nmt_state_change_reported(tight_rig, command, message):
     """The drive drops to pre-operational (PDOs stop) or reboots: seen in its heartbeat."""
-    emu, axis, plant = rig
+    emu, axis, plant = tight_rig
     axis.move_to(0.1)
     time.sleep(0.1)
     t0 = time.monotonic()
@@ -408,8 +420,8 @@ def test_nmt_state_change_reported(rig, command, message):
     assert plant.position() == pytest.approx(0.0, abs=1e-9)
 
 
-def test_tpdo_silence_is_a_pdo_timeout(rig):
-    emu, axis, plant = rig
+def test_tpdo_silence_is_a_pdo_timeout(tight_rig):
+    emu, axis, plant = tight_rig
     axis.move_to(0.15)
     time.sleep(0.1)
     t0 = time.monotonic()
@@ -427,8 +439,8 @@ def test_tpdo_silence_is_a_pdo_timeout(rig):
     assert_stopped(plant)                                     # the halt RPDO still gets through
 
 
-def test_late_answers_time_out(rig):
-    emu, axis, plant = rig
+def test_late_answers_time_out(tight_rig):
+    emu, axis, plant = tight_rig
     emu.inject_late()
     t0 = time.monotonic()
     with pytest.raises(CommunicationError, match="SDO read 0x6064") as exc:
@@ -440,9 +452,9 @@ def test_late_answers_time_out(rig):
     assert axis.position() == pytest.approx(0.0, abs=1e-6)
 
 
-def test_late_sdo_noticed_during_a_move(rig):
+def test_late_sdo_noticed_during_a_move(tight_rig):
     """PDOs still flow, SDO answers are late: the probe during the wait reports it and halts."""
-    emu, axis, plant = rig
+    emu, axis, plant = tight_rig
     axis.move_to(0.15)
     time.sleep(0.1)
     t0 = time.monotonic()
@@ -455,8 +467,8 @@ def test_late_sdo_noticed_during_a_move(rig):
     assert plant.position() < 0.1
 
 
-def test_garbage_pdo_stops_the_axis(rig):
-    emu, axis, plant = rig
+def test_garbage_pdo_stops_the_axis(tight_rig):
+    emu, axis, plant = tight_rig
     axis.move_to(0.1)
     time.sleep(0.1)
     t0 = time.monotonic()
