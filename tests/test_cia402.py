@@ -39,9 +39,9 @@ def section(channel: str, **overrides: object) -> dict:
 
 
 # For tests not about fault timing: a heartbeat and an SDO timeout that ride out a scheduling
-# hiccup of the test machine (a fresh-clone run once saw the emulator silent for 346 ms, failing
-# the 50 ms x 3 heartbeat limit and a 0.2 s SDO in the homing test).
-TOLERANT = dict(heartbeat_ms=200, sdo_timeout_s=0.5)
+# hiccup of the loaded test machine (fresh-clone runs saw a heartbeat judged lost after 346 ms
+# and after 603 ms, against the 50 ms x 3 limit).
+TOLERANT = dict(heartbeat_ms=500, sdo_timeout_s=1.0)
 
 
 def _enabled_axis(request, **overrides):
