@@ -301,7 +301,7 @@ def test_axes_on_one_channel_share_one_network():
         x.move_to(0.0)
         y.move_to(0.02)
         emus[0].inject_off_bus()
-        with pytest.raises(CommunicationError, match="node 1: heartbeat lost"):
+        with pytest.raises(CommunicationError, match="node 1: (heartbeat lost|SDO read)"):   # whichever first
             x.wait_in_position(3.0)
         emus[0].clear_injections()
         x.enable()                                   # leaves and rejoins the shared network
@@ -616,3 +616,64 @@ def test_transcript_emulator_sdo_and_rpdo():
                         break
         finally:
             script.bus.shutdown()
+
+
+class _LateWake:
+    """Stands in for the heartbeat watcher's stop event: once armed, the watcher's next wait lasts
+    until the test releases it (its thread starved by a loaded host)."""
+
+    def __init__(self, event: threading.Event) -> None:
+        self.event = event
+        self.armed = False
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def arm(self) -> None:
+        self.entered.clear()
+        self.release.clear()
+        self.armed = True
+        assert self.entered.wait(2.0)                 # the watcher now sleeps in an armed wait
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if self.armed:
+            self.armed = False
+            self.entered.set()
+            self.release.wait(5.0)
+            return self.event.is_set()
+        return self.event.wait(timeout)
+
+    def set(self) -> None:
+        self.event.set()
+        self.release.set()
+
+    def clear(self) -> None:
+        self.event.clear()
+
+
+def test_a_late_heartbeat_watcher_rechecks_before_it_judges(tight_rig, monkeypatch):
+    """The watcher wakes 0.5 s late (host starved) just as a 0.5 s TPDO silence ends: it
+    re-checks before judging, and the move goes on to its target. The same late wake into a
+    silence that lasts is reported after the re-check (a real loss is never hidden)."""
+    import drivers.axes.cia402 as driver
+
+    monkeypatch.setattr(driver, "WATCHER_LATE_RECHECK_S", 0.2)   # 4 event timers after the resume
+    emu, axis, plant = tight_rig
+    late = _LateWake(axis._watch_stop)
+    axis._watch_stop = late
+    axis.move_to(0.15)
+    late.arm()
+    emu.inject_pdo_silence()
+    time.sleep(0.5)
+    emu.clear_injections()
+    late.release.set()                 # wakes into the silence, before the next TPDO
+    axis.wait_in_position(5.0)
+    assert plant.position() == pytest.approx(0.15, abs=1e-9)
+    axis.move_to(0.0)
+    late.arm()
+    emu.inject_pdo_silence()
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    late.release.set()
+    with pytest.raises(CommunicationError, match="TPDO1 timeout"):
+        axis.wait_in_position(5.0)
+    assert time.monotonic() - t0 < 0.2 + FAULT_DEADLINE_S

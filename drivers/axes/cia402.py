@@ -76,6 +76,9 @@ PDO_MISSES = 3
 #: A TPDO timeout with the heartbeats silent for more than this many periods too is the node
 #: gone (named 'heartbeat lost'); with a live heartbeat it is the PDO alone.
 NODE_SILENT_HEARTBEATS = 2
+#: A heartbeat watcher that woke more than a producer period late re-checks after this long
+#: before it judges a silence (see _watch_heartbeat): adds at most this to a real loss's latency.
+WATCHER_LATE_RECHECK_S = 0.02
 NMT_BOOTUP = 0                       # CiA 301 heartbeat state byte values
 NMT_OPERATIONAL = 5                      # statusword u16 + position actual i32
 MIN_PROTOCOL_MINOR = 2               # the 0x1018:03 minor this driver needs (PROTOCOL.md)
@@ -368,11 +371,20 @@ class CiA402Axis(Axis):
         pdo_limit = PDO_MISSES * TPDO_EVENT_TIMER_HEARTBEATS * self.settings.heartbeat_ms / 1000.0
         period = self.settings.heartbeat_ms / 1000.0
         delay = 0.0
+        due = time.monotonic()
+        rechecking = False
         while not self._watch_stop.wait(delay):
             with self._cond:
                 now = time.monotonic()
                 hb_silent, pdo_silent = now - self._last_heartbeat, now - self._last_tpdo
-                if hb_silent > hb_limit:
+                late = now - due > period and not rechecking
+                rechecking = False
+                if late and (hb_silent > hb_limit or pdo_silent > pdo_limit):
+                    # This thread woke a producer period late: the host was starved, and the
+                    # receive thread likely too, with the node's frames still queued. Judge the
+                    # silence once it has had WATCHER_LATE_RECHECK_S to deliver them (once).
+                    delay, rechecking = WATCHER_LATE_RECHECK_S, True
+                elif hb_silent > hb_limit:
                     self._store_locked(self._comm(f"heartbeat lost: none for {hb_silent * 1000:.0f} ms "
                                                   f"(producer period {self.settings.heartbeat_ms} ms)"))
                     delay = hb_limit
@@ -389,6 +401,7 @@ class CiA402Axis(Axis):
                     delay = hb_limit
                 else:
                     delay = min(hb_limit - hb_silent, pdo_limit - pdo_silent) + 1e-3
+                due = now + delay
 
     # -- waiting -----------------------------------------------------------------------------------
     def _raise_pending(self) -> None:
