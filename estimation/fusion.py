@@ -180,24 +180,29 @@ def _huber_cost(r: np.ndarray, c: float, gauge: int) -> float:
 
 
 def robust_lm(fun, jac, p0: np.ndarray, huber_px: float, gauge: int = 0,
-              max_iters: int | None = IRLS_MAX_ITERS) -> tuple[np.ndarray, float, np.ndarray]:
+              max_iters: int | None = IRLS_MAX_ITERS, normal=None) -> tuple[np.ndarray, float, np.ndarray]:
     """Minimise the Huber cost of fun(p) (2D point residuals, then ``gauge`` plain residuals) by
     iteratively reweighted Levenberg-Marquardt. Why not scipy's least_squares: its trust-region
     solver runs an SVD of the whole Jacobian per step, ~10x slower here on the rig's 2 cores.
+    ``normal(p, w_rows, r)``, when given, returns the weighted normal equations (J^T W J, J^T W r)
+    directly (``w_rows``: one weight per residual) and ``jac`` is not called.
     Returns (p, cost, residuals)."""
     p = np.asarray(p0, np.float64).copy()
     r = fun(p)
     cost = _huber_cost(r, huber_px, gauge)
     lam = 1e-3
     for _ in range(max_iters or IRLS_MAX_ITERS):
-        J = jac(p)
         body = r[:r.size - gauge].reshape(-1, 2)
         e = np.sqrt(np.sum(body ** 2, axis=1))
         w_pt = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-300))
         w = np.concatenate([np.repeat(w_pt, 2), np.ones(gauge)])
-        JW = J * w[:, None]
-        A = JW.T @ J
-        g = JW.T @ r
+        if normal is not None:
+            A, g = normal(p, w, r)
+        else:
+            J = jac(p)
+            JW = J * w[:, None]
+            A = JW.T @ J
+            g = JW.T @ r
         improved = False
         for _ in range(10):
             step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
@@ -412,9 +417,6 @@ def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
     xh_all = np.c_[xr_all, np.ones(xr_all.shape[0])]
     plane_of = np.repeat(np.arange(K), sizes)
     n2 = 2 * xr_all.shape[0]
-    # Columns of each residual row's plane vector m_k in the Jacobian (one scatter, no loop).
-    m_rows = np.arange(n2)[:, None]
-    m_cols = 6 + 3 * np.repeat(plane_of, 2)[:, None] + np.arange(3)[None, :]
 
     last: dict = {}
 
@@ -435,20 +437,46 @@ def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
         r = focal_px * (q[:, :2] / q[:, 2:3] - xc_all)
         return np.r_[r.ravel(), GAUGE_WEIGHT * (t @ t - 1.0)]
 
-    def jac_full(p: np.ndarray) -> np.ndarray:
+    # Rows of each plane's points in the residual vector (contiguous: planes are concatenated).
+    row_edges = 2 * np.r_[0, np.cumsum(sizes)]
+
+    def jac_rows(p: np.ndarray) -> np.ndarray:
+        """(2N, 9) non-zero columns of each point row: d/dw, d/dt, d/dm_k of its own plane k."""
         t = p[3:6]
         Rx, mx, q = model(p)
         D = _dproj(q, focal_px)                                     # (N,2,3)
-        J = np.zeros((n2 + 1, 6 + 3 * K))
+        Z = np.empty((n2, 9))
         # d/dw of D exp(w) R0 x = -D [Rx]_x J_l(w); a row d^T [v]_x is (d x v)^T.
-        J[:-1, 0:3] = -_cross_rows(D, Rx).reshape(-1, 3) @ _left_jacobian(p[:3])
-        J[:-1, 3:6] = (D * mx[:, None, None]).reshape(-1, 3)
+        Z[:, 0:3] = -_cross_rows(D, Rx).reshape(-1, 3) @ _left_jacobian(p[:3])
+        Z[:, 3:6] = (D * mx[:, None, None]).reshape(-1, 3)
         Dt = D @ t                                                  # (N,2): d r / d (m . x)
-        J[m_rows, m_cols] = (Dt[:, :, None] * xh_all[:, None, :]).reshape(-1, 3)
-        J[-1, 3:6] = GAUGE_WEIGHT * 2.0 * t
-        return J
+        Z[:, 6:9] = (Dt[:, :, None] * xh_all[:, None, :]).reshape(-1, 3)
+        return Z
 
-    p, cost, fun = robust_lm(res_full, jac_full, p0, huber_px, gauge=1, max_iters=max_nfev)
+    def normal_full(p: np.ndarray, w: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """J^T W J and J^T W r from the block structure (plane k's m_k only touches its own rows):
+        the dense (2N+1) x (6+3K) Jacobian product cost 3x more at K = 12 planes."""
+        Z = jac_rows(p)
+        Zw = Z * w[:n2, None]
+        A = np.zeros((6 + 3 * K, 6 + 3 * K))
+        g = np.zeros(6 + 3 * K)
+        for k in range(K):
+            sl = slice(row_edges[k], row_edges[k + 1])
+            M = Zw[sl].T @ Z[sl]
+            v = Zw[sl].T @ r[sl]
+            c = slice(6 + 3 * k, 9 + 3 * k)
+            A[:6, :6] += M[:6, :6]
+            A[:6, c] = M[:6, 6:]
+            A[c, :6] = M[6:, :6]
+            A[c, c] = M[6:, 6:]
+            g[:6] += v[:6]
+            g[c] = v[6:]
+        jg = GAUGE_WEIGHT * 2.0 * p[3:6]                            # the gauge row: t only
+        A[3:6, 3:6] += w[-1] * np.outer(jg, jg)
+        g[3:6] += w[-1] * jg * r[-1]
+        return A, g
+
+    p, cost, fun = robust_lm(res_full, None, p0, huber_px, gauge=1, max_iters=max_nfev, normal=normal_full)
     t = p[3:6]
     nt = float(np.linalg.norm(t))
     ms = tuple(p[6 + 3 * k:9 + 3 * k] * nt for k in range(K))

@@ -149,7 +149,7 @@ def _assign_smooth(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, thres
     """Labels minimising a truncated-quadratic data term plus a Potts term on the k-NN graph
     (ICM from the per-pair best): cost_k = min(e^2 / thr^2, 1) + w * (share of neighbours with
     another label); label 0 (outlier) costs 1 + its Potts term."""
-    err = np.stack([transfer_error(H, p, q) for H in models], axis=1)
+    err = _errors(models, p, q)
     data = np.minimum((err / threshold_px) ** 2, 1.0)
     data = np.c_[np.ones(p.shape[0]), data]                 # column 0 = outlier
     data[:, 1:][err >= threshold_px] = np.inf               # never assign beyond the threshold
@@ -169,10 +169,15 @@ def _assign_smooth(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, thres
     return lab.astype(np.int64)
 
 
-def _assign(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px: float) -> np.ndarray:
-    err = np.stack([transfer_error(H, p, q) for H in models], axis=1)
+def _errors(models: list[np.ndarray], p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(N, M) transfer error of every pair under every model."""
+    return np.stack([transfer_error(H, p, q) for H in models], axis=1)
+
+
+def _assign(err: np.ndarray, threshold_px: float) -> np.ndarray:
+    """Label (model index + 1, 0 = none within the threshold) of each row of ``err`` (N, M)."""
     best = np.argmin(err, axis=1)
-    ok = err[np.arange(p.shape[0]), best] < threshold_px
+    ok = err[np.arange(err.shape[0]), best] < threshold_px
     return np.where(ok, best + 1, 0).astype(np.int64)
 
 
@@ -182,14 +187,17 @@ def _merge(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px:
     merged = True
     while merged and len(models) > 1:
         merged = False
-        assignment = _assign(models, p, q, threshold_px)
+        # Every model's errors on every pair once per pass: the pair tests below read them
+        # (1920 px pose: recomputing them per pair was 0.36 s of the segmentation's 0.93 s).
+        err = _errors(models, p, q)
+        assignment = _assign(err, threshold_px)
         for i in range(len(models)):
             for j in range(i + 1, len(models)):
                 ii, jj = assignment == i + 1, assignment == j + 1
                 if ii.sum() < 4 or jj.sum() < 4:
                     continue
-                e_ij = np.median(transfer_error(models[i], p[jj], q[jj]))
-                e_ji = np.median(transfer_error(models[j], p[ii], q[ii]))
+                e_ij = np.median(err[jj, i])
+                e_ji = np.median(err[ii, j])
                 if max(e_ij, e_ji) < config.merge_factor * threshold_px:
                     union = ii | jj
                     H = _fit_lsq(p[union], q[union])
