@@ -191,21 +191,19 @@ def _merge(models: list[np.ndarray], p: np.ndarray, q: np.ndarray, threshold_px:
         # (1920 px pose: recomputing them per pair was 0.36 s of the segmentation's 0.93 s).
         err = _errors(models, p, q)
         assignment = _assign(err, threshold_px)
-        for i in range(len(models)):
-            for j in range(i + 1, len(models)):
-                ii, jj = assignment == i + 1, assignment == j + 1
-                if ii.sum() < 4 or jj.sum() < 4:
-                    continue
-                e_ij = np.median(err[jj, i])
-                e_ji = np.median(err[ii, j])
-                if max(e_ij, e_ji) < config.merge_factor * threshold_px:
-                    union = ii | jj
-                    H = _fit_lsq(p[union], q[union])
-                    if H is not None:
-                        models = [m for k, m in enumerate(models) if k not in (i, j)] + [H]
-                        merged = True
-                        break
-            if merged:
+        m = len(models)
+        counts = np.bincount(assignment, minlength=m + 1)[1:]
+        # e[i, j]: median error of model i on model j's pairs, all i at once per j.
+        e = np.full((m, m), np.inf)
+        for j in np.flatnonzero(counts >= 4):
+            e[:, j] = np.median(err[assignment == j + 1], axis=0)
+        close = np.triu(np.maximum(e, e.T) < config.merge_factor * threshold_px, k=1)
+        for i, j in np.argwhere(close):          # row-major: the first pair (i, j) merges
+            union = (assignment == i + 1) | (assignment == j + 1)
+            H = _fit_lsq(p[union], q[union])
+            if H is not None:
+                models = [mk for k, mk in enumerate(models) if k not in (i, j)] + [H]
+                merged = True
                 break
     return models
 
