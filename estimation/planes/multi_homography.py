@@ -249,21 +249,31 @@ def model_hulls_full(keypoints_full: np.ndarray, assignment: np.ndarray, shape: 
     return model_hulls(label_pixels(keypoints_full, scale, shape), assignment, shape, reach)
 
 
+# The dilated hull is the convex hull of the hull's vertices each grown into a HULL_DISC_VERTICES-gon
+# (the Minkowski sum of two convex sets), filled with HULL_FILL_SHIFT fractional bits. Its radius:
+# equal area with the disc, minus HULL_RADIUS_TRIM_PX because fillConvexPoly keeps every pixel the
+# edge touches; then 0.1 % of the pixels of a distance-transform dilation differ (a one-pixel band
+# at the border, measured on random hulls at 960 x 640), at a tenth of the cost.
+HULL_DISC_VERTICES = 64
+HULL_FILL_SHIFT = 4
+HULL_RADIUS_TRIM_PX = 0.25
+
+
 def model_hulls(pix: np.ndarray, assignment: np.ndarray, shape: tuple[int, int], dilate_px: float) -> list[np.ndarray]:
-    """Per model, the convex hull of its inlier pixels dilated by ``dilate_px`` (uint8 masks).
-    Dilation by a distance transform: a 185 px elliptic kernel in cv2.dilate cost 0.25 s per model."""
+    """Per model, the convex hull of its inlier pixels dilated by ``dilate_px`` (uint8 masks)."""
+    n = HULL_DISC_VERTICES
+    ang = np.arange(n) * 2.0 * np.pi / n
+    radius = max(0.0, dilate_px - HULL_RADIUS_TRIM_PX) * np.sqrt(2.0 * np.pi / (n * np.sin(2.0 * np.pi / n)))
+    disc = np.c_[np.cos(ang), np.sin(ang)] * radius if dilate_px > 0 else np.zeros((1, 2))
     out = []
     for k in range(1, int(assignment.max()) + 1):
         m = np.zeros(shape, np.uint8)
         pts = pix[assignment == k].astype(np.int32)
         if pts.shape[0] >= 3:
-            cv2.fillConvexPoly(m, cv2.convexHull(pts), 1)
-        sl = bbox_slices(m, int(np.ceil(dilate_px)) + 1) if dilate_px > 0 else None
-        if sl is not None:
-            # Pixels beyond the grown box are farther than dilate_px from the hull.
-            d = cv2.distanceTransform(1 - m[sl], cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-            m = np.zeros(shape, np.uint8)
-            m[sl] = d <= dilate_px
+            corners = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
+            grown = (corners[:, None, :] + disc[None]).reshape(-1, 2)
+            hull = cv2.convexHull(np.rint(grown * (1 << HULL_FILL_SHIFT)).astype(np.int32))
+            cv2.fillConvexPoly(m, hull, 1, cv2.LINE_8, HULL_FILL_SHIFT)
         out.append(m)
     return out
 
