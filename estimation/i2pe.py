@@ -155,12 +155,17 @@ def _with_source(pc: PlaneConfig, source: str) -> PlaneConfig:
     return pc if pc.source == source else replace(pc, source=source)
 
 
-def _region_cells(seg: PlaneSegmentation, plane: int) -> np.ndarray:
+def _region_cells(seg: PlaneSegmentation) -> np.ndarray:
+    """(max label + 1, G, G) bool: the SPREAD_GRID cells each label's region touches, all labels
+    in one pass over the label image (one pass per plane cost 0.15 s at 12 planes, 1920 px)."""
     h, w = seg.labels.shape
-    ys, xs = np.nonzero(seg.labels == plane)
-    cells = np.zeros((SPREAD_GRID, SPREAD_GRID), bool)
-    cells[np.minimum(ys * SPREAD_GRID // h, SPREAD_GRID - 1), np.minimum(xs * SPREAD_GRID // w, SPREAD_GRID - 1)] = True
-    return cells
+    cy = np.minimum(np.arange(h) * SPREAD_GRID // h, SPREAD_GRID - 1)
+    cx = np.minimum(np.arange(w) * SPREAD_GRID // w, SPREAD_GRID - 1)
+    cell = (cy[:, None] * SPREAD_GRID + cx[None, :]).astype(np.int64)
+    n_lab = int(seg.labels.max()) + 1 if seg.labels.size else 1
+    lab = np.maximum(seg.labels.astype(np.int64), 0)
+    hits = np.bincount((lab * SPREAD_GRID ** 2 + cell).ravel(), minlength=n_lab * SPREAD_GRID ** 2)
+    return (hits > 0).reshape(n_lab, SPREAD_GRID, SPREAD_GRID)
 
 
 @dataclass
@@ -305,6 +310,7 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
     lr, lc = lab_ref_all[m.idx_a], lab_cur_all[m.idx_b]
     diag.update(plane_matching_refused=list(pm.refused), plane_source=seg_ref.source)
     planes: list[_Plane] = []
+    cells = _region_cells(seg_ref)
     for pair in pm.pairs:
         sel = (lr == pair.ref_plane) & (lc == pair.cur_plane)
         p = _Plane(pair.ref_plane, pair.cur_plane, np.flatnonzero(lab_ref_all == pair.ref_plane),
@@ -312,7 +318,8 @@ def _planes(ref: View, cur: View, intr: Intrinsics, m: Matches, config: PoseConf
         if not _fit(p, fr, fc, intr, thr, config):
             diag.setdefault("planes_skipped", []).append(f"plane {pair.ref_plane}->{pair.cur_plane}: too few inliers")
             continue
-        p.cells = _region_cells(seg_ref, pair.ref_plane)
+        p.cells = cells[pair.ref_plane] if 0 < pair.ref_plane < cells.shape[0] else \
+            np.zeros((SPREAD_GRID, SPREAD_GRID), bool)
         p.seg_ref = seg_ref
         planes.append(p)
     _aux_normals(ref, intr, planes, lab_ref_all, thr, config, diag)
