@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+# The checkout this script lives in, not whichever one the venv has installed (editable installs).
+sys.path.insert(0, str(REPO))
 SIZES = ((5760, 3840), (1920, 1280))
 TARGET_S = {(5760, 3840): 3.0, (1920, 1280): 1.0}
 TARGET_RSS_GB = 1.5
@@ -39,7 +41,6 @@ def render_pair(width: int, height: int) -> None:
 
     import cv2
 
-    sys.path.insert(0, str(REPO))
     from estimation.geometry import Pose, rotvec_to_R
     from twin.render import Renderer
     from twin.scene import parse_scene, shipped_scene
