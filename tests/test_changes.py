@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.changes import ChangeRegion, classify_regions, detect_changes
+from estimation.changes import ChangeConfig, ChangeRegion, classify_regions, detect_changes
 from estimation.errors import InputError
 
 W, H = 480, 360
@@ -178,3 +178,57 @@ def test_shift_views_move_the_image_with_edge_replication():
     right_down = views[8]                           # (dx, dy) = (1, 1): view[y, x] = x[y - 1, x - 1]
     assert right_down[2, 3] == x[1, 2] and right_down[0, 0] == x[0, 0]
     assert np.array_equal(views[4], x)
+
+
+def _highlight(img: np.ndarray, centre, sigma: float, peak: float) -> np.ndarray:
+    """A specular lobe: the illuminant's colour (white) added, brightest at ``centre``."""
+    yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    lobe = peak * np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * sigma ** 2))
+    return np.clip(img.astype(np.float32) + lobe[..., None], 0, 255).astype(np.uint8)
+
+
+def _saturated_albedo():
+    """Saturated pigments (red, green, blue fields): a white highlight moves their chromaticity most."""
+    a = _texture(4)
+    return a * np.array([0.25, 0.35, 1.0], np.float32)
+
+
+@pytest.mark.parametrize("in_ref", [True, False])
+def test_specular_highlight_is_not_a_change(in_ref):
+    """A highlight lobe (white added, 120 levels at its peak, sigma 25 px) in either image."""
+    alb = _saturated_albedo()
+    ref, cur = _shade(alb, 0.8, 0.0), _shade(alb, 0.7, 0.2)
+    if in_ref:
+        ref = _highlight(ref, (200, 170), 25.0, 120.0)
+    else:
+        cur = _highlight(cur, (200, 170), 25.0, 120.0)
+    res = detect_changes(ref, _warp(cur), H_cur_ref=H_SHIFT)
+    assert res.regions == [] and not res.changed.any()
+    plain = detect_changes(ref, _warp(cur), H_cur_ref=H_SHIFT, config=ChangeConfig(chroma_balance_px=0))
+    assert plain.changed.any()                   # without the local balance the highlight is a change
+
+
+def test_stain_under_a_highlight_is_still_found():
+    """A brown stain of the twin's size (16 x 14 px) inside the reference's highlight lobe: the
+    local balance follows the lobe, not the stain."""
+    alb = _saturated_albedo()
+    x, y, w, h = 300, 120, 16, 14
+    changed = alb.copy()
+    changed[y:y + h, x:x + w] = alb[y:y + h, x:x + w] * 0.35 + np.array([0.10, 0.16, 0.24], np.float32) * 0.65
+    ref = _highlight(_shade(alb, 0.8, 0.0), (305, 130), 25.0, 120.0)
+    res = detect_changes(ref, _warp(_shade(changed, 0.7, 0.2)), H_cur_ref=H_SHIFT)
+    assert len(res.regions) == 1, [r.to_json() for r in res.regions]
+    assert res.regions[0].area_px == pytest.approx(w * h, rel=0.35)
+
+
+def test_dark_coloured_shadow_core_is_not_a_change(albedo):
+    """Saturated pigment in a deep cast shadow (b + g + r ~ 60-100): the chromaticity of its weak
+    channels is noise, which the dark weight must discount faster than linearly."""
+    alb = _saturated_albedo()
+    yy, xx = np.mgrid[0:H, 0:W]
+    shadow = ((np.abs(xx - 150) < 80) & (np.abs(yy - 180) < 120)).astype(np.float32)
+    lit = _shade(alb, 0.9, 0.1).astype(np.float32)
+    rng = np.random.default_rng(11)
+    cur = lit * (1 - 0.85 * shadow[..., None]) + rng.normal(0, 2.5, lit.shape) * shadow[..., None]
+    res = detect_changes(_shade(alb, 0.8, 0.0), _warp(np.clip(cur, 0, 255).astype(np.uint8)), H_cur_ref=H_SHIFT)
+    assert res.regions == [] and not res.changed.any()

@@ -30,6 +30,19 @@ WORKERS = 2
 # Medians and percentiles over large maps use a regular subsample of about this many pixels
 # (a quantile of 250 000 samples is within ~0.1 % rank of the full map's).
 QUANTILE_SAMPLES = 250_000
+# The local chromaticity balance (``local_chroma_offset``) runs at this decimation and quantises
+# the signed difference to this step: 0.002 is a seventh of the smallest chroma unit (0.015) and
+# +-0.256 (the 8-bit range) is far beyond any lighting offset a median could be asked to follow.
+OFFSET_DECIMATION = 4
+OFFSET_LEVEL = 0.002
+# A local offset counts as a highlight when its direction is within acos(HIGHLIGHT_COS) = 45 deg
+# of the line to grey and the local brightness moved (log of b + g + r, against the pair's median
+# ratio) by at least HIGHLIGHT_LOG_RATIO (22 %) with the matching sign; the brightness median is
+# quantised to BRIGHTNESS_LEVEL.
+HIGHLIGHT_COS = 0.7
+HIGHLIGHT_LOG_RATIO = 0.03
+HIGHLIGHT_CONSISTENCY = 0.5
+BRIGHTNESS_LEVEL = 0.01
 
 
 def blur(x: np.ndarray, sigma: float) -> np.ndarray:
@@ -156,12 +169,62 @@ def colour_gains(c_ref: list[np.ndarray], c_cur: list[np.ndarray], regions: np.n
     return [lut[c][regions] for c in range(3)]
 
 
-def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: list[np.ndarray],
-                      shift_px: int, weight: np.ndarray | None = None) -> np.ndarray:
-    """min over shifts of |gains * c_ref - c_cur|_1 (chromaticities), unsmoothed, in [0, 2],
-    times ``weight`` (per pixel) if given."""
-    cr = [c * g for c, g in zip(c_ref, gains)]
-    views = [shifted(c, shift_px) for c in cr]
+def _median_small(x: np.ndarray, f: int, k: int, step: float) -> np.ndarray:
+    """Running k x k median of ``x`` at 1/f resolution (8-bit, quantised to ``step`` around 0)."""
+    h, w = x.shape
+    if f > 1:
+        x = cv2.resize(x, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+    q = np.clip(x * np.float32(1.0 / step) + 128.0, 0, 255).astype(np.uint8)
+    return (cv2.medianBlur(q, k).astype(np.float32) - 128.0) * np.float32(step)
+
+
+def local_chroma_offset(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: list[np.ndarray],
+                        s_ref: np.ndarray, s_cur: np.ndarray, window_px: float, limit: float) -> list[np.ndarray]:
+    """Per-pixel additive chromaticity correction (three planes) for ``gains * c_ref``: the running
+    median of the signed difference ``c_cur - gains * c_ref`` over a ``window_px`` square, so that
+    what changes smoothly or over a whole surface is balanced locally and only what is compact
+    against its surroundings remains.
+
+    The correction is clipped to +-``limit`` except where it looks like a specular highlight
+    (dichromatic model: a highlight adds the illuminant's colour, about grey here): the median
+    moves the chromaticity toward grey where the current image is locally brighter than the pair
+    as a whole (``s_cur`` / ``s_ref``, b + g + r), or away from grey where it is darker (the
+    highlight was in the reference). A large change of pigment that is not so aligned keeps its
+    contrast. Computed at 1/OFFSET_DECIMATION resolution on differences quantised to OFFSET_LEVEL
+    (an 8-bit median filter takes any size)."""
+    h, w = c_cur[0].shape
+    f = OFFSET_DECIMATION if window_px >= 2 * OFFSET_DECIMATION else 1
+    k = max(3, int(round(window_px / f)) | 1)
+    bal = [a * g for a, g in zip(c_ref, gains)]
+    med = [_median_small(b - a, f, k, OFFSET_LEVEL) for a, b in zip(bal, c_cur)]
+    small = (med[0].shape[1], med[0].shape[0])
+    cb = [cv2.resize(a, small, interpolation=cv2.INTER_AREA) for a in bal]
+    grey = (cb[0] + cb[1] + cb[2]) / 3
+    to_grey = [grey - a for a in cb]
+    along = sum(m * t for m, t in zip(med, to_grey))
+    tt = sum(t * t for t in to_grey) + np.float32(1e-9)
+    norm = np.sqrt(sum(m * m for m in med) * tt)
+    lr = np.log(s_cur + np.float32(1.0)) - np.log(s_ref + np.float32(1.0))
+    lr -= np.float32(np.median(sample(lr)))
+    bright = _median_small(lr, f, k, BRIGHTNESS_LEVEL)
+    # Adding a fraction a of grey light moves the chromaticity by a of its distance to grey and the
+    # brightness by -log(1 - a) ~ a: the brightness must have moved by at least a part of that.
+    frac = np.abs(along) / tt
+    highlight = (along * bright > 0) & (np.abs(along) >= HIGHLIGHT_COS * norm) & \
+        (np.abs(bright) >= np.maximum(HIGHLIGHT_LOG_RATIO, HIGHLIGHT_CONSISTENCY * frac))
+    lim = np.where(highlight, np.float32(np.inf), np.float32(limit))
+    out = []
+    for m in med:
+        m = np.clip(m, -lim, lim)
+        out.append(m if f == 1 else cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR))
+    return out
+
+
+def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], shift_px: int,
+                      weight: np.ndarray | None = None) -> np.ndarray:
+    """min over shifts of |c_ref - c_cur|_1 (chromaticities, the reference's already balanced),
+    unsmoothed, in [0, 2], times ``weight`` (per pixel) if given."""
+    views = [shifted(c, shift_px) for c in c_ref]
     best = None
     for a in zip(*views):
         d = cv2.absdiff(a[0], c_cur[0])

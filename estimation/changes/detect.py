@@ -11,8 +11,8 @@ import numpy as np
 from ..errors import InputError
 from ..types import PlaneSegmentation
 from .align import PlaneWarp, align, register_homography
-from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, sample,
-                   structure_dissimilarity)
+from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, local_chroma_offset,
+                   sample, structure_dissimilarity)
 from .regions import ChangeRegion, extract_regions
 
 # Working resolution (longest side, px): 1920 keeps a 3 px change at 5760 px one working pixel
@@ -41,6 +41,9 @@ class ChangeConfig:
     chroma_sigma: float = 2.0
     chroma_eps: float = 10.0
     chroma_dark_sum: float = 300.0
+    chroma_balance_px: float = 41.0
+    chroma_balance_max: float = 0.015
+    chroma_dark_power: float = 1.5
     shift_px: int = 1
     scale_percentile: float = 90.0
     structure_floor: float = 0.15
@@ -63,6 +66,8 @@ class ChangeConfig:
             raise InputError(f"changes: scale_percentile must be in [50, 100), got {self.scale_percentile}")
         if not 0 <= self.shift_px <= 4 or not 0 <= self.open_px <= 4:
             raise InputError("changes: shift_px and open_px must be 0..4")
+        if self.chroma_balance_px < 0 or self.chroma_balance_max < 0 or self.chroma_dark_power < 0:
+            raise InputError("changes: chroma_balance_px, chroma_balance_max and chroma_dark_power must be >= 0")
         if self.work_max_side < 64:
             raise InputError(f"changes: work_max_side must be >= 64, got {self.work_max_side}")
 
@@ -219,13 +224,23 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
     if colour:
         c_ref, c_cur = chromaticity(rb, config.chroma_eps), chromaticity(cb, config.chroma_eps)
         gains = colour_gains(c_ref, c_cur, regions_lab, comparable)
+        if config.chroma_balance_px:
+            # Gains per region, then a local additive balance: a highlight adds the illuminant's
+            # colour and mixed light tints a surface smoothly; a stain is compact.
+            off = local_chroma_offset(c_ref, c_cur, gains, rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2],
+                                      config.chroma_balance_px, config.chroma_balance_max)
+            c_ref = [c * g + o for c, g, o in zip(c_ref, gains, off)]
+        else:
+            c_ref = [c * g for c, g in zip(c_ref, gains)]
         # One shift search serves both scales: only the smoothing differs.
         # Chromaticity noise grows as 1 / brightness (and faster after the camera's gamma): a
         # pixel darker than chroma_dark_sum (b + g + r, both images) weighs in proportionally less.
         dark_w = np.minimum(np.minimum(rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2]) / np.float32(config.chroma_dark_sum),
                             np.float32(1.0))
-        chd = in_strips(lambda *x: chroma_difference(x[0:3], x[3:6], x[6:9], config.shift_px, x[9]),
-                        c_ref + c_cur + gains + [dark_w])
+        if config.chroma_dark_power != 1.0:
+            dark_w **= np.float32(config.chroma_dark_power)
+        chd = in_strips(lambda *x: chroma_difference(x[0:3], x[3:6], config.shift_px, x[6]),
+                        c_ref + c_cur + [dark_w])
         ch = blur(chd, config.chroma_sigma)
     else:
         chd = ch = None
