@@ -30,19 +30,26 @@ WORKERS = 2
 # Medians and percentiles over large maps use a regular subsample of about this many pixels
 # (a quantile of 250 000 samples is within ~0.1 % rank of the full map's).
 QUANTILE_SAMPLES = 250_000
-# The local chromaticity balance (``local_chroma_offset``) runs at this decimation and quantises
-# the signed difference to this step: 0.002 is a seventh of the smallest chroma unit (0.015) and
-# +-0.256 (the 8-bit range) is far beyond any lighting offset a median could be asked to follow.
+# The local chromaticity balance (``local_chroma_balance``) runs at this decimation on 8-bit
+# quantised maps: the signed chromaticity difference in steps of OFFSET_LEVEL (a seventh of the
+# smallest chroma unit, 0.015; +-0.256 is beyond any lighting offset), log saturation ratios in
+# steps of LOG_LAMBDA_LEVEL (+-2.56: ratios 0.08-13), log brightness ratios in BRIGHTNESS_LEVEL.
 OFFSET_DECIMATION = 4
 OFFSET_LEVEL = 0.002
-# A local offset counts as a highlight when its direction is within acos(HIGHLIGHT_COS) = 45 deg
-# of the line to grey and the local brightness moved (log of b + g + r, against the pair's median
-# ratio) by at least HIGHLIGHT_LOG_RATIO (22 %) with the matching sign; the brightness median is
-# quantised to BRIGHTNESS_LEVEL.
-HIGHLIGHT_COS = 0.7
-HIGHLIGHT_LOG_RATIO = 0.03
-HIGHLIGHT_CONSISTENCY = 0.5
+LOG_LAMBDA_LEVEL = 0.02
 BRIGHTNESS_LEVEL = 0.01
+# Highlight tests (tuned on twin/scenes/tune and FGCD Db-1/Db-2): the local brightness (log of
+# b + g + r against the pair's median ratio) moved with the matching sign by at least
+# HIGHLIGHT_LOG_RATIO and HIGHLIGHT_CONSISTENCY of what the dichromatic model predicts (0.2: the
+# pair's median ratio also holds the new light's shading, which differs per surface); a remaining
+# offset within acos(HIGHLIGHT_COS) = 45 deg of the line to grey. Elsewhere the saturation ratio
+# stays within 1 +- LAMBDA_FREE. Pixels closer to grey than SATURATION_MIN (chromaticity, L2)
+# have no usable saturation ratio.
+HIGHLIGHT_LOG_RATIO = 0.03
+HIGHLIGHT_CONSISTENCY = 0.2
+HIGHLIGHT_COS = 0.7
+LAMBDA_FREE = 0.05
+SATURATION_MIN = 0.03
 
 
 def blur(x: np.ndarray, sigma: float) -> np.ndarray:
@@ -178,46 +185,56 @@ def _median_small(x: np.ndarray, f: int, k: int, step: float) -> np.ndarray:
     return (cv2.medianBlur(q, k).astype(np.float32) - 128.0) * np.float32(step)
 
 
-def local_chroma_offset(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: list[np.ndarray],
-                        s_ref: np.ndarray, s_cur: np.ndarray, window_px: float, limit: float) -> list[np.ndarray]:
-    """Per-pixel additive chromaticity correction (three planes) for ``gains * c_ref``: the running
-    median of the signed difference ``c_cur - gains * c_ref`` over a ``window_px`` square, so that
-    what changes smoothly or over a whole surface is balanced locally and only what is compact
-    against its surroundings remains.
+def local_chroma_balance(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: list[np.ndarray],
+                         s_ref: np.ndarray, s_cur: np.ndarray, window_px: float, limit: float) -> list[np.ndarray]:
+    """The reference chromaticity ``gains * c_ref`` predicted into the current image (three
+    planes), with two local corrections, each the running median over a ``window_px`` square (so
+    that what is compact against its surroundings, a change, is not followed):
 
-    The correction is clipped to +-``limit`` except where it looks like a specular highlight
-    (dichromatic model: a highlight adds the illuminant's colour, about grey here): the median
-    moves the chromaticity toward grey where the current image is locally brighter than the pair
-    as a whole (``s_cur`` / ``s_ref``, b + g + r), or away from grey where it is darker (the
-    highlight was in the reference). A large change of pigment that is not so aligned keeps its
-    contrast. Computed at 1/OFFSET_DECIMATION resolution on differences quantised to OFFSET_LEVEL
-    (an 8-bit median filter takes any size)."""
+    - highlights (dichromatic model: a highlight adds the illuminant's colour, about grey after
+      the gains): adding a fraction a of grey light pulls a pixel's chromaticity toward grey by a
+      of its own distance, so the prediction is grey + lam (c - grey), lam the local median of
+      the per-pixel saturation ratio. lam is kept only where the brightness (b + g + r against
+      the pair's median ratio) moved the matching way by at least HIGHLIGHT_CONSISTENCY |log lam|
+      (current darker when more saturated: the highlight was in the reference; and the reverse);
+      elsewhere it stays within 1 +- LAMBDA_FREE;
+    - what remains smooth (mixed light, a tinted surface): the median of the signed difference,
+      clipped to +-``limit`` so that a large change of pigment keeps its contrast.
+    Computed at 1/OFFSET_DECIMATION resolution on quantised maps (an 8-bit median filter takes
+    any size)."""
     h, w = c_cur[0].shape
     f = OFFSET_DECIMATION if window_px >= 2 * OFFSET_DECIMATION else 1
     k = max(3, int(round(window_px / f)) | 1)
+    up = (lambda x: x) if f == 1 else (lambda x: cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR))
     bal = [a * g for a, g in zip(c_ref, gains)]
-    med = [_median_small(b - a, f, k, OFFSET_LEVEL) for a, b in zip(bal, c_cur)]
-    small = (med[0].shape[1], med[0].shape[0])
-    cb = [cv2.resize(a, small, interpolation=cv2.INTER_AREA) for a in bal]
-    grey = (cb[0] + cb[1] + cb[2]) / 3
-    to_grey = [grey - a for a in cb]
-    along = sum(m * t for m, t in zip(med, to_grey))
-    tt = sum(t * t for t in to_grey) + np.float32(1e-9)
-    norm = np.sqrt(sum(m * m for m in med) * tt)
+    g_ref = (bal[0] + bal[1] + bal[2]) / 3
+    g_cur = (c_cur[0] + c_cur[1] + c_cur[2]) / 3
+    u = [a - g_ref for a in bal]
+    uu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    uv = u[0] * (c_cur[0] - g_cur) + u[1] * (c_cur[1] - g_cur) + u[2] * (c_cur[2] - g_cur)
+    # Near grey the ratio is noise: those pixels vote for lam = 1.
+    coloured = uu >= np.float32(SATURATION_MIN ** 2)
+    log_lam = np.where(coloured, np.log(np.clip(uv / np.maximum(uu, np.float32(1e-9)), 0.05, 20.0)), np.float32(0.0))
+    lam = np.exp(_median_small(log_lam.astype(np.float32), f, k, LOG_LAMBDA_LEVEL))
     lr = np.log(s_cur + np.float32(1.0)) - np.log(s_ref + np.float32(1.0))
     lr -= np.float32(np.median(sample(lr)))
     bright = _median_small(lr, f, k, BRIGHTNESS_LEVEL)
-    # Adding a fraction a of grey light moves the chromaticity by a of its distance to grey and the
-    # brightness by -log(1 - a) ~ a: the brightness must have moved by at least a part of that.
-    frac = np.abs(along) / tt
-    highlight = (along * bright > 0) & (np.abs(along) >= HIGHLIGHT_COS * norm) & \
-        (np.abs(bright) >= np.maximum(HIGHLIGHT_LOG_RATIO, HIGHLIGHT_CONSISTENCY * frac))
-    lim = np.where(highlight, np.float32(np.inf), np.float32(limit))
-    out = []
-    for m in med:
-        m = np.clip(m, -lim, lim)
-        out.append(m if f == 1 else cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR))
-    return out
+    ok = (((lam > 1) & (bright < 0)) | ((lam < 1) & (bright > 0))) & \
+        (np.abs(bright) >= np.maximum(HIGHLIGHT_CONSISTENCY * np.abs(np.log(lam)), HIGHLIGHT_LOG_RATIO))
+    lam = up(np.where(ok, lam, np.clip(lam, 1 - LAMBDA_FREE, 1 + LAMBDA_FREE)).astype(np.float32))
+    pred = [g_ref + lam * x for x in u]
+    med = [_median_small(b - a, f, k, OFFSET_LEVEL) for a, b in zip(pred, c_cur)]
+    # The remaining offset is free where it too points along the line to grey with the matching
+    # brightness (a highlight the saturation ratio did not follow: its pixels differ in colour).
+    small = (med[0].shape[1], med[0].shape[0])
+    to_grey = [cv2.resize(-x, small, interpolation=cv2.INTER_AREA) if f > 1 else -x for x in u]
+    along = med[0] * to_grey[0] + med[1] * to_grey[1] + med[2] * to_grey[2]
+    tt = to_grey[0] ** 2 + to_grey[1] ** 2 + to_grey[2] ** 2 + np.float32(1e-9)
+    norm = np.sqrt((med[0] ** 2 + med[1] ** 2 + med[2] ** 2) * tt)
+    free = (along * bright > 0) & (np.abs(along) >= HIGHLIGHT_COS * norm) & \
+        (np.abs(bright) >= np.maximum(HIGHLIGHT_LOG_RATIO, HIGHLIGHT_CONSISTENCY * np.abs(along) / tt))
+    lim = np.where(free, np.float32(np.inf), np.float32(limit))
+    return [a + up(np.clip(m, -lim, lim)) for a, m in zip(pred, med)]
 
 
 def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], shift_px: int,

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import InputError
 from ..types import PlaneSegmentation
 from .align import PlaneWarp, align, register_homography
-from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, local_chroma_offset,
+from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, local_chroma_balance,
                    sample, structure_dissimilarity)
 from .regions import ChangeRegion, extract_regions
 
@@ -227,9 +227,8 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         if config.chroma_balance_px:
             # Gains per region, then a local additive balance: a highlight adds the illuminant's
             # colour and mixed light tints a surface smoothly; a stain is compact.
-            off = local_chroma_offset(c_ref, c_cur, gains, rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2],
-                                      config.chroma_balance_px, config.chroma_balance_max)
-            c_ref = [c * g + o for c, g, o in zip(c_ref, gains, off)]
+            c_ref = local_chroma_balance(c_ref, c_cur, gains, rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2],
+                                         config.chroma_balance_px, config.chroma_balance_max)
         else:
             c_ref = [c * g for c, g in zip(c_ref, gains)]
         # One shift search serves both scales: only the smoothing differs.
