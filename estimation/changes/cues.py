@@ -176,11 +176,8 @@ def colour_gains(c_ref: list[np.ndarray], c_cur: list[np.ndarray], regions: np.n
     return [lut[c][regions] for c in range(3)]
 
 
-def _median_small(x: np.ndarray, f: int, k: int, step: float) -> np.ndarray:
-    """Running k x k median of ``x`` at 1/f resolution (8-bit, quantised to ``step`` around 0)."""
-    h, w = x.shape
-    if f > 1:
-        x = cv2.resize(x, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+def _median(x: np.ndarray, k: int, step: float) -> np.ndarray:
+    """Running k x k median of ``x`` (8-bit, quantised to ``step`` around 0)."""
     q = np.clip(x * np.float32(1.0 / step) + 128.0, 0, 255).astype(np.uint8)
     return (cv2.medianBlur(q, k).astype(np.float32) - 128.0) * np.float32(step)
 
@@ -199,42 +196,46 @@ def local_chroma_balance(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains
       (current darker when more saturated: the highlight was in the reference; and the reverse);
       elsewhere it stays within 1 +- LAMBDA_FREE;
     - what remains smooth (mixed light, a tinted surface): the median of the signed difference,
-      clipped to +-``limit`` so that a large change of pigment keeps its contrast.
-    Computed at 1/OFFSET_DECIMATION resolution on quantised maps (an 8-bit median filter takes
-    any size)."""
+      clipped to +-``limit`` unless it too points at grey with the matching brightness, so that
+      a large change of pigment keeps its contrast.
+    The medians run at 1/OFFSET_DECIMATION resolution (on block means) on quantised maps (an
+    8-bit median filter takes any size); only the prediction is formed at full resolution."""
     h, w = c_cur[0].shape
-    f = OFFSET_DECIMATION if window_px >= 2 * OFFSET_DECIMATION else 1
+    f = OFFSET_DECIMATION if window_px >= 2 * OFFSET_DECIMATION and min(h, w) >= 8 * OFFSET_DECIMATION else 1
     k = max(3, int(round(window_px / f)) | 1)
+    small = (max(1, w // f), max(1, h // f))
+    down = (lambda x: x) if f == 1 else (lambda x: cv2.resize(x, small, interpolation=cv2.INTER_AREA))
     up = (lambda x: x) if f == 1 else (lambda x: cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR))
-    bal = [a * g for a, g in zip(c_ref, gains)]
+    bal = [down(a) * g if np.ndim(g) == 0 or g.size == 1 else down(a * g) for a, g in zip(c_ref, gains)]
+    cc = [down(b) for b in c_cur]
     g_ref = (bal[0] + bal[1] + bal[2]) / 3
-    g_cur = (c_cur[0] + c_cur[1] + c_cur[2]) / 3
+    g_cur = (cc[0] + cc[1] + cc[2]) / 3
     u = [a - g_ref for a in bal]
     uu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
-    uv = u[0] * (c_cur[0] - g_cur) + u[1] * (c_cur[1] - g_cur) + u[2] * (c_cur[2] - g_cur)
+    uv = u[0] * (cc[0] - g_cur) + u[1] * (cc[1] - g_cur) + u[2] * (cc[2] - g_cur)
     # Near grey the ratio is noise: those pixels vote for lam = 1.
     coloured = uu >= np.float32(SATURATION_MIN ** 2)
     log_lam = np.where(coloured, np.log(np.clip(uv / np.maximum(uu, np.float32(1e-9)), 0.05, 20.0)), np.float32(0.0))
-    lam = np.exp(_median_small(log_lam.astype(np.float32), f, k, LOG_LAMBDA_LEVEL))
-    lr = np.log(s_cur + np.float32(1.0)) - np.log(s_ref + np.float32(1.0))
+    lam = np.exp(_median(log_lam.astype(np.float32), k, LOG_LAMBDA_LEVEL))
+    lr = np.log(down(s_cur) + np.float32(1.0)) - np.log(down(s_ref) + np.float32(1.0))
     lr -= np.float32(np.median(sample(lr)))
-    bright = _median_small(lr, f, k, BRIGHTNESS_LEVEL)
+    bright = _median(lr, k, BRIGHTNESS_LEVEL)
     ok = (((lam > 1) & (bright < 0)) | ((lam < 1) & (bright > 0))) & \
         (np.abs(bright) >= np.maximum(HIGHLIGHT_CONSISTENCY * np.abs(np.log(lam)), HIGHLIGHT_LOG_RATIO))
-    lam = up(np.where(ok, lam, np.clip(lam, 1 - LAMBDA_FREE, 1 + LAMBDA_FREE)).astype(np.float32))
-    pred = [g_ref + lam * x for x in u]
-    med = [_median_small(b - a, f, k, OFFSET_LEVEL) for a, b in zip(pred, c_cur)]
+    lam = np.where(ok, lam, np.clip(lam, 1 - LAMBDA_FREE, 1 + LAMBDA_FREE)).astype(np.float32)
+    med = [_median(b - (g_ref + lam * x), k, OFFSET_LEVEL) for x, b in zip(u, cc)]
     # The remaining offset is free where it too points along the line to grey with the matching
     # brightness (a highlight the saturation ratio did not follow: its pixels differ in colour).
-    small = (med[0].shape[1], med[0].shape[0])
-    to_grey = [cv2.resize(-x, small, interpolation=cv2.INTER_AREA) if f > 1 else -x for x in u]
-    along = med[0] * to_grey[0] + med[1] * to_grey[1] + med[2] * to_grey[2]
-    tt = to_grey[0] ** 2 + to_grey[1] ** 2 + to_grey[2] ** 2 + np.float32(1e-9)
+    along = -(med[0] * u[0] + med[1] * u[1] + med[2] * u[2])
+    tt = uu + np.float32(1e-9)
     norm = np.sqrt((med[0] ** 2 + med[1] ** 2 + med[2] ** 2) * tt)
     free = (along * bright > 0) & (np.abs(along) >= HIGHLIGHT_COS * norm) & \
         (np.abs(bright) >= np.maximum(HIGHLIGHT_LOG_RATIO, HIGHLIGHT_CONSISTENCY * np.abs(along) / tt))
     lim = np.where(free, np.float32(np.inf), np.float32(limit))
-    return [a + up(np.clip(m, -lim, lim)) for a, m in zip(pred, med)]
+    lam_full = up(lam)
+    full = [a * g for a, g in zip(c_ref, gains)]
+    grey = (full[0] + full[1] + full[2]) / 3
+    return [grey + lam_full * (a - grey) + up(np.clip(m, -lim, lim)) for a, m in zip(full, med)]
 
 
 def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], shift_px: int,

@@ -223,18 +223,19 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
                                                         config.shift_px), [rg, cg])
     if colour:
         c_ref, c_cur = chromaticity(rb, config.chroma_eps), chromaticity(cb, config.chroma_eps)
+        s_ref, s_cur = rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2]
         gains = colour_gains(c_ref, c_cur, regions_lab, comparable)
         if config.chroma_balance_px:
             # Gains per region, then a local additive balance: a highlight adds the illuminant's
             # colour and mixed light tints a surface smoothly; a stain is compact.
-            c_ref = local_chroma_balance(c_ref, c_cur, gains, rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2],
-                                         config.chroma_balance_px, config.chroma_balance_max)
+            c_ref = local_chroma_balance(c_ref, c_cur, gains, s_ref, s_cur, config.chroma_balance_px,
+                                         config.chroma_balance_max)
         else:
             c_ref = [c * g for c, g in zip(c_ref, gains)]
         # One shift search serves both scales: only the smoothing differs.
         # Chromaticity noise grows as 1 / brightness (and faster after the camera's gamma): a
         # pixel darker than chroma_dark_sum (b + g + r, both images) weighs in proportionally less.
-        dark_w = np.minimum(np.minimum(rb[0] + rb[1] + rb[2], cb[0] + cb[1] + cb[2]) / np.float32(config.chroma_dark_sum),
+        dark_w = np.minimum(np.minimum(s_ref, s_cur) / np.float32(config.chroma_dark_sum),
                             np.float32(1.0))
         if config.chroma_dark_power != 1.0:
             dark_w **= np.float32(config.chroma_dark_power)
