@@ -6,8 +6,9 @@ of ``shift_px`` (the best of the integer shifts within it is kept):
 - structure: 1 - local normalised cross-correlation of locally normalised grey images (gain,
   bias and smooth shading cancel; texture must match);
 - chroma: L1 difference of chromaticity (b, g, r) / (b + g + r), after a per-region colour
-  balance (von Kries gains, median over the region): shadows and shading scale all channels
-  alike and cancel, a new pigment, stain or lost paint does not.
+  balance (von Kries gains, median over the region) and a local one (``local_chroma_balance``:
+  highlights and smooth tints): shadows and shading scale all channels alike and cancel, a new
+  pigment, stain or lost paint does not.
 """
 from __future__ import annotations
 
