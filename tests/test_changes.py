@@ -238,3 +238,42 @@ def test_dark_coloured_shadow_core_is_discounted():
     linear = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(chroma_dark_power=1.0))
     assert res.changed.mean() < 0.001
     assert res.changed.sum() * 3 < linear.changed.sum()
+
+
+def _weak_change(albedo, w: int, h: int):
+    """A faint change of texture (15 % grain) and colour (+-6 % red/blue) at (300, 120): each cue
+    alone stays at about 1.3 units, below the threshold of 3."""
+    a = albedo.copy()
+    grain = cv2.GaussianBlur(np.random.default_rng(3).standard_normal((h, w)).astype(np.float32), (0, 0), 1.2)
+    a[120:120 + h, 300:300 + w] *= (1 + 0.15 * grain / grain.std())[..., None] * np.array([0.94, 1.0, 1.06], np.float32)
+    return _warp(_shade(a, 0.55, 0.35, tint=(0.9, 1.0, 1.1), bias=0.02))
+
+
+def test_weak_compact_change_both_cues_see_is_found(albedo):
+    ref = _shade(albedo, 0.8, 0.0)
+    cur = _weak_change(albedo, 14, 12)
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
+    assert len(res.regions) == 1, [r.to_json() for r in res.regions]
+    cx, cy = H_SHIFT[:2] @ np.array([300 + 6.5, 120 + 5.5, 1.0])
+    dx, dy = res.regions[0].centroid_cur_px[0] - cx, res.regions[0].centroid_cur_px[1] - cy
+    assert abs(dx) < 7 and abs(dy) < 6                       # inside the 14 x 12 px change
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(agree_evidence=3.0)).changed.any()
+
+
+def test_weak_extended_difference_is_not_taken_for_a_compact_change(albedo):
+    """The same faint difference over 40 x 34 px: its support is wider than agree_max_px."""
+    ref, cur = _shade(albedo, 0.8, 0.0), _weak_change(albedo, 40, 34)
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT).changed.any()
+    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(agree_max_px=1000)).changed.any()
+
+
+def test_one_cue_alone_needs_more_evidence(albedo):
+    """A 24 x 20 px change of grain only (25 %, no colour): the structure cue alone reaches about
+    3.3 units, between ``evidence`` (3) and ``lone_evidence`` (3.6), as relief shading does under
+    a new light on the twin."""
+    a = albedo.copy()
+    grain = cv2.GaussianBlur(np.random.default_rng(3).standard_normal((20, 24)).astype(np.float32), (0, 0), 1.2)
+    a[120:140, 300:324] *= (1 + 0.25 * grain / grain.std())[..., None]
+    ref, cur = _shade(albedo, 0.8, 0.0), _warp(_shade(a, 0.55, 0.35, tint=(0.9, 1.0, 1.1), bias=0.02))
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT).changed.any()
+    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(lone_evidence=3.0)).changed.any()

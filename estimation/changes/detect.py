@@ -31,8 +31,11 @@ class ChangeConfig:
     Sizes in working pixels (WORK_MAX_SIDE). Each cue is divided by its own ``scale_percentile``
     over the comparable pixels (at least its floor): the unit is what the bulk of an image pair,
     mostly unchanged, reaches under its light. Evidence = sum of both; changed where evidence >=
-    ``evidence``; probability = logistic(slope * (evidence / ``evidence`` - 1)). ``fine_*``:
-    outlines at a finer scale (same units). ``min_area_px``: smallest region (full-res px).
+    its threshold: ``evidence``; ``lone_evidence`` where one cue is below ``lone_other``;
+    ``agree_evidence`` where both are at ``agree_cue`` or more inside a compact blob (evidence >=
+    ``agree_support``, at most ``agree_max_px`` across). Probability = logistic(slope *
+    (evidence / threshold - 1)). ``fine_*``: outlines at a finer scale (same units).
+    ``min_area_px``: smallest region (full-res px).
     """
 
     ln_sigma: float = 3.0
@@ -55,17 +58,26 @@ class ChangeConfig:
     fine_ln_sigma: float = 1.0
     open_px: int = 1
     min_area_px: float = 8.0
+    agree_evidence: float = 2.1
+    agree_cue: float = 0.9
+    agree_support: float = 1.5
+    lone_evidence: float = 3.6
+    lone_other: float = 0.5
+    agree_max_px: int = 30
     work_max_side: int = WORK_MAX_SIDE
 
     def __post_init__(self) -> None:
         for name in ("ln_sigma", "ncc_sigma", "chroma_sigma", "chroma_eps", "chroma_dark_sum", "structure_floor", "chroma_floor",
-                     "evidence", "slope", "fine_sigma", "fine_evidence"):
+                     "evidence", "slope", "fine_sigma", "fine_evidence", "agree_evidence", "agree_cue", "agree_support",
+                     "lone_evidence", "agree_max_px"):
             if not float(getattr(self, name)) > 0:
                 raise InputError(f"changes: {name} must be > 0, got {getattr(self, name)}")
         if not 50.0 <= self.scale_percentile < 100.0:
             raise InputError(f"changes: scale_percentile must be in [50, 100), got {self.scale_percentile}")
         if not 0 <= self.shift_px <= 4 or not 0 <= self.open_px <= 4:
             raise InputError("changes: shift_px and open_px must be 0..4")
+        if self.lone_other < 0:
+            raise InputError(f"changes: lone_other must be >= 0, got {self.lone_other}")
         if self.chroma_balance_px < 0 or self.chroma_balance_max < 0 or self.chroma_dark_power < 0:
             raise InputError("changes: chroma_balance_px, chroma_balance_max and chroma_dark_power must be >= 0")
         if self.work_max_side < 64:
@@ -176,6 +188,18 @@ def _refine_extent(binary: np.ndarray, fine: np.ndarray, comparable: np.ndarray,
     return keep & near
 
 
+def _agreeing_compact(st_u: np.ndarray, ch_u: np.ndarray, evidence: np.ndarray, comparable: np.ndarray,
+                      config: ChangeConfig) -> np.ndarray:
+    """Weak changes both cues see: pixels passing ``agree_evidence`` with each cue at ``agree_cue``
+    units or more, inside a compact blob of support (evidence >= ``agree_support``, at most
+    ``agree_max_px`` across)."""
+    support = (evidence >= config.agree_support) & comparable
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(support.astype(np.uint8), connectivity=8)
+    compact = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]) <= config.agree_max_px
+    compact[0] = False
+    return compact[lab] & (evidence >= config.agree_evidence) & (st_u >= config.agree_cue) & (ch_u >= config.agree_cue)
+
+
 def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | None = None,
                    ref_planes: PlaneSegmentation | None = None, plane_warps: list[PlaneWarp] | tuple = (),
                    depth_m: np.ndarray | float | None = None, K: np.ndarray | None = None,
@@ -247,7 +271,16 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
     units = (_percentile_unit(st, comparable, config.scale_percentile, config.structure_floor),
              1.0 if ch is None else _percentile_unit(ch, comparable, config.scale_percentile, config.chroma_floor))
     evidence = _evidence(st, ch, units)
-    prob = 1.0 / (1.0 + np.exp(-config.slope * (evidence / config.evidence - 1.0)))
+    threshold = np.float32(config.evidence)
+    if ch is not None:
+        st_u, ch_u = st / units[0], ch / units[1]
+        # One cue alone is also what a new light does to relief (the grain's shading moves the
+        # structure cue) and to gloss (a highlight's tint): a cue without the other needs more.
+        threshold = np.where(np.minimum(st_u, ch_u) < config.lone_other, np.float32(config.lone_evidence), threshold)
+        # A weak change of pigment and surface moves both: less suffices where it is compact.
+        threshold = np.where(_agreeing_compact(st_u, ch_u, evidence, comparable, config),
+                             np.float32(config.agree_evidence), threshold)
+    prob = 1.0 / (1.0 + np.exp(-config.slope * (evidence / threshold - 1.0)))
     prob = np.where(comparable, prob, 0.0).astype(np.float32)
     binary = prob >= 0.5
     if config.open_px:
