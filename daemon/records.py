@@ -147,22 +147,22 @@ class InspectionResult:
     def converged(self) -> bool:
         return self.outcome is Outcome.CONVERGED
 
+    def _last_estimate(self) -> IterationRecord | None:
+        """The last iteration whose estimate carried a predicted displacement, or None."""
+        return next((r for r in reversed(self.per_iteration) if np.isfinite(r.displacement_px)), None)
+
     @property
     def remaining_bound_px(self) -> float:
         """The last estimate's bound of the true remaining image displacement (px), nan if none."""
-        for r in reversed(self.per_iteration):
-            if np.isfinite(r.displacement_px):
-                return r.displacement_bound_px
-        return math.nan
+        r = self._last_estimate()
+        return math.nan if r is None else r.displacement_bound_px
 
     @property
     def remaining(self) -> tuple[float, float]:
         """(px, sigma px): the last estimate's predicted image displacement of the remaining
         motion and its uncertainty, nan when no estimate carried one."""
-        for r in reversed(self.per_iteration):
-            if np.isfinite(r.displacement_px):
-                return r.displacement_px, r.displacement_sigma_px
-        return math.nan, math.nan
+        r = self._last_estimate()
+        return (math.nan, math.nan) if r is None else (r.displacement_px, r.displacement_sigma_px)
 
     def to_json(self) -> dict:
         return {

@@ -398,11 +398,13 @@ class I2ACRPolicy(ACRPolicy):
         return X, q
 
     def displacement_between_px(self, obs: Observation, a: tuple[np.ndarray, np.ndarray],
-                                b: tuple[np.ndarray, np.ndarray] | None = None) -> float:
-        """Mean image shift (px) of the reference surface (``_surface``) between two poses
-        T_cur_ref a = (R, t_m) and b (default: the identity, i.e. the reference itself): with b
-        None, the AFD that the remaining motion a amounts to; inf without depth."""
-        X, q = self._surface(obs)
+                                b: tuple[np.ndarray, np.ndarray] | None = None,
+                                surface: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+        """Mean image shift (px) of the reference surface (``_surface``, or ``surface`` when the
+        caller already has it) between two poses T_cur_ref a = (R, t_m) and b (default: the
+        identity, i.e. the reference itself): with b None, the AFD that the remaining motion a
+        amounts to; inf without depth."""
+        X, q = self._surface(obs) if surface is None else surface
         if not len(X):
             return math.inf
         K = np.asarray(obs.K, dtype=np.float64)
@@ -430,8 +432,9 @@ class I2ACRPolicy(ACRPolicy):
             cov = metric_pose_covariance(obs.pts_ref, obs.pts_cur, obs.K, self.depth.lookup(obs.ref_idx), R, t_m)
         except (TooFewFeaturesError, DegenerateGeometryError):
             return None
-        d = self.predicted_displacement_px(obs, R, t_m)
-        ds = [self.predicted_displacement_px(obs, Rs, ts) for Rs, ts in
+        surface = self._surface(obs)                 # back-projected once for all the samples
+        d = self.displacement_between_px(obs, (R, t_m), surface=surface)
+        ds = [self.displacement_between_px(obs, (Rs, ts), surface=surface) for Rs, ts in
               cov.samples(R, t_m, UNCERTAINTY_SAMPLES, seed=obs.index)]
         # The spread of the samples around the estimate (not their own mean): a displacement
         # is a length, so its samples are biased upward near zero and that is uncertainty too.

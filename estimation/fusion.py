@@ -379,20 +379,26 @@ def _facing(res: JointResult, weights: np.ndarray) -> float:
     return float(np.average(f, weights=weights))
 
 
+def _m_terms(R: np.ndarray, t: np.ndarray, x_ref: np.ndarray, x_cur: np.ndarray):
+    """Per-correspondence terms of the plane equation x_cur x (R x_ref + t (m . x_ref)) = 0, linear
+    in m: (xr, a, b, |b|^2, b . a) with a + b (xr . m) = 0, i.e. rows b_j xr^T m = -a_j. The normal
+    equations (3x3) never form those rows: A^T A = sum |b_n|^2 xr xr^T, A^T(-a) = -sum (b_n . a_n)
+    xr_n (rows O(1) and well spread; 5x faster than lstsq's SVD)."""
+    n = x_ref.shape[0]
+    xr = np.c_[x_ref, np.ones(n)]
+    xc = np.c_[x_cur, np.ones(n)]
+    a = np.cross(xc, xr @ R.T)                # (N,3): the rotation part
+    b = np.cross(xc, np.broadcast_to(t, (n, 3)))
+    return xr, a, b, np.einsum("ij,ij->i", b, b), np.einsum("ij,ij->i", b, a)
+
+
 def m_linear(R: np.ndarray, t: np.ndarray, p: PlaneCorrespondences) -> np.ndarray:
     """Least-squares m for fixed (R, t): x_cur x (R x_ref + t (m . x_ref)) = 0 is linear in m."""
     if not np.any(t):
         return np.zeros(3)
-    n = p.x_ref.shape[0]
-    xr = np.c_[p.x_ref, np.ones(n)]
-    xc = np.c_[p.x_cur, np.ones(n)]
-    a = np.cross(xc, xr @ R.T)                # (N,3): the rotation part
-    b = np.cross(xc, np.broadcast_to(t, (n, 3)))
-    # a + b (xr . m) = 0  ->  rows: b_j xr^T m = -a_j for j = 0..2
-    # Normal equations (3x3), the rows b_nj xr_n never formed: A^T A = sum |b_n|^2 xr xr^T and
-    # A^T(-a) = -sum (b_n . a_n) xr_n (rows O(1) and well spread; 5x faster than lstsq's SVD).
-    AtA = (xr * np.einsum("ij,ij->i", b, b)[:, None]).T @ xr
-    rhs = -(np.einsum("ij,ij->i", b, a) @ xr)
+    xr, a, b, bb, ba = _m_terms(R, t, p.x_ref, p.x_cur)
+    AtA = (xr * bb[:, None]).T @ xr
+    rhs = -(ba @ xr)
     try:
         return np.linalg.solve(AtA, rhs)
     except np.linalg.LinAlgError:
@@ -504,14 +510,12 @@ def plane_transfer_errors(R: np.ndarray, t: np.ndarray, ms: list[np.ndarray], x_
                           x_cur: np.ndarray, focal_px: float) -> np.ndarray:
     """(N, K) transfer error in pixels of each correspondence (normalised coordinates, ref -> cur)
     under each plane's G_k = R + t m_k^T of T_cur_ref (X_cur = R X_ref + t)."""
-    out = np.empty((x_ref.shape[0], len(ms)))
-    for k, m in enumerate(ms):
-        G = R + np.outer(t, m)
-        q = np.c_[x_ref, np.ones(x_ref.shape[0])] @ G.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = focal_px * np.linalg.norm(q[:, :2] / q[:, 2:3] - x_cur, axis=1)
-        out[:, k] = np.where(np.isfinite(e) & (q[:, 2] > 0), e, np.inf)
-    return out
+    xh = np.c_[x_ref, np.ones(x_ref.shape[0])]
+    M = np.asarray(ms, dtype=np.float64).reshape(-1, 3)
+    q = (xh @ R.T)[:, None, :] + (xh @ M.T)[:, :, None] * np.asarray(t, dtype=np.float64)[None, None, :]  # (N,K,3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = focal_px * np.linalg.norm(q[..., :2] / q[..., 2:3] - x_cur[:, None, :], axis=2)
+    return np.where(np.isfinite(e) & (q[..., 2] > 0), e, np.inf)
 
 
 def assign_to_planes(errors: np.ndarray, threshold_px: float) -> np.ndarray:
@@ -538,11 +542,7 @@ def find_plane(R: np.ndarray, t: np.ndarray, x_ref: np.ndarray, x_cur: np.ndarra
         i = int(rng.integers(n))
         idx[s] = np.r_[i, rng.choice(nbrs[i, 1:], 2, replace=False)]
     # All draws at once: m_linear's normal equations per sample, then every sample's errors.
-    xh = np.c_[x_ref, np.ones(n)]
-    xc_h = np.c_[x_cur, np.ones(n)]
-    a = np.cross(xc_h, xh @ R.T)
-    b = np.cross(xc_h, np.broadcast_to(t, (n, 3)))
-    bb, ba = np.einsum("ij,ij->i", b, b), np.einsum("ij,ij->i", b, a)
+    xh, _, _, bb, ba = _m_terms(R, t, x_ref, x_cur)
     X = xh[idx]                                                         # (S, 3, 3): rows = points
     AtA = np.einsum("sp,spi,spj->sij", bb[idx], X, X)
     rhs = -np.einsum("sp,spi->si", ba[idx], X)
@@ -550,17 +550,13 @@ def find_plane(R: np.ndarray, t: np.ndarray, x_ref: np.ndarray, x_cur: np.ndarra
     if not ok.any():
         return None
     ms = np.linalg.solve(AtA[ok], rhs[ok][:, :, None])[:, :, 0]         # (S', 3)
-    Rx = xh @ R.T                                                       # (N, 3)
     best_inl, best_n = None, 0
     for c in range(0, ms.shape[0], NEW_PLANE_CHUNK):                    # bounded memory at 5760 px
-        q = Rx[None] + (ms[c:c + NEW_PLANE_CHUNK] @ xh.T)[:, :, None] * t[None, None, :]   # (C, N, 3)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = focal_px * np.linalg.norm(q[..., :2] / q[..., 2:3] - x_cur[None], axis=2)
-        inl = (e < threshold_px) & (q[..., 2] > 0)
-        counts = inl.sum(axis=1)
+        inl = plane_transfer_errors(R, t, ms[c:c + NEW_PLANE_CHUNK], x_ref, x_cur, focal_px) < threshold_px  # (N, C)
+        counts = inl.sum(axis=0)
         j = int(np.argmax(counts))
         if counts[j] > best_n:
-            best_inl, best_n = inl[j], int(counts[j])
+            best_inl, best_n = inl[:, j], int(counts[j])
     if best_inl is None or best_n < min_inliers:
         return None
     for _ in range(2):      # least-squares refit on the inliers, re-scored

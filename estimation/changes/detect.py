@@ -270,10 +270,12 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         chd = ch = None
     units = (_percentile_unit(st, comparable, config.scale_percentile, config.structure_floor),
              1.0 if ch is None else _percentile_unit(ch, comparable, config.scale_percentile, config.chroma_floor))
-    evidence = _evidence(st, ch, units)
     threshold = np.float32(config.evidence)
-    if ch is not None:
+    if ch is None:
+        evidence = _evidence(st, ch, units)
+    else:
         st_u, ch_u = st / units[0], ch / units[1]
+        evidence = st_u + ch_u                                   # _evidence, the units divided once
         # One cue alone is also what a new light does to relief (the grain's shading moves the
         # structure cue) and to gloss (a highlight's tint): a cue without the other needs more.
         threshold = np.where(np.minimum(st_u, ch_u) < config.lone_other, np.float32(config.lone_evidence), threshold)
