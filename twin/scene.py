@@ -559,7 +559,7 @@ def load_scene(path: str | Path) -> Scene:
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 
 
-SPLITS = ("tune", "validation")
+SPLITS = ("tune", "validation", "test")
 
 
 def shipped_scene_names(folder: str | None = None) -> list[str]:
