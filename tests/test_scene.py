@@ -128,10 +128,12 @@ def test_split_halves_are_disjoint_and_each_scene_has_small_changes():
     halves = {h: shipped_scene_names(h) for h in SPLITS}
     stems = {h: {n.split("/")[1] for n in ns} for h, ns in halves.items()}
     assert len(halves["tune"]) >= 6 and len(halves["validation"]) >= 6
+    assert len(halves["test"]) >= 6
     assert not stems["tune"] & stems["validation"]
+    assert not stems["test"] & (stems["tune"] | stems["validation"])
     top = {n for n in shipped_scene_names() if "/" not in n}
-    assert not top & (stems["tune"] | stems["validation"])
-    for n in halves["tune"] + halves["validation"]:
+    assert not top & (stems["tune"] | stems["validation"] | stems["test"])
+    for n in halves["tune"] + halves["validation"] + halves["test"]:
         sc = load_scene(shipped_scene(n))
         intr = sc.camera.intrinsics
         assert (intr.width, intr.height) == (1920, 1280), n
@@ -161,7 +163,7 @@ def test_sub_folder_names_resolve_and_unsafe_names_refuse():
     for bad in ("../scenes/ci_small", "validation/../ci_small", "/ci_small", "validation/", "tune/nope"):
         with pytest.raises(SceneError, match=r"^no shipped scene"):
             shipped_scene(bad)
-    with pytest.raises(SceneError, match=r"^no shipped scene folder 'nope' \(have: tune, validation\)"):
+    with pytest.raises(SceneError, match=r"^no shipped scene folder 'nope' \(have: test, tune, validation\)"):
         shipped_scene_names("nope")
 
 
