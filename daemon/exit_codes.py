@@ -1,8 +1,8 @@
 """The exit codes of ``acr`` (documented in docs/CLI.md), decided in one place.
 
 A local error maps by its class; an error the daemon sent back (``ReplyError``) by its kind,
-the machine-readable name daemon/faults.py gives every error class. The first matching entry
-wins, so specific classes come first.
+the machine-readable name daemon/faults.py gives every error class; each kind's code is in the
+one vocabulary, daemon/error_kinds.py.
 """
 from __future__ import annotations
 
@@ -22,20 +22,6 @@ CONFIG: Final = 78            # EX_CONFIG (sysexits.h): a config or scene file i
                               # does not restart on it (RestartPreventExitStatus=78)
 INTERRUPTED: Final = 130      # Ctrl-C
 
-# Reply kinds (daemon/faults.py FAULT_TABLE, control.py, rig_control.py) -> code.
-KIND_CODES: Final[dict[str, int]] = {
-    "request": USAGE, "limit": USAGE, "unsupported": USAGE, "estimation_input": USAGE,
-    "not_found": NOT_FOUND,
-    "busy": BUSY,
-    "fault": FAULT, "motion_timeout": FAULT, "device_fault": FAULT, "communication": FAULT, "capture": FAULT,
-    "firmware": FAULT, "driver": FAULT,
-    "config": CONFIG, "driver_config": CONFIG,
-    "exists": EXISTS,
-    "internal": INTERNAL,
-    "too_few_features": FAILED, "degenerate": FAILED, "estimation": FAILED, "aborted": FAILED,
-    "corrupt_bundle": FAILED, "store": FAILED, "daemon": FAILED,
-}
-
 MEANING: Final[dict[int, str]] = {
     OK: "success", NOT_CONVERGED: "not converged", USAGE: "usage or bad input", INTERNAL: "internal error (a bug)",
     NOT_RUNNING: "daemon not running or unreachable", NOT_FOUND: "not found", BUSY: "busy", FAULT: "fault",
@@ -44,7 +30,10 @@ MEANING: Final[dict[int, str]] = {
 
 
 def code_for_kind(kind: str) -> int:
-    return KIND_CODES.get(kind, FAILED)
+    """The exit code of an error kind's wire name (daemon/error_kinds.py); unknown: FAILED."""
+    from .error_kinds import ErrorKind
+
+    return ErrorKind.named(kind).exit_code
 
 
 def code_for(exc: BaseException) -> tuple[int, str]:

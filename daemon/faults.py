@@ -1,12 +1,14 @@
 """Error class -> daemon state + hint, in one place (CONTRIBUTING.md: typed errors mapped once).
 
-A job (reference capture or inspection) that raises ends in the state this table gives:
+A job (reference capture or inspection) that raises ends in the state its kind gives
+(daemon/error_kinds.py, the one vocabulary of kinds, states, priorities and exit codes):
 IDLE when the rig is known to be safe and usable (the scene or the request was the problem),
 FAULT when hardware or the daemon itself needs a person (cleared with `acr clear-fault`).
 The first entry whose class the error is an instance of wins, so specific classes come first.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Final
 
@@ -16,6 +18,7 @@ from drivers.errors import (
 )
 from estimation.errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
 
+from .error_kinds import ErrorKind
 from .errors import (
     BusyError, ConfigError, CorruptBundleError, DaemonError, DiskError, ExistsError, FaultStateError, NotFoundError, RequestError,
     StoreError,
@@ -26,57 +29,63 @@ from .states import DaemonState
 
 @dataclass(frozen=True)
 class FaultDecision:
-    state: DaemonState
-    kind: str          # short machine-readable name for the control socket ("limit", "device_fault")
+    error_kind: ErrorKind
     hint: str
 
+    @property
+    def state(self) -> DaemonState:
+        return self.error_kind.state
 
-IDLE, FAULT = DaemonState.IDLE, DaemonState.FAULT
+    @property
+    def kind(self) -> str:
+        """The wire name for the control socket ("limit", "device_fault")."""
+        return self.error_kind.value
+
 
 FAULT_TABLE: Final[tuple[tuple[type[BaseException], FaultDecision], ...]] = (
     # refused before anything moved: the rig is where it was
-    (LimitError, FaultDecision(IDLE, "limit", "a target lies outside the travel limits; nothing moved. "
-                                              "Check the stage position and the reference of this site")),
-    (NotSupportedError, FaultDecision(IDLE, "unsupported", "this rig has no such function; nothing moved")),
+    (LimitError, FaultDecision(ErrorKind.LIMIT, "a target lies outside the travel limits; nothing moved. "
+                                                   "Check the stage position and the reference of this site")),
+    (NotSupportedError, FaultDecision(ErrorKind.UNSUPPORTED, "this rig has no such function; nothing moved")),
     # stopped on request (abort, shutdown): every axis ramped to standstill, nothing is wrong
-    (MotionAborted, FaultDecision(IDLE, "aborted", InspectionAborted.default_hint)),
-    (MotionTimeout, FaultDecision(FAULT, "motion_timeout", "an axis did not reach its target; check for an "
+    (MotionAborted, FaultDecision(ErrorKind.ABORTED, InspectionAborted.default_hint)),
+    (MotionTimeout, FaultDecision(ErrorKind.MOTION_TIMEOUT, "an axis did not reach its target; check for an "
                                   "obstruction or a stalled drive, then `acr clear-fault`")),
-    (DeviceFault, FaultDecision(FAULT, "device_fault", "a drive reports a fault (code above); fix it at the "
+    (DeviceFault, FaultDecision(ErrorKind.DEVICE_FAULT, "a drive reports a fault (code above); fix it at the "
                                 "device, then `acr clear-fault`")),
-    (CommunicationError, FaultDecision(FAULT, "communication", "a device stopped answering; check power, "
+    (CommunicationError, FaultDecision(ErrorKind.COMMUNICATION, "a device stopped answering; check power, "
                                        "cabling and the bus, then `acr clear-fault`")),
-    (CaptureError, FaultDecision(FAULT, "capture", "no usable frame from the camera; check the camera and "
+    (CaptureError, FaultDecision(ErrorKind.CAPTURE, "no usable frame from the camera; check the camera and "
                                  "the trigger board, then `acr clear-fault`")),
-    (FirmwareVersionError, FaultDecision(FAULT, "firmware", "a device speaks an unsupported protocol "
+    (FirmwareVersionError, FaultDecision(ErrorKind.FIRMWARE, "a device speaks an unsupported protocol "
                                          "version; update the device or the driver")),
-    (DriverConfigError, FaultDecision(FAULT, "driver_config", "fix the [rig] section of the config and "
+    (DriverConfigError, FaultDecision(ErrorKind.DRIVER_CONFIG, "fix the [rig] section of the config and "
                                       "restart the daemon")),
-    (DriverError, FaultDecision(FAULT, "driver", "a driver failed; see the journal, then `acr clear-fault`")),
+    (DriverError, FaultDecision(ErrorKind.DRIVER, "a driver failed; see the journal, then `acr clear-fault`")),
     # the scene, not the machine: the rig is fine, the inspection failed
-    (TooFewFeaturesError, FaultDecision(IDLE, "too_few_features", "too few matches: check the light, "
+    (TooFewFeaturesError, FaultDecision(ErrorKind.TOO_FEW_FEATURES, "too few matches: check the light, "
                                         "occlusions and the view, or capture a new reference")),
-    (DegenerateGeometryError, FaultDecision(IDLE, "degenerate", "the views do not determine the pose "
+    (DegenerateGeometryError, FaultDecision(ErrorKind.DEGENERATE, "the views do not determine the pose "
                                             "(e.g. no baseline); capture a new reference")),
-    (InputError, FaultDecision(IDLE, "estimation_input", "the images or intrinsics were unusable; see the "
+    (InputError, FaultDecision(ErrorKind.ESTIMATION_INPUT, "the images or intrinsics were unusable; see the "
                                "journal")),
-    (EstimationError, FaultDecision(IDLE, "estimation", "the pose could not be estimated; see the journal")),
-    (InspectionAborted, FaultDecision(IDLE, "aborted", InspectionAborted.default_hint)),
-    (CorruptBundleError, FaultDecision(IDLE, "corrupt_bundle", "the stored reference failed verification; "
+    (EstimationError, FaultDecision(ErrorKind.ESTIMATION, "the pose could not be estimated; see the journal")),
+    (InspectionAborted, FaultDecision(ErrorKind.ABORTED, InspectionAborted.default_hint)),
+    (CorruptBundleError, FaultDecision(ErrorKind.CORRUPT_BUNDLE, "the stored reference failed verification; "
                                        "capture the reference again")),
-    (NotFoundError, FaultDecision(IDLE, "not_found", NotFoundError.default_hint)),
-    (FaultStateError, FaultDecision(FAULT, "fault", FaultStateError.default_hint)),
-    (ExistsError, FaultDecision(IDLE, "exists", ExistsError.default_hint)),
+    (NotFoundError, FaultDecision(ErrorKind.NOT_FOUND, NotFoundError.default_hint)),
+    (FaultStateError, FaultDecision(ErrorKind.FAULT, FaultStateError.default_hint)),
+    (ExistsError, FaultDecision(ErrorKind.EXISTS, ExistsError.default_hint)),
     # a full or read-only disk: the daemon keeps answering; jobs fail at their first write
-    (DiskError, FaultDecision(IDLE, "disk", DiskError.default_hint)),
-    (StoreError, FaultDecision(IDLE, "store", "check the store directory and `acr sites`")),
-    (BusyError, FaultDecision(IDLE, "busy", BusyError.default_hint)),
-    (RequestError, FaultDecision(IDLE, "request", RequestError.default_hint)),
-    (ConfigError, FaultDecision(FAULT, "config", ConfigError.default_hint)),
-    (DaemonError, FaultDecision(IDLE, "daemon", "see the journal")),
+    (DiskError, FaultDecision(ErrorKind.DISK, DiskError.default_hint)),
+    (StoreError, FaultDecision(ErrorKind.STORE, "check the store directory and `acr sites`")),
+    (BusyError, FaultDecision(ErrorKind.BUSY, BusyError.default_hint)),
+    (RequestError, FaultDecision(ErrorKind.REQUEST, RequestError.default_hint)),
+    (ConfigError, FaultDecision(ErrorKind.CONFIG, ConfigError.default_hint)),
+    (DaemonError, FaultDecision(ErrorKind.DAEMON, "see the journal")),
 )
 
-INTERNAL: Final = FaultDecision(FAULT, "internal", "an internal error (a bug): see the journal "
+INTERNAL: Final = FaultDecision(ErrorKind.INTERNAL, "an internal error (a bug): see the journal "
                                 "(journalctl -u acr), then `acr clear-fault`")
 
 
@@ -85,5 +94,5 @@ def classify(exc: BaseException) -> FaultDecision:
     for cls, decision in FAULT_TABLE:
         if isinstance(exc, cls):
             hint = getattr(exc, "hint", "") if isinstance(exc, DaemonError) else ""
-            return FaultDecision(decision.state, decision.kind, hint or decision.hint)
+            return dataclasses.replace(decision, hint=hint or decision.hint)
     return INTERNAL

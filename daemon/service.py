@@ -813,7 +813,8 @@ class Daemon:
             record["status"] = "done"
         except Exception as exc:
             decision = classify(exc)
-            log.error("job %d (%s %s) failed [%s]: %s", job.job_id, job.kind, job.site, decision.kind, exc)
+            log.log(decision.error_kind.log_level, "job %d (%s %s) failed [%s]: %s",
+                    job.job_id, job.kind, job.site, decision.kind, exc)
             record.update(status="failed", error=getattr(exc, "message", None) or str(exc),
                           error_kind=decision.kind, hint=decision.hint)
             if job.kind == "inspect":

@@ -19,6 +19,10 @@ from drivers.errors import DeviceFault
 from test_control import _wait, daemon_env  # noqa: F401  (daemon_env is a fixture)
 from twin.scene import shipped_scene
 
+from daemon.error_kinds import ErrorKind, markdown_table
+from daemon.faults import FAULT_TABLE, INTERNAL, classify
+from daemon.states import DaemonState
+
 DOC = Path(__file__).resolve().parents[1] / "docs" / "CLI.md"
 
 
@@ -27,9 +31,21 @@ def test_exit_codes_are_distinct_and_documented():
              exit_codes.NOT_FOUND, exit_codes.BUSY, exit_codes.FAULT, exit_codes.FAILED, exit_codes.EXISTS,
              exit_codes.CONFIG, exit_codes.INTERRUPTED]
     assert len(set(named)) == len(named)
-    assert set(exit_codes.KIND_CODES.values()) <= set(named)
+    assert {k.exit_code for k in ErrorKind} <= set(named)
     rows = dict(re.findall(r"^\| (\d+) \| ([^|]+) \|", DOC.read_text(), re.M))
     assert {int(k) for k in rows} == set(named)            # the table in docs/CLI.md is complete
+
+
+def test_the_error_kinds_table_is_the_enum():
+    """docs/CLI.md's kinds table is daemon/error_kinds.py's output; every class the fault table
+    names maps to one of those kinds, and an unknown wire name is FAILED, not a crash."""
+    text = DOC.read_text()
+    table = text.split("<!-- error-kinds:begin -->\n", 1)[1].split("<!-- error-kinds:end -->", 1)[0]
+    assert table == markdown_table()
+    assert {d.error_kind for _, d in FAULT_TABLE} | {INTERNAL.error_kind} <= set(ErrorKind)
+    assert exit_codes.code_for_kind("a_kind_from_a_newer_daemon") == exit_codes.FAILED
+    assert exit_codes.code_for_kind("disk") == exit_codes.FAILED          # the kind that had no code
+    assert classify(ValueError("x")).state is DaemonState.FAULT
 
 
 def test_version(capsys):
