@@ -164,7 +164,7 @@ def score_twin(pred: np.ndarray, truth: np.ndarray) -> dict:
 def run_twin(folders: list[str], seed: int) -> list[dict]:
     from daemon.inspection import InspectionConfig, capture_reference, run_inspection
     from daemon.observer import InspectionObserver
-    from estimation.acr_policy import make_policy
+    from estimation.policies import make_policy
     from twin.scene import load_scene
     from twin.twin_rig import TwinRig
 

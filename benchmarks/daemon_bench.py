@@ -49,7 +49,7 @@ def rss_bytes(pid: int) -> int:
 RIG_ALONE = """
 import os, sys, time
 sys.path.insert(0, {repo!r})
-from twin.emulated_rig import EmulatedRig
+from daemon.emulated_rig import EmulatedRig
 def cpu():
     f = open(f"/proc/{{os.getpid()}}/stat").read().rsplit(")", 1)[1].split()
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")

@@ -1,7 +1,7 @@
 """Emulated-rig figures: move completion vs emulated motion time, idle/wait CPU, fault reaction.
 
 Runs the real drivers (CiA402Axis, ModbusAxis, TriggerBoard) against the device emulators
-(twin/emulated_rig.py). Targets (issue 4): a six-axis move is in position within the
+(daemon/emulated_rig.py). Targets (issue 4): a six-axis move is in position within the
 emulated motion time + 100 ms; < 2 % of a core while holding or waiting for a move; every
 injected fault ends with all axes stopped and an error naming device, axis and cause within 1 s.
 
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.emulated_rig import EmulatedRig
+from daemon.emulated_rig import EmulatedRig
 from drivers.errors import DriverError
 from firmware_protocols.motion_profile import trapezoid_duration
 from estimation.geometry import Pose, rotvec_to_R

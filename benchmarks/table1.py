@@ -50,7 +50,8 @@ sys.path.insert(0, str(REPO))
 from daemon.inspection import InspectionConfig, capture_reference, run_inspection  # noqa: E402
 from daemon.observer import InspectionObserver  # noqa: E402
 from drivers.rig import Frame  # noqa: E402
-from estimation.acr_policy import POLICIES, I2ACRConfig, I2ACRPolicy, make_policy  # noqa: E402
+from estimation.acr_policy import I2ACRConfig, I2ACRPolicy  # noqa: E402
+from estimation.policies import POLICIES, make_policy  # noqa: E402
 from daemon.hand_eye import KEPT_MIN_ROTATION_SIGMA_RAD, KEPT_MIN_TRANSLATION_SIGMA_M  # noqa: E402
 from estimation.geometry import Pose, R_to_rotvec, rotvec_to_R  # noqa: E402
 from estimation.hand_eye import HandEyeEstimate  # noqa: E402
@@ -64,7 +65,7 @@ OUT = REPO / "benchmarks" / "results" / "table1"
 # "i2acr-he-stored": i2acr-he seeded with the X the preceding i2acr-he inspection of the same
 # scene and run ended with (as the daemon keeps it): "X learned in a previous inspection".
 STORED_HE, STORED_HE_BASE = "i2acr-he-stored", "i2acr-he"
-METHODS = ("5pt-acr", "i2acr")          # the default; any name of estimation.acr_policy.POLICIES works
+METHODS = ("5pt-acr", "i2acr")          # the default; any name of estimation.policies.POLICIES works
 # Site variations of the dev split: texture seed offset, hand-eye (rotvec deg, t mm), varied inspection light.
 SITES = (
     (0, (1.5, -2.0, 0.8), (12.0, -25.0, 40.0), (3, 6.0)),

@@ -70,7 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except _user_error_types() as exc:
-        code, kind = exit_codes.code_for(exc)
+        from .faults import exit_code_for
+
+        code, kind = exit_code_for(exc)
         _json_error(args, kind, exc, code)
         print(f"acr: error: {exc}", file=sys.stderr)
         return code

@@ -4,7 +4,7 @@ Every option is read once, here, with its bounds, through the one config reader
 (drivers/config_reader.py); an unknown section or key is a ConfigError naming its key path
 (``[policy] option 'max_iteration' = 3: unknown option ...``). Units at this edge carry their names
 (``stop_translation_mm``, ``safe_pose = { x_mm = 0, pan_deg = 0 }``); the dataclasses hold SI.
-The [rig] table is handed unchanged to ``drivers.factory.build_rig``, which validates its own keys.
+The [rig] table is handed unchanged to ``daemon.composition.build_rig``, which validates its own keys.
 
 Directories: $STATE_DIRECTORY / $LOGS_DIRECTORY / $RUNTIME_DIRECTORY (set by systemd from
 StateDirectory= etc.) win; otherwise the config's value, relative to the config file; otherwise
@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from drivers.config_reader import ConfigReader
-from estimation.acr_policy import POLICIES, PolicySettings
+from estimation.policies import POLICIES, PolicySettings
 
 from .errors import ConfigError
 
@@ -229,7 +229,7 @@ def _scaled(v: float | None, factor: float) -> float | None:
 
 
 def _policy(t: ConfigReader) -> PolicySettings:
-    """[policy] into estimation.acr_policy.PolicySettings; absent keys keep the policy's defaults."""
+    """[policy] into estimation.policies.PolicySettings; absent keys keep the policy's defaults."""
     method = t.getchoice("method", tuple(POLICIES), "i2acr")
     for key, name in POLICY_METHOD_KEYS.items():
         if t.has(key) and name not in POLICIES[method].settings:
@@ -302,7 +302,7 @@ def parse_config(data: dict, source: Path, env: Mapping[str, str] | None = None)
         policy=_policy(top.getsection("policy", {})),
         recording=_recording(top.getsection("recording", {})),
         retention=_retention(top.getsection("retention", {})),
-        # drivers.factory.build_rig reads [rig] with the same reader (and the drivers' error class)
+        # daemon.composition.build_rig reads [rig] with the same reader (and the drivers' error class)
         rig=dict(top.getsection("rig").data),
         sites=_sites(top.getsection("sites", {})),
     )

@@ -1,8 +1,7 @@
 """The exit codes of ``acr`` (documented in docs/CLI.md), decided in one place.
 
-A local error maps by its class; an error the daemon sent back (``ReplyError``) by its kind,
-the machine-readable name daemon/faults.py gives every error class; each kind's code is in the
-one vocabulary, daemon/error_kinds.py.
+Which code an error gets is decided by its kind (daemon/error_kinds.py, the one vocabulary) and
+an exception's kind by daemon/faults.py (``exit_code_for``).
 """
 from __future__ import annotations
 
@@ -27,31 +26,3 @@ MEANING: Final[dict[int, str]] = {
     NOT_RUNNING: "daemon not running or unreachable", NOT_FOUND: "not found", BUSY: "busy", FAULT: "fault",
     FAILED: "failed", EXISTS: "exists (use --force)", CONFIG: "config error", INTERRUPTED: "interrupted",
 }
-
-
-def code_for_kind(kind: str) -> int:
-    """The exit code of an error kind's wire name (daemon/error_kinds.py); unknown: FAILED."""
-    from .error_kinds import ErrorKind
-
-    return ErrorKind.named(kind).exit_code
-
-
-def code_for(exc: BaseException) -> tuple[int, str]:
-    """(exit code, error kind) of an exception that reached the CLI."""
-    from drivers.errors import DriverConfigError, DriverError
-    from estimation.errors import EstimationError
-
-    from .control import ReplyError, UnreachableError
-    from .errors import ConfigError, DaemonError
-    from .faults import classify
-
-    if isinstance(exc, ReplyError):
-        return code_for_kind(exc.kind), exc.kind
-    if isinstance(exc, UnreachableError):
-        return NOT_RUNNING, "not_running"
-    if isinstance(exc, (ConfigError, DriverConfigError)):
-        return CONFIG, "config"
-    if isinstance(exc, (DaemonError, DriverError, EstimationError)):
-        kind = getattr(exc, "kind", "") or classify(exc).kind
-        return code_for_kind(kind), kind
-    return INTERNAL, "internal"

@@ -96,3 +96,20 @@ def classify(exc: BaseException) -> FaultDecision:
             hint = getattr(exc, "hint", "") if isinstance(exc, DaemonError) else ""
             return dataclasses.replace(decision, hint=hint or decision.hint)
     return INTERNAL
+
+
+def exit_code_for(exc: BaseException) -> tuple[int, str]:
+    """(exit code, error kind's wire name) of an exception that reached the CLI."""
+    from .control import ReplyError, UnreachableError
+
+    if isinstance(exc, ReplyError):
+        return ErrorKind.named(exc.kind).exit_code, exc.kind
+    if isinstance(exc, UnreachableError):
+        kind = ErrorKind.NOT_RUNNING
+    elif isinstance(exc, (ConfigError, DriverConfigError)):
+        kind = ErrorKind.CONFIG
+    elif isinstance(exc, (DaemonError, DriverError, EstimationError)):
+        kind = ErrorKind.named(getattr(exc, "kind", "") or classify(exc).kind)
+    else:
+        kind = ErrorKind.INTERNAL
+    return kind.exit_code, kind.value

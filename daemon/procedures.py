@@ -70,7 +70,7 @@ def _finish_recordings(config: DaemonConfig) -> list:
 
 
 def _build_rig(config: DaemonConfig) -> Rig:
-    from drivers.factory import build_rig
+    from daemon.composition import build_rig
 
     return build_rig(config.rig, base_dir=config.base_dir)
 
@@ -117,14 +117,14 @@ def inspection_config(config: DaemonConfig):
 
 
 def _make_policy(config: DaemonConfig):
-    """A fresh policy from [policy] (estimation.acr_policy.make_policy); ConfigError on a bad value."""
-    from estimation import acr_policy
+    """A fresh policy from [policy] (estimation.policies.make_policy); ConfigError on a bad value."""
+    from estimation import policies
     from estimation.errors import EstimationError
 
     from .errors import ConfigError
 
     try:
-        return acr_policy.make_policy(config.policy)
+        return policies.make_policy(config.policy)
     except EstimationError as exc:
         raise ConfigError.at("policy", str(exc), source=str(config.source)) from None
 

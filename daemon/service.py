@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from drivers.errors import DriverError
-from drivers.factory import HOME_TIMEOUT_DEFAULT_S
+from daemon.composition import HOME_TIMEOUT_DEFAULT_S
 from drivers.rig import Rig
 from drivers.truth import GroundTruth
 from estimation.geometry import rotation_angle
@@ -125,7 +125,7 @@ def result_summary(result: InspectionResult) -> dict:
 
 
 def _home_timeout_s(config: DaemonConfig) -> float:
-    """The rig's homing bound when it homes at start (drivers/factory.py's keys and default)."""
+    """The rig's homing bound when it homes at start (daemon/composition.py's keys and default)."""
     rig = config.rig
     if rig.get("home_on_start") != "yes":
         return 0.0

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from estimation.acr_policy import (
-    FivePointACRPolicy, I2ACRConfig, I2ACRPolicy, Observation, Verdict, make_policy, pure_translation_depth,
+    FivePointACRPolicy, I2ACRConfig, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
+from estimation.policies import make_policy
 from estimation.errors import InputError
 from estimation.geometry import Pose, rotvec_to_R
 

@@ -15,7 +15,7 @@ from drivers.camera_dslr import GPhoto2Source
 from drivers.camera_genicam import GenICamSource
 from drivers.camera_settings import apply_capture_properties
 from drivers.errors import CaptureError, DriverConfigError
-from drivers.factory import check_rig
+from daemon.composition import check_rig
 from drivers.trigger import TriggerResult
 
 TRIG = TriggerResult(1, 0.0, 0.0)

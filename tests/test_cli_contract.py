@@ -20,7 +20,8 @@ from test_control import _wait, daemon_env  # noqa: F401  (daemon_env is a fixtu
 from twin.scene import shipped_scene
 
 from daemon.error_kinds import ErrorKind, markdown_table
-from daemon.faults import FAULT_TABLE, INTERNAL, classify
+from daemon.errors import ReplyError
+from daemon.faults import FAULT_TABLE, INTERNAL, classify, exit_code_for
 from daemon.states import DaemonState
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "CLI.md"
@@ -43,8 +44,10 @@ def test_the_error_kinds_table_is_the_enum():
     table = text.split("<!-- error-kinds:begin -->\n", 1)[1].split("<!-- error-kinds:end -->", 1)[0]
     assert table == markdown_table()
     assert {d.error_kind for _, d in FAULT_TABLE} | {INTERNAL.error_kind} <= set(ErrorKind)
-    assert exit_codes.code_for_kind("a_kind_from_a_newer_daemon") == exit_codes.FAILED
-    assert exit_codes.code_for_kind("disk") == exit_codes.FAILED          # the kind that had no code
+    assert ErrorKind.named("a_kind_from_a_newer_daemon").exit_code == exit_codes.FAILED
+    assert ErrorKind.named("disk").exit_code == exit_codes.FAILED          # the kind that had no code
+    assert exit_code_for(ReplyError("limit", "x")) == (exit_codes.USAGE, "limit")
+    assert exit_code_for(ValueError("a bug")) == (exit_codes.INTERNAL, "internal")
     assert classify(ValueError("x")).state is DaemonState.FAULT
 
 

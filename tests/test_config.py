@@ -93,7 +93,7 @@ def test_socket_path_too_long(tmp_path):
 
 def test_max_step_reaches_the_policy(tmp_path):
     """[policy] max_step_mm / max_step_deg (issue 9: no wild moves) become the i2ACR policy's bound."""
-    from estimation.acr_policy import make_policy
+    from estimation.policies import make_policy
 
     c = cfg({**MINIMAL, "policy": {"max_step_mm": 80.0, "max_step_deg": 4.0}}, tmp_path)
     p = make_policy(c.policy)

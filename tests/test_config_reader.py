@@ -13,7 +13,8 @@ from daemon.config import load_config
 from daemon.errors import ConfigError
 from drivers.config_reader import ConfigReader
 from drivers.errors import DriverConfigError
-from estimation.acr_policy import FivePointACRPolicy, I2ACRPolicy, PolicySettings, make_policy
+from estimation.acr_policy import FivePointACRPolicy, I2ACRPolicy
+from estimation.policies import PolicySettings, make_policy
 from estimation.errors import InputError
 
 REPO = Path(__file__).resolve().parent.parent

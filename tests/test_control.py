@@ -541,7 +541,7 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
         # the procedure itself (daemon/inspection.py) maps the driver error to a FAILED result;
         # the paper's init route moves before it looks at an image, so PointRig's motion fails
         from daemon.inspection import InspectionConfig, run_inspection
-        from estimation.acr_policy import make_policy
+        from estimation.policies import make_policy
 
         return run_inspection(rig_, ref, make_policy("i2acr"), InspectionConfig(depth_route="init"), observer)
 

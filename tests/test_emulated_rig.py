@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from twin.emulated_rig import EmulatedRig
+from daemon.emulated_rig import EmulatedRig
 from drivers.errors import CommunicationError, DeviceFault, DriverConfigError, DriverError, LimitError
-from drivers.factory import build_rig
+from daemon.composition import build_rig
 from estimation.geometry import Pose, rotvec_to_R
 from firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
 

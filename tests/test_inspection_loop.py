@@ -16,7 +16,8 @@ from daemon.observer import InspectionObserver, IterationContext
 from daemon.records import Outcome
 from drivers.truth import pose_error
 from drivers.rig import Frame, MoveReport, Rig
-from estimation.acr_policy import I2ACRConfig, I2ACRPolicy, PolicySettings, make_policy
+from estimation.acr_policy import I2ACRConfig, I2ACRPolicy
+from estimation.policies import PolicySettings, make_policy
 from estimation.camera_model import Intrinsics
 from estimation.errors import InputError
 from estimation.features import FeatureConfig

@@ -1,15 +1,16 @@
-"""The import graph pins the layering (CONTRIBUTING.md "Layout"): every .py file is parsed with
-``ast`` and every import, at module level or inside a function, is checked against the rules:
+"""The import graph pins the layering (CONTRIBUTING.md "Layout"). The rules are written once, in
+``RULES`` and the two tables after it; every .py file is parsed with ``ast`` and every import is
+checked against them:
 
-- estimation/ imports nothing of the project (pure computation);
-- drivers/ imports estimation and firmware_protocols only (and itself), except drivers/factory.py,
-  whose registry may import twin lazily (inside a function);
-- firmware_protocols/ imports nothing of drivers, twin or daemon;
-- daemon/ imports no twin;
-- only drivers/factory.py, tests and benchmarks import twin (twin itself aside).
+- static imports at module level, inside functions and under ``if TYPE_CHECKING:``;
+- dynamic ones: ``importlib.import_module("x")``, ``import_module("x")``, ``__import__("x")``
+  and ``pkgutil.resolve_name("x:y")`` with a constant name; one with a computed name is
+  reported unless the file is in ``DYNAMIC_IMPORTS`` (with the reason it is safe);
+- no cycles between the project's modules (any import, lazy ones included: a lazy import that
+  closes a loop still ties the two modules together).
 
-``layering_violations(root)`` works on any checkout, so the rule can be shown to catch the old
-layout (see the report of issue 8: the parent of the commit that moved the twin out of drivers/).
+``layering_violations(root)`` works on any checkout, so the rules can be shown to catch a
+planted violation (test_each_planted_violation_is_caught) or an old layout.
 """
 from __future__ import annotations
 
@@ -17,79 +18,168 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-PACKAGES = ("estimation", "drivers", "twin", "firmware_protocols", "daemon")
 SKIP_DIRS = {".venv", ".git", "build", "dist", "__pycache__", "node_modules"}
 
-# what each package may import of the project, besides itself
-ALLOWED = {
+# What each layer may import of the project besides itself (tests and benchmarks: anything).
+RULES: dict[str, set[str]] = {
     "estimation": set(),
-    "drivers": {"estimation", "firmware_protocols"},
     "firmware_protocols": {"estimation"},
-    "daemon": {"estimation", "drivers", "firmware_protocols"},
-    "twin": {"estimation", "drivers", "firmware_protocols"},
+    "drivers": {"estimation", "firmware_protocols"},
+    "twin": {"estimation", "firmware_protocols", "drivers"},
+    "daemon": {"estimation", "firmware_protocols", "drivers"},
 }
-TWIN_DOOR = "drivers/factory.py"          # its registry may import twin, lazily
+# The composition root: config -> drivers or twin -> rig. The only daemon files that import twin.
+COMPOSITION_ROOT = {"daemon/composition.py", "daemon/emulated_rig.py"}
+# What the twin may use of drivers: interfaces and value types, never a concrete driver.
+TWIN_DRIVER_INTERFACES = ("drivers.axis", "drivers.rig", "drivers.kinematics", "drivers.errors", "drivers.truth",
+                          "drivers.config_reader", "drivers.axes.config", "drivers.camera.FrameSource",
+                          "drivers.trigger.TriggerResult")
+# Files whose computed-name dynamic imports are known to stay inside their rules.
+DYNAMIC_IMPORTS = {
+    "daemon/cli.py": "imports the daemon.commands modules named in COMMAND_MODULES",
+    "drivers/camera_dslr.py": "imports an optional third-party camera binding by name",
+}
+LAYERS = (*RULES, "tests", "benchmarks")
+DYNAMIC = object()        # marks an import whose module name is computed at run time
 
 
-def _imports(tree: ast.AST, module: str) -> list[tuple[int, str, bool]]:
-    """(line, imported module's dotted name, at module level) for every import."""
-    top_level = {id(n) for n in getattr(tree, "body", [])}
-    found = []
+def _constant(node: ast.AST) -> str | None:
+    return node.value if isinstance(node, ast.Constant) and isinstance(node.value, str) else None
+
+
+def _dynamic_target(call: ast.Call) -> object | None:
+    """The module a dynamic-import call names (DYNAMIC when computed), None when not one."""
+    f = call.func
+    name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ""
+    if name not in ("import_module", "__import__", "resolve_name") or not call.args:
+        return None
+    target = _constant(call.args[0])
+    if target is None:
+        return DYNAMIC
+    return target.split(":")[0] if name == "resolve_name" else target
+
+
+def _imports(tree: ast.AST, module: str) -> list[tuple[int, object]]:
+    """(line, imported dotted name or DYNAMIC) for every import in the tree, at any depth."""
+    found: list[tuple[int, object]] = []
     for node in ast.walk(tree):
-        names: list[str] = []
         if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
+            found += [(node.lineno, a.name) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:                                    # relative: resolve against the module
                 parts = module.split(".")[: -node.level]
                 base = ".".join(parts + ([node.module] if node.module else []))
-                names = [f"{base}.{a.name}" for a in node.names] if base else []
-            elif node.module:
-                names = [f"{node.module}.{a.name}" for a in node.names]
-        found += [(node.lineno, name, id(node) in top_level) for name in names]
+            else:
+                base = node.module or ""
+            found += [(node.lineno, f"{base}.{a.name}") for a in node.names if base]
+        elif isinstance(node, ast.Call):
+            target = _dynamic_target(node)
+            if target is not None:
+                found.append((node.lineno, target))
     return found
 
 
-def _package(module: str, twin: tuple[str, ...]) -> str:
+def _layer(module: str) -> str:
     """The layer a dotted module name belongs to ('' when not the project's)."""
-    if any(module == t or module.startswith(t + ".") for t in twin):
-        return "twin"
-    pkg = module.split(".")[0]
-    return pkg if pkg in PACKAGES or pkg in ("tests", "benchmarks") else ""
+    top = module.split(".")[0]
+    return top if top in LAYERS else ""
 
 
-def layering_violations(root: Path, twin: tuple[str, ...] = ("twin",)) -> list[str]:
-    """Every import in ``root``'s .py files that breaks the rules, as 'path:line: message'.
-    ``twin``: the dotted modules that make up the digital twin (before the move to twin/ it lived
-    at drivers.sim, drivers.emulated_rig and drivers.virtual_axis)."""
-    out = []
+def _project_module(name: str, modules: set[str]) -> str | None:
+    """The project module an imported name lives in (``a.b.C`` -> ``a.b``), None if none."""
+    parts = name.split(".")
+    for k in range(len(parts), 0, -1):
+        cand = ".".join(parts[:k])
+        if cand in modules:
+            return cand
+    return None
+
+
+def _rule_broken(rel: str, owner: str, name: str) -> str | None:
+    pkg = _layer(name)
+    if not pkg or pkg == owner or owner in ("tests", "benchmarks"):
+        return None
+    if pkg == "twin":
+        if rel in COMPOSITION_ROOT:
+            return None
+        return f"imports the twin ({name}; only the composition root {', '.join(sorted(COMPOSITION_ROOT))} may)"
+    if owner == "twin" and pkg == "drivers":
+        if any(name == i or name.startswith(i + ".") for i in TWIN_DRIVER_INTERFACES):
+            return None
+        return f"twin imports a concrete driver ({name}; only drivers' interfaces: {', '.join(TWIN_DRIVER_INTERFACES)})"
+    if owner in RULES and pkg not in RULES[owner]:
+        return f"{owner} imports {pkg} ({name})"
+    return None
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(edges.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def layering_violations(root: Path) -> list[str]:
+    """Every import in ``root``'s .py files that breaks the rules, as 'path:line: message', then
+    every import cycle as 'cycle: a -> b -> ...'."""
+    files: dict[str, tuple[str, str, ast.AST]] = {}
     for path in sorted(root.rglob("*.py")):
         rel = path.relative_to(root)
-        if SKIP_DIRS & set(rel.parts):
+        if SKIP_DIRS & set(rel.parts) or not _layer(rel.parts[0]):
             continue
         module = ".".join(rel.with_suffix("").parts)
-        owner = _package(module, twin)
-        if path.name == "__init__.py":
-            module += ".__init__"
+        package_module = module.removesuffix(".__init__")
         tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(rel))
-        reported = set()
-        for line, name, module_level in _imports(tree, module):
-            pkg = _package(name, twin)
-            if not pkg or pkg == owner or (line, pkg) in reported:
+        files[package_module] = (rel.as_posix(), module if path.name != "__init__.py" else module, tree)
+    modules = set(files)
+    out: list[str] = []
+    edges: dict[str, set[str]] = {}
+    for mod, (rel, module, tree) in files.items():
+        owner = _layer(mod)
+        reported: set[tuple[int, str]] = set()
+        for line, name in _imports(tree, module):
+            where = f"{rel}:{line}"
+            if name is DYNAMIC:
+                if owner in RULES and rel not in DYNAMIC_IMPORTS:
+                    out.append(f"{where}: a dynamic import with a computed name (the rules cannot follow it)")
                 continue
-            where = f"{rel.as_posix()}:{line}"
-            if pkg == "twin":
-                if owner in ("tests", "benchmarks"):
-                    continue
-                if rel.as_posix() == TWIN_DOOR and not module_level:
-                    continue
-                out.append(f"{where}: imports the twin ({name}; only {TWIN_DOOR}'s registry, tests and "
-                           "benchmarks may)")
-            elif owner in ALLOWED and pkg not in ALLOWED[owner]:
-                out.append(f"{where}: {owner} imports {pkg} ({name})")
-            else:
-                continue
-            reported.add((line, pkg))
+            assert isinstance(name, str)
+            target = _project_module(name, modules)
+            if target and target != mod and owner in RULES:
+                edges.setdefault(mod, set()).add(target)
+            broken = _rule_broken(rel, owner, name)
+            if broken and (line, broken.split(" (")[0]) not in reported:
+                reported.add((line, broken.split(" (")[0]))
+                out.append(f"{where}: {broken}")
+    out += [f"cycle: {' -> '.join(c)}" for c in _cycles(edges)]
     return out
 
 
@@ -103,43 +193,55 @@ def test_the_tree_keeps_its_layering():
     assert layering_violations(REPO) == []
 
 
-def test_the_checker_sees_each_kind_of_violation(tmp_path):
-    """A small tree with one violation of each rule: each is reported, nothing else is."""
-    files = {
-        "estimation/core.py": "from drivers.axis import Axis\n",
-        "drivers/axes/modbus.py": "from twin.plant import trapezoid_duration\nfrom ..rig import Rig\n",
-        "drivers/factory.py": "import twin.scene\n\ndef build():\n    from twin.twin_rig import TwinRig\n",
-        "drivers/other.py": "def f():\n    from daemon.errors import ConfigError\n",
-        "firmware_protocols/cia402/emulator.py": "from drivers.sim.plant import AxisPlant\n",
-        "daemon/inspection.py": "def f():\n    import twin.truth\n",
-        "tests/test_x.py": "from twin.twin_rig import TwinRig\n",
-        "twin/stage.py": "from drivers.kinematics import KinematicChain\nfrom .plant import AxisPlant\n",
-    }
-    _write_tree(tmp_path, files)
-    door = "only drivers/factory.py's registry, tests and benchmarks may"
+CLEAN = {
+    "estimation/core.py": "import numpy as np\n",
+    "drivers/axis.py": "from estimation.core import np\n",
+    "drivers/axes/cia402.py": "from ..axis import np\n",
+    "twin/stage.py": "from drivers.axis import np\nfrom .plant import AxisPlant\n",
+    "twin/plant.py": "AxisPlant = 1\n",
+    "daemon/composition.py": "def build():\n    from twin.stage import np\n    from drivers.axes.cia402 import np\n",
+    "daemon/cli.py": "import importlib\nfor n in ('daemon.composition',):\n    importlib.import_module(n)\n",
+    "tests/test_x.py": "from twin.stage import np\n",
+}
+
+# Six violations, one of each kind the old checker missed or allowed, planted one at a time.
+PLANTED = {
+    "importlib in the daemon": ("daemon/service.py", "import importlib\nm = importlib.import_module('twin.stage')\n",
+                                "daemon/service.py:2: imports the twin (twin.stage;"),
+    "__import__ in estimation": ("estimation/x.py", "def f():\n    return __import__('drivers.axis')\n",
+                                 "estimation/x.py:2: estimation imports drivers (drivers.axis)"),
+    "TYPE_CHECKING import": ("estimation/y.py", "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                             "    from daemon.cli import importlib\n",
+                             "estimation/y.py:3: estimation imports daemon (daemon.cli.importlib)"),
+    "a lazy twin import in drivers": ("drivers/factory.py", "def build():\n    from twin.stage import np\n",
+                                      "drivers/factory.py:2: imports the twin (twin.stage.np;"),
+    "twin reaches a concrete driver": ("twin/emulated.py", "from drivers.axes.cia402 import np\n",
+                                       "twin/emulated.py:1: twin imports a concrete driver (drivers.axes.cia402.np;"),
+    "a cycle": ("estimation/policy.py", "def make():\n    from .core import np\n",
+                "cycle: estimation.core -> estimation.policy"),
+}
+
+
+def test_a_clean_tree_has_no_violations(tmp_path):
+    _write_tree(tmp_path, CLEAN)
+    assert layering_violations(tmp_path) == []
+
+
+def test_each_planted_violation_is_caught(tmp_path):
+    """Each planted violation, alone in the clean tree, is reported; the cycle needs its other
+    half, estimation/core.py importing the policy module, planted with it."""
+    for what, (rel, text, expected) in PLANTED.items():
+        root = tmp_path / what.replace(" ", "_")
+        files = dict(CLEAN, **{rel: text})
+        if what == "a cycle":
+            files["estimation/core.py"] = "import numpy as np\nfrom .policy import make\n"
+        _write_tree(root, files)
+        found = layering_violations(root)
+        assert len(found) == 1 and found[0].startswith(expected), (what, found)
+
+
+def test_a_computed_dynamic_import_is_reported_outside_the_known_files(tmp_path):
+    _write_tree(tmp_path, dict(CLEAN, **{"drivers/plugins.py": "import importlib\n"
+                                         "def load(n):\n    return importlib.import_module(n)\n"}))
     assert layering_violations(tmp_path) == [
-        f"daemon/inspection.py:2: imports the twin (twin.truth; {door})",
-        f"drivers/axes/modbus.py:1: imports the twin (twin.plant.trapezoid_duration; {door})",
-        f"drivers/factory.py:1: imports the twin (twin.scene; {door})",
-        "drivers/other.py:2: drivers imports daemon (daemon.errors.ConfigError)",
-        "estimation/core.py:1: estimation imports drivers (drivers.axis.Axis)",
-        "firmware_protocols/cia402/emulator.py:1: firmware_protocols imports drivers (drivers.sim.plant.AxisPlant)",
-    ]
-
-
-OLD_TWIN = ("drivers.sim", "drivers.emulated_rig", "drivers.virtual_axis")
-
-
-def test_the_old_twin_address_counts_as_the_twin(tmp_path):
-    """With the twin at its old address (drivers/sim, before commit 7101eb3) the same rules
-    catch a driver, an emulator and the daemon reaching into it."""
-    files = {
-        "drivers/axes/modbus.py": "from drivers.sim.plant import trapezoid_duration\n",
-        "drivers/sim/twin_rig.py": "from ..kinematics import KinematicChain\nfrom .stage import VirtualStage\n",
-        "firmware_protocols/modbus_stage/emulator.py": "from drivers.sim.plant import AxisPlant\n",
-        "daemon/commands/sim.py": "def run():\n    from drivers.sim.twin_rig import TwinRig\n",
-    }
-    _write_tree(tmp_path, files)
-    found = layering_violations(tmp_path, twin=OLD_TWIN)
-    assert [v.split(":")[0] for v in found] == ["daemon/commands/sim.py", "drivers/axes/modbus.py",
-                                                "firmware_protocols/modbus_stage/emulator.py"]
+        "drivers/plugins.py:3: a dynamic import with a computed name (the rules cannot follow it)"]

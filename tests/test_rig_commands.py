@@ -55,7 +55,7 @@ def test_rig_commands_on_the_emulated_rig(emulated, tmp_path, capsys):
     assert all(a["enabled"] and not a["fault"] for a in st["axes"])
     assert st["camera"]["width"] == 640 and st["camera"]["hfov_deg"] == pytest.approx(50.0)
 
-    # jog then move, through the CLI; 1 um encoder increments (twin/emulated_rig.py INCREMENTS_PER_MM)
+    # jog then move, through the CLI; 1 um encoder increments (daemon/emulated_rig.py INCREMENTS_PER_MM)
     assert main(["rig", "jog", "x_mm=5", "yaw_deg=1.5", "--socket", sock]) == 0
     assert "x_mm=5.000" in capsys.readouterr().out
     pos = client.request("rig_positions")["positions"]

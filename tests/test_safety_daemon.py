@@ -71,7 +71,7 @@ def _moving_procedures(rig, targets: dict[str, float], moved: threading.Event) -
 
 @pytest.fixture(scope="module")
 def emulated_rig():
-    from twin.emulated_rig import EmulatedRig
+    from daemon.emulated_rig import EmulatedRig
 
     r = EmulatedRig(seed=7)
     yield r

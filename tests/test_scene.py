@@ -155,7 +155,7 @@ def test_split_halves_are_disjoint_and_each_scene_has_small_changes():
 
 
 def test_sub_folder_names_resolve_and_unsafe_names_refuse():
-    from drivers.factory import resolve_scene
+    from daemon.composition import resolve_scene
 
     p = shipped_scene("validation/chapel_niche")
     assert p == SCENES_DIR / "validation" / "chapel_niche.toml"

@@ -3,7 +3,7 @@ touching hardware or creating anything.
 
 Read: every section through the daemon's reader (daemon/config.py), the procedure and policy
 options (daemon/procedures.py, as at start), and the [rig] table through the rig factory's dry
-run (drivers/factory.py check_rig: every option, the K.json it names, the scene of a simulated
+run (daemon/composition.py check_rig: every option, the K.json it names, the scene of a simulated
 rig), which opens no bus, serial port, camera or emulator. No directory is created: the ones the
 daemon would create are listed, with whether they exist.
 """
@@ -17,7 +17,7 @@ from ..config import load_config
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from drivers.factory import check_rig          # the drivers' bus libraries: imported only here
+    from daemon.composition import check_rig          # the drivers' bus libraries: imported only here
 
     from ..procedures import default_procedures
 

@@ -21,6 +21,7 @@ from typing import Any, Final
 from daemon.config import SOCKET_NAME, load_config
 from daemon.control import ControlClient, NotRunningError
 from daemon import exit_codes
+from daemon.error_kinds import ErrorKind
 from daemon.errors import ConfigError, DaemonError
 from daemon.profiles import SIM_PROFILE, SOURCE_DIR, profile_path
 
@@ -183,7 +184,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def job_exit_code(job: dict, res: dict | None = None) -> int:
     """0 converged (or a reference stored); a failed job by its error kind; else not converged."""
     if job.get("status") == "failed":
-        return exit_codes.code_for_kind(job.get("error_kind", ""))
+        return ErrorKind.named(job.get("error_kind", "")).exit_code
     if res is not None and not res.get("converged"):
         return exit_codes.NOT_CONVERGED
     return exit_codes.OK

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from estimation.acr_policy import POLICIES, PolicySettings, make_policy
+from estimation.policies import POLICIES, PolicySettings, make_policy
 from estimation.geometry import R_to_rotvec
 
 from .. import exit_codes
@@ -93,10 +93,10 @@ def _summary(result: InspectionResult) -> dict:
 def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int | None, *,
             recording: str | None = None, progress: InspectionObserver | None = None,
             config: "InspectionConfig | None" = None) -> tuple[InspectionResult, str]:
-    """Reference capture + one inspection on a fresh twin rig (built by drivers.factory: [rig]
+    """Reference capture + one inspection on a fresh twin rig (built by daemon.composition: [rig]
     type "twin"); returns (result, recording path). ``scene``: a shipped scene name or a .toml
     path. ``policy_settings``: a method name (its defaults) or a config's [policy]."""
-    from drivers.factory import build_rig
+    from daemon.composition import build_rig
 
     from ..inspection import InspectionConfig, capture_reference, run_inspection
 
@@ -139,7 +139,7 @@ def _settings(args: argparse.Namespace) -> tuple[PolicySettings, "InspectionConf
 def _cmd_run(args: argparse.Namespace) -> int:
     progress = None if args.json else _Progress(sys.stdout)
     policy, config = _settings(args)
-    from drivers.factory import resolve_scene       # a shipped scene name, as configs accept, or a file
+    from daemon.composition import resolve_scene       # a shipped scene name, as configs accept, or a file
 
     scene = resolve_scene(args.scene, Path.cwd())
     result, rec_path = run_sim(scene, policy, args.seed, recording=args.recording, progress=progress,

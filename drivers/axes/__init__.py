@@ -1,6 +1,6 @@
 """Axis drivers for the rig's motion stages, one module per protocol.
 
-drivers/factory.py's ``AXIS_DRIVERS`` maps a config section's ``driver`` to the builder; each
+daemon/composition.py's ``AXIS_DRIVERS`` maps a config section's ``driver`` to the builder; each
 class has ``from_config(name, section)`` that reads every option once, with bounds, and rejects
 unknown keys (DriverConfigError naming the key). The section given to ``from_config`` holds the
 driver's own options only (the factory removes ``driver``). The emulators that speak the

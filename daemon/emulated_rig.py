@@ -39,12 +39,12 @@ from drivers.axes.modbus import ModbusAxis
 from drivers.axes_rig import AxesRig
 from drivers.axis import Axis, AxisKind
 from drivers.camera import TriggeredCamera
-from .camera import TwinFrameSource
+from twin.camera import TwinFrameSource
 
-from .render import Renderer
-from .scene import Scene, load_scene, shipped_scene
-from .stage import StagePlant, VirtualStage
-from .truth import TwinTruth, camera_error, check_epoch, disturbance_size, disturbed_positions, random_disturbance
+from twin.render import Renderer
+from twin.scene import Scene, load_scene, shipped_scene
+from twin.stage import StagePlant, VirtualStage
+from twin.truth import TwinTruth, camera_error, check_epoch, disturbance_size, disturbed_positions, random_disturbance
 from drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)

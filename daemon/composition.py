@@ -1,4 +1,7 @@
-"""Build the rig from the daemon config's [rig] table (drivers/RIG_CONFIG.md documents it).
+"""The composition root: the daemon config's [rig] table -> drivers or the twin -> a Rig
+(drivers/RIG_CONFIG.md documents the table). It sits above drivers/ and twin/ and is the only
+module besides daemon/emulated_rig.py (the real drivers wired to device emulators moving the
+twin) that imports the twin (tests/test_layering.py).
 
 ``type`` picks the builder and every sub-table maps to a driver class through an explicit dict
 (Klipper style): [rig.axes.<name>] ``driver`` -> AXIS_DRIVERS, [rig.camera] ``source``
@@ -16,20 +19,20 @@ from typing import Callable
 from estimation.camera_model import load_camera_file
 from estimation.errors import InputError
 
-from .axes.can_network import CanNetworkPool
-from .axes.cia402 import CiA402Axis
-from .axes.cia402 import read_settings as read_cia402_settings
-from .axes.modbus import ModbusAxis
-from .axes.modbus import read_settings as read_modbus_settings
-from .axes_rig import AxesRig
-from .axis import Axis, AxisKind
-from .config_reader import ConfigReader, config_message
-from .camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
-from .camera_settings import V4L2_CONTROLS
-from .errors import DriverConfigError
-from .kinematics import KinematicChain
-from .rig import Rig
-from .trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
+from drivers.axes.can_network import CanNetworkPool
+from drivers.axes.cia402 import CiA402Axis
+from drivers.axes.cia402 import read_settings as read_cia402_settings
+from drivers.axes.modbus import ModbusAxis
+from drivers.axes.modbus import read_settings as read_modbus_settings
+from drivers.axes_rig import AxesRig
+from drivers.axis import Axis, AxisKind
+from drivers.config_reader import ConfigReader, config_message
+from drivers.camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
+from drivers.camera_settings import V4L2_CONTROLS
+from drivers.errors import DriverConfigError
+from drivers.kinematics import KinematicChain
+from drivers.rig import Rig
+from drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +76,7 @@ def _modbus_kind(name: str, section: dict, transport: str) -> AxisKind:
 
 
 def _virtual_axis(name: str, section: dict) -> Axis:
-    from twin.virtual_axis import VirtualAxis       # the registry is the one door into the twin
+    from twin.virtual_axis import VirtualAxis
 
     return VirtualAxis.from_config(name, section)
 
@@ -299,7 +302,7 @@ def _build_emulated(section: dict, base_dir: Path, *, dry: bool = False) -> Rig 
     loaded = load_scene(resolve_scene(str(scene), base_dir))
     if dry:
         return None
-    from twin.emulated_rig import EmulatedRig
+    from .emulated_rig import EmulatedRig
 
     return EmulatedRig(loaded, seed=seed, trigger_reply_timeout_s=timeout)
 
