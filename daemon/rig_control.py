@@ -141,9 +141,15 @@ class RigCommands:
         self.rig_type = rig_type
         self.on_fault = on_fault
         self.calibrate_hand_eye = calibrate_hand_eye     # daemon/hand_eye.py, bound by the service
+        # the handlers by command, one entry per name of RIG_COMMANDS (a test checks they agree)
+        self.handlers: dict[str, Callable[[dict], dict]] = {
+            "rig_status": self._rig_status, "rig_positions": self._rig_positions, "rig_home": self._rig_home,
+            "rig_move": self._rig_move, "rig_jog": self._rig_jog, "rig_capture": self._rig_capture,
+            "rig_calibrate_hand_eye": self._rig_calibrate_hand_eye, "trigger_ping": self._trigger_ping,
+        }
 
     def serve(self, req: Request) -> dict:
-        handler = getattr(self, "_" + req.cmd)
+        handler = self.handlers[req.cmd]
         try:
             return handler(req.fields)
         except DriverError as exc:

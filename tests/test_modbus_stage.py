@@ -15,7 +15,7 @@ from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, 
                             LimitError, MotionTimeout)
 from twin.plant import AxisPlant
 from firmware_protocols.motion_profile import MotionLimits
-from firmware_protocols.modbus_stage import registers as R
+from firmware_protocols.modbus_stage import registers
 from firmware_protocols.modbus_stage.emulator import (ModbusStageConfig, ModbusStageEmulator,
                                                       ModbusStageRtuEmulator)
 
@@ -91,7 +91,7 @@ def test_limits_refused_before_motion(rig):
 
 def test_controller_limit_refuses_with_exception_code(tcp_rig):
     emu, axis, plant = tcp_rig
-    axis._write(R.LIMIT_MAX.address, R.to_words(10_000, True), "narrow the controller limit")   # 10 deg
+    axis._write(registers.LIMIT_MAX.address, registers.to_words(10_000, True), "narrow the controller limit")   # 10 deg
     with pytest.raises(DeviceFault) as exc:
         axis.move_to(math.radians(20.0))
     assert exc.value.code == 3 and "illegal data value" in str(exc.value)
@@ -104,11 +104,11 @@ def test_injected_fault_named_and_stopped(rig):
     axis.move_to(math.radians(60.0))
     time.sleep(0.3)
     t0 = time.monotonic()
-    emu.inject_fault(R.FAULT_OVERTEMPERATURE)
+    emu.inject_fault(registers.FAULT_OVERTEMPERATURE)
     with pytest.raises(DeviceFault) as exc:
         axis.wait_in_position(5.0)
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
-    assert exc.value.code == R.FAULT_OVERTEMPERATURE and "over-temperature" in str(exc.value)
+    assert exc.value.code == registers.FAULT_OVERTEMPERATURE and "over-temperature" in str(exc.value)
     assert "axis pan" in str(exc.value) and "device 1" in str(exc.value)
     assert_stopped(plant)
     assert 0.0 < math.degrees(plant.position()) < 60.0
@@ -151,7 +151,7 @@ def test_stall_is_a_following_error(tcp_rig):
         axis.wait_in_position(5.0)
     # the 0.5 deg window at 30 deg/s (17 ms), then at most one slow poll period
     assert time.monotonic() - t0 < FAULT_DEADLINE_S
-    assert exc.value.code == R.FAULT_FOLLOWING_ERROR
+    assert exc.value.code == registers.FAULT_FOLLOWING_ERROR
     assert_stopped(plant)
 
 
@@ -205,8 +205,8 @@ def test_garbage_answers_are_communication_errors(rig):
     assert_stopped(plant)
 
 
-@pytest.mark.parametrize("version,message", [(R.encode_version(3, 0), "protocol 3.0"),
-                                             (R.encode_version(2, 0), "protocol 2.0")])
+@pytest.mark.parametrize("version,message", [(registers.encode_version(3, 0), "protocol 3.0"),
+                                             (registers.encode_version(2, 0), "protocol 2.0")])
 def test_version_mismatch_refused(version, message):
     plant = AxisPlant("pan", MotionLimits(2.0, 8.0))
     emu, base = profile("tcp", plant, ModbusStageConfig(protocol_version=version))

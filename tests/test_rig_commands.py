@@ -148,3 +148,10 @@ def test_motion_refused_while_a_job_runs(tmp_path):
         d.request_stop("test end")
         t.join(10)
     assert rig.pos["x"] == pytest.approx(0.002) and np.isfinite(rig.pos["y"])
+
+
+def test_every_rig_command_has_one_handler():
+    """The handler table and the command sets the daemon checks requests against name the same commands."""
+    from daemon.rig_control import RIG_COMMANDS, RigCommands
+
+    assert set(RigCommands(None, "twin", lambda exc, where: None).handlers) == RIG_COMMANDS

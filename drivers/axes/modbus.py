@@ -29,7 +29,7 @@ from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
 from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
                             FirmwareVersionError, MotionTimeout)
 from firmware_protocols.motion_profile import trapezoid_duration
-from firmware_protocols.modbus_stage import registers as R
+from firmware_protocols.modbus_stage import registers
 
 from drivers.config_reader import ConfigReader
 
@@ -37,7 +37,7 @@ from .config import UNIT_SCALE
 
 logger = logging.getLogger(__name__)
 
-MDEG_PER_RAD = 180.0 / math.pi * R.UNITS_PER_DEGREE
+MDEG_PER_RAD = 180.0 / math.pi * registers.UNITS_PER_DEGREE
 MIN_PROTOCOL_MINOR = 1                  # the protocol 2.x minor this driver needs
 #: Poll bounds while waiting: 100 ms bounds how late a fault is seen, so that a silent
 #: controller is seen within 0.1 + 0.3 s (its reply timeout) and the rig's stop still fits issue
@@ -181,8 +181,8 @@ class ModbusAxis(Axis):
             raise self._comm(f"{what}: reply confirms {reply.count} registers at {reply.address}, "
                              f"wrote {len(values)} at {address}")
 
-    def _command(self, command: R.Command) -> None:
-        self._write(R.COMMAND.address, [int(command)], f"command {command.name}")
+    def _command(self, command: registers.Command) -> None:
+        self._write(registers.COMMAND.address, [int(command)], f"command {command.name}")
 
     # -- connection ------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -207,23 +207,23 @@ class ModbusAxis(Axis):
 
     def _configure(self) -> None:
         s = self.settings
-        proto, firmware = self._read(R.PROTOCOL_VERSION.address, 2, "read protocol/firmware version")
-        major, minor = R.decode_version(proto)
-        if major != R.PROTOCOL_MAJOR or minor < MIN_PROTOCOL_MINOR:
-            fw = "%d.%d" % R.decode_version(firmware)
+        proto, firmware = self._read(registers.PROTOCOL_VERSION.address, 2, "read protocol/firmware version")
+        major, minor = registers.decode_version(proto)
+        if major != registers.PROTOCOL_MAJOR or minor < MIN_PROTOCOL_MINOR:
+            fw = "%d.%d" % registers.decode_version(firmware)
             raise FirmwareVersionError(f"controller protocol {major}.{minor} (firmware {fw}), driver needs "
-                                       f"{R.PROTOCOL_MAJOR}.{MIN_PROTOCOL_MINOR} or a later {R.PROTOCOL_MAJOR}.x",
+                                       f"{registers.PROTOCOL_MAJOR}.{MIN_PROTOCOL_MINOR} or a later {registers.PROTOCOL_MAJOR}.x",
                                        device=self.device, axis=self.name)
         lo, hi = round(s.limits.low * MDEG_PER_RAD), round(s.limits.high * MDEG_PER_RAD)
         window = min(0xFFFF, max(1, round(s.following_window * MDEG_PER_RAD)))
-        self._write(R.LIMIT_MIN.address, R.to_words(lo, True) + R.to_words(hi, True) + [window],
+        self._write(registers.LIMIT_MIN.address, registers.to_words(lo, True) + registers.to_words(hi, True) + [window],
                     "write software limits and following error window")
-        self._write(R.SPEED.address, self._profile_words(), "write speed and acceleration")
+        self._write(registers.SPEED.address, self._profile_words(), "write speed and acceleration")
 
     def _profile_words(self) -> list[int]:
         s = self.settings
-        return (R.to_words(max(1, round(s.speed * MDEG_PER_RAD)), False)
-                + R.to_words(max(1, round(s.accel * MDEG_PER_RAD)), False))
+        return (registers.to_words(max(1, round(s.speed * MDEG_PER_RAD)), False)
+                + registers.to_words(max(1, round(s.accel * MDEG_PER_RAD)), False))
 
     def _close(self) -> None:
         if self._client is not None:
@@ -234,47 +234,47 @@ class ModbusAxis(Axis):
     # -- reading state -----------------------------------------------------------------------------
     def _poll(self) -> tuple[int, int, float]:
         """(status bits, fault code, actual position in rad) in one request."""
-        st, fault, hi, lo = self._read(*R.STATUS_BLOCK, "read status")
-        return st, fault, R.from_words([hi, lo], True) / MDEG_PER_RAD
+        st, fault, hi, lo = self._read(*registers.STATUS_BLOCK, "read status")
+        return st, fault, registers.from_words([hi, lo], True) / MDEG_PER_RAD
 
     def _check_fault(self, st: int, fault: int) -> None:
-        if st & R.ST_FAULT:
-            raise self._fault("controller in fault", code=fault, text=R.fault_text(fault))
+        if st & registers.ST_FAULT:
+            raise self._fault("controller in fault", code=fault, text=registers.fault_text(fault))
 
     # -- Axis ----------------------------------------------------------------------------------------
     def enable(self) -> None:
         self.connect()
         st, fault, _ = self._poll()
-        if st & R.ST_FAULT:
-            logger.info("%s: clearing fault %d (%s)", self.device, fault, R.fault_text(fault))
-            self._command(R.Command.CLEAR_FAULT)
-        self._command(R.Command.ENABLE)
+        if st & registers.ST_FAULT:
+            logger.info("%s: clearing fault %d (%s)", self.device, fault, registers.fault_text(fault))
+            self._command(registers.Command.CLEAR_FAULT)
+        self._command(registers.Command.ENABLE)
         st, fault, _ = self._poll()
         self._check_fault(st, fault)
-        if not st & R.ST_ENABLED:
+        if not st & registers.ST_ENABLED:
             raise self._fault("controller did not enable")
         self._move_end = None
 
     def home(self, timeout: float) -> None:
         self._wake.clear()
-        self._command(R.Command.HOME)
+        self._command(registers.Command.HOME)
         self._move_end = None                    # the index mark's distance is unknown
-        self._wait(lambda st: bool(st & R.ST_HOMED) and not st & R.ST_MOVING, timeout, "homing")
+        self._wait(lambda st: bool(st & registers.ST_HOMED) and not st & registers.ST_MOVING, timeout, "homing")
 
     def _start_move(self, position: float) -> None:
         st, fault, current = self._poll()
         self._check_fault(st, fault)
         target = round(position * MDEG_PER_RAD)
-        values = R.to_words(target, True) + self._profile_words() + [int(R.Command.MOVE_ABSOLUTE)]
+        values = registers.to_words(target, True) + self._profile_words() + [int(registers.Command.MOVE_ABSOLUTE)]
         self._wake.clear()
-        self._write(R.TARGET_POSITION.address, values, f"move to {math.degrees(position):.3f} deg")
+        self._write(registers.TARGET_POSITION.address, values, f"move to {math.degrees(position):.3f} deg")
         self._move_end = time.monotonic() + trapezoid_duration(position - current, self.settings.speed,
                                                                self.settings.accel)
         self._move_target = position
 
     def wait_in_position(self, timeout: float) -> None:
         target = "" if self._move_target is None else f" {math.degrees(self._move_target):.3f} deg"
-        self._wait(lambda st: bool(st & R.ST_IN_POSITION) and not st & R.ST_MOVING, timeout, f"target{target}")
+        self._wait(lambda st: bool(st & registers.ST_IN_POSITION) and not st & registers.ST_MOVING, timeout, f"target{target}")
 
     def _wait(self, done: Callable[[int], bool], timeout: float, what: str) -> None:
         deadline = time.monotonic() + timeout
@@ -314,7 +314,7 @@ class ModbusAxis(Axis):
     def _stop_quietly(self) -> None:
         self._helper_stop_failed = False
         try:
-            self._command(R.Command.STOP)
+            self._command(registers.Command.STOP)
         except DriverError as exc:
             self._helper_stop_failed = True
             logger.warning("%s: stop after error not sent: %s", self.device, exc)
@@ -331,14 +331,14 @@ class ModbusAxis(Axis):
             if self._helper_stop_failed:
                 raise self._comm("STOP after the communication error not answered")
         else:
-            self._command(R.Command.STOP)
+            self._command(registers.Command.STOP)
         self._move_end = None
         deadline = time.monotonic() + self.stopping_seconds() + STANDSTILL_MARGIN_S
         pause = threading.Event()          # never set: a bounded sleep between polls
         while True:
             st, fault, _ = self._poll()
             self._check_fault(st, fault)
-            if not st & R.ST_MOVING:
+            if not st & registers.ST_MOVING:
                 return
             now = time.monotonic()
             if now >= deadline:
@@ -354,15 +354,15 @@ class ModbusAxis(Axis):
 
     def status(self) -> AxisStatus:
         st, fault, pos = self._poll()
-        is_fault = bool(st & R.ST_FAULT)
-        return AxisStatus(position=pos, in_position=bool(st & R.ST_IN_POSITION), homed=bool(st & R.ST_HOMED),
-                          enabled=bool(st & R.ST_ENABLED), fault=is_fault,
-                          fault_text=f"{fault}: {R.fault_text(fault)}" if is_fault else "")
+        is_fault = bool(st & registers.ST_FAULT)
+        return AxisStatus(position=pos, in_position=bool(st & registers.ST_IN_POSITION), homed=bool(st & registers.ST_HOMED),
+                          enabled=bool(st & registers.ST_ENABLED), fault=is_fault,
+                          fault_text=f"{fault}: {registers.fault_text(fault)}" if is_fault else "")
 
     def _shutdown(self) -> None:
         self._wake.set()
         if self._client is not None:
-            for cmd in (R.Command.STOP, R.Command.DISABLE):
+            for cmd in (registers.Command.STOP, registers.Command.DISABLE):
                 try:
                     self._command(cmd)
                 except DriverError as exc:

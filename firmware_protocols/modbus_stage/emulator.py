@@ -41,11 +41,11 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from ..mechanism import Mechanism
 from ..motion_profile import ProfileGenerator
-from . import registers as R
+from . import registers
 
 logger = logging.getLogger(__name__)
 
-MDEG_PER_RAD: float = 180.0 / math.pi * R.UNITS_PER_DEGREE
+MDEG_PER_RAD: float = 180.0 / math.pi * registers.UNITS_PER_DEGREE
 START_TIMEOUT_S: float = 5.0
 
 
@@ -58,8 +58,8 @@ class Injection(enum.Enum):
 
 @dataclass(frozen=True)
 class ModbusStageConfig:
-    protocol_version: int = R.encode_version(R.PROTOCOL_MAJOR, R.PROTOCOL_MINOR)
-    firmware_version: int = R.encode_version(R.FIRMWARE_MAJOR, R.FIRMWARE_MINOR)
+    protocol_version: int = registers.encode_version(registers.PROTOCOL_MAJOR, registers.PROTOCOL_MINOR)
+    firmware_version: int = registers.encode_version(registers.FIRMWARE_MAJOR, registers.FIRMWARE_MINOR)
     index_position: float | None = None   # SI (rad) plant position of the index mark; None: home here
     late_delay_s: float = 1.0
 
@@ -78,12 +78,12 @@ class StageLogic:
         self._homed = False
         self._homing = False
         self._stalled = False
-        self._fault = R.FAULT_NONE
+        self._fault = registers.FAULT_NONE
         self._moves = 0
-        self._last_command = int(R.Command.NONE)
-        self._params = {R.TARGET_POSITION.address: 0, R.SPEED.address: 10_000, R.ACCELERATION.address: 40_000,
-                        R.LIMIT_MIN.address: -(1 << 31), R.LIMIT_MAX.address: (1 << 31) - 1,
-                        R.FOLLOWING_WINDOW.address: 500}
+        self._last_command = int(registers.Command.NONE)
+        self._params = {registers.TARGET_POSITION.address: 0, registers.SPEED.address: 10_000, registers.ACCELERATION.address: 40_000,
+                        registers.LIMIT_MIN.address: -(1 << 31), registers.LIMIT_MAX.address: (1 << 31) - 1,
+                        registers.FOLLOWING_WINDOW.address: 500}
 
     # -- derived values ---------------------------------------------------------------------------
     def _mdeg(self, si: float) -> int:
@@ -101,15 +101,15 @@ class StageLogic:
             return
         if self._homing and self._demand.in_position():
             if self._stalled:
-                self._enter_fault_locked(R.FAULT_HOMING)
+                self._enter_fault_locked(registers.FAULT_HOMING)
                 return
             assert self.config.index_position is not None
             self._zero = self.config.index_position
             self._homing = False
             self._homed = True
         err_mdeg = abs(self._demand.position() - self.plant.position()) * MDEG_PER_RAD
-        if err_mdeg > self._params[R.FOLLOWING_WINDOW.address]:
-            self._enter_fault_locked(R.FAULT_FOLLOWING_ERROR)
+        if err_mdeg > self._params[registers.FOLLOWING_WINDOW.address]:
+            self._enter_fault_locked(registers.FAULT_FOLLOWING_ERROR)
 
     def _enter_fault_locked(self, code: int) -> None:
         self._fault = code
@@ -134,34 +134,34 @@ class StageLogic:
     def _status_locked(self) -> int:
         st = 0
         if self._enabled:
-            st |= R.ST_ENABLED
+            st |= registers.ST_ENABLED
         if not self._settled():
-            st |= R.ST_MOVING
+            st |= registers.ST_MOVING
         elif self._enabled:
-            st |= R.ST_IN_POSITION
+            st |= registers.ST_IN_POSITION
         if self._homed:
-            st |= R.ST_HOMED
+            st |= registers.ST_HOMED
         if self._fault:
-            st |= R.ST_FAULT
+            st |= registers.ST_FAULT
         return st
 
     def snapshot(self) -> list[int]:
         """The whole register block as the controller would answer it now."""
         with self._lock:
             self._update_locked()
-            regs = [0] * R.BLOCK_SIZE
-            regs[R.PROTOCOL_VERSION.address] = self.config.protocol_version
-            regs[R.FIRMWARE_VERSION.address] = self.config.firmware_version
-            regs[R.STATUS.address] = self._status_locked()
-            regs[R.FAULT_CODE.address] = self._fault
-            a = R.ACTUAL_POSITION.address
-            regs[a:a + 2] = R.to_words(self._mdeg(self.plant.position()), True)
-            for reg in (R.TARGET_POSITION, R.SPEED, R.ACCELERATION, R.LIMIT_MIN, R.LIMIT_MAX):
-                regs[reg.address:reg.address + 2] = R.to_words(self._params[reg.address], reg.signed)
-            regs[R.FOLLOWING_WINDOW.address] = self._params[R.FOLLOWING_WINDOW.address]
-            regs[R.MOVE_COUNT.address] = self._moves & 0xFFFF
+            regs = [0] * registers.BLOCK_SIZE
+            regs[registers.PROTOCOL_VERSION.address] = self.config.protocol_version
+            regs[registers.FIRMWARE_VERSION.address] = self.config.firmware_version
+            regs[registers.STATUS.address] = self._status_locked()
+            regs[registers.FAULT_CODE.address] = self._fault
+            a = registers.ACTUAL_POSITION.address
+            regs[a:a + 2] = registers.to_words(self._mdeg(self.plant.position()), True)
+            for reg in (registers.TARGET_POSITION, registers.SPEED, registers.ACCELERATION, registers.LIMIT_MIN, registers.LIMIT_MAX):
+                regs[reg.address:reg.address + 2] = registers.to_words(self._params[reg.address], reg.signed)
+            regs[registers.FOLLOWING_WINDOW.address] = self._params[registers.FOLLOWING_WINDOW.address]
+            regs[registers.MOVE_COUNT.address] = self._moves & 0xFFFF
             # the last accepted command reads back, so an FC 6 reply (pymodbus re-reads) echoes it
-            regs[R.COMMAND.address] = self._last_command
+            regs[registers.COMMAND.address] = self._last_command
             return regs
 
     # -- writes -------------------------------------------------------------------------------------
@@ -172,19 +172,19 @@ class StageLogic:
             self._update_locked()
             updates: dict[int, int] = {}
             command: int | None = None
-            for reg in R.REGISTERS:
+            for reg in registers.REGISTERS:
                 lo, hi = reg.address, reg.address + reg.words
                 if hi <= address or lo >= end:
                     continue
                 if lo < address or hi > end or not reg.writable:
                     return ExcCodes.ILLEGAL_ADDRESS        # half a 32-bit pair, or read-only
                 words = values[lo - address:hi - address]
-                value = words[0] if reg.words == 1 else R.from_words(words, reg.signed)
-                if reg is R.COMMAND:
+                value = words[0] if reg.words == 1 else registers.from_words(words, reg.signed)
+                if reg is registers.COMMAND:
                     command = value
                 else:
                     updates[lo] = value
-            if updates.get(R.SPEED.address, 1) <= 0 or updates.get(R.ACCELERATION.address, 1) <= 0:
+            if updates.get(registers.SPEED.address, 1) <= 0 or updates.get(registers.ACCELERATION.address, 1) <= 0:
                 return ExcCodes.ILLEGAL_VALUE
             self._params.update(updates)
             if command is None:
@@ -196,34 +196,34 @@ class StageLogic:
 
     def _command_locked(self, command: int) -> ExcCodes | None:
         try:
-            cmd = R.Command(command)
+            cmd = registers.Command(command)
         except ValueError:
             return ExcCodes.ILLEGAL_VALUE
-        if cmd is R.Command.NONE:
+        if cmd is registers.Command.NONE:
             return None
-        if cmd is R.Command.CLEAR_FAULT:
-            self._fault = R.FAULT_NONE
+        if cmd is registers.Command.CLEAR_FAULT:
+            self._fault = registers.FAULT_NONE
             return None
-        if cmd is R.Command.STOP:
+        if cmd is registers.Command.STOP:
             self._stop_motion_locked()
             self._homing = False
             return None
-        if cmd is R.Command.DISABLE:
+        if cmd is registers.Command.DISABLE:
             self._stop_motion_locked()
             self._enabled = False
             return None
         if self._fault:
             return ExcCodes.DEVICE_FAILURE             # clear the fault first
-        if cmd is R.Command.ENABLE:
+        if cmd is registers.Command.ENABLE:
             self._enabled = True
             return None
-        if not self._enabled or (cmd is R.Command.HOME and not self._settled()):
+        if not self._enabled or (cmd is registers.Command.HOME and not self._settled()):
             return ExcCodes.DEVICE_FAILURE             # not possible in the present state
-        speed = self._params[R.SPEED.address] / MDEG_PER_RAD
-        accel = self._params[R.ACCELERATION.address] / MDEG_PER_RAD
-        if cmd is R.Command.MOVE_ABSOLUTE:
-            target = self._params[R.TARGET_POSITION.address]
-            if not self._params[R.LIMIT_MIN.address] <= target <= self._params[R.LIMIT_MAX.address]:
+        speed = self._params[registers.SPEED.address] / MDEG_PER_RAD
+        accel = self._params[registers.ACCELERATION.address] / MDEG_PER_RAD
+        if cmd is registers.Command.MOVE_ABSOLUTE:
+            target = self._params[registers.TARGET_POSITION.address]
+            if not self._params[registers.LIMIT_MIN.address] <= target <= self._params[registers.LIMIT_MAX.address]:
                 return ExcCodes.ILLEGAL_VALUE          # refused before anything moves
             self._demand.command_move(self._si(target), speed, accel)
             if not self._stalled:
@@ -334,7 +334,7 @@ class ModbusStageEmulator:
         if set_values is not None:
             result = self.logic.write(address, [int(v) for v in set_values])
         # pymodbus stores written words after this hook; every read starts from a fresh snapshot
-        current_registers[start_address:start_address + R.BLOCK_SIZE] = self.logic.snapshot()
+        current_registers[start_address:start_address + registers.BLOCK_SIZE] = self.logic.snapshot()
         if self.logic.injection is Injection.LATE:
             # the request took effect at once (a STOP still stops); only the answer is late
             await asyncio.sleep(self.logic.config.late_delay_s)
@@ -357,7 +357,7 @@ class ModbusStageEmulator:
 
     def _device(self) -> SimDevice:
         return SimDevice(id=self.device_id,
-                         simdata=[SimData(0, count=R.BLOCK_SIZE, values=0, datatype=DataType.REGISTERS)],
+                         simdata=[SimData(0, count=registers.BLOCK_SIZE, values=0, datatype=DataType.REGISTERS)],
                          action=self._action)
 
     def _make_server(self):
@@ -382,7 +382,7 @@ class ModbusStageEmulator:
     def inject_silent(self) -> None:
         self.logic.inject_silent()
 
-    def inject_fault(self, code: int = R.FAULT_OVERTEMPERATURE) -> None:
+    def inject_fault(self, code: int = registers.FAULT_OVERTEMPERATURE) -> None:
         self.logic.inject_fault(code)
 
     def inject_stall(self) -> None:
