@@ -74,6 +74,9 @@ class RecordingSection:
     enabled: bool
     image_max_side: int
     live_url: str
+    # the free-space guard (daemon/retention.py check_free_space): no job starts with less free
+    # on the logs or state file system; 0 turns it off
+    min_free_mb: int = 200
 
 
 @dataclass(frozen=True)
@@ -83,6 +86,8 @@ class RetentionSection:
 
     keep_days: int
     keep_min_results: int
+    # total size cap of the logs folder's recordings (0: none): the oldest inspection recordings go first
+    max_recordings_mb: int = 0
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,7 @@ class SiteSection:
     name: str
     note: str
     schedule: str                    # systemd OnCalendar expression ("" = on demand only)
+    keep_days: int | None = None     # this site's [retention] keep_days (None: the global one)
 
 
 @dataclass(frozen=True)
@@ -257,6 +263,7 @@ def _recording(t: ConfigReader) -> RecordingSection:
         enabled=t.getboolean("enabled", True),
         image_max_side=t.getint("image_max_side", 1024, minval=16, maxval=16384),
         live_url=t.getstr("live_url", ""),
+        min_free_mb=t.getint("min_free_mb", 200, minval=0, maxval=10_000_000),
     )
     t.check_unknown()
     # the same rule as daemon/recorder.py, checked here so a bad URL fails at start, not at the first job
@@ -270,7 +277,8 @@ def _recording(t: ConfigReader) -> RecordingSection:
 def _retention(t: ConfigReader) -> RetentionSection:
     # defaults keep everything: deleting inspection history is the operator's decision
     section = RetentionSection(keep_days=t.getint("keep_days", 0, minval=0, maxval=36500),
-                               keep_min_results=t.getint("keep_min_results", 12, minval=1, maxval=100000))
+                               keep_min_results=t.getint("keep_min_results", 12, minval=1, maxval=100000),
+                               max_recordings_mb=t.getint("max_recordings_mb", 0, minval=0, maxval=100_000_000))
     t.check_unknown()
     return section
 
@@ -284,7 +292,8 @@ def _sites(top: ConfigReader) -> dict[str, SiteSection]:
         schedule = t.getstr("schedule", "")
         if schedule and not ONCALENDAR_RE.match(schedule):
             raise t.error("schedule", "not an OnCalendar expression (systemd.time(7))", schedule)
-        sites[name] = SiteSection(name=name, note=t.getstr("note", ""), schedule=schedule)
+        sites[name] = SiteSection(name=name, note=t.getstr("note", ""), schedule=schedule,
+                                  keep_days=t.getint("keep_days", None, minval=0, maxval=36500))
         t.check_unknown()
     return sites
 

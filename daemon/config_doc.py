@@ -83,6 +83,12 @@ DESCRIPTIONS: Final = {
     "recording.live_url": "also stream to a Rerun viewer (rerun+http://host:9876/proxy); \"\": off",
     "retention.keep_days": "delete results and inspection recordings older than this (0: keep all)",
     "retention.keep_min_results": "each site's newest results kept whatever their age",
+    "retention.max_recordings_mb": "total size cap of the recordings in logs_dir (0: none); the oldest "
+                                   "inspection recordings are deleted first, each site's newest and every "
+                                   "reference recording kept",
+    "recording.min_free_mb": "refuse to start a job (kind 'disk') with less free space on the logs or state "
+                             "file system (0: off)",
+    f"sites.{EXAMPLE_SITE}.keep_days": "this site's retention.keep_days (unset: the global one)",
     f"sites.{EXAMPLE_SITE}.note": "shown by `acr sites`",
     f"sites.{EXAMPLE_SITE}.schedule": "OnCalendar= expression shown by `acr sites`; the timer drop-in runs it "
                                       "(systemd/README.md)",

@@ -70,6 +70,20 @@ class DiskError(StoreError):
         super().__init__(f"cannot write {path}: {exc.strerror or exc} ({self.errno_name})", hint=hint)
 
 
+class FreeSpaceError(DiskError):
+    """Refused before a job started: the file system holding ``path`` (the logs or the state
+    folder, ``what``) has less free space than [recording] min_free_mb. Kind 'disk' like DiskError."""
+
+    default_hint = ("free space there (`[retention] max_recordings_mb` / `keep_days` bound the recordings), "
+                    "or lower [recording] min_free_mb")
+
+    def __init__(self, path: str, what: str, free_mb: float, need_mb: float, *, hint: str | None = None) -> None:
+        self.path = path
+        self.errno_name = "ENOSPC"
+        StoreError.__init__(self, f"{what} folder {path}: {free_mb:.0f} MB free, a job needs at least "
+                                  f"{need_mb:.0f} MB ([recording] min_free_mb); nothing was started", hint=hint)
+
+
 # errors of a write that a person fixes at the disk (space, quota, read-only mount, I/O,
 # permissions, a directory where a file belongs): a DiskError naming the file, never "internal"
 DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO, errno.EACCES, errno.EPERM,

@@ -25,8 +25,15 @@ Entities (world = the reference camera frame, RDF: x right, y down, z forward, m
   (X_cur = R_cur_ref X_ref + t_cur_ref), translation scaled by S_i; same children.
 - ``world/aux_cam``: the reference's aux camera at its known stage translation (hand-eye taken
   as identity, as in drivers/rig.py); ``world/depth``: sparse depth points, reference frame.
-- ``metrics/*``: Scalars (S_i, AFD, remaining error on the twin, matches); ``log``: TextLog.
-Images are downscaled to ``image_max_side`` (the one place where coordinates are not full
+- ``world/ref_cam/changes/*``: the change map after the loop, in the reference image (its
+  "Changes" tab shows them over ``world/ref_cam/image``: the reference is stored once).
+- ``metrics/*``: Scalars (S_i, AFD, remaining error on the twin, matches); ``axes/<name>_mm`` and
+  ``axes/<name>_deg``: where each image was taken, in the operator's units (``axes/<name>`` in SI
+  when the recorder was not told which axes are linear); ``log``: TextLog.
+Images are stored encoded (``rr.EncodedImage``): photographs as JPEG (JPEG_QUALITY), masks and
+non-8-bit images as PNG; plane labels as 8-bit SegmentationImage. A raw 640x427 RGB frame was
+803 KiB; the demo's inspection recording went from 7.4 MB to about 1 MB (docs/COMMISSIONING.md).
+Images (the change maps too) are downscaled to ``image_max_side`` (the one place where coordinates are not full
 resolution: a viewer overlays points on the image it shows). The 2-D positions logged beside an
 image are in that image's pixels ((full-res + 0.5) * f - 0.5, f = shown width / full width), and
 its Pinhole is the full-resolution K scaled the same way (Intrinsics.scaled), so 2-D and 3-D agree.
@@ -36,6 +43,7 @@ from __future__ import annotations
 import colorsys
 import datetime as _dt
 import logging
+import math
 import os
 import signal
 import shutil
@@ -44,6 +52,7 @@ import sys
 import threading
 import time
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 
 import cv2
@@ -83,8 +92,14 @@ MATCH_RADIUS_PX = 2.0
 REPAIR_TIMEOUT_S = 120.0
 # Outline colours of changed regions by status (RGB): new red, known amber, unclassified white.
 REGION_COLOURS = {"new": (230, 40, 40), "known": (240, 180, 30), "": (255, 255, 255)}
-# Change map overlay: class 1 = changed, drawn half transparent over the probability.
-CHANGE_CLASS = rr.AnnotationContext([(1, "changed", (230, 40, 40, 160))])
+# Change map overlay: changed pixels red and half transparent over the probability (BGRA, a PNG).
+CHANGED_BGRA = (40, 40, 230, 160)
+# JPEG quality of photographs in recordings: at 85 a 640x427 twin frame is ~55 KB (raw 803 KiB)
+# and a 1920x1280 one ~450 KB, with no blocking visible at 1:1 in the viewer (90: +25 %).
+JPEG_QUALITY = 85
+CHANGES_ENTITY = "world/ref_cam/changes"
+# Capture roles of the reference procedure -> the camera entity that shows their image.
+REFERENCE_ROLES = {"reference": "world/ref_cam", "reference-aux": "world/aux_cam"}
 # Recording id of the daemon's long-lived stream: a file carries it only until it is relabelled.
 SHARED_STREAM_ID = "acr-daemon-stream"
 # Entities of the state lanes (rr.StateChange: rerun's state timeline view), the motion curves
@@ -132,9 +147,26 @@ def plane_annotation() -> rr.AnnotationContext:
 
 
 def _class_ids(labels: np.ndarray) -> np.ndarray:
-    """Plane ids -> annotation class ids (0 stays 0; ids beyond the palette wrap around)."""
+    """Plane ids -> annotation class ids (0 stays 0; ids beyond the palette wrap around), 8 bit:
+    the palette has ANNOTATED_PLANES < 256 classes, and a label image is half the size of uint16."""
     ids = np.asarray(labels, dtype=np.int64)
-    return np.where(ids > 0, (ids - 1) % ANNOTATED_PLANES + 1, 0).astype(np.uint16)
+    return np.where(ids > 0, (ids - 1) % ANNOTATED_PLANES + 1, 0).astype(np.uint8)
+
+
+def encoded_image(image: np.ndarray, *, lossless: bool = False, opacity: float | None = None,
+                  draw_order: float | None = None) -> rr.EncodedImage:
+    """``image`` (BGR, BGRA or grey, as OpenCV holds it) as an rr.EncodedImage: an 8-bit photograph
+    as JPEG at JPEG_QUALITY, anything else (``lossless``, 16-bit, an alpha channel) as PNG."""
+    img = np.ascontiguousarray(image)
+    jpeg = not lossless and img.dtype == np.uint8 and (img.ndim == 2 or img.shape[2] == 3)
+    if img.dtype not in (np.uint8, np.uint16):
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg" if jpeg else ".png", img,
+                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if jpeg else [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    if not ok:
+        raise ValueError(f"cannot encode a {img.dtype} image of shape {img.shape}")
+    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg" if jpeg else "image/png",
+                           opacity=opacity, draw_order=draw_order)
 
 
 def blueprint(kind: str) -> rrb.Blueprint:
@@ -146,9 +178,11 @@ def blueprint(kind: str) -> rrb.Blueprint:
     else:
         second = rrb.Spatial2DView(origin="world/aux_cam", name="Aux (stage-translated)")
     top = rrb.Horizontal(
-        rrb.Spatial2DView(origin="world/ref_cam", name="Reference"),
+        rrb.Spatial2DView(origin="world/ref_cam", contents=["+ $origin/**", f"- {CHANGES_ENTITY}/**"],
+                          name="Reference"),
         second,
-        rrb.Spatial3DView(origin="world", name="Cameras and sparse depth"),
+        rrb.Spatial3DView(origin="world", contents=["+ $origin/**", f"- {CHANGES_ENTITY}/**"],
+                          name="Cameras and sparse depth"),
         column_shares=[2, 2, 2],
     )
     bottom = rrb.Horizontal(
@@ -171,19 +205,21 @@ def blueprint(kind: str) -> rrb.Blueprint:
 def motion_views() -> rrb.Tabs:
     """What the rig was told and where it was: commanded step sizes, axis positions (SI)."""
     return rrb.Tabs(rrb.TimeSeriesView(origin=MOTION_ENTITY, name="Commanded motion"),
-                    rrb.TimeSeriesView(origin=AXES_ENTITY, name="Axis positions (m, rad)"))
+                    rrb.TimeSeriesView(origin=AXES_ENTITY, name="Axis positions (mm, deg)"))
 
 
 def changes_view() -> rrb.Container:
-    """The "Changes" tab: everything in the reference frame at full resolution, the outlines over
-    the reference, the aligned final image and the change map (with the outlines), the difference."""
+    """The "Changes" tab, in the reference image as shown (world/ref_cam): the outlines over the
+    reference, the aligned final image and the change map (with the outlines), the difference.
+    The full-resolution change map is in the result bundle (change_map.png)."""
+    c = CHANGES_ENTITY
     return rrb.Grid(
-        rrb.Spatial2DView(origin="changes", contents=["$origin/reference", "$origin/regions"],
+        rrb.Spatial2DView(origin="world/ref_cam", contents=["$origin/image", f"{c}/regions"],
                           name="Reference + changed regions"),
-        rrb.Spatial2DView(origin="changes", contents=["$origin/current_aligned", "$origin/regions"],
+        rrb.Spatial2DView(origin="world/ref_cam", contents=[f"{c}/current_aligned", f"{c}/regions"],
                           name="Final image, aligned"),
-        rrb.Spatial2DView(origin="changes", contents=["$origin/difference"], name="Difference |ref - final|"),
-        rrb.Spatial2DView(origin="changes", contents=["$origin/probability", "$origin/map", "$origin/regions"],
+        rrb.Spatial2DView(origin="world/ref_cam", contents=[f"{c}/difference"], name="Difference |ref - final|"),
+        rrb.Spatial2DView(origin="world/ref_cam", contents=[f"{c}/probability", f"{c}/map", f"{c}/regions"],
                           name="Change probability and map"),
         grid_columns=2, name="Changes")
 
@@ -495,7 +531,7 @@ class RerunRecorder(InspectionObserver):
     def __init__(self, logs_dir: str | Path, site: str, kind: str = "inspection", *,
                  image_max_side: int = DEFAULT_IMAGE_MAX_SIDE, live_url: str = "",
                  now: _dt.datetime | None = None, stream: SharedStream | None = None,
-                 close_on_result: bool = True) -> None:
+                 close_on_result: bool = True, axis_linear: Mapping[str, bool] | None = None) -> None:
         if kind not in KINDS:
             raise ConfigError.at("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
         if not isinstance(image_max_side, int) or not 16 <= image_max_side <= 16384:
@@ -528,6 +564,10 @@ class RerunRecorder(InspectionObserver):
         self._ref_logged = False
         self._final_logged = False
         self._properties: dict[str, str | float | int] = {}
+        # axis name -> linear (mm) or rotary (deg); unknown axes are recorded in SI
+        self._axis_linear: dict[str, bool] = dict(axis_linear or {})
+        # entity -> the array already logged there as a static image (the reference: once a recording)
+        self._static_images: dict[str, np.ndarray] = {}
         # Two streams with the same recording id rather than one stream with two sinks: an
         # unreachable live viewer makes a tee'd flush wait and fail, and the file must never wait
         # for the network. The file stream is flushed each iteration; the live one never is.
@@ -619,6 +659,11 @@ class RerunRecorder(InspectionObserver):
         """A state transition or fault from the daemon (levels: TRACE DEBUG INFO WARN ERROR CRITICAL)."""
         self._guard("log_event", self._event, text, level)
 
+    def set_axis_kinds(self, linear: Mapping[str, bool]) -> None:
+        """Which axes are linear (recorded in mm) and which rotary (deg); before the first iteration."""
+        with self._lock:
+            self._axis_linear.update({str(k): bool(v) for k, v in linear.items()})
+
     # ---------------------------------------------------------------- state lanes and properties
 
     def log_state(self, lane: str, state: str) -> None:
@@ -703,7 +748,7 @@ class RerunRecorder(InspectionObserver):
         return image, ws / w
 
     def _log_camera(self, entity: str, image: np.ndarray, intr: Intrinsics | None,
-                    planes: PlaneSegmentation | None, static: bool = False) -> float:
+                    planes: PlaneSegmentation | None, static: bool = False, with_image: bool = True) -> float:
         """Image (+ Pinhole, + plane labels resampled to the displayed image). Returns the scale."""
         small, f = self._scaled(image)
         h, w = small.shape[:2]
@@ -711,8 +756,8 @@ class RerunRecorder(InspectionObserver):
             K = intr.scaled(w / intr.width).K if intr.width != w else intr.K   # = f when image is full-res
             self._log(entity, rr.Pinhole(image_from_camera=K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
                                             image_plane_distance=FRUSTUM_DEPTH_M), static=static)
-        color = "BGR" if small.ndim == 3 else "L"
-        self._log(f"{entity}/image", rr.Image(small, color_model=color), static=static)
+        if with_image and not (static and self._static_images.get(f"{entity}/image") is image):
+            self._log(f"{entity}/image", encoded_image(small), static=static)
         if planes is not None and planes.labels.size:
             labels = cv2.resize(_class_ids(planes.labels), (w, h), interpolation=cv2.INTER_NEAREST)
             self._log(f"{entity}/planes", rr.SegmentationImage(labels, opacity=0.35, draw_order=1.0), static=static)
@@ -738,8 +783,16 @@ class RerunRecorder(InspectionObserver):
     def _frame(self, role: str, frame) -> None:
         self._final_logged = self._final_logged or role == "final"
         self._at(self._last_iteration)
-        small, _ = self._scaled(np.asarray(frame.image))
-        self._log(f"frames/{role}", rr.Image(small, color_model="BGR" if small.ndim == 3 else "L"))
+        image = np.asarray(frame.image)
+        small, _ = self._scaled(image)
+        camera = REFERENCE_ROLES.get(role)
+        if camera is not None:
+            # where on_reference shows it (under its camera): the same array is logged once
+            entity = f"{camera}/image"
+            self._log(entity, encoded_image(small), static=True)
+            self._static_images[entity] = frame.image
+        else:
+            self._log(f"frames/{role}", encoded_image(small))
         self._log("log", rr.TextLog(f"frame {role}: seq {frame.sequence}, exposure {frame.exposure_s * 1e3:.2f} ms",
                                         level="DEBUG"))
 
@@ -757,7 +810,9 @@ class RerunRecorder(InspectionObserver):
         self._log_points("world/ref_cam/features", ref.features, np.arange(n), f, _class_ids(labels), static=True)
         t = np.asarray(ref.aux_translation_ee, dtype=np.float64).reshape(3)
         self._log("world/aux_cam", rr.Transform3D(translation=t, mat3x3=np.eye(3)), static=True)
-        self._log_camera("world/aux_cam", ref.aux_image, ref.intrinsics, None, static=True)
+        # the aux image itself only in the reference's own recording: an inspection shows its frustum
+        self._log_camera("world/aux_cam", ref.aux_image, ref.intrinsics, None, static=True,
+                         with_image=self.kind == "reference")
         if ref.depth is not None:
             self._depth(ref, ref.depth, static=True)
         self._log("log", rr.TextLog(
@@ -842,9 +897,11 @@ class RerunRecorder(InspectionObserver):
 
     def _motion(self, rec) -> str:
         """The commanded T_ee_new (new ee pose in the current ee frame) and the axis positions
-        where this iteration's image was taken (SI: m or rad), as curves and a text fragment."""
-        for name, value in rec.axis_positions.items():
-            self._log(f"{AXES_ENTITY}/{name}", rr.Scalars(float(value)))
+        where this iteration's image was taken (mm / deg; SI for an axis of unknown kind), as
+        curves and a text fragment."""
+        shown = self._edge_positions(rec.axis_positions)
+        for key, value in shown.items():
+            self._log(f"{AXES_ENTITY}/{key}", rr.Scalars(value))
         if rec.commanded is None:
             return "no motion commanded"
         t_mm = np.asarray(rec.commanded.t, dtype=np.float64) * 1e3
@@ -852,7 +909,18 @@ class RerunRecorder(InspectionObserver):
         self._log(f"{MOTION_ENTITY}/translation_mm", rr.Scalars(float(np.linalg.norm(t_mm))))
         self._log(f"{MOTION_ENTITY}/rotation_deg", rr.Scalars(rot_deg))
         return (f"commanded T_ee_new t [{', '.join(f'{v:.2f}' for v in t_mm)}] mm, rotation {rot_deg:.3f} deg"
-                + "; axes " + ", ".join(f"{n} {v:.6g}" for n, v in rec.axis_positions.items()))
+                + "; axes " + ", ".join(f"{n} {v:.6g}" for n, v in shown.items()))
+
+    def _edge_positions(self, q: Mapping[str, float]) -> dict[str, float]:
+        """SI axis positions keyed ``<axis>_mm`` / ``<axis>_deg`` (daemon/rig_control.py's keys)."""
+        out: dict[str, float] = {}
+        for name, value in q.items():
+            linear = self._axis_linear.get(name)
+            if linear is None:
+                out[name] = float(value)
+            else:
+                out[f"{name}_mm" if linear else f"{name}_deg"] = float(value) * 1e3 if linear else math.degrees(value)
+        return out
 
     def _hand_eye(self, he: dict | None) -> str:
         """i2acr-he: the X this iteration's motion used and the estimate's 1-sigma, as scalars
@@ -876,35 +944,41 @@ class RerunRecorder(InspectionObserver):
         self._guard("on_changes", self._changes, reference, np.asarray(final_image), changes)
 
     def _changes(self, ref: ReferenceData, final: np.ndarray, changes) -> None:
-        """Full resolution, reference frame: the final image and the maps are warped back by
-        H_cur_ref^-1 (the maps live in the final image's frame)."""
+        """In the reference image as shown (world/ref_cam, image_max_side): the final image and the
+        maps are warped back by H_cur_ref^-1 at full resolution (the maps live in the final
+        image's frame), then downscaled like every image here; a changed pixel stays visible in
+        the shown map however small (any changed pixel in its footprint), the outlines are
+        scaled as the matches are. The reference itself is world/ref_cam/image, logged once."""
+        if not self._ref_logged:
+            self._reference(ref)
         self._at(self._last_iteration + 1)
         h, w = ref.image.shape[:2]
         H_ref_cur = np.linalg.inv(np.asarray(changes.H_cur_ref, np.float64))
 
         def back(img: np.ndarray, interp: int) -> np.ndarray:
-            return cv2.warpPerspective(img, H_ref_cur, (w, h), flags=interp)
+            return self._scaled(cv2.warpPerspective(img, H_ref_cur, (w, h), flags=interp))[0]
 
+        c = CHANGES_ENTITY
         aligned = back(final, cv2.INTER_LINEAR)
-        color = "BGR" if ref.image.ndim == 3 else "L"
-        self._log("changes/reference", rr.Image(ref.image, color_model=color))
-        self._log("changes/current_aligned", rr.Image(aligned, color_model="BGR" if aligned.ndim == 3 else "L"))
+        f = self._scaled(ref.image)[1]
+        self._log(f"{c}/current_aligned", encoded_image(aligned))
         grey = (lambda x: x if x.ndim == 2 else cv2.cvtColor(x, cv2.COLOR_BGR2GRAY))
-        self._log("changes/difference", rr.Image(cv2.absdiff(grey(ref.image), grey(aligned)), color_model="L"))
+        self._log(f"{c}/difference", encoded_image(cv2.absdiff(grey(self._scaled(ref.image)[0]), grey(aligned))))
         prob = back(np.round(changes.probability * 255).astype(np.uint8), cv2.INTER_LINEAR)
-        self._log("changes/probability", rr.Image(prob, color_model="L", draw_order=0.5))
-        self._log("changes/map", CHANGE_CLASS)
-        self._log("changes/map", rr.SegmentationImage(back(changes.changed.astype(np.uint8), cv2.INTER_NEAREST),
-                                                       opacity=0.5, draw_order=1.0))
+        self._log(f"{c}/probability", encoded_image(prob, draw_order=0.5))
+        changed = back(changes.changed.astype(np.uint8) * 255, cv2.INTER_NEAREST) > 0
+        overlay = np.zeros(changed.shape + (4,), np.uint8)
+        overlay[changed] = CHANGED_BGRA
+        self._log(f"{c}/map", encoded_image(overlay, lossless=True, draw_order=1.0))
         regions = changes.regions
         if regions:
-            strips = [np.vstack([r.polygon_ref_px, r.polygon_ref_px[:1]]) for r in regions]
-            self._log("changes/regions", rr.LineStrips2D(
+            strips = [(np.vstack([r.polygon_ref_px, r.polygon_ref_px[:1]]) + 0.5) * f - 0.5 for r in regions]
+            self._log(f"{c}/regions", rr.LineStrips2D(
                 strips, colors=[REGION_COLOURS.get(r.status, REGION_COLOURS[""]) for r in regions],
                 labels=[f"{r.id}: {r.area_px:.0f} px" + (f", {r.area_mm2:.1f} mm^2" if r.area_mm2 is not None else "")
                         for r in regions], radii=1.0, draw_order=3.0))
         else:
-            self._log("changes/regions", rr.Clear(recursive=False))
+            self._log(f"{c}/regions", rr.Clear(recursive=False))
         self._log("log", rr.TextLog(
             f"changes: {len(regions)} regions, {100 * changes.changed_fraction():.3f} % of the image changed, "
             f"{100 * float(changes.comparable.mean()):.1f} % comparable, {changes.seconds:.2f} s", level="INFO"))
@@ -923,7 +997,7 @@ class RerunRecorder(InspectionObserver):
         self._at(self._last_iteration)       # later events (the daemon's last transitions) land here too
         if result.final_image is not None and not self._final_logged:
             small, _ = self._scaled(np.asarray(result.final_image))
-            self._log("frames/final", rr.Image(small, color_model="BGR" if small.ndim == 3 else "L"))
+            self._log("frames/final", encoded_image(small))
         self._set_properties(outcome=result.outcome.value, iterations=int(result.iterations),
                              afd_px=float(result.afd_px) if np.isfinite(result.afd_px) else None)
         level = {Outcome.CONVERGED: "INFO", Outcome.NOT_CONVERGED: "WARN", Outcome.ABORTED: "WARN",

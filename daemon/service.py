@@ -49,7 +49,7 @@ from .observer import InspectionObserver, IterationContext, ObserverGroup
 from .persist import Activity, InstanceLock, PersistedState
 from .procedures import Procedures, default_procedures
 from .records import InspectionResult, Outcome
-from .retention import apply_retention
+from .retention import apply_retention, check_free_space, disk_figures
 from .rig_control import RIG_COMMANDS, RIG_READ, RigCommands, refusal, reply_budget_s
 from .sdnotify import Notifier
 from .states import OBSERVER_PHASES, DaemonState, StateMachine, Transition
@@ -328,6 +328,7 @@ class Daemon:
         self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
         self._instance_lock: InstanceLock | None = None
         self._manual: str | None = None             # the commissioning command moving the rig, if any
+        self._axis_linear: dict[str, bool] | None = None   # axis -> linear, for the recordings' units
         self._manual_pending: _Pending | None = None  # ... and its request (the dead-man stop)
         self._in_flight: dict[int, _Pending] = {}   # id(Request) -> its pending answer (I/O threads)
         self._recovery_done = False                 # the crash record was acted on (safe to clear)
@@ -403,6 +404,8 @@ class Daemon:
             logs_dir=str(self.config.daemon.logs_dir), state_dir=str(self.config.daemon.state_dir),
             rig={"type": str(self.config.rig.get("type", "")), "twin": self._is_twin},
             sites=sorted(self.config.sites),
+            disk=disk_figures(self.config.daemon.logs_dir, self.config.daemon.state_dir, self.config.retention,
+                              self.config.recording.min_free_mb),
         )
         return jsonable(out)
 
@@ -717,6 +720,9 @@ class Daemon:
                                    f"`acr history {site}`)")
         if busy and not (req.cmd == "inspect" and self.config.daemon.queue_inspections):
             raise BusyError(f"busy with job {self._current_job_id()}; '{req.cmd}' refused")
+        # a job it could not record or store is refused, not run half-recorded (daemon/retention.py)
+        check_free_space({"logs": self.config.daemon.logs_dir, "state": self.config.daemon.state_dir},
+                         self.config.recording.min_free_mb)
         with self._lock:
             if busy and len(self._queued) >= self.config.daemon.max_queue:
                 raise BusyError(f"inspection queue full ({self.config.daemon.max_queue})")
@@ -795,6 +801,7 @@ class Daemon:
             # the recorder first: its per-iteration flush is on disk before the daemon's hook
             # persists that iteration (a kill -9 in between left a state naming an iteration
             # the recording did not hold)
+            self._recorder_call("set_axis_kinds", self._axis_kinds())     # mm / deg in the recording
             observer = _TimedGroup(self.recorder, own)
             record["recording"] = self._recording_path()
             # the transition that started the job came before its recording existed
@@ -970,7 +977,7 @@ class Daemon:
     def _apply_retention(self) -> None:
         """[retention]: never lets a deletion problem touch the job or the start-up."""
         try:
-            apply_retention(self.store, self.config.daemon.logs_dir, self.config.retention)
+            apply_retention(self.store, self.config.daemon.logs_dir, self.config.retention, sites=self.config.sites)
         except Exception:
             log.exception("retention failed; nothing more is deleted until the next inspection")
 
@@ -1053,6 +1060,15 @@ class Daemon:
         self._record_event(f"state {tr.source} -> {tr.target}: {tr.reason}",
                            "ERROR" if tr.target == S.FAULT.value else "INFO")
         self._recorder_call("log_state", "daemon", str(tr.target))
+
+    def _axis_kinds(self) -> dict[str, bool]:
+        """Axis name -> linear, from the rig's report (asked once: the chain does not change)."""
+        if self._axis_linear is None and self.rig is not None:
+            try:
+                self._axis_linear = {a.name: a.linear for a in self.rig.axes_report()}
+            except DriverError:             # a rig that cannot say (NotSupportedError): SI curves
+                self._axis_linear = {}
+        return self._axis_linear or {}
 
     def _recorder_call(self, method: str, *args, **kw) -> None:
         """A recorder hook that only RerunRecorder has (in-test recorders may lack it); never raises."""

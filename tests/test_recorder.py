@@ -49,6 +49,22 @@ def column(path: Path, entity: str, name: str) -> list:
     return values
 
 
+def images(path: Path, entity: str) -> list[np.ndarray]:
+    """The images logged at ``entity`` (rr.EncodedImage), decoded as the viewer would."""
+    import cv2
+
+    blobs = column(path, entity, "EncodedImage:blob")
+    media = column(path, entity, "EncodedImage:media_type")
+    assert blobs and len(media) == len(blobs), (entity, len(blobs), len(media))
+    out = []
+    for blob, kind in zip(blobs, media):
+        assert kind[0] in ("image/jpeg", "image/png"), kind
+        img = cv2.imdecode(np.frombuffer(bytes(blob[0]), np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img is not None, entity
+        out.append(img)
+    return out
+
+
 def run_inspection(observer, n_iter: int = len(AFD), scale_known: bool = True,
                    outcome: Outcome = Outcome.CONVERGED, afd: list[float] = AFD,
                    hand_eye: list[dict] | None = None) -> tuple[InspectionResult, object]:
@@ -104,8 +120,7 @@ def test_inspection_recording_verifies_with_one_entry_per_iteration(tmp_path):
 def test_images_are_downscaled_to_max_side(tmp_path):
     rec = RerunRecorder(tmp_path, "north-wall", image_max_side=64, now=NOW)
     run_inspection(rec, n_iter=1)
-    fmt = column(rec.path, "/world/cur_cam/image", "Image:format")
-    assert fmt[0][0]["width"] == 64 and fmt[0][0]["height"] == 48
+    assert images(rec.path, "/world/cur_cam/image")[0].shape[:2] == (48, 64)
     pin = column(rec.path, "/world/cur_cam", "Pinhole:resolution")
     np.testing.assert_allclose(np.asarray(pin[0]).reshape(2), [64, 48])
     # matches sit on the shown image: (full-res + 0.5) * 0.5 - 0.5, coloured by their plane
@@ -424,7 +439,7 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
         t.join(10)
 
 
-def test_change_map_is_logged_at_full_resolution_in_the_reference_frame(tmp_path):
+def test_change_map_is_logged_in_the_shown_reference_image_once(tmp_path):
     from estimation.changes import detect_changes
 
     rec = RerunRecorder(tmp_path / "logs", "north-wall", image_max_side=64, now=NOW)
@@ -433,6 +448,7 @@ def test_change_map_is_logged_at_full_resolution_in_the_reference_frame(tmp_path
     ref = make_reference(np.random.default_rng(3))
     ref = replace(ref, image=_shade(_texture(5, ref.image.shape[:2]), 0.8, 0.0))
     h, w = ref.image.shape[:2]
+    assert (h, w) == (96, 128)                              # shown at 64 x 48: f = 0.5
     final = np.roll(ref.image, 2, axis=1).copy()            # the final image, 2 px to the right
     final[10:30, 22:42] = final[10:30, 22:42, ::-1]         # and a change of colour
     H = np.array([[1.0, 0, 2.0], [0, 1.0, 0], [0, 0, 1.0]])
@@ -440,12 +456,21 @@ def test_change_map_is_logged_at_full_resolution_in_the_reference_frame(tmp_path
     rec.on_changes(ref, final, changes)
     rec.close()
     assert "verified" in verify(rec.path)
-    for entity in ("reference", "current_aligned", "difference", "probability", "map"):
-        fmt = column(rec.path, f"/changes/{entity}", "Image:format" if entity != "map" else "SegmentationImage:format")
-        assert fmt and fmt[0][0]["width"] == w and fmt[0][0]["height"] == h, entity    # full resolution
-    strips = column(rec.path, "/changes/regions", "LineStrips2D:strips")
+    for entity in ("current_aligned", "difference", "probability", "map"):
+        shown = images(rec.path, f"/world/ref_cam/changes/{entity}")
+        assert len(shown) == 1 and shown[0].shape[:2] == (48, 64), entity
+    # the reference is the camera's own image, once: no copy for the changes tab
+    assert len(images(rec.path, "/world/ref_cam/image")) == 1
+    assert not column(rec.path, "/changes/reference", "EncodedImage:blob")
+    # the map: changed pixels opaque-ish red (BGRA), the rest transparent; the change at full-res
+    # columns 20..39, rows 10..29 of the reference frame covers shown columns 10..19, rows 5..14
+    overlay = images(rec.path, "/world/ref_cam/changes/map")[0]
+    assert overlay.shape == (48, 64, 4)
+    changed = overlay[..., 3] > 0
+    assert changed[6:14, 11:19].all() and not changed[30:, 40:].any()
+    strips = column(rec.path, "/world/ref_cam/changes/regions", "LineStrips2D:strips")
     assert len(strips[0]) == len(changes.regions) >= 1
     i = int(np.argmax([r.area_px for r in changes.regions]))   # (the roll also changed the first 2 columns)
     xy = np.asarray(strips[0][i])
-    # outlines in the reference frame: the change sits at columns 20..39 there (22..41 in the final image)
-    assert abs(xy[:, 0].min() - 20) <= 2 and abs(xy[:, 0].max() - 39) <= 2
+    # outlines in the shown reference image: (full-res + 0.5) * 0.5 - 0.5
+    assert abs(xy[:, 0].min() - 9.75) <= 1 and abs(xy[:, 0].max() - 19.25) <= 1

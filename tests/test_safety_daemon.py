@@ -41,8 +41,9 @@ def _config(tmp_path: Path, extra: dict | None = None, state_dir: Path | None = 
     daemon = {"client_timeout_s": 2.0, **(extra or {})}
     if state_dir is not None:
         daemon["state_dir"] = str(state_dir)
-    return parse_config({"rig": {"type": "test"}, "sites": {"wall": {"note": "n"}}, "daemon": daemon},
-                        tmp_path / "acr.toml", env={})
+    # the free-space guard is off: these tests fill a 1 MiB tmpfs during a job on purpose
+    return parse_config({"rig": {"type": "test"}, "sites": {"wall": {"note": "n"}}, "daemon": daemon,
+                         "recording": {"min_free_mb": 0}}, tmp_path / "acr.toml", env={})
 
 
 def _run(d: Daemon) -> threading.Thread:
@@ -798,7 +799,7 @@ def run_inspection(rig, ref, config, observer, hand_eye=None):
 rig = PointRig()
 procs = replace(default_procedures(), build_rig=lambda cfg: rig, validate=lambda cfg: None,
                 capture_reference=capture_reference, run_inspection=run_inspection)
-cfg = parse_config({{"rig": {{"type": "test"}}, "sites": {{"wall": {{}}}},
+cfg = parse_config({{"rig": {{"type": "test"}}, "sites": {{"wall": {{}}}}, "recording": {{"min_free_mb": 0}},
                     "daemon": {{"logs_dir": {logs!r}, "client_timeout_s": 2.0}}}}, Path({cfg!r}), env={{}})
 sys.exit(run_daemon(cfg, procedures=procs))
 """

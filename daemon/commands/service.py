@@ -133,8 +133,21 @@ def cmd_status(args: argparse.Namespace) -> int:
         lines.append(f"recovered at start: {r['interrupted']} of {r['site']} was interrupted"
                      + (f"; recorded as result {r['result_id']}" if r.get("result_id") else ""))
     lines.append(f"rig: {st['rig']['type']}; sites: {', '.join(st['sites']) or 'none'}; pid {st['pid']}")
+    if st.get("disk"):
+        lines.append(disk_line(st["disk"]))
     _emit(args, st, "\n".join(lines))
     return exit_codes.FAULT if st["state"] == "fault" else exit_codes.OK
+
+
+def disk_line(disk: dict) -> str:
+    """`acr status`'s disk line: free space where recordings and results go, the recordings' size."""
+    def fs(d: dict) -> str:
+        return f"{d['free_mb']:.0f} of {d['total_mb']:.0f} MB free" if "free_mb" in d else d.get("error", "?")
+
+    rec = disk.get("recordings", {})
+    cap = f" (cap {disk['max_recordings_mb']} MB)" if disk.get("max_recordings_mb") else " (no cap)"
+    return (f"disk: logs {fs(disk['logs'])}, state {fs(disk['state'])}; {rec.get('count', 0)} recordings, "
+            f"{rec.get('size_mb', 0):.1f} MB{cap}; jobs refused below {disk.get('min_free_mb', 0)} MB free")
 
 
 def _result_json(job: dict) -> dict:
