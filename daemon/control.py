@@ -73,7 +73,7 @@ REQUESTS: Final[dict[str, dict[str, FieldSpec]]] = {
     "status": {},
     "inspect": {"site": FieldSpec(str)},
     "reference_capture": {"site": FieldSpec(str), "note": FieldSpec(str, False), "force": FieldSpec(bool, False)},
-    "abort": {},
+    "abort": {"job_id": FieldSpec(int, False, 1)},          # job_id: only that job (running or queued)
     "sites": {},
     "history": {"site": FieldSpec(str), "limit": FieldSpec(int, False, 1, 100_000)},
     "clear_fault": {},

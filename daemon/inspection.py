@@ -361,8 +361,11 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     changes = None
     if config.change_detection and last is not None and outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
         observer.on_phase("changes", "final image against the reference")
-        changes = final_changes(reference, last_image, last[0], last[1], config)
-        if changes is not None:
+        changes = None if observer.should_abort() else final_changes(reference, last_image, last[0], last[1], config)
+        if observer.should_abort():
+            # asked during the change map (seconds of compute; nothing moves): the job ends aborted
+            outcome, reason, changes = Outcome.ABORTED, "aborted during the change map", None
+        elif changes is not None:
             observer.on_changes(reference, last_image, changes)
     result = InspectionResult(
         site=reference.site, method=policy.name, outcome=outcome, reason=reason,

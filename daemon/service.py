@@ -355,6 +355,8 @@ class Daemon:
         if req.cmd == "job":
             return self._job_reply(req.fields["job_id"])
         if req.cmd == "abort":
+            if "job_id" in req.fields:
+                return self._abort_job(req.fields["job_id"])
             return self._request_abort()
         state = self.machine.snapshot().state
         if state is S.STOPPING:
@@ -418,6 +420,20 @@ class Daemon:
             if any(j.job_id == job_id for j in self._queued):
                 return {"job": {"job_id": job_id, "status": "queued"}}
         raise NotFoundError(f"no job {job_id} (only the last {JOBS_KEPT} are kept)", hint="`acr history SITE`")
+
+    def _abort_job(self, job_id: int) -> dict:
+        """Abort one job (`acr inspect --wait` interrupted): the running one, or drop it from the
+        queue; any other job, and a commissioning motion, go on."""
+        with self._lock:
+            running = self._job is not None and self._job["job_id"] == job_id
+            queued = [j for j in self._queued if j.job_id == job_id]
+            for j in queued:
+                self._queued.remove(j)
+        if running:
+            self._abort.set()
+            self._interrupt_rig(f"abort of job {job_id} requested by its waiting client")
+            log.warning("abort of job %d requested by its waiting client", job_id)
+        return {"aborting": running, "dropped_queued": len(queued)}
 
     def _request_abort(self) -> dict:
         with self._lock:

@@ -188,16 +188,21 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         _emit(args, reply, f"inspection of {args.site} {reply['status']} as job {reply['job_id']}"
                            f" (follow it: acr status)")
         return 0
-    job = wait_job(client, reply["job_id"], show=True)
-    res = _result_json(job)
+    from daemon.commands.follow import end_as_signalled, wait_owning
+
+    waited = wait_owning(client, reply["job_id"], wait_job, lambda: _client(args))   # Ctrl-C/SIGTERM abort it
+    res = _result_json(waited.job)
     _emit(args, res, summary_text(res))
-    return job_exit_code(job, res)
+    end_as_signalled(waited.signum)
+    return job_exit_code(waited.job, res)
 
 
 def job_exit_code(job: dict, res: dict | None = None) -> int:
     """0 converged (or a reference stored); a failed job by its error kind; else not converged."""
     if job.get("status") == "failed":
         return ErrorKind.named(job.get("error_kind", "")).exit_code
+    if res is not None and res.get("outcome") == "aborted":      # docs/CLI.md: 8, aborted
+        return exit_codes.FAILED
     if res is not None and not res.get("converged"):
         return exit_codes.NOT_CONVERGED
     return exit_codes.OK
