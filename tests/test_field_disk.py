@@ -17,6 +17,7 @@ from daemon.commands.service import disk_line
 from daemon.config import RetentionSection, parse_config
 from daemon.control import ControlClient, ReplyError
 from daemon.errors import FreeSpaceError
+from daemon.faults import exit_code_for
 from daemon.retention import DAY_S, MB, apply_retention, check_free_space
 from daemon.service import Daemon
 
@@ -74,7 +75,7 @@ def test_free_space_guard_names_the_folder_and_maps_to_exit_8(tmp_path):
     with pytest.raises(FreeSpaceError) as e:
         check_free_space({"logs": tmp_path}, int(free_mb * 2) + 1)
     assert str(tmp_path) in e.value.message and "min_free_mb" in e.value.message
-    assert exit_codes.code_for(e.value) == (exit_codes.FAILED, "disk")
+    assert exit_code_for(e.value) == (exit_codes.FAILED, "disk")
 
 
 @pytest.fixture
@@ -103,7 +104,7 @@ def test_daemon_refuses_a_job_it_could_not_record_and_status_shows_the_disk(tmp_
     with pytest.raises(ReplyError) as e:
         client.request("reference_capture", site="wall")
     assert e.value.kind == "disk" and "min_free_mb" in e.value.message
-    assert exit_codes.code_for(e.value)[0] == exit_codes.FAILED
+    assert exit_code_for(e.value)[0] == exit_codes.FAILED
     st = client.request("status")
     assert st["state"] == "idle" and st["last_job"] is None          # nothing was started
     disk = st["disk"]

@@ -7,7 +7,7 @@ import numpy as np
 
 from daemon.inspection import capture_reference, run_inspection
 from daemon.records import Outcome
-from estimation.acr_policy import make_policy
+from estimation.policies import make_policy
 from estimation.geometry import Pose
 from test_inspection_loop import CONFIG, HAND_EYE, Recorder, TinyPlaneRig
 
