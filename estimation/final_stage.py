@@ -32,7 +32,7 @@ import numpy as np
 from .camera_model import Intrinsics
 from .errors import InputError, TooFewFeaturesError, numerical_errors
 from .geometry import Pose
-from .light_cues import Cue, measure
+from .light_cues import FB_MAX_PX, Cue, measure
 from .pose_uncertainty import metric_pose_covariance
 
 # The cues and the floor they stand on, from benchmarks/light_floor.py (twin tune split at
@@ -108,6 +108,8 @@ class FinalStageConfig:
     max_points: int = MAX_POINTS
     min_inliers: int = MIN_INLIERS
     max_field_px: float = MAX_FIELD_PX
+    irls_rounds: int = IRLS_ROUNDS      # 1: one least-squares step, no rejection (tests switch it off)
+    fb_max_px: float = FB_MAX_PX        # the cues' forward-backward check (inf: off)
 
 
 @dataclass(frozen=True)
@@ -327,7 +329,7 @@ def run_final_stage(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: In
     D = depth.depth[idx]
     pts_dist = _distort(pts_und, intrinsics)
     with numerical_errors("final stage cues"):
-        ms = [measure(c, image_ref, image_cur, pts_dist) for c in cues]
+        ms = [measure(c, image_ref, image_cur, pts_dist, config.fb_max_px) for c in cues]
     d_dist, spread = combine([(m.displacement, m.valid) for m in ms])
     have = np.isfinite(d_dist).all(axis=1)
     disp = np.full_like(d_dist, np.nan)
@@ -351,7 +353,7 @@ def run_final_stage(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: In
     q = np.where(have[:, None], pts_und + np.nan_to_num(disp), pts_und)
     R0, t0 = (None, None) if prior is None else (prior.R, prior.t)
     try:
-        R, t, inl, scale = robust_pose_fit(X, q, K, w_prior, R0, t0)
+        R, t, inl, scale = robust_pose_fit(X, q, K, w_prior, R0, t0, rounds=config.irls_rounds)
         cov = metric_pose_covariance(pts_und[inl], q[inl], K, D[inl], R, t,
                                      inlier_px=max(TUKEY_C * scale, 4 * MIN_SCALE_PX))
     except TooFewFeaturesError as exc:

@@ -179,7 +179,7 @@ def sample(field: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return out.reshape(len(pts), -1)
 
 
-def _dense(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray, pts: np.ndarray) -> CueMeasurement:
+def _dense(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray, pts: np.ndarray, fb_max_px: float) -> CueMeasurement:
     d_sum = np.zeros((len(pts), 2))
     valid = np.ones(len(pts), bool)
     pairs = representation(cue, image_ref, image_cur)
@@ -188,7 +188,7 @@ def _dense(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray, pts: np.ndarr
         bwd = dis_flow(b, a)
         d = sample(fwd, pts).astype(np.float64)
         back = sample(bwd, pts + d).astype(np.float64)
-        valid &= np.linalg.norm(d + back, axis=1) < FB_MAX_PX
+        valid &= np.linalg.norm(d + back, axis=1) < fb_max_px
         d_sum += d
     return CueMeasurement(cue, d_sum / len(pairs), valid)
 
@@ -222,15 +222,17 @@ def _patches(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray, pts: np.nda
     return CueMeasurement(cue, d, valid)
 
 
-def measure(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray, pts: np.ndarray) -> CueMeasurement:
+def measure(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray, pts: np.ndarray,
+            fb_max_px: float = FB_MAX_PX) -> CueMeasurement:
     """Displacement ref -> cur (px) at the (N,2) reference pixels ``pts`` (as seen in the
-    reference image) by ``cue``. InputError for images of different size or a cue that needs
+    reference image) by ``cue``; dense cues are valid where their forward-backward error is
+    below ``fb_max_px``. InputError for images of different size or a cue that needs
     colour on a grey image."""
     if image_ref.shape != image_cur.shape:
         raise InputError(f"cue: images differ in size ({image_ref.shape[:2]} vs {image_cur.shape[:2]})")
     pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
     if cue in DENSE_CUES:
-        return _dense(cue, image_ref, image_cur, pts)
+        return _dense(cue, image_ref, image_cur, pts, fb_max_px)
     if cue in PATCH_CUES:
         return _patches(cue, image_ref, image_cur, pts)
     raise InputError(f"cue {cue.value} is measured by the keypoint matcher, not here")

@@ -114,16 +114,19 @@ def test_light_change_does_not_fool_the_fit():
 
 
 def _moved_shadow_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A cast shadow (bluish: lit by the sky only) over a quarter of the current image, absent
-    from the reference. Returns ref, cur and the shadow mask (current image)."""
+    """A cast shadow (bluish: lit by the sky only) that stays at the same image position while
+    the camera moved (its caster moved with the light): its edge is a strong, static pattern
+    in both images over a quarter of the image. Returns ref, cur and the shadow mask."""
     alb = _albedo()
-    cur_lin = _warp(alb, T_TRUE)
     mask = np.zeros((H, W), np.float32)
     cv2.fillPoly(mask, [np.array([[380, 0], [639, 0], [639, 300], [460, 300]], np.int32)], 1.0)
-    mask = cv2.GaussianBlur(mask, (0, 0), 1.0)
-    sky = np.array([0.55, 0.35, 0.25], np.float32)       # BGR: blue-ish ambient in the shadow
-    cur_lin = cur_lin * (1 - mask[..., None]) + cur_lin * sky * mask[..., None]
-    return _encode(alb), _encode(cur_lin), mask > 0.5
+    mask = cv2.GaussianBlur(mask, (0, 0), 1.0)[..., None]
+    sky = np.array([0.45, 0.25, 0.15], np.float32)       # BGR: blue-ish ambient in the shadow
+
+    def shade(lin):
+        return lin * (1 - mask) + lin * sky * mask
+
+    return _encode(shade(alb)), _encode(shade(_warp(alb, T_TRUE))), mask[..., 0] > 0.5
 
 
 def test_moved_shadow_rejected():
@@ -131,13 +134,18 @@ def test_moved_shadow_rejected():
     depth = _depth()
     res = run_final_stage(ref, cur, INTR, depth)
     assert res.verdict is FinalVerdict.MEASURED, res.reason
-    assert _field_error_px(res.T_cur_ref, depth) < 0.1
+    err = _field_error_px(res.T_cur_ref, depth)
+    assert err < 0.1
     # points at the shadow's edge are among those rejected
     edge = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((9, 9), np.uint8)) > 0
     px = np.rint(res.pts_ref).astype(int)
     on_edge = edge[px[:, 1], px[:, 0]]
     assert on_edge.sum() > 10
     assert res.inliers[on_edge].mean() < res.inliers[~on_edge].mean()
+    # the mechanism off (DIS without its forward-backward check, one least-squares step): the
+    # edge points stay in
+    off = run_final_stage(ref, cur, INTR, depth, FinalStageConfig(irls_rounds=1, fb_max_px=math.inf))
+    assert off.inliers[on_edge].mean() > res.inliers[on_edge].mean()
 
 
 def test_robust_fit_rejects_a_moved_region():
