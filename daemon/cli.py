@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "daemon.commands.config",     # acr config check
     "daemon.commands.camera",     # acr camera calibrate|board
     "daemon.commands.rig",        # acr rig status|positions|home|jog|move|capture, acr trigger ping
+    "daemon.fleet.commands",      # acr fleet status|fetch
 )
 
 EXIT_USER_ERROR = exit_codes.USAGE

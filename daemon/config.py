@@ -25,6 +25,7 @@ from drivers.config_reader import ConfigReader
 from estimation.policies import POLICIES, PolicySettings
 
 from .errors import ConfigError
+from .fleet.settings import FleetSection, parse_fleet
 
 SOCKET_NAME: Final = "control.sock"
 # the same rule as the reference store (daemon/store.py SITE_NAME): the name is a directory
@@ -108,6 +109,7 @@ class DaemonConfig:
     rig: dict[str, Any]
     sites: dict[str, SiteSection] = field(default_factory=dict)
     retention: RetentionSection = field(default_factory=lambda: RetentionSection(keep_days=0, keep_min_results=12))
+    fleet: FleetSection | None = None           # [fleet]: events and artifacts to the fleet's broker and store
 
     @property
     def base_dir(self) -> Path:
@@ -314,6 +316,7 @@ def parse_config(data: dict, source: Path, env: Mapping[str, str] | None = None)
         # daemon.composition.build_rig reads [rig] with the same reader (and the drivers' error class)
         rig=dict(top.getsection("rig").data),
         sites=_sites(top.getsection("sites", {})),
+        fleet=parse_fleet(top.getsection("fleet"), source.parent, env) if top.has("fleet") else None,
     )
     top.check_unknown()
     return cfg

@@ -19,6 +19,7 @@ from typing import Any, Final
 from drivers.config_reader import REQUIRED, ConfigReader
 
 from . import config as C
+from .fleet.settings import parse_fleet
 
 DOC_PATH: Final = Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md"
 EXAMPLE_SITE: Final = "NAME"           # [sites.NAME] in the reference
@@ -32,6 +33,8 @@ SECTIONS: Final = {
     "recording": "Rerun recordings of every job (daemon/recorder.py), in the logs directory.",
     "retention": "What the daemon deletes (daemon/retention.py), at start and after every inspection.",
     f"sites.{EXAMPLE_SITE}": "One table per site the rig inspects; NAME is 1-64 letters, digits, '_' or '-'.",
+    "fleet": "Events to the fleet's MQTT broker, artifacts to its S3-compatible store, through a durable "
+             "outbox (docs/FLEET.md). Absent: the rig keeps everything to itself.",
 }
 
 DESCRIPTIONS: Final = {
@@ -92,6 +95,23 @@ DESCRIPTIONS: Final = {
     f"sites.{EXAMPLE_SITE}.note": "shown by `acr sites`",
     f"sites.{EXAMPLE_SITE}.schedule": "OnCalendar= expression shown by `acr sites`; the timer drop-in runs it "
                                       "(systemd/README.md)",
+    "fleet.rig": "this rig's name: one MQTT topic level and the first part of every object key",
+    "fleet.broker": "the broker: mqtts://host[:port] (mqtt:// only with insecure = true)",
+    "fleet.store_endpoint": "the S3-compatible store: https://host[:port] (http:// only with insecure = true); "
+                            "\"\": no uploads. Credentials: boto3's standard chain (environment, shared file)",
+    "fleet.bucket": "the bucket artifacts go to (required with store_endpoint)",
+    "fleet.insecure": "true: allow mqtt:// and http:// (clear text; a closed test network only)",
+    "fleet.ca_file": "CA bundle (PEM) the broker's and the store's certificates are checked against; \"\": the system's",
+    "fleet.client_cert": "TLS client certificate (PEM) for the broker",
+    "fleet.client_key": "its key: a secret file, relative names in $CREDENTIALS_DIRECTORY (LoadCredential=)",
+    "fleet.username": "broker user name (\"\": none)",
+    "fleet.password_file": "file whose first line is the broker password; relative names in $CREDENTIALS_DIRECTORY",
+    "fleet.upload_recordings": "upload each job's Rerun recording (the largest artifact)",
+    "fleet.outbox_max_items": "events and uploads the outbox holds at most; at 80 % the journal warns, "
+                              "at the cap new ones are dropped",
+    "fleet.outbox_max_mb": "payload bytes the outbox holds at most (files to upload are not copied)",
+    "fleet.heartbeat_s": "the retained status is refreshed this often (its time is the rig's last seen)",
+    "fleet.retry_max_s": "longest wait between two attempts to reach the broker or the store",
 }
 
 
@@ -172,6 +192,8 @@ def collect() -> list[Option]:
     C._recording(_Recorder({}, "recording", seen))
     C._retention(_Recorder({}, "retention", seen))
     C._sites(_Recorder({EXAMPLE_SITE: {}}, "sites", seen))
+    # required keys answered so that the section's own cross-checks pass
+    parse_fleet(_Recorder({"rig": "r", "broker": "mqtts://broker"}, "fleet", seen), base, {})
     return seen
 
 

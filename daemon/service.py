@@ -43,6 +43,7 @@ from .errors import (
     BusyError, ConfigError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError, StoreError,
 )
 from .faults import classify
+from .fleet.link import FleetLink, start_link
 from .inspection import InspectionAborted
 from .health import START_BUDGET_S, HealthMonitor
 from .observer import InspectionObserver, IterationContext, ObserverGroup
@@ -321,6 +322,7 @@ class Daemon:
         self.recorder = None                        # the running job's recording (one per job)
         self.server: ControlServer | None = None
         self.rig_commands: RigCommands | None = None
+        self.fleet: FleetLink | None = None         # [fleet]: events/artifacts out (never blocks a job)
         self.health = HealthMonitor(self.notifier, server_alive=lambda: self.server is None or self.server.alive(),
                                     start_budget_s=START_BUDGET_S + _home_timeout_s(config))
         self._shut_down = False
@@ -408,6 +410,7 @@ class Daemon:
             sites=sorted(self.config.sites),
             disk=disk_figures(self.config.daemon.logs_dir, self.config.daemon.state_dir, self.config.retention,
                               self.config.recording.min_free_mb),
+            fleet=None if self.fleet is None else self.fleet.status(),
         )
         return jsonable(out)
 
@@ -522,6 +525,7 @@ class Daemon:
         for p in (d.state_dir, d.logs_dir, d.runtime_dir):
             p.mkdir(parents=True, exist_ok=True)
         self.store = self.procedures.open_store(d.state_dir / "store")
+        self.fleet = start_link(self.config, d.state_dir / "store", package_version())
         removed = self.store.recover()
         finished = self.procedures.finish_recordings(self.config)    # before any recorder exists
         for tmp in self.persist.remove_stale_temps():
@@ -798,6 +802,8 @@ class Daemon:
             self.rig.clear_interrupt()
         self.machine.transition(target, f"{job.kind} {job.site} (job {job.job_id})")
         self._publish_job(job, started)
+        if self.fleet is not None:
+            self.fleet.job_started(job.job_id, job.kind, job.site, started)
         own = _JobObserver(self, job)
         observer: _TimedGroup | None = None
         t_job = time.perf_counter()
@@ -868,6 +874,8 @@ class Daemon:
                 self.persist.clear(sync=False)
             except (DaemonError, OSError) as exc:   # a full disk must not leave the job 'running'
                 log.error("job %d: the persisted state could not be cleared: %s", job.job_id, exc)
+            if self.fleet is not None:         # queued before the job reads as finished
+                self.fleet.job_finished(job.job_id, jsonable(record))
             # the state changes before the job reads as finished: a client that sees "done"
             # and sends the next request finds the daemon idle
             fault = False
@@ -1076,6 +1084,8 @@ class Daemon:
         self._record_event(f"state {tr.source} -> {tr.target}: {tr.reason}",
                            "ERROR" if tr.target == S.FAULT.value else "INFO")
         self._recorder_call("log_state", "daemon", str(tr.target))
+        if self.fleet is not None:
+            self.fleet.state_changed(tr.target, self._fault)
 
     def _axis_kinds(self) -> dict[str, bool]:
         """Axis name -> linear, from the rig's report (asked once: the chain does not change)."""
@@ -1116,6 +1126,7 @@ class Daemon:
             ("shut down rig", lambda: self.rig.shutdown() if self.rig is not None else None),
             ("close recorder", self._close_recorder),
             ("close socket", lambda: self.server.close() if self.server is not None else None),
+            ("fleet link", lambda: self.fleet.close() if self.fleet is not None else None),
             # a start that failed before recovery keeps the crash record for the next start
             ("persist", lambda: self.persist.clear() if self._recovery_done else None),
             ("health thread", self.health.close),

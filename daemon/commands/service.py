@@ -132,6 +132,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         r = st["recovered"]
         lines.append(f"recovered at start: {r['interrupted']} of {r['site']} was interrupted"
                      + (f"; recorded as result {r['result_id']}" if r.get("result_id") else ""))
+    if st.get("fleet"):
+        from daemon.fleet.commands import link_line
+
+        lines.append(link_line(st["fleet"]))
     lines.append(f"rig: {st['rig']['type']}; sites: {', '.join(st['sites']) or 'none'}; pid {st['pid']}")
     if st.get("disk"):
         lines.append(disk_line(st["disk"]))
