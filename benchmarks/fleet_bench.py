@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
 from fleet_services import (  # noqa: E402
-    S3_ENV, SITE, Collector, MotoS3, Mosquitto, RigProcess, free_port, rig_config, s3_client,
+    S3_ENV, SITE, Collector, MotoS3, arrival, Mosquitto, RigProcess, free_port, rig_config, s3_client,
 )
 
 RESULTS = REPO / "benchmarks" / "results"
@@ -190,6 +190,14 @@ def bench_fleet(args, out: list) -> None:
         proc = subprocess.run([sys.executable, "-m", "daemon.cli", "fleet", "status", "--broker", broker.url, "--json"],
                               capture_output=True, text=True, timeout=60, cwd=REPO)
         status_s = time.monotonic() - t1
+        t2 = time.monotonic()
+        subprocess.run([sys.executable, "-m", "daemon.cli", "--version"], capture_output=True, timeout=60, cwd=REPO)
+        cli_start_s = time.monotonic() - t2
+        from daemon.fleet.collect import BrokerAccess, gather
+
+        t3 = time.monotonic()
+        views, complete = gather(BrokerAccess(broker.url), 5.0)
+        gather_s = time.monotonic() - t3
         rows = {r["rig"]: r for r in json.loads(proc.stdout)}
         correct = sum(1 for name, (site, outcome) in expected.items()
                       if name in rows and rows[name]["last_result"] and rows[name]["last_result"]["outcome"] == outcome
@@ -197,8 +205,11 @@ def bench_fleet(args, out: list) -> None:
                       and rows[name]["last_result"]["job"].startswith("000012-"))
         emit({"figure": "acr fleet status over N rigs", "n_rigs": args.rigs, "inspections_per_rig": 12,
               "events_published": sum(l.publisher.sent for l in links), "publish_all_s": round(published_s, 1),
-              "fleet_status_s": round(status_s, 2), "rigs_listed": len(rows), "rigs_correct": correct,
-              "note": "fleet_status_s: the whole `acr fleet status --json` process, Python start included"}, out)
+              "fleet_status_s": round(status_s, 2), "acr_version_s": round(cli_start_s, 2),
+              "gather_in_process_s": round(gather_s, 3), "gather_complete": complete, "gather_rigs": len(views),
+              "rigs_listed": len(rows), "rigs_correct": correct,
+              "note": "fleet_status_s: the whole `acr fleet status --json` process (Python start and the CLI's "
+                      "imports included); acr_version_s: `acr --version` alone, the same start"}, out)
     finally:
         for link in links:
             link.close()
@@ -287,7 +298,7 @@ def bench_restarts(args, out: list) -> None:
         for page in s3.get_paginator("list_objects_v2").paginate(Bucket="fleet"):
             for o in page.get("Contents", []):
                 stored[o["Key"]] = o["Size"]
-        seqs = [s for c in collectors for s in c.arrival("soak")]
+        seqs = arrival(collectors, "soak")
         done_ids = {j.get("result_id") for j in jobs_done if j.get("result_id")}
         result_ids = {r.get("result_id") for r in results.values()}
         emit({"figure": "nothing lost over restarts", "broker_restarts": args.broker_restarts,

@@ -12,6 +12,7 @@ import argparse
 import importlib
 import logging
 import sys
+from typing import Final
 
 from daemon import exit_codes
 from daemon.journal import configure_logging
@@ -42,12 +43,17 @@ def version() -> str:
         return "unknown"
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Commands an operator runs away from any rig: only their own module is imported (the others
+# bring OpenCV and SciPy, seconds of start-up that `acr fleet status` has no use for).
+STANDALONE: Final = {"fleet": "daemon.fleet.commands"}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="acr", description="i2ACR camera relocalization controller")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
     parser.add_argument("--version", action="version", version=f"acr {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    for name in (STANDALONE[command],) if command in STANDALONE else COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
 
@@ -61,7 +67,8 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else argv
+    parser = build_parser(next((w for w in words if not w.startswith("-")), None))
     args = parser.parse_args(argv)
     # the daemon logs at INFO to the journal (daemon/journal.py); commands at WARNING
     configure_logging(args.verbose, daemon=args.command == "daemon")

@@ -264,7 +264,7 @@ class Collector:
 
         from daemon.fleet.settings import parse_broker
 
-        self.messages: list[tuple[str, dict, bool]] = []     # (topic, payload, retained)
+        self.messages: list[tuple[str, dict, bool, int]] = []     # (topic, payload, retained, arrival ns)
         u = parse_broker(url)
         self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=f"collector-{free_port()}")
         subscribed = __import__("threading").Event()
@@ -280,26 +280,17 @@ class Collector:
 
         doc = decode(msg.payload)
         if doc is not None:
-            self.messages.append((msg.topic, doc, bool(msg.retain)))
+            self.messages.append((msg.topic, doc, bool(msg.retain), time.monotonic_ns()))
 
     def of(self, rig: str, kind: str) -> list[dict]:
         """Payloads of ``rig`` whose topic ends in ``kind``, live ones (not retained), first delivery only."""
         seen, out = set(), []
-        for topic, doc, retained in list(self.messages):
+        for topic, doc, retained, _ in list(self.messages):
             if topic.startswith(f"acr/v1/{rig}/") and topic.endswith("/" + kind) and not retained:
                 if doc.get("seq") in seen:
                     continue
                 seen.add(doc.get("seq"))
                 out.append(doc)
-        return out
-
-    def arrival(self, rig: str) -> list[int]:
-        """The seq of every first delivery of ``rig``'s queued messages, in order of arrival."""
-        seen, out = set(), []
-        for topic, doc, retained in list(self.messages):
-            if topic.startswith(f"acr/v1/{rig}/") and not retained and "seq" in doc and doc["seq"] not in seen:
-                seen.add(doc["seq"])
-                out.append(doc["seq"])
         return out
 
     def wait_for(self, rig: str, kind: str, n: int, timeout: float = 30.0) -> list[dict]:
@@ -335,3 +326,15 @@ def make_ca(folder: Path, name: str = "ca") -> tuple[Path, Path, Path]:
     run("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key), "-CAcreateserial", "-days", "2",
         "-extfile", str(ext), "-out", str(cert))
     return ca, cert, key
+
+
+def arrival(collectors: list[Collector], rig: str) -> list[int]:
+    """The seq of every first delivery of ``rig``'s queued messages to any of ``collectors`` (a
+    collector's client reconnects by itself after a broker restart), in order of arrival."""
+    seen, out = set(), []
+    messages = sorted((m for c in collectors for m in list(c.messages)), key=lambda m: m[3])
+    for topic, doc, retained, _ in messages:
+        if topic.startswith(f"acr/v1/{rig}/") and not retained and "seq" in doc and doc["seq"] not in seen:
+            seen.add(doc["seq"])
+            out.append(doc["seq"])
+    return out

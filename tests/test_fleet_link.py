@@ -12,7 +12,7 @@ from pathlib import Path
 from daemon import exit_codes
 from daemon.cli import main
 from fleet_services import (  # noqa: F401  (fixtures)
-    S3_ENV, SITE, Collector, MotoS3, Mosquitto, RigProcess, broker, free_port, make_ca, rig_config, s3_client,
+    S3_ENV, SITE, Collector, MotoS3, arrival, Mosquitto, RigProcess, broker, free_port, make_ca, rig_config, s3_client,
     s3_url,
     shared_broker_url,
 )
@@ -50,7 +50,7 @@ def _check_artifacts(url: str, bucket: str, artifacts: list[dict], results: list
 
 def _in_order(*collectors: Collector, rig: str) -> None:
     """Every queued message arrived in the order it was queued (seq), across the collectors."""
-    seqs = [seq for c in collectors for seq in c.arrival(rig)]
+    seqs = arrival(list(collectors), rig)
     assert seqs == sorted(seqs), seqs
 
 
@@ -161,19 +161,24 @@ def test_broker_killed_mid_inspection_then_restarted_everything_arrives(tmp_path
 
 
 def test_rig_killed_9_with_a_full_outbox_everything_arrives_after_restart(tmp_path):
-    """Broker and store down from the start: three inspections fill the outbox; kill -9; the
-    services come up; the restarted rig sends everything, in order, each item once at least."""
+    """Broker and store down from the start: three inspections fill the outbox, a fourth is
+    killed -9 mid-way; the services come up; the restarted rig sends everything, in order,
+    each item once at least, and the interrupted job's result says it was interrupted."""
     broker = Mosquitto(tmp_path / "mosquitto")
     store = MotoS3(tmp_path / "moto")
-    rig = RigProcess(rig_config(tmp_path, "killed", broker.url, store_url=store.url, bucket="fleet"))
+    rig = RigProcess(rig_config(tmp_path, "killed", broker.url, store_url=store.url, bucket="fleet"),
+                     env={"ACR_TEST_ITERATION_S": "0.3"})
     try:
         rig.start()
         jobs = [rig.run_job("reference_capture")] + [rig.run_job("inspect") for _ in range(3)]
         assert [j["status"] for j in jobs] == ["done"] * 4
         assert all(j["result"]["outcome"] == "converged" for j in jobs[1:])
+        job_id = rig.client.request("inspect", site=SITE)["job_id"]
+        while rig.client.request("job", job_id=job_id)["job"].get("progress", {}).get("phase") != "iterating":
+            time.sleep(0.02)
         queued = rig.fleet()["outbox"]
-        # 4 starts, 4 results, the opening fault state; 4 recordings, the reference's 6 files, 3 x 4 result files
-        assert queued["events"] == 9 and queued["uploads"] == 4 + 6 + 3 * 4, queued
+        # 5 starts, 4 results, the opening fault state; 4 recordings, the reference's 6 files, 3 x 4 result files
+        assert queued["events"] == 10 and queued["uploads"] == 4 + 6 + 3 * 4, queued
         assert {f["fault"] for f in rig.fleet()["faults"]} >= {"broker_unreachable", "store_unreachable"}
         rig.kill()
         broker.start()
@@ -183,11 +188,12 @@ def test_rig_killed_9_with_a_full_outbox_everything_arrives_after_restart(tmp_pa
         rig.start()
         link = rig.wait_drained()
         assert link["faults"] == [] and link["outbox"]["dropped"] == 0
-        starts = collector.wait_for("killed", "job", 4)
-        results = collector.wait_for("killed", "result", 4)
+        starts = collector.wait_for("killed", "job", 5)
+        results = collector.wait_for("killed", "result", 5)
         artifacts = collector.wait_for("killed", "artifact", 22)
-        assert [r["result_id"] for r in results[1:]] == [j["result_id"] for j in jobs[1:]]
+        assert [r["result_id"] for r in results[1:4]] == [j["result_id"] for j in jobs[1:]]
         assert [r["job"] for r in results] == [s["job"] for s in starts]
+        assert results[4]["outcome"] == "aborted" and "interrupted" in results[4]["fault"]["error"]
         _check_artifacts(store.url, "fleet", artifacts, results)
         _in_order(collector, rig="killed")
         collector.close()

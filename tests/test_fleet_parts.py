@@ -213,3 +213,50 @@ def test_topic_tree_round_trip():
     assert decode(b'{"v": 2}') is None and decode(b"not json") is None
     with pytest.raises(ValueError):
         parse_broker("mqtt://")
+
+
+# ------------------------------------------------------------------------------ publisher
+def test_an_event_leaves_the_outbox_only_after_its_puback(tmp_path):
+    """A broker that accepts the connection and the PUBLISH but dies before its PUBACK (a
+    loopback socket speaking just CONNACK): the event is still queued, and is sent again."""
+    import socket
+    import threading
+    import time
+
+    from daemon.fleet.publisher import Publisher
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(4)
+    publishes: list[bytes] = []
+
+    def serve() -> None:
+        for _ in range(2):                       # two connections: the first one dies before PUBACK
+            conn, _ = server.accept()
+            conn.settimeout(10)
+            conn.recv(4096)                      # CONNECT
+            conn.sendall(bytes([0x20, 0x02, 0x00, 0x00]))     # CONNACK, accepted
+            received = b""
+            while b"acr/v1/r1/wall/job" not in received:     # the status, then the event
+                chunk = conn.recv(4096)
+                if not chunk:
+                    break
+                received += chunk
+            publishes.append(received)
+            conn.close()                         # no PUBACK
+    threading.Thread(target=serve, daemon=True).start()
+    settings = _config({"rig": "r1", "broker": f"mqtt://127.0.0.1:{server.getsockname()[1]}", "insecure": True,
+                        "retry_max_s": 0.5}, tmp_path).fleet
+    box = _outbox(tmp_path)
+    box.put(Lane.EVENT, "acr/v1/r1/wall/job", encode({"v": 1, "job": "000001-x"}))
+    pub = Publisher(settings, box, LinkFaults(), lambda: {"v": 1, "rig": "r1", "state": "idle"})
+    pub.start()
+    try:
+        deadline = time.monotonic() + 20
+        while sum(b"acr/v1/r1/wall/job" in p for p in publishes) < 2:
+            assert time.monotonic() < deadline, publishes
+            time.sleep(0.05)
+        assert box.stats().events == 1 and pub.sent == 0          # sent twice, acknowledged never: kept
+    finally:
+        pub.close()
+        server.close()

@@ -4,6 +4,7 @@ never raises: the fleet link can fail in any way without touching an inspection 
 socket (daemon/service.py calls it in a handful of places)."""
 from __future__ import annotations
 
+import json
 import logging
 import threading
 from pathlib import Path
@@ -22,6 +23,7 @@ from .uploader import Uploader
 log = logging.getLogger(__name__)
 
 RECORDING_NAME: Final = "recording.rrd"
+RUNNING_NOTE: Final = "running_job"      # the outbox's note of the job that has started and not ended
 JOBS_KEPT: Final = 64             # job id -> fleet job name, for the running and last jobs only
 
 
@@ -42,6 +44,7 @@ class FleetLink:
         self.uploader = Uploader(settings, self.outbox, self.faults) if settings.store_endpoint else None
 
     def start(self) -> None:
+        self._report_interrupted()
         self.publisher.start()
         if self.uploader is not None:
             self.uploader.start()
@@ -49,8 +52,12 @@ class FleetLink:
     # ------------------------------------------------------------------ hooks (owner thread)
     def job_started(self, job_id: int, kind: str, site: str, started: float) -> None:
         try:
-            queued = self.outbox.put_numbered(Lane.EVENT, site_topic(self.settings.rig, site, "job"), lambda number: encode(
-                job_payload(self.settings.rig, site, fleet_job_id(number, started), kind, started, self.version)))
+            running = {"site": site, "kind": kind, "started": started}
+            queued = self.outbox.put_numbered(
+                Lane.EVENT, site_topic(self.settings.rig, site, "job"),
+                lambda number: encode(job_payload(self.settings.rig, site, fleet_job_id(number, started), kind, started,
+                                                  self.version)),
+                note=(RUNNING_NOTE, lambda number: json.dumps(dict(running, job=fleet_job_id(number, started)))))
             if queued is None:
                 return
             with self._lock:
@@ -73,7 +80,7 @@ class FleetLink:
             # one transaction (one fsync): the result, then its uploads
             self.outbox.put_many([(Lane.EVENT, site_topic(self.settings.rig, site, "result"), encode(payload), True)]
                                  + [(Lane.UPLOAD, key, encode({"path": str(path), "site": site, "job": name}), False)
-                                    for key, path in uploads])
+                                    for key, path in uploads], forget=RUNNING_NOTE)
         except Exception:
             log.exception("fleet: the result of job %d not queued", job_id)
 
@@ -98,6 +105,26 @@ class FleetLink:
             self.publisher.status_changed()
         except Exception:
             log.exception("fleet: state change not queued")
+
+    def _report_interrupted(self) -> None:
+        """A job whose start was queued and whose end never was (kill -9, power cut): its result
+        says so, so that every job message has a result (the daemon records the same job as
+        ABORTED on the rig at start, daemon/service.py _recover)."""
+        try:
+            text = self.outbox.note(RUNNING_NOTE)
+            if text is None:
+                return
+            running = json.loads(text)
+            record = {"kind": running.get("kind", ""), "status": "failed", "started": running.get("started"),
+                      "error_kind": "aborted", "error": "interrupted by a daemon crash or power loss; "
+                                                        "recorded on the rig as an aborted result at restart"}
+            payload = result_payload(self.settings.rig, running["site"], running["job"], record, self.version, [])
+            payload["outcome"] = "aborted"
+            self.outbox.put_many([(Lane.EVENT, site_topic(self.settings.rig, running["site"], "result"),
+                                   encode(payload), True)], forget=RUNNING_NOTE)
+            log.warning("fleet: job %s of %s was interrupted; its result says so", running["job"], running["site"])
+        except Exception:
+            log.exception("fleet: the interrupted job's result not queued")
 
     # ------------------------------------------------------------------ reading (any thread)
     def status(self) -> dict:

@@ -45,6 +45,7 @@ CREATE TABLE IF NOT EXISTS items (
 );
 CREATE INDEX IF NOT EXISTS items_by_lane ON items (lane, seq);
 CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS notes (name TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 
 
@@ -131,9 +132,10 @@ class Outbox:
         seqs = self.put_many([(lane, topic, payload, retain)])
         return seqs[0] if seqs else None
 
-    def put_many(self, items: list[tuple[Lane, str, bytes, bool]]) -> list[int]:
+    def put_many(self, items: list[tuple[Lane, str, bytes, bool]], *, forget: str | None = None) -> list[int]:
         """Queue items (lane, topic, payload, retain) in one transaction (one fsync); the seqs of
-        those queued, in order: an item past the cap is refused and the rest still queued."""
+        those queued, in order: an item past the cap is refused and the rest still queued.
+        ``forget``: a note (put_numbered) removed in the same transaction."""
         with self._lock:
             accepted = []
             for item in items:
@@ -142,18 +144,23 @@ class Outbox:
                     self._refuse(item)
                 else:
                     accepted.append(item)
-            if not accepted:
+            if not accepted and forget is None:
                 return []
             try:
-                return self._insert(accepted)
+                self._db.execute("BEGIN IMMEDIATE")
+                if forget is not None:
+                    self._db.execute("DELETE FROM notes WHERE name = ?", (forget,))
+                return self._insert(accepted, begun=True)
             except sqlite3.Error as exc:
                 self._rollback()
                 log.error("fleet outbox: could not queue %d items: %s", len(accepted), exc)
                 return []
 
-    def put_numbered(self, lane: Lane, topic: str, payload_of: Callable[[int], bytes]) -> tuple[int, int] | None:
+    def put_numbered(self, lane: Lane, topic: str, payload_of: Callable[[int], bytes],
+                     note: tuple[str, Callable[[int], str]] | None = None) -> tuple[int, int] | None:
         """Queue the payload made from a job number this rig never gave before (kept across
-        restarts), number and item in one transaction; (number, seq), None when refused."""
+        restarts), number and item in one transaction; (number, seq), None when refused.
+        ``note``: (name, text of the number) kept in the same transaction until put_many forgets it."""
         with self._lock:
             if self._count >= self.max_items:
                 self._refuse((lane, topic, b"", False))
@@ -161,6 +168,9 @@ class Outbox:
             try:
                 self._db.execute("BEGIN IMMEDIATE")
                 number = self._bump("job_number")
+                if note is not None:
+                    self._db.execute("INSERT OR REPLACE INTO notes (name, value) VALUES (?, ?)",
+                                     (note[0], note[1](number)))
                 seq = self._insert([(lane, topic, payload_of(number), False)], begun=True)[0]
                 return number, seq
             except sqlite3.Error as exc:
@@ -179,11 +189,11 @@ class Outbox:
                                    (lane.value, topic, payload, int(retain), now))
             seqs.append(int(cur.lastrowid))
         self._db.execute("COMMIT")
-        for lane, topic, payload, retain in items:
+        for lane, topic, payload, retain in items:      # counted once committed
             self._count += 1
             self._bytes += len(payload)
             self._lanes[lane] += 1
-        if self._oldest_created is None:
+        if items and self._oldest_created is None:
             self._oldest_created = now
         self._check_level()
         self._changed.notify_all()
@@ -203,6 +213,12 @@ class Outbox:
             pass                            # the drop is logged below either way
         log.error("fleet outbox full (%d items, %.1f MiB): %s %s dropped", self._count, self._bytes / 2**20,
                   item[0].value, item[1])
+
+    def note(self, name: str) -> str | None:
+        """A note kept by put_numbered and not yet forgotten (what a killed process left)."""
+        with self._lock:
+            row = self._db.execute("SELECT value FROM notes WHERE name = ?", (name,)).fetchone()
+            return None if row is None else str(row[0])
 
     def next_job_number(self) -> int:
         """A job number this rig never gave before (kept across restarts); 0 if the disk failed."""
