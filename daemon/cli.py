@@ -76,7 +76,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return EXIT_USER_ERROR
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()            # inside the try: a reader that left is seen here, not at exit
+        return code
+    except BrokenPipeError:
+        if not _stdout_closed():
+            raise
+        return _quiet_after_closed_stdout()
     except _user_error_types() as exc:
         from .faults import exit_code_for
 
@@ -92,6 +98,32 @@ def main(argv: list[str] | None = None) -> int:
         _json_error(args, "internal", exc, EXIT_INTERNAL_ERROR)
         print(f"acr: internal error: {type(exc).__name__}: {exc} (run with -vv for the traceback)", file=sys.stderr)
         return EXIT_INTERNAL_ERROR
+
+
+def _stdout_closed() -> bool:
+    """True when stdout is a pipe (or socket) whose reader has gone (`acr history | head -1`)."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+        p = select.poll()
+        p.register(fd, select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in p.poll(0))
+    except (OSError, ValueError, AttributeError):      # no real stdout (in-process callers)
+        return False
+
+
+def _quiet_after_closed_stdout() -> int:
+    """End as Unix tools do when their reader leaves: nothing on stderr, the SIGPIPE status.
+    stdout is pointed at /dev/null so the interpreter's own flush at exit stays quiet too."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    finally:
+        os.close(devnull)
+    return exit_codes.PIPE_CLOSED
 
 
 def _json_error(args: argparse.Namespace, kind: str, exc: BaseException, code: int) -> None:

@@ -25,7 +25,7 @@ from drivers.axes.cia402 import read_settings as read_cia402_settings
 from drivers.axes.modbus import ModbusAxis
 from drivers.axes.modbus import read_settings as read_modbus_settings
 from drivers.axes_rig import AxesRig
-from drivers.axis import Axis, AxisKind
+from drivers.axis import Axis, AxisKind, AxisTravel, TravelLimits
 from drivers.config_reader import ConfigReader, config_message
 from drivers.camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
 from drivers.camera_settings import V4L2_CONTROLS
@@ -59,20 +59,24 @@ AXIS_DRIVERS: dict[str, Callable[[str, dict, CanNetworkPool], Axis]] = {
     "twin": lambda name, section, networks: _virtual_axis(name, section),
 }
 
-# The same sections read without opening anything (`acr config check`): the axis kind they give.
-AXIS_CHECKS: dict[str, Callable[[str, dict], AxisKind]] = {
-    "cia402": lambda name, section: read_cia402_settings(name, section).kind,
+# The same sections read without opening anything (`acr config check`): the axis kind and the
+# drive's travel limits they give.
+AXIS_CHECKS: dict[str, Callable[[str, dict], tuple[AxisKind, TravelLimits]]] = {
+    "cia402": lambda name, section: _kind_limits(read_cia402_settings(name, section)),
     "modbus-tcp": lambda name, section: _modbus_kind(name, section, "tcp"),
     "modbus-rtu": lambda name, section: _modbus_kind(name, section, "rtu"),
-    "twin": lambda name, section: _virtual_axis(name, section).kind,      # an object in memory, no device
+    "twin": lambda name, section: _kind_limits(_virtual_axis(name, section)),      # an object in memory, no device
 }
 
 
-def _modbus_kind(name: str, section: dict, transport: str) -> AxisKind:
+def _kind_limits(settings) -> tuple[AxisKind, TravelLimits]:
+    return settings.kind, settings.limits
+
+
+def _modbus_kind(name: str, section: dict, transport: str) -> tuple[AxisKind, TravelLimits]:
     if "transport" in section:
         raise DriverConfigError(f"[rig.axes.{name}] option 'transport' is implied by driver = 'modbus-{transport}'")
-    read_modbus_settings(name, {**section, "transport": transport})
-    return AxisKind.ROTARY
+    return AxisKind.ROTARY, read_modbus_settings(name, {**section, "transport": transport}).limits
 
 
 def _virtual_axis(name: str, section: dict) -> Axis:
@@ -202,20 +206,35 @@ def _build_camera(section: ConfigReader, trigger_section: ConfigReader, base_dir
     return TriggeredCamera(trigger, source, intr, pulse_us=pulse_us, exposure_s=exposure_s)
 
 
-def _check_axes(section: ConfigReader, chain: KinematicChain) -> None:
-    """Every [rig.axes.<name>] read as _build_axes reads it; no bus or device is opened."""
+def _check_axes(section: ConfigReader, chain: KinematicChain) -> dict[str, AxisTravel]:
+    """Every [rig.axes.<name>] read as _build_axes reads it (no bus or device is opened); each
+    axis' travel, the chain's limits within the drive's; the chain's home must lie in the drive's."""
     for name in section.options():
         if name not in chain.names:
             raise section.error(name, f"not an axis of [rig.chain] (axes: {', '.join(chain.names)})", section.get(name))
+    travel: dict[str, AxisTravel] = {}
     for name in chain.names:
         sub = section.getsection(name)
         check = sub.getchoice("driver", AXIS_CHECKS)
         try:
-            kind = check(name, dict(sub.without("driver").data))
+            kind, drive = check(name, dict(sub.without("driver").data))
         except DriverConfigError as exc:
             raise _rekey(exc, name, sub.path) from None
-        if kind is not chain.joint(name).kind:
-            raise sub.error("kind", f"does not match [rig.chain], which says '{chain.joint(name).kind.value}'", kind.value)
+        joint = chain.joint(name)
+        if kind is not joint.kind:
+            raise sub.error("kind", f"does not match [rig.chain], which says '{joint.kind.value}'", kind.value)
+        limits = TravelLimits(max(joint.limits.low, drive.low), min(joint.limits.high, drive.high))
+        one = AxisTravel(name, kind, limits)
+        u = joint.edge_unit
+        if not limits.low < limits.high:
+            raise sub.error(f"travel_min_{u}", f"the drive's travel [{one.to_edge(drive.low):g}, {one.to_edge(drive.high):g}] "
+                            f"{u} does not overlap the chain's limits_{u} [{one.to_edge(joint.limits.low):g}, "
+                            f"{one.to_edge(joint.limits.high):g}]")
+        if not drive.contains(joint.home, 1e-9):
+            raise sub.error(f"travel_min_{u}", f"the chain's home_{u} = {one.to_edge(joint.home):g} is outside the drive's "
+                            f"travel [{one.to_edge(drive.low):g}, {one.to_edge(drive.high):g}] {u}")
+        travel[name] = one
+    return travel
 
 
 def _build_axes(section: ConfigReader, chain: KinematicChain, opened: list) -> dict[str, Axis]:
@@ -239,8 +258,8 @@ def _build_axes(section: ConfigReader, chain: KinematicChain, opened: list) -> d
     return axes
 
 
-def _build_hardware(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | None:
-    """``dry``: validate every option (and read K.json), open nothing, return None."""
+def _build_hardware(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | dict[str, AxisTravel]:
+    """``dry``: validate every option (and read K.json), open nothing, return each axis' travel."""
     r = ConfigReader(section, "rig")
     r.getstr("type")
     home = r.getchoice("home_on_start", ("yes", "no"), "no") == "yes"
@@ -249,9 +268,9 @@ def _build_hardware(section: dict, base_dir: Path, *, dry: bool = False) -> Rig 
     axes_section, camera_section, trigger_section = r.getsection("axes"), r.getsection("camera"), r.getsection("trigger")
     r.check_unknown()
     if dry:
-        _check_axes(axes_section, chain)
+        travel = _check_axes(axes_section, chain)
         _build_camera(camera_section, trigger_section, base_dir, [], dry=True)
-        return None
+        return travel
     opened: list = []
     try:
         axes = _build_axes(axes_section, chain, opened)
@@ -292,7 +311,12 @@ def _sim_options(section: dict, kind: str) -> tuple[Path, int | None, ConfigRead
     return Path(scene), (None if seed < 0 else seed), r
 
 
-def _build_emulated(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | None:
+def _chain_travel(chain: KinematicChain) -> dict[str, AxisTravel]:
+    """A simulated rig's axes: the scene's chain (its emulated drives take the same limits)."""
+    return {j.name: AxisTravel(j.name, j.kind, j.limits) for j in chain.joints}
+
+
+def _build_emulated(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | dict[str, AxisTravel]:
     """[rig] type = "emulated": scene, seed, trigger_reply_timeout_s (``dry``: read the scene only)."""
     from twin.scene import load_scene
 
@@ -301,13 +325,13 @@ def _build_emulated(section: dict, base_dir: Path, *, dry: bool = False) -> Rig 
     r.check_unknown()
     loaded = load_scene(resolve_scene(str(scene), base_dir))
     if dry:
-        return None
+        return _chain_travel(loaded.rig.chain)
     from .emulated_rig import EmulatedRig
 
     return EmulatedRig(loaded, seed=seed, trigger_reply_timeout_s=timeout)
 
 
-def _build_twin(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | None:
+def _build_twin(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | dict[str, AxisTravel]:
     """[rig] type = "twin": scene, seed (the pure twin on a simulated clock; ``dry``: read the scene)."""
     from twin.scene import load_scene
 
@@ -315,13 +339,13 @@ def _build_twin(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | No
     r.check_unknown()
     loaded = load_scene(resolve_scene(str(scene), base_dir))
     if dry:
-        return None
+        return _chain_travel(loaded.rig.chain)
     from twin.twin_rig import TwinRig
 
     return TwinRig(loaded, seed=seed)
 
 
-RIG_TYPES: dict[str, Callable[..., Rig | None]] = {
+RIG_TYPES: dict[str, Callable[..., Rig | dict[str, AxisTravel]]] = {
     "twin": _build_twin,
     "emulated": _build_emulated,
     "hardware": _build_hardware,
@@ -332,12 +356,15 @@ def build_rig(section: dict, *, base_dir: str | Path) -> Rig:
     """The Rig described by the [rig] table; DriverConfigError names the bad key path."""
     build = ConfigReader(section, "rig").getchoice("type", RIG_TYPES)
     rig = build(section, Path(base_dir))
-    assert rig is not None
+    assert isinstance(rig, Rig)
     return rig
 
 
-def check_rig(section: dict, *, base_dir: str | Path) -> None:
+def check_rig(section: dict, *, base_dir: str | Path) -> dict[str, AxisTravel]:
     """Validate the [rig] table exactly as build_rig reads it, opening no device, bus, port or
-    emulator and creating nothing (files it names, K.json and scenes, are read)."""
+    emulator and creating nothing (files it names, K.json and scenes, are read); each axis'
+    kind and travel, for the positions the daemon config gives (daemon.safe_pose)."""
     build = ConfigReader(section, "rig").getchoice("type", RIG_TYPES)
-    build(section, Path(base_dir), dry=True)
+    travel = build(section, Path(base_dir), dry=True)
+    assert isinstance(travel, dict)
+    return travel

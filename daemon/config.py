@@ -21,7 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from drivers.config_reader import ConfigReader
+from drivers.axis import AxisTravel
+from drivers.config_reader import ConfigReader, config_message
+from estimation.file_limits import FileKind, read_bounded
 from estimation.policies import POLICIES, PolicySettings
 
 from .errors import ConfigError
@@ -37,6 +39,9 @@ POSE_UNITS: Final[Mapping[str, float]] = {"mm": 1e-3, "m": 1.0, "deg": math.pi /
 # No camera stage travels 10 m, and no rotary axis needs more than one turn either way.
 SAFE_POSE_MAX_M: Final = 10.0
 SAFE_POSE_MAX_RAD: Final = 2 * math.pi
+# A safe pose at the very edge of travel is allowed: the drivers' round-off tolerance
+# (drivers/kinematics.py LIMIT_TOL_M / LIMIT_TOL_RAD), m or rad.
+SAFE_POSE_TOL: Final = 1e-9
 
 DEFAULT_DIRS: Final = {"state_dir": "state", "logs_dir": "logs", "runtime_dir": "run"}
 ENV_DIRS: Final = {"state_dir": "STATE_DIRECTORY", "logs_dir": "LOGS_DIRECTORY", "runtime_dir": "RUNTIME_DIRECTORY"}
@@ -52,6 +57,7 @@ class DaemonSection:
     safe_pose: dict[str, float]      # axis -> SI position to return to after a crash ({} = just stop)
     max_clients: int                 # control requests handled at once (worker threads; connections: control.MAX_CONNECTIONS)
     client_timeout_s: float          # one request's deadline from its first byte; also the idle timeout
+    safe_pose_keys: dict[str, str] = field(default_factory=dict)   # axis -> its key as written ("x_mm")
 
     @property
     def socket_path(self) -> Path:
@@ -131,9 +137,12 @@ def _directory(t: ConfigReader, name: str, base: Path, env: Mapping[str, str]) -
     return p if p.is_absolute() else (base / p)
 
 
-def _safe_pose(t: ConfigReader) -> dict[str, float]:
+def _safe_pose(t: ConfigReader) -> tuple[dict[str, float], dict[str, str]]:
+    """(axis -> SI position, axis -> key as written); the unit is checked against the axis kind
+    and the value against its travel once the rig is known (check_safe_pose)."""
     r = t.getsection("safe_pose", {})
     pose: dict[str, float] = {}
+    keys: dict[str, str] = {}
     for key in r.options():
         axis, _, unit = key.rpartition("_")
         if not axis or unit not in POSE_UNITS:
@@ -144,18 +153,47 @@ def _safe_pose(t: ConfigReader) -> dict[str, float]:
         # before anything moves (AxesRig checks every target first)
         bound = SAFE_POSE_MAX_M if unit in ("mm", "m") else SAFE_POSE_MAX_RAD
         pose[axis] = r.getfloat(key, minval=-bound / POSE_UNITS[unit], maxval=bound / POSE_UNITS[unit]) * POSE_UNITS[unit]
+        keys[axis] = key
     r.check_unknown()
-    return pose
+    return pose, keys
+
+
+def check_safe_pose(cfg: "DaemonConfig", axes: Mapping[str, AxisTravel | None]) -> None:
+    """Every daemon.safe_pose key against the rig's axes: the axis exists, the unit is its kind's
+    (``x_deg`` on a linear axis was taken as 0.17 m, issue 18), the value lies within its travel.
+    Run by `acr config check` (axes from the dry rig read) and at daemon start (from the rig);
+    an axis given as None (a rig that does not report its axes) is checked by name only."""
+    names = ", ".join(n if a is None else f"{n} ({a.kind.value})" for n, a in axes.items())
+    for axis, value in cfg.daemon.safe_pose.items():
+        key = cfg.daemon.safe_pose_keys.get(axis, "")        # "" when built in code, already SI
+        unit = key.rpartition("_")[2]
+        path, shown = f"daemon.safe_pose.{key or axis}", value / POSE_UNITS.get(unit, 1.0)
+        a = axes.get(axis)
+        if axis not in axes:
+            problem = f"not an axis of the rig (axes: {names})"
+        elif a is None:
+            continue
+        elif unit and unit not in a.units:
+            problem = f"axis {axis} is {a.kind.value}: its unit is {' or '.join(a.units)}, not {unit}"
+        elif not a.limits.contains(value, SAFE_POSE_TOL):
+            problem = (f"outside the travel of axis {axis} [{a.to_edge(a.limits.low):g}, "
+                       f"{a.to_edge(a.limits.high):g}] {a.units[0]}")
+        else:
+            continue
+        raise ConfigError(config_message(path, problem, value=shown, source=str(cfg.source)), path)
 
 
 def _daemon(t: ConfigReader, base: Path, env: Mapping[str, str]) -> DaemonSection:
+    dirs = {name: _directory(t, name, base, env) for name in ("state_dir", "logs_dir", "runtime_dir")}
+    queue_inspections = t.getboolean("queue_inspections", False)
+    max_queue = t.getint("max_queue", 4, minval=1, maxval=100)
+    safe_pose, safe_pose_keys = _safe_pose(t)          # read in this order: docs/CONFIG.md follows it
     section = DaemonSection(
-        state_dir=_directory(t, "state_dir", base, env),
-        logs_dir=_directory(t, "logs_dir", base, env),
-        runtime_dir=_directory(t, "runtime_dir", base, env),
-        queue_inspections=t.getboolean("queue_inspections", False),
-        max_queue=t.getint("max_queue", 4, minval=1, maxval=100),
-        safe_pose=_safe_pose(t),
+        **dirs,
+        queue_inspections=queue_inspections,
+        max_queue=max_queue,
+        safe_pose=safe_pose,
+        safe_pose_keys=safe_pose_keys,
         max_clients=t.getint("max_clients", 8, minval=1, maxval=64),
         client_timeout_s=t.getfloat("client_timeout_s", 5.0, minval=0.1, maxval=300.0),
     )
@@ -326,12 +364,14 @@ def load_config(path: str | Path, env: Mapping[str, str] | None = None) -> Daemo
     """Read and validate one TOML file; ConfigError names the key path (or the TOML syntax error)."""
     source = Path(path).expanduser().resolve()
     try:
-        with open(source, "rb") as f:
-            data = tomllib.load(f)
+        data = tomllib.loads(read_bounded(source, FileKind.CONFIG).decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{source} does not exist", "(file)") from None
     except OSError as exc:
         raise ConfigError(f"cannot read {source}: {exc.strerror}", "(file)") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{source}: not UTF-8 text (byte {exc.start}: {exc.reason}); a config is UTF-8 TOML",
+                          "(encoding)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML (syntax): {exc}", "(syntax)") from None
     return parse_config(data, source, env)

@@ -44,7 +44,8 @@ DESCRIPTIONS: Final = {
     "daemon.queue_inspections": "true: an inspection asked for while a job runs waits its turn; false: refused (busy)",
     "daemon.max_queue": "inspections waiting at most (queue_inspections = true)",
     "daemon.safe_pose": "axis positions to return to after a crash, keyed <axis>_<unit> (mm, m, deg, rad), "
-                        "e.g. { x_mm = 0, pan_deg = 0 }; empty: just stop",
+                        "e.g. { x_mm = 0, pan_deg = 0 }, each in its axis' unit (mm/m linear, deg/rad rotary) and "
+                        "within its travel (checked by `acr config check` and at start); empty: just stop",
     "daemon.max_clients": "concurrent control connections (one more is answered busy)",
     "daemon.client_timeout_s": "read/write timeout of one control connection",
     "estimation.pose_method": "relative pose method: \"\" (the policy's own), i2pe, 5pt, deh",

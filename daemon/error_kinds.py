@@ -44,6 +44,8 @@ class ErrorKind(enum.Enum):
     DEGENERATE = ("degenerate", _IDLE, logging.ERROR, ec.FAILED)
     ESTIMATION = ("estimation", _IDLE, logging.ERROR, ec.FAILED)
     ABORTED = ("aborted", _IDLE, logging.WARNING, ec.FAILED)
+    # a commissioning request's own short --timeout-s ran out (daemon/rig_control.py own_deadline)
+    DEADLINE = ("deadline", _IDLE, logging.WARNING, ec.FAILED)
     CORRUPT_BUNDLE = ("corrupt_bundle", _IDLE, logging.ERROR, ec.FAILED)
     STORE = ("store", _IDLE, logging.ERROR, ec.FAILED)
     DISK = ("disk", _IDLE, logging.ERROR, ec.FAILED)

@@ -20,9 +20,11 @@ EXISTS: Final = 9             # would replace stored data (a current reference):
 CONFIG: Final = 78            # EX_CONFIG (sysexits.h): a config or scene file is wrong; systemd's acr.service
                               # does not restart on it (RestartPreventExitStatus=78)
 INTERRUPTED: Final = 130      # Ctrl-C
+PIPE_CLOSED: Final = 141      # 128 + SIGPIPE: stdout's reader left (`acr history | head -1`); nothing printed
 
 MEANING: Final[dict[int, str]] = {
     OK: "success", NOT_CONVERGED: "not converged", USAGE: "usage or bad input", INTERNAL: "internal error (a bug)",
     NOT_RUNNING: "daemon not running or unreachable", NOT_FOUND: "not found", BUSY: "busy", FAULT: "fault",
     FAILED: "failed", EXISTS: "exists (use --force)", CONFIG: "config error", INTERRUPTED: "interrupted",
+    PIPE_CLOSED: "stdout closed",
 }

@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Final
 
+from estimation.file_limits import FileKind, read_bounded
+
 from .errors import InstanceLockedError, disk_error
 
 log = logging.getLogger(__name__)
@@ -162,7 +164,7 @@ class PersistedState:
         """The last persisted activity (with its progress merged in); None when there is none
         or it was unreadable."""
         try:
-            raw = self.path.read_bytes()
+            raw = read_bounded(self.path, FileKind.STATE)
         except FileNotFoundError:
             return None
         except OSError as exc:                   # a directory, unreadable: set aside, start clean
@@ -174,7 +176,7 @@ class PersistedState:
         if activity.activity == "idle":
             return activity
         try:
-            progress = Activity.from_json(json.loads(self.progress_path.read_bytes()))
+            progress = Activity.from_json(json.loads(read_bounded(self.progress_path, FileKind.STATE)))
         except FileNotFoundError:
             return activity
         except (OSError, ValueError, TypeError, KeyError, RecursionError) as exc:   # torn by a power cut: only detail lost
@@ -216,17 +218,18 @@ class PersistedState:
 
 
 class InstanceLock:
-    """``<state_dir>/daemon.lock`` held with flock(LOCK_EX) for the daemon's lifetime; the kernel
-    drops it when the process dies (kill -9 included), so a stale file never blocks a start."""
+    """``<dir>/daemon.lock`` held with flock(LOCK_EX) for the daemon's lifetime (one in each
+    directory it writes, daemon/dirs.py); the kernel drops it when the process dies (kill -9
+    included), so a stale file never blocks a start."""
 
     def __init__(self, path: Path, fd: int) -> None:
         self.path = path
         self._fd = fd
 
     @classmethod
-    def acquire(cls, state_dir: Path) -> "InstanceLock":
-        """Take the lock before anything else is opened or written; InstanceLockedError names the
-        holder's pid when another daemon has it."""
+    def acquire(cls, state_dir: Path, what: str = "state directory") -> "InstanceLock":
+        """Take the lock of ``state_dir`` (``what`` names it) before anything else is opened or
+        written; InstanceLockedError names the holder's pid when another daemon has it."""
         state_dir = Path(state_dir)
         path = state_dir / LOCK_FILE
         try:
@@ -241,7 +244,8 @@ class InstanceLock:
                 holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
             finally:
                 os.close(fd)
-            raise InstanceLockedError(f"another acr daemon (pid {holder}) uses the state directory {state_dir}") from None
+            raise InstanceLockedError(f"another acr daemon (pid {holder}) uses the {what} {state_dir}",
+                                      hint=f"one daemon per {what}: stop the other one, or give this one its own") from None
         try:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)

@@ -522,6 +522,22 @@ def recording_name(site: str, kind: str, when: _dt.datetime) -> str:
     return f"{site}-{kind}-{when:%Y%m%dT%H%M%SZ}"
 
 
+def claim_recording_path(logs: Path, name: str) -> Path:
+    """``<logs>/<name>[-n].rrd`` created empty with O_EXCL, so that no recording is ever opened
+    over another's (two in the same second, or another process writing there: the file sink
+    truncates what it opens). StoreError naming the file when none can be created."""
+    for n in range(1000):
+        path = logs / (f"{name}.rrd" if n == 0 else f"{name}-{n}.rrd")
+        try:
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o640))
+            return path
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise StoreError(f"{path}: cannot create the recording ({exc.strerror})") from None
+    raise StoreError(f"{logs}: 1000 recordings named {name} already exist")
+
+
 class RerunRecorder(InspectionObserver):
     """One .rrd recording of one inspection (kind='inspection') or reference capture
     (kind='reference'). Hooks never raise: a failing log call is logged with its traceback and
@@ -548,12 +564,7 @@ class RerunRecorder(InspectionObserver):
             raise StoreError(f"{logs}: cannot create the logs directory ({exc.strerror})") from None
         when = now or _dt.datetime.now(_dt.timezone.utc)
         name = recording_name(self.site, kind, when)
-        path = logs / f"{name}.rrd"
-        n = 1
-        while path.exists():            # two recordings in the same second: never overwrite
-            path = logs / f"{name}-{n}.rrd"
-            n += 1
-        self.path = path
+        self.path = path = claim_recording_path(logs, name)
         self.iterations_logged = 0
         self._lock = threading.Lock()
         self._closed = False

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
+from estimation.file_limits import FileKind, read_bounded
+
 from .config import RetentionSection, SiteSection
 from .errors import DaemonError, FreeSpaceError
 
@@ -46,8 +48,7 @@ class RetentionReport:
 
 def _recording_of(result_path: str) -> str:
     try:
-        with open(Path(result_path) / "result.json", "rb") as f:
-            return str(json.load(f).get("recording") or "")
+        return str(json.loads(read_bounded(Path(result_path) / "result.json", FileKind.BUNDLE_JSON)).get("recording") or "")
     except (OSError, ValueError):
         return ""
 

@@ -22,7 +22,7 @@ from typing import Final
 import cv2
 import numpy as np
 
-from drivers.errors import DriverError
+from drivers.errors import CaptureError, DriverError, MotionTimeout
 from drivers.rig import AxisReport, Rig
 
 from .config import POSE_UNITS
@@ -62,17 +62,28 @@ def refusal(cmd: str, state: DaemonState, job_id: int | None = None) -> BusyErro
     return None
 
 
+DEFAULT_BUDGETS_S: Final = {"rig_home": DEFAULT_HOME_TIMEOUT_S, "rig_move": DEFAULT_MOVE_TIMEOUT_S,
+                             "rig_jog": DEFAULT_MOVE_TIMEOUT_S, "rig_capture": DEFAULT_CAPTURE_TIMEOUT_S,
+                             "rig_calibrate_hand_eye": DEFAULT_CALIBRATION_TIMEOUT_S}
+
+
+def default_budget_s(cmd: str) -> float:
+    return DEFAULT_BUDGETS_S.get(cmd, 0.0)
+
+
 def reply_budget_s(req: Request) -> float:
     """How long the request may keep the owner thread (the asking thread waits that long more)."""
-    if req.cmd == "rig_home":
-        return float(req.fields.get("timeout_s", DEFAULT_HOME_TIMEOUT_S))
-    if req.cmd in ("rig_move", "rig_jog"):
-        return float(req.fields.get("timeout_s", DEFAULT_MOVE_TIMEOUT_S))
-    if req.cmd == "rig_capture":
-        return float(req.fields.get("timeout_s", DEFAULT_CAPTURE_TIMEOUT_S))
-    if req.cmd == "rig_calibrate_hand_eye":
-        return float(req.fields.get("timeout_s", DEFAULT_CALIBRATION_TIMEOUT_S))
-    return 0.0
+    return float(req.fields.get("timeout_s", default_budget_s(req.cmd)))
+
+
+def own_deadline(cmd: str, timeout_s: float | None, exc: DriverError) -> bool:
+    """True when ``exc`` is the client's own shorter deadline running out, not a device failing:
+    a timeout (motion or capture) under a ``timeout_s`` the client chose below the default
+    budget. Below that budget a slow device and a short budget look the same, so the daemon does
+    not go to FAULT on the client's word (a 1 ms --timeout-s faulted the daemon, issue 18); a
+    device that fails otherwise (drive fault, lost communication) still does."""
+    return (timeout_s is not None and isinstance(exc, (MotionTimeout, CaptureError))
+            and timeout_s < default_budget_s(cmd))
 
 
 def axis_unit(linear: bool) -> str:
@@ -153,6 +164,13 @@ class RigCommands:
         try:
             return handler(req.fields)
         except DriverError as exc:
+            given = req.fields.get("timeout_s")
+            if own_deadline(req.cmd, given, exc):
+                self.rig.stop()
+                raise RigCommandError(
+                    f"{req.cmd}: its own --timeout-s {given:g} s ran out ({exc}); the rig was stopped, no fault",
+                    kind="deadline", hint=f"give a longer --timeout-s, or none (default {default_budget_s(req.cmd):g} s)"
+                ) from None
             decision = classify(exc)
             if decision.state is DaemonState.FAULT:
                 self.on_fault(exc, req.cmd)

@@ -31,23 +31,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from drivers.errors import DriverError
 from daemon.composition import HOME_TIMEOUT_DEFAULT_S
+from drivers.axis import AxisKind, AxisTravel, TravelLimits
+from drivers.errors import DriverError, NotSupportedError
 from drivers.rig import Rig
 from drivers.truth import GroundTruth
 from estimation.geometry import rotation_angle
 
-from .config import DaemonConfig
+from .config import DaemonConfig, check_safe_pose
 from .control import ControlServer, Request
 from .errors import (
-    BusyError, ConfigError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError, StoreError,
+    BusyError, DaemonError, ExistsError, FaultStateError, NotFoundError, RequestError, StoreError,
 )
 from .faults import classify
 from .fleet.link import FleetLink, start_link
 from .inspection import InspectionAborted
 from .health import START_BUDGET_S, HealthMonitor
 from .observer import InspectionObserver, IterationContext, ObserverGroup
-from .persist import Activity, InstanceLock, PersistedState
+from .dirs import DirectoryLocks, claim_directories
+from .persist import Activity, PersistedState
 from .procedures import Procedures, default_procedures
 from .records import InspectionResult, Outcome
 from .retention import apply_retention, check_free_space, disk_figures
@@ -328,7 +330,7 @@ class Daemon:
         self._shut_down = False
         self._is_twin = False
         self._ref_cache: tuple[str, str | None, Any] | None = None   # one reference: (site, id, data)
-        self._instance_lock: InstanceLock | None = None
+        self._instance_lock: DirectoryLocks | None = None     # every directory it writes (daemon/dirs.py)
         self._manual: str | None = None             # the commissioning command moving the rig, if any
         self._axis_linear: dict[str, bool] | None = None   # axis -> linear, for the recordings' units
         self._manual_pending: _Pending | None = None  # ... and its request (the dead-man stop)
@@ -497,7 +499,7 @@ class Daemon:
         The instance lock comes first: a second daemon on the same state directory stops there,
         before it opens a bus, a file or the socket of the running one (InstanceLockedError)."""
         self._install_signals()
-        self._instance_lock = InstanceLock.acquire(self.config.daemon.state_dir)
+        self._instance_lock = claim_directories(self.config.daemon)
         self.health.start()        # EXTEND_TIMEOUT_USEC while starting (homing), then the watchdog
         try:
             self._start()
@@ -561,12 +563,15 @@ class Daemon:
                 f"socket {self.config.daemon.socket_path}")
 
     def _check_safe_pose(self) -> None:
+        """daemon.safe_pose against the rig's own axes (kind, travel) before anything moves."""
         assert self.rig is not None
-        axes = set(self.rig.axis_positions())
-        for name in self.config.daemon.safe_pose:
-            if name not in axes:
-                raise ConfigError.at(f"daemon.safe_pose.{name}", f"not an axis of the rig (axes: {', '.join(sorted(axes))})",
-                                  source=str(self.config.source))
+        axes: dict[str, AxisTravel | None]
+        try:
+            axes = {a.name: AxisTravel(a.name, AxisKind.LINEAR if a.linear else AxisKind.ROTARY, TravelLimits(*a.limits))
+                    for a in self.rig.axes_report()}
+        except NotSupportedError:        # a rig that cannot report its axes (in-test rigs): the names only
+            axes = dict.fromkeys(self.rig.axis_positions())
+        check_safe_pose(self.config, axes)
 
     def _recover(self, previous: Activity | None, removed: list, finished: list) -> None:
         """After a crash or power loss: record what was interrupted; make the stages safe."""

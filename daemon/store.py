@@ -43,7 +43,8 @@ import cv2
 import numpy as np
 
 from estimation.camera_model import Intrinsics
-from estimation.errors import EstimationError
+from estimation.errors import EstimationError, InputError
+from estimation.file_limits import FileKind, decode_image, read_bounded
 from estimation.types import Features, PlaneSegmentation
 
 from .errors import CorruptBundleError, StoreError, disk_error
@@ -165,7 +166,7 @@ def _read_verified(bundle_dir: Path, required: tuple[str, ...]) -> dict[str, byt
     """Every member's bytes, after checking manifest, schema version and checksums."""
     mpath = bundle_dir / MANIFEST
     try:
-        raw = mpath.read_bytes()
+        raw = read_bounded(mpath, FileKind.BUNDLE_JSON)
     except FileNotFoundError:
         raise CorruptBundleError(str(mpath), "missing member", "no manifest.json in the bundle") from None
     except OSError as exc:
@@ -193,9 +194,11 @@ def _read_verified(bundle_dir: Path, required: tuple[str, ...]) -> dict[str, byt
         if "/" in name or name.startswith("."):
             raise CorruptBundleError(str(mpath), "manifest", f"member name {name!r} is not a plain file name")
         try:
-            data = path.read_bytes()
+            data = read_bounded(path, FileKind.BUNDLE_MEMBER)
         except FileNotFoundError:
             raise CorruptBundleError(str(path), "missing member", "listed in manifest.json but absent") from None
+        except OSError as exc:          # too large, not a regular file, unreadable
+            raise CorruptBundleError(str(path), "content", exc.strerror or str(exc)) from None
         try:
             expected = entry["sha256"]
         except (KeyError, TypeError):
@@ -218,10 +221,10 @@ def _png(image: np.ndarray, what: str) -> bytes:
 
 
 def _unpng(data: bytes, path: Path) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise CorruptBundleError(str(path), "content", "not a decodable PNG")
-    return img
+    try:
+        return decode_image(data, "PNG")
+    except InputError as exc:
+        raise CorruptBundleError(str(path), "content", str(exc)) from None
 
 
 def _check_image(image: np.ndarray, what: str) -> np.ndarray:
@@ -323,7 +326,7 @@ class ReferenceStore:
         """The id the 'current' pointer names, None for a site without one."""
         ptr = self._site_dir(site) / "current"
         try:
-            text = ptr.read_text(encoding="ascii").strip()
+            text = read_bounded(ptr, FileKind.POINTER).decode("ascii").strip()
         except FileNotFoundError:
             return None
         except (OSError, UnicodeDecodeError) as exc:
@@ -463,8 +466,8 @@ class ReferenceStore:
     def _info(self, site: str, bundle_id: str, current: str | None) -> ReferenceInfo:
         path = self._site_dir(site) / "references" / bundle_id
         try:
-            manifest = json.loads((path / MANIFEST).read_bytes())
-            raw = (path / "bundle.json").read_bytes()
+            manifest = json.loads(read_bounded(path / MANIFEST, FileKind.BUNDLE_JSON))
+            raw = read_bounded(path / "bundle.json", FileKind.BUNDLE_JSON)
             if _sha256(raw) != manifest["members"]["bundle.json"]["sha256"]:
                 raise ValueError("bundle.json checksum mismatch")
             if manifest["schema_version"] != SCHEMA_VERSION:
@@ -633,7 +636,7 @@ def _read_verified_one(bundle_dir: Path, name: str) -> bytes:
     """One member, checked against the manifest (cheap listing of results)."""
     mpath = bundle_dir / MANIFEST
     try:
-        manifest = json.loads(mpath.read_bytes())
+        manifest = json.loads(read_bounded(mpath, FileKind.BUNDLE_JSON))
         expected = manifest["members"][name]["sha256"]
         version = manifest["schema_version"]
     except FileNotFoundError:
@@ -644,9 +647,11 @@ def _read_verified_one(bundle_dir: Path, name: str) -> bytes:
         raise CorruptBundleError(str(mpath), "schema version", f"bundle has schema {version!r}, this acr reads {SCHEMA_VERSION}")
     path = bundle_dir / name
     try:
-        data = path.read_bytes()
+        data = read_bounded(path, FileKind.BUNDLE_MEMBER)
     except FileNotFoundError:
         raise CorruptBundleError(str(path), "missing member", "listed in manifest.json but absent") from None
+    except OSError as exc:
+        raise CorruptBundleError(str(path), "content", exc.strerror or str(exc)) from None
     if _sha256(data) != expected:
         raise CorruptBundleError(str(path), "checksum", "SHA-256 does not match manifest.json")
     return data

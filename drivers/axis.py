@@ -27,6 +27,24 @@ class TravelLimits:
 
 
 @dataclass(frozen=True)
+class AxisTravel:
+    """What a config position of one axis is checked against: the axis kind (its unit) and the
+    travel a target must respect, SI (the chain's limits and the drive's, whichever is tighter)."""
+
+    name: str
+    kind: AxisKind
+    limits: TravelLimits
+
+    @property
+    def units(self) -> tuple[str, ...]:
+        return ("mm", "m") if self.kind is AxisKind.LINEAR else ("deg", "rad")
+
+    def to_edge(self, value: float) -> float:
+        """SI -> mm or deg (for messages)."""
+        return value * 1e3 if self.kind is AxisKind.LINEAR else value * 180.0 / 3.141592653589793
+
+
+@dataclass(frozen=True)
 class AxisStatus:
     position: float
     in_position: bool

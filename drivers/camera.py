@@ -25,6 +25,8 @@ import cv2
 import numpy as np
 
 from estimation.camera_model import Intrinsics
+from estimation.errors import InputError
+from estimation.file_limits import read_image
 
 from .camera_settings import apply_capture_properties
 from .errors import CaptureError, DriverConfigError, NotSupportedError
@@ -278,10 +280,10 @@ class HotFolderSource(FrameSource):
             ready = sorted((s[0][0], n) for n, s in seen.items()
                            if n in fresh and s[1] >= self.stable_polls and s[0][1] > 0)
             for _, n in ready:
-                image = cv2.imread(str(self.folder / n), cv2.IMREAD_COLOR)
-                if image is not None:
-                    return image
-                undecodable = n
+                try:
+                    return read_image(self.folder / n, cv2.IMREAD_COLOR)
+                except InputError as exc:       # refused (too large, not an image) or undecodable
+                    undecodable = f"{n} ({exc})"
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 why = f"; {undecodable} could not be decoded" if undecodable else ""

@@ -23,6 +23,9 @@ from typing import Any, Final
 import cv2
 import numpy as np
 
+from estimation.errors import InputError
+from estimation.file_limits import decode_image
+
 from .camera import FrameSource
 from .camera_settings import SettingsReport, check_choice
 from .errors import CaptureError, DriverConfigError
@@ -145,11 +148,11 @@ class GPhoto2Source(FrameSource):
             data = memoryview(cam_file.get_data_and_size())
         except gp.GPhoto2Error as exc:
             raise CaptureError(f"download of {folder}/{name} failed ({exc})", device=self.name) from None
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         self._delete(folder, name)
-        if image is None:
-            raise CaptureError(f"{name} cannot be decoded (RAW? set imageformat to a JPEG setting)", device=self.name)
-        return image
+        try:
+            return decode_image(np.frombuffer(data, np.uint8), name, cv2.IMREAD_COLOR)
+        except InputError as exc:
+            raise CaptureError(f"{exc} (RAW? set imageformat to a JPEG setting)", device=self.name) from None
 
     def _delete(self, folder: str, name: str) -> None:
         if self.keep_on_card:

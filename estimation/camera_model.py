@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .file_limits import FileKind, read_bounded_text
 
 # Plausibility bounds of a K.json (refused outside, with the value named): a camera sees between
 # ~0.1 deg (f = 1000 image widths, a long telephoto on a small sensor) and ~175 deg (f = 0.02
@@ -42,8 +43,11 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise InputError(f"intrinsics: K must be a finite 3x3 matrix, got shape {K.shape}")
+        if K.shape != (3, 3):
+            raise InputError(f"intrinsics: K must be a 3x3 matrix, got shape {K.shape}")
+        if not np.all(np.isfinite(K)):
+            r, c = (int(i) for i in np.argwhere(~np.isfinite(K))[0])
+            raise InputError(f"intrinsics: K[{r}][{c}] is {K[r, c]} (every entry of K must be a finite number)")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1.0) > 1e-9:
             raise InputError("intrinsics: K needs positive focal lengths and K[2][2] == 1")
         if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0:
@@ -146,22 +150,22 @@ def _baseline(d: dict, key: str, source: str) -> np.ndarray | None:
     return b
 
 
-MAX_FILE_BYTES = 1 << 20        # a K.json is a few hundred bytes
+def _refuse_constant(name: str, source: Path) -> float:
+    # json.loads takes NaN / Infinity (not JSON); a K.json holds measured, finite numbers
+    raise InputError(f"{source}: {name} in the file (not JSON; every value of a K.json is a finite number)")
 
 
 def load_camera_file(path: str | Path) -> CameraFile:
     """Read K.json; every problem raises InputError with a one-line message naming it."""
     p = Path(path)
     try:
-        if p.stat().st_size > MAX_FILE_BYTES:
-            raise InputError(f"{p}: {p.stat().st_size} bytes is not an intrinsics file (at most {MAX_FILE_BYTES})")
-        text = p.read_text(encoding="utf-8")
+        text = read_bounded_text(p, FileKind.INTRINSICS)
     except OSError as exc:
         raise InputError(f"{p}: cannot read intrinsics file ({exc.strerror})") from None
     except UnicodeDecodeError:
         raise InputError(f"{p}: not a text file (K.json is UTF-8 JSON)") from None
     try:
-        d = json.loads(text)
+        d = json.loads(text, parse_constant=lambda name: _refuse_constant(name, p))
     except json.JSONDecodeError as exc:
         raise InputError(f"{p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
     except (ValueError, RecursionError) as exc:      # 5000-digit integers, deep nesting

@@ -30,7 +30,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "CLI.md"
 def test_exit_codes_are_distinct_and_documented():
     named = [exit_codes.OK, exit_codes.NOT_CONVERGED, exit_codes.USAGE, exit_codes.INTERNAL, exit_codes.NOT_RUNNING,
              exit_codes.NOT_FOUND, exit_codes.BUSY, exit_codes.FAULT, exit_codes.FAILED, exit_codes.EXISTS,
-             exit_codes.CONFIG, exit_codes.INTERRUPTED]
+             exit_codes.CONFIG, exit_codes.INTERRUPTED, exit_codes.PIPE_CLOSED]
     assert len(set(named)) == len(named)
     assert {k.exit_code for k in ErrorKind} <= set(named)
     rows = dict(re.findall(r"^\| (\d+) \| ([^|]+) \|", DOC.read_text(), re.M))

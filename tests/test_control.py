@@ -522,7 +522,7 @@ def test_safe_pose_must_name_rig_axes(tmp_path):
     cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {}}, "daemon": {"safe_pose": {"pan_deg": 0}}},
                        tmp_path / "acr.toml", env={})
     rig = PointRig()
-    with pytest.raises(ConfigError, match=r"\[daemon.safe_pose\] option 'pan': not an axis of the rig \(axes: x, y\)"):
+    with pytest.raises(ConfigError, match=r"\[daemon.safe_pose\] option 'pan_deg' = 0: not an axis of the rig \(axes: x, y\)"):
         Daemon(cfg, procedures=_procedures(rig, Gate())).run()
     assert not cfg.daemon.socket_path.exists()
 

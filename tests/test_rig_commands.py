@@ -100,10 +100,14 @@ def test_rig_commands_on_the_emulated_rig(emulated, tmp_path, capsys):
     assert all(a["homed"] for a in st["axes"])
     assert st["axes"][0]["position_mm"] == pytest.approx(0.0, abs=2e-3)
 
-    # a capture that cannot finish in time is a capture fault: FAULT, motion refused, reads allowed
+    # a capture that cannot finish within its own short --timeout-s fails that request only
+    # (issue 18: it put the daemon in FAULT); a capture fault: FAULT, motion refused, reads allowed
     with pytest.raises(ReplyError) as e:
         client.request("rig_capture", timeout_s=0.001)
-    assert e.value.kind == "capture" and client.request("status")["state"] == "fault"
+    assert e.value.kind == "deadline" and client.request("status")["state"] == "idle"
+    from drivers.errors import CaptureError
+    d._enter_fault(CaptureError("no frame (test)"), "rig_capture")
+    assert client.request("status")["state"] == "fault"
     with pytest.raises(ReplyError, match="'rig_jog' refused in fault") as e:
         client.request("rig_jog", steps={"x_mm": 1.0})
     assert e.value.kind == "fault"

@@ -18,6 +18,7 @@ import numpy as np
 
 from estimation.camera_model import Intrinsics
 from estimation.errors import InputError
+from estimation.file_limits import FileKind, read_bounded
 from estimation.geometry import Pose, rotvec_to_R
 from drivers.axis import AxisKind
 from drivers.config_reader import REQUIRED, ConfigReader, config_message
@@ -545,7 +546,7 @@ def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file; image texture paths are relative to the file."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        raw = read_bounded(p, FileKind.SCENE)
     except OSError as exc:
         raise SceneError(f"{p.name}: cannot read scene file ({exc.strerror})") from None
     try:

@@ -13,6 +13,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from estimation.errors import InputError
+from estimation.file_limits import read_image
+
 from .scene import MAX_TEXTURE_PX, ChangeSpec, TextureSpec
 
 # Palette of mural pigments (linear RGB): lime plaster, red ochre, yellow ochre, malachite,
@@ -200,10 +203,11 @@ def _procedural(name: str, shape: tuple[int, int], texel_m: float, seed: int) ->
 
 def _image(spec: TextureSpec, surface_m: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, float]:
     """(albedo, height, texel_m) from an image file; height follows local luminance (darker = deeper)."""
-    img = cv2.imread(str(spec.path), cv2.IMREAD_COLOR)
-    if img is None:
+    try:
+        img = read_image(spec.path, cv2.IMREAD_COLOR)
+    except InputError as exc:
         from .scene import SceneError
-        raise SceneError(f"texture image {spec.path}: cannot be decoded")
+        raise SceneError(f"texture image {exc}") from None
     tile = spec.tile_m or surface_m
     texel = tile[0] / img.shape[1]
     alb = (img[..., ::-1].astype(np.float32) / 255.0) ** 2.2           # sRGB-ish -> linear

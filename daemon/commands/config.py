@@ -13,7 +13,7 @@ import argparse
 import json
 import os
 
-from ..config import load_config
+from ..config import check_safe_pose, load_config
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -23,7 +23,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.file, env=os.environ)
     default_procedures().validate(cfg)
-    check_rig(cfg.rig, base_dir=cfg.base_dir)
+    check_safe_pose(cfg, check_rig(cfg.rig, base_dir=cfg.base_dir))
     d = cfg.daemon
     dirs = {name: {"path": os.path.normpath(p), "exists": p.is_dir()}
             for name, p in (("state_dir", d.state_dir), ("logs_dir", d.logs_dir), ("runtime_dir", d.runtime_dir))}

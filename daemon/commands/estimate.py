@@ -53,18 +53,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 # An uncalibrated camera: a normal lens (horizontal field of view ~45 deg), as for FGCD's crops.
 ASSUMED_FOCAL_PER_WIDTH = 1.2
+# --distance-m: the rig stands 2-4 m from the wall (drivers/kinematics.py); 30 m is already a telephoto
+# survey of a facade, and 99 m was taken without a word (issue 18).
+DISTANCE_RANGE_M = (0.05, 30.0)
 
 
 def read_image(path: str, what: str) -> np.ndarray:
     """An image file as a numpy array; missing, unreadable or undecodable files raise InputError."""
+    from estimation.file_limits import FileKind, decode_image, read_bounded
+
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{what} image '{p}': no such file")
-    data = np.fromfile(p, dtype=np.uint8) if p.stat().st_size else np.zeros(0, np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if img is None:
-        raise InputError(f"{what} image '{p}': not a decodable image file")
-    return img
+    try:
+        data = read_bounded(p, FileKind.IMAGE)
+    except OSError as exc:
+        raise InputError(f"{what} image '{p}': cannot read ({exc.strerror or exc})") from None
+    return decode_image(data, f"{what} image '{p}'")
 
 
 def _view(path: str, what: str, intr: Intrinsics, aux_path: str | None, baseline) -> View:
@@ -137,8 +142,10 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 
 def run_changes(args: argparse.Namespace) -> int:
-    if args.distance_m is not None and not 0.01 <= args.distance_m <= 1000:
-        raise InputError(f"--distance-m {args.distance_m}: expected 0.01-1000 m")
+    lo, hi = DISTANCE_RANGE_M
+    if args.distance_m is not None and not lo <= args.distance_m <= hi:
+        raise InputError(f"--distance-m {args.distance_m:g}: outside the plausible {lo:g}-{hi:g} m "
+                         "(the rig works a few metres from the surface)")
     ref = read_image(args.ref, "ref")
     cur = read_image(args.cur, "cur")
     h, w = cur.shape[:2]
