@@ -15,7 +15,7 @@ import sys
 from typing import Final
 
 from daemon import exit_codes
-from daemon.journal import configure_logging
+from daemon.journal import configure_logging, stderr_line
 
 # Order is the order of ``acr --help``.
 COMMAND_MODULES = (
@@ -88,15 +88,16 @@ def main(argv: list[str] | None = None) -> int:
 
         code, kind = exit_code_for(exc)
         _json_error(args, kind, exc, code)
-        print(f"acr: error: {exc}", file=sys.stderr)
+        print(stderr_line(f"acr: error: {exc}"), file=sys.stderr)
         return code
     except KeyboardInterrupt:
-        print("acr: interrupted", file=sys.stderr)
+        print(stderr_line("acr: interrupted", logging.WARNING), file=sys.stderr)
         return exit_codes.INTERRUPTED
     except Exception as exc:  # a bug: one line for the user, the traceback for the maintainer
         logging.getLogger("acr").debug("internal error", exc_info=True)
         _json_error(args, "internal", exc, EXIT_INTERNAL_ERROR)
-        print(f"acr: internal error: {type(exc).__name__}: {exc} (run with -vv for the traceback)", file=sys.stderr)
+        print(stderr_line(f"acr: internal error: {type(exc).__name__}: {exc} (run with -vv for the traceback)"),
+              file=sys.stderr)
         return EXIT_INTERNAL_ERROR
 
 

@@ -58,6 +58,16 @@ class JournalFormatter(logging.Formatter):
         return "\n".join(prefix + line for line in text.splitlines())
 
 
+def stderr_line(text: str, levelno: int = logging.ERROR, *, env: Mapping[str, str] | None = None,
+                stream: TextIO | None = None) -> str:
+    """``text`` as a line for stderr: with its ``<N>`` priority prefix when stderr is the journal
+    (a config error of `acr daemon`, an `acr: error:` line of a unit's client), as is elsewhere."""
+    if not stderr_is_journal(env, stream):
+        return text
+    prefix = f"<{syslog_priority(levelno)}>"
+    return "\n".join(prefix + line for line in text.splitlines())
+
+
 def configure_logging(verbose: int = 0, *, daemon: bool = False, env: Mapping[str, str] | None = None,
                       stream: TextIO | None = None) -> logging.Handler:
     """The root logger for one ``acr`` process; returns its handler.

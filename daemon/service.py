@@ -33,7 +33,7 @@ from typing import Any, Final
 
 from daemon.composition import HOME_TIMEOUT_DEFAULT_S
 from drivers.axis import AxisKind, AxisTravel, TravelLimits
-from drivers.errors import DriverError, NotSupportedError
+from drivers.errors import DriverConfigError, DriverError, NotSupportedError
 from drivers.rig import Rig
 from drivers.truth import GroundTruth
 from estimation.geometry import rotation_angle
@@ -333,6 +333,7 @@ class Daemon:
         self._instance_lock: DirectoryLocks | None = None     # every directory it writes (daemon/dirs.py)
         self._manual: str | None = None             # the commissioning command moving the rig, if any
         self._axis_linear: dict[str, bool] | None = None   # axis -> linear, for the recordings' units
+        self._pending_recovery: tuple | None = None   # _recover's arguments while the rig has not started
         self._manual_pending: _Pending | None = None  # ... and its request (the dead-man stop)
         self._in_flight: dict[int, _Pending] = {}   # id(Request) -> its pending answer (I/O threads)
         self._recovery_done = False                 # the crash record was acted on (safe to clear)
@@ -534,20 +535,48 @@ class Daemon:
             log.warning("removed %s (a state write a killed daemon left half-done)", tmp)
         previous = self.persist.load()
         self.procedures.validate(self.config)          # procedure/policy options fail at start, not at the first job
-        self.rig = WatchedRig(self.procedures.build_rig(self.config), self.health)
-        self._check_safe_pose()
-        self._is_twin = self._twin() is not None       # read by status() on I/O threads
-        self._recover(previous, removed, finished)
+        start_fault = self._open_rig()
+        if start_fault is None:
+            self._recover(previous, removed, finished)
+        else:                  # the crash record waits for the rig: its safe pose needs the stages
+            self._pending_recovery = (previous, removed, finished)
         self._apply_retention()
-        self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault,
-                                        self._calibrate_hand_eye)
         self.server = ControlServer(d.socket_path, self.handle, kind_of=lambda e: getattr(e, "kind", "") or classify(e).kind,
                                     workers=d.max_clients, timeout=d.client_timeout_s, on_lost=self._connection_lost)
         self.server.start()
-        self.machine.transition(S.IDLE, "started")
-        self.notifier.ready(status=f"idle; socket {d.socket_path}")
+        if start_fault is None:
+            self.machine.transition(S.IDLE, "started")
+        elif self.machine.state is not S.FAULT:      # (recovery may have entered it already)
+            self._enter_fault(start_fault, "start-up")
+        self.notifier.ready(status=f"{self.machine.state.value}; socket {d.socket_path}")
         self.health.ready()
-        log.info("%s", self._banner())
+        if self.rig is not None:
+            log.info("%s", self._banner())
+
+    def _open_rig(self) -> DriverError | None:
+        """Build the rig and check the safe pose against its axes. A device that is missing or
+        faults (a DriverError other than a config error) does not end the daemon: it is logged
+        once, returned, and the daemon starts in FAULT naming it; `acr clear-fault` calls this
+        again (Klipper and Moonraker stay up the same way). Config errors still raise (exit 78)."""
+        try:
+            rig = self.procedures.build_rig(self.config)
+        except DriverConfigError:
+            raise
+        except DriverError as exc:
+            log.error("start-up: the rig did not start: %s; the daemon stays up in fault (fix it, then "
+                      "`acr clear-fault` retries)", exc)
+            return exc
+        self.rig = WatchedRig(rig, self.health)
+        self.rig_commands = RigCommands(self.rig, str(self.config.rig.get("type", "")), self._enter_fault,
+                                        self._calibrate_hand_eye)
+        self._is_twin = self._twin() is not None       # read by status() on I/O threads
+        try:
+            self._check_safe_pose()
+        except DriverError as exc:
+            log.error("start-up: the rig does not answer: %s; the daemon stays up in fault (fix it, then "
+                      "`acr clear-fault` retries)", exc)
+            return exc
+        return None
 
     def _banner(self) -> str:
         """One start-up line: what runs, on which config, with which rig and axes."""
@@ -620,7 +649,7 @@ class Daemon:
             self._recovered = info
         self.persist.clear()
         self._recovery_done = True
-        if "safe_pose_error" in info:
+        if "safe_pose_error" in info and self.machine.state is not S.FAULT:
             self._enter_fault(RuntimeError(info["safe_pose_error"]), "recovery")
 
     def _result_stored(self, previous: Activity) -> bool:
@@ -676,6 +705,8 @@ class Daemon:
             elif req.cmd == "clear_fault":
                 pending.answer(self._clear_fault())
             elif req.cmd in RIG_COMMANDS:
+                if self.rig_commands is None:
+                    raise FaultStateError(f"'{req.cmd}': the rig did not start ({self._fault_text()})")
                 # the state may have changed since handle() checked it (a job started meanwhile)
                 refused = refusal(req.cmd, self.machine.state, self._current_job_id())
                 if refused is not None:
@@ -762,6 +793,23 @@ class Daemon:
         axis that refuses keeps the daemon in FAULT and is named in the error."""
         if self.machine.state is not S.FAULT:
             raise RequestError(f"not in fault (state {self.machine.state.value})", hint="nothing to clear")
+        if self.rig is None:                 # the rig did not start: try its devices again
+            failed = self._open_rig()
+            if failed is not None:
+                with self._lock:
+                    if self._fault is not None:
+                        self._fault = dict(self._fault, error=str(failed), kind=classify(failed).kind,
+                                           rearm_error=str(failed))
+                raise DaemonError(f"clear-fault: the rig still does not start: {failed}",
+                                  hint=f"the daemon stays in fault; {classify(failed).hint}") from None
+            log.info("clear-fault: the rig started: %s", self._banner())
+            if self._pending_recovery is not None:
+                pending, self._pending_recovery = self._pending_recovery, None
+                self._recover(*pending)
+                error = (self._recovered or {}).get("safe_pose_error")
+                if error:
+                    raise DaemonError(f"clear-fault: the rig started, but recovery could not make the stages "
+                                      f"safe: {error}", hint="the daemon stays in fault; see `acr status`")
         assert self.rig is not None
         try:
             self.rig.rearm()
@@ -1034,8 +1082,9 @@ class Daemon:
                                   "job_id": None, "where": where})
 
     def _stop_rig_on_fault(self) -> None:
+        if self.rig is None:           # it never started: nothing can move
+            return
         try:
-            assert self.rig is not None
             self.rig.stop()            # a fault leaves nothing moving
         except Exception:
             log.exception("rig.stop() on fault failed")
@@ -1091,6 +1140,10 @@ class Daemon:
         self._recorder_call("log_state", "daemon", str(tr.target))
         if self.fleet is not None:
             self.fleet.state_changed(tr.target, self._fault)
+
+    def _fault_text(self) -> str:
+        with self._lock:
+            return self._fault["error"] if self._fault else "no fault recorded"
 
     def _axis_kinds(self) -> dict[str, bool]:
         """Axis name -> linear, from the rig's report (asked once: the chain does not change)."""

@@ -386,8 +386,20 @@ def test_failed_start_keeps_the_crash_record(tmp_path):
 
     procs = _procedures(rig, gate)
     bad = Daemon(cfg, procedures=replace(procs, build_rig=broken))
-    with pytest.raises(DriverError, match="bus down"):
-        bad.run()
+    t = _run(bad)                        # it stays up in fault (issue 19) and keeps the record
+    client = ControlClient(cfg.daemon.socket_path, timeout=10)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            if client.request("status")["state"] == "fault":
+                break
+        except Exception:
+            pass
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    assert "bus down" in client.request("status")["fault"]["error"]
+    bad.request_stop("test end")
+    t.join(10)
     assert PersistedState(cfg.daemon.state_dir).load().activity == "inspecting"   # kept
     good = Daemon(cfg, procedures=procs)
     t = _run(good)

@@ -111,7 +111,9 @@ def cmd_daemon(args: argparse.Namespace) -> int:
         config = load_config(args.config)
         return run_daemon(config)
     except (ConfigError, DriverConfigError) as exc:
-        print(f"acr: config error: {exc}", file=sys.stderr)
+        from daemon.journal import stderr_line
+
+        print(stderr_line(f"acr: config error: {exc}"), file=sys.stderr)     # <3> in the journal
         return EXIT_CONFIG
 
 
