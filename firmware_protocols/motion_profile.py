@@ -143,9 +143,15 @@ class ProfileGenerator:
             return dur + self.limits.settle_s
 
     def stop(self) -> None:
-        """Decelerate to standstill (at the running segment's acceleration) from where it is."""
+        """Decelerate to standstill (at the running segment's acceleration) from where it is.
+        At standstill (settling or settled) nothing changes: a stop does not restart the settle
+        time (a STOP to a resting Modbus stage kept its moving bit for the 0.2 s settle, and
+        every rig stop waited that long for the axes that were not moving)."""
         with self._lock:
-            self._seg = stopping_segment(self._seg, self._clock(), self._seg.accel)
+            t = self._clock()
+            if t >= self._seg.t0 + self._seg.duration:
+                return
+            self._seg = stopping_segment(self._seg, t, self._seg.accel)
 
     def freeze(self) -> None:
         """Stop dead at the current position (a blocked mechanism; no deceleration ramp)."""

@@ -68,3 +68,19 @@ def test_generator_on_a_manual_clock():
     gen.freeze()                                             # dead stop where it is: 18 + 1 mm
     now[0] = 30.0
     assert gen.position() == pytest.approx(0.019, abs=1e-12)
+
+
+def test_a_stop_at_standstill_does_not_restart_the_settle_time():
+    """A STOP to a resting axis (every rig stop sends one to every axis) kept a Modbus stage's
+    moving bit for its whole settle time, so each rig stop waited 0.3 s for axes that never moved
+    (issue 18: TPDO silence on one axis ended the move 0.86 s after it began, worst 0.91 s)."""
+    now = [10.0]
+    gen = ProfileGenerator("x", MotionLimits(V, A, settle_s=0.2), position=0.0, clock=lambda: now[0])
+    now[0] = 11.0
+    assert gen.in_position()
+    gen.stop()
+    assert gen.in_position() and gen.remaining_seconds() == 0.0
+    gen.command_move(0.02)
+    now[0] = 11.66                                           # profile done (0.65 s), settling
+    gen.stop()
+    assert gen.remaining_seconds() == pytest.approx(0.19)     # the settle goes on, not restarted
