@@ -27,12 +27,18 @@ def _where(key: str) -> str:
     return f" (from ${env})" if os.environ.get(env) else ""
 
 
+def check_not_a_file(path: Path, key: str) -> None:
+    """ConfigError naming ``key`` when ``path`` exists but is not a directory (creates nothing:
+    `acr config check` calls it too)."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"[daemon] {key}{_where(key)}: the {DIRECTORY_KEYS[key]} {path} is a file, not a directory",
+                          f"daemon.{key}", hint="point it at a directory (or remove the file)")
+
+
 def usable_directory(path: Path, key: str) -> Path:
     """``path`` created if absent and checked to be a directory; ConfigError naming ``key`` if not."""
     what = DIRECTORY_KEYS[key]
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"[daemon] {key}{_where(key)}: the {what} {path} is a file, not a directory", f"daemon.{key}",
-                          hint="point it at a directory (or remove the file)")
+    check_not_a_file(path, key)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

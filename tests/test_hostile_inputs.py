@@ -297,8 +297,9 @@ def test_a_bad_environment_is_a_named_config_error(tmp_path, case, capsys, monke
     assert "internal error" not in err and words in line, err
     if key:
         assert key in line
-    if case == "latin1":
+    if case in ("latin1", "state_file", "logs_file"):       # `acr config check` says so too (it creates nothing)
         assert main(["config", "check", str(cfg)]) == exit_codes.CONFIG
+        assert words in _one_line(capsys.readouterr().err)
 
 
 def _main_off_the_main_thread(argv: list[str], capsys) -> tuple[int, str]:

@@ -14,6 +14,7 @@ import json
 import os
 
 from ..config import check_safe_pose, load_config
+from ..dirs import check_not_a_file
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -25,8 +26,10 @@ def cmd_check(args: argparse.Namespace) -> int:
     default_procedures().validate(cfg)
     check_safe_pose(cfg, check_rig(cfg.rig, base_dir=cfg.base_dir))
     d = cfg.daemon
-    dirs = {name: {"path": os.path.normpath(p), "exists": p.is_dir()}
-            for name, p in (("state_dir", d.state_dir), ("logs_dir", d.logs_dir), ("runtime_dir", d.runtime_dir))}
+    named = {"state_dir": d.state_dir, "logs_dir": d.logs_dir, "runtime_dir": d.runtime_dir}
+    for key, p in named.items():
+        check_not_a_file(p, key)          # a file where a directory belongs: the daemon would refuse it
+    dirs = {name: {"path": os.path.normpath(p), "exists": p.is_dir()} for name, p in named.items()}
     rig = {k: v for k, v in cfg.rig.items() if isinstance(v, (str, int, float, bool))}
     summary = {"ok": True, "config": str(cfg.source), "rig": rig, "sites": sorted(cfg.sites),
                "policy": cfg.policy.method, "directories": dirs}
