@@ -6,7 +6,7 @@ twin) that imports the twin (tests/test_layering.py).
 ``type`` picks the builder and every sub-table maps to a driver class through an explicit dict
 (Klipper style): [rig.axes.<name>] ``driver`` -> AXIS_DRIVERS, [rig.camera] ``source``
 -> CAMERA_SOURCES. Every option is read once with its bounds; an unknown key is a
-DriverConfigError naming its key path (``[rig.camera] option 'fps' = 30: unknown option ...``),
+DriverConfigError naming its key path (``[rig.camera] option 'fps' = 30: unknown key 'fps' (known here: ...)``),
 read with the one config reader (drivers/config_reader.py). Devices opened
 before a failure are shut down again, so a bad config never leaves a drive enabled.
 """
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Final
 
 from estimation.camera_model import load_camera_file
 from estimation.errors import InputError
@@ -117,9 +117,15 @@ def _hot_folder(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
     poll_ms = r.getfloat("poll_ms", 50.0, minval=5.0, maxval=1000.0)
     stable = r.getint("stable_polls", 2, minval=1, maxval=100)
     r.check_unknown()
-    if not folder.is_dir():      # created by the tethering tool's setup, never by acr
-        raise r.error("folder", f"{folder} is not an existing directory", r.get("folder"))
-    return lambda: HotFolderSource(folder, poll_s=poll_ms / 1000.0, stable_polls=stable)
+    missing = r.error("folder", f"{folder} is not an existing directory", r.get("folder"))
+
+    def open_source() -> FrameSource:
+        # checked when the camera opens (daemon start), not by `acr config check`, which may run
+        # on another machine: the tethering tool's setup creates the folder, never acr
+        if not folder.is_dir():
+            raise missing
+        return HotFolderSource(folder, poll_s=poll_ms / 1000.0, stable_polls=stable)
+    return open_source
 
 
 def _gphoto2(section: dict, base_dir: Path) -> Callable[[], FrameSource]:
@@ -223,6 +229,8 @@ def _check_axes(section: ConfigReader, chain: KinematicChain) -> dict[str, AxisT
         joint = chain.joint(name)
         if kind is not joint.kind:
             raise sub.error("kind", f"does not match [rig.chain], which says '{joint.kind.value}'", kind.value)
+        _check_chain_within_drive(sub, joint, drive)
+        _check_speeds(sub, joint)
         limits = TravelLimits(max(joint.limits.low, drive.low), min(joint.limits.high, drive.high))
         one = AxisTravel(name, kind, limits)
         u = joint.edge_unit
@@ -235,6 +243,37 @@ def _check_axes(section: ConfigReader, chain: KinematicChain) -> dict[str, AxisT
                             f"travel [{one.to_edge(drive.low):g}, {one.to_edge(drive.high):g}] {u}")
         travel[name] = one
     return travel
+
+
+# The fastest a precision positioning stage of a camera rig moves (catalogue linear stages:
+# 10-200 mm/s, rotary 10-90 deg/s): a larger speed_<u>_s is a unit slip (m/s for mm/s, rad/s
+# for deg/s) or a typo, and would swing a camera into the site.
+MAX_SPEED_EDGE: Final = {AxisKind.LINEAR: 500.0, AxisKind.ROTARY: 180.0}     # mm/s, deg/s
+SPEED_KEYS: Final = ("speed_{u}_s", "homing_speed_{u}_s")
+
+
+def _check_chain_within_drive(sub: ConfigReader, joint, drive: TravelLimits) -> None:
+    """The chain's limits_<u> must lie within the drive's travel: wider ones promise targets the
+    drive refuses (the rig would use the intersection and the config would say otherwise)."""
+    u = joint.edge_unit
+    lo, hi = joint.limits.low, joint.limits.high
+    if lo < drive.low - 1e-9 or hi > drive.high + 1e-9:
+        edge = lambda v: joint.to_edge_units(v)       # noqa: E731
+        raise sub.error(f"travel_min_{u}", f"the chain's limits_{u} [{edge(lo):g}, {edge(hi):g}] are wider than the "
+                        f"drive's travel [{edge(drive.low):g}, {edge(drive.high):g}] {u}: narrow limits_{u} in "
+                        f"[rig.chain] (or fix the drive's travel)")
+
+
+def _check_speeds(sub: ConfigReader, joint) -> None:
+    """Speeds within MAX_SPEED_EDGE (the drivers bound them only loosely, at 1e5)."""
+    u = joint.edge_unit
+    cap = MAX_SPEED_EDGE[joint.kind]
+    for pattern in SPEED_KEYS:
+        key = pattern.format(u=u)
+        value = sub.data.get(key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and value > cap:
+            raise sub.error(key, f"{value:g} {u}/s is faster than any camera-rig stage ({cap:g} {u}/s at most): "
+                            f"a unit slip?", value)
 
 
 def _build_axes(section: ConfigReader, chain: KinematicChain, opened: list) -> dict[str, Axis]:

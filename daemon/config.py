@@ -2,7 +2,7 @@
 
 Every option is read once, here, with its bounds, through the one config reader
 (drivers/config_reader.py); an unknown section or key is a ConfigError naming its key path
-(``[policy] option 'max_iteration' = 3: unknown option ...``). Units at this edge carry their names
+(``[policy] option 'max_iteration' = 3: unknown key 'max_iteration' (did you mean 'max_iterations'? ...)``). Units at this edge carry their names
 (``stop_translation_mm``, ``safe_pose = { x_mm = 0, pan_deg = 0 }``); the dataclasses hold SI.
 The [rig] table is handed unchanged to ``daemon.composition.build_rig``, which validates its own keys.
 
@@ -28,6 +28,7 @@ from estimation.policies import POLICIES, PolicySettings
 
 from .errors import ConfigError
 from .fleet.settings import FleetSection, parse_fleet
+from .schedule import schedule_problem
 
 SOCKET_NAME: Final = "control.sock"
 # the same rule as the reference store (daemon/store.py SITE_NAME): the name is a directory
@@ -332,6 +333,9 @@ def _sites(top: ConfigReader) -> dict[str, SiteSection]:
         schedule = t.getstr("schedule", "")
         if schedule and not ONCALENDAR_RE.match(schedule):
             raise t.error("schedule", "not an OnCalendar expression (systemd.time(7))", schedule)
+        problem = schedule_problem(schedule)       # systemd's own parser, where installed
+        if problem:
+            raise t.error("schedule", problem, schedule)
         sites[name] = SiteSection(name=name, note=t.getstr("note", ""), schedule=schedule,
                                   keep_days=t.getint("keep_days", None, minval=0, maxval=36500))
         t.check_unknown()

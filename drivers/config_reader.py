@@ -15,6 +15,8 @@ may use it without breaking the layering.
 """
 from __future__ import annotations
 
+import difflib
+
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final
@@ -212,4 +214,6 @@ class ConfigReader:
         unknown = [k for k in self.data if k not in self.accessed]
         if unknown:
             known = ", ".join(sorted(self.accessed)) or "none"
-            raise self._bad(unknown[0], f"unknown option (known here: {known})")
+            near = difflib.get_close_matches(str(unknown[0]), sorted(self.accessed), n=1, cutoff=0.6)
+            guess = f"did you mean '{near[0]}'? " if near else ""
+            raise self._bad(unknown[0], f"unknown key '{unknown[0]}' ({guess}known here: {known})")

@@ -134,7 +134,7 @@ def test_virtual_axis_from_config_and_unknown_key():
     ax = VirtualAxis.from_config("pan", {"kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
                                          "speed_deg_s": 90, "accel_deg_s2": 900, "position_deg": 5})
     assert ax.limits.high == pytest.approx(math.radians(30)) and ax.position() == pytest.approx(math.radians(5))
-    with pytest.raises(DriverConfigError, match=r"^\[pan\] option 'speed' = 1: unknown option"):
+    with pytest.raises(DriverConfigError, match=r"^\[pan\] option 'speed' = 1: unknown key"):
         VirtualAxis.from_config("pan", {"kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
                                         "speed_deg_s": 90, "accel_deg_s2": 900, "speed": 1})
     ax.enable()

@@ -504,7 +504,7 @@ def test_no_drive_on_the_bus():
 @pytest.mark.parametrize("key,value,message", [
     ("node_id", 128, r"^\[x\] option 'node_id' = 128: must be <= 127$"),
     ("interface", "usb", r"^\[x\] option 'interface' = 'usb': not one of "),
-    ("speed_mm", 3.0, r"^\[x\] option 'speed_mm' = 3: unknown option"),
+    ("speed_mm", 3.0, r"^\[x\] option 'speed_mm' = 3: unknown key"),
     ("homing_method", 1, r"^\[x\] option 'homing_method' = 1: not one of "),
     ("travel_max_mm", -60, r"^\[x\] option 'travel_min_mm' = -?\d+: must be below travel_max_mm$"),
 ])

@@ -50,8 +50,8 @@ def test_systemd_directories_win(tmp_path):
 
 
 @pytest.mark.parametrize("data, key, words", [
-    ({"rig": {"type": "emulated"}, "deamon": {}}, "deamon", "unknown option"),
-    ({"rig": {"type": "emulated"}, "daemon": {"queue_inspection": True}}, "daemon.queue_inspection", "unknown option"),
+    ({"rig": {"type": "emulated"}, "deamon": {}}, "deamon", "unknown key"),
+    ({"rig": {"type": "emulated"}, "daemon": {"queue_inspection": True}}, "daemon.queue_inspection", "unknown key"),
     ({"rig": {"type": "emulated"}, "daemon": {"queue_inspections": 1}}, "daemon.queue_inspections", "expected true or false"),
     ({"rig": {"type": "emulated"}, "daemon": {"max_clients": True}}, "daemon.max_clients", "expected an integer"),
     ({"rig": {"type": "emulated"}, "daemon": {"max_clients": 0}}, "daemon.max_clients", "= 0: must be >= 1"),
@@ -65,7 +65,7 @@ def test_systemd_directories_win(tmp_path):
     ({"rig": {"type": "emulated"}, "recording": {"live_url": "ftp://x"}}, "recording.live_url", "rerun"),
     ({"rig": {"type": "emulated"}, "recording": {"image_max_side": "big"}}, "recording.image_max_side", "= 'big': expected an integer"),
     ({"rig": {"type": "emulated"}, "sites": {"bad name": {}}}, "sites.bad name", "site names"),
-    ({"rig": {"type": "emulated"}, "sites": {"a": {"notes": "x"}}}, "sites.a.notes", "[sites.a] option 'notes' = 'x': unknown option"),
+    ({"rig": {"type": "emulated"}, "sites": {"a": {"notes": "x"}}}, "sites.a.notes", "[sites.a] option 'notes' = 'x': unknown key"),
     ({"rig": {"type": "emulated"}, "sites": {"a": {"schedule": "monthly; rm -rf"}}}, "sites.a.schedule", "OnCalendar"),
     ({"daemon": {}}, "rig", "missing"),
 ])

@@ -66,7 +66,7 @@ def test_unknown_options_are_errors_naming_the_first_and_the_known():
     r.getfloat("speed_mm_s")
     with pytest.raises(DriverConfigError) as e:
         r.check_unknown()
-    assert str(e.value) == "acr.toml: [rig.axes.x] option 'sped_mm_s' = 4: unknown option (known here: speed_mm_s)"
+    assert str(e.value) == "acr.toml: [rig.axes.x] option 'sped_mm_s' = 4: unknown key 'sped_mm_s' (did you mean 'speed_mm_s'? known here: speed_mm_s)"
 
 
 def test_nested_paths_and_the_callers_error_class():

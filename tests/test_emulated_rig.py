@@ -167,21 +167,21 @@ def test_silent_trigger_board_fails_capture_naming_it(clean):
 def test_factory_config_errors_name_the_key(tmp_path):
     cases = [
         ({"type": "robot"}, "[rig] option 'type' = 'robot': not one of twin, emulated, hardware"),
-        ({"type": "emulated", "sceen": "ci_small"}, "[rig] option 'sceen' = 'ci_small': unknown option"),
+        ({"type": "emulated", "sceen": "ci_small"}, "[rig] option 'sceen' = 'ci_small': unknown key"),
         ({"type": "emulated", "scene": "nowhere"}, "[rig] option 'scene' = 'nowhere': no shipped scene 'nowhere'"),
     ]
     hw = _hardware_config(tmp_path, channel="unused", modbus_port=1, trigger_port="/dev/null")
     bad_axis = _deep(hw, ["axes", "x", "speed_mm_sec"], 5)
-    cases.append((bad_axis, "[rig.axes.x] option 'speed_mm_sec' = 5: unknown option"))
+    cases.append((bad_axis, "[rig.axes.x] option 'speed_mm_sec' = 5: unknown key"))
     cases.append((_deep(hw, ["axes", "yaw", "driver"], "ethercat"),
                   "[rig.axes.yaw] option 'driver' = 'ethercat': not one of cia402, modbus-tcp, modbus-rtu, twin"))
-    cases.append((_deep(hw, ["camera", "fps"], 30), "[rig.camera] option 'fps' = 30: unknown option"))
-    cases.append((_deep(hw, ["trigger", "parity"], "N"), "[rig.trigger] option 'parity' = 'N': unknown option"))
+    cases.append((_deep(hw, ["camera", "fps"], 30), "[rig.camera] option 'fps' = 30: unknown key"))
+    cases.append((_deep(hw, ["trigger", "parity"], "N"), "[rig.trigger] option 'parity' = 'N': unknown key"))
     cases.append((_deep(hw, ["axes", "w"], {"driver": "cia402"}), "[rig.axes] option 'w' = a table: not an axis of [rig.chain]"))
     cases.append((_deep(hw, ["axes", "yaw"], {"driver": "twin", "kind": "rotary", "travel_min_deg": -30,
                                                "travel_max_deg": 30, "speed_deg_s": 6, "accel_deg_s2": 20,
                                                "port": 502}),
-                  "[rig.axes.yaw] option 'port' = 502: unknown option"))
+                  "[rig.axes.yaw] option 'port' = 502: unknown key"))
     cases.append((_deep(hw, ["axes", "yaw"], {"driver": "twin", "kind": "linear", "travel_min_mm": -30,
                                                "travel_max_mm": 30, "speed_mm_s": 6, "accel_mm_s2": 20}),
                   "[rig.axes.yaw] option 'kind' = 'linear': does not match [rig.chain], which says 'rotary'"))

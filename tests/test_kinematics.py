@@ -103,8 +103,8 @@ def test_check_limits_names_the_axis():
 
 
 @pytest.mark.parametrize("mutate,pattern", [
-    (lambda c: c.__setitem__("speed", 1), r"^\[chain\] option 'speed' = 1: unknown option"),
-    (lambda c: c["axes"][2].__setitem__("limit_mm", [0, 1]), r"^\[chain\.axes\[2\]\] option 'limit_mm' = \[0, 1\]: unknown option"),
+    (lambda c: c.__setitem__("speed", 1), r"^\[chain\] option 'speed' = 1: unknown key"),
+    (lambda c: c["axes"][2].__setitem__("limit_mm", [0, 1]), r"^\[chain\.axes\[2\]\] option 'limit_mm' = \[0, 1\]: unknown key"),
     (lambda c: c["axes"][3].__setitem__("limits_mm", [0, 1]), r"^\[chain\.axes\[3\]\] option 'limits_mm' = \[0, 1\]: not valid for a rotary axis"),
     (lambda c: c["axes"][1].pop("limits_mm"), r"^\[chain\.axes\[1\]\] option 'limits_mm': missing$"),
     (lambda c: c["axes"][0].__setitem__("axis", [1, 0]), r"^\[chain\.axes\[0\]\] option 'axis' = \[1, 0\]: expected 3 numbers$"),
@@ -124,7 +124,7 @@ def test_config_errors_name_the_key(mutate, pattern):
 def test_extra_axis_keys_are_left_to_the_caller():
     cfg = copy.deepcopy(KinematicChain.default_config())
     cfg["axes"][0]["speed_mm_s"] = 20
-    with pytest.raises(DriverConfigError, match=r"\[chain\.axes\[0\]\] option 'speed_mm_s' = 20: unknown option"):
+    with pytest.raises(DriverConfigError, match=r"\[chain\.axes\[0\]\] option 'speed_mm_s' = 20: unknown key"):
         KinematicChain.from_config(cfg)
     chain = KinematicChain.from_config(cfg, extra_axis_keys={"speed_mm_s"})
     assert chain.names == ["x", "y", "z", "yaw", "pitch", "roll"]

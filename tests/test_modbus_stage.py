@@ -229,7 +229,7 @@ def test_nothing_listening():
 
 
 @pytest.mark.parametrize("overrides,message", [
-    (dict(serial_port="/dev/ttyUSB0"), r"^\[pan\] option 'serial_port' = '/dev/ttyUSB0': unknown option"),
+    (dict(serial_port="/dev/ttyUSB0"), r"^\[pan\] option 'serial_port' = '/dev/ttyUSB0': unknown key"),
     (dict(device_id=0), r"^\[pan\] option 'device_id' = 0: must be >= 1$"),
     (dict(transport="udp"), r"^\[pan\] option 'transport' = 'udp': not one of tcp, rtu$"),
     (dict(travel_min_deg=100), r"^\[pan\] option 'travel_min_deg' = 100: must be below travel_max_deg$"),

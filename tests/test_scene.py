@@ -79,7 +79,7 @@ def _set(path):
 
 @pytest.mark.parametrize("path,value,message", [
     (("planes", 2, "size_m"), [1.0], "scene.toml: [planes[2]] option 'size_m' = [1]: expected 2 numbers"),
-    (("camera", "focal"), 3, "scene.toml: [camera] option 'focal' = 3: unknown option"),
+    (("camera", "focal"), 3, "scene.toml: [camera] option 'focal' = 3: unknown key"),
     (("camera", "width"), "640", "scene.toml: [camera] option 'width' = '640': expected an integer"),
     (("camera", "hfov_deg"), 200.0, "scene.toml: [camera] option 'hfov_deg' = 200: must be <= 170"),
     (("lights", "reference", "distance_m"), KeyError, "scene.toml: [lights.reference] option 'distance_m': missing"),
@@ -93,14 +93,14 @@ def _set(path):
     (("objects", 0, "type"), "cone", "scene.toml: [objects[0]] option 'type' = 'cone': not one of sphere, cylinder, box"),
     (("objects", 0, "radius_m"), -0.1, "scene.toml: [objects[0]] option 'radius_m' = -0.1: must be > 0"),
     (("rig", "axes", 0, "speed_deg_s"), 3, "scene.toml: [rig.axes[0]] option 'speed_deg_s' = 3: not valid for a linear axis"),
-    (("rig", "axes", 1, "gear"), 3, "scene.toml: [rig.axes[1]] option 'gear' = 3: unknown option"),
+    (("rig", "axes", 1, "gear"), 3, "scene.toml: [rig.axes[1]] option 'gear' = 3: unknown key"),
     (("rig", "axes", 2, "limits_mm"), [5, -5], "scene.toml: [rig.axes[2]] option 'limits_mm' = [5, -5]: low must be below high"),
     (("poses", "reference_mm_deg", "w"), 0.0, "scene.toml: [poses.reference_mm_deg] option 'w': unknown axis"),
     (("poses", "reference_mm_deg", "x"), 900.0, "scene.toml: [poses] option 'reference_mm_deg': axis x: target 900 mm outside"),
     (("hand_eye", "t_mm"), [1, 2], "scene.toml: [hand_eye] option 't_mm' = [1, 2]: expected 3 numbers"),
     (("changes", 0, "target"), "roof", "scene.toml: [changes[0]] option 'target': no plane or object named 'roof'"),
     (("changes", 1, "kind"), "paint", "scene.toml: [changes[1]] option 'kind' = 'paint': not one of remove, alter"),
-    (("scene", "colour"), 1, "scene.toml: [scene] option 'colour' = 1: unknown option"),
+    (("scene", "colour"), 1, "scene.toml: [scene] option 'colour' = 1: unknown key"),
 ])
 def test_errors_name_the_key_path(ci_doc, path, value, message):
     doc = copy.deepcopy(ci_doc)
