@@ -18,7 +18,11 @@ detected pixels farther than 2 px from any true change, in % of the image.
 (c) time: detect_changes with the homography given (as in the daemon) and with the SIFT fallback
 (as `acr estimate changes`), 1920x1280 and 5760x3840 (an FGCD pair resized), wall and CPU s.
 
-Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--time]
+With ``--register pair`` each FGCD pair is registered by the detector itself (as `acr estimate
+changes`: features, else dense, else identity; a pair without a map scores F1 0); the baseline
+keeps the group's homography.
+
+Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--time] [--register pair]
 (no part named: all three; --twin default twin/scenes/validation). Writes benchmarks/results/
 change_bench.md and .json (change_bench_TAG.* with --tag) and change_bench_fgcd.png (reference, current, map, ground truth).
 """
@@ -63,8 +67,25 @@ def best_threshold_f1(score: np.ndarray, truth: np.ndarray) -> float:
     return float(np.max(2 * tp / (np.arange(1, t.size + 1) + t.sum())))
 
 
-def run_fgcd(groups: list[str], combos: list[tuple[int, int]]) -> dict:
+def _pair_registration(ref: np.ndarray, cur: np.ndarray, feats: dict, ref_name: str, cur_name: str) -> dict:
+    """The detector's own registration of one pair (what detect_changes does without geometry),
+    with each image's features extracted once per group: keyword arguments for detect_changes."""
+    from estimation import changes
+    from estimation.features import FeatureConfig, extract_features
+
+    for name, img in ((ref_name, ref), (cur_name, cur)):
+        if name not in feats:
+            feats[name] = extract_features(img, None, FeatureConfig())
+    if hasattr(changes, "register"):
+        return {"registration": changes.register(ref, cur, feats[ref_name], feats[cur_name])}
+    return {"H_cur_ref": changes.register_homography(ref, cur, feats[ref_name], feats[cur_name])}   # main before #22
+
+
+def run_fgcd(groups: list[str], combos: list[tuple[int, int]], register: str = "group") -> dict:
+    """``register`` "group": every pair of a group uses the group's homography (1-1 / 2-1);
+    "pair": the detector registers each pair itself, as `acr estimate changes` does."""
     from estimation.changes import detect_changes, register_homography
+    from estimation.errors import EstimationError
 
     d = fgcd_dir()
     rows, grid = [], []
@@ -73,19 +94,46 @@ def run_fgcd(groups: list[str], combos: list[tuple[int, int]]) -> dict:
         gt = cv2.imread(str(gd / "GT.png"), cv2.IMREAD_GRAYSCALE) > 127
         mask = cv2.imread(str(gd / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
         H = register_homography(cv2.imread(str(gd / "1-1.png")), cv2.imread(str(gd / "2-1.png")))
+        feats: dict[str, object] = {}
         for i, j in combos:
             ref, cur = cv2.imread(str(gd / f"1-{i}.png")), cv2.imread(str(gd / f"2-{j}.png"))
-            res = detect_changes(ref, cur, H_cur_ref=H)
-            diff = np.abs(res.ref_aligned.astype(np.float32).mean(axis=2) - cur.astype(np.float32).mean(axis=2))
+            try:
+                if register == "group":
+                    res = detect_changes(ref, cur, H_cur_ref=H)
+                else:
+                    res = detect_changes(ref, cur, **_pair_registration(ref, cur, feats, f"1-{i}", f"2-{j}"))
+            except EstimationError as exc:      # no map: F1 0, counted
+                res = None
+                note = f"{type(exc).__name__}: {exc}"
+            if res is None:
+                diff = np.abs(cv2.warpPerspective(ref, H, (cur.shape[1], cur.shape[0])).astype(np.float32).mean(axis=2)
+                              - cur.astype(np.float32).mean(axis=2))
+                valid = mask & (cv2.warpPerspective(np.full(ref.shape[:2], 255, np.uint8), H,
+                                                    (cur.shape[1], cur.shape[0]), flags=cv2.INTER_NEAREST) > 0)
+                rows.append({"group": g, "ref_light": i, "cur_light": j, "f1": 0.0,
+                             "baseline_oracle_f1": best_threshold_f1(diff[valid], gt[valid]), "seconds": float("nan"),
+                             "registration": "none", "note": note})
+                print(f"  FGCD {g} 1-{i} vs 2-{j}: NO MAP ({note})", flush=True)
+                continue
+            if register == "pair":       # the baseline keeps the group's registration (always found)
+                ref_group = cv2.warpPerspective(ref, H, (cur.shape[1], cur.shape[0]), flags=cv2.INTER_LINEAR,
+                                                borderMode=cv2.BORDER_REPLICATE)
+            else:
+                ref_group = res.ref_aligned
+            diff = np.abs(ref_group.astype(np.float32).mean(axis=2) - cur.astype(np.float32).mean(axis=2))
             valid = mask & (cv2.warpPerspective(np.full(ref.shape[:2], 255, np.uint8), H,
                                                 (cur.shape[1], cur.shape[0]), flags=cv2.INTER_NEAREST) > 0)
             ours = f1(res.changed[valid], gt[valid])
+            reg = getattr(res, "registration", None)        # None: a detector before registration was reported
+            reg_name = reg.method.value if reg is not None else ("given" if register == "group" else "features")
+            reg_conf = reg.confidence if reg is not None else float("nan")
             base = best_threshold_f1(diff[valid], gt[valid])
             rows.append({"group": g, "ref_light": i, "cur_light": j, "f1": ours, "baseline_oracle_f1": base,
-                         "seconds": res.seconds})
+                         "seconds": res.seconds, "registration": reg_name, "registration_confidence": reg_conf})
             if (i, j) in ((1, 4), (3, 6)):
                 grid.append((g, i, j, ref, cur, res.changed, gt))
-            print(f"  FGCD {g} 1-{i} vs 2-{j}: F1 {ours:.3f}, baseline (oracle threshold) {base:.3f}", flush=True)
+            print(f"  FGCD {g} 1-{i} vs 2-{j}: F1 {ours:.3f}, baseline (oracle threshold) {base:.3f}, registration "
+                  f"{reg_name} ({reg_conf:.2f})", flush=True)
     if grid:
         _grid_png(grid)
     return {"rows": rows}
@@ -110,7 +158,7 @@ def _grid_png(items) -> None:
 
 def summarise_fgcd(rows: list[dict]) -> tuple[list[str], dict]:
     lines = ["| half | groups | n pairs | F1 ours (mean) | F1 baseline, oracle threshold (mean) | ratio | "
-             "pairs with ratio >= 2 |", "|---|---|---|---|---|---|---|"]
+             "pairs with ratio >= 2 | no map | registered densely / identity |", "|---|---|---|---|---|---|---|---|---|"]
     summary = {}
     for half, groups in (("tune", TUNE_GROUPS), ("validation", VALIDATION_GROUPS)):
         sel = [r for r in rows if r["group"] in groups]
@@ -121,8 +169,21 @@ def summarise_fgcd(rows: list[dict]) -> tuple[list[str], dict]:
         n2 = sum(r["f1"] >= 2 * r["baseline_oracle_f1"] for r in sel)
         summary[half] = {"n": len(sel), "f1": ours, "baseline_oracle_f1": base, "ratio": ours / max(base, 1e-9),
                          "pairs_ratio_ge_2": n2}
+        nomap = sum(r.get("registration") == "none" for r in sel)
+        dense = sum(r.get("registration") == "dense" for r in sel)
+        ident = sum(r.get("registration") == "identity" for r in sel)
+        summary[half].update(no_map=nomap, dense=dense, identity=ident)
         lines.append(f"| {half} | {', '.join(g for g in groups if any(r['group'] == g for r in sel))} | {len(sel)} | "
-                     f"{ours:.3f} | {base:.3f} | {ours / max(base, 1e-9):.2f}x | {n2} / {len(sel)} |")
+                     f"{ours:.3f} | {base:.3f} | {ours / max(base, 1e-9):.2f}x | {n2} / {len(sel)} | {nomap} | "
+                     f"{dense} / {ident} |")
+    lines += ["", "| group | n pairs | F1 ours | F1 baseline (oracle) | ratio | no map |", "|---|---|---|---|---|---|"]
+    for g in sorted({r["group"] for r in rows}):
+        sel = [r for r in rows if r["group"] == g]
+        ours = float(np.mean([r["f1"] for r in sel]))
+        base = float(np.mean([r["baseline_oracle_f1"] for r in sel]))
+        summary[g] = {"n": len(sel), "f1": ours, "baseline_oracle_f1": base, "ratio": ours / max(base, 1e-9)}
+        lines.append(f"| {g} | {len(sel)} | {ours:.3f} | {base:.3f} | {ours / max(base, 1e-9):.2f}x | "
+                     f"{sum(r.get('registration') == 'none' for r in sel)} |")
     lines += ["", "Per lighting combination (validation half, mean over its groups; ref light i rows, cur light j "
               "columns; ours / baseline-oracle):", "",
               "| i \\ j | " + " | ".join(str(j) for j in range(1, 8)) + " |", "|---" * 8 + "|"]
@@ -229,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--twin", nargs="*", help="scene folders (default twin/scenes/validation)")
     ap.add_argument("--time", action="store_true")
     ap.add_argument("--groups", default=",".join(TUNE_GROUPS + VALIDATION_GROUPS))
+    ap.add_argument("--register", choices=("group", "pair"), default="group",
+                    help="FGCD: one homography per group (default) or each pair registered by the detector "
+                         "(as `acr estimate changes`)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--tag", default="", help="results to change_bench_TAG.md/.json (runs side by side)")
     args = ap.parse_args(argv)
@@ -238,11 +302,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.fgcd or everything:
         combos = [(1, 1), (1, 4), (3, 6), (5, 2)] if args.quick else [(i, j) for i in range(1, 8) for j in range(1, 8)]
         print("FGCD:", flush=True)
-        fg = run_fgcd([g for g in args.groups.split(",") if g], combos)
+        fg = run_fgcd([g for g in args.groups.split(",") if g], combos, args.register)
         lines, summary = summarise_fgcd(fg["rows"])
-        out["fgcd"] = {"rows": fg["rows"], "summary": summary, "combos": len(combos)}
+        out["fgcd"] = {"rows": fg["rows"], "summary": summary, "combos": len(combos), "register": args.register}
         md += ["## (a) FGCD, pixel F1 inside mask.png (baseline threshold ORACLE-tuned per pair; parameters tuned "
-               "on Db-1, Db-2 only: Db-3..5 = validation)", ""] + lines + ["", "Picture grid: change_bench_fgcd.png", ""]
+               f"on Db-1, Db-2 only: Db-3..5 = validation; registration: {args.register})", ""] + lines + ["", "Picture grid: change_bench_fgcd.png", ""]
     if args.twin is not None or everything:
         folders = args.twin or [str(REPO / "twin" / "scenes" / "validation")]
         print("twin:", flush=True)

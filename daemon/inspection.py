@@ -29,6 +29,7 @@ from estimation.acr_policy import (
     ACRPolicy, Decision, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
 from estimation.changes import ChangeConfig, ChangeResult, detect_changes, plane_warps_from_matches
+from estimation.changes import register as register_pair
 from estimation.changes.regions import depth_from_sparse
 from estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
 from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
@@ -251,13 +252,20 @@ def final_changes(reference: ReferenceData, image: np.ndarray, cur_points: np.nd
     x_ref = reference.features.points[est.inlier_ref_idx]
     x_cur = cur_points[est.inlier_cur_idx]
     try:
-        H, warps = plane_warps_from_matches(x_ref, x_cur, reference.planes)
+        registration = None
+        try:
+            H, warps = plane_warps_from_matches(x_ref, x_cur, reference.planes)
+        except TooFewFeaturesError as exc:            # a map all the same: registered from the images
+            log.warning("change map of %s: %s; registered from the images", reference.site, exc)
+            registration = register_pair(reference.image, image)
+            H, warps = registration.H_cur_ref, []
         depth = None
         if reference.depth is not None and len(reference.depth.idx) >= 3:
             pts = reference.features.points[np.asarray(reference.depth.idx, dtype=np.int64)]
             pts_cur = cv2.perspectiveTransform(pts.reshape(-1, 1, 2), H).reshape(-1, 2)
             depth = depth_from_sparse(pts_cur, np.asarray(reference.depth.depth), image.shape[:2])
-        return detect_changes(reference.image, image, H_cur_ref=H, ref_planes=reference.planes, plane_warps=warps,
+        return detect_changes(reference.image, image, H_cur_ref=H, registration=registration,
+                              ref_planes=reference.planes, plane_warps=warps,
                               depth_m=depth, K=reference.intrinsics.K, config=config.changes)
     except EstimationError as exc:
         log.warning("change map of %s not computed: %s", reference.site, exc)

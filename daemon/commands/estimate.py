@@ -8,13 +8,16 @@ raises estimation.errors.InputError/TooFewFeaturesError; daemon/cli.py turns it 
 
 `acr estimate changes` writes DIR/change_map.png (255 = changed), DIR/change_prob.png (0-255),
 DIR/regions.json, all in CUR's pixel frame and size; ``--json`` prints regions.json's object
-plus "out". Without --intrinsics a plausible K is assumed (f = ASSUMED_FOCAL_PER_WIDTH x width,
+plus "out". Every readable pair gets a map: without enough matches the images are aligned
+densely, at worst compared as they are ("registration" in regions.json says which, with a
+confidence; a warning on stderr for the last). Without --intrinsics a plausible K is assumed (f = ASSUMED_FOCAL_PER_WIDTH x width,
 centred); K serves the mm^2 areas (with --distance-m) and the size check.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -168,11 +171,14 @@ def run_changes(args: argparse.Namespace) -> int:
         (out / "regions.json").write_text(json.dumps(doc, indent=1))
     except OSError as exc:
         raise InputError(f"'{out / 'regions.json'}': cannot write ({exc.strerror})") from None
+    if res.registration is not None and res.registration.warning:
+        print(f"warning: {res.registration.warning}", file=sys.stderr)
     if args.json:
         print(json.dumps({**doc, "out": str(out)}))
     else:
         area = sum(r.area_px for r in res.regions)
         print(f"{len(res.regions)} changed regions, {area:.0f} px ({100 * res.changed_fraction():.3f} % of the "
-              f"image), comparable {100 * float(res.comparable.mean()):.1f} %, {res.seconds:.2f} s; "
+              f"image), comparable {100 * float(res.comparable.mean()):.1f} %, registered by "
+              f"{res.registration.method.value} (confidence {res.registration.confidence:.2f}), {res.seconds:.2f} s; "
               f"written to {out}/change_map.png, change_prob.png, regions.json")
     return 0

@@ -65,8 +65,9 @@ def fit_homography(x_ref: np.ndarray, x_cur: np.ndarray) -> tuple[np.ndarray, in
 
 
 def register_homography(ref: np.ndarray, cur: np.ndarray, ref_features: Features | None = None,
-                        cur_features: Features | None = None) -> np.ndarray:
-    """H_cur_ref (full-res px) from RootSIFT matches; TooFewFeaturesError when none is trusted."""
+                        cur_features: Features | None = None, with_inliers: bool = False):
+    """H_cur_ref (full-res px) from RootSIFT matches (with its number of inliers if
+    ``with_inliers``); TooFewFeaturesError when none is trusted."""
     fr = ref_features if ref_features is not None else extract_features(ref, None, FeatureConfig())
     fc = cur_features if cur_features is not None else extract_features(cur, None, FeatureConfig())
     m = match_features(fr, fc, MatchConfig(ratio=0.8, mutual=True))
@@ -74,7 +75,7 @@ def register_homography(ref: np.ndarray, cur: np.ndarray, ref_features: Features
     if fit is None:
         raise TooFewFeaturesError(f"changes: no homography between the images ({len(m)} matches, "
                                   f"need {MIN_INLIERS} consistent ones)")
-    return fit[0]
+    return fit if with_inliers else fit[0]
 
 
 def plane_warps_from_matches(x_ref: np.ndarray, x_cur: np.ndarray, planes: PlaneSegmentation | None

@@ -10,10 +10,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..types import PlaneSegmentation
-from .align import PlaneWarp, align, register_homography
+from .align import PlaneWarp, align
 from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, local_chroma_balance,
                    sample, structure_dissimilarity)
 from .regions import ChangeRegion, extract_regions
+from .register import Registration, RegistrationMethod, register
 
 # Working resolution (longest side, px): 1920 keeps a 3 px change at 5760 px one working pixel
 # and the whole detector within its time budget (README.md: Time).
@@ -91,7 +92,8 @@ class ChangeResult:
     ``probability``: float32 in [0, 1] (0 where not comparable); ``changed``: bool;
     ``comparable``: bool (False: outside the warped reference, plane borders, saturated, dark);
     ``ref_aligned``: the reference warped into the current frame (uint8, like CUR);
-    ``H_cur_ref``: the global homography (full-res px, x_cur ~ H x_ref).
+    ``H_cur_ref``: the global homography (full-res px, x_cur ~ H x_ref); ``registration``: how
+    it was found, with a confidence and a warning (register.py).
     """
 
     probability: np.ndarray
@@ -103,6 +105,7 @@ class ChangeResult:
     planes_warped: int
     seconds: float
     diagnostics: dict = field(default_factory=dict)
+    registration: Registration | None = None
 
     def changed_fraction(self) -> float:
         return float(self.changed.mean())
@@ -112,6 +115,7 @@ class ChangeResult:
                 "changed_fraction": round(self.changed_fraction(), 6),
                 "comparable_fraction": round(float(self.comparable.mean()), 6),
                 "H_cur_ref": np.asarray(self.H_cur_ref).tolist(), "planes_warped": self.planes_warped,
+                "registration": None if self.registration is None else self.registration.to_json(),
                 "seconds": round(self.seconds, 4)}
 
 
@@ -201,6 +205,7 @@ def _agreeing_compact(st_u: np.ndarray, ch_u: np.ndarray, evidence: np.ndarray, 
 
 
 def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | None = None,
+                   registration: Registration | None = None,
                    ref_planes: PlaneSegmentation | None = None, plane_warps: list[PlaneWarp] | tuple = (),
                    depth_m: np.ndarray | float | None = None, K: np.ndarray | None = None,
                    config: ChangeConfig = ChangeConfig()) -> ChangeResult:
@@ -208,9 +213,11 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
 
     Geometry, most specific first: ``plane_warps`` (per reference plane of ``ref_planes``,
     H_cur_ref each) over ``H_cur_ref`` (global, full-res px, x_cur ~ H x_ref); with neither, one
-    homography from SIFT matches. ``depth_m`` (current-frame Z in metres: HxW of CUR or one
+    homography from SIFT matches, else a dense alignment, else identity (register.py: every pair
+    gets a map; ``registration`` in the result says which; a ``registration`` given replaces
+    ``H_cur_ref``). ``depth_m`` (current-frame Z in metres: HxW of CUR or one
     number) and ``K`` (current camera) give region areas in mm^2. Raises InputError on bad
-    input, TooFewFeaturesError when no homography can be found.
+    input.
     """
     t0 = time.perf_counter()
     ref = _check_image(ref, "reference")
@@ -219,7 +226,13 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         ref, cur = _bgr(ref), _bgr(cur)
     if ref_planes is not None and ref_planes.labels.ndim != 2:
         raise InputError("changes: reference plane labels must be a 2-D array")
-    H = register_homography(ref, cur) if H_cur_ref is None else np.asarray(H_cur_ref, np.float64)
+    if registration is not None:
+        reg = registration
+    elif H_cur_ref is not None:
+        reg = Registration(np.asarray(H_cur_ref, np.float64), RegistrationMethod.GIVEN, 1.0)
+    else:
+        reg = register(ref, cur)
+    H = reg.H_cur_ref
     h_full, w_full = cur.shape[:2]
     s = min(1.0, config.work_max_side / float(max(h_full, w_full)))
     cur_w = _resize(cur, s)
@@ -298,7 +311,7 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
                                 comparable, config.fine_evidence)
     binary = _drop_small(binary, config.min_area_px * s * s)
     mm2 = _mm2_per_px(depth_m, K, (h_full, w_full), binary.shape)
-    regions = extract_regions(binary, prob, s, H, mm2)
+    regions = extract_regions(binary, prob, s, H, mm2, reg.confidence)
     full = (w_full, h_full)
     up = (lambda x, interp: x if s == 1.0 else cv2.resize(x, full, interpolation=interp))
     prob_full = up(prob, cv2.INTER_LINEAR)
@@ -310,4 +323,4 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         ref_aligned = cv2.warpPerspective(ref, H, full, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return ChangeResult(prob_full, changed_full, comparable_full, ref_aligned, regions, H, al.per_plane,
                         time.perf_counter() - t0,
-                        {"align_seconds": t_align, "work_scale": s, "cue_units": units})
+                        {"align_seconds": t_align, "work_scale": s, "cue_units": units}, reg)

@@ -22,7 +22,9 @@ POLY_EPS_PX = 0.7
 @dataclass(frozen=True)
 class ChangeRegion:
     """One connected changed region. ``area_mm2`` only where depth was known; ``status`` is
-    "new" or "known" once compared with the site's history, else ""."""
+    "new" or "known" once compared with the site's history, else ""; ``confidence`` in [0, 1]:
+    the mean change probability times the registration's confidence (register.py), None when
+    not known (regions stored before it was reported)."""
 
     id: int
     polygon_cur_px: np.ndarray          # (N,2) float64
@@ -32,9 +34,11 @@ class ChangeRegion:
     centroid_cur_px: tuple[float, float]
     mean_probability: float
     status: str = ""
+    confidence: float | None = None
 
     def to_json(self) -> dict:
         return {"id": self.id, "status": self.status, "area_px": round(float(self.area_px), 1),
+                "confidence": None if self.confidence is None else round(float(self.confidence), 4),
                 "area_mm2": None if self.area_mm2 is None else round(float(self.area_mm2), 3),
                 "centroid_cur_px": [round(float(c), 2) for c in self.centroid_cur_px],
                 "mean_probability": round(float(self.mean_probability), 4),
@@ -47,7 +51,8 @@ class ChangeRegion:
                             np.asarray(d["polygon_ref_px"], np.float64).reshape(-1, 2), float(d["area_px"]),
                             None if d.get("area_mm2") is None else float(d["area_mm2"]),
                             tuple(float(c) for c in d["centroid_cur_px"]), float(d["mean_probability"]),
-                            str(d.get("status", "")))
+                            str(d.get("status", "")),
+                            None if d.get("confidence") is None else float(d["confidence"]))
 
 
 def _to_full(xy_work: np.ndarray, scale: float) -> np.ndarray:
@@ -61,7 +66,7 @@ def _map_points(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def extract_regions(binary: np.ndarray, prob: np.ndarray, scale: float, H_cur_ref: np.ndarray,
-                    mm2_per_px: np.ndarray | None) -> list[ChangeRegion]:
+                    mm2_per_px: np.ndarray | None, registration_confidence: float = 1.0) -> list[ChangeRegion]:
     """Regions of a working-resolution binary map (bool); ``mm2_per_px``: working-resolution map
     of the surface area (mm^2) one *full-resolution* pixel covers, or None."""
     n, lab, stats, cents = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
@@ -80,8 +85,9 @@ def extract_regions(binary: np.ndarray, prob: np.ndarray, scale: float, H_cur_re
             v = mm2_per_px[y:y + h, x:x + w][sel]
             v = v[np.isfinite(v)]
             a_mm2 = float(np.median(v) * area / scale ** 2) if v.size else None
+        p = float(prob[y:y + h, x:x + w][sel].mean())
         out.append(ChangeRegion(len(out) + 1, poly, _map_points(H_ref_cur, poly), float(area / scale ** 2), a_mm2,
-                                tuple(_to_full(cents[k], scale)), float(prob[y:y + h, x:x + w][sel].mean())))
+                                tuple(_to_full(cents[k], scale)), p, confidence=p * registration_confidence))
     return out
 
 
