@@ -235,28 +235,34 @@ def test_a_second_daemon_sharing_a_directory_refuses_to_start(tmp_path, shared):
         live.write_bytes(b"RRF2" + os.urandom(4096))            # a recording being written: no footer yet
         before = live.read_bytes()
         what = {"logs_dir": "logs directory", "runtime_dir": "runtime directory", "state_dir": "state directory"}[shared]
-        second_daemon, outcome = Daemon(b), []
-
-        def run_second() -> None:
-            try:
-                outcome.append(second_daemon.run())
-            except BaseException as exc:     # noqa: BLE001 - the refusal is the expected outcome
-                outcome.append(exc)
-
-        t2 = threading.Thread(target=run_second, daemon=True)
-        t2.start()
-        t2.join(30)
-        if t2.is_alive():                    # it started beside the first one: stop it, then fail
-            second_daemon.request_stop("test end")
-            t2.join(30)
-            pytest.fail(f"a second daemon sharing the {what} started")
-        assert isinstance(outcome[0], InstanceLockedError), outcome
-        assert f"pid {os.getpid()}" in str(outcome[0]) and f"uses the {what} " in str(outcome[0])
+        refusal = _second_daemon_refusal(Daemon(b), what)
+        assert f"pid {os.getpid()}" in str(refusal) and f"uses the {what} " in str(refusal)
         assert live.read_bytes() == before
         assert client.request("status")["state"] == "idle"
     finally:
         d.request_stop("test end")
         t.join(30)
+
+
+def _second_daemon_refusal(second: Daemon, what: str) -> InstanceLockedError:
+    """Run ``second`` on a thread: it must refuse at once; one that starts is stopped, then fails."""
+    outcome: list = []
+
+    def run_second() -> None:
+        try:
+            outcome.append(second.run())
+        except BaseException as exc:     # noqa: BLE001 - the refusal is the expected outcome
+            outcome.append(exc)
+
+    t = threading.Thread(target=run_second, daemon=True)
+    t.start()
+    t.join(30)
+    if t.is_alive():                     # it started beside the first one: stop it, then fail
+        second.request_stop("test end")
+        t.join(30)
+        pytest.fail(f"a second daemon sharing the {what} started")
+    assert isinstance(outcome[0], InstanceLockedError), outcome
+    return outcome[0]
 
 
 def test_a_recording_name_is_claimed_exclusively(tmp_path):
@@ -377,3 +383,42 @@ def test_every_exit_code_a_command_returns_is_in_its_row():
     assert exit_codes.PIPE_CLOSED in {int(r) for r in __import__("re").findall(
         r"^\| (\d+) \|", (REPO / "docs" / "CLI.md").read_text(), flags=__import__("re").M)}
 
+
+
+def test_hostile_cases_leave_a_running_job_untouched(tmp_path, capsys, image):
+    """While an inspection runs (held between iterations): a second daemon sharing only the logs
+    directory is refused, a commissioning request with a tiny --timeout-s is refused busy, and
+    the CLI's bad inputs fail alone; the job then ends converged, its result stored."""
+    from test_control import Gate, PointRig, _procedures, _wait, _wait_idle
+
+    gate = Gate()
+    data = {"rig": {"type": "test"}, "sites": {"wall": {}}, "daemon": {"client_timeout_s": 2.0}}
+    cfg = parse_config(data, tmp_path / "a" / "acr.toml", env={})
+    d = Daemon(cfg, procedures=_procedures(PointRig(), gate))
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
+        _wait(client, client.request("reference_capture", site="wall")["job_id"])
+        gate.proceed.clear()
+        job_id = client.request("inspect", site="wall")["job_id"]
+        assert gate.at_iteration.wait(5)
+        other = parse_config({**data, "daemon": {"logs_dir": str(cfg.daemon.logs_dir)}}, tmp_path / "b" / "acr.toml",
+                             env={})
+        _second_daemon_refusal(Daemon(other, procedures=_procedures(PointRig(), Gate())), "logs directory")
+        with pytest.raises(ReplyError) as e:
+            client.request("rig_move", timeout_s=0.001, targets={"x_mm": 1.0})
+        assert e.value.kind == "busy"
+        k = tmp_path / "K.json"
+        k.write_text(K_EXAMPLE.read_text().replace("614.4221641443179", "NaN", 1))
+        assert main(["estimate", "pose", "--ref", str(image), "--cur", str(image), "--intrinsics", str(k)]) == 2
+        capsys.readouterr()
+        assert client.request("status")["state"] == "inspecting"
+        gate.proceed.set()
+        job = _wait(client, job_id)
+        assert job["status"] == "done" and job["result"]["converged"] is True
+        assert [r["outcome"] for r in client.request("history", site="wall")["results"]] == ["converged"]
+    finally:
+        gate.proceed.set()
+        d.request_stop("test end")
+        t.join(10)
