@@ -75,7 +75,7 @@ REQUESTS: Final[dict[str, dict[str, FieldSpec]]] = {
     "reference_capture": {"site": FieldSpec(str), "note": FieldSpec(str, False), "force": FieldSpec(bool, False)},
     "abort": {"job_id": FieldSpec(int, False, 1)},          # job_id: only that job (running or queued)
     "sites": {},
-    "history": {"site": FieldSpec(str), "limit": FieldSpec(int, False, 1, 100_000)},
+    "history": {"site": FieldSpec(str), "limit": FieldSpec(int, False, 1, 100_000), "trend": FieldSpec(bool, False)},
     "clear_fault": {},
     "job": {"job_id": FieldSpec(int, True, 1)},
     "sim_lighting": {"epoch": FieldSpec(str)},

@@ -749,13 +749,19 @@ class Daemon:
         limit = req.fields.get("limit", 20)
         if limit < 1:
             raise RequestError("history: 'limit' must be >= 1")
+        from .change_history import result_files, trend
+
         refs = [vars(r) for r in self.store.history(site)]
-        results = [vars(r) for r in self.store.results(site)]
+        infos = self.store.results(site)
+        results = [dict(vars(r), **result_files(r)) for r in infos]     # recording + change map per job
         if not refs and not results and site not in self.config.sites:
             raise NotFoundError(f"unknown site '{site}' (configured: {', '.join(sorted(self.config.sites)) or 'none'})",
                                 hint="`acr sites` lists the known sites")
-        return {"site": site, "configured": site in self.config.sites,
-                "references": jsonable(refs[-limit:]), "results": jsonable(results[-limit:])}
+        reply = {"site": site, "configured": site in self.config.sites,
+                 "references": jsonable(refs[-limit:]), "results": jsonable(results[-limit:])}
+        if req.fields.get("trend"):
+            reply["trend"] = [p.to_json() for p in trend(infos)]
+        return reply
 
     def _accept_job(self, req: Request, *, busy: bool) -> _Job:
         site = req.fields["site"]

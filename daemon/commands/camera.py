@@ -76,6 +76,14 @@ def cmd_board(args: argparse.Namespace) -> int:
     img = board_image(board, args.px_per_square, args.margin_px)
     if not cv2.imwrite(args.out, img):
         raise InputError(f"cannot write {args.out} (the extension picks the format: .png)")
+    if args.json:
+        print(json.dumps({"ok": True, "file": str(args.out), "board": board.kind, "squares_x": board.squares_x,
+                          "squares_y": board.squares_y, "square_mm": board.square_m * 1e3,
+                          **({"marker_mm": board.marker_m * 1e3, "dictionary": board.dictionary, "legacy": board.legacy}
+                             if board.kind == "charuco" else {}),
+                          "width_px": int(img.shape[1]), "height_px": int(img.shape[0]),
+                          "px_per_square": args.px_per_square, "margin_px": args.margin_px}, indent=1))
+        return 0
     print(f"{board.kind} board {board.squares_x}x{board.squares_y}, {img.shape[1]}x{img.shape[0]} px, written to "
           f"{args.out}; print it so that one square measures {board.square_m * 1e3:g} mm")
     return 0
@@ -108,4 +116,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--px-per-square", type=int, default=200, help="resolution (default 200 px per square)")
     p.add_argument("--margin-px", type=int, default=0, help="white margin around the board")
     p.add_argument("--out", required=True, help="PNG file")
+    p.add_argument("--json", action="store_true", help="the board's geometry and the file as one JSON object")
     p.set_defaults(func=cmd_board)

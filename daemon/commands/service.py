@@ -189,6 +189,13 @@ def summary_text(res: dict) -> str:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     client = _client(args)
+    if args.follow is not None:
+        return _follow(args, client)
+    if not args.site:
+        from daemon.errors import RequestError
+
+        raise RequestError("acr inspect: give SITE (or --follow [JOB] to re-attach to a running job)",
+                          hint="`acr sites` lists the sites")
     reply = client.request("inspect", site=args.site)
     if not args.wait:
         _emit(args, reply, f"inspection of {args.site} {reply['status']} as job {reply['job_id']}"
@@ -201,6 +208,19 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     _emit(args, res, summary_text(res))
     end_as_signalled(waited.signum)
     return job_exit_code(waited.job, res)
+
+
+def _follow(args: argparse.Namespace, client: ControlClient) -> int:
+    """`acr inspect --follow [JOB]`: progress and result of a job another client (a timer) started."""
+    job_id = args.follow or (client.request("status").get("job") or {}).get("job_id")
+    if not job_id:
+        from daemon.errors import NotFoundError
+
+        raise NotFoundError("no job is running to follow", hint="`acr history SITE` shows finished ones")
+    job = wait_job(client, job_id, show=True)
+    res = _result_json(job)
+    _emit(args, res, summary_text(res))
+    return job_exit_code(job, res)
 
 
 def job_exit_code(job: dict, res: dict | None = None) -> int:
@@ -253,7 +273,7 @@ def _region_line(g: dict) -> str:
 
 
 def cmd_history(args: argparse.Namespace) -> int:
-    h = _client(args).request("history", site=args.site, limit=args.limit)
+    h = _client(args).request("history", site=args.site, limit=args.limit, **({"trend": True} if args.trend else {}))
     if not h["references"] and not h["results"]:
         _emit(args, h, f"site {args.site} is configured but has no references or results yet "
                        f"(capture one: acr reference capture {args.site})")
@@ -267,8 +287,23 @@ def cmd_history(args: argparse.Namespace) -> int:
                      + ("-" if r["afd_px"] is None else f"{r['afd_px']:.2f} px") + _changes_summary(r.get("changes"))
                      + (f"  PROBLEM: {r['problem']}" if r.get("problem") else ""))
         lines += [_region_line(g) for g in ((r.get("changes") or {}).get("regions") or [])]
+        lines += _files_lines(r)
+    if args.trend:
+        from daemon.commands.trend import trend_lines
+
+        lines += trend_lines(h, args.site, args.trend_png)
     _emit(args, h, "\n".join(lines))
     return 0
+
+
+def _files_lines(r: dict) -> list[str]:
+    """A result's recording (or that retention deleted it) and change map."""
+    out = []
+    if r.get("recording"):
+        out.append(f"    recording: {r['recording']}" + ("" if r.get("recording_exists") else " (deleted by retention)"))
+    if r.get("change_map"):
+        out.append(f"    change map: {r['change_map']}")
+    return out
 
 
 def cmd_abort(args: argparse.Namespace) -> int:
@@ -410,8 +445,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(sub.add_parser("status", help="the daemon's state, job progress and last result")).set_defaults(func=cmd_status)
 
     p = _common(sub.add_parser("inspect", help="run an inspection of SITE"))
-    p.add_argument("site")
+    p.add_argument("site", nargs="?", help="the site (not with --follow)")
     p.add_argument("--wait", action="store_true", help="follow progress until the result")
+    p.add_argument("--follow", nargs="?", type=int, const=0, default=None, metavar="JOB",
+                   help="re-attach to a running job (default: the one running now) and wait for its result; "
+                        "Ctrl-C detaches, the job goes on")
     p.set_defaults(func=cmd_inspect)
 
     ref = sub.add_parser("reference", help="reference captures")
@@ -427,6 +465,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = _common(sub.add_parser("history", help="references and results of SITE"))
     p.add_argument("site")
     p.add_argument("--limit", type=int, default=20, help="newest entries shown (default 20)")
+    p.add_argument("--trend", action="store_true",
+                   help="also the series of every result (AFD, motions, changed area, duration) and a PNG plot of it")
+    p.add_argument("--trend-png", metavar="FILE", default=None, help="where the plot goes (default SITE-trend.png)")
     p.set_defaults(func=cmd_history)
 
     _common(sub.add_parser("abort", help="abort the running job")).set_defaults(func=cmd_abort)
