@@ -214,7 +214,7 @@ def _build_camera(section: ConfigReader, trigger_section: ConfigReader, base_dir
 
 def _check_axes(section: ConfigReader, chain: KinematicChain) -> dict[str, AxisTravel]:
     """Every [rig.axes.<name>] read as _build_axes reads it (no bus or device is opened); each
-    axis' travel, the chain's limits within the drive's; the chain's home must lie in the drive's."""
+    axis' kind and travel (the chain's limits, which must lie within the drive's)."""
     for name in section.options():
         if name not in chain.names:
             raise section.error(name, f"not an axis of [rig.chain] (axes: {', '.join(chain.names)})", section.get(name))
@@ -229,19 +229,9 @@ def _check_axes(section: ConfigReader, chain: KinematicChain) -> dict[str, AxisT
         joint = chain.joint(name)
         if kind is not joint.kind:
             raise sub.error("kind", f"does not match [rig.chain], which says '{joint.kind.value}'", kind.value)
-        _check_chain_within_drive(sub, joint, drive)
+        _check_chain_within_drive(sub, joint, drive)     # so the chain's limits (and its home) are the travel
         _check_speeds(sub, joint)
-        limits = TravelLimits(max(joint.limits.low, drive.low), min(joint.limits.high, drive.high))
-        one = AxisTravel(name, kind, limits)
-        u = joint.edge_unit
-        if not limits.low < limits.high:
-            raise sub.error(f"travel_min_{u}", f"the drive's travel [{one.to_edge(drive.low):g}, {one.to_edge(drive.high):g}] "
-                            f"{u} does not overlap the chain's limits_{u} [{one.to_edge(joint.limits.low):g}, "
-                            f"{one.to_edge(joint.limits.high):g}]")
-        if not drive.contains(joint.home, 1e-9):
-            raise sub.error(f"travel_min_{u}", f"the chain's home_{u} = {one.to_edge(joint.home):g} is outside the drive's "
-                            f"travel [{one.to_edge(drive.low):g}, {one.to_edge(drive.high):g}] {u}")
-        travel[name] = one
+        travel[name] = AxisTravel(name, kind, joint.limits)
     return travel
 
 

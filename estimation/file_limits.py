@@ -4,13 +4,13 @@ Every reader of a file the user names or the daemon stored (K.json, configs, sce
 bundles and their images, the state file, hot-folder frames, textures) reads it with
 ``read_bounded(path, kind)``: at most ``kind.max_bytes`` are read, whatever the file claims
 (``/dev/zero`` has st_size 0 and never ends; a FIFO would block: only regular files are read).
-Images are sized from their header before they are decoded (``decode_image``): a
-20000x20000 PNG is refused before it costs 1.2 GB.
+Images are sized from their header before they are decoded (``decode_image``): one too large
+for a camera is refused before a decoder allocates its pixels.
 
 This module lives in estimation/ because it is the one layer every other may import
-(tests/test_layering.py); it reads nothing by itself. A refusal is an ``InputLimitError``, an
-OSError whose ``strerror`` is the one-line reason, so the readers' existing ``except OSError``
-paths name it; ``decode_image`` raises InputError.
+(tests/test_layering.py); of the estimation core only the K.json reader uses it. A refusal is
+an ``InputLimitError``, an OSError whose ``strerror`` is the one-line reason, so the readers'
+existing ``except OSError`` paths name it; ``decode_image`` raises InputError.
 """
 from __future__ import annotations
 

@@ -422,3 +422,35 @@ def test_hostile_cases_leave_a_running_job_untouched(tmp_path, capsys, image):
         gate.proceed.set()
         d.request_stop("test end")
         t.join(10)
+
+
+def _hardware_config(tmp_path: Path, **edits: str) -> Path:
+    """config/example-hardware.toml with its folders under tmp_path and ``edits`` (old -> new text)."""
+    import shutil
+
+    text = (REPO / "config" / "example-hardware.toml").read_text()
+    (tmp_path / "incoming").mkdir()
+    shutil.copy(K_EXAMPLE, tmp_path / "K.example.json")
+    text = text.replace('"/var/lib/acr/incoming"', f'"{tmp_path / "incoming"}"')
+    for d in ("/var/lib/acr", "/var/log/acr", "/run/acr"):
+        text = text.replace(f'"{d}"', f'"{tmp_path / d.strip("/").replace("/", "-")}"')
+    for old, new in edits.items():
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    p = tmp_path / "hw.toml"
+    p.write_text(text)
+    return p
+
+
+def test_a_hardware_safe_pose_is_checked_against_the_chain_travel(tmp_path, capsys):
+    """On a hardware rig the travel is the chain's limits (within the drive's): x's chain stops at
+    100 mm, so a safe pose at 150 mm (inside the drive's 200) is refused; 90 mm passes."""
+    ok = _hardware_config(tmp_path, **{"limits_mm = [-200, 200]": "limits_mm = [-200, 100]",
+                                       "x_mm = 0.0,": "x_mm = 90.0,"})
+    assert main(["config", "check", str(ok)]) == 0
+    capsys.readouterr()
+    bad = ok.read_text().replace("x_mm = 90.0,", "x_mm = 150.0,")
+    ok.write_text(bad)
+    assert main(["config", "check", str(ok)]) == exit_codes.CONFIG
+    assert "option 'x_mm' = 150: outside the travel of axis x [-200, 100] mm" in _one_line(capsys.readouterr().err)
+
