@@ -255,6 +255,8 @@ def _estimation(t: ConfigReader) -> EstimationSection:
             depth_route=t.getchoice("depth_route", ("ref-aux", "init"), None),
             aux_translation_m=_vector_mm(t, "aux_translation_mm", 1e-3, 0.5),
             reference_planes=t.getboolean("reference_planes", None),
+            survey_views=t.getint("survey_views", None, minval=0, maxval=6),
+            survey_max_baseline_m=_scaled(t.getfloat("survey_max_baseline_mm", None, minval=20.0, maxval=1000.0), 1e-3),
             afd_every_iteration=t.getboolean("afd_every_iteration", None),
             capture_timeout_s=t.getfloat("capture_timeout_s", None, minval=0.1, maxval=600.0),
             move_timeout_s=t.getfloat("move_timeout_s", None, minval=1.0, maxval=3600.0)),

@@ -52,7 +52,12 @@ DESCRIPTIONS: Final = {
     "estimation.depth_route": "reference depth for the absolute scale: ref-aux (the reference's aux pair) "
                               "or init (a known first move)",
     "estimation.aux_translation_mm": "stage translation [x, y, z] of the reference's aux capture, ee frame",
-    "estimation.reference_planes": "segment plane regions of the reference at capture",
+    "estimation.reference_planes": "segment plane regions of the reference at capture (two-view; the survey's "
+                                   "planes replace them when the survey runs)",
+    "estimation.survey_views": "reference survey views beyond the aux view (0: off, one-aux reference), "
+                               "pure stage translations of ~distance/30 in ee x and y (estimation/survey.py)",
+    "estimation.survey_max_baseline_mm": "largest survey translation from the reference pose; the travel limits "
+                                         "halve any they refuse",
     "estimation.afd_every_iteration": "compute the AFD on every iteration (false: only on the last)",
     "estimation.capture_timeout_s": "longest wait for one frame after the trigger",
     "estimation.move_timeout_s": "longest wait for one motion to be in position",
@@ -216,7 +221,9 @@ def builtin_default(key: str) -> Any:
     fields = {f.name: f.default for f in dataclasses.fields(owner)}
     if name.endswith("_mm") and name[:-3] + "_m" in fields:
         v = fields[name[:-3] + "_m"]
-        return None if v is dataclasses.MISSING else tuple(round(x * 1e3, 6) for x in v)
+        if v is dataclasses.MISSING:
+            return None
+        return round(v * 1e3, 6) if isinstance(v, (int, float)) else tuple(round(x * 1e3, 6) for x in v)
     v = fields.get(name, dataclasses.MISSING)
     return None if v is dataclasses.MISSING else v
 

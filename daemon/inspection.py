@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -37,12 +37,15 @@ from estimation.geometry import Pose
 from estimation.i2pe import PoseConfig, estimate_pose
 from estimation.metrics import afd
 from estimation.planes import PlaneConfig, TwoViewPlaneSource
+from estimation.planes.base import erode
+from estimation.survey import DEFAULT_MAX_BASELINE_M, DEFAULT_VIEWS, SurveyConfig, SurveyView, build_survey
 from estimation.scale import reference_depth, solve_depth_scale
 from estimation.types import Features, RelativePose, View
 
 from .errors import DaemonError
 from .observer import InspectionObserver, IterationContext
 from .records import InspectionResult, IterationRecord, Outcome, ReferenceData, SparseDepth
+from .survey_capture import capture_survey
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +79,10 @@ class InspectionConfig:
     afd_every_iteration: bool = True
     capture_timeout_s: float = 10.0
     move_timeout_s: float = 120.0
+    # The reference survey (estimation/survey.py): views beyond the aux view (0 = off, the one-aux
+    # path) and the largest stage translation from the reference (metres).
+    survey_views: int = DEFAULT_VIEWS
+    survey_max_baseline_m: float = DEFAULT_MAX_BASELINE_M
 
     def __post_init__(self) -> None:
         if self.pose_method not in ("", "i2pe", "5pt", "deh"):
@@ -85,6 +92,11 @@ class InspectionConfig:
                              f"got '{self.depth_route}'")
         if not 1e-3 <= float(np.linalg.norm(self.aux_translation_m)) <= 0.5:
             raise InputError("inspection: aux_translation_m must be 1-500 mm long")
+        if self.survey_views:
+            self.survey_config()            # bounds checked by SurveyConfig
+
+    def survey_config(self) -> SurveyConfig:
+        return SurveyConfig(views=self.survey_views, max_baseline_m=self.survey_max_baseline_m)
 
 
 class InspectionAborted(DaemonError):
@@ -124,13 +136,17 @@ def _pair_depth(feat_a, feat_b, intr, translation_m: float, source: str) -> tupl
 
 
 def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: InspectionObserver) -> ReferenceData:
-    """Reference image, aux image after the known stage translation, back to the reference.
+    """Reference image, aux image after the known stage translation, the survey views (when
+    ``config.survey_views`` > 0: estimation/survey.py), back to the reference.
 
-    Raises the estimation/driver error that stops it, or InspectionAborted (the rig is stopped
-    first when it moved).
+    With a survey, the reference's planes, keypoint depth and ``survey`` come from it (the one-aux
+    pair remains the fallback when the survey fails, with a warning). Raises the
+    estimation/driver error that stops it, or InspectionAborted (the rig is stopped first when
+    it moved).
     """
     observer.on_phase("reference", site)
     intr = rig.intrinsics
+    survey_views = None
     try:
         frame = _capture(rig, config, observer, "reference")
         positions = rig.axis_positions()
@@ -138,29 +154,61 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
         truth = None if gt is None else gt.T_world_cam()      # simulated rigs only
         rig.move_relative(_translation(config.aux_translation_m), timeout=config.move_timeout_s)
         aux = _capture(rig, config, observer, "reference-aux")
-        rig.move_axes(positions, timeout=config.move_timeout_s)
+        try:
+            feat = extract_features(frame.image, intr, config.features)
+            feat_aux = extract_features(aux.image, intr, config.features)
+            S_aux = float(np.linalg.norm(config.aux_translation_m))
+            depth, t_dir = _pair_depth(feat, feat_aux, intr, S_aux, "ref-aux")
+        except EstimationError:
+            rig.move_axes(positions, timeout=config.move_timeout_s)   # back before refusing
+            raise
+        if config.survey_views > 0:         # the aux pair's depth gives the site's distance
+            survey_views = capture_survey(
+                rig, float(np.median(depth.depth)), config.survey_config(), config.features,
+                lambda role: _capture(rig, config, observer, role), lambda T: _move(rig, T, config, observer),
+                positions, lambda p: rig.move_axes(p, timeout=config.move_timeout_s),
+                np.asarray(config.aux_translation_m, dtype=np.float64))
+        else:
+            rig.move_axes(positions, timeout=config.move_timeout_s)
     except (DriverError, _Aborted):
         rig.stop()
         raise
-    feat = extract_features(frame.image, intr, config.features)
-    feat_aux = extract_features(aux.image, intr, config.features)
-    S_aux = float(np.linalg.norm(config.aux_translation_m))
-    depth, t_dir = _pair_depth(feat, feat_aux, intr, S_aux, "ref-aux")
     aux_baseline = -t_dir * S_aux           # X_aux = X_ref + t_dir S = X_ref - baseline
+    survey = None
+    if survey_views is not None:
+        try:
+            aux_view = SurveyView(aux.image, feat_aux, np.asarray(config.aux_translation_m, dtype=np.float64))
+            survey = replace(build_survey(frame.image, feat, [aux_view, *survey_views.views], intr, config.survey_config()),
+                             capture_seconds=survey_views.seconds, travel_m=survey_views.travel_m)
+            log.info("survey of %s: %d views, %d planes, depth on %.0f %% of the image, %.1f s and %.0f mm of travel",
+                     site, len(survey.t_ee_m), len(survey.planes), 100 * survey.coverage(), survey.capture_seconds,
+                     survey.travel_m * 1e3)
+        except EstimationError as exc:     # the one-aux pair still gives depth (and planes below)
+            log.warning("reference survey not computed (one-aux depth and planes used): %s", exc)
     planes = None
-    if config.reference_planes:
+    if config.reference_planes and survey is not None and survey.planes:
+        planes = erode(survey.segmentation(), PlaneConfig().erosion_px)
+    elif config.reference_planes:
         try:
             ref_view = View(frame.image, feat, View(aux.image, feat_aux), aux_baseline)
             planes = TwoViewPlaneSource(PlaneConfig(source="two-view")).segment(ref_view, intr)
         except EstimationError as exc:     # planes are optional here: i2PE segments on its own
             log.warning("reference planes not computed: %s", exc)
+    sparse = SparseDepth(depth.idx, depth.depth, depth.source)
+    if survey is not None:
+        idx, D, _ = survey.keypoint_depth(feat)
+        if len(idx) >= 3:
+            sparse = SparseDepth(idx, D, "survey")
     reference = ReferenceData(
         site=site, image=frame.image, aux_image=aux.image,
         aux_translation_ee=np.asarray(config.aux_translation_m, dtype=np.float64), intrinsics=intr,
         axis_positions=dict(positions), features=feat, aux_features=feat_aux, planes=planes,
-        depth=SparseDepth(depth.idx, depth.depth, depth.source),
+        depth=sparse, survey=survey,
         meta={"time": time.time(), "aux_baseline_cam_m": aux_baseline.tolist(),
               "aux_t_dir_cam": t_dir.tolist(), "timestamp": frame.timestamp,
+              **({} if survey is None else {"survey_seconds": survey.capture_seconds,
+                                            "survey_travel_mm": survey.travel_m * 1e3,
+                                            "survey_views": int(len(survey.t_ee_m))}),
               **({} if truth is None else {"true_T_world_cam": truth.to_dict()})},
     )
     observer.on_reference(reference)

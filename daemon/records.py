@@ -14,6 +14,7 @@ import numpy as np
 
 from estimation.camera_model import Intrinsics
 from estimation.geometry import Pose
+from estimation.survey import ReferenceSurvey
 from estimation.types import Features, PlaneSegmentation
 
 
@@ -45,6 +46,10 @@ class ReferenceData:
     planes: PlaneSegmentation | None = None
     depth: SparseDepth | None = None
     meta: dict = field(default_factory=dict)   # time, software version, operator note, light...
+    # The reference survey (estimation/survey.py): dense metric depth with its sigma, 3-D planes
+    # (reference camera frame); ``survey.sample(step_px)`` and ``survey.segmentation()``. None for
+    # a reference captured with the survey off, or by an acr before it (one-aux bundles).
+    survey: ReferenceSurvey | None = None
 
 
 class Outcome(enum.Enum):

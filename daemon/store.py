@@ -10,6 +10,7 @@ Layout under ``root``::
         features.npz, aux_features.npz  Features.to_bytes()
         planes.png                      16-bit PNG of plane labels (scale in bundle.json), optional
         depth.npz                       sparse depth (idx, depth), optional
+        survey.npz                      the reference survey (estimation/survey.py arrays), optional
     <site>/results/<id>/                one inspection result: result.json, final.png, manifest.json
     rig.hand_eye/<id>/                  the rig's hand-eye X = T_ee_cam, learned or calibrated:
                                         hand_eye.json, manifest.json (the '.' keeps it apart from sites)
@@ -45,6 +46,7 @@ import numpy as np
 from estimation.camera_model import Intrinsics
 from estimation.errors import EstimationError, InputError
 from estimation.file_limits import FileKind, decode_image, read_bounded
+from estimation.survey import survey_from_arrays, survey_to_arrays
 from estimation.types import Features, PlaneSegmentation
 
 from .errors import CorruptBundleError, StoreError, disk_error
@@ -52,7 +54,10 @@ from .records import InspectionResult, ReferenceData, SparseDepth
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+# 2: references may carry survey.npz (the reference survey). Schema 1 bundles (one aux pair, no
+# survey) are read as they are; a later schema is refused with what to do.
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)
 SITE_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 BUNDLE_ID = re.compile(r"(\d{6})-(\d{8}T\d{6}Z)")
 TMP_PREFIX = ".tmp-"
@@ -162,6 +167,11 @@ def _replace_pointer(site_dir: Path, bundle_id: str) -> None:
         raise disk_error(site_dir / "current", exc) from None
 
 
+def _readable() -> str:
+    older = ", ".join(str(v) for v in READABLE_SCHEMAS if v != SCHEMA_VERSION)
+    return f"{SCHEMA_VERSION} (and {older})" if older else str(SCHEMA_VERSION)
+
+
 def _read_verified(bundle_dir: Path, required: tuple[str, ...]) -> dict[str, bytes]:
     """Every member's bytes, after checking manifest, schema version and checksums."""
     mpath = bundle_dir / MANIFEST
@@ -181,9 +191,9 @@ def _read_verified(bundle_dir: Path, required: tuple[str, ...]) -> dict[str, byt
         raise CorruptBundleError(str(mpath), "manifest", f"not valid JSON (truncated?): {exc}") from None
     except (KeyError, TypeError) as exc:
         raise CorruptBundleError(str(mpath), "manifest", f"malformed: {exc}") from None
-    if version != SCHEMA_VERSION:
+    if version not in READABLE_SCHEMAS:
         raise CorruptBundleError(str(mpath), "schema version",
-                                 f"bundle has schema {version!r}, this acr reads {SCHEMA_VERSION}",
+                                 f"bundle has schema {version!r}, this acr reads {_readable()}",
                                  hint="migrate the bundle with the acr version that wrote it, or capture anew")
     for name in required:
         if name not in members:
@@ -363,6 +373,7 @@ class ReferenceStore:
             "axis_positions": {k: float(v) for k, v in ref.axis_positions.items()},
             "planes": None,
             "depth": None,
+            "survey": None,
         }
         if ref.planes is not None:
             labels = np.asarray(ref.planes.labels)
@@ -375,6 +386,10 @@ class ReferenceStore:
             members["depth.npz"] = _npz(idx=np.asarray(ref.depth.idx, np.int64),
                                         depth=np.asarray(ref.depth.depth, np.float64))
             desc["depth"] = {"source": ref.depth.source, "points": int(np.asarray(ref.depth.idx).size)}
+        if ref.survey is not None:
+            members["survey.npz"] = _npz(**survey_to_arrays(ref.survey))
+            desc["survey"] = {"views": int(len(ref.survey.t_ee_m)), "planes": len(ref.survey.planes),
+                              "coverage": round(ref.survey.coverage(), 4)}
         desc["meta"] = meta
         try:
             members["bundle.json"] = json.dumps(desc, indent=1, allow_nan=False).encode()
@@ -418,7 +433,10 @@ class ReferenceStore:
             meta = dict(desc["meta"])
             if desc["site"] != site:
                 raise ValueError(f"bundle belongs to site {desc['site']!r}")
-            planes = depth = None
+            planes = depth = survey = None
+            if desc.get("survey") is not None:       # schema 1 bundles have no survey
+                with np.load(io.BytesIO(m["survey.npz"]), allow_pickle=False) as z:
+                    survey = survey_from_arrays({k: z[k] for k in z.files}, intr)
             if desc["planes"] is not None:
                 labels = _unpng(m["planes.png"], path / "planes.png").astype(np.int16)
                 planes = PlaneSegmentation(labels, float(desc["planes"]["scale"]), str(desc["planes"]["source"]))
@@ -433,7 +451,7 @@ class ReferenceStore:
             site=site, image=_unpng(m["image.png"], path / "image.png"),
             aux_image=_unpng(m["aux_image.png"], path / "aux_image.png"), aux_translation_ee=t,
             intrinsics=intr, axis_positions=axes, features=features, aux_features=aux_features,
-            planes=planes, depth=depth, meta=meta,
+            planes=planes, depth=depth, meta=meta, survey=survey,
         )
 
     def update_depth(self, site: str, depth: SparseDepth) -> str:
@@ -470,7 +488,7 @@ class ReferenceStore:
             raw = read_bounded(path / "bundle.json", FileKind.BUNDLE_JSON)
             if _sha256(raw) != manifest["members"]["bundle.json"]["sha256"]:
                 raise ValueError("bundle.json checksum mismatch")
-            if manifest["schema_version"] != SCHEMA_VERSION:
+            if manifest["schema_version"] not in READABLE_SCHEMAS:
                 raise ValueError(f"schema version {manifest['schema_version']!r}")
             desc = json.loads(raw)
             meta = desc["meta"]
@@ -643,8 +661,8 @@ def _read_verified_one(bundle_dir: Path, name: str) -> bytes:
         raise CorruptBundleError(str(mpath), "missing member", "no manifest.json") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CorruptBundleError(str(mpath), "manifest", f"{type(exc).__name__}: {exc}") from None
-    if version != SCHEMA_VERSION:
-        raise CorruptBundleError(str(mpath), "schema version", f"bundle has schema {version!r}, this acr reads {SCHEMA_VERSION}")
+    if version not in READABLE_SCHEMAS:
+        raise CorruptBundleError(str(mpath), "schema version", f"bundle has schema {version!r}, this acr reads {_readable()}")
     path = bundle_dir / name
     try:
         data = read_bounded(path, FileKind.BUNDLE_MEMBER)

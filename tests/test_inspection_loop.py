@@ -129,7 +129,7 @@ class TinyTruth:
 
 
 FEATURES = FeatureConfig(working_max_side=960, max_features=4000)
-CONFIG = InspectionConfig(features=FEATURES, reference_planes=False, afd_every_iteration=False)
+CONFIG = InspectionConfig(features=FEATURES, reference_planes=False, afd_every_iteration=False, survey_views=0)
 HAND_EYE = Pose(rotvec_to_R(np.radians([2.0, -1.5, 1.0])), [0.05, -0.03, 0.06])
 
 
@@ -269,7 +269,7 @@ def test_bad_inspection_config_is_typed():
 
 # --------------------------------------------------------------------------- on the twin
 CI_SCENE = Path(__file__).resolve().parent.parent / "twin" / "scenes" / "ci_small.toml"
-TWIN_CONFIG = InspectionConfig(reference_planes=False, afd_every_iteration=False)
+TWIN_CONFIG = InspectionConfig(reference_planes=False, afd_every_iteration=False, survey_views=0)
 
 
 def _twin(seed=0):

@@ -71,7 +71,7 @@ def segment_two_view(image, aux_image, feat, feat_aux, intrinsics: Intrinsics,
     return PlaneSegmentation(clean_labels(labels, config), s, "two-view"), models
 
 
-def _label_grey(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def label_grey(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     g = to_grey_u8(image)
     if g.shape != shape:
         g = cv2.resize(g, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
@@ -79,7 +79,7 @@ def _label_grey(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return g - cv2.GaussianBlur(g, (0, 0), HIGHPASS_SIGMA)
 
 
-def _aux_maps(H: np.ndarray, und_full: tuple[np.ndarray, np.ndarray], intrinsics: Intrinsics, s: float,
+def aux_maps(H: np.ndarray, und_full: tuple[np.ndarray, np.ndarray], intrinsics: Intrinsics, s: float,
               shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """remap() maps: label pixel of the view -> label pixel of the aux image under H (full-res,
     undistorted pixels view -> aux), re-distorted when the intrinsics have distortion."""
@@ -106,8 +106,8 @@ def _aux_maps(H: np.ndarray, und_full: tuple[np.ndarray, np.ndarray], intrinsics
 def _photometric_labels(image, aux_image, models: HomographyModels, hulls: list[np.ndarray],
                         seeds: np.ndarray, intrinsics: Intrinsics, s: float, config: PlaneConfig) -> np.ndarray:
     shape = seeds.shape
-    gv = _label_grey(image, shape)
-    ga = _label_grey(aux_image, shape)
+    gv = label_grey(image, shape)
+    ga = label_grey(aux_image, shape)
     ys, xs = np.mgrid[0:shape[0], 0:shape[1]]
     full = np.c_[xs.ravel(), ys.ravel()].astype(np.float64)
     full = (full + 0.5) / s - 0.5
@@ -117,7 +117,7 @@ def _photometric_labels(image, aux_image, models: HomographyModels, hulls: list[
     energy = cv2.boxFilter(np.abs(gv), -1, win)
     costs = np.full((models.n_models,) + shape, np.inf, np.float32)
     for k, H in enumerate(models.H):
-        mx, my = _aux_maps(H, und, intrinsics, s, shape)
+        mx, my = aux_maps(H, und, intrinsics, s, shape)
         valid = cv2.remap(np.ones(shape, np.float32), mx, my, cv2.INTER_NEAREST, borderValue=0.0) > 0
         warped = cv2.remap(ga, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         c = cv2.boxFilter(np.abs(gv - warped), -1, win)
