@@ -18,7 +18,7 @@ from .errors import DegenerateGeometryError, InputError, numerical_errors, TooFe
 from .geometry import Pose, R_to_rotvec, rotvec_to_R
 from .pose_uncertainty import metric_pose_covariance
 from .scale import (
-    ScaleEstimate, iteration_scale, metric_pose_from_reference_depth, metric_pose_pnp, scale_from_reference_depth, solve_depth_scale, sparse_depth,
+    ScaleEstimate, iteration_scale, metric_pose_pnp, metric_pose_with_fallback, scale_from_reference_depth, solve_depth_scale, sparse_depth,
     translation_direction_pure,
 )
 
@@ -569,10 +569,10 @@ class I2ACRPolicy(ACRPolicy):
         R = np.asarray(obs.R_cur_ref, dtype=np.float64)
         t_m = S * np.asarray(obs.t_dir_cur_ref, dtype=np.float64)
         if self.config.metric_refine and abs(S) < AUTO_SWITCH_M:
-            R, t_m, n = metric_pose_from_reference_depth(obs.pts_ref, obs.pts_cur, obs.K,
-                                                         self.depth.lookup(obs.ref_idx), R, t_m)
+            R, t_m, n, how = metric_pose_with_fallback(obs.pts_ref, obs.pts_cur, obs.K,
+                                                       self.depth.lookup(obs.ref_idx), R, t_m)
             S = float(np.linalg.norm(t_m))
-            route += f" + metric refine ({n} pts)"
+            route += f" + {how} ({n} pts)"
         elif self.config.pnp_large_steps:
             R, t_m, S, route = self._pnp_cross_check(obs, R, t_m, S, route)
         self.observe_metric_pose(obs, Pose(R, t_m))

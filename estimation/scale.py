@@ -452,3 +452,20 @@ def metric_pose_pnp(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_r
     proj = (X @ R.T + t) @ K.T
     n = int(np.sum(np.linalg.norm(proj[:, :2] / proj[:, 2:] - q, axis=1) <= inlier_px))
     return R, t, n
+
+
+def metric_pose_with_fallback(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.ndarray, D_ref: np.ndarray,
+                              R_cur_ref: np.ndarray, t_cur_ref_m: np.ndarray,
+                              inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int, str]:
+    """``metric_pose_from_reference_depth`` from the start (R_cur_ref, t_cur_ref_m); when it keeps
+    too few points (a start far off, or many wrong matches pulling the first round: "0 points
+    reproject within 2 px" at 9-11 m, issue 17), RANSAC PnP on the same reference depth, which
+    needs no start and no translation direction. The reference depth is the survey's when the
+    reference has one (daemon/inspection.py capture_reference), so the fallback rests on the
+    survey's depth. Returns (R_cur_ref, t_cur_ref in metres, inliers, how it was obtained)."""
+    try:
+        R, t, n = metric_pose_from_reference_depth(pts_ref, pts_cur, K, D_ref, R_cur_ref, t_cur_ref_m, inlier_px)
+        return R, t, n, "metric refine"
+    except TooFewFeaturesError as exc:
+        R, t, n = metric_pose_pnp(pts_ref, pts_cur, K, D_ref, inlier_px)
+        return R, t, n, f"metric refine failed ({exc}) -> PnP on reference depth"

@@ -248,3 +248,27 @@ def test_a_damaged_survey_is_refused_by_name(captured, tmp_path):
     _rewrite_member(bundle, "survey.npz", b"not an npz", schema=2)
     with pytest.raises(CorruptBundleError, match="survey|npz|zip|pickle"):
         store.load_reference("wall")
+
+
+def test_scale_falls_back_to_pnp_on_the_reference_depth_when_the_refinement_keeps_no_point():
+    """60 % wrong matches pull the refinement's first round away ("0 points reproject within
+    2 px", issue 17 at 9-11 m); RANSAC PnP on the same (survey) depth still finds the step."""
+    from estimation.errors import TooFewFeaturesError
+    from estimation.scale import metric_pose_from_reference_depth, metric_pose_with_fallback
+
+    rng = np.random.default_rng(0)
+    K = np.array([[1650.0, 0, 960], [0, 1650, 640], [0, 0, 1]])
+    q = rng.uniform([0, 0], [1920, 1280], (400, 2))
+    D = 10.0 + 0.3 * rng.standard_normal(400)
+    X = np.c_[q, np.ones(400)] @ np.linalg.inv(K).T * D[:, None]
+    R = cv2.Rodrigues(np.radians([0.05, -0.08, 0.02]))[0]
+    t = np.array([0.004, -0.002, 0.001])
+    x = (X @ R.T + t) @ K.T
+    qc = x[:, :2] / x[:, 2:] + 0.2 * rng.standard_normal((400, 2))
+    wrong = rng.random(400) < 0.6
+    qc[wrong] = rng.uniform([0, 0], [1920, 1280], (int(wrong.sum()), 2))
+    with pytest.raises(TooFewFeaturesError, match="reproject within"):
+        metric_pose_from_reference_depth(q, qc, K, D, np.eye(3), np.zeros(3))
+    R_e, t_e, n, how = metric_pose_with_fallback(q, qc, K, D, np.eye(3), np.zeros(3))
+    assert "PnP" in how and n >= 0.8 * (~wrong).sum()
+    assert np.linalg.norm(t_e - t) < 0.002 and np.degrees(np.linalg.norm(cv2.Rodrigues(R_e @ R.T)[0])) < 0.02
