@@ -71,7 +71,7 @@ class FieldSpec:
 # command -> its fields. "id" is allowed on every request and echoed in the reply.
 REQUESTS: Final[dict[str, dict[str, FieldSpec]]] = {
     "status": {},
-    "inspect": {"site": FieldSpec(str)},
+    "inspect": {"site": FieldSpec(str), "queue": FieldSpec(bool, False)},     # queue: wait behind a running job
     "reference_capture": {"site": FieldSpec(str), "note": FieldSpec(str, False), "force": FieldSpec(bool, False)},
     "abort": {"job_id": FieldSpec(int, False, 1)},          # job_id: only that job (running or queued)
     "sites": {},

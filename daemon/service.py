@@ -367,7 +367,7 @@ class Daemon:
         if state is S.STOPPING:
             raise BusyError("the daemon is stopping", hint="wait for it to restart")
         if req.cmd in JOB_COMMANDS | {"sim_lighting", "sim_disturb"} and state in (S.INSPECTING, S.CAPTURING_REFERENCE):
-            if not (req.cmd == "inspect" and self.config.daemon.queue_inspections):
+            if not (req.cmd == "inspect" and (self.config.daemon.queue_inspections or req.fields.get("queue"))):
                 raise BusyError(f"busy: {state.value} (job {self._current_job_id()}); '{req.cmd}' refused")
         refused = refusal(req.cmd, state, self._current_job_id()) if req.cmd in RIG_COMMANDS else None
         if refused is not None:
@@ -780,7 +780,9 @@ class Daemon:
             raise ExistsError(f"site '{site}' has a current reference ({current}); a new capture would replace it",
                               hint=f"`acr reference capture {site} --force` replaces it (the old one stays in "
                                    f"`acr history {site}`)")
-        if busy and not (req.cmd == "inspect" and self.config.daemon.queue_inspections):
+        # a scheduled inspection (`acr inspect --queue`) waits its turn whatever queue_inspections says
+        queue = self.config.daemon.queue_inspections or bool(req.fields.get("queue"))
+        if busy and not (req.cmd == "inspect" and queue):
             raise BusyError(f"busy with job {self._current_job_id()}; '{req.cmd}' refused")
         # a job it could not record or store is refused, not run half-recorded (daemon/retention.py)
         check_free_space({"logs": self.config.daemon.logs_dir, "state": self.config.daemon.state_dir},

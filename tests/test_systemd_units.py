@@ -162,7 +162,7 @@ def test_daemon_unit_settings():
     assert {v.split()[0] for v in s["DeviceAllow"]} == {"char-ttyUSB", "char-ttyACM", "char-ttyS", "char-video4linux"}
     assert one["DevicePolicy"] == "closed" and one["MemoryDenyWriteExecute"] == "yes"
     client = {k: v[-1] for k, v in unit_settings(UNITS / "acr-inspect@.service").items()}
-    assert client["ExecStart"] == f"{INSTALLED_ACR} inspect %i --wait"
+    assert client["ExecStart"] == f"{INSTALLED_ACR} inspect %i --wait --queue"
     assert (client["Type"], client["User"], client["Requisite"], client["After"]) == ("oneshot", "acr", "acr.service", "acr.service")
     assert one["RestartPreventExitStatus"] == "78"          # daemon/commands/service.py EXIT_CONFIG
     assert client["OnFailure"] == "acr-inspect-failed@%i.service"

@@ -45,6 +45,30 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_timers(args: argparse.Namespace) -> int:
+    """The config's per-site schedules as timer drop-ins (daemon/schedule.py): the one source."""
+    from ..schedule import site_timers, write_dropins
+
+    cfg = load_config(args.file, env=os.environ)
+    timers = site_timers(cfg.sites)
+    files = write_dropins(timers, args.out, str(cfg.source)) if args.out else []
+    unscheduled = sorted(n for n, s in cfg.sites.items() if not s.schedule)
+    if args.json:
+        print(json.dumps({"ok": True, "timers": [{"site": t.site, "schedule": t.schedule, "on_calendar": t.on_calendar,
+                                                  "note": t.note} for t in timers],
+                          "written": [str(p) for p in files], "unscheduled": unscheduled}, indent=1))
+        return 0
+    lines = [f"{t.site}: OnCalendar={t.on_calendar}" + (f"  ({t.note})" if t.note else "")
+             + ("" if t.on_calendar == t.schedule else f"  (configured {t.schedule}, staggered)") for t in timers]
+    lines += [f"{n}: no schedule (on demand only; keep acr-inspect@{n}.timer disabled)" for n in unscheduled]
+    if files:
+        lines += [f"wrote {p}" for p in files]
+        lines.append("then: systemctl daemon-reload && systemctl enable --now "
+                     + " ".join(f"acr-inspect@{t.site}.timer" for t in timers))
+    print("\n".join(lines) or "no sites")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     cfg = sub.add_parser("config", help="check a daemon config file")
     cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION", required=True)
@@ -52,3 +76,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE", help="the TOML config (e.g. config/sim.toml, /etc/acr/acr.toml)")
     p.add_argument("--json", action="store_true", help="the summary as one JSON object")
     p.set_defaults(func=cmd_check)
+    p = cfg_sub.add_parser("timers", help="each site's schedule as its timer's drop-in (the config is the one source)")
+    p.add_argument("file", metavar="FILE", help="the TOML config (e.g. /etc/acr/acr.toml)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="write acr-inspect@SITE.timer.d/schedule.conf under DIR (e.g. /etc/systemd/system); "
+                        "without it, only show them")
+    p.add_argument("--json", action="store_true", help="the timers as one JSON object")
+    p.set_defaults(func=cmd_timers)

@@ -196,7 +196,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
         raise RequestError("acr inspect: give SITE (or --follow [JOB] to re-attach to a running job)",
                           hint="`acr sites` lists the sites")
-    reply = client.request("inspect", site=args.site)
+    reply = client.request("inspect", site=args.site, **({"queue": True} if args.queue else {}))
     if not args.wait:
         _emit(args, reply, f"inspection of {args.site} {reply['status']} as job {reply['job_id']}"
                            f" (follow it: acr status)")
@@ -447,6 +447,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = _common(sub.add_parser("inspect", help="run an inspection of SITE"))
     p.add_argument("site", nargs="?", help="the site (not with --follow)")
     p.add_argument("--wait", action="store_true", help="follow progress until the result")
+    p.add_argument("--queue", action="store_true",
+                   help="wait behind a running job instead of being refused as busy (the timers use it)")
     p.add_argument("--follow", nargs="?", type=int, const=0, default=None, metavar="JOB",
                    help="re-attach to a running job (default: the one running now) and wait for its result; "
                         "Ctrl-C detaches, the job goes on")
