@@ -97,3 +97,21 @@ def test_camera_board_json(tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc["file"] == str(out) and doc["width_px"] == 280 and doc["height_px"] == 200
     assert doc["square_mm"] == 30 and cv2.imread(str(out)) is not None
+
+
+def test_failure_hook_says_when_the_failed_run_stored_no_result(daemon_env, capsys):
+    """The hook (acr-inspect-failed@.service) runs `acr history SITE --limit 1 --fresh-s 2400`:
+    after a run refused as busy the newest result is an earlier success, and the hook says so."""
+    from test_systemd_units import UNITS, unit_settings
+
+    hook = unit_settings(UNITS / "acr-inspect-failed@.service")["ExecStart"][0]
+    fresh = float(hook.split("--fresh-s")[1].split()[0])
+    d, client, rig, gate = daemon_env()
+    assert _wait(client, client.request("reference_capture", site="wall")["job_id"])["status"] == "done"
+    assert _wait(client, client.request("inspect", site="wall")["job_id"])["status"] == "done"
+    sock = str(d.config.daemon.socket_path)
+    assert main(["history", "wall", "--limit", "1", "--socket", sock, "--fresh-s", str(fresh)]) == 0
+    assert "NO RESULT" not in capsys.readouterr().out           # just now: it is this run's
+    assert main(["history", "wall", "--limit", "1", "--socket", sock, "--fresh-s", "0"]) == 0
+    out = capsys.readouterr().out                               # older than the run: not this run's
+    assert "NO RESULT from the failed run" in out and "converged" in out   # old: the success shown as is

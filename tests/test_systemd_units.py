@@ -167,7 +167,7 @@ def test_daemon_unit_settings():
     assert one["RestartPreventExitStatus"] == "78"          # daemon/commands/service.py EXIT_CONFIG
     assert client["OnFailure"] == "acr-inspect-failed@%i.service"
     hook = unit_settings(UNITS / "acr-inspect-failed@.service")
-    assert hook["ExecStart"] == [f"{INSTALLED_ACR} history %i --limit 1", f"-{INSTALLED_ACR} status"]
+    assert hook["ExecStart"] == [f"{INSTALLED_ACR} history %i --limit 1 --fresh-s 2400", f"-{INSTALLED_ACR} status"]
     assert (hook["SyslogLevel"], hook["User"], hook["Type"]) == (["err"], ["acr"], ["oneshot"])
     timer = {k: v[-1] for k, v in unit_settings(UNITS / "acr-inspect@.timer").items()}
     assert timer["Persistent"] == "true" and timer["Unit"] == "acr-inspect@%i.service"

@@ -282,6 +282,8 @@ def cmd_history(args: argparse.Namespace) -> int:
     lines += [f"  {r['id']}{' *' if r['current'] else '  '} {r['saved_utc']}  {r['note']}"
               + (f"  PROBLEM: {r['problem']}" if r.get("problem") else "") for r in h["references"]]
     lines.append("results:")
+    if args.fresh_s is not None:
+        lines += _stale_warning(h["results"], args.fresh_s, args.site)
     for r in h["results"]:
         lines.append(f"  {r['id']}  {r['outcome']:<14} {r['iterations']:>3} it  AFD "
                      + ("-" if r["afd_px"] is None else f"{r['afd_px']:.2f} px") + _changes_summary(r.get("changes"))
@@ -294,6 +296,17 @@ def cmd_history(args: argparse.Namespace) -> int:
         lines += trend_lines(h, args.site, args.trend_png)
     _emit(args, h, "\n".join(lines))
     return 0
+
+
+def _stale_warning(results: list[dict], fresh_s: float, site: str) -> list[str]:
+    """The failure hook's guard: a newest result older than ``fresh_s`` is not the failed run's
+    (a run refused as busy or in fault, or that never reached the daemon, stores none)."""
+    newest = max((r.get("started") or 0.0 for r in results), default=0.0)
+    if time.time() - newest <= fresh_s:
+        return []
+    return [f"  NO RESULT from the failed run (none newer than {fresh_s:g} s): it was refused or could not reach "
+            f"the daemon; its own output: journalctl -u acr-inspect@{site}. The newest stored result below is an "
+            f"earlier run's."]
 
 
 def _files_lines(r: dict) -> list[str]:
@@ -470,6 +483,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trend", action="store_true",
                    help="also the series of every result (AFD, motions, changed area, duration) and a PNG plot of it")
     p.add_argument("--trend-png", metavar="FILE", default=None, help="where the plot goes (default SITE-trend.png)")
+    p.add_argument("--fresh-s", type=float, default=None, metavar="S",
+                   help="say so when the newest result is older than S seconds (the failure hook: the failed run "
+                        "stored none)"),
     p.set_defaults(func=cmd_history)
 
     _common(sub.add_parser("abort", help="abort the running job")).set_defaults(func=cmd_abort)
