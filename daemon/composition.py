@@ -397,3 +397,13 @@ def check_rig(section: dict, *, base_dir: str | Path) -> dict[str, AxisTravel]:
     travel = build(section, Path(base_dir), dry=True)
     assert isinstance(travel, dict)
     return travel
+
+
+def render_calibration_views(n: int, seed: int, out: Path) -> list[Path]:
+    """The twin's ChArUco board scene (twin/scenes/charuco_board.toml) seen from ``n`` planned
+    views, written as PNGs under ``out`` (`acr camera twin-views`: a calibration rehearsal that
+    an installed package can run; the composition root is where the daemon may reach the twin)."""
+    from twin.calibration_views import render_views
+
+    render_views(n, seed, Path(out), progress=False)
+    return sorted(Path(out).glob(f"charuco_{seed}_*.png"))

@@ -89,6 +89,21 @@ def cmd_board(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_twin_views(args: argparse.Namespace) -> int:
+    """Views of the twin's ChArUco board (9x6 squares of 30 mm, markers 22 mm, DICT_5X5_100) to
+    rehearse `acr camera calibrate` without a camera; the twin's lens is 640x480 with distortion."""
+    from daemon.composition import render_calibration_views
+
+    files = render_calibration_views(args.views, args.seed, Path(args.out))
+    if args.json:
+        print(json.dumps({"ok": True, "files": [str(f) for f in files]}, indent=1))
+    else:
+        print(f"{len(files)} views of the twin's ChArUco board written to {args.out}; calibrate them with\n"
+              f"  acr camera calibrate {args.out}/*.png --board charuco --squares-x 9 --squares-y 6 "
+              f"--square-mm 30 --marker-mm 22 --out K.json")
+    return 0
+
+
 def _board_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--board", choices=BOARD_KINDS, required=True, help="target type")
     p.add_argument("--squares-x", type=int, required=True, help="squares along the board's width")
@@ -118,3 +133,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="PNG file")
     p.add_argument("--json", action="store_true", help="the board's geometry and the file as one JSON object")
     p.set_defaults(func=cmd_board)
+    p = cam_sub.add_parser("twin-views", help="the twin only: render views of its ChArUco board to rehearse calibrate")
+    p.add_argument("--out", required=True, help="folder for the PNG views")
+    p.add_argument("--views", type=int, default=12, help="how many (default 12)")
+    p.add_argument("--seed", type=int, default=1, help="pose set (default 1)")
+    p.add_argument("--json", action="store_true", help="the written files as one JSON object")
+    p.set_defaults(func=cmd_twin_views)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 
 from ..config import check_safe_pose, load_config
 from ..dirs import check_not_a_file
@@ -69,6 +70,20 @@ def cmd_timers(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_profile(args: argparse.Namespace) -> int:
+    """A shipped profile (config/*.toml, package data in an installed acr) copied to --out."""
+    from ..profiles import profile_path
+
+    src = profile_path(args.name)
+    text = src.read_text()
+    if args.out == "-":
+        print(text, end="")
+    else:
+        Path(args.out).write_text(text)
+        print(f"{args.name} written to {args.out} (from {src})")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     cfg = sub.add_parser("config", help="check a daemon config file")
     cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION", required=True)
@@ -83,3 +98,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "without it, only show them")
     p.add_argument("--json", action="store_true", help="the timers as one JSON object")
     p.set_defaults(func=cmd_timers)
+    p = cfg_sub.add_parser("profile", help="copy a shipped config (sim.toml, example-hardware.toml) to start from")
+    p.add_argument("name", nargs="?", default="sim.toml", help="sim.toml (default) or example-hardware.toml")
+    p.add_argument("--out", default="-", help="file to write (default: stdout)")
+    p.set_defaults(func=cmd_profile)
