@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from estimation.changes import ChangeRegion, classify_regions
+from estimation.file_limits import FileKind, read_bounded
 
 from .records import InspectionResult
 from .store import ResultInfo
@@ -47,8 +48,7 @@ def result_files(info: ResultInfo) -> dict:
 
 def _result_doc(info: ResultInfo) -> dict:
     try:
-        with open(Path(info.path) / "result.json", "rb") as f:
-            doc = json.load(f)
+        doc = json.loads(read_bounded(Path(info.path) / "result.json", FileKind.BUNDLE_JSON))
         return doc if isinstance(doc, dict) else {}
     except (OSError, ValueError):
         return {}
