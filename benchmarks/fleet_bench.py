@@ -131,19 +131,23 @@ def bench_socket(args, out: list) -> None:
     for label in ("no fleet section", "fleet, broker and store down"):
         d = tmp / label.split(",")[0].replace(" ", "-")
         d.mkdir()
+        # the default retry_max_s (30 s), as on a rig
         config = rig_config(d, "socket", f"mqtt://127.0.0.1:{free_port()}", store_url=f"http://127.0.0.1:{free_port()}",
-                            bucket="b")
+                            bucket="b", retry_max_s=30.0)
         if label.startswith("no"):
             config.write_text(config.read_text().split("[fleet]")[0])
         rig = RigProcess(config, env={"ACR_TEST_ITERATION_S": "0.2"})
         try:
             rig.start()
             rig.run_job("reference_capture")
+            # settled: the link imports boto3 (seconds of GIL-holding module code under load) at start
+            time.sleep(args.settle_s)
             lat = sorted(_hammer(rig, args.jobs))
         finally:
             rig.kill()
         figures[label] = lat
         emit({"figure": "control socket status answer", "case": label, "n_requests": len(lat), "n_inspections": args.jobs,
+              "settle_s": args.settle_s,
               "median_ms": round(1e3 * statistics.median(lat), 2), "p99_ms": round(1e3 * lat[int(0.99 * len(lat)) - 1], 2),
               "max_ms": round(1e3 * lat[-1], 2)}, out)
 
@@ -327,6 +331,7 @@ def main() -> int:
     p.add_argument("what", choices=("overhead", "socket", "fleet", "restarts", "all"))
     p.add_argument("--n", type=int, default=200, help="overhead: inspections")
     p.add_argument("--jobs", type=int, default=10, help="socket: inspections per case")
+    p.add_argument("--settle-s", type=float, default=10.0, help="socket: wait after the start before measuring")
     p.add_argument("--rigs", type=int, default=100)
     p.add_argument("--broker-restarts", type=int, default=50)
     p.add_argument("--rig-kills", type=int, default=20)

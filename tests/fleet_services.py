@@ -170,7 +170,8 @@ SITE = "wall"
 
 
 def rig_config(tmp_path: Path, rig: str, broker_url: str, *, store_url: str = "", bucket: str = "",
-               extra: str = "") -> Path:
+               extra: str = "", retry_max_s: float = 1.0) -> Path:
+    """A rig config for tests/fleet_rig.py (retries every second at most: tests wait less)."""
     store = f'store_endpoint = "{store_url}"\nbucket = "{bucket}"\n' if store_url else ""
     path = tmp_path / "acr.toml"
     path.write_text(f"""[daemon]
@@ -188,7 +189,7 @@ note = "fleet test"
 rig = "{rig}"
 broker = "{broker_url}"
 {store}insecure = true
-retry_max_s = 1
+retry_max_s = {retry_max_s}
 {extra}""")
     return path
 

@@ -8,7 +8,7 @@ already under the key with the same three is not sent again (re-uploads are idem
 check; then the object's size, digest and ETag are read back and must match the file before
 the item leaves the outbox (the ETag is the store's own MD5 of what it received). A file deleted
 before its turn (retention) is dropped with an error in the journal: the outbox holds paths,
-not copies. boto3 is imported on this thread, so it never slows the daemon's start.
+not copies. boto3 is imported on this thread, at the link's start.
 """
 from __future__ import annotations
 
@@ -135,6 +135,12 @@ class Uploader:
         self._thread.join(2.0)
 
     def _run(self) -> None:
+        # boto3's import holds the GIL for ~1 s of module code: done now, while the daemon
+        # starts, rather than at the first upload, when it delayed a control answer (socket bench)
+        try:
+            self._client()
+        except Exception:
+            log.exception("fleet uploader: the S3 client could not be made; retried at the first upload")
         wait = RETRY_MIN_S
         while not self._stop.is_set():
             item = self.outbox.wait_oldest(Lane.UPLOAD, IDLE_WAIT_S)
