@@ -50,7 +50,7 @@ class Mosquitto:
     """One broker process on a fixed loopback port; kill -9 and start again on the same port."""
 
     def __init__(self, workdir: Path, port: int | None = None, passwords: dict[str, str] | None = None,
-                 tls: tuple[Path, Path] | None = None) -> None:
+                 tls: tuple[Path, Path] | None = None, client_ca: Path | None = None) -> None:
         binary = mosquitto_binary()
         if binary is None:
             pytest.skip("mosquitto is not installed (.ci/run installs it: apt-get install mosquitto)")
@@ -62,6 +62,8 @@ class Mosquitto:
         lines = [f"listener {self.port} {LOOPBACK}", "persistence false"]
         if tls is not None:              # (certificate, key) of the server
             lines += [f"certfile {tls[0]}", f"keyfile {tls[1]}"]
+        if client_ca is not None:        # clients must show a certificate this CA signed
+            lines += [f"cafile {client_ca}", "require_certificate true"]
         if os.geteuid() == 0:       # as root mosquitto drops to its own user, who cannot read pytest's tmp
             lines.append("user root")
         if passwords:
@@ -327,6 +329,17 @@ def make_ca(folder: Path, name: str = "ca") -> tuple[Path, Path, Path]:
     run("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key), "-CAcreateserial", "-days", "2",
         "-extfile", str(ext), "-out", str(cert))
     return ca, cert, key
+
+
+def make_client_cert(folder: Path, ca_name: str = "ca") -> tuple[Path, Path]:
+    """A client certificate signed by make_ca's CA in ``folder``: (cert, key)."""
+    ca, ca_key = folder / f"{ca_name}.pem", folder / f"{ca_name}.key"
+    cert, key, csr = folder / "client.pem", folder / "client.key", folder / "client.csr"
+    subprocess.run(["openssl", "req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=rig", "-keyout", str(key),
+                    "-out", str(csr)], check=True, capture_output=True)
+    subprocess.run(["openssl", "x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key),
+                    "-CAcreateserial", "-days", "2", "-out", str(cert)], check=True, capture_output=True)
+    return cert, key
 
 
 def arrival(collectors: list[Collector], rig: str) -> list[int]:

@@ -12,7 +12,7 @@ from pathlib import Path
 from daemon import exit_codes
 from daemon.cli import main
 from fleet_services import (  # noqa: F401  (fixtures)
-    S3_ENV, SITE, Collector, MotoS3, arrival, Mosquitto, RigProcess, broker, free_port, make_ca, rig_config, s3_client,
+    S3_ENV, SITE, Collector, MotoS3, arrival, Mosquitto, RigProcess, broker, free_port, make_ca, make_client_cert, rig_config, s3_client,
     s3_url,
     shared_broker_url,
 )
@@ -266,3 +266,37 @@ def test_tls_broker_checked_against_the_ca_file_and_a_wrong_ca_is_a_named_fault(
         for link in links:
             link.close()
         tls.kill()
+
+
+def test_tls_client_certificate(tmp_path):
+    """A broker that requires client certificates: the rig's client_cert/client_key (the key
+    from $CREDENTIALS_DIRECTORY) let it in; without them the handshake fails, a named fault."""
+    from daemon.config import parse_config
+    from daemon.fleet.link import FleetLink
+
+    ca, cert, key = make_ca(tmp_path / "pki")
+    client_cert, client_key = make_client_cert(tmp_path / "pki")
+    broker = Mosquitto(tmp_path / "mosquitto", tls=(cert, key), client_ca=ca).start()
+    links = []
+    try:
+        for name, extra in (("with", {"client_cert": str(client_cert), "client_key": client_key.name}), ("without", {})):
+            cfg = parse_config({"rig": {"type": "test"}, "fleet": {"rig": name, "broker": broker.url, "ca_file": str(ca),
+                                                                      "retry_max_s": 1, **extra}},
+                               tmp_path / name / "acr.toml", env={"CREDENTIALS_DIRECTORY": str(client_key.parent)})
+            link = FleetLink(cfg.fleet, tmp_path / name / "state", tmp_path / name / "store", "test")
+            link.start()
+            link.state_changed("idle", None)
+            links.append(link)
+        good, bad = links
+        deadline = time.monotonic() + 20
+        while not (good.outbox.stats().events == 0 and bad.status()["faults"]):
+            assert time.monotonic() < deadline, (good.status(), bad.status())
+            time.sleep(0.1)
+        assert good.status()["faults"] == [] and good.publisher.sent >= 1
+        assert bad.outbox.stats().events == 1
+        assert [f["fault"] for f in bad.status()["faults"]] == ["broker_tls"], bad.status()
+        assert "client certificate" in bad.status()["faults"][0]["message"]
+    finally:
+        for link in links:
+            link.close()
+        broker.kill()

@@ -260,3 +260,16 @@ def test_an_event_leaves_the_outbox_only_after_its_puback(tmp_path):
     finally:
         pub.close()
         server.close()
+
+
+def test_acr_status_line_says_how_full_the_outbox_is_and_names_the_faults():
+    from daemon.fleet.commands import link_line
+
+    link = {"rig": "north", "broker": "mqtts://b", "connected": False, "faults": [
+        {"fault": "broker_auth", "message": "mqtts://b refused the connection: Not authorized"}],
+        "outbox": {"events": 15000, "uploads": 1200, "max_items": 20000, "level": "near_cap", "dropped": 3}}
+    text = link_line(link)
+    assert text.splitlines() == [
+        "fleet: rig north, broker mqtts://b NOT connected; outbox 15000 events, 1200 uploads waiting "
+        "(16200 of 20000, near cap, 3 dropped)",
+        "  link fault broker_auth: mqtts://b refused the connection: Not authorized"]

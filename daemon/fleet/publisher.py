@@ -134,6 +134,11 @@ class Publisher:
             client.disconnect()
             if reason is not None and reason.value in AUTH_REFUSALS:
                 self.faults.open(LinkFault.BROKER_AUTH, f"{where} refused the connection: {reason}")
+            elif reason is None and url.tls:
+                # TLS 1.3: a broker that refuses the client's certificate (or its absence) closes
+                # the connection after the handshake, before any CONNACK
+                self.faults.open(LinkFault.BROKER_TLS, f"{where} closed the TLS connection before its CONNACK "
+                                                       "(a client certificate it requires missing or refused?)")
             else:
                 self.faults.open(LinkFault.BROKER_UNREACHABLE, f"{where}: "
                                  + ("no CONNACK" if reason is None else f"refused: {reason}"))
