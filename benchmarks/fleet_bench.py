@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import random
+import shutil
 import signal
 import statistics
 import subprocess
@@ -336,12 +337,19 @@ def main() -> int:
     p.add_argument("--broker-restarts", type=int, default=50)
     p.add_argument("--rig-kills", type=int, default=20)
     p.add_argument("--recording-mb", type=int, default=20, help="restarts: each recording's size (multipart from 8)")
+    p.add_argument("--keep", action="store_true", help="keep the rigs' folders (logs, stores) for a look")
     args = p.parse_args()
     os.environ.update(S3_ENV)
     out: list = []
-    for name in ("overhead", "socket", "fleet", "restarts"):
-        if args.what in (name, "all"):
-            globals()[f"bench_{name}"](args, out)
+    scratch = Path(tempfile.mkdtemp(prefix="fleet-bench-"))
+    tempfile.tempdir = str(scratch)          # every case's folders (recordings: GBs) go here ...
+    try:
+        for name in ("overhead", "socket", "fleet", "restarts"):
+            if args.what in (name, "all"):
+                globals()[f"bench_{name}"](args, out)
+    finally:
+        if not args.keep:                    # ... and are removed at the end
+            shutil.rmtree(scratch, ignore_errors=True)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "fleet_bench.json").write_text(json.dumps(out, indent=1))
     return 0
