@@ -100,21 +100,23 @@ class Mosquitto:
 
 
 class MotoS3:
-    def __init__(self, workdir: Path, port: int | None = None) -> None:
+    def __init__(self, workdir: Path, port: int | None = None, tls: tuple[Path, Path] | None = None) -> None:
         if not MOTO.exists():
             pytest.skip("moto_server is not installed (pip install -e '.[test]' brings moto[server])")
         self.port = port or free_port()
         self.workdir = Path(workdir)
+        self.tls = tls                   # (certificate, key) of the server: https
         self.proc: subprocess.Popen | None = None
 
     @property
     def url(self) -> str:
-        return f"http://{LOOPBACK}:{self.port}"
+        return f"{'https' if self.tls else 'http'}://{LOOPBACK}:{self.port}"
 
     def start(self) -> "MotoS3":
         self.workdir.mkdir(parents=True, exist_ok=True)
         log = open(self.workdir / "moto.log", "ab")
-        self.proc = subprocess.Popen([str(MOTO), "-H", LOOPBACK, "-p", str(self.port)], stdout=log,
+        tls = ["-s", "-c", str(self.tls[0]), "-k", str(self.tls[1])] if self.tls else []
+        self.proc = subprocess.Popen([str(MOTO), "-H", LOOPBACK, "-p", str(self.port), *tls], stdout=log,
                                      stderr=subprocess.STDOUT, env={**os.environ, **S3_ENV})
         wait_port(self.port, self.proc)
         return self
@@ -126,10 +128,11 @@ class MotoS3:
         self.proc = None
 
 
-def s3_client(url: str):
+def s3_client(url: str, verify: Path | bool = True):
     import boto3
 
-    return boto3.session.Session().client("s3", endpoint_url=url, aws_access_key_id=S3_ENV["AWS_ACCESS_KEY_ID"],
+    return boto3.session.Session().client("s3", endpoint_url=url, verify=str(verify) if isinstance(verify, Path)
+                                          else verify, aws_access_key_id=S3_ENV["AWS_ACCESS_KEY_ID"],
                                           aws_secret_access_key=S3_ENV["AWS_SECRET_ACCESS_KEY"],
                                           region_name=S3_ENV["AWS_DEFAULT_REGION"])
 

@@ -273,3 +273,38 @@ def test_acr_status_line_says_how_full_the_outbox_is_and_names_the_faults():
         "fleet: rig north, broker mqtts://b NOT connected; outbox 15000 events, 1200 uploads waiting "
         "(16200 of 20000, near cap, 3 dropped)",
         "  link fault broker_auth: mqtts://b refused the connection: Not authorized"]
+
+
+def test_store_over_tls_checked_against_the_ca_file(tmp_path, monkeypatch):
+    """https store with ca_file: uploaded and verified; a CA that did not sign the store's
+    certificate: the named fault store_tls, the item kept."""
+    from fleet_services import MotoS3, make_ca
+
+    from daemon.fleet.uploader import UploadError
+
+    for k, v in S3_ENV.items():
+        monkeypatch.setenv(k, v)
+    ca, cert, key = make_ca(tmp_path / "pki")
+    other_ca, _, _ = make_ca(tmp_path / "other", "other")
+    store = MotoS3(tmp_path / "moto", tls=(cert, key)).start()
+    try:
+        s3_client(store.url, verify=ca).create_bucket(Bucket="tls")
+        f = tmp_path / "result.json"
+        f.write_bytes(b'{"outcome": "converged"}')
+        for name, ca_file in (("good", ca), ("bad", other_ca)):
+            settings = _config({"rig": "r1", "broker": "mqtts://127.0.0.1:1", "store_endpoint": store.url,
+                                "bucket": "tls", "ca_file": str(ca_file)}, tmp_path).fleet
+            box = Outbox(tmp_path / f"{name}.sqlite3", max_items=100, max_bytes=10**6)
+            box.put(Lane.UPLOAD, "r1/wall/j/result.json", encode({"path": str(f), "site": "wall", "job": "j"}))
+            up = Uploader(settings, box, LinkFaults())
+            if name == "good":
+                up._send(box.oldest(Lane.UPLOAD))
+                assert up.uploaded == 1
+            else:
+                with pytest.raises(UploadError) as err:
+                    up._send(box.oldest(Lane.UPLOAD))
+                assert err.value.fault.value == "store_tls" and "certificate verify failed" in str(err.value)
+        head = s3_client(store.url, verify=ca).head_object(Bucket="tls", Key="r1/wall/j/result.json")
+        assert head["Metadata"]["sha256"] == file_digest(f).sha256
+    finally:
+        store.kill()
