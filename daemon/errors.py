@@ -159,6 +159,10 @@ class NotRunningError(UnreachableError):
     default_hint = "start it: `acr daemon --config FILE` (or `systemctl start acr`), or pass --socket PATH"
 
 
+class BacklogFullError(UnreachableError):
+    """The daemon's listen backlog stayed full: overloaded, hung, or flooded with connections."""
+
+
 class AccessDeniedError(UnreachableError):
     """The socket exists but this user may not connect to it (not in the daemon's group)."""
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from daemon.config import SOCKET_NAME, load_config
-from daemon.control import ControlClient, NotRunningError
+from daemon.control import BacklogFullError, ControlClient, NotRunningError, ReplyError
 from daemon import exit_codes
 from daemon.error_kinds import ErrorKind
 from daemon.errors import ConfigError, DaemonError
@@ -35,6 +35,11 @@ DEMO_STOP_TIMEOUT_S: Final = 30.0
 DEMO_REFERENCE_EPOCH: Final = "reference"      # the twin's lighting epochs (twin/scene.py EPOCHS)
 DEMO_INSPECTION_EPOCH: Final = "inspection"
 DEMO_DISTURB_SEED: Final = 1
+# issue 18: `acr abort` rides out a daemon momentarily flooded with connections: 3 s in all,
+# pauses doubling from 20 ms to 0.4 s (each connect also waits for backlog room meanwhile)
+ABORT_RETRY_S: Final = 3.0
+ABORT_FIRST_PAUSE_S: Final = 0.02
+ABORT_MAX_PAUSE_S: Final = 0.4
 
 
 # ------------------------------------------------------------------------ socket and client
@@ -319,9 +324,42 @@ def _files_lines(r: dict) -> list[str]:
     return out
 
 
+def request_abort(path: Path, timeout: float, retry_s: float = ABORT_RETRY_S, **fields: Any) -> tuple[dict, int, float]:
+    """``abort`` (``fields``: e.g. job_id), tried again with backoff for up to ``retry_s`` while
+    the daemon cannot take the connection (its backlog full) or answers that every connection is
+    busy: (reply, attempts, seconds). Other errors (no daemon at all, no permission) are raised
+    at once; when time runs out the last error is raised, saying how often it was tried."""
+    t0 = time.monotonic()
+    deadline = t0 + retry_s
+    pause = ABORT_FIRST_PAUSE_S
+    attempts = 0
+    while True:
+        attempts += 1
+        wait = max(ABORT_FIRST_PAUSE_S, deadline - time.monotonic())
+        try:
+            reply = ControlClient(path, timeout=timeout, connect_wait_s=wait).request("abort", **fields)
+            return reply, attempts, time.monotonic() - t0
+        except BacklogFullError as exc:
+            last: DaemonError = exc
+        except ReplyError as exc:
+            if exc.kind != "busy":
+                raise
+            last = exc
+        if time.monotonic() + pause > deadline:
+            tried = f"{last.message}; abort tried {attempts} times over {time.monotonic() - t0:.1f} s"
+            if isinstance(last, ReplyError):
+                raise ReplyError(last.kind, tried, last.hint) from None
+            raise BacklogFullError(tried, hint=last.hint) from None
+        time.sleep(pause)
+        pause = min(2 * pause, ABORT_MAX_PAUSE_S)
+
+
 def cmd_abort(args: argparse.Namespace) -> int:
-    r = _client(args).request("abort")
-    _emit(args, r, "abort requested" if r["aborting"] else "nothing running")
+    r, attempts, seconds = request_abort(find_socket(args), args.timeout)
+    if attempts > 1:
+        print(f"acr: abort got through on attempt {attempts} after {seconds:.2f} s (the daemon was overloaded: "
+              f"backlog full or every connection busy)", file=sys.stderr)
+    _emit(args, {**r, "attempts": attempts}, "abort requested" if r["aborting"] else "nothing running")
     return 0
 
 
