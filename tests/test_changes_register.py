@@ -8,6 +8,7 @@ import pytest
 from daemon.cli import main
 from estimation.changes import ChangeRegion, Registration, RegistrationMethod, detect_changes, register
 from estimation.changes.align import register_homography
+from estimation.changes.register import dense_homography
 from estimation.errors import TooFewFeaturesError
 from test_changes import FGCD, H, H_SHIFT, W, _changed, _shade, _texture, _warp
 
@@ -35,6 +36,18 @@ def test_features_fail_but_the_dense_alignment_registers_the_pair(inverted_pair)
     reg = register(ref, cur)
     assert reg.method is RegistrationMethod.DENSE and reg.confidence > 0.3
     assert _corner_error(reg.H_cur_ref, H_SHIFT) < 0.5
+
+
+def test_a_loose_feature_homography_is_refined_densely():
+    """Twenty inliers can be a loose homography: the dense stage, started from one 6 px off,
+    lands on the true one; register() refines what the features found."""
+    alb = _texture(1)
+    ref, cur = _shade(alb, 0.8, 0.0), _warp(_shade(_changed(alb), 0.6, 0.3))
+    off = np.array([[1.0, 0, 6.0], [0, 1.0, -4.0], [0, 0, 1.0]]) @ H_SHIFT
+    H_dense, cc = dense_homography(ref, cur, off)
+    assert _corner_error(off, H_SHIFT) >= 6 and _corner_error(H_dense, H_SHIFT) < 0.3 and cc > 0.5
+    reg = register(ref, cur)
+    assert reg.method is RegistrationMethod.REFINED and _corner_error(reg.H_cur_ref, H_SHIFT) < 0.3
 
 
 def test_nothing_in_common_gives_identity_with_a_warning_and_a_map():

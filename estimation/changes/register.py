@@ -1,12 +1,13 @@
 """Registration of the reference onto the current image when no geometry is given: a map for every pair.
 
 Frames: ``H_cur_ref`` maps full-resolution reference pixels to current pixels (x_cur ~ H x_ref).
-Most trusted first: a homography from RootSIFT matches; when too few matches agree (a strong
-change of light leaves some fifty matches, most of them wrong), a dense alignment (ECC,
+Most trusted first: a homography from RootSIFT matches, refined by a dense alignment (ECC,
 coarse-to-fine) of the two images' normalised gradient magnitude, which a new light changes far
-less than the grey levels (the texture's edges stay where they are); at worst the images'
-frames are taken as they are (identity up to the size ratio), with a warning and confidence 0.
-A relocalized pair is close: the dense stage starts from identity.
+less than the grey levels (the texture's edges stay where they are): twenty inliers can still
+be a wrong or a loose homography. When too few matches agree (a strong change of light leaves
+some fifty matches, most of them wrong), the dense alignment alone, from identity (a relocalized
+pair is close); at worst the images' frames are taken as they are (identity up to the size
+ratio), with a warning and confidence 0.
 """
 from __future__ import annotations
 
@@ -45,7 +46,8 @@ FEATURE_FULL_INLIERS = 100
 
 class RegistrationMethod(Enum):
     GIVEN = "given"          # the caller's geometry (the final estimate's inliers)
-    FEATURES = "features"    # RootSIFT matches, one homography
+    FEATURES = "features"    # RootSIFT matches, one homography (the dense refinement failed)
+    REFINED = "features+dense"   # RootSIFT matches, refined by ECC on normalised gradient magnitude
     DENSE = "dense"          # ECC on normalised gradient magnitude
     IDENTITY = "identity"    # nothing found: frames taken as they are
 
@@ -53,7 +55,8 @@ class RegistrationMethod(Enum):
 @dataclass(frozen=True)
 class Registration:
     """``H_cur_ref`` (full-res px), how it was found, a confidence in [0, 1] (features: inliers /
-    FEATURE_FULL_INLIERS; dense: the ECC correlation; identity: 0) and a warning ("" if none)."""
+    FEATURE_FULL_INLIERS; refined or dense: the ECC correlation; identity: 0) and a warning ("" if
+    none)."""
 
     H_cur_ref: np.ndarray
     method: RegistrationMethod
@@ -132,9 +135,13 @@ def register(ref: np.ndarray, cur: np.ndarray, ref_features: Features | None = N
     Never raises for lack of texture or matches."""
     try:
         H, inliers = register_homography(ref, cur, ref_features, cur_features, with_inliers=True)
-        return Registration(H, RegistrationMethod.FEATURES, min(1.0, inliers / FEATURE_FULL_INLIERS))
     except TooFewFeaturesError as exc:
         reason = str(exc)
+    else:
+        refined = dense_homography(ref, cur, H)
+        if refined is not None:
+            return Registration(refined[0], RegistrationMethod.REFINED, refined[1])
+        return Registration(H, RegistrationMethod.FEATURES, min(1.0, inliers / FEATURE_FULL_INLIERS))
     dense = dense_homography(ref, cur)
     if dense is not None:
         log.info("%s; dense alignment instead (correlation %.2f)", reason, dense[1])
