@@ -47,6 +47,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from daemon.commands.sim import true_displacement_px  # noqa: E402
 from daemon.inspection import InspectionConfig, capture_reference, run_inspection  # noqa: E402
 from daemon.observer import InspectionObserver  # noqa: E402
 from drivers.rig import Frame  # noqa: E402
@@ -76,6 +77,7 @@ SITES = (
 PERTURB_MM, PERTURB_DEG = 40.0, 3.0
 TRUTH_STEP_PX = 16                      # every 16th pixel of the reference's true depth
 CONVERGED_MAX_PX = 1.0                  # issue 9: "converged" never with a true displacement above 1 px
+CONVERGED_MAX_PX_17 = 0.5               # issue 17: ... above 0.5 px
 
 
 def dev_scene_dicts(width: int, height: int, lights: tuple[str, ...]) -> list[tuple[str, str, dict, Path]]:
@@ -141,6 +143,11 @@ def displacement_px(X_ref: np.ndarray, T_world_ref: Pose, T_world_cur: Pose, int
     return image_displacement_px(X_ref, T_cur_ref.R, T_cur_ref.t, intrinsics)
 
 
+def displacement_max_px(X_ref: np.ndarray, T_world_ref: Pose, T_world_cur: Pose, intrinsics) -> float:
+    """The largest true image displacement of one reference point at T_world_cur."""
+    return true_displacement_px(X_ref, T_world_ref, T_world_cur, intrinsics)[1]
+
+
 def _policy(method: str, stop_px: float | None):
     if method == "i2acr" and stop_px is not None:
         return I2ACRPolicy(I2ACRConfig(stop_image_px=stop_px))
@@ -182,6 +189,10 @@ def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px:
                         "error_deg_per_iteration": [r.true_error_deg for r in res.per_iteration],
                         "displacement_px_per_iteration": [displacement_px(X_ref, T_world_ref, T, intr)
                                                           for T in truth.T_world_cam],
+                        "true_displacement_max_px_per_iteration": [displacement_max_px(X_ref, T_world_ref, T, intr)
+                                                                   for T in truth.T_world_cam],
+                        "stage_per_iteration": [r.stage for r in res.per_iteration],
+                        "compute_seconds_per_iteration": [r.compute_seconds for r in res.per_iteration],
                         "predicted_px_per_iteration": [r.displacement_px for r in res.per_iteration],
                         "predicted_sigma_px_per_iteration": [r.displacement_sigma_px for r in res.per_iteration],
                         "note_per_iteration": [r.note for r in res.per_iteration],
@@ -193,8 +204,11 @@ def run_one(scene, run: int, config: InspectionConfig, methods=METHODS, stop_px:
                 if method == STORED_HE_BASE:
                     learned = kept_hand_eye(res.hand_eye)
         row.update({"final_error_mm": fin_mm, "final_error_deg": fin_deg,
+                    "true_error_mm": fin_mm, "true_error_deg": fin_deg,
                     "final_displacement_px": displacement_px(X_ref, T_world_ref, rig.true_T_world_cam(), intr),
+                    "true_displacement_max_px": displacement_max_px(X_ref, T_world_ref, rig.true_T_world_cam(), intr),
                     "wall_seconds": time.perf_counter() - t0})
+        row["true_displacement_px"] = row["final_displacement_px"]
         rows.append(row)
         print(f"{scene.name} run {run} {method}: {row['outcome']} motions={row['iterations']} AFD={row['afd_px']:.3f} "
               f"true disp={row['final_displacement_px']:.3f} px (start {start_px:.1f}) err={fin_mm:.3f} mm "
@@ -254,6 +268,11 @@ def summarise(rows: list[dict], methods) -> list[dict]:
                 "err_median_deg": _med(r["final_error_deg"] for r in rs),
                 "err_worst_mm": _worst(r["final_error_mm"] for r in rs),
                 "converged_above_1px": sum(r["final_displacement_px"] > CONVERGED_MAX_PX for r in conv),
+                "converged_above_05px": sum(r["final_displacement_px"] > CONVERGED_MAX_PX_17 for r in conv),
+                "disp_max_worst_px": _worst(r.get("true_displacement_max_px") for r in rs),
+                "final_stage_seconds_median": _med(t for r in rs for t, st in zip(r.get("compute_seconds_per_iteration", []),
+                                                                                  r.get("stage_per_iteration", []))
+                                                   if st == "final"),
                 # the loop's own bound of its remaining true displacement, and how often the truth exceeded it
                 "bound_median_px": _med(r.get("remaining_bound_px") for r in rs),
                 "above_bound": sum(r["final_displacement_px"] > r["remaining_bound_px"] for r in rs
@@ -270,18 +289,20 @@ def summarise(rows: list[dict], methods) -> list[dict]:
 def table(summary: list[dict]) -> str:
     lines = ["| light | method | n | converged | diverged | failed | internal errors | motions (mean) | AFD median (px) | "
              "TRUE displacement median / worst (px) | true error median (mm / deg) | worst (mm) | "
-             "\"converged\" with true displacement > 1 px | rig time mean (s) | true error mean (mm) | "
-             "learned X true error median (deg / mm) | remaining bound median (px) | true displacement above the bound |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "\"converged\" with true displacement > 1 px / > 0.5 px | rig time mean (s) | true error mean (mm) | "
+             "learned X true error median (deg / mm) | remaining bound median (px) | true displacement above the bound | "
+             "worst single-point true displacement (px) | final-stage iteration compute median (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(f"| {s['light']} | {s['method']} | {s['n']} | {s['converged']} | {s['diverged']} | {s['failed']} | "
                      f"{s['internal_errors']} | {s['motions_mean']:.2f} | {s['afd_median_px']:.3f} | "
                      f"{s['disp_median_px']:.3f} / {s['disp_worst_px']:.3f} | {s['err_median_mm']:.2f} / "
-                     f"{s['err_median_deg']:.4f} | {s['err_worst_mm']:.2f} | {s['converged_above_1px']} of {s['converged']} | "
+                     f"{s['err_median_deg']:.4f} | {s['err_worst_mm']:.2f} | {s['converged_above_1px']} / {s['converged_above_05px']} of {s['converged']} | "
                      f"{s['sim_mean_s']:.1f} | {s['err_mean_mm']:.2f} | "
                      + ("-" if not math.isfinite(s['he_err_median_deg']) else
                         f"{s['he_err_median_deg']:.2f} / {s['he_err_median_mm']:.0f}")
-                     + f" | {s['bound_median_px']:.3f} | {s['above_bound']} of {s['with_bound']} |")
+                     + f" | {s['bound_median_px']:.3f} | {s['above_bound']} of {s['with_bound']} | "
+                       f"{s['disp_max_worst_px']:.3f} | {s['final_stage_seconds_median']:.2f} |")
     return "\n".join(lines)
 
 

@@ -3,7 +3,10 @@
 ``capture_reference``: capture the reference, make the known stage translation, capture the aux
 image under the same light, move back, then features, planes and the reference's metric depth
 from its own aux pair. ``run_inspection``: the ACR loop (capture, estimate T_cur_ref, ask the
-policy, move) until the policy stops, with one IterationRecord per estimate.
+policy, move) until the policy stops, with one IterationRecord per estimate. Far from the goal
+the coarse estimate (i2PE keypoints) measures; near it the dense final stage
+(estimation/final_stage.py, ``_estimate``), which alone may end the loop "converged"; a loop
+that does not converge returns to the axis positions of its best estimate (``_return_to_best``).
 
 Frames: estimates are T_cur_ref (X_cur = R X_ref + t); motions are T_ee_new (new ee pose in the
 current ee frame, drivers/rig.py). Free of daemon state-machine concerns: errors become an
@@ -33,6 +36,7 @@ from estimation.changes import register as register_pair
 from estimation.changes.regions import depth_from_sparse
 from estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
 from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
+from estimation.final_stage import FinalStageConfig, FinalStageResult, FinalVerdict, ReferenceDepth, run_final_stage
 from estimation.geometry import Pose
 from estimation.i2pe import PoseConfig, estimate_pose
 from estimation.metrics import afd
@@ -58,6 +62,9 @@ POSE_METHOD_OF_POLICY = {"i2acr": "i2pe", "i2acr-he": "i2pe", "5pt-acr": "5pt"}
 DEPTH_ROUTES = ("ref-aux", "init")
 # Policies stop themselves (iteration caps); this only guards against one that never does.
 LOOP_GUARD_ITERATIONS = 1000
+# An inspection that did not converge returns to the pose of its best estimate when the last
+# one is worse by more than this (px; the estimates' own noise near the goal, ~0.1-0.3 px).
+RETURN_MARGIN_PX = 0.3
 
 
 @dataclass(frozen=True)
@@ -77,6 +84,7 @@ class InspectionConfig:
     change_detection: bool = True
     changes: ChangeConfig = ChangeConfig()
     afd_every_iteration: bool = True
+    final_stage: FinalStageConfig = FinalStageConfig()
     capture_timeout_s: float = 10.0
     move_timeout_s: float = 120.0
     # The reference survey (estimation/survey.py): views beyond the aux view (0 = off, the one-aux
@@ -272,24 +280,149 @@ def _no_features(image: np.ndarray) -> Features:
     return Features(z2, z2, np.zeros((0, 128), np.float32), z, z, z, w, h)
 
 
+def _final_on(policy: ACRPolicy) -> bool:
+    return isinstance(policy, I2ACRPolicy) and policy.final_stage_attached and policy.depth is not None \
+        and policy.depth.pts is not None
+
+
+# The survey's dense depth is sampled for the final stage every this many px at 1920 px width
+# (about final_stage.MAX_POINTS points over a fully covered 1920x1280 image).
+SURVEY_STEP_PX = 24.0
+
+
+def _final_depth(reference: ReferenceData, depth: DepthMap) -> ReferenceDepth:
+    """The final stage's reference points: the survey's dense depth when the reference has one
+    (points on a grid, with their sigma), else the policy's keypoint depth."""
+    if reference.survey is not None:
+        step = SURVEY_STEP_PX * reference.intrinsics.width / 1920.0
+        pts, D, S = reference.survey.sample(step)
+        if len(pts) >= FinalStageConfig().min_inliers:
+            return ReferenceDepth.from_image_points(pts, D, S, reference.intrinsics, "survey")
+    return ReferenceDepth(depth.pts, depth.depth, source=depth.source)
+
+
+def _final(policy: I2ACRPolicy, frame: Frame, reference: ReferenceData, config: InspectionConfig) -> FinalStageResult:
+    """The dense final stage on this frame with the policy's reference depth; a typed error
+    becomes a TOO_FEW verdict naming it."""
+    d = policy.depth
+    try:
+        return run_final_stage(reference.image, frame.image, reference.intrinsics,
+                               _final_depth(reference, d), config.final_stage)
+    except EstimationError as exc:
+        return FinalStageResult(FinalVerdict.TOO_FEW, f"{type(exc).__name__}: {exc}")
+
+
 def _estimate(policy: ACRPolicy, index: int, frame: Frame, reference: ReferenceData, ref_view: View, method: str,
-              config: InspectionConfig) -> tuple[View, RelativePose | None, Decision]:
+              config: InspectionConfig) -> tuple[View, RelativePose | None, Decision, FinalStageResult | None]:
     """Features, T_cur_ref and the policy's decision for one frame. A typed estimation error
     (OpenCV's included, estimation/errors.py) is not the end: the policy decides whether to
-    estimate again from a fresh capture or stop safely (ACRPolicy.failed_estimate)."""
+    estimate again from a fresh capture or stop safely (ACRPolicy.failed_estimate).
+
+    With the final stage on (I2ACRConfig.final_stage): the final stage measures first when the
+    policy expects a small remaining motion (``wants_final_stage``), else after a coarse estimate
+    that predicts at most the hand-over displacement, and whenever the coarse estimate gives no
+    motion (failed, refused, at its floor, below the stop: only the final stage may say
+    "converged"). The coarse estimate is used only when the final stage gave no pose."""
     intr = reference.intrinsics
     cur_view = View(frame.image, _no_features(frame.image))
+    final_on = _final_on(policy)
+    fs: FinalStageResult | None = None
+    if final_on and policy.wants_final_stage():
+        fs = _final(policy, frame, reference, config)
+        if fs.ok:
+            return cur_view, None, policy.decide_final(index, fs, intr.K), fs
     try:
         feat = extract_features(frame.image, intr, config.features)
         cur_view = View(frame.image, feat)
         est = estimate_pose(ref_view, cur_view, intr, method, config.pose)
         obs = Observation(index, est.R_cur_ref, est.t_cur_ref, reference.features.points[est.inlier_ref_idx],
                           feat.points[est.inlier_cur_idx], est.inlier_ref_idx, intr.K, est.pure_rotation)
-        return cur_view, est, policy.decide(obs)
+        if final_on and fs is None and policy.coarse_displacement_px(obs) <= policy.handover_px(obs):
+            fs = _final(policy, frame, reference, config)
+            if fs.ok:
+                return cur_view, est, policy.decide_final(index, fs, intr.K), fs
+        decision = policy.decide(obs)
     except EstimationError as exc:
         failure = f"{type(exc).__name__}: {exc}"
         log.warning("iteration %d of %s: no estimate (%s)", index, reference.site, failure)
-        return cur_view, None, policy.failed_estimate(index, failure)
+        if final_on and fs is None:
+            fs = _final(policy, frame, reference, config)
+            if fs.ok:
+                return cur_view, None, policy.decide_final(index, fs, intr.K), fs
+        return cur_view, None, policy.failed_estimate(index, failure), fs
+    if final_on and decision.T_ee_new is None and decision.verdict != Verdict.CONVERGED:
+        if fs is None:
+            fs = _final(policy, frame, reference, config)
+        if fs.ok:
+            return cur_view, est, policy.decide_final(index, fs, intr.K), fs
+        if decision.measure_final:
+            decision = policy.final_stage_failed(decision, fs.reason)
+    return cur_view, est, decision, fs
+
+
+def _record(index: int, est: RelativePose | None, fs: FinalStageResult | None, decision: Decision, unc,
+            positions: dict, afd_px: float, compute_s: float, motion_s: float, err_mm, err_deg, hand_eye,
+            aborting: bool) -> IterationRecord:
+    """One iteration's record: the pose of the stage that decided (final or coarse)."""
+    final = unc is not None and unc.stage == "final" and fs is not None and fs.ok
+    if final:
+        S = float(np.linalg.norm(fs.T_cur_ref.t))
+        R, t = fs.T_cur_ref.R, (fs.T_cur_ref.t / S if S > 0 else np.zeros(3))
+    else:
+        R, t = (np.eye(3), np.zeros(3)) if est is None else (est.R_cur_ref, est.t_cur_ref)
+    return IterationRecord(
+        index=index, R_cur_ref=R, t_cur_ref=t, scale_m=decision.scale_m,
+        n_matches=fs.n_inliers if final else (0 if est is None else est.n_matches),
+        planes=0 if est is None or final else est.planes,
+        commanded=None if aborting else decision.T_ee_new,
+        axis_positions=positions, afd_px=afd_px, compute_seconds=compute_s,
+        motion_seconds=motion_s, true_error_mm=err_mm, true_error_deg=err_deg, hand_eye=hand_eye,
+        note=("aborted before the motion; " if aborting else "") + decision.reason, failed=est is None and not final,
+        stage="final" if final else "coarse",
+        **({} if unc is None else dict(
+            displacement_px=unc.displacement_px, displacement_sigma_px=unc.displacement_sigma_px,
+            sigma_translation_m=unc.sigma_translation_m, sigma_rotation_rad=unc.sigma_rotation_rad,
+            cross_check_px=unc.cross_check_px, effect_gap_px=unc.effect_gap_px,
+            displacement_bound_px=unc.displacement_bound_px, light_floor_px=unc.light_floor_px)))
+
+
+def _return_to_best(rig: Rig, reference: ReferenceData, policy: ACRPolicy, best: tuple[float, int, dict], index: int,
+                    config: InspectionConfig, observer: InspectionObserver) -> tuple[IterationRecord, np.ndarray]:
+    """Back to the axis positions of the best estimate (the loop never ends farther than its
+    best), one capture there, measured by the final stage when it is on (no decision taken)."""
+    if observer.should_abort():
+        raise _Aborted("aborted before returning to the best pose")
+    motion_s = float(rig.move_axes(best[2], timeout=config.move_timeout_s).seconds)
+    frame = _capture(rig, config, observer, "iteration")
+    t0 = time.perf_counter()
+    fs = _final(policy, frame, reference, config) if _final_on(policy) else None
+    compute_s = time.perf_counter() - t0
+    err_mm, err_deg = _true_error(rig, reference)
+    note = f"returned to the axis positions of iteration {best[1]}"
+    extra: dict = {}
+    if fs is not None and fs.ok:
+        note += f"; final stage there: {fs.displacement_px:.3f} +- {fs.displacement_sigma_px:.3f} px"
+        extra = dict(displacement_px=fs.displacement_px, displacement_sigma_px=fs.displacement_sigma_px,
+                     displacement_bound_px=fs.bound_px(policy.config.stop_confidence_sigmas),
+                     light_floor_px=fs.floor_px, stage="final")
+    record = IterationRecord(index=index, R_cur_ref=np.eye(3), t_cur_ref=np.zeros(3), scale_m=math.nan,
+                             n_matches=0 if fs is None else fs.n_inliers, planes=0, commanded=None,
+                             axis_positions=rig.axis_positions(), afd_px=_afd(reference.image, frame.image),
+                             compute_seconds=compute_s, motion_seconds=motion_s, true_error_mm=err_mm,
+                             true_error_deg=err_deg, note=note, **extra)
+    return record, frame.image
+
+
+def _coarse_for_changes(reference: ReferenceData, ref_view: View, image: np.ndarray, method: str,
+                        config: InspectionConfig) -> tuple[np.ndarray, RelativePose] | None:
+    """A coarse estimate of the final image for the change map's plane warps, when the last
+    iteration was measured by the final stage alone (None, logged, if it fails)."""
+    try:
+        feat = extract_features(image, reference.intrinsics, config.features)
+        return feat.points, estimate_pose(ref_view, View(image, feat), reference.intrinsics, method, config.pose)
+    except EstimationError as exc:
+        log.warning("change map of %s: no coarse estimate of the final image (%s)", reference.site, exc)
+        return None
 
 
 def final_changes(reference: ReferenceData, image: np.ndarray, cur_points: np.ndarray,
@@ -334,6 +467,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     outcome, reason = Outcome.FAILED, ""
     first_frame: Frame | None = None
     last: tuple[np.ndarray, RelativePose] | None = None      # the final image's points and estimate
+    best: tuple[float, int, dict] | None = None      # the smallest estimated displacement, where
     try:
         if policy.needs_depth:
             observer.on_phase("initialization", config.depth_route)
@@ -348,6 +482,8 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             aux_dir = reference.meta.get("aux_t_dir_cam")
             if aux_dir is not None:        # X_aux = X_ref + t_dir S: the camera moved by -t_dir S
                 policy.add_translation_pair(reference.aux_translation_ee, -np.asarray(aux_dir, dtype=np.float64))
+            if isinstance(policy, I2ACRPolicy) and policy.depth is not None and policy.depth.pts is not None:
+                policy.attach_final_stage()
         observer.on_phase("iterating", policy.name)
         reason = f"the loop guard of {LOOP_GUARD_ITERATIONS} iterations ended it"
         outcome = Outcome.NOT_CONVERGED
@@ -356,7 +492,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             first_frame = None
             last_image = frame.image
             t0 = time.perf_counter()
-            cur_view, est, decision = _estimate(policy, index, frame, reference, ref_view, method, config)
+            cur_view, est, decision, fs = _estimate(policy, index, frame, reference, ref_view, method, config)
             step_compute = time.perf_counter() - t0
             compute_s += step_compute
             afd_px = _afd(reference.image, frame.image) if (config.afd_every_iteration or decision.stop) else math.nan
@@ -367,21 +503,11 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             if decision.T_ee_new is not None and not decision.stop and not aborting:
                 motion_s = _move(rig, decision.T_ee_new, config, observer)
             unc = decision.uncertainty
-            record = IterationRecord(
-                index=index, R_cur_ref=np.eye(3) if est is None else est.R_cur_ref,
-                t_cur_ref=np.zeros(3) if est is None else est.t_cur_ref, scale_m=decision.scale_m,
-                n_matches=0 if est is None else est.n_matches, planes=0 if est is None else est.planes,
-                commanded=None if aborting else decision.T_ee_new,
-                axis_positions=positions, afd_px=afd_px, compute_seconds=step_compute,
-                motion_seconds=motion_s, true_error_mm=err_mm, true_error_deg=err_deg,
-                hand_eye=policy.hand_eye_state(),
-                note=("aborted before the motion; " if aborting else "") + decision.reason, failed=est is None,
-                **({} if unc is None else dict(
-                    displacement_px=unc.displacement_px, displacement_sigma_px=unc.displacement_sigma_px,
-                    sigma_translation_m=unc.sigma_translation_m, sigma_rotation_rad=unc.sigma_rotation_rad,
-                    cross_check_px=unc.cross_check_px, effect_gap_px=unc.effect_gap_px,
-                    displacement_bound_px=unc.displacement_bound_px)))
+            record = _record(index, est, fs, decision, unc, positions, afd_px, step_compute, motion_s,
+                             err_mm, err_deg, policy.hand_eye_state(), aborting)
             records.append(record)
+            if unc is not None and math.isfinite(unc.displacement_px) and (best is None or unc.displacement_px < best[0]):
+                best = (unc.displacement_px, index, dict(positions))
             last = None if est is None else (cur_view.features.points, est)   # the change map needs an estimate
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
             observer.on_iteration(IterationContext(
@@ -397,6 +523,12 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                 if outcome is Outcome.FAILED:
                     rig.stop()      # nothing was commanded; the one stop path all the same
                 break
+        if outcome is not Outcome.CONVERGED and best is not None and records and \
+                records[-1].displacement_px > best[0] + RETURN_MARGIN_PX:
+            back = _return_to_best(rig, reference, policy, best, len(records), config, observer)
+            records.append(back[0])
+            last_image, last = back[1], None
+            reason += f"; returned to the pose of iteration {best[1]} (estimated {best[0]:.3f} px)"
     except (_Aborted, MotionAborted) as exc:
         rig.stop()
         outcome, reason = Outcome.ABORTED, getattr(exc, "message", None) or str(exc)
@@ -415,6 +547,9 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     except DriverError:
         final_positions = {}
     changes = None
+    if config.change_detection and last is None and last_image is not None and \
+            outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
+        last = _coarse_for_changes(reference, ref_view, last_image, method, config)
     if config.change_detection and last is not None and outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
         observer.on_phase("changes", "final image against the reference")
         changes = None if observer.should_abort() else final_changes(reference, last_image, last[0], last[1], config)

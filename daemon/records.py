@@ -91,6 +91,10 @@ class IterationRecord:
     cross_check_px: float = math.nan
     effect_gap_px: float = math.nan
     displacement_bound_px: float = math.nan
+    # The final stage's light floor in that bound (px) and which stage decided: "coarse" (i2PE
+    # keypoints) or "final" (the dense final stage, estimation/final_stage.py).
+    light_floor_px: float = math.nan
+    stage: str = "coarse"
 
     def to_json(self) -> dict:
         d = {
@@ -114,6 +118,8 @@ class IterationRecord:
             "cross_check_px": _finite(self.cross_check_px),
             "effect_gap_px": _finite(self.effect_gap_px),
             "displacement_bound_px": _finite(self.displacement_bound_px),
+            "light_floor_px": _finite(self.light_floor_px),
+            "stage": self.stage,
         }
         if self.true_error_mm is not None:
             d["true_error_mm"] = float(self.true_error_mm)

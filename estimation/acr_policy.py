@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import DegenerateGeometryError, InputError, numerical_errors, TooFewFeaturesError
+from .final_stage import FinalStageResult
 from .geometry import Pose, R_to_rotvec, rotvec_to_R
 from .pose_uncertainty import metric_pose_covariance
 from .scale import (
@@ -70,8 +71,11 @@ FLOOR_PATIENCE = 2
 # uncertainty moves the image by a pixel or two is harmless however relative, the next iteration
 # measures it again. Judged in the image, not in metres: far from the wall a translation and a
 # rotation that move the image alike are barely told apart (the synthetic rig near convergence:
-# 2 sigma 8.5 mm for a 0.8 mm step, yet 0.4 px in the image). Our choice.
-STEP_SUPPORT_FRACTION = 0.5
+# 2 sigma 8.5 mm for a 0.8 mm step, yet 0.4 px in the image). Issue 17: any estimate significant
+# against its own uncertainty (2 sigma below it) is acted on (was 0.5: a 2.65 +- 1.09 px estimate
+# with 41 mm left was refused and the loop ended); the inspection returns to its best pose if a
+# step made things worse (daemon/inspection.py).
+STEP_SUPPORT_FRACTION = 1.0
 STEP_SIGMA_FLOOR_PX = 2.0
 # The share of a commanded step's image displacement that the rig may leave undone with the
 # hand-eye unknown (X = I for i2ACR; 2-10 deg / 50-150 mm on the benchmark): the first steps on the
@@ -82,6 +86,16 @@ EXECUTION_FRACTION = 0.5
 # from a 40 mm / 3 deg start (8-15 px at 640x427 on the tune half) with a hand-eye of 10 deg can
 # leave more than EXECUTION_FRACTION undone; the second steps there were 0.4-4.7 px. Our choice.
 EFFECT_STEP_MAX_PX = 2.0
+# The hand-over to the dense final stage (px at 1920 px width): a coarse estimate predicting at
+# most this displacement has the final stage measure the same image, and after a coarse step
+# whose remainder (EXECUTION_FRACTION of it) is within it the next image goes to the final
+# stage first. Its range (final_stage.MAX_FIELD_PX, 24 px) leaves room for the hand-eye's share;
+# tune/cloister_corner at 1920 (hand-eye drawn 2-10 deg) was left 13.7 px by its first step.
+FINAL_HANDOVER_PX = 16.0
+# After a step that left more image displacement than it set out to remove, the next step is
+# shortened to this share (our choice: halving keeps the loop contracting while the next
+# estimate shows whether the last one was wild).
+WORSE_GAIN = 0.5
 # Samples of the pose's covariance used to propagate it to the predicted image displacement.
 UNCERTAINTY_SAMPLES = 64
 # Iterations in a row without a motion (a failed estimate, or a step refused as implausible or
@@ -141,7 +155,10 @@ class MotionUncertainty:
     ``cross_check_px``, the image shift between two independent estimates of the same motion
     (inf: the second found none); ``effect_gap_px``, the part of this displacement that the last
     commanded step should have removed (0 when there was no step or it did);
-    ``displacement_bound_px``: ``bound_px`` at the policy's confidence, as the stop rule judged it."""
+    ``displacement_bound_px``: ``bound_px`` at the policy's confidence, as the stop rule judged it;
+    ``light_floor_px``: the shift a new light shares over every measurement of the final stage
+    (estimation/final_stage.py; nan for the coarse stage, whose floor the cross-check shows);
+    ``stage``: "coarse" (i2PE keypoints) or "final" (the dense final stage)."""
 
     sigma_translation_m: float
     sigma_rotation_rad: float
@@ -151,6 +168,8 @@ class MotionUncertainty:
     cross_check_px: float = math.nan
     effect_gap_px: float = math.nan
     displacement_bound_px: float = math.nan
+    light_floor_px: float = math.nan
+    stage: str = "coarse"
 
     def upper_px(self, sigmas: float) -> float:
         """The displacement at ``sigmas`` of the fit's covariance alone."""
@@ -159,7 +178,7 @@ class MotionUncertainty:
     def floor_px(self, sigmas: float) -> float:
         """What a motion cannot remove from the bound: ``sigmas`` of the covariance plus the
         two measured disagreements (each counted when made)."""
-        extra = sum(x for x in (self.cross_check_px, self.effect_gap_px) if not math.isnan(x))
+        extra = sum(x for x in (self.cross_check_px, self.effect_gap_px, self.light_floor_px) if not math.isnan(x))
         return sigmas * self.displacement_sigma_px + extra
 
     def bound_px(self, sigmas: float) -> float:
@@ -179,6 +198,8 @@ class Decision:
     reason: str = ""
     camera_motion: Pose | None = None   # T_cur_new before the hand-eye mapping
     uncertainty: MotionUncertainty | None = None
+    measure_final: bool = False         # no motion: the final stage is to measure this image
+    fallback: "Decision | None" = None  # with measure_final: the decision if the final stage gives no pose
 
     @property
     def reestimate(self) -> bool:
@@ -285,12 +306,15 @@ class ACRPolicy(abc.ABC):
 
     @numerical_errors("policy")
     def decide(self, obs: Observation) -> Decision:
-        decision = self._decide(obs)
+        return self._account(obs, self._decide(obs))
+
+    def _account(self, obs: Observation, decision: Decision) -> Decision:
+        """The bookkeeping of every decision: history of motions, the count without one."""
         if decision.T_ee_new is not None:
             self._no_motion = 0
             self.history.append(HistoryEntry(obs, decision))
             self.learn_hand_eye()
-        elif decision.reestimate:
+        elif decision.reestimate and not decision.measure_final:
             decision = self._without_motion(decision)
         return decision
 
@@ -328,7 +352,9 @@ class I2ACRConfig:
     final error 0.69 -> 0.90 mm, within the spread of the stop rule's ~1 mm floor).
     ``max_step_m``/``max_step_rad``: a larger camera step is never commanded (re-estimated, then
     the policy stops safely). ``stop_confidence_sigmas``: "converged" needs the stop threshold
-    to hold this many sigmas above the estimated remaining motion (0: the estimate alone)."""
+    to hold this many sigmas above the estimated remaining motion (0: the estimate alone).
+    ``final_stage``: near the goal the dense final stage measures (``decide_final``) and only
+    its bound, light floor included, may say "converged"; False: the coarse loop of issue 9."""
 
     stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
     stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD
@@ -341,6 +367,7 @@ class I2ACRConfig:
     max_step_m: float = MAX_STEP_TRANSLATION_M
     max_step_rad: float = MAX_STEP_ROTATION_RAD
     stop_confidence_sigmas: float = STOP_CONFIDENCE_SIGMAS
+    final_stage: bool = True
 
     def __post_init__(self) -> None:
         if not (self.max_step_m > 0 and self.max_step_rad > 0 and self.stop_confidence_sigmas >= 0):
@@ -367,6 +394,10 @@ class I2ACRPolicy(ACRPolicy):
         self._grew = 0
         self._last_step_px: float | None = None     # predicted displacement of the last commanded step
         self._at_floor = 0
+        self._final_next = False                    # measure the next image by the final stage first
+        self.final_stage_attached = False           # a caller runs the final stage (attach_final_stage)
+        self.last_estimate: Pose | None = None      # the metric T_cur_ref behind the last step
+        self._coarse_cache: tuple[Observation, tuple] | None = None
 
     @property
     def needs_depth(self) -> bool:
@@ -561,8 +592,19 @@ class I2ACRPolicy(ACRPolicy):
             return R, t_m, S, route + f", PnP refused ({n} inliers)"
         return R_p, t_p, float(np.linalg.norm(t_p)), route + f" -> PnP on reference depth ({n} pts)"
 
-    def _decide(self, obs: Observation) -> Decision:
-        est, route = self.scale(obs)
+    def coarse_pose(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, float, str, int]:
+        """The metric remaining motion T_cur_ref = (R, t_m) of a coarse (keypoint) estimate, with
+        S = |t_m|, the route taken and the points used; changes no state. A scale that fails
+        (too few points, no parallax: far sites) falls back to RANSAC PnP on the reference depth."""
+        if self._coarse_cache is not None and self._coarse_cache[0] is obs:
+            return self._coarse_cache[1]
+        try:
+            est, route = self.scale(obs)
+        except (TooFewFeaturesError, DegenerateGeometryError) as exc:
+            R_p, t_p, n = metric_pose_pnp(obs.pts_ref, obs.pts_cur, obs.K, self.depth.lookup(obs.ref_idx))
+            out = (R_p, t_p, float(np.linalg.norm(t_p)), f"scale failed ({exc}) -> PnP on reference depth", n)
+            self._coarse_cache = (obs, out)
+            return out
         S = est.S
         if S < 0:       # the depths say the direction is reversed: S t_dir stays right
             route += ", direction reversed by depth"
@@ -575,12 +617,97 @@ class I2ACRPolicy(ACRPolicy):
             route += f" + {how} ({n} pts)"
         elif self.config.pnp_large_steps:
             R, t_m, S, route = self._pnp_cross_check(obs, R, t_m, S, route)
+        out = (R, t_m, S, route, est.n_used)
+        self._coarse_cache = (obs, out)
+        return out
+
+    def coarse_displacement_px(self, obs: Observation) -> float:
+        """The image displacement (px) a coarse estimate's remaining motion predicts (no state
+        changed): what the hand-over to the final stage is judged on."""
+        R, t_m, *_ = self.coarse_pose(obs)
+        return self.predicted_displacement_px(obs, R, t_m)
+
+    def _decide(self, obs: Observation) -> Decision:
+        R, t_m, S, route, n_used = self.coarse_pose(obs)
         self.observe_metric_pose(obs, Pose(R, t_m))
         theta = float(np.linalg.norm(R_to_rotvec(R)))
         unc = self.uncertainty(obs, R, t_m)
         if unc is not None:
             unc = self.evidence(obs, R, t_m, unc, (R, t_m) if "-> PnP" in route else None)
-        note = f"S={S * 1e3:.3f} mm ({route}, {est.n_used} pts), rotation {math.degrees(theta):.4f} deg"
+        note = f"S={S * 1e3:.3f} mm ({route}, {n_used} pts), rotation {math.degrees(theta):.4f} deg"
+        return self._judge(obs, R, t_m, S, unc, note)
+
+    def attach_final_stage(self) -> None:
+        """The caller runs the final stage on the images (daemon/inspection.py does when
+        ``config.final_stage``): from now on coarse estimates hand over to it (``measure_final``)
+        instead of stopping; a caller without images never attaches and keeps the coarse loop."""
+        self.final_stage_attached = self.config.final_stage
+
+    def wants_final_stage(self) -> bool:
+        """Whether the next image should be measured by the final stage first: its last
+        measurement commanded the last step, or a coarse step small enough that what it leaves
+        (EXECUTION_FRACTION of it) is within FINAL_HANDOVER_PX."""
+        return self.final_stage_attached and self._final_next
+
+    @numerical_errors("policy")
+    def decide_final(self, index: int, fs: FinalStageResult, K: np.ndarray) -> Decision:
+        """The decision from a final-stage measurement (estimation/final_stage.py, verdict
+        MEASURED): its T_cur_ref (metric) is the remaining motion, its bound adds the light
+        floor it stands on to its covariance; the same stop rule, floor, refusals and
+        divergence guard as a coarse estimate."""
+        R, t_m = np.asarray(fs.T_cur_ref.R), np.asarray(fs.T_cur_ref.t)
+        S = float(np.linalg.norm(t_m))
+        inl = np.asarray(fs.inliers, dtype=bool)
+        obs = Observation(index, R, t_m / S if S > 0 else np.zeros(3), fs.pts_ref[inl],
+                          fs.pts_ref[inl] + fs.displacement[inl], np.full(int(inl.sum()), -1, np.int64),
+                          np.asarray(K, dtype=np.float64))
+        self.observe_metric_pose(obs, fs.T_cur_ref)
+        cov = np.asarray(fs.covariance)
+        # No effect-gap term: the final stage measures the displacement itself, so what the last
+        # step left undone (the unknown hand-eye's share, the stage's repeatability) is in the
+        # measurement, not an error of it; its error is the covariance and the light floor
+        # (validation/cloister_vault at 1920: estimated 0.22 px for a true 0.21 px, the gap 0.08).
+        unc = MotionUncertainty(float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))),
+                                float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))), fs.displacement_px,
+                                fs.displacement_sigma_px, fs.n_inliers, light_floor_px=fs.floor_px, stage="final")
+        unc = replace(unc, displacement_bound_px=unc.bound_px(self.config.stop_confidence_sigmas))
+        note = (f"final stage: S={S * 1e3:.3f} mm, rotation {math.degrees(float(np.linalg.norm(R_to_rotvec(R)))):.4f} deg, "
+                f"measured field {fs.measured_px:.3f} px, light floor {fs.floor_px:.3f} px, {fs.reason}")
+        decision = self._account(obs, self._judge(obs, R, t_m, S, unc, note))
+        self._final_next = decision.T_ee_new is not None or decision.reestimate
+        return decision
+
+    def final_stage_failed(self, decision: Decision, reason: str) -> Decision:
+        """The final stage gave no pose (``reason``) where a coarse ``decision`` handed over to
+        it: what the coarse estimate decided alone (its ``fallback``), counted as any decision."""
+        self._final_next = False
+        fb = decision.fallback or Decision(None, math.nan, False, "", "")
+        fb = replace(fb, reason=f"final stage: {reason}; " + fb.reason)
+        return self._without_motion(fb) if fb.reestimate else fb
+
+    def _judge(self, obs: Observation, R: np.ndarray, t_m: np.ndarray, S: float,
+               unc: MotionUncertainty | None, note: str) -> Decision:
+        """Stop rule, divergence guard, evidence floor and step refusals for the metric remaining
+        motion (R, t_m) (T_cur_ref) of either stage. With the final stage attached, a coarse
+        estimate that commands no motion (below the stop, at its floor, refused, diverging)
+        hands over to it (``measure_final``), keeping what it would have decided alone as the
+        ``fallback`` (a coarse "converged" falls back to not converged: only the final stage
+        may say converged)."""
+        plain = self._judge_plain(obs, R, t_m, S, unc, note)
+        if not self.final_stage_attached or (unc is not None and unc.stage == "final") or plain.T_ee_new is not None:
+            return plain
+        fallback = plain
+        if plain.verdict == Verdict.CONVERGED:
+            fallback = replace(plain, verdict=Verdict.NOT_CONVERGED,
+                               reason="the coarse estimate is below the stop but the final stage could not confirm it; "
+                                      + plain.reason)
+        return replace(plain, stop=False, verdict="", measure_final=True, fallback=fallback,
+                       reason="the final stage measures; coarse: " + plain.reason)
+
+    def _judge_plain(self, obs: Observation, R: np.ndarray, t_m: np.ndarray, S: float,
+                     unc: MotionUncertainty | None, note: str) -> Decision:
+        theta = float(np.linalg.norm(R_to_rotvec(R)))
+        coarse = unc is None or unc.stage != "final"
         done, why = self.converged(obs, R, t_m, unc)
         note += why
         if done:
@@ -613,8 +740,21 @@ class I2ACRPolicy(ACRPolicy):
         if obs.index >= self.config.max_iterations:
             return Decision(None, S, True, Verdict.NOT_CONVERGED, "iteration cap reached; " + note, uncertainty=unc)
         A = Pose(R, t_m)
+        if unc is not None and self._last_step_px is not None and unc.displacement_px > self._last_step_px:
+            # the last step made it worse (a wild estimate, or the hand-eye's share): measure
+            # again after a shorter step rather than repeat the same full one
+            A = Pose(rotvec_to_R(WORSE_GAIN * R_to_rotvec(R)), WORSE_GAIN * t_m)
+            note += f"; the last step left more than it moved, gain {WORSE_GAIN:g}"
         self._last_step_px = None if unc is None else unc.displacement_px
+        self.last_estimate = Pose(R, t_m)           # E_i behind this step (with a gain, A != E_i)
+        self._final_next = not coarse or (
+            unc is not None and EXECUTION_FRACTION * unc.displacement_px <= self.handover_px(obs))
         return Decision(self.camera_to_hand(A), S, False, "", note, A, unc)
+
+    def handover_px(self, obs: Observation) -> float:
+        """FINAL_HANDOVER_PX at this camera's width (it is stated at 1920 px)."""
+        width = 2.0 * float(np.asarray(obs.K)[0, 2]) + 1.0
+        return FINAL_HANDOVER_PX * width / 1920.0
 
 
 @dataclass(frozen=True)

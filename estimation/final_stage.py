@@ -42,10 +42,16 @@ from .pose_uncertainty import metric_pose_covariance
 # move with the shading).
 DEFAULT_CUES = (Cue.DIS_CHROMA,)
 GREY_CUES = (Cue.DIS_RANK, Cue.DIS_NORMALIZED)       # a mono camera has no chromaticity
+# ... nor a surface without colour texture (validation/sandstone_below at 1920: 0 of its 31
+# reference points measured by chromaticity): the intensity-like cues then measure, on their
+# own, larger floor: rank 0.39 px and normalized intensity 0.07-0.12 px shared on
+# tune/barrel_vault under the new light (benchmarks/LIGHT_FLOOR.md), so 0.40 px.
+GREY_FLOOR_PX = 0.40
 # The shared shift (px at 1920x1280) under a new light that the fit cannot remove, added to every
-# bound the stop rule reads: the median over the tune pairs of the chosen combination's shared
-# shift (benchmarks/LIGHT_FLOOR.md).
-LIGHT_FLOOR_PX = 0.15
+# bound the stop rule reads (benchmarks/LIGHT_FLOOR.md): the final stage's fitted shared shift on
+# the twin's tune pairs was at most 0.04 px at 1920 (n = 4), on FGCD's tune same-pose pairs 0.12 px
+# median at ~700 px (n = 20); 0.10 px is 2.5x the twin's worst and FGCD's median in pixels.
+LIGHT_FLOOR_PX = 0.10
 # Points used (spread over the image by a stride): enough for a 6-DoF fit, few enough for speed.
 MAX_POINTS = 4000
 # Tukey biweight constant (x the residual's robust scale): 95 % efficiency for Gaussian noise.
@@ -62,11 +68,16 @@ SAMPLE_HYPOTHESES = 32
 SAMPLE_POINTS = 6
 SAMPLE_INLIER_PX = 0.5
 MIN_INLIERS = 30
-# Above this median measured displacement (px) the field is outside the stage's range (DIS's
-# coarse-to-fine handles more, but the light-robust cues lose their edge over keypoints there):
-# the caller uses the coarse estimator.
-MAX_FIELD_PX = 12.0
-# Sigmas of the covariance the bound adds (as the i2ACR stop rule, acr_policy.STOP_CONFIDENCE_SIGMAS).
+# Above this median measured displacement (px) the field is outside the stage's range: the
+# caller uses the coarse estimator. On the relit relief pair of tests/test_final_stage.py
+# (640x480) the fitted field's error was 0.03 / 0.03 / 0.004 / 0.004 / 0.004 px at measured
+# fields of 4.6 / 8.5 / 13.7 / 20.2 / 26.8 px: DIS's pyramid covers this range.
+MAX_FIELD_PX = 24.0
+# A fit whose robust residual scale is above this (px) is no measurement: the flow did not
+# find the motion (a 50 px field that DIS missed: 11 px). Noisy but consistent fields are left to
+# the covariance (the twin at 1920: 0.09-0.14 px on painted sites, 1.44 px on
+# validation/grotto_relief's colourless rock under a side light; 1 px refused that one).
+MAX_RESIDUAL_PX = 3.0
 UNCERTAINTY_SAMPLES = 48
 
 
@@ -74,6 +85,7 @@ class FinalVerdict(enum.Enum):
     MEASURED = "measured"           # a pose with its uncertainty
     TOO_LARGE = "too_large"         # the field is beyond the final stage's range: measure coarsely
     TOO_FEW = "too_few"             # too few consistent measurements for a pose
+    INCONSISTENT = "inconsistent"   # the field does not fit one rigid motion (the flow failed)
 
 
 @dataclass(frozen=True)
@@ -86,6 +98,14 @@ class ReferenceDepth:
     depth: np.ndarray
     sigma: np.ndarray | None = None
     source: str = "ref-aux"
+
+    @staticmethod
+    def from_image_points(pts_px: np.ndarray, depth_m: np.ndarray, sigma_m: np.ndarray | None,
+                          intrinsics: Intrinsics, source: str) -> "ReferenceDepth":
+        """From pixels of the reference image's own (distorted) grid, e.g. the survey's dense
+        depth (estimation/survey.py ReferenceSurvey.sample)."""
+        return ReferenceDepth(_undistort(np.asarray(pts_px, dtype=np.float64).reshape(-1, 2), intrinsics),
+                              depth_m, sigma_m, source)
 
     def __post_init__(self) -> None:
         p = np.asarray(self.pts, dtype=np.float64).reshape(-1, 2)
@@ -105,6 +125,7 @@ class FinalStageConfig:
     cues: tuple[Cue, ...] = DEFAULT_CUES
     grey_cues: tuple[Cue, ...] = GREY_CUES
     light_floor_px: float = LIGHT_FLOOR_PX
+    grey_floor_px: float = GREY_FLOOR_PX
     max_points: int = MAX_POINTS
     min_inliers: int = MIN_INLIERS
     max_field_px: float = MAX_FIELD_PX
@@ -320,7 +341,7 @@ def run_final_stage(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: In
                          f"{intrinsics.width}x{intrinsics.height}")
     colour = image_ref.ndim == 3 and image_ref.shape[2] == 3
     cues = config.cues if colour else config.grey_cues
-    floor = config.light_floor_px * intrinsics.width / 1920.0
+    floor = (config.light_floor_px if colour else config.grey_floor_px) * intrinsics.width / 1920.0
     idx = _select(depth, intrinsics, config.max_points)
     if len(idx) < config.min_inliers:
         return FinalStageResult(FinalVerdict.TOO_FEW, f"{len(idx)} reference points with depth, need {config.min_inliers}",
@@ -330,8 +351,14 @@ def run_final_stage(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: In
     pts_dist = _distort(pts_und, intrinsics)
     with numerical_errors("final stage cues"):
         ms = [measure(c, image_ref, image_cur, pts_dist, config.fb_max_px) for c in cues]
-    d_dist, spread = combine([(m.displacement, m.valid) for m in ms])
-    have = np.isfinite(d_dist).all(axis=1)
+        d_dist, spread = combine([(m.displacement, m.valid) for m in ms])
+        have = np.isfinite(d_dist).all(axis=1)
+        if colour and int(have.sum()) < config.min_inliers and cues != config.grey_cues:
+            cues = config.grey_cues            # no colour texture: the intensity cues, their floor
+            floor = config.grey_floor_px * intrinsics.width / 1920.0
+            ms = [measure(c, image_ref, image_cur, pts_dist, config.fb_max_px) for c in cues]
+            d_dist, spread = combine([(m.displacement, m.valid) for m in ms])
+            have = np.isfinite(d_dist).all(axis=1)
     disp = np.full_like(d_dist, np.nan)
     if have.any():
         disp[have] = _undistort(pts_dist[have] + d_dist[have], intrinsics) - pts_und[have]
@@ -361,6 +388,9 @@ def run_final_stage(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: In
     if int(inl.sum()) < config.min_inliers:
         return FinalStageResult(FinalVerdict.TOO_FEW, f"{int(inl.sum())} points agree with one motion, "
                                 f"need {config.min_inliers}", inliers=inl, **common)
+    if scale > MAX_RESIDUAL_PX:
+        return FinalStageResult(FinalVerdict.INCONSISTENT, f"the field fits no rigid motion (residual {scale:.2f} px "
+                                f"above {MAX_RESIDUAL_PX:g})", inliers=inl, **common)
     d = predicted_displacement_px(X, R, t, K)
     ds = [predicted_displacement_px(X, Rs, ts, K) for Rs, ts in cov.samples(R, t, UNCERTAINTY_SAMPLES, seed=0)]
     sd = float(np.sqrt(np.mean((np.asarray(ds) - d) ** 2)))

@@ -124,7 +124,9 @@ class I2ACRHandEyePolicy(I2ACRPolicy):
         self.uses.append(use)
         X = use.X
         B = X @ T_cur_new @ X.inverse()
-        self._last_step = (T_cur_new, B)
+        # E_i is the estimate behind the step (the commanded T_cur_new differs under a gain):
+        # the camera's motion is E_i E_i+1^-1 whatever was commanded
+        self._last_step = (self.last_estimate or T_cur_new, B)
         return B
 
     def hand_eye_state(self) -> dict:

@@ -31,6 +31,17 @@ NORMALIZE_SIGMA_PX = 6.0
 # Forward-backward consistency of a dense flow (px at the working size): larger = an occlusion,
 # a moved shadow or a flow that did not converge.
 FB_MAX_PX = 0.5
+# A point is measured only where both images have texture in the representation: mean squared
+# gradient above this (8-bit levels^2 per px, TEXTURE_WINDOW_PX window): a blank image has 0;
+# on tune/barrel_vault at 1920 the chromaticity's is 0.23 / 1.3 / 65 at its 5 / 50 / 75 %
+# (uniform paint below, patterns above). Our choice.
+TEXTURE_MIN = 0.5
+TEXTURE_WINDOW_PX = 9
+# DIS's finest pyramid level (0: full resolution). On tune/barrel_vault at 1920x1280 under the
+# inspection light (chromaticity, fwd + bwd, one loaded core): level 0 3.4-3.7 CPU s, median
+# error 0.16-0.17 px, shared 0.004-0.010 px; level 1 0.6-1.0 s, 0.10-0.13 px, 0.003-0.013 px;
+# level 2 0.3 s, 0.07-0.11 px, 0.011-0.014 px. Level 1: as precise, four times faster.
+DIS_FINEST_SCALE = 1
 # Per-patch matchers: half size (px) and the largest displacement they search.
 PATCH_HALF_PX = 16
 PATCH_MARGIN_PX = 6
@@ -74,18 +85,23 @@ def linear(image: np.ndarray) -> np.ndarray:
     return np.power(image.astype(np.float32) / 255.0, LINEARIZE_GAMMA, dtype=np.float32)
 
 
+def _log_linear_lut() -> np.ndarray:
+    """log of the linear level of each 8-bit code; nan below CHROMA_MIN_LINEAR."""
+    lin = np.power(np.arange(256, dtype=np.float64) / 255.0, LINEARIZE_GAMMA)
+    with np.errstate(divide="ignore"):
+        out = np.log(lin)
+    out[lin < CHROMA_MIN_LINEAR] = np.nan
+    return out.astype(np.float32)
+
+
 def log_chromaticity(image: np.ndarray) -> np.ndarray:
     """(h, w, 2) float32: log(R/G), log(B/G) of linearized colour (a shading factor common to the
     channels cancels); nan where a channel is below CHROMA_MIN_LINEAR. InputError on grey images."""
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise InputError("chromaticity needs a colour (BGR) image")
-    lin = linear(image)
-    b, g, r = lin[..., 0], lin[..., 1], lin[..., 2]
-    ok = (np.minimum(np.minimum(b, g), r) >= CHROMA_MIN_LINEAR)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.stack([np.log(r / g), np.log(b / g)], axis=-1)
-    out[~ok] = np.nan
-    return out
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise InputError("chromaticity needs an 8-bit colour (BGR) image")
+    lut = _log_linear_lut()
+    b, g, r = lut[image[..., 0]], lut[image[..., 1]], lut[image[..., 2]]
+    return np.stack([r - g, b - g], axis=-1)
 
 
 def normalized(gray: np.ndarray, sigma: float = NORMALIZE_SIGMA_PX) -> np.ndarray:
@@ -98,7 +114,8 @@ def normalized(gray: np.ndarray, sigma: float = NORMALIZE_SIGMA_PX) -> np.ndarra
 
 def _stretch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Both float images to uint8 with one mapping (the reference's 1-99 % range)."""
-    fin = a[np.isfinite(a)]
+    sub = a[::4, ::4]
+    fin = sub[np.isfinite(sub)]
     if fin.size == 0:
         raise InputError("cue: the representation is empty (no valid pixel)")
     lo, hi = np.percentile(fin, [1, 99])
@@ -115,7 +132,7 @@ def _chroma_axis(image_ref: np.ndarray, image_cur: np.ndarray) -> tuple[np.ndarr
     """Both images' log-chromaticity projected on the reference's first principal chroma axis
     (DIS takes one channel; the axis keeps the most colour contrast)."""
     ca, cb = log_chromaticity(image_ref), log_chromaticity(image_cur)
-    v = ca.reshape(-1, 2)
+    v = ca[::4, ::4].reshape(-1, 2)
     v = v[np.isfinite(v).all(axis=1)]
     if len(v) < 16:
         raise InputError("cue: too few pixels with colour for chromaticity")
@@ -166,9 +183,9 @@ def representation(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray) -> li
 
 
 def dis_flow(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(h, w, 2) float32 flow a -> b (b(x + f) ~ a(x)) by OpenCV's DIS at full resolution."""
+    """(h, w, 2) float32 flow a -> b (b(x + f) ~ a(x)) by OpenCV's DIS (full-resolution pixels)."""
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    dis.setFinestScale(0)
+    dis.setFinestScale(DIS_FINEST_SCALE)
     return dis.calc(a, b, None)
 
 
@@ -179,11 +196,22 @@ def sample(field: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return out.reshape(len(pts), -1)
 
 
+def texture(img: np.ndarray) -> np.ndarray:
+    """Local texture (float32): the mean squared gradient (8-bit levels^2 per px) over a
+    TEXTURE_WINDOW_PX window; a flat, blank or saturated region has none and its flow is no
+    measurement (DIS returns zero there, and zero passes the forward-backward check)."""
+    g = img.astype(np.float32)
+    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    return cv2.boxFilter(gx * gx + gy * gy, -1, (TEXTURE_WINDOW_PX, TEXTURE_WINDOW_PX))
+
+
 def _dense(cue: Cue, image_ref: np.ndarray, image_cur: np.ndarray, pts: np.ndarray, fb_max_px: float) -> CueMeasurement:
     d_sum = np.zeros((len(pts), 2))
     valid = np.ones(len(pts), bool)
     pairs = representation(cue, image_ref, image_cur)
     for a, b in pairs:
+        tex = np.minimum(sample(texture(a)[..., None], pts), sample(texture(b)[..., None], pts))[:, 0]
+        valid &= tex > TEXTURE_MIN
         fwd = dis_flow(a, b)
         bwd = dis_flow(b, a)
         d = sample(fwd, pts).astype(np.float64)

@@ -288,3 +288,84 @@ def test_no_converged_verdict_while_each_image_carries_its_own_bias():
     assert d.verdict != Verdict.CONVERGED or true_px(rig) < 0.35, (true_px(rig), d.reason)
     assert i < I2ACRConfig().max_iterations, d.reason
     assert "floor of the evidence" in d.reason
+
+
+# -- the final stage's decisions (issue 17): a FinalStageResult handed to decide_final --------------
+def _final_result(rig: PointRig, T_cur_ref: Pose, sigma_px: float, floor_px: float):
+    """A MEASURED final-stage result whose pose is T_cur_ref, with the given displacement sigma
+    and light floor (the field as the rig would measure it)."""
+    from estimation.final_stage import FinalStageResult, FinalVerdict, predicted_displacement_px
+
+    P_c = rig.T_w_camref.inverse().apply(rig.P_w)
+    q = (P_c @ K.T)[:, :2] / (P_c @ K.T)[:, 2:]
+    Q = (P_c @ T_cur_ref.R.T + T_cur_ref.t) @ K.T
+    d = Q[:, :2] / Q[:, 2:] - q
+    return FinalStageResult(FinalVerdict.MEASURED, "test", T_cur_ref, np.eye(6) * 1e-12, q, d, np.zeros(len(q)),
+                            np.ones(len(q), bool), predicted_displacement_px(P_c, T_cur_ref.R, T_cur_ref.t, K),
+                            sigma_px, float(np.median(np.linalg.norm(d, axis=1))), 0.05, floor_px)
+
+
+def _attached(rig: PointRig, **kw) -> I2ACRPolicy:
+    policy = I2ACRPolicy(I2ACRConfig(**kw))
+    policy.set_depth(ref_depth(rig)[0])
+    policy.attach_final_stage()
+    return policy
+
+
+def test_coarse_estimate_never_says_converged_once_the_final_stage_is_attached():
+    rng = np.random.default_rng(21)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    rig.move(Pose(np.eye(3), [2e-5, 0.0, 0.0]))          # ~0.01 px: the coarse bound is below the stop
+    policy = _attached(rig)
+    d = policy.decide(rig.observation(0))
+    assert not d.stop and d.measure_final and d.T_ee_new is None
+    plain = I2ACRPolicy()                                # the mechanism off: the coarse loop of issue 9
+    plain.set_depth(ref_depth(rig)[0])
+    assert plain.decide(rig.observation(0)).verdict == Verdict.CONVERGED
+
+
+def test_final_stage_bound_includes_the_light_floor():
+    """0.10 px estimated, sigma 0.01: converged over a 0.1 px light floor, not over a 0.3 px one
+    (bound 0.42 > 0.35), and with the floor left out (nan) it would have said converged."""
+    rng = np.random.default_rng(22)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    T = Pose(rotvec_to_R([0.0, 1.0e-4 * 0.5, 0.0]), np.zeros(3))
+    fs = _final_result(rig, T, 0.01, 0.1)
+    assert 0.05 < fs.displacement_px < 0.15
+    assert _attached(rig).decide_final(0, fs, K).verdict == Verdict.CONVERGED
+    high = _attached(rig).decide_final(0, _final_result(rig, T, 0.01, 0.3), K)
+    assert high.verdict != Verdict.CONVERGED and high.uncertainty.displacement_bound_px > 0.35
+    none = _attached(rig).decide_final(0, _final_result(rig, T, 0.01, math.nan), K)
+    assert none.verdict == Verdict.CONVERGED           # what the floor prevents above
+
+
+def test_final_stage_acts_on_a_significant_estimate_above_the_floor():
+    """2.65 +- 0.2 px over a 0.3 px floor (issue 17: refused as 'at the floor of the evidence' by
+    the old rule): significant against its own uncertainty, so a step is commanded; a 0.2 px
+    estimate under 2 x 0.15 + 0.3 px of uncertainty is measured again, then ends not converged."""
+    rng = np.random.default_rng(23)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    T = Pose(rotvec_to_R([0.0, 2.65 / 1600.0, 0.0]), np.zeros(3))
+    d = _attached(rig).decide_final(0, _final_result(rig, T, 0.2, 0.3), K)
+    assert d.T_ee_new is not None and not d.stop
+    assert d.camera_motion.rotation_angle() == pytest.approx(T.rotation_angle(), rel=1e-6)
+    policy = _attached(rig)
+    small = _final_result(rig, Pose(rotvec_to_R([0.0, 0.2 / 1600.0, 0.0]), np.zeros(3)), 0.15, 0.3)
+    first, second = policy.decide_final(0, small, K), policy.decide_final(1, small, K)
+    assert first.reestimate and not first.stop
+    assert second.stop and second.verdict == Verdict.NOT_CONVERGED and "floor" in second.reason
+
+
+def test_significant_estimate_is_acted_on_not_refused(monkeypatch):
+    """Issue 17's site: 2.65 +- 1.09 px (41 mm left) was refused and the loop ended; it is
+    significant at 2 sigma, so a step is commanded. With the old support rule (2 sigma below
+    half the displacement) it is refused."""
+    import estimation.acr_policy as ap
+
+    rng = np.random.default_rng(24)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    fs = _final_result(rig, Pose(rotvec_to_R([0.0, 2.65 / 1600.0, 0.0]), np.zeros(3)), 1.09, 0.3)
+    assert _attached(rig).decide_final(0, fs, K).T_ee_new is not None
+    monkeypatch.setattr(ap, "STEP_SUPPORT_FRACTION", 0.5)
+    d = _attached(rig).decide_final(0, fs, K)
+    assert d.T_ee_new is None and "not supported" in d.reason

@@ -27,6 +27,11 @@ def test_sim_run_json_and_recording(tmp_path, capsys):
     assert d["final_error_mm"] < 3.0 and d["final_error_deg"] < 0.06
     assert 0 < d["afd_px"] < 0.5
     assert d["sim_seconds"] > 0 and d["compute_seconds"] > 0
+    # the twin's truth beside the estimate (issue 17 item 5)
+    assert 0 <= d["true_displacement_px"] < 0.5 <= d["per_iteration"][0]["true_displacement_px"]
+    assert d["true_displacement_max_px"] >= d["true_displacement_px"]
+    assert d["true_error_mm"] == d["final_error_mm"] and d["true_error_deg"] == d["final_error_deg"]
+    assert all(r["true_displacement_max_px"] >= r["true_displacement_px"] for r in d["per_iteration"])
     rec = Path(d["recording"])
     assert rec.parent == tmp_path and rec.suffix == ".rrd" and rec.stat().st_size > 10_000
 

@@ -132,15 +132,16 @@ def test_a_region_of_shifted_keypoints_withholds_convergence():
 
 
 def test_step_support_rule_in_image_pixels():
-    """Hand-computed: 2 sigma must stay below max(0.5 d, 2 px) of the predicted displacement d."""
+    """Hand-computed: 2 sigma must stay below max(d, 2 px) of the predicted displacement d (a
+    step significant against its own uncertainty; issue 17)."""
     from estimation.acr_policy import MotionUncertainty
 
     policy = I2ACRPolicy()
-    ok = MotionUncertainty(0.01, 0.001, 4.0, 0.99, 100)          # 2 sigma 1.98 < max(2, 2)
+    ok = MotionUncertainty(0.01, 0.001, 4.0, 1.99, 100)          # 2 sigma 3.98 < max(4, 2)
     assert policy.step_refused(0.02, 0.01, ok) == ""
-    bad = MotionUncertainty(0.01, 0.001, 4.0, 1.01, 100)         # 2.02 > 2
+    bad = MotionUncertainty(0.01, 0.001, 4.0, 2.01, 100)         # 4.02 > 4
     assert "not supported by its uncertainty" in policy.step_refused(0.02, 0.01, bad)
-    big = MotionUncertainty(0.01, 0.001, 40.0, 9.9, 100)         # 19.8 < 20
+    big = MotionUncertainty(0.01, 0.001, 40.0, 19.9, 100)        # 39.8 < 40
     assert policy.step_refused(0.1, 0.05, big) == ""
     assert policy.step_refused(0.02, 0.01, None) == ""                  # the bound alone applies
     assert "beyond the largest plausible" in policy.step_refused(0.2, 0.01, None)

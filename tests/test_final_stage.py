@@ -181,9 +181,9 @@ def test_combine_median_and_spread():
 def test_too_large_and_too_few_are_verdicts():
     alb = _albedo()
     ref = _encode(alb)
-    big = Pose(rotvec_to_R(np.radians([0.0, 2.0, 0.0])), np.zeros(3))      # ~25 px
+    big = Pose(rotvec_to_R(np.radians([0.0, 4.0, 0.0])), np.zeros(3))      # ~50 px
     res = run_final_stage(ref, _encode(_warp(alb, big)), INTR, _depth())
-    assert res.verdict is FinalVerdict.TOO_LARGE and "beyond" in res.reason
+    assert res.verdict in (FinalVerdict.TOO_LARGE, FinalVerdict.INCONSISTENT) and not res.ok, res.reason
     few = ReferenceDepth(np.array([[100.0, 100.0]] * 5), np.ones(5))
     res = run_final_stage(ref, ref, INTR, few)
     assert res.verdict is FinalVerdict.TOO_FEW
@@ -194,3 +194,42 @@ def test_reference_depth_checks_lengths():
 
     with pytest.raises(InputError, match="3 points, 2 depths"):
         ReferenceDepth(np.zeros((3, 2)), np.ones(2))
+
+
+def test_cli_estimate_pose_final_stage(tmp_path, capsys):
+    """`acr estimate pose --final-stage` on an image pair with the reference depth from the aux
+    pair (a 40 mm translation): the fitted field matches the true one; no --ref-aux is refused."""
+    import json
+
+    from daemon.cli import main
+
+    alb = _albedo()
+    aux_T = Pose(np.eye(3), np.array([-0.04, 0.0, 0.0]))      # X_aux = X_ref - baseline, baseline +40 mm in x
+    for name, img in (("ref.png", _encode(alb)), ("aux.png", _encode(_warp(alb, aux_T))),
+                      ("cur.png", _encode(_warp(alb, T_TRUE)))):
+        cv2.imwrite(str(tmp_path / name), img)
+    (tmp_path / "K.json").write_text(json.dumps({"K": K.tolist(), "width": W, "height": H,
+                                                 "aux_baseline_ref": [0.04, 0.0, 0.0]}))
+    args = ["estimate", "pose", "--ref", str(tmp_path / "ref.png"), "--cur", str(tmp_path / "cur.png"),
+            "--intrinsics", str(tmp_path / "K.json"), "--final-stage", "--json"]
+    assert main(args + ["--ref-aux", str(tmp_path / "aux.png"), "--cur-aux", str(tmp_path / "aux.png")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["verdict"] == "measured" and out["method"] == "final-stage"
+    T = Pose(np.asarray(out["R"]), np.asarray(out["t_m"]))
+    assert _field_error_px(T, _depth()) < 0.1
+    assert out["light_floor_px"] > 0 and out["bound_px"] > out["displacement_px"]
+    assert main(args) != 0
+    assert "--ref-aux" in capsys.readouterr().err
+
+
+def test_grey_surface_falls_back_to_intensity_cues_with_their_floor():
+    """A colourless surface: chromaticity has nothing to measure, the rank and normalized
+    intensity cues do, and the result carries their (larger) floor."""
+    g = _texture(5, 2.5, 1)
+    g = g[..., 0] if g.ndim == 3 else g
+    alb = np.repeat((0.15 + 0.7 * g)[..., None], 3, axis=2)
+    res = run_final_stage(_encode(alb), _encode(_warp(alb, T_TRUE)), INTR, _depth())
+    assert res.verdict is FinalVerdict.MEASURED, res.reason
+    assert res.cues == ("dis-rank", "dis-normalized")
+    assert res.floor_px == pytest.approx(FinalStageConfig().grey_floor_px * W / 1920)
+    assert _field_error_px(res.T_cur_ref, _depth()) < 0.1

@@ -332,3 +332,40 @@ def test_paper_init_route_gives_metric_reference_depth_and_converges():
     assert np.median(policy.depth.depth) == pytest.approx(3.0, rel=0.02)     # the wall, ref camera frame
     assert result.outcome is Outcome.CONVERGED, result.reason
     assert result.final_error_mm < 1.0
+
+
+class _WorseningPolicy(I2ACRPolicy):
+    """Commands one harmful motion (a wrong 20 mm step), then its next estimate says things got
+    worse and it stops, not converged: the loop must not end there."""
+
+    def _decide(self, obs):
+        from estimation.acr_policy import Decision, MotionUncertainty, Verdict
+
+        if obs.index == 0:
+            A = Pose(np.eye(3), [0.02, 0.0, 0.0])
+            return Decision(A, 0.02, False, "", "harmful step", A, MotionUncertainty(0, 0, 5.0, 0.1, 100))
+        return Decision(None, 0.0, True, Verdict.NOT_CONVERGED, "worse", uncertainty=MotionUncertainty(0, 0, 50.0, 0.1, 100))
+
+
+@pytest.mark.parametrize("margin_px", [None, math.inf])
+def test_loop_returns_to_its_best_pose(monkeypatch, margin_px):
+    """Never ends farther from the reference than its best estimate: back to iteration 0's axis
+    positions (margin_px inf: the mechanism off, it ends after the harmful step)."""
+    import daemon.inspection as inspection
+
+    if margin_px is not None:
+        monkeypatch.setattr(inspection, "RETURN_MARGIN_PX", margin_px)
+    rig = TinyPlaneRig(HAND_EYE, seed=2)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    rig.disturb(Pose(rotvec_to_R(np.radians([0.2, -0.1, 0.1])), [0.004, -0.002, 0.003]))
+    start_mm = rig.true_error_to_reference()[0] * 1e3
+    cfg = InspectionConfig(features=FEATURES, reference_planes=False, afd_every_iteration=False,
+                           change_detection=False)
+    result = run_inspection(rig, ref, _WorseningPolicy(I2ACRConfig(final_stage=False)), cfg, Recorder())
+    assert result.outcome is Outcome.NOT_CONVERGED
+    if margin_px is None:
+        assert "returned to the pose of iteration 0" in result.reason
+        assert result.final_error_mm == pytest.approx(start_mm, abs=0.05)
+        assert result.per_iteration[-1].commanded is None and "returned" in result.per_iteration[-1].note
+    else:
+        assert result.final_error_mm > start_mm + 10

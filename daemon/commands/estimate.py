@@ -41,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cur-aux", help="auxiliary image of the current view")
     p.add_argument("--intrinsics", required=True, help="K.json (estimation.camera_model)")
     p.add_argument("--method", default="i2pe", help=f"one of {', '.join(METHODS)} (default i2pe)")
+    p.add_argument("--final-stage", action="store_true",
+                   help="the dense final stage instead (metric T_cur_ref with its uncertainty; needs --ref-aux "
+                        "for the reference depth)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run_pose)
     c = sub.add_parser("changes", help="change map of CUR against REF (binary, probability, regions)")
@@ -88,8 +91,70 @@ def _view(path: str, what: str, intr: Intrinsics, aux_path: str | None, baseline
     return View(img, extract_features(img, intr), aux=aux, aux_baseline=baseline)
 
 
+def _reference_depth(ref: View, K: np.ndarray, translation_m: float):
+    """Metric depth at the reference's keypoints from its aux pair (a pure translation of known
+    length, as the rig's reference capture does)."""
+    from estimation.acr_policy import pure_translation_depth
+    from estimation.errors import TooFewFeaturesError
+    from estimation.features import MatchConfig, match_features
+    from estimation.final_stage import ReferenceDepth
+
+    m = match_features(ref.features, ref.aux.features, MatchConfig(ratio=0.7, mutual=True))
+    if len(m) < 8:
+        raise TooFewFeaturesError(f"ref-aux pair: {len(m)} matches, need 8")
+    depth, _ = pure_translation_depth(ref.features.points[m.idx_a], ref.aux.features.points[m.idx_b], m.idx_a,
+                                      K, translation_m, "ref-aux")
+    return ReferenceDepth(depth.pts, depth.depth, source="ref-aux")
+
+
+def run_final_stage_pose(args: argparse.Namespace, t0: float) -> int:
+    """`acr estimate pose --final-stage`: the dense final stage (estimation/final_stage.py) on REF/CUR
+    with the reference depth from --ref-aux. JSON: the pose contract's "R" and "t" (unit or
+    zeros) plus "t_m" (metres), "verdict", "reason", "displacement_px" (the mean image
+    displacement the pose predicts on the reference points), "displacement_sigma_px",
+    "measured_px" (median measured field), "light_floor_px", "bound_px" (2 sigma + floor),
+    "n_points", "n_inliers", "cues", "covariance" (6x6 of Rodrigues r, t)."""
+    if args.ref_aux is None:
+        raise InputError("--final-stage needs --ref-aux (the reference depth comes from the aux pair)")
+    cam = load_camera_file(args.intrinsics)
+    intr = cam.intrinsics
+    if cam.aux_baseline_ref is None:
+        raise InputError(f"--ref-aux given but {args.intrinsics} has no 'aux_baseline_ref' (the aux camera's offset, metres)")
+    ref = _view(args.ref, "ref", intr, args.ref_aux, cam.aux_baseline_ref)
+    cur_img = read_image(args.cur, "cur")
+    h, w = cur_img.shape[:2]
+    if (w, h) != (intr.width, intr.height):
+        raise InputError(f"cur image '{args.cur}': size {w}x{h} does not match the intrinsics file ({intr.width}x{intr.height})")
+    from estimation.final_stage import run_final_stage
+
+    depth = _reference_depth(ref, intr.K, float(np.linalg.norm(cam.aux_baseline_ref)))
+    t1 = time.perf_counter()
+    res = run_final_stage(ref.image, cur_img, intr, depth)
+    T = res.T_cur_ref
+    S = float(np.linalg.norm(T.t))
+    out = {"R": T.R.tolist(), "t": (T.t / S if S > 0 else np.zeros(3)).tolist(), "t_m": T.t.tolist(),
+           "method": "final-stage", "verdict": res.verdict.value, "reason": res.reason,
+           "displacement_px": res.displacement_px, "displacement_sigma_px": res.displacement_sigma_px,
+           "measured_px": res.measured_px, "light_floor_px": res.floor_px, "bound_px": res.bound_px(2.0),
+           "n_points": int(len(res.pts_ref)), "n_inliers": res.n_inliers, "cues": list(res.cues),
+           "covariance": np.asarray(res.covariance).tolist(), "seconds": time.perf_counter() - t1,
+           "total_seconds": time.perf_counter() - t0}
+    out = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
+    if not np.all(np.isfinite(res.covariance)):
+        out["covariance"] = None
+    rv = np.degrees(R_to_rotvec(T.R))
+    print(json.dumps(out) if args.json else
+          f"final stage: {res.verdict.value} ({res.reason}); rotation {np.linalg.norm(rv):.4f} deg about "
+          f"[{rv[0]:+.4f} {rv[1]:+.4f} {rv[2]:+.4f}] deg, t [{T.t[0] * 1e3:+.3f} {T.t[1] * 1e3:+.3f} "
+          f"{T.t[2] * 1e3:+.3f}] mm; displacement {res.displacement_px:.3f} +- {res.displacement_sigma_px:.3f} px, "
+          f"light floor {res.floor_px:.3f} px; {out['total_seconds']:.2f} s")
+    return 0
+
+
 def run_pose(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    if getattr(args, "final_stage", False):
+        return run_final_stage_pose(args, t0)
     if args.method not in METHODS:
         raise InputError(f"--method '{args.method}': unknown (known: {', '.join(METHODS)})")
     if (args.ref_aux is None) != (args.cur_aux is None):

@@ -69,7 +69,48 @@ def _finite(v):
     return v
 
 
-def _summary(result: InspectionResult) -> dict:
+# The twin's true image displacement is measured on every TRUTH_STEP_PX-th pixel of the
+# reference's visible surface (its true depth; benchmarks/table1.py uses the same).
+TRUTH_STEP_PX = 16
+
+
+def true_displacement_px(X_ref: np.ndarray, T_world_ref, T_world_cur, intrinsics) -> tuple[float, float]:
+    """(mean, max) image displacement (px) of the reference's surface points X_ref (reference
+    camera frame, metres) between the reference pose and T_world_cur (X_world = R X_cam + t)."""
+    from estimation.metrics import project_px
+
+    T_cur_ref = T_world_cur.inverse() @ T_world_ref
+    X_cur = X_ref @ T_cur_ref.R.T + T_cur_ref.t
+    keep = (X_ref[:, 2] > 0) & (X_cur[:, 2] > 0)
+    d = np.linalg.norm(project_px(X_cur[keep], intrinsics) - project_px(X_ref[keep], intrinsics), axis=1)
+    return (float(np.mean(d)), float(np.max(d))) if len(d) else (math.nan, math.nan)
+
+
+class TrueDisplacement(InspectionObserver):
+    """Twin truth per iteration: the true camera pose at each iteration's image."""
+
+    def __init__(self, truth) -> None:
+        self.truth = truth
+        self.T_world_cam: list = []
+
+    def on_frame(self, role: str, frame) -> None:
+        if role in ("iteration", "init"):          # "init": the first iteration's image on the init route
+            self.T_world_cam.append(self.truth.T_world_cam())
+
+
+def _truth_fields(result: InspectionResult, truth: dict | None) -> tuple[dict, list[dict]]:
+    """Top-level and per-iteration true_displacement_px / true_displacement_max_px (twin only)."""
+    if truth is None:
+        return {}, [{} for _ in result.per_iteration]
+    per = [{"true_displacement_px": m, "true_displacement_max_px": x} for m, x in truth["per_iteration"]]
+    per += [{} for _ in range(len(result.per_iteration) - len(per))]
+    top = {"true_displacement_px": truth["final"][0], "true_displacement_max_px": truth["final"][1],
+           "true_error_mm": result.final_error_mm, "true_error_deg": result.final_error_deg}
+    return top, per
+
+
+def _summary(result: InspectionResult, truth: dict | None = None) -> dict:
+    top, per = _truth_fields(result, truth)
     return _finite({
         "outcome": result.outcome.value,
         "converged": result.converged,
@@ -85,17 +126,20 @@ def _summary(result: InspectionResult) -> dict:
         "wall_seconds": result.wall_seconds,
         "method": result.method,
         "recording": result.recording,
-        "per_iteration": [r.to_json() for r in result.per_iteration],
+        **top,
+        "per_iteration": [{**r.to_json(), **p} for r, p in zip(result.per_iteration, per)],
         **({} if result.hand_eye is None else {"hand_eye": result.hand_eye}),
     })
 
 
 def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int | None, *,
             recording: str | None = None, progress: InspectionObserver | None = None,
-            config: "InspectionConfig | None" = None) -> tuple[InspectionResult, str]:
+            config: "InspectionConfig | None" = None, truth_out: dict | None = None) -> tuple[InspectionResult, str]:
     """Reference capture + one inspection on a fresh twin rig (built by daemon.composition: [rig]
     type "twin"); returns (result, recording path). ``scene``: a shipped scene name or a .toml
-    path. ``policy_settings``: a method name (its defaults) or a config's [policy]."""
+    path. ``policy_settings``: a method name (its defaults) or a config's [policy].
+    ``truth_out``: filled with the twin's true image displacement (mean, max px) per iteration
+    ("per_iteration") and at the end ("final") (one more render of the reference's depth)."""
     from daemon.composition import build_rig
 
     from ..inspection import InspectionConfig, capture_reference, run_inspection
@@ -110,7 +154,8 @@ def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int 
         from ..recorder import RerunRecorder
 
         recorder = RerunRecorder(recording, SITE, "inspection")
-    observer = ObserverGroup(progress, recorder)
+    poses = TrueDisplacement(truth) if truth_out is not None else None
+    observer = ObserverGroup(progress, recorder, poses)
     with rig:
         reference = capture_reference(rig, SITE, config, InspectionObserver())
         truth.set_lighting_epoch("inspection")
@@ -119,6 +164,16 @@ def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int 
         else:
             truth.go_to_start()
         result = run_inspection(rig, reference, policy, config, observer)
+        if truth_out is not None:
+            from estimation.geometry import Pose
+            from estimation.metrics import points_from_depth
+
+            T_world_ref = Pose.from_dict(reference.meta["true_T_world_cam"])
+            X_ref = points_from_depth(rig.renderer.render(T_world_ref, "reference", seed=0).depth,
+                                      rig.intrinsics, TRUTH_STEP_PX)
+            truth_out["per_iteration"] = [true_displacement_px(X_ref, T_world_ref, T, rig.intrinsics)
+                                          for T in poses.T_world_cam]
+            truth_out["final"] = true_displacement_px(X_ref, T_world_ref, truth.T_world_cam(), rig.intrinsics)
     return result, "" if recorder is None else str(recorder.path)
 
 
@@ -142,9 +197,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from daemon.composition import resolve_scene       # a shipped scene name, as configs accept, or a file
 
     scene = resolve_scene(args.scene, Path.cwd())
+    truth: dict = {}
     result, rec_path = run_sim(scene, policy, args.seed, recording=args.recording, progress=progress,
-                               config=config)
-    summary = _summary(result)
+                               config=config, truth_out=truth)
+    summary = _summary(result, truth)
     summary["recording"] = rec_path
     if args.json:
         print(json.dumps(summary, allow_nan=False))
@@ -153,6 +209,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"{result.final_error_mm:.3f} mm, {result.final_error_deg:.4f} deg"
         print(f"{result.outcome.value}: {result.reason}")
         print(f"iterations {result.iterations}, final AFD {result.afd_px:.3f} px, final true error {err}, "
+              f"true displacement {truth['final'][0]:.3f} px (max {truth['final'][1]:.3f}), "
               f"simulated time {result.sim_seconds:.1f} s, compute time {result.compute_seconds:.1f} s")
         if rec_path:
             print(f"recording {rec_path}")
