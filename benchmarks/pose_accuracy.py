@@ -60,7 +60,7 @@ from estimation.camera_model import Intrinsics  # noqa: E402
 from estimation.errors import EstimationError  # noqa: E402
 from estimation.features import extract_features, match_features  # noqa: E402
 from estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R  # noqa: E402
-from estimation.i2pe import estimate_pose  # noqa: E402
+from estimation.i2pe import PosePrior, estimate_pose  # noqa: E402
 from estimation.types import PlaneSegmentation, View  # noqa: E402
 from table1 import split_scene_dicts  # noqa: E402
 from twin.scene import PAPER_DIRECTIONS, SPLITS, parse_scene  # noqa: E402
@@ -121,7 +121,7 @@ def peer_pose(poselib, ref: View, cur: View, intr: Intrinsics) -> tuple[np.ndarr
 
 def run_methods(ref: View, cur: View, intr: Intrinsics, R: np.ndarray | None, t: np.ndarray | None, methods,
                 config: InspectionConfig, oracle: tuple[PlaneSegmentation, PlaneSegmentation] | None = None,
-                poselib=None) -> dict:
+                poselib=None, prior: PosePrior | None = None) -> dict:
     """Each method's rotation / translation-direction error against (R, t) (T_cur_ref; t None or
     zero: rotation only)."""
     out = {}
@@ -129,7 +129,7 @@ def run_methods(ref: View, cur: View, intr: Intrinsics, R: np.ndarray | None, t:
         t0 = time.perf_counter()
         try:
             if m == "i2pe":
-                p = estimate_pose(ref, cur, intr, "i2pe", config.pose)
+                p = estimate_pose(ref, cur, intr, "i2pe", config.pose, prior=prior)
                 Re, te = p.R_cur_ref, p.t_cur_ref
             elif m == NO_REASSIGN:
                 p = estimate_pose(ref, cur, intr, "i2pe", dataclasses.replace(config.pose, reassign_rounds=0))
@@ -148,6 +148,8 @@ def run_methods(ref: View, cur: View, intr: Intrinsics, R: np.ndarray | None, t:
             rot = rotation_error_deg(Re, R)
             tdir = direction_error_deg(te, t) if t is not None and np.any(t) and np.any(te) else float("nan")
             out[m] = {"rot": float(rot), "tdir": float(tdir), "ok": True}
+            if m != PEER:
+                out[m].update(matches=int(p.n_matches), inliers=int(len(p.inlier_ref_idx)))
         except EstimationError as exc:
             out[m] = {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc)[:200]}
         out[m]["seconds"] = time.perf_counter() - t0
@@ -163,18 +165,88 @@ def _save(rows: list[dict], path: Path) -> None:
     path.write_text(json.dumps({"rows": rows}, default=float))
 
 
+# ``+prior`` variants: the prior a loop has after one estimate and a motion, made from the true
+# T_cur_ref with this error (a random rotation of PRIOR_ERR_DEG, a random step of PRIOR_ERR_MM)
+# and a search radius of PRIOR_RADIUS_PX_AT_1920; the surface at the reference's median depth.
+PRIOR_ERR_DEG = 0.1
+PRIOR_ERR_MM = 5.0
+PRIOR_RADIUS_PX_AT_1920 = 20.0
+SUPPLY_PER_CELL = 40
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """An i2pe column on the same pairs: its own feature configuration (reference and current
+    image alike) and whether it is handed a prior."""
+
+    config: InspectionConfig
+    prior: bool
+
+
+def variant_configs(specs: str | None, config: InspectionConfig) -> dict[str, Variant]:
+    """``--variants 1280,960/4000,1920+supply+prior``: SIFT working size [/keypoint cap],
+    ``+supply`` (FeatureConfig.supply_per_cell = SUPPLY_PER_CELL), ``+prior`` (a PosePrior, see
+    PRIOR_ERR_DEG), ``+allseeds`` (PoseConfig.seed_keep = 0: every seed fully refined); each a
+    column ``i2pe@SPEC``."""
+    out = {}
+    for spec in filter(None, (specs or "").split(",")):
+        base, *flags = spec.split("+")
+        if set(flags) - {"supply", "prior", "allseeds"}:
+            raise ValueError(f"--variants: unknown flag in {spec!r} (supply, prior, allseeds)")
+        side, _, cap = base.partition("/")
+        feats = dataclasses.replace(config.features, working_max_side=int(side),
+                                    supply_per_cell=SUPPLY_PER_CELL if "supply" in flags else 0,
+                                    **({"max_features": int(cap)} if cap else {}))
+        pose = dataclasses.replace(config.pose, seed_keep=0) if "allseeds" in flags else config.pose
+        out[f"i2pe@{spec}"] = Variant(dataclasses.replace(config, features=feats, pose=pose), "prior" in flags)
+    return out
+
+
+def loop_prior(R: np.ndarray, t: np.ndarray, distance_m: float, intr: Intrinsics, rng: np.random.Generator) -> PosePrior:
+    """The true T_cur_ref (t metres) off by PRIOR_ERR_DEG / PRIOR_ERR_MM, as a PosePrior."""
+    R_err = rotvec_to_R(_unit(rng) * math.radians(PRIOR_ERR_DEG))
+    return PosePrior.from_pose(R_err @ R, t + _unit(rng) * PRIOR_ERR_MM * 1e-3, distance_m, intr.K,
+                               PRIOR_RADIUS_PX_AT_1920 * max(intr.width, intr.height) / 1920)
+
+
+def run_variants(variants: dict[str, Variant], refs: dict, image: np.ndarray, intr: Intrinsics, R, t,
+                 distance_m: float, seed: int) -> dict:
+    """Each variant's i2pe on the same current image (its own SIFT of it, its own reference)."""
+    out = {}
+    for name, v in variants.items():
+        t0 = time.perf_counter()
+        try:
+            cur = View(image, extract_features(image, intr, v.config.features))
+        except EstimationError as exc:
+            out[name] = {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc), "seconds": 0.0}
+            continue
+        sift_s = time.perf_counter() - t0
+        prior = loop_prior(R, t, distance_m, intr, np.random.default_rng(seed)) if v.prior else None
+        out[name] = run_methods(refs[name], cur, intr, R, t, ["i2pe"], v.config, prior=prior)["i2pe"]
+        out[name]["sift_seconds"] = sift_s
+    return out
+
+
 def twin_cases(split: str, width: int, sets: set[str], directions, distances, n_near: int, n_scenes: int | None,
-               methods, poselib, config: InspectionConfig, rows: list[dict], partial: Path) -> None:
+               methods, poselib, config: InspectionConfig, rows: list[dict], partial: Path,
+               variants: dict[str, Variant] | None = None, only: str | None = None) -> None:
     height = 427 if width == 640 else int(round(width * 2 / 3))
     scenes = split_scene_dicts(split, width, height, ("varied",))[:n_scenes]
+    variants = variants or {}
     for k, (name, _, d, base_dir) in enumerate(scenes):
+        if only is not None and only not in name:     # k stays the scene's index: the same pairs
+            continue
         scene = parse_scene(d, source=name, base_dir=base_dir)
+        # The same reference images for every variant: a fresh rig with the same seed each.
+        var_refs = {name: _ref_view(capture_reference(TwinRig(scene, seed=k), scene.name, v.config, InspectionObserver()))
+                    for name, v in variants.items()}
         rig = TwinRig(scene, seed=k)
         reference = capture_reference(rig, scene.name, config, InspectionObserver())
         T_world_ref = Pose.from_dict(reference.meta["true_T_world_cam"])
         intr = reference.intrinsics
         n_planes = len(scene.planes)
         ref_view = _ref_view(reference)
+        distance_m = float(np.median(reference.depth.depth))          # the +prior variants' surface
 
         def planes_of(labels):
             return PlaneSegmentation(np.where(labels <= n_planes, labels, 0).astype(np.int16), 1.0, "ground-truth")
@@ -186,13 +258,18 @@ def twin_cases(split: str, width: int, sets: set[str], directions, distances, n_
         def one(R, t, light, seed, dataset, case, light_diff, cell):
             T_world_cur = T_world_ref @ Pose(R, t).inverse()         # T_cur_ref = (R, t)
             r = rig.renderer.render(T_world_cur, light, seed=seed)
+            t0 = time.perf_counter()
             try:
                 cur = View(r.image, extract_features(r.image, intr, config.features))
             except EstimationError as exc:
                 res = {m: {"rot": float("nan"), "tdir": float("nan"), "ok": False, "error": str(exc), "seconds": 0.0}
                        for m in methods if m != ORACLE}
             else:
+                sift_s = time.perf_counter() - t0
                 res = run_methods(ref_view, cur, intr, R, t, methods, config, (ref_oracle, planes_of(r.labels)), poselib)
+                for v in res.values():
+                    v["sift_seconds"] = sift_s
+            res.update(run_variants(variants, var_refs, r.image, intr, R, t, distance_m, seed))
             rows.append({"dataset": dataset, "scene": name, "case": case, "light_diff": light_diff, "cell": cell,
                          "motion_mm": float(np.linalg.norm(t) * 1e3),
                          "motion_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(R)[0]))), "results": res})
@@ -320,17 +397,21 @@ def summarise(rows: list[dict], methods) -> list[dict]:
                         "median_rot_answered": float(np.median(ok_rot)) if ok_rot.size else float("nan"),
                         "median_tdir_deg": float(np.median(ok_t)) if ok_t.size else float("nan"),
                         "failures": float(fail.mean()),
-                        "median_seconds": float(np.median([x["seconds"] for x in rr]))})
+                        "median_seconds": float(np.median([x["seconds"] for x in rr])),
+                        "median_matches": float(np.median([x.get("matches", np.nan) for x in rr])),
+                        "median_sift_seconds": float(np.median([x.get("sift_seconds", np.nan) for x in rr]))})
     return out
 
 
 def table_md(summary: list[dict]) -> str:
     lines = ["| dataset | light diff | method | n | median rot err (deg) | median rot, answered | "
-             "median t-dir err (deg) | failures (>1 deg or none) | median s |", "|---|---|---|---|---|---|---|---|---|"]
+             "median t-dir err (deg) | failures (>1 deg or none) | median s | median SIFT s (cur) | median matches |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(f"| {s['dataset']} | {'yes' if s['light_diff'] else 'no'} | {s['method']} | {s['n']} | "
                      f"{s['median_rot_deg']:.4f} | {s['median_rot_answered']:.4f} | {s['median_tdir_deg']:.3f} | "
-                     f"{100 * s['failures']:.1f}% | {s['median_seconds']:.2f} |")
+                     f"{100 * s['failures']:.1f}% | {s['median_seconds']:.2f} | {s.get('median_sift_seconds', math.nan):.2f} | "
+                     f"{s.get('median_matches', math.nan):.0f} |")
     return "\n".join(lines)
 
 
@@ -370,6 +451,7 @@ def main(argv=None) -> int:
     ap.add_argument("--datasets", default="render,near,fgcd", help="comma list of render, near, fgcd, fgcd-motion")
     ap.add_argument("--width", type=int, default=1920)
     ap.add_argument("--scenes", type=int, default=None, help="only the first N scenes of the split")
+    ap.add_argument("--only", default=None, help="only the split's scenes whose name contains this")
     ap.add_argument("--directions", default=None, help="comma list of o'clock directions (0 = front; default all 13)")
     ap.add_argument("--distances", default=None, help="comma list of light distances m (default 3,6,10)")
     ap.add_argument("--near", type=int, default=6, help="near-convergence pairs per scene")
@@ -377,6 +459,11 @@ def main(argv=None) -> int:
     ap.add_argument("--ablation", action="store_true",
                     help=f"add the column '{NO_REASSIGN}': i2pe with PoseConfig.reassign_rounds = 0, same pairs")
     ap.add_argument("--from-partial", action="store_true", help="only summarise the pairs in NAME/partial.json")
+    ap.add_argument("--methods", default=None, help="comma list of the methods to run (default all)")
+    ap.add_argument("--variants", default=None,
+                    help="comma list of i2pe variants SIDE[/CAP][+supply][+prior][+allseeds], e.g. 1280,1920+prior: "
+                         "columns i2pe@SPEC on the same twin pairs (SIFT of reference and current at that working "
+                         "size and keypoint cap; +supply: per-cell feature supply; +prior: a loop's prior)")
     args = ap.parse_args(argv)
     sets = set(args.datasets.split(","))
     if not sets <= {"render", "near", "fgcd", "fgcd-motion"}:
@@ -389,7 +476,16 @@ def main(argv=None) -> int:
     poselib = poselib_or_none()
     methods = ["i2pe", ORACLE, "5pt", "deh"] + ([PEER] if poselib is not None else []) + ([NO_REASSIGN] if args.ablation else [])
     notes = [] if poselib is not None else ["poselib is not installed (pip install -e '.[bench]'): its column is skipped"]
+    if args.methods:
+        unknown = set(args.methods.split(",")) - set(methods)
+        if unknown:
+            ap.error(f"--methods: unknown or unavailable {', '.join(sorted(unknown))} (known: {', '.join(methods)})")
+        methods = [m for m in methods if m in args.methods.split(",")]
     config = InspectionConfig()
+    try:
+        variants = variant_configs(args.variants, config)
+    except ValueError as exc:
+        ap.error(str(exc))
     out = REPO / "benchmarks" / "results" / (args.name or f"pose_accuracy_{args.split}{'_quick' if args.quick else ''}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -401,13 +497,14 @@ def main(argv=None) -> int:
         sets = set()
     if sets & {"render", "near"}:
         twin_cases(args.split, args.width, sets, directions, distances, args.near, args.scenes, methods, poselib, config,
-                   rows, out / "partial.json")
+                   rows, out / "partial.json", variants, args.only)
     if sets & {"fgcd", "fgcd-motion"}:
         if fgcd_dir().is_dir():
             fgcd_cases(args.split, args.quick, methods, poselib, config, sets, rows, out / "partial.json")
         else:
             notes.append(f"FGCD not found at {fgcd_dir()} (set ACR_FGCD_DIR): skipped")
-    summary = summarise(rows, methods)
+    extra = sorted({m for r in rows for m in r["results"]} - set(methods))      # the variants' columns
+    summary = summarise(rows, methods + extra)
     title = (f"Pose accuracy, split {args.split}, twin {args.width} px wide, {len(rows)} pairs, "
              f"{time.perf_counter() - t0:.0f} s wall. i2pe: the rig's plane source; '{ORACLE}': TRUE labels (oracle).")
     md = "\n".join([title, ""] + [f"Note: {n}" for n in notes] + ["", table_md(summary)])

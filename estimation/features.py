@@ -50,6 +50,21 @@ UNIT_NORM_TOL = 1e-4
 GUIDED_RATIO_RADIUS_FACTOR = 3.0
 # RootSIFT: epsilon of the L1 normalisation (Arandjelovic & Zisserman 2012 use L1 then sqrt).
 ROOTSIFT_EPS = 1e-7
+# Feature supply (FeatureConfig.supply_per_cell): SIFT's contrast threshold is absolute, so a dim,
+# flat or low-texture image keeps few keypoints. The working image is cut into cells of about
+# SUPPLY_CELL_PX working pixels; when the whole image holds fewer than SUPPLY_TRIGGER_FRACTION x
+# cells x supply_per_cell keypoints, the cells with fewer than supply_per_cell get a second SIFT
+# pass at contrast_threshold x SUPPLY_CONTRAST_FACTOR, keeping their strongest new keypoints up to
+# supply_per_cell. The pass runs on the bounding box of the starved cells, widened by
+# SUPPLY_MARGIN_PX so that the pyramid sees their surroundings, masked to the cells. The trigger
+# keeps textured images as they were: a detailed facade with sky or blank stone in 30 % of its
+# cells (benchmarks/pose_speed.py's pair) would pay 85 % more SIFT time for keypoints it does not
+# need. Measured at 1920 on the tune scenes' references and 3h / 9h light: the low-texture
+# limestone_below 101-138 keypoints, every other scene 5409-12000 (the trigger: 1920).
+SUPPLY_CELL_PX = 160
+SUPPLY_CONTRAST_FACTOR = 0.25
+SUPPLY_MARGIN_PX = 32
+SUPPLY_TRIGGER_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -61,6 +76,9 @@ class FeatureConfig:
     ``max_features``: keep the strongest N (0 = unlimited). ``contrast_threshold``: OpenCV's
     contrastThreshold (default 0.04; 0.02 keeps weak texture of shaded facades).
     ``min_features``: fewer detections raise TooFewFeaturesError (8 = two homography samples).
+    ``supply_per_cell``: keypoints wanted per cell of SUPPLY_CELL_PX working pixels; when the image
+    holds less than half of that in all, the cells short of it get a second pass at a lower
+    contrast threshold (SUPPLY_CONTRAST_FACTOR, SUPPLY_TRIGGER_FRACTION); 0 = off.
     ``normalise``: photometric normalisation of the working image before SIFT: "none", "clahe"
     (CLAHE_CLIP, CLAHE_TILES) or "local" (zero-mean, unit-deviation in a LOCAL_NORM_SIGMA_PX
     Gaussian window). Measured on FGCD light 1 vs 2..7 (benchmarks/features_bench.py --fgcd):
@@ -81,7 +99,7 @@ class FeatureConfig:
     edge_threshold: float = 10.0
     min_features: int = 8
     normalise: str = "none"
-
+    supply_per_cell: int = 40
 
     def __post_init__(self) -> None:
         if self.working_max_side < 64:
@@ -90,6 +108,8 @@ class FeatureConfig:
             raise InputError(f"features: max_features must be >= 0, got {self.max_features}")
         if self.normalise not in NORMALISATIONS:
             raise InputError(f"features: normalise must be one of {', '.join(NORMALISATIONS)}, got '{self.normalise}'")
+        if self.supply_per_cell < 0:
+            raise InputError(f"features: supply_per_cell must be >= 0, got {self.supply_per_cell}")
         if not 0.0 < self.contrast_threshold < 1.0:
             raise InputError(f"features: contrast_threshold must be in (0, 1), got {self.contrast_threshold}")
 
@@ -198,16 +218,23 @@ def extract_features(image: np.ndarray, intrinsics: Intrinsics | None = None,
     sift = cv2.SIFT_create(config.max_features, SIFT_OCTAVE_LAYERS, config.contrast_threshold,
                            config.edge_threshold, SIFT_SIGMA, enable_precise_upscale=True)
     kps, desc = sift.detectAndCompute(work, work_mask)
-    n = len(kps)
-    if n < config.min_features or desc is None:
-        raise TooFewFeaturesError(f"features: only {n} keypoints found (need {config.min_features}); "
-                                  "image blank, out of focus or masked out?")
+    kps = list(kps)
+    desc = np.zeros((0, 128), np.float32) if desc is None else desc
     responses = np.array([k.response for k in kps], np.float32)
-    if config.max_features and n > config.max_features:
+    n_found = len(kps)
+    if config.max_features and len(kps) > config.max_features:
         # OpenCV keeps ties at the cut (and one keypoint per orientation): enforce the cap.
         keep = np.sort(np.argsort(-responses, kind="stable")[:config.max_features])
         kps = [kps[i] for i in keep]
         desc, responses = desc[keep], responses[keep]
+    if config.supply_per_cell:
+        extra, extra_desc = _supply(work, work_mask, kps, n_found, config)
+        kps, desc = kps + extra, np.concatenate([desc, extra_desc]) if extra else desc
+        responses = np.r_[responses, np.array([k.response for k in extra], np.float32)]
+    n = len(kps)
+    if n < config.min_features:
+        raise TooFewFeaturesError(f"features: only {n} keypoints found (need {config.min_features}); "
+                                  "image blank, out of focus or masked out?")
     xy_work = np.array([k.pt for k in kps], np.float64)
     keypoints = work_to_full(xy_work, s)
     desc = np.asarray(desc, np.float32)
@@ -221,6 +248,68 @@ def extract_features(image: np.ndarray, intrinsics: Intrinsics | None = None,
         image_width=w, image_height=h,
         descriptor="rootsift" if config.root_sift else "sift",
     )
+
+
+def supply_cells(shape: tuple[int, int]) -> tuple[int, int]:
+    """(rows, cols) of the supply grid of a working image of ``shape`` (h, w)."""
+    return max(1, round(shape[0] / SUPPLY_CELL_PX)), max(1, round(shape[1] / SUPPLY_CELL_PX))
+
+
+def _cell_of(xy: np.ndarray, shape: tuple[int, int], grid: tuple[int, int]) -> np.ndarray:
+    """Flat cell index of working-pixel positions (N, 2)."""
+    cy = np.clip((xy[:, 1] * grid[0] / shape[0]).astype(np.int64), 0, grid[0] - 1)
+    cx = np.clip((xy[:, 0] * grid[1] / shape[1]).astype(np.int64), 0, grid[1] - 1)
+    return cy * grid[1] + cx
+
+
+def _supply(work: np.ndarray, work_mask: np.ndarray | None, kps: list, n_found: int, config: FeatureConfig):
+    """Keypoints (working pixels) and descriptors added in the cells that have fewer than
+    ``config.supply_per_cell`` (see SUPPLY_CELL_PX): a SIFT pass at the lower contrast threshold
+    over the starved cells only, its strongest new keypoints per cell up to the shortfall, and
+    no more than ``max_features`` in all. ``n_found``: what the first pass found before the cap
+    (a small cap is not starvation)."""
+    h, w = work.shape
+    grid = supply_cells((h, w))
+    room = config.max_features - len(kps) if config.max_features else np.iinfo(np.int64).max
+    if n_found >= SUPPLY_TRIGGER_FRACTION * grid[0] * grid[1] * config.supply_per_cell or room <= 0:
+        return [], np.zeros((0, 128), np.float32)
+    xy = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
+    counts = np.bincount(_cell_of(xy, (h, w), grid), minlength=grid[0] * grid[1])
+    ys = np.round(np.arange(grid[0] + 1) * h / grid[0]).astype(int)
+    xs = np.round(np.arange(grid[1] + 1) * w / grid[1]).astype(int)
+    cell_mask = np.zeros((h, w), np.uint8)
+    starved = np.flatnonzero(counts < config.supply_per_cell)
+    for c in starved:
+        r, q = divmod(int(c), grid[1])
+        cell_mask[ys[r]:ys[r + 1], xs[q]:xs[q + 1]] = 255
+    if work_mask is not None:
+        cell_mask &= work_mask
+    if not starved.size or not cell_mask.any():
+        return [], np.zeros((0, 128), np.float32)
+    rows, cols = np.flatnonzero(cell_mask.any(axis=1)), np.flatnonzero(cell_mask.any(axis=0))
+    y0, y1 = max(0, rows[0] - SUPPLY_MARGIN_PX), min(h, rows[-1] + 1 + SUPPLY_MARGIN_PX)
+    x0, x1 = max(0, cols[0] - SUPPLY_MARGIN_PX), min(w, cols[-1] + 1 + SUPPLY_MARGIN_PX)
+    sift = cv2.SIFT_create(0, SIFT_OCTAVE_LAYERS, config.contrast_threshold * SUPPLY_CONTRAST_FACTOR,
+                           config.edge_threshold, SIFT_SIGMA, enable_precise_upscale=True)
+    new, desc = sift.detectAndCompute(np.ascontiguousarray(work[y0:y1, x0:x1]),
+                                      np.ascontiguousarray(cell_mask[y0:y1, x0:x1]))
+    if not new or desc is None:
+        return [], np.zeros((0, 128), np.float32)
+    pts = np.array([k.pt for k in new], np.float64) + (x0, y0)
+    resp = np.array([k.response for k in new], np.float32)
+    cell = _cell_of(pts, (h, w), grid)
+    # The weaker pass re-finds the first pass's keypoints: only those below its threshold are new.
+    fresh = resp * SIFT_OCTAVE_LAYERS < config.contrast_threshold
+    order = np.lexsort((-resp, cell))
+    order = order[fresh[order]]
+    rank = np.arange(order.size) - np.searchsorted(cell[order], cell[order])
+    keep = order[rank < (config.supply_per_cell - counts[cell[order]])]
+    keep = keep[np.argsort(-resp[keep], kind="stable")[:room]]
+    out = []
+    for i in np.sort(keep):
+        k = new[i]
+        out.append(cv2.KeyPoint(float(pts[i, 0]), float(pts[i, 1]), k.size, k.angle, k.response, k.octave, k.class_id))
+    return out, np.asarray(desc[np.sort(keep)], np.float32)
 
 
 def _subset(n: int, subset: np.ndarray | None, name: str) -> np.ndarray:
@@ -316,6 +405,34 @@ def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig
     return Matches(ia[sel], ib[best[sel]], d1[sel].astype(np.float32))
 
 
+# Descriptor pairs per chunk in guided matching: two gathered 16k x 128 float32 blocks stay in
+# cache (one pass over all 620k pairs of a 20 px prior at 1920 px cost 0.65 s, by chunks 0.07 s).
+PAIR_CHUNK = 16384
+
+
+def _pair_distances(da: np.ndarray, db: np.ndarray, pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+    """L2 distances between descriptor rows da[pa] and db[pb], chunk by chunk (float32)."""
+    out = np.empty(pa.size, np.float32)
+    unit = bool(np.all(np.abs(np.einsum("ij,ij->i", da, da) - 1.0) < UNIT_NORM_TOL) and
+                np.all(np.abs(np.einsum("ij,ij->i", db, db) - 1.0) < UNIT_NORM_TOL))
+    for s in range(0, pa.size, PAIR_CHUNK):
+        a, b = da[pa[s:s + PAIR_CHUNK]], db[pb[s:s + PAIR_CHUNK]]
+        if unit:            # |a - b|^2 = 2 - 2 a.b for unit rows (RootSIFT)
+            out[s:s + PAIR_CHUNK] = np.sqrt(np.maximum(2.0 - 2.0 * np.einsum("ij,ij->i", a, b), 0.0))
+        else:
+            d = a - b
+            out[s:s + PAIR_CHUNK] = np.sqrt(np.einsum("ij,ij->i", d, d))
+    return out
+
+
+def _sort_by(key: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Order by (integer key, distance): one float64 argsort (a lexsort cost 3x more)."""
+    if key.size == 0:
+        return np.zeros(0, np.int64)
+    span = float(dist.max()) + 1.0
+    return np.argsort(key.astype(np.float64) * span + dist.astype(np.float64), kind="stable")
+
+
 def _predict(predict_b: Callable[[np.ndarray], np.ndarray] | np.ndarray, pts: np.ndarray) -> np.ndarray:
     if callable(predict_b):
         out = np.asarray(predict_b(pts), np.float64)
@@ -367,10 +484,9 @@ def match_features_guided(fa: Features, fb: Features, predict_b: Callable[[np.nd
     pa = ia[pairs["i"].astype(np.int64)]
     pb = ib[pairs["j"].astype(np.int64)]
     inner = pairs["v"] <= radius_px
-    diff = fa.descriptors[pa] - fb.descriptors[pb]
-    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff)).astype(np.float32)
+    dist = _pair_distances(fa.descriptors, fb.descriptors, pa, pb)
     # Sort by (a, distance): per A the rows run from the best descriptor to the worst.
-    order = np.lexsort((dist, pa))
+    order = _sort_by(pa, dist)
     pa, pb, dist, inner = pa[order], pb[order], dist[order], inner[order]
     first = np.ones(pa.size, bool)
     first[1:] = pa[1:] != pa[:-1]
@@ -391,7 +507,7 @@ def match_features_guided(fa: Features, fb: Features, predict_b: Callable[[np.nd
     cand_a, cand_b, cand_d = pa[sel], pb[sel], dist[sel]
     if config.mutual and cand_a.size:
         # Among the inner candidate pairs, the best A for each B.
-        rows_b = inner_rows[np.lexsort((dist[inner_rows], pb[inner_rows]))]
+        rows_b = inner_rows[_sort_by(pb[inner_rows], dist[inner_rows])]
         pb_s, pa_s = pb[rows_b], pa[rows_b]
         first_b = np.ones(pb_s.size, bool)
         first_b[1:] = pb_s[1:] != pb_s[:-1]

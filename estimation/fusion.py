@@ -275,7 +275,7 @@ def refine_joint(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
         R = rotvec_to_R(w) @ R0
         return (focal_px * (_project(R, xr_all) - xc_all)).ravel()
 
-    xh_all = np.c_[xr_all, np.ones(n_pts)]
+    xh_all = _homogeneous(xr_all)
 
     def jac_rot(w: np.ndarray) -> np.ndarray:
         q = xh_all @ (rotvec_to_R(w) @ R0).T
@@ -312,6 +312,9 @@ def refine_joint(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
 # rank a handful of (R, t) hypotheses, and cheap (the full refinement follows on all points).
 SEED_POINTS_PER_PLANE = 300
 SEED_MAX_NFEV = 15
+# Screening (rank_seeds' ``keep``): every seed gets this many iterations first, and only the
+# ``keep`` cheapest get the SEED_MAX_NFEV refinement (26 seeds at 9 planes cost 40 % of a 1920 pose).
+SEED_SCREEN_NFEV = 3
 # Seeds whose cost exceeds the best by less than this chi-square (99.9% for 2 dof: the
 # translation direction) are tied.
 SEED_TIE_CHI2 = 13.8
@@ -334,8 +337,11 @@ class SeedRanking:
 
 
 def rank_seeds(seeds: list[Seed], planes: list[PlaneCorrespondences], focal_px: float,
-               huber_px: float, seed: int = 0) -> SeedRanking:
+               huber_px: float, seed: int = 0, keep: int = 0) -> SeedRanking:
     """Refine each seed briefly on a subsample of every plane and rank by robust cost.
+
+    ``keep`` > 0: a screening of SEED_SCREEN_NFEV iterations per seed first; only the ``keep``
+    cheapest are refined and ranked, the others keep an infinite cost (and their screened model).
 
     Why not rotation consensus alone: the wrong decomposition of each plane has a normal close
     to the (shared) translation direction, so wrong hypotheses of different planes agree with
@@ -351,13 +357,19 @@ def rank_seeds(seeds: list[Seed], planes: list[PlaneCorrespondences], focal_px: 
         n = p.x_ref.shape[0]
         idx = rng.choice(n, size=min(n, SEED_POINTS_PER_PLANE), replace=False)
         sub.append(PlaneCorrespondences(p.x_ref[idx], p.x_cur[idx], p.m_init))
-    costs, refined, resid = [], [], []
-    for s in seeds:
-        subs = [replace(p, m_init=m_linear(s.R_cur_ref, s.t_cur_ref, p)) for p in sub]
-        res, cost, r = _refine_full(s.R_cur_ref, s.t_cur_ref, subs, focal_px, huber_px, SEED_MAX_NFEV)
-        costs.append(cost)
-        refined.append(res)
-        resid.append(r)
+    starts = [[replace(p, m_init=m_linear(s.R_cur_ref, s.t_cur_ref, p)) for p in sub] for s in seeds]
+    costs, refined, resid = [np.inf] * len(seeds), [None] * len(seeds), [None] * len(seeds)
+    ranked = range(len(seeds))
+    if 0 < keep < len(seeds):
+        screen = []
+        for i, s in enumerate(seeds):
+            refined[i], c_i, _ = _refine_full(s.R_cur_ref, s.t_cur_ref, starts[i], focal_px, huber_px, SEED_SCREEN_NFEV)
+            screen.append(c_i)
+        ranked = np.sort(np.argsort(screen, kind="stable")[:keep])
+    for i in ranked:
+        s = seeds[i]
+        refined[i], costs[i], resid[i] = _refine_full(s.R_cur_ref, s.t_cur_ref, starts[i], focal_px, huber_px,
+                                                      SEED_MAX_NFEV)
     c = np.array(costs)
     best = int(np.argmin(c))
     # No clear winner: two planes of similar normal leave the decomposition ambiguous. The cost
@@ -385,11 +397,28 @@ def _m_terms(R: np.ndarray, t: np.ndarray, x_ref: np.ndarray, x_cur: np.ndarray)
     equations (3x3) never form those rows: A^T A = sum |b_n|^2 xr xr^T, A^T(-a) = -sum (b_n . a_n)
     xr_n (rows O(1) and well spread; 5x faster than lstsq's SVD)."""
     n = x_ref.shape[0]
-    xr = np.c_[x_ref, np.ones(n)]
-    xc = np.c_[x_cur, np.ones(n)]
-    a = np.cross(xc, xr @ R.T)                # (N,3): the rotation part
-    b = np.cross(xc, np.broadcast_to(t, (n, 3)))
+    xr = _homogeneous(x_ref)
+    xc = _homogeneous(x_cur)
+    a = _cross(xc, xr @ R.T)                  # (N,3): the rotation part
+    b = _cross(xc, np.broadcast_to(t, (n, 3)))
     return xr, a, b, np.einsum("ij,ij->i", b, b), np.einsum("ij,ij->i", b, a)
+
+
+def _homogeneous(x: np.ndarray) -> np.ndarray:
+    """(N,2) -> (N,3) with a column of ones (np.c_ costs 10x more on the seed ranking's 250 calls)."""
+    out = np.ones((x.shape[0], 3))
+    out[:, :2] = x
+    return out
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N,3) arrays, the same products as np.cross without its
+    axis handling (a third of m_linear's time)."""
+    out = np.empty((u.shape[0], 3))
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return out
 
 
 def m_linear(R: np.ndarray, t: np.ndarray, p: PlaneCorrespondences) -> np.ndarray:
@@ -420,7 +449,7 @@ def _refine_full(R0: np.ndarray, t0: np.ndarray, planes: list[PlaneCorrespondenc
     xc_all = np.concatenate([p.x_cur for p in planes])
     p0 = np.concatenate([np.zeros(3), t_init] + [p.m_init for p in planes])
 
-    xh_all = np.c_[xr_all, np.ones(xr_all.shape[0])]
+    xh_all = _homogeneous(xr_all)
     plane_of = np.repeat(np.arange(K), sizes)
     n2 = 2 * xr_all.shape[0]
 
@@ -510,7 +539,7 @@ def plane_transfer_errors(R: np.ndarray, t: np.ndarray, ms: list[np.ndarray], x_
                           x_cur: np.ndarray, focal_px: float) -> np.ndarray:
     """(N, K) transfer error in pixels of each correspondence (normalised coordinates, ref -> cur)
     under each plane's G_k = R + t m_k^T of T_cur_ref (X_cur = R X_ref + t)."""
-    xh = np.c_[x_ref, np.ones(x_ref.shape[0])]
+    xh = _homogeneous(x_ref)
     M = np.asarray(ms, dtype=np.float64).reshape(-1, 3)
     q = (xh @ R.T)[:, None, :] + (xh @ M.T)[:, :, None] * np.asarray(t, dtype=np.float64)[None, None, :]  # (N,K,3)
     with np.errstate(divide="ignore", invalid="ignore"):

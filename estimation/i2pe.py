@@ -71,6 +71,9 @@ class PoseConfig:
     A correspondence joins a plane within ``reassign_px_at_1920``.
     ``retry_normalise``: when even the coarse path finds no model, SIFT is re-run on both images
     with this photometric normalisation ("none" = refuse at once).
+    ``seed_keep``: the seeds (every visible decomposition of every plane, 20-30 at 9 planes) are
+    screened by a short refinement and only this many ranked in full (estimation/fusion.py
+    rank_seeds, SEED_SCREEN_NFEV; 0 = all).
     """
 
     match: MatchConfig = MatchConfig(ratio=0.8, mutual=True)
@@ -92,6 +95,7 @@ class PoseConfig:
     coarse_rotation_px_at_1920: float = 6.0
     coarse_min_inliers: int = 8
     coarse_radius_px_at_1920: float = 12.0
+    seed_keep: int = 6
 
     def __post_init__(self) -> None:
         if self.plane_source not in ("auto", "two-view", "learned", "fallback"):
@@ -100,10 +104,56 @@ class PoseConfig:
             raise InputError(f"pose: min_plane_inliers must be >= 8, got {self.min_plane_inliers}")
         if self.reassign_rounds < 0:
             raise InputError(f"pose: reassign_rounds must be >= 0, got {self.reassign_rounds}")
+        if self.seed_keep < 0:
+            raise InputError(f"pose: seed_keep must be >= 0, got {self.seed_keep}")
         if self.guided_rounds < 0:
             raise InputError(f"pose: guided_rounds must be >= 0, got {self.guided_rounds}")
         if self.retry_normalise not in NORMALISATIONS:
             raise InputError(f"pose: retry_normalise must be one of {', '.join(NORMALISATIONS)}, got '{self.retry_normalise}'")
+
+
+@dataclass(frozen=True)
+class PosePrior:
+    """Where the reference keypoints are expected in the current image, from a first estimate
+    (the previous iteration's pose and the motion commanded since): guided matching searches
+    within ``radius_px`` of the prediction with the looser ``PoseConfig.guided_ratio``.
+
+    ``H_cur_ref``: 3x3 homography on undistorted full-resolution pixels, reference -> current
+    (``PosePrior.from_pose`` builds it from T_cur_ref and the scene's distance). ``radius_px``:
+    full-resolution pixels, the error the prediction is allowed (parallax off the plane plus the
+    motion's error)."""
+
+    H_cur_ref: np.ndarray
+    radius_px: float
+
+    def __post_init__(self) -> None:
+        H = np.asarray(self.H_cur_ref, np.float64)
+        if H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
+            raise InputError(f"pose prior: H_cur_ref must be a finite invertible 3x3 matrix, got shape {H.shape}")
+        if not 0.0 < self.radius_px < PRIOR_MAX_RADIUS_PX:
+            raise InputError(f"pose prior: radius_px must be in (0, {PRIOR_MAX_RADIUS_PX:g}), got {self.radius_px}")
+
+    @staticmethod
+    def from_pose(R_cur_ref: np.ndarray, t_cur_ref_m: np.ndarray, distance_m: float, K: np.ndarray,
+                  radius_px: float) -> "PosePrior":
+        """The prediction of a predicted T_cur_ref (X_cur = R X_ref + t, t in metres) for a
+        fronto-parallel surface ``distance_m`` in front of the reference camera:
+        H = K (R + t n^T / d) K^-1 with n = (0, 0, 1) in the reference frame."""
+        if not distance_m > 0:
+            raise InputError(f"pose prior: distance_m must be > 0, got {distance_m}")
+        G = np.asarray(R_cur_ref, np.float64) + np.outer(np.asarray(t_cur_ref_m, np.float64).reshape(3),
+                                                          [0.0, 0.0, 1.0 / distance_m])
+        H = K @ G @ np.linalg.inv(K)
+        return PosePrior(H / H[2, 2], float(radius_px))
+
+
+# A prior's search radius above this (full-res px) is no prior: plain matching covers it.
+PRIOR_MAX_RADIUS_PX = 500.0
+# The prior's guided matches stand alone (no exhaustive matching) when they are at least this
+# many and this fraction of the smaller feature set (a right prior on a textured pair finds
+# 40-75 % of the features, tests/test_i2pe.py and benchmarks/pose_accuracy.py "+prior").
+PRIOR_ENOUGH_MATCHES = 200
+PRIOR_ENOUGH_FRACTION = 0.15
 
 
 def _check_view(view: View, intr: Intrinsics, name: str) -> None:
@@ -117,10 +167,12 @@ def _check_view(view: View, intr: Intrinsics, name: str) -> None:
 
 @numerical_errors("pose")
 def estimate_pose(ref: View, cur: View, intrinsics: Intrinsics, method: str = "i2pe",
-                  config: PoseConfig = PoseConfig()) -> RelativePose:
+                  config: PoseConfig = PoseConfig(), prior: PosePrior | None = None) -> RelativePose:
     """Relative pose T_cur_ref between two views (X_cur = R X_ref + t, t unit or zeros).
 
-    ``method``: "i2pe" (this module), "5pt" or "deh" (estimation/baselines.py).
+    ``method``: "i2pe" (this module), "5pt" or "deh" (estimation/baselines.py). ``prior``
+    (i2pe only): a predicted T_cur_ref as a PosePrior; the matches are guided by it, and the
+    exhaustive matching runs only when they are few (PRIOR_ENOUGH_MATCHES), its matches added.
     """
     if method not in METHODS:
         raise InputError(f"pose: unknown method '{method}' (known: {', '.join(METHODS)})")
@@ -130,7 +182,7 @@ def estimate_pose(ref: View, cur: View, intrinsics: Intrinsics, method: str = "i
         return five_point(ref.features, cur.features, intrinsics)
     if method == "deh":
         return deh(ref.features, cur.features, intrinsics)
-    return _i2pe(ref, cur, intrinsics, config)
+    return _i2pe(ref, cur, intrinsics, config, prior)
 
 
 def _segmentations(ref: View, cur: View, intr: Intrinsics, m: Matches,
@@ -184,9 +236,9 @@ class _Plane:
     prior_normal: np.ndarray | None = None      # from the ref aux pair, ref frame
 
 
-def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> RelativePose:
+def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig, prior: PosePrior | None = None) -> RelativePose:
     try:
-        return _i2pe_features(ref, cur, intr, config)
+        return _i2pe_features(ref, cur, intr, config, prior)
     except TooFewFeaturesError as exc:
         if config.retry_normalise == "none":
             raise
@@ -200,7 +252,7 @@ def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> Relativ
     fcfg = FeatureConfig(normalise=config.retry_normalise)
     ref2 = View(ref.image, extract_features(ref.image, intr, fcfg), planes=ref.planes)
     cur2 = View(cur.image, extract_features(cur.image, intr, fcfg), planes=cur.planes)
-    pose = _i2pe_features(ref2, cur2, intr, config)
+    pose = _i2pe_features(ref2, cur2, intr, config, prior)
     ir = _nearest_keypoint(ref.features.keypoints, ref2.features.keypoints[pose.inlier_ref_idx])
     ic = _nearest_keypoint(cur.features.keypoints, cur2.features.keypoints[pose.inlier_cur_idx])
     ok = (ir >= 0) & (ic >= 0)
@@ -208,6 +260,21 @@ def _i2pe(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> Relativ
                 renormalised_inliers_kept=f"{int(ok.sum())} of {ok.size}")
     return replace(pose, seconds=pose.seconds + time.perf_counter() - t0, inlier_ref_idx=ir[ok],
                    inlier_cur_idx=ic[ok], diagnostics=diag)
+
+
+def merge_matches(first: Matches, second: Matches) -> Matches:
+    """Union of two match sets, one match per feature on either side; ``first`` wins conflicts
+    (the prior's guided matches over plain ones that contradict them)."""
+    a = np.r_[first.idx_a, second.idx_a]
+    b = np.r_[first.idx_b, second.idx_b]
+    d = np.r_[first.distance, second.distance]
+    _, ua = np.unique(a, return_index=True)            # first occurrence: ``first`` comes first
+    keep = np.zeros(a.size, bool)
+    keep[ua] = True
+    sel = np.flatnonzero(keep)
+    _, ub = np.unique(b[sel], return_index=True)
+    sel = np.sort(sel[ub])
+    return Matches(a[sel], b[sel], d[sel])
 
 
 # A renormalised keypoint is the caller's keypoint when within this many full-res pixels.
@@ -222,12 +289,25 @@ def _nearest_keypoint(keypoints: np.ndarray, query: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d), idx, -1).astype(np.int64)
 
 
-def _i2pe_features(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -> RelativePose:
+def _i2pe_features(ref: View, cur: View, intr: Intrinsics, config: PoseConfig,
+                   prior: PosePrior | None = None) -> RelativePose:
     t_start = time.perf_counter()
     side = max(intr.width, intr.height) / 1920.0
     fr, fc = ref.features, cur.features
-    m = match_features(fr, fc, config.match)
     diag: dict = {}
+    if prior is None:
+        m = match_features(fr, fc, config.match)
+    else:
+        m = match_features_guided(fr, fc, prior.H_cur_ref, prior.radius_px,
+                                  MatchConfig(ratio=config.guided_ratio, mutual=True))
+        diag["prior_guided_matches"] = len(m)
+        # The exhaustive matching (the costliest step of a 1920 pose after the seeds) only when
+        # the prior finds few: a wrong prior (measured: 40 px off finds 3 % of what the right
+        # one does) or a starved image, where the plain matches add what the window missed.
+        if len(m) < max(PRIOR_ENOUGH_MATCHES, PRIOR_ENOUGH_FRACTION * min(len(fr), len(fc))):
+            plain = match_features(fr, fc, config.match)
+            diag["plain_matches"] = len(plain)
+            m = merge_matches(m, plain)
     thr = config.homography_px_at_1920 * side
     try:
         if len(m) < config.min_plane_inliers:
@@ -244,7 +324,7 @@ def _i2pe_features(ref: View, cur: View, intr: Intrinsics, config: PoseConfig) -
     seeds = _dedupe([Seed(h.R_cur_ref, _unit(h.t_over_d), f"plane {p.ref_plane}") for p in planes for h in p.hyps if h.visible])
     f_px, huber = float(intr.K[0, 0]), max(1.0, HUBER_PX_AT_1920 * side)
     corr0 = [_corr(p, fr, fc, intr, np.zeros(3)) for p in planes]
-    ranking = rank_seeds(seeds, corr0, f_px, huber) if seeds else None
+    ranking = rank_seeds(seeds, corr0, f_px, huber, keep=config.seed_keep) if seeds else None
     consensus = ranking.refined[ranking.best].R_cur_ref if ranking else None
     plane_poses = _select_and_fuse(planes, fr, fc, intr, diag, consensus)
     fused = fuse_plane_poses(plane_poses, consensus)

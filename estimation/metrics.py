@@ -31,7 +31,7 @@ def afd(image_a: np.ndarray, image_b: np.ndarray, working_max_side: int = 1920,
     fewer than MIN_AFD_MATCHES matches survive.
     """
     cfg = FeatureConfig(working_max_side=working_max_side, max_features=0, root_sift=False,
-                        contrast_threshold=AFD_CONTRAST, min_features=MIN_AFD_MATCHES)
+                        contrast_threshold=AFD_CONTRAST, min_features=MIN_AFD_MATCHES, supply_per_cell=0)
     fa = extract_features(image_a, config=cfg)
     fb = extract_features(image_b, config=cfg)
     m = match_features(fa, fb, MatchConfig(ratio=AFD_RATIO, mutual=False))

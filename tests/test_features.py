@@ -2,6 +2,8 @@
 checked against synthetic images warped by known homographies."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -9,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from estimation.camera_model import Intrinsics
 from estimation.errors import InputError, TooFewFeaturesError
-from estimation.features import (FeatureConfig, MatchConfig, extract_features, match_features,
+from estimation.features import (FeatureConfig, MatchConfig, extract_features, match_features, supply_cells,
                                  match_features_guided)
 from estimation.types import Features
 
@@ -233,8 +235,32 @@ def test_photometric_normalisation_options(pair):
     # Dim, unevenly lit copy: a left-to-right ramp of gain 0.1 .. 0.6.
     ramp = np.linspace(0.1, 0.6, a.shape[1])[None, :]
     dim = np.clip(a * ramp, 0, 255).astype(np.uint8)
-    counts = {mode: len(extract_features(dim, config=FeatureConfig(max_features=0, normalise=mode)))
+    counts = {mode: len(extract_features(dim, config=FeatureConfig(max_features=0, normalise=mode, supply_per_cell=0)))
               for mode in ("none", "clahe", "local")}
     assert counts["clahe"] > 1.3 * counts["none"] and counts["local"] > 1.3 * counts["none"], counts  # measured 2310, 4056, 4307
     with pytest.raises(InputError, match="normalise"):
         FeatureConfig(normalise="histeq")
+
+
+def test_supply_fills_the_cells_of_a_low_contrast_image(pair):
+    a, b, H = pair[0][:480, :720], pair[1][:480, :720], pair[2]
+    # The warped view at 18 % of the contrast (grey levels 5..41, as an underexposed capture).
+    dim = np.clip(b.astype(np.float32) * 0.18, 0, 255).astype(np.uint8)
+    cfg = FeatureConfig(max_features=1000, supply_per_cell=0)
+    fa = extract_features(a, config=cfg)
+    plain = extract_features(dim, config=cfg)
+    fed = extract_features(dim, config=replace(cfg, supply_per_cell=40))
+    cells = np.prod(supply_cells((dim.shape[0], dim.shape[1])))       # 3 x 4 cells of 160-180 px
+    assert len(plain) < 0.3 * cells * 40 and len(fed) >= 0.9 * cells * 40, (len(plain), len(fed))
+
+    def correct(f):
+        m = match_features(fa, f)
+        return int(np.sum(np.linalg.norm(transfer(H, fa.points[m.idx_a]) - f.points[m.idx_b], axis=1) < 2.0))
+
+    # The added keypoints are real: correct matches to the full-contrast view grow with them.
+    assert correct(fed) > 5 * correct(plain), (correct(plain), correct(fed))   # measured 45 -> 348
+    # A textured image is left alone: every cell already holds its 40.
+    fed_a = extract_features(a, config=replace(cfg, supply_per_cell=40))
+    assert np.array_equal(fed_a.keypoints, fa.keypoints)
+    with pytest.raises(InputError, match="supply_per_cell"):
+        FeatureConfig(supply_per_cell=-1)

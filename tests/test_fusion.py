@@ -177,3 +177,17 @@ def test_find_plane_recovers_a_plane_no_region_held():
     m_true = _m_of(*truth[1], t)
     assert np.linalg.norm(m - m_true) < 0.02 * np.linalg.norm(m_true)
     assert find_plane(R, tu, junk, junk + rng.uniform(-0.02, 0.02, junk.shape), F, 1.0, 15) is None
+
+
+def test_seed_screening_keeps_the_true_seed_and_ranks_only_the_kept():
+    """With keep = 1 of three seeds the short screening must already put the true decomposition
+    first; the others are not refined in full and keep an infinite cost."""
+    R, t, corr, seeds, err = _decomposition_seeds()
+    true_seed = seeds[int(np.argmin(err))]
+    wrong = [Seed(rotvec_to_R(np.radians(rv)) @ R, np.array([0.0, 1.0, 0.0]), f"wrong {rv}")
+             for rv in ([0.0, 90.0, 0.0], [120.0, 30.0, 0.0])]
+    full = rank_seeds([*wrong, true_seed], corr, F, 1.0)
+    kept = rank_seeds([*wrong, true_seed], corr, F, 1.0, keep=1)
+    assert kept.best == full.best == 2
+    assert np.isinf(kept.costs[0]) and np.isinf(kept.costs[1]) and kept.costs[2] == full.costs[2]
+    assert np.allclose(kept.refined[2].R_cur_ref, full.refined[2].R_cur_ref, atol=1e-12)

@@ -1,11 +1,13 @@
 """i2PE end to end on rendered planar scenes with exact ground truth (tests/planar_scene.py)."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from estimation.errors import InputError
-from estimation.features import extract_features
+from estimation.features import FeatureConfig, extract_features
 from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
-from estimation.i2pe import PoseConfig, estimate_pose
+from estimation.i2pe import PoseConfig, PosePrior, estimate_pose
 from estimation.types import View
 from planar_scene import building, default_intrinsics, light_from, render
 
@@ -111,7 +113,7 @@ def test_no_model_retries_with_normalised_features():
     ref, cur = _pair(LIT_R, LIT_T, light=light_from(120, 40), gain=0.8, gamma=1.2)
     # The current image at 1/8 of its contrast: 40 keypoints, no homography, no rotation.
     dim = np.clip(30 + cur.image.astype(np.float32) / 8, 0, 255).astype(np.uint8)
-    dim_view = View(dim, extract_features(dim, INTR), planes=cur.planes)
+    dim_view = View(dim, extract_features(dim, INTR, FeatureConfig(supply_per_cell=0)), planes=cur.planes)
     with pytest.raises(TooFewFeaturesError):
         estimate_pose(ref, dim_view, INTR, config=PoseConfig(retry_normalise="none"))
     pose = estimate_pose(ref, dim_view, INTR)
@@ -148,3 +150,39 @@ def test_reassignment_regroups_the_matches_of_the_fallback_planes(moved):
     assert pose.inlier_ref_idx.size >= off.inlier_ref_idx.size
     assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
     assert direction_error_deg(pose.t_cur_ref, t) < 2.0
+
+
+def _repetitive(period: int = 12):
+    """The building with every plane's albedo one tile of ``period`` texels repeated (brick,
+    coffers): a plain ratio test rejects most matches, each keypoint has look-alikes nearby."""
+    def tiled(p):
+        tile = p.albedo[:period, :period]
+        n = p.albedo.shape[0] // period + 1
+        return replace(p, albedo=np.ascontiguousarray(np.tile(tile, (n, n))[:p.albedo.shape[0], :p.albedo.shape[1]]),
+                       height=p.height * 0.2)
+    return [tiled(p) for p in SCENE]
+
+
+def test_a_prior_guides_matching_to_what_the_ratio_test_loses():
+    scene = _repetitive()
+    R, t = rotvec_to_R(np.radians([0.3, -0.6, 0.2])), np.array([0.04, 0.01, 0.02])
+    a, la = render(scene, INTR, np.eye(3), np.zeros(3), LIGHT_REF, seed=1)
+    b, lb = render(scene, INTR, R, t, LIGHT_REF, seed=2)
+    ref, cur = View(a, extract_features(a, INTR), planes=la), View(b, extract_features(b, INTR), planes=lb)
+    plain = estimate_pose(ref, cur, INTR)
+    # A first estimate off by 0.1 deg and 5 mm, 6 px search radius (the scene is 3 m away).
+    prior = PosePrior.from_pose(rotvec_to_R(np.radians([0.1, 0.0, 0.0])) @ R, t + [0.005, 0, 0], 3.0, INTR.K, 6.0)
+    guided = estimate_pose(ref, cur, INTR, prior=prior)
+    assert "plain_matches" not in guided.diagnostics           # enough guided: no exhaustive matching
+    assert guided.n_matches > 2.5 * plain.n_matches, (plain.n_matches, guided.n_matches)   # measured 1091 -> 3683
+    assert rotation_error_deg(guided.R_cur_ref, R) < 0.05 and direction_error_deg(guided.t_cur_ref, t) < 2.0
+    # A wrong prior (40 px off) finds few: the plain matches are made and kept, the pose stands.
+    shift = np.array([[1, 0, 40.0], [0, 1, 0], [0, 0, 1]])
+    wrong = estimate_pose(ref, cur, INTR, prior=PosePrior(shift @ prior.H_cur_ref, 6.0))
+    assert wrong.diagnostics["plain_matches"] == plain.n_matches
+    assert wrong.n_matches < 1.2 * plain.n_matches
+    assert rotation_error_deg(wrong.R_cur_ref, R) < 0.05
+    with pytest.raises(InputError, match="radius_px"):
+        PosePrior(np.eye(3), 0.0)
+    with pytest.raises(InputError, match="H_cur_ref"):
+        PosePrior(np.zeros((3, 3)), 5.0)
