@@ -78,7 +78,9 @@ class FeatureConfig:
     ``min_features``: fewer detections raise TooFewFeaturesError (8 = two homography samples).
     ``supply_per_cell``: keypoints wanted per cell of SUPPLY_CELL_PX working pixels; when the image
     holds less than half of that in all, the cells short of it get a second pass at a lower
-    contrast threshold (SUPPLY_CONTRAST_FACTOR, SUPPLY_TRIGGER_FRACTION); 0 = off.
+    contrast threshold (SUPPLY_CONTRAST_FACTOR, SUPPLY_TRIGGER_FRACTION); 0 = off, the default:
+    on a low-texture surface under a new light the added keypoints also led i2PE to wrong poses
+    (benchmarks/pose_accuracy.py ``+supply``; the figures are in the commit that made it opt-in).
     ``normalise``: photometric normalisation of the working image before SIFT: "none", "clahe"
     (CLAHE_CLIP, CLAHE_TILES) or "local" (zero-mean, unit-deviation in a LOCAL_NORM_SIGMA_PX
     Gaussian window). Measured on FGCD light 1 vs 2..7 (benchmarks/features_bench.py --fgcd):
@@ -99,7 +101,7 @@ class FeatureConfig:
     edge_threshold: float = 10.0
     min_features: int = 8
     normalise: str = "none"
-    supply_per_cell: int = 40
+    supply_per_cell: int = 0
 
     def __post_init__(self) -> None:
         if self.working_max_side < 64:
