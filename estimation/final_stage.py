@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -73,9 +73,6 @@ MIN_INLIERS = 30
 # (640x480) the fitted field's error was 0.03 / 0.03 / 0.004 / 0.004 / 0.004 px at measured
 # fields of 4.6 / 8.5 / 13.7 / 20.2 / 26.8 px: DIS's pyramid covers this range.
 MAX_FIELD_PX = 24.0
-# Above this fit residual (px) chromaticity is too noisy to trust alone (a colourless surface:
-# validation/grotto_relief's rock 1.4-3.5 px; painted sites 0.07-0.14 px): the grey cues measure too.
-GREY_SWITCH_RESIDUAL_PX = 1.0
 # A fit whose robust residual scale is above this (px) is no measurement: the flow did not
 # find the motion (a 50 px field that DIS missed: 11 px). Noisy but consistent fields are left to
 # the covariance (the twin at 1920: 0.09-0.14 px on painted sites, 1.44 px on
@@ -335,39 +332,20 @@ def run_final_stage(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: In
                     prior: Pose | None = None) -> FinalStageResult:
     """Measure the displacement field ref -> cur at ``depth``'s points and fit T_cur_ref (see the
     module docstring). ``prior``: a T_cur_ref to start the fit from (default identity). Never
-    raises for data that gives no pose: the verdict says why (TOO_LARGE, TOO_FEW, INCONSISTENT);
-    InputError for images of different size or not matching the intrinsics.
-
-    Colour images are measured on ``config.cues`` (chromaticity); where that gives no pose or a
-    noisy one (residual above GREY_SWITCH_RESIDUAL_PX: a colourless surface), the intensity-like
-    ``grey_cues`` measure too, and the result with the smaller bound (their larger floor
-    included) is returned."""
+    raises for data that gives no pose: the verdict says why (TOO_LARGE, TOO_FEW); InputError
+    for images of different size or not matching the intrinsics."""
     if image_ref.shape != image_cur.shape:
         raise InputError(f"final stage: images differ in size ({image_ref.shape[:2]} vs {image_cur.shape[:2]})")
     if image_ref.shape[:2] != (intrinsics.height, intrinsics.width):
         raise InputError(f"final stage: images are {image_ref.shape[1]}x{image_ref.shape[0]}, intrinsics "
                          f"{intrinsics.width}x{intrinsics.height}")
     colour = image_ref.ndim == 3 and image_ref.shape[2] == 3
-    grey_floor = config.grey_floor_px * intrinsics.width / 1920.0
+    cues = config.cues if colour else config.grey_cues
+    floor = (config.light_floor_px if colour else config.grey_floor_px) * intrinsics.width / 1920.0
     idx = _select(depth, intrinsics, config.max_points)
     if len(idx) < config.min_inliers:
         return FinalStageResult(FinalVerdict.TOO_FEW, f"{len(idx)} reference points with depth, need {config.min_inliers}",
-                                floor_px=config.light_floor_px * intrinsics.width / 1920.0 if colour else grey_floor)
-    if not colour:
-        return _measure_and_fit(image_ref, image_cur, intrinsics, depth, idx, config.grey_cues, grey_floor, config, prior)
-    res = _measure_and_fit(image_ref, image_cur, intrinsics, depth, idx, config.cues,
-                           config.light_floor_px * intrinsics.width / 1920.0, config, prior)
-    if config.cues != config.grey_cues and (not res.ok or res.residual_px > GREY_SWITCH_RESIDUAL_PX):
-        alt = _measure_and_fit(image_ref, image_cur, intrinsics, depth, idx, config.grey_cues, grey_floor, config, prior)
-        if alt.ok and (not res.ok or alt.bound_px(2.0) < res.bound_px(2.0)):
-            return replace(alt, reason=f"{alt.reason} (chromaticity: {res.reason})")
-    return res
-
-
-def _measure_and_fit(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: Intrinsics, depth: ReferenceDepth,
-                     idx: np.ndarray, cues: tuple[Cue, ...], floor: float, config: FinalStageConfig,
-                     prior: Pose | None) -> FinalStageResult:
-    """The field on ``cues`` at the reference points ``idx`` and its robust pose fit."""
+                                floor_px=floor)
     pts_und = depth.pts[idx]
     D = depth.depth[idx]
     pts_dist = _distort(pts_und, intrinsics)
@@ -375,6 +353,12 @@ def _measure_and_fit(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: I
         ms = [measure(c, image_ref, image_cur, pts_dist, config.fb_max_px) for c in cues]
         d_dist, spread = combine([(m.displacement, m.valid) for m in ms])
         have = np.isfinite(d_dist).all(axis=1)
+        if colour and int(have.sum()) < config.min_inliers and cues != config.grey_cues:
+            cues = config.grey_cues            # no colour texture: the intensity cues, their floor
+            floor = config.grey_floor_px * intrinsics.width / 1920.0
+            ms = [measure(c, image_ref, image_cur, pts_dist, config.fb_max_px) for c in cues]
+            d_dist, spread = combine([(m.displacement, m.valid) for m in ms])
+            have = np.isfinite(d_dist).all(axis=1)
     disp = np.full_like(d_dist, np.nan)
     if have.any():
         disp[have] = _undistort(pts_dist[have] + d_dist[have], intrinsics) - pts_und[have]
