@@ -43,6 +43,9 @@ DIVERGENCE_PATIENCE = 2
 # noise floor (~0.5 mm at 2.8 m on the twin, stage backlash) estimates fluctuate by 1.5x and the
 # guard tripped on a converging run (table1 site2-varied).
 DIVERGENCE_FLOOR_M = 5e-3
+# ... and for the final stage's estimates, judged on their predicted image displacement: counted
+# only above this (px at any width; the twin's final steps wander 0.1-0.5 px near the goal).
+DIVERGENCE_FLOOR_PX = 2.0
 # The largest camera step i2ACR commands (config [policy] max_step_mm / max_step_deg): 3x the
 # largest disturbance the rig is expected to see (40-50 mm and 3 deg between inspections, the
 # issue-9 sites; hand-eye offsets up to 100 mm turn 3 deg into ~5 mm more). The unseen-site runs
@@ -715,7 +718,13 @@ class I2ACRPolicy(ACRPolicy):
                             uncertainty=unc)
         depth_scale = float(np.median(self.depth.depth)) if self.depth is not None else 1.0
         err = abs(S) + theta * depth_scale
-        if err > DIVERGENCE_GROWTH * self._best_err and err > DIVERGENCE_FLOOR_M:
+        floor_err = DIVERGENCE_FLOOR_M
+        if not coarse:
+            # the final stage is judged in the image, as its stop rule: at 11 m its metric
+            # translation is barely observed (validation/townhall_wings: S 1.5 -> 6.4 -> 8.6 mm
+            # while the true displacement stayed 0.19-0.28 px), metres "grew" near the goal
+            err, floor_err = unc.displacement_px * DIVERGENCE_FLOOR_M / DIVERGENCE_FLOOR_PX, DIVERGENCE_FLOOR_M
+        if err > DIVERGENCE_GROWTH * self._best_err and err > floor_err:
             self._grew += 1
             if self._grew >= DIVERGENCE_PATIENCE:
                 return Decision(None, S, True, Verdict.DIVERGED, "remaining error grew twice in a row; " + note,

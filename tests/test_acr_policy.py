@@ -369,3 +369,20 @@ def test_significant_estimate_is_acted_on_not_refused(monkeypatch):
     monkeypatch.setattr(ap, "STEP_SUPPORT_FRACTION", 0.5)
     d = _attached(rig).decide_final(0, fs, K)
     assert d.T_ee_new is None and "not supported" in d.reason
+
+
+def test_final_stage_divergence_is_judged_in_the_image():
+    """Far site, near the goal: the final stage's metric translation wanders (1.5 -> 6.4 -> 8.6 mm
+    at 11 m) while the image displacement stays ~0.3 px: not divergence. Judged in metres (the
+    coarse rule) it would be."""
+    rng = np.random.default_rng(25)
+    rig = PointRig(rng, Pose.identity(), noise_px=0.0)
+    policy = _attached(rig)
+    verdicts = []
+    for i, mm in enumerate((1.5, 6.4, 8.6)):
+        # a translation along the optical axis: millimetres that barely move the image
+        T = Pose(np.eye(3), np.array([0.0, 0.0, mm * 1e-3]))
+        fs = _final_result(rig, T, 0.05, 0.1)
+        assert fs.displacement_px < 2.0
+        verdicts.append(policy.decide_final(i, fs, K).verdict)
+    assert Verdict.DIVERGED not in verdicts, verdicts
