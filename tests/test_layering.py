@@ -151,7 +151,9 @@ def layering_violations(root: Path) -> list[str]:
     """Every import in ``root``'s .py files that breaks the rules, as 'path:line: message', then
     every import cycle as 'cycle: a -> b -> ...'."""
     files: dict[str, tuple[str, str, ast.AST]] = {}
-    for path in sorted(root.rglob("*.py")):
+    # each layer's folder only: a walk of the whole root would read the .venv's thousands of files
+    paths = sorted(p for layer in LAYERS if (root / layer).is_dir() for p in (root / layer).rglob("*.py"))
+    for path in paths:
         rel = path.relative_to(root)
         if SKIP_DIRS & set(rel.parts) or not _layer(rel.parts[0]):
             continue
