@@ -161,7 +161,7 @@ def _safe_pose(t: ConfigReader) -> tuple[dict[str, float], dict[str, str]]:
 
 def check_safe_pose(cfg: "DaemonConfig", axes: Mapping[str, AxisTravel | None]) -> None:
     """Every daemon.safe_pose key against the rig's axes: the axis exists, the unit is its kind's
-    (``x_deg`` on a linear axis was taken as 0.17 m, issue 18), the value lies within its travel.
+    (``x_deg`` on a linear axis was taken as 0.17 m), the value lies within its travel.
     Run by `acr config check` (axes from the dry rig read) and at daemon start (from the rig);
     an axis given as None (a rig that does not report its axes) is checked by name only."""
     names = ", ".join(n if a is None else f"{n} ({a.kind.value})" for n, a in axes.items())

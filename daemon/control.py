@@ -57,7 +57,7 @@ MAX_NUMBER_CHARS: Final = 32                # a job id or seed has < 20 digits; 
 # Connections (file descriptors, not threads): far more than the CLI, a timer and an operator
 # can need at once (issue 13's target: 100 slow clients and `acr status` still answers in 1 s).
 MAX_CONNECTIONS: Final = 256
-# What no client can take away (issue 18; measured in tests/test_hostile_clients.py, docs/SAFETY.md).
+# What no client can take away (measured in tests/test_hostile_clients.py, docs/SAFETY.md).
 # The pending-connection queue: a client that floods it keeps it full (it tries faster than
 # Python accepts), and a connect that gets in waits behind all of it: 512 at the ~5k accepts/s
 # of a loaded 2-core machine is 0.1 s (4096: 0.8-1.1 s measured), while a burst of hundreds rides it out.
@@ -273,7 +273,7 @@ class ControlServer:
     called on the I/O thread when the client of a request still under way closed its connection
     (not a half-close): the daemon's dead-man stop of a commissioning motion.
 
-    What no client can take away (issue 18): each turn of the loop accepts first, and a fresh
+    What no client can take away: each turn of the loop accepts first, and a fresh
     connection's first request is answered as soon as it is read (the CLI's one-request
     connections: ``acr abort``), before the next connection is accepted and before anyone's
     pipelined requests; those are answered LINES_PER_TURN per connection in turn, within

@@ -3,7 +3,7 @@
 Each is created if absent, checked to be a usable directory, and locked: ``daemon.lock`` in it
 held with flock (daemon/persist.py InstanceLock) for the daemon's lifetime. A second daemon that
 shares any of them (its own state directory but the same logs directory truncated the first's
-live recording, issue 18) stops at start with InstanceLockedError naming the directory and the
+live recording) stops at start with InstanceLockedError naming the directory and the
 holder's pid, before it opens a device, a recording or the socket. A path that cannot serve
 (a file, not writable, under /proc) is a ConfigError naming the key: exit 78, not a traceback.
 """

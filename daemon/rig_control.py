@@ -80,7 +80,7 @@ def own_deadline(cmd: str, timeout_s: float | None, exc: DriverError) -> bool:
     """True when ``exc`` is the client's own shorter deadline running out, not a device failing:
     a timeout (motion or capture) under a ``timeout_s`` the client chose below the default
     budget. Below that budget a slow device and a short budget look the same, so the daemon does
-    not go to FAULT on the client's word (a 1 ms --timeout-s faulted the daemon, issue 18); a
+    not go to FAULT on the client's word (a 1 ms --timeout-s faulted the daemon); a
     device that fails otherwise (drive fault, lost communication) still does."""
     return (timeout_s is not None and isinstance(exc, (MotionTimeout, CaptureError))
             and timeout_s < default_budget_s(cmd))

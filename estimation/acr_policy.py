@@ -357,7 +357,7 @@ class I2ACRConfig:
     the policy stops safely). ``stop_confidence_sigmas``: "converged" needs the stop threshold
     to hold this many sigmas above the estimated remaining motion (0: the estimate alone).
     ``final_stage``: near the goal the dense final stage measures (``decide_final``) and only
-    its bound, light floor included, may say "converged"; False: the coarse loop of issue 9."""
+    its bound, light floor included, may say "converged"; False: the coarse loop alone."""
 
     stop_translation_m: float = I2ACR_STOP_TRANSLATION_M
     stop_rotation_rad: float = I2ACR_STOP_ROTATION_RAD

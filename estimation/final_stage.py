@@ -1,4 +1,4 @@
-"""The dense final stage (issue 17 item 2): once the remaining motion is small, measure the
+"""The dense final stage: once the remaining motion is small, measure the
 displacement field between the reference and the current image directly, on light-robust
 representations, and turn it into a 6-DoF camera correction with the reference's metric depth
 (image-based visual servoing: the interaction matrix of each point, solved as a robust

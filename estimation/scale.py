@@ -459,7 +459,7 @@ def metric_pose_with_fallback(pts_ref: np.ndarray, pts_cur: np.ndarray, K: np.nd
                               inlier_px: float = PNP_INLIER_PX) -> tuple[np.ndarray, np.ndarray, int, str]:
     """``metric_pose_from_reference_depth`` from the start (R_cur_ref, t_cur_ref_m); when it keeps
     too few points (a start far off, or many wrong matches pulling the first round: "0 points
-    reproject within 2 px" at 9-11 m, issue 17), RANSAC PnP on the same reference depth, which
+    reproject within 2 px" at 9-11 m), RANSAC PnP on the same reference depth, which
     needs no start and no translation direction. The reference depth is the survey's when the
     reference has one (daemon/inspection.py capture_reference), so the fallback rests on the
     survey's depth. Returns (R_cur_ref, t_cur_ref in metres, inliers, how it was obtained)."""

@@ -60,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 # An uncalibrated camera: a normal lens (horizontal field of view ~45 deg), as for FGCD's crops.
 ASSUMED_FOCAL_PER_WIDTH = 1.2
 # --distance-m: the rig stands 2-4 m from the wall (drivers/kinematics.py); 30 m is already a telephoto
-# survey of a facade, and 99 m was taken without a word (issue 18).
+# survey of a facade, and 99 m was taken without a word.
 DISTANCE_RANGE_M = (0.05, 30.0)
 
 

@@ -35,7 +35,7 @@ DEMO_STOP_TIMEOUT_S: Final = 30.0
 DEMO_REFERENCE_EPOCH: Final = "reference"      # the twin's lighting epochs (twin/scene.py EPOCHS)
 DEMO_INSPECTION_EPOCH: Final = "inspection"
 DEMO_DISTURB_SEED: Final = 1
-# issue 18: `acr abort` rides out a daemon momentarily flooded with connections: 3 s in all,
+# `acr abort` rides out a daemon momentarily flooded with connections: 3 s in all,
 # pauses doubling from 20 ms to 0.4 s (each connect also waits for backlog room meanwhile)
 ABORT_RETRY_S: Final = 3.0
 ABORT_FIRST_PAUSE_S: Final = 0.02
