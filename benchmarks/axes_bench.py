@@ -26,14 +26,14 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from drivers.axes.cia402 import CiA402Axis
-from drivers.axes.modbus import ModbusAxis
-from drivers.axis import Axis
-from drivers.errors import DriverError
-from twin.plant import AxisPlant
-from firmware_protocols.motion_profile import MotionLimits, trapezoid_duration
-from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
-from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator, ModbusStageRtuEmulator
+from acr.drivers.axes.cia402 import CiA402Axis
+from acr.drivers.axes.modbus import ModbusAxis
+from acr.drivers.axis import Axis
+from acr.drivers.errors import DriverError
+from acr.twin.plant import AxisPlant
+from acr.firmware_protocols.motion_profile import MotionLimits, trapezoid_duration
+from acr.firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
+from acr.firmware_protocols.modbus_stage.emulator import ModbusStageEmulator, ModbusStageRtuEmulator
 
 RESULTS = Path(__file__).resolve().parent / "results"
 _ids = itertools.count()

@@ -70,8 +70,8 @@ def best_threshold_f1(score: np.ndarray, truth: np.ndarray) -> float:
 def _pair_registration(ref: np.ndarray, cur: np.ndarray, feats: dict, ref_name: str, cur_name: str) -> dict:
     """The detector's own registration of one pair (what detect_changes does without geometry),
     with each image's features extracted once per group: keyword arguments for detect_changes."""
-    from estimation import changes
-    from estimation.features import FeatureConfig, extract_features
+    from acr.estimation import changes
+    from acr.estimation.features import FeatureConfig, extract_features
 
     for name, img in ((ref_name, ref), (cur_name, cur)):
         if name not in feats:
@@ -84,8 +84,8 @@ def _pair_registration(ref: np.ndarray, cur: np.ndarray, feats: dict, ref_name: 
 def run_fgcd(groups: list[str], combos: list[tuple[int, int]], register: str = "group") -> dict:
     """``register`` "group": every pair of a group uses the group's homography (1-1 / 2-1);
     "pair": the detector registers each pair itself, as `acr estimate changes` does."""
-    from estimation.changes import detect_changes, register_homography
-    from estimation.errors import EstimationError
+    from acr.estimation.changes import detect_changes, register_homography
+    from acr.estimation.errors import EstimationError
 
     d = fgcd_dir()
     rows, grid = [], []
@@ -223,11 +223,11 @@ def score_twin(pred: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def run_twin(folders: list[str], seed: int) -> list[dict]:
-    from daemon.inspection import InspectionConfig, capture_reference, run_inspection
-    from daemon.observer import InspectionObserver
-    from estimation.policies import make_policy
-    from twin.scene import load_scene
-    from twin.twin_rig import TwinRig
+    from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection
+    from acr.daemon.observer import InspectionObserver
+    from acr.estimation.policies import make_policy
+    from acr.twin.scene import load_scene
+    from acr.twin.twin_rig import TwinRig
 
     rows = []
     for folder in folders:
@@ -261,7 +261,7 @@ def run_twin(folders: list[str], seed: int) -> list[dict]:
 
 
 def run_time(repeat: int) -> list[dict]:
-    from estimation.changes import detect_changes, register_homography
+    from acr.estimation.changes import detect_changes, register_homography
 
     d = fgcd_dir() / "Db-3"
     ref0, cur0 = cv2.imread(str(d / "1-1.png")), cv2.imread(str(d / "2-4.png"))

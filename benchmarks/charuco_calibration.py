@@ -27,10 +27,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from estimation.intrinsics_calibration import calibrate  # noqa: E402
-from twin.calibration_views import BOARD, SCENE, render_views  # noqa: E402
-from twin.render import Renderer  # noqa: E402
-from twin.scene import load_scene, shipped_scene  # noqa: E402
+from acr.estimation.intrinsics_calibration import calibrate  # noqa: E402
+from acr.twin.calibration_views import BOARD, SCENE, render_views  # noqa: E402
+from acr.twin.render import Renderer  # noqa: E402
+from acr.twin.scene import load_scene, shipped_scene  # noqa: E402
 
 TARGET_K_REL = 0.005             # the target: K within 0.5 % of the twin's
 

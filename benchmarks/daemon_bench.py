@@ -26,9 +26,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from daemon.profiles import profile_path  # noqa: E402
-from daemon.commands.service import start_daemon, stop_daemon, wait_ready  # noqa: E402
-from daemon.control import ControlClient  # noqa: E402
+from acr.daemon.profiles import profile_path  # noqa: E402
+from acr.daemon.commands.service import start_daemon, stop_daemon, wait_ready  # noqa: E402
+from acr.daemon.control import ControlClient  # noqa: E402
 
 OVERHEAD_TARGET_S = 0.050
 IDLE_CPU_TARGET = 0.01
@@ -49,7 +49,7 @@ def rss_bytes(pid: int) -> int:
 RIG_ALONE = """
 import os, sys, time
 sys.path.insert(0, {repo!r})
-from daemon.emulated_rig import EmulatedRig
+from acr.daemon.emulated_rig import EmulatedRig
 def cpu():
     f = open(f"/proc/{{os.getpid()}}/stat").read().rsplit(")", 1)[1].split()
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
+from acr.estimation.features import FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
 
 # $ACR_FGCD_DIR, default beside the checkout (docs/DATA.md)
 FGCD = Path(os.environ.get("ACR_FGCD_DIR") or Path(__file__).resolve().parents[2] / "shared" / "data" / "fgcd-dev")
@@ -63,8 +63,8 @@ def speed() -> None:
 def planes_speed() -> None:
     """Two-view segmentation time at 5760x3840 given both images' features: two planes (left,
     right half) whose aux images differ by two known homographies (12 and 36 px shifts)."""
-    from estimation.camera_model import Intrinsics
-    from estimation.planes import PlaneConfig, segment_two_view
+    from acr.estimation.camera_model import Intrinsics
+    from acr.estimation.planes import PlaneConfig, segment_two_view
 
     rng = np.random.default_rng(1)
     w, h = 5760, 3840
@@ -94,10 +94,10 @@ def twin_planes(scene_name: str = "heritage_default", baselines_m=(0.04, 0.12)) 
     """Two-view segmentation on a rendered twin scene (twin/) against its exact labels:
     aux camera translated along its x axis by each baseline, same light; best IoU per primitive
     covering >= 1% of the image (objects are not planar: listed for information)."""
-    from twin.render import Renderer
-    from twin.scene import load_scene, shipped_scene
-    from estimation.geometry import Pose
-    from estimation.planes import PlaneConfig, segment_two_view
+    from acr.twin.render import Renderer
+    from acr.twin.scene import load_scene, shipped_scene
+    from acr.estimation.geometry import Pose
+    from acr.estimation.planes import PlaneConfig, segment_two_view
 
     sc = load_scene(shipped_scene(scene_name))
     r = Renderer(sc)

@@ -21,9 +21,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from estimation.errors import EstimationError  # noqa: E402
-from estimation.geometry import rotation_error_deg, rotvec_to_R  # noqa: E402
-from estimation.homography_pose import decompose_homography, fit_homography, select_hypothesis  # noqa: E402
+from acr.estimation.errors import EstimationError  # noqa: E402
+from acr.estimation.geometry import rotation_error_deg, rotvec_to_R  # noqa: E402
+from acr.estimation.homography_pose import decompose_homography, fit_homography, select_hypothesis  # noqa: E402
 
 OUT = REPO / "benchmarks" / "results" / "fig9"
 W, H, F = 5760, 3840, 5600.0

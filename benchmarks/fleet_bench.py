@@ -59,8 +59,8 @@ def emit(figure: dict, out: list) -> None:
 def bench_overhead(args, out: list) -> None:
     """In-process: a FleetLink whose broker and store are down (the worst case for the hooks: the
     outbox only grows), fed the hook calls of one inspection each, on realistic result files."""
-    from daemon.config import parse_config
-    from daemon.fleet.link import FleetLink
+    from acr.daemon.config import parse_config
+    from acr.daemon.fleet.link import FleetLink
 
     tmp = Path(tempfile.mkdtemp(prefix="fleet-overhead-"))
     cfg = parse_config({"rig": {"type": "test"}, "fleet": {
@@ -104,7 +104,7 @@ def bench_overhead(args, out: list) -> None:
 
 # ------------------------------------------------------------------------------ socket
 def _hammer(rig: RigProcess, jobs: int) -> list[float]:
-    from daemon.control import ControlClient
+    from acr.daemon.control import ControlClient
 
     lat: list[float] = []
     stop = threading.Event()
@@ -155,8 +155,8 @@ def bench_socket(args, out: list) -> None:
 
 # ------------------------------------------------------------------------------ fleet
 def bench_fleet(args, out: list) -> None:
-    from daemon.config import parse_config
-    from daemon.fleet.link import FleetLink
+    from acr.daemon.config import parse_config
+    from acr.daemon.fleet.link import FleetLink
 
     tmp = Path(tempfile.mkdtemp(prefix="fleet-100-"))
     broker = Mosquitto(tmp / "mosquitto").start()
@@ -192,13 +192,13 @@ def bench_fleet(args, out: list) -> None:
             time.sleep(0.2)
         published_s = time.monotonic() - t0
         t1 = time.monotonic()
-        proc = subprocess.run([sys.executable, "-m", "daemon.cli", "fleet", "status", "--broker", broker.url, "--json"],
+        proc = subprocess.run([sys.executable, "-m", "acr.daemon.cli", "fleet", "status", "--broker", broker.url, "--json"],
                               capture_output=True, text=True, timeout=60, cwd=REPO)
         status_s = time.monotonic() - t1
         t2 = time.monotonic()
-        subprocess.run([sys.executable, "-m", "daemon.cli", "--version"], capture_output=True, timeout=60, cwd=REPO)
+        subprocess.run([sys.executable, "-m", "acr.daemon.cli", "--version"], capture_output=True, timeout=60, cwd=REPO)
         cli_start_s = time.monotonic() - t2
-        from daemon.fleet.collect import BrokerAccess, gather
+        from acr.daemon.fleet.collect import BrokerAccess, gather
 
         t3 = time.monotonic()
         views, complete = gather(BrokerAccess(broker.url), 5.0)

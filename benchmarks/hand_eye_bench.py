@@ -36,9 +36,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from estimation.errors import EstimationError  # noqa: E402
-from estimation.geometry import Pose, R_to_rotvec, rotvec_to_R  # noqa: E402
-from estimation.hand_eye import (  # noqa: E402
+from acr.estimation.errors import EstimationError  # noqa: E402
+from acr.estimation.geometry import Pose, R_to_rotvec, rotvec_to_R  # noqa: E402
+from acr.estimation.hand_eye import (  # noqa: E402
     ROTATION_SIGMA_RAD, TRANSLATION_DIR_SIGMA_RAD, TRANSLATION_SIGMA_M, MotionPair, TranslationPair,
     calibrate_opencv, estimate_hand_eye,
 )

@@ -44,12 +44,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from estimation.camera_model import Intrinsics  # noqa: E402
-from estimation.features import extract_features, match_features  # noqa: E402
-from estimation.geometry import Pose, rotvec_to_R  # noqa: E402
-from estimation.light_cues import DENSE_CUES, PATCH_CUES, Cue, measure  # noqa: E402
-from twin.render import Renderer  # noqa: E402
-from twin.scene import parse_scene, shipped_scene, shipped_scene_names  # noqa: E402
+from acr.estimation.camera_model import Intrinsics  # noqa: E402
+from acr.estimation.features import extract_features, match_features  # noqa: E402
+from acr.estimation.geometry import Pose, rotvec_to_R  # noqa: E402
+from acr.estimation.light_cues import DENSE_CUES, PATCH_CUES, Cue, measure  # noqa: E402
+from acr.twin.render import Renderer  # noqa: E402
+from acr.twin.scene import parse_scene, shipped_scene, shipped_scene_names  # noqa: E402
 
 OUT = REPO / "benchmarks" / "results"
 CACHE = OUT / "light_floor_cache"
@@ -161,8 +161,8 @@ def final_stage_pair(ref: np.ndarray, cur: np.ndarray, intr: Intrinsics, pts: np
                      T_cur_ref: Pose) -> dict:
     """The final stage with the TRUE depth at the grid points (oracle depth): its rotation and
     translation error against T_cur_ref and the shared shift of its fitted displacement."""
-    from estimation.final_stage import FinalStageConfig, ReferenceDepth, run_final_stage
-    from estimation.geometry import rotation_error_deg
+    from acr.estimation.final_stage import FinalStageConfig, ReferenceDepth, run_final_stage
+    from acr.estimation.geometry import rotation_error_deg
 
     h, w = depth.shape
     Z = depth[pts[:, 1].astype(int), pts[:, 0].astype(int)].astype(np.float64)

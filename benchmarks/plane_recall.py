@@ -40,17 +40,17 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from daemon.inspection import InspectionConfig, capture_reference  # noqa: E402
-from daemon.observer import InspectionObserver  # noqa: E402
-from estimation.errors import EstimationError  # noqa: E402
-from estimation.features import extract_features, match_features  # noqa: E402
-from estimation.geometry import Pose  # noqa: E402
-from estimation.planes import PlaneConfig, TwoViewPlaneSource  # noqa: E402
-from estimation.planes.fallback import segment_pair  # noqa: E402
-from estimation.types import PlaneSegmentation, View  # noqa: E402
+from acr.daemon.inspection import InspectionConfig, capture_reference  # noqa: E402
+from acr.daemon.observer import InspectionObserver  # noqa: E402
+from acr.estimation.errors import EstimationError  # noqa: E402
+from acr.estimation.features import extract_features, match_features  # noqa: E402
+from acr.estimation.geometry import Pose  # noqa: E402
+from acr.estimation.planes import PlaneConfig, TwoViewPlaneSource  # noqa: E402
+from acr.estimation.planes.fallback import segment_pair  # noqa: E402
+from acr.estimation.types import PlaneSegmentation, View  # noqa: E402
 from table1 import PERTURB_DEG, PERTURB_MM, split_scene_dicts  # noqa: E402
-from twin.scene import SPLITS, parse_scene  # noqa: E402
-from twin.twin_rig import TwinRig  # noqa: E402
+from acr.twin.scene import SPLITS, parse_scene  # noqa: E402
+from acr.twin.twin_rig import TwinRig  # noqa: E402
 
 MIN_AREA_FRACTION = 0.05      # issue 9: true surfaces >= 5 % of the image
 MIN_IOU = 0.7                 # issue 9: recovered at IoU >= 0.7
@@ -107,7 +107,7 @@ def depth_scores(name: str, run: int, reference, true_depth: np.ndarray) -> dict
             d.update(median_rel=float(np.median(rel)), p90_rel=float(np.percentile(rel, 90)),
                      median_z=float(np.median(np.abs(D[ok] - Dt[ok]) / S[ok])))
     # The aux pair's own depth (the one-aux path), recomputed: reference.depth is the survey's.
-    from daemon.inspection import _pair_depth
+    from acr.daemon.inspection import _pair_depth
     try:
         aux_depth, _ = _pair_depth(reference.features, reference.aux_features, reference.intrinsics,
                                    float(np.linalg.norm(reference.aux_translation_ee)), "ref-aux")

@@ -7,11 +7,11 @@ import sys, math, json
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent)); sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import table1
-from twin.scene import parse_scene
-from twin.twin_rig import TwinRig
-from daemon.inspection import InspectionConfig, capture_reference, run_inspection
-from daemon.observer import InspectionObserver
-from estimation.acr_policy import I2ACRPolicy, I2ACRConfig
+from acr.twin.scene import parse_scene
+from acr.twin.twin_rig import TwinRig
+from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection
+from acr.daemon.observer import InspectionObserver
+from acr.estimation.acr_policy import I2ACRPolicy, I2ACRConfig
 config = InspectionConfig(afd_every_iteration=False, reference_planes=False)
 width = int(sys.argv[1]) if len(sys.argv) > 1 else 640
 height = 427 if width == 640 else int(round(width * 2 / 3))

@@ -54,17 +54,17 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from daemon.inspection import InspectionConfig, _ref_view, capture_reference  # noqa: E402
-from daemon.observer import InspectionObserver  # noqa: E402
-from estimation.camera_model import Intrinsics  # noqa: E402
-from estimation.errors import EstimationError  # noqa: E402
-from estimation.features import extract_features, match_features  # noqa: E402
-from estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R  # noqa: E402
-from estimation.i2pe import PosePrior, estimate_pose  # noqa: E402
-from estimation.types import PlaneSegmentation, View  # noqa: E402
+from acr.daemon.inspection import InspectionConfig, _ref_view, capture_reference  # noqa: E402
+from acr.daemon.observer import InspectionObserver  # noqa: E402
+from acr.estimation.camera_model import Intrinsics  # noqa: E402
+from acr.estimation.errors import EstimationError  # noqa: E402
+from acr.estimation.features import extract_features, match_features  # noqa: E402
+from acr.estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R  # noqa: E402
+from acr.estimation.i2pe import PosePrior, estimate_pose  # noqa: E402
+from acr.estimation.types import PlaneSegmentation, View  # noqa: E402
 from table1 import split_scene_dicts  # noqa: E402
-from twin.scene import PAPER_DIRECTIONS, SPLITS, parse_scene  # noqa: E402
-from twin.twin_rig import TwinRig  # noqa: E402
+from acr.twin.scene import PAPER_DIRECTIONS, SPLITS, parse_scene  # noqa: E402
+from acr.twin.twin_rig import TwinRig  # noqa: E402
 
 FGCD_SPLIT = {"tune": ("Db-1", "Db-2"), "validation": ("Db-3", "Db-4", "Db-5")}   # twin/scenes/SPLIT.md
 FAIL_DEG = 1.0

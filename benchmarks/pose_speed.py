@@ -46,9 +46,9 @@ def render_pair(width: int, height: int) -> None:
 
     import cv2
 
-    from estimation.geometry import Pose, rotvec_to_R
-    from twin.render import Renderer
-    from twin.scene import parse_scene, shipped_scene
+    from acr.estimation.geometry import Pose, rotvec_to_R
+    from acr.twin.render import Renderer
+    from acr.twin.scene import parse_scene, shipped_scene
 
     path = shipped_scene(SCENE)
     d = tomllib.loads(path.read_text())
@@ -71,7 +71,7 @@ def render_pair(width: int, height: int) -> None:
 def _images(width: int, height: int):
     import cv2
 
-    from estimation.camera_model import Intrinsics
+    from acr.estimation.camera_model import Intrinsics
 
     a = cv2.imread(str(CACHE / f"ref_{width}.png"), cv2.IMREAD_GRAYSCALE)
     b = cv2.imread(str(CACHE / f"cur_{width}.png"), cv2.IMREAD_GRAYSCALE)
@@ -82,7 +82,7 @@ def feature_config(variant: str):
     """FeatureConfig of a variant: ``default`` or ``SIDE[/CAP]`` (working size, keypoint cap)."""
     from dataclasses import replace
 
-    from estimation.features import FeatureConfig
+    from acr.estimation.features import FeatureConfig
 
     if variant == "default":
         return FeatureConfig()
@@ -91,9 +91,9 @@ def feature_config(variant: str):
 
 
 def run_case(width: int, height: int, method: str, repeat: int, variant: str = "default") -> dict:
-    from estimation.features import extract_features
-    from estimation.i2pe import estimate_pose
-    from estimation.types import View
+    from acr.estimation.features import extract_features
+    from acr.estimation.i2pe import estimate_pose
+    from acr.estimation.types import View
 
     a, b, intr = _images(width, height)
     fcfg = feature_config(variant)

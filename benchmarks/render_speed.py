@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 
-from twin.render import Renderer
-from twin.scene import load_scene, shipped_scene
-from estimation.geometry import Pose, rotvec_to_R
+from acr.twin.render import Renderer
+from acr.twin.scene import load_scene, shipped_scene
+from acr.estimation.geometry import Pose, rotvec_to_R
 
 
 def main() -> None:

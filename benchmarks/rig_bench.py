@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.emulated_rig import EmulatedRig
-from drivers.errors import DriverError
-from firmware_protocols.motion_profile import trapezoid_duration
-from estimation.geometry import Pose, rotvec_to_R
-from firmware_protocols.trigger.emulator import TriggerFault
+from acr.daemon.emulated_rig import EmulatedRig
+from acr.drivers.errors import DriverError
+from acr.firmware_protocols.motion_profile import trapezoid_duration
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.firmware_protocols.trigger.emulator import TriggerFault
 
 OUT = Path(__file__).resolve().parent / "results" / "rig_bench.json"
 

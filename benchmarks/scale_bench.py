@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
-from estimation.geometry import rotvec_to_R
-from estimation.scale import iteration_scale, scale_from_reference_depth, solve_depth_scale
+from acr.estimation.geometry import rotvec_to_R
+from acr.estimation.scale import iteration_scale, scale_from_reference_depth, solve_depth_scale
 
 K = np.array([[1600.0, 0, 960], [0, 1600.0, 640], [0, 0, 1]])
 
@@ -42,11 +42,11 @@ def twin_depth_routes(scene_path: str) -> None:
     """Reference depth on the twin by both routes against the renderer's exact depth: 'ref-aux'
     (the reference's own aux pair, same light) and 'init' (the paper's I0/I_init pair under the
     inspection light, then Eq. 14 through the (ref, I0) estimate)."""
-    from daemon.inspection import InspectionConfig, _init_depth, _ref_view, capture_reference
-    from daemon.observer import InspectionObserver
-    from twin.twin_rig import TwinRig
-    from estimation.acr_policy import I2ACRPolicy
-    from estimation.geometry import Pose
+    from acr.daemon.inspection import InspectionConfig, _init_depth, _ref_view, capture_reference
+    from acr.daemon.observer import InspectionObserver
+    from acr.twin.twin_rig import TwinRig
+    from acr.estimation.acr_policy import I2ACRPolicy
+    from acr.estimation.geometry import Pose
 
     print(f"\nReference depth routes on the twin ({scene_path}), error vs exact rendered depth")
     print("| route | light at I0 | points | median rel. error | median abs rel. error |")

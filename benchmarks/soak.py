@@ -24,9 +24,9 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from daemon_bench import RSS_GROWTH_TARGET, WARMUP, rss_bytes, wait_job  # noqa: E402
-from daemon.commands.service import start_daemon, stop_daemon, wait_ready  # noqa: E402
-from daemon.control import ControlClient  # noqa: E402
-from daemon.profiles import profile_path  # noqa: E402
+from acr.daemon.commands.service import start_daemon, stop_daemon, wait_ready  # noqa: E402
+from acr.daemon.control import ControlClient  # noqa: E402
+from acr.daemon.profiles import profile_path  # noqa: E402
 
 
 def threads(pid: int) -> int:

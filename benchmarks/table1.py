@@ -47,19 +47,19 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from daemon.commands.sim import true_displacement_px  # noqa: E402
-from daemon.inspection import InspectionConfig, capture_reference, run_inspection  # noqa: E402
-from daemon.observer import InspectionObserver  # noqa: E402
-from drivers.rig import Frame  # noqa: E402
-from estimation.acr_policy import I2ACRConfig, I2ACRPolicy  # noqa: E402
-from estimation.policies import POLICIES, make_policy  # noqa: E402
-from daemon.hand_eye import KEPT_MIN_ROTATION_SIGMA_RAD, KEPT_MIN_TRANSLATION_SIGMA_M  # noqa: E402
-from estimation.geometry import Pose, R_to_rotvec, rotvec_to_R  # noqa: E402
-from estimation.hand_eye import HandEyeEstimate  # noqa: E402
-from estimation.metrics import image_displacement_px, points_from_depth  # noqa: E402
-from twin.render import Renderer  # noqa: E402
-from twin.scene import SPLITS, parse_scene, shipped_scene, shipped_scene_names  # noqa: E402
-from twin.twin_rig import TwinRig  # noqa: E402
+from acr.daemon.commands.sim import true_displacement_px  # noqa: E402
+from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection  # noqa: E402
+from acr.daemon.observer import InspectionObserver  # noqa: E402
+from acr.drivers.rig import Frame  # noqa: E402
+from acr.estimation.acr_policy import I2ACRConfig, I2ACRPolicy  # noqa: E402
+from acr.estimation.policies import POLICIES, make_policy  # noqa: E402
+from acr.daemon.hand_eye import KEPT_MIN_ROTATION_SIGMA_RAD, KEPT_MIN_TRANSLATION_SIGMA_M  # noqa: E402
+from acr.estimation.geometry import Pose, R_to_rotvec, rotvec_to_R  # noqa: E402
+from acr.estimation.hand_eye import HandEyeEstimate  # noqa: E402
+from acr.estimation.metrics import image_displacement_px, points_from_depth  # noqa: E402
+from acr.twin.render import Renderer  # noqa: E402
+from acr.twin.scene import SPLITS, parse_scene, shipped_scene, shipped_scene_names  # noqa: E402
+from acr.twin.twin_rig import TwinRig  # noqa: E402
 
 BASE_SCENE = REPO / "twin" / "scenes" / "ci_small.toml"
 OUT = REPO / "benchmarks" / "results" / "table1"
@@ -344,7 +344,7 @@ def plot(rows: list[dict], light: str, path: Path, key: str = "displacement_px_p
 
 def afd_floor(scenes) -> None:
     """AFD at the exact reference pose: light changed vs sensor noise only (no motion at all)."""
-    from estimation.metrics import afd
+    from acr.estimation.metrics import afd
 
     print("| scene | AFD, same pose, light changed (px) | AFD, same pose, same light (px) |")
     print("|---|---|---|")

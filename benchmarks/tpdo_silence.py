@@ -21,8 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from drivers.errors import CommunicationError  # noqa: E402
-from daemon.emulated_rig import EmulatedRig  # noqa: E402
+from acr.drivers.errors import CommunicationError  # noqa: E402
+from acr.daemon.emulated_rig import EmulatedRig  # noqa: E402
 
 INJECT_AFTER_S = 0.4
 FAR_M = 0.08

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.changes import ChangeRegion, classify_regions
-from estimation.file_limits import FileKind, read_bounded
+from acr.estimation.changes import ChangeRegion, classify_regions
+from acr.estimation.file_limits import FileKind, read_bounded
 
 from .records import InspectionResult
 from .store import ResultInfo

@@ -14,18 +14,18 @@ import logging
 import sys
 from typing import Final
 
-from daemon import exit_codes
-from daemon.journal import configure_logging, stderr_line
+from acr.daemon import exit_codes
+from acr.daemon.journal import configure_logging, stderr_line
 
 # Order is the order of ``acr --help``.
 COMMAND_MODULES = (
-    "daemon.commands.estimate",   # acr estimate pose
-    "daemon.commands.sim",        # acr sim run
-    "daemon.commands.service",    # acr daemon / status / inspect / reference / sites / history / abort / demo
-    "daemon.commands.config",     # acr config check
-    "daemon.commands.camera",     # acr camera calibrate|board
-    "daemon.commands.rig",        # acr rig status|positions|home|jog|move|capture, acr trigger ping
-    "daemon.fleet.commands",      # acr fleet status|fetch
+    "acr.daemon.commands.estimate",   # acr estimate pose
+    "acr.daemon.commands.sim",        # acr sim run
+    "acr.daemon.commands.service",    # acr daemon / status / inspect / reference / sites / history / abort / demo
+    "acr.daemon.commands.config",     # acr config check
+    "acr.daemon.commands.camera",     # acr camera calibrate|board
+    "acr.daemon.commands.rig",        # acr rig status|positions|home|jog|move|capture, acr trigger ping
+    "acr.daemon.fleet.commands",      # acr fleet status|fetch
 )
 
 EXIT_USER_ERROR = exit_codes.USAGE
@@ -45,7 +45,7 @@ def version() -> str:
 
 # Commands an operator runs away from any rig: only their own module is imported (the others
 # bring OpenCV and SciPy, seconds of start-up that `acr fleet status` has no use for).
-STANDALONE: Final = {"fleet": "daemon.fleet.commands"}
+STANDALONE: Final = {"fleet": "acr.daemon.fleet.commands"}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -59,9 +59,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
-    from daemon.errors import DaemonError
-    from drivers.errors import DriverError
-    from estimation.errors import EstimationError
+    from acr.daemon.errors import DaemonError
+    from acr.drivers.errors import DriverError
+    from acr.estimation.errors import EstimationError
 
     return (EstimationError, DriverError, DaemonError)
 

@@ -16,23 +16,23 @@ import logging
 from pathlib import Path
 from typing import Callable, Final
 
-from estimation.camera_model import load_camera_file
-from estimation.errors import InputError
+from acr.estimation.camera_model import load_camera_file
+from acr.estimation.errors import InputError
 
-from drivers.axes.can_network import CanNetworkPool
-from drivers.axes.cia402 import CiA402Axis
-from drivers.axes.cia402 import read_settings as read_cia402_settings
-from drivers.axes.modbus import ModbusAxis
-from drivers.axes.modbus import read_settings as read_modbus_settings
-from drivers.axes_rig import AxesRig
-from drivers.axis import Axis, AxisKind, AxisTravel, TravelLimits
-from drivers.config_reader import ConfigReader, config_message
-from drivers.camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
-from drivers.camera_settings import V4L2_CONTROLS
-from drivers.errors import DriverConfigError
-from drivers.kinematics import KinematicChain
-from drivers.rig import Rig
-from drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
+from acr.drivers.axes.can_network import CanNetworkPool
+from acr.drivers.axes.cia402 import CiA402Axis
+from acr.drivers.axes.cia402 import read_settings as read_cia402_settings
+from acr.drivers.axes.modbus import ModbusAxis
+from acr.drivers.axes.modbus import read_settings as read_modbus_settings
+from acr.drivers.axes_rig import AxesRig
+from acr.drivers.axis import Axis, AxisKind, AxisTravel, TravelLimits
+from acr.drivers.config_reader import ConfigReader, config_message
+from acr.drivers.camera import FrameSource, HotFolderSource, TriggeredCamera, V4L2Source
+from acr.drivers.camera_settings import V4L2_CONTROLS
+from acr.drivers.errors import DriverConfigError
+from acr.drivers.kinematics import KinematicChain
+from acr.drivers.rig import Rig
+from acr.drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ def _modbus_kind(name: str, section: dict, transport: str) -> tuple[AxisKind, Tr
 
 
 def _virtual_axis(name: str, section: dict) -> Axis:
-    from twin.virtual_axis import VirtualAxis
+    from acr.twin.virtual_axis import VirtualAxis
 
     return VirtualAxis.from_config(name, section)
 
@@ -321,7 +321,7 @@ def _build_hardware(section: dict, base_dir: Path, *, dry: bool = False) -> Rig 
 
 def resolve_scene(value: str, base_dir: Path) -> Path:
     """A shipped scene name (twin/scenes) or a .toml path relative to the config file."""
-    from twin.scene import SceneError, shipped_scene
+    from acr.twin.scene import SceneError, shipped_scene
 
     if not value.endswith(".toml"):
         try:
@@ -347,7 +347,7 @@ def _chain_travel(chain: KinematicChain) -> dict[str, AxisTravel]:
 
 def _build_emulated(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | dict[str, AxisTravel]:
     """[rig] type = "emulated": scene, seed, trigger_reply_timeout_s (``dry``: read the scene only)."""
-    from twin.scene import load_scene
+    from acr.twin.scene import load_scene
 
     scene, seed, r = _sim_options(section, "emulated")
     timeout = r.getfloat("trigger_reply_timeout_s", DEFAULT_REPLY_TIMEOUT_S, minval=0.001, maxval=10.0)
@@ -362,14 +362,14 @@ def _build_emulated(section: dict, base_dir: Path, *, dry: bool = False) -> Rig 
 
 def _build_twin(section: dict, base_dir: Path, *, dry: bool = False) -> Rig | dict[str, AxisTravel]:
     """[rig] type = "twin": scene, seed (the pure twin on a simulated clock; ``dry``: read the scene)."""
-    from twin.scene import load_scene
+    from acr.twin.scene import load_scene
 
     scene, seed, r = _sim_options(section, "twin")
     r.check_unknown()
     loaded = load_scene(resolve_scene(str(scene), base_dir))
     if dry:
         return _chain_travel(loaded.rig.chain)
-    from twin.twin_rig import TwinRig
+    from acr.twin.twin_rig import TwinRig
 
     return TwinRig(loaded, seed=seed)
 
@@ -403,7 +403,7 @@ def render_calibration_views(n: int, seed: int, out: Path) -> list[Path]:
     """The twin's ChArUco board scene (twin/scenes/charuco_board.toml) seen from ``n`` planned
     views, written as PNGs under ``out`` (`acr camera twin-views`: a calibration rehearsal that
     an installed package can run; the composition root is where the daemon may reach the twin)."""
-    from twin.calibration_views import render_views
+    from acr.twin.calibration_views import render_views
 
     render_views(n, seed, Path(out), progress=False)
     return sorted(Path(out).glob(f"charuco_{seed}_*.png"))

@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from drivers.axis import AxisTravel
-from drivers.config_reader import ConfigReader, config_message
-from estimation.file_limits import FileKind, read_bounded
-from estimation.policies import POLICIES, PolicySettings
+from acr.drivers.axis import AxisTravel
+from acr.drivers.config_reader import ConfigReader, config_message
+from acr.estimation.file_limits import FileKind, read_bounded
+from acr.estimation.policies import POLICIES, PolicySettings
 
 from .errors import ConfigError
 from .fleet.settings import FleetSection, parse_fleet

@@ -28,24 +28,24 @@ from typing import Any
 
 import numpy as np
 
-from estimation.geometry import Pose
-from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
-from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
-from firmware_protocols.trigger.emulator import TriggerBoardEmulator
+from acr.estimation.geometry import Pose
+from acr.firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
+from acr.firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
+from acr.firmware_protocols.trigger.emulator import TriggerBoardEmulator
 
-from drivers.axes.can_network import CanNetworkPool
-from drivers.axes.cia402 import CiA402Axis
-from drivers.axes.modbus import ModbusAxis
-from drivers.axes_rig import AxesRig
-from drivers.axis import Axis, AxisKind
-from drivers.camera import TriggeredCamera
-from twin.camera import TwinFrameSource
+from acr.drivers.axes.can_network import CanNetworkPool
+from acr.drivers.axes.cia402 import CiA402Axis
+from acr.drivers.axes.modbus import ModbusAxis
+from acr.drivers.axes_rig import AxesRig
+from acr.drivers.axis import Axis, AxisKind
+from acr.drivers.camera import TriggeredCamera
+from acr.twin.camera import TwinFrameSource
 
-from twin.render import Renderer
-from twin.scene import Scene, load_scene, shipped_scene
-from twin.stage import StagePlant, VirtualStage
-from twin.truth import TwinTruth, camera_error, check_epoch, disturbance_size, disturbed_positions, random_disturbance
-from drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
+from acr.twin.render import Renderer
+from acr.twin.scene import Scene, load_scene, shipped_scene
+from acr.twin.stage import StagePlant, VirtualStage
+from acr.twin.truth import TwinTruth, camera_error, check_epoch, disturbance_size, disturbed_positions, random_disturbance
+from acr.drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@ with it leaves, its journal priority and the CLI's exit code.
 
 ``daemon/faults.py`` maps error classes to these kinds; ``daemon/exit_codes.py`` reads the exit
 code from here; docs/CLI.md's "Error kinds" table is generated from this enum
-(``python -m daemon.error_kinds``) and checked against it by tests/test_cli_contract.py.
+(``python -m acr.daemon.error_kinds``) and checked against it by tests/test_cli_contract.py.
 """
 from __future__ import annotations
 

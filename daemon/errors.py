@@ -34,7 +34,7 @@ class ConfigError(DaemonError):
 
     @classmethod
     def at(cls, key: str, problem: str, *, source: str = "", hint: str | None = None) -> "ConfigError":
-        from drivers.config_reader import config_message
+        from acr.drivers.config_reader import config_message
 
         return cls(config_message(key, problem, source=source), key, hint=hint)
 

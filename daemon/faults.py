@@ -12,11 +12,11 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Final
 
-from drivers.errors import (
+from acr.drivers.errors import (
     CaptureError, CommunicationError, DeviceFault, DriverConfigError, DriverError, FirmwareVersionError,
     LimitError, MotionAborted, MotionTimeout, NotSupportedError,
 )
-from estimation.errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
+from acr.estimation.errors import DegenerateGeometryError, EstimationError, InputError, TooFewFeaturesError
 
 from .error_kinds import ErrorKind
 from .errors import (

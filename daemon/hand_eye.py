@@ -26,13 +26,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.errors import DriverError, LimitError
-from drivers.rig import Rig
-from estimation.errors import EstimationError, TooFewFeaturesError
-from estimation.features import FeatureConfig, extract_features, match_features
-from estimation.geometry import Pose, rotvec_to_R
-from estimation.hand_eye import HandEyeEstimate, MotionPair, TranslationPair, estimate_hand_eye, usable_hand_eye
-from estimation.scale import metric_pose_pnp
+from acr.drivers.errors import DriverError, LimitError
+from acr.drivers.rig import Rig
+from acr.estimation.errors import EstimationError, TooFewFeaturesError
+from acr.estimation.features import FeatureConfig, extract_features, match_features
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.estimation.hand_eye import HandEyeEstimate, MotionPair, TranslationPair, estimate_hand_eye, usable_hand_eye
+from acr.estimation.scale import metric_pose_pnp
 
 from .errors import CorruptBundleError, DaemonError, StoreError
 from .records import InspectionResult

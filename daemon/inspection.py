@@ -26,25 +26,25 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from drivers.errors import DriverError, MotionAborted
-from drivers.rig import Frame, Rig
-from estimation.acr_policy import (
+from acr.drivers.errors import DriverError, MotionAborted
+from acr.drivers.rig import Frame, Rig
+from acr.estimation.acr_policy import (
     ACRPolicy, Decision, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
-from estimation.changes import ChangeConfig, ChangeResult, detect_changes, plane_warps_from_matches
-from estimation.changes import register as register_pair
-from estimation.changes.regions import depth_from_sparse
-from estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
-from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
-from estimation.final_stage import FinalStageConfig, FinalStageResult, FinalVerdict, ReferenceDepth, run_final_stage
-from estimation.geometry import Pose
-from estimation.i2pe import PoseConfig, estimate_pose
-from estimation.metrics import afd
-from estimation.planes import PlaneConfig, TwoViewPlaneSource
-from estimation.planes.base import erode
-from estimation.survey import DEFAULT_MAX_BASELINE_M, DEFAULT_VIEWS, SurveyConfig, SurveyView, build_survey
-from estimation.scale import reference_depth, solve_depth_scale
-from estimation.types import Features, RelativePose, View
+from acr.estimation.changes import ChangeConfig, ChangeResult, detect_changes, plane_warps_from_matches
+from acr.estimation.changes import register as register_pair
+from acr.estimation.changes.regions import depth_from_sparse
+from acr.estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
+from acr.estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
+from acr.estimation.final_stage import FinalStageConfig, FinalStageResult, FinalVerdict, ReferenceDepth, run_final_stage
+from acr.estimation.geometry import Pose
+from acr.estimation.i2pe import PoseConfig, estimate_pose
+from acr.estimation.metrics import afd
+from acr.estimation.planes import PlaneConfig, TwoViewPlaneSource
+from acr.estimation.planes.base import erode
+from acr.estimation.survey import DEFAULT_MAX_BASELINE_M, DEFAULT_VIEWS, SurveyConfig, SurveyView, build_survey
+from acr.estimation.scale import reference_depth, solve_depth_scale
+from acr.estimation.types import Features, RelativePose, View
 
 from .errors import DaemonError
 from .observer import InspectionObserver, IterationContext

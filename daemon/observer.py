@@ -6,9 +6,9 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from drivers.rig import Frame
-from estimation.geometry import Pose
-from estimation.types import RelativePose, View
+from acr.drivers.rig import Frame
+from acr.estimation.geometry import Pose
+from acr.estimation.types import RelativePose, View
 
 from .records import InspectionResult, IterationRecord, ReferenceData, SparseDepth
 

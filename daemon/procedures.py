@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from drivers.rig import Rig
+from acr.drivers.rig import Rig
 
 from .config import DaemonConfig
 from .observer import InspectionObserver
@@ -70,7 +70,7 @@ def _finish_recordings(config: DaemonConfig) -> list:
 
 
 def _build_rig(config: DaemonConfig) -> Rig:
-    from daemon.composition import build_rig
+    from acr.daemon.composition import build_rig
 
     return build_rig(config.rig, base_dir=config.base_dir)
 
@@ -94,9 +94,9 @@ def _run_inspection(rig: Rig, reference: ReferenceData, config: DaemonConfig, ob
 def inspection_config(config: DaemonConfig):
     """daemon/inspection.py's InspectionConfig from [estimation] (read and bounded by
     daemon/config.py); a value the estimation dataclasses refuse is a ConfigError."""
-    from estimation.errors import EstimationError
-    from estimation.features import FeatureConfig
-    from estimation.i2pe import PoseConfig
+    from acr.estimation.errors import EstimationError
+    from acr.estimation.features import FeatureConfig
+    from acr.estimation.i2pe import PoseConfig
 
     from . import inspection
     from .errors import ConfigError
@@ -118,8 +118,8 @@ def inspection_config(config: DaemonConfig):
 
 def _make_policy(config: DaemonConfig):
     """A fresh policy from [policy] (estimation.policies.make_policy); ConfigError on a bad value."""
-    from estimation import policies
-    from estimation.errors import EstimationError
+    from acr.estimation import policies
+    from acr.estimation.errors import EstimationError
 
     from .errors import ConfigError
 

@@ -19,7 +19,7 @@ SOURCE_DIR: Final = Path(__file__).resolve().parents[1] / "config"
 def profile_path(name: str = SIM_PROFILE) -> Path:
     """The file of a shipped profile (``sim.toml``): the installed package data first, then the
     checkout's config/ (editable installs). ConfigError when neither has it."""
-    packaged = resources.files("daemon").joinpath(PACKAGED_DIR, name)
+    packaged = resources.files("acr.daemon").joinpath(PACKAGED_DIR, name)
     if packaged.is_file():
         # a regular (unzipped) install: the resource is a file on disk; the daemon reads it by path
         return Path(str(packaged))

@@ -60,9 +60,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose
-from estimation.types import Features, PlaneSegmentation
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.geometry import Pose
+from acr.estimation.types import Features, PlaneSegmentation
 
 from .errors import ConfigError, StoreError
 from .observer import InspectionObserver, IterationContext

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose
-from estimation.survey import ReferenceSurvey
-from estimation.types import Features, PlaneSegmentation
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.geometry import Pose
+from acr.estimation.survey import ReferenceSurvey
+from acr.estimation.types import Features, PlaneSegmentation
 
 
 @dataclass(frozen=True)

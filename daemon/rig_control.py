@@ -22,8 +22,8 @@ from typing import Final
 import cv2
 import numpy as np
 
-from drivers.errors import CaptureError, DriverError, MotionTimeout
-from drivers.rig import AxisReport, Rig
+from acr.drivers.errors import CaptureError, DriverError, MotionTimeout
+from acr.drivers.rig import AxisReport, Rig
 
 from .config import POSE_UNITS
 from .control import Request

@@ -31,12 +31,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from daemon.composition import HOME_TIMEOUT_DEFAULT_S
-from drivers.axis import AxisKind, AxisTravel, TravelLimits
-from drivers.errors import DriverConfigError, DriverError, NotSupportedError
-from drivers.rig import Rig
-from drivers.truth import GroundTruth
-from estimation.geometry import rotation_angle
+from acr.daemon.composition import HOME_TIMEOUT_DEFAULT_S
+from acr.drivers.axis import AxisKind, AxisTravel, TravelLimits
+from acr.drivers.errors import DriverConfigError, DriverError, NotSupportedError
+from acr.drivers.rig import Rig
+from acr.drivers.truth import GroundTruth
+from acr.estimation.geometry import rotation_angle
 
 from .config import DaemonConfig, check_safe_pose
 from .control import ControlServer, Request

@@ -43,11 +43,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from estimation.camera_model import Intrinsics
-from estimation.errors import EstimationError, InputError
-from estimation.file_limits import FileKind, decode_image, read_bounded
-from estimation.survey import survey_from_arrays, survey_to_arrays
-from estimation.types import Features, PlaneSegmentation
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import EstimationError, InputError
+from acr.estimation.file_limits import FileKind, decode_image, read_bounded
+from acr.estimation.survey import survey_from_arrays, survey_to_arrays
+from acr.estimation.types import Features, PlaneSegmentation
 
 from .errors import CorruptBundleError, StoreError, disk_error
 from .records import InspectionResult, ReferenceData, SparseDepth

@@ -16,12 +16,12 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.errors import LimitError
-from drivers.rig import Frame, Rig
-from estimation.errors import EstimationError
-from estimation.features import FeatureConfig, extract_features
-from estimation.geometry import Pose
-from estimation.survey import MIN_BASELINE_M, SurveyConfig, SurveyView, plan_baselines
+from acr.drivers.errors import LimitError
+from acr.drivers.rig import Frame, Rig
+from acr.estimation.errors import EstimationError
+from acr.estimation.features import FeatureConfig, extract_features
+from acr.estimation.geometry import Pose
+from acr.estimation.survey import MIN_BASELINE_M, SurveyConfig, SurveyView, plan_baselines
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ import threading
 import time
 from typing import Mapping
 
-from estimation.geometry import Pose
+from acr.estimation.geometry import Pose
 
 from .axis import Axis, AxisKind
 from .camera import Camera

@@ -24,9 +24,9 @@ from typing import Callable, Mapping
 import cv2
 import numpy as np
 
-from estimation.camera_model import Intrinsics
-from estimation.errors import InputError
-from estimation.file_limits import read_image
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import InputError
+from acr.estimation.file_limits import read_image
 
 from .camera_settings import apply_capture_properties
 from .errors import CaptureError, DriverConfigError, NotSupportedError

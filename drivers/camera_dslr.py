@@ -23,8 +23,8 @@ from typing import Any, Final
 import cv2
 import numpy as np
 
-from estimation.errors import InputError
-from estimation.file_limits import decode_image
+from acr.estimation.errors import InputError
+from acr.estimation.file_limits import decode_image
 
 from .camera import FrameSource
 from .camera_settings import SettingsReport, check_choice

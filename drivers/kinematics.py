@@ -30,7 +30,7 @@ from typing import Iterable, Mapping
 import numpy as np
 from scipy.optimize import least_squares
 
-from estimation.geometry import Pose, rotvec_to_R, R_to_rotvec
+from acr.estimation.geometry import Pose, rotvec_to_R, R_to_rotvec
 from .axis import AxisKind, TravelLimits
 from .config_reader import ConfigReader
 from .errors import DriverConfigError, DriverError, LimitError

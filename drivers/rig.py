@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from estimation.geometry import Pose
+from acr.estimation.geometry import Pose
 
 from .errors import NotSupportedError
 from .truth import GroundTruth

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import serial
 
-from firmware_protocols.trigger import framing as fr
-from firmware_protocols.trigger.framing import Command, NakCode
+from acr.firmware_protocols.trigger import framing as fr
+from acr.firmware_protocols.trigger.framing import Command, NakCode
 
 from .errors import CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError
 

@@ -14,7 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-from estimation.geometry import Pose
+from acr.estimation.geometry import Pose
 
 
 @dataclass(frozen=True)

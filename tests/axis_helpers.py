@@ -4,7 +4,7 @@ from __future__ import annotations
 import threading
 import time
 
-from firmware_protocols.motion_profile import stopping_time
+from acr.firmware_protocols.motion_profile import stopping_time
 
 
 def stop_while_waiting(axis, wait_s: float = 5.0, after_s: float = 0.2) -> tuple[list[BaseException], float]:

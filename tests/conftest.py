@@ -17,7 +17,7 @@ def restore_logging():
     """Each test leaves the root logger as it found it: `acr` commands run in-process point a
     handler at pytest's captured stderr, which is closed after the test (and a daemon thread of a
     later test logging to it prints "I/O operation on closed file")."""
-    from daemon.journal import LIBRARY_LOGGERS
+    from acr.daemon.journal import LIBRARY_LOGGERS
     root = logging.getLogger()
     saved = (list(root.handlers), root.level, {n: logging.getLogger(n).level for n in LIBRARY_LOGGERS})
     yield

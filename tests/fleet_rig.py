@@ -19,14 +19,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from daemon.config import load_config  # noqa: E402
-from daemon.observer import InspectionObserver, IterationContext  # noqa: E402
-from daemon.procedures import Procedures  # noqa: E402
-from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData  # noqa: E402
-from daemon.service import Daemon  # noqa: E402
-from daemon.store import ReferenceStore  # noqa: E402
-from estimation.changes import ChangeRegion  # noqa: E402
-from estimation.geometry import Pose  # noqa: E402
+from acr.daemon.config import load_config  # noqa: E402
+from acr.daemon.observer import InspectionObserver, IterationContext  # noqa: E402
+from acr.daemon.procedures import Procedures  # noqa: E402
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData  # noqa: E402
+from acr.daemon.service import Daemon  # noqa: E402
+from acr.daemon.store import ReferenceStore  # noqa: E402
+from acr.estimation.changes import ChangeRegion  # noqa: E402
+from acr.estimation.geometry import Pose  # noqa: E402
 from test_control import PointRig, _features  # noqa: E402
 
 ITERATIONS = 3
@@ -84,7 +84,7 @@ def procedures() -> Procedures:
 
 def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    logging.getLogger("daemon.fleet").setLevel(logging.DEBUG)
+    logging.getLogger("acr.daemon.fleet").setLevel(logging.DEBUG)
     return Daemon(load_config(sys.argv[1]), procedures=procedures()).run()
 
 

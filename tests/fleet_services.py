@@ -209,7 +209,7 @@ class RigProcess:
         self.socket = config.parent / "run" / "control.sock"
 
     def start(self):
-        from daemon.control import ControlClient
+        from acr.daemon.control import ControlClient
 
         log = open(self.config.parent / "rig.log", "ab")
         self.proc = subprocess.Popen([sys.executable, str(RIG_SCRIPT), str(self.config)], stdout=log,
@@ -268,7 +268,7 @@ class Collector:
     def __init__(self, url: str) -> None:
         import paho.mqtt.client as mqtt
 
-        from daemon.fleet.settings import parse_broker
+        from acr.daemon.fleet.settings import parse_broker
 
         self.messages: list[tuple[str, dict, bool, int]] = []     # (topic, payload, retained, arrival ns)
         u = parse_broker(url)
@@ -282,7 +282,7 @@ class Collector:
         assert subscribed.wait(10), "no SUBACK"
 
     def _on_message(self, client, userdata, msg) -> None:
-        from daemon.fleet.topics import decode
+        from acr.daemon.fleet.topics import decode
 
         doc = decode(msg.payload)
         if doc is not None:

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from estimation.camera_model import Intrinsics
-from estimation.types import PlaneSegmentation
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.types import PlaneSegmentation
 
 
 @dataclass(frozen=True)

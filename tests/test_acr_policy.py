@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from estimation.acr_policy import (
+from acr.estimation.acr_policy import (
     FivePointACRPolicy, I2ACRConfig, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
-from estimation.policies import make_policy
-from estimation.errors import InputError
-from estimation.geometry import Pose, rotvec_to_R
+from acr.estimation.policies import make_policy
+from acr.estimation.errors import InputError
+from acr.estimation.geometry import Pose, rotvec_to_R
 
 K = np.array([[1600.0, 0, 960], [0, 1600.0, 640], [0, 0, 1]])
 
@@ -294,7 +294,7 @@ def test_no_converged_verdict_while_each_image_carries_its_own_bias():
 def _final_result(rig: PointRig, T_cur_ref: Pose, sigma_px: float, floor_px: float):
     """A MEASURED final-stage result whose pose is T_cur_ref, with the given displacement sigma
     and light floor (the field as the rig would measure it)."""
-    from estimation.final_stage import FinalStageResult, FinalVerdict, predicted_displacement_px
+    from acr.estimation.final_stage import FinalStageResult, FinalVerdict, predicted_displacement_px
 
     P_c = rig.T_w_camref.inverse().apply(rig.P_w)
     q = (P_c @ K.T)[:, :2] / (P_c @ K.T)[:, 2:]
@@ -360,7 +360,7 @@ def test_significant_estimate_is_acted_on_not_refused(monkeypatch):
     """Issue 17's site: 2.65 +- 1.09 px (41 mm left) was refused and the loop ended; it is
     significant at 2 sigma, so a step is commanded. With the old support rule (2 sigma below
     half the displacement) it is refused."""
-    import estimation.acr_policy as ap
+    import acr.estimation.acr_policy as ap
 
     rng = np.random.default_rng(24)
     rig = PointRig(rng, Pose.identity(), noise_px=0.0)

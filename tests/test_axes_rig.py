@@ -14,15 +14,15 @@ import time
 import numpy as np
 import pytest
 
-from drivers.axes_rig import AxesRig
-from drivers.axis import AxisKind
-from drivers.camera import Camera
-from drivers.errors import DeviceFault, DriverConfigError, LimitError, MotionTimeout
-from drivers.kinematics import KinematicChain
-from firmware_protocols.motion_profile import MotionLimits
-from twin.virtual_axis import VirtualAxis
-from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose, rotvec_to_R
+from acr.drivers.axes_rig import AxesRig
+from acr.drivers.axis import AxisKind
+from acr.drivers.camera import Camera
+from acr.drivers.errors import DeviceFault, DriverConfigError, LimitError, MotionTimeout
+from acr.drivers.kinematics import KinematicChain
+from acr.firmware_protocols.motion_profile import MotionLimits
+from acr.twin.virtual_axis import VirtualAxis
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.geometry import Pose, rotvec_to_R
 
 
 class CountingAxis(VirtualAxis):

@@ -8,13 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera import HotFolderSource, TriggeredCamera, V4L2Source
-from drivers.errors import CaptureError, CommunicationError
-from drivers.trigger import TriggerBoard
-from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose
-from firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
-from twin.camera import TwinFrameSource
+from acr.drivers.camera import HotFolderSource, TriggeredCamera, V4L2Source
+from acr.drivers.errors import CaptureError, CommunicationError
+from acr.drivers.trigger import TriggerBoard
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.geometry import Pose
+from acr.firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
+from acr.twin.camera import TwinFrameSource
 
 W, H = 64, 48
 K = Intrinsics(np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]]), W, H)

@@ -11,12 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera_dslr import GPhoto2Source
-from drivers.camera_genicam import GenICamSource
-from drivers.camera_settings import apply_capture_properties
-from drivers.errors import CaptureError, DriverConfigError
-from daemon.composition import check_rig
-from drivers.trigger import TriggerResult
+from acr.drivers.camera_dslr import GPhoto2Source
+from acr.drivers.camera_genicam import GenICamSource
+from acr.drivers.camera_settings import apply_capture_properties
+from acr.drivers.errors import CaptureError, DriverConfigError
+from acr.daemon.composition import check_rig
+from acr.drivers.trigger import TriggerResult
 
 TRIG = TriggerResult(1, 0.0, 0.0)
 

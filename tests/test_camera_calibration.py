@@ -8,12 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.cli import main
-from estimation.camera_model import load_camera_file
-from estimation.errors import InputError
-from estimation.intrinsics_calibration import BoardSpec, board_image, calibrate
-from twin.calibration_views import BOARD, SCENE, render_views
-from twin.scene import load_scene, shipped_scene
+from acr.daemon.cli import main
+from acr.estimation.camera_model import load_camera_file
+from acr.estimation.errors import InputError
+from acr.estimation.intrinsics_calibration import BoardSpec, board_image, calibrate
+from acr.twin.calibration_views import BOARD, SCENE, render_views
+from acr.twin.scene import load_scene, shipped_scene
 
 K_REL_TARGET = 0.005        # issue 12: K within 0.5 % of the twin's
 CHARUCO_ARGS = ["--board", "charuco", "--squares-x", "9", "--squares-y", "6", "--square-mm", "30", "--marker-mm", "22"]

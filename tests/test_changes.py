@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.changes import ChangeConfig, ChangeRegion, classify_regions, detect_changes
-from estimation.errors import InputError
+from acr.estimation.changes import ChangeConfig, ChangeRegion, classify_regions, detect_changes
+from acr.estimation.errors import InputError
 
 W, H = 480, 360
 # A known change: a 24 x 30 px patch of different pigment and texture at (300, 120).
@@ -142,7 +142,7 @@ def test_real_fgcd_group_beats_the_oracle_threshold_difference():
     ref, cur = cv2.imread(str(g / "1-1.png")), cv2.imread(str(g / "2-4.png"))
     gt = cv2.imread(str(g / "GT.png"), 0) > 127
     mask = cv2.imread(str(g / "mask.png"), 0) > 127
-    H_ = __import__("estimation.changes", fromlist=["x"]).register_homography(
+    H_ = __import__("acr.estimation.changes", fromlist=["x"]).register_homography(
         cv2.imread(str(g / "1-1.png")), cv2.imread(str(g / "2-1.png")))
     res = detect_changes(ref, cur, H_cur_ref=H_)
     tp = (res.changed & gt & mask).sum()
@@ -157,7 +157,7 @@ def test_real_fgcd_group_beats_the_oracle_threshold_difference():
 
 def test_cues_in_parallel_strips_equal_the_whole_image():
     """The strips' halo covers every filter's reach: the same numbers as one pass."""
-    from estimation.changes.cues import in_strips, ln_difference, structure_dissimilarity
+    from acr.estimation.changes.cues import in_strips, ln_difference, structure_dissimilarity
     rng = np.random.default_rng(3)
     a = cv2.GaussianBlur(rng.uniform(0, 255, (600, 300)).astype(np.float32), (0, 0), 1.5)
     b = (a * 0.7 + rng.normal(0, 3, a.shape)).astype(np.float32)
@@ -171,7 +171,7 @@ def test_cues_in_parallel_strips_equal_the_whole_image():
 
 
 def test_shift_views_move_the_image_with_edge_replication():
-    from estimation.changes.cues import shifted
+    from acr.estimation.changes.cues import shifted
     x = np.arange(20, dtype=np.float32).reshape(4, 5)
     views = list(shifted(x, 1))
     assert len(views) == 9

@@ -5,11 +5,11 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.cli import main
-from estimation.changes import ChangeRegion, Registration, RegistrationMethod, detect_changes, register
-from estimation.changes.align import register_homography
-from estimation.changes.register import dense_homography
-from estimation.errors import TooFewFeaturesError
+from acr.daemon.cli import main
+from acr.estimation.changes import ChangeRegion, Registration, RegistrationMethod, detect_changes, register
+from acr.estimation.changes.align import register_homography
+from acr.estimation.changes.register import dense_homography
+from acr.estimation.errors import TooFewFeaturesError
 from test_changes import FGCD, H, H_SHIFT, W, _changed, _shade, _texture, _warp
 
 

@@ -14,13 +14,13 @@ import pytest
 
 from axis_helpers import assert_stopped, stop_while_waiting
 
-from drivers.axes.cia402 import CiA402Axis
-from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
+from acr.drivers.axes.cia402 import CiA402Axis
+from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
-from twin.plant import AxisPlant
-from firmware_protocols.motion_profile import MotionLimits
-from firmware_protocols.cia402 import objects as cia
-from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
+from acr.twin.plant import AxisPlant
+from acr.firmware_protocols.motion_profile import MotionLimits
+from acr.firmware_protocols.cia402 import objects as cia
+from acr.firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
 
 NODE = 3
 INC_PER_M = 1e6                      # 1000 increments per mm
@@ -176,7 +176,7 @@ def test_stop_races_a_probing_wait_many_times(rig, monkeypatch):
     overlap its probes; an unserialised SDO client mixes up the two transfers' answers."""
     import random
 
-    import drivers.axes.cia402 as driver
+    import acr.drivers.axes.cia402 as driver
     monkeypatch.setattr(driver, "SDO_PROBE_S", 0.002)
     emu, axis, plant = rig
     rnd = random.Random(7)
@@ -276,7 +276,7 @@ def test_arrival_tpdo_never_waits_for_the_event_timer():
 def test_axes_on_one_channel_share_one_network():
     """Two drives on one channel: one bus and notifier for both (CanNetworkPool); one axis
     losing its drive and reconnecting leaves the other moving; the last shutdown closes the bus."""
-    from drivers.axes.can_network import CanNetworkPool
+    from acr.drivers.axes.can_network import CanNetworkPool
 
     channel = f"cia402-shared-{next(_channels)}"
     plants = [AxisPlant(n, MotionLimits(max_speed=0.5, max_accel=2.0), 0.0) for n in ("x", "y")]
@@ -325,7 +325,7 @@ def test_axes_on_one_channel_share_one_network():
 
 
 def test_one_channel_one_bitrate():
-    from drivers.axes.can_network import CanNetworkPool
+    from acr.drivers.axes.can_network import CanNetworkPool
 
     pool = CanNetworkPool()
     a = pool.get("socketcan", "can0", 500_000, 0.25, axis="x")
@@ -430,7 +430,7 @@ def test_tpdo_silence_is_a_pdo_timeout(tight_rig):
         axis.wait_in_position(5.0)
     # PDO_MISSES x event timer (TPDO_EVENT_TIMER_HEARTBEATS x 50 ms), counted from the last TPDO
     # (sent <= one event timer before the injection)
-    from drivers.axes.cia402 import PDO_MISSES, TPDO_EVENT_TIMER_HEARTBEATS
+    from acr.drivers.axes.cia402 import PDO_MISSES, TPDO_EVENT_TIMER_HEARTBEATS
 
     timer_s = TPDO_EVENT_TIMER_HEARTBEATS * 0.05
     limit_s = PDO_MISSES * timer_s
@@ -654,7 +654,7 @@ def test_a_late_heartbeat_watcher_rechecks_before_it_judges(tight_rig, monkeypat
     """The watcher wakes 0.5 s late (host starved) just as a 0.5 s TPDO silence ends: it
     re-checks before judging, and the move goes on to its target. The same late wake into a
     silence that lasts is reported after the re-check (a real loss is never hidden)."""
-    import drivers.axes.cia402 as driver
+    import acr.drivers.axes.cia402 as driver
 
     monkeypatch.setattr(driver, "WATCHER_LATE_RECHECK_S", 0.2)   # 4 event timers after the resume
     emu, axis, plant = tight_rig

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.cli import EXIT_USER_ERROR, main
+from acr.daemon.cli import EXIT_USER_ERROR, main
 from test_changes import H_SHIFT, PATCH, _changed, _shade, _texture, _warp
 
 

@@ -11,18 +11,18 @@ from pathlib import Path
 
 import pytest
 
-from daemon import exit_codes
-from daemon.cli import main
-from daemon.commands import sim as sim_command
-from daemon.errors import DaemonError
-from drivers.errors import DeviceFault
+from acr.daemon import exit_codes
+from acr.daemon.cli import main
+from acr.daemon.commands import sim as sim_command
+from acr.daemon.errors import DaemonError
+from acr.drivers.errors import DeviceFault
 from test_control import _wait, daemon_env  # noqa: F401  (daemon_env is a fixture)
-from twin.scene import shipped_scene
+from acr.twin.scene import shipped_scene
 
-from daemon.error_kinds import ErrorKind, markdown_table
-from daemon.errors import ReplyError
-from daemon.faults import FAULT_TABLE, INTERNAL, classify, exit_code_for
-from daemon.states import DaemonState
+from acr.daemon.error_kinds import ErrorKind, markdown_table
+from acr.daemon.errors import ReplyError
+from acr.daemon.faults import FAULT_TABLE, INTERNAL, classify, exit_code_for
+from acr.daemon.states import DaemonState
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "CLI.md"
 

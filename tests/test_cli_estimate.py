@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon import exit_codes
-from daemon.cli import EXIT_USER_ERROR, main
-from estimation.geometry import rotation_error_deg, rotvec_to_R
+from acr.daemon import exit_codes
+from acr.daemon.cli import EXIT_USER_ERROR, main
+from acr.estimation.geometry import rotation_error_deg, rotvec_to_R
 from planar_scene import building, default_intrinsics, light_from, render
 
 REPO = Path(__file__).resolve().parent.parent
@@ -65,7 +65,7 @@ def test_baselines_report_zero_planes(files, capsys, method):
 
 def test_the_installed_acr_entry_point_runs(files):
     exe = REPO / ".venv" / "bin" / "acr"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "daemon.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "acr.daemon.cli"]
     p = subprocess.run(cmd + ["estimate", "pose"] + _base(files) + ["--json"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["method"] == "i2pe"

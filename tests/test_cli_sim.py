@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from daemon import exit_codes
-from daemon.cli import main
+from acr.daemon import exit_codes
+from acr.daemon.cli import main
 
 CI_SCENE = Path(__file__).resolve().parent.parent / "twin" / "scenes" / "ci_small.toml"
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from daemon.config import load_config, parse_config
-from daemon.errors import ConfigError
+from acr.daemon.config import load_config, parse_config
+from acr.daemon.errors import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
 MINIMAL = {"rig": {"type": "emulated"}}
@@ -93,7 +93,7 @@ def test_socket_path_too_long(tmp_path):
 
 def test_max_step_reaches_the_policy(tmp_path):
     """[policy] max_step_mm / max_step_deg (issue 9: no wild moves) become the i2ACR policy's bound."""
-    from estimation.policies import make_policy
+    from acr.estimation.policies import make_policy
 
     c = cfg({**MINIMAL, "policy": {"max_step_mm": 80.0, "max_step_deg": 4.0}}, tmp_path)
     p = make_policy(c.policy)

@@ -6,8 +6,8 @@ import json
 import re
 from pathlib import Path
 
-from daemon import exit_codes
-from daemon.cli import main
+from acr.daemon import exit_codes
+from acr.daemon.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 

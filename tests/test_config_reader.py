@@ -8,14 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from daemon.commands.sim import _settings
-from daemon.config import load_config
-from daemon.errors import ConfigError
-from drivers.config_reader import ConfigReader
-from drivers.errors import DriverConfigError
-from estimation.acr_policy import FivePointACRPolicy, I2ACRPolicy
-from estimation.policies import PolicySettings, make_policy
-from estimation.errors import InputError
+from acr.daemon.commands.sim import _settings
+from acr.daemon.config import load_config
+from acr.daemon.errors import ConfigError
+from acr.drivers.config_reader import ConfigReader
+from acr.drivers.errors import DriverConfigError
+from acr.estimation.acr_policy import FivePointACRPolicy, I2ACRPolicy
+from acr.estimation.policies import PolicySettings, make_policy
+from acr.estimation.errors import InputError
 
 REPO = Path(__file__).resolve().parent.parent
 

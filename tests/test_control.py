@@ -14,22 +14,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon import exit_codes
-from daemon.config import parse_config
-from daemon.control import MAX_REQUEST_BYTES, ControlClient, ControlServer, ReplyError, parse_request
-from daemon.errors import RequestError
-from daemon.observer import IterationContext
-from daemon.persist import Activity, PersistedState
-from daemon.procedures import Procedures
-from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
-from daemon.service import Daemon
-from daemon.store import ReferenceStore
-from drivers.errors import DeviceFault, LimitError
-from drivers.rig import Frame, MoveReport, Rig
-from drivers.truth import Disturbance, pose_error
-from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose
-from estimation.types import Features
+from acr.daemon import exit_codes
+from acr.daemon.config import parse_config
+from acr.daemon.control import MAX_REQUEST_BYTES, ControlClient, ControlServer, ReplyError, parse_request
+from acr.daemon.errors import RequestError
+from acr.daemon.observer import IterationContext
+from acr.daemon.persist import Activity, PersistedState
+from acr.daemon.procedures import Procedures
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
+from acr.daemon.service import Daemon
+from acr.daemon.store import ReferenceStore
+from acr.drivers.errors import DeviceFault, LimitError
+from acr.drivers.rig import Frame, MoveReport, Rig
+from acr.drivers.truth import Disturbance, pose_error
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.geometry import Pose
+from acr.estimation.types import Features
 
 
 # ----------------------------------------------------------------------------- socket level
@@ -229,7 +229,7 @@ class Gate:
 
 
 def _procedures(rig: PointRig, gate: Gate) -> Procedures:
-    from estimation.geometry import Pose
+    from acr.estimation.geometry import Pose
 
     def capture_reference(rig_, site, config, observer):
         observer.on_phase("reference")
@@ -289,7 +289,7 @@ def daemon_env(tmp_path):
 def serve_daemon(data: dict, tmp_path: Path):
     """Generator for a fixture: a Daemon with the real procedures on ``data`` (a config dict)
     in a thread; yields (daemon, idle client, socket path) and stops it at the end."""
-    from daemon.procedures import default_procedures
+    from acr.daemon.procedures import default_procedures
 
     cfg = parse_config(data, tmp_path / "acr.toml", env={})
     d = Daemon(cfg, procedures=default_procedures())
@@ -409,7 +409,7 @@ def test_recovery_after_crash_records_aborted(tmp_path, daemon_env):
 
 
 def test_cli_commands_against_the_daemon(daemon_env, capsys):
-    from daemon.cli import main
+    from acr.daemon.cli import main
 
     d, client, rig, gate = daemon_env()
     sock = str(d.config.daemon.socket_path)
@@ -438,7 +438,7 @@ def test_cli_commands_against_the_daemon(daemon_env, capsys):
 
 
 def test_cli_without_daemon(tmp_path, capsys):
-    from daemon.cli import main
+    from acr.daemon.cli import main
 
     assert main(["status", "--socket", str(tmp_path / "none.sock")]) == exit_codes.NOT_RUNNING
     err = capsys.readouterr().err
@@ -463,7 +463,7 @@ class _Listener:
 
 
 def test_sd_notify_ready_status_watchdog_stopping(daemon_env, tmp_path):
-    from daemon.sdnotify import Notifier
+    from acr.daemon.sdnotify import Notifier
 
     listener = _Listener(tmp_path / "notify.sock")
     notifier = Notifier({"NOTIFY_SOCKET": str(tmp_path / "notify.sock"), "WATCHDOG_USEC": "400000"})
@@ -517,7 +517,7 @@ def test_recovery_does_not_duplicate_a_stored_result(tmp_path, daemon_env):
 
 
 def test_safe_pose_must_name_rig_axes(tmp_path):
-    from daemon.errors import ConfigError
+    from acr.daemon.errors import ConfigError
 
     cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {}}, "daemon": {"safe_pose": {"pan_deg": 0}}},
                        tmp_path / "acr.toml", env={})
@@ -532,7 +532,7 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
     error class through WatchedRig and goes to FAULT for a motion timeout."""
     import dataclasses
 
-    from drivers.errors import MotionTimeout
+    from acr.drivers.errors import MotionTimeout
 
     d, client, rig, gate = daemon_env()
     _wait(client, client.request("reference_capture", site="wall")["job_id"])
@@ -540,8 +540,8 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
     def real_procedure(rig_, ref, config, observer, hand_eye=None):
         # the procedure itself (daemon/inspection.py) maps the driver error to a FAILED result;
         # the paper's init route moves before it looks at an image, so PointRig's motion fails
-        from daemon.inspection import InspectionConfig, run_inspection
-        from estimation.policies import make_policy
+        from acr.daemon.inspection import InspectionConfig, run_inspection
+        from acr.estimation.policies import make_policy
 
         return run_inspection(rig_, ref, make_policy("i2acr"), InspectionConfig(depth_route="init"), observer)
 
@@ -576,7 +576,7 @@ def test_a_lost_connection_cancels_a_motion_request_but_not_a_job(tmp_path):
     """A job request received whole runs even if its client closes before the owner thread picks
     it up (unattended inspections need no client); a commissioning motion not yet started is
     cancelled. Deterministic twin of the race a fresh-clone CI run hit in test_safety_daemon."""
-    from daemon.service import _Pending
+    from acr.daemon.service import _Pending
 
     cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {}}}, tmp_path / "acr.toml", env={})
     d = Daemon(cfg, procedures=_procedures(PointRig(), Gate()))

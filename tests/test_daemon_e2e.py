@@ -19,11 +19,11 @@ from pathlib import Path
 
 import pytest
 
-from daemon.profiles import profile_path
-from daemon.commands.service import start_daemon, stop_daemon, wait_ready
-from daemon.control import MAX_REQUEST_BYTES, ControlClient
-from daemon.persist import STATE_FILE, PersistedState
-from daemon.store import ReferenceStore
+from acr.daemon.profiles import profile_path
+from acr.daemon.commands.service import start_daemon, stop_daemon, wait_ready
+from acr.daemon.control import MAX_REQUEST_BYTES, ControlClient
+from acr.daemon.persist import STATE_FILE, PersistedState
+from acr.daemon.store import ReferenceStore
 
 RERUN = Path(sys.executable).parent / "rerun"
 if not RERUN.exists():
@@ -130,7 +130,7 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
 
     client.request("sim_lighting", epoch="inspection")
     client.request("sim_disturb", seed=1)
-    out = subprocess.run([sys.executable, "-m", "daemon.cli", "inspect", SITE, "--wait", "--json",
+    out = subprocess.run([sys.executable, "-m", "acr.daemon.cli", "inspect", SITE, "--wait", "--json",
                           "--socket", str(daemon.socket)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
@@ -160,7 +160,7 @@ def test_reference_inspection_recording_and_bad_requests(daemon, tmp_path):
     assert job["status"] == "done", job
     second = client.request("history", site=SITE)["results"][-1]["changes"]
     assert second["compared_with_results"] == 1 and second["n_new"] + second["n_known"] == second["n_regions"]
-    text = subprocess.run([sys.executable, "-m", "daemon.cli", "history", SITE, "--socket", str(daemon.socket)],
+    text = subprocess.run([sys.executable, "-m", "acr.daemon.cli", "history", SITE, "--socket", str(daemon.socket)],
                           capture_output=True, text=True, timeout=60).stdout
     assert len(re.findall(r"changes: \d+ regions \(\d+ new, \d+ known\)", text)) == 2, text
 

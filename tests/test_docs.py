@@ -6,7 +6,7 @@ import re
 import subprocess
 from pathlib import Path
 
-from daemon import config_doc
+from acr.daemon import config_doc
 
 REPO = Path(__file__).resolve().parent.parent
 # Files a user of a clone does not have (the workshop's paper, notes and style guide, this machine).
@@ -23,7 +23,7 @@ def test_config_reference_is_generated_and_current():
     by_key = {o.key: o for o in options}
     assert by_key["daemon.max_clients"].constraint == ">= 1, <= 64" and by_key["daemon.max_clients"].default == 8
     assert (REPO / "docs" / "CONFIG.md").read_text() == config_doc.render(options), \
-        "docs/CONFIG.md is out of date: run python -m daemon.config_doc"
+        "docs/CONFIG.md is out of date: run python -m acr.daemon.config_doc"
     assert config_doc.main(["--check"]) == 0
 
 

@@ -10,11 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.emulated_rig import EmulatedRig
-from drivers.errors import CommunicationError, DeviceFault, DriverConfigError, DriverError, LimitError
-from daemon.composition import build_rig
-from estimation.geometry import Pose, rotvec_to_R
-from firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
+from acr.daemon.emulated_rig import EmulatedRig
+from acr.drivers.errors import CommunicationError, DeviceFault, DriverConfigError, DriverError, LimitError
+from acr.daemon.composition import build_rig
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
 
 SEED = 3
 
@@ -204,7 +204,7 @@ def _deep(d: dict, keys: list, value) -> dict:
 
 
 def _hardware_config(tmp_path, *, channel: str, modbus_port: int, trigger_port: str) -> dict:
-    from drivers.kinematics import KinematicChain
+    from acr.drivers.kinematics import KinematicChain
 
     (tmp_path / "shots").mkdir(exist_ok=True)
     (tmp_path / "K.json").write_text('{"K": [[500, 0, 31.5], [0, 500, 23.5], [0, 0, 1]], "width": 64, "height": 48}')
@@ -227,10 +227,10 @@ def _hardware_config(tmp_path, *, channel: str, modbus_port: int, trigger_port: 
 
 def test_factory_hardware_rig_against_the_emulators(tmp_path):
     """type = "hardware" with the real drivers, pointed at emulators instead of devices."""
-    from twin.plant import AxisPlant
-    from firmware_protocols.motion_profile import MotionLimits
-    from firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
-    from firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
+    from acr.twin.plant import AxisPlant
+    from acr.firmware_protocols.motion_profile import MotionLimits
+    from acr.firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
+    from acr.firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
 
     channel = f"factory-{time.monotonic_ns()}"
     px = AxisPlant("x", MotionLimits(0.025, 0.06, 0.05))

@@ -9,14 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from estimation.acr_policy import MAX_REESTIMATES, I2ACRConfig, I2ACRPolicy, Verdict
-from estimation.baselines import five_point
-from estimation.camera_model import Intrinsics
-from estimation.errors import EstimationError, NumericalError
-from estimation.geometry import Pose, rotvec_to_R
-from estimation.pose_uncertainty import metric_pose_covariance
-from estimation.scale import metric_pose_from_reference_depth
-from estimation.types import Features
+from acr.estimation.acr_policy import MAX_REESTIMATES, I2ACRConfig, I2ACRPolicy, Verdict
+from acr.estimation.baselines import five_point
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import EstimationError, NumericalError
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.estimation.pose_uncertainty import metric_pose_covariance
+from acr.estimation.scale import metric_pose_from_reference_depth
+from acr.estimation.types import Features
 from test_acr_policy import K, PointRig, ref_depth
 
 
@@ -134,7 +134,7 @@ def test_a_region_of_shifted_keypoints_withholds_convergence():
 def test_step_support_rule_in_image_pixels():
     """Hand-computed: 2 sigma must stay below max(d, 2 px) of the predicted displacement d (a
     step significant against its own uncertainty; issue 17)."""
-    from estimation.acr_policy import MotionUncertainty
+    from acr.estimation.acr_policy import MotionUncertainty
 
     policy = I2ACRPolicy()
     ok = MotionUncertainty(0.01, 0.001, 4.0, 1.99, 100)          # 2 sigma 3.98 < max(4, 2)

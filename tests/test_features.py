@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from estimation.camera_model import Intrinsics
-from estimation.errors import InputError, TooFewFeaturesError
-from estimation.features import (FeatureConfig, MatchConfig, extract_features, match_features, supply_cells,
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import InputError, TooFewFeaturesError
+from acr.estimation.features import (FeatureConfig, MatchConfig, extract_features, match_features, supply_cells,
                                  match_features_guided)
-from estimation.types import Features
+from acr.estimation.types import Features
 
 
 def texture(rng, h, w):

@@ -13,12 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.camera_model import Intrinsics
-from estimation.features import extract_features
-from estimation.geometry import rotation_error_deg, rotvec_to_R
-from estimation.i2pe import estimate_pose
-from estimation.metrics import afd
-from estimation.types import View
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.features import extract_features
+from acr.estimation.geometry import rotation_error_deg, rotvec_to_R
+from acr.estimation.i2pe import estimate_pose
+from acr.estimation.metrics import afd
+from acr.estimation.types import View
 
 PAIR = ("Db-1/1-1.png", "Db-1/1-4.png")
 ASSUMED_F_OVER_W = 1.2           # as benchmarks/pose_accuracy.py assumes (a ~45 deg field of view)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import cv2
 
-from daemon.cli import build_parser, main
+from acr.daemon.cli import build_parser, main
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "COMMISSIONING.md"
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from daemon.cli import main
-from daemon.composition import check_rig
-from daemon.config import parse_config
-from daemon.errors import ConfigError
-from drivers.errors import DriverConfigError
+from acr.daemon.cli import main
+from acr.daemon.composition import check_rig
+from acr.daemon.config import parse_config
+from acr.daemon.errors import ConfigError
+from acr.drivers.errors import DriverConfigError
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED = sorted((REPO / "config").glob("*.toml"))

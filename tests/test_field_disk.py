@@ -12,14 +12,14 @@ import pytest
 from test_control import Gate, PointRig, _procedures, _wait, _wait_idle
 from test_retention import NOW, _stored
 
-from daemon import exit_codes
-from daemon.commands.service import disk_line
-from daemon.config import RetentionSection, parse_config
-from daemon.control import ControlClient, ReplyError
-from daemon.errors import FreeSpaceError
-from daemon.faults import exit_code_for
-from daemon.retention import DAY_S, MB, apply_retention, check_free_space
-from daemon.service import Daemon
+from acr.daemon import exit_codes
+from acr.daemon.commands.service import disk_line
+from acr.daemon.config import RetentionSection, parse_config
+from acr.daemon.control import ControlClient, ReplyError
+from acr.daemon.errors import FreeSpaceError
+from acr.daemon.faults import exit_code_for
+from acr.daemon.retention import DAY_S, MB, apply_retention, check_free_space
+from acr.daemon.service import Daemon
 
 
 def _recording(logs, name: str, size: int, age_days: float):

@@ -17,10 +17,10 @@ import pytest
 
 from test_control import Gate, PointRig, _procedures, _wait
 
-from daemon.config import parse_config
-from daemon.control import ControlClient, ReplyError
-from daemon.service import Daemon
-from drivers.errors import CommunicationError
+from acr.daemon.config import parse_config
+from acr.daemon.control import ControlClient, ReplyError
+from acr.daemon.service import Daemon
+from acr.drivers.errors import CommunicationError
 
 REPO = Path(__file__).resolve().parent.parent
 MISSING = "trigger board on /dev/ttyACM0: no such device"
@@ -99,7 +99,7 @@ def test_a_config_error_reaches_the_journal_with_its_priority(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text(BAD_CONFIG)
     env = {**os.environ, "PYTHONPATH": str(REPO), "INVOCATION_ID": "0123456789abcdef"}   # as systemd starts it
-    r = subprocess.run([sys.executable, "-m", "daemon.cli", "daemon", "--config", str(cfg)], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "acr.daemon.cli", "daemon", "--config", str(cfg)], capture_output=True,
                        text=True, env=env, timeout=60, cwd=REPO)
     assert r.returncode == 78, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
@@ -108,7 +108,7 @@ def test_a_config_error_reaches_the_journal_with_its_priority(tmp_path):
     # outside systemd the same line has no prefix
     env.pop("INVOCATION_ID")
     env.pop("JOURNAL_STREAM", None)
-    r = subprocess.run([sys.executable, "-m", "daemon.cli", "daemon", "--config", str(cfg)], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "acr.daemon.cli", "daemon", "--config", str(cfg)], capture_output=True,
                        text=True, env=env, timeout=60, cwd=REPO)
     assert r.returncode == 78 and r.stderr.startswith("acr: config error:")
 
@@ -116,7 +116,7 @@ def test_a_config_error_reaches_the_journal_with_its_priority(tmp_path):
 def test_a_clients_error_line_under_systemd_carries_err_priority(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO), "INVOCATION_ID": "0123456789abcdef",
            "ACR_SOCKET": str(tmp_path / "nobody.sock")}
-    r = subprocess.run([sys.executable, "-m", "daemon.cli", "status"], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-m", "acr.daemon.cli", "status"], capture_output=True, text=True, env=env,
                        timeout=60, cwd=REPO)
     assert r.returncode == 4
     assert r.stderr.startswith("<3>acr: error: "), r.stderr
@@ -127,7 +127,7 @@ def test_the_crash_record_waits_for_the_rig_and_clear_fault_recovers(tmp_path):
     is kept (its safe pose needs the stages) until clear-fault starts the rig, then recovered."""
     from test_safety_daemon import _interrupted
 
-    from daemon.persist import PersistedState
+    from acr.daemon.persist import PersistedState
 
     cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {}}, "daemon": {"client_timeout_s": 2.0}},
                        tmp_path / "acr.toml", env={})

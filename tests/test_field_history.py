@@ -13,11 +13,11 @@ import numpy as np
 from test_control import _wait, daemon_env  # noqa: F401 (fixture)
 from test_retention import NOW
 
-from daemon.change_history import result_files, trend
-from daemon.cli import main
-from daemon.records import InspectionResult, Outcome
-from daemon.retention import DAY_S
-from daemon.store import ReferenceStore
+from acr.daemon.change_history import result_files, trend
+from acr.daemon.cli import main
+from acr.daemon.records import InspectionResult, Outcome
+from acr.daemon.retention import DAY_S
+from acr.daemon.store import ReferenceStore
 
 
 def _results(tmp_path, n=3):

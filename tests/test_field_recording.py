@@ -8,8 +8,8 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from daemon.recorder import AXES_ENTITY, RerunRecorder
-from drivers.rig import Frame
+from acr.daemon.recorder import AXES_ENTITY, RerunRecorder
+from acr.drivers.rig import Frame
 from test_recorder import NOW, column, images, run_inspection, verify
 from test_store import make_reference
 
@@ -83,10 +83,10 @@ def test_an_inspection_at_640_px_stays_under_the_size_target(tmp_path):
     ref = replace(ref, image=_photo(h, w, 1), aux_image=_photo(h, w, 2),
                   intrinsics=replace(ref.intrinsics, K=K, width=w, height=h))
     rec = RerunRecorder(tmp_path, "north-wall", image_max_side=640, now=NOW)
-    from daemon.observer import IterationContext
-    from daemon.records import InspectionResult, IterationRecord, Outcome
-    from estimation.geometry import Pose
-    from estimation.types import View
+    from acr.daemon.observer import IterationContext
+    from acr.daemon.records import InspectionResult, IterationRecord, Outcome
+    from acr.estimation.geometry import Pose
+    from acr.estimation.types import View
 
     records = []
     for i in range(4):

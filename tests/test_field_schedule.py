@@ -11,8 +11,8 @@ import pytest
 
 from test_control import _wait, daemon_env  # noqa: F401 (fixture)
 
-from daemon.cli import main
-from daemon.schedule import STAGGER_MIN, staggered
+from acr.daemon.cli import main
+from acr.daemon.schedule import STAGGER_MIN, staggered
 
 CONFIG = """[rig]
 type = "emulated"
@@ -59,7 +59,7 @@ def test_a_scheduled_inspection_queues_behind_a_running_one(daemon_env):
     gate.proceed.clear()
     first = client.request("inspect", site="wall")["job_id"]
     assert gate.at_iteration.wait(10)
-    from daemon.control import ReplyError
+    from acr.daemon.control import ReplyError
 
     with pytest.raises(ReplyError) as e:                  # an operator's plain inspect is refused as before
         client.request("inspect", site="wall")

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from daemon.inspection import capture_reference, run_inspection
-from daemon.records import Outcome
-from estimation.policies import make_policy
-from estimation.geometry import Pose
+from acr.daemon.inspection import capture_reference, run_inspection
+from acr.daemon.records import Outcome
+from acr.estimation.policies import make_policy
+from acr.estimation.geometry import Pose
 from test_inspection_loop import CONFIG, HAND_EYE, Recorder, TinyPlaneRig
 
 
@@ -54,14 +54,14 @@ import pytest  # noqa: E402
 
 from test_control import _wait, daemon_env  # noqa: E402,F401 (fixture)
 
-from daemon import exit_codes  # noqa: E402
+from acr.daemon import exit_codes  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def _inspect_wait(socket_path) -> subprocess.Popen:
     env = {**os.environ, "ACR_SOCKET": str(socket_path), "PYTHONPATH": str(REPO)}
-    return subprocess.Popen([sys.executable, "-m", "daemon.cli", "inspect", "wall", "--wait", "--json"],
+    return subprocess.Popen([sys.executable, "-m", "acr.daemon.cli", "inspect", "wall", "--wait", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
 
 
@@ -121,6 +121,6 @@ def test_the_inspection_unit_never_starts_a_stopped_daemon_and_aborts_on_stop():
     assert s["Requisite"] == ["acr.service"] and s["After"] == ["acr.service"] and s["PartOf"] == ["acr.service"]
     assert s["KillSignal"] == ["SIGTERM"]                 # what daemon/commands/follow.py aborts on
     stop_s = float(s["TimeoutStopSec"][0].rstrip("s"))
-    from daemon.commands.follow import ABORT_WAIT_S
+    from acr.daemon.commands.follow import ABORT_WAIT_S
 
     assert stop_s > ABORT_WAIT_S                          # systemd waits for the aborted result

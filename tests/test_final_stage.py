@@ -10,13 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.camera_model import Intrinsics
-from estimation.final_stage import (
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.final_stage import (
     FinalStageConfig, FinalVerdict, ReferenceDepth, combine, predicted_displacement_px, robust_pose_fit,
     run_final_stage,
 )
-from estimation.geometry import Pose, rotvec_to_R
-from estimation.light_cues import Cue
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.estimation.light_cues import Cue
 
 W, H = 640, 480
 K = np.array([[700.0, 0, (W - 1) / 2], [0, 700.0, (H - 1) / 2], [0, 0, 1]])
@@ -190,7 +190,7 @@ def test_too_large_and_too_few_are_verdicts():
 
 
 def test_reference_depth_checks_lengths():
-    from estimation.errors import InputError
+    from acr.estimation.errors import InputError
 
     with pytest.raises(InputError, match="3 points, 2 depths"):
         ReferenceDepth(np.zeros((3, 2)), np.ones(2))
@@ -201,7 +201,7 @@ def test_cli_estimate_pose_final_stage(tmp_path, capsys):
     pair (a 40 mm translation): the fitted field matches the true one; no --ref-aux is refused."""
     import json
 
-    from daemon.cli import main
+    from acr.daemon.cli import main
 
     alb = _albedo()
     aux_T = Pose(np.eye(3), np.array([-0.04, 0.0, 0.0]))      # X_aux = X_ref - baseline, baseline +40 mm in x

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from daemon.cli import main
+from acr.daemon.cli import main
 from fleet_services import S3_ENV, Collector, s3_client, s3_url, shared_broker_url  # noqa: F401  (fixtures)
 from test_daemon_e2e import SITE, Running, capture_reference, rrd_iterations, wait_job
 

@@ -9,8 +9,8 @@ import signal
 import time
 from pathlib import Path
 
-from daemon import exit_codes
-from daemon.cli import main
+from acr.daemon import exit_codes
+from acr.daemon.cli import main
 from fleet_services import (  # noqa: F401  (fixtures)
     S3_ENV, SITE, Collector, MotoS3, arrival, Mosquitto, RigProcess, broker, free_port, make_ca, make_client_cert, rig_config, s3_client,
     s3_url,
@@ -238,8 +238,8 @@ def test_wrong_credentials_are_named_faults_and_the_inspection_runs(tmp_path, s3
 def test_tls_broker_checked_against_the_ca_file_and_a_wrong_ca_is_a_named_fault(tmp_path):
     """mqtts:// with ca_file: the link connects and delivers; with a CA that did not sign the
     broker's certificate it does not, and says why (broker_tls)."""
-    from daemon.config import parse_config
-    from daemon.fleet.link import FleetLink
+    from acr.daemon.config import parse_config
+    from acr.daemon.fleet.link import FleetLink
 
     ca, cert, key = make_ca(tmp_path / "pki")
     other_ca, _, _ = make_ca(tmp_path / "other", "other")
@@ -271,8 +271,8 @@ def test_tls_broker_checked_against_the_ca_file_and_a_wrong_ca_is_a_named_fault(
 def test_tls_client_certificate(tmp_path):
     """A broker that requires client certificates: the rig's client_cert/client_key (the key
     from $CREDENTIALS_DIRECTORY) let it in; without them the handshake fails, a named fault."""
-    from daemon.config import parse_config
-    from daemon.fleet.link import FleetLink
+    from acr.daemon.config import parse_config
+    from acr.daemon.fleet.link import FleetLink
 
     ca, cert, key = make_ca(tmp_path / "pki")
     client_cert, client_key = make_client_cert(tmp_path / "pki")

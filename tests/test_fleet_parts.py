@@ -11,15 +11,15 @@ from pathlib import Path
 
 import pytest
 
-from daemon import exit_codes
-from daemon.cli import main
-from daemon.config import parse_config
-from daemon.errors import ConfigError
-from daemon.fleet.link_faults import LinkFaults
-from daemon.fleet.outbox import Lane, Level, Outbox
-from daemon.fleet.settings import parse_broker
-from daemon.fleet.topics import decode, encode, parse_topic, site_topic, status_topic
-from daemon.fleet.uploader import MULTIPART_BYTES, Uploader, file_digest
+from acr.daemon import exit_codes
+from acr.daemon.cli import main
+from acr.daemon.config import parse_config
+from acr.daemon.errors import ConfigError
+from acr.daemon.fleet.link_faults import LinkFaults
+from acr.daemon.fleet.outbox import Lane, Level, Outbox
+from acr.daemon.fleet.settings import parse_broker
+from acr.daemon.fleet.topics import decode, encode, parse_topic, site_topic, status_topic
+from acr.daemon.fleet.uploader import MULTIPART_BYTES, Uploader, file_digest
 from fleet_services import S3_ENV, s3_client, s3_url  # noqa: F401  (fixture)
 
 
@@ -102,7 +102,7 @@ def test_outbox_keeps_order_per_lane_and_survives_reopening(tmp_path):
 
 def test_outbox_warns_near_its_cap_then_drops_and_counts(tmp_path, caplog):
     box = _outbox(tmp_path, max_items=100)
-    with caplog.at_level(logging.WARNING, logger="daemon.fleet.outbox"):
+    with caplog.at_level(logging.WARNING, logger="acr.daemon.fleet.outbox"):
         for i in range(79):
             assert box.put(Lane.EVENT, "t", b"x") is not None
         assert not caplog.records and box.stats().level is Level.OK
@@ -223,7 +223,7 @@ def test_an_event_leaves_the_outbox_only_after_its_puback(tmp_path):
     import threading
     import time
 
-    from daemon.fleet.publisher import Publisher
+    from acr.daemon.fleet.publisher import Publisher
 
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
@@ -263,7 +263,7 @@ def test_an_event_leaves_the_outbox_only_after_its_puback(tmp_path):
 
 
 def test_acr_status_line_says_how_full_the_outbox_is_and_names_the_faults():
-    from daemon.fleet.commands import link_line
+    from acr.daemon.fleet.commands import link_line
 
     link = {"rig": "north", "broker": "mqtts://b", "connected": False, "faults": [
         {"fault": "broker_auth", "message": "mqtts://b refused the connection: Not authorized"}],
@@ -280,7 +280,7 @@ def test_store_over_tls_checked_against_the_ca_file(tmp_path, monkeypatch):
     certificate: the named fault store_tls, the item kept."""
     from fleet_services import MotoS3, make_ca
 
-    from daemon.fleet.uploader import UploadError
+    from acr.daemon.fleet.uploader import UploadError
 
     for k, v in S3_ENV.items():
         monkeypatch.setenv(k, v)

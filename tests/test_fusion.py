@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from estimation.errors import DegenerateGeometryError
-from estimation.fusion import (PlaneCorrespondences, Seed, assign_to_planes, find_plane, fuse_plane_poses,
+from acr.estimation.errors import DegenerateGeometryError
+from acr.estimation.fusion import (PlaneCorrespondences, Seed, assign_to_planes, find_plane, fuse_plane_poses,
                               plane_transfer_errors, rank_seeds, refine_joint, spread)
-from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
-from estimation.homography_pose import decompose_homography, plane_homography
-from estimation.types import PlanePose
+from acr.estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
+from acr.estimation.homography_pose import decompose_homography, plane_homography
+from acr.estimation.types import PlanePose
 
 F = 1000.0
 K = np.array([[F, 0, 400], [0, F, 300], [0, 0, 1]])

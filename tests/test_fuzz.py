@@ -19,11 +19,11 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from daemon.config import parse_config
-from daemon.control import MAX_REQUEST_BYTES, REQUESTS, ControlClient, ControlServer, parse_request
-from daemon.errors import DaemonError, RequestError, StoreError
-from drivers.errors import DriverError
-from estimation.errors import EstimationError, InputError
+from acr.daemon.config import parse_config
+from acr.daemon.control import MAX_REQUEST_BYTES, REQUESTS, ControlClient, ControlServer, parse_request
+from acr.daemon.errors import DaemonError, RequestError, StoreError
+from acr.drivers.errors import DriverError
+from acr.estimation.errors import EstimationError, InputError
 
 FUZZ_CASES = 60
 FUZZ_CASES_SLOW = 10_000
@@ -206,7 +206,7 @@ def test_fuzz_config_10k(tmp_path):
 
 # ----------------------------------------------------------------------------- scene files
 def _scene_base() -> dict:
-    from twin.scene import shipped_scene
+    from acr.twin.scene import shipped_scene
 
     return tomllib.loads(shipped_scene("ci_small").read_text())
 
@@ -249,7 +249,7 @@ def _mutations(base: dict):
 
 
 def _fuzz_scene(n: int) -> int:
-    from twin.scene import parse_scene
+    from acr.twin.scene import parse_scene
 
     base = _scene_base()
     timed = _Timed()
@@ -279,8 +279,8 @@ def test_fuzz_scene_files_10k():
 # ----------------------------------------------------------------------------- reference bundles
 def _saved_bundle(root: Path):
     from test_control import PointRig, _features
-    from daemon.records import ReferenceData
-    from daemon.store import ReferenceStore
+    from acr.daemon.records import ReferenceData
+    from acr.daemon.store import ReferenceStore
 
     img = (np.arange(48 * 64) % 251).astype(np.uint8).reshape(48, 64)
     store = ReferenceStore(root)
@@ -347,7 +347,7 @@ def _k_documents():
 
 
 def _fuzz_k(tmp_path: Path, n: int) -> int:
-    from estimation.camera_model import load_camera_file
+    from acr.estimation.camera_model import load_camera_file
 
     path = tmp_path / "K.json"
     timed = _Timed()

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from estimation.errors import DegenerateGeometryError
-from estimation.geometry import Pose, R_to_rotvec, rotvec_to_R
-from estimation.hand_eye import (
+from acr.estimation.errors import DegenerateGeometryError
+from acr.estimation.geometry import Pose, R_to_rotvec, rotvec_to_R
+from acr.estimation.hand_eye import (
     ROTATION_SIGMA_RAD, TRANSLATION_DIR_SIGMA_RAD, TRANSLATION_SIGMA_M, MotionPair, TranslationPair,
     calibrate_opencv, estimate_hand_eye, remount, usable_hand_eye,
 )

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.cli import main
-from daemon.control import ReplyError
-from estimation.geometry import R_to_rotvec
-from estimation.hand_eye import HandEyeEstimate
+from acr.daemon.cli import main
+from acr.daemon.control import ReplyError
+from acr.estimation.geometry import R_to_rotvec
+from acr.estimation.hand_eye import HandEyeEstimate
 from test_control import _wait, serve_daemon
-from twin.scene import load_scene
+from acr.twin.scene import load_scene
 
 SCENE = Path(__file__).resolve().parents[1] / "twin" / "scenes" / "ci_small.toml"
 

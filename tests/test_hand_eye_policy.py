@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.inspection import InspectionConfig, capture_reference, run_inspection
-from daemon.observer import InspectionObserver
-from estimation.acr_policy import I2ACRPolicy
-from estimation.geometry import R_to_rotvec
-from estimation.hand_eye_policy import I2ACRHandEyePolicy
-from twin.scene import parse_scene
-from twin.twin_rig import TwinRig
+from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection
+from acr.daemon.observer import InspectionObserver
+from acr.estimation.acr_policy import I2ACRPolicy
+from acr.estimation.geometry import R_to_rotvec
+from acr.estimation.hand_eye_policy import I2ACRHandEyePolicy
+from acr.twin.scene import parse_scene
+from acr.twin.twin_rig import TwinRig
 
 SCENE = Path(__file__).resolve().parents[1] / "twin" / "scenes" / "ci_small.toml"
 HAND_EYE = {"rotvec_deg": [6.0, -5.0, 3.0], "t_mm": [90.0, -120.0, 60.0]}     # 8.4 deg, 161 mm

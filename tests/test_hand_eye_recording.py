@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from daemon.observer import ObserverGroup
-from daemon.recorder import RerunRecorder
+from acr.daemon.observer import ObserverGroup
+from acr.daemon.recorder import RerunRecorder
 from test_recorder import NOW, column, run_inspection
 
 

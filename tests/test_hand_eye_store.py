@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from daemon.errors import CorruptBundleError, StoreError
-from daemon.store import HAND_EYE_DIR, ReferenceStore
-from estimation.geometry import Pose, rotvec_to_R
-from estimation.hand_eye import HandEyeEstimate
+from acr.daemon.errors import CorruptBundleError, StoreError
+from acr.daemon.store import HAND_EYE_DIR, ReferenceStore
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.estimation.hand_eye import HandEyeEstimate
 
 
 def _estimate(deg: float) -> HandEyeEstimate:
@@ -58,7 +58,7 @@ def test_malformed_estimate_names_the_problem():
 
 
 def _result(hand_eye: dict | None):
-    from daemon.records import InspectionResult, Outcome
+    from acr.daemon.records import InspectionResult, Outcome
 
     return InspectionResult("north", "i2acr-he", Outcome.CONVERGED, "", 2, 0.2, (), {}, None, 1.0, 1.0, 1.0, 0.0,
                             hand_eye=hand_eye)
@@ -68,7 +68,7 @@ def test_learned_hand_eye_is_kept_with_a_floor_and_seeds_the_next(tmp_path):
     """An i2acr-he result with a consistent estimate learned from pairs is stored (sigma floored
     at 0.1 deg / 3 mm) and is what the next inspection loads; a remount is reported; a result
     without pairs, or inconsistent, stores nothing."""
-    from daemon.hand_eye import keep_learned_hand_eye, load_stored_hand_eye
+    from acr.daemon.hand_eye import keep_learned_hand_eye, load_stored_hand_eye
 
     store = ReferenceStore(tmp_path)
     assert load_stored_hand_eye(store) == (None, "")
@@ -87,7 +87,7 @@ def test_learned_hand_eye_is_kept_with_a_floor_and_seeds_the_next(tmp_path):
 
 
 def test_corrupt_stored_hand_eye_is_reported_not_used(tmp_path):
-    from daemon.hand_eye import load_stored_hand_eye
+    from acr.daemon.hand_eye import load_stored_hand_eye
 
     store = ReferenceStore(tmp_path)
     he_id = store.save_hand_eye({**_estimate(2.0).to_dict(), "source": "learned"})

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from estimation.errors import TooFewFeaturesError
-from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
-from estimation.homography_pose import (decompose_homography, fit_homography, plane_homography,
+from acr.estimation.errors import TooFewFeaturesError
+from acr.estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
+from acr.estimation.homography_pose import (decompose_homography, fit_homography, plane_homography,
                                         select_hypothesis, transfer_error_px)
 
 K = np.array([[900.0, 0, 320], [0, 900.0, 240], [0, 0, 1]])
@@ -99,7 +99,7 @@ def test_too_few_matches_is_a_typed_error():
 
 
 def test_rotation_ransac_finds_a_pure_rotation_among_95_percent_outliers():
-    from estimation.homography_pose import rotation_ransac
+    from acr.estimation.homography_pose import rotation_ransac
 
     rng = np.random.default_rng(5)
     R = rotvec_to_R(np.radians([0.5, -1.0, 0.3]))
@@ -113,7 +113,7 @@ def test_rotation_ransac_finds_a_pure_rotation_among_95_percent_outliers():
 
 
 def test_aux_pair_homography_gives_the_plane_normal():
-    from estimation.homography_pose import normal_from_aux
+    from acr.estimation.homography_pose import normal_from_aux
 
     n = np.array([0.3, -0.1, 1.0])
     n /= np.linalg.norm(n)

@@ -36,11 +36,11 @@ import pytest
 from test_control import _wait_idle
 from test_daemon_e2e import write_config
 
-from daemon.commands.service import cmd_abort
-from daemon.config import load_config
-from daemon.control import ControlClient, ReplyError
-from daemon.service import Daemon
-from twin.scene import load_scene, shipped_scene
+from acr.daemon.commands.service import cmd_abort
+from acr.daemon.config import load_config
+from acr.daemon.control import ControlClient, ReplyError
+from acr.daemon.service import Daemon
+from acr.twin.scene import load_scene, shipped_scene
 
 LOAD = Path(__file__).with_name("hostile_load.py")
 STANDSTILL_MARGIN_S = 0.1      # issue 18 (as issue 13): standstill within the axis' ramp + 100 ms

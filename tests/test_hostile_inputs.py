@@ -22,13 +22,13 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon import exit_codes
-from daemon.cli import main
-from daemon.config import parse_config
-from daemon.control import ControlClient, ReplyError
-from daemon.error_kinds import ErrorKind
-from daemon.errors import ConfigError, InstanceLockedError
-from daemon.service import Daemon
+from acr.daemon import exit_codes
+from acr.daemon.cli import main
+from acr.daemon.config import parse_config
+from acr.daemon.control import ControlClient, ReplyError
+from acr.daemon.error_kinds import ErrorKind
+from acr.daemon.errors import ConfigError, InstanceLockedError
+from acr.daemon.service import Daemon
 
 REPO = Path(__file__).resolve().parent.parent
 K_EXAMPLE = REPO / "config" / "K.example.json"      # 640 x 480
@@ -50,7 +50,7 @@ def _acr_child(args: list[str], timeout: float = 60.0, **kw) -> subprocess.Compl
 
     kw.setdefault("stdout", subprocess.PIPE)
     try:
-        return subprocess.run([sys.executable, "-m", "daemon.cli", *args], cwd=REPO, stderr=subprocess.PIPE,
+        return subprocess.run([sys.executable, "-m", "acr.daemon.cli", *args], cwd=REPO, stderr=subprocess.PIPE,
                               text=True, timeout=timeout, preexec_fn=limit, **kw)
     except subprocess.TimeoutExpired:
         pytest.fail(f"`acr {' '.join(args)}` did not end within {timeout} s")
@@ -123,15 +123,15 @@ def test_image_dimensions_are_checked_from_the_header_before_decoding(tmp_path, 
     _jpeg_header_only(jpeg, 20000, 20000)
     assert main(["estimate", "pose", "--ref", str(png), "--cur", str(jpeg), "--intrinsics", str(K_EXAMPLE)]) == 2
     assert "big.png': 20000x20000 px (400 MP) is larger than a camera image may be" in _one_line(capsys.readouterr().err)
-    from estimation.errors import InputError
-    from estimation.file_limits import decode_image
+    from acr.estimation.errors import InputError
+    from acr.estimation.file_limits import decode_image
 
     with pytest.raises(InputError, match=r"20000x20000 px \(400 MP\) is larger"):
         decode_image(jpeg.read_bytes(), "big.jpg")
 
 
 def test_header_sizes_of_every_format_read():
-    from estimation.file_limits import image_header_size
+    from acr.estimation.file_limits import image_header_size
 
     img = np.zeros((37, 53, 3), np.uint8)
     for ext in (".png", ".jpg", ".tif", ".bmp", ".ppm"):
@@ -142,8 +142,8 @@ def test_header_sizes_of_every_format_read():
 
 def test_other_readers_are_bounded_too(tmp_path):
     """Config, scene file and a bundle member read through the same bounded reader."""
-    from daemon.config import load_config
-    from twin.scene import SceneError, load_scene
+    from acr.daemon.config import load_config
+    from acr.twin.scene import SceneError, load_scene
 
     with pytest.raises(ConfigError, match="not a regular file"):
         load_config("/dev/zero")
@@ -266,7 +266,7 @@ def _second_daemon_refusal(second: Daemon, what: str) -> InstanceLockedError:
 
 
 def test_a_recording_name_is_claimed_exclusively(tmp_path):
-    from daemon.recorder import claim_recording_path
+    from acr.daemon.recorder import claim_recording_path
 
     (tmp_path / "s-inspection-t.rrd").write_bytes(b"another's")
     assert claim_recording_path(tmp_path, "s-inspection-t").name == "s-inspection-t-1.rrd"

@@ -4,11 +4,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from estimation.errors import InputError
-from estimation.features import FeatureConfig, extract_features
-from estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
-from estimation.i2pe import PoseConfig, PosePrior, estimate_pose
-from estimation.types import View
+from acr.estimation.errors import InputError
+from acr.estimation.features import FeatureConfig, extract_features
+from acr.estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
+from acr.estimation.i2pe import PoseConfig, PosePrior, estimate_pose
+from acr.estimation.types import View
 from planar_scene import building, default_intrinsics, light_from, render
 
 INTR = default_intrinsics(640, 427)
@@ -107,8 +107,8 @@ def test_aux_pair_gives_each_plane_its_normal(moved):
 
 
 def test_no_model_retries_with_normalised_features():
-    from estimation.errors import TooFewFeaturesError
-    from estimation.i2pe import _nearest_keypoint
+    from acr.estimation.errors import TooFewFeaturesError
+    from acr.estimation.i2pe import _nearest_keypoint
 
     ref, cur = _pair(LIT_R, LIT_T, light=light_from(120, 40), gain=0.8, gamma=1.2)
     # The current image at 1/8 of its contrast: 40 keypoints, no homography, no rotation.
@@ -132,7 +132,7 @@ def test_rotation_ransac_answers_when_no_sample_explains_itself():
     # Two matches whose angular separation differs (no rotation maps one pair onto the other):
     # every sample scores 0 inliers, which once divided by log(1) (OverflowError from i2pe's
     # coarse path on a rendered pair with 2 loose matches).
-    from estimation.homography_pose import rotation_ransac
+    from acr.estimation.homography_pose import rotation_ransac
     x_ref = np.array([[-0.2, 0.0], [0.2, 0.0]])
     x_cur = np.array([[-0.05, 0.0], [0.05, 0.0]])
     fit = rotation_ransac(x_ref, x_cur, 1e-3)

@@ -11,17 +11,17 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.inspection import InspectionConfig, capture_reference, run_inspection
-from daemon.observer import InspectionObserver, IterationContext
-from daemon.records import Outcome
-from drivers.truth import pose_error
-from drivers.rig import Frame, MoveReport, Rig
-from estimation.acr_policy import I2ACRConfig, I2ACRPolicy
-from estimation.policies import PolicySettings, make_policy
-from estimation.camera_model import Intrinsics
-from estimation.errors import InputError
-from estimation.features import FeatureConfig
-from estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R
+from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection
+from acr.daemon.observer import InspectionObserver, IterationContext
+from acr.daemon.records import Outcome
+from acr.drivers.truth import pose_error
+from acr.drivers.rig import Frame, MoveReport, Rig
+from acr.estimation.acr_policy import I2ACRConfig, I2ACRPolicy
+from acr.estimation.policies import PolicySettings, make_policy
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import InputError
+from acr.estimation.features import FeatureConfig
+from acr.estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R
 
 
 def texture(seed: int, size: int = 2048) -> np.ndarray:
@@ -273,7 +273,7 @@ TWIN_CONFIG = InspectionConfig(reference_planes=False, afd_every_iteration=False
 
 
 def _twin(seed=0):
-    from twin.twin_rig import TwinRig
+    from acr.twin.twin_rig import TwinRig
 
     return TwinRig(CI_SCENE, seed=seed)
 
@@ -339,7 +339,7 @@ class _WorseningPolicy(I2ACRPolicy):
     worse and it stops, not converged: the loop must not end there."""
 
     def _decide(self, obs):
-        from estimation.acr_policy import Decision, MotionUncertainty, Verdict
+        from acr.estimation.acr_policy import Decision, MotionUncertainty, Verdict
 
         if obs.index == 0:
             A = Pose(np.eye(3), [0.02, 0.0, 0.0])
@@ -351,7 +351,7 @@ class _WorseningPolicy(I2ACRPolicy):
 def test_loop_returns_to_its_best_pose(monkeypatch, margin_px):
     """Never ends farther from the reference than its best estimate: back to iteration 0's axis
     positions (margin_px inf: the mechanism off, it ends after the harmful step)."""
-    import daemon.inspection as inspection
+    import acr.daemon.inspection as inspection
 
     if margin_px is not None:
         monkeypatch.setattr(inspection, "RETURN_MARGIN_PX", margin_px)

@@ -10,10 +10,10 @@ import os
 import numpy as np
 import pytest
 
-from daemon.journal import LIBRARY_LOGGERS, configure_logging, stderr_is_journal, syslog_priority
-from daemon.records import IterationRecord
-from daemon.service import iteration_line, result_line
-from estimation.geometry import rotvec_to_R
+from acr.daemon.journal import LIBRARY_LOGGERS, configure_logging, stderr_is_journal, syslog_priority
+from acr.daemon.records import IterationRecord
+from acr.daemon.service import iteration_line, result_line
+from acr.estimation.geometry import rotvec_to_R
 
 
 def test_syslog_priorities():
@@ -35,15 +35,15 @@ def test_daemon_logging_prefixes_priorities_and_mutes_libraries(tmp_path):
     with open(tmp_path / "journal", "w+") as f:
         st = os.fstat(f.fileno())
         configure_logging(0, daemon=True, env={"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}, stream=f)
-        logging.getLogger("daemon.service").info("ready")
-        logging.getLogger("daemon.service").error("job 1 failed")
-        logging.getLogger("daemon.service").debug("not shown at INFO")
+        logging.getLogger("acr.daemon.service").info("ready")
+        logging.getLogger("acr.daemon.service").error("job 1 failed")
+        logging.getLogger("acr.daemon.service").debug("not shown at INFO")
         logging.getLogger("canopen.sdo.server").info("SDO chatter")     # a library at INFO: held back
         logging.getLogger("pymodbus.logging").warning("modbus device 3 timed out")
         try:
             raise ValueError("boom")
         except ValueError:
-            logging.getLogger("daemon.service").exception("bug")
+            logging.getLogger("acr.daemon.service").exception("bug")
         f.seek(0)
         lines = f.read().splitlines()
     assert lines[:3] == ["<6>daemon.service: ready", "<3>daemon.service: job 1 failed",
@@ -55,8 +55,8 @@ def test_daemon_logging_prefixes_priorities_and_mutes_libraries(tmp_path):
 def test_terminal_logging_and_verbosity():
     buf = io.StringIO()
     configure_logging(0, daemon=False, env={}, stream=buf)
-    logging.getLogger("daemon.x").info("hidden")
-    logging.getLogger("daemon.x").warning("shown")
+    logging.getLogger("acr.daemon.x").info("hidden")
+    logging.getLogger("acr.daemon.x").warning("shown")
     assert buf.getvalue() == "WARNING daemon.x: shown\n"
     configure_logging(2, daemon=True, env={}, stream=buf)         # -vv: libraries follow the root
     logging.getLogger("canopen.nmt").debug("nmt state")

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from drivers.errors import DriverConfigError, LimitError
-from drivers.kinematics import KinematicChain, KinematicsError
-from estimation.geometry import Pose, rotvec_to_R
+from acr.drivers.errors import DriverConfigError, LimitError
+from acr.drivers.kinematics import KinematicChain, KinematicsError
+from acr.estimation.geometry import Pose, rotvec_to_R
 
 
 def _random_positions(chain: KinematicChain, rng: np.random.Generator, margin: float = 0.95) -> dict:

@@ -79,10 +79,19 @@ def _imports(tree: ast.AST, module: str) -> list[tuple[int, object]]:
     return found
 
 
+NAMESPACE = "acr"         # import names: acr.daemon, acr.drivers, ... (setup.py maps the folders)
+
+
 def _layer(module: str) -> str:
     """The layer a dotted module name belongs to ('' when not the project's)."""
-    top = module.split(".")[0]
+    top = module.removeprefix(NAMESPACE + ".").split(".")[0]
     return top if top in LAYERS else ""
+
+
+def _bare(name: str) -> bool:
+    """An import of a layer by its folder name instead of its acr.* name (tests and benchmarks
+    are not installed packages: they are imported by their folder name)."""
+    return name.split(".")[0] in RULES
 
 
 def _project_module(name: str, modules: set[str]) -> str | None:
@@ -160,20 +169,26 @@ def layering_violations(root: Path) -> list[str]:
         module = ".".join(rel.with_suffix("").parts)
         package_module = module.removesuffix(".__init__")
         tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(rel))
-        files[package_module] = (rel.as_posix(), module if path.name != "__init__.py" else module, tree)
+        files[package_module] = (rel.as_posix(), module, tree)
     modules = set(files)
     out: list[str] = []
     edges: dict[str, set[str]] = {}
     for mod, (rel, module, tree) in files.items():
         owner = _layer(mod)
         reported: set[tuple[int, str]] = set()
-        for line, name in _imports(tree, module):
+        # relative imports resolve against the installed name (acr.daemon.x) of a layer's module
+        installed = f"{NAMESPACE}.{module}" if owner in RULES else module
+        for line, name in _imports(tree, installed):
             where = f"{rel}:{line}"
             if name is DYNAMIC:
                 if owner in RULES and rel not in DYNAMIC_IMPORTS:
                     out.append(f"{where}: a dynamic import with a computed name (the rules cannot follow it)")
                 continue
             assert isinstance(name, str)
+            if _bare(name):
+                out.append(f"{where}: imports {name} without the {NAMESPACE} namespace ({NAMESPACE}.{name})")
+                continue
+            name = name.removeprefix(NAMESPACE + ".")
             target = _project_module(name, modules)
             if target and target != mod and owner in RULES:
                 edges.setdefault(mod, set()).add(target)
@@ -197,27 +212,27 @@ def test_the_tree_keeps_its_layering():
 
 CLEAN = {
     "estimation/core.py": "import numpy as np\n",
-    "drivers/axis.py": "from estimation.core import np\n",
+    "drivers/axis.py": "from acr.estimation.core import np\n",
     "drivers/axes/cia402.py": "from ..axis import np\n",
-    "twin/stage.py": "from drivers.axis import np\nfrom .plant import AxisPlant\n",
+    "twin/stage.py": "from acr.drivers.axis import np\nfrom .plant import AxisPlant\n",
     "twin/plant.py": "AxisPlant = 1\n",
-    "daemon/composition.py": "def build():\n    from twin.stage import np\n    from drivers.axes.cia402 import np\n",
-    "daemon/cli.py": "import importlib\nfor n in ('daemon.composition',):\n    importlib.import_module(n)\n",
-    "tests/test_x.py": "from twin.stage import np\n",
+    "daemon/composition.py": "def build():\n    from acr.twin.stage import np\n    from acr.drivers.axes.cia402 import np\n",
+    "daemon/cli.py": "import importlib\nfor n in ('acr.daemon.composition',):\n    importlib.import_module(n)\n",
+    "tests/test_x.py": "from acr.twin.stage import np\n",
 }
 
 # Six violations, one of each kind the old checker missed or allowed, planted one at a time.
 PLANTED = {
-    "importlib in the daemon": ("daemon/service.py", "import importlib\nm = importlib.import_module('twin.stage')\n",
+    "importlib in the daemon": ("daemon/service.py", "import importlib\nm = importlib.import_module('acr.twin.stage')\n",
                                 "daemon/service.py:2: imports the twin (twin.stage;"),
-    "__import__ in estimation": ("estimation/x.py", "def f():\n    return __import__('drivers.axis')\n",
+    "__import__ in estimation": ("estimation/x.py", "def f():\n    return __import__('acr.drivers.axis')\n",
                                  "estimation/x.py:2: estimation imports drivers (drivers.axis)"),
     "TYPE_CHECKING import": ("estimation/y.py", "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
-                             "    from daemon.cli import importlib\n",
+                             "    from acr.daemon.cli import importlib\n",
                              "estimation/y.py:3: estimation imports daemon (daemon.cli.importlib)"),
-    "a lazy twin import in drivers": ("drivers/factory.py", "def build():\n    from twin.stage import np\n",
+    "a lazy twin import in drivers": ("drivers/factory.py", "def build():\n    from acr.twin.stage import np\n",
                                       "drivers/factory.py:2: imports the twin (twin.stage.np;"),
-    "twin reaches a concrete driver": ("twin/emulated.py", "from drivers.axes.cia402 import np\n",
+    "twin reaches a concrete driver": ("twin/emulated.py", "from acr.drivers.axes.cia402 import np\n",
                                        "twin/emulated.py:1: twin imports a concrete driver (drivers.axes.cia402.np;"),
     "a cycle": ("estimation/policy.py", "def make():\n    from .core import np\n",
                 "cycle: estimation.core -> estimation.policy"),
@@ -247,3 +262,11 @@ def test_a_computed_dynamic_import_is_reported_outside_the_known_files(tmp_path)
                                          "def load(n):\n    return importlib.import_module(n)\n"}))
     assert layering_violations(tmp_path) == [
         "drivers/plugins.py:3: a dynamic import with a computed name (the rules cannot follow it)"]
+
+
+def test_a_bare_import_name_is_reported(tmp_path):
+    """The installed names live under acr: ``from daemon.x import y`` would find a user's module
+    called daemon (or python-daemon) instead of ours."""
+    _write_tree(tmp_path, dict(CLEAN, **{"daemon/service.py": "from daemon.cli import importlib\n"}))
+    assert layering_violations(tmp_path) == [
+        "daemon/service.py:1: imports daemon.cli.importlib without the acr namespace (acr.daemon.cli.importlib)"]

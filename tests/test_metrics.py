@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from estimation.camera_model import Intrinsics
-from estimation.errors import InputError
-from estimation.geometry import rotvec_to_R
-from estimation.metrics import image_displacement_px, points_from_depth, project_px
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import InputError
+from acr.estimation.geometry import rotvec_to_R
+from acr.estimation.metrics import image_displacement_px, points_from_depth, project_px
 
 K = np.array([[1000.0, 0, 639.5], [0, 1000.0, 479.5], [0, 0, 1]])
 INTR = Intrinsics(K, 1280, 960)
@@ -80,7 +80,7 @@ def _texture(h: int, w: int, seed: int) -> np.ndarray:
 def test_afd_of_a_known_shift_is_its_length(dx, dy, working_max_side):
     """AFD (Eq. 21) of an image and its copy shifted by (dx, dy) px is sqrt(dx^2 + dy^2), also
     when SIFT runs on a downscaled copy (the distances are in full-resolution pixels)."""
-    from estimation.metrics import afd
+    from acr.estimation.metrics import afd
 
     big = _texture(480 + 40, 640 + 40, seed=3)
     a = big[20:500, 20:660]

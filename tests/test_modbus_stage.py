@@ -10,13 +10,13 @@ import pytest
 
 from axis_helpers import assert_stopped, stop_while_waiting
 
-from drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
-from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
+from acr.drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
+from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
-from twin.plant import AxisPlant
-from firmware_protocols.motion_profile import MotionLimits
-from firmware_protocols.modbus_stage import registers
-from firmware_protocols.modbus_stage.emulator import (ModbusStageConfig, ModbusStageEmulator,
+from acr.twin.plant import AxisPlant
+from acr.firmware_protocols.motion_profile import MotionLimits
+from acr.firmware_protocols.modbus_stage import registers
+from acr.firmware_protocols.modbus_stage.emulator import (ModbusStageConfig, ModbusStageEmulator,
                                                       ModbusStageRtuEmulator)
 
 SPEED_DEG_S = 30.0

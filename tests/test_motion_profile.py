@@ -12,7 +12,7 @@ import math
 
 import pytest
 
-from firmware_protocols.motion_profile import (MotionLimits, ProfileGenerator, ProfileSegment, profile_position,
+from acr.firmware_protocols.motion_profile import (MotionLimits, ProfileGenerator, ProfileSegment, profile_position,
                                                trapezoid_duration)
 
 V, A = 0.05, 0.2

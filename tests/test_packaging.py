@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from daemon import profiles
-from daemon import exit_codes
-from daemon.cli import main
-from daemon.recorder import open_command
+from acr.daemon import profiles
+from acr.daemon import exit_codes
+from acr.daemon.cli import main
+from acr.daemon.recorder import open_command
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -31,22 +31,22 @@ def _build_lib(tmp_path: Path) -> Path:
 def test_built_package_carries_the_profiles_and_scenes_and_finds_them(tmp_path):
     lib = _build_lib(tmp_path)
     for name in ("sim.toml", "example-hardware.toml"):
-        assert (lib / "daemon" / "shipped_config" / name).read_bytes() == (REPO / "config" / name).read_bytes()
-    assert sorted(p.name for p in (lib / "twin" / "scenes").glob("*.toml")) == \
+        assert (lib / "acr" / "daemon" / "shipped_config" / name).read_bytes() == (REPO / "config" / name).read_bytes()
+    assert sorted(p.name for p in (lib / "acr" / "twin" / "scenes").glob("*.toml")) == \
         sorted(p.name for p in (REPO / "twin" / "scenes").glob("*.toml"))
     # -S: no .pth files, so not the editable install of this checkout (its finder is started by
     # a .pth); the dependencies from site-packages by PYTHONPATH; cwd outside the repository
     import numpy
 
     deps = Path(numpy.__file__).parents[1]
-    code = ("import daemon.profiles as p, twin.scene as s; print(p.profile_path()); "
+    code = ("import acr.daemon.profiles as p, acr.twin.scene as s; print(p.profile_path()); "
             "print(s.SCENES_DIR / 'ci_small.toml')")
     r = subprocess.run([sys.executable, "-S", "-c", code], cwd=tmp_path, capture_output=True, text=True,
                        env={"PYTHONPATH": f"{lib}{os.pathsep}{deps}", "PATH": os.environ.get("PATH", "")},
                        timeout=60)
     assert r.returncode == 0, r.stderr
     sim, scene = (Path(line) for line in r.stdout.split())
-    assert sim == lib / "daemon" / "shipped_config" / "sim.toml" and sim.is_file()
+    assert sim == lib / "acr" / "daemon" / "shipped_config" / "sim.toml" and sim.is_file()
     assert scene.is_relative_to(lib) and scene.is_file()
 
 
@@ -58,7 +58,7 @@ def test_profile_path_prefers_package_data_then_the_checkout(monkeypatch, tmp_pa
 
 
 def test_status_without_a_daemon_says_so_without_blaming_a_file(monkeypatch, tmp_path, capsys):
-    import daemon.commands.service as svc
+    import acr.daemon.commands.service as svc
 
     monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
     monkeypatch.delenv("ACR_SOCKET", raising=False)

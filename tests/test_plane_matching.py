@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimation.errors import InputError
-from estimation.plane_matching import (PlaneMatchConfig, affinity_matrix, best_assignment, exhaustive_assignment, match_planes,
+from acr.estimation.errors import InputError
+from acr.estimation.plane_matching import (PlaneMatchConfig, affinity_matrix, best_assignment, exhaustive_assignment, match_planes,
                                        plane_distances, solve_assignment)
-from estimation.types import Features, Matches, PlaneSegmentation
+from acr.estimation.types import Features, Matches, PlaneSegmentation
 
 W_IMG, H_IMG = 400, 300
 

@@ -9,12 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.camera_model import Intrinsics
-from estimation.errors import InputError
-from estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
-from estimation.planes import PlaneConfig, erode, make_plane_source, segment_pair, segment_two_view
-from estimation.planes.multi_homography import fit_homographies
-from estimation.types import PlaneSegmentation, View
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import InputError
+from acr.estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
+from acr.estimation.planes import PlaneConfig, erode, make_plane_source, segment_pair, segment_two_view
+from acr.estimation.planes.multi_homography import fit_homographies
+from acr.estimation.types import PlaneSegmentation, View
 
 W, H, F = 960, 640, 1300.0
 K = np.array([[F, 0, W / 2 - 0.5], [0, F, H / 2 - 0.5], [0, 0, 1.0]])

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from daemon.errors import ConfigError, StoreError
-from daemon.observer import IterationContext, ObserverGroup
-from daemon.records import InspectionResult, IterationRecord, Outcome, SparseDepth
-from daemon.recorder import RerunRecorder, open_command
-from drivers.rig import Frame
-from estimation.geometry import Pose, rotvec_to_R
-from estimation.types import RelativePose, View
+from acr.daemon.errors import ConfigError, StoreError
+from acr.daemon.observer import IterationContext, ObserverGroup
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome, SparseDepth
+from acr.daemon.recorder import RerunRecorder, open_command
+from acr.drivers.rig import Frame
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.estimation.types import RelativePose, View
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_store import make_features, make_reference  # noqa: E402
@@ -194,7 +194,7 @@ def test_afd_only_when_computed_and_final_frame_once(tmp_path):
 
 
 def test_live_url_forms(tmp_path):
-    from daemon.recorder import normalize_live_url
+    from acr.daemon.recorder import normalize_live_url
 
     assert normalize_live_url("") == ""
     assert normalize_live_url("http://10.0.0.5:9876/proxy") == "rerun+http://10.0.0.5:9876/proxy"
@@ -288,7 +288,7 @@ def test_live_stream_reaches_a_viewer_on_loopback(tmp_path):
 KILLED_WRITER = """
 import sys, time
 sys.path.insert(0, {tests!r})
-from daemon.recorder import RerunRecorder
+from acr.daemon.recorder import RerunRecorder
 from test_recorder import run_inspection
 rec = RerunRecorder({logs!r}, "north-wall", image_max_side=64)
 def hang(result):                      # killed before the recording is closed
@@ -303,7 +303,7 @@ def test_recording_of_a_killed_daemon_is_finished_at_startup(tmp_path):
     import os
     import signal
 
-    from daemon.recorder import finish_interrupted_recordings
+    from acr.daemon.recorder import finish_interrupted_recordings
 
     logs, marker = tmp_path / "logs", tmp_path / "marker"
     good = RerunRecorder(logs, "apse", now=NOW)
@@ -337,7 +337,7 @@ def texts_of(path: Path) -> list[str]:
 
 
 def test_shared_stream_writes_separate_recordings_with_their_own_ids(tmp_path):
-    from daemon.recorder import SHARED_STREAM_ID, SharedStream
+    from acr.daemon.recorder import SHARED_STREAM_ID, SharedStream
 
     shared = SharedStream()
     paths = []
@@ -364,7 +364,7 @@ def test_shared_stream_writes_separate_recordings_with_their_own_ids(tmp_path):
 
 
 def test_unrelabelled_file_gets_its_own_id_at_start_up(tmp_path):
-    from daemon.recorder import SHARED_STREAM_ID, SharedStream, finish_interrupted_recordings
+    from acr.daemon.recorder import SHARED_STREAM_ID, SharedStream, finish_interrupted_recordings
 
     # a daemon stopped between close and relabelling: the file still carries the shared id
     rec = RerunRecorder(tmp_path, "north-wall", image_max_side=64, now=NOW, stream=SharedStream(rerun_cli="/nonexistent"))
@@ -383,11 +383,11 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
     import dataclasses
     import threading
 
-    from daemon.config import parse_config
-    from daemon.control import ControlClient
-    from daemon.procedures import _SharedRecorderFactory
-    from daemon.service import Daemon
-    from drivers.errors import MotionTimeout
+    from acr.daemon.config import parse_config
+    from acr.daemon.control import ControlClient
+    from acr.daemon.procedures import _SharedRecorderFactory
+    from acr.daemon.service import Daemon
+    from acr.drivers.errors import MotionTimeout
     from test_control import Gate, PointRig, _procedures, _wait, _wait_idle
 
     class FailingRig(PointRig):
@@ -440,7 +440,7 @@ def test_daemon_logs_state_transitions_and_faults_into_the_recording(tmp_path):
 
 
 def test_change_map_is_logged_in_the_shown_reference_image_once(tmp_path):
-    from estimation.changes import detect_changes
+    from acr.estimation.changes import detect_changes
 
     rec = RerunRecorder(tmp_path / "logs", "north-wall", image_max_side=64, now=NOW)
     from test_changes import _shade, _texture

@@ -8,10 +8,10 @@ import dataclasses
 import numpy as np
 from rerun.chunk import RrdReader
 
-from daemon.observer import ObserverGroup
-from daemon.recorder import (AXES_ENTITY, MOTION_ENTITY, PROPERTIES_NAME, RerunRecorder, append_entry,
+from acr.daemon.observer import ObserverGroup
+from acr.daemon.recorder import (AXES_ENTITY, MOTION_ENTITY, PROPERTIES_NAME, RerunRecorder, append_entry,
                              blueprint)
-from estimation.geometry import Pose
+from acr.estimation.geometry import Pose
 from test_recorder import NOW, column, run_inspection, verify
 
 MOVE_SCALE_M = 0.07          # the "refined" length, different from every S_i the records carry

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from twin.render import Renderer
-from twin.scene import parse_scene, shipped_scene
-from estimation.geometry import Pose, rotvec_to_R
+from acr.twin.render import Renderer
+from acr.twin.scene import parse_scene, shipped_scene
+from acr.estimation.geometry import Pose, rotvec_to_R
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_labels_match_projected_plane_to_a_fraction_of_a_pixel(ci):
 
 
 def test_depth_is_the_camera_z_of_the_plane(ci):
-    from twin.render import plane_params_cam
+    from acr.twin.render import plane_params_cam
     sc, r = ci
     T = _pose(sc)
     out = r.render(T, "reference", seed=0)
@@ -230,7 +230,7 @@ def test_column_and_box_pixels_lie_on_their_surfaces(ci):
 
 
 def test_shared_texture_cache_builds_each_texture_once(ci_doc):
-    from twin.render import TextureCache
+    from acr.twin.render import TextureCache
     doc = _tiny_doc(ci_doc)
     sc = parse_scene(doc, source="tiny")
     cache = TextureCache()

@@ -5,11 +5,11 @@ import os
 
 import pytest
 
-from daemon.config import RetentionSection, parse_config
-from daemon.errors import ConfigError
-from daemon.records import InspectionResult, Outcome
-from daemon.retention import DAY_S, apply_retention
-from daemon.store import ReferenceStore
+from acr.daemon.config import RetentionSection, parse_config
+from acr.daemon.errors import ConfigError
+from acr.daemon.records import InspectionResult, Outcome
+from acr.daemon.retention import DAY_S, apply_retention
+from acr.daemon.store import ReferenceStore
 
 NOW = 1_800_000_000.0
 

@@ -14,13 +14,13 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.cli import main
-from daemon.config import parse_config
-from daemon.control import ControlClient, ReplyError
-from daemon.errors import RequestError
-from daemon.rig_control import edge_positions, si_values
-from daemon.service import Daemon
-from drivers.rig import AxisReport
+from acr.daemon.cli import main
+from acr.daemon.config import parse_config
+from acr.daemon.control import ControlClient, ReplyError
+from acr.daemon.errors import RequestError
+from acr.daemon.rig_control import edge_positions, si_values
+from acr.daemon.service import Daemon
+from acr.drivers.rig import AxisReport
 from test_control import Gate, PointRig, _procedures, _wait, _wait_idle, serve_daemon
 
 LINEAR = {"x": True, "yaw": False}
@@ -105,7 +105,7 @@ def test_rig_commands_on_the_emulated_rig(emulated, tmp_path, capsys):
     with pytest.raises(ReplyError) as e:
         client.request("rig_capture", timeout_s=0.001)
     assert e.value.kind == "deadline" and client.request("status")["state"] == "idle"
-    from drivers.errors import CaptureError
+    from acr.drivers.errors import CaptureError
     d._enter_fault(CaptureError("no frame (test)"), "rig_capture")
     assert client.request("status")["state"] == "fault"
     with pytest.raises(ReplyError, match="'rig_jog' refused in fault") as e:
@@ -156,6 +156,6 @@ def test_motion_refused_while_a_job_runs(tmp_path):
 
 def test_every_rig_command_has_one_handler():
     """The handler table and the command sets the daemon checks requests against name the same commands."""
-    from daemon.rig_control import RIG_COMMANDS, RigCommands
+    from acr.daemon.rig_control import RIG_COMMANDS, RigCommands
 
     assert set(RigCommands(None, "twin", lambda exc, where: None).handlers) == RIG_COMMANDS

@@ -20,16 +20,16 @@ import pytest
 
 from test_control import Gate, PointRig, _procedures, _wait, _wait_idle, daemon_env  # noqa: F401 (fixture)
 
-from daemon.config import parse_config
-from daemon.control import ControlClient, ReplyError
-from daemon.errors import DiskError, InstanceLockedError
-from daemon.persist import STATE_FILE, Activity, InstanceLock, PersistedState, atomic_write_json
-from daemon.procedures import Procedures
-from daemon.records import InspectionResult, Outcome
-from daemon.service import Daemon
-from daemon.store import ReferenceStore
-from drivers.errors import DriverError, MotionAborted
-from firmware_protocols.motion_profile import stopping_time
+from acr.daemon.config import parse_config
+from acr.daemon.control import ControlClient, ReplyError
+from acr.daemon.errors import DiskError, InstanceLockedError
+from acr.daemon.persist import STATE_FILE, Activity, InstanceLock, PersistedState, atomic_write_json
+from acr.daemon.procedures import Procedures
+from acr.daemon.records import InspectionResult, Outcome
+from acr.daemon.service import Daemon
+from acr.daemon.store import ReferenceStore
+from acr.drivers.errors import DriverError, MotionAborted
+from acr.firmware_protocols.motion_profile import stopping_time
 
 REPO = Path(__file__).resolve().parent.parent
 STANDSTILL_MARGIN_S = 0.1      # issue 13: standstill within the deceleration time + 100 ms
@@ -72,7 +72,7 @@ def _moving_procedures(rig, targets: dict[str, float], moved: threading.Event) -
 
 @pytest.fixture(scope="module")
 def emulated_rig():
-    from daemon.emulated_rig import EmulatedRig
+    from acr.daemon.emulated_rig import EmulatedRig
 
     r = EmulatedRig(seed=7)
     yield r
@@ -92,7 +92,7 @@ def _standstill_seconds(rig, t0: float, bound_s: float) -> dict[str, float]:
 
 def _seed_reference(state_dir: Path, rig) -> None:
     from test_control import _features
-    from daemon.records import ReferenceData
+    from acr.daemon.records import ReferenceData
     import numpy as np
 
     img = np.full((48, 64), 100, np.uint8)
@@ -296,7 +296,7 @@ def test_100_slow_and_idle_clients_do_not_starve_status_or_abort(daemon_env):
         print(f"SLOW CLIENTS: worst status/abort answer {worst * 1e3:.0f} ms with 100 slow/idle clients")
         assert worst < ANSWER_S, worst
         # the CLI too (a new process: its start-up is not the daemon's answer time)
-        out = subprocess.run([sys.executable, "-m", "daemon.cli", "status", "--json", "--socket",
+        out = subprocess.run([sys.executable, "-m", "acr.daemon.cli", "status", "--json", "--socket",
                               str(d.config.daemon.socket_path)], capture_output=True, text=True, timeout=60)
         assert out.returncode == 0 and json.loads(out.stdout)["state"] == "idle", out.stderr
         # the slow ones are cut at their request deadline (5 s from the first byte), not served forever
@@ -530,8 +530,8 @@ import sys, threading
 sys.path.insert(0, {tests!r}); sys.path.insert(0, {repo!r})
 from pathlib import Path
 from test_control import Gate, PointRig, _procedures
-from daemon.config import parse_config
-from daemon.service import Daemon
+from acr.daemon.config import parse_config
+from acr.daemon.service import Daemon
 cfg = parse_config({{"rig": {{"type": "test"}}, "sites": {{"wall": {{}}}}, "daemon": {{}}}}, Path({cfg!r}), env={{}})
 sys.exit(Daemon(cfg, procedures=_procedures(PointRig(), Gate())).run())
 """
@@ -603,7 +603,7 @@ def test_clear_fault_rearms_the_drives(tmp_path, emulated_rig):
 
 # ----------------------------------------------------------------------------- child processes
 def test_bounded_subprocess_kills_its_whole_group_on_timeout():
-    from daemon.recorder import run_bounded
+    from acr.daemon.recorder import run_bounded
 
     t0 = time.monotonic()
     with pytest.raises(subprocess.TimeoutExpired):
@@ -614,7 +614,7 @@ def test_bounded_subprocess_kills_its_whole_group_on_timeout():
 
 
 def test_a_directory_named_rrd_does_not_hang_start_up(tmp_path):
-    from daemon.recorder import finish_interrupted_recordings
+    from acr.daemon.recorder import finish_interrupted_recordings
 
     (tmp_path / "x.rrd").mkdir()
     (tmp_path / ".tmp-y.partial").mkdir()
@@ -729,7 +729,7 @@ _FULL_LOGS_CHILD = """
 import datetime, os, sys, time
 from pathlib import Path
 sys.path.insert(0, "tests")
-from daemon.recorder import FLUSH_TIMEOUT_S, RerunRecorder, SharedStream
+from acr.daemon.recorder import FLUSH_TIMEOUT_S, RerunRecorder, SharedStream
 from test_safety_daemon import _fill
 
 mnt = Path(sys.argv[1])
@@ -774,13 +774,13 @@ sys.path.insert(0, {tests!r}); sys.path.insert(0, {repo!r})
 from pathlib import Path
 import numpy as np
 from test_control import PointRig, _features
-from daemon.config import parse_config
-from daemon.observer import IterationContext
-from daemon.procedures import default_procedures
-from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
-from daemon.service import run_daemon
+from acr.daemon.config import parse_config
+from acr.daemon.observer import IterationContext
+from acr.daemon.procedures import default_procedures
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
+from acr.daemon.service import run_daemon
 from dataclasses import replace
-from estimation.types import View
+from acr.estimation.types import View
 
 import logging; logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
 go = Path({go!r})

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from firmware_protocols.motion_profile import (MotionLimits, ProfileGenerator, profile_velocity, stopping_time,
+from acr.firmware_protocols.motion_profile import (MotionLimits, ProfileGenerator, profile_velocity, stopping_time,
                                                trapezoid_duration)
 
 

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from estimation.errors import DegenerateGeometryError, InputError, TooFewFeaturesError
-from estimation.geometry import rotvec_to_R
-from estimation.scale import (
+from acr.estimation.errors import DegenerateGeometryError, InputError, TooFewFeaturesError
+from acr.estimation.geometry import rotvec_to_R
+from acr.estimation.scale import (
     iteration_scale, metric_pose_from_reference_depth, metric_pose_pnp, reference_depth, scale_from_reference_depth,
     solve_depth_scale, sparse_depth,
     translation_direction_pure,

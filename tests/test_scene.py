@@ -8,8 +8,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from drivers.errors import DriverConfigError
-from twin.scene import SCENES_DIR, SPLITS, SceneError, load_scene, parse_scene, shipped_scene, shipped_scene_names
+from acr.drivers.errors import DriverConfigError
+from acr.twin.scene import SCENES_DIR, SPLITS, SceneError, load_scene, parse_scene, shipped_scene, shipped_scene_names
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +155,7 @@ def test_split_halves_are_disjoint_and_each_scene_has_small_changes():
 
 
 def test_sub_folder_names_resolve_and_unsafe_names_refuse():
-    from daemon.composition import resolve_scene
+    from acr.daemon.composition import resolve_scene
 
     p = shipped_scene("validation/chapel_niche")
     assert p == SCENES_DIR / "validation" / "chapel_niche.toml"
@@ -178,7 +178,7 @@ def test_image_texture_relative_to_scene_file(tmp_path, ci_doc):
 
 
 def test_paper_light_sweep_is_the_13_by_13_grid(ci_doc):
-    from twin.scene import paper_light_sweep
+    from acr.twin.scene import paper_light_sweep
     sc = parse_scene(ci_doc, source="ci.toml")
     grid = paper_light_sweep(sc.lighting("reference"))
     assert len(grid) == 169

@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from daemon.sdnotify import Notifier, NotifyError, watchdog_interval
+from acr.daemon.sdnotify import Notifier, NotifyError, watchdog_interval
 
 
 def _listener(address):

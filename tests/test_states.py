@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from daemon.states import (
+from acr.daemon.states import (
     PHASE_TRANSITIONS, TRANSITIONS, DaemonState, IllegalTransitionError, InspectionPhase, StateMachine,
     table_markdown,
 )
@@ -59,7 +59,7 @@ def test_transition_allowed_exactly_when_the_lifecycle_says(src, dst):
 def test_inspection_phases_in_order_and_reset_on_leaving(caplog):
     seen = []
     m = StateMachine(listeners=(lambda tr, mach: seen.append(tr.target),))
-    with caplog.at_level(logging.INFO, logger="daemon.states"):
+    with caplog.at_level(logging.INFO, logger="acr.daemon.states"):
         m.transition(S.IDLE, "started")
         m.transition(S.INSPECTING, "inspect demo")
         for ph in (P.INITIALIZATION, P.ITERATING):

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.errors import CorruptBundleError, StoreError
-from daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData, SparseDepth
-from daemon.store import SCHEMA_VERSION, ReferenceStore
-from estimation.camera_model import Intrinsics
-from estimation.types import Features, PlaneSegmentation
+from acr.daemon.errors import CorruptBundleError, StoreError
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData, SparseDepth
+from acr.daemon.store import SCHEMA_VERSION, ReferenceStore
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.types import Features, PlaneSegmentation
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -247,7 +247,7 @@ def test_leftover_temp_dir_is_removed_and_old_bundle_loads(tmp_path):
 CRASHER = textwrap.dedent("""
     import os, sys, time
     sys.path.insert(0, {tests!r})
-    import daemon.store as store_mod
+    import acr.daemon.store as store_mod
     from test_store import make_reference
     calls = [0]
     real = store_mod._write_file

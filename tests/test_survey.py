@@ -12,16 +12,16 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.errors import CorruptBundleError
-from daemon.inspection import InspectionConfig, capture_reference
-from daemon.observer import InspectionObserver
-from daemon.store import ReferenceStore
-from drivers.errors import LimitError
-from drivers.rig import Frame, MoveReport, Rig
-from estimation.features import FeatureConfig, extract_features
-from estimation.geometry import Pose
-from estimation.survey import SurveyConfig, SurveyView, build_survey, plan_baselines
-from estimation.survey_geometry import rotation_from_directions
+from acr.daemon.errors import CorruptBundleError
+from acr.daemon.inspection import InspectionConfig, capture_reference
+from acr.daemon.observer import InspectionObserver
+from acr.daemon.store import ReferenceStore
+from acr.drivers.errors import LimitError
+from acr.drivers.rig import Frame, MoveReport, Rig
+from acr.estimation.features import FeatureConfig, extract_features
+from acr.estimation.geometry import Pose
+from acr.estimation.survey import SurveyConfig, SurveyView, build_survey, plan_baselines
+from acr.estimation.survey_geometry import rotation_from_directions
 from planar_scene import building, default_intrinsics, render
 
 INTR = default_intrinsics(480, 320, 50.0)
@@ -253,8 +253,8 @@ def test_a_damaged_survey_is_refused_by_name(captured, tmp_path):
 def test_scale_falls_back_to_pnp_on_the_reference_depth_when_the_refinement_keeps_no_point():
     """60 % wrong matches pull the refinement's first round away ("0 points reproject within
     2 px", issue 17 at 9-11 m); RANSAC PnP on the same (survey) depth still finds the step."""
-    from estimation.errors import TooFewFeaturesError
-    from estimation.scale import metric_pose_from_reference_depth, metric_pose_with_fallback
+    from acr.estimation.errors import TooFewFeaturesError
+    from acr.estimation.scale import metric_pose_from_reference_depth, metric_pose_with_fallback
 
     rng = np.random.default_rng(0)
     K = np.array([[1650.0, 0, 960], [0, 1650, 640], [0, 0, 1]])

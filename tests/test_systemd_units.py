@@ -241,9 +241,9 @@ WORKLOAD = textwrap.dedent("""
     sys.path.insert(0, tests)
     from test_recorder import run_inspection
     from test_store import make_reference
-    from daemon.recorder import RerunRecorder
-    from daemon.sdnotify import Notifier
-    from daemon.store import ReferenceStore
+    from acr.daemon.recorder import RerunRecorder
+    from acr.daemon.sdnotify import Notifier
+    from acr.daemon.store import ReferenceStore
     rec = RerunRecorder(out / "logs", "north-wall", image_max_side=64)
     run_inspection(rec, n_iter=2)
     store = ReferenceStore(out / "store"); store.save_reference(make_reference()); store.load_reference("north-wall")
@@ -432,7 +432,7 @@ if __name__ == "__main__":
 
 
 def test_config_error_exits_78_which_the_unit_does_not_restart(tmp_path, capsys):
-    from daemon.cli import main
+    from acr.daemon.cli import main
 
     bad = tmp_path / "acr.toml"
     bad.write_text('[daemon]\nqueue_inspection = true\n[rig]\ntype = "emulated"\n')       # misspelt key

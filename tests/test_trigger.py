@@ -8,11 +8,11 @@ import tty
 
 import pytest
 
-from drivers.errors import CommunicationError, DeviceFault, FirmwareVersionError
-from drivers.trigger import TriggerBoard
-from firmware_protocols.trigger import framing as fr
-from firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
-from firmware_protocols.trigger.framing import Command, NakCode
+from acr.drivers.errors import CommunicationError, DeviceFault, FirmwareVersionError
+from acr.drivers.trigger import TriggerBoard
+from acr.firmware_protocols.trigger import framing as fr
+from acr.firmware_protocols.trigger.emulator import TriggerBoardEmulator, TriggerFault
+from acr.firmware_protocols.trigger.framing import Command, NakCode
 
 
 # -- framing ------------------------------------------------------------------------------

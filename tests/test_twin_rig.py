@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from drivers.errors import LimitError, MotionTimeout
-from twin.render import Renderer
-from twin.scene import load_scene, shipped_scene
-from twin.stage import VirtualStage
-from twin.twin_rig import TwinRig
-from estimation.geometry import Pose, rotvec_to_R
+from acr.drivers.errors import LimitError, MotionTimeout
+from acr.twin.render import Renderer
+from acr.twin.scene import load_scene, shipped_scene
+from acr.twin.stage import VirtualStage
+from acr.twin.twin_rig import TwinRig
+from acr.estimation.geometry import Pose, rotvec_to_R
 
 
 @pytest.fixture(scope="module")

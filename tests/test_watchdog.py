@@ -14,16 +14,16 @@ from pathlib import Path
 
 import pytest
 
-from daemon.config import parse_config
-from daemon.control import ControlClient
-from daemon.health import WAIT_GRACE_S, HealthMonitor
-from daemon.sdnotify import Notifier
-from daemon.service import Daemon
-from drivers.axis import AxisKind, TravelLimits
-from drivers.rig import MoveReport
-from firmware_protocols.motion_profile import MotionLimits
+from acr.daemon.config import parse_config
+from acr.daemon.control import ControlClient
+from acr.daemon.health import WAIT_GRACE_S, HealthMonitor
+from acr.daemon.sdnotify import Notifier
+from acr.daemon.service import Daemon
+from acr.drivers.axis import AxisKind, TravelLimits
+from acr.drivers.rig import MoveReport
+from acr.firmware_protocols.motion_profile import MotionLimits
 from test_control import Gate, PointRig, _procedures, _wait, _wait_idle
-from twin.virtual_axis import VirtualAxis
+from acr.twin.virtual_axis import VirtualAxis
 
 SLOW_SPEED_M_S = 1e-3          # 1 mm/s
 ACCEL_M_S2 = 0.05
@@ -213,8 +213,8 @@ def test_start_up_extensions_stop_after_the_budget():
 
 
 def test_daemon_start_budget_includes_homing(tmp_path):
-    from daemon.health import START_BUDGET_S
-    from daemon.service import _home_timeout_s
+    from acr.daemon.health import START_BUDGET_S
+    from acr.daemon.service import _home_timeout_s
 
     cfg = parse_config({"rig": {"type": "hardware", "home_on_start": "yes", "home_timeout_s": 900}},
                        tmp_path / "acr.toml", env={})

@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from estimation.geometry import Pose
-from estimation.intrinsics_calibration import BoardSpec
+from acr.estimation.geometry import Pose
+from acr.estimation.intrinsics_calibration import BoardSpec
 
 from .render import Renderer
 from .scene import load_scene, shipped_scene

@@ -12,10 +12,10 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.camera import FrameSource
-from drivers.errors import CaptureError
-from drivers.trigger import TriggerResult
-from estimation.geometry import Pose
+from acr.drivers.camera import FrameSource
+from acr.drivers.errors import CaptureError
+from acr.drivers.trigger import TriggerResult
+from acr.estimation.geometry import Pose
 
 log = logging.getLogger(__name__)
 

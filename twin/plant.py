@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 
-from firmware_protocols.motion_profile import ProfileGenerator
+from acr.firmware_protocols.motion_profile import ProfileGenerator
 
 
 class AxisPlant(ProfileGenerator):

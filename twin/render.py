@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.geometry import Pose
 from .primitives import INF, PlaneGeom, Primitive, build_primitives
 from .scene import Lighting, Scene
 from .textures import ALBEDO_SCALE, GRAD_SCALE, MipTexture, build_texture

@@ -16,14 +16,14 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from estimation.camera_model import Intrinsics
-from estimation.errors import InputError
-from estimation.file_limits import FileKind, read_bounded
-from estimation.geometry import Pose, rotvec_to_R
-from drivers.axis import AxisKind
-from drivers.config_reader import REQUIRED, ConfigReader, config_message
-from drivers.errors import DriverConfigError, LimitError
-from drivers.kinematics import KinematicChain
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.errors import InputError
+from acr.estimation.file_limits import FileKind, read_bounded
+from acr.estimation.geometry import Pose, rotvec_to_R
+from acr.drivers.axis import AxisKind
+from acr.drivers.config_reader import REQUIRED, ConfigReader, config_message
+from acr.drivers.errors import DriverConfigError, LimitError
+from acr.drivers.kinematics import KinematicChain
 
 EPOCHS = ("reference", "inspection")
 PROCEDURAL_TEXTURES = ("mural", "stone", "brick", "plaster", "wood", "checker")

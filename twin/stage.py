@@ -18,9 +18,9 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from estimation.geometry import Pose
-from drivers.kinematics import KinematicChain, KinematicsError
-from firmware_protocols.motion_profile import MotionLimits
+from acr.estimation.geometry import Pose
+from acr.drivers.kinematics import KinematicChain, KinematicsError
+from acr.firmware_protocols.motion_profile import MotionLimits
 
 from .plant import AxisPlant
 from .scene import AxisMotion, Scene

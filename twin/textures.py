@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from estimation.errors import InputError
-from estimation.file_limits import read_image
+from acr.estimation.errors import InputError
+from acr.estimation.file_limits import read_image
 
 from .scene import MAX_TEXTURE_PX, ChangeSpec, TextureSpec
 

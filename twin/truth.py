@@ -11,11 +11,11 @@ from typing import Mapping
 
 import numpy as np
 
-from estimation.geometry import Pose, rotvec_to_R
+from acr.estimation.geometry import Pose, rotvec_to_R
 
-from drivers.errors import LimitError
-from drivers.kinematics import KinematicChain
-from drivers.truth import Disturbance, pose_error
+from acr.drivers.errors import LimitError
+from acr.drivers.kinematics import KinematicChain
+from acr.drivers.truth import Disturbance, pose_error
 from .scene import EPOCHS, Perturbation, Scene, SceneError
 
 # The disturbance when the scene declares none: a few centimetres and degrees, like a rig nudged

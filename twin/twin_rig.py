@@ -15,11 +15,11 @@ from typing import Mapping
 
 import numpy as np
 
-from estimation.camera_model import Intrinsics
-from estimation.geometry import Pose
-from drivers.errors import MotionTimeout
-from drivers.axis import AxisKind
-from drivers.rig import AxisReport, Frame, MoveReport, Rig
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.geometry import Pose
+from acr.drivers.errors import MotionTimeout
+from acr.drivers.axis import AxisKind
+from acr.drivers.rig import AxisReport, Frame, MoveReport, Rig
 from .plant import SimClock
 from .render import Renderer
 from .scene import Scene, load_scene

@@ -10,11 +10,11 @@ import threading
 import time
 from typing import Any
 
-from drivers.axes.config import UNIT_NAME, UNIT_SCALE, read_kind
-from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
-from drivers.config_reader import ConfigReader
-from drivers.errors import DeviceFault, MotionTimeout
-from firmware_protocols.motion_profile import MotionLimits, stopping_time
+from acr.drivers.axes.config import UNIT_NAME, UNIT_SCALE, read_kind
+from acr.drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
+from acr.drivers.config_reader import ConfigReader
+from acr.drivers.errors import DeviceFault, MotionTimeout
+from acr.firmware_protocols.motion_profile import MotionLimits, stopping_time
 
 from .plant import AxisPlant
 

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import cv2
 
-from estimation.errors import InputError
-from estimation.intrinsics_calibration import BOARD_KINDS, DIST_MODELS, BoardSpec, board_image, calibrate
+from acr.estimation.errors import InputError
+from acr.estimation.intrinsics_calibration import BOARD_KINDS, DIST_MODELS, BoardSpec, board_image, calibrate
 
 from .estimate import read_image
 
@@ -92,7 +92,7 @@ def cmd_board(args: argparse.Namespace) -> int:
 def cmd_twin_views(args: argparse.Namespace) -> int:
     """Views of the twin's ChArUco board (9x6 squares of 30 mm, markers 22 mm, DICT_5X5_100) to
     rehearse `acr camera calibrate` without a camera; the twin's lens is 640x480 with distortion."""
-    from daemon.composition import render_calibration_views
+    from acr.daemon.composition import render_calibration_views
 
     files = render_calibration_views(args.views, args.seed, Path(args.out))
     if args.json:

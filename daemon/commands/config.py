@@ -19,7 +19,7 @@ from ..dirs import check_not_a_file
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from daemon.composition import check_rig          # the drivers' bus libraries: imported only here
+    from acr.daemon.composition import check_rig          # the drivers' bus libraries: imported only here
 
     from ..procedures import default_procedures
 

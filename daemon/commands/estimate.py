@@ -24,11 +24,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from estimation.camera_model import Intrinsics, load_camera_file
-from estimation.errors import InputError
-from estimation.geometry import R_to_rotvec
-from estimation.types import POSE_METHODS as METHODS
-from estimation.types import View
+from acr.estimation.camera_model import Intrinsics, load_camera_file
+from acr.estimation.errors import InputError
+from acr.estimation.geometry import R_to_rotvec
+from acr.estimation.types import POSE_METHODS as METHODS
+from acr.estimation.types import View
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -66,7 +66,7 @@ DISTANCE_RANGE_M = (0.05, 30.0)
 
 def read_image(path: str, what: str) -> np.ndarray:
     """An image file as a numpy array; missing, unreadable or undecodable files raise InputError."""
-    from estimation.file_limits import FileKind, decode_image, read_bounded
+    from acr.estimation.file_limits import FileKind, decode_image, read_bounded
 
     p = Path(path)
     if not p.is_file():
@@ -79,7 +79,7 @@ def read_image(path: str, what: str) -> np.ndarray:
 
 
 def _view(path: str, what: str, intr: Intrinsics, aux_path: str | None, baseline) -> View:
-    from estimation.features import extract_features
+    from acr.estimation.features import extract_features
 
     img = read_image(path, what)
     h, w = img.shape[:2]
@@ -94,10 +94,10 @@ def _view(path: str, what: str, intr: Intrinsics, aux_path: str | None, baseline
 def _reference_depth(ref: View, K: np.ndarray, translation_m: float):
     """Metric depth at the reference's keypoints from its aux pair (a pure translation of known
     length, as the rig's reference capture does)."""
-    from estimation.acr_policy import pure_translation_depth
-    from estimation.errors import TooFewFeaturesError
-    from estimation.features import MatchConfig, match_features
-    from estimation.final_stage import ReferenceDepth
+    from acr.estimation.acr_policy import pure_translation_depth
+    from acr.estimation.errors import TooFewFeaturesError
+    from acr.estimation.features import MatchConfig, match_features
+    from acr.estimation.final_stage import ReferenceDepth
 
     m = match_features(ref.features, ref.aux.features, MatchConfig(ratio=0.7, mutual=True))
     if len(m) < 8:
@@ -125,7 +125,7 @@ def run_final_stage_pose(args: argparse.Namespace, t0: float) -> int:
     h, w = cur_img.shape[:2]
     if (w, h) != (intr.width, intr.height):
         raise InputError(f"cur image '{args.cur}': size {w}x{h} does not match the intrinsics file ({intr.width}x{intr.height})")
-    from estimation.final_stage import run_final_stage
+    from acr.estimation.final_stage import run_final_stage
 
     depth = _reference_depth(ref, intr.K, float(np.linalg.norm(cam.aux_baseline_ref)))
     t1 = time.perf_counter()
@@ -166,7 +166,7 @@ def run_pose(args: argparse.Namespace) -> int:
             raise InputError(f"{flag} given but {args.intrinsics} has no '{key}' (the aux camera's offset, metres)")
     ref = _view(args.ref, "ref", intr, args.ref_aux, cam.aux_baseline_ref)
     cur = _view(args.cur, "cur", intr, args.cur_aux, cam.aux_baseline_cur)
-    from estimation.i2pe import estimate_pose        # scipy and the whole estimator: only for this command
+    from acr.estimation.i2pe import estimate_pose        # scipy and the whole estimator: only for this command
 
     pose = estimate_pose(ref, cur, intr, method=args.method)
     out = pose.to_json()
@@ -224,7 +224,7 @@ def run_changes(args: argparse.Namespace) -> int:
                              f"({intr.width}x{intr.height})")
     else:
         intr = assumed_intrinsics(w, h)
-    from estimation.changes import detect_changes     # seconds to import: only for this command
+    from acr.estimation.changes import detect_changes     # seconds to import: only for this command
 
     res = detect_changes(ref, cur, depth_m=args.distance_m, K=intr.K)
     out = _out_dir(args.out)

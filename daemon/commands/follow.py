@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
 
-from daemon.control import ControlClient
+from acr.daemon.control import ControlClient
 
 STOP_SIGNALS: Final = (signal.SIGINT, signal.SIGTERM)
 # an aborted job ends within the rig's stopping time and one capture or estimate step

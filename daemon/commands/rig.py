@@ -16,7 +16,7 @@ import math
 import time
 from pathlib import Path
 
-from daemon.errors import DaemonError
+from acr.daemon.errors import DaemonError
 
 from .service import _client, _common, _emit
 

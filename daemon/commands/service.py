@@ -18,12 +18,12 @@ import time
 from pathlib import Path
 from typing import Any, Final
 
-from daemon.config import SOCKET_NAME, load_config
-from daemon.control import BacklogFullError, ControlClient, NotRunningError, ReplyError
-from daemon import exit_codes
-from daemon.error_kinds import ErrorKind
-from daemon.errors import ConfigError, DaemonError
-from daemon.profiles import SIM_PROFILE, SOURCE_DIR, profile_path
+from acr.daemon.config import SOCKET_NAME, load_config
+from acr.daemon.control import BacklogFullError, ControlClient, NotRunningError, ReplyError
+from acr.daemon import exit_codes
+from acr.daemon.error_kinds import ErrorKind
+from acr.daemon.errors import ConfigError, DaemonError
+from acr.daemon.profiles import SIM_PROFILE, SOURCE_DIR, profile_path
 
 REPO: Final = Path(__file__).resolve().parents[2]     # a checkout; absent in an installed package
 SYSTEM_SOCKET: Final = Path("/run/acr") / SOCKET_NAME
@@ -109,14 +109,14 @@ def _job_failed(job: dict) -> str:
 def cmd_daemon(args: argparse.Namespace) -> int:
     """Exit EXIT_CONFIG for a config the daemon cannot run with (acr.service does not restart
     on it: RestartPreventExitStatus=78); other start-up failures restart (devices may come back)."""
-    from daemon.service import run_daemon
-    from drivers.errors import DriverConfigError
+    from acr.daemon.service import run_daemon
+    from acr.drivers.errors import DriverConfigError
 
     try:
         config = load_config(args.config)
         return run_daemon(config)
     except (ConfigError, DriverConfigError) as exc:
-        from daemon.journal import stderr_line
+        from acr.daemon.journal import stderr_line
 
         print(stderr_line(f"acr: config error: {exc}"), file=sys.stderr)     # <3> in the journal
         return EXIT_CONFIG
@@ -140,7 +140,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         lines.append(f"recovered at start: {r['interrupted']} of {r['site']} was interrupted"
                      + (f"; recorded as result {r['result_id']}" if r.get("result_id") else ""))
     if st.get("fleet"):
-        from daemon.fleet.commands import link_line
+        from acr.daemon.fleet.commands import link_line
 
         lines.append(link_line(st["fleet"]))
     lines.append(f"rig: {st['rig']['type']}; sites: {', '.join(st['sites']) or 'none'}; pid {st['pid']}")
@@ -186,7 +186,7 @@ def summary_text(res: dict) -> str:
     if res.get("error"):
         lines.append(f"error: {res.get('error_kind')}: {res['error']}")
     if res.get("recording"):
-        from daemon.recorder import open_command      # rerun-sdk: seconds to import, only needed here
+        from acr.daemon.recorder import open_command      # rerun-sdk: seconds to import, only needed here
 
         lines.append(f"recording: {res['recording']}\n  open it: {open_command(res['recording'])}")
     return "\n".join(lines)
@@ -197,7 +197,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     if args.follow is not None:
         return _follow(args, client)
     if not args.site:
-        from daemon.errors import RequestError
+        from acr.daemon.errors import RequestError
 
         raise RequestError("acr inspect: give SITE (or --follow [JOB] to re-attach to a running job)",
                           hint="`acr sites` lists the sites")
@@ -206,7 +206,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         _emit(args, reply, f"inspection of {args.site} {reply['status']} as job {reply['job_id']}"
                            f" (follow it: acr status)")
         return 0
-    from daemon.commands.follow import end_as_signalled, wait_owning
+    from acr.daemon.commands.follow import end_as_signalled, wait_owning
 
     waited = wait_owning(client, reply["job_id"], wait_job, lambda: _client(args))   # Ctrl-C/SIGTERM abort it
     res = _result_json(waited.job)
@@ -219,7 +219,7 @@ def _follow(args: argparse.Namespace, client: ControlClient) -> int:
     """`acr inspect --follow [JOB]`: progress and result of a job another client (a timer) started."""
     job_id = args.follow or (client.request("status").get("job") or {}).get("job_id")
     if not job_id:
-        from daemon.errors import NotFoundError
+        from acr.daemon.errors import NotFoundError
 
         raise NotFoundError("no job is running to follow", hint="`acr history SITE` shows finished ones")
     job = wait_job(client, job_id, show=True)
@@ -296,7 +296,7 @@ def cmd_history(args: argparse.Namespace) -> int:
         lines += [_region_line(g) for g in ((r.get("changes") or {}).get("regions") or [])]
         lines += _files_lines(r)
     if args.trend:
-        from daemon.commands.trend import trend_lines
+        from acr.daemon.commands.trend import trend_lines
 
         lines += trend_lines(h, args.site, args.trend_png)
     _emit(args, h, "\n".join(lines))
@@ -406,7 +406,7 @@ def start_daemon(config: Path, workdir: Path, *, extra_env: dict | None = None) 
     env.pop("ACR_SOCKET", None)
     log_path = workdir / "daemon.log"
     with open(log_path, "ab") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "daemon", "--config", str(config)],
+        proc = subprocess.Popen([sys.executable, "-m", "acr.daemon.cli", "daemon", "--config", str(config)],
                                 stdout=log_file, stderr=subprocess.STDOUT, env=env, cwd=str(workdir),
                                 start_new_session=True)
     return proc, runtime / SOCKET_NAME, log_path

@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from estimation.policies import POLICIES, PolicySettings, make_policy
-from estimation.geometry import R_to_rotvec
+from acr.estimation.policies import POLICIES, PolicySettings, make_policy
+from acr.estimation.geometry import R_to_rotvec
 
 from .. import exit_codes
 # daemon.inspection imports the whole estimator (scipy: seconds): imported where it runs, so that
@@ -77,7 +77,7 @@ TRUTH_STEP_PX = 16
 def true_displacement_px(X_ref: np.ndarray, T_world_ref, T_world_cur, intrinsics) -> tuple[float, float]:
     """(mean, max) image displacement (px) of the reference's surface points X_ref (reference
     camera frame, metres) between the reference pose and T_world_cur (X_world = R X_cam + t)."""
-    from estimation.metrics import project_px
+    from acr.estimation.metrics import project_px
 
     T_cur_ref = T_world_cur.inverse() @ T_world_ref
     X_cur = X_ref @ T_cur_ref.R.T + T_cur_ref.t
@@ -140,7 +140,7 @@ def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int 
     path. ``policy_settings``: a method name (its defaults) or a config's [policy].
     ``truth_out``: filled with the twin's true image displacement (mean, max px) per iteration
     ("per_iteration") and at the end ("final") (one more render of the reference's depth)."""
-    from daemon.composition import build_rig
+    from acr.daemon.composition import build_rig
 
     from ..inspection import InspectionConfig, capture_reference, run_inspection
 
@@ -165,8 +165,8 @@ def run_sim(scene: str | Path, policy_settings: PolicySettings | str, seed: int 
             truth.go_to_start()
         result = run_inspection(rig, reference, policy, config, observer)
         if truth_out is not None:
-            from estimation.geometry import Pose
-            from estimation.metrics import points_from_depth
+            from acr.estimation.geometry import Pose
+            from acr.estimation.metrics import points_from_depth
 
             T_world_ref = Pose.from_dict(reference.meta["true_T_world_cam"])
             X_ref = points_from_depth(rig.renderer.render(T_world_ref, "reference", seed=0).depth,
@@ -194,7 +194,7 @@ def _settings(args: argparse.Namespace) -> tuple[PolicySettings, "InspectionConf
 def _cmd_run(args: argparse.Namespace) -> int:
     progress = None if args.json else _Progress(sys.stdout)
     policy, config = _settings(args)
-    from daemon.composition import resolve_scene       # a shipped scene name, as configs accept, or a file
+    from acr.daemon.composition import resolve_scene       # a shipped scene name, as configs accept, or a file
 
     scene = resolve_scene(args.scene, Path.cwd())
     truth: dict = {}

@@ -5,7 +5,7 @@ import datetime as dt
 import math
 from pathlib import Path
 
-from daemon.change_history import TrendPoint, plot_trend
+from acr.daemon.change_history import TrendPoint, plot_trend
 
 
 def _num(v: float | None, fmt: str) -> str:

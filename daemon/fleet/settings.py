@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Final
 from urllib.parse import urlsplit
 
-from drivers.config_reader import ConfigReader
+from acr.drivers.config_reader import ConfigReader
 
 # A rig name is one MQTT topic level and one S3 key part: no '/', '+', '#' or spaces.
 RIG_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_-]{1,64}$")

@@ -17,8 +17,8 @@ from typing import Any
 
 import canopen
 
-from drivers.config_reader import config_message
-from drivers.errors import DriverConfigError
+from acr.drivers.config_reader import config_message
+from acr.drivers.errors import DriverConfigError
 
 
 class _DispatchNetwork(canopen.Network):

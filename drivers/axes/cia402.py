@@ -32,12 +32,12 @@ import canopen
 from canopen.emcy import EmcyError
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
-from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
+from acr.drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
+from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
                             FirmwareVersionError, MotionTimeout)
-from firmware_protocols.cia402 import objects as cia
+from acr.firmware_protocols.cia402 import objects as cia
 
-from drivers.config_reader import ConfigReader, config_message
+from acr.drivers.config_reader import ConfigReader, config_message
 
 from .can_network import CanNetworkPool, SharedCanNetwork
 from .config import UNIT_NAME, UNIT_SCALE, read_kind

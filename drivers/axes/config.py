@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import math
 
-from drivers.axis import AxisKind
-from drivers.config_reader import ConfigReader
+from acr.drivers.axis import AxisKind
+from acr.drivers.config_reader import ConfigReader
 
 #: SI per display unit: linear axes are configured in mm, rotary axes in degrees.
 UNIT_NAME = {AxisKind.LINEAR: "mm", AxisKind.ROTARY: "deg"}

@@ -25,13 +25,13 @@ from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusException, ModbusIOException
 from pymodbus.pdu import ExceptionResponse
 
-from drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
-from drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
+from acr.drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
+from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
                             FirmwareVersionError, MotionTimeout)
-from firmware_protocols.motion_profile import trapezoid_duration
-from firmware_protocols.modbus_stage import registers
+from acr.firmware_protocols.motion_profile import trapezoid_duration
+from acr.firmware_protocols.modbus_stage import registers
 
-from drivers.config_reader import ConfigReader
+from acr.drivers.config_reader import ConfigReader
 
 from .config import UNIT_SCALE
 
