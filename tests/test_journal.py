@@ -46,9 +46,9 @@ def test_daemon_logging_prefixes_priorities_and_mutes_libraries(tmp_path):
             logging.getLogger("acr.daemon.service").exception("bug")
         f.seek(0)
         lines = f.read().splitlines()
-    assert lines[:3] == ["<6>daemon.service: ready", "<3>daemon.service: job 1 failed",
+    assert lines[:3] == ["<6>acr.daemon.service: ready", "<3>acr.daemon.service: job 1 failed",
                          "<4>pymodbus.logging: modbus device 3 timed out"]
-    assert lines[3] == "<3>daemon.service: bug" and all(ln.startswith("<3>") for ln in lines[4:])
+    assert lines[3] == "<3>acr.daemon.service: bug" and all(ln.startswith("<3>") for ln in lines[4:])
     assert any("ValueError: boom" in ln for ln in lines[4:])
 
 
@@ -57,7 +57,7 @@ def test_terminal_logging_and_verbosity():
     configure_logging(0, daemon=False, env={}, stream=buf)
     logging.getLogger("acr.daemon.x").info("hidden")
     logging.getLogger("acr.daemon.x").warning("shown")
-    assert buf.getvalue() == "WARNING daemon.x: shown\n"
+    assert buf.getvalue() == "WARNING acr.daemon.x: shown\n"
     configure_logging(2, daemon=True, env={}, stream=buf)         # -vv: libraries follow the root
     logging.getLogger("canopen.nmt").debug("nmt state")
     assert buf.getvalue().endswith("DEBUG canopen.nmt: nmt state\n")
