@@ -161,7 +161,8 @@ def final_stage_pair(ref: np.ndarray, cur: np.ndarray, intr: Intrinsics, pts: np
                      T_cur_ref: Pose) -> dict:
     """The final stage with the TRUE depth at the grid points (oracle depth): its rotation and
     translation error against T_cur_ref and the shared shift of its fitted displacement."""
-    from acr.estimation.final_stage import FinalStageConfig, ReferenceDepth, run_final_stage
+    from acr.estimation.depth import ReferenceDepth
+    from acr.estimation.final_stage import FinalStageConfig, run_final_stage
     from acr.estimation.geometry import rotation_error_deg
 
     h, w = depth.shape

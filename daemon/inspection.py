@@ -29,14 +29,15 @@ import numpy as np
 from acr.drivers.errors import DriverError, MotionAborted
 from acr.drivers.rig import Frame, Rig
 from acr.estimation.acr_policy import (
-    ACRPolicy, Decision, DepthMap, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
+    ACRPolicy, Decision, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
 from acr.estimation.changes import ChangeConfig, ChangeResult, detect_changes, plane_warps_from_matches
 from acr.estimation.changes import register as register_pair
 from acr.estimation.changes.regions import depth_from_sparse
 from acr.estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
 from acr.estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
-from acr.estimation.final_stage import FinalStageConfig, FinalStageResult, FinalVerdict, ReferenceDepth, run_final_stage
+from acr.estimation.depth import ReferenceDepth
+from acr.estimation.final_stage import FinalStageConfig, FinalStageResult, FinalVerdict, run_final_stage
 from acr.estimation.geometry import Pose
 from acr.estimation.i2pe import PoseConfig, estimate_pose
 from acr.estimation.metrics import afd
@@ -48,7 +49,7 @@ from acr.estimation.types import Features, RelativePose, View
 
 from .errors import DaemonError
 from .observer import InspectionObserver, IterationContext
-from .records import InspectionResult, IterationRecord, Outcome, ReferenceData, SparseDepth
+from .records import InspectionResult, IterationRecord, Outcome, ReferenceData
 from .survey_capture import capture_survey
 
 log = logging.getLogger(__name__)
@@ -134,7 +135,7 @@ def _move(rig: Rig, T_ee_new: Pose, config: InspectionConfig, observer: Inspecti
     return float(rig.move_relative(T_ee_new, timeout=config.move_timeout_s).seconds)
 
 
-def _pair_depth(feat_a, feat_b, intr, translation_m: float, source: str) -> tuple[DepthMap, np.ndarray]:
+def _pair_depth(feat_a, feat_b, intr, translation_m: float, source: str) -> tuple[ReferenceDepth, np.ndarray]:
     """Metric depth at view a's keypoints from a pure stage translation a -> b."""
     m = match_features(feat_a, feat_b, AUX_MATCH)
     if len(m) < 8:
@@ -202,16 +203,15 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
             planes = TwoViewPlaneSource(PlaneConfig(source="two-view")).segment(ref_view, intr)
         except EstimationError as exc:     # planes are optional here: i2PE segments on its own
             log.warning("reference planes not computed: %s", exc)
-    sparse = SparseDepth(depth.idx, depth.depth, depth.source)
     if survey is not None:
-        idx, D, _ = survey.keypoint_depth(feat)
-        if len(idx) >= 3:
-            sparse = SparseDepth(idx, D, "survey")
+        at_keypoints = survey.keypoint_depth(feat)
+        if len(at_keypoints) >= 3:
+            depth = at_keypoints
     reference = ReferenceData(
         site=site, image=frame.image, aux_image=aux.image,
         aux_translation_ee=np.asarray(config.aux_translation_m, dtype=np.float64), intrinsics=intr,
         axis_positions=dict(positions), features=feat, aux_features=feat_aux, planes=planes,
-        depth=sparse, survey=survey,
+        depth=depth, survey=survey,
         meta={"time": time.time(), "aux_baseline_cam_m": aux_baseline.tolist(),
               "aux_t_dir_cam": t_dir.tolist(), "timestamp": frame.timestamp,
               **({} if survey is None else {"survey_seconds": survey.capture_seconds,
@@ -241,7 +241,7 @@ def _ref_view(reference: ReferenceData) -> View:
 
 
 def _init_depth(rig: Rig, reference: ReferenceData, ref_view: View, policy: I2ACRPolicy, method: str,
-                config: InspectionConfig, observer: InspectionObserver) -> tuple[DepthMap, Frame, float, float]:
+                config: InspectionConfig, observer: InspectionObserver) -> tuple[ReferenceDepth, Frame, float, float]:
     """The paper's initialization: I0, known translation, I_init; D0 (Eq. 13), D_ref (Eq. 14).
     Returns the depth, the I_init frame (the first iteration starts there), motion and compute s."""
     intr = reference.intrinsics
@@ -262,7 +262,7 @@ def _init_depth(rig: Rig, reference: ReferenceData, ref_view: View, policy: I2AC
     idx, D = reference_depth(ratios, est.inlier_ref_idx, est.inlier_cur_idx, depth0.idx, depth0.depth)
     if len(idx) < 3:
         raise TooFewFeaturesError(f"init: {len(idx)} reference keypoints with depth (P <= L <= J)")
-    return DepthMap(idx, D, "init", reference.features.points[idx]), f_init, motion_s, time.perf_counter() - t0
+    return ReferenceDepth.at_keypoints(reference.features, idx, D, "init"), f_init, motion_s, time.perf_counter() - t0
 
 
 def _afd(a: np.ndarray, b: np.ndarray) -> float:
@@ -281,8 +281,7 @@ def _no_features(image: np.ndarray) -> Features:
 
 
 def _final_on(policy: ACRPolicy) -> bool:
-    return isinstance(policy, I2ACRPolicy) and policy.final_stage_attached and policy.depth is not None \
-        and policy.depth.pts is not None
+    return isinstance(policy, I2ACRPolicy) and policy.final_stage_attached and policy.depth is not None
 
 
 # The survey's dense depth is sampled for the final stage every this many px at 1920 px width
@@ -290,7 +289,7 @@ def _final_on(policy: ACRPolicy) -> bool:
 SURVEY_STEP_PX = 24.0
 
 
-def _final_depth(reference: ReferenceData, depth: DepthMap) -> ReferenceDepth:
+def _final_depth(reference: ReferenceData, depth: ReferenceDepth) -> ReferenceDepth:
     """The final stage's reference points: the survey's dense depth when the reference has one
     (points on a grid, with their sigma), else the policy's keypoint depth."""
     if reference.survey is not None:
@@ -298,7 +297,7 @@ def _final_depth(reference: ReferenceData, depth: DepthMap) -> ReferenceDepth:
         pts, D, S = reference.survey.sample(step)
         if len(pts) >= FinalStageConfig().min_inliers:
             return ReferenceDepth.from_image_points(pts, D, S, reference.intrinsics, "survey")
-    return ReferenceDepth(depth.pts, depth.depth, source=depth.source)
+    return depth
 
 
 def _final(policy: I2ACRPolicy, frame: Frame, reference: ReferenceData, config: InspectionConfig) -> FinalStageResult:
@@ -472,9 +471,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         if policy.needs_depth:
             observer.on_phase("initialization", config.depth_route)
             if config.depth_route == "ref-aux" and reference.depth is not None:
-                idx = np.asarray(reference.depth.idx, dtype=np.int64)
-                policy.set_depth(DepthMap(idx, np.asarray(reference.depth.depth), reference.depth.source,
-                                          reference.features.points[idx]))
+                policy.set_depth(reference.depth)
             else:
                 depth, first_frame, _, c = _init_depth(rig, reference, ref_view, policy, method, config, observer)
                 compute_s += c
@@ -482,7 +479,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             aux_dir = reference.meta.get("aux_t_dir_cam")
             if aux_dir is not None:        # X_aux = X_ref + t_dir S: the camera moved by -t_dir S
                 policy.add_translation_pair(reference.aux_translation_ee, -np.asarray(aux_dir, dtype=np.float64))
-            if isinstance(policy, I2ACRPolicy) and policy.depth is not None and policy.depth.pts is not None:
+            if isinstance(policy, I2ACRPolicy) and policy.depth is not None:
                 policy.attach_final_stage()
         observer.on_phase("iterating", policy.name)
         reason = f"the loop guard of {LOOP_GUARD_ITERATIONS} iterations ended it"
@@ -512,7 +509,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
             observer.on_iteration(IterationContext(
                 record, reference, cur_view, est,
-                None if depth is None else SparseDepth(depth.idx, depth.depth, depth.source),
+                depth,
                 move_pose=None if record.commanded is None else decision.camera_motion))
             if aborting:
                 raise InspectionAborted("aborted before a motion")

@@ -7,10 +7,11 @@ import logging
 from dataclasses import dataclass
 
 from acr.drivers.rig import Frame
+from acr.estimation.depth import ReferenceDepth
 from acr.estimation.geometry import Pose
 from acr.estimation.types import RelativePose, View
 
-from .records import InspectionResult, IterationRecord, ReferenceData, SparseDepth
+from .records import InspectionResult, IterationRecord, ReferenceData
 
 log = logging.getLogger(__name__)
 
@@ -23,7 +24,7 @@ class IterationContext:
     reference: ReferenceData
     cur_view: View
     estimate: RelativePose | None
-    depth: SparseDepth | None
+    depth: ReferenceDepth | None
     # The metric T_cur_ref (X_cur = R X_ref + t, metres) the policy moved by, after its scale
     # refinement; None when the iteration commanded no motion.
     move_pose: Pose | None = None

@@ -61,12 +61,13 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from acr.estimation.camera_model import Intrinsics
+from acr.estimation.depth import ReferenceDepth
 from acr.estimation.geometry import Pose
 from acr.estimation.types import Features, PlaneSegmentation
 
 from .errors import ConfigError, StoreError
 from .observer import InspectionObserver, IterationContext
-from .records import InspectionResult, Outcome, ReferenceData, SparseDepth
+from .records import InspectionResult, Outcome, ReferenceData
 from .store import validate_site
 
 log = logging.getLogger(__name__)
@@ -832,11 +833,11 @@ class RerunRecorder(InspectionObserver):
             f"aux stage translation {np.linalg.norm(t) * 1e3:.1f} mm", level="INFO"))
         self._flush()
 
-    def _depth(self, ref: ReferenceData, depth: SparseDepth, static: bool = False) -> None:
-        """Back-project the sparse depth (metres along z) through the full-res K: reference frame."""
+    def _depth(self, ref: ReferenceData, depth: ReferenceDepth, static: bool = False) -> None:
+        """Back-project the keypoint depth (metres along z) through the full-res K: reference frame."""
         idx = np.asarray(depth.idx, dtype=np.int64)
-        uv1 = np.column_stack([ref.features.points[idx], np.ones(idx.size)])
-        X_ref = (uv1 @ ref.intrinsics.K_inv.T) * np.asarray(depth.depth, dtype=np.float64)[:, None]
+        uv1 = np.column_stack([depth.pts, np.ones(len(depth))])
+        X_ref = (uv1 @ ref.intrinsics.K_inv.T) * depth.depth[:, None]
         labels = ref.planes.label_of(ref.features.keypoints[idx]) if ref.planes is not None else np.zeros(idx.size)
         self._log("world/depth", rr.Points3D(X_ref, class_ids=_class_ids(labels), radii=0.01), static=static)
 

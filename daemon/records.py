@@ -13,22 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from acr.estimation.camera_model import Intrinsics
+from acr.estimation.depth import ReferenceDepth
 from acr.estimation.geometry import Pose
 from acr.estimation.survey import ReferenceSurvey
 from acr.estimation.types import Features, PlaneSegmentation
-
-
-@dataclass(frozen=True)
-class SparseDepth:
-    """Metric depth (metres, along the optical axis) at reference keypoints.
-
-    ``idx``: indices into the reference Features; ``depth``: (P,) metres. Source says how it
-    was obtained ("ref-aux" from the reference's own aux pair, or "init" by the paper's route).
-    """
-
-    idx: np.ndarray
-    depth: np.ndarray
-    source: str
 
 
 @dataclass(frozen=True)
@@ -44,7 +32,7 @@ class ReferenceData:
     features: Features
     aux_features: Features
     planes: PlaneSegmentation | None = None
-    depth: SparseDepth | None = None
+    depth: ReferenceDepth | None = None   # at the reference keypoints (idx set)
     meta: dict = field(default_factory=dict)   # time, software version, operator note, light...
     # The reference survey (estimation/survey.py): dense metric depth with its sigma, 3-D planes
     # (reference camera frame); ``survey.sample(step_px)`` and ``survey.segmentation()``. None for

@@ -44,13 +44,14 @@ import cv2
 import numpy as np
 
 from acr.estimation.camera_model import Intrinsics
+from acr.estimation.depth import ReferenceDepth
 from acr.estimation.errors import EstimationError, InputError
 from acr.estimation.file_limits import FileKind, decode_image, read_bounded
 from acr.estimation.survey import survey_from_arrays, survey_to_arrays
 from acr.estimation.types import Features, PlaneSegmentation
 
 from .errors import CorruptBundleError, StoreError, disk_error
-from .records import InspectionResult, ReferenceData, SparseDepth
+from .records import InspectionResult, ReferenceData
 
 log = logging.getLogger(__name__)
 
@@ -250,7 +251,9 @@ def _npz(**arrays: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _check_depth(depth: SparseDepth, n_features: int) -> None:
+def _check_depth(depth: ReferenceDepth, n_features: int) -> None:
+    if depth.idx is None:
+        raise StoreError("depth: a reference keeps depth at its keypoints (idx), got points without indices")
     idx = np.asarray(depth.idx)
     d = np.asarray(depth.depth, dtype=np.float64)
     if idx.ndim != 1 or d.shape != idx.shape or not np.issubdtype(idx.dtype, np.integer):
@@ -442,8 +445,8 @@ class ReferenceStore:
                 planes = PlaneSegmentation(labels, float(desc["planes"]["scale"]), str(desc["planes"]["source"]))
             if desc["depth"] is not None:
                 with np.load(io.BytesIO(m["depth.npz"]), allow_pickle=False) as z:
-                    depth = SparseDepth(z["idx"].astype(np.int64), z["depth"].astype(np.float64),
-                                        str(desc["depth"]["source"]))
+                    depth = ReferenceDepth.at_keypoints(features, z["idx"].astype(np.int64),
+                                                        z["depth"].astype(np.float64), str(desc["depth"]["source"]))
         except (KeyError, TypeError, ValueError, AttributeError, OSError, EstimationError) as exc:
             raise CorruptBundleError(str(path), "content", f"{type(exc).__name__}: {exc}") from None
         meta["reference_id"] = bundle_id
@@ -454,7 +457,7 @@ class ReferenceStore:
             planes=planes, depth=depth, meta=meta, survey=survey,
         )
 
-    def update_depth(self, site: str, depth: SparseDepth) -> str:
+    def update_depth(self, site: str, depth: ReferenceDepth) -> str:
         """A new bundle version of the current reference with ``depth``; the old one stays in
         history. Members are copied byte for byte after verification (no re-encoding)."""
         path, old_id = self._bundle_dir(site, None)

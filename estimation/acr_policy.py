@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .depth import ReferenceDepth
 from .errors import DegenerateGeometryError, InputError, numerical_errors, TooFewFeaturesError
 from .final_stage import FinalStageResult
 from .geometry import Pose, R_to_rotvec, rotvec_to_R
@@ -217,33 +218,9 @@ class HistoryEntry:
     decision: Decision
 
 
-@dataclass(frozen=True)
-class DepthMap:
-    """Metric depth (metres) at reference keypoint indices; ``source``: "ref-aux" or "init";
-    ``pts``: (N,2) undistorted full-resolution reference pixels of those keypoints (None: not
-    known; the policy then judges a remaining motion on each pair's inliers only)."""
-
-    idx: np.ndarray
-    depth: np.ndarray
-    source: str
-    pts: np.ndarray | None = None
-
-    def lookup(self, ref_idx: np.ndarray) -> np.ndarray:
-        """(P,) depths for the given reference keypoint indices, nan where unknown."""
-        order = np.argsort(self.idx)
-        sorted_idx = self.idx[order]
-        ref_idx = np.asarray(ref_idx, dtype=np.int64)
-        pos = np.clip(np.searchsorted(sorted_idx, ref_idx), 0, max(len(sorted_idx) - 1, 0))
-        out = np.full(len(ref_idx), np.nan)
-        if len(sorted_idx):
-            hit = sorted_idx[pos] == ref_idx
-            out[hit] = self.depth[order][pos[hit]]
-        return out
-
-
 @numerical_errors("depth")
 def pure_translation_depth(pts_a: np.ndarray, pts_b: np.ndarray, idx_a: np.ndarray, K: np.ndarray,
-                           translation_m: float, source: str) -> tuple[DepthMap, np.ndarray]:
+                           translation_m: float, source: str) -> tuple[ReferenceDepth, np.ndarray]:
     """Depth of view a's keypoints from a pure stage translation a -> b of known length.
 
     R_b_a = I (a translation of the stage is a translation of the camera whatever the hand-eye,
@@ -257,7 +234,7 @@ def pure_translation_depth(pts_a: np.ndarray, pts_b: np.ndarray, idx_a: np.ndarr
     ok = np.isfinite(D_a) & (D_a > 0)
     if int(ok.sum()) < 3:
         raise TooFewFeaturesError(f"i2acr: {int(ok.sum())} points with depth from the {source} pair")
-    return DepthMap(idx[ok], D_a[ok], source, np.asarray(pts_a, dtype=np.float64)[inl][ok]), t_dir
+    return ReferenceDepth(np.asarray(pts_a, dtype=np.float64)[inl][ok], D_a[ok], source=source, idx=idx[ok]), t_dir
 
 
 class ACRPolicy(abc.ABC):
@@ -392,7 +369,7 @@ class I2ACRPolicy(ACRPolicy):
     def __init__(self, config: I2ACRConfig = I2ACRConfig()) -> None:
         super().__init__()
         self.config = config
-        self.depth: DepthMap | None = None
+        self.depth: ReferenceDepth | None = None
         self._best_err = math.inf
         self._grew = 0
         self._last_step_px: float | None = None     # predicted displacement of the last commanded step
@@ -410,20 +387,16 @@ class I2ACRPolicy(ACRPolicy):
         """The known stage translation t_B_init (T_ee_new, pure translation)."""
         return Pose(np.eye(3), np.asarray(self.config.init_translation_m, dtype=np.float64))
 
-    def set_depth(self, depth: DepthMap) -> None:
+    def set_depth(self, depth: ReferenceDepth) -> None:
         self.depth = depth
 
     def _surface(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         """(N,3) reference-frame points (metres) and their (N,2) reference pixels on which a
-        remaining motion is judged: every reference keypoint with depth when the depth map
-        carries its pixels (the whole reference image, as the issue's true image displacement),
-        else this pair's inliers with depth."""
+        remaining motion is judged: every reference point with depth (the whole reference image,
+        not only this pair's inliers, as the true image displacement is measured)."""
         if self.depth is None:
             return np.zeros((0, 3)), np.zeros((0, 2))
-        if self.depth.pts is not None:
-            q, D = np.asarray(self.depth.pts, dtype=np.float64), np.asarray(self.depth.depth, dtype=np.float64)
-        else:
-            q, D = np.asarray(obs.pts_ref, dtype=np.float64), self.depth.lookup(obs.ref_idx)
+        q, D = self.depth.pts, self.depth.depth
         ok = np.isfinite(D) & (D > 0)
         q = q[ok]
         X = np.column_stack([q, np.ones(len(q))]) @ np.linalg.inv(np.asarray(obs.K, dtype=np.float64)).T * D[ok][:, None]

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from .camera_model import Intrinsics
+from .depth import ReferenceDepth, undistort_points
 from .errors import InputError, TooFewFeaturesError, numerical_errors
 from .geometry import Pose
 from .light_cues import FB_MAX_PX, Cue, measure
@@ -86,35 +87,6 @@ class FinalVerdict(enum.Enum):
     TOO_LARGE = "too_large"         # the field is beyond the final stage's range: measure coarsely
     TOO_FEW = "too_few"             # too few consistent measurements for a pose
     INCONSISTENT = "inconsistent"   # the field does not fit one rigid motion (the flow failed)
-
-
-@dataclass(frozen=True)
-class ReferenceDepth:
-    """Reference points with metric depth: ``pts`` (N,2) undistorted full-resolution pixels of
-    the reference image, ``depth`` (N,) metres along the optical axis, ``sigma`` (N,) metres or
-    None; ``source`` says where it came from ("ref-aux", "survey", "oracle")."""
-
-    pts: np.ndarray
-    depth: np.ndarray
-    sigma: np.ndarray | None = None
-    source: str = "ref-aux"
-
-    @staticmethod
-    def from_image_points(pts_px: np.ndarray, depth_m: np.ndarray, sigma_m: np.ndarray | None,
-                          intrinsics: Intrinsics, source: str) -> "ReferenceDepth":
-        """From pixels of the reference image's own (distorted) grid, e.g. the survey's dense
-        depth (estimation/survey.py ReferenceSurvey.sample)."""
-        return ReferenceDepth(_undistort(np.asarray(pts_px, dtype=np.float64).reshape(-1, 2), intrinsics),
-                              depth_m, sigma_m, source)
-
-    def __post_init__(self) -> None:
-        p = np.asarray(self.pts, dtype=np.float64).reshape(-1, 2)
-        d = np.asarray(self.depth, dtype=np.float64).reshape(-1)
-        if len(p) != len(d) or (self.sigma is not None and np.asarray(self.sigma).reshape(-1).shape != d.shape):
-            raise InputError(f"final stage: {len(p)} points, {len(d)} depths"
-                             + ("" if self.sigma is None else f", {np.asarray(self.sigma).size} sigmas"))
-        object.__setattr__(self, "pts", p)
-        object.__setattr__(self, "depth", d)
 
 
 @dataclass(frozen=True)
@@ -181,14 +153,6 @@ def _distort(pts: np.ndarray, intr: Intrinsics) -> np.ndarray:
     rays = np.c_[pts, np.ones(len(pts))] @ intr.K_inv.T
     uv, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.K, intr.dist)
     return uv.reshape(-1, 2)
-
-
-def _undistort(pts: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    if not intr.has_distortion:
-        return pts
-    xy = cv2.undistortPoints(pts.reshape(-1, 1, 2), intr.K, intr.dist,
-                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)).reshape(-1, 2)
-    return xy @ intr.K[:2, :2].T + intr.K[:2, 2]
 
 
 def _select(depth: ReferenceDepth, intr: Intrinsics, max_points: int) -> np.ndarray:
@@ -361,7 +325,7 @@ def run_final_stage(image_ref: np.ndarray, image_cur: np.ndarray, intrinsics: In
             have = np.isfinite(d_dist).all(axis=1)
     disp = np.full_like(d_dist, np.nan)
     if have.any():
-        disp[have] = _undistort(pts_dist[have] + d_dist[have], intrinsics) - pts_und[have]
+        disp[have] = undistort_points(pts_dist[have] + d_dist[have], intrinsics) - pts_und[have]
     measured = float(np.median(np.linalg.norm(disp[have], axis=1))) if have.any() else math.nan
     common = dict(pts_ref=pts_und, displacement=disp, point_sigma_px=spread, measured_px=measured, floor_px=floor,
                   cues=tuple(c.value for c in cues))

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from .camera_model import Intrinsics
+from .depth import ReferenceDepth
 from .errors import InputError, TooFewFeaturesError, numerical_errors
 from .features import MatchConfig, match_features, undistort_pixels
 from .planes.base import PlaneConfig
@@ -167,13 +168,13 @@ class ReferenceSurvey:
         ok = np.isfinite(D) & np.isfinite(S)
         return pts[ok], D[ok], S[ok]
 
-    def keypoint_depth(self, features: Features) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(idx, depth_m, sigma_m) for the reference keypoints: triangulated where the survey
-        triangulated them, else the dense map at the keypoint; only finite ones."""
+    def keypoint_depth(self, features: Features) -> ReferenceDepth:
+        """Depth (with sigma, source "survey") at the reference keypoints: triangulated where the
+        survey triangulated them, else the dense map at the keypoint; only finite ones."""
         D, S = self.depth_at(features.keypoints)
         D[self.points.idx], S[self.points.idx] = self.points.depth_m, self.points.sigma_m
         ok = np.isfinite(D) & np.isfinite(S) & (D > 0)
-        return np.flatnonzero(ok), D[ok], S[ok]
+        return ReferenceDepth.at_keypoints(features, np.flatnonzero(ok), D[ok], "survey", S[ok])
 
 
 def _plane_depth(v: np.ndarray, lab: np.ndarray, planes: tuple[Plane3D, ...] | list[Plane3D]) -> tuple[np.ndarray, np.ndarray]:

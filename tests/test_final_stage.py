@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from acr.estimation.camera_model import Intrinsics
+from acr.estimation.depth import ReferenceDepth
 from acr.estimation.final_stage import (
-    FinalStageConfig, FinalVerdict, ReferenceDepth, combine, predicted_displacement_px, robust_pose_fit,
+    FinalStageConfig, FinalVerdict, combine, predicted_displacement_px, robust_pose_fit,
     run_final_stage,
 )
 from acr.estimation.geometry import Pose, rotvec_to_R
@@ -194,6 +195,23 @@ def test_reference_depth_checks_lengths():
 
     with pytest.raises(InputError, match="3 points, 2 depths"):
         ReferenceDepth(np.zeros((3, 2)), np.ones(2))
+
+
+def test_reference_depth_looks_up_by_keypoint_index():
+    """The one depth type serves the policy (lookup by keypoint), the store (idx) and the final
+    stage (pts): keypoint depth carries the keypoints' own pixels; grid points have no index."""
+    from acr.estimation.errors import InputError
+    from acr.estimation.types import Features
+
+    pts = np.array([[10.0, 20.0], [30.0, 40.0], [50.0, 60.0], [70.0, 80.0]])
+    z4 = np.zeros(4, np.float32)
+    feats = Features(pts, pts, np.zeros((4, 128), np.float32), z4, z4, z4, 100, 100)
+    d = ReferenceDepth.at_keypoints(feats, np.array([3, 1]), np.array([2.0, 3.0]), "init")
+    np.testing.assert_array_equal(d.pts, pts[[3, 1]])
+    np.testing.assert_array_equal(d.lookup(np.array([1, 2, 3])), [3.0, np.nan, 2.0])
+    assert np.isnan(ReferenceDepth(pts[:2], np.ones(2)).lookup(np.array([0, 1]))).all()
+    with pytest.raises(InputError, match="outside the 4 reference features"):
+        ReferenceDepth.at_keypoints(feats, np.array([4]), np.array([1.0]), "init")
 
 
 def test_cli_estimate_pose_final_stage(tmp_path, capsys):

@@ -16,7 +16,8 @@ from rerun.chunk import RrdReader
 
 from acr.daemon.errors import ConfigError, StoreError
 from acr.daemon.observer import IterationContext, ObserverGroup
-from acr.daemon.records import InspectionResult, IterationRecord, Outcome, SparseDepth
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome
+from acr.estimation.depth import ReferenceDepth
 from acr.daemon.recorder import RerunRecorder, open_command
 from acr.drivers.rig import Frame
 from acr.estimation.geometry import Pose, rotvec_to_R
@@ -140,7 +141,8 @@ def test_images_are_downscaled_to_max_side(tmp_path):
 
 def test_reference_capture_recording_closes_on_reference(tmp_path):
     rec = RerunRecorder(tmp_path, "apse", kind="reference", now=NOW)
-    ref = replace(make_reference(site="apse"), depth=SparseDepth(np.array([0, 1]), np.array([2.0, 4.0]), "ref-aux"))
+    ref = make_reference(site="apse")
+    ref = replace(ref, depth=ReferenceDepth.at_keypoints(ref.features, np.array([0, 1]), np.array([2.0, 4.0]), "ref-aux"))
     rec.on_phase("reference", "capturing")
     rec.on_frame("reference", Frame(ref.image, 0.0, 1))
     rec.on_reference(ref)

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from acr.daemon.errors import CorruptBundleError, StoreError
-from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData, SparseDepth
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
+from acr.estimation.depth import ReferenceDepth
 from acr.daemon.store import SCHEMA_VERSION, ReferenceStore
 from acr.estimation.camera_model import Intrinsics
 from acr.estimation.types import Features, PlaneSegmentation
@@ -37,7 +38,8 @@ def make_reference(site: str = "north-wall", seed: int = 0, with_depth: bool = F
     labels = np.zeros((24, 32), np.int16)
     labels[:, :16] = 1
     labels[:, 16:] = 2
-    depth = SparseDepth(np.array([0, 3, 7], np.int64), np.array([4.5, 5.25, 6.0]), "ref-aux") if with_depth else None
+    depth = (ReferenceDepth.at_keypoints(feats, np.array([0, 3, 7]), np.array([4.5, 5.25, 6.0]), "ref-aux")
+             if with_depth else None)
     return ReferenceData(
         site=site,
         image=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
@@ -79,6 +81,7 @@ def test_round_trip_is_exact(tmp_path):
     assert (got.planes.scale, got.planes.source) == (0.25, "two-view")
     np.testing.assert_array_equal(got.depth.idx, ref.depth.idx)
     np.testing.assert_array_equal(got.depth.depth, ref.depth.depth)
+    np.testing.assert_array_equal(got.depth.pts, ref.depth.pts)     # the keypoints' own pixels
     assert got.depth.source == "ref-aux"
     assert got.meta["light"] == "overcast" and got.meta["note"] == "first capture"
     assert got.meta["reference_id"] == rid and got.meta["software_version"]
@@ -164,7 +167,7 @@ def test_bad_input_refused_with_one_line(tmp_path):
     with pytest.raises(StoreError, match="reference image: expected an HxW or HxWx3 uint8 image"):
         store.save_reference(replace(make_reference(), image=np.zeros((4, 4), np.float32)))
     with pytest.raises(StoreError, match="depth: idx outside the 50 reference features"):
-        store.save_reference(replace(make_reference(), depth=SparseDepth(np.array([50]), np.array([1.0]), "x")))
+        store.save_reference(replace(make_reference(), depth=ReferenceDepth(np.zeros((1, 2)), [1.0], source="x", idx=[50])))
     with pytest.raises(StoreError, match="has no reference"):
         store.load_reference("nowhere")
     with pytest.raises(StoreError, match="invalid bundle id"):
@@ -192,7 +195,7 @@ def test_history_order_and_current_pointer(tmp_path):
 def test_update_depth_is_a_new_version(tmp_path):
     store = ReferenceStore(tmp_path)
     first = store.save_reference(make_reference(), note="capture")
-    depth = SparseDepth(np.array([1, 2, 40]), np.array([3.0, 3.5, 9.75]), "init")
+    depth = ReferenceDepth.at_keypoints(make_reference().features, np.array([1, 2, 40]), np.array([3.0, 3.5, 9.75]), "init")
     second = store.update_depth("north-wall", depth)
     assert second != first and store.current_id("north-wall") == second
     got = store.load_reference("north-wall")

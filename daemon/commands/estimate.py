@@ -97,14 +97,13 @@ def _reference_depth(ref: View, K: np.ndarray, translation_m: float):
     from acr.estimation.acr_policy import pure_translation_depth
     from acr.estimation.errors import TooFewFeaturesError
     from acr.estimation.features import MatchConfig, match_features
-    from acr.estimation.final_stage import ReferenceDepth
 
     m = match_features(ref.features, ref.aux.features, MatchConfig(ratio=0.7, mutual=True))
     if len(m) < 8:
         raise TooFewFeaturesError(f"ref-aux pair: {len(m)} matches, need 8")
     depth, _ = pure_translation_depth(ref.features.points[m.idx_a], ref.aux.features.points[m.idx_b], m.idx_a,
                                       K, translation_m, "ref-aux")
-    return ReferenceDepth(depth.pts, depth.depth, source="ref-aux")
+    return depth
 
 
 def run_final_stage_pose(args: argparse.Namespace, t0: float) -> int:
