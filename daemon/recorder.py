@@ -566,7 +566,6 @@ class RerunRecorder(InspectionObserver):
         when = now or _dt.datetime.now(_dt.timezone.utc)
         name = recording_name(self.site, kind, when)
         self.path = path = claim_recording_path(logs, name)
-        self.iterations_logged = 0
         self._lock = threading.Lock()
         self._closed = False
         self._broken = False          # a flush timed out (full disk, stalled sink): recording off
@@ -626,10 +625,6 @@ class RerunRecorder(InspectionObserver):
         self._set_properties(site=self.site, kind=kind)
 
     # ---------------------------------------------------------------- plumbing
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
 
     def _at(self, iteration: int) -> None:
         # set_time is per thread: set both timelines before every batch, under the lock.
@@ -893,7 +888,6 @@ class RerunRecorder(InspectionObserver):
             f"iteration {rec.index}: {rec.n_matches} matches on {rec.planes} planes, {afd_text}, "
             f"{s_text}, rotation {rot_deg:.3f} deg, compute {rec.compute_seconds:.2f} s, motion {rec.motion_seconds:.2f} s"
             + f"; {pose_text}; {motion_text}" + he_text + (f" - {rec.note}" if rec.note else ""), level="INFO"))
-        self.iterations_logged += 1
         self._flush()
 
     def _pose_shown(self, ctx: IterationContext) -> tuple[Pose, str]:

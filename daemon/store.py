@@ -280,7 +280,6 @@ class ReferenceInfo:
     note: str
     has_planes: bool
     has_depth: bool
-    derived_from: str
     current: bool
     problem: str = ""     # non-empty when the bundle's description cannot be read
 
@@ -457,26 +456,6 @@ class ReferenceStore:
             planes=planes, depth=depth, meta=meta, survey=survey,
         )
 
-    def update_depth(self, site: str, depth: ReferenceDepth) -> str:
-        """A new bundle version of the current reference with ``depth``; the old one stays in
-        history. Members are copied byte for byte after verification (no re-encoding)."""
-        path, old_id = self._bundle_dir(site, None)
-        m = _read_verified(path, REQUIRED_REFERENCE_MEMBERS)
-        try:
-            n_features = len(Features.from_bytes(m["features.npz"]))
-            desc = json.loads(m["bundle.json"])
-            meta = dict(desc["meta"])
-        except (KeyError, TypeError, ValueError, EstimationError) as exc:
-            raise CorruptBundleError(str(path), "content", f"{type(exc).__name__}: {exc}") from None
-        _check_depth(depth, n_features)
-        m["depth.npz"] = _npz(idx=np.asarray(depth.idx, np.int64), depth=np.asarray(depth.depth, np.float64))
-        desc["depth"] = {"source": depth.source, "points": int(np.asarray(depth.idx).size)}
-        meta.update(derived_from=old_id, saved_utc=_utc_now().isoformat(timespec="seconds"),
-                    software_version=software_version())
-        desc["meta"] = meta
-        m["bundle.json"] = json.dumps(desc, indent=1, allow_nan=False).encode()
-        return self._commit_reference(self._site_dir(site), m)
-
     # -------------------------------------------------------------- listing
 
     def list_sites(self) -> list[str]:
@@ -497,9 +476,9 @@ class ReferenceStore:
             meta = desc["meta"]
             return ReferenceInfo(bundle_id, site, str(meta.get("saved_utc", "")), str(meta.get("software_version", "")),
                                  str(meta.get("note", "")), desc["planes"] is not None, desc["depth"] is not None,
-                                 str(meta.get("derived_from", "")), bundle_id == current)
+                                 bundle_id == current)
         except (OSError, KeyError, TypeError, ValueError) as exc:
-            return ReferenceInfo(bundle_id, site, "", "", "", False, False, "", bundle_id == current,
+            return ReferenceInfo(bundle_id, site, "", "", "", False, False, bundle_id == current,
                                  problem=f"{type(exc).__name__}: {exc}")
 
     def history(self, site: str) -> list[ReferenceInfo]:

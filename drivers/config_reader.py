@@ -88,9 +88,6 @@ class ConfigReader:
         key = self.key_path(option)
         return self._error(config_message(key, problem, value=value, source=self.source), key)
 
-    def table_error(self, problem: str) -> Exception:
-        return self._error(table_message(self.path, problem, source=self.source), self.path)
-
     def _bad(self, option: str, problem: str) -> Exception:
         return self.error(option, problem, self.data[option])
 

@@ -175,10 +175,6 @@ class MotionUncertainty:
     light_floor_px: float = math.nan
     stage: str = "coarse"
 
-    def upper_px(self, sigmas: float) -> float:
-        """The displacement at ``sigmas`` of the fit's covariance alone."""
-        return self.displacement_px + sigmas * self.displacement_sigma_px
-
     def floor_px(self, sigmas: float) -> float:
         """What a motion cannot remove from the bound: ``sigmas`` of the covariance plus the
         two measured disagreements (each counted when made)."""

@@ -34,17 +34,6 @@ class Pose:
     def identity() -> "Pose":
         return Pose(np.eye(3), np.zeros(3))
 
-    @staticmethod
-    def from_matrix(T: np.ndarray) -> "Pose":
-        T = np.asarray(T, dtype=np.float64)
-        if T.shape != (4, 4):
-            raise ValueError(f"homogeneous transform must be 4x4, got shape {T.shape}")
-        return Pose(T[:3, :3], T[:3, 3])
-
-    @staticmethod
-    def from_rotvec(rotvec: np.ndarray, t: np.ndarray) -> "Pose":
-        return Pose(rotvec_to_R(rotvec), t)
-
     def matrix(self) -> np.ndarray:
         T = np.eye(4)
         T[:3, :3] = self.R

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import DegenerateGeometryError, TooFewFeaturesError, numerical_errors
+from .errors import TooFewFeaturesError, numerical_errors
 from .scale import MAX_DEPTH_M, MIN_DEPTH_M, epipolar_distance_px, translation_direction_pure
 
 log = logging.getLogger(__name__)
@@ -184,6 +184,3 @@ def triangulate(pts_ref_all: np.ndarray, obs: list[tuple[np.ndarray, np.ndarray]
     return TriangulatedPoints(idx, D[ok], sigma[ok], n_views[ok].astype(np.int64), rms[ok])
 
 
-def check_baselines(motions: list[ViewMotion]) -> None:
-    if not motions or max(float(np.linalg.norm(m.t_cam_m)) for m in motions) <= 0:
-        raise DegenerateGeometryError("survey: no survey view with a translation; depth is not observable")

@@ -255,7 +255,8 @@ def test_convergence_needs_the_homography_pose_and_pnp_to_agree():
     policy = I2ACRPolicy()
     policy.set_depth(depth)
     d = policy.decide(fooled)
-    assert d.uncertainty.upper_px(2.0) < 0.35          # the covariance alone would say converged
+    u = d.uncertainty
+    assert u.displacement_px + 2.0 * u.displacement_sigma_px < 0.35    # the covariance alone would say converged
     assert d.verdict != Verdict.CONVERGED, d.reason
     assert d.uncertainty.cross_check_px > 1.0
     assert d.T_ee_new is None and not d.stop        # a step below the evidence floor is not commanded

@@ -128,7 +128,7 @@ def test_a_region_of_shifted_keypoints_withholds_convergence():
     d = policy.decide(replace(o, pts_cur=shifted))
     assert d.verdict != Verdict.CONVERGED, d.reason
     assert d.uncertainty.displacement_sigma_px > 3 * clean.uncertainty.displacement_sigma_px
-    assert d.uncertainty.upper_px(2.0) > 0.35
+    assert d.uncertainty.displacement_px + 2.0 * d.uncertainty.displacement_sigma_px > 0.35
 
 
 def test_step_support_rule_in_image_pixels():

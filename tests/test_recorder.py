@@ -97,8 +97,7 @@ def test_inspection_recording_verifies_with_one_entry_per_iteration(tmp_path):
     rec = RerunRecorder(tmp_path / "logs", "north-wall", image_max_side=64, now=NOW)
     assert rec.path == tmp_path / "logs" / "north-wall-inspection-20261214T043005Z.rrd"
     run_inspection(ObserverGroup(rec))
-    assert rec.closed and rec.iterations_logged == 4
-    assert "verified" in verify(rec.path)
+    assert "verified" in verify(rec.path)        # rerun verifies only a closed file (it needs the footer)
     reader = RrdReader(str(rec.path))
     assert [r.recording_id for r in reader.recordings()] == [rec.path.stem]
     assert len(reader.blueprints()) == 1          # the operator layout travels with the file
@@ -146,9 +145,8 @@ def test_reference_capture_recording_closes_on_reference(tmp_path):
     rec.on_phase("reference", "capturing")
     rec.on_frame("reference", Frame(ref.image, 0.0, 1))
     rec.on_reference(ref)
-    assert rec.closed
     assert rec.path.name == "apse-reference-20261214T043005Z.rrd"
-    verify(rec.path)
+    verify(rec.path)                             # rerun verifies only a closed file (it needs the footer)
     pts = column(rec.path, "/world/depth", "Points3D:positions")
     P = np.asarray(pts[0], dtype=np.float64).reshape(-1, 3)
     assert P.shape == (2, 3)
@@ -346,7 +344,7 @@ def test_shared_stream_writes_separate_recordings_with_their_own_ids(tmp_path):
     for n_iter in (4, 2):
         rec = RerunRecorder(tmp_path, "north-wall", image_max_side=64, now=NOW, stream=shared)
         run_inspection(ObserverGroup(rec), n_iter=n_iter)
-        assert rec.closed and rec.wait_finished(60)
+        assert rec.wait_finished(60)
         paths.append(rec.path)
     assert [p.name for p in paths] == ["north-wall-inspection-20261214T043005Z.rrd",
                                        "north-wall-inspection-20261214T043005Z-1.rrd"]

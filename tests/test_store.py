@@ -192,22 +192,6 @@ def test_history_order_and_current_pointer(tmp_path):
     assert (info.current, info.references, info.results) == (ids[2], 3, 0)
 
 
-def test_update_depth_is_a_new_version(tmp_path):
-    store = ReferenceStore(tmp_path)
-    first = store.save_reference(make_reference(), note="capture")
-    depth = ReferenceDepth.at_keypoints(make_reference().features, np.array([1, 2, 40]), np.array([3.0, 3.5, 9.75]), "init")
-    second = store.update_depth("north-wall", depth)
-    assert second != first and store.current_id("north-wall") == second
-    got = store.load_reference("north-wall")
-    np.testing.assert_array_equal(got.depth.depth, [3.0, 3.5, 9.75])
-    assert got.depth.source == "init" and got.meta["derived_from"] == first and got.meta["note"] == "capture"
-    # the original is untouched and still has no depth
-    assert store.load_reference("north-wall", first).depth is None
-    a = tmp_path / "north-wall" / "references"
-    assert (a / first / "image.png").read_bytes() == (a / second / "image.png").read_bytes()
-    assert [h.has_depth for h in store.history("north-wall")] == [False, True]
-
-
 def make_result(site: str = "north-wall") -> InspectionResult:
     rec = IterationRecord(0, np.eye(3), np.array([1.0, 0, 0]), 0.02, 120, 2, None, {"x": 0.1}, 1.25, 0.5, 2.0)
     return InspectionResult(site, "i2acr", Outcome.CONVERGED, "AFD below threshold", 1, 0.75, (rec,),

@@ -37,11 +37,6 @@ class Primitive:
     def bound_points(self) -> np.ndarray:
         raise NotImplementedError
 
-    def bounding_sphere(self) -> tuple[np.ndarray, float]:
-        P = self.bound_points()
-        c = P.mean(axis=0)
-        return c, float(np.max(np.linalg.norm(P - c, axis=1)))
-
     def intersect(self, O: np.ndarray, D: np.ndarray, tau_min: float) -> np.ndarray:
         raise NotImplementedError
 
@@ -116,9 +111,6 @@ class SphereGeom(Primitive):
     def bound_points(self) -> np.ndarray:
         s = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
         return self.c + self.r * s
-
-    def bounding_sphere(self):
-        return self.c, self.r
 
     def intersect(self, O, D, tau_min):
         oc = (O - self.c).astype(np.float32)

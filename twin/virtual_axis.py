@@ -72,7 +72,6 @@ class VirtualAxis(Axis):
                 raise DeviceFault("axis not enabled: call enable()", device=self.device, axis=self.name)
             if not self._stalled:
                 self.plant.command_move(position)
-            self._target = position
             self._cond.notify_all()
 
     def wait_in_position(self, timeout: float) -> None:

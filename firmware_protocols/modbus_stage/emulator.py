@@ -126,11 +126,6 @@ class StageLogic:
         else:
             self._demand.stop()
 
-    def status_word(self) -> int:
-        with self._lock:
-            self._update_locked()
-            return self._status_locked()
-
     def _status_locked(self) -> int:
         st = 0
         if self._enabled:

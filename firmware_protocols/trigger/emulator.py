@@ -79,10 +79,6 @@ class TriggerBoardEmulator:
         with self._lock:
             self._fault, self._delay_s, self._nak_code = fault, float(delay_s), int(nak_code)
 
-    def set_on_trigger(self, on_trigger: Callable[[int, float], None] | None) -> None:
-        with self._lock:
-            self._on_trigger = on_trigger
-
     @property
     def trigger_count(self) -> int:
         with self._lock:
