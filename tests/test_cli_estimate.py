@@ -10,7 +10,7 @@ import pytest
 
 from acr.daemon import exit_codes
 from acr.daemon.cli import EXIT_USER_ERROR, main
-from acr.estimation.geometry import rotation_error_deg, rotvec_to_R
+from acr.estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
 from planar_scene import building, default_intrinsics, light_from, render
 
 REPO = Path(__file__).resolve().parent.parent
@@ -51,16 +51,21 @@ def test_json_success_path_reports_the_pose(files, capsys):
     obj = json.loads(lines[0])
     assert {"R", "t", "method", "n_matches", "planes", "seconds"} <= set(obj)
     assert obj["method"] == "i2pe" and obj["planes"] >= 1 and obj["n_matches"] > 50
-    assert rotation_error_deg(np.array(obj["R"]), R_TRUE) < 0.5     # fallback planes, 480 px: measured 0.31
+    # Fallback planes, 480 px. Bounds: 1.5 x the worst over n = 8 render-noise seed pairs of this
+    # pair (benchmarks/tolerances.py): 0.034 deg and 0.47 deg (this pair 0.015, 0.32).
+    assert rotation_error_deg(np.array(obj["R"]), R_TRUE) < 0.05
+    assert direction_error_deg(np.array(obj["t"]), T_TRUE) < 0.7
     assert np.linalg.norm(obj["t"]) == pytest.approx(1.0)
 
 
-@pytest.mark.parametrize("method", ["5pt", "deh"])
-def test_baselines_report_zero_planes(files, capsys, method):
+# 1.5 x the worst rotation error over 8 seed pairs: 5pt 1.18 deg (a heavy tail: median 0.48,
+# this pair 0.045), deh 0.47 deg (this pair 0.38).
+@pytest.mark.parametrize("method, bound_deg", [("5pt", 1.8), ("deh", 0.7)])
+def test_baselines_report_zero_planes(files, capsys, method, bound_deg):
     code, out, _ = _run(_base(files) + ["--method", method, "--json"], capsys)
     obj = json.loads(out)
     assert code == 0 and obj["method"] == method and obj["planes"] == 0
-    assert rotation_error_deg(np.array(obj["R"]), R_TRUE) < 1.0
+    assert rotation_error_deg(np.array(obj["R"]), R_TRUE) < bound_deg
 
 
 def test_the_installed_acr_entry_point_runs(files):

@@ -80,8 +80,8 @@ def test_joint_refinement_keeps_a_pure_rotation_at_zero_translation():
     assert res.delta_chi2 < res.threshold_chi2
 
 
-def _decomposition_seeds():
-    rng = np.random.default_rng(2)
+def _decomposition_seeds(seed: int = 2):
+    rng = np.random.default_rng(seed)
     R = rotvec_to_R(np.radians([0.5, 1.5, 0.0]))
     t = np.array([0.1, 0.0, 0.02])
     corr, truth = _corr(R, t, rng, noise_px=0.5)

@@ -14,6 +14,10 @@ from planar_scene import building, default_intrinsics, light_from, render
 INTR = default_intrinsics(640, 427)
 SCENE = building(0)
 LIGHT_REF = light_from(0, 60)
+# Error bounds (the tests that cite them): 1.5 x the worst error over n = 8 render-noise seed pairs
+# of the same pair (the test's own pair is one of them), rounded up; benchmarks/tolerances.py
+# measures them. The method's scatter, not the test's one draw, sets them: a bound below it would
+# fail on an innocent change of noise; one far above it would not see a regression.
 
 
 def _pair(R, t, light=LIGHT_REF, gain=1.0, gamma=1.0, planes=True):
@@ -35,8 +39,8 @@ def test_motion_under_the_same_light_is_recovered(moved):
     pose = estimate_pose(ref, cur, INTR)
     assert pose.planes >= 3
     assert not pose.pure_rotation
-    assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
-    assert direction_error_deg(pose.t_cur_ref, t) < 2.0
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.015      # worst of 8 seeds 0.010 deg
+    assert direction_error_deg(pose.t_cur_ref, t) < 0.4       # worst of 8 seeds 0.25 deg
     assert np.linalg.norm(pose.t_cur_ref) == pytest.approx(1.0)
 
 
@@ -51,10 +55,10 @@ def test_inliers_keep_keypoint_identities(moved):
 
 def test_baselines_answer_on_the_same_pair(moved):
     R, t, (ref, cur) = moved
-    for method in ("5pt", "deh"):
+    for method, bound_deg in (("5pt", 0.8), ("deh", 0.55)):    # worst of 8 seeds 0.53, 0.36 deg
         pose = estimate_pose(ref, cur, INTR, method=method)
         assert pose.method == method and pose.planes == 0
-        assert rotation_error_deg(pose.R_cur_ref, R) < 1.0
+        assert rotation_error_deg(pose.R_cur_ref, R) < bound_deg
 
 
 def test_pure_rotation_reads_zero_translation():
@@ -62,7 +66,7 @@ def test_pure_rotation_reads_zero_translation():
     ref, cur = _pair(R, np.zeros(3))
     pose = estimate_pose(ref, cur, INTR)
     assert pose.pure_rotation and np.all(pose.t_cur_ref == 0)
-    assert rotation_error_deg(pose.R_cur_ref, R) < 0.01
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.007      # worst of 8 seeds 0.0045 deg
 
 
 LIT_R = rotvec_to_R(np.radians([0.3, 0.8, 0.0]))
@@ -73,8 +77,8 @@ def test_lighting_change_plane_restriction_beats_the_five_point_baseline():
     ref, cur = _pair(LIT_R, LIT_T, light=light_from(120, 40), gain=0.8, gamma=1.2)
     err = rotation_error_deg(estimate_pose(ref, cur, INTR).R_cur_ref, LIT_R)
     err_5pt = rotation_error_deg(estimate_pose(ref, cur, INTR, method="5pt").R_cur_ref, LIT_R)
-    assert err < 0.1
-    assert err < err_5pt / 5.0          # measured: 0.027 vs 0.70 deg
+    assert err < 0.2                    # this pair 0.074 deg; worst of 8 seeds 0.13 deg
+    assert err < err_5pt / 5.0          # this pair: 0.074 vs 0.70 deg
 
 
 def test_lighting_change_with_the_fallback_plane_source():
@@ -82,7 +86,8 @@ def test_lighting_change_with_the_fallback_plane_source():
     pose = estimate_pose(ref, cur, INTR)
     assert pose.diagnostics["plane_source"] == "fallback"
     err_5pt = rotation_error_deg(estimate_pose(ref, cur, INTR, method="5pt").R_cur_ref, LIT_R)
-    assert rotation_error_deg(pose.R_cur_ref, LIT_R) < min(0.3, err_5pt / 2.0)   # measured 0.24 vs 0.70
+    # this pair 0.15 vs 0.70 deg; i2pe's worst of 8 seeds 0.26 deg
+    assert rotation_error_deg(pose.R_cur_ref, LIT_R) < min(0.4, err_5pt / 2.0)
 
 
 def test_bad_input_is_a_typed_error(moved):
