@@ -7,8 +7,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 
@@ -90,8 +92,10 @@ def trend(results: list[ResultInfo]) -> list[TrendPoint]:
     return out
 
 
-TREND_PANELS = (("AFD (px)", "afd_px"), ("motions", "motions"), ("changed area (%)", "changed_percent"),
-                ("duration (s)", "duration_s"))
+# Each panel: its title and the series it plots.
+TREND_PANELS: Final[tuple[tuple[str, Callable[[TrendPoint], float]], ...]] = (
+    ("AFD (px)", lambda p: p.afd_px), ("motions", lambda p: p.motions),
+    ("changed area (%)", lambda p: p.changed_percent), ("duration (s)", lambda p: p.duration_s))
 PLOT_W, PANEL_H, MARGIN = 900, 170, 70
 
 
@@ -108,12 +112,12 @@ def plot_trend(points: list[TrendPoint], site: str, path: Path) -> Path:
     times = [p.started for p in points]
     t0, t1 = (min(times), max(times)) if times else (0.0, 1.0)
     span = max(t1 - t0, 1.0)
-    for k, (title, attr) in enumerate(TREND_PANELS):
+    for k, (title, series) in enumerate(TREND_PANELS):
         top = 40 + k * PANEL_H
         x0, x1, y0, y1 = MARGIN, PLOT_W - 20, top + 20, top + PANEL_H - 30
         cv2.rectangle(img, (x0, y0), (x1, y1), (180, 180, 180), 1)
         cv2.putText(img, title, (8, y0 + 12), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        vals = [(p.started, float(getattr(p, attr))) for p in points if math.isfinite(float(getattr(p, attr)))]
+        vals = [(p.started, float(series(p))) for p in points if math.isfinite(float(series(p)))]
         if not vals:
             cv2.putText(img, "no data", (x0 + 10, (y0 + y1) // 2), font, 0.45, (120, 120, 120), 1, cv2.LINE_AA)
             continue

@@ -1,11 +1,11 @@
-"""docs/CONFIG.md, generated from the config validator itself.
+"""docs/CONFIG.md, generated from the config schema (daemon/config_schema.py).
 
-``python -m acr.daemon.config_doc`` (``--check`` to only compare) runs the section readers of
-daemon/config.py on empty tables through a reader that records every option they read: its
-type, default, bounds and choices come from the validator's own calls, so the reference cannot
-drift from what the daemon accepts. Only the one-line descriptions live here (DESCRIPTIONS); a
-test fails when an option has none or a description names an option the validator no longer
-reads, and when the committed docs/CONFIG.md differs from the generated text.
+``python -m acr.daemon.config_doc`` (``--check`` to only compare) renders every option of the
+schema: its type, default, bounds or choices and meaning, in the schema's order. ``collect``
+runs the section readers of daemon/config.py on empty tables through a reader that records
+every option they read and with which bounds; a test holds that to the schema, so the
+reference cannot drift from what the daemon accepts, and fails when the committed
+docs/CONFIG.md differs from the generated text.
 """
 from __future__ import annotations
 
@@ -19,10 +19,10 @@ from typing import Any, Final
 from acr.drivers.config_reader import REQUIRED, ConfigReader
 
 from . import config as C
+from .config_schema import EXAMPLE_SITE, OWN, SCHEMA
 from .fleet.settings import parse_fleet
 
 DOC_PATH: Final = Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md"
-EXAMPLE_SITE: Final = "NAME"           # [sites.NAME] in the reference
 
 SECTIONS: Final = {
     "daemon": "The service: directories, queueing, control connections, the pose after a crash.",
@@ -37,109 +37,27 @@ SECTIONS: Final = {
              "outbox (docs/FLEET.md). Absent: the rig keeps everything to itself.",
 }
 
-DESCRIPTIONS: Final = {
-    "daemon.state_dir": "reference store, results, persisted state; $STATE_DIRECTORY wins (systemd StateDirectory=)",
-    "daemon.logs_dir": "Rerun recordings; $LOGS_DIRECTORY wins (systemd LogsDirectory=)",
-    "daemon.runtime_dir": "the control socket control.sock; $RUNTIME_DIRECTORY wins (systemd RuntimeDirectory=)",
-    "daemon.queue_inspections": "true: an inspection asked for while a job runs waits its turn; false: refused (busy)",
-    "daemon.max_queue": "inspections waiting at most (queue_inspections = true)",
-    "daemon.safe_pose": "axis positions to return to after a crash, keyed <axis>_<unit> (mm, m, deg, rad), "
-                        "e.g. { x_mm = 0, pan_deg = 0 }, each in its axis' unit (mm/m linear, deg/rad rotary) and "
-                        "within its travel (checked by `acr config check` and at start); empty: just stop",
-    "daemon.max_clients": "concurrent control connections (one more is answered busy)",
-    "daemon.client_timeout_s": "read/write timeout of one control connection",
-    "estimation.pose_method": "relative pose method: \"\" (the policy's own), i2pe, 5pt, deh",
-    "estimation.depth_route": "reference depth for the absolute scale: ref-aux (the reference's aux pair) "
-                              "or init (a known first move)",
-    "estimation.aux_translation_mm": "stage translation [x, y, z] of the reference's aux capture, ee frame",
-    "estimation.reference_planes": "segment plane regions of the reference at capture (two-view; the survey's "
-                                   "planes replace them when the survey runs)",
-    "estimation.survey_views": "reference survey views beyond the aux view (0: off, one-aux reference), "
-                               "pure stage translations of ~distance/30 in ee x and y (estimation/survey.py)",
-    "estimation.survey_max_baseline_mm": "largest survey translation from the reference pose; the travel limits "
-                                         "halve any they refuse",
-    "estimation.afd_every_iteration": "compute the AFD on every iteration (false: only on the last)",
-    "estimation.capture_timeout_s": "longest wait for one frame after the trigger",
-    "estimation.move_timeout_s": "longest wait for one motion to be in position",
-    "estimation.features.working_max_side": "longest image side SIFT works at (outputs stay full resolution)",
-    "estimation.features.max_features": "keypoints kept per image (0: all)",
-    "estimation.features.root_sift": "RootSIFT descriptors",
-    "estimation.features.contrast_threshold": "SIFT contrast threshold",
-    "estimation.features.edge_threshold": "SIFT edge threshold",
-    "estimation.features.min_features": "fewer keypoints than this is an error (too little texture)",
-    "estimation.features.normalise": "image normalisation before SIFT",
-    "estimation.pose.plane_source": "where plane regions come from",
-    "estimation.pose.homography_px_at_1920": "homography inlier threshold, px at 1920 px width",
-    "estimation.pose.min_plane_inliers": "matches a plane needs to count",
-    "estimation.pose.guided_rounds": "rounds of guided matching",
-    "estimation.pose.guided_radius_px_at_1920": "guided matching search radius, px at 1920 px width",
-    "estimation.pose.guided_ratio": "ratio test of guided matching",
-    "estimation.pose.final_inlier_px_at_1920": "final inlier threshold, px at 1920 px width",
-    "estimation.pose.joint_refinement": "refine all planes' pose jointly",
-    "estimation.pose.retry_normalise": "normalisation of the retry when no model is found",
-    "policy.method": "ACR method (i2acr, 5pt-acr, i2acr-he, ...)",
-    "policy.max_iterations": "iteration cap",
-    "policy.stop_translation_mm": "stop when the estimated step is below this",
-    "policy.stop_rotation_deg": "stop when the estimated rotation is below this",
-    "policy.scale_route": "i2acr: absolute scale route (auto, eq15, fixed-depth)",
-    "policy.init_translation_mm": "i2acr: the known first step [x, y, z], ee frame",
-    "policy.init_step_mm": "5pt-acr: the first guessed step",
-    "policy.init_angle_bound_deg": "5pt-acr: bound of the first rotation guess",
-    "policy.max_step_mm": "i2acr: the largest camera step commanded (3x the largest expected disturbance); a larger estimate is re-measured, then the job stops safely",
-    "policy.max_step_deg": "i2acr: the largest camera rotation commanded (as max_step_mm)",
-    "recording.enabled": "write a recording per job",
-    "recording.image_max_side": "longest side of the images shown in recordings",
-    "recording.live_url": "also stream to a Rerun viewer (rerun+http://host:9876/proxy); \"\": off",
-    "retention.keep_days": "delete results and inspection recordings older than this (0: keep all)",
-    "retention.keep_min_results": "each site's newest results kept whatever their age",
-    "retention.max_recordings_mb": "total size cap of the recordings in logs_dir (0: none); the oldest "
-                                   "inspection recordings are deleted first, each site's newest and every "
-                                   "reference recording kept",
-    "recording.min_free_mb": "refuse to start a job (kind 'disk') with less free space on the logs or state "
-                             "file system (0: off)",
-    f"sites.{EXAMPLE_SITE}.keep_days": "this site's retention.keep_days (unset: the global one)",
-    f"sites.{EXAMPLE_SITE}.note": "shown by `acr sites`",
-    f"sites.{EXAMPLE_SITE}.schedule": "OnCalendar= expression shown by `acr sites`; the timer drop-in runs it "
-                                      "(systemd/README.md)",
-    "fleet.rig": "this rig's name: one MQTT topic level and the first part of every object key",
-    "fleet.broker": "the broker: mqtts://host[:port] (mqtt:// only with insecure = true)",
-    "fleet.store_endpoint": "the S3-compatible store: https://host[:port] (http:// only with insecure = true); "
-                            "\"\": no uploads. Credentials: boto3's standard chain (environment, shared file)",
-    "fleet.bucket": "the bucket artifacts go to (required with store_endpoint)",
-    "fleet.insecure": "true: allow mqtt:// and http:// (clear text; a closed test network only)",
-    "fleet.ca_file": "CA bundle (PEM) the broker's and the store's certificates are checked against; \"\": the system's",
-    "fleet.client_cert": "TLS client certificate (PEM) for the broker",
-    "fleet.client_key": "its key: a secret file, relative names in $CREDENTIALS_DIRECTORY (LoadCredential=)",
-    "fleet.username": "broker user name (\"\": none)",
-    "fleet.password_file": "file whose first line is the broker password; relative names in $CREDENTIALS_DIRECTORY",
-    "fleet.upload_recordings": "upload each job's Rerun recording (the largest artifact)",
-    "fleet.outbox_max_items": "events and uploads the outbox holds at most; at 80 % the journal warns, "
-                              "at the cap new ones are dropped",
-    "fleet.outbox_max_mb": "payload bytes the outbox holds at most (files to upload are not copied)",
-    "fleet.heartbeat_s": "the retained status is refreshed this often (its time is the rig's last seen)",
-    "fleet.retry_max_s": "longest wait between two attempts to reach the broker or the store",
-}
-
-
 @dataclass(frozen=True)
-class Option:
+class Read:
+    """One option as the validator read it."""
+
     key: str                     # dotted key path
     kind: str                    # "string", "integer", ...
-    default: Any                 # REQUIRED when required
+    default: Any                 # REQUIRED when required, None when absent keeps a default elsewhere
     constraint: str              # bounds or choices, "" when none
 
 
 class _Recorder(ConfigReader):
     """A ConfigReader that records every option the validator asks for and answers its default."""
 
-    def __init__(self, data: Any, path: str, seen: list[Option]) -> None:
+    def __init__(self, data: Any, path: str, seen: list[Read]) -> None:
         super().__init__(data, path, error=C.ConfigError)
         self.seen = seen
 
     def _note(self, option: str, kind: str, default: Any, constraint: str = "") -> None:
         key = self.key_path(option)
         if all(o.key != key for o in self.seen):
-            self.seen.append(Option(key, kind, default, constraint))
+            self.seen.append(Read(key, kind, default, constraint))
 
     def child(self, data: Any, name: str) -> "ConfigReader":
         return _Recorder(data, self.key_path(name), self.seen)
@@ -170,7 +88,7 @@ class _Recorder(ConfigReader):
         return super().getfloatlist(option, default, count=count, minval=minval, maxval=maxval)
 
     def getsection(self, option, default=REQUIRED):
-        if self.key_path(option) in DESCRIPTIONS:            # a table documented as one option (safe_pose)
+        if any(o.key == self.key_path(option) for o in SCHEMA):   # a table that is one option (safe_pose)
             self._note(option, "table", default)
         return super().getsection(option, default)
 
@@ -188,9 +106,9 @@ def _bounds(minval, maxval, above, below) -> str:
     return ", ".join(parts)
 
 
-def collect() -> list[Option]:
+def collect() -> list[Read]:
     """Every option the validator reads, in its order, by running its section readers."""
-    seen: list[Option] = []
+    seen: list[Read] = []
     base = Path("/etc/acr")
     C._daemon(_Recorder({}, "daemon", seen), base, {})
     C._estimation(_Recorder({}, "estimation", seen))
@@ -204,8 +122,8 @@ def collect() -> list[Option]:
 
 
 def builtin_default(key: str) -> Any:
-    """The default the module behind a ``(built-in)`` option uses: the dataclass field of the same
-    name (``_mm`` keys: the ``_m`` field, shown in mm); None when it depends on more (the policy)."""
+    """The default the module behind an option with default OWN uses: the dataclass field of the
+    same name (``_mm`` keys: the ``_m`` field, shown in mm); None when it depends on more (the policy)."""
     import dataclasses
 
     from acr.estimation.features import FeatureConfig
@@ -231,9 +149,11 @@ def builtin_default(key: str) -> Any:
 def _show_default(value: Any, key: str = "") -> str:
     if value is REQUIRED:
         return "required"
-    if value is None:
+    if value is OWN:
         builtin = builtin_default(key)
         return "(method's own)" if builtin is None else _show_default(builtin)
+    if value is None:
+        return "unset"
     if isinstance(value, tuple):
         return "`[" + ", ".join(f"{x:g}" for x in value) + "]`"
     if isinstance(value, bool):
@@ -245,10 +165,10 @@ def _show_default(value: Any, key: str = "") -> str:
     return f"`{value:g}`" if isinstance(value, float) else f"`{value}`"
 
 
-def render(options: list[Option] | None = None) -> str:
-    options = collect() if options is None else options
+def render() -> str:
     lines = ["# Configuration reference", "",
-             "<!-- generated by `python -m acr.daemon.config_doc` from daemon/config.py; do not edit by hand -->", "",
+             "<!-- generated by `python -m acr.daemon.config_doc` from daemon/config_schema.py; do not edit by hand -->",
+             "",
              "One TOML file (`acr daemon --config FILE`; `config/sim.toml` and `config/example-hardware.toml` "
              "are examples), validated at start: an unknown table or key, a wrong type or a value out of "
              "bounds is an error naming the key, and the daemon exits 78 (systemd does not restart it). "
@@ -256,15 +176,15 @@ def render(options: list[Option] | None = None) -> str:
              "config file. Defaults of `[policy]` keys depend on the method (estimation/acr_policy.py).",
              "", "The `[rig]` table (which rig, axes, camera, trigger board) is validated by the drivers: "
              "see `drivers/RIG_CONFIG.md`.", ""]
-    tables: dict[str, list[Option]] = {}
-    for o in options:
-        tables.setdefault(o.key.rpartition(".")[0], []).append(o)
+    tables: dict[str, list] = {}
+    for o in SCHEMA:
+        tables.setdefault(o.table, []).append(o)
     for table, opts in tables.items():
         lines += [f"## [{table}]", "", SECTIONS.get(table, ""), "",
                   "| key | type | default | allowed | meaning |", "| --- | --- | --- | --- | --- |"]
         for o in opts:
-            lines.append(f"| `{o.key.rpartition('.')[2]}` | {o.kind} | {_show_default(o.default, o.key)} | "
-                         f"{o.constraint or '-'} | {DESCRIPTIONS.get(o.key, '')} |")
+            lines.append(f"| `{o.name}` | {o.kind.label} | {_show_default(o.default, o.key)} | "
+                         f"{o.constraint or '-'} | {o.doc} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -34,7 +34,7 @@ from acr.estimation.acr_policy import (
 from acr.estimation.changes import ChangeConfig, ChangeResult, detect_changes, plane_warps_from_matches
 from acr.estimation.changes import register as register_pair
 from acr.estimation.changes.regions import depth_from_sparse
-from acr.estimation.errors import EstimationError, InputError, TooFewFeaturesError, numerical_errors
+from acr.estimation.errors import EstimationError, TooFewFeaturesError, numerical_errors
 from acr.estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
 from acr.estimation.depth import ReferenceDepth
 from acr.estimation.final_stage import FinalStageConfig, FinalStageResult, FinalVerdict, run_final_stage
@@ -60,7 +60,6 @@ DEFAULT_AUX_TRANSLATION_M = (0.04, 0.0, 0.0)
 # Same light, small known translation: a strict ratio keeps the depth pair clean.
 AUX_MATCH = MatchConfig(ratio=0.7, mutual=True)
 POSE_METHOD_OF_POLICY = {"i2acr": "i2pe", "i2acr-he": "i2pe", "5pt-acr": "5pt"}
-DEPTH_ROUTES = ("ref-aux", "init")
 # Policies stop themselves (iteration caps); this only guards against one that never does.
 LOOP_GUARD_ITERATIONS = 1000
 # An inspection that did not converge returns to the pose of its best estimate when the last
@@ -70,7 +69,8 @@ RETURN_MARGIN_PX = 0.3
 
 @dataclass(frozen=True)
 class InspectionConfig:
-    """``pose_method``: "i2pe", "5pt", "deh", or "" for the policy's own (i2acr: i2pe, 5pt-acr:
+    """Values of [estimation], taken as given (their bounds: daemon/config_schema.py).
+    ``pose_method``: "i2pe", "5pt", "deh", or "" for the policy's own (i2acr: i2pe, 5pt-acr:
     5pt as its authors did). ``depth_route``: "ref-aux" (the reference's aux pair, same light:
     our default) or "init" (the paper's I0/I_init initialization, Eqs. 13-14).
     ``afd_every_iteration``: AFD (two SIFT passes) per iteration, else only at the end; AFD
@@ -92,17 +92,6 @@ class InspectionConfig:
     # path) and the largest stage translation from the reference (metres).
     survey_views: int = DEFAULT_VIEWS
     survey_max_baseline_m: float = DEFAULT_MAX_BASELINE_M
-
-    def __post_init__(self) -> None:
-        if self.pose_method not in ("", "i2pe", "5pt", "deh"):
-            raise InputError(f"inspection: pose_method must be i2pe, 5pt or deh, got '{self.pose_method}'")
-        if self.depth_route not in DEPTH_ROUTES:
-            raise InputError(f"inspection: depth_route must be one of {', '.join(DEPTH_ROUTES)}, "
-                             f"got '{self.depth_route}'")
-        if not 1e-3 <= float(np.linalg.norm(self.aux_translation_m)) <= 0.5:
-            raise InputError("inspection: aux_translation_m must be 1-500 mm long")
-        if self.survey_views:
-            self.survey_config()            # bounds checked by SurveyConfig
 
     def survey_config(self) -> SurveyConfig:
         return SurveyConfig(views=self.survey_views, max_baseline_m=self.survey_max_baseline_m)

@@ -4,6 +4,7 @@ quick and must not raise (a failing observer is logged and ignored by ``Observer
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from acr.drivers.rig import Frame
@@ -58,30 +59,32 @@ class ObserverGroup(InspectionObserver):
     def __init__(self, *observers: InspectionObserver) -> None:
         self.observers = [o for o in observers if o is not None]
 
-    def _each(self, name: str, *args) -> None:
+    def _each(self, name: str, hook: Callable[[InspectionObserver], object]) -> None:
+        """``hook`` called on every observer: a typed call (not a method looked up by ``name``,
+        which only names it in the log)."""
         for o in self.observers:
             try:
-                getattr(o, name)(*args)
+                hook(o)
             except Exception:  # an observer must never break an inspection
                 log.exception("observer %s.%s failed", type(o).__name__, name)
 
     def on_phase(self, phase: str, detail: str = "") -> None:
-        self._each("on_phase", phase, detail)
+        self._each("on_phase", lambda o: o.on_phase(phase, detail))
 
     def on_frame(self, role: str, frame: Frame) -> None:
-        self._each("on_frame", role, frame)
+        self._each("on_frame", lambda o: o.on_frame(role, frame))
 
     def on_reference(self, reference: ReferenceData) -> None:
-        self._each("on_reference", reference)
+        self._each("on_reference", lambda o: o.on_reference(reference))
 
     def on_iteration(self, ctx: IterationContext) -> None:
-        self._each("on_iteration", ctx)
+        self._each("on_iteration", lambda o: o.on_iteration(ctx))
 
     def on_result(self, result: InspectionResult) -> None:
-        self._each("on_result", result)
+        self._each("on_result", lambda o: o.on_result(result))
 
     def on_changes(self, reference: ReferenceData, final_image, changes) -> None:
-        self._each("on_changes", reference, final_image, changes)
+        self._each("on_changes", lambda o: o.on_changes(reference, final_image, changes))
 
     def should_abort(self) -> bool:
         return any(o.should_abort() for o in self.observers)

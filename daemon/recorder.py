@@ -65,7 +65,7 @@ from acr.estimation.depth import ReferenceDepth
 from acr.estimation.geometry import Pose
 from acr.estimation.types import Features, PlaneSegmentation
 
-from .errors import ConfigError, StoreError
+from .errors import StoreError
 from .observer import InspectionObserver, IterationContext
 from .records import InspectionResult, Outcome, ReferenceData
 from .store import validate_site
@@ -125,16 +125,9 @@ def open_command(path: str | Path) -> str:
 
 
 def normalize_live_url(url: str) -> str:
-    """'' (off), or a gRPC URL the SDK accepts: rerun://, rerun+http(s)://; plain http(s)://
-    (which daemon/config.py also accepts) gets the rerun+ prefix."""
-    if not url:
-        return ""
-    if url.startswith(("http://", "https://")):
-        url = "rerun+" + url
-    if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-        raise ConfigError.at("recording.live_url", f"'{url}' is not a rerun://, rerun+http:// or "
-                          "rerun+https:// URL (e.g. rerun+http://viewer-host:9876/proxy)")
-    return url
+    """'' (off), or the gRPC URL the SDK takes for a recording.live_url the config schema
+    accepted (daemon/config_schema.py LIVE_URL_PREFIXES): plain http(s):// gets the rerun+ prefix."""
+    return "rerun+" + url if url.startswith(("http://", "https://")) else url
 
 
 def plane_annotation() -> rr.AnnotationContext:
@@ -549,10 +542,8 @@ class RerunRecorder(InspectionObserver):
                  image_max_side: int = DEFAULT_IMAGE_MAX_SIDE, live_url: str = "",
                  now: _dt.datetime | None = None, stream: SharedStream | None = None,
                  close_on_result: bool = True, axis_linear: Mapping[str, bool] | None = None) -> None:
-        if kind not in KINDS:
-            raise ConfigError.at("recording.kind", f"'{kind}' is not one of {', '.join(KINDS)}")
-        if not isinstance(image_max_side, int) or not 16 <= image_max_side <= 16384:
-            raise ConfigError.at("recording.image_max_side", f"{image_max_side!r} is not an integer in 16..16384")
+        # image_max_side and live_url: values of [recording], checked by the config schema
+        assert kind in KINDS, f"recording kind {kind!r} is not one of {KINDS}"
         live_url = normalize_live_url(live_url)
         self.site = validate_site(site)
         self.kind = kind

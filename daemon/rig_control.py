@@ -7,7 +7,7 @@ capture only when idle. A driver error is classified as for inspections (daemon/
 limit refusal leaves the daemon idle, a fault or a timeout puts it in FAULT with the rig stopped.
 
 Units at this edge: positions, targets and steps are keyed ``<axis>_<unit>`` (``x_mm``,
-``yaw_deg``), the rule of ``daemon.safe_pose`` (daemon/config.py POSE_UNITS): mm or m for a
+``yaw_deg``), the rule of ``daemon.safe_pose`` (daemon/config_schema.py POSE_UNITS): mm or m for a
 linear axis, deg or rad for a rotary one. SI inside; travel limits are enforced by the drivers
 before anything moves (``Rig.move_axes``).
 """
@@ -25,7 +25,7 @@ import numpy as np
 from acr.drivers.errors import CaptureError, DriverError, MotionTimeout
 from acr.drivers.rig import AxisReport, Rig
 
-from .config import POSE_UNITS
+from .config_schema import POSE_UNITS
 from .control import Request
 from .errors import BusyError, FaultStateError, RequestError, RigCommandError
 from .faults import classify

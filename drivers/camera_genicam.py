@@ -137,13 +137,10 @@ class GenICamSource(FrameSource):
         if self._closed:
             return
         self._closed = True
-        for step in ("stop", "destroy"):
+        ia = self._ia
+        steps = [("stop", ia.stop), ("destroy", ia.destroy)] if ia is not None else []
+        for step, call in [*steps, ("reset", self._h.reset)]:
             try:
-                if self._ia is not None:
-                    getattr(self._ia, step)()
-            except Exception as exc:
+                call()
+            except Exception as exc:       # each step isolated: a failed stop still destroys and resets
                 log.warning("%s: %s: %s", self.name, step, exc)
-        try:
-            self._h.reset()
-        except Exception as exc:
-            log.warning("%s: reset: %s", self.name, exc)

@@ -346,15 +346,9 @@ class I2ACRConfig:
     final_stage: bool = True
 
     def __post_init__(self) -> None:
-        if not (self.max_step_m > 0 and self.max_step_rad > 0 and self.stop_confidence_sigmas >= 0):
-            raise InputError("i2acr: max_step_m and max_step_rad must be positive, stop_confidence_sigmas >= 0")
-        if self.scale_route not in ("eq15", "fixed-depth", "auto"):
-            raise InputError(f"i2acr: scale_route must be 'eq15', 'fixed-depth' or 'auto', got '{self.scale_route}'")
-        if self.stop_translation_m <= 0 or self.stop_rotation_rad <= 0 or self.max_iterations < 0 or \
-                (self.stop_image_px is not None and self.stop_image_px <= 0):
-            raise InputError("i2acr: stop thresholds must be positive and max_iterations >= 0 (0: estimate only)")
-        if float(np.linalg.norm(self.init_translation_m)) <= 1e-4:
-            raise InputError("i2acr: init_translation_m must be longer than 0.1 mm")
+        # the config schema bounds what [policy] sets (daemon/config_schema.py); these are not in it
+        assert self.stop_confidence_sigmas >= 0 and (self.stop_image_px is None or self.stop_image_px > 0), \
+            "i2acr: stop_confidence_sigmas >= 0, stop_image_px > 0"
 
 
 class I2ACRPolicy(ACRPolicy):

@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from .camera_model import Intrinsics
 from .errors import InputError, numerical_errors, TooFewFeaturesError
+from .settings import NORMALISATIONS
 from .types import Features, Matches
 
 log = logging.getLogger(__name__)
@@ -29,10 +30,9 @@ log = logging.getLogger(__name__)
 # Iterative undistortion: OpenCV's default is a fixed 5 iterations, which leaves tenths of a
 # pixel at the corners of a wide lens; iterate to 1e-6 px or 50 rounds (measured: converges in < 20).
 UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
-# Photometric normalisation before SIFT (FeatureConfig.normalise). CLAHE: OpenCV's usual clip
-# 2.0 on an 8x8 tile grid. "local": (I - mean) / (std + LOCAL_NORM_FLOOR) in a Gaussian window
+# Photometric normalisation before SIFT (FeatureConfig.normalise: NORMALISATIONS). CLAHE: OpenCV's
+# usual clip 2.0 on an 8x8 tile grid. "local": (I - mean) / (std + LOCAL_NORM_FLOOR) in a Gaussian window
 # of LOCAL_NORM_SIGMA_PX working pixels, mapped to 128 +- LOCAL_NORM_GAIN grey levels.
-NORMALISATIONS = ("none", "clahe", "local")
 CLAHE_CLIP = 2.0
 CLAHE_TILES = 8
 LOCAL_NORM_SIGMA_PX = 8.0
@@ -69,7 +69,8 @@ SUPPLY_TRIGGER_FRACTION = 0.5
 
 @dataclass(frozen=True)
 class FeatureConfig:
-    """Parameters of ``extract_features``.
+    """Parameters of ``extract_features``, taken as given: the bounds of the user-facing ones are
+    the config schema's (daemon/config_schema.py [estimation.features]).
 
     ``working_max_side``: the image is downscaled (INTER_AREA) so max(w, h) <= this before SIFT;
     SIFT on a full 5760x3840 frame takes ~9 s on the rig's 2 cores, at 1920 about 1 s.
@@ -103,18 +104,6 @@ class FeatureConfig:
     normalise: str = "none"
     supply_per_cell: int = 0
 
-    def __post_init__(self) -> None:
-        if self.working_max_side < 64:
-            raise InputError(f"features: working_max_side must be >= 64, got {self.working_max_side}")
-        if self.max_features < 0:
-            raise InputError(f"features: max_features must be >= 0, got {self.max_features}")
-        if self.normalise not in NORMALISATIONS:
-            raise InputError(f"features: normalise must be one of {', '.join(NORMALISATIONS)}, got '{self.normalise}'")
-        if self.supply_per_cell < 0:
-            raise InputError(f"features: supply_per_cell must be >= 0, got {self.supply_per_cell}")
-        if not 0.0 < self.contrast_threshold < 1.0:
-            raise InputError(f"features: contrast_threshold must be in (0, 1), got {self.contrast_threshold}")
-
 
 @dataclass(frozen=True)
 class MatchConfig:
@@ -124,8 +113,8 @@ class MatchConfig:
     mutual: bool = True
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.ratio <= 1.0:
-            raise InputError(f"matching: ratio must be in (0, 1], got {self.ratio}")
+        # callers pass constants or the schema-checked guided_ratio (daemon/config_schema.py)
+        assert 0.0 < self.ratio <= 1.0, f"matching: ratio {self.ratio} outside (0, 1]"
 
 
 def to_grey_u8(image: np.ndarray) -> np.ndarray:
@@ -161,6 +150,7 @@ def normalise_image(grey: np.ndarray, mode: str) -> np.ndarray:
         mean = cv2.GaussianBlur(f, (0, 0), LOCAL_NORM_SIGMA_PX)
         sd = np.sqrt(cv2.GaussianBlur((f - mean) ** 2, (0, 0), LOCAL_NORM_SIGMA_PX))
         return np.clip(128.0 + LOCAL_NORM_GAIN * (f - mean) / (sd + LOCAL_NORM_FLOOR), 0, 255).astype(np.uint8)
+    assert mode == "none", f"normalisation {mode!r} is not one of {NORMALISATIONS}"
     return grey
 
 

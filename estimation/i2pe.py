@@ -30,7 +30,7 @@ from .baselines import deh, five_point
 from .camera_model import Intrinsics
 from .errors import EstimationError, InputError, numerical_errors, TooFewFeaturesError
 from .geometry import direction_error_deg, rotation_error_deg
-from .features import NORMALISATIONS, FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
+from .features import FeatureConfig, MatchConfig, extract_features, match_features, match_features_guided
 from .fusion import (HUBER_PX_AT_1920, SPREAD_GRID, PlaneCorrespondences, Seed, assign_to_planes, find_plane,
                      fuse_plane_poses, m_linear, plane_transfer_errors, rank_seeds, refine_joint,
                      rotation_consensus, spread)
@@ -47,8 +47,10 @@ METHODS = POSE_METHODS
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """Parameters of ``estimate_pose``; thresholds are in pixels of a 1920 px wide image and scale
-    with the image (SIFT runs at 1920 px: its keypoint noise is ~0.3 of those pixels).
+    """Parameters of ``estimate_pose``, taken as given (the bounds of the user-facing ones are the
+    config schema's, daemon/config_schema.py [estimation.pose]); thresholds are in pixels of a
+    1920 px wide image and scale with the image (SIFT runs at 1920 px: its keypoint noise is ~0.3
+    of those pixels).
 
     ``match``: ref <-> cur matching (Lowe 0.8 + mutual: a looser ratio than the baseline's 0.7
     because plane restriction and the robust fit remove what it lets through).
@@ -98,18 +100,8 @@ class PoseConfig:
     seed_keep: int = 6
 
     def __post_init__(self) -> None:
-        if self.plane_source not in ("auto", "two-view", "learned", "fallback"):
-            raise InputError(f"pose: unknown plane_source '{self.plane_source}' (auto, two-view, learned, fallback)")
-        if self.min_plane_inliers < 8:
-            raise InputError(f"pose: min_plane_inliers must be >= 8, got {self.min_plane_inliers}")
-        if self.reassign_rounds < 0:
-            raise InputError(f"pose: reassign_rounds must be >= 0, got {self.reassign_rounds}")
-        if self.seed_keep < 0:
-            raise InputError(f"pose: seed_keep must be >= 0, got {self.seed_keep}")
-        if self.guided_rounds < 0:
-            raise InputError(f"pose: guided_rounds must be >= 0, got {self.guided_rounds}")
-        if self.retry_normalise not in NORMALISATIONS:
-            raise InputError(f"pose: retry_normalise must be one of {', '.join(NORMALISATIONS)}, got '{self.retry_normalise}'")
+        # not in the config (the schema bounds the rest): callers pass constants
+        assert self.reassign_rounds >= 0 and self.seed_keep >= 0, "pose: reassign_rounds and seed_keep >= 0"
 
 
 @dataclass(frozen=True)
@@ -354,9 +346,9 @@ def _i2pe_features(ref: View, cur: View, intr: Intrinsics, config: PoseConfig,
         joint = refine_joint(R, t, corr, f_px, huber)
         R, t, ms, pure = joint.R_cur_ref, joint.t_cur_ref, list(joint.m), joint.pure_rotation
     if joint is not None and not pure and config.reassign_rounds > 0:
-        re = _reassign(active, m, R, t, ms, fr, fc, intr, config, side, f_px, huber, diag)
-        if re is not None:
-            active, ms, joint = re
+        reassigned = _reassign(active, m, R, t, ms, fr, fc, intr, config, side, f_px, huber, diag)
+        if reassigned is not None:
+            active, ms, joint = reassigned
             R, t, pure = joint.R_cur_ref, joint.t_cur_ref, joint.pure_rotation
     if joint is not None:
         diag.update(joint_rms_px=joint.rms_px, rms_rotation_px=joint.rms_rotation_px, rms_full_px=joint.rms_full_px,

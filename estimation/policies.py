@@ -2,31 +2,16 @@
 and the benchmarks build a policy from (estimation/acr_policy.py has the policies themselves)."""
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Final
 
 from .acr_policy import ACRPolicy, FivePointACRConfig, FivePointACRPolicy, I2ACRConfig, I2ACRPolicy
 from .errors import InputError
 from .hand_eye_policy import I2ACRHandEyePolicy
+from .settings import COMMON_SETTINGS, METHOD_SETTINGS, PolicySettings, misapplied, users_of
 
-
-@dataclass(frozen=True)
-class PolicySettings:
-    """Which policy and its settings (SI); None keeps the policy's own default (its config class).
-
-    The daemon builds this from the config's [policy] section (daemon/config.py)."""
-
-    method: str = "i2acr"
-    max_iterations: int | None = None
-    stop_translation_m: float | None = None      # i2acr: estimated step; 5pt-acr: guessed S
-    stop_rotation_rad: float | None = None
-    scale_route: str | None = None               # i2acr: "auto", "eq15", "fixed-depth"
-    init_translation_m: tuple[float, float, float] | None = None   # i2acr: the known init step (ee frame)
-    init_step_m: float | None = None             # 5pt-acr: first guessed S
-    init_angle_bound_rad: float | None = None    # 5pt-acr
-    max_step_m: float | None = None              # i2acr: the largest camera step it commands
-    max_step_rad: float | None = None
+__all__ = ["COMMON_SETTINGS", "POLICIES", "PolicyEntry", "PolicySettings", "make_policy"]
 
 
 def _given(**kw: object) -> dict:
@@ -54,37 +39,31 @@ def _five_point(s: PolicySettings) -> ACRPolicy:
         init_S_m=s.init_step_m, init_angle_bound_rad=s.init_angle_bound_rad)))
 
 
-COMMON_SETTINGS = ("max_iterations", "stop_translation_m", "stop_rotation_rad")
-
-
 @dataclass(frozen=True)
 class PolicyEntry:
-    """One ACR method: its builder and the PolicySettings fields it reads beyond COMMON_SETTINGS."""
+    """One ACR method: its builder and the PolicySettings fields it reads beyond COMMON_SETTINGS
+    (estimation/settings.py METHOD_SETTINGS, which the config reads without importing this)."""
 
     build: Callable[[PolicySettings], ACRPolicy]
     settings: tuple[str, ...]
 
 
-# The methods by name (Klipper style: an explicit dict; a new method is one entry).
-POLICIES: dict[str, PolicyEntry] = {
-    "i2acr": PolicyEntry(_i2acr, ("scale_route", "init_translation_m", "max_step_m", "max_step_rad")),
-    "i2acr-he": PolicyEntry(_i2acr_he, ("scale_route", "init_translation_m", "max_step_m", "max_step_rad")),
-    "5pt-acr": PolicyEntry(_five_point, ("init_step_m", "init_angle_bound_rad")),
-}
+# The methods by name (Klipper style: an explicit dict; a new method is one entry here and one
+# in METHOD_SETTINGS).
+_BUILDERS: Final = {"i2acr": _i2acr, "i2acr-he": _i2acr_he, "5pt-acr": _five_point}
+POLICIES: Final[dict[str, PolicyEntry]] = {m: PolicyEntry(_BUILDERS[m], METHOD_SETTINGS[m]) for m in METHOD_SETTINGS}
 
 
 def make_policy(settings: PolicySettings | str = PolicySettings()) -> ACRPolicy:
     """A fresh policy (policies keep per-inspection history): a method name with its defaults,
-    or PolicySettings. InputError names an unknown method, a setting the method does not read,
-    or a bad value."""
+    or PolicySettings whose values the config schema checked (daemon/config_schema.py [policy]).
+    InputError names an unknown method or a setting the method does not read."""
     if isinstance(settings, str):
         settings = PolicySettings(method=settings)
     entry = POLICIES.get(settings.method)
     if entry is None:
         raise InputError(f"unknown ACR method '{settings.method}' (known: {', '.join(POLICIES)})")
-    for f in dataclasses.fields(PolicySettings):
-        if f.name not in ("method", *COMMON_SETTINGS, *entry.settings) and getattr(settings, f.name) is not None:
-            users = [m for m, e in POLICIES.items() if f.name in e.settings]
-            raise InputError(f"policy setting {f.name} applies to method {' or '.join(users)} only "
-                             f"(method is '{settings.method}')")
+    for name in misapplied(settings):
+        raise InputError(f"policy setting {name} applies to method {' or '.join(users_of(name))} only "
+                         f"(method is '{settings.method}')")
     return entry.build(settings)

@@ -73,10 +73,10 @@ class SurveyConfig:
     masks: PlaneConfig = field(default_factory=PlaneConfig)
 
     def __post_init__(self) -> None:
-        if not 1 <= self.views <= len(PATTERN):
-            raise InputError(f"survey: views must be 1-{len(PATTERN)}, got {self.views}")
-        if not MIN_BASELINE_M <= self.max_baseline_m <= 1.0:
-            raise InputError(f"survey: max_baseline_m must be {MIN_BASELINE_M}-1.0 m, got {self.max_baseline_m}")
+        # the config schema bounds both (daemon/config_schema.py [estimation] survey_*); what the
+        # survey itself needs: a pattern entry per view, a clip range (plan_baselines)
+        assert 1 <= self.views <= len(PATTERN), f"survey: views {self.views} outside 1-{len(PATTERN)}"
+        assert self.max_baseline_m >= MIN_BASELINE_M, f"survey: max_baseline_m {self.max_baseline_m} < {MIN_BASELINE_M}"
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from acr.daemon.config_schema import validated
+from acr.daemon.errors import ConfigError
 from acr.estimation.acr_policy import (
     FivePointACRPolicy, I2ACRConfig, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
@@ -180,8 +182,8 @@ def test_i2acr_iteration_cap_and_divergence():
 
 
 def test_bad_config_and_method_are_typed_errors():
-    with pytest.raises(InputError, match="scale_route"):
-        I2ACRConfig(scale_route="guess")
+    with pytest.raises(ConfigError, match=r"^\[policy\] option 'scale_route' = 'guess': not one of auto, eq15"):
+        validated("policy", {"scale_route": "guess"})
     with pytest.raises(InputError, match="unknown ACR method"):
         make_policy("bisect")
     with pytest.raises(InputError, match="reference depth"):

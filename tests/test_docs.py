@@ -7,6 +7,7 @@ import subprocess
 from pathlib import Path
 
 from acr.daemon import config_doc
+from acr.daemon.config_schema import SCHEMA
 
 REPO = Path(__file__).resolve().parent.parent
 # Files a user of a clone does not have (the workshop's paper, notes and style guide, this machine).
@@ -17,12 +18,13 @@ def test_config_reference_is_generated_and_current():
     options = config_doc.collect()
     keys = [o.key for o in options]
     assert len(keys) == len(set(keys)) and len(keys) >= 40
-    assert set(keys) == set(config_doc.DESCRIPTIONS), "every option read by the validator has one description"
+    assert keys == [o.key for o in SCHEMA], "the validator reads the schema's options (tests/test_config_schema.py)"
+    assert all(o.doc for o in SCHEMA), "every option has its meaning"
     assert {"daemon.max_clients", "retention.keep_days", "policy.method", "estimation.features.max_features",
             "sites.NAME.schedule"} <= set(keys)
     by_key = {o.key: o for o in options}
     assert by_key["daemon.max_clients"].constraint == ">= 1, <= 64" and by_key["daemon.max_clients"].default == 8
-    assert (REPO / "docs" / "CONFIG.md").read_text() == config_doc.render(options), \
+    assert (REPO / "docs" / "CONFIG.md").read_text() == config_doc.render(), \
         "docs/CONFIG.md is out of date: run python -m acr.daemon.config_doc"
     assert config_doc.main(["--check"]) == 0
 

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from acr.daemon.config_schema import validated
+from acr.daemon.errors import ConfigError
 from acr.estimation.camera_model import Intrinsics
 from acr.estimation.errors import InputError, TooFewFeaturesError
 from acr.estimation.features import (FeatureConfig, MatchConfig, extract_features, match_features, supply_cells,
@@ -238,8 +240,9 @@ def test_photometric_normalisation_options(pair):
     counts = {mode: len(extract_features(dim, config=FeatureConfig(max_features=0, normalise=mode, supply_per_cell=0)))
               for mode in ("none", "clahe", "local")}
     assert counts["clahe"] > 1.3 * counts["none"] and counts["local"] > 1.3 * counts["none"], counts  # measured 2310, 4056, 4307
-    with pytest.raises(InputError, match="normalise"):
-        FeatureConfig(normalise="histeq")
+    # an unknown normalisation is the config schema's error (daemon/config_schema.py), not FeatureConfig's
+    with pytest.raises(ConfigError, match=r"^\[estimation.features\] option 'normalise' = 'histeq': not one of none"):
+        validated("estimation.features", {"normalise": "histeq"})
 
 
 def test_supply_fills_the_cells_of_a_low_contrast_image(pair):
@@ -262,5 +265,3 @@ def test_supply_fills_the_cells_of_a_low_contrast_image(pair):
     # A textured image is left alone: every cell already holds its 40.
     fed_a = extract_features(a, config=replace(cfg, supply_per_cell=40))
     assert np.array_equal(fed_a.keypoints, fa.keypoints)
-    with pytest.raises(InputError, match="supply_per_cell"):
-        FeatureConfig(supply_per_cell=-1)

@@ -4,6 +4,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from acr.daemon.config_schema import validated
+from acr.daemon.errors import ConfigError
 from acr.estimation.errors import InputError
 from acr.estimation.features import FeatureConfig, extract_features
 from acr.estimation.geometry import direction_error_deg, rotation_error_deg, rotvec_to_R
@@ -96,8 +98,8 @@ def test_bad_input_is_a_typed_error(moved):
         estimate_pose(ref, cur, INTR, method="sift")
     with pytest.raises(InputError, match="does not match intrinsics"):
         estimate_pose(ref, cur, default_intrinsics(800, 600))
-    with pytest.raises(InputError, match="plane_source"):
-        PoseConfig(plane_source="magic")
+    with pytest.raises(ConfigError, match=r"^\[estimation.pose\] option 'plane_source' = 'magic': not one of auto"):
+        validated("estimation.pose", {"plane_source": "magic"})
 
 
 def test_aux_pair_gives_each_plane_its_normal(moved):
@@ -129,8 +131,8 @@ def test_no_model_retries_with_normalised_features():
     assert pose.inlier_cur_idx.max() < len(dim_view.features) and pose.inlier_ref_idx.max() < len(ref.features)
     kp = np.array([[10.0, 10.0], [50.0, 50.0]])
     assert list(_nearest_keypoint(kp, np.array([[10.5, 10.0], [30.0, 30.0]]))) == [0, -1]
-    with pytest.raises(InputError, match="retry_normalise"):
-        PoseConfig(retry_normalise="gamma")
+    with pytest.raises(ConfigError, match=r"^\[estimation.pose\] option 'retry_normalise' = 'gamma': not one of"):
+        validated("estimation.pose", {"retry_normalise": "gamma"})
 
 
 def test_rotation_ransac_answers_when_no_sample_explains_itself():

@@ -19,7 +19,6 @@ from acr.drivers.rig import Frame, MoveReport, Rig
 from acr.estimation.acr_policy import I2ACRConfig, I2ACRPolicy
 from acr.estimation.policies import PolicySettings, make_policy
 from acr.estimation.camera_model import Intrinsics
-from acr.estimation.errors import InputError
 from acr.estimation.features import FeatureConfig
 from acr.estimation.geometry import Pose, direction_error_deg, rotation_error_deg, rotvec_to_R
 
@@ -263,8 +262,11 @@ def test_estimation_error_ends_as_failed_with_reason_and_rig_stopped():
 
 
 def test_bad_inspection_config_is_typed():
-    with pytest.raises(InputError, match="depth_route"):
-        InspectionConfig(depth_route="guess")
+    from acr.daemon.config_schema import validated
+    from acr.daemon.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^\[estimation\] option 'depth_route' = 'guess': not one of ref-aux, init"):
+        validated("estimation", {"depth_route": "guess"})
 
 
 # --------------------------------------------------------------------------- on the twin

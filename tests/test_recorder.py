@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from acr.daemon.config_schema import validated
 from acr.daemon.errors import ConfigError, StoreError
 from acr.daemon.observer import IterationContext, ObserverGroup
 from acr.daemon.records import InspectionResult, IterationRecord, Outcome
@@ -199,15 +200,15 @@ def test_live_url_forms(tmp_path):
     assert normalize_live_url("") == ""
     assert normalize_live_url("http://10.0.0.5:9876/proxy") == "rerun+http://10.0.0.5:9876/proxy"
     assert normalize_live_url("rerun+https://viewer/proxy") == "rerun+https://viewer/proxy"
-    with pytest.raises(ConfigError, match=r"\[recording\] option .live_url."):
-        normalize_live_url("ftp://viewer")
+    with pytest.raises(ConfigError, match=r"^\[recording\] option 'live_url' = 'ftp://viewer': not a rerun://"):
+        validated("recording", {"live_url": "ftp://viewer"})
 
 
 def test_bad_configuration_refused(tmp_path):
-    with pytest.raises(ConfigError, match=r"\[recording\] option .live_url."):
-        RerunRecorder(tmp_path, "north-wall", live_url="grpc://viewer:9876")
-    with pytest.raises(ConfigError, match=r"\[recording\] option .image_max_side."):
-        RerunRecorder(tmp_path, "north-wall", image_max_side=4)
+    with pytest.raises(ConfigError, match=r"\[recording\] option 'live_url' = 'grpc://viewer:9876': not a"):
+        validated("recording", {"live_url": "grpc://viewer:9876"})
+    with pytest.raises(ConfigError, match=r"\[recording\] option 'image_max_side' = 4: must be >= 16"):
+        validated("recording", {"image_max_side": 4})
     with pytest.raises(StoreError, match="invalid site name"):
         RerunRecorder(tmp_path, "../x")
     assert list(tmp_path.iterdir()) == []

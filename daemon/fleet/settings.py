@@ -18,16 +18,12 @@ from urllib.parse import urlsplit
 
 from acr.drivers.config_reader import ConfigReader
 
+from ..config_schema import read_table
+
 # A rig name is one MQTT topic level and one S3 key part: no '/', '+', '#' or spaces.
 RIG_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 BROKER_SCHEMES: Final = {"mqtt": 1883, "mqtts": 8883}
 STORE_SCHEMES: Final = ("http", "https")
-# Defaults of the outbox's bounds: one monthly inspection queues ~8 events (~6 KiB) and ~6
-# uploads, so 20000 items hold years of a rig that never reaches its broker (docs/FLEET.md).
-OUTBOX_MAX_ITEMS: Final = 20000
-OUTBOX_MAX_MB: Final = 64
-HEARTBEAT_S: Final = 300.0        # the retained status is refreshed this often (its last_seen)
-RETRY_MAX_S: Final = 30.0         # longest wait between two attempts to reach the broker or the store
 
 
 @dataclass(frozen=True)
@@ -87,56 +83,45 @@ def secret_path(name: str, base: Path, env: Mapping[str, str]) -> Path | None:
     return (Path(creds) if creds else base) / p
 
 
-def _file(t: ConfigReader, name: str, base: Path) -> Path | None:
-    value = t.getstr(name, "")
+def _file(value: str, base: Path) -> Path | None:
     if not value:
         return None
     p = Path(value).expanduser()
     return p if p.is_absolute() else base / p
 
 
-def parse_fleet(t: ConfigReader, base: Path, env: Mapping[str, str]) -> FleetSection:
-    """[fleet] into FleetSection; ConfigError (the reader's class) naming the key."""
-    section = FleetSection(
-        rig=t.getstr("rig"),
-        broker=t.getstr("broker"),
-        store_endpoint=t.getstr("store_endpoint", ""),
-        bucket=t.getstr("bucket", ""),
-        insecure=t.getboolean("insecure", False),
-        ca_file=_file(t, "ca_file", base),
-        client_cert=_file(t, "client_cert", base),
-        client_key=secret_path(t.getstr("client_key", ""), base, env),
-        username=t.getstr("username", ""),
-        password_file=secret_path(t.getstr("password_file", ""), base, env),
-        upload_recordings=t.getboolean("upload_recordings", True),
-        outbox_max_items=t.getint("outbox_max_items", OUTBOX_MAX_ITEMS, minval=100, maxval=10_000_000),
-        outbox_max_bytes=t.getint("outbox_max_mb", OUTBOX_MAX_MB, minval=1, maxval=100_000) * 1024 * 1024,
-        heartbeat_s=t.getfloat("heartbeat_s", HEARTBEAT_S, minval=1.0, maxval=86400.0),
-        retry_max_s=t.getfloat("retry_max_s", RETRY_MAX_S, minval=0.5, maxval=3600.0),
-    )
-    t.check_unknown()
+def parse_fleet(reader: ConfigReader, base: Path, env: Mapping[str, str]) -> FleetSection:
+    """[fleet] into FleetSection (types, bounds and defaults: daemon/config_schema.py); ConfigError
+    (the reader's class) naming the key."""
+    values = read_table(reader, "fleet")
+    files = {"ca_file": _file(values.pop("ca_file"), base), "client_cert": _file(values.pop("client_cert"), base),
+             "client_key": secret_path(values.pop("client_key"), base, env),
+             "password_file": secret_path(values.pop("password_file"), base, env)}
+    outbox_max_bytes = values.pop("outbox_max_mb") * 1024 * 1024
+    section = FleetSection(**values, **files, outbox_max_bytes=outbox_max_bytes)
+    reader.check_unknown()
     if not RIG_NAME_RE.match(section.rig):
-        raise t.error("rig", "rig names are 1-64 characters of letters, digits, '_', '-' (one topic level)",
-                      section.rig)
+        raise reader.error("rig", "rig names are 1-64 characters of letters, digits, '_', '-' (one topic level)",
+                           section.rig)
     try:
         broker = parse_broker(section.broker)
     except ValueError as exc:
-        raise t.error("broker", str(exc), section.broker) from None
+        raise reader.error("broker", str(exc), section.broker) from None
     if section.store_endpoint:
         store = urlsplit(section.store_endpoint)
         if store.scheme not in STORE_SCHEMES or not store.hostname:
-            raise t.error("store_endpoint", "not an http:// or https:// URL", section.store_endpoint)
+            raise reader.error("store_endpoint", "not an http:// or https:// URL", section.store_endpoint)
         if not section.bucket:
-            raise t.error("bucket", "missing: store_endpoint is set, uploads need a bucket")
+            raise reader.error("bucket", "missing: store_endpoint is set, uploads need a bucket")
     if (section.client_cert is None) != (section.client_key is None):
-        raise t.error("client_key" if section.client_key is None else "client_cert",
-                      "client_cert and client_key go together")
+        raise reader.error("client_key" if section.client_key is None else "client_cert",
+                           "client_cert and client_key go together")
     clear = [f"broker {section.broker}"] if not broker.tls else []
     if section.store_endpoint.startswith("http://"):
         clear.append(f"store_endpoint {section.store_endpoint}")
-    if clear and not (t.has("insecure") and section.insecure):
-        raise t.error("insecure", f"{' and '.join(clear)} would send in clear text: use mqtts:// and "
-                                  "https:// with ca_file, or write insecure = true (a closed test network only)")
+    if clear and not (reader.has("insecure") and section.insecure):
+        raise reader.error("insecure", f"{' and '.join(clear)} would send in clear text: use mqtts:// and "
+                                       "https:// with ca_file, or write insecure = true (a closed test network only)")
     return section
 
 

@@ -1,0 +1,338 @@
+"""The daemon config's schema: every option once, with its type, unit, bounds, default and meaning.
+
+The one owner of each option's bounds. daemon/config.py reads every option through ``read`` /
+``read_table`` (the typed, bounded getters of drivers/config_reader.py, given the bounds written
+here); docs/CONFIG.md is rendered from ``SCHEMA`` (daemon/config_doc.py); code that builds the
+estimation's settings from values of its own (tests, benchmarks) checks them with ``validated``,
+the same reads on a table of its values, so a bad value gets the same one-line ConfigError::
+
+    [estimation.features] option 'working_max_side' = 10: must be >= 64
+
+The estimation dataclasses (FeatureConfig, PoseConfig, I2ACRConfig, ...) take the values as
+given. Units: a key ending ``_mm`` / ``_deg`` is read in that unit and handed over in metres /
+radians under the field name ending ``_m`` / ``_rad``; other units stay as named.
+
+This module imports no estimator (SciPy, OpenCV): `acr status` and `acr abort` read the config.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any, Final
+
+from acr.drivers.config_reader import REQUIRED, ConfigReader
+from acr.estimation.settings import METHOD_SETTINGS, NORMALISATIONS, PLANE_SOURCES, SCALE_ROUTES
+from acr.estimation.types import POSE_METHODS
+
+from .errors import ConfigError
+
+OWN: Final = object()            # default of an option: absent, the receiving dataclass keeps its own
+EXAMPLE_SITE: Final = "NAME"     # [sites.NAME]: the schema's name for any site's table
+
+# Edge units converted to SI on reading (the field name changes with the unit: _mm -> _m).
+SI_UNITS: Final = {"mm": ("m", 1e-3), "deg": ("rad", math.pi / 180.0)}
+# safe_pose keys: <axis>_<unit>; the unit converts to SI.
+POSE_UNITS: Final[Mapping[str, float]] = {"mm": 1e-3, "m": 1.0, "deg": math.pi / 180.0, "rad": 1.0}
+# No camera stage travels 10 m, and no rotary axis needs more than one turn either way; the rig's
+# own travel limits refuse the rest before anything moves (daemon/config.py check_safe_pose).
+SAFE_POSE_MAX_M: Final = 10.0
+SAFE_POSE_MAX_RAD: Final = 2 * math.pi
+# recording.live_url: the gRPC URLs the Rerun SDK takes; plain http(s):// gets the rerun+ prefix
+# (daemon/recorder.py normalize_live_url).
+LIVE_URL_PREFIXES: Final = ("rerun://", "rerun+http://", "rerun+https://", "http://", "https://")
+
+
+class Kind(enum.Enum):
+    STRING = "string"
+    CHOICE = "choice"                # a string, one of Option.choices
+    BOOLEAN = "boolean"
+    INTEGER = "integer"
+    NUMBER = "number"
+    VECTOR3 = "array of 3 numbers"   # bounds are on its length
+    POSE = "table"                   # <axis>_<unit> = number (daemon.safe_pose)
+
+    @property
+    def label(self) -> str:
+        """The type as the docs name it."""
+        return "string" if self is Kind.CHOICE else self.value
+
+
+@dataclass(frozen=True)
+class Option:
+    """One config option. ``lo``/``hi`` bound the value as written (in ``unit``), excluded when
+    ``lo_open``/``hi_open``; a VECTOR3's bounds are on its length. ``check``: a further rule on a
+    value given, returning the problem ("" when none); ``allowed`` says it in the docs."""
+
+    key: str                     # dotted key path as written in the file
+    kind: Kind
+    doc: str
+    default: Any = OWN           # a value, REQUIRED, or OWN
+    unit: str = ""
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    choices: tuple[str, ...] = ()
+    not_empty: bool = False
+    check: Callable[[Any], str] | None = None
+    allowed: str = ""
+
+    @property
+    def table(self) -> str:
+        return self.key.rpartition(".")[0]
+
+    @property
+    def name(self) -> str:
+        return self.key.rpartition(".")[2]
+
+    @property
+    def field(self) -> str:
+        """The name the value is handed over under: ``_mm`` -> ``_m``, ``_deg`` -> ``_rad``."""
+        if self.unit in SI_UNITS and self.name.endswith("_" + self.unit):
+            return self.name[: -len(self.unit)] + SI_UNITS[self.unit][0]
+        return self.name
+
+    @property
+    def constraint(self) -> str:
+        """The allowed values as the docs show them ("" when any value of the type is)."""
+        if self.kind is Kind.CHOICE:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        parts = []
+        if self.lo is not None:
+            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+        if self.hi is not None:
+            parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
+        if self.kind is Kind.VECTOR3 and parts:
+            return f"length {self.lo:g}..{self.hi:g} {self.unit}"
+        if self.not_empty:
+            parts.append("not empty")
+        if self.allowed:
+            parts.append(self.allowed)
+        return ", ".join(parts)
+
+
+def _live_url(url: str) -> str:
+    ok = not url or url.startswith(LIVE_URL_PREFIXES)
+    return "" if ok else "not a rerun://, rerun+http(s):// or http(s):// URL"
+
+
+_S, _C, _B, _I, _N, _V = Kind.STRING, Kind.CHOICE, Kind.BOOLEAN, Kind.INTEGER, Kind.NUMBER, Kind.VECTOR3
+_SITE = f"sites.{EXAMPLE_SITE}"
+
+# Every option of the daemon config, in the order of docs/CONFIG.md. The [rig] table is the
+# drivers' (drivers/RIG_CONFIG.md).
+SCHEMA: Final[tuple[Option, ...]] = (
+    Option("daemon.state_dir", _S, "reference store, results, persisted state; $STATE_DIRECTORY wins "
+           "(systemd StateDirectory=)", "state", not_empty=True),
+    Option("daemon.logs_dir", _S, "Rerun recordings; $LOGS_DIRECTORY wins (systemd LogsDirectory=)", "logs",
+           not_empty=True),
+    Option("daemon.runtime_dir", _S, "the control socket control.sock; $RUNTIME_DIRECTORY wins "
+           "(systemd RuntimeDirectory=)", "run", not_empty=True),
+    Option("daemon.queue_inspections", _B, "true: an inspection asked for while a job runs waits its turn; "
+           "false: refused (busy)", False),
+    Option("daemon.max_queue", _I, "inspections waiting at most (queue_inspections = true)", 4, lo=1, hi=100),
+    Option("daemon.safe_pose", Kind.POSE, "axis positions to return to after a crash, keyed <axis>_<unit> "
+           "(mm, m, deg, rad), e.g. { x_mm = 0, pan_deg = 0 }, each in its axis' unit (mm/m linear, deg/rad "
+           "rotary) and within its travel (checked by `acr config check` and at start); empty: just stop", {},
+           allowed=f"each within +-{SAFE_POSE_MAX_M:g} m or +-360 deg"),
+    Option("daemon.max_clients", _I, "concurrent control connections (one more is answered busy)", 8, lo=1, hi=64),
+    Option("daemon.client_timeout_s", _N, "read/write timeout of one control connection", 5.0, "s", lo=0.1, hi=300.0),
+
+    Option("estimation.pose_method", _C, "relative pose method: \"\" (the policy's own), i2pe, 5pt, deh",
+           choices=("", *POSE_METHODS)),
+    Option("estimation.depth_route", _C, "reference depth for the absolute scale: ref-aux (the reference's aux "
+           "pair) or init (a known first move)", choices=("ref-aux", "init")),
+    Option("estimation.aux_translation_mm", _V, "stage translation [x, y, z] of the reference's aux capture, "
+           "ee frame", unit="mm", lo=1.0, hi=500.0),
+    Option("estimation.reference_planes", _B, "segment plane regions of the reference at capture (two-view; "
+           "the survey's planes replace them when the survey runs)"),
+    Option("estimation.survey_views", _I, "reference survey views beyond the aux view (0: off, one-aux "
+           "reference), pure stage translations of ~distance/30 in ee x and y (estimation/survey.py)", lo=0, hi=6),
+    Option("estimation.survey_max_baseline_mm", _N, "largest survey translation from the reference pose; the "
+           "travel limits halve any they refuse", unit="mm", lo=20.0, hi=1000.0),
+    Option("estimation.afd_every_iteration", _B, "compute the AFD on every iteration (false: only on the last)"),
+    Option("estimation.capture_timeout_s", _N, "longest wait for one frame after the trigger", unit="s",
+           lo=0.1, hi=600.0),
+    Option("estimation.move_timeout_s", _N, "longest wait for one motion to be in position", unit="s",
+           lo=1.0, hi=3600.0),
+
+    Option("estimation.features.working_max_side", _I, "longest image side SIFT works at (outputs stay full "
+           "resolution)", unit="px", lo=64, hi=20000),
+    Option("estimation.features.max_features", _I, "keypoints kept per image (0: all)", lo=0),
+    Option("estimation.features.root_sift", _B, "RootSIFT descriptors"),
+    Option("estimation.features.contrast_threshold", _N, "SIFT contrast threshold", lo=0.0, hi=1.0,
+           lo_open=True, hi_open=True),
+    Option("estimation.features.edge_threshold", _N, "SIFT edge threshold", lo=0.0, lo_open=True),
+    Option("estimation.features.min_features", _I, "fewer keypoints than this is an error (too little texture)",
+           lo=8),
+    Option("estimation.features.normalise", _C, "image normalisation before SIFT", choices=NORMALISATIONS),
+
+    Option("estimation.pose.plane_source", _C, "where plane regions come from", choices=PLANE_SOURCES),
+    Option("estimation.pose.homography_px_at_1920", _N, "homography inlier threshold, px at 1920 px width",
+           unit="px", lo=0.0, lo_open=True),
+    Option("estimation.pose.min_plane_inliers", _I, "matches a plane needs to count", lo=8),
+    Option("estimation.pose.guided_rounds", _I, "rounds of guided matching", lo=0, hi=10),
+    Option("estimation.pose.guided_radius_px_at_1920", _N, "guided matching search radius, px at 1920 px width",
+           unit="px", lo=0.0, lo_open=True),
+    Option("estimation.pose.guided_ratio", _N, "ratio test of guided matching", lo=0.0, hi=1.0, lo_open=True),
+    Option("estimation.pose.final_inlier_px_at_1920", _N, "final inlier threshold, px at 1920 px width",
+           unit="px", lo=0.0, lo_open=True),
+    Option("estimation.pose.joint_refinement", _B, "refine all planes' pose jointly"),
+    Option("estimation.pose.retry_normalise", _C, "normalisation of the retry when no model is found",
+           choices=NORMALISATIONS),
+
+    Option("policy.method", _C, "ACR method (i2acr, 5pt-acr, i2acr-he, ...)", "i2acr",
+           choices=tuple(METHOD_SETTINGS)),
+    Option("policy.max_iterations", _I, "iteration cap", lo=1, hi=100),
+    Option("policy.stop_translation_mm", _N, "stop when the estimated step is below this", unit="mm",
+           lo=1e-3, hi=100.0),
+    Option("policy.stop_rotation_deg", _N, "stop when the estimated rotation is below this", unit="deg",
+           lo=1e-4, hi=10.0),
+    Option("policy.scale_route", _C, "i2acr: absolute scale route (auto, eq15, fixed-depth)", choices=SCALE_ROUTES),
+    Option("policy.init_translation_mm", _V, "i2acr: the known first step [x, y, z], ee frame", unit="mm",
+           lo=0.1, hi=500.0),
+    Option("policy.init_step_mm", _N, "5pt-acr: the first guessed step", unit="mm", lo=0.1, hi=500.0),
+    Option("policy.init_angle_bound_deg", _N, "5pt-acr: bound of the first rotation guess", unit="deg",
+           lo=0.01, hi=45.0),
+    Option("policy.max_step_mm", _N, "i2acr: the largest camera step commanded (3x the largest expected "
+           "disturbance); a larger estimate is re-measured, then the job stops safely", unit="mm", lo=1.0, hi=2000.0),
+    Option("policy.max_step_deg", _N, "i2acr: the largest camera rotation commanded (as max_step_mm)", unit="deg",
+           lo=0.1, hi=90.0),
+
+    Option("recording.enabled", _B, "write a recording per job", True),
+    Option("recording.image_max_side", _I, "longest side of the images shown in recordings", 1024, "px",
+           lo=16, hi=16384),
+    Option("recording.live_url", _S, "also stream to a Rerun viewer (rerun+http://host:9876/proxy); \"\": off", "",
+           check=_live_url, allowed="rerun://, rerun+http(s):// or http(s):// URL"),
+    Option("recording.min_free_mb", _I, "refuse to start a job (kind 'disk') with less free space on the logs or "
+           "state file system (0: off)", 200, "MB", lo=0, hi=10_000_000),
+
+    # defaults keep everything: deleting inspection history is the operator's decision
+    Option("retention.keep_days", _I, "delete results and inspection recordings older than this (0: keep all)",
+           0, "days", lo=0, hi=36500),
+    Option("retention.keep_min_results", _I, "each site's newest results kept whatever their age", 12,
+           lo=1, hi=100000),
+    Option("retention.max_recordings_mb", _I, "total size cap of the recordings in logs_dir (0: none); the "
+           "oldest inspection recordings are deleted first, each site's newest and every reference recording "
+           "kept", 0, "MB", lo=0, hi=100_000_000),
+
+    Option(f"{_SITE}.schedule", _S, "OnCalendar= expression shown by `acr sites`; the timer drop-in runs it "
+           "(systemd/README.md)", ""),
+    Option(f"{_SITE}.note", _S, "shown by `acr sites`", ""),
+    Option(f"{_SITE}.keep_days", _I, "this site's retention.keep_days (unset: the global one)", None, "days",
+           lo=0, hi=36500),
+
+    Option("fleet.rig", _S, "this rig's name: one MQTT topic level and the first part of every object key",
+           REQUIRED),
+    Option("fleet.broker", _S, "the broker: mqtts://host[:port] (mqtt:// only with insecure = true)", REQUIRED),
+    Option("fleet.store_endpoint", _S, "the S3-compatible store: https://host[:port] (http:// only with insecure "
+           "= true); \"\": no uploads. Credentials: boto3's standard chain (environment, shared file)", ""),
+    Option("fleet.bucket", _S, "the bucket artifacts go to (required with store_endpoint)", ""),
+    Option("fleet.insecure", _B, "true: allow mqtt:// and http:// (clear text; a closed test network only)", False),
+    Option("fleet.ca_file", _S, "CA bundle (PEM) the broker's and the store's certificates are checked against; "
+           "\"\": the system's", ""),
+    Option("fleet.client_cert", _S, "TLS client certificate (PEM) for the broker", ""),
+    Option("fleet.client_key", _S, "its key: a secret file, relative names in $CREDENTIALS_DIRECTORY "
+           "(LoadCredential=)", ""),
+    Option("fleet.username", _S, "broker user name (\"\": none)", ""),
+    Option("fleet.password_file", _S, "file whose first line is the broker password; relative names in "
+           "$CREDENTIALS_DIRECTORY", ""),
+    Option("fleet.upload_recordings", _B, "upload each job's Rerun recording (the largest artifact)", True),
+    # one monthly inspection queues ~8 events (~6 KiB) and ~6 uploads, so 20000 items hold years
+    # of a rig that never reaches its broker (docs/FLEET.md)
+    Option("fleet.outbox_max_items", _I, "events and uploads the outbox holds at most; at 80 % the journal "
+           "warns, at the cap new ones are dropped", 20000, lo=100, hi=10_000_000),
+    Option("fleet.outbox_max_mb", _I, "payload bytes the outbox holds at most (files to upload are not copied)",
+           64, "MB", lo=1, hi=100_000),
+    Option("fleet.heartbeat_s", _N, "the retained status is refreshed this often (its time is the rig's last "
+           "seen)", 300.0, "s", lo=1.0, hi=86400.0),
+    Option("fleet.retry_max_s", _N, "longest wait between two attempts to reach the broker or the store", 30.0,
+           "s", lo=0.5, hi=3600.0),
+)
+
+BY_KEY: Final[Mapping[str, Option]] = {o.key: o for o in SCHEMA}
+
+
+def options_of(table: str) -> list[Option]:
+    """The options of one table (``sites.NAME`` for any site), in schema order."""
+    return [o for o in SCHEMA if o.table == table]
+
+
+def _bounds(o: Option) -> dict[str, float]:
+    lo = {"above" if o.lo_open else "minval": o.lo} if o.lo is not None else {}
+    hi = {"below" if o.hi_open else "maxval": o.hi} if o.hi is not None else {}
+    return lo | hi
+
+
+def read(reader: ConfigReader, o: Option) -> Any:
+    """Option ``o`` from ``reader`` (its table), typed and bounded, in SI under the unit rule
+    (module docstring); None when absent and its default is OWN. Errors are the reader's."""
+    default = None if o.default is OWN else o.default
+    name = o.name
+    if o.kind is Kind.STRING:
+        v = reader.getstr(name, default, allow_empty=not o.not_empty)
+    elif o.kind is Kind.CHOICE:
+        v = reader.getchoice(name, o.choices, default)
+    elif o.kind is Kind.BOOLEAN:
+        v = reader.getboolean(name, default)
+    elif o.kind is Kind.INTEGER:
+        assert not (o.lo_open or o.hi_open), "integer bounds are inclusive"
+        v = reader.getint(name, default, **_bounds(o))
+    elif o.kind is Kind.NUMBER:
+        v = reader.getfloat(name, default, **_bounds(o))
+    elif o.kind is Kind.VECTOR3:
+        v = reader.getfloatlist(name, default, count=3)
+        if v is not None and not o.lo <= math.hypot(*v) <= o.hi:
+            raise reader.error(name, f"length must be {o.lo:g}..{o.hi:g} {o.unit}", v)
+    else:
+        return _pose(reader.getsection(name, default))
+    if v is not None and o.check is not None:
+        problem = o.check(v)
+        if problem:
+            raise reader.error(name, problem, v)
+    if v is not None and o.unit in SI_UNITS:
+        factor = SI_UNITS[o.unit][1]
+        v = tuple(x * factor for x in v) if isinstance(v, tuple) else v * factor
+    return v
+
+
+def _pose(r: ConfigReader) -> tuple[dict[str, float], dict[str, str]]:
+    """(axis -> SI position, axis -> key as written); the unit is checked against the axis kind
+    and the value against its travel once the rig is known (daemon/config.py check_safe_pose)."""
+    pose: dict[str, float] = {}
+    keys: dict[str, str] = {}
+    for key in r.options():
+        axis, _, unit = key.rpartition("_")
+        if not axis or unit not in POSE_UNITS:
+            raise r.error(key, f"name the unit: <axis>_{'|'.join(POSE_UNITS)}")
+        if axis in pose:
+            raise r.error(key, f"axis '{axis}' given twice")
+        bound = (SAFE_POSE_MAX_M if unit in ("mm", "m") else SAFE_POSE_MAX_RAD) / POSE_UNITS[unit]
+        pose[axis] = r.getfloat(key, minval=-bound, maxval=bound) * POSE_UNITS[unit]
+        keys[axis] = key
+    r.check_unknown()
+    return pose, keys
+
+
+def read_table(reader: ConfigReader, table: str, skip: Iterable[str] = ()) -> dict[str, Any]:
+    """Every option of ``table`` (schema name: ``sites.NAME`` for any site) but ``skip``, by
+    field name (``Option.field``); an absent option whose default is OWN is left out."""
+    out: dict[str, Any] = {}
+    for o in options_of(table):
+        if o.name not in skip:
+            v = read(reader, o)
+            if v is not None:
+                out[o.field] = v
+    return out
+
+
+def validated(table: str, values: Mapping[str, Any], *, source: str = "") -> dict[str, Any]:
+    """``values`` (options of ``table`` as a config file spells them: ``aux_translation_mm``)
+    checked exactly as the config file's are, by field name in SI: what builds the estimation's
+    settings from values of its own goes through here. ConfigError names the first bad one."""
+    reader = ConfigReader(dict(values), table, source=source, error=ConfigError)
+    out = read_table(reader, table)
+    reader.check_unknown()
+    return out
