@@ -17,16 +17,23 @@ from typing import Final
 from acr.daemon import exit_codes
 from acr.daemon.journal import configure_logging, stderr_line
 
-# Order is the order of ``acr --help``.
-COMMAND_MODULES = (
-    "acr.daemon.commands.estimate",   # acr estimate pose
-    "acr.daemon.commands.sim",        # acr sim run
-    "acr.daemon.commands.service",    # acr daemon / status / inspect / reference / sites / history / abort / demo
-    "acr.daemon.commands.config",     # acr config check
-    "acr.daemon.commands.camera",     # acr camera calibrate|board
-    "acr.daemon.commands.rig",        # acr rig status|positions|home|jog|move|capture, acr trigger ping
-    "acr.daemon.fleet.commands",      # acr fleet status|fetch
-)
+_SERVICE: Final = "acr.daemon.commands.service"
+# Each command and the module that registers it, in the order of ``acr --help``. A command named
+# on the command line imports only its own module: the others bring OpenCV and SciPy, seconds of
+# start-up that `acr status`, `acr abort` or `acr fleet status` have no use for. Help, or a word
+# that is no command, imports them all (argparse then lists every command).
+COMMANDS: Final = {
+    "estimate": "acr.daemon.commands.estimate",     # acr estimate pose|changes
+    "sim": "acr.daemon.commands.sim",               # acr sim run
+    **dict.fromkeys(("daemon", "status", "inspect", "reference", "sites", "history", "abort", "clear-fault",
+                     "twin", "demo"), _SERVICE),
+    "config": "acr.daemon.commands.config",         # acr config check|timers|profile
+    "camera": "acr.daemon.commands.camera",         # acr camera calibrate|board|twin-views
+    "rig": "acr.daemon.commands.rig",               # acr rig status|positions|home|jog|move|capture
+    "trigger": "acr.daemon.commands.rig",           # acr trigger ping
+    "fleet": "acr.daemon.fleet.commands",           # acr fleet status|fetch
+}
+COMMAND_MODULES: Final = tuple(dict.fromkeys(COMMANDS.values()))
 
 EXIT_USER_ERROR = exit_codes.USAGE
 EXIT_INTERNAL_ERROR = exit_codes.INTERNAL
@@ -43,17 +50,13 @@ def version() -> str:
         return "unknown"
 
 
-# Commands an operator runs away from any rig: only their own module is imported (the others
-# bring OpenCV and SciPy, seconds of start-up that `acr fleet status` has no use for).
-STANDALONE: Final = {"fleet": "acr.daemon.fleet.commands"}
-
-
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of ``command`` alone when it is one of COMMANDS, else of every command."""
     parser = argparse.ArgumentParser(prog="acr", description="i2ACR camera relocalization controller")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
     parser.add_argument("--version", action="version", version=f"acr {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in (STANDALONE[command],) if command in STANDALONE else COMMAND_MODULES:
+    for name in (COMMANDS[command],) if command in COMMANDS else COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
 

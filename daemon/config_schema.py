@@ -23,8 +23,7 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from acr.drivers.config_reader import REQUIRED, ConfigReader
-from acr.estimation.settings import METHOD_SETTINGS, NORMALISATIONS, PLANE_SOURCES, SCALE_ROUTES
-from acr.estimation.types import POSE_METHODS
+from acr.estimation.settings import METHOD_SETTINGS, NORMALISATIONS, PLANE_SOURCES, POSE_METHODS, SCALE_ROUTES
 
 from .errors import ConfigError
 

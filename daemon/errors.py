@@ -125,6 +125,12 @@ class ExistsError(DaemonError):
     default_hint = "pass --force to replace it (the old one stays in `acr history SITE`)"
 
 
+class InspectionAborted(DaemonError):
+    """The observer asked to abort (operator abort or shutdown) before a capture or motion."""
+
+    default_hint = "the rig was stopped where it was; start the job again when ready"
+
+
 class RigCommandError(DaemonError):
     """A commissioning request (daemon/rig_control.py) failed in the rig's drivers; ``kind`` is
     the driver error's class as daemon/faults.py names it ("limit", "device_fault", ...)."""

@@ -21,9 +21,8 @@ from acr.estimation.errors import DegenerateGeometryError, EstimationError, Inpu
 from .error_kinds import ErrorKind
 from .errors import (
     BusyError, ConfigError, CorruptBundleError, DaemonError, DiskError, ExistsError, FaultStateError, NotFoundError, RequestError,
-    StoreError,
+    InspectionAborted, StoreError,
 )
-from .inspection import InspectionAborted
 from .states import DaemonState
 
 

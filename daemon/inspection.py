@@ -47,7 +47,7 @@ from acr.estimation.survey import DEFAULT_MAX_BASELINE_M, DEFAULT_VIEWS, SurveyC
 from acr.estimation.scale import reference_depth, solve_depth_scale
 from acr.estimation.types import Features, RelativePose, View
 
-from .errors import DaemonError
+from .errors import InspectionAborted
 from .observer import InspectionObserver, IterationContext
 from .records import InspectionResult, IterationRecord, Outcome, ReferenceData
 from .survey_capture import capture_survey
@@ -95,12 +95,6 @@ class InspectionConfig:
 
     def survey_config(self) -> SurveyConfig:
         return SurveyConfig(views=self.survey_views, max_baseline_m=self.survey_max_baseline_m)
-
-
-class InspectionAborted(DaemonError):
-    """The observer asked to abort (operator abort or shutdown) before a capture or motion."""
-
-    default_hint = "the rig was stopped where it was; start the job again when ready"
 
 
 _Aborted = InspectionAborted

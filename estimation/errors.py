@@ -2,9 +2,7 @@
 from __future__ import annotations
 
 import contextlib
-
-import cv2
-import numpy as np
+import sys
 
 
 class EstimationError(Exception):
@@ -42,9 +40,12 @@ class numerical_errors(contextlib.ContextDecorator):
     def __exit__(self, exc_type, exc, tb) -> bool:
         if exc is None or isinstance(exc, EstimationError):
             return False
-        if isinstance(exc, cv2.error):
+        # looked up, not imported: an OpenCV or numpy error comes from a module already loaded, and
+        # the error types stay importable without them (`acr status` starts without OpenCV)
+        cv2, np = sys.modules.get("cv2"), sys.modules.get("numpy")
+        if cv2 is not None and isinstance(exc, cv2.error):
             raise NumericalError(f"{self.what}: OpenCV failed on this data ({_opencv_reason(exc)})") from None
-        if isinstance(exc, np.linalg.LinAlgError):
+        if np is not None and isinstance(exc, np.linalg.LinAlgError):
             raise NumericalError(f"{self.what}: linear algebra failed on this data ({exc})") from None
         return False
 

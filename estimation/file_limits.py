@@ -20,11 +20,12 @@ import os
 import stat
 import struct
 from pathlib import Path
-from typing import Final
-
-import numpy as np
+from typing import TYPE_CHECKING, Final
 
 from .errors import InputError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 KiB: Final = 1 << 10
 MiB: Final = 1 << 20
@@ -191,7 +192,8 @@ def check_image_header(data: bytes | memoryview, source: str) -> tuple[int, int]
 def decode_image(data: bytes | np.ndarray, source: str, flags: int | None = None) -> np.ndarray:
     """Decode an encoded image after its header passed ``check_image_header``; InputError naming
     ``source`` when it does not decode. ``flags``: cv2.imdecode's (default IMREAD_UNCHANGED)."""
-    import cv2
+    import cv2              # here, not at the top: the config reader uses read_bounded without them
+    import numpy as np
 
     buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
     check_image_header(memoryview(np.ascontiguousarray(buf, np.uint8).reshape(-1)), source)

@@ -38,7 +38,8 @@ from .homography_pose import (decompose_homography, fit_homography, normal_from_
                               rotation_ransac, select_hypothesis, transfer_error_px)
 from .plane_matching import PlaneMatchConfig, match_planes
 from .planes import PlaneConfig, make_plane_source, segment_pair
-from .types import POSE_METHODS, Matches, PlanePose, PlaneSegmentation, RelativePose, View
+from .settings import POSE_METHODS
+from .types import Matches, PlanePose, PlaneSegmentation, RelativePose, View
 
 log = logging.getLogger(__name__)
 

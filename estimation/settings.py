@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Final
 
+# The relative-pose methods of estimation/i2pe.py estimate_pose (named by the command line too).
+POSE_METHODS: Final = ("i2pe", "5pt", "deh")
 # Photometric normalisations before SIFT (estimation/features.py normalise_image).
 NORMALISATIONS: Final = ("none", "clahe", "local")
 # Where i2PE's plane regions come from (estimation/i2pe.py PoseConfig.plane_source): "auto" picks.

@@ -13,10 +13,6 @@ import numpy as np
 
 from .errors import InputError
 
-# The relative-pose methods of estimation/i2pe.py estimate_pose; here so that the command line can
-# name them without importing the estimator (scipy: seconds on a loaded 2-core machine).
-POSE_METHODS = ("i2pe", "5pt", "deh")
-
 
 @dataclass(frozen=True)
 class Features:

@@ -163,3 +163,46 @@ def test_sim_run_accepts_scene_names(monkeypatch, capsys):
     capsys.readouterr()
     assert main(["sim", "run", "--scene", "no_such_scene"]) == exit_codes.CONFIG
     assert "no_such_scene" in _one_line(capsys.readouterr().err)
+
+
+def test_each_command_imports_only_its_module():
+    """cli.COMMANDS names every command of every module (a command missing there would still
+    work, through the import of all, but slowly)."""
+    import argparse
+    import importlib
+
+    from acr.daemon.cli import COMMAND_MODULES, COMMANDS
+
+    for module in COMMAND_MODULES:
+        sub = argparse.ArgumentParser().add_subparsers()
+        importlib.import_module(module).register(sub)
+        assert sorted(sub.choices) == sorted(c for c, m in COMMANDS.items() if m == module), module
+
+
+def test_the_control_path_module_imports_no_estimator():
+    import subprocess
+    import sys
+
+    code = ("import sys\nimport acr.daemon.commands.service\n"
+            "print(sorted(m for m in ('scipy', 'cv2', 'numpy', 'rerun') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "[]", out.stderr
+
+
+@pytest.mark.parametrize("argv", [["status"], ["abort"], ["status", "--config", "CONFIG"]])
+def test_control_path_commands_start_without_the_estimator(argv, tmp_path):
+    """`acr status` / `acr abort` (the operator's control path) import neither SciPy nor OpenCV
+    (seconds of start-up on the rig's 2 cores), also on the error path (no daemon, exit 3)."""
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "acr.toml"
+    cfg.write_text(f'[rig]\ntype = "twin"\n[daemon]\nruntime_dir = "{tmp_path / "run"}"\n')
+    argv = [str(cfg) if a == "CONFIG" else a for a in argv]
+    if "--config" not in argv:
+        argv += ["--socket", str(tmp_path / "none.sock")]
+    code = ("import sys\nfrom acr.daemon.cli import main\nrc = main(%r)\n"
+            "print(sorted(m for m in ('scipy', 'cv2', 'rerun') if m in sys.modules), rc)" % argv)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.split("\n")[-2] == f"[] {exit_codes.NOT_RUNNING}", (out.stdout, out.stderr)
+    assert out.stderr.count("\n") == 1 and "not running" in out.stderr

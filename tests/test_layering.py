@@ -36,7 +36,7 @@ TWIN_DRIVER_INTERFACES = ("drivers.axis", "drivers.rig", "drivers.kinematics", "
                           "drivers.trigger.TriggerResult")
 # Files whose computed-name dynamic imports are known to stay inside their rules.
 DYNAMIC_IMPORTS = {
-    "daemon/cli.py": "imports the daemon.commands modules named in COMMAND_MODULES",
+    "daemon/cli.py": "imports the command modules named in COMMANDS",
     "drivers/camera_dslr.py": "imports an optional third-party camera binding by name",
 }
 LAYERS = (*RULES, "tests", "benchmarks")

@@ -27,7 +27,7 @@ import numpy as np
 from acr.estimation.camera_model import Intrinsics, load_camera_file
 from acr.estimation.errors import InputError
 from acr.estimation.geometry import R_to_rotvec
-from acr.estimation.types import POSE_METHODS as METHODS
+from acr.estimation.settings import POSE_METHODS as METHODS
 from acr.estimation.types import View
 
 
