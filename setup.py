@@ -18,7 +18,7 @@ from setuptools.command.build_py import build_py
 
 ROOT = Path(__file__).resolve().parent
 PROFILES_SOURCE = ROOT / "config"
-LAYERS = ("estimation", "drivers", "firmware_protocols", "daemon", "twin")
+LAYERS = ("estimation", "fileio", "drivers", "firmware_protocols", "daemon", "twin")
 PACKAGES = [f"acr.{p}" for p in find_namespace_packages(
     where=str(ROOT), include=[*LAYERS, *(f"{layer}.*" for layer in LAYERS)])]
 

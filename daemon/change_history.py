@@ -15,7 +15,7 @@ from typing import Final
 import numpy as np
 
 from acr.estimation.changes import ChangeRegion, classify_regions
-from acr.estimation.file_limits import FileKind, read_bounded
+from acr.fileio.limits import FileKind, read_bounded
 
 from .records import InspectionResult
 from .store import ResultInfo

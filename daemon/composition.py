@@ -16,8 +16,8 @@ import logging
 from pathlib import Path
 from typing import Callable, Final
 
-from acr.estimation.camera_model import load_camera_file
 from acr.estimation.errors import InputError
+from acr.fileio.camera_file import load_camera_file
 
 from acr.drivers.axes.can_network import CanNetworkPool
 from acr.drivers.axes.cia402 import CiA402Axis

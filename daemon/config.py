@@ -23,8 +23,8 @@ from typing import Any, Final
 
 from acr.drivers.axis import AxisTravel
 from acr.drivers.config_reader import ConfigReader, config_message
-from acr.estimation.file_limits import FileKind, read_bounded
 from acr.estimation.settings import PolicySettings, misapplied, users_of
+from acr.fileio.limits import FileKind, read_bounded
 
 from . import config_schema as schema
 from .errors import ConfigError

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Final
 
-from acr.estimation.file_limits import FileKind, read_bounded
+from acr.fileio.limits import FileKind, read_bounded
 
 from .errors import InstanceLockedError, disk_error
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-from acr.estimation.file_limits import FileKind, read_bounded
+from acr.fileio.limits import FileKind, read_bounded
 
 from .config import RetentionSection, SiteSection
 from .errors import DaemonError, FreeSpaceError

@@ -46,7 +46,7 @@ import numpy as np
 from acr.estimation.camera_model import Intrinsics
 from acr.estimation.depth import ReferenceDepth
 from acr.estimation.errors import EstimationError, InputError
-from acr.estimation.file_limits import FileKind, decode_image, read_bounded
+from acr.fileio.limits import FileKind, decode_image, read_bounded
 from acr.estimation.survey import survey_from_arrays, survey_to_arrays
 from acr.estimation.types import Features, PlaneSegmentation
 

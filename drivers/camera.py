@@ -26,7 +26,7 @@ import numpy as np
 
 from acr.estimation.camera_model import Intrinsics
 from acr.estimation.errors import InputError
-from acr.estimation.file_limits import read_image
+from acr.fileio.limits import read_image
 
 from .camera_settings import apply_capture_properties
 from .errors import CaptureError, DriverConfigError, NotSupportedError

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from acr.estimation.errors import InputError
-from acr.estimation.file_limits import decode_image
+from acr.fileio.limits import decode_image
 
 from .camera import FrameSource
 from .camera_settings import SettingsReport, check_choice

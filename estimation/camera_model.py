@@ -1,4 +1,5 @@
-"""Pinhole intrinsics with optional OpenCV distortion, and the K.json file format.
+"""Pinhole intrinsics with optional OpenCV distortion, and the K.json file format (parsed here
+from its text; acr.fileio.camera_file reads the file).
 
 K.json: {"K": 3x3, "width": W, "height": H} plus optional "dist" (OpenCV coefficients),
 "aux_baseline_ref" and "aux_baseline_cur": where each auxiliary camera's centre sits, in
@@ -11,12 +12,10 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
-from .file_limits import FileKind, read_bounded_text
 
 # Plausibility bounds of a K.json (refused outside, with the value named): a camera sees between
 # ~0.1 deg (f = 1000 image widths, a long telephoto on a small sensor) and ~175 deg (f = 0.02
@@ -150,36 +149,30 @@ def _baseline(d: dict, key: str, source: str) -> np.ndarray | None:
     return b
 
 
-def _refuse_constant(name: str, source: Path) -> float:
+def _refuse_constant(name: str, source: str) -> float:
     # json.loads takes NaN / Infinity (not JSON); a K.json holds measured, finite numbers
     raise InputError(f"{source}: {name} in the file (not JSON; every value of a K.json is a finite number)")
 
 
-def load_camera_file(path: str | Path) -> CameraFile:
-    """Read K.json; every problem raises InputError with a one-line message naming it."""
-    p = Path(path)
+def parse_camera_file(text: str, source: str) -> CameraFile:
+    """A K.json document from its text; ``source`` names the file in every error (InputError, one
+    line naming the problem)."""
     try:
-        text = read_bounded_text(p, FileKind.INTRINSICS)
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read intrinsics file ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{p}: not a text file (K.json is UTF-8 JSON)") from None
-    try:
-        d = json.loads(text, parse_constant=lambda name: _refuse_constant(name, p))
+        d = json.loads(text, parse_constant=lambda name: _refuse_constant(name, source))
     except json.JSONDecodeError as exc:
-        raise InputError(f"{p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+        raise InputError(f"{source}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
     except (ValueError, RecursionError) as exc:      # 5000-digit integers, deep nesting
-        raise InputError(f"{p}: not a usable JSON document ({str(exc)[:80]})") from None
+        raise InputError(f"{source}: not a usable JSON document ({str(exc)[:80]})") from None
     known = {"K", "width", "height", "dist", "aux_baseline_ref", "aux_baseline_cur", "rms_px", "calibration"}
     if isinstance(d, dict):
         unknown = sorted(set(d) - known)
         if unknown:
             # repr: a key is any JSON string (a newline in it would break the one-line error)
-            raise InputError(f"{p}: unknown key {unknown[0][:40]!r} (known: {', '.join(sorted(known))})")
+            raise InputError(f"{source}: unknown key {unknown[0][:40]!r} (known: {', '.join(sorted(known))})")
         rms = d.get("rms_px", 0.0)
         if isinstance(rms, bool) or not isinstance(rms, (int, float)) or not 0.0 <= rms < 1e6:
-            raise InputError(f"{p}: 'rms_px' must be a non-negative number of pixels")
+            raise InputError(f"{source}: 'rms_px' must be a non-negative number of pixels")
         if not isinstance(d.get("calibration", {}), dict):
-            raise InputError(f"{p}: 'calibration' must be an object")
-    intr = Intrinsics.from_dict(d, source=str(p))
-    return CameraFile(intr, _baseline(d, "aux_baseline_ref", str(p)), _baseline(d, "aux_baseline_cur", str(p)))
+            raise InputError(f"{source}: 'calibration' must be an object")
+    intr = Intrinsics.from_dict(d, source=source)
+    return CameraFile(intr, _baseline(d, "aux_baseline_ref", source), _baseline(d, "aux_baseline_cur", source))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from acr.daemon.cli import main
-from acr.estimation.camera_model import load_camera_file
+from acr.fileio.camera_file import load_camera_file
 from acr.estimation.errors import InputError
 from acr.estimation.intrinsics_calibration import BoardSpec, board_image, calibrate
 from acr.twin.calibration_views import BOARD, SCENE, render_views

@@ -347,7 +347,7 @@ def _k_documents():
 
 
 def _fuzz_k(tmp_path: Path, n: int) -> int:
-    from acr.estimation.camera_model import load_camera_file
+    from acr.fileio.camera_file import load_camera_file
 
     path = tmp_path / "K.json"
     timed = _Timed()

@@ -124,14 +124,14 @@ def test_image_dimensions_are_checked_from_the_header_before_decoding(tmp_path, 
     assert main(["estimate", "pose", "--ref", str(png), "--cur", str(jpeg), "--intrinsics", str(K_EXAMPLE)]) == 2
     assert "big.png': 20000x20000 px (400 MP) is larger than a camera image may be" in _one_line(capsys.readouterr().err)
     from acr.estimation.errors import InputError
-    from acr.estimation.file_limits import decode_image
+    from acr.fileio.limits import decode_image
 
     with pytest.raises(InputError, match=r"20000x20000 px \(400 MP\) is larger"):
         decode_image(jpeg.read_bytes(), "big.jpg")
 
 
 def test_header_sizes_of_every_format_read():
-    from acr.estimation.file_limits import image_header_size
+    from acr.fileio.limits import image_header_size
 
     img = np.zeros((37, 53, 3), np.uint8)
     for ext in (".png", ".jpg", ".tif", ".bmp", ".ppm"):

@@ -21,12 +21,14 @@ REPO = Path(__file__).resolve().parent.parent
 SKIP_DIRS = {".venv", ".git", "build", "dist", "__pycache__", "node_modules"}
 
 # What each layer may import of the project besides itself (tests and benchmarks: anything).
+# estimation does no file I/O: the bounded readers live in fileio, above it.
 RULES: dict[str, set[str]] = {
     "estimation": set(),
+    "fileio": {"estimation"},
     "firmware_protocols": {"estimation"},
-    "drivers": {"estimation", "firmware_protocols"},
-    "twin": {"estimation", "firmware_protocols", "drivers"},
-    "daemon": {"estimation", "firmware_protocols", "drivers"},
+    "drivers": {"estimation", "fileio", "firmware_protocols"},
+    "twin": {"estimation", "fileio", "firmware_protocols", "drivers"},
+    "daemon": {"estimation", "fileio", "firmware_protocols", "drivers"},
 }
 # The composition root: config -> drivers or twin -> rig. The only daemon files that import twin.
 COMPOSITION_ROOT = {"daemon/composition.py", "daemon/emulated_rig.py"}
@@ -221,7 +223,8 @@ CLEAN = {
     "tests/test_x.py": "from acr.twin.stage import np\n",
 }
 
-# Six violations, one of each kind the old checker missed or allowed, planted one at a time.
+# Six violations, one of each kind the old checker missed or allowed, and file reads in the
+# estimation core, planted one at a time.
 PLANTED = {
     "importlib in the daemon": ("daemon/service.py", "import importlib\nm = importlib.import_module('acr.twin.stage')\n",
                                 "daemon/service.py:2: imports the twin (twin.stage;"),
@@ -236,6 +239,8 @@ PLANTED = {
                                        "twin/emulated.py:1: twin imports a concrete driver (drivers.axes.cia402.np;"),
     "a cycle": ("estimation/policy.py", "def make():\n    from .core import np\n",
                 "cycle: estimation.core -> estimation.policy"),
+    "file reads in estimation": ("estimation/camera_model.py", "from acr.fileio.limits import read_bounded\n",
+                                 "estimation/camera_model.py:1: estimation imports fileio (fileio.limits.read_bounded)"),
 }
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from acr.estimation.camera_model import Intrinsics
 from acr.estimation.errors import InputError
-from acr.estimation.file_limits import FileKind, read_bounded
+from acr.fileio.limits import FileKind, read_bounded
 from acr.estimation.geometry import Pose, rotvec_to_R
 from acr.drivers.axis import AxisKind
 from acr.drivers.config_reader import REQUIRED, ConfigReader, config_message

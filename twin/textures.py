@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from acr.estimation.errors import InputError
-from acr.estimation.file_limits import read_image
+from acr.fileio.limits import read_image
 
 from .scene import MAX_TEXTURE_PX, ChangeSpec, TextureSpec
 

@@ -24,11 +24,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from acr.estimation.camera_model import Intrinsics, load_camera_file
+from acr.estimation.camera_model import Intrinsics
 from acr.estimation.errors import InputError
 from acr.estimation.geometry import R_to_rotvec
 from acr.estimation.settings import POSE_METHODS as METHODS
 from acr.estimation.types import View
+from acr.fileio.camera_file import load_camera_file
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -66,7 +67,7 @@ DISTANCE_RANGE_M = (0.05, 30.0)
 
 def read_image(path: str, what: str) -> np.ndarray:
     """An image file as a numpy array; missing, unreadable or undecodable files raise InputError."""
-    from acr.estimation.file_limits import FileKind, decode_image, read_bounded
+    from acr.fileio.limits import FileKind, decode_image, read_bounded
 
     p = Path(path)
     if not p.is_file():

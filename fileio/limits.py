@@ -7,10 +7,8 @@ bundles and their images, the state file, hot-folder frames, textures) reads it 
 Images are sized from their header before they are decoded (``decode_image``): one too large
 for a camera is refused before a decoder allocates its pixels.
 
-This module lives in estimation/ because it is the one layer every other may import
-(tests/test_layering.py); of the estimation core only the K.json reader uses it. A refusal is
-an ``InputLimitError``, an OSError whose ``strerror`` is the one-line reason, so the readers'
-existing ``except OSError`` paths name it; ``decode_image`` raises InputError.
+A refusal is an ``InputLimitError``, an OSError whose ``strerror`` is the one-line reason, so
+the readers' existing ``except OSError`` paths name it; ``decode_image`` raises InputError.
 """
 from __future__ import annotations
 
@@ -22,7 +20,7 @@ import struct
 from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
-from .errors import InputError
+from acr.estimation.errors import InputError
 
 if TYPE_CHECKING:
     import numpy as np
