@@ -22,12 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from acr.daemon.config import load_config  # noqa: E402
 from acr.daemon.observer import InspectionObserver, IterationContext  # noqa: E402
 from acr.daemon.procedures import Procedures  # noqa: E402
-from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData  # noqa: E402
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome  # noqa: E402
 from acr.daemon.service import Daemon  # noqa: E402
 from acr.daemon.store import ReferenceStore  # noqa: E402
 from acr.estimation.changes import ChangeRegion  # noqa: E402
 from acr.estimation.geometry import Pose  # noqa: E402
-from test_control import PointRig, _features  # noqa: E402
+from test_control import PointRig, capture_point_reference  # noqa: E402
 
 ITERATIONS = 3
 
@@ -47,12 +47,6 @@ class FileRecorder(InspectionObserver):
 def procedures() -> Procedures:
     step_s = float(os.environ.get("ACR_TEST_ITERATION_S", "0.1"))
     size = int(os.environ.get("ACR_TEST_RECORDING_BYTES", "200000"))
-
-    def capture_reference(rig, site, config, observer):
-        observer.on_phase("reference")
-        f = rig.capture()
-        return ReferenceData(site, f.image, f.image, np.array([0.0, 0.04, 0.0]), rig.intrinsics,
-                             rig.axis_positions(), _features(20, 1), _features(20, 2))
 
     def run_inspection(rig, ref, config, observer, hand_eye=None):
         started = time.time()
@@ -79,7 +73,7 @@ def procedures() -> Procedures:
 
     return Procedures(open_store=ReferenceStore, build_rig=lambda cfg: PointRig(),
                       make_recorder=lambda cfg, site, kind: FileRecorder(cfg.daemon.logs_dir, site, kind, size),
-                      capture_reference=capture_reference, run_inspection=run_inspection)
+                      capture_reference=capture_point_reference, run_inspection=run_inspection)
 
 
 def main() -> int:

@@ -228,14 +228,19 @@ class Gate:
         self.at_iteration = threading.Event()
 
 
+def capture_point_reference(rig: PointRig, site: str, config, observer) -> ReferenceData:
+    """The in-test procedures' reference capture (a Procedures.capture_reference): one image of
+    the PointRig, random features, no depth; the fleet rig and the full-logs daemon use it too."""
+    observer.on_phase("reference")
+    f = rig.capture()
+    return ReferenceData(site, f.image, f.image, np.array([0.0, 0.04, 0.0]), rig.intrinsics,
+                         rig.axis_positions(), _features(20, 1), _features(20, 2))
+
+
 def _procedures(rig: PointRig, gate: Gate) -> Procedures:
     from acr.estimation.geometry import Pose
 
-    def capture_reference(rig_, site, config, observer):
-        observer.on_phase("reference")
-        f = rig_.capture()
-        return ReferenceData(site, f.image, f.image, np.array([0.0, 0.04, 0.0]), rig_.intrinsics,
-                             rig_.axis_positions(), _features(20, 1), _features(20, 2))
+    capture_reference = capture_point_reference
 
     def run_inspection(rig_, ref, config, observer, hand_eye=None):
         started = time.time()
@@ -313,6 +318,17 @@ def _wait_idle(client, timeout=5.0):
             pass
         assert time.monotonic() < deadline
         time.sleep(0.02)
+
+
+def hold_inspection(client, gate: Gate, site: str = "wall") -> str:
+    """A daemon on ``_procedures``: capture a reference of ``site``, start an inspection and hold
+    it at its first iteration (``gate.proceed`` cleared; set it to let the job go on). Returns
+    the inspection's job id."""
+    _wait(client, client.request("reference_capture", site=site)["job_id"])
+    gate.proceed.clear()
+    job_id = client.request("inspect", site=site)["job_id"]
+    assert gate.at_iteration.wait(5)
+    return job_id
 
 
 def _wait(client, job_id, timeout=10.0):

@@ -389,7 +389,7 @@ def test_hostile_cases_leave_a_running_job_untouched(tmp_path, capsys, image):
     """While an inspection runs (held between iterations): a second daemon sharing only the logs
     directory is refused, a commissioning request with a tiny --timeout-s is refused busy, and
     the CLI's bad inputs fail alone; the job then ends converged, its result stored."""
-    from test_control import Gate, PointRig, _procedures, _wait, _wait_idle
+    from test_control import Gate, PointRig, _procedures, _wait, _wait_idle, hold_inspection
 
     gate = Gate()
     data = {"rig": {"type": "test"}, "sites": {"wall": {}}, "daemon": {"client_timeout_s": 2.0}}
@@ -399,10 +399,7 @@ def test_hostile_cases_leave_a_running_job_untouched(tmp_path, capsys, image):
     t.start()
     try:
         client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
-        _wait(client, client.request("reference_capture", site="wall")["job_id"])
-        gate.proceed.clear()
-        job_id = client.request("inspect", site="wall")["job_id"]
-        assert gate.at_iteration.wait(5)
+        job_id = hold_inspection(client, gate)
         other = parse_config({**data, "daemon": {"logs_dir": str(cfg.daemon.logs_dir)}}, tmp_path / "b" / "acr.toml",
                              env={})
         _second_daemon_refusal(Daemon(other, procedures=_procedures(PointRig(), Gate())), "logs directory")

@@ -21,7 +21,7 @@ from acr.daemon.errors import RequestError
 from acr.daemon.rig_control import edge_positions, si_values
 from acr.daemon.service import Daemon
 from acr.drivers.rig import AxisReport
-from test_control import Gate, PointRig, _procedures, _wait, _wait_idle, serve_daemon
+from test_control import Gate, PointRig, _procedures, _wait, _wait_idle, hold_inspection, serve_daemon
 
 LINEAR = {"x": True, "yaw": False}
 
@@ -131,10 +131,7 @@ def test_motion_refused_while_a_job_runs(tmp_path):
     t.start()
     try:
         client = _wait_idle(ControlClient(cfg.daemon.socket_path, timeout=10))
-        _wait(client, client.request("reference_capture", site="wall")["job_id"])
-        gate.proceed.clear()
-        job_id = client.request("inspect", site="wall")["job_id"]
-        assert gate.at_iteration.wait(5)
+        job_id = hold_inspection(client, gate)
         for cmd, fields in (("rig_move", {"targets": {"x_mm": 1.0}}), ("rig_jog", {"steps": {"x_mm": 1.0}}),
                             ("rig_home", {}), ("rig_capture", {}), ("trigger_ping", {})):
             with pytest.raises(ReplyError, match=f"'{cmd}' refused: a job is running") as e:

@@ -773,11 +773,11 @@ import sys, time
 sys.path.insert(0, {tests!r}); sys.path.insert(0, {repo!r})
 from pathlib import Path
 import numpy as np
-from test_control import PointRig, _features
+from test_control import PointRig, _features, capture_point_reference as capture_reference
 from acr.daemon.config import parse_config
 from acr.daemon.observer import IterationContext
 from acr.daemon.procedures import default_procedures
-from acr.daemon.records import InspectionResult, IterationRecord, Outcome, ReferenceData
+from acr.daemon.records import InspectionResult, IterationRecord, Outcome
 from acr.daemon.service import run_daemon
 from dataclasses import replace
 from acr.estimation.types import View
@@ -785,12 +785,6 @@ from acr.estimation.types import View
 import logging; logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
 go = Path({go!r})
 rng = np.random.default_rng(1)
-
-def capture_reference(rig, site, config, observer):
-    observer.on_phase("reference")
-    f = rig.capture()
-    return ReferenceData(site, f.image, f.image, np.array([0.0, 0.04, 0.0]), rig.intrinsics,
-                         rig.axis_positions(), _features(20, 1), _features(20, 2))
 
 def run_inspection(rig, ref, config, observer, hand_eye=None):
     started = time.time()
