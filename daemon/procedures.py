@@ -92,28 +92,17 @@ def _run_inspection(rig: Rig, reference: ReferenceData, config: DaemonConfig, ob
 
 
 def inspection_config(config: DaemonConfig):
-    """daemon/inspection.py's InspectionConfig from [estimation] (read and bounded by
-    daemon/config.py); a value the estimation dataclasses refuse is a ConfigError."""
-    from acr.estimation.errors import EstimationError
+    """daemon/inspection.py's InspectionConfig from [estimation], whose values the config schema
+    checked (daemon/config_schema.py); absent keys keep the dataclasses' defaults."""
     from acr.estimation.features import FeatureConfig
     from acr.estimation.i2pe import PoseConfig
 
     from . import inspection
-    from .errors import ConfigError
 
-    e, src = config.estimation, str(config.source)
-    parts = {"features": (FeatureConfig, e.features), "pose": (PoseConfig, e.pose)}
-    kw = dict(e.inspection)
-    for name, (cls, values) in parts.items():
-        if values:
-            try:
-                kw[name] = cls(**values)
-            except EstimationError as exc:
-                raise ConfigError.at(f"estimation.{name}", str(exc), source=src) from None
-    try:
-        return inspection.InspectionConfig(**kw)
-    except EstimationError as exc:
-        raise ConfigError.at("estimation", str(exc), source=src) from None
+    e = config.estimation
+    parts = {"features": FeatureConfig(**e.features)} if e.features else {}
+    parts |= {"pose": PoseConfig(**e.pose)} if e.pose else {}
+    return inspection.InspectionConfig(**e.inspection, **parts)
 
 
 def _make_policy(config: DaemonConfig):
