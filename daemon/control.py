@@ -55,7 +55,8 @@ MAX_REPLY_BYTES: Final = 64 * 1024 * 1024   # a reply may carry a long history
 MAX_DEPTH: Final = 4                        # requests are flat objects; anything nested deeper is abuse
 MAX_NUMBER_CHARS: Final = 32                # a job id or seed has < 20 digits; 5000-digit integers are abuse
 # Connections (file descriptors, not threads): far more than the CLI, a timer and an operator
-# can need at once (issue 13's target: 100 slow clients and `acr status` still answers in 1 s).
+# can need at once (the target: with 100 slow clients `acr status` still answers within 1 s,
+# docs/SAFETY.md).
 MAX_CONNECTIONS: Final = 256
 # What no client can take away (measured in tests/test_hostile_clients.py, docs/SAFETY.md).
 # The pending-connection queue: a client that floods it keeps it full (it tries faster than

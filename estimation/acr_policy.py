@@ -48,13 +48,13 @@ DIVERGENCE_FLOOR_M = 5e-3
 # only above this (px at any width; the twin's final steps wander 0.1-0.5 px near the goal).
 DIVERGENCE_FLOOR_PX = 2.0
 # The largest camera step i2ACR commands (config [policy] max_step_mm / max_step_deg): 3x the
-# largest disturbance the rig is expected to see (40-50 mm and 3 deg between inspections, the
-# issue-9 sites; hand-eye offsets up to 100 mm turn 3 deg into ~5 mm more). The unseen-site runs
-# of issue 9 commanded 407 and 242 mm for 45 and 31 mm disturbances: those are refused.
+# largest disturbance the rig is expected to see (40-50 mm and 3 deg between inspections on the
+# benchmark sites; hand-eye offsets up to 100 mm turn 3 deg into ~5 mm more). A larger step is
+# an estimate gone wrong, not a disturbance: refused (docs/METHOD.md, "Step limits").
 MAX_STEP_TRANSLATION_M = 0.15
 MAX_STEP_ROTATION_RAD = math.radians(10.0)
 # "converged" means: the evidence bounds the TRUE image displacement of the reference surface
-# below stop_image_px (the change map's need; issue 9 states its target in true displacement).
+# below stop_image_px (the change map's need, which is a bound on the true displacement).
 # The bound (MotionUncertainty.bound_px) is the estimated displacement plus this many sigmas of
 # the fit's covariance (estimation/pose_uncertainty.py; our choice: ~98 % one-sided for a
 # Gaussian), plus two measured disagreements the covariance cannot see: homography pose vs PnP
@@ -75,10 +75,10 @@ FLOOR_PATIENCE = 2
 # uncertainty moves the image by a pixel or two is harmless however relative, the next iteration
 # measures it again. Judged in the image, not in metres: far from the wall a translation and a
 # rotation that move the image alike are barely told apart (the synthetic rig near convergence:
-# 2 sigma 8.5 mm for a 0.8 mm step, yet 0.4 px in the image). Issue 17: any estimate significant
-# against its own uncertainty (2 sigma below it) is acted on (was 0.5: a 2.65 +- 1.09 px estimate
-# with 41 mm left was refused and the loop ended); the inspection returns to its best pose if a
-# step made things worse (daemon/inspection.py).
+# 2 sigma 8.5 mm for a 0.8 mm step, yet 0.4 px in the image). Any estimate significant against
+# its own uncertainty (2 sigma below it) is acted on: a stricter fraction refuses real remaining
+# motions and ends the loop short of the goal (docs/METHOD.md, "Step limits"); the inspection
+# returns to its best pose if a step made things worse (daemon/inspection.py).
 STEP_SUPPORT_FRACTION = 1.0
 STEP_SIGMA_FLOOR_PX = 2.0
 # The share of a commanded step's image displacement that the rig may leave undone with the

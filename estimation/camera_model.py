@@ -24,7 +24,8 @@ FOCAL_MIN_WIDTHS = 0.02
 FOCAL_MAX_WIDTHS = 1000.0
 SIDE_MAX_PX = 100_000
 # OpenCV calibrations of real lenses, the rational model's k4-k6 included, stay within +-100;
-# 1e6 made undistortion run for 22 s and 2 GB (issue 13).
+# far larger ones are a broken file, and make iterative undistortion run for seconds and
+# gigabytes (1e6: 22 s and 2 GB).
 DIST_COEFF_MAX = 100.0
 # An auxiliary baseline below 0.1 mm gives no depth; above 10 m it is not a stage translation.
 BASELINE_MIN_M = 1e-4

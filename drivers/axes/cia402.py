@@ -64,13 +64,13 @@ ARRIVAL_TOLERANCE_INC = 1
 NOTIFIER_CYCLE_S = 0.25
 TPDO1_BYTES = 6
 #: While waiting for motion, one SDO read per this period: a late SDO server is then seen within
-#: SDO_PROBE_S + sdo_timeout_s (0.55 s by default; brief: faults reported within 1 s).
+#: SDO_PROBE_S + sdo_timeout_s (0.55 s by default; a fault is reported within 1 s, docs/SAFETY.md).
 SDO_PROBE_S = 0.25
 #: TPDO1's event timer is this many heartbeat periods; PDO_MISSES of them missing is a timeout.
 #: One period, three misses: a PDO-silent drive is seen after 3 periods (0.6 s on the emulated
-#: rig's 200 ms heartbeat, 0.3 s at the 100 ms default), which leaves the rest of issue 13's 1 s
-#: for the stop; one lost TPDO (a 2-period gap) is ridden out with a period of jitter to spare.
-#: (2 periods x 2 misses took 0.8 s to see and 1.42 s to end the job under load.)
+#: rig's 200 ms heartbeat, 0.3 s at the 100 ms default), which leaves the rest of the 1 s fault
+#: bound for the stop; one lost TPDO (a 2-period gap) is ridden out with a period of jitter to
+#: spare. Two periods and two misses were too slow to see (docs/SAFETY.md, "TPDO silence").
 TPDO_EVENT_TIMER_HEARTBEATS = 1
 PDO_MISSES = 3
 #: A TPDO timeout with the heartbeats silent for more than this many periods too is the node
