@@ -19,7 +19,7 @@ and a fresh connection's first request is answered before anyone's pipelined one
 bounded per connection (unparsed requests, unsent replies) and in total; a client whose replies
 stop moving is dropped (``ControlServer`` says how). Every other request runs on one of
 ``workers`` threads, which call ``handler(request)``; that enqueues to the daemon's owner thread
-(daemon/service.py) and waits for its reply.
+(daemon/dispatch.py) and waits for its reply.
 """
 from __future__ import annotations
 

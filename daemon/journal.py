@@ -15,6 +15,10 @@ import sys
 from collections.abc import Mapping
 from typing import Final, TextIO
 
+# The logger of the daemon's own job, fault and start-up lines (daemon/service.py and the parts it
+# is composed of): the name the journal shows and operators grep for.
+DAEMON_LOGGER: Final = "acr.daemon.service"
+
 # Third-party loggers that log at INFO per frame, per SDO or per connection.
 LIBRARY_LOGGERS: Final = ("canopen", "can", "pymodbus", "asyncio", "serial", "rerun", "urllib3", "PIL")
 LIBRARY_LEVEL: Final = logging.WARNING

@@ -9,7 +9,7 @@ size: the oldest inspection recordings go first, each site's newest one stays (i
 too: results are small, and `acr history` says the recording was deleted). References and
 reference recordings are never deleted: they are the baseline later inspections compare with.
 ``keep_days = 0`` and ``max_recordings_mb = 0`` keep everything (the defaults). The daemon
-applies it at start and after every inspection (daemon/service.py).
+applies it at start and after every inspection (daemon/job_runner.py).
 
 ``check_free_space`` is the guard the daemon runs before it accepts a job: a job it could not
 record (or whose result it could not store) is refused with a FreeSpaceError (kind 'disk', exit

@@ -545,7 +545,7 @@ def test_safe_pose_must_name_rig_axes(tmp_path):
 
 def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
     """daemon/inspection.py turns driver errors into a FAILED result; the daemon still sees the
-    error class through WatchedRig and goes to FAULT for a motion timeout."""
+    error class through WatchedRig (daemon/watched_rig.py) and goes to FAULT for a motion timeout."""
     import dataclasses
 
     from acr.drivers.errors import MotionTimeout
@@ -561,7 +561,7 @@ def test_driver_error_inside_a_failed_result_still_faults(daemon_env):
 
         return run_inspection(rig_, ref, make_policy("i2acr"), InspectionConfig(depth_route="init"), observer)
 
-    d.procedures = dataclasses.replace(d.procedures, run_inspection=real_procedure)
+    d.runner.procedures = dataclasses.replace(d.runner.procedures, run_inspection=real_procedure)
     rig.fail_with = MotionTimeout("x did not reach its target within 60 s", axis="x")
     job = _wait(client, client.request("inspect", site="wall")["job_id"])
     assert job["status"] == "done" and job["result"]["outcome"] == "failed"
@@ -592,7 +592,7 @@ def test_a_lost_connection_cancels_a_motion_request_but_not_a_job(tmp_path):
     """A job request received whole runs even if its client closes before the owner thread picks
     it up (unattended inspections need no client); a commissioning motion not yet started is
     cancelled. Deterministic twin of the race a fresh-clone CI run hit in test_safety_daemon."""
-    from acr.daemon.service import _Pending
+    from acr.daemon.dispatch import Pending
 
     cfg = parse_config({"rig": {"type": "test"}, "sites": {"wall": {}}}, tmp_path / "acr.toml", env={})
     d = Daemon(cfg, procedures=_procedures(PointRig(), Gate()))
@@ -600,7 +600,7 @@ def test_a_lost_connection_cancels_a_motion_request_but_not_a_job(tmp_path):
                             (b'{"cmd": "reference_capture", "site": "wall"}', False),
                             (b'{"cmd": "rig_move", "targets": {"x_mm": 1.0}}', True)):
         req = parse_request(line)
-        pending = _Pending(req)
-        d._in_flight[id(req)] = pending
-        d._connection_lost(req)
+        pending = Pending(req)
+        d.dispatch._in_flight[id(req)] = pending
+        d.dispatch.connection_lost(req)
         assert pending.cancelled is cancelled, line

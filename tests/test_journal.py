@@ -12,7 +12,7 @@ import pytest
 
 from acr.daemon.journal import LIBRARY_LOGGERS, configure_logging, stderr_is_journal, syslog_priority
 from acr.daemon.records import IterationRecord
-from acr.daemon.service import iteration_line, result_line
+from acr.daemon.job_recording import iteration_line, result_line
 from acr.estimation.geometry import rotvec_to_R
 
 

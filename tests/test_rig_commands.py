@@ -106,7 +106,7 @@ def test_rig_commands_on_the_emulated_rig(emulated, tmp_path, capsys):
         client.request("rig_capture", timeout_s=0.001)
     assert e.value.kind == "deadline" and client.request("status")["state"] == "idle"
     from acr.drivers.errors import CaptureError
-    d._enter_fault(CaptureError("no frame (test)"), "rig_capture")
+    d.faults.enter_exception(CaptureError("no frame (test)"), "rig_capture")
     assert client.request("status")["state"] == "fault"
     with pytest.raises(ReplyError, match="'rig_jog' refused in fault") as e:
         client.request("rig_jog", steps={"x_mm": 1.0})

@@ -109,7 +109,7 @@ class FleetLink:
     def _report_interrupted(self) -> None:
         """A job whose start was queued and whose end never was (kill -9, power cut): its result
         says so, so that every job message has a result (the daemon records the same job as
-        ABORTED on the rig at start, daemon/service.py _recover)."""
+        ABORTED on the rig at start, daemon/recovery.py)."""
         try:
             text = self.outbox.note(RUNNING_NOTE)
             if text is None:

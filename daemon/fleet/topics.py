@@ -97,7 +97,7 @@ def offline_payload(rig: str) -> dict[str, Any]:
 
 
 def result_payload(rig: str, site: str, job: str, record: dict, version: str, artifacts: list[str]) -> dict:
-    """A finished job's result from the daemon's job record (daemon/service.py _run_job)."""
+    """A finished job's result from the daemon's job record (daemon/jobs.py JobRecord.to_json)."""
     res = record.get("result") or {}
     changes = res.get("changes") or {}
     regions = changes.get("regions") or []
