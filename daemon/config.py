@@ -79,7 +79,7 @@ class RecordingSection:
     live_url: str
     # the free-space guard (daemon/retention.py check_free_space): no job starts with less free
     # on the logs or state file system; 0 turns it off
-    min_free_mb: int = 200
+    min_free_mb: int = schema.BY_KEY["recording.min_free_mb"].default
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ class RetentionSection:
     keep_days: int
     keep_min_results: int
     # total size cap of the logs folder's recordings (0: none): the oldest inspection recordings go first
-    max_recordings_mb: int = 0
+    max_recordings_mb: int = schema.BY_KEY["retention.max_recordings_mb"].default
 
 
 @dataclass(frozen=True)
@@ -110,7 +110,7 @@ class DaemonConfig:
     recording: RecordingSection
     rig: dict[str, Any]
     sites: dict[str, SiteSection] = field(default_factory=dict)
-    retention: RetentionSection = field(default_factory=lambda: RetentionSection(keep_days=0, keep_min_results=12))
+    retention: RetentionSection = field(default_factory=lambda: RetentionSection(**schema.defaults("retention")))
     fleet: FleetSection | None = None           # [fleet]: events and artifacts to the fleet's broker and store
 
     @property

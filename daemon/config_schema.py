@@ -327,6 +327,11 @@ def read_table(reader: ConfigReader, table: str, skip: Iterable[str] = ()) -> di
     return out
 
 
+def defaults(table: str) -> dict[str, Any]:
+    """What an empty ``table`` reads as, by field name in SI (options whose default is OWN left out)."""
+    return validated(table, {})
+
+
 def validated(table: str, values: Mapping[str, Any], *, source: str = "") -> dict[str, Any]:
     """``values`` (options of ``table`` as a config file spells them: ``aux_translation_mm``)
     checked exactly as the config file's are, by field name in SI: what builds the estimation's

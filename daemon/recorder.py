@@ -65,6 +65,7 @@ from acr.estimation.depth import ReferenceDepth
 from acr.estimation.geometry import Pose
 from acr.estimation.types import Features, PlaneSegmentation
 
+from .config_schema import BY_KEY
 from .errors import StoreError
 from .observer import InspectionObserver, IterationContext
 from .records import InspectionResult, Outcome, ReferenceData
@@ -74,7 +75,7 @@ log = logging.getLogger(__name__)
 
 APPLICATION_ID = "acr"
 KINDS = ("inspection", "reference")
-DEFAULT_IMAGE_MAX_SIDE = 1024
+DEFAULT_IMAGE_MAX_SIDE = BY_KEY["recording.image_max_side"].default
 # Frustum depth in the 3-D view: the rig's steps are centimetres to decimetres, so a 0.2 m
 # frustum stays visible next to them without hiding the depth points (metres to tens).
 FRUSTUM_DEPTH_M = 0.2
