@@ -32,32 +32,42 @@ from acr.estimation.i2pe import estimate_pose  # noqa: E402
 from acr.estimation.types import View  # noqa: E402
 from planar_scene import building, default_intrinsics, light_from, render  # noqa: E402
 
-# (name, width, height, scene, rotvec deg, t metres, current light, gain, gamma, true labels)
+# (name, width, height, scene, rotvec deg, t metres, current light, gain, gamma, planes: "labels"
+# (the renderer's true labels), "fallback" (none: i2PE's fallback planes) or "aux" (true labels and
+# the reference's aux image 50 mm aside, as test_aux_pair_gives_each_plane_its_normal))
 CASES = (
-    ("test_i2pe moved", 640, 427, 0, (0.6, -1.2, 0.3), (0.08, 0.01, 0.03), (0, 60), 1.0, 1.0, True),
-    ("test_i2pe pure rotation", 640, 427, 0, (0.02, -0.03, 0.01), (0.0, 0.0, 0.0), (0, 60), 1.0, 1.0, True),
-    ("test_i2pe light change", 640, 427, 0, (0.3, 0.8, 0.0), (0.05, 0.0, 0.02), (120, 40), 0.8, 1.2, True),
+    ("test_i2pe moved", 640, 427, 0, (0.6, -1.2, 0.3), (0.08, 0.01, 0.03), (0, 60), 1.0, 1.0, "labels"),
+    ("test_i2pe moved, fallback planes", 640, 427, 0, (0.6, -1.2, 0.3), (0.08, 0.01, 0.03), (0, 60), 1.0, 1.0,
+     "fallback"),
+    ("test_i2pe moved, aux pair", 640, 427, 0, (0.6, -1.2, 0.3), (0.08, 0.01, 0.03), (0, 60), 1.0, 1.0, "aux"),
+    ("test_i2pe pure rotation", 640, 427, 0, (0.02, -0.03, 0.01), (0.0, 0.0, 0.0), (0, 60), 1.0, 1.0, "labels"),
+    ("test_i2pe light change", 640, 427, 0, (0.3, 0.8, 0.0), (0.05, 0.0, 0.02), (120, 40), 0.8, 1.2, "labels"),
     ("test_i2pe light change, fallback planes", 640, 427, 0, (0.3, 0.8, 0.0), (0.05, 0.0, 0.02), (120, 40),
-     0.8, 1.2, False),
+     0.8, 1.2, "fallback"),
     ("test_cli_estimate (fallback planes)", 480, 320, 3, (0.4, -0.9, 0.2), (0.06, 0.01, 0.02), (0, 60), 1.0, 1.0,
-     False),
+     "fallback"),
 )
 METHODS = ("i2pe", "5pt", "deh")
 
 
-def run_case(case: tuple, seeds: int) -> dict[str, list[tuple[float, float]]]:
+def run_case(case: tuple, seeds: int, methods: tuple[str, ...] = METHODS) -> dict[str, list[tuple[float, float]]]:
     """{method: [(rotation error deg, direction error deg or nan), ...]} over the seeds."""
-    _, w, h, scene_seed, rv, t, light, gain, gamma, labels = case
+    _, w, h, scene_seed, rv, t, light, gain, gamma, planes = case
+    labels = planes != "fallback"
     intr = default_intrinsics(w, h)
     scene = building(scene_seed)
     R, t = rotvec_to_R(np.radians(rv)), np.asarray(t, dtype=np.float64)
-    out: dict[str, list[tuple[float, float]]] = {m: [] for m in METHODS}
+    out: dict[str, list[tuple[float, float]]] = {m: [] for m in methods}
     for k in range(seeds):
         a, la = render(scene, intr, np.eye(3), np.zeros(3), light_from(0, 60), seed=1 + 2 * k)
         b, lb = render(scene, intr, R, t, light_from(*light), gain=gain, gamma=gamma, seed=2 + 2 * k)
         ref = View(a, extract_features(a, intr), planes=la if labels else None)
+        if planes == "aux":           # X_aux = X_ref - b, the test's aux image (its own noise seed)
+            base = np.array([0.05, 0.0, 0.0])
+            aux, _ = render(scene, intr, np.eye(3), -base, light_from(0, 60), seed=3 + 2 * k)
+            ref = View(a, ref.features, aux=View(aux, extract_features(aux, intr)), aux_baseline=base, planes=la)
         cur = View(b, extract_features(b, intr), planes=lb if labels else None)
-        for m in METHODS:
+        for m in methods:
             pose = estimate_pose(ref, cur, intr, method=m)
             d = direction_error_deg(pose.t_cur_ref, t) if np.linalg.norm(t) > 0 and not pose.pure_rotation \
                 else float("nan")
@@ -121,6 +131,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--unit", action="store_true", help="the point-geometry tests instead of the rendered pairs")
+    ap.add_argument("--cases", default="", help="only the cases whose name contains this")
     args = ap.parse_args()
     t0 = time.perf_counter()
     if args.unit:
@@ -134,8 +145,10 @@ def main() -> None:
     print(f"n = {args.seeds} seed pairs per case (seeds 1+2k, 2+2k; k = 0 is the tests' pair)\n")
     print("| case | method | rot err deg: seed 1/2 | median | worst | dir err deg: seed 1/2 | median | worst |")
     print("|---|---|---|---|---|---|---|---|")
-    for case in CASES:
-        for m, errs in run_case(case, args.seeds).items():
+    for case in (c for c in CASES if args.cases in c[0]):
+        # the baselines use no planes: their rows would repeat the labelled pair's
+        methods = METHODS if case[-1] == "labels" or case[0].startswith("test_cli") else ("i2pe",)
+        for m, errs in run_case(case, args.seeds, methods).items():
             r, d = np.array([e[0] for e in errs]), np.array([e[1] for e in errs])
             dd = f"{d[0]:.3f} | {np.nanmedian(d):.3f} | {np.nanmax(d):.3f}" if np.isfinite(d).any() else "- | - | -"
             print(f"| {case[0]} | {m} | {r[0]:.4f} | {np.median(r):.4f} | {r.max():.4f} | {dd} |", flush=True)

@@ -110,7 +110,7 @@ def test_aux_pair_gives_each_plane_its_normal(moved):
                    planes=ref.planes)
     pose = estimate_pose(ref_aux, cur, INTR)
     assert pose.diagnostics["aux_normals"] >= 3
-    assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.015      # worst of 8 seeds 0.010 deg
 
 
 def test_no_model_retries_with_normalised_features():
@@ -155,8 +155,8 @@ def test_reassignment_regroups_the_matches_of_the_fallback_planes(moved):
     assert pose.diagnostics["reassigned_planes"] >= 3
     # Every correspondence of the matches is weighed: at least as many inliers as before.
     assert pose.inlier_ref_idx.size >= off.inlier_ref_idx.size
-    assert rotation_error_deg(pose.R_cur_ref, R) < 0.05
-    assert direction_error_deg(pose.t_cur_ref, t) < 2.0
+    assert rotation_error_deg(pose.R_cur_ref, R) < 0.05       # worst of 8 seeds 0.030 deg
+    assert direction_error_deg(pose.t_cur_ref, t) < 0.6       # worst of 8 seeds 0.37 deg
 
 
 def _repetitive(period: int = 12):
