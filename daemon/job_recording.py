@@ -128,15 +128,28 @@ class JobRecording:
     def path(self) -> str:
         return str(getattr(self.recorder, "path", "") or "")
 
-    def call(self, method: str, *args, **kw) -> None:
-        """A recorder hook by name (``set_properties``, ``log_state``, ...), if this recorder has it."""
-        fn = getattr(self.recorder, method, None)
-        if fn is not None:
-            fn(*args, **kw)
+    # RerunRecorder's hooks beyond InspectionObserver (daemon/recorder.py); each is a no-op when
+    # no recording is open or the recorder (an in-test one) lacks it.
+    def _hook(self, name: str) -> Callable[..., None] | None:
+        return getattr(self.recorder, name, None)
 
     def event(self, text: str, level: str) -> None:
-        """Into the open recording, if any (its log_event never raises)."""
-        self.call("log_event", text, level)
+        """A line of the recording's event log (its log_event never raises)."""
+        if (fn := self._hook("log_event")) is not None:
+            fn(text, level)
+
+    def log_state(self, state: str) -> None:
+        """The daemon's state on the recording's state timeline."""
+        if (fn := self._hook("log_state")) is not None:
+            fn("daemon", state)
+
+    def set_properties(self, **values: str | float | int | None) -> None:
+        if (fn := self._hook("set_properties")) is not None:
+            fn(**values)
+
+    def label_reference(self, reference_id: str) -> None:
+        if (fn := self._hook("label_reference")) is not None:
+            fn(reference_id)
 
     def set_axis_kinds(self, rig: Rig | None) -> None:
         """mm / deg in the recording: axis name -> linear, asked once (the chain does not change)."""
@@ -145,7 +158,8 @@ class JobRecording:
                 self._axis_linear = {a.name: a.linear for a in rig.axes_report()}
             except DriverError:             # a rig that cannot say (NotSupportedError): SI curves
                 self._axis_linear = {}
-        self.call("set_axis_kinds", self._axis_linear or {})
+        if (fn := self._hook("set_axis_kinds")) is not None:
+            fn(self._axis_linear or {})
 
     def close(self) -> str | None:
         """Close the job's recording; returns its fault (it stopped short), or None."""
@@ -157,7 +171,7 @@ class JobRecording:
         # wait for that before the job reads as done, so that a client opening the recording
         # never races the replacement (seen: `rerun rrd verify` read a manifest of the old
         # file and chunks of the new one).
-        wait = getattr(recorder, "wait_finished", None)
+        wait = getattr(recorder, "wait_finished", None)      # RerunRecorder's, as the hooks above
         if wait is not None and not wait(RELABEL_WAIT_S):
             log.warning("recording %s: relabelling still running; it keeps the shared id until the next start",
                         getattr(recorder, "path", "?"))

@@ -130,7 +130,7 @@ class JobRunner:
             job.recording = self.recording.path
             # the transition that started the job came before its recording existed
             self.recording.event(f"state -> {target.value}: {job.kind.value} {job.site} (job {job.job_id})", "INFO")
-            self.recording.call("log_state", "daemon", target.value)
+            self.recording.log_state(target.value)
             self._save_activity(job, started, iteration=0)
             if job.kind is JobKind.REFERENCE_CAPTURE:
                 job.reference = self._capture(job, observer)
@@ -165,7 +165,7 @@ class JobRunner:
         self.recording.event(f"job {job.job_id} {outcome.value}; next state {after.value}"
                              + (f" ({job.error_kind}: {job.error})"[:300] if next_state is S.FAULT else ""),
                              "ERROR" if next_state is S.FAULT else "INFO")
-        self.recording.call("log_state", "daemon", after.value)
+        self.recording.log_state(after.value)
         fault = self.recording.close()
         if fault:                          # the job's outcome stands; the recording is short
             job.recording_error = fault
@@ -225,7 +225,7 @@ class JobRunner:
         if self._abort.is_set():       # a late abort: nothing is stored, and the job says so
             raise InspectionAborted("aborted after the captures; no reference stored")
         ref_id = self.res.store.save_reference(ref, note=job.note)
-        self.recording.call("label_reference", ref_id)
+        self.recording.label_reference(ref_id)
         return CapturedReference(ref_id, len(ref.features), len(ref.aux_features),
                                  None if ref.planes is None else ref.planes.n_planes, dict(ref.axis_positions))
 
@@ -245,7 +245,7 @@ class JobRunner:
         reference_id = reference.meta.get("reference_id")
         result = classify_result_changes(result, store.results(job.site), reference_id or "")
         result_id = store.save_result(job.site, result, reference_id)
-        self.recording.call("set_properties", result_id=result_id, reference_id=reference_id)
+        self.recording.set_properties(result_id=result_id, reference_id=reference_id)
         for note in keep_learned_hand_eye(store, result, result_id):
             self.recording.event(note, "WARNING" if "remount" in note else "INFO")
         job.reference_id, job.result_id, job.result = reference_id, result_id, result_summary(result)

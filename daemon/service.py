@@ -290,7 +290,7 @@ class Daemon:
         self.notifier.status(f"{tr.target}: {tr.reason}")
         self.recording.event(f"state {tr.source} -> {tr.target}: {tr.reason}",
                              "ERROR" if tr.target == S.FAULT.value else "INFO")
-        self.recording.call("log_state", "daemon", str(tr.target))
+        self.recording.log_state(str(tr.target))
         if self.res.fleet is not None:
             self.res.fleet.state_changed(tr.target, self.faults.fault_json())
 
