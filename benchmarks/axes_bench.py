@@ -26,8 +26,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from acr.daemon.composition import axis_from_table
 from acr.drivers.axes.cia402 import CiA402Axis
-from acr.drivers.axes.modbus import ModbusAxis
 from acr.drivers.axis import Axis
 from acr.drivers.errors import DriverError
 from acr.twin.plant import AxisPlant
@@ -51,7 +51,7 @@ class Setup:
 def cia402(plant: AxisPlant) -> tuple[object, Axis]:
     channel = f"bench-cia402-{next(_ids)}"
     emu = CiA402Emulator(channel, 3, plant, CiA402EmulatorConfig(1e6)).start()
-    axis = CiA402Axis.from_config("x", dict(interface="virtual", channel=channel, node_id=3, kind="linear",
+    axis = axis_from_table("x", dict(driver="cia402", interface="virtual", channel=channel, node_id=3, kind="linear",
                                             increments_per_mm=1000, travel_min_mm=-10, travel_max_mm=300,
                                             speed_mm_s=50, accel_mm_s2=200, heartbeat_ms=100))
     return emu, axis
@@ -63,12 +63,12 @@ def modbus_section(base: dict) -> dict:
 
 def modbus_tcp(plant: AxisPlant) -> tuple[object, Axis]:
     emu = ModbusStageEmulator(plant).start()
-    return emu, ModbusAxis.from_config("pan", modbus_section(dict(transport="tcp", host="127.0.0.1", port=emu.port)))
+    return emu, axis_from_table("pan", modbus_section(dict(driver="modbus-tcp", host="127.0.0.1", port=emu.port)))
 
 
 def modbus_rtu(plant: AxisPlant) -> tuple[object, Axis]:
     emu = ModbusStageRtuEmulator(plant).start()
-    return emu, ModbusAxis.from_config("pan", modbus_section(dict(transport="rtu", serial_port=emu.client_port)))
+    return emu, axis_from_table("pan", modbus_section(dict(driver="modbus-rtu", serial_port=emu.client_port)))
 
 
 SETUPS = (

@@ -19,7 +19,7 @@ from typing import Any, Final
 from acr.drivers.config_reader import REQUIRED, ConfigReader
 
 from . import config as C
-from .config_schema import EXAMPLE_SITE, OWN, SCHEMA
+from .config_schema import EXAMPLE_SITE, OWN, RIG_RULES, RIG_SCHEMA, SCHEMA
 from .fleet.settings import parse_fleet
 
 DOC_PATH: Final = Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md"
@@ -33,6 +33,15 @@ SECTIONS: Final = {
     "recording": "Rerun recordings of every job (daemon/recorder.py), in the logs directory.",
     "retention": "What the daemon deletes (daemon/retention.py), at start and after every inspection.",
     f"sites.{EXAMPLE_SITE}": "One table per site the rig inspects; NAME is 1-64 letters, digits, '_' or '-'.",
+    "rig": "Which rig (daemon/composition.py builds it; drivers/RIG_CONFIG.md has a full example). `for`: "
+           "the options of that type only.",
+    "rig.chain": "The kinematic chain, base to end effector (drivers/kinematics.py, which also reads the "
+                 "twin's scene files).",
+    "rig.chain.axes[]": "One `[[rig.chain.axes]]` per joint, base first.",
+    "rig.axes.NAME": "One table per chain axis; `for`: the drivers (and axis kind) an option belongs to. "
+                     "Linear axes are written in mm, rotary in deg; the drivers take SI.",
+    "rig.camera": "The triggered camera (type hardware); `for`: the sources an option belongs to.",
+    "rig.trigger": "The trigger board (type hardware).",
     "fleet": "Events to the fleet's MQTT broker, artifacts to its S3-compatible store, through a durable "
              "outbox (docs/FLEET.md). Absent: the rig keeps everything to itself.",
 }
@@ -174,8 +183,7 @@ def render() -> str:
              "bounds is an error naming the key, and the daemon exits 78 (systemd does not restart it). "
              "Units are in the key names (`_mm`, `_deg`, `_s`); relative directories are relative to the "
              "config file. Defaults of `[policy]` keys depend on the method (estimation/acr_policy.py).",
-             "", "The `[rig]` table (which rig, axes, camera, trigger board) is validated by the drivers: "
-             "see `drivers/RIG_CONFIG.md`.", ""]
+             ""]
     tables: dict[str, list] = {}
     for o in SCHEMA:
         tables.setdefault(o.table, []).append(o)
@@ -186,6 +194,21 @@ def render() -> str:
             lines.append(f"| `{o.name}` | {o.kind.label} | {_show_default(o.default, o.key)} | "
                          f"{o.constraint or '-'} | {o.doc} |")
         lines.append("")
+    rig: dict[str, list] = {}
+    for o in RIG_SCHEMA:
+        rig.setdefault(o.table, []).append(o)
+    for table, opts in rig.items():
+        lines += [f"## [{table}]", "", SECTIONS.get(table, ""), ""]
+        if table in RIG_RULES:
+            lines += [f"Rules over several options: {RIG_RULES[table]}.", ""]
+        lines += ["| key | for | type | default | allowed | meaning |", "| --- | --- | --- | --- | --- | --- |"]
+        for o in opts:
+            where = ", ".join(o.variants) + (f" ({o.axis_kind})" if o.axis_kind else "")
+            unit = f" ({o.unit})" if o.unit and o.unit not in o.name else ""
+            lines.append(f"| `{o.name}` | {where or 'all'} | {o.kind.label}{unit} | {_show_default(o.default, o.key)} | "
+                         f"{o.constraint or '-'} | {o.doc} |")
+        lines.append("")
+    lines += [f"Rule of `[daemon] safe_pose`: {RIG_RULES['daemon.safe_pose']}.", ""]
     return "\n".join(lines)
 
 

@@ -46,6 +46,7 @@ from acr.twin.scene import Scene, load_scene, shipped_scene
 from acr.twin.stage import StagePlant, VirtualStage
 from acr.twin.truth import TwinTruth, camera_error, check_epoch, disturbance_size, disturbed_positions, random_disturbance
 from acr.drivers.trigger import DEFAULT_REPLY_TIMEOUT_S, TriggerBoard
+from .rig_config import axis_config
 
 log = logging.getLogger(__name__)
 
@@ -108,19 +109,21 @@ class EmulatedRig(AxesRig):
                                          CiA402EmulatorConfig(increments_per_unit=INCREMENTS_PER_MM * 1e3,
                                                               motion_update_s=TPDO_PERIOD_MOVING_S)).start()
                     self.emulators[j.name] = emu
-                    axes[j.name] = CiA402Axis.from_config(j.name, {
-                        "interface": "virtual", "channel": self.channel, "node_id": node, "kind": "linear",
-                        "increments_per_mm": INCREMENTS_PER_MM,
+                    # read as a [rig.axes.NAME] table is (daemon/config_schema.py), so the scene's
+                    # values meet the same bounds as a hardware config's
+                    axes[j.name] = CiA402Axis.on_network(j.name, axis_config(j.name, {
+                        "driver": "cia402", "interface": "virtual", "channel": self.channel, "node_id": node,
+                        "kind": "linear", "increments_per_mm": INCREMENTS_PER_MM,
                         "travel_min_mm": j.limits.low * 1e3, "travel_max_mm": j.limits.high * 1e3,
                         "speed_mm_s": motion.speed * 1e3, "accel_mm_s2": motion.accel * 1e3,
-                        "heartbeat_ms": HEARTBEAT_MS}, networks)
+                        "heartbeat_ms": HEARTBEAT_MS}).settings, networks)
                 else:
                     emu = ModbusStageEmulator(plant, "127.0.0.1", 0, device_id=1).start()
                     self.emulators[j.name] = emu
-                    axes[j.name] = ModbusAxis.from_config(j.name, {
-                        "transport": "tcp", "host": "127.0.0.1", "port": emu.port, "device_id": 1,
+                    axes[j.name] = ModbusAxis(j.name, axis_config(j.name, {
+                        "driver": "modbus-tcp", "host": "127.0.0.1", "port": emu.port, "device_id": 1,
                         "travel_min_deg": math.degrees(j.limits.low), "travel_max_deg": math.degrees(j.limits.high),
-                        "speed_deg_s": math.degrees(motion.speed), "accel_deg_s2": math.degrees(motion.accel)})
+                        "speed_deg_s": math.degrees(motion.speed), "accel_deg_s2": math.degrees(motion.accel)}).settings)
             source = TwinFrameSource(self._render, self.stage.T_world_cam, lambda: self._epoch)
             self.trigger_emulator = TriggerBoardEmulator(source.on_trigger)
             try:

@@ -113,7 +113,9 @@ def _parse_joint(r: ConfigReader, extra_keys: frozenset[str]) -> JointSpec:
     lo, hi = r.getfloatlist(f"limits_{unit}", count=2)
     if not lo < hi:
         raise r.error(f"limits_{unit}", "low must be below high", (lo, hi))
-    home_e = r.getfloat(f"home_{unit}", 0.0, minval=lo, maxval=hi)
+    home_e = r.getfloat(f"home_{unit}", 0.0)
+    if not lo <= home_e <= hi:
+        raise r.error(f"home_{unit}", f"outside limits_{unit} [{lo:g}, {hi:g}]", home_e)
     r.accessed.update(extra_keys)           # read by the caller (e.g. the scene's speeds)
     r.check_unknown()
     conv = (lambda v: v * 1e-3) if kind is AxisKind.LINEAR else math.radians

@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 
+from acr.daemon.composition import axis_from_table
 from acr.drivers.axes_rig import AxesRig
 from acr.drivers.axis import AxisKind
 from acr.drivers.camera import Camera
@@ -131,11 +132,11 @@ def test_stop_never_raises_and_stops_the_others(caplog):
 
 
 def test_virtual_axis_from_config_and_unknown_key():
-    ax = VirtualAxis.from_config("pan", {"kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
+    ax = axis_from_table("pan", {"driver": "twin", "kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
                                          "speed_deg_s": 90, "accel_deg_s2": 900, "position_deg": 5})
     assert ax.limits.high == pytest.approx(math.radians(30)) and ax.position() == pytest.approx(math.radians(5))
     with pytest.raises(DriverConfigError, match=r"^\[pan\] option 'speed' = 1: unknown key"):
-        VirtualAxis.from_config("pan", {"kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
+        axis_from_table("pan", {"driver": "twin", "kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
                                         "speed_deg_s": 90, "accel_deg_s2": 900, "speed": 1})
     ax.enable()
     t0 = time.monotonic()

@@ -14,7 +14,7 @@ import pytest
 
 from axis_helpers import assert_stopped, stop_while_waiting
 
-from acr.drivers.axes.cia402 import CiA402Axis
+from acr.daemon.composition import axis_from_table
 from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
 from acr.twin.plant import AxisPlant
@@ -28,6 +28,11 @@ SPEED = 0.05                         # m/s
 ACCEL = 0.2                          # m/s^2
 FAULT_DEADLINE_S = 1.0               # brief: every injected fault reported within 1 s
 _channels = itertools.count()
+
+
+def cia402_axis(name: str, table: dict, networks=None):
+    """A CiA 402 axis from a [rig.axes.NAME] table (the schema reads it: daemon/config_schema.py)."""
+    return axis_from_table(name, {"driver": "cia402", **table}, networks=networks)
 
 
 def section(channel: str, **overrides: object) -> dict:
@@ -49,7 +54,7 @@ def _enabled_axis(request, **overrides):
     channel = f"cia402-{request.node.name}-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(max_speed=0.5, max_accel=2.0), 0.0)
     emu = CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)).start()
-    axis = CiA402Axis.from_config("x", section(channel, **overrides))
+    axis = cia402_axis("x", section(channel, **overrides))
     axis.enable()
     yield emu, axis, plant
     axis.shutdown()
@@ -103,7 +108,7 @@ def test_homing_switch_search_moves_to_switch():
     channel = f"cia402-switch-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(0.5, 2.0), 0.01)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=-0.005)):
-        with CiA402Axis.from_config("x", section(channel, homing_method=17, homing_speed_mm_s=50, **TOLERANT)) as axis:
+        with cia402_axis("x", section(channel, homing_method=17, homing_speed_mm_s=50, **TOLERANT)) as axis:
             axis.enable()
             t0 = time.monotonic()
             axis.home(3.0)
@@ -117,7 +122,7 @@ def test_homing_without_switch_is_a_device_fault():
     channel = f"cia402-noswitch-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(0.5, 2.0), 0.01)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, switch_position=None)):
-        with CiA402Axis.from_config("x", section(channel, homing_method=17, **TOLERANT)) as axis:
+        with cia402_axis("x", section(channel, homing_method=17, **TOLERANT)) as axis:
             axis.enable()
             with pytest.raises(DeviceFault) as exc:
                 axis.home(2.0)
@@ -226,7 +231,7 @@ def test_enable_right_after_a_stop_needs_no_sleep():
     channel = f"cia402-settle-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(max_speed=0.5, max_accel=2.0, settle_s=0.2), 0.0)
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M)):
-        with CiA402Axis.from_config("x", section(channel, **TOLERANT)) as axis:
+        with cia402_axis("x", section(channel, **TOLERANT)) as axis:
             axis.enable()
             axis.move_to(0.1)
             time.sleep(0.1)
@@ -258,7 +263,7 @@ def test_arrival_tpdo_never_waits_for_the_event_timer():
                 time.sleep(0.004)
             send(can_id, data, remote)
         emu.network.send_message = slow_send
-        with CiA402Axis.from_config("x", section(channel, heartbeat_ms=200)) as axis:
+        with cia402_axis("x", section(channel, heartbeat_ms=200)) as axis:
             axis.enable()
             late = []
             pos = 0.0
@@ -284,13 +289,13 @@ def test_axes_on_one_channel_share_one_network():
             for node, p in zip((1, 2), plants)]
     pool = CanNetworkPool()
     try:
-        x = CiA402Axis.from_config("x", section(channel, node_id=1, **TOLERANT), pool)
-        y = CiA402Axis.from_config("y", section(channel, node_id=2, **TOLERANT), pool)
+        x = cia402_axis("x", section(channel, node_id=1, **TOLERANT), pool)
+        y = cia402_axis("y", section(channel, node_id=2, **TOLERANT), pool)
         x.enable()
         y.enable()
         assert x._network is y._network and pool.get("virtual", channel, 500_000, 0.25).users == 2
         with pytest.raises(DriverConfigError, match=r"\[z\] option 'node_id' = 2: used by another axis"):
-            CiA402Axis.from_config("z", section(channel, node_id=2), pool).connect()
+            cia402_axis("z", section(channel, node_id=2), pool).connect()
         x.move_to(0.02)
         y.move_to(-0.02)
         x.wait_in_position(3.0)
@@ -488,14 +493,14 @@ def test_version_mismatch_refused_at_connect(revision, message):
     channel = f"cia402-version-{next(_channels)}"
     plant = AxisPlant("x", MotionLimits(0.5, 2.0))
     with CiA402Emulator(channel, NODE, plant, CiA402EmulatorConfig(INC_PER_M, revision=revision)):
-        axis = CiA402Axis.from_config("x", section(channel))
+        axis = cia402_axis("x", section(channel))
         with pytest.raises(FirmwareVersionError, match=message):
             axis.enable()
         axis.shutdown()
 
 
 def test_no_drive_on_the_bus():
-    axis = CiA402Axis.from_config("x", section(f"cia402-empty-{next(_channels)}"))
+    axis = cia402_axis("x", section(f"cia402-empty-{next(_channels)}"))
     with pytest.raises(CommunicationError, match="SDO read 0x1018:01"):
         axis.enable()
     axis.shutdown()
@@ -510,11 +515,11 @@ def test_no_drive_on_the_bus():
 ])
 def test_bad_config_names_the_key(key, value, message):
     with pytest.raises(DriverConfigError, match=message):
-        CiA402Axis.from_config("x", section("unused", **{key: value}))
+        cia402_axis("x", section("unused", **{key: value}))
 
 
 def test_config_rotary_units():
-    axis = CiA402Axis.from_config("pan", dict(interface="virtual", channel="unused", node_id=4, kind="rotary",
+    axis = cia402_axis("pan", dict(interface="virtual", channel="unused", node_id=4, kind="rotary",
                                               increments_per_deg=1000, travel_min_deg=-90, travel_max_deg=90,
                                               speed_deg_s=10, accel_deg_s2=40))
     assert axis.settings.increments_per_unit == pytest.approx(1000 * 180 / 3.141592653589793)
@@ -563,7 +568,7 @@ def test_transcript_identity_and_version_refusal():
     """The exact frames of the identity check: node 3 answers protocol 2.0 and is refused."""
     channel = f"cia402-script-{next(_channels)}"
     script = Script(channel)
-    axis = CiA402Axis.from_config("x", section(channel))
+    axis = cia402_axis("x", section(channel))
     errors: list[BaseException] = []
 
     def run() -> None:

@@ -13,17 +13,22 @@ import pytest
 from acr.daemon import config_doc, exit_codes
 from acr.daemon.cli import main
 from acr.daemon.config import load_config
-from acr.daemon.config_schema import BY_KEY, OWN, SCHEMA, Kind, Option, validated
+from acr.daemon.config_schema import BY_KEY, OWN, RIG_SCHEMA, SCHEMA, Kind, Option, validated
 from acr.daemon.errors import ConfigError
 from acr.estimation.settings import users_of
 
 REPO = Path(__file__).resolve().parents[1]
 # The getter keywords that carry a bound (drivers/config_reader.py).
 BOUND_KEYWORDS = {"minval", "maxval", "above", "below"}
-# Files of daemon/ that pass bounds but not the daemon config's: the [rig] table's reader (the
-# drivers' options, drivers/RIG_CONFIG.md) and the docs' recording reader (passes them through).
-OTHER_TABLES = {"daemon/config_schema.py", "daemon/composition.py", "daemon/config_doc.py"}
+# The schema, the reader that takes its bounds and the docs' recording reader (passes them through).
+OTHER_TABLES = {"daemon/config_schema.py", "daemon/config_doc.py", "drivers/config_reader.py"}
+# Folders (and files) whose config reads take no bound of their own: the daemon's, the estimation
+# core's and the [rig] table's (drivers/, the composition root, the twin's axis driver); the twin's
+# scene files (twin/scene.py) are their own format with their own bounds (twin/SCENES.md).
+CHECKED = ("daemon", "estimation", "drivers", "twin/virtual_axis.py")
 BOUNDED = [o for o in SCHEMA if o.lo is not None or o.hi is not None or o.kind is Kind.CHOICE]
+RIG_BOUNDED = [o for o in RIG_SCHEMA if not o.reader and (o.lo is not None or o.hi is not None or
+                                                         o.kind is Kind.CHOICE)]
 
 
 def _outside(o: Option):
@@ -53,8 +58,9 @@ def test_the_validator_reads_exactly_the_schemas_options_in_its_order():
 
 def _bounds_outside_the_schema(root: Path) -> list[str]:
     hits = []
-    for folder in ("daemon", "estimation"):
-        for path in sorted((root / folder).rglob("*.py")):
+    for folder in CHECKED:
+        paths = [root / folder] if folder.endswith(".py") else sorted((root / folder).rglob("*.py"))
+        for path in paths:
             rel = path.relative_to(root).as_posix()
             if rel in OTHER_TABLES:
                 continue
@@ -65,9 +71,20 @@ def _bounds_outside_the_schema(root: Path) -> list[str]:
 
 
 def test_no_bound_is_written_outside_the_schema():
-    """daemon/ and estimation/ pass no bound to a config getter but in the schema (the drivers'
-    [rig] table and the twin's scene files have their own)."""
+    """daemon/, estimation/ and the [rig] table's readers (drivers/, daemon/composition.py, the
+    twin's axis driver) pass no bound to a config getter but in the schema. Before the [rig]
+    options were in it: 84 (composition 26, cia402 24, modbus 20, virtual axis 12, kinematics 2)."""
     assert _bounds_outside_the_schema(REPO) == []
+
+
+def test_the_bound_finder_sees_a_planted_bound(tmp_path):
+    (tmp_path / "drivers" / "axes").mkdir(parents=True)
+    (tmp_path / "drivers" / "axes" / "x.py").write_text("r.getint('node_id', minval=1, maxval=127)\n")
+    for folder in ("daemon", "estimation", "twin"):
+        (tmp_path / folder).mkdir()
+    (tmp_path / "twin" / "virtual_axis.py").write_text("r.getfloat('settle_s', above=0.0)\n")
+    assert _bounds_outside_the_schema(tmp_path) == ["drivers/axes/x.py:1 minval=", "drivers/axes/x.py:1 maxval=",
+                                                    "twin/virtual_axis.py:1 above="]
 
 
 @pytest.mark.parametrize("o", [o for o in BOUNDED if o.table in ("estimation", "estimation.features",
@@ -142,3 +159,85 @@ def test_validated_hands_over_si_by_field_name():
     assert BY_KEY["estimation.features.working_max_side"].default is OWN
     with pytest.raises(ConfigError, match=r"unknown key 'working_max_sid' \(did you mean 'working_max_side'"):
         validated("estimation.features", {"working_max_sid": 960})
+
+
+# -- the [rig] table --------------------------------------------------------------------------
+HARDWARE = REPO / "config" / "example-hardware.toml"
+# A valid table per (driver, axis kind) and the chain axis it stands in for; per camera source.
+AXES = {
+    ("cia402", "linear"): ("x", None),
+    ("cia402", "rotary"): ("yaw", {"driver": "cia402", "interface": "virtual", "channel": "c", "node_id": 9,
+                                   "kind": "rotary", "increments_per_deg": 1000, "travel_min_deg": -30,
+                                   "travel_max_deg": 30, "speed_deg_s": 6, "accel_deg_s2": 20}),
+    ("modbus-tcp", "rotary"): ("yaw", None),
+    ("modbus-rtu", "rotary"): ("roll", None),
+    ("twin", "linear"): ("x", {"driver": "twin", "kind": "linear", "travel_min_mm": -200, "travel_max_mm": 200,
+                               "speed_mm_s": 25, "accel_mm_s2": 60}),
+    ("twin", "rotary"): ("yaw", {"driver": "twin", "kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
+                                 "speed_deg_s": 6, "accel_deg_s2": 20}),
+}
+CAMERAS = {"v4l2": {}, "gphoto2": {}, "genicam": {"cti": "maker.cti"}}
+
+
+def _rig_case(o: Option) -> tuple[dict, str, dict, str, str]:
+    """(a valid [rig] table, the key path of o's table in it, that table, variant, axis kind)."""
+    import copy
+    import tomllib
+
+    rig = copy.deepcopy(tomllib.loads(HARDWARE.read_text())["rig"])
+    variant = o.variants[0] if o.variants else ""
+    if o.table == "rig":
+        if variant in ("twin", "emulated"):
+            rig = {"type": variant, "scene": "ci_small"}
+        return rig, "rig", rig, variant or "hardware", ""
+    if o.table == "rig.axes.NAME":
+        kind = o.axis_kind or ("rotary" if variant.startswith("modbus") else "linear")
+        name, table = AXES[(variant or "cia402", kind)]
+        if table is not None:
+            rig["axes"][name] = dict(table)
+        return rig, f"rig.axes.{name}", rig["axes"][name], variant or "cia402", kind
+    sub = o.table.rpartition(".")[2]
+    if sub == "camera" and variant and variant != "hot-folder":
+        rig["camera"] = {"source": variant, "intrinsics": rig["camera"]["intrinsics"], **CAMERAS[variant]}
+    return rig, o.table, rig[sub], variant, ""
+
+
+@pytest.mark.parametrize("o", RIG_BOUNDED, ids=lambda o: f"{o.key}[{','.join(o.variants)}{o.axis_kind}]")
+def test_rig_code_and_file_get_the_same_one_line_error(o):
+    """A [rig] option out of bounds: validated() and the composition root's reading of the whole
+    [rig] table (`acr config check`) give the same one line, naming the table as written."""
+    from acr.daemon.composition import check_rig
+    from acr.drivers.errors import DriverConfigError
+
+    rig, path, table, variant, kind = _rig_case(o)
+    check_rig(rig, base_dir=HARDWARE.parent)                 # valid as built
+    bad = _outside(o)
+    table[o.name] = bad
+    with pytest.raises(ConfigError) as from_code:
+        validated(o.table, table, variant=variant, axis_kind=kind)
+    message = str(from_code.value).removesuffix(f" (hint: {ConfigError.default_hint})")   # the daemon's hint
+    assert "\n" not in message and message.startswith(f"[{o.table}] option '{o.name}'"), message
+    with pytest.raises(DriverConfigError) as from_file:
+        check_rig(rig, base_dir=HARDWARE.parent)
+    assert str(from_file.value) == message.replace(f"[{o.table}]", f"[{path}]")
+
+
+def test_a_bad_rig_value_is_exit_78_and_one_line(tmp_path, capsys):
+    cfg = tmp_path / "acr.toml"
+    text = HARDWARE.read_text().replace('intrinsics = "K.example.json"', f'intrinsics = "{HARDWARE.parent}/K.example.json"')
+    cfg.write_text(text.replace("node_id = 2\n", "node_id = 128\n", 1))
+    assert main(["config", "check", str(cfg)]) == exit_codes.CONFIG
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "[rig.axes.y] option 'node_id' = 128: must be <= 127" in err
+
+
+def test_rig_values_are_handed_over_in_si():
+    v = validated("rig.axes.NAME", {"driver": "modbus-tcp", "host": "h", "travel_min_deg": -30, "travel_max_deg": 30,
+                                    "speed_deg_s": 6, "accel_deg_s2": 20}, variant="modbus-tcp", axis_kind="rotary")
+    assert v["travel_max"] == pytest.approx(math.radians(30)) and v["speed"] == pytest.approx(math.radians(6))
+    assert v["following_window"] == pytest.approx(math.radians(0.5)) and v["port"] == 502
+    v = validated("rig.axes.NAME", {"driver": "cia402", "interface": "virtual", "channel": "c", "node_id": 1,
+                                    "kind": "linear", "increments_per_mm": 1000, "travel_min_mm": -1,
+                                    "travel_max_mm": 1, "speed_mm_s": 5, "accel_mm_s2": 5},
+                  variant="cia402", axis_kind="linear")
+    assert v["increments_per_unit"] == pytest.approx(1e6) and v["speed"] == pytest.approx(5e-3)

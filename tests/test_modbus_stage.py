@@ -10,7 +10,8 @@ import pytest
 
 from axis_helpers import assert_stopped, stop_while_waiting
 
-from acr.drivers.axes.modbus import POLL_SLOW_S, ModbusAxis
+from acr.daemon.composition import axis_from_table
+from acr.drivers.axes.modbus import POLL_SLOW_S
 from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, FirmwareVersionError,
                             LimitError, MotionTimeout)
 from acr.twin.plant import AxisPlant
@@ -28,9 +29,9 @@ INDEX_DEG = -5.0
 def profile(emu_kind: str, plant: AxisPlant, config: ModbusStageConfig):
     if emu_kind == "tcp":
         emu = ModbusStageEmulator(plant, config=config).start()
-        return emu, dict(transport="tcp", host="127.0.0.1", port=emu.port)
+        return emu, dict(driver="modbus-tcp", host="127.0.0.1", port=emu.port)
     emu = ModbusStageRtuEmulator(plant, config=config).start()
-    return emu, dict(transport="rtu", serial_port=emu.client_port, baudrate=115200)
+    return emu, dict(driver="modbus-rtu", serial_port=emu.client_port, baudrate=115200)
 
 
 def section(base: dict, **overrides: object) -> dict:
@@ -44,7 +45,7 @@ def section(base: dict, **overrides: object) -> dict:
 def rig(request):
     plant = AxisPlant("pan", MotionLimits(max_speed=2.0, max_accel=8.0), 0.0)
     emu, base = profile(request.param, plant, ModbusStageConfig(index_position=math.radians(INDEX_DEG)))
-    axis = ModbusAxis.from_config("pan", section(base))
+    axis = axis_from_table("pan", section(base))
     axis.enable()
     yield emu, axis, plant
     axis.shutdown()
@@ -55,7 +56,7 @@ def rig(request):
 def tcp_rig():
     plant = AxisPlant("pan", MotionLimits(max_speed=2.0, max_accel=8.0), 0.0)
     emu, base = profile("tcp", plant, ModbusStageConfig())
-    axis = ModbusAxis.from_config("pan", section(base))
+    axis = axis_from_table("pan", section(base))
     axis.enable()
     yield emu, axis, plant
     axis.shutdown()
@@ -211,7 +212,7 @@ def test_version_mismatch_refused(version, message):
     plant = AxisPlant("pan", MotionLimits(2.0, 8.0))
     emu, base = profile("tcp", plant, ModbusStageConfig(protocol_version=version))
     try:
-        axis = ModbusAxis.from_config("pan", section(base))
+        axis = axis_from_table("pan", section(base))
         with pytest.raises(FirmwareVersionError, match=message):
             axis.enable()
         axis.shutdown()
@@ -223,7 +224,7 @@ def test_nothing_listening():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    axis = ModbusAxis.from_config("pan", section(dict(transport="tcp", host="127.0.0.1", port=port)))
+    axis = axis_from_table("pan", section(dict(driver="modbus-tcp", host="127.0.0.1", port=port)))
     with pytest.raises(CommunicationError, match="cannot connect"):
         axis.enable()
 
@@ -231,13 +232,14 @@ def test_nothing_listening():
 @pytest.mark.parametrize("overrides,message", [
     (dict(serial_port="/dev/ttyUSB0"), r"^\[pan\] option 'serial_port' = '/dev/ttyUSB0': unknown key"),
     (dict(device_id=0), r"^\[pan\] option 'device_id' = 0: must be >= 1$"),
-    (dict(transport="udp"), r"^\[pan\] option 'transport' = 'udp': not one of tcp, rtu$"),
+    (dict(driver="modbus-udp"), r"^\[pan\] option 'driver' = 'modbus-udp': not one of cia402, modbus-tcp, "),
+    (dict(transport="tcp"), r"^\[pan\] option 'transport' = 'tcp': is implied by driver = 'modbus-tcp'$"),
     (dict(travel_min_deg=100), r"^\[pan\] option 'travel_min_deg' = 100: must be below travel_max_deg$"),
     (dict(speed_deg_s="fast"), r"^\[pan\] option 'speed_deg_s' = 'fast': expected a number$"),
 ])
 def test_bad_config_names_the_key(overrides, message):
     with pytest.raises(DriverConfigError, match=message):
-        ModbusAxis.from_config("pan", section(dict(transport="tcp", host="127.0.0.1"), **overrides))
+        axis_from_table("pan", section(dict(driver="modbus-tcp", host="127.0.0.1"), **overrides))
 
 
 # -- byte transcripts ------------------------------------------------------------------------------
@@ -277,7 +279,7 @@ def test_transcript_driver_version_check():
             conn.recv(256)
     t = threading.Thread(target=script, daemon=True)
     t.start()
-    axis = ModbusAxis.from_config("pan", section(dict(transport="tcp", host="127.0.0.1", port=port)))
+    axis = axis_from_table("pan", section(dict(driver="modbus-tcp", host="127.0.0.1", port=port)))
     with pytest.raises(FirmwareVersionError, match="protocol 1.9 \\(firmware 1.4\\)"):
         axis.enable()
     server.close()

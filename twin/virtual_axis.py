@@ -8,11 +8,8 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
 
-from acr.drivers.axes.config import UNIT_NAME, UNIT_SCALE, read_kind
 from acr.drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
-from acr.drivers.config_reader import ConfigReader
 from acr.drivers.errors import DeviceFault, MotionTimeout
 from acr.firmware_protocols.motion_profile import MotionLimits, stopping_time
 
@@ -20,24 +17,6 @@ from .plant import AxisPlant
 
 
 class VirtualAxis(Axis):
-    @classmethod
-    def from_config(cls, name: str, section: dict[str, Any]) -> "VirtualAxis":
-        r = ConfigReader(section, name)
-        kind = read_kind(r)
-        u, k = UNIT_NAME[kind], UNIT_SCALE[kind]
-        lo = r.getfloat(f"travel_min_{u}", minval=-1e6, maxval=1e6) * k
-        hi = r.getfloat(f"travel_max_{u}", minval=-1e6, maxval=1e6) * k
-        speed = r.getfloat(f"speed_{u}_s", minval=1e-3, maxval=1e5) * k
-        accel = r.getfloat(f"accel_{u}_s2", minval=1e-3, maxval=1e6) * k
-        settle = r.getfloat("settle_s", 0.0, minval=0.0, maxval=10.0)
-        start = r.getfloat(f"position_{u}", 0.0, minval=-1e6, maxval=1e6) * k
-        r.check_unknown()
-        if not lo < hi:
-            raise r.error(f"travel_min_{u}", f"must be below travel_max_{u}", lo / k)
-        if not lo <= start <= hi:
-            raise r.error(f"position_{u}", "outside the travel limits", start / k)
-        return cls(name, kind, TravelLimits(lo, hi), MotionLimits(speed, accel, settle), start)
-
     def __init__(self, name: str, kind: AxisKind, limits: TravelLimits, plant_limits: MotionLimits,
                  position: float = 0.0) -> None:
         super().__init__(name, kind, limits)

@@ -37,14 +37,12 @@ from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigErr
                             FirmwareVersionError, MotionTimeout)
 from acr.firmware_protocols.cia402 import objects as cia
 
-from acr.drivers.config_reader import ConfigReader, config_message
+from acr.drivers.config_reader import config_message
 
 from .can_network import CanNetworkPool, SharedCanNetwork
-from .config import UNIT_NAME, UNIT_SCALE, read_kind
 
 logger = logging.getLogger(__name__)
 
-INTERFACES = ("socketcan", "pcan", "slcan", "kvaser", "ixxat", "vector", "gs_usb", "virtual", "udp_multicast")
 #: A heartbeat is lost after this many producer periods without one (CiA 301 practice: 1.5-3).
 HEARTBEAT_MISSES = 3
 #: A 402 state transition or a set-point acknowledge takes a few drive cycles; 0.5 s is generous.
@@ -102,46 +100,13 @@ class CiA402Settings:
     sdo_timeout_s: float
 
 
-def read_settings(name: str, section: dict[str, Any]) -> CiA402Settings:
-    r = ConfigReader(section, name)
-    kind = read_kind(r)
-    u, scale = UNIT_NAME[kind], UNIT_SCALE[kind]
-    settings = CiA402Settings(
-        interface=r.getchoice("interface", INTERFACES),
-        channel=r.getstr("channel"),
-        bitrate=r.getint("bitrate", 500_000, minval=10_000, maxval=1_000_000),
-        node_id=r.getint("node_id", minval=1, maxval=127),
-        kind=kind,
-        increments_per_unit=r.getfloat(f"increments_per_{u}", minval=1e-3, maxval=1e9) / scale,
-        limits=TravelLimits(r.getfloat(f"travel_min_{u}", minval=-1e6, maxval=1e6) * scale,
-                            r.getfloat(f"travel_max_{u}", minval=-1e6, maxval=1e6) * scale),
-        speed=r.getfloat(f"speed_{u}_s", minval=1e-3, maxval=1e5) * scale,
-        accel=r.getfloat(f"accel_{u}_s2", minval=1e-3, maxval=1e6) * scale,
-        homing_method=r.getint("homing_method", int(cia.HomingMethod.CURRENT_POSITION), minval=-128, maxval=127),
-        homing_speed=r.getfloat(f"homing_speed_{u}_s", 1.0, minval=1e-3, maxval=1e5) * scale,
-        following_window=r.getfloat(f"following_error_window_{u}", 1.0, minval=1e-6, maxval=1e6) * scale,
-        heartbeat_ms=r.getint("heartbeat_ms", 100, minval=10, maxval=1000),
-        sdo_timeout_s=r.getfloat("sdo_timeout_s", 0.3, minval=0.01, maxval=5.0),
-    )
-    r.check_unknown()
-    if settings.homing_method not in cia.SUPPORTED_HOMING_METHODS:
-        raise r.error("homing_method", f"not one of {sorted(cia.SUPPORTED_HOMING_METHODS)}", settings.homing_method)
-    if not settings.limits.low < settings.limits.high:
-        raise r.error(f"travel_min_{u}", f"must be below travel_max_{u}", settings.limits.low / scale)
-    for key, value in (("travel_min", settings.limits.low), ("travel_max", settings.limits.high)):
-        if abs(value * settings.increments_per_unit) >= 2**31:
-            raise r.error(f"{key}_{u}", "does not fit the drive's int32 increments", value / scale)
-    return settings
-
-
 class CiA402Axis(Axis):
     """One CiA 402 drive (profile position mode) as an Axis. Call ``enable()`` first."""
 
     @classmethod
-    def from_config(cls, name: str, section: dict[str, Any],
-                    networks: CanNetworkPool | None = None) -> "CiA402Axis":
+    def on_network(cls, name: str, settings: CiA402Settings,
+                   networks: CanNetworkPool | None = None) -> "CiA402Axis":
         """``networks``: the rig's pool, so that axes on one channel share one bus and notifier."""
-        settings = read_settings(name, section)
         bus = None if networks is None else networks.get(settings.interface, settings.channel, settings.bitrate,
                                                           NOTIFIER_CYCLE_S, axis=name)
         return cls(name, settings, bus)

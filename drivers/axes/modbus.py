@@ -26,14 +26,12 @@ from pymodbus.exceptions import ModbusException, ModbusIOException
 from pymodbus.pdu import ExceptionResponse
 
 from acr.drivers.axis import Axis, AxisKind, AxisStatus, TravelLimits
-from acr.drivers.errors import (CommunicationError, DeviceFault, DriverConfigError, DriverError,
+from acr.drivers.errors import (CommunicationError, DeviceFault, DriverError,
                             FirmwareVersionError, MotionTimeout)
 from acr.firmware_protocols.motion_profile import trapezoid_duration
 from acr.firmware_protocols.modbus_stage import registers
 
-from acr.drivers.config_reader import ConfigReader
 
-from .config import UNIT_SCALE
 
 logger = logging.getLogger(__name__)
 
@@ -81,44 +79,8 @@ class ModbusSettings:
         return f"Modbus {self.transport.upper()} {where} device {self.device_id}"
 
 
-def read_settings(name: str, section: dict[str, Any]) -> ModbusSettings:
-    r = ConfigReader(section, name)
-    deg = UNIT_SCALE[AxisKind.ROTARY]
-    transport = r.getchoice("transport", ("tcp", "rtu"))
-    host, port, serial_port, baudrate, parity = "", 0, "", 0, "N"
-    if transport == "tcp":
-        host = r.getstr("host")
-        port = r.getint("port", 502, minval=1, maxval=65535)
-    else:
-        serial_port = r.getstr("serial_port")
-        baudrate = r.getint("baudrate", 115200, minval=1200, maxval=4_000_000)
-        parity = r.getchoice("parity", ("N", "E", "O"), "N")
-    s = ModbusSettings(
-        transport=transport, host=host, port=port, serial_port=serial_port, baudrate=baudrate, parity=parity,
-        device_id=r.getint("device_id", 1, minval=1, maxval=247),
-        limits=TravelLimits(r.getfloat("travel_min_deg", minval=-2e6, maxval=2e6) * deg,
-                            r.getfloat("travel_max_deg", minval=-2e6, maxval=2e6) * deg),
-        speed=r.getfloat("speed_deg_s", minval=1e-3, maxval=2e6) * deg,
-        accel=r.getfloat("accel_deg_s2", minval=1e-3, maxval=2e6) * deg,
-        following_window=r.getfloat("following_error_window_deg", 0.5, minval=0.001, maxval=65.0) * deg,
-        timeout_s=r.getfloat("timeout_s", 0.3, minval=0.01, maxval=10.0),
-        retries=r.getint("retries", 0, minval=0, maxval=3),
-    )
-    r.check_unknown()
-    if not s.limits.low < s.limits.high:
-        raise r.error("travel_min_deg", "must be below travel_max_deg", s.limits.low / deg)
-    for key, value in (("travel_min_deg", s.limits.low), ("travel_max_deg", s.limits.high)):
-        if abs(value * MDEG_PER_RAD) >= 2**31:
-            raise r.error(key, "does not fit the controller's int32 millidegrees", value / deg)
-    return s
-
-
 class ModbusAxis(Axis):
     """A rotary stage on a Modbus controller, positions in radians. Call ``enable()`` first."""
-
-    @classmethod
-    def from_config(cls, name: str, section: dict[str, Any]) -> "ModbusAxis":
-        return cls(name, read_settings(name, section))
 
     def __init__(self, name: str, settings: ModbusSettings) -> None:
         super().__init__(name, AxisKind.ROTARY, settings.limits)
