@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from acr.estimation.geometry import Pose
+from acr.firmware_protocols.motion_profile import MotionLimits
 from acr.firmware_protocols.cia402.emulator import CiA402Emulator, CiA402EmulatorConfig
 from acr.firmware_protocols.modbus_stage.emulator import ModbusStageEmulator
 from acr.firmware_protocols.trigger.emulator import TriggerBoardEmulator
@@ -71,11 +72,36 @@ class _EncoderView:
     def __init__(self, plant: StagePlant) -> None:
         self._plant = plant
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._plant, name)
+    @property
+    def name(self) -> str:
+        return self._plant.name
 
+    @property
+    def limits(self) -> MotionLimits:
+        return self._plant.limits
+
+    # what the drive emulators use of a plant (firmware_protocols/*/emulator.py), the position
+    # the encoder's
     def position(self) -> float:
         return self._plant.encoder_position()
+
+    def command_move(self, target: float, speed: float | None = None, accel: float | None = None) -> float:
+        return self._plant.command_move(target, speed, accel)
+
+    def stop(self) -> None:
+        self._plant.stop()
+
+    def freeze(self) -> None:
+        self._plant.freeze()
+
+    def is_moving(self) -> bool:
+        return self._plant.is_moving()
+
+    def in_position(self) -> bool:
+        return self._plant.in_position()
+
+    def remaining_seconds(self) -> float:
+        return self._plant.remaining_seconds()
 
 
 class EmulatedRig(AxesRig):
