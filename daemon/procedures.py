@@ -106,16 +106,11 @@ def inspection_config(config: DaemonConfig):
 
 
 def _make_policy(config: DaemonConfig):
-    """A fresh policy from [policy] (estimation.policies.make_policy); ConfigError on a bad value."""
+    """A fresh policy from [policy], whose method and values the config schema checked (a
+    setting the method does not read too: daemon/config.py), so make_policy has nothing to refuse."""
     from acr.estimation import policies
-    from acr.estimation.errors import EstimationError
 
-    from .errors import ConfigError
-
-    try:
-        return policies.make_policy(config.policy)
-    except EstimationError as exc:
-        raise ConfigError.at("policy", str(exc), source=str(config.source)) from None
+    return policies.make_policy(config.policy)
 
 
 def _validate(config: DaemonConfig) -> None:

@@ -114,6 +114,30 @@ def test_estimation_dataclasses_take_values_unchecked(o):
         owner(**{o.field: si})
 
 
+@pytest.mark.parametrize("method", sorted(BY_KEY["policy.method"].choices))
+def test_every_policy_the_schema_admits_is_built(method, tmp_path):
+    """procedures._make_policy has no error wrapper: a [policy] the config read accepts, each
+    option at either bound, is a policy (make_policy refuses only what the read refuses)."""
+    from acr.daemon.procedures import _make_policy
+    from acr.estimation.settings import users_of
+
+    opts = [o for o in SCHEMA if o.table == "policy" and o.name != "method" and method in users_of(o.field)]
+    assert opts
+    for edge in ("lo", "hi"):
+        lines = [f'method = "{method}"']
+        for o in opts:
+            v = getattr(o, edge) if getattr(o, edge) is not None else o.lo
+            if o.kind is Kind.VECTOR3:
+                lines.append(f"{o.name} = [{v}, 0.0, 0.0]")
+            elif o.kind is Kind.CHOICE:
+                lines.append(f'{o.name} = "{o.choices[0 if edge == "lo" else -1]}"')
+            else:
+                lines.append(f"{o.name} = {int(v) if o.kind is Kind.INTEGER else float(v)}")
+        cfg = tmp_path / f"{edge}.toml"
+        cfg.write_text('[rig]\ntype = "twin"\n[policy]\n' + "\n".join(lines) + "\n")
+        assert _make_policy(load_config(cfg, env={})) is not None
+
+
 def test_the_recorder_takes_its_values_unchecked(tmp_path):
     from acr.daemon.recorder import RerunRecorder
 
