@@ -3,12 +3,13 @@
 module besides daemon/emulated_rig.py (the real drivers wired to device emulators moving the
 twin) that imports the twin (tests/test_layering.py).
 
-``type`` picks the builder and every sub-table maps to a driver class through an explicit dict
-(Klipper style): [rig.axes.<name>] ``driver`` -> AXIS_DRIVERS, [rig.camera] ``source``
--> CAMERA_SOURCES. Every option is read once with its bounds; an unknown key is a
-DriverConfigError naming its key path (``[rig.camera] option 'fps' = 30: unknown key 'fps' (known here: ...)``),
-read with the one config reader (drivers/config_reader.py). Devices opened
-before a failure are shut down again, so a bad config never leaves a drive enabled.
+``type`` picks the builder (RIG_TYPES), [rig.axes.<name>] ``driver`` the axis driver
+(open_axis), [rig.camera] ``source`` the frame source (CAMERA_SOURCES). Every option is read
+once through the config schema (daemon/config_schema.py RIG_SCHEMA: type, bounds, default;
+daemon/rig_config.py for an axis table) and the drivers take the values as given; an unknown
+key is a DriverConfigError naming its key path (``[rig.camera] option 'fps' = 30: unknown key
+'fps' (known here: ...)``). Devices opened before a failure are shut down again, so a bad
+config never leaves a drive enabled.
 """
 from __future__ import annotations
 
@@ -96,9 +97,9 @@ def _check_chain_within_drive(sub: ConfigReader, joint, drive: TravelLimits) -> 
 
 
 # -- sources ------------------------------------------------------------------------------
-# Each source reader takes the schema-read [rig.camera] values of its source and returns the
-# opener (called only by build_rig).
-def _v4l2(v: dict, base_dir: Path) -> Callable[[], FrameSource]:
+# Each source builder takes the schema-read [rig.camera] values of its source (and the reader,
+# for an error found when the camera opens) and returns the opener (called only by build_rig).
+def _v4l2(v: dict, base_dir: Path, r: ConfigReader) -> Callable[[], FrameSource]:
     controls = {k: v[k] for k in V4L2_CONTROLS if k in v}
     return lambda: V4L2Source(v["device"], width=v["width"], height=v["height"], controls=controls)
 
@@ -116,7 +117,7 @@ def _hot_folder(v: dict, base_dir: Path, r: ConfigReader) -> Callable[[], FrameS
     return open_source
 
 
-def _gphoto2(v: dict, base_dir: Path) -> Callable[[], FrameSource]:
+def _gphoto2(v: dict, base_dir: Path, r: ConfigReader) -> Callable[[], FrameSource]:
     def open_source() -> FrameSource:
         from acr.drivers.camera_dslr import GPhoto2Source
 
@@ -124,7 +125,7 @@ def _gphoto2(v: dict, base_dir: Path) -> Callable[[], FrameSource]:
     return open_source
 
 
-def _genicam(v: dict, base_dir: Path) -> Callable[[], FrameSource]:
+def _genicam(v: dict, base_dir: Path, r: ConfigReader) -> Callable[[], FrameSource]:
     def open_source() -> FrameSource:
         from acr.drivers.camera_genicam import GenICamSource
 
@@ -133,7 +134,7 @@ def _genicam(v: dict, base_dir: Path) -> Callable[[], FrameSource]:
     return open_source
 
 
-CAMERA_SOURCES: dict[str, Callable[..., Callable[[], FrameSource]]] = {
+CAMERA_SOURCES: dict[str, Callable[[dict, Path, ConfigReader], Callable[[], FrameSource]]] = {
     "v4l2": _v4l2,
     "hot-folder": _hot_folder,
     "gphoto2": _gphoto2,        # extra "dslr": pip install 'acr[dslr]'
@@ -164,8 +165,7 @@ def _build_camera(r: ConfigReader, trigger_section: ConfigReader, base_dir: Path
         intr = load_camera_file(base_dir / v["intrinsics"]).intrinsics
     except InputError as exc:
         raise r.error("intrinsics", str(exc), r.get("intrinsics")) from None
-    build_source = CAMERA_SOURCES[source_name]
-    open_source = build_source(v, base_dir, r) if build_source is _hot_folder else build_source(v, base_dir)
+    open_source = CAMERA_SOURCES[source_name](v, base_dir, r)
     open_trigger = trigger_opener(dict(trigger_section.data))
     if dry:
         return None

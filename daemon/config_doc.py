@@ -19,7 +19,7 @@ from typing import Any, Final
 from acr.drivers.config_reader import REQUIRED, ConfigReader
 
 from . import config as C
-from .config_schema import EXAMPLE_SITE, OWN, RIG_RULES, RIG_SCHEMA, SCHEMA
+from .config_schema import EXAMPLE_SITE, OWN, RIG_RULES, RIG_SCHEMA, SCHEMA, show_bound
 from .fleet.settings import parse_fleet
 
 DOC_PATH: Final = Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md"
@@ -84,7 +84,7 @@ class _Recorder(ConfigReader):
         return super().getboolean(option, default)
 
     def getint(self, option, default=REQUIRED, *, minval=None, maxval=None):
-        self._note(option, "integer", default, _bounds(minval, maxval, None, None))
+        self._note(option, "integer", default, _bounds(minval, maxval, None, None, show=lambda v: f"{int(v)}"))
         return super().getint(option, default, minval=minval, maxval=maxval)
 
     def getfloat(self, option, default=REQUIRED, *, minval=None, maxval=None, above=None, below=None):
@@ -102,16 +102,16 @@ class _Recorder(ConfigReader):
         return super().getsection(option, default)
 
 
-def _bounds(minval, maxval, above, below) -> str:
+def _bounds(minval, maxval, above, below, show=show_bound) -> str:
     parts = []
     if minval is not None:
-        parts.append(f">= {minval:g}")
+        parts.append(f">= {show(minval)}")
     if above is not None:
-        parts.append(f"> {above:g}")
+        parts.append(f"> {show(above)}")
     if maxval is not None:
-        parts.append(f"<= {maxval:g}")
+        parts.append(f"<= {show(maxval)}")
     if below is not None:
-        parts.append(f"< {below:g}")
+        parts.append(f"< {show(below)}")
     return ", ".join(parts)
 
 

@@ -48,6 +48,11 @@ SAFE_POSE_MAX_RAD: Final = 2 * math.pi
 LIVE_URL_PREFIXES: Final = ("rerun://", "rerun+http://", "rerun+https://", "http://", "https://")
 
 
+def show_bound(v: float) -> str:
+    """A bound as the docs write it."""
+    return f"{v:g}"
+
+
 class Kind(enum.Enum):
     STRING = "string"
     CHOICE = "choice"                # a string, one of Option.choices
@@ -114,10 +119,11 @@ class Option:
         if self.kind is Kind.CHOICE:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         parts = []
+        show = show_bound if self.kind is not Kind.INTEGER else (lambda v: f"{int(v)}")
         if self.lo is not None:
-            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+            parts.append(f"{'>' if self.lo_open else '>='} {show(self.lo)}")
         if self.hi is not None:
-            parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
+            parts.append(f"{'<' if self.hi_open else '<='} {show(self.hi)}")
         if self.kind is Kind.INDEX_OR_PATH and parts:
             return ", ".join(parts) + " (an index), or a path / URL"
         if self.kind is Kind.VECTOR3 and parts:

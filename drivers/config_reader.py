@@ -64,6 +64,11 @@ def config_message(key_path: str, problem: str, *, value: Any = _NO_VALUE, sourc
     return (f"{source}: " if source else "") + f"{where}{shown}: {problem}"
 
 
+def _bound(v: float) -> str:
+    """A bound in a message: an integer as written, a float as %g."""
+    return str(v) if isinstance(v, int) else f"{v:g}"
+
+
 def table_message(path: str, problem: str, *, source: str = "") -> str:
     """A problem of a whole table: ``source: [table]: problem``."""
     return (f"{source}: " if source else "") + f"[{path or '(top level)'}]: {problem}"
@@ -174,13 +179,13 @@ class ConfigReader:
 
     def _bounds(self, option: str, v: float, minval, maxval, above, below) -> None:
         if minval is not None and v < minval:
-            raise self._bad(option, f"must be >= {minval:g}")
+            raise self._bad(option, f"must be >= {_bound(minval)}")
         if maxval is not None and v > maxval:
-            raise self._bad(option, f"must be <= {maxval:g}")
+            raise self._bad(option, f"must be <= {_bound(maxval)}")
         if above is not None and v <= above:
-            raise self._bad(option, f"must be > {above:g}")
+            raise self._bad(option, f"must be > {_bound(above)}")
         if below is not None and v >= below:
-            raise self._bad(option, f"must be < {below:g}")
+            raise self._bad(option, f"must be < {_bound(below)}")
 
     # -- nested tables ----------------------------------------------------------------------
     def getsection(self, option: str, default: Any = REQUIRED) -> "ConfigReader":

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ from acr.daemon.cli import main
 from acr.daemon.config import load_config
 from acr.daemon.config_schema import BY_KEY, OWN, RIG_SCHEMA, SCHEMA, Kind, Option, validated
 from acr.daemon.errors import ConfigError
+from acr.drivers.config_reader import REQUIRED as REQUIRED_VALUE
 from acr.estimation.settings import users_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -265,3 +267,32 @@ def test_rig_values_are_handed_over_in_si():
                                     "travel_max_mm": 1, "speed_mm_s": 5, "accel_mm_s2": 5},
                   variant="cia402", axis_kind="linear")
     assert v["increments_per_unit"] == pytest.approx(1e6) and v["speed"] == pytest.approx(5e-3)
+
+
+def _variant_cases():
+    yield from (("rig.axes.NAME", d, k) for d, k in AXES)
+    yield from (("rig.camera", s, "") for s in ("hot-folder", *CAMERAS))
+    yield from (("rig", t, "") for t in ("twin", "emulated", "hardware"))
+
+
+@pytest.mark.parametrize("table,variant,kind", list(_variant_cases()), ids=lambda x: str(x))
+def test_a_table_takes_exactly_the_options_of_its_variant(table, variant, kind):
+    """Option.variants / axis_kind are what the readers accept: every option of the driver (camera
+    source, rig type) with its default is read, and any other option of the table is unknown."""
+    from acr.daemon.composition import check_rig
+    from acr.daemon.config_schema import applies
+    from acr.drivers.errors import DriverConfigError
+
+    probe = Option(f"{table}.probe", Kind.STRING, "", variants=(variant,), axis_kind=kind)
+    rig, path, section, _, _ = _rig_case(probe)
+    opts = [o for o in RIG_SCHEMA if o.table == table and not o.reader]
+    own = {o.name for o in opts if applies(o, variant, kind)}
+    for o in opts:
+        if o.name in own and o.name not in section and o.default not in (REQUIRED_VALUE, OWN, None):
+            section[o.name] = list(o.default) if isinstance(o.default, tuple) else o.default
+    check_rig(rig, base_dir=HARDWARE.parent)
+    for name in sorted({o.name for o in opts} - own):
+        section[name] = 1
+        with pytest.raises(DriverConfigError, match=rf"^\[{re.escape(path)}\] option '{name}' = 1: unknown key"):
+            check_rig(rig, base_dir=HARDWARE.parent)
+        del section[name]
