@@ -8,21 +8,25 @@ camera did not move within an observation), then every one of the 7 x 7 lighting
 |grey difference| of the same registered pair with its best global threshold chosen on the
 scored pair itself (ORACLE-tuned: an upper bound for that baseline). Parameters were tuned on
 Db-1 and Db-2 only; Db-3..Db-5 are the validation half.
-(b) twin: every scene of the given folders; reference under the reference light, the rig
-disturbed to the scene's start pose, acr's inspection procedure (i2acr) under the inspection
-light; the result's own change map is scored against the true change mask at the final true
-pose (the inspection image rendered with and without the scene's [[changes]], same light and
-noise; pixels that differ by > TRUTH_LEVEL). F1 over true changes of >= 3 px (equivalent
-diameter; smaller ones are left out of the scoring with a 2 px margin), false-alarm area =
-detected pixels farther than 2 px from any true change, in % of the image.
-(c) time: detect_changes with the homography given (as in the daemon) and with the SIFT fallback
-(as `acr estimate changes`), 1920x1280 and 5760x3840 (an FGCD pair resized), wall and CPU s.
+(b) twin: every scene of the given folders (with or without [[changes]]; ``--quick``: the first
+two with changes); reference under the reference light, the rig disturbed to the scene's start
+pose, acr's inspection procedure (i2acr) under the inspection light; the result's own change map
+is scored against the true change mask at the final true pose (the inspection image rendered
+with and without the scene's [[changes]], same light and noise; pixels that differ by >
+TRUTH_LEVEL). F1 over true changes of >= 3 px (equivalent diameter; smaller ones are left out of
+the scoring with a 2 px margin), false-alarm area = detected pixels farther than 2 px from any
+true change, in % of the image; runs without a change map are counted. ``--diagnose``: what
+limits F1: the warp the detector was given against the twin's true warp (residual px), F1 with
+the true warp (ORACLE registration, same detector) and under stricter truth levels.
+(c) time: detect_changes with the homography given (as in the daemon) and registering the pair
+itself, 1920x1280 and 5760x3840 (an FGCD pair resized), and the whole `acr estimate changes`
+command at 1920x1280; wall and CPU s with the load.
 
 With ``--register pair`` each FGCD pair is registered by the detector itself (as `acr estimate
 changes`: features, else dense, else identity; a pair without a map scores F1 0); the baseline
 keeps the group's homography.
 
-Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--time] [--register pair]
+Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--diagnose] [--time] [--register pair]
 (no part named: all three; --twin default twin/scenes/validation). Writes benchmarks/results/
 change_bench.md and .json (change_bench_TAG.* with --tag) and change_bench_fgcd.png (reference, current, map, ground truth).
 """
@@ -222,7 +226,84 @@ def score_twin(pred: np.ndarray, truth: np.ndarray) -> dict:
             "true_px": int(t.sum()), "detected_px": int(pred.sum())}
 
 
-def run_twin(folders: list[str], seed: int) -> list[dict]:
+def true_backward_map(renderer, intr, T_world_ref, T_world_cur) -> tuple[np.ndarray, np.ndarray]:
+    """(x_ref, y_ref) full-res reference pixel of every current pixel, from the current render's
+    depth at the true pose (nan on background): the twin's true warp (occlusions ignored)."""
+    from acr.estimation.changes.align import depth_warp
+
+    depth = renderer.render(T_world_cur, "inspection", 0).depth.astype(np.float64)
+    depth[~np.isfinite(depth)] = np.nan
+    T_ref_cur = T_world_ref.inverse() @ T_world_cur
+    dw = depth_warp(depth, 1.0, intr, T_ref_cur.R, T_ref_cur.t)      # current pixels -> reference pixels
+    return dw.x_cur, dw.y_cur
+
+
+def oracle_dense_warp(renderer, intr, T_world_ref, T_world_cur):
+    """ORACLE: the true forward warp from the reference render's depth and the true relative pose."""
+    from acr.estimation.changes.align import depth_warp
+
+    depth = renderer.render(T_world_ref, "reference", 0).depth.astype(np.float64)
+    depth[~np.isfinite(depth)] = np.nan
+    T_cur_ref = T_world_cur.inverse() @ T_world_ref
+    return depth_warp(depth, 1.0, intr, T_cur_ref.R, T_cur_ref.t, source="oracle")
+
+
+def used_backward_map(ref_shape, cur_shape, kw: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The reference pixel the detector compared with each current pixel (full res): the
+    geometry it was given, applied to images of the reference's own coordinates."""
+    from acr.estimation.changes.align import align
+
+    h, w = ref_shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    H = kw["registration"].H_cur_ref if kw.get("registration") is not None else kw["H_cur_ref"]
+    out = []
+    for c in (xs, ys):
+        al = align(c, cur_shape, 1.0, H, kw.get("ref_planes"), kw.get("plane_warps", ()), kw.get("dense_warp"))
+        out.append(np.where(al.valid & ~al.border, al.ref_in_cur, np.nan))
+    return out[0], out[1]
+
+
+def _residual_stats(used, true, where: np.ndarray) -> dict:
+    d = np.hypot(used[0] - true[0], used[1] - true[1])
+    d = d[where & np.isfinite(d)]
+    if d.size == 0:
+        return {"median_px": float("nan"), "p90_px": float("nan"), "max_px": float("nan")}
+    return {"median_px": float(np.median(d)), "p90_px": float(np.percentile(d, 90)), "max_px": float(d.max())}
+
+
+def diagnose_twin(rig, result, recorded: dict, T_world_ref, seed: int) -> dict:
+    """What limits F1: the warp's residual against the twin's true warp (px, full res; over the
+    comparable pixels and over the true changes), F1 with the true warp (ORACLE registration,
+    same detector), and F1 under stricter truth definitions (TRUTH_LEVEL 6, 10)."""
+    from acr.estimation.changes import detect_changes
+
+    renderer, intr = rig.renderer, rig.intrinsics
+    T_cur = rig.true_T_world_cam()
+    args, kw = recorded["args"], dict(recorded["kwargs"])
+    ref, cur = args[0], args[1]
+    true = true_backward_map(renderer, intr, T_world_ref, T_cur)
+    used = used_backward_map(ref.shape[:2], cur.shape[:2], kw)
+    res = recorded["result"]
+    a = renderer.render(T_cur, "inspection", seed + 1000, changed=True).image
+    b = renderer.render(T_cur, "inspection", seed + 1000, changed=False).image
+    dlev = cv2.absdiff(a, b)
+    dlev = dlev.max(axis=2) if dlev.ndim == 3 else dlev
+    truth = dlev > TRUTH_LEVEL
+    out = {"residual_comparable": _residual_stats(used, true, res.comparable),
+           "residual_changes": _residual_stats(used, true, truth & res.comparable)}
+    kw_o = {**kw, "dense_warp": oracle_dense_warp(renderer, intr, T_world_ref, T_cur)}
+    res_o = detect_changes(ref, cur, **kw_o)
+    out["oracle_warp"] = score_twin(res_o.changed, truth)
+    for level in (6, 10):
+        t2 = dlev > level
+        out[f"truth_level_{level}"] = {"used": score_twin(result.change_map, t2), "oracle_warp": score_twin(res_o.changed, t2)}
+    return out
+
+
+def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool = False) -> list[dict]:
+    """Every scene of the folders (``quick``: the first two with changes); scenes without
+    [[changes]] are run too (their change map must exist; F1 undefined, false alarms scored)."""
+    from acr.daemon import inspection as insp
     from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection
     from acr.daemon.observer import InspectionObserver
     from acr.estimation.policies import make_policy
@@ -230,21 +311,36 @@ def run_twin(folders: list[str], seed: int) -> list[dict]:
     from acr.twin.twin_rig import TwinRig
 
     rows = []
+    recorded: dict = {}
+    detect = insp.detect_changes
+
+    def recording_detect(*args, **kwargs):         # the geometry the daemon gave the detector
+        recorded.update(args=args, kwargs=kwargs, result=detect(*args, **kwargs))
+        return recorded["result"]
+
     for folder in folders:
-        for path in sorted(Path(folder).glob("*.toml")):
+        paths = sorted(Path(folder).glob("*.toml"))
+        if quick:
+            paths = [p for p in paths if load_scene(p).changes][:2]
+        for path in paths:
             scene = load_scene(path)
-            if not scene.changes:
-                continue
             t0 = time.perf_counter()
             rig = TwinRig(scene, seed=seed)
+            recorded.clear()
             with rig:
                 config = InspectionConfig()
+                T_world_ref = rig.true_T_world_cam()
                 reference = capture_reference(rig, "bench", config, InspectionObserver())
                 rig.set_epoch("inspection")
                 rig.go_to_start_pose()
-                result = run_inspection(rig, reference, make_policy("i2acr"), config, InspectionObserver())
+                insp.detect_changes = recording_detect
+                try:
+                    result = run_inspection(rig, reference, make_policy("i2acr"), config, InspectionObserver())
+                finally:
+                    insp.detect_changes = detect
                 row = {"scene": path.stem, "folder": Path(folder).name, "outcome": result.outcome.value,
-                       "final_error_mm": result.final_error_mm, "iterations": result.iterations}
+                       "final_error_mm": result.final_error_mm, "iterations": result.iterations,
+                       "has_changes": bool(scene.changes)}
                 if result.change_map is None:
                     row.update(f1=float("nan"), false_alarm_pct=float("nan"), note="no change map")
                 else:
@@ -252,15 +348,29 @@ def run_twin(folders: list[str], seed: int) -> list[dict]:
                     row.update(score_twin(result.change_map, truth))
                     row["regions"] = result.changes["n_regions"]
                     row["detector_seconds"] = result.changes["seconds"]
+                    row["registration"] = result.changes.get("registration")
+                    row["dense_warp_fraction"] = recorded["result"].diagnostics.get("dense_warp_fraction") if recorded else None
+                    if diagnose and recorded:
+                        row["diagnosis"] = diagnose_twin(rig, result, recorded, T_world_ref, seed)
             row["wall_s"] = time.perf_counter() - t0
             print(f"  twin {row['folder']}/{row['scene']}: {row['outcome']}, F1 {row.get('f1', float('nan')):.3f}, "
                   f"false alarms {row.get('false_alarm_pct', float('nan')):.3f} %, "
                   f"{row.get('true_changes', 0)} true changes, {row['wall_s']:.0f} s", flush=True)
+            if "diagnosis" in row:
+                print("    " + json.dumps(row["diagnosis"], default=float), flush=True)
             rows.append(row)
     return rows
 
 
 def run_time(repeat: int) -> list[dict]:
+    """detect_changes with the homography given (as in the daemon) and registering the pair
+    itself (as `acr estimate changes`), and the whole command (Python's start, PNG reading and
+    writing included) at 1920x1280; 5760x3840 in process only. Median wall and CPU s of n, with
+    the load."""
+    import resource
+    import subprocess
+    import tempfile
+
     from acr.estimation.changes import detect_changes, register_homography
 
     d = fgcd_dir() / "Db-3"
@@ -270,7 +380,7 @@ def run_time(repeat: int) -> list[dict]:
         ref = cv2.resize(ref0, (w, h), interpolation=cv2.INTER_CUBIC)
         cur = cv2.resize(cur0, (w, h), interpolation=cv2.INTER_CUBIC)
         H = register_homography(ref, cur)
-        for mode in ("homography given", "SIFT fallback"):
+        for mode in ("homography given", "registered by the detector"):
             walls, cpus = [], []
             for _ in range(repeat):
                 t0, c0 = time.perf_counter(), time.process_time()
@@ -278,8 +388,28 @@ def run_time(repeat: int) -> list[dict]:
                 walls.append(time.perf_counter() - t0)
                 cpus.append(time.process_time() - c0)
             rows.append({"size": f"{w}x{h}", "mode": mode, "wall_s": float(np.median(walls)),
-                         "cpu_s": float(np.median(cpus)), "n": repeat})
-            print(f"  time {w}x{h} {mode}: wall {rows[-1]['wall_s']:.2f} s, CPU {rows[-1]['cpu_s']:.2f} s", flush=True)
+                         "cpu_s": float(np.median(cpus)), "n": repeat, "load": os.getloadavg()[0]})
+            print(f"  time {w}x{h} {mode}: wall {rows[-1]['wall_s']:.2f} s, CPU {rows[-1]['cpu_s']:.2f} s "
+                  f"(load {rows[-1]['load']:.1f})", flush=True)
+        if w != 1920:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            cv2.imwrite(f"{tmp}/ref.png", ref)
+            cv2.imwrite(f"{tmp}/cur.png", cur)
+            acr = Path(sys.executable).with_name("acr")
+            walls, cpus = [], []
+            for _ in range(repeat):
+                r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                t0 = time.perf_counter()
+                subprocess.run([str(acr), "estimate", "changes", "--ref", f"{tmp}/ref.png", "--cur", f"{tmp}/cur.png",
+                                "--out", f"{tmp}/out"], check=True, capture_output=True)
+                walls.append(time.perf_counter() - t0)
+                r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpus.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
+            rows.append({"size": f"{w}x{h}", "mode": "`acr estimate changes`, whole command", "wall_s": float(np.median(walls)),
+                         "cpu_s": float(np.median(cpus)), "n": repeat, "load": os.getloadavg()[0]})
+            print(f"  time {w}x{h} whole command: wall {rows[-1]['wall_s']:.2f} s, CPU {rows[-1]['cpu_s']:.2f} s "
+                  f"(load {rows[-1]['load']:.1f})", flush=True)
     return rows
 
 
@@ -289,6 +419,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fgcd", action="store_true")
     ap.add_argument("--twin", nargs="*", help="scene folders (default twin/scenes/validation)")
     ap.add_argument("--time", action="store_true")
+    ap.add_argument("--diagnose", action="store_true",
+                    help="twin: the warp's residual against the true warp, F1 with the true warp (oracle) and "
+                         "under stricter truth definitions")
     ap.add_argument("--groups", default=",".join(TUNE_GROUPS + VALIDATION_GROUPS))
     ap.add_argument("--register", choices=("group", "pair"), default="group",
                     help="FGCD: one homography per group (default) or each pair registered by the detector "
@@ -310,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.twin is not None or everything:
         folders = args.twin or [str(REPO / "twin" / "scenes" / "validation")]
         print("twin:", flush=True)
-        rows = run_twin(folders, args.seed)
+        rows = run_twin(folders, args.seed, args.diagnose, args.quick)
         out["twin"] = rows
         ok = [r for r in rows if np.isfinite(r.get("f1", float("nan")))]
         md += ["## (b) twin after a real inspection (i2acr, start pose of each scene, inspection light)", "",
@@ -322,14 +455,34 @@ def main(argv: list[str] | None = None) -> int:
         if ok:
             md += ["", f"mean over {len(ok)} scenes: F1 {np.mean([r['f1'] for r in ok]):.3f}, false alarms "
                    f"{np.mean([r['false_alarm_pct'] for r in ok]):.3f} % (max {max(r['false_alarm_pct'] for r in ok):.3f} %)"]
+        mapped = sum(r.get("note") != "no change map" for r in rows)
+        md += ["", f"runs with a change map: {mapped} of {len(rows)} (registration: "
+               + ", ".join(f"{(r.get('registration') or {}).get('method', 'given')}" for r in rows) + ")"]
+        diag = [r for r in rows if "diagnosis" in r and np.isfinite(r.get("f1", float("nan")))]
+        if diag:
+            md += ["", "Diagnosis (warp residual against the twin's true warp, full-res px, median / p90 over the "
+                   "comparable pixels and over the true changes; F1 with the true warp = ORACLE registration; F1 "
+                   "with the truth at > 6 and > 10 levels):", "",
+                   "| scene | residual comparable | residual changes | F1 | F1 oracle warp | F1 truth>6 (oracle warp) | "
+                   "F1 truth>10 (oracle warp) |", "|---|---|---|---|---|---|---|"]
+            for r in diag:
+                d = r["diagnosis"]
+                md.append(f"| {r['scene']} | {d['residual_comparable']['median_px']:.2f} / {d['residual_comparable']['p90_px']:.2f} | "
+                          f"{d['residual_changes']['median_px']:.2f} / {d['residual_changes']['p90_px']:.2f} | {r['f1']:.3f} | "
+                          f"{d['oracle_warp']['f1']:.3f} | {d['truth_level_6']['used']['f1']:.3f} ({d['truth_level_6']['oracle_warp']['f1']:.3f}) | "
+                          f"{d['truth_level_10']['used']['f1']:.3f} ({d['truth_level_10']['oracle_warp']['f1']:.3f}) |")
+            md.append(f"| mean (n = {len(diag)}) | | | {np.mean([r['f1'] for r in diag]):.3f} | "
+                      f"{np.mean([r['diagnosis']['oracle_warp']['f1'] for r in diag]):.3f} | "
+                      f"{np.mean([r['diagnosis']['truth_level_6']['used']['f1'] for r in diag]):.3f} | "
+                      f"{np.mean([r['diagnosis']['truth_level_10']['used']['f1'] for r in diag]):.3f} |")
         md.append("")
     if args.time or everything:
         print("time:", flush=True)
         rows = run_time(1 if args.quick else 3)
         out["time"] = rows
-        md += ["## (c) time (median of n; machine shared by other jobs)", "", "| size | geometry | wall s | CPU s | n |",
-               "|---|---|---|---|---|"] + [f"| {r['size']} | {r['mode']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['n']} |"
-                                          for r in rows] + [""]
+        md += ["## (c) time (median of n; machine shared by other jobs)", "", "| size | geometry | wall s | CPU s | n | load |",
+               "|---|---|---|---|---|---|"] + [f"| {r['size']} | {r['mode']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['n']} | "
+                                              f"{r['load']:.1f} |" for r in rows] + [""]
     RESULTS.mkdir(parents=True, exist_ok=True)
     stem = f"change_bench_{args.tag}" if args.tag else "change_bench"
     (RESULTS / f"{stem}.md").write_text("\n".join(md))

@@ -32,7 +32,9 @@ from acr.estimation.acr_policy import (
     ACRPolicy, Decision, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
 )
 from acr.estimation.changes import ChangeConfig, ChangeResult, detect_changes, plane_warps_from_matches
+from acr.estimation.changes import Registration, RegistrationMethod
 from acr.estimation.changes import register as register_pair
+from acr.estimation.changes.align import DenseWarp, dense_warp_homography, depth_warp
 from acr.estimation.changes.regions import depth_from_sparse
 from acr.estimation.errors import EstimationError, TooFewFeaturesError, numerical_errors
 from acr.estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
@@ -369,7 +371,8 @@ def _record(index: int, est: RelativePose | None, fs: FinalStageResult | None, d
 
 
 def _return_to_best(rig: Rig, reference: ReferenceData, policy: ACRPolicy, best: tuple[float, int, dict], index: int,
-                    config: InspectionConfig, observer: InspectionObserver) -> tuple[IterationRecord, np.ndarray]:
+                    config: InspectionConfig, observer: InspectionObserver
+                    ) -> tuple[IterationRecord, np.ndarray, FinalStageResult | None]:
     """Back to the axis positions of the best estimate (the loop never ends farther than its
     best), one capture there, measured by the final stage when it is on (no decision taken)."""
     if observer.should_abort():
@@ -392,7 +395,7 @@ def _return_to_best(rig: Rig, reference: ReferenceData, policy: ACRPolicy, best:
                              axis_positions=rig.axis_positions(), afd_px=_afd(reference.image, frame.image),
                              compute_seconds=compute_s, motion_seconds=motion_s, true_error_mm=err_mm,
                              true_error_deg=err_deg, note=note, **extra)
-    return record, frame.image
+    return record, frame.image, fs
 
 
 def _coarse_for_changes(reference: ReferenceData, ref_view: View, image: np.ndarray, method: str,
@@ -407,32 +410,63 @@ def _coarse_for_changes(reference: ReferenceData, ref_view: View, image: np.ndar
         return None
 
 
-def final_changes(reference: ReferenceData, image: np.ndarray, cur_points: np.ndarray,
-                  est: RelativePose, config: InspectionConfig) -> ChangeResult | None:
-    """The change map of the final image: per-plane warps fitted to the final estimate's inliers
-    (reference planes), areas in mm^2 from the reference's sparse depth mapped into the final
-    image. None (logged) when the geometry does not allow it."""
-    x_ref = reference.features.points[est.inlier_ref_idx]
-    x_cur = cur_points[est.inlier_cur_idx]
+def _depth_warp(reference: ReferenceData, final: FinalStageResult | None) -> DenseWarp | None:
+    """The reference warped with what the inspection measured: the final stage's pose and the
+    survey's dense depth (None without either)."""
+    if final is None or not final.ok or reference.survey is None:
+        return None
+    sv = reference.survey
     try:
-        registration = None
-        try:
-            H, warps = plane_warps_from_matches(x_ref, x_cur, reference.planes)
-        except TooFewFeaturesError as exc:            # a map all the same: registered from the images
-            log.warning("change map of %s: %s; registered from the images", reference.site, exc)
+        return depth_warp(sv.depth_m, sv.scale, reference.intrinsics, final.T_cur_ref.R, final.T_cur_ref.t)
+    except EstimationError as exc:
+        log.warning("change map of %s: no depth-aware warp (%s)", reference.site, exc)
+        return None
+
+
+def final_changes(reference: ReferenceData, image: np.ndarray, cur_points: np.ndarray | None,
+                  est: RelativePose | None, config: InspectionConfig,
+                  final: FinalStageResult | None = None) -> ChangeResult | None:
+    """The change map of the final image. Geometry, most specific first: the reference warped
+    pixel by pixel with the final stage's measured pose (``final``, metric) and the survey's
+    dense depth, where the survey has depth; per-plane warps fitted to the final estimate's
+    inliers (reference planes) and their global homography elsewhere; without inliers, the
+    homography of the depth-aware warp, else the images registered (register.py). Areas in mm^2
+    from the reference's sparse depth mapped into the final image. None (logged) when the
+    detector refuses the pair."""
+    try:
+        registration, warps, H = None, [], None
+        dense = _depth_warp(reference, final)
+        if est is not None and cur_points is not None:
+            try:
+                H, warps = plane_warps_from_matches(reference.features.points[est.inlier_ref_idx],
+                                                    cur_points[est.inlier_cur_idx], reference.planes)
+            except TooFewFeaturesError as exc:
+                log.warning("change map of %s: %s", reference.site, exc)
+        if H is None and dense is not None:
+            H = dense_warp_homography(dense)
+        if H is None:                                 # a map all the same: registered from the images
+            log.warning("change map of %s: no geometry from the estimate; registered from the images", reference.site)
             registration = register_pair(reference.image, image)
-            H, warps = registration.H_cur_ref, []
+            H = registration.H_cur_ref
+        if dense is not None:
+            registration = Registration(H, RegistrationMethod.POSE_DEPTH, _pose_confidence(final))
         depth = None
         if reference.depth is not None and len(reference.depth.idx) >= 3:
             pts = reference.features.points[np.asarray(reference.depth.idx, dtype=np.int64)]
             pts_cur = cv2.perspectiveTransform(pts.reshape(-1, 1, 2), H).reshape(-1, 2)
             depth = depth_from_sparse(pts_cur, np.asarray(reference.depth.depth), image.shape[:2])
         return detect_changes(reference.image, image, H_cur_ref=H, registration=registration,
-                              ref_planes=reference.planes, plane_warps=warps,
+                              ref_planes=reference.planes, plane_warps=warps, dense_warp=dense,
                               depth_m=depth, K=reference.intrinsics.K, config=config.changes)
     except EstimationError as exc:
         log.warning("change map of %s not computed: %s", reference.site, exc)
         return None
+
+
+def _pose_confidence(final: FinalStageResult) -> float:
+    """The share of the final stage's measured points its pose fits."""
+    measured = int(np.count_nonzero(np.all(np.isfinite(final.displacement), axis=1))) if final.displacement.size else 0
+    return 0.0 if measured == 0 else min(1.0, final.n_inliers / measured)
 
 
 def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config: InspectionConfig,
@@ -449,6 +483,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     outcome, reason = Outcome.FAILED, ""
     first_frame: Frame | None = None
     last: tuple[np.ndarray, RelativePose] | None = None      # the final image's points and estimate
+    last_final: FinalStageResult | None = None     # the final stage's measurement of that image
     best: tuple[float, int, dict] | None = None      # the smallest estimated displacement, where
     try:
         if policy.needs_depth:
@@ -488,7 +523,8 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
             records.append(record)
             if unc is not None and math.isfinite(unc.displacement_px) and (best is None or unc.displacement_px < best[0]):
                 best = (unc.displacement_px, index, dict(positions))
-            last = None if est is None else (cur_view.features.points, est)   # the change map needs an estimate
+            last = None if est is None else (cur_view.features.points, est)   # the change map's geometry
+            last_final = fs
             depth = policy.depth if isinstance(policy, I2ACRPolicy) else None
             observer.on_iteration(IterationContext(
                 record, reference, cur_view, est,
@@ -507,7 +543,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
                 records[-1].displacement_px > best[0] + RETURN_MARGIN_PX:
             back = _return_to_best(rig, reference, policy, best, len(records), config, observer)
             records.append(back[0])
-            last_image, last = back[1], None
+            last_image, last, last_final = back[1], None, back[2]
             reason += f"; returned to the pose of iteration {best[1]} (estimated {best[0]:.3f} px)"
     except (_Aborted, MotionAborted) as exc:
         rig.stop()
@@ -530,9 +566,13 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     if config.change_detection and last is None and last_image is not None and \
             outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
         last = _coarse_for_changes(reference, ref_view, last_image, method, config)
-    if config.change_detection and last is not None and outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
+    if config.change_detection and last_image is not None and outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
+        # Every final image gets a map: without an estimate, the final stage's pose or the images
+        # themselves register it (final_changes).
         observer.on_phase("changes", "final image against the reference")
-        changes = None if observer.should_abort() else final_changes(reference, last_image, last[0], last[1], config)
+        pts, est_final = (None, None) if last is None else last
+        changes = None if observer.should_abort() else final_changes(reference, last_image, pts, est_final, config,
+                                                                     last_final)
         if observer.should_abort():
             # asked during the change map (seconds of compute; nothing moves): the job ends aborted
             outcome, reason, changes = Outcome.ABORTED, "aborted during the change map", None

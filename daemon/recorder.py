@@ -977,9 +977,13 @@ class RerunRecorder(InspectionObserver):
                         for r in regions], radii=1.0, draw_order=3.0))
         else:
             self._log(f"{c}/regions", rr.Clear(recursive=False))
+        reg = changes.registration
+        how = "" if reg is None else f", registered by {reg.method.value} (confidence {reg.confidence:.2f})" + \
+            (f": {reg.warning}" if reg.warning else "")
         self._log("log", rr.TextLog(
             f"changes: {len(regions)} regions, {100 * changes.changed_fraction():.3f} % of the image changed, "
-            f"{100 * float(changes.comparable.mean()):.1f} % comparable, {changes.seconds:.2f} s", level="INFO"))
+            f"{100 * float(changes.comparable.mean()):.1f} % comparable{how}, {changes.seconds:.2f} s",
+            level="WARN" if reg is not None and reg.warning else "INFO"))
         self._flush()
 
     def on_result(self, result: InspectionResult) -> None:

@@ -18,7 +18,6 @@ from typing import Callable
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .camera_model import Intrinsics
 from .errors import InputError, numerical_errors, TooFewFeaturesError
@@ -470,6 +469,8 @@ def match_features_guided(fa: Features, fb: Features, predict_b: Callable[[np.nd
     ia, pred = ia[ok], pred[ok]
     if ia.size == 0:
         return Matches.empty()
+    from scipy.spatial import cKDTree     # here: SciPy's import is ~0.3 s of `acr estimate changes`
+
     pairs = cKDTree(pred).sparse_distance_matrix(cKDTree(fb.points[ib]), outer, output_type="ndarray")
     if pairs.size == 0:
         return Matches.empty()

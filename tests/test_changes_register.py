@@ -7,10 +7,11 @@ import pytest
 
 from acr.daemon.cli import main
 from acr.estimation.changes import ChangeRegion, Registration, RegistrationMethod, detect_changes, register
-from acr.estimation.changes.align import register_homography
-from acr.estimation.changes.register import dense_homography
+from acr.estimation.camera_model import Intrinsics
+from acr.estimation.changes.align import dense_warp_homography, depth_warp, register_homography
+from acr.estimation.changes.register import RegisterConfig, dense_homography, refine_by_flow
 from acr.estimation.errors import TooFewFeaturesError
-from test_changes import FGCD, H, H_SHIFT, W, _changed, _shade, _texture, _warp
+from test_changes import FGCD, H, H_SHIFT, PATCH, W, _changed, _shade, _texture, _warp
 
 
 def _corner_error(H_a, H_b, shape=(H, W)) -> float:
@@ -108,3 +109,100 @@ def test_region_confidence_carries_the_registration_confidence():
     r2 = detect_changes(ref, cur, registration=weak).regions[0]
     assert r2.confidence == pytest.approx(0.4 * r2.mean_probability)
     assert ChangeRegion.from_json(r2.to_json()).confidence == pytest.approx(r2.confidence, abs=1e-4)
+
+
+def test_flow_refinement_takes_a_coarse_homography_to_a_few_tenths_of_a_pixel():
+    """What ECC at 960 px leaves at 1920 px (~1-2 px) is below the detector's 1 px tolerance
+    after the LK refinement at the working resolution (the mechanism off: the coarse one stays)."""
+    alb = _texture(1)
+    ref, cur = _shade(alb, 0.8, 0.0), _warp(_shade(_changed(alb), 0.6, 0.3))
+    coarse = np.array([[1.0, 0, 1.2], [0, 1.0, -0.9], [0, 0, 1.0]]) @ H_SHIFT
+    fine = refine_by_flow(ref, cur, coarse)
+    assert fine is not None and fine[1] >= 50
+    assert _corner_error(coarse, H_SHIFT) > 1.0 and _corner_error(fine[0], H_SHIFT) < 0.25
+
+
+@pytest.mark.skipif(not (FGCD / "Db-1" / "GT.png").is_file(), reason=f"FGCD data absent ({FGCD})")
+def test_real_side_light_pair_at_1920_px_is_registered_within_a_pixel():
+    """Db-1 (tune half) 1-7 against 1-3 (same camera, opposite side lights), resized to
+    1920 x 1280 and the current one warped by a known homography: features fail, ECC's 960 px
+    level leaves ~2 px (mean over the image), the refinement at the working resolution < 1.2 px."""
+    g = FGCD / "Db-1"
+    ref, cur0 = (cv2.resize(cv2.imread(str(g / f"1-{k}.png")), (1920, 1280), interpolation=cv2.INTER_CUBIC)
+                 for k in (7, 3))
+    G = np.array([[1.0, 0.003, 12.4], [-0.002, 1.0, -7.7], [2e-6, -3e-6, 1.0]])
+    cur = cv2.warpPerspective(cur0, G, (1920, 1280), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    ys, xs = np.mgrid[0:1280:64, 0:1920:64]
+    grid = np.c_[xs.ravel(), ys.ravel()].astype(np.float64).reshape(-1, 1, 2)
+
+    def mean_error(Hm):
+        return float(np.linalg.norm(cv2.perspectiveTransform(grid, Hm) - cv2.perspectiveTransform(grid, G), axis=2).mean())
+
+    reg = register(ref, cur)
+    coarse = register(ref, cur, config=RegisterConfig(flow_max_side=0))
+    assert reg.method is RegistrationMethod.DENSE and mean_error(reg.H_cur_ref) < 1.2
+    assert mean_error(coarse.H_cur_ref) > 1.5
+
+
+def test_dense_alignment_from_identity_catches_a_shift_by_phase_correlation():
+    """Features fail (inverted contrast) and the pair is 30 px apart: from identity alone ECC
+    at 240 px does not reach it; phase correlation's shift is the second start."""
+    alb = _texture(1)
+    S = np.array([[1.0, 0, 30.0], [0, 1.0, -22.0], [0, 0, 1.0]])
+    ref = _shade(alb, 0.8, 0.0)
+    cur = 255 - cv2.warpPerspective(_shade(alb, 0.8, 0.0), S, (W, H), borderMode=cv2.BORDER_REFLECT)
+    reg = register(ref, cur)
+    assert reg.method is RegistrationMethod.DENSE and _corner_error(reg.H_cur_ref, S) < 0.5
+
+
+PILLAR = (120, 280)      # reference columns of a pillar 2 m away, before a wall at 3 m
+
+
+def _two_depth_scene(tx_m: float = 0.04, f: float = 500.0):
+    """A pillar (reference columns PILLAR) at 2 m before a wall at 3 m; the camera moved by tx:
+    x_cur = x_ref + f tx / Z. (ref, cur with a change on the wall, the reference depth map,
+    intrinsics, the pillar's shift as a homography)."""
+    alb = _texture(1)
+    ref = _shade(alb, 0.8, 0.0)
+    cur_src = _shade(_changed(alb), 0.6, 0.3)          # the change is at x 300-324: on the wall
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    cols = np.arange(W)[None, :]
+    Z = np.where((cols >= PILLAR[0]) & (cols < PILLAR[1]), 2.0, 3.0) * np.ones((H, 1))
+    d_near, d_far = f * tx_m / 2.0, f * tx_m / 3.0
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    # Each current pixel shows the pillar where that lands on it (it is in front), else the wall.
+    x_near = xs - np.float32(d_near)
+    on_pillar = (x_near >= PILLAR[0] - 0.5) & (x_near < PILLAR[1] - 0.5)
+    map_x = np.where(on_pillar, x_near, xs - np.float32(d_far)).astype(np.float32)
+    cur = cv2.remap(cur_src, map_x, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return ref, cur, Z, Intrinsics(K, W, H), np.array([[1.0, 0, d_near], [0, 1.0, 0], [0, 0, 1.0]])
+
+
+def test_depth_aware_warp_compares_both_walls_where_one_homography_cannot():
+    """One homography (the pillar's) leaves the wall 3.3 px off: false alarms there, and
+    the structure cue's unit (its 90th percentile) grows 5x, which deafens the detector to weak
+    changes; the reference warped with the pose and its depth (align.DenseWarp) leaves neither,
+    and one homography from the images themselves cannot hold both depths either."""
+    ref, cur, Z, intr, H_near = _two_depth_scene()
+    truth = np.zeros((H, W), bool)
+    x, y, w, h = PATCH
+    d_far = round(500.0 * 0.04 / 3.0)
+    truth[y:y + h, x + d_far:x + w + d_far] = True
+    grown = cv2.dilate(truth.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    one = detect_changes(ref, cur, H_cur_ref=H_near)
+    dense = depth_warp(Z, 1.0, intr, np.eye(3), np.array([0.04, 0, 0]))
+    res = detect_changes(ref, cur, H_cur_ref=H_near, dense_warp=dense)
+    assert (one.changed & ~grown).sum() > 30 and one.diagnostics["cue_units"][0] > 0.5
+    assert (res.changed & ~grown).sum() < 10 and res.diagnostics["cue_units"][0] < 0.2
+    assert (res.changed & truth).sum() > 0.9 * truth.sum()
+    assert res.diagnostics["dense_warp_fraction"] > 0.9
+    images = detect_changes(ref, cur)
+    assert (images.changed & ~grown).sum() > 30
+
+
+def test_dense_warp_homography_is_the_homography_of_a_planar_warp():
+    Z = np.full((H // 4, W // 4), 2.5)
+    K = np.array([[500.0, 0, (W - 1) / 2], [0, 500.0, (H - 1) / 2], [0, 0, 1.0]])
+    dw = depth_warp(Z, 0.25, Intrinsics(K, W, H), np.eye(3), np.array([0.05, -0.02, 0.0]))
+    G = dense_warp_homography(dw)
+    assert np.allclose(G, [[1, 0, 10.0], [0, 1, -4.0], [0, 0, 1]], atol=1e-6)

@@ -371,3 +371,45 @@ def test_loop_returns_to_its_best_pose(monkeypatch, margin_px):
         assert result.per_iteration[-1].commanded is None and "returned" in result.per_iteration[-1].note
     else:
         assert result.final_error_mm > start_mm + 10
+
+
+def _survey_reference(ref: np.ndarray, Z: np.ndarray, intr: Intrinsics):
+    """A reference whose survey has the dense depth ``Z`` (full-res grid)."""
+    from acr.daemon.records import ReferenceData
+    from acr.estimation.features import extract_features
+    from acr.estimation.survey import ReferenceSurvey
+    from acr.estimation.survey_geometry import TriangulatedPoints
+
+    e = np.zeros(0)
+    survey = ReferenceSurvey(intr, Z.astype(np.float32), np.full(Z.shape, 0.01, np.float32), np.zeros(Z.shape, np.int16),
+                             1.0, (), TriangulatedPoints(e.astype(np.int64), e, e, e.astype(np.int64), e),
+                             np.zeros((0, 3)), np.zeros((0, 3)))
+    feat = extract_features(ref, intr, FeatureConfig())
+    return ReferenceData("wall", ref, ref, np.array([0.04, 0, 0]), intr, {}, feat, feat, survey=survey)
+
+
+def test_final_change_map_warps_with_the_final_pose_and_the_survey_depth():
+    """A pillar at 2 m before a wall at 3 m, the camera 40 mm aside: the final stage's measured
+    pose and the survey's depth warp the reference pixel by pixel ("pose+depth"); without the
+    final stage's measurement the map falls back to one homography from the images, which
+    cannot hold both depths (false alarms)."""
+    from acr.daemon.inspection import final_changes
+    from acr.estimation.changes import RegistrationMethod
+    from acr.estimation.final_stage import FinalStageResult, FinalVerdict
+    from test_changes_register import PATCH, _two_depth_scene
+
+    ref, cur, Z, intr, _ = _two_depth_scene()
+    reference = _survey_reference(ref, Z, intr)
+    final = FinalStageResult(FinalVerdict.MEASURED, "", T_cur_ref=Pose(np.eye(3), np.array([0.04, 0, 0])),
+                             displacement=np.zeros((100, 2)), inliers=np.ones(100, bool))
+    cfg = InspectionConfig(survey_views=0)
+    with_pose = final_changes(reference, cur, None, None, cfg, final)
+    images_only = final_changes(reference, cur, None, None, cfg, None)
+    x, y, w, h = PATCH
+    change = np.zeros(cur.shape[:2], np.uint8)
+    change[y:y + h, x:x + w + 10] = 1
+    away = cv2.dilate(change, np.ones((9, 9), np.uint8)) == 0
+    assert with_pose.registration.method is RegistrationMethod.POSE_DEPTH and with_pose.registration.confidence == 1.0
+    assert images_only.registration.method is not RegistrationMethod.POSE_DEPTH
+    assert (with_pose.changed & away).sum() < 10 and with_pose.changed[change > 0].sum() > 500
+    assert (images_only.changed & away).sum() > 30

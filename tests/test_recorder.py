@@ -475,3 +475,6 @@ def test_change_map_is_logged_in_the_shown_reference_image_once(tmp_path):
     xy = np.asarray(strips[0][i])
     # outlines in the shown reference image: (full-res + 0.5) * 0.5 - 0.5
     assert abs(xy[:, 0].min() - 9.75) <= 1 and abs(xy[:, 0].max() - 19.25) <= 1
+    # how the pair was registered, with its confidence, in the log line of the map
+    texts = [t for b in column(rec.path, "/log", "TextLog:text") for t in b]
+    assert any("registered by given (confidence 1.00)" in t for t in texts), texts

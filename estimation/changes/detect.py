@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..types import PlaneSegmentation
-from .align import PlaneWarp, align
+from .align import DenseWarp, PlaneWarp, align
 from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, local_chroma_balance,
                    sample, structure_dissimilarity)
 from .regions import ChangeRegion, extract_regions
@@ -207,11 +207,11 @@ def _agreeing_compact(st_u: np.ndarray, ch_u: np.ndarray, evidence: np.ndarray, 
 def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | None = None,
                    registration: Registration | None = None,
                    ref_planes: PlaneSegmentation | None = None, plane_warps: list[PlaneWarp] | tuple = (),
-                   depth_m: np.ndarray | float | None = None, K: np.ndarray | None = None,
+                   dense_warp: DenseWarp | None = None, depth_m: np.ndarray | float | None = None, K: np.ndarray | None = None,
                    config: ChangeConfig = ChangeConfig()) -> ChangeResult:
     """Changes of ``cur`` against ``ref`` (BGR or grey, uint8/uint16, sizes may differ).
 
-    Geometry, most specific first: ``plane_warps`` (per reference plane of ``ref_planes``,
+    Geometry, most specific first: ``dense_warp`` (per pixel, where known: align.py), ``plane_warps`` (per reference plane of ``ref_planes``,
     H_cur_ref each) over ``H_cur_ref`` (global, full-res px, x_cur ~ H x_ref); with neither, one
     homography from SIFT matches, else a dense alignment, else identity (register.py: every pair
     gets a map; ``registration`` in the result says which; a ``registration`` given replaces
@@ -237,7 +237,7 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
     s = min(1.0, config.work_max_side / float(max(h_full, w_full)))
     cur_w = _resize(cur, s)
     ref_w = _resize(ref, s)
-    al = align(ref_w, cur_w.shape[:2], s, H, ref_planes, plane_warps)
+    al = align(ref_w, cur_w.shape[:2], s, H, ref_planes, plane_warps, dense_warp)
     t_align = time.perf_counter() - t0
     rb = [p.astype(np.float32) for p in cv2.split(_bgr(al.ref_in_cur))]
     cb = [p.astype(np.float32) for p in cv2.split(_bgr(cur_w))]
@@ -323,4 +323,5 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         ref_aligned = cv2.warpPerspective(ref, H, full, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return ChangeResult(prob_full, changed_full, comparable_full, ref_aligned, regions, H, al.per_plane,
                         time.perf_counter() - t0,
-                        {"align_seconds": t_align, "work_scale": s, "cue_units": units}, reg)
+                        {"align_seconds": t_align, "work_scale": s, "cue_units": units,
+                         "dense_warp_fraction": al.dense_fraction}, reg)

@@ -1,17 +1,21 @@
 """Registration of the reference onto the current image when no geometry is given: a map for every pair.
 
 Frames: ``H_cur_ref`` maps full-resolution reference pixels to current pixels (x_cur ~ H x_ref).
-Most trusted first: a homography from RootSIFT matches, refined by a dense alignment (ECC,
-coarse-to-fine) of the two images' normalised gradient magnitude, which a new light changes far
-less than the grey levels (the texture's edges stay where they are): twenty inliers can still
-be a wrong or a loose homography. When too few matches agree (a strong change of light leaves
-some fifty matches, most of them wrong), the dense alignment alone, from identity (a relocalized
-pair is close); at worst the images' frames are taken as they are (identity up to the size
-ratio), with a warning and confidence 0.
+Most trusted first: a homography from RootSIFT matches (at FEATURE_MAX_SIDE: it only seeds the
+dense stages), refined by a dense alignment (ECC, coarse-to-fine) of the two images' normalised
+gradient magnitude, which a new light changes far less than the grey levels (the texture's
+edges stay where they are): twenty inliers can still be a wrong or a loose homography. When too
+few matches agree (a strong change of light leaves some fifty matches, most of them wrong), the
+dense alignment alone, from identity and from phase correlation's shift (a relocalized pair is
+close); at worst the images' frames are taken as they are (identity up to the size ratio), with
+a warning and confidence 0. A dense result is refined last at the detector's working resolution
+(LK of the same representation at corners, ``refine_by_flow``) when ECC's finest level was
+coarser.
 """
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
 
@@ -19,6 +23,7 @@ import cv2
 import numpy as np
 
 from ..errors import TooFewFeaturesError
+from ..features import FeatureConfig, extract_features
 from ..types import Features
 from .align import register_homography
 
@@ -40,12 +45,32 @@ GRAD_NORM_SIGMA = 8.0
 # pair is close; more means ECC ran away).
 DENSE_MIN_CORRELATION = 0.15
 DENSE_MAX_SHIFT = 0.15
+# RootSIFT for the coarse homography at this working resolution (longest side) and cap: the
+# dense stages refine it, so full-resolution features only cost time (1920x1280: SIFT and
+# matching 3 CPU s at 1920 px / 12000 features, ~0.7 s at 960 / 4000).
+FEATURE_MAX_SIDE = 960
+FEATURE_MAX = 4000
+# Last refinement at the detector's working resolution (detect.WORK_MAX_SIDE, whose shift
+# tolerance is 1 px there): LK of the gradient representation at up to FLOW_POINTS corners
+# FLOW_SPACING_PX apart, window FLOW_WINDOW_PX, forward-backward within FLOW_FB_PX, one
+# homography (RANSAC FLOW_RANSAC_PX, >= FLOW_MIN_POINTS inliers) moving no corner by more than
+# FLOW_MAX_MOVE_PX (px at that resolution). ECC at 960 px leaves ~0.5-2 px at 1920; an ECC
+# level at 1920 px costs ~0.8 CPU s, this ~0.2 s.
+FLOW_MAX_SIDE = 1920
+FLOW_POINTS = 800
+FLOW_SPACING_PX = 12
+FLOW_WINDOW_PX = 21
+FLOW_FB_PX = 0.5
+FLOW_RANSAC_PX = 1.0
+FLOW_MIN_POINTS = 20
+FLOW_MAX_MOVE_PX = 4.0
 # Confidence of a feature homography: its inliers over this many (100 inliers: 1).
 FEATURE_FULL_INLIERS = 100
 
 
 class RegistrationMethod(Enum):
     GIVEN = "given"          # the caller's geometry (the final estimate's inliers)
+    POSE_DEPTH = "pose+depth"    # the final stage's measured pose and the survey's dense depth, per pixel
     FEATURES = "features"    # RootSIFT matches, one homography (the dense refinement failed)
     REFINED = "features+dense"   # RootSIFT matches, refined by ECC on normalised gradient magnitude
     DENSE = "dense"          # ECC on normalised gradient magnitude
@@ -97,28 +122,40 @@ def _corner_shift(H: np.ndarray, H0: np.ndarray, shape: tuple[int, int]) -> floa
     return float(np.abs(cv2.perspectiveTransform(c, H) - cv2.perspectiveTransform(c, H0)).max())
 
 
-def dense_homography(ref: np.ndarray, cur: np.ndarray, H_init: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, float] | None:
+def dense_homography(ref: np.ndarray, cur: np.ndarray, H_init: np.ndarray | None = None,
+                     levels_px: tuple[int, ...] | None = None) -> tuple[np.ndarray, float] | None:
     """(H_cur_ref, correlation) by ECC on the gradient representation, coarse-to-fine from
     ``H_init`` (default: identity up to the size ratio), or None when it diverges, correlates
     below DENSE_MIN_CORRELATION or moves a corner by more than DENSE_MAX_SHIFT."""
     gr, gc = _grey(ref), _grey(cur)
     H0 = _scaling(gr.shape, gc.shape) if H_init is None else np.asarray(H_init, np.float64)
     side = max(gc.shape)
-    levels = sorted({min(1.0, L / side) for L in DENSE_LEVELS})
+    levels = sorted({min(1.0, L / side) for L in (DENSE_LEVELS if levels_px is None else levels_px)})
     H_ref_cur = np.linalg.inv(H0)                       # ECC warps the template (cur) into the input (ref)
     cc = 0.0
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ECC_ITERATIONS, ECC_EPS)
-    for s in levels:
+    for k, s in enumerate(levels):
         a = gradient_representation(gc, s)
         b = gradient_representation(gr, s * gc.shape[1] / gr.shape[1])
         Sa, Sb = _scaling(gc.shape, a.shape), _scaling(gr.shape, b.shape)
-        W = (Sb @ H_ref_cur @ np.linalg.inv(Sa)).astype(np.float32)
-        W /= W[2, 2]
-        try:
-            cc, W = cv2.findTransformECC(a, b, W, cv2.MOTION_HOMOGRAPHY, crit, None, 5)
-        except cv2.error:
-            return None                                  # did not converge (singular Hessian)
+        starts = [Sb @ H_ref_cur @ np.linalg.inv(Sa)]
+        if k == 0 and H_init is None and a.shape == b.shape:
+            # From identity ECC catches a few pixels at the coarsest level; a shift found by
+            # phase correlation is a second start (a pair relocalized less well).
+            (dx, dy), _ = cv2.phaseCorrelate(a, b)
+            starts.append(np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]) @ starts[0])
+        best = None
+        for W0 in starts:
+            W = (W0 / W0[2, 2]).astype(np.float32)
+            try:
+                c, W = cv2.findTransformECC(a, b, W, cv2.MOTION_HOMOGRAPHY, crit, None, 5)
+            except cv2.error:
+                continue                                 # did not converge (singular Hessian)
+            if best is None or c > best[0]:
+                best = (c, W)
+        if best is None:
+            return None
+        cc, W = best
         H_ref_cur = np.linalg.inv(Sb) @ W.astype(np.float64) @ Sa
     if not np.all(np.isfinite(H_ref_cur)) or abs(np.linalg.det(H_ref_cur)) < 1e-12:
         return None
@@ -129,20 +166,88 @@ def dense_homography(ref: np.ndarray, cur: np.ndarray, H_init: np.ndarray | None
     return H, float(cc)
 
 
+def refine_by_flow(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, max_side: int = FLOW_MAX_SIDE
+                   ) -> tuple[np.ndarray, int] | None:
+    """(H_cur_ref, tracked points) refined at up to ``max_side`` px (the detector's working
+    resolution): the reference's gradient representation warped by ``H``, pyramidal LK of it on
+    the current one's at corners (forward-backward checked), one homography on the tracked
+    points (RANSAC FLOW_RANSAC_PX). None with fewer than FLOW_MIN_POINTS or when it moves a
+    corner by more than FLOW_MAX_MOVE_PX (the coarse stages are within ~2 px)."""
+    gr, gc = _grey(ref), _grey(cur)
+    s = min(1.0, max_side / max(gc.shape))
+    a = gradient_representation(gc, s)
+    b = gradient_representation(gr, s * gc.shape[1] / gr.shape[1])
+    Sa, Sb = _scaling(gc.shape, a.shape), _scaling(gr.shape, b.shape)
+    bw = cv2.warpPerspective(b, Sa @ H @ np.linalg.inv(Sb), (a.shape[1], a.shape[0]), flags=cv2.INTER_LINEAR)
+    # 8 bits for LK: the representation is ~1 on texture, a few units on strong edges.
+    A, B = (np.clip(x * np.float32(64.0), 0, 255).astype(np.uint8) for x in (a, bw))
+    p = cv2.goodFeaturesToTrack(B, FLOW_POINTS, 0.01, FLOW_SPACING_PX, blockSize=7)
+    if p is None or len(p) < FLOW_MIN_POINTS:
+        return None
+    lk = dict(winSize=(FLOW_WINDOW_PX, FLOW_WINDOW_PX), maxLevel=2,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    q, st, _ = cv2.calcOpticalFlowPyrLK(B, A, p, None, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(A, B, q, None, **lk)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p).reshape(-1, 2), axis=1) < FLOW_FB_PX)
+    if ok.sum() < FLOW_MIN_POINTS:
+        return None
+    x_ref = cv2.perspectiveTransform(p[ok].reshape(-1, 1, 2).astype(np.float64), np.linalg.inv(Sa @ H))
+    x_cur = cv2.perspectiveTransform(q[ok].reshape(-1, 1, 2).astype(np.float64), np.linalg.inv(Sa))
+    Hn, inl = cv2.findHomography(x_ref, x_cur, cv2.USAC_MAGSAC, FLOW_RANSAC_PX / s, maxIters=2000, confidence=0.999)
+    if Hn is None or inl is None or int(inl.sum()) < FLOW_MIN_POINTS:
+        return None
+    Hn /= Hn[2, 2]
+    if _corner_shift(Hn, H, gr.shape) > FLOW_MAX_MOVE_PX / s:
+        return None
+    return Hn, int(inl.sum())
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    """``feature_max_side``/``max_features``: RootSIFT's working resolution and cap (the coarse
+    homography only seeds the dense stages); ``flow_max_side``: resolution of the last
+    refinement (0: none, the ECC levels' result is kept)."""
+
+    feature_max_side: int = FEATURE_MAX_SIDE
+    max_features: int = FEATURE_MAX
+    flow_max_side: int = FLOW_MAX_SIDE
+
+
+def _features(ref: np.ndarray, cur: np.ndarray, ref_features: Features | None, cur_features: Features | None,
+              config: RegisterConfig) -> tuple[Features, Features]:
+    """Both images' features, the missing ones extracted side by side (SIFT releases the GIL)."""
+    cfg = FeatureConfig(working_max_side=config.feature_max_side, max_features=config.max_features)
+    todo = [img for img, f in ((ref, ref_features), (cur, cur_features)) if f is None]
+    with ThreadPoolExecutor(2) as pool:
+        got = list(pool.map(lambda im: extract_features(im, None, cfg), todo))
+    fr = ref_features if ref_features is not None else got.pop(0)
+    fc = cur_features if cur_features is not None else got.pop(0)
+    return fr, fc
+
+
+def _refined(ref: np.ndarray, cur: np.ndarray, dense: tuple[np.ndarray, float] | None, config: RegisterConfig
+             ) -> tuple[np.ndarray, float] | None:
+    if dense is None or min(max(cur.shape[:2]), config.flow_max_side) <= max(DENSE_LEVELS):
+        return dense                    # ECC's finest level already ran at that resolution
+    f = refine_by_flow(ref, cur, dense[0], config.flow_max_side)
+    return dense if f is None else (f[0], dense[1])
+
+
 def register(ref: np.ndarray, cur: np.ndarray, ref_features: Features | None = None,
-             cur_features: Features | None = None) -> Registration:
+             cur_features: Features | None = None, config: RegisterConfig = RegisterConfig()) -> Registration:
     """The best available H_cur_ref: features, else dense, else identity (see the module).
     Never raises for lack of texture or matches."""
     try:
-        H, inliers = register_homography(ref, cur, ref_features, cur_features, with_inliers=True)
+        fr, fc = _features(ref, cur, ref_features, cur_features, config)
+        H, inliers = register_homography(ref, cur, fr, fc, with_inliers=True)
     except TooFewFeaturesError as exc:
         reason = str(exc)
     else:
-        refined = dense_homography(ref, cur, H)
+        refined = _refined(ref, cur, dense_homography(ref, cur, H), config)
         if refined is not None:
             return Registration(refined[0], RegistrationMethod.REFINED, refined[1])
         return Registration(H, RegistrationMethod.FEATURES, min(1.0, inliers / FEATURE_FULL_INLIERS))
-    dense = dense_homography(ref, cur)
+    dense = _refined(ref, cur, dense_homography(ref, cur), config)
     if dense is not None:
         log.info("%s; dense alignment instead (correlation %.2f)", reason, dense[1])
         return Registration(dense[0], RegistrationMethod.DENSE, dense[1])
