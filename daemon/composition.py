@@ -68,7 +68,7 @@ def axis_from_table(name: str, table: dict, *, path: str | None = None,
 
 def _chain_axes(section: ConfigReader, chain: KinematicChain) -> dict[str, AxisConfig]:
     """Every [rig.axes.<name>] read (no bus or device is opened): one per chain axis, of the
-    chain's kind, its chain limits within the drive's travel (config_schema.RIG_RULES)."""
+    chain's kind, its chain limits within the drive's travel (config_schema.RULES)."""
     for name in section.options():
         if name not in chain.names:
             raise section.error(name, f"not an axis of [rig.chain] (axes: {', '.join(chain.names)})", section.get(name))

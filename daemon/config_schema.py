@@ -12,6 +12,13 @@ The estimation dataclasses (FeatureConfig, PoseConfig, I2ACRConfig, ...) take th
 given. Units: a key ending ``_mm`` / ``_deg`` is read in that unit and handed over in metres /
 radians under the field name ending ``_m`` / ``_rad``; other units stay as named.
 
+The [rig] table's options are ``RIG_SCHEMA``, read by the composition root (daemon/composition.py,
+daemon/rig_config.py) with the same ``read`` / ``read_table``; the drivers take the values as
+given. An option there belongs to some values of its table's selector (``Option.variants``: the
+rig type, the axis driver, the camera source) and maybe one axis kind (``axis_kind``), and is
+handed over under ``Option.to`` in SI (``speed_mm_s`` -> ``speed`` in m/s). What depends on
+several options is one rule function, each said in ``RULES``.
+
 This module imports no estimator (SciPy, OpenCV): `acr status` and `acr abort` read the config.
 """
 from __future__ import annotations
@@ -448,15 +455,16 @@ RIG_SCHEMA: Final[tuple[Option, ...]] = (
            lo=0.001, hi=10.0),
 )
 
-# The rules over several options (their functions: daemon/rig_config.py, daemon/composition.py).
-RIG_RULES: Final[Mapping[str, str]] = {
+# The rules over several options, by table (their functions: daemon/config.py check_safe_pose,
+# daemon/rig_config.py read_axis, daemon/composition.py, drivers/kinematics.py).
+RULES: Final[Mapping[str, str]] = {
     "rig.axes.NAME": "one table per [rig.chain] axis, no other; its kind agrees with the chain's type; "
                      "travel_min < travel_max; the chain's limits lie within the drive's travel; twin: the start "
                      "position within the travel; the travel fits the wire format (cia402: int32 increments, "
                      "modbus: int32 millidegrees); 'transport' is implied by the modbus driver name",
     "rig.chain.axes[]": "names distinct; limits low < high; home within the limits",
-    "daemon.safe_pose": "each axis of the rig, in its kind's unit, within its travel (daemon/config.py "
-                        "check_safe_pose)",
+    "daemon": "safe_pose names axes of the rig, each in its kind's unit (mm/m linear, deg/rad rotary) and "
+              "within its travel (daemon/config.py check_safe_pose, at start and by `acr config check`)",
 }
 
 BY_KEY: Final[Mapping[str, Option]] = {o.key: o for o in SCHEMA}

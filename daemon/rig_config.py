@@ -2,7 +2,7 @@
 
 The types, bounds and defaults are the schema's (daemon/config_schema.py, table
 ``rig.axes.NAME``); the drivers take the settings as given. What depends on several options is
-one rule here (config_schema.RIG_RULES says it): travel_min below travel_max, the travel within
+one rule here (config_schema.RULES says it): travel_min below travel_max, the travel within
 the wire format of the driver's protocol, a virtual axis' start within its travel. Every
 problem is the one-line DriverConfigError naming the key path (``[rig.axes.x] option ...``).
 
