@@ -13,6 +13,7 @@ config never leaves a drive enabled.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 from pathlib import Path
 from typing import Callable
@@ -278,20 +279,32 @@ def _builder(section: dict) -> Callable[..., Rig | dict[str, AxisTravel]]:
     return RIG_TYPES[schema.read(ConfigReader(section, "rig"), _option("rig.type"))]
 
 
-def build_rig(section: dict, *, base_dir: str | Path) -> Rig:
-    """The Rig described by the [rig] table; DriverConfigError names the bad key path."""
-    build = _builder(section)
-    rig = build(section, Path(base_dir))
+@contextlib.contextmanager
+def _in_file(source: str):
+    """A [rig] problem names the config file first, as every other option's does."""
+    try:
+        yield
+    except DriverConfigError as exc:
+        if not source:
+            raise
+        raise DriverConfigError(f"{source}: {exc}") from None
+
+
+def build_rig(section: dict, *, base_dir: str | Path, source: str = "") -> Rig:
+    """The Rig described by the [rig] table; DriverConfigError names the bad key path (after
+    ``source``, the config file, when given)."""
+    with _in_file(source):
+        rig = _builder(section)(section, Path(base_dir))
     assert isinstance(rig, Rig)
     return rig
 
 
-def check_rig(section: dict, *, base_dir: str | Path) -> dict[str, AxisTravel]:
+def check_rig(section: dict, *, base_dir: str | Path, source: str = "") -> dict[str, AxisTravel]:
     """Validate the [rig] table exactly as build_rig reads it, opening no device, bus, port or
     emulator and creating nothing (files it names, K.json and scenes, are read); each axis'
     kind and travel, for the positions the daemon config gives (daemon.safe_pose)."""
-    build = _builder(section)
-    travel = build(section, Path(base_dir), dry=True)
+    with _in_file(source):
+        travel = _builder(section)(section, Path(base_dir), dry=True)
     assert isinstance(travel, dict)
     return travel
 

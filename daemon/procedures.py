@@ -72,7 +72,7 @@ def _finish_recordings(config: DaemonConfig) -> list:
 def _build_rig(config: DaemonConfig) -> Rig:
     from acr.daemon.composition import build_rig
 
-    return build_rig(config.rig, base_dir=config.base_dir)
+    return build_rig(config.rig, base_dir=config.base_dir, source=str(config.source))
 
 
 def _capture_reference(rig: Rig, site: str, config: DaemonConfig, observer: InspectionObserver) -> ReferenceData:

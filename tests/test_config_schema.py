@@ -254,7 +254,7 @@ def test_a_bad_rig_value_is_exit_78_and_one_line(tmp_path, capsys):
     cfg.write_text(text.replace("node_id = 2\n", "node_id = 128\n", 1))
     assert main(["config", "check", str(cfg)]) == exit_codes.CONFIG
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "[rig.axes.y] option 'node_id' = 128: must be <= 127" in err
+    assert err.count("\n") == 1 and f"{cfg}: [rig.axes.y] option 'node_id' = 128: must be <= 127" in err
 
 
 def test_rig_values_are_handed_over_in_si():

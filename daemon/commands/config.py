@@ -25,7 +25,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.file, env=os.environ)
     default_procedures().validate(cfg)
-    check_safe_pose(cfg, check_rig(cfg.rig, base_dir=cfg.base_dir))
+    check_safe_pose(cfg, check_rig(cfg.rig, base_dir=cfg.base_dir, source=str(cfg.source)))
     d = cfg.daemon
     named = {"state_dir": d.state_dir, "logs_dir": d.logs_dir, "runtime_dir": d.runtime_dir}
     for key, p in named.items():
