@@ -1,7 +1,8 @@
 """The config schema (daemon/config_schema.py) is the one owner of every option's bounds: the
-validator reads exactly its options with its bounds, no other code of the daemon or the
-estimation core writes a user-facing bound, the estimation dataclasses take what they are given,
-and a bad value gets the same one-line error whether it comes from a file or from code."""
+validator reads exactly its options with its bounds, no other code of the daemon, the estimation
+core or the [rig] table's readers (drivers/, the composition root) writes a user-facing bound, the
+estimation dataclasses and the drivers take what they are given, and a bad value gets the same
+one-line error whether it comes from a file or from code."""
 from __future__ import annotations
 
 import ast
@@ -16,7 +17,7 @@ from acr.daemon.cli import main
 from acr.daemon.config import load_config
 from acr.daemon.config_schema import BY_KEY, OWN, RIG_SCHEMA, SCHEMA, Kind, Option, validated
 from acr.daemon.errors import ConfigError
-from acr.drivers.config_reader import REQUIRED as REQUIRED_VALUE
+from acr.drivers.config_reader import REQUIRED as REQUIRED_VALUE, ConfigReader
 from acr.estimation.settings import users_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -296,3 +297,28 @@ def test_a_table_takes_exactly_the_options_of_its_variant(table, variant, kind):
         with pytest.raises(DriverConfigError, match=rf"^\[{re.escape(path)}\] option '{name}' = 1: unknown key"):
             check_rig(rig, base_dir=HARDWARE.parent)
         del section[name]
+
+
+def test_the_chain_reader_reads_exactly_the_declared_chain_options():
+    """[rig.chain] is read by drivers/kinematics.py (the twin's scene files share it); the
+    schema declares its options for the docs: the two must name the same keys."""
+    from acr.drivers.kinematics import KinematicChain
+
+    class Seen(ConfigReader):
+        def __init__(self, data, path, seen: set[str]) -> None:
+            super().__init__(data, path)
+            self.seen = seen
+
+        def child(self, data, name):
+            return Seen(data, self.key_path(name), self.seen)
+
+        def get(self, option, default=REQUIRED_VALUE):
+            self.seen.add(re.sub(r"\[\d+\]", "[]", self.key_path(option)))
+            return super().get(option, default)
+
+    seen: set[str] = set()
+    KinematicChain.from_config(Seen({"axes": [{"name": "x", "type": "linear", "axis": [1, 0, 0], "limits_mm": [-1, 1]},
+                                              {"name": "r", "type": "rotary", "axis": [0, 0, 1], "limits_deg": [-9, 9]}]},
+                                    "rig.chain", seen))
+    declared = {o.key for o in RIG_SCHEMA if o.reader == "drivers/kinematics.py"}
+    assert seen - {"rig.chain.axes"} == declared
