@@ -131,7 +131,7 @@ def test_stop_never_raises_and_stops_the_others(caplog):
     rig.shutdown()                                            # idempotent
 
 
-def test_virtual_axis_from_config_and_unknown_key():
+def test_virtual_axis_from_a_table_and_unknown_key():
     ax = axis_from_table("pan", {"driver": "twin", "kind": "rotary", "travel_min_deg": -30, "travel_max_deg": 30,
                                          "speed_deg_s": 90, "accel_deg_s2": 900, "position_deg": 5})
     assert ax.limits.high == pytest.approx(math.radians(30)) and ax.position() == pytest.approx(math.radians(5))
