@@ -128,16 +128,22 @@ def run_fgcd(groups: list[str], combos: list[tuple[int, int]], register: str = "
             valid = mask & (cv2.warpPerspective(np.full(ref.shape[:2], 255, np.uint8), H,
                                                 (cur.shape[1], cur.shape[0]), flags=cv2.INTER_NEAREST) > 0)
             ours = f1(res.changed[valid], gt[valid])
+            # False alarms: detected outside the ground truth, % of the scored area (beside the
+            # detector's stated rate, which bounds the unchanged pixels above its base threshold).
+            fa_pct = 100.0 * float((res.changed & valid & ~gt).sum()) / max(1, int(valid.sum()))
+            noise = res.diagnostics.get("noise", {})
             reg = getattr(res, "registration", None)        # None: a detector before registration was reported
             reg_name = reg.method.value if reg is not None else ("given" if register == "group" else "features")
             reg_conf = reg.confidence if reg is not None else float("nan")
             base = best_threshold_f1(diff[valid], gt[valid])
             rows.append({"group": g, "ref_light": i, "cur_light": j, "f1": ours, "baseline_oracle_f1": base,
-                         "seconds": res.seconds, "registration": reg_name, "registration_confidence": reg_conf})
+                         "seconds": res.seconds, "registration": reg_name, "registration_confidence": reg_conf,
+                         "false_alarm_pct": fa_pct, "stated_rate_pct": 100.0 * noise.get("false_alarm_rate", float("nan")),
+                         "evidence_threshold": noise.get("evidence_threshold", float("nan"))})
             if (i, j) in ((1, 4), (3, 6)):
                 grid.append((g, i, j, ref, cur, res.changed, gt))
             print(f"  FGCD {g} 1-{i} vs 2-{j}: F1 {ours:.3f}, baseline (oracle threshold) {base:.3f}, registration "
-                  f"{reg_name} ({reg_conf:.2f})", flush=True)
+                  f"{reg_name} ({reg_conf:.2f}), false alarms {fa_pct:.2f} %", flush=True)
     if grid:
         _grid_png(grid)
     return {"rows": rows}
@@ -180,14 +186,19 @@ def summarise_fgcd(rows: list[dict]) -> tuple[list[str], dict]:
         lines.append(f"| {half} | {', '.join(g for g in groups if any(r['group'] == g for r in sel))} | {len(sel)} | "
                      f"{ours:.3f} | {base:.3f} | {ours / max(base, 1e-9):.2f}x | {n2} / {len(sel)} | {nomap} | "
                      f"{dense} / {ident} |")
-    lines += ["", "| group | n pairs | F1 ours | F1 baseline (oracle) | ratio | no map |", "|---|---|---|---|---|---|"]
+    lines += ["", "| group | n pairs | F1 ours | F1 baseline (oracle) | ratio | no map | false alarms % of mask "
+              "(mean, max) | stated rate % |", "|---|---|---|---|---|---|---|---|"]
     for g in sorted({r["group"] for r in rows}):
         sel = [r for r in rows if r["group"] == g]
         ours = float(np.mean([r["f1"] for r in sel]))
         base = float(np.mean([r["baseline_oracle_f1"] for r in sel]))
-        summary[g] = {"n": len(sel), "f1": ours, "baseline_oracle_f1": base, "ratio": ours / max(base, 1e-9)}
+        fa = [r["false_alarm_pct"] for r in sel if np.isfinite(r.get("false_alarm_pct", float("nan")))]
+        summary[g] = {"n": len(sel), "f1": ours, "baseline_oracle_f1": base, "ratio": ours / max(base, 1e-9),
+                      "false_alarm_pct_mean": float(np.mean(fa)) if fa else float("nan")}
+        stated = sorted({round(r["stated_rate_pct"], 4) for r in sel if np.isfinite(r.get("stated_rate_pct", float("nan")))})
         lines.append(f"| {g} | {len(sel)} | {ours:.3f} | {base:.3f} | {ours / max(base, 1e-9):.2f}x | "
-                     f"{sum(r.get('registration') == 'none' for r in sel)} |")
+                     f"{sum(r.get('registration') == 'none' for r in sel)} | "
+                     + (f"{np.mean(fa):.2f}, {max(fa):.2f}" if fa else "-") + f" | {', '.join(map(str, stated)) or '-'} |")
     lines += ["", "Per lighting combination (validation half, mean over its groups; ref light i rows, cur light j "
               "columns; ours / baseline-oracle):", "",
               "| i \\ j | " + " | ".join(str(j) for j in range(1, 8)) + " |", "|---" * 8 + "|"]

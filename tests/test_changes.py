@@ -257,7 +257,7 @@ def test_weak_compact_change_both_cues_see_is_found(albedo):
     cx, cy = H_SHIFT[:2] @ np.array([300 + 6.5, 120 + 5.5, 1.0])
     dx, dy = res.regions[0].centroid_cur_px[0] - cx, res.regions[0].centroid_cur_px[1] - cy
     assert abs(dx) < 7 and abs(dy) < 6                       # inside the 14 x 12 px change
-    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(agree_evidence=3.0)).changed.any()
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(agree_factor=1.0)).changed.any()
 
 
 def test_weak_extended_difference_is_not_taken_for_a_compact_change(albedo):
@@ -269,11 +269,100 @@ def test_weak_extended_difference_is_not_taken_for_a_compact_change(albedo):
 
 def test_one_cue_alone_needs_more_evidence(albedo):
     """A 24 x 20 px change of grain only (25 %, no colour): the structure cue alone reaches about
-    3.3 units, between ``evidence`` (3) and ``lone_evidence`` (3.6), as relief shading does under
-    a new light on the twin."""
+    3.3 units, between the base threshold (3) and its ``lone_factor`` x (3.6), as relief shading
+    does under a new light on the twin."""
     a = albedo.copy()
     grain = cv2.GaussianBlur(np.random.default_rng(3).standard_normal((20, 24)).astype(np.float32), (0, 0), 1.2)
     a[120:140, 300:324] *= (1 + 0.25 * grain / grain.std())[..., None]
     ref, cur = _shade(albedo, 0.8, 0.0), _warp(_shade(a, 0.55, 0.35, tint=(0.9, 1.0, 1.1), bias=0.02))
     assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT).changed.any()
-    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(lone_evidence=3.0)).changed.any()
+    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(lone_factor=1.0)).changed.any()
+
+
+def _bright_albedo(seed: int = 5) -> np.ndarray:
+    """Pale plaster-like texture (grey, fine grain): a strong light clips part of it."""
+    rng = np.random.default_rng(seed)
+    grain = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 1.2)
+    base = 0.8 + 0.12 * grain / grain.std()
+    return np.clip(np.repeat(base[..., None], 3, axis=2), 0.02, 1.0)
+
+
+def test_change_to_a_clipped_white_is_found(albedo):
+    """A 30 x 26 px patch turned white and clipped in the current image (FGCD Db-2's white
+    powder): with ``compare_clipped`` a pixel clipped in one image only is compared; with it off
+    (the default) it is not."""
+    ref = _shade(albedo, 0.8, 0.0)
+    a = albedo.copy()
+    a[120:146, 300:330] = 1.6                                # white, clipped at 255 by _shade
+    cur = _warp(_shade(a, 0.8, 0.1))
+    truth = _warp(np.pad(np.ones((26, 30), np.uint8), ((120, H - 146), (300, W - 330)))) > 0
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(compare_clipped=True))
+    tp = (res.changed & truth).sum()
+    assert 2 * tp / (res.changed.sum() + truth.sum()) > 0.6
+    off = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
+    assert (off.changed & truth).sum() < 0.1 * truth.sum()
+
+
+def test_texture_a_strong_light_clips_is_not_a_change():
+    """A light 2.6 times stronger on a band clips the pale texture there (the twin's lit facets):
+    its texture is gone from the current image, its colour is not; compared with
+    ``compare_clipped``, no change (the structure cue is zeroed where one image clips)."""
+    alb = _bright_albedo()
+    ref = _shade(alb, 0.85, 0.0)
+    ramp = 1 / (1 + np.exp(-(np.arange(W) - 0.93 * W) / 4.0))       # a lit facet's soft edge
+    gain = (0.95 + 1.55 * ramp).astype(np.float32)[None, :, None]
+    cur = _warp(_shade(alb * gain, 0.85, 0.0))
+    assert ((cur.max(axis=2) >= 250).mean()) > 0.04
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(compare_clipped=True)).changed.any()
+
+
+def test_tail_threshold_extrapolates_the_null_from_its_bulk():
+    """Exponential null evidence plus 1 % changed pixels far out: the threshold for a stated rate
+    is the null's own quantile (within 10 %), not pulled by the changes."""
+    from acr.estimation.changes.noise import tail_threshold
+    rng = np.random.default_rng(0)
+    e = rng.exponential(0.5, (400, 500)).astype(np.float32)
+    e[:4] = 20.0
+    t, median, bulk = tail_threshold(e, np.ones(e.shape, bool), 0.001)
+    assert t == pytest.approx(0.5 * np.log(1 / 0.001), rel=0.1)
+
+
+def test_threshold_follows_the_pairs_noise(albedo):
+    """The same pair with 4x the sensor noise: a higher threshold from its noise, and the weak
+    change is still not flagged where the noise would make false alarms of it."""
+    ref = _shade(albedo, 0.8, 0.0)
+    cur = _warp(_shade(albedo, 0.6, 0.2))
+    noisy = np.clip(cur + np.random.default_rng(2).normal(0, 6.0, cur.shape), 0, 255).astype(np.uint8)
+    cfg = ChangeConfig(evidence_min=0.5)
+    quiet = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=cfg).diagnostics["noise"]
+    loud = detect_changes(ref, noisy, H_cur_ref=H_SHIFT, config=cfg).diagnostics["noise"]
+    assert loud["evidence_threshold"] > 1.2 * quiet["evidence_threshold"]
+    assert loud["flagged_fraction"] <= cfg.false_alarm_rate and quiet["flagged_fraction"] <= cfg.false_alarm_rate
+
+
+def test_noise_strata_give_each_stratum_its_own_unit():
+    """Cue noise 3x larger on the dark half: with brightness strata each half gets its own unit
+    (ratio ~3), with one stratum both share the pair's."""
+    from acr.estimation.changes.noise import make_strata, stratified_unit
+    rng = np.random.default_rng(1)
+    bright = np.repeat(np.linspace(10, 200, 400, dtype=np.float32)[None, :], 300, axis=0)
+    cue = np.abs(rng.normal(0, 1, bright.shape)).astype(np.float32) * np.where(bright < 105, 3.0, 1.0)
+    usable = np.ones(cue.shape, bool)
+    split = stratified_unit(cue, make_strata(bright, bright, usable, 2, 1), usable, 90.0, 1e-3)
+    assert split[0, 0] / split[0, -1] == pytest.approx(3.0, rel=0.1)
+    one = stratified_unit(cue, make_strata(bright, bright, usable, 1, 1), usable, 90.0, 1e-3)
+    assert np.ndim(one) == 0 and split[0, -1] < one < split[0, 0]
+
+
+def test_small_stain_is_found_at_the_fine_chroma_scale(albedo):
+    """A 5 x 5 px change of hue (a blister's size, blue up and red down by 15 %) under a new
+    light: the chroma cue smoothed at ``chroma_sigma`` dilutes it below the threshold; the finer
+    scale finds it."""
+    a = albedo.copy()
+    a[150:155, 200:205] *= np.array([1.15, 1.0, 0.85], np.float32)
+    ref, cur = _shade(albedo, 0.8, 0.0), _warp(_shade(a, 0.6, 0.2))
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
+    assert len(res.regions) == 1
+    cx, cy = H_SHIFT[:2] @ np.array([202.0, 152.0, 1.0])
+    assert np.hypot(res.regions[0].centroid_cur_px[0] - cx, res.regions[0].centroid_cur_px[1] - cy) < 3
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(fine_chroma_weight=0.0)).changed.any()

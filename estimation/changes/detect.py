@@ -13,6 +13,7 @@ from ..types import PlaneSegmentation
 from .align import DenseWarp, PlaneWarp, align
 from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, local_chroma_balance,
                    sample, structure_dissimilarity)
+from .noise import Strata, make_strata, stratified_unit, tail_threshold
 from .regions import ChangeRegion, extract_regions
 from .register import Registration, RegistrationMethod, register
 
@@ -23,6 +24,10 @@ WORK_MAX_SIDE = 1920
 # DARK the signal is noise (shadow cores). Both are "cannot be compared".
 SATURATED = 250
 DARK = 8
+# Noise strata are formed at this decimation; texture = the current image's grey standard
+# deviation over about NOISE_TEXTURE_PX (working px).
+NOISE_DECIMATION = 4
+NOISE_TEXTURE_PX = 16
 
 
 @dataclass(frozen=True)
@@ -30,12 +35,18 @@ class ChangeConfig:
     """Parameters (tuned on FGCD Db-1/Db-2 and twin/scenes/tune/, see README.md here).
 
     Sizes in working pixels (WORK_MAX_SIDE). Each cue is divided by its own ``scale_percentile``
-    over the comparable pixels (at least its floor): the unit is what the bulk of an image pair,
-    mostly unchanged, reaches under its light. Evidence = sum of both; changed where evidence >=
-    its threshold: ``evidence``; ``lone_evidence`` where one cue is below ``lone_other``;
-    ``agree_evidence`` where both are at ``agree_cue`` or more inside a compact blob (evidence >=
-    ``agree_support``, at most ``agree_max_px`` across). Probability = logistic(slope *
-    (evidence / threshold - 1)). ``fine_*``: outlines at a finer scale (same units).
+    over the comparable pixels of its noise stratum (``noise_brightness_bins`` x
+    ``noise_texture_bins``; noise.py), at least its floor: the unit is what the bulk of an image
+    pair, mostly unchanged, reaches under its light. Evidence = sum of both. The base threshold is
+    what a fraction ``false_alarm_rate`` of unchanged pixels would pass (the evidence's null tail
+    extrapolated from its bulk), within [``evidence_min``, ``evidence_max``]; times
+    ``lone_factor`` where one cue is below ``lone_other``; times ``agree_factor`` where both are
+    at ``agree_cue`` or more inside a compact blob (evidence >= ``agree_support``, at most
+    ``agree_max_px`` across). Probability = logistic(slope * (evidence / threshold - 1)).
+    ``fine_chroma_*``: the evidence is also formed with the chroma cue smoothed by
+    ``fine_chroma_sigma`` (its own unit), times ``fine_chroma_weight`` (0: off), and the larger
+    kept. ``fine_*``: outlines at a finer scale (same units). ``compare_clipped``: pixels
+    clipped in one image only are compared (by colour); off, any clipped pixel is not comparable.
     ``min_area_px``: smallest region (full-res px).
     """
 
@@ -43,6 +54,8 @@ class ChangeConfig:
     ncc_sigma: float = 6.0
     ln_floor: float = 4.0
     chroma_sigma: float = 2.0
+    fine_chroma_sigma: float = 0.7
+    fine_chroma_weight: float = 0.9
     chroma_eps: float = 10.0
     chroma_dark_sum: float = 300.0
     chroma_balance_px: float = 41.0
@@ -52,25 +65,30 @@ class ChangeConfig:
     scale_percentile: float = 90.0
     structure_floor: float = 0.15
     chroma_floor: float = 0.015
-    evidence: float = 3.0
+    false_alarm_rate: float = 0.01
+    evidence_min: float = 3.0
+    evidence_max: float = 6.0
+    noise_brightness_bins: int = 1
+    noise_texture_bins: int = 1
+    compare_clipped: bool = False
     slope: float = 4.0
     fine_sigma: float = 1.0
     fine_evidence: float = 2.0
     fine_ln_sigma: float = 1.0
     open_px: int = 1
     min_area_px: float = 8.0
-    agree_evidence: float = 2.1
+    agree_factor: float = 0.7
     agree_cue: float = 0.9
     agree_support: float = 1.5
-    lone_evidence: float = 3.6
+    lone_factor: float = 1.2
     lone_other: float = 0.5
     agree_max_px: int = 30
     work_max_side: int = WORK_MAX_SIDE
 
     def __post_init__(self) -> None:
         for name in ("ln_sigma", "ncc_sigma", "chroma_sigma", "chroma_eps", "chroma_dark_sum", "structure_floor", "chroma_floor",
-                     "evidence", "slope", "fine_sigma", "fine_evidence", "agree_evidence", "agree_cue", "agree_support",
-                     "lone_evidence", "agree_max_px"):
+                     "evidence_min", "slope", "fine_sigma", "fine_evidence", "agree_factor", "agree_cue",
+                     "agree_support", "lone_factor", "agree_max_px"):
             if not float(getattr(self, name)) > 0:
                 raise InputError(f"changes: {name} must be > 0, got {getattr(self, name)}")
         if not 50.0 <= self.scale_percentile < 100.0:
@@ -79,8 +97,16 @@ class ChangeConfig:
             raise InputError("changes: shift_px and open_px must be 0..4")
         if self.lone_other < 0:
             raise InputError(f"changes: lone_other must be >= 0, got {self.lone_other}")
+        if not 0 <= self.fine_chroma_weight <= 1 or not self.fine_chroma_sigma > 0:
+            raise InputError("changes: fine_chroma_weight must be in [0, 1] and fine_chroma_sigma > 0")
         if self.chroma_balance_px < 0 or self.chroma_balance_max < 0 or self.chroma_dark_power < 0:
             raise InputError("changes: chroma_balance_px, chroma_balance_max and chroma_dark_power must be >= 0")
+        if not 1e-6 <= self.false_alarm_rate <= 0.2:
+            raise InputError(f"changes: false_alarm_rate must be in [1e-6, 0.2], got {self.false_alarm_rate}")
+        if self.evidence_max < self.evidence_min:
+            raise InputError("changes: evidence_max must be >= evidence_min")
+        if not (1 <= self.noise_brightness_bins <= 16 and 1 <= self.noise_texture_bins <= 16):
+            raise InputError("changes: noise_brightness_bins and noise_texture_bins must be 1..16")
         if self.work_max_side < 64:
             raise InputError(f"changes: work_max_side must be >= 64, got {self.work_max_side}")
 
@@ -192,16 +218,37 @@ def _refine_extent(binary: np.ndarray, fine: np.ndarray, comparable: np.ndarray,
     return keep & near
 
 
+def _noise_strata(rg: np.ndarray, cg: np.ndarray, comparable: np.ndarray, config: ChangeConfig) -> Strata:
+    """Noise strata: brightness of the darker image x local texture (grey standard deviation over
+    ~NOISE_TEXTURE_PX) of the current one, at 1/NOISE_DECIMATION resolution (both vary slowly)."""
+    if config.noise_brightness_bins * config.noise_texture_bins <= 1:
+        return Strata(np.zeros(rg.shape, np.int32), 1)
+    h, w = rg.shape
+    f = NOISE_DECIMATION if min(h, w) >= 16 * NOISE_DECIMATION else 1
+    small = (max(1, w // f), max(1, h // f))
+    down = (lambda x: x) if f == 1 else (lambda x: cv2.resize(x, small, interpolation=cv2.INTER_AREA))
+    bright = np.minimum(down(rg), down(cg))
+    c = down(cg)
+    c2 = down(cg * cg)
+    sig = NOISE_TEXTURE_PX / f / 2
+    texture = np.sqrt(np.maximum(blur(c2, sig) - blur(c, sig) ** 2, 0))
+    usable = down(comparable.astype(np.uint8)) > 0 if f > 1 else comparable
+    st = make_strata(bright, texture, usable, config.noise_brightness_bins, config.noise_texture_bins)
+    if f == 1:
+        return st
+    return Strata(cv2.resize(st.labels, (w, h), interpolation=cv2.INTER_NEAREST), st.n)
+
+
 def _agreeing_compact(st_u: np.ndarray, ch_u: np.ndarray, evidence: np.ndarray, comparable: np.ndarray,
-                      config: ChangeConfig) -> np.ndarray:
-    """Weak changes both cues see: pixels passing ``agree_evidence`` with each cue at ``agree_cue``
+                      agree_threshold: float, config: ChangeConfig) -> np.ndarray:
+    """Weak changes both cues see: pixels passing ``agree_threshold`` with each cue at ``agree_cue``
     units or more, inside a compact blob of support (evidence >= ``agree_support``, at most
     ``agree_max_px`` across)."""
     support = (evidence >= config.agree_support) & comparable
     n, lab, stats, _ = cv2.connectedComponentsWithStats(support.astype(np.uint8), connectivity=8)
     compact = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]) <= config.agree_max_px
     compact[0] = False
-    return compact[lab] & (evidence >= config.agree_evidence) & (st_u >= config.agree_cue) & (ch_u >= config.agree_cue)
+    return compact[lab] & (evidence >= agree_threshold) & (st_u >= config.agree_cue) & (ch_u >= config.agree_cue)
 
 
 def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | None = None,
@@ -242,8 +289,13 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
     rb = [p.astype(np.float32) for p in cv2.split(_bgr(al.ref_in_cur))]
     cb = [p.astype(np.float32) for p in cv2.split(_bgr(cur_w))]
     rg, cg = (rb[0] + rb[1] + rb[2]) / 3, (cb[0] + cb[1] + cb[2]) / 3
-    bad = (np.maximum(np.maximum(rb[0], rb[1]), rb[2]) >= SATURATED) | \
-        (np.maximum(np.maximum(cb[0], cb[1]), cb[2]) >= SATURATED) | (rg < DARK) | (cg < DARK)
+    sat = (np.maximum(np.maximum(rb[0], rb[1]), rb[2]) >= SATURATED)
+    sat_cur = np.maximum(np.maximum(cb[0], cb[1]), cb[2]) >= SATURATED
+    # Clipped in both images: nothing to compare. Clipped in one only is compared: a change to a
+    # bright material (white powder, bare plaster) clips the image that shows it.
+    clipped_one = (sat ^ sat_cur) if config.compare_clipped else np.zeros_like(sat)
+    sat = (sat & sat_cur) if config.compare_clipped else (sat | sat_cur)
+    bad = sat | (rg < DARK) | (cg < DARK)
     bad = cv2.dilate(bad.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     comparable = al.valid & ~al.border & ~bad
     if not comparable.any():
@@ -281,20 +333,35 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         ch = blur(chd, config.chroma_sigma)
     else:
         chd = ch = None
-    units = (_percentile_unit(st, comparable, config.scale_percentile, config.structure_floor),
-             1.0 if ch is None else _percentile_unit(ch, comparable, config.scale_percentile, config.chroma_floor))
-    threshold = np.float32(config.evidence)
-    if ch is None:
-        evidence = _evidence(st, ch, units)
-    else:
-        st_u, ch_u = st / units[0], ch / units[1]
-        evidence = st_u + ch_u                                   # _evidence, the units divided once
+    strata = _noise_strata(rg, cg, comparable, config)
+    units = (stratified_unit(st, strata, comparable, config.scale_percentile, config.structure_floor),
+             np.float32(1.0) if ch is None else
+             stratified_unit(ch, strata, comparable, config.scale_percentile, config.chroma_floor))
+    st_u = st / units[0]
+    if ch is not None and clipped_one.any():
+        # Clipping erases the texture of the image it clips: there only the colour is compared
+        # (on the clipped pixels themselves: zeroed over the correlation window, the structure
+        # cue lost too much elsewhere; README.md here).
+        st_u = np.where(clipped_one, np.float32(0.0), st_u)
+    evidence = st_u if ch is None else st_u + ch / units[1]
+    if ch is not None and config.fine_chroma_weight > 0:
+        # Changes 5-12 px across (blisters, small stains) are diluted by the chroma smoothing: the
+        # same evidence with a finer smoothing, in its own (noisier) unit, discounted.
+        ch_f = blur(chd, config.fine_chroma_sigma)
+        unit_f = stratified_unit(ch_f, strata, comparable, config.scale_percentile, config.chroma_floor)
+        evidence = np.maximum(evidence, np.float32(config.fine_chroma_weight) * (st_u + ch_f / unit_f))
+    t_base, e_median, e_bulk = tail_threshold(evidence, comparable, config.false_alarm_rate)
+    t_base = float(np.clip(t_base, config.evidence_min, config.evidence_max))
+    threshold = np.float32(t_base)
+    if ch is not None:
+        ch_u = ch / units[1]
         # One cue alone is also what a new light does to relief (the grain's shading moves the
         # structure cue) and to gloss (a highlight's tint): a cue without the other needs more.
-        threshold = np.where(np.minimum(st_u, ch_u) < config.lone_other, np.float32(config.lone_evidence), threshold)
+        threshold = np.where(np.minimum(st_u, ch_u) < config.lone_other, np.float32(t_base * config.lone_factor),
+                             threshold)
         # A weak change of pigment and surface moves both: less suffices where it is compact.
-        threshold = np.where(_agreeing_compact(st_u, ch_u, evidence, comparable, config),
-                             np.float32(config.agree_evidence), threshold)
+        threshold = np.where(_agreeing_compact(st_u, ch_u, evidence, comparable, t_base * config.agree_factor, config),
+                             np.float32(t_base * config.agree_factor), threshold)
     prob = 1.0 / (1.0 + np.exp(-config.slope * (evidence / threshold - 1.0)))
     prob = np.where(comparable, prob, 0.0).astype(np.float32)
     binary = prob >= 0.5
@@ -310,6 +377,11 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         binary = _refine_extent(_drop_small(binary, config.min_area_px * s * s), _evidence(fst, fch, funits),
                                 comparable, config.fine_evidence)
     binary = _drop_small(binary, config.min_area_px * s * s)
+    # What the noise model promised against what was flagged (an upper bound of the false alarms:
+    # it includes the true changes).
+    noise = {"false_alarm_rate": config.false_alarm_rate, "evidence_threshold": t_base,
+             "evidence_median": e_median, "evidence_bulk": e_bulk,
+             "flagged_fraction": float(binary[comparable].mean()), "strata": strata.n}
     mm2 = _mm2_per_px(depth_m, K, (h_full, w_full), binary.shape)
     regions = extract_regions(binary, prob, s, H, mm2, reg.confidence)
     full = (w_full, h_full)
@@ -323,5 +395,6 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         ref_aligned = cv2.warpPerspective(ref, H, full, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return ChangeResult(prob_full, changed_full, comparable_full, ref_aligned, regions, H, al.per_plane,
                         time.perf_counter() - t0,
-                        {"align_seconds": t_align, "work_scale": s, "cue_units": units,
-                         "dense_warp_fraction": al.dense_fraction}, reg)
+                        {"align_seconds": t_align, "work_scale": s,
+                         "cue_units": tuple(float(np.median(sample(np.broadcast_to(u, cg.shape)))) for u in units),
+                         "noise": noise, "dense_warp_fraction": al.dense_fraction}, reg)
