@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 from .fleet.link import FleetLink
 from .rig_control import RigCommands
 from .watched_rig import WatchedRig
+
+if TYPE_CHECKING:                        # opened by Procedures.open_store (a test's may be its own)
+    from .store import ReferenceStore
 
 
 @dataclass
@@ -16,7 +19,7 @@ class Resources:
 
     rig: WatchedRig | None = None
     rig_commands: RigCommands | None = None
-    store: Any = None                    # daemon/store.py Store (or a procedure's own)
+    store: ReferenceStore | None = None
     fleet: FleetLink | None = None       # [fleet]: events/artifacts out (never blocks a job)
     is_twin: bool = False                # read by `status` on the I/O threads
 

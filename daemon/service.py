@@ -29,7 +29,7 @@ import signal
 import sys
 import threading
 import time
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 from acr.daemon.composition import HOME_TIMEOUT_DEFAULT_S
 from acr.drivers.axis import AxisKind, AxisTravel, TravelLimits
@@ -55,6 +55,9 @@ from .rig_control import RigCommands
 from .sdnotify import Notifier
 from .states import DaemonState, StateMachine, Transition
 from .watched_rig import WatchedRig
+
+if TYPE_CHECKING:
+    from .store import ReferenceStore
 
 log = logging.getLogger(DAEMON_LOGGER)
 
@@ -122,7 +125,7 @@ class Daemon:
         return self.res.rig
 
     @property
-    def store(self):
+    def store(self) -> ReferenceStore | None:
         return self.res.store
 
     # ================================================================= thread-safe entry points
