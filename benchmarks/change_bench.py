@@ -51,6 +51,10 @@ VALIDATION_GROUPS = ("Db-3", "Db-4", "Db-5")
 # the renders with and without the changes (same pose, light and noise: only the change differs).
 TRUTH_LEVEL = 3
 MIN_CHANGE_PX = 3.0
+# What the sensor can show (the detector's DARK and SATURATED levels): --diagnose scores a second
+# truth without the changed pixels outside it in either render.
+DARK_LEVEL = 8
+SATURATED_LEVEL = 250
 MARGIN_PX = 2
 
 
@@ -220,9 +224,10 @@ def true_change_mask(renderer, T_world_cam, seed: int) -> np.ndarray:
     return (d.max(axis=2) if d.ndim == 3 else d) > TRUTH_LEVEL
 
 
-def score_twin(pred: np.ndarray, truth: np.ndarray) -> dict:
-    """F1 over true changes >= MIN_CHANGE_PX (smaller ones and their margin not scored) and the
-    false-alarm area (detections farther than MARGIN_PX from any true change)."""
+def score_twin(pred: np.ndarray, truth: np.ndarray, unscored: np.ndarray | None = None) -> dict:
+    """F1 over true changes >= MIN_CHANGE_PX (smaller ones and their margin not scored, nor the
+    pixels of ``unscored``) and the false-alarm area (detections farther than MARGIN_PX from any
+    true change)."""
     n, lab, stats, _ = cv2.connectedComponentsWithStats(truth.astype(np.uint8), connectivity=8)
     diam = np.sqrt(4 * stats[:, cv2.CC_STAT_AREA] / np.pi)
     big = (diam >= MIN_CHANGE_PX)
@@ -231,6 +236,12 @@ def score_twin(pred: np.ndarray, truth: np.ndarray) -> dict:
     small_zone = cv2.dilate((truth & ~big[lab]).astype(np.uint8), k) > 0
     t = big[lab]
     scored = ~(small_zone & ~t)
+    if unscored is not None:
+        # A true change mostly outside what is scored is left out whole (not a speck of it).
+        hidden = np.bincount(lab[unscored & (lab > 0)], minlength=n) > 0.5 * stats[:, cv2.CC_STAT_AREA]
+        unscored = unscored | (hidden[lab] & (lab > 0))
+        scored &= ~unscored
+        t = t & ~unscored
     near = cv2.dilate(truth.astype(np.uint8), k) > 0
     return {"f1": f1(pred[scored], t[scored]) if t.any() else float("nan"),
             "false_alarm_pct": 100.0 * float((pred & ~near).mean()), "true_changes": int(big.sum()),
@@ -301,17 +312,33 @@ def diagnose_twin(rig, result, recorded: dict, T_world_ref, seed: int) -> dict:
     dlev = dlev.max(axis=2) if dlev.ndim == 3 else dlev
     truth = dlev > TRUTH_LEVEL
     out = {"residual_comparable": _residual_stats(used, true, res.comparable),
-           "residual_changes": _residual_stats(used, true, truth & res.comparable)}
+           "residual_changes": _residual_stats(used, true, truth & res.comparable),
+           "changes_comparable_fraction": float((truth & res.comparable).sum() / max(1, truth.sum()))}
+    if kw.get("dense_warp") is not None:       # what the plane warps / global homography alone leave
+        planes = used_backward_map(ref.shape[:2], cur.shape[:2], {**kw, "dense_warp": None})
+        out["residual_comparable_without_depth_warp"] = _residual_stats(planes, true, res.comparable)
+    # A change the sensor cannot show (clipped, or in a shadow core below DARK in either render)
+    # is not scored (neither found nor missed), as the small changes' margin; a change mostly
+    # hidden is left out whole.
+    def shown(img):
+        g = img if img.ndim == 2 else img.mean(axis=2)
+        top = img if img.ndim == 2 else img.max(axis=2)
+        return (g >= DARK_LEVEL) & (top < SATURATED_LEVEL)
+    hidden = truth & ~(shown(a) & shown(b))
+    out["changes_shown_fraction"] = float(1.0 - hidden.sum() / max(1, truth.sum()))
     kw_o = {**kw, "dense_warp": oracle_dense_warp(renderer, intr, T_world_ref, T_cur)}
     res_o = detect_changes(ref, cur, **kw_o)
     out["oracle_warp"] = score_twin(res_o.changed, truth)
+    out["truth_shown"] = {"used": score_twin(result.change_map, truth, hidden),
+                          "oracle_warp": score_twin(res_o.changed, truth, hidden)}
     for level in (6, 10):
         t2 = dlev > level
         out[f"truth_level_{level}"] = {"used": score_twin(result.change_map, t2), "oracle_warp": score_twin(res_o.changed, t2)}
     return out
 
 
-def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool = False) -> list[dict]:
+def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool = False,
+             only: tuple[str, ...] = ()) -> list[dict]:
     """Every scene of the folders (``quick``: the first two with changes); scenes without
     [[changes]] are run too (their change map must exist; F1 undefined, false alarms scored)."""
     from acr.daemon import inspection as insp
@@ -334,6 +361,8 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
         if quick:
             paths = [p for p in paths if load_scene(p).changes][:2]
         for path in paths:
+            if only and path.stem not in only:
+                continue
             scene = load_scene(path)
             t0 = time.perf_counter()
             rig = TwinRig(scene, seed=seed)
@@ -350,6 +379,7 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
                 finally:
                     insp.detect_changes = detect
                 row = {"scene": path.stem, "folder": Path(folder).name, "outcome": result.outcome.value,
+                       "reason": result.reason,
                        "final_error_mm": result.final_error_mm, "iterations": result.iterations,
                        "has_changes": bool(scene.changes)}
                 if result.change_map is None:
@@ -364,7 +394,7 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
                     if diagnose and recorded:
                         row["diagnosis"] = diagnose_twin(rig, result, recorded, T_world_ref, seed)
             row["wall_s"] = time.perf_counter() - t0
-            print(f"  twin {row['folder']}/{row['scene']}: {row['outcome']}, F1 {row.get('f1', float('nan')):.3f}, "
+            print(f"  twin {row['folder']}/{row['scene']}: {row['outcome']} ({row['reason'][:120]}), F1 {row.get('f1', float('nan')):.3f}, "
                   f"false alarms {row.get('false_alarm_pct', float('nan')):.3f} %, "
                   f"{row.get('true_changes', 0)} true changes, {row['wall_s']:.0f} s", flush=True)
             if "diagnosis" in row:
@@ -430,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fgcd", action="store_true")
     ap.add_argument("--twin", nargs="*", help="scene folders (default twin/scenes/validation)")
     ap.add_argument("--time", action="store_true")
+    ap.add_argument("--scenes", default="", help="twin: only these scene names (comma-separated)")
     ap.add_argument("--diagnose", action="store_true",
                     help="twin: the warp's residual against the true warp, F1 with the true warp (oracle) and "
                          "under stricter truth definitions")
@@ -454,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.twin is not None or everything:
         folders = args.twin or [str(REPO / "twin" / "scenes" / "validation")]
         print("twin:", flush=True)
-        rows = run_twin(folders, args.seed, args.diagnose, args.quick)
+        rows = run_twin(folders, args.seed, args.diagnose, args.quick, tuple(x for x in args.scenes.split(",") if x))
         out["twin"] = rows
         ok = [r for r in rows if np.isfinite(r.get("f1", float("nan")))]
         md += ["## (b) twin after a real inspection (i2acr, start pose of each scene, inspection light)", "",
@@ -475,17 +506,22 @@ def main(argv: list[str] | None = None) -> int:
                    "comparable pixels and over the true changes; F1 with the true warp = ORACLE registration; F1 "
                    "with the truth at > 6 and > 10 levels):", "",
                    "| scene | residual comparable | residual changes | F1 | F1 oracle warp | F1 truth>6 (oracle warp) | "
-                   "F1 truth>10 (oracle warp) |", "|---|---|---|---|---|---|---|"]
+                   "F1 truth>10 (oracle warp) | changes shown by the sensor | F1 shown truth (oracle warp) |",
+                   "|---|---|---|---|---|---|---|---|---|"]
             for r in diag:
                 d = r["diagnosis"]
                 md.append(f"| {r['scene']} | {d['residual_comparable']['median_px']:.2f} / {d['residual_comparable']['p90_px']:.2f} | "
                           f"{d['residual_changes']['median_px']:.2f} / {d['residual_changes']['p90_px']:.2f} | {r['f1']:.3f} | "
                           f"{d['oracle_warp']['f1']:.3f} | {d['truth_level_6']['used']['f1']:.3f} ({d['truth_level_6']['oracle_warp']['f1']:.3f}) | "
-                          f"{d['truth_level_10']['used']['f1']:.3f} ({d['truth_level_10']['oracle_warp']['f1']:.3f}) |")
+                          f"{d['truth_level_10']['used']['f1']:.3f} ({d['truth_level_10']['oracle_warp']['f1']:.3f}) | "
+                          f"{100 * d.get('changes_shown_fraction', float('nan')):.0f} % | "
+                          f"{d.get('truth_shown', {}).get('used', {}).get('f1', float('nan')):.3f} "
+                          f"({d.get('truth_shown', {}).get('oracle_warp', {}).get('f1', float('nan')):.3f}) |")
             md.append(f"| mean (n = {len(diag)}) | | | {np.mean([r['f1'] for r in diag]):.3f} | "
                       f"{np.mean([r['diagnosis']['oracle_warp']['f1'] for r in diag]):.3f} | "
                       f"{np.mean([r['diagnosis']['truth_level_6']['used']['f1'] for r in diag]):.3f} | "
-                      f"{np.mean([r['diagnosis']['truth_level_10']['used']['f1'] for r in diag]):.3f} |")
+                      f"{np.mean([r['diagnosis']['truth_level_10']['used']['f1'] for r in diag]):.3f} | | "
+                      f"{np.nanmean([r['diagnosis'].get('truth_shown', {}).get('used', {}).get('f1', np.nan) for r in diag]):.3f} |")
         md.append("")
     if args.time or everything:
         print("time:", flush=True)

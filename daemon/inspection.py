@@ -505,7 +505,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         for index in range(LOOP_GUARD_ITERATIONS):
             frame = first_frame if first_frame is not None else _capture(rig, config, observer, "iteration")
             first_frame = None
-            last_image = frame.image
+            last_image, last, last_final = frame.image, None, None    # geometry of this image only
             t0 = time.perf_counter()
             cur_view, est, decision, fs = _estimate(policy, index, frame, reference, ref_view, method, config)
             step_compute = time.perf_counter() - t0
@@ -563,12 +563,13 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     except DriverError:
         final_positions = {}
     changes = None
-    if config.change_detection and last is None and last_image is not None and \
-            outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
+    # Every final image gets a map, a failed or diverged run's too (its registration says how
+    # far to trust it): without an estimate, the final stage's pose or the images themselves
+    # register it (final_changes). Not after an abort: the operator asked to stop.
+    mapped = config.change_detection and last_image is not None and outcome is not Outcome.ABORTED
+    if mapped and last is None:
         last = _coarse_for_changes(reference, ref_view, last_image, method, config)
-    if config.change_detection and last_image is not None and outcome in (Outcome.CONVERGED, Outcome.NOT_CONVERGED):
-        # Every final image gets a map: without an estimate, the final stage's pose or the images
-        # themselves register it (final_changes).
+    if mapped:
         observer.on_phase("changes", "final image against the reference")
         pts, est_final = (None, None) if last is None else last
         changes = None if observer.should_abort() else final_changes(reference, last_image, pts, est_final, config,

@@ -413,3 +413,27 @@ def test_final_change_map_warps_with_the_final_pose_and_the_survey_depth():
     assert images_only.registration.method is not RegistrationMethod.POSE_DEPTH
     assert (with_pose.changed & away).sum() < 10 and with_pose.changed[change > 0].sum() > 500
     assert (images_only.changed & away).sum() > 30
+
+
+class _FailingPolicy(I2ACRPolicy):
+    """Estimates fine, then its second decision raises: the inspection ends FAILED after a
+    textured final image."""
+
+    def _decide(self, obs):
+        from acr.estimation.errors import TooFewFeaturesError
+
+        if obs.index >= 1:
+            raise TooFewFeaturesError("planted failure")
+        return super()._decide(obs)
+
+
+def test_a_failed_inspection_still_maps_its_final_image():
+    """Every final image gets a map (how it was registered says how far to trust it); before,
+    a failed run had none."""
+    rig = TinyPlaneRig(HAND_EYE, seed=2)
+    ref = capture_reference(rig, "wall", CONFIG, Recorder())
+    rig.disturb(Pose(rotvec_to_R(np.radians([0.2, -0.1, 0.1])), [0.004, -0.002, 0.003]))
+    result = run_inspection(rig, ref, _FailingPolicy(I2ACRConfig(final_stage=False)), CONFIG, Recorder())
+    assert result.outcome is Outcome.FAILED and "planted failure" in result.reason
+    assert result.change_map is not None and result.change_map.shape == result.final_image.shape[:2]
+    assert result.changes["registration"]["method"] in ("given", "features+dense", "dense")
