@@ -1,8 +1,10 @@
-"""Residual alignment of the reference onto the current image, per plane or by one homography.
+"""Residual alignment of the reference onto the current image: per pixel, per plane or by one homography.
 
 Frames: ``H_cur_ref`` maps full-resolution reference pixels to current pixels (x_cur ~ H x_ref).
-Per plane: each reference plane region is warped by its own homography; pixels no plane covers
-use the global homography. Without any geometry the global homography is fitted to SIFT matches.
+Per pixel where a ``DenseWarp`` is known (``depth_warp``: a reference depth map and the pose
+X_cur = R_cur_ref X_ref + t_cur_ref); per plane elsewhere: each reference plane region is warped
+by its own homography; pixels no plane covers use the global homography
+(``register_homography``: RootSIFT matches, when the caller has no geometry).
 """
 from __future__ import annotations
 
