@@ -37,13 +37,15 @@ Images (the change maps too) are downscaled to ``image_max_side`` (the one place
 resolution: a viewer overlays points on the image it shows). The 2-D positions logged beside an
 image are in that image's pixels ((full-res + 0.5) * f - 0.5, f = shown width / full width), and
 its Pinhole is the full-resolution K scaled the same way (Intrinsics.scaled), so 2-D and 3-D agree.
+
+The parts: what a recording holds (entity names, images, palette: daemon/recording_layout.py),
+the panels (daemon/recording_panels.py); this module holds the streams, the file, the lock and
+the hooks' guard, and the recordings' repair at start-up.
 """
 from __future__ import annotations
 
-import colorsys
 import datetime as _dt
 import logging
-import math
 import os
 import signal
 import shutil
@@ -55,20 +57,19 @@ import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
-import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from acr.estimation.camera_model import Intrinsics
-from acr.estimation.depth import ReferenceDepth
-from acr.estimation.geometry import Pose
-from acr.estimation.types import Features, PlaneSegmentation
-
 from .config_schema import BY_KEY
 from .errors import StoreError
-from .observer import InspectionObserver, IterationContext
-from .records import InspectionResult, Outcome, ReferenceData
+from .observer import InspectionObserver
+from .recording_layout import (  # noqa: F401 (what a recording holds: importers know it from here)
+    ANNOTATED_PLANES, AXES_ENTITY, CHANGED_BGRA, CHANGES_ENTITY, FRUSTUM_DEPTH_M, JPEG_QUALITY, MATCH_RADIUS_PX,
+    MOTION_ENTITY, NOMINAL_TRANSLATION_M, PROPERTIES_NAME, REFERENCE_ROLES, REGION_COLOURS, STATES_ENTITY,
+    encoded_image, plane_annotation,
+)
+from .recording_panels import CameraPanels, ResultPanels
 from .store import validate_site
 
 log = logging.getLogger(__name__)
@@ -76,40 +77,16 @@ log = logging.getLogger(__name__)
 APPLICATION_ID = "acr"
 KINDS = ("inspection", "reference")
 DEFAULT_IMAGE_MAX_SIDE = BY_KEY["recording.image_max_side"].default
-# Frustum depth in the 3-D view: the rig's steps are centimetres to decimetres, so a 0.2 m
-# frustum stays visible next to them without hiding the depth points (metres to tens).
-FRUSTUM_DEPTH_M = 0.2
-# Translation length drawn when S_i is unknown (policies that guess it): the direction is
-# still shown; the text log says the length is nominal.
-NOMINAL_TRANSLATION_M = 0.1
 # A flush waits at most this long so that a slow live viewer never stalls an inspection.
 FLUSH_TIMEOUT_S = 2.0
 # Process exit: every healthy recording is closed by then (each one disconnects its file), so
 # rerun's own exit flush has nothing to wait for but a stream stuck on a full logs folder.
 RERUN_SHUTDOWN_S = 2.0
-# Plane labels get distinct colours up to this id; higher ids reuse the palette cyclically.
-ANNOTATED_PLANES = 32
-MATCH_RADIUS_PX = 2.0
 # `rerun rrd merge` of one recording (tens of MB at most) takes well under a second.
 REPAIR_TIMEOUT_S = 120.0
-# Outline colours of changed regions by status (RGB): new red, known amber, unclassified white.
-REGION_COLOURS = {"new": (230, 40, 40), "known": (240, 180, 30), "": (255, 255, 255)}
-# Change map overlay: changed pixels red and half transparent over the probability (BGRA, a PNG).
-CHANGED_BGRA = (40, 40, 230, 160)
-# JPEG quality of photographs in recordings: at 85 a 640x427 twin frame is ~55 KB (raw 803 KiB)
-# and a 1920x1280 one ~450 KB, with no blocking visible at 1:1 in the viewer (90: +25 %).
-JPEG_QUALITY = 85
-CHANGES_ENTITY = "world/ref_cam/changes"
-# Capture roles of the reference procedure -> the camera entity that shows their image.
-REFERENCE_ROLES = {"reference": "world/ref_cam", "reference-aux": "world/aux_cam"}
 # Recording id of the daemon's long-lived stream: a file carries it only until it is relabelled.
 SHARED_STREAM_ID = "acr-daemon-stream"
-# Entities of the state lanes (rr.StateChange: rerun's state timeline view), the motion curves
-# and the recording properties a search over many recordings reads.
-STATES_ENTITY = "states"
-MOTION_ENTITY = "motion/commanded"
-AXES_ENTITY = "axes"
-PROPERTIES_NAME = "acr"
+
 
 
 def open_command(path: str | Path) -> str:
@@ -130,38 +107,6 @@ def normalize_live_url(url: str) -> str:
     accepted (daemon/config_schema.py LIVE_URL_PREFIXES): plain http(s):// gets the rerun+ prefix."""
     return "rerun+" + url if url.startswith(("http://", "https://")) else url
 
-
-def plane_annotation() -> rr.AnnotationContext:
-    """Class 0 = no plane (transparent); 1..n = planes, colours spaced by the golden angle."""
-    classes = [rr.ClassDescription(info=rr.AnnotationInfo(id=0, label="no plane", color=(0, 0, 0, 0)))]
-    for i in range(1, ANNOTATED_PLANES + 1):
-        r, g, b = colorsys.hsv_to_rgb((i * 0.618033988749895) % 1.0, 0.85, 1.0)
-        classes.append(rr.ClassDescription(info=rr.AnnotationInfo(
-            id=i, label=f"plane {i}", color=(int(r * 255), int(g * 255), int(b * 255), 255))))
-    return rr.AnnotationContext(classes)
-
-
-def _class_ids(labels: np.ndarray) -> np.ndarray:
-    """Plane ids -> annotation class ids (0 stays 0; ids beyond the palette wrap around), 8 bit:
-    the palette has ANNOTATED_PLANES < 256 classes, and a label image is half the size of uint16."""
-    ids = np.asarray(labels, dtype=np.int64)
-    return np.where(ids > 0, (ids - 1) % ANNOTATED_PLANES + 1, 0).astype(np.uint8)
-
-
-def encoded_image(image: np.ndarray, *, lossless: bool = False, opacity: float | None = None,
-                  draw_order: float | None = None) -> rr.EncodedImage:
-    """``image`` (BGR, BGRA or grey, as OpenCV holds it) as an rr.EncodedImage: an 8-bit photograph
-    as JPEG at JPEG_QUALITY, anything else (``lossless``, 16-bit, an alpha channel) as PNG."""
-    img = np.ascontiguousarray(image)
-    jpeg = not lossless and img.dtype == np.uint8 and (img.ndim == 2 or img.shape[2] == 3)
-    if img.dtype not in (np.uint8, np.uint16):
-        img = np.clip(img, 0, 255).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg" if jpeg else ".png", img,
-                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if jpeg else [cv2.IMWRITE_PNG_COMPRESSION, 6])
-    if not ok:
-        raise ValueError(f"cannot encode a {img.dtype} image of shape {img.shape}")
-    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg" if jpeg else "image/png",
-                           opacity=opacity, draw_order=draw_order)
 
 
 def blueprint(kind: str) -> rrb.Blueprint:
@@ -533,7 +478,7 @@ def claim_recording_path(logs: Path, name: str) -> Path:
     raise StoreError(f"{logs}: 1000 recordings named {name} already exist")
 
 
-class RerunRecorder(InspectionObserver):
+class RerunRecorder(CameraPanels, ResultPanels, InspectionObserver):
     """One .rrd recording of one inspection (kind='inspection') or reference capture
     (kind='reference'). Hooks never raise: a failing log call is logged with its traceback and
     the recording goes on with the next hook. ``log_event`` takes the daemon's state
@@ -733,280 +678,3 @@ class RerunRecorder(InspectionObserver):
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    def _display_size(self, h: int, w: int) -> tuple[int, int]:
-        f = min(1.0, self.image_max_side / max(h, w))
-        return max(1, round(h * f)), max(1, round(w * f))
-
-    def _scaled(self, image: np.ndarray) -> tuple[np.ndarray, float]:
-        """The image as shown and its scale: shown width / full width (what Intrinsics.scaled uses)."""
-        h, w = image.shape[:2]
-        hs, ws = self._display_size(h, w)
-        if (hs, ws) != (h, w):
-            image = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
-        return image, ws / w
-
-    def _log_camera(self, entity: str, image: np.ndarray, intr: Intrinsics | None,
-                    planes: PlaneSegmentation | None, static: bool = False, with_image: bool = True) -> float:
-        """Image (+ Pinhole, + plane labels resampled to the displayed image). Returns the scale."""
-        small, f = self._scaled(image)
-        h, w = small.shape[:2]
-        if intr is not None:
-            K = intr.scaled(w / intr.width).K if intr.width != w else intr.K   # = f when image is full-res
-            self._log(entity, rr.Pinhole(image_from_camera=K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
-                                            image_plane_distance=FRUSTUM_DEPTH_M), static=static)
-        if with_image and not (static and self._static_images.get(f"{entity}/image") is image):
-            self._log(f"{entity}/image", encoded_image(small), static=static)
-        if planes is not None and planes.labels.size:
-            labels = cv2.resize(_class_ids(planes.labels), (w, h), interpolation=cv2.INTER_NEAREST)
-            self._log(f"{entity}/planes", rr.SegmentationImage(labels, opacity=0.35, draw_order=1.0), static=static)
-        return f
-
-    def _log_points(self, entity: str, features: Features, idx: np.ndarray, f: float,
-                    class_ids: np.ndarray, static: bool = False) -> None:
-        xy = (features.keypoints[idx] + 0.5) * f - 0.5
-        self._log(entity, rr.Points2D(xy, class_ids=class_ids, radii=MATCH_RADIUS_PX, draw_order=2.0), static=static)
-
-    # ---------------------------------------------------------------- observer hooks
-
-    def on_phase(self, phase: str, detail: str = "") -> None:
-        self._guard("on_phase", self._event, f"phase: {phase}" + (f" ({detail})" if detail else ""), "INFO")
-        self._guard("on_phase", self._state, "phase", phase)
-
-    def on_frame(self, role: str, frame) -> None:
-        # Iteration frames arrive again in on_iteration with their features; log them once there.
-        if role == "iteration":
-            return
-        self._guard("on_frame", self._frame, role, frame)
-
-    def _frame(self, role: str, frame) -> None:
-        self._final_logged = self._final_logged or role == "final"
-        self._at(self._last_iteration)
-        image = np.asarray(frame.image)
-        small, _ = self._scaled(image)
-        camera = REFERENCE_ROLES.get(role)
-        if camera is not None:
-            # where on_reference shows it (under its camera): the same array is logged once
-            entity = f"{camera}/image"
-            self._log(entity, encoded_image(small), static=True)
-            self._static_images[entity] = frame.image
-        else:
-            self._log(f"frames/{role}", encoded_image(small))
-        self._log("log", rr.TextLog(f"frame {role}: seq {frame.sequence}, exposure {frame.exposure_s * 1e3:.2f} ms",
-                                        level="DEBUG"))
-
-    def on_reference(self, reference: ReferenceData) -> None:
-        self._guard("on_reference", self._reference, reference)
-        if self.kind == "reference" and self._close_on_result:
-            self.close()
-
-    def _reference(self, ref: ReferenceData) -> None:
-        self._ref_logged = True
-        self._at(0)
-        f = self._log_camera("world/ref_cam", ref.image, ref.intrinsics, ref.planes, static=True)
-        n = len(ref.features)
-        labels = ref.planes.label_of(ref.features.keypoints) if ref.planes is not None else np.zeros(n, np.int64)
-        self._log_points("world/ref_cam/features", ref.features, np.arange(n), f, _class_ids(labels), static=True)
-        t = np.asarray(ref.aux_translation_ee, dtype=np.float64).reshape(3)
-        self._log("world/aux_cam", rr.Transform3D(translation=t, mat3x3=np.eye(3)), static=True)
-        # the aux image itself only in the reference's own recording: an inspection shows its frustum
-        self._log_camera("world/aux_cam", ref.aux_image, ref.intrinsics, None, static=True,
-                         with_image=self.kind == "reference")
-        if ref.depth is not None:
-            self._depth(ref, ref.depth, static=True)
-        self._log("log", rr.TextLog(
-            f"reference {ref.meta.get('reference_id', '(new)')}: {n} features, "
-            f"{ref.planes.n_planes if ref.planes is not None else 0} planes, "
-            f"aux stage translation {np.linalg.norm(t) * 1e3:.1f} mm", level="INFO"))
-        self._flush()
-
-    def _depth(self, ref: ReferenceData, depth: ReferenceDepth, static: bool = False) -> None:
-        """Back-project the keypoint depth (metres along z) through the full-res K: reference frame."""
-        idx = np.asarray(depth.idx, dtype=np.int64)
-        uv1 = np.column_stack([depth.pts, np.ones(len(depth))])
-        X_ref = (uv1 @ ref.intrinsics.K_inv.T) * depth.depth[:, None]
-        labels = ref.planes.label_of(ref.features.keypoints[idx]) if ref.planes is not None else np.zeros(idx.size)
-        self._log("world/depth", rr.Points3D(X_ref, class_ids=_class_ids(labels), radii=0.01), static=static)
-
-    def on_iteration(self, ctx: IterationContext) -> None:
-        self._guard("on_iteration", self._iteration, ctx)
-
-    def _iteration(self, ctx: IterationContext) -> None:
-        rec, ref, view, est = ctx.record, ctx.reference, ctx.cur_view, ctx.estimate
-        if not self._ref_logged:      # the procedure may not call on_reference: log it once here
-            self._reference(ref)
-        self._last_iteration = rec.index
-        self._at(rec.index)
-        T_cur_ref, pose_text = self._pose_shown(ctx)
-        T_ref_cur = T_cur_ref.inverse()
-        self._log("world/cur_cam", rr.Transform3D(translation=T_ref_cur.t, mat3x3=T_ref_cur.R))
-        f_cur = self._log_camera("world/cur_cam", view.image, ref.intrinsics, view.planes)
-        f_ref = self._display_size(*ref.image.shape[:2])[1] / ref.image.shape[1]
-        if est is not None and len(est.inlier_ref_idx):
-            ri = np.asarray(est.inlier_ref_idx, dtype=np.int64)
-            ci = np.asarray(est.inlier_cur_idx, dtype=np.int64)
-            if ref.planes is not None:
-                labels = ref.planes.label_of(ref.features.keypoints[ri])
-            elif view.planes is not None:
-                labels = view.planes.label_of(view.features.keypoints[ci])
-            else:
-                labels = np.zeros(ri.size, np.int64)
-            cls = _class_ids(labels)
-            self._log_points("world/ref_cam/matches", ref.features, ri, f_ref, cls)
-            self._log_points("world/cur_cam/matches", view.features, ci, f_cur, cls)
-        else:
-            self._log("world/ref_cam/matches", rr.Clear(recursive=False))
-            self._log("world/cur_cam/matches", rr.Clear(recursive=False))
-        if ctx.depth is not None:
-            self._depth(ref, ctx.depth)
-        if np.isfinite(rec.scale_m):
-            self._log("metrics/scale_m", rr.Scalars(float(rec.scale_m)))
-        # One AFD entry per iteration, NaN (a gap in the plot) where the procedure skipped it
-        # (afd_every_iteration off): readers count iterations on this entity.
-        self._log("metrics/afd_px", rr.Scalars(float(rec.afd_px)))
-        self._log("metrics/n_matches", rr.Scalars(float(rec.n_matches)))
-        if rec.true_error_mm is not None:
-            self._log("metrics/error/position_mm", rr.Scalars(float(rec.true_error_mm)))
-            self._log("metrics/error/rotation_deg", rr.Scalars(float(rec.true_error_deg)))
-        he_text = self._hand_eye(rec.hand_eye)
-        motion_text = self._motion(rec)
-        if ref.meta.get("reference_id") and "reference_id" not in self._properties:
-            self._set_properties(reference_id=str(ref.meta["reference_id"]))
-        s_text = f"S={rec.scale_m * 1e3:.1f} mm" if np.isfinite(rec.scale_m) else \
-            f"S unknown (drawn {NOMINAL_TRANSLATION_M * 1e3:.0f} mm)"
-        rot_deg = np.degrees(T_cur_ref.rotation_angle())
-        afd_text = f"AFD {rec.afd_px:.2f} px" if np.isfinite(rec.afd_px) else "AFD not computed"
-        self._log("log", rr.TextLog(
-            f"iteration {rec.index}: {rec.n_matches} matches on {rec.planes} planes, {afd_text}, "
-            f"{s_text}, rotation {rot_deg:.3f} deg, compute {rec.compute_seconds:.2f} s, motion {rec.motion_seconds:.2f} s"
-            + f"; {pose_text}; {motion_text}" + he_text + (f" - {rec.note}" if rec.note else ""), level="INFO"))
-        self._flush()
-
-    def _pose_shown(self, ctx: IterationContext) -> tuple[Pose, str]:
-        """world/cur_cam's T_cur_ref (X_cur = R X_ref + t, metres): the metric pose the policy moved
-        by (after its scale refinement / PnP cross-check) when there was a move; else the raw
-        estimate with its direction scaled by S_i (or NOMINAL_TRANSLATION_M when S is unknown)."""
-        if ctx.move_pose is not None:
-            return ctx.move_pose, "camera: the pose used for the move"
-        rec = ctx.record
-        scale = rec.scale_m if np.isfinite(rec.scale_m) else NOMINAL_TRANSLATION_M
-        return (Pose(rec.R_cur_ref, np.asarray(rec.t_cur_ref, dtype=np.float64) * scale),
-                "camera: the estimate scaled by S (no move)")
-
-    def _motion(self, rec) -> str:
-        """The commanded T_ee_new (new ee pose in the current ee frame) and the axis positions
-        where this iteration's image was taken (mm / deg; SI for an axis of unknown kind), as
-        curves and a text fragment."""
-        shown = self._edge_positions(rec.axis_positions)
-        for key, value in shown.items():
-            self._log(f"{AXES_ENTITY}/{key}", rr.Scalars(value))
-        if rec.commanded is None:
-            return "no motion commanded"
-        t_mm = np.asarray(rec.commanded.t, dtype=np.float64) * 1e3
-        rot_deg = float(np.degrees(rec.commanded.rotation_angle()))
-        self._log(f"{MOTION_ENTITY}/translation_mm", rr.Scalars(float(np.linalg.norm(t_mm))))
-        self._log(f"{MOTION_ENTITY}/rotation_deg", rr.Scalars(rot_deg))
-        return (f"commanded T_ee_new t [{', '.join(f'{v:.2f}' for v in t_mm)}] mm, rotation {rot_deg:.3f} deg"
-                + "; axes " + ", ".join(f"{n} {v:.6g}" for n, v in shown.items()))
-
-    def _edge_positions(self, q: Mapping[str, float]) -> dict[str, float]:
-        """SI axis positions keyed ``<axis>_mm`` / ``<axis>_deg`` (daemon/rig_control.py's keys)."""
-        out: dict[str, float] = {}
-        for name, value in q.items():
-            linear = self._axis_linear.get(name)
-            if linear is None:
-                out[name] = float(value)
-            else:
-                out[f"{name}_mm" if linear else f"{name}_deg"] = float(value) * 1e3 if linear else math.degrees(value)
-        return out
-
-    def _hand_eye(self, he: dict | None) -> str:
-        """i2acr-he: the X this iteration's motion used and the estimate's 1-sigma, as scalars
-        (metrics/hand_eye/*) and a text fragment; nothing for policies with X = I."""
-        if not he:
-            return ""
-        est = he.get("estimate") or {}
-        rv = est.get("rotvec_deg", he["rotvec_deg"])
-        t_mm = est.get("t_mm", he["t_mm"])
-        self._log("metrics/hand_eye/rotation_deg", rr.Scalars(float(np.linalg.norm(rv))))
-        self._log("metrics/hand_eye/translation_mm", rr.Scalars(float(np.linalg.norm(t_mm))))
-        if "sigma_rot_deg" in est:
-            self._log("metrics/hand_eye/sigma_rotation_deg", rr.Scalars(float(est["sigma_rot_deg"])))
-            self._log("metrics/hand_eye/sigma_translation_mm", rr.Scalars(float(est["sigma_t_mm"])))
-        return (f", hand-eye {he['source']} (estimate rotvec [{', '.join(f'{v:.2f}' for v in rv)}] deg, "
-                f"t [{', '.join(f'{v:.0f}' for v in t_mm)}] mm"
-                + (f", 1 sigma {est['sigma_rot_deg']:.2f} deg / {est['sigma_t_mm']:.0f} mm)" if "sigma_rot_deg" in est
-                   else ")"))
-
-    def on_changes(self, reference: ReferenceData, final_image, changes) -> None:
-        self._guard("on_changes", self._changes, reference, np.asarray(final_image), changes)
-
-    def _changes(self, ref: ReferenceData, final: np.ndarray, changes) -> None:
-        """In the reference image as shown (world/ref_cam, image_max_side): the final image and the
-        maps are warped back by H_cur_ref^-1 at full resolution (the maps live in the final
-        image's frame), then downscaled like every image here; a changed pixel stays visible in
-        the shown map however small (any changed pixel in its footprint), the outlines are
-        scaled as the matches are. The reference itself is world/ref_cam/image, logged once."""
-        if not self._ref_logged:
-            self._reference(ref)
-        self._at(self._last_iteration + 1)
-        h, w = ref.image.shape[:2]
-        H_ref_cur = np.linalg.inv(np.asarray(changes.H_cur_ref, np.float64))
-
-        def back(img: np.ndarray, interp: int) -> np.ndarray:
-            return self._scaled(cv2.warpPerspective(img, H_ref_cur, (w, h), flags=interp))[0]
-
-        c = CHANGES_ENTITY
-        aligned = back(final, cv2.INTER_LINEAR)
-        f = self._scaled(ref.image)[1]
-        self._log(f"{c}/current_aligned", encoded_image(aligned))
-        grey = (lambda x: x if x.ndim == 2 else cv2.cvtColor(x, cv2.COLOR_BGR2GRAY))
-        self._log(f"{c}/difference", encoded_image(cv2.absdiff(grey(self._scaled(ref.image)[0]), grey(aligned))))
-        prob = back(np.round(changes.probability * 255).astype(np.uint8), cv2.INTER_LINEAR)
-        self._log(f"{c}/probability", encoded_image(prob, draw_order=0.5))
-        changed = back(changes.changed.astype(np.uint8) * 255, cv2.INTER_NEAREST) > 0
-        overlay = np.zeros(changed.shape + (4,), np.uint8)
-        overlay[changed] = CHANGED_BGRA
-        self._log(f"{c}/map", encoded_image(overlay, lossless=True, draw_order=1.0))
-        regions = changes.regions
-        if regions:
-            strips = [(np.vstack([r.polygon_ref_px, r.polygon_ref_px[:1]]) + 0.5) * f - 0.5 for r in regions]
-            self._log(f"{c}/regions", rr.LineStrips2D(
-                strips, colors=[REGION_COLOURS.get(r.status, REGION_COLOURS[""]) for r in regions],
-                labels=[f"{r.id}: {r.area_px:.0f} px" + (f", {r.area_mm2:.1f} mm^2" if r.area_mm2 is not None else "")
-                        for r in regions], radii=1.0, draw_order=3.0))
-        else:
-            self._log(f"{c}/regions", rr.Clear(recursive=False))
-        reg = changes.registration
-        how = "" if reg is None else f", registered by {reg.method.value} (confidence {reg.confidence:.2f})" + \
-            (f": {reg.warning}" if reg.warning else "")
-        self._log("log", rr.TextLog(
-            f"changes: {len(regions)} regions, {100 * changes.changed_fraction():.3f} % of the image changed, "
-            f"{100 * float(changes.comparable.mean()):.1f} % comparable{how}, {changes.seconds:.2f} s",
-            level="WARN" if reg is not None and reg.warning else "INFO"))
-        self._flush()
-
-    def on_result(self, result: InspectionResult) -> None:
-        self._guard("on_result", self._result, result)
-        if self._close_on_result:
-            self.close()
-        else:
-            self._guard("on_result", self._flush)
-
-    def _result(self, result: InspectionResult) -> None:
-        # After the last iteration, so per-iteration entities keep one entry per iteration.
-        self._last_iteration = max(self._last_iteration + 1, result.iterations)
-        self._at(self._last_iteration)       # later events (the daemon's last transitions) land here too
-        if result.final_image is not None and not self._final_logged:
-            small, _ = self._scaled(np.asarray(result.final_image))
-            self._log("frames/final", encoded_image(small))
-        self._set_properties(outcome=result.outcome.value, iterations=int(result.iterations),
-                             afd_px=float(result.afd_px) if np.isfinite(result.afd_px) else None)
-        level = {Outcome.CONVERGED: "INFO", Outcome.NOT_CONVERGED: "WARN", Outcome.ABORTED: "WARN",
-                 Outcome.DIVERGED: "ERROR", Outcome.FAILED: "ERROR"}[result.outcome]
-        err = "" if result.final_error_mm is None else \
-            f", remaining error {result.final_error_mm:.2f} mm / {result.final_error_deg:.3f} deg"
-        self._log("log", rr.TextLog(
-            f"result: {result.outcome.value} after {result.iterations} iterations ({result.reason}); "
-            f"AFD {result.afd_px:.2f} px{err}; rig {result.sim_seconds:.1f} s, compute {result.compute_seconds:.1f} s",
-            level=level))
