@@ -342,6 +342,7 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
     """Every scene of the folders (``quick``: the first two with changes); scenes without
     [[changes]] are run too (their change map must exist; F1 undefined, false alarms scored)."""
     from acr.daemon import inspection as insp
+    from acr.estimation.errors import EstimationError
     from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection
     from acr.daemon.observer import InspectionObserver
     from acr.estimation.policies import make_policy
@@ -370,7 +371,15 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
             with rig:
                 config = InspectionConfig()
                 T_world_ref = rig.true_T_world_cam()
-                reference = capture_reference(rig, "bench", config, InspectionObserver())
+                try:
+                    reference = capture_reference(rig, "bench", config, InspectionObserver())
+                except EstimationError as exc:     # the daemon refuses such a reference the same way
+                    row = {"scene": path.stem, "folder": Path(folder).name, "outcome": "reference refused",
+                           "reason": str(exc), "has_changes": bool(scene.changes), "f1": float("nan"),
+                           "false_alarm_pct": float("nan"), "note": "no reference", "wall_s": time.perf_counter() - t0}
+                    print(f"  twin {row['folder']}/{row['scene']}: reference refused ({exc})", flush=True)
+                    rows.append(row)
+                    continue
                 rig.set_epoch("inspection")
                 rig.go_to_start_pose()
                 insp.detect_changes = recording_detect
@@ -491,14 +500,17 @@ def main(argv: list[str] | None = None) -> int:
         md += ["## (b) twin after a real inspection (i2acr, start pose of each scene, inspection light)", "",
                "| scene | outcome | final error mm | true changes >= 3 px | F1 | false alarms % | regions |",
                "|---|---|---|---|---|---|---|"]
-        md += [f"| {r['folder']}/{r['scene']} | {r['outcome']} | {r['final_error_mm'] or float('nan'):.2f} | "
+        md += [f"| {r['folder']}/{r['scene']} | {r['outcome']} | {r.get('final_error_mm') or float('nan'):.2f} | "
                f"{r.get('true_changes', '-')} | {r.get('f1', float('nan')):.3f} | {r.get('false_alarm_pct', float('nan')):.3f} | "
                f"{r.get('regions', '-')} |" for r in rows]
         if ok:
             md += ["", f"mean over {len(ok)} scenes: F1 {np.mean([r['f1'] for r in ok]):.3f}, false alarms "
                    f"{np.mean([r['false_alarm_pct'] for r in ok]):.3f} % (max {max(r['false_alarm_pct'] for r in ok):.3f} %)"]
-        mapped = sum(r.get("note") != "no change map" for r in rows)
-        md += ["", f"runs with a change map: {mapped} of {len(rows)} (registration: "
+        refused = sum(r.get("note") == "no reference" for r in rows)
+        mapped = sum("note" not in r for r in rows)
+        md += ["", f"runs with a change map: {mapped} of {len(rows) - refused} inspections"
+               + (f" ({refused} scene(s) whose reference capture was refused: no inspection)" if refused else "")
+               + " (registration: "
                + ", ".join(f"{(r.get('registration') or {}).get('method', 'given')}" for r in rows) + ")"]
         diag = [r for r in rows if "diagnosis" in r and np.isfinite(r.get("f1", float("nan")))]
         if diag:
