@@ -111,7 +111,7 @@ def test_check_limits_names_the_axis():
     (lambda c: c["axes"][0].__setitem__("axis", [1, 1, 0]), r"^\[chain\.axes\[0\]\] option 'axis' = \[1, 1, 0\]: expected a unit vector"),
     (lambda c: c["axes"][4].__setitem__("type", "prismatic"), r"^\[chain\.axes\[4\]\] option 'type' = 'prismatic': not one of linear, rotary$"),
     (lambda c: c["axes"][5].__setitem__("name", "x"), r"^\[chain\.axes\[5\]\] option 'name' = 'x': duplicate axis name$"),
-    (lambda c: c["axes"][0].__setitem__("home_mm", 500), r"^\[chain\.axes\[0\]\] option 'home_mm' = 500: must be <= 200$"),
+    (lambda c: c["axes"][0].__setitem__("home_mm", 500), r"^\[chain\.axes\[0\]\] option 'home_mm' = 500: outside limits_mm \[-200, 200\]$"),
     (lambda c: c.__setitem__("ee_offset_mm", "0"), r"^\[chain\] option 'ee_offset_mm' = '0': expected 3 numbers$"),
 ])
 def test_config_errors_name_the_key(mutate, pattern):
