@@ -217,11 +217,16 @@ def summarise_fgcd(rows: list[dict]) -> tuple[list[str], dict]:
     return lines, summary
 
 
-def true_change_mask(renderer, T_world_cam, seed: int) -> np.ndarray:
+def change_renders(renderer, T_world_cam, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The inspection renders with and without the changes and their per-pixel difference level."""
     a = renderer.render(T_world_cam, "inspection", seed, changed=True).image
     b = renderer.render(T_world_cam, "inspection", seed, changed=False).image
     d = cv2.absdiff(a, b)
-    return (d.max(axis=2) if d.ndim == 3 else d) > TRUTH_LEVEL
+    return a, b, (d.max(axis=2) if d.ndim == 3 else d)
+
+
+def true_change_mask(renderer, T_world_cam, seed: int) -> np.ndarray:
+    return change_renders(renderer, T_world_cam, seed)[2] > TRUTH_LEVEL
 
 
 def score_twin(pred: np.ndarray, truth: np.ndarray, unscored: np.ndarray | None = None) -> dict:
@@ -248,26 +253,27 @@ def score_twin(pred: np.ndarray, truth: np.ndarray, unscored: np.ndarray | None 
             "true_px": int(t.sum()), "detected_px": int(pred.sum())}
 
 
+def _rendered_depth_warp(renderer, intr, T_world_src, epoch: str, T_world_dst, **kw):
+    """The true warp of the ``src`` camera's pixels into the ``dst`` camera, from the depth of the
+    render at ``T_world_src`` under ``epoch`` (nan on background) and the true relative pose."""
+    from acr.estimation.changes.align import depth_warp
+
+    depth = renderer.render(T_world_src, epoch, 0).depth.astype(np.float64)
+    depth[~np.isfinite(depth)] = np.nan
+    T_dst_src = T_world_dst.inverse() @ T_world_src
+    return depth_warp(depth, 1.0, intr, T_dst_src.R, T_dst_src.t, **kw)
+
+
 def true_backward_map(renderer, intr, T_world_ref, T_world_cur) -> tuple[np.ndarray, np.ndarray]:
     """(x_ref, y_ref) full-res reference pixel of every current pixel, from the current render's
     depth at the true pose (nan on background): the twin's true warp (occlusions ignored)."""
-    from acr.estimation.changes.align import depth_warp
-
-    depth = renderer.render(T_world_cur, "inspection", 0).depth.astype(np.float64)
-    depth[~np.isfinite(depth)] = np.nan
-    T_ref_cur = T_world_ref.inverse() @ T_world_cur
-    dw = depth_warp(depth, 1.0, intr, T_ref_cur.R, T_ref_cur.t)      # current pixels -> reference pixels
+    dw = _rendered_depth_warp(renderer, intr, T_world_cur, "inspection", T_world_ref)   # current -> reference pixels
     return dw.x_cur, dw.y_cur
 
 
 def oracle_dense_warp(renderer, intr, T_world_ref, T_world_cur):
     """ORACLE: the true forward warp from the reference render's depth and the true relative pose."""
-    from acr.estimation.changes.align import depth_warp
-
-    depth = renderer.render(T_world_ref, "reference", 0).depth.astype(np.float64)
-    depth[~np.isfinite(depth)] = np.nan
-    T_cur_ref = T_world_cur.inverse() @ T_world_ref
-    return depth_warp(depth, 1.0, intr, T_cur_ref.R, T_cur_ref.t, source="oracle")
+    return _rendered_depth_warp(renderer, intr, T_world_ref, "reference", T_world_cur, source="oracle")
 
 
 def used_backward_map(ref_shape, cur_shape, kw: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -306,10 +312,7 @@ def diagnose_twin(rig, result, recorded: dict, T_world_ref, seed: int) -> dict:
     true = true_backward_map(renderer, intr, T_world_ref, T_cur)
     used = used_backward_map(ref.shape[:2], cur.shape[:2], kw)
     res = recorded["result"]
-    a = renderer.render(T_cur, "inspection", seed + 1000, changed=True).image
-    b = renderer.render(T_cur, "inspection", seed + 1000, changed=False).image
-    dlev = cv2.absdiff(a, b)
-    dlev = dlev.max(axis=2) if dlev.ndim == 3 else dlev
+    a, b, dlev = change_renders(renderer, T_cur, seed + 1000)
     truth = dlev > TRUTH_LEVEL
     out = {"residual_comparable": _residual_stats(used, true, res.comparable),
            "residual_changes": _residual_stats(used, true, truth & res.comparable),

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -553,8 +553,7 @@ def load_scene(path: str | Path) -> Scene:
         d = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SceneError(f"{p.name}: not valid TOML ({exc})") from None
-    sc = parse_scene(d, source=p.name, base_dir=p.parent)
-    return Scene(**{**{k: getattr(sc, k) for k in sc.__dataclass_fields__}, "path": p})
+    return replace(parse_scene(d, source=p.name, base_dir=p.parent), path=p)
 
 
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
