@@ -233,6 +233,8 @@ def align(ref_work: np.ndarray, cur_shape: tuple[int, int], scale: float, H_cur_
     ones = np.full(ref_work.shape[:2], 255, np.uint8)
     valid = cv2.warpPerspective(ones, Hw, (w, h), flags=cv2.INTER_NEAREST) > 0
     border = np.zeros((h, w), bool)
+    r = max(1, int(round(BORDER_PX * scale)))
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)         # the border's dilation (BORDER_PX)
     if planes is not None and warps:
         # Reference labels at working resolution, then each warped plane overwrites its pixels.
         lab_ref = cv2.resize(planes.labels.astype(np.int16), (ref_work.shape[1], ref_work.shape[0]),
@@ -247,8 +249,6 @@ def align(ref_work: np.ndarray, cur_shape: tuple[int, int], scale: float, H_cur_
             wk = cv2.warpPerspective(ref_work, Hk, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
             out[mk] = wk[mk]
             lab_cur[mk] = pw.label
-        r = max(1, int(round(BORDER_PX * scale)))
-        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
         border = cv2.dilate(lab_cur, k) != cv2.erode(lab_cur, k)
     dense_fraction = 0.0
     if dense is not None:
@@ -263,8 +263,6 @@ def align(ref_work: np.ndarray, cur_shape: tuple[int, int], scale: float, H_cur_
             valid = np.where(known, inside, valid)
             # Where the depth-aware warp holds, the plane borders are no longer where two warps
             # meet; its own tears (occlusion edges) are.
-            r = max(1, int(round(BORDER_PX * scale)))
-            k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
             tear = cv2.dilate(tear.astype(np.uint8), k) > 0
             border = np.where(known, tear, border | (cv2.dilate(known.astype(np.uint8), k) > 0) & ~known)
             dense_fraction = float(known.mean())

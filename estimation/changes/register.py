@@ -122,6 +122,15 @@ def _corner_shift(H: np.ndarray, H0: np.ndarray, shape: tuple[int, int]) -> floa
     return float(np.abs(cv2.perspectiveTransform(c, H) - cv2.perspectiveTransform(c, H0)).max())
 
 
+def _representations(gr: np.ndarray, gc: np.ndarray, s: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(a, b, Sa, Sb): the current and reference gradient representations at ``s`` of the
+    current image's size (the reference's at the same field of view) and their scalings."""
+    a = gradient_representation(gc, s)
+    b = gradient_representation(gr, s * gc.shape[1] / gr.shape[1])
+    return a, b, _scaling(gc.shape, a.shape), _scaling(gr.shape, b.shape)
+
+
 def dense_homography(ref: np.ndarray, cur: np.ndarray, H_init: np.ndarray | None = None,
                      levels_px: tuple[int, ...] | None = None) -> tuple[np.ndarray, float] | None:
     """(H_cur_ref, correlation) by ECC on the gradient representation, coarse-to-fine from
@@ -135,9 +144,7 @@ def dense_homography(ref: np.ndarray, cur: np.ndarray, H_init: np.ndarray | None
     cc = 0.0
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ECC_ITERATIONS, ECC_EPS)
     for k, s in enumerate(levels):
-        a = gradient_representation(gc, s)
-        b = gradient_representation(gr, s * gc.shape[1] / gr.shape[1])
-        Sa, Sb = _scaling(gc.shape, a.shape), _scaling(gr.shape, b.shape)
+        a, b, Sa, Sb = _representations(gr, gc, s)
         starts = [Sb @ H_ref_cur @ np.linalg.inv(Sa)]
         if k == 0 and H_init is None and a.shape == b.shape:
             # From identity ECC catches a few pixels at the coarsest level; a shift found by
@@ -175,9 +182,7 @@ def refine_by_flow(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, max_side: in
     corner by more than FLOW_MAX_MOVE_PX (the coarse stages are within ~2 px)."""
     gr, gc = _grey(ref), _grey(cur)
     s = min(1.0, max_side / max(gc.shape))
-    a = gradient_representation(gc, s)
-    b = gradient_representation(gr, s * gc.shape[1] / gr.shape[1])
-    Sa, Sb = _scaling(gc.shape, a.shape), _scaling(gr.shape, b.shape)
+    a, b, Sa, Sb = _representations(gr, gc, s)
     bw = cv2.warpPerspective(b, Sa @ H @ np.linalg.inv(Sb), (a.shape[1], a.shape[0]), flags=cv2.INTER_LINEAR)
     # 8 bits for LK: the representation is ~1 on texture, a few units on strong edges.
     A, B = (np.clip(x * np.float32(64.0), 0, 255).astype(np.uint8) for x in (a, bw))
