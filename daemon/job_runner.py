@@ -149,7 +149,7 @@ class JobRunner:
                     job.job_id, job.kind.value, job.site, decision.kind, exc)
             job.error, job.error_kind, job.hint = getattr(exc, "message", None) or str(exc), decision.kind, decision.hint
             if job.kind is JobKind.INSPECT:
-                job.result_id = self._store_failed(job, started, exc)
+                job.result_id = self._store_failed(job, started, exc, decision.kind)
             next_state = decision.state
             self.recording.event(f"fault [{decision.kind}]: {job.error}"[:300], "ERROR")
             if decision.kind == "internal":
@@ -285,11 +285,11 @@ class JobRunner:
         job.error, job.error_kind, job.hint = str(rig.last_error), decision.kind, decision.hint
         return decision.state
 
-    def _store_failed(self, job: JobRecord, started: float, exc: BaseException) -> str | None:
-        """An inspection that raised is still a result (FAILED), so history shows it."""
+    def _store_failed(self, job: JobRecord, started: float, exc: BaseException, kind: str) -> str | None:
+        """An inspection that raised is still a result (FAILED), so history shows it; ``kind``:
+        ``exc``'s error kind (daemon/faults.py classify, as run() found it)."""
         store = self.res.store
         assert store is not None
-        kind = classify(exc).kind
         # a device that stopped answering would cost its reply timeout per read
         positions = dict(self.res.rig.known_positions) if kind == "communication" and self.res.rig is not None \
             else self.res.positions_or({})
