@@ -75,6 +75,41 @@ def best_threshold_f1(score: np.ndarray, truth: np.ndarray) -> float:
     return float(np.max(2 * tp / (np.arange(1, t.size + 1) + t.sum())))
 
 
+# The chromaticity-difference peer's one global threshold, chosen on the tune half (Db-1, Db-2,
+# n = 98: mean F1 0.446 at 0.19, over 0.05-0.6 in steps of 0.01) and applied unchanged elsewhere.
+PEER_CHROMA_THRESHOLD = 0.19
+
+
+def _ssim(a: np.ndarray, b: np.ndarray, sigma: float = 3.0) -> np.ndarray:
+    """Per-pixel SSIM of two grey float32 images (Wang et al. 2004, Gaussian window)."""
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    g = lambda x: cv2.GaussianBlur(x, (0, 0), sigma)
+    ma, mb = g(a), g(b)
+    va, vb, cab = g(a * a) - ma * ma, g(b * b) - mb * mb, g(a * b) - ma * mb
+    return ((2 * ma * mb + c1) * (2 * cab + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
+
+
+def peer_scores(ref_in_cur: np.ndarray, cur: np.ndarray) -> dict[str, np.ndarray]:
+    """Change scores a user would try before ours, on the same registered pair: the grey absolute
+    difference (the issue's baseline), 1 - SSIM (sigma 3 px) and the chromaticity difference
+    (L1 of (b, g, r) / (b + g + r), smoothed by sigma 2 px: blind to shading and shadows)."""
+    r, c = ref_in_cur.astype(np.float32), cur.astype(np.float32)
+    gr, gc = r.mean(axis=2), c.mean(axis=2)
+    chroma = lambda x: x / np.maximum(x.sum(axis=2, keepdims=True), 10.0)
+    return {"absdiff": np.abs(gr - gc), "ssim": 1.0 - _ssim(gr, gc),
+            "chroma": cv2.GaussianBlur(np.abs(chroma(r) - chroma(c)).sum(axis=2), (0, 0), 2.0)}
+
+
+def peer_row(ref_in_cur: np.ndarray, cur: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict:
+    """The peers' F1 inside ``valid``: each at its ORACLE threshold (best for this very pair), and
+    the chromaticity peer at its tune-half threshold (what a user could actually run)."""
+    sc = peer_scores(ref_in_cur, cur)
+    return {"baseline_oracle_f1": best_threshold_f1(sc["absdiff"][valid], gt[valid]),
+            "peer_ssim_oracle_f1": best_threshold_f1(sc["ssim"][valid], gt[valid]),
+            "peer_chroma_oracle_f1": best_threshold_f1(sc["chroma"][valid], gt[valid]),
+            "peer_chroma_f1": f1(sc["chroma"][valid] >= PEER_CHROMA_THRESHOLD, gt[valid])}
+
+
 def _pair_registration(ref: np.ndarray, cur: np.ndarray, feats: dict, ref_name: str, cur_name: str) -> dict:
     """The detector's own registration of one pair (what detect_changes does without geometry),
     with each image's features extracted once per group: keyword arguments for detect_changes."""
@@ -113,13 +148,12 @@ def run_fgcd(groups: list[str], combos: list[tuple[int, int]], register: str = "
             except EstimationError as exc:      # no map: F1 0, counted
                 res = None
                 note = f"{type(exc).__name__}: {exc}"
+            valid = mask & (cv2.warpPerspective(np.full(ref.shape[:2], 255, np.uint8), H,
+                                                (cur.shape[1], cur.shape[0]), flags=cv2.INTER_NEAREST) > 0)
             if res is None:
-                diff = np.abs(cv2.warpPerspective(ref, H, (cur.shape[1], cur.shape[0])).astype(np.float32).mean(axis=2)
-                              - cur.astype(np.float32).mean(axis=2))
-                valid = mask & (cv2.warpPerspective(np.full(ref.shape[:2], 255, np.uint8), H,
-                                                    (cur.shape[1], cur.shape[0]), flags=cv2.INTER_NEAREST) > 0)
+                ref_group = cv2.warpPerspective(ref, H, (cur.shape[1], cur.shape[0]))
                 rows.append({"group": g, "ref_light": i, "cur_light": j, "f1": 0.0,
-                             "baseline_oracle_f1": best_threshold_f1(diff[valid], gt[valid]), "seconds": float("nan"),
+                             **peer_row(ref_group, cur, gt, valid), "seconds": float("nan"),
                              "registration": "none", "note": note})
                 print(f"  FGCD {g} 1-{i} vs 2-{j}: NO MAP ({note})", flush=True)
                 continue
@@ -128,9 +162,6 @@ def run_fgcd(groups: list[str], combos: list[tuple[int, int]], register: str = "
                                                 borderMode=cv2.BORDER_REPLICATE)
             else:
                 ref_group = res.ref_aligned
-            diff = np.abs(ref_group.astype(np.float32).mean(axis=2) - cur.astype(np.float32).mean(axis=2))
-            valid = mask & (cv2.warpPerspective(np.full(ref.shape[:2], 255, np.uint8), H,
-                                                (cur.shape[1], cur.shape[0]), flags=cv2.INTER_NEAREST) > 0)
             ours = f1(res.changed[valid], gt[valid])
             # False alarms: detected outside the ground truth, % of the scored area (beside the
             # detector's stated rate, which bounds the unchanged pixels above its base threshold).
@@ -139,8 +170,9 @@ def run_fgcd(groups: list[str], combos: list[tuple[int, int]], register: str = "
             reg = getattr(res, "registration", None)        # None: a detector before registration was reported
             reg_name = reg.method.value if reg is not None else ("given" if register == "group" else "features")
             reg_conf = reg.confidence if reg is not None else float("nan")
-            base = best_threshold_f1(diff[valid], gt[valid])
-            rows.append({"group": g, "ref_light": i, "cur_light": j, "f1": ours, "baseline_oracle_f1": base,
+            peers = peer_row(ref_group, cur, gt, valid)
+            base = peers["baseline_oracle_f1"]
+            rows.append({"group": g, "ref_light": i, "cur_light": j, "f1": ours, **peers,
                          "seconds": res.seconds, "registration": reg_name, "registration_confidence": reg_conf,
                          "false_alarm_pct": fa_pct, "stated_rate_pct": 100.0 * noise.get("false_alarm_rate", float("nan")),
                          "evidence_threshold": noise.get("evidence_threshold", float("nan"))})
@@ -203,6 +235,22 @@ def summarise_fgcd(rows: list[dict]) -> tuple[list[str], dict]:
         lines.append(f"| {g} | {len(sel)} | {ours:.3f} | {base:.3f} | {ours / max(base, 1e-9):.2f}x | "
                      f"{sum(r.get('registration') == 'none' for r in sel)} | "
                      + (f"{np.mean(fa):.2f}, {max(fa):.2f}" if fa else "-") + f" | {', '.join(map(str, stated)) or '-'} |")
+    lines += ["", "Peers on the same pairs (each registered with its group's homography; ORACLE: the threshold "
+              "best for each pair, chosen with its ground truth; the chromaticity peer also at one threshold "
+              f"chosen on the tune half, {PEER_CHROMA_THRESHOLD}):", "",
+              "| groups | n pairs | F1 ours | abs. difference (oracle) | 1 - SSIM (oracle) | chromaticity (oracle) | "
+              "chromaticity (tune threshold) | ours / strongest oracle peer |", "|---|---|---|---|---|---|---|---|"]
+    peer_keys = ("baseline_oracle_f1", "peer_ssim_oracle_f1", "peer_chroma_oracle_f1")
+    for name, groups in [("tune", TUNE_GROUPS), ("validation", VALIDATION_GROUPS)] + [
+            (g, (g,)) for g in sorted({r["group"] for r in rows})]:
+        sel = [r for r in rows if r["group"] in groups and "peer_chroma_f1" in r]
+        if not sel:
+            continue
+        m = {k: float(np.mean([r[k] for r in sel])) for k in ("f1", "peer_chroma_f1") + peer_keys}
+        strongest = max(m[k] for k in peer_keys)
+        lines.append(f"| {name} | {len(sel)} | {m['f1']:.3f} | " + " | ".join(f"{m[k]:.3f}" for k in peer_keys)
+                     + f" | {m['peer_chroma_f1']:.3f} | {m['f1'] / max(strongest, 1e-9):.2f}x |")
+        summary.setdefault(name, {}).update({k: m[k] for k in ("peer_chroma_f1",) + peer_keys[1:]})
     lines += ["", "Per lighting combination (validation half, mean over its groups; ref light i rows, cur light j "
               "columns; ours / baseline-oracle):", "",
               "| i \\ j | " + " | ".join(str(j) for j in range(1, 8)) + " |", "|---" * 8 + "|"]
