@@ -389,9 +389,10 @@ def diagnose_twin(rig, result, recorded: dict, T_world_ref, seed: int) -> dict:
 
 
 def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool = False,
-             only: tuple[str, ...] = ()) -> list[dict]:
+             only: tuple[str, ...] = (), bracket_clipped_frac: float | None = None) -> list[dict]:
     """Every scene of the folders (``quick``: the first two with changes); scenes without
-    [[changes]] are run too (their change map must exist; F1 undefined, false alarms scored)."""
+    [[changes]] are run too (their change map must exist; F1 undefined, false alarms scored).
+    ``bracket_clipped_frac``: InspectionConfig's (None: its default; 1: no bracket)."""
     from acr.daemon import inspection as insp
     from acr.estimation.errors import EstimationError
     from acr.daemon.inspection import InspectionConfig, capture_reference, run_inspection
@@ -420,7 +421,8 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
             rig = TwinRig(scene, seed=seed)
             recorded.clear()
             with rig:
-                config = InspectionConfig()
+                config = InspectionConfig() if bracket_clipped_frac is None else \
+                    InspectionConfig(bracket_clipped_frac=bracket_clipped_frac)
                 T_world_ref = rig.true_T_world_cam()
                 try:
                     reference = capture_reference(rig, "bench", config, InspectionObserver())
@@ -439,7 +441,7 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
                 finally:
                     insp.detect_changes = detect
                 row = {"scene": path.stem, "folder": Path(folder).name, "outcome": result.outcome.value,
-                       "reason": result.reason,
+                       "reason": result.reason, "sim_seconds": result.sim_seconds,
                        "final_error_mm": result.final_error_mm, "iterations": result.iterations,
                        "has_changes": bool(scene.changes)}
                 if result.change_map is None:
@@ -450,6 +452,11 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
                     row["regions"] = result.changes["n_regions"]
                     row["detector_seconds"] = result.changes["seconds"]
                     row["registration"] = result.changes.get("registration")
+                    row["bracket"] = result.changes.get("bracket")
+                    if row["bracket"] and row["bracket"].get("fused") and recorded:
+                        # paired: the same final image and geometry mapped without the bracket
+                        single = detect(recorded["args"][0], result.final_image, **recorded["kwargs"])
+                        row["single_exposure"] = score_twin(single.changed, truth)
                     row["dense_warp_fraction"] = recorded["result"].diagnostics.get("dense_warp_fraction") if recorded else None
                     if diagnose and recorded:
                         row["diagnosis"] = diagnose_twin(rig, result, recorded, T_world_ref, seed)
@@ -457,6 +464,11 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
             print(f"  twin {row['folder']}/{row['scene']}: {row['outcome']} ({row['reason'][:120]}), F1 {row.get('f1', float('nan')):.3f}, "
                   f"false alarms {row.get('false_alarm_pct', float('nan')):.3f} %, "
                   f"{row.get('true_changes', 0)} true changes, {row['wall_s']:.0f} s", flush=True)
+            if row.get("bracket"):
+                print("    bracket: " + json.dumps(row["bracket"]), flush=True)
+            if "single_exposure" in row:
+                print(f"    the same final image unbracketed: F1 {row['single_exposure']['f1']:.3f}, false alarms "
+                      f"{row['single_exposure']['false_alarm_pct']:.3f} %", flush=True)
             if "diagnosis" in row:
                 print("    " + json.dumps(row["diagnosis"], default=float), flush=True)
             rows.append(row)
@@ -529,6 +541,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="FGCD: one homography per group (default) or each pair registered by the detector "
                          "(as `acr estimate changes`)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--bracket-clipped-frac", type=float, default=None,
+                    help="twin: the inspection's bracket_clipped_frac (default: InspectionConfig's; 1: no bracket)")
     ap.add_argument("--tag", default="", help="results to change_bench_TAG.md/.json (runs side by side)")
     args = ap.parse_args(argv)
     everything = not (args.fgcd or args.twin is not None or args.time)
@@ -545,7 +559,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.twin is not None or everything:
         folders = args.twin or [str(REPO / "twin" / "scenes" / "validation")]
         print("twin:", flush=True)
-        rows = run_twin(folders, args.seed, args.diagnose, args.quick, tuple(x for x in args.scenes.split(",") if x))
+        rows = run_twin(folders, args.seed, args.diagnose, args.quick, tuple(x for x in args.scenes.split(",") if x),
+                        args.bracket_clipped_frac)
         out["twin"] = rows
         ok = [r for r in rows if np.isfinite(r.get("f1", float("nan")))]
         md += ["## (b) twin after a real inspection (i2acr, start pose of each scene, inspection light)", "",
@@ -557,6 +572,13 @@ def main(argv: list[str] | None = None) -> int:
         if ok:
             md += ["", f"mean over {len(ok)} scenes: F1 {np.mean([r['f1'] for r in ok]):.3f}, false alarms "
                    f"{np.mean([r['false_alarm_pct'] for r in ok]):.3f} % (max {max(r['false_alarm_pct'] for r in ok):.3f} %)"]
+            bracketed = [r for r in ok if "single_exposure" in r]
+            if bracketed:
+                one = [r.get("single_exposure", r) for r in ok]
+                md += ["", f"{len(bracketed)} of {len(ok)} final images bracketed ("
+                       + ", ".join(f"{r['scene']} {r['single_exposure']['f1']:.3f} -> {r['f1']:.3f}" for r in bracketed)
+                       + f"); the same final images unbracketed: mean F1 {np.mean([r['f1'] for r in one]):.3f}, false "
+                       f"alarms {np.mean([r['false_alarm_pct'] for r in one]):.3f} %"]
         refused = sum(r.get("note") == "no reference" for r in rows)
         mapped = sum("note" not in r for r in rows)
         md += ["", f"runs with a change map: {mapped} of {len(rows) - refused} inspections"

@@ -150,7 +150,8 @@ class EmulatedRig(AxesRig):
                         "driver": "modbus-tcp", "host": "127.0.0.1", "port": emu.port, "device_id": 1,
                         "travel_min_deg": math.degrees(j.limits.low), "travel_max_deg": math.degrees(j.limits.high),
                         "speed_deg_s": math.degrees(motion.speed), "accel_deg_s2": math.degrees(motion.accel)}).settings)
-            source = TwinFrameSource(self._render, self.stage.T_world_cam, lambda: self._epoch)
+            source = TwinFrameSource(self._render, self.stage.T_world_cam, lambda: self._epoch,
+                                     render_at_exposure=self._render)
             self.trigger_emulator = TriggerBoardEmulator(source.on_trigger)
             try:
                 board = TriggerBoard(self.trigger_emulator.port, reply_timeout_s=trigger_reply_timeout_s,
@@ -166,9 +167,9 @@ class EmulatedRig(AxesRig):
             self._release(axes, camera)
             raise
 
-    def _render(self, T_world_cam: Pose, epoch: str, count: int) -> np.ndarray:
+    def _render(self, T_world_cam: Pose, epoch: str, count: int, exposure_scale: float = 1.0) -> np.ndarray:
         seed = None if self._seed is None else int(np.random.SeedSequence([self._seed, count]).generate_state(1)[0])
-        return self.renderer.render(T_world_cam, epoch, seed).image
+        return self.renderer.render(T_world_cam, epoch, seed, exposure_scale=exposure_scale).image
 
     # -- twin-only controls, delegated to the twin objects ---------------------------------
     @property

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from acr.drivers.errors import DriverError, MotionAborted
+from acr.drivers.errors import DriverError, MotionAborted, NotSupportedError
 from acr.drivers.rig import Frame, Rig
 from acr.estimation.acr_policy import (
     ACRPolicy, Decision, I2ACRPolicy, Observation, Verdict, pure_translation_depth,
@@ -35,6 +35,7 @@ from acr.estimation.changes import ChangeConfig, ChangeResult, detect_changes, p
 from acr.estimation.changes import Registration, RegistrationMethod
 from acr.estimation.changes import register as register_pair
 from acr.estimation.changes.align import DenseWarp, dense_warp_homography, depth_warp
+from acr.estimation.changes.exposure import clipped_fraction, fuse_exposures
 from acr.estimation.changes.regions import depth_from_sparse
 from acr.estimation.errors import EstimationError, TooFewFeaturesError, numerical_errors
 from acr.estimation.features import FeatureConfig, MatchConfig, extract_features, match_features
@@ -67,6 +68,13 @@ LOOP_GUARD_ITERATIONS = 1000
 # An inspection that did not converge returns to the pose of its best estimate when the last
 # one is worse by more than this (px; the estimates' own noise near the goal, ~0.1-0.3 px).
 RETURN_MARGIN_PX = 0.3
+# The bracket of a clipping final image (``_bracketed``): the first short exposure is this times
+# the configured one (2 stops: 1.9x the levels after a gamma of 2.2), each next one this times
+# the last while the short one still clips more than bracket_clipped_frac, down to the minimum.
+BRACKET_STEP = 0.25
+BRACKET_MIN_SCALE = 1.0 / 64
+# The rig is still where it took the final image when every axis is within this (m or rad).
+BRACKET_SAME_POSE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -94,6 +102,9 @@ class InspectionConfig:
     # path) and the largest stage translation from the reference (metres).
     survey_views: int = DEFAULT_VIEWS
     survey_max_baseline_m: float = DEFAULT_MAX_BASELINE_M
+    # A final image that clips on more than this share of its pixels is bracketed (a shorter
+    # exposure fused where it clips, estimation/changes/exposure.py) before the change map; 1: never.
+    bracket_clipped_frac: float = 0.01
 
     def survey_config(self) -> SurveyConfig:
         return SurveyConfig(views=self.survey_views, max_baseline_m=self.survey_max_baseline_m)
@@ -463,6 +474,88 @@ def final_changes(reference: ReferenceData, image: np.ndarray, cur_points: np.nd
         return None
 
 
+@dataclass(frozen=True)
+class Bracket:
+    """What the bracket of the final image did: the exposures taken (s; the first is the final
+    image's), their clipped shares, the rig time they cost, the fusion (exposure.py) or why not."""
+
+    exposures_s: tuple[float, ...]
+    clipped: tuple[float, ...]
+    rig_seconds: float
+    fused: dict | None = None
+    why_not: str = ""
+
+    def to_json(self) -> dict:
+        return {"exposures_s": [round(e, 6) for e in self.exposures_s], "clipped": [round(c, 5) for c in self.clipped],
+                "rig_seconds": round(self.rig_seconds, 4), "fused": self.fused, "why_not": self.why_not}
+
+
+def _still_at(rig: Rig, positions: dict[str, float]) -> bool:
+    try:
+        now = rig.axis_positions()
+    except DriverError:
+        return False
+    return bool(positions) and all(abs(now.get(k, math.inf) - v) <= BRACKET_SAME_POSE for k, v in positions.items())
+
+
+def _bracketed(rig: Rig, site: str, image: np.ndarray, positions: dict[str, float], config: InspectionConfig,
+               observer: InspectionObserver) -> tuple[np.ndarray, Bracket | None]:
+    """The image to map: the final ``image`` itself, or, when more than
+    ``config.bracket_clipped_frac`` of it clips and the rig is still at ``positions`` (where it
+    was taken), ``image`` fused with a shorter exposure of the same view (BRACKET_STEP, down to
+    BRACKET_MIN_SCALE while the short one still clips more than the fraction). A rig that cannot
+    set its exposure, a capture that fails or a fusion that cannot relate the two leave
+    ``image``, logged (Bracket.why_not)."""
+    clipped = clipped_fraction(image)
+    if clipped <= config.bracket_clipped_frac:
+        return image, None
+    shorts: list[Frame] = []
+    t0, wall0 = rig.elapsed_seconds(), time.perf_counter()
+
+    def done(out: np.ndarray, fused: dict | None, why_not: str) -> tuple[np.ndarray, Bracket]:
+        spent = rig.elapsed_seconds() - t0 or time.perf_counter() - wall0     # wall time on wall rigs
+        # the final image's exposure: the configured one, which the first short one divides
+        first = shorts[0] if shorts else None
+        scale = 0.0 if first is None else float(first.meta.get("exposure_scale", BRACKET_STEP))
+        long_s = first.exposure_s / scale if first is not None and scale > 0 else 0.0
+        b = Bracket((long_s, *(f.exposure_s for f in shorts)), (clipped, *(clipped_fraction(f.image) for f in shorts)),
+                    spent, fused, why_not)
+        if why_not:
+            log.warning("change map of %s: %.1f %% of the final image clips; not bracketed (%s)", site,
+                        100 * clipped, why_not)
+        return out, b
+
+    if not _still_at(rig, positions):
+        return done(image, None, "the rig is no longer where it took the final image")
+    scale = BRACKET_STEP
+    try:
+        while True:
+            if observer.should_abort():
+                return done(image, None, "aborted")
+            shorts.append(rig.capture_exposure(scale, timeout=config.capture_timeout_s))
+            observer.on_frame("bracket", shorts[-1])
+            if clipped_fraction(shorts[-1].image) <= config.bracket_clipped_frac or \
+                    scale * BRACKET_STEP < BRACKET_MIN_SCALE:
+                break
+            scale *= BRACKET_STEP
+    except NotSupportedError as exc:
+        return done(image, None, f"the camera cannot set its exposure: {exc}")
+    except (DriverError, ValueError) as exc:
+        if not shorts:
+            return done(image, None, f"the short exposure failed: {exc}")
+        log.warning("change map of %s: a further short exposure failed (%s); the last one is used", site, exc)
+    try:
+        fused = fuse_exposures(image, shorts[-1].image)
+    except EstimationError as exc:
+        return done(image, None, str(exc))
+    out, b = done(fused.image, fused.to_json(), "")
+    log.info("change map of %s: bracketed, %.1f %% of the final image clipped at %.4g s; exposures %s s "
+             "(%.3g s of rig time), the shortest fused (%.1f %% of the pixels from it, %.1f %% still clipped)",
+             site, 100 * clipped, b.exposures_s[0], ", ".join(f"{e:.4g}" for e in b.exposures_s[1:]), b.rig_seconds,
+             100 * fused.from_short, 100 * fused.clipped)
+    return out, b
+
+
 def _pose_confidence(final: FinalStageResult) -> float:
     """The share of the final stage's measured points its pose fits."""
     measured = int(np.count_nonzero(np.all(np.isfinite(final.displacement), axis=1))) if final.displacement.size else 0
@@ -562,7 +655,7 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         final_positions = rig.axis_positions()
     except DriverError:
         final_positions = {}
-    changes = None
+    changes, bracket = None, None
     # Every final image gets a map, a failed or diverged run's too (its registration says how
     # far to trust it): without an estimate, the final stage's pose or the images themselves
     # register it (final_changes). Not after an abort: the operator asked to stop.
@@ -572,7 +665,11 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
     if mapped:
         observer.on_phase("changes", "final image against the reference")
         pts, est_final = (None, None) if last is None else last
-        changes = None if observer.should_abort() else final_changes(reference, last_image, pts, est_final, config,
+        map_image, bracket = last_image, None
+        if not observer.should_abort() and records:      # the same view, shorter, where the final image clips
+            map_image, bracket = _bracketed(rig, reference.site, last_image, records[-1].axis_positions, config,
+                                            observer)
+        changes = None if observer.should_abort() else final_changes(reference, map_image, pts, est_final, config,
                                                                      last_final)
         if observer.should_abort():
             # asked during the change map (seconds of compute; nothing moves): the job ends aborted
@@ -587,7 +684,8 @@ def run_inspection(rig: Rig, reference: ReferenceData, policy: ACRPolicy, config
         sim_seconds=rig.elapsed_seconds() - sim0, compute_seconds=compute_s,
         wall_seconds=time.perf_counter() - wall0, started=started,
         final_error_mm=final_mm, final_error_deg=final_deg, hand_eye=policy.hand_eye_report(),
-        changes=None if changes is None else changes.regions_json(),
+        changes=None if changes is None else {
+            **changes.regions_json(), **({} if bracket is None else {"bracket": bracket.to_json()})},
         change_map=None if changes is None else changes.changed)
     observer.on_result(result)
     return result

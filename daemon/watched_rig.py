@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 
+from acr.drivers.errors import NotSupportedError
 from acr.drivers.rig import Rig
 from acr.drivers.truth import GroundTruth
 
@@ -52,6 +53,16 @@ class WatchedRig(Rig):
     def capture(self, timeout: float = 10.0):
         with self._waiting("capture", timeout):
             return self._watch(self.inner.capture, timeout)
+
+    def capture_exposure(self, scale: float, timeout: float = 10.0):
+        with self._waiting("capture", timeout):
+            try:
+                return self.inner.capture_exposure(scale, timeout)
+            except NotSupportedError:
+                raise                   # a camera without the function is not a fault
+            except Exception as exc:
+                self.last_error = exc
+                raise
 
     def move_relative(self, T_ee_new, timeout: float = 60.0):
         with self._waiting("move", timeout):

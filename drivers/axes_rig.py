@@ -146,6 +146,9 @@ class AxesRig(Rig):
     def capture(self, timeout: float = 10.0) -> Frame:
         return self.camera.capture(timeout)
 
+    def capture_exposure(self, scale: float, timeout: float = 10.0) -> Frame:
+        return self.camera.capture_exposure(scale, timeout)
+
     @property
     def intrinsics(self):
         return self.camera.intrinsics

@@ -17,7 +17,7 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -30,7 +30,7 @@ from acr.fileio.limits import read_image
 
 from .camera_settings import apply_capture_properties
 from .errors import CaptureError, DriverConfigError, NotSupportedError
-from .rig import Frame, TriggerPing
+from .rig import Frame, TriggerPing, check_exposure_scale
 from .trigger import DEFAULT_PULSE_US, TriggerBoard, TriggerResult
 
 log = logging.getLogger(__name__)
@@ -42,6 +42,10 @@ HOT_FOLDER_STABLE_POLLS = 2
 HOT_FOLDER_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 V4L2_JOIN_S = 2.0                 # grab() returns at the next frame or the device read timeout
 V4L2_RETRY_S = 0.1                # back-off after a failed grab
+# After an exposure change a free-running device still delivers frames exposed before it (the
+# driver's queue, typically 2-4 buffers): that many frames, or this long, are let through.
+V4L2_EXPOSURE_SETTLE_FRAMES = 4
+V4L2_EXPOSURE_SETTLE_S = 1.0
 
 
 class FrameSource(abc.ABC):
@@ -57,6 +61,11 @@ class FrameSource(abc.ABC):
     def wait_frame(self, token: object, trigger: TriggerResult, deadline: float) -> np.ndarray:
         """Block until the triggered image is there (``deadline`` on time.monotonic())."""
 
+    def set_exposure_scale(self, scale: float) -> float:
+        """Expose the next triggers ``scale`` times as long as configured; returns the scale the
+        camera took (read back). NotSupportedError when the source cannot set its exposure."""
+        raise NotSupportedError(f"{self.name} cannot set the camera's exposure")
+
     def shutdown(self) -> None:
         """Idempotent release of the source."""
 
@@ -69,6 +78,10 @@ class Camera(abc.ABC):
     @abc.abstractmethod
     def capture(self, timeout: float = 10.0) -> Frame:
         """Trigger and return the fresh frame; CaptureError if none arrives within ``timeout`` s."""
+
+    def capture_exposure(self, scale: float, timeout: float = 10.0) -> Frame:
+        """One frame at ``scale`` times the configured exposure (drivers/rig.py Rig.capture_exposure)."""
+        raise NotSupportedError(f"{type(self).__name__} cannot set its exposure")
 
     @property
     @abc.abstractmethod
@@ -124,6 +137,17 @@ class TriggeredCamera(Camera):
                                f"{self._intrinsics.width}x{self._intrinsics.height}", device=self.device)
         return Frame(image=image, timestamp=trig.board_time_s, sequence=trig.count, exposure_s=self.exposure_s,
                      meta={"source": self.source.name, "host_time_s": trig.host_time_s})
+
+    def capture_exposure(self, scale: float, timeout: float = 10.0) -> Frame:
+        """The source's exposure set to ``scale`` times the configured one (read back), one
+        capture, the configured exposure restored. ``exposure_s`` is the configured exposure
+        times the scale read back (0 when the configured exposure is not known)."""
+        got = self.source.set_exposure_scale(check_exposure_scale(scale))
+        try:
+            frame = self.capture(timeout)
+        finally:
+            self.source.set_exposure_scale(1.0)
+        return replace(frame, exposure_s=self.exposure_s * got, meta={**frame.meta, "exposure_scale": got})
 
     def ping_trigger(self) -> TriggerPing:
         board = self.trigger_board
@@ -201,6 +225,22 @@ class V4L2Source(FrameSource):
                 self._latest = _Grabbed(image, t, index)
                 self._error = ""
                 self._cond.notify_all()
+
+    def set_exposure_scale(self, scale: float) -> float:
+        """Exposure = the configured ``exposure`` control times ``scale``, read back; then the
+        frames exposed before the change are let through (V4L2_EXPOSURE_SETTLE_FRAMES)."""
+        base = self.settings.applied.get("exposure")
+        if not base:
+            raise NotSupportedError("no manual exposure configured (the 'exposure' control), nothing to scale",
+                                    device=self.name)
+        report = apply_capture_properties(self._cap, {"exposure": base * scale})
+        if "exposure" not in report.applied:
+            raise NotSupportedError(f"exposure not set: {report.refused.get('exposure', 'refused')}", device=self.name)
+        with self._cond:
+            until = (self._latest.index if self._latest else 0) + V4L2_EXPOSURE_SETTLE_FRAMES
+            self._cond.wait_for(lambda: self._latest is not None and self._latest.index >= until,
+                                V4L2_EXPOSURE_SETTLE_S)
+        return float(report.applied["exposure"]) / float(base)
 
     def arm(self) -> object:
         with self._cond:

@@ -22,7 +22,9 @@ from .truth import GroundTruth
 
 @dataclass(frozen=True)
 class Frame:
-    """One captured image. ``image``: HxW (grey) or HxWx3 (BGR) uint8 at full resolution."""
+    """One captured image. ``image``: HxW (grey) or HxWx3 (BGR) uint8 at full resolution.
+    ``exposure_s``: the exposure it was taken with (0: the source does not say); a bracketed
+    capture (``Rig.capture_exposure``) has ``meta["exposure_scale"]``, the scale the camera took."""
 
     image: np.ndarray
     timestamp: float                  # trigger time, seconds (board clock or sim clock)
@@ -69,12 +71,30 @@ class MoveReport:
     unexecuted: Pose | None = None         # part of T_ee_new the axes cannot produce (None = all done)
 
 
+# A bracketed exposure, as a multiple of the configured one: shorter by up to 2^10, longer by up to 16.
+EXPOSURE_SCALE_RANGE = (2.0 ** -10, 16.0)
+
+
+def check_exposure_scale(scale: float) -> float:
+    """``scale`` as a float, or ValueError naming the accepted range."""
+    lo, hi = EXPOSURE_SCALE_RANGE
+    if not lo <= float(scale) <= hi:
+        raise ValueError(f"exposure scale {scale!r} outside [{lo:g}, {hi:g}]")
+    return float(scale)
+
+
 class Rig(abc.ABC):
     """A camera on a motion stage. One owner (the daemon's main loop) calls these methods."""
 
     @abc.abstractmethod
     def capture(self, timeout: float = 10.0) -> Frame:
         """Trigger and return a fresh frame; CaptureError if none arrives in time."""
+
+    def capture_exposure(self, scale: float, timeout: float = 10.0) -> Frame:
+        """Trigger one frame at ``scale`` times the configured exposure (a bracket; the next
+        ``capture`` is at the configured exposure again). NotSupportedError when the camera
+        cannot set its exposure; ValueError for a scale outside EXPOSURE_SCALE_RANGE."""
+        raise NotSupportedError(f"{type(self).__name__} cannot set its exposure")
 
     @abc.abstractmethod
     def move_relative(self, T_ee_new: Pose, timeout: float = 60.0) -> MoveReport:

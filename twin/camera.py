@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 
 from acr.drivers.camera import FrameSource
-from acr.drivers.errors import CaptureError
+from acr.drivers.errors import CaptureError, NotSupportedError
 from acr.drivers.trigger import TriggerResult
 from acr.estimation.geometry import Pose
 
@@ -30,9 +30,12 @@ class TwinFrameSource(FrameSource):
     """
 
     def __init__(self, render: Callable[[Pose, int, int], np.ndarray], true_T_world_cam: Callable[[], Pose],
-                 epoch: Callable[[], int], *, seed_offset: int = 0) -> None:
+                 epoch: Callable[[], int], *, seed_offset: int = 0,
+                 render_at_exposure: Callable[[Pose, int, int, float], np.ndarray] | None = None) -> None:
         self.name = "twin renderer"
         self._render = render
+        self._render_at_exposure = render_at_exposure    # None: the exposure cannot be set
+        self._exposure_scale = 1.0
         self._pose = true_T_world_cam
         self._epoch = epoch
         self._seed_offset = int(seed_offset)
@@ -45,6 +48,14 @@ class TwinFrameSource(FrameSource):
         self._thread = threading.Thread(target=self._run, name="twin-render", daemon=True)
         self._thread.start()
 
+    def set_exposure_scale(self, scale: float) -> float:
+        """The exposure of the next triggers, times the camera's (snapshotted at each pulse)."""
+        if self._render_at_exposure is None:
+            raise NotSupportedError("this twin frame source renders at one exposure", device=self.name)
+        with self._cond:
+            self._exposure_scale = float(scale)
+        return float(scale)
+
     def on_trigger(self, count: int, board_time_s: float) -> None:
         T_world_cam = self._pose()
         epoch = self._epoch()
@@ -52,16 +63,20 @@ class TwinFrameSource(FrameSource):
             self.poses[count] = T_world_cam
             for old in [c for c in self.poses if c < count - 8]:
                 del self.poses[old]
-        self._jobs.put((count, T_world_cam, epoch))
+            scale = self._exposure_scale
+        self._jobs.put((count, T_world_cam, epoch, scale))
 
     def _run(self) -> None:
         while True:
             job = self._jobs.get()
             if job is None:
                 return
-            count, T_world_cam, epoch = job
+            count, T_world_cam, epoch, scale = job
             try:
-                image = self._render(T_world_cam, epoch, count + self._seed_offset)
+                if scale != 1.0 and self._render_at_exposure is not None:
+                    image = self._render_at_exposure(T_world_cam, epoch, count + self._seed_offset, scale)
+                else:
+                    image = self._render(T_world_cam, epoch, count + self._seed_offset)
                 with self._cond:
                     self._done = {c: im for c, im in self._done.items() if c > count - 4}
                     self._done[count] = image

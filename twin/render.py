@@ -157,10 +157,11 @@ class Renderer:
 
     # -- public ---------------------------------------------------------------------------
     def render(self, T_world_cam: Pose, epoch: str | Lighting = "reference", seed: int | None = None,
-               *, changed: bool | None = None) -> Rendering:
+               *, changed: bool | None = None, exposure_scale: float = 1.0) -> Rendering:
         """Render the camera at T_world_cam (X_world = R X_cam + t) under the epoch's light (or
         a given Lighting). ``changed``: apply the scene's surface changes (default: only in the
-        'inspection' epoch). ``seed`` makes the sensor noise reproducible (None: fresh noise)."""
+        'inspection' epoch). ``seed`` makes the sensor noise reproducible (None: fresh noise).
+        ``exposure_scale``: the exposure, as a multiple of the camera's (a bracketed capture)."""
         if isinstance(epoch, Lighting):
             lighting = epoch
             chg = bool(changed)
@@ -195,7 +196,7 @@ class Renderer:
         self._run(band, self.threads)
         if cam.supersample > 1:
             self._supersample_edges(radiance, labels, shadow, R, O, L, lighting, chg, cam.supersample, boxes)
-        image = self._sensor(radiance, seed)
+        image = self._sensor(radiance, seed, exposure_scale)
         return Rendering(image, depth, labels, T_world_cam, lighting, chg)
 
     # -- internals ------------------------------------------------------------------------
@@ -445,11 +446,11 @@ class Renderer:
         self._run(job, len(parts))
         radiance[ys, xs] = np.concatenate([r for r in results if r is not None], axis=0)
 
-    def _sensor(self, radiance: np.ndarray, seed: int | None) -> np.ndarray:
+    def _sensor(self, radiance: np.ndarray, seed: int | None, exposure_scale: float = 1.0) -> np.ndarray:
         cam = self.scene.camera
         if cam.blur_px > 0:
             radiance = cv2.GaussianBlur(radiance, (0, 0), cam.blur_px)
-        v = radiance * np.float32(cam.gain * cam.exposure_s / REFERENCE_EXPOSURE_S)
+        v = radiance * np.float32(cam.gain * cam.exposure_s * exposure_scale / REFERENCE_EXPOSURE_S)
         if self._vignette is not None:
             v *= self._vignette
         if cam.read_noise > 0 or cam.shot_noise > 0:

@@ -19,7 +19,7 @@ from acr.estimation.camera_model import Intrinsics
 from acr.estimation.geometry import Pose
 from acr.drivers.errors import MotionTimeout
 from acr.drivers.axis import AxisKind
-from acr.drivers.rig import AxisReport, Frame, MoveReport, Rig
+from acr.drivers.rig import AxisReport, Frame, MoveReport, Rig, check_exposure_scale
 from .plant import SimClock
 from .render import Renderer
 from .scene import Scene, load_scene
@@ -49,15 +49,23 @@ class TwinRig(Rig):
 
     def capture(self, timeout: float = 10.0) -> Frame:
         """Render at the true camera pose under the current epoch; costs exposure + readout."""
+        return self._capture(1.0)
+
+    def capture_exposure(self, scale: float, timeout: float = 10.0) -> Frame:
+        """As ``capture``, the sensor exposed ``scale`` times as long (the renderer's sensor
+        multiplies the radiance by the exposure before noise, clipping and the gamma)."""
+        return self._capture(check_exposure_scale(scale), {"exposure_scale": float(scale)})
+
+    def _capture(self, scale: float, meta: dict | None = None) -> Frame:
         cam = self.scene.camera
         t_trigger = self.clock()
         self._sequence += 1
         noise_seed = None if self._seed is None else int(
             np.random.SeedSequence([self._seed, self._sequence]).generate_state(1)[0])
-        r = self.renderer.render(self.stage.T_world_cam(), self._epoch, noise_seed)
-        self.clock.advance(cam.exposure_s + cam.readout_s)
-        return Frame(image=r.image, timestamp=t_trigger, sequence=self._sequence, exposure_s=cam.exposure_s,
-                     meta={"source": "twin", "epoch": self._epoch})
+        r = self.renderer.render(self.stage.T_world_cam(), self._epoch, noise_seed, exposure_scale=scale)
+        self.clock.advance(cam.exposure_s * scale + cam.readout_s)
+        return Frame(image=r.image, timestamp=t_trigger, sequence=self._sequence, exposure_s=cam.exposure_s * scale,
+                     meta={"source": "twin", "epoch": self._epoch, **(meta or {})})
 
     def move_relative(self, T_ee_new: Pose, timeout: float = 60.0) -> MoveReport:
         """Move the end effector to T_ee_new (new ee pose in the current ee frame, as the
