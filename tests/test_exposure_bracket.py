@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 
 import cv2
 import numpy as np
@@ -158,10 +159,12 @@ def test_triggered_camera_sets_reads_back_and_restores_the_exposure():
     asked: list[float] = []
 
     def render(T, epoch, seed):
+        time.sleep(0.01)                  # rendering takes time (and the 1 ms pulse ends)
         asked.append(1.0)
         return np.full((48, 64, 3), 200, np.uint8)
 
     def render_at(T, epoch, seed, scale):
+        time.sleep(0.01)
         asked.append(scale)
         return np.full((48, 64, 3), round(200 * scale ** (1 / GAMMA)), np.uint8)
 

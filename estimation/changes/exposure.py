@@ -96,9 +96,16 @@ class FusedExposure:
                 "response_rms": round(self.fit.rms, 3), "response_px": self.fit.n_px}
 
 
+def _channel_max(image: np.ndarray) -> np.ndarray:
+    """The largest channel per pixel (HxW; ndarray.max over a last axis of 3 is ~10x slower)."""
+    if image.ndim == 2:
+        return image
+    return np.maximum(np.maximum(image[..., 0], image[..., 1]), image[..., 2])
+
+
 def clipped_mask(image: np.ndarray) -> np.ndarray:
     """Pixels with any channel at or above detect.SATURATED (as 8-bit levels)."""
-    return (image.max(axis=2) if image.ndim == 3 else image) >= SATURATED
+    return _channel_max(image) >= SATURATED
 
 
 def clipped_fraction(image: np.ndarray) -> float:
@@ -137,14 +144,14 @@ def fit_response(long: np.ndarray, short: np.ndarray) -> ResponseFit:
         # other way, a level of the noisier short exposure collects the noise tails of a
         # populous neighbour and bends the curve.
         l, s = lo[ok, c], sh[ok, c]
-        order = np.argsort(l, kind="stable")
-        l, s = l[order], s[order]
-        levels, start, counts = np.unique(l, return_index=True, return_counts=True)
+        counts = np.bincount(l, minlength=256)
+        sums = np.bincount(l, weights=s.astype(np.float64), minlength=256)
         keep = counts >= 20
         if int(keep.sum()) < MIN_FIT_LEVELS:
             raise EstimationError(f"exposure fusion: channel {c} spans {int(keep.sum())} levels in both exposures, "
                                   f"need {MIN_FIT_LEVELS}")
-        med = np.array([np.mean(s[a:a + m]) for a, m in zip(start[keep], counts[keep])], np.float64)
+        levels = np.arange(256)
+        med = sums[keep] / counts[keep]
         if med.min() <= 0:
             raise EstimationError(f"exposure fusion: channel {c} of the short exposure is black where the long is not")
         x, y, w = np.log(levels[keep].astype(np.float64)), np.log(med), np.sqrt(counts[keep].astype(np.float64))
@@ -177,14 +184,14 @@ def fuse_exposures(long: np.ndarray, short: np.ndarray) -> FusedExposure:
     fit = fit_response(long, short)
     L = long.astype(np.float32)
     M = fit.apply(short)
-    top = (long.max(axis=2) if long.ndim == 3 else long).astype(np.float32)
+    top = _channel_max(long).astype(np.float32)
     w = np.clip((np.float32(SATURATED) - top) / np.float32(SATURATED - KNEE), 0.0, 1.0)
     w = cv2.erode(w, np.ones((2 * MARGIN_PX + 1, 2 * MARGIN_PX + 1), np.uint8), borderType=cv2.BORDER_REPLICATE)
     wc = w[..., None] if long.ndim == 3 else w
     F = wc * L + (np.float32(1.0) - wc) * M
     # where the short exposure is needed but clips too, nothing is known: it stays clipped
     lost = clipped_mask(short) & (w < 1.0)
-    F_known = (F.max(axis=2) if F.ndim == 3 else F)[~lost]
+    F_known = _channel_max(F)[~lost]
     peak = float(F_known.max()) if F_known.size else 0.0
     scale = min(1.0, (SATURATED - 1) / peak) if peak > 0 else 1.0
     out = np.clip(np.rint(F * np.float32(scale)), 0, SATURATED - 1).astype(np.uint8)
