@@ -26,7 +26,7 @@ With ``--register pair`` each FGCD pair is registered by the detector itself (as
 changes`: features, else dense, else identity; a pair without a map scores F1 0); the baseline
 keeps the group's homography.
 
-Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--diagnose] [--time] [--register pair]
+Usage: .venv/bin/python benchmarks/change_bench.py [--quick] [--fgcd] [--twin DIR ...] [--diagnose] [--time [--repeat N]] [--register pair]
 (no part named: all three; --twin default twin/scenes/validation). Writes benchmarks/results/
 change_bench.md and .json (change_bench_TAG.* with --tag) and change_bench_fgcd.png (reference, current, map, ground truth).
 """
@@ -475,11 +475,20 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
     return rows
 
 
+def _time_row(size: str, mode: str, walls: list[float], cpus: list[float], loads: list[float]) -> dict:
+    row = {"size": size, "mode": mode, "wall_s": float(np.median(walls)), "wall_min_s": float(min(walls)),
+           "wall_max_s": float(max(walls)), "cpu_s": float(np.median(cpus)), "n": len(walls),
+           "load": float(np.median(loads)), "load_min": float(min(loads)), "load_max": float(max(loads))}
+    print(f"  time {size} {mode}: wall {row['wall_s']:.2f} s (min {row['wall_min_s']:.2f}, max {row['wall_max_s']:.2f}), "
+          f"CPU {row['cpu_s']:.2f} s, n = {row['n']} (load {row['load_min']:.1f}-{row['load_max']:.1f})", flush=True)
+    return row
+
+
 def run_time(repeat: int) -> list[dict]:
     """detect_changes with the homography given (as in the daemon) and registering the pair
     itself (as `acr estimate changes`), and the whole command (Python's start, PNG reading and
-    writing included) at 1920x1280; 5760x3840 in process only. Median wall and CPU s of n, with
-    the load."""
+    writing included) at 1920x1280; 5760x3840 in process only (at most 3 runs). Median, min and
+    max wall and median CPU s (user + system) of n, with the 1-minute load at each run."""
     import resource
     import subprocess
     import tempfile
@@ -494,24 +503,23 @@ def run_time(repeat: int) -> list[dict]:
         cur = cv2.resize(cur0, (w, h), interpolation=cv2.INTER_CUBIC)
         H = register_homography(ref, cur)
         for mode in ("homography given", "registered by the detector"):
-            walls, cpus = [], []
-            for _ in range(repeat):
+            walls, cpus, loads = [], [], []
+            for _ in range(repeat if w == 1920 else min(repeat, 3)):
+                loads.append(os.getloadavg()[0])
                 t0, c0 = time.perf_counter(), time.process_time()
                 detect_changes(ref, cur, H_cur_ref=H if mode == "homography given" else None)
                 walls.append(time.perf_counter() - t0)
                 cpus.append(time.process_time() - c0)
-            rows.append({"size": f"{w}x{h}", "mode": mode, "wall_s": float(np.median(walls)),
-                         "cpu_s": float(np.median(cpus)), "n": repeat, "load": os.getloadavg()[0]})
-            print(f"  time {w}x{h} {mode}: wall {rows[-1]['wall_s']:.2f} s, CPU {rows[-1]['cpu_s']:.2f} s "
-                  f"(load {rows[-1]['load']:.1f})", flush=True)
+            rows.append(_time_row(f"{w}x{h}", mode, walls, cpus, loads))
         if w != 1920:
             continue
         with tempfile.TemporaryDirectory() as tmp:
             cv2.imwrite(f"{tmp}/ref.png", ref)
             cv2.imwrite(f"{tmp}/cur.png", cur)
             acr = Path(sys.executable).with_name("acr")
-            walls, cpus = [], []
+            walls, cpus, loads = [], [], []
             for _ in range(repeat):
+                loads.append(os.getloadavg()[0])
                 r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 t0 = time.perf_counter()
                 subprocess.run([str(acr), "estimate", "changes", "--ref", f"{tmp}/ref.png", "--cur", f"{tmp}/cur.png",
@@ -519,10 +527,7 @@ def run_time(repeat: int) -> list[dict]:
                 walls.append(time.perf_counter() - t0)
                 r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 cpus.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
-            rows.append({"size": f"{w}x{h}", "mode": "`acr estimate changes`, whole command", "wall_s": float(np.median(walls)),
-                         "cpu_s": float(np.median(cpus)), "n": repeat, "load": os.getloadavg()[0]})
-            print(f"  time {w}x{h} whole command: wall {rows[-1]['wall_s']:.2f} s, CPU {rows[-1]['cpu_s']:.2f} s "
-                  f"(load {rows[-1]['load']:.1f})", flush=True)
+            rows.append(_time_row(f"{w}x{h}", "`acr estimate changes`, whole command", walls, cpus, loads))
     return rows
 
 
@@ -532,6 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fgcd", action="store_true")
     ap.add_argument("--twin", nargs="*", help="scene folders (default twin/scenes/validation)")
     ap.add_argument("--time", action="store_true")
+    ap.add_argument("--repeat", type=int, default=5, help="time: runs of each measurement (default 5; --quick: 1)")
     ap.add_argument("--scenes", default="", help="twin: only these scene names (comma-separated)")
     ap.add_argument("--diagnose", action="store_true",
                     help="twin: the warp's residual against the true warp, F1 with the true warp (oracle) and "
@@ -610,11 +616,12 @@ def main(argv: list[str] | None = None) -> int:
         md.append("")
     if args.time or everything:
         print("time:", flush=True)
-        rows = run_time(1 if args.quick else 3)
+        rows = run_time(1 if args.quick else max(1, args.repeat))
         out["time"] = rows
-        md += ["## (c) time (median of n; machine shared by other jobs)", "", "| size | geometry | wall s | CPU s | n | load |",
-               "|---|---|---|---|---|---|"] + [f"| {r['size']} | {r['mode']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['n']} | "
-                                              f"{r['load']:.1f} |" for r in rows] + [""]
+        md += ["## (c) time (median of n, min-max; machine shared by other jobs)", "",
+               "| size | geometry | wall s | CPU s | n | load |", "|---|---|---|---|---|---|"] + [
+            f"| {r['size']} | {r['mode']} | {r['wall_s']:.2f} ({r['wall_min_s']:.2f}-{r['wall_max_s']:.2f}) | "
+            f"{r['cpu_s']:.2f} | {r['n']} | {r['load_min']:.1f}-{r['load_max']:.1f} |" for r in rows] + [""]
     RESULTS.mkdir(parents=True, exist_ok=True)
     stem = f"change_bench_{args.tag}" if args.tag else "change_bench"
     (RESULTS / f"{stem}.md").write_text("\n".join(md))

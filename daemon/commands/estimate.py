@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -200,6 +201,8 @@ def _out_dir(path: str) -> Path:
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
+    # OpenCV's default PNG settings (level 1, RLE strategy) are the fastest here: any explicit
+    # IMWRITE_PNG_COMPRESSION level encodes the probability map 1.8x slower or worse.
     ok, buf = cv2.imencode(".png", img)
     try:
         if not ok:
@@ -209,13 +212,40 @@ def _write_png(path: Path, img: np.ndarray) -> None:
         raise InputError(f"'{path}': cannot write ({getattr(exc, 'strerror', None) or exc})") from None
 
 
+def _write_outputs(out: Path, res, doc: dict) -> None:
+    """change_map.png, change_prob.png and regions.json in ``out``: the two PNGs encode side by
+    side (OpenCV releases the GIL) while this thread writes the JSON; the first failure in that
+    order is raised after all three were tried."""
+    with ThreadPoolExecutor(2) as pool:
+        pngs = [pool.submit(lambda: _write_png(out / "change_map.png", res.changed.astype(np.uint8) * 255)),
+                pool.submit(lambda: _write_png(out / "change_prob.png",
+                                               np.round(res.probability * 255).astype(np.uint8)))]
+        json_error = None
+        try:
+            (out / "regions.json").write_text(json.dumps(doc, indent=1))
+        except OSError as exc:
+            json_error = InputError(f"'{out / 'regions.json'}': cannot write ({exc.strerror})")
+        for f in pngs:
+            f.result()
+    if json_error is not None:
+        raise json_error
+
+
 def run_changes(args: argparse.Namespace) -> int:
+    from acr.daemon.commands.heap import keep_freed_memory
+
+    keep_freed_memory()                 # a third of the command's CPU was the kernel re-zeroing freed arrays
     lo, hi = DISTANCE_RANGE_M
     if args.distance_m is not None and not lo <= args.distance_m <= hi:
         raise InputError(f"--distance-m {args.distance_m:g}: outside the plausible {lo:g}-{hi:g} m "
                          "(the rig works a few metres from the surface)")
-    ref = read_image(args.ref, "ref")
-    cur = read_image(args.cur, "cur")
+    with ThreadPoolExecutor(2) as pool:
+        # Both images decode side by side (cv2.imdecode releases the GIL) while this thread
+        # imports the detector; the reference's error first, as when read one after the other.
+        reads = [pool.submit(read_image, path, what) for path, what in ((args.ref, "ref"), (args.cur, "cur"))]
+        from acr.estimation.changes import detect_changes     # seconds to import: only for this command
+
+        ref, cur = (r.result() for r in reads)
     h, w = cur.shape[:2]
     if args.intrinsics is not None:
         intr = load_camera_file(args.intrinsics).intrinsics
@@ -224,18 +254,11 @@ def run_changes(args: argparse.Namespace) -> int:
                              f"({intr.width}x{intr.height})")
     else:
         intr = assumed_intrinsics(w, h)
-    from acr.estimation.changes import detect_changes     # seconds to import: only for this command
-
     res = detect_changes(ref, cur, depth_m=args.distance_m, K=intr.K)
     out = _out_dir(args.out)
-    _write_png(out / "change_map.png", res.changed.astype(np.uint8) * 255)
-    _write_png(out / "change_prob.png", np.round(res.probability * 255).astype(np.uint8))
     doc = res.regions_json()
     doc["intrinsics"] = "file" if args.intrinsics is not None else "assumed"
-    try:
-        (out / "regions.json").write_text(json.dumps(doc, indent=1))
-    except OSError as exc:
-        raise InputError(f"'{out / 'regions.json'}': cannot write ({exc.strerror})") from None
+    _write_outputs(out, res, doc)
     if res.registration is not None and res.registration.warning:
         print(f"warning: {res.registration.warning}", file=sys.stderr)
     if args.json:

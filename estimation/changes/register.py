@@ -15,7 +15,9 @@ coarser.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import Enum
 
@@ -94,8 +96,9 @@ class Registration:
 
 
 def _grey(img: np.ndarray) -> np.ndarray:
+    """Float32 grey of a BGR or grey image; one already float32 grey is returned as it is."""
     g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    return g.astype(np.float32)
+    return np.asarray(g, np.float32)
 
 
 def gradient_representation(grey: np.ndarray, scale: float) -> np.ndarray:
@@ -105,8 +108,24 @@ def gradient_representation(grey: np.ndarray, scale: float) -> np.ndarray:
                                                     max(8, round(grey.shape[0] * scale))),
                                              interpolation=cv2.INTER_AREA)
     b = cv2.GaussianBlur(g, (0, 0), GRAD_SIGMA)
-    m = cv2.magnitude(cv2.Sobel(b, cv2.CV_32F, 1, 0), cv2.Sobel(b, cv2.CV_32F, 0, 1))
+    with _without_ipp():
+        m = cv2.magnitude(cv2.Sobel(b, cv2.CV_32F, 1, 0), cv2.Sobel(b, cv2.CV_32F, 0, 1))
     return m / (cv2.GaussianBlur(m, (0, 0), GRAD_NORM_SIGMA) + np.float32(1.0))
+
+
+@contextmanager
+def _without_ipp() -> Iterator[None]:
+    """OpenCV's plain code instead of Intel IPP in this thread (the flag is thread-local). IPP's
+    magnitude, and its sums inside findTransformECC and phaseCorrelate, depend on where their
+    buffers happen to lie in memory (16-byte heap alignment): the same pair gave homographies
+    ~1e-7 apart from run to run, now and then more (ECC's stopping test compares changes of
+    correlation with ECC_EPS). Without IPP registration is reproducible, whatever the allocator."""
+    was = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)
+    try:
+        yield
+    finally:
+        cv2.ipp.setUseIPP(was)
 
 
 def _scaling(from_shape: tuple[int, int], to_shape: tuple[int, int]) -> np.ndarray:
@@ -140,30 +159,16 @@ def dense_homography(ref: np.ndarray, cur: np.ndarray, H_init: np.ndarray | None
     H0 = _scaling(gr.shape, gc.shape) if H_init is None else np.asarray(H_init, np.float64)
     side = max(gc.shape)
     levels = sorted({min(1.0, L / side) for L in (DENSE_LEVELS if levels_px is None else levels_px)})
-    H_ref_cur = np.linalg.inv(H0)                       # ECC warps the template (cur) into the input (ref)
-    cc = 0.0
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ECC_ITERATIONS, ECC_EPS)
-    for k, s in enumerate(levels):
-        a, b, Sa, Sb = _representations(gr, gc, s)
-        starts = [Sb @ H_ref_cur @ np.linalg.inv(Sa)]
-        if k == 0 and H_init is None and a.shape == b.shape:
-            # From identity ECC catches a few pixels at the coarsest level; a shift found by
-            # phase correlation is a second start (a pair relocalized less well).
-            (dx, dy), _ = cv2.phaseCorrelate(a, b)
-            starts.append(np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]) @ starts[0])
-        best = None
-        for W0 in starts:
-            W = (W0 / W0[2, 2]).astype(np.float32)
-            try:
-                c, W = cv2.findTransformECC(a, b, W, cv2.MOTION_HOMOGRAPHY, crit, None, 5)
-            except cv2.error:
-                continue                                 # did not converge (singular Hessian)
-            if best is None or c > best[0]:
-                best = (c, W)
-        if best is None:
-            return None
-        cc, W = best
-        H_ref_cur = np.linalg.inv(Sb) @ W.astype(np.float64) @ Sa
+    with ThreadPoolExecutor(1) as pool:
+        # The levels' representations do not depend on the homography: the finer ones are made
+        # while ECC runs on the coarser (it releases the GIL).
+        reps = [pool.submit(_representations, gr, gc, s) for s in levels]
+        found = _ecc_levels(reps, H0, H_init is None)
+        for f in reps:
+            f.cancel()                                  # a level diverged: the finer ones are not needed
+    if found is None:
+        return None
+    H_ref_cur, cc = found
     if not np.all(np.isfinite(H_ref_cur)) or abs(np.linalg.det(H_ref_cur)) < 1e-12:
         return None
     H = np.linalg.inv(H_ref_cur)
@@ -173,16 +178,50 @@ def dense_homography(ref: np.ndarray, cur: np.ndarray, H_init: np.ndarray | None
     return H, float(cc)
 
 
-def refine_by_flow(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, max_side: int = FLOW_MAX_SIDE
+def _ecc_levels(reps: list, H0: np.ndarray, from_identity: bool) -> tuple[np.ndarray, float] | None:
+    """(H_ref_cur, correlation) after ECC on each level's representations (futures of
+    ``_representations``, coarse to fine) from H0 (H_cur_ref), or None when a level diverges."""
+    H_ref_cur = np.linalg.inv(H0)                       # ECC warps the template (cur) into the input (ref)
+    cc = 0.0
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ECC_ITERATIONS, ECC_EPS)
+    for k, level in enumerate(reps):
+        a, b, Sa, Sb = level.result()
+        starts = [Sb @ H_ref_cur @ np.linalg.inv(Sa)]
+        if k == 0 and from_identity and a.shape == b.shape:
+            # From identity ECC catches a few pixels at the coarsest level; a shift found by
+            # phase correlation is a second start (a pair relocalized less well).
+            with _without_ipp():
+                (dx, dy), _ = cv2.phaseCorrelate(a, b)
+            starts.append(np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]) @ starts[0])
+        best = None
+        for W0 in starts:
+            W = (W0 / W0[2, 2]).astype(np.float32)
+            try:
+                with _without_ipp():
+                    c, W = cv2.findTransformECC(a, b, W, cv2.MOTION_HOMOGRAPHY, crit, None, 5)
+            except cv2.error:
+                continue                                 # did not converge (singular Hessian)
+            if best is None or c > best[0]:
+                best = (c, W)
+        if best is None:
+            return None
+        cc, W = best
+        H_ref_cur = np.linalg.inv(Sb) @ W.astype(np.float64) @ Sa
+    return H_ref_cur, cc
+
+
+def refine_by_flow(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, max_side: int = FLOW_MAX_SIDE,
+                   reps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
                    ) -> tuple[np.ndarray, int] | None:
     """(H_cur_ref, tracked points) refined at up to ``max_side`` px (the detector's working
     resolution): the reference's gradient representation warped by ``H``, pyramidal LK of it on
     the current one's at corners (forward-backward checked), one homography on the tracked
     points (RANSAC FLOW_RANSAC_PX). None with fewer than FLOW_MIN_POINTS or when it moves a
-    corner by more than FLOW_MAX_MOVE_PX (the coarse stages are within ~2 px)."""
+    corner by more than FLOW_MAX_MOVE_PX (the coarse stages are within ~2 px). ``reps``: the
+    two representations at that resolution (``_representations``) when already made."""
     gr, gc = _grey(ref), _grey(cur)
     s = min(1.0, max_side / max(gc.shape))
-    a, b, Sa, Sb = _representations(gr, gc, s)
+    a, b, Sa, Sb = _representations(gr, gc, s) if reps is None else reps
     bw = cv2.warpPerspective(b, Sa @ H @ np.linalg.inv(Sb), (a.shape[1], a.shape[0]), flags=cv2.INTER_LINEAR)
     # 8 bits for LK: the representation is ~1 on texture, a few units on strong edges.
     A, B = (np.clip(x * np.float32(64.0), 0, 255).astype(np.uint8) for x in (a, bw))
@@ -230,11 +269,19 @@ def _features(ref: np.ndarray, cur: np.ndarray, ref_features: Features | None, c
     return fr, fc
 
 
-def _refined(ref: np.ndarray, cur: np.ndarray, dense: tuple[np.ndarray, float] | None, config: RegisterConfig
-             ) -> tuple[np.ndarray, float] | None:
-    if dense is None or min(max(cur.shape[:2]), config.flow_max_side) <= max(DENSE_LEVELS):
-        return dense                    # ECC's finest level already ran at that resolution
-    f = refine_by_flow(ref, cur, dense[0], config.flow_max_side)
+def _dense_refined(gr: np.ndarray, gc: np.ndarray, H_init: np.ndarray | None, config: RegisterConfig
+                   ) -> tuple[np.ndarray, float] | None:
+    """``dense_homography`` from H_init, refined by ``refine_by_flow`` unless ECC's finest level
+    already ran at that resolution; the refinement's representations (independent of the
+    homography) are made while ECC runs."""
+    if min(max(gc.shape), config.flow_max_side) <= max(DENSE_LEVELS):
+        return dense_homography(gr, gc, H_init)
+    with ThreadPoolExecutor(1) as pool:
+        reps = pool.submit(_representations, gr, gc, min(1.0, config.flow_max_side / max(gc.shape)))
+        dense = dense_homography(gr, gc, H_init)
+        if dense is None:
+            return None
+        f = refine_by_flow(gr, gc, dense[0], config.flow_max_side, reps.result())
     return dense if f is None else (f[0], dense[1])
 
 
@@ -242,17 +289,18 @@ def register(ref: np.ndarray, cur: np.ndarray, ref_features: Features | None = N
              cur_features: Features | None = None, config: RegisterConfig = RegisterConfig()) -> Registration:
     """The best available H_cur_ref: features, else dense, else identity (see the module).
     Never raises for lack of texture or matches."""
+    gr, gc = _grey(ref), _grey(cur)           # once for every dense stage
     try:
         fr, fc = _features(ref, cur, ref_features, cur_features, config)
         H, inliers = register_homography(ref, cur, fr, fc, with_inliers=True)
     except TooFewFeaturesError as exc:
         reason = str(exc)
     else:
-        refined = _refined(ref, cur, dense_homography(ref, cur, H), config)
+        refined = _dense_refined(gr, gc, H, config)
         if refined is not None:
             return Registration(refined[0], RegistrationMethod.REFINED, refined[1])
         return Registration(H, RegistrationMethod.FEATURES, min(1.0, inliers / FEATURE_FULL_INLIERS))
-    dense = _refined(ref, cur, dense_homography(ref, cur), config)
+    dense = _dense_refined(gr, gc, None, config)
     if dense is not None:
         log.info("%s; dense alignment instead (correlation %.2f)", reason, dense[1])
         return Registration(dense[0], RegistrationMethod.DENSE, dense[1])
