@@ -453,9 +453,10 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
                     row["detector_seconds"] = result.changes["seconds"]
                     row["registration"] = result.changes.get("registration")
                     row["bracket"] = result.changes.get("bracket")
-                    if row["bracket"] and row["bracket"].get("fused") and recorded:
-                        # paired: the same final image and geometry mapped without the bracket
-                        single = detect(recorded["args"][0], result.final_image, **recorded["kwargs"])
+                    row["reference_bracket"] = reference.meta.get("bracket")
+                    if recorded and ((row["bracket"] or {}).get("fused") or reference.change_image is not None):
+                        # paired: the same final image and geometry mapped without either bracket
+                        single = detect(reference.image, result.final_image, **recorded["kwargs"])
                         row["single_exposure"] = score_twin(single.changed, truth)
                     row["dense_warp_fraction"] = recorded["result"].diagnostics.get("dense_warp_fraction") if recorded else None
                     if diagnose and recorded:
@@ -464,8 +465,9 @@ def run_twin(folders: list[str], seed: int, diagnose: bool = False, quick: bool 
             print(f"  twin {row['folder']}/{row['scene']}: {row['outcome']} ({row['reason'][:120]}), F1 {row.get('f1', float('nan')):.3f}, "
                   f"false alarms {row.get('false_alarm_pct', float('nan')):.3f} %, "
                   f"{row.get('true_changes', 0)} true changes, {row['wall_s']:.0f} s", flush=True)
-            if row.get("bracket"):
-                print("    bracket: " + json.dumps(row["bracket"]), flush=True)
+            for key in ("reference_bracket", "bracket"):
+                if row.get(key):
+                    print(f"    {key}: " + json.dumps(row[key]), flush=True)
             if "single_exposure" in row:
                 print(f"    the same final image unbracketed: F1 {row['single_exposure']['f1']:.3f}, false alarms "
                       f"{row['single_exposure']['false_alarm_pct']:.3f} %", flush=True)

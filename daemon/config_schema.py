@@ -181,11 +181,11 @@ SCHEMA: Final[tuple[Option, ...]] = (
            "reference), pure stage translations of ~distance/30 in ee x and y (estimation/survey.py)", lo=0, hi=6),
     Option("estimation.survey_max_baseline_mm", _N, "largest survey translation from the reference pose; the "
            "travel limits halve any they refuse", unit="mm", lo=20.0, hi=1000.0),
-    Option("estimation.bracket_clipped_frac", _N, "when more of the final image than this share clips (any "
-           "channel >= 250), a shorter exposure of the same view is taken (2 stops, then 2 more while it still "
-           "clips as much, down to 1/64) and fused where the final image clips before the change map "
-           "(estimation/changes/exposure.py); 1: never; a camera that cannot set its exposure maps the one "
-           "image", lo=0.0, hi=1.0),
+    Option("estimation.bracket_clipped_frac", _N, "when more of the final image (or of the reference image, at "
+           "its capture) than this share clips (any channel >= 250), a shorter exposure of the same view is taken "
+           "(2 stops, then 2 more while it still clips as much, down to 1/64) and fused where the image clips; "
+           "the change map compares the fusions (estimation/changes/exposure.py); 1: never; a camera that cannot "
+           "set its exposure maps the one image", lo=0.0, hi=1.0),
     Option("estimation.afd_every_iteration", _B, "compute the AFD on every iteration (false: only on the last)"),
     Option("estimation.capture_timeout_s", _N, "longest wait for one frame after the trigger", unit="s",
            lo=0.1, hi=600.0),

@@ -102,8 +102,8 @@ class InspectionConfig:
     # path) and the largest stage translation from the reference (metres).
     survey_views: int = DEFAULT_VIEWS
     survey_max_baseline_m: float = DEFAULT_MAX_BASELINE_M
-    # A final image that clips on more than this share of its pixels is bracketed (a shorter
-    # exposure fused where it clips, estimation/changes/exposure.py) before the change map; 1: never.
+    # A final or reference image that clips on more than this share of its pixels is bracketed (a
+    # shorter exposure fused where it clips, estimation/changes/exposure.py) for the change map; 1: never.
     bracket_clipped_frac: float = 0.01
 
     def survey_config(self) -> SurveyConfig:
@@ -155,6 +155,8 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
     try:
         frame = _capture(rig, config, observer, "reference")
         positions = rig.axis_positions()
+        # where the reference clips, a shorter exposure of the same view for the change map
+        change_image, ref_bracket = _bracketed(rig, site, frame.image, positions, config, observer, "reference")
         gt = rig.ground_truth()
         truth = None if gt is None else gt.T_world_cam()      # simulated rigs only
         rig.move_relative(_translation(config.aux_translation_m), timeout=config.move_timeout_s)
@@ -208,7 +210,9 @@ def capture_reference(rig: Rig, site: str, config: InspectionConfig, observer: I
         aux_translation_ee=np.asarray(config.aux_translation_m, dtype=np.float64), intrinsics=intr,
         axis_positions=dict(positions), features=feat, aux_features=feat_aux, planes=planes,
         depth=depth, survey=survey,
+        change_image=change_image if ref_bracket is not None and ref_bracket.fused is not None else None,
         meta={"time": time.time(), "aux_baseline_cam_m": aux_baseline.tolist(),
+              **({} if ref_bracket is None else {"bracket": ref_bracket.to_json()}),
               "aux_t_dir_cam": t_dir.tolist(), "timestamp": frame.timestamp,
               **({} if survey is None else {"survey_seconds": survey.capture_seconds,
                                             "survey_travel_mm": survey.travel_m * 1e3,
@@ -466,7 +470,8 @@ def final_changes(reference: ReferenceData, image: np.ndarray, cur_points: np.nd
             pts = reference.features.points[np.asarray(reference.depth.idx, dtype=np.int64)]
             pts_cur = cv2.perspectiveTransform(pts.reshape(-1, 1, 2), H).reshape(-1, 2)
             depth = depth_from_sparse(pts_cur, np.asarray(reference.depth.depth), image.shape[:2])
-        return detect_changes(reference.image, image, H_cur_ref=H, registration=registration,
+        ref_image = reference.image if reference.change_image is None else reference.change_image
+        return detect_changes(ref_image, image, H_cur_ref=H, registration=registration,
                               ref_planes=reference.planes, plane_warps=warps, dense_warp=dense,
                               depth_m=depth, K=reference.intrinsics.K, config=config.changes)
     except EstimationError as exc:
@@ -499,8 +504,8 @@ def _still_at(rig: Rig, positions: dict[str, float]) -> bool:
 
 
 def _bracketed(rig: Rig, site: str, image: np.ndarray, positions: dict[str, float], config: InspectionConfig,
-               observer: InspectionObserver) -> tuple[np.ndarray, Bracket | None]:
-    """The image to map: the final ``image`` itself, or, when more than
+               observer: InspectionObserver, what: str = "final") -> tuple[np.ndarray, Bracket | None]:
+    """The image to map: the ``what`` (final / reference) ``image`` itself, or, when more than
     ``config.bracket_clipped_frac`` of it clips and the rig is still at ``positions`` (where it
     was taken), ``image`` fused with a shorter exposure of the same view (BRACKET_STEP, down to
     BRACKET_MIN_SCALE while the short one still clips more than the fraction). A rig that cannot
@@ -521,19 +526,19 @@ def _bracketed(rig: Rig, site: str, image: np.ndarray, positions: dict[str, floa
         b = Bracket((long_s, *(f.exposure_s for f in shorts)), (clipped, *(clipped_fraction(f.image) for f in shorts)),
                     spent, fused, why_not)
         if why_not:
-            log.warning("change map of %s: %.1f %% of the final image clips; not bracketed (%s)", site,
-                        100 * clipped, why_not)
+            log.warning("change map of %s: %.1f %% of the %s image clips; not bracketed (%s)", site,
+                        100 * clipped, what, why_not)
         return out, b
 
     if not _still_at(rig, positions):
-        return done(image, None, "the rig is no longer where it took the final image")
+        return done(image, None, f"the rig is no longer where it took the {what} image")
     scale = BRACKET_STEP
     try:
         while True:
             if observer.should_abort():
                 return done(image, None, "aborted")
             shorts.append(rig.capture_exposure(scale, timeout=config.capture_timeout_s))
-            observer.on_frame("bracket", shorts[-1])
+            observer.on_frame(f"{what}-bracket", shorts[-1])
             if clipped_fraction(shorts[-1].image) <= config.bracket_clipped_frac or \
                     scale * BRACKET_STEP < BRACKET_MIN_SCALE:
                 break
@@ -549,9 +554,9 @@ def _bracketed(rig: Rig, site: str, image: np.ndarray, positions: dict[str, floa
     except EstimationError as exc:
         return done(image, None, str(exc))
     out, b = done(fused.image, fused.to_json(), "")
-    log.info("change map of %s: bracketed, %.1f %% of the final image clipped at %.4g s; exposures %s s "
+    log.info("change map of %s: bracketed, %.1f %% of the %s image clipped at %.4g s; exposures %s s "
              "(%.3g s of rig time), the shortest fused (%.1f %% of the pixels from it, %.1f %% still clipped)",
-             site, 100 * clipped, b.exposures_s[0], ", ".join(f"{e:.4g}" for e in b.exposures_s[1:]), b.rig_seconds,
+             site, 100 * clipped, what, b.exposures_s[0], ", ".join(f"{e:.4g}" for e in b.exposures_s[1:]), b.rig_seconds,
              100 * fused.from_short, 100 * fused.clipped)
     return out, b
 

@@ -38,6 +38,10 @@ class ReferenceData:
     # (reference camera frame); ``survey.sample(step_px)`` and ``survey.segmentation()``. None for
     # a reference captured with the survey off, or by an acr before it (one-aux bundles).
     survey: ReferenceSurvey | None = None
+    # The reference image fused with a shorter exposure where it clips (estimation/changes/
+    # exposure.py; the same view, uint8 like ``image``), what the change map compares; None: the
+    # reference did not clip (or could not be bracketed), ``image`` is compared.
+    change_image: np.ndarray | None = None
 
 
 class Outcome(enum.Enum):

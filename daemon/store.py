@@ -7,6 +7,8 @@ Layout under ``root``::
         manifest.json                   schema version + SHA-256 and size of every member
         bundle.json                     intrinsics, stage translation, axis positions, metadata
         image.png, aux_image.png        lossless 8-bit PNG, full resolution
+        change_image.png                the reference fused with a shorter exposure where it
+                                        clips (what the change map compares), optional
         features.npz, aux_features.npz  Features.to_bytes()
         planes.png                      16-bit PNG of plane labels (scale in bundle.json), optional
         depth.npz                       sparse depth (idx, depth), optional
@@ -388,6 +390,9 @@ class ReferenceStore:
             members["depth.npz"] = _npz(idx=np.asarray(ref.depth.idx, np.int64),
                                         depth=np.asarray(ref.depth.depth, np.float64))
             desc["depth"] = {"source": ref.depth.source, "points": int(np.asarray(ref.depth.idx).size)}
+        if ref.change_image is not None:
+            members["change_image.png"] = _png(_check_image(ref.change_image, "change image"), "change image")
+        desc["change_image"] = ref.change_image is not None
         if ref.survey is not None:
             members["survey.npz"] = _npz(**survey_to_arrays(ref.survey))
             desc["survey"] = {"views": int(len(ref.survey.t_ee_m)), "planes": len(ref.survey.planes),
@@ -449,11 +454,12 @@ class ReferenceStore:
         except (KeyError, TypeError, ValueError, AttributeError, OSError, EstimationError) as exc:
             raise CorruptBundleError(str(path), "content", f"{type(exc).__name__}: {exc}") from None
         meta["reference_id"] = bundle_id
+        change_image = _unpng(m["change_image.png"], path / "change_image.png") if desc.get("change_image") else None
         return ReferenceData(
             site=site, image=_unpng(m["image.png"], path / "image.png"),
             aux_image=_unpng(m["aux_image.png"], path / "aux_image.png"), aux_translation_ee=t,
             intrinsics=intr, axis_positions=axes, features=features, aux_features=aux_features,
-            planes=planes, depth=depth, meta=meta, survey=survey,
+            planes=planes, depth=depth, meta=meta, survey=survey, change_image=change_image,
         )
 
     # -------------------------------------------------------------- listing

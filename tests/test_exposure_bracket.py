@@ -187,3 +187,28 @@ def test_sources_without_exposure_control_say_so(tmp_path):
             src.set_exposure_scale(0.5)
     finally:
         src.shutdown()
+
+
+def test_a_clipping_reference_is_bracketed_stored_and_compared(bright_scene, tmp_path):
+    from acr.daemon.inspection import capture_reference, final_changes
+    from acr.daemon.store import ReferenceStore
+
+    rig = TwinRig(bright_scene, seed=4)
+    config = InspectionConfig(survey_views=0, reference_planes=False)
+    ref = capture_reference(rig, "site", config, InspectionObserver())
+    assert ref.change_image is not None and ref.change_image.shape == ref.image.shape
+    assert clipped_fraction(ref.change_image) < clipped_fraction(ref.image) / 2
+    assert ref.meta["bracket"]["fused"]["response_px"] > 0
+    store = ReferenceStore(tmp_path)
+    store.save_reference(ref)
+    back = store.load_reference("site")
+    assert np.array_equal(back.change_image, ref.change_image)
+    # the change map compares the fused reference: the reference's clipped pixels become comparable
+    single = dataclasses.replace(ref, change_image=None)
+    maps = [final_changes(r, ref.change_image, None, None, config) for r in (single, ref)]
+    assert maps[1].comparable.mean() > maps[0].comparable.mean() + 0.1
+    off = capture_reference(TwinRig(bright_scene, seed=4), "site", dataclasses.replace(config, bracket_clipped_frac=1.0),
+                            InspectionObserver())
+    assert off.change_image is None and "bracket" not in off.meta
+    store.save_reference(off)
+    assert store.load_reference("site").change_image is None
