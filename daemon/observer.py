@@ -38,7 +38,8 @@ class InspectionObserver:
         """Phase names: 'initialization', 'iterating', 'changes' (inspection), 'reference'."""
 
     def on_frame(self, role: str, frame: Frame) -> None:
-        """role: 'reference', 'reference-aux', 'initial', 'init', 'iteration', 'final'."""
+        """role: 'reference', 'reference-aux', 'initial', 'init', 'iteration', 'final', and
+        'reference-bracket' / 'final-bracket' (a shorter exposure of that view, daemon/inspection.py)."""
 
     def on_reference(self, reference: ReferenceData) -> None: ...
 

@@ -142,12 +142,28 @@ class TriggeredCamera(Camera):
         """The source's exposure set to ``scale`` times the configured one (read back), one
         capture, the configured exposure restored. ``exposure_s`` is the configured exposure
         times the scale read back (0 when the configured exposure is not known)."""
-        got = self.source.set_exposure_scale(check_exposure_scale(scale))
+        scale = check_exposure_scale(scale)
         try:
+            got = self.source.set_exposure_scale(scale)
             frame = self.capture(timeout)
-        finally:
-            self.source.set_exposure_scale(1.0)
+        except NotSupportedError:
+            # refused; a device that clamped the value may hold it: back to the configured one
+            try:
+                self.source.set_exposure_scale(1.0)
+            except NotSupportedError:
+                pass                      # a source without the control changed nothing
+            raise
+        except BaseException:
+            self._restore_exposure()
+            raise
+        self._restore_exposure()
         return replace(frame, exposure_s=self.exposure_s * got, meta={**frame.meta, "exposure_scale": got})
+
+    def _restore_exposure(self) -> None:
+        try:
+            self.source.set_exposure_scale(1.0)
+        except NotSupportedError as exc:       # the next capture would be at the wrong exposure
+            raise CaptureError(f"the configured exposure could not be restored: {exc}", device=self.device) from None
 
     def ping_trigger(self) -> TriggerPing:
         board = self.trigger_board

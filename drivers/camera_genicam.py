@@ -27,7 +27,7 @@ import numpy as np
 from .camera import FrameSource
 from .camera_dslr import load_binding
 from .camera_settings import SettingsReport
-from .errors import CaptureError
+from .errors import CaptureError, NotSupportedError
 from .trigger import TriggerResult
 
 log = logging.getLogger(__name__)
@@ -46,6 +46,7 @@ class GenICamSource(FrameSource):
             harvester_cls = load_binding("harvesters.core", "genicam").Harvester
         self.name = f"GenICam camera {serial_number or '(first found)'}"
         self._closed = False
+        self._base_exposure_us: float | None = None     # ExposureTime at the first bracket
         self._h = harvester_cls()
         self._ia = None
         try:
@@ -92,6 +93,19 @@ class GenICamSource(FrameSource):
             else:
                 refused[name] = f"asked {value!r}, the camera reads back {got!r}"
         return SettingsReport(applied, refused)
+
+    def set_exposure_scale(self, scale: float) -> float:
+        """ExposureTime = its value at start (the configured one) times ``scale``, read back; in
+        hardware-trigger mode the next pulse exposes with it."""
+        node = getattr(self._ia.remote_device.node_map, "ExposureTime", None)
+        if node is None:
+            raise NotSupportedError("this camera has no ExposureTime feature", device=self.name)
+        if self._base_exposure_us is None:
+            self._base_exposure_us = float(node.value)
+        report = self._apply(self._ia.remote_device.node_map, {"ExposureTime": self._base_exposure_us * scale})
+        if "ExposureTime" not in report.applied:
+            raise NotSupportedError(f"exposure not set: {report.refused['ExposureTime']}", device=self.name)
+        return float(report.applied["ExposureTime"]) / self._base_exposure_us
 
     def arm(self) -> object:
         """Return buffers filled before the trigger (a stray pulse) to the stream."""

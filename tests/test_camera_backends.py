@@ -14,7 +14,7 @@ import pytest
 from acr.drivers.camera_dslr import GPhoto2Source
 from acr.drivers.camera_genicam import GenICamSource
 from acr.drivers.camera_settings import apply_capture_properties
-from acr.drivers.errors import CaptureError, DriverConfigError
+from acr.drivers.errors import CaptureError, DriverConfigError, NotSupportedError
 from acr.daemon.composition import check_rig
 from acr.drivers.trigger import TriggerResult
 
@@ -328,3 +328,27 @@ def test_genicam_refuses_without_hardware_trigger(tmp_path):
     with pytest.raises(CaptureError, match="cannot use hardware trigger: TriggerMode"):
         GenICamSource(cti, harvester_cls=NoTrigger)
     assert FakeHarvester.last.log[-1] == "reset"                      # released on the way out
+
+
+def test_genicam_source_brackets_its_exposure(tmp_path):
+    """A shorter exposure for one trigger (daemon/inspection.py's bracket), read back, restored;
+    a camera without ExposureTime says so."""
+    cti = tmp_path / "vendor.cti"
+    cti.write_text("")
+    src = GenICamSource(cti, features={"ExposureTime": 20000.0}, harvester_cls=FakeHarvester)
+    nodes = FakeHarvester.last.nodes
+    assert src.set_exposure_scale(0.25) == pytest.approx(0.25) and nodes.ExposureTime.value == 5000.0
+    assert src.set_exposure_scale(1.0) == 1.0 and nodes.ExposureTime.value == 20000.0
+    with pytest.raises(NotSupportedError, match="reads back 30000"):   # clamped: refused, not taken as asked
+        src.set_exposure_scale(4.0)
+    src.shutdown()
+
+    class NoExposure(FakeHarvester):
+        def __init__(self):
+            super().__init__()
+            del self.nodes.ExposureTime
+
+    src = GenICamSource(cti, harvester_cls=NoExposure)
+    with pytest.raises(NotSupportedError, match="no ExposureTime"):
+        src.set_exposure_scale(0.25)
+    src.shutdown()

@@ -212,3 +212,14 @@ def test_a_clipping_reference_is_bracketed_stored_and_compared(bright_scene, tmp
     assert off.change_image is None and "bracket" not in off.meta
     store.save_reference(off)
     assert store.load_reference("site").change_image is None
+
+
+def test_the_daemons_watched_rig_forwards_the_bracket(bright_scene):
+    from acr.daemon.watched_rig import WatchedRig
+
+    watched = WatchedRig(TwinRig(bright_scene, seed=5))
+    assert watched.capture_exposure(0.25).meta["exposure_scale"] == 0.25
+    one = WatchedRig(_OneExposureRig(bright_scene, seed=5))
+    with pytest.raises(NotSupportedError):
+        one.capture_exposure(0.25)
+    assert one.last_error is None                # a missing function is not the rig's fault
