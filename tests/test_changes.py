@@ -10,6 +10,9 @@ from acr.estimation.changes import ChangeConfig, ChangeRegion, classify_regions,
 from acr.estimation.errors import InputError
 
 W, H = 480, 360
+# The former fixed base threshold (3 units, no share cap, no ring test): the cue tests below were
+# set at it, and their noiseless scenes' own tails lie far below any floor.
+AT_3 = dict(false_alarm_rate=0.01, evidence_min=3.0, evidence_max=6.0, evidence_many=6.0, ring_px=0)
 # A known change: a 24 x 30 px patch of different pigment and texture at (300, 120).
 PATCH = (300, 120, 24, 30)
 
@@ -204,8 +207,10 @@ def test_specular_highlight_is_not_a_change(in_ref):
         cur = _highlight(cur, (200, 170), 25.0, 120.0)
     res = detect_changes(ref, _warp(cur), H_cur_ref=H_SHIFT)
     assert res.regions == [] and not res.changed.any()
-    plain = detect_changes(ref, _warp(cur), H_cur_ref=H_SHIFT, config=ChangeConfig(chroma_balance_px=0))
-    assert plain.changed.any()                   # without the local balance the highlight is a change
+    # Without the local balance (and the ring test, which drops a blob in a noisy halo) the
+    # highlight is a change.
+    plain = detect_changes(ref, _warp(cur), H_cur_ref=H_SHIFT, config=ChangeConfig(chroma_balance_px=0, ring_px=0))
+    assert plain.changed.any()
 
 
 def test_stain_on_a_highlight_is_still_found():
@@ -217,7 +222,7 @@ def test_stain_on_a_highlight_is_still_found():
     changed = alb.copy()
     changed[y:y + h, x:x + w] = alb[y:y + h, x:x + w] * 0.35 + np.array([0.10, 0.16, 0.24], np.float32) * 0.65
     ref = _highlight(_shade(alb, 0.8, 0.0), (400, 100), 25.0, 120.0)
-    res = detect_changes(ref, _warp(_shade(changed, 0.7, 0.2)), H_cur_ref=H_SHIFT)
+    res = detect_changes(ref, _warp(_shade(changed, 0.7, 0.2)), H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3))
     assert len(res.regions) == 1, [r.to_json() for r in res.regions]
     assert res.regions[0].area_px == pytest.approx(w * h, rel=0.35)
 
@@ -234,8 +239,8 @@ def test_dark_coloured_shadow_core_is_discounted():
     cur = lit * (1 - 0.5 * shadow[..., None]) + rng.normal(0, 3.0, lit.shape) * shadow[..., None]
     cur = _warp(np.clip(cur, 0, 255).astype(np.uint8))
     ref = _shade(alb, 0.8, 0.0)
-    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
-    linear = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(chroma_dark_power=1.0))
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3))
+    linear = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3, chroma_dark_power=1.0))
     assert res.changed.mean() < 0.001
     assert res.changed.sum() * 3 < linear.changed.sum()
 
@@ -252,19 +257,19 @@ def _weak_change(albedo, w: int, h: int):
 def test_weak_compact_change_both_cues_see_is_found(albedo):
     ref = _shade(albedo, 0.8, 0.0)
     cur = _weak_change(albedo, 14, 12)
-    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3))
     assert len(res.regions) == 1, [r.to_json() for r in res.regions]
     cx, cy = H_SHIFT[:2] @ np.array([300 + 6.5, 120 + 5.5, 1.0])
     dx, dy = res.regions[0].centroid_cur_px[0] - cx, res.regions[0].centroid_cur_px[1] - cy
     assert abs(dx) < 7 and abs(dy) < 6                       # inside the 14 x 12 px change
-    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(agree_factor=1.0)).changed.any()
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3, agree_factor=1.0)).changed.any()
 
 
 def test_weak_extended_difference_is_not_taken_for_a_compact_change(albedo):
     """The same faint difference over 40 x 34 px: its support is wider than agree_max_px."""
     ref, cur = _shade(albedo, 0.8, 0.0), _weak_change(albedo, 40, 34)
-    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT).changed.any()
-    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(agree_max_px=1000)).changed.any()
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3)).changed.any()
+    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3, agree_max_px=1000)).changed.any()
 
 
 def test_one_cue_alone_needs_more_evidence(albedo):
@@ -275,8 +280,8 @@ def test_one_cue_alone_needs_more_evidence(albedo):
     grain = cv2.GaussianBlur(np.random.default_rng(3).standard_normal((20, 24)).astype(np.float32), (0, 0), 1.2)
     a[120:140, 300:324] *= (1 + 0.25 * grain / grain.std())[..., None]
     ref, cur = _shade(albedo, 0.8, 0.0), _warp(_shade(a, 0.55, 0.35, tint=(0.9, 1.0, 1.1), bias=0.02))
-    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT).changed.any()
-    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(lone_factor=1.0)).changed.any()
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3)).changed.any()
+    assert detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3, lone_factor=1.0)).changed.any()
 
 
 def _bright_albedo(seed: int = 5) -> np.ndarray:
@@ -327,6 +332,70 @@ def test_tail_threshold_extrapolates_the_null_from_its_bulk():
     assert t == pytest.approx(0.5 * np.log(1 / 0.001), rel=0.1)
 
 
+def _null_with_changes(share: float, seed: int = 0) -> np.ndarray:
+    """Exponential null evidence (scale 0.5) over 400 x 500 px with ``share`` of it changed (8)."""
+    e = np.random.default_rng(seed).exponential(0.5, (400, 500)).astype(np.float32)
+    n = int(round(share * e.size))
+    e.reshape(-1)[np.random.default_rng(seed + 1).choice(e.size, n, replace=False)] = 8.0
+    return e
+
+
+def test_pair_threshold_follows_the_changed_share():
+    """The same null, a few changed pixels (0.01 %) or many (3 %): the share is estimated, the few
+    keep the far tail's threshold (rate 3e-5), the many get the share's cap; with one cap for all
+    shares (the mechanism off) both would be the tail."""
+    from acr.estimation.changes.noise import pair_threshold
+    args = dict(rate=3e-5, floor=1.5, cap_few=10.0, cap_many=3.0, share_few=3e-4, share_many=1e-3)
+    ones = np.ones((400, 500), bool)
+    few = pair_threshold(_null_with_changes(1e-4), ones, **args)
+    many = pair_threshold(_null_with_changes(0.03), ones, **args)
+    assert few.share < 3e-4 and many.share == pytest.approx(0.03, rel=0.15)
+    assert few.threshold == pytest.approx(0.5 * np.log(1 / 3e-5), rel=0.1) and few.cap == 10.0
+    assert many.threshold == 3.0 < few.threshold
+    off = pair_threshold(_null_with_changes(0.03), ones, **{**args, "cap_many": 10.0})
+    assert off.threshold > 4.5
+
+
+def test_detector_threshold_moves_with_how_much_changed(albedo):
+    """One small change of hue against 88 of them on the same pair (sensor noise 3 levels): the
+    many (5 % of the pair) inflate the bulk the null tail is fitted on; the estimated share caps
+    the threshold at ``evidence_many`` below that tail, and more of them are found than with the
+    cap off (``evidence_many`` = ``evidence_max``). The one change keeps its tail's threshold."""
+    ref = _shade(albedo, 0.8, 0.0)
+    cur = np.clip(_shade(albedo, 0.8, 0.0) + np.random.default_rng(2).normal(0, 3.0, ref.shape), 0, 255)
+    def stained(spots):
+        img = cur.astype(np.float32)
+        for x, y in spots:
+            img[y:y + 10, x:x + 10] *= np.array([0.9, 1.0, 1.1], np.float32)
+        return _warp(np.clip(img, 0, 255).astype(np.uint8))
+    many = [(x, y) for x in range(30, 440, 40) for y in range(30, 330, 40)]
+    one = detect_changes(ref, stained([(300, 200)]), H_cur_ref=H_SHIFT)
+    res = detect_changes(ref, stained(many), H_cur_ref=H_SHIFT)
+    off = detect_changes(ref, stained(many), H_cur_ref=H_SHIFT, config=ChangeConfig(evidence_many=10.0))
+    n1, nm, no = (r.diagnostics["noise"] for r in (one, res, off))
+    assert nm["changed_share"] > 0.03 > 1e-3 > n1["changed_share"]
+    assert nm["evidence_threshold"] == ChangeConfig().evidence_many < nm["evidence_tail"] == no["evidence_threshold"]
+    assert n1["evidence_threshold"] == n1["evidence_tail"] and len(one.regions) == 1
+    assert len(res.regions) >= 0.7 * len(many) and len(off.regions) < 0.6 * len(many)
+
+
+def test_ring_test_drops_a_blob_in_a_noisy_halo():
+    """Two blobs of the same peak (6 units, base threshold 4): one in clean surroundings, one inside
+    a patch whose null tail is 3x heavier (the light moved there). Only the clean one stays."""
+    from acr.estimation.changes.noise import ring_test, tail_threshold
+    rng = np.random.default_rng(3)
+    e = rng.exponential(0.5, (300, 400)).astype(np.float32)
+    e[20:140, 220:380] *= 3.0
+    binary = np.zeros(e.shape, bool)
+    for y, x in ((200, 100), (80, 300)):
+        e[y:y + 8, x:x + 8] = 6.0
+        binary[y:y + 8, x:x + 8] = True
+    ones = np.ones(e.shape, bool)
+    t_pair = tail_threshold(e, ones, 3e-5)[0]
+    kept = ring_test(binary, e, ones, 3e-5, t_pair, 4.0, 32)
+    assert kept[200:208, 100:108].all() and not kept[80:88, 300:308].any()
+
+
 def test_threshold_follows_the_pairs_noise(albedo):
     """The same pair with 4x the sensor noise: a higher threshold from its noise, and the weak
     change is still not flagged where the noise would make false alarms of it."""
@@ -361,8 +430,8 @@ def test_small_stain_is_found_at_the_fine_chroma_scale(albedo):
     a = albedo.copy()
     a[150:155, 200:205] *= np.array([1.15, 1.0, 0.85], np.float32)
     ref, cur = _shade(albedo, 0.8, 0.0), _warp(_shade(a, 0.6, 0.2))
-    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT)
+    res = detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3))
     assert len(res.regions) == 1
     cx, cy = H_SHIFT[:2] @ np.array([202.0, 152.0, 1.0])
     assert np.hypot(res.regions[0].centroid_cur_px[0] - cx, res.regions[0].centroid_cur_px[1] - cy) < 3
-    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(fine_chroma_weight=0.0)).changed.any()
+    assert not detect_changes(ref, cur, H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3, fine_chroma_weight=0.0)).changed.any()

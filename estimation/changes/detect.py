@@ -13,7 +13,7 @@ from ..types import PlaneSegmentation
 from .align import DenseWarp, PlaneWarp, align
 from .cues import (blur, chroma_difference, chromaticity, colour_gains, in_strips, ln_difference, local_chroma_balance,
                    sample, structure_dissimilarity)
-from .noise import Strata, make_strata, stratified_unit, tail_threshold
+from .noise import Strata, make_strata, pair_threshold, ring_test, stratified_unit
 from .regions import ChangeRegion, extract_regions
 from .register import Registration, RegistrationMethod, register
 
@@ -39,7 +39,11 @@ class ChangeConfig:
     ``noise_texture_bins``; noise.py), at least its floor: the unit is what the bulk of an image
     pair, mostly unchanged, reaches under its light. Evidence = sum of both. The base threshold is
     what a fraction ``false_alarm_rate`` of unchanged pixels would pass (the evidence's null tail
-    extrapolated from its bulk), within [``evidence_min``, ``evidence_max``]; times
+    extrapolated from its bulk), at least ``evidence_min`` and at most a cap set by the pair's
+    estimated changed share: ``evidence_max`` up to ``share_few``, ``evidence_many`` from
+    ``share_many`` on (noise.py ``pair_threshold``); ``ring_px``: a region whose surroundings
+    (a ring that wide) have a heavier tail than the pair's must pass the base threshold times their
+    ratio at its peak (0: off; noise.py ``ring_test``); times
     ``lone_factor`` where one cue is below ``lone_other``; times ``agree_factor`` where both are
     at ``agree_cue`` or more inside a compact blob (evidence >= ``agree_support``, at most
     ``agree_max_px`` across). Probability = logistic(slope * (evidence / threshold - 1)).
@@ -65,9 +69,13 @@ class ChangeConfig:
     scale_percentile: float = 90.0
     structure_floor: float = 0.15
     chroma_floor: float = 0.015
-    false_alarm_rate: float = 0.01
-    evidence_min: float = 3.0
-    evidence_max: float = 6.0
+    false_alarm_rate: float = 3e-5
+    evidence_min: float = 1.5
+    evidence_max: float = 10.0
+    evidence_many: float = 3.0
+    share_few: float = 3e-4
+    share_many: float = 1e-3
+    ring_px: int = 48
     noise_brightness_bins: int = 1
     noise_texture_bins: int = 1
     compare_clipped: bool = False
@@ -103,8 +111,12 @@ class ChangeConfig:
             raise InputError("changes: chroma_balance_px, chroma_balance_max and chroma_dark_power must be >= 0")
         if not 1e-6 <= self.false_alarm_rate <= 0.2:
             raise InputError(f"changes: false_alarm_rate must be in [1e-6, 0.2], got {self.false_alarm_rate}")
-        if self.evidence_max < self.evidence_min:
-            raise InputError("changes: evidence_max must be >= evidence_min")
+        if not self.evidence_min <= self.evidence_many <= self.evidence_max:
+            raise InputError("changes: need evidence_min <= evidence_many <= evidence_max")
+        if not 0 < self.share_few < self.share_many < 1:
+            raise InputError(f"changes: need 0 < share_few < share_many < 1, got {self.share_few}, {self.share_many}")
+        if not 0 <= self.ring_px <= 256:
+            raise InputError(f"changes: ring_px must be 0..256, got {self.ring_px}")
         if not (1 <= self.noise_brightness_bins <= 16 and 1 <= self.noise_texture_bins <= 16):
             raise InputError("changes: noise_brightness_bins and noise_texture_bins must be 1..16")
         if self.work_max_side < 64:
@@ -350,8 +362,9 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         ch_f = blur(chd, config.fine_chroma_sigma)
         unit_f = stratified_unit(ch_f, strata, comparable, config.scale_percentile, config.chroma_floor)
         evidence = np.maximum(evidence, np.float32(config.fine_chroma_weight) * (st_u + ch_f / unit_f))
-    t_base, e_median, e_bulk = tail_threshold(evidence, comparable, config.false_alarm_rate)
-    t_base = float(np.clip(t_base, config.evidence_min, config.evidence_max))
+    pt = pair_threshold(evidence, comparable, config.false_alarm_rate, config.evidence_min, config.evidence_max,
+                        config.evidence_many, config.share_few, config.share_many)
+    t_pair, t_base = pt.tail, pt.threshold
     threshold = np.float32(t_base)
     if ch is not None:
         ch_u = ch / units[1]
@@ -377,11 +390,18 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
         binary = _refine_extent(_drop_small(binary, config.min_area_px * s * s), _evidence(fst, fch, funits),
                                 comparable, config.fine_evidence)
     binary = _drop_small(binary, config.min_area_px * s * s)
+    if config.ring_px:
+        binary = ring_test(binary, evidence, comparable, config.false_alarm_rate, max(t_pair, config.evidence_min), t_base,
+                           config.ring_px)
     # What the noise model promised against what was flagged (an upper bound of the false alarms:
-    # it includes the true changes).
+    # it includes the true changes); their ratio bounds the expected share of the flagged that is
+    # noise (the false discovery rate) where the tail holds.
+    flagged = float(binary[comparable].mean())
     noise = {"false_alarm_rate": config.false_alarm_rate, "evidence_threshold": t_base,
-             "evidence_median": e_median, "evidence_bulk": e_bulk,
-             "flagged_fraction": float(binary[comparable].mean()), "strata": strata.n}
+             "evidence_tail": pt.tail, "evidence_cap": pt.cap, "changed_share": pt.share,
+             "evidence_median": pt.median, "evidence_bulk": pt.bulk,
+             "flagged_fraction": flagged, "strata": strata.n,
+             "false_discovery_bound": min(1.0, config.false_alarm_rate / flagged) if flagged else None}
     mm2 = _mm2_per_px(depth_m, K, (h_full, w_full), binary.shape)
     regions = extract_regions(binary, prob, s, H, mm2, reg.confidence)
     full = (w_full, h_full)

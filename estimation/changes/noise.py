@@ -7,12 +7,16 @@ darker image x local texture of the current one: a dark or flat pixel's cues are
 robust percentile; each cue is divided by its stratum's unit. The evidence's null tail is then
 extrapolated from its bulk (between its median and its ``BULK_Q`` percentile, an exponential tail)
 to the threshold that the stated fraction of unchanged pixels would pass. Changes, a few percent
-of a pair at most, barely move either percentile.
+of a pair at most, barely move either percentile. How much of the pair changed (its excess over
+that tail) caps the threshold: a few small changes need the far tail, many can afford the bulk
+(``pair_threshold``). A region whose own surroundings have a heavier tail than the pair's (where
+the light moved) must stand out of them (``ring_test``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .cues import sample
@@ -70,10 +74,90 @@ def stratified_unit(cue: np.ndarray, strata: Strata, usable: np.ndarray, q: floa
     return lut[0] if strata.n == 1 else lut[strata.labels]
 
 
+# The excess over the null tail that estimates the changed share is counted at this tail rate:
+# far enough out that the bulk's fit holds, near enough that most changes are beyond it.
+SHARE_RATE = 1e-3
+
+
+@dataclass(frozen=True)
+class PairThreshold:
+    """The base evidence threshold of a pair and what set it.
+
+    ``tail``: where the pair's null tail (exponential through the evidence's median and BULK_Q
+    percentile) passes ``rate``; ``share``: the estimated changed share of the comparable pixels
+    (those beyond the tail at SHARE_RATE less the null's SHARE_RATE, at least 0); ``cap``: the
+    upper bound the share allows; ``threshold``: the tail within [floor, cap]."""
+
+    threshold: float
+    tail: float
+    share: float
+    cap: float
+    median: float
+    bulk: float
+
+
 def tail_threshold(evidence: np.ndarray, usable: np.ndarray, rate: float) -> tuple[float, float, float]:
     """Threshold that a fraction ``rate`` of unchanged pixels passes, with the bulk's (median, BULK_Q
     percentile): an exponential tail P(E > t) = 0.5 exp(-(t - m) / b) through both."""
     es = sample(evidence)[sample(usable)]
     m, hi = (float(v) for v in np.percentile(es, [50.0, BULK_Q]))
-    b = max(hi - m, 1e-6) / np.log(0.5 / (1.0 - BULK_Q / 100.0))
-    return m + b * float(np.log(0.5 / rate)), m, hi
+    return float(_exponential_tail(m, hi, rate)), m, hi
+
+
+def pair_threshold(evidence: np.ndarray, usable: np.ndarray, rate: float, floor: float, cap_few: float,
+                   cap_many: float, share_few: float, share_many: float) -> PairThreshold:
+    """The pair's base threshold: its null tail at ``rate``, at least ``floor``, at most a cap set by
+    the estimated changed share: ``cap_few`` up to ``share_few``, ``cap_many`` from ``share_many``
+    on, log-interpolated between.
+
+    Precision is 1 - the false discovery rate, about (rate) / (rate + recall x share): a pair with a
+    few small changes needs the far tail's rate, one with many can afford the bulk's."""
+    tail, m, hi = tail_threshold(evidence, usable, rate)
+    es = np.sort(sample(evidence)[sample(usable)])
+    beyond = (es.size - np.searchsorted(es, float(_exponential_tail(m, hi, SHARE_RATE)), side="right")) / max(1, es.size)
+    share = max(0.0, float(beyond) - SHARE_RATE)
+    w = float(np.clip(np.log(max(share, 1e-9) / share_few) / np.log(share_many / share_few), 0.0, 1.0))
+    cap = cap_few if w <= 0.0 else cap_many if w >= 1.0 else float(np.exp((1.0 - w) * np.log(cap_few) + w * np.log(cap_many)))
+    return PairThreshold(float(np.clip(tail, floor, max(floor, cap))), tail, share, cap, m, hi)
+
+
+def _exponential_tail(m: np.ndarray | float, hi: np.ndarray | float, rate: float) -> np.ndarray | float:
+    """The threshold at ``rate`` of the exponential tail through the median ``m`` and the BULK_Q
+    percentile ``hi``."""
+    b = np.maximum(np.asarray(hi) - m, 1e-6) / np.log(0.5 / (1.0 - BULK_Q / 100.0))
+    return m + b * np.log(0.5 / rate)
+
+
+def ring_test(binary: np.ndarray, evidence: np.ndarray, comparable: np.ndarray, rate: float, t_pair: float,
+              t_base: float, ring_px: int, gap_px: int = 1, min_ring: int = 50) -> np.ndarray:
+    """``binary`` without the regions that do not stand out of their own surroundings.
+
+    A region's surroundings (a ring ``gap_px``..``ring_px`` around it, comparable, outside every
+    region) give a local exponential tail and its threshold at ``rate``; where that is above the
+    pair's ``t_pair`` (a cast shadow's edge, a highlight's halo: the light moved there), the
+    region's peak evidence must pass ``t_base`` times their ratio, elsewhere ``t_base`` (a region
+    grown from the lowered thresholds only, ``agree_factor`` / fine outlines, must reach the base
+    somewhere). A region with fewer than
+    ``min_ring`` ring pixels is kept."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return binary
+    h, w = binary.shape
+    keep = np.ones(n, bool)
+    keep[0] = False
+    free = comparable & ~binary
+    r = ring_px + 1
+    for k in range(1, n):
+        x, y, bw, bh = stats[k, :4]
+        x0, y0, x1, y1 = max(0, x - r), max(0, y - r), min(w, x + bw + r), min(h, y + bh + r)
+        own = (lab[y0:y1, x0:x1] == k).astype(np.uint8)
+        outer = cv2.dilate(own, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px + 1,) * 2))
+        inner = cv2.dilate(own, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap_px + 1,) * 2))
+        ring = (outer > inner) & free[y0:y1, x0:x1]
+        if ring.sum() < min_ring:
+            continue
+        e = evidence[y0:y1, x0:x1]
+        m, hi = np.percentile(e[ring], [50.0, BULK_Q])
+        need = t_base * max(1.0, float(_exponential_tail(m, hi, rate)) / max(t_pair, 1e-6))
+        keep[k] = float(e[own > 0].max()) >= need
+    return keep[lab]
