@@ -150,14 +150,14 @@ def ring_test(binary: np.ndarray, evidence: np.ndarray, comparable: np.ndarray, 
     for k in range(1, n):
         x, y, bw, bh = stats[k, :4]
         x0, y0, x1, y1 = max(0, x - r), max(0, y - r), min(w, x + bw + r), min(h, y + bh + r)
-        own = (lab[y0:y1, x0:x1] == k).astype(np.uint8)
-        outer = cv2.dilate(own, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px + 1,) * 2))
-        inner = cv2.dilate(own, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap_px + 1,) * 2))
-        ring = (outer > inner) & free[y0:y1, x0:x1]
+        own = lab[y0:y1, x0:x1] == k
+        # Distance to the region (cheaper than dilating by a disk ring_px wide).
+        dist = cv2.distanceTransform((~own).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        ring = (dist > gap_px) & (dist <= ring_px) & free[y0:y1, x0:x1]
         if ring.sum() < min_ring:
             continue
         e = evidence[y0:y1, x0:x1]
         m, hi = np.percentile(e[ring], [50.0, BULK_Q])
         need = t_base * max(1.0, float(_exponential_tail(m, hi, rate)) / max(t_pair, 1e-6))
-        keep[k] = float(e[own > 0].max()) >= need
+        keep[k] = float(e[own].max()) >= need
     return keep[lab]
