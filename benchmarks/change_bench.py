@@ -20,7 +20,7 @@ limits F1: the warp the detector was given against the twin's true warp (residua
 the true warp (ORACLE registration, same detector) and under stricter truth levels.
 (c) time: detect_changes with the homography given (as in the daemon) and registering the pair
 itself, 1920x1280 and 5760x3840 (an FGCD pair resized), and the whole `acr estimate changes`
-command at 1920x1280; wall and CPU s with the load.
+command at 1920x1280 (with the package's bytecode, as installed); wall and CPU s with the load.
 
 With ``--register pair`` each FGCD pair is registered by the detector itself (as `acr estimate
 changes`: features, else dense, else identity; a pair without a map scores F1 0); the baseline
@@ -47,6 +47,8 @@ sys.path.insert(0, str(REPO))
 RESULTS = REPO / "benchmarks" / "results"
 TUNE_GROUPS = ("Db-1", "Db-2")
 VALIDATION_GROUPS = ("Db-3", "Db-4", "Db-5")
+# The package's folders (setup.py's LAYERS): --time compiles their bytecode first.
+LAYERS = ("estimation", "fileio", "drivers", "firmware_protocols", "daemon", "twin")
 # A pixel of the true change mask differs by more than this (8-bit levels, any channel) between
 # the renders with and without the changes (same pose, light and noise: only the change differs).
 TRUTH_LEVEL = 3
@@ -491,6 +493,7 @@ def run_time(repeat: int) -> list[dict]:
     itself (as `acr estimate changes`), and the whole command (Python's start, PNG reading and
     writing included) at 1920x1280; 5760x3840 in process only (at most 3 runs). Median, min and
     max wall and median CPU s (user + system) of n, with the 1-minute load at each run."""
+    import compileall
     import resource
     import subprocess
     import tempfile
@@ -515,6 +518,11 @@ def run_time(repeat: int) -> list[dict]:
             rows.append(_time_row(f"{w}x{h}", mode, walls, cpus, loads))
         if w != 1920:
             continue
+        # The command as installed: pip writes the package's bytecode at install; an editable
+        # tree under PYTHONDONTWRITEBYTECODE=1 (this machine) would compile ~25 modules at every
+        # start (~0.2 CPU s). Written into the tree's git-ignored __pycache__ folders.
+        for layer in LAYERS:
+            compileall.compile_dir(str(REPO / layer), quiet=1)
         with tempfile.TemporaryDirectory() as tmp:
             cv2.imwrite(f"{tmp}/ref.png", ref)
             cv2.imwrite(f"{tmp}/cur.png", cur)
