@@ -213,18 +213,26 @@ def test_specular_highlight_is_not_a_change(in_ref):
     assert plain.changed.any()
 
 
-def test_stain_on_a_highlight_is_still_found():
+@pytest.mark.parametrize("materials", [0, 24])
+def test_stain_on_a_highlight_is_still_found(materials):
     """A brown stain of the twin's size (16 x 14 px) on the flank of the reference's highlight lobe
     (45 px from its peak, 24 levels of white added there): the local balance follows the lobe,
-    not the stain. (At the lobe's peak such a stain is lost: README.md here.)"""
+    not the stain. (At the lobe's peak such a stain is lost: README.md here.) With the materials
+    (an option, ``chroma_materials``) the lobe over this smooth gradient of colour costs one extra
+    region of ~43 px beside the stain and a wider outline (README.md here: a known cost)."""
     alb = _saturated_albedo()
     x, y, w, h = 437, 93, 16, 14
     changed = alb.copy()
     changed[y:y + h, x:x + w] = alb[y:y + h, x:x + w] * 0.35 + np.array([0.10, 0.16, 0.24], np.float32) * 0.65
     ref = _highlight(_shade(alb, 0.8, 0.0), (400, 100), 25.0, 120.0)
-    res = detect_changes(ref, _warp(_shade(changed, 0.7, 0.2)), H_cur_ref=H_SHIFT, config=ChangeConfig(**AT_3))
-    assert len(res.regions) == 1, [r.to_json() for r in res.regions]
-    assert res.regions[0].area_px == pytest.approx(w * h, rel=0.35)
+    res = detect_changes(ref, _warp(_shade(changed, 0.7, 0.2)), H_cur_ref=H_SHIFT,
+                         config=ChangeConfig(**AT_3, chroma_materials=materials))
+    cx, cy = H_SHIFT[:2] @ np.array([x + w / 2, y + h / 2, 1.0])
+    on = [r for r in res.regions if abs(r.centroid_cur_px[0] - cx) < w / 2 and abs(r.centroid_cur_px[1] - cy) < h / 2]
+    assert len(on) == 1, [r.to_json() for r in res.regions]
+    assert on[0].area_px == pytest.approx(w * h, rel=0.35 if materials == 0 else 0.6)
+    others = sum(r.area_px for r in res.regions if r is not on[0])
+    assert others == 0 if materials == 0 else others < 60
 
 
 def test_dark_coloured_shadow_core_is_discounted():

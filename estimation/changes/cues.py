@@ -18,6 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
+from .light import Pieces, material_pieces, piecewise_median, upsample_within
+
 # The correlation window is applied at half resolution from this sigma (working px) on: a
 # Gaussian that wide passes nothing a 2x decimation (after pyrDown's own sigma-1 kernel) loses,
 # and the window's blurs are most of the detector's time at full resolution.
@@ -50,6 +52,10 @@ HIGHLIGHT_LOG_RATIO = 0.03
 HIGHLIGHT_CONSISTENCY = 0.2
 HIGHLIGHT_COS = 0.7
 LAMBDA_FREE = 0.05
+# Resizing the corrections within the materials (light.py) is needed only where they step by
+# more than this between neighbouring cells: the saturation ratio, the offset (chromaticity).
+LAMBDA_STEP = 0.02
+OFFSET_STEP = 0.004
 SATURATION_MIN = 0.03
 
 
@@ -177,14 +183,18 @@ def colour_gains(c_ref: list[np.ndarray], c_cur: list[np.ndarray], regions: np.n
     return [lut[c][regions] for c in range(3)]
 
 
-def _median(x: np.ndarray, k: int, step: float) -> np.ndarray:
-    """Running k x k median of ``x`` (8-bit, quantised to ``step`` around 0)."""
+def _median(x: np.ndarray, k: int, step: float, pieces: tuple[Pieces, Pieces] | None = None,
+            k_own: int = 0) -> np.ndarray:
+    """Running k x k median of ``x`` (8-bit, quantised to ``step`` around 0), within each
+    material of ``pieces`` if given (light.py)."""
     q = np.clip(x * np.float32(1.0 / step) + 128.0, 0, 255).astype(np.uint8)
-    return (cv2.medianBlur(q, k).astype(np.float32) - 128.0) * np.float32(step)
+    m = cv2.medianBlur(q, k) if pieces is None else piecewise_median(q, k, pieces, k_own)
+    return (m.astype(np.float32) - 128.0) * np.float32(step)
 
 
 def local_chroma_balance(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains: list[np.ndarray],
-                         s_ref: np.ndarray, s_cur: np.ndarray, window_px: float, limit: float) -> list[np.ndarray]:
+                         s_ref: np.ndarray, s_cur: np.ndarray, window_px: float, limit: float,
+                         materials: int = 0, material_window: float = 1.0) -> list[np.ndarray]:
     """The reference chromaticity ``gains * c_ref`` predicted into the current image (three
     planes), with two local corrections, each the running median over a ``window_px`` square (so
     that what is compact against its surroundings, a change, is not followed):
@@ -199,8 +209,12 @@ def local_chroma_balance(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains
     - what remains smooth (mixed light, a tinted surface): the median of the signed difference,
       clipped to +-``limit`` unless it too points at grey with the matching brightness, so that
       a large change of pigment keeps its contrast.
-    The medians run at 1/OFFSET_DECIMATION resolution (on block means) on quantised maps (an
-    8-bit median filter takes any size); only the prediction is formed at full resolution."""
+    With ``materials`` > 1 (light.py) the medians follow a material's edge where both images show
+    it (a highlight's share steps there): the middle of the plain median and the medians within
+    the reference's and within the current image's materials (over ``material_window`` times the
+    window), and the corrections are resized within the reference's materials. The medians run
+    at 1/OFFSET_DECIMATION resolution (on block means) on quantised maps (an 8-bit median filter
+    takes any size); only the prediction is formed at full resolution."""
     h, w = c_cur[0].shape
     f = OFFSET_DECIMATION if window_px >= 2 * OFFSET_DECIMATION and min(h, w) >= 8 * OFFSET_DECIMATION else 1
     k = max(3, int(round(window_px / f)) | 1)
@@ -209,6 +223,8 @@ def local_chroma_balance(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains
     up = (lambda x: x) if f == 1 else (lambda x: cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR))
     bal = [down(a) * g if np.ndim(g) == 0 or g.size == 1 else down(a * g) for a, g in zip(c_ref, gains)]
     cc = [down(b) for b in c_cur]
+    k_own = max(3, int(round(material_window * window_px / f)) | 1)
+    pieces = (material_pieces(bal, materials, k_own), material_pieces(cc, materials, k_own)) if materials > 1 else None
     g_ref = (bal[0] + bal[1] + bal[2]) / 3
     g_cur = (cc[0] + cc[1] + cc[2]) / 3
     u = [a - g_ref for a in bal]
@@ -217,14 +233,14 @@ def local_chroma_balance(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains
     # Near grey the ratio is noise: those pixels vote for lam = 1.
     coloured = uu >= np.float32(SATURATION_MIN ** 2)
     log_lam = np.where(coloured, np.log(np.clip(uv / np.maximum(uu, np.float32(1e-9)), 0.05, 20.0)), np.float32(0.0))
-    lam = np.exp(_median(log_lam.astype(np.float32), k, LOG_LAMBDA_LEVEL))
+    lam = np.exp(_median(log_lam.astype(np.float32), k, LOG_LAMBDA_LEVEL, pieces, k_own))
     lr = np.log(down(s_cur) + np.float32(1.0)) - np.log(down(s_ref) + np.float32(1.0))
     lr -= np.float32(np.median(sample(lr)))
-    bright = _median(lr, k, BRIGHTNESS_LEVEL)
+    bright = _median(lr, k, BRIGHTNESS_LEVEL, pieces, k_own)
     ok = (((lam > 1) & (bright < 0)) | ((lam < 1) & (bright > 0))) & \
         (np.abs(bright) >= np.maximum(HIGHLIGHT_CONSISTENCY * np.abs(np.log(lam)), HIGHLIGHT_LOG_RATIO))
     lam = np.where(ok, lam, np.clip(lam, 1 - LAMBDA_FREE, 1 + LAMBDA_FREE)).astype(np.float32)
-    med = [_median(b - (g_ref + lam * x), k, OFFSET_LEVEL) for x, b in zip(u, cc)]
+    med = [_median(b - (g_ref + lam * x), k, OFFSET_LEVEL, pieces, k_own) for x, b in zip(u, cc)]
     # The remaining offset is free where it too points along the line to grey with the matching
     # brightness (a highlight the saturation ratio did not follow: its pixels differ in colour).
     along = -(med[0] * u[0] + med[1] * u[1] + med[2] * u[2])
@@ -233,10 +249,14 @@ def local_chroma_balance(c_ref: list[np.ndarray], c_cur: list[np.ndarray], gains
     free = (along * bright > 0) & (np.abs(along) >= HIGHLIGHT_COS * norm) & \
         (np.abs(bright) >= np.maximum(HIGHLIGHT_LOG_RATIO, HIGHLIGHT_CONSISTENCY * np.abs(along) / tt))
     lim = np.where(free, np.float32(np.inf), np.float32(limit))
-    lam_full = up(lam)
     full = [a * g for a, g in zip(c_ref, gains)]
     grey = (full[0] + full[1] + full[2]) / 3
-    return [grey + lam_full * (a - grey) + up(np.clip(m, -lim, lim)) for a, m in zip(full, med)]
+    small_maps = [lam] + [np.clip(m, -lim, lim) for m in med]
+    if pieces is None or f == 1:
+        lam_full, *offsets = [up(m) for m in small_maps]
+    else:
+        lam_full, *offsets = upsample_within(small_maps, pieces[0], full, [LAMBDA_STEP] + [OFFSET_STEP] * 3)
+    return [grey + lam_full * (a - grey) + o for a, o in zip(full, offsets)]
 
 
 def chroma_difference(c_ref: list[np.ndarray], c_cur: list[np.ndarray], shift_px: int,

@@ -51,6 +51,9 @@ class ChangeConfig:
     ``fine_chroma_sigma`` (its own unit), times ``fine_chroma_weight`` (0: off), and the larger
     kept. ``fine_*``: outlines at a finer scale (same units). ``compare_clipped``: pixels
     clipped in one image only are compared (by colour); off, any clipped pixel is not comparable.
+    ``chroma_materials``: the local colour balance follows a material's edge that both images
+    show, with this many materials (clusters of chromaticity, e.g. 24; 0: off, the default;
+    light.py), each material's medians over ``chroma_material_window`` times ``chroma_balance_px``.
     ``min_area_px``: smallest region (full-res px).
     """
 
@@ -64,6 +67,8 @@ class ChangeConfig:
     chroma_dark_sum: float = 300.0
     chroma_balance_px: float = 41.0
     chroma_balance_max: float = 0.015
+    chroma_materials: int = 0
+    chroma_material_window: float = 3.0
     chroma_dark_power: float = 1.5
     shift_px: int = 1
     scale_percentile: float = 90.0
@@ -119,6 +124,8 @@ class ChangeConfig:
             raise InputError(f"changes: ring_px must be 0..256, got {self.ring_px}")
         if not (1 <= self.noise_brightness_bins <= 16 and 1 <= self.noise_texture_bins <= 16):
             raise InputError("changes: noise_brightness_bins and noise_texture_bins must be 1..16")
+        if not 0 <= self.chroma_materials <= 64 or not self.chroma_material_window >= 1:
+            raise InputError("changes: chroma_materials must be 0..64 and chroma_material_window >= 1")
         if self.work_max_side < 64:
             raise InputError(f"changes: work_max_side must be >= 64, got {self.work_max_side}")
 
@@ -330,7 +337,8 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
             # Gains per region, then a local additive balance: a highlight adds the illuminant's
             # colour and mixed light tints a surface smoothly; a stain is compact.
             c_ref = local_chroma_balance(c_ref, c_cur, gains, s_ref, s_cur, config.chroma_balance_px,
-                                         config.chroma_balance_max)
+                                         config.chroma_balance_max, config.chroma_materials,
+                                         config.chroma_material_window)
         else:
             c_ref = [c * g for c, g in zip(c_ref, gains)]
         # One shift search serves both scales: only the smoothing differs.
