@@ -360,6 +360,7 @@ def test_pair_threshold_follows_the_changed_share():
     assert few.share < 3e-4 and many.share == pytest.approx(0.03, rel=0.15)
     assert few.threshold == pytest.approx(0.5 * np.log(1 / 3e-5), rel=0.1) and few.cap == 10.0
     assert many.threshold == 3.0 < few.threshold
+    assert few.null_rate == pytest.approx(3e-5, rel=1e-6) and many.null_rate > 10 * 3e-5
     off = pair_threshold(_null_with_changes(0.03), ones, **{**args, "cap_many": 10.0})
     assert off.threshold > 4.5
 

@@ -409,7 +409,8 @@ def detect_changes(ref: np.ndarray, cur: np.ndarray, *, H_cur_ref: np.ndarray | 
              "evidence_tail": pt.tail, "evidence_cap": pt.cap, "changed_share": pt.share,
              "evidence_median": pt.median, "evidence_bulk": pt.bulk,
              "flagged_fraction": flagged, "strata": strata.n,
-             "false_discovery_bound": min(1.0, config.false_alarm_rate / flagged) if flagged else None}
+             "null_rate_at_threshold": pt.null_rate,
+             "false_discovery_bound": min(1.0, pt.null_rate / flagged) if flagged else None}
     mm2 = _mm2_per_px(depth_m, K, (h_full, w_full), binary.shape)
     regions = extract_regions(binary, prob, s, H, mm2, reg.confidence)
     full = (w_full, h_full)

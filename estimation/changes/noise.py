@@ -86,7 +86,9 @@ class PairThreshold:
     ``tail``: where the pair's null tail (exponential through the evidence's median and BULK_Q
     percentile) passes ``rate``; ``share``: the estimated changed share of the comparable pixels
     (those beyond the tail at SHARE_RATE less the null's SHARE_RATE, at least 0); ``cap``: the
-    upper bound the share allows; ``threshold``: the tail within [floor, cap]."""
+    upper bound the share allows; ``threshold``: the tail within [floor, cap]; ``null_rate``: the
+    fraction of unchanged pixels the tail says pass ``threshold`` (``rate`` unless floor or cap
+    bound it)."""
 
     threshold: float
     tail: float
@@ -94,6 +96,7 @@ class PairThreshold:
     cap: float
     median: float
     bulk: float
+    null_rate: float
 
 
 def tail_threshold(evidence: np.ndarray, usable: np.ndarray, rate: float) -> tuple[float, float, float]:
@@ -118,7 +121,9 @@ def pair_threshold(evidence: np.ndarray, usable: np.ndarray, rate: float, floor:
     share = max(0.0, float(beyond) - SHARE_RATE)
     w = float(np.clip(np.log(max(share, 1e-9) / share_few) / np.log(share_many / share_few), 0.0, 1.0))
     cap = cap_few if w <= 0.0 else cap_many if w >= 1.0 else float(np.exp((1.0 - w) * np.log(cap_few) + w * np.log(cap_many)))
-    return PairThreshold(float(np.clip(tail, floor, max(floor, cap))), tail, share, cap, m, hi)
+    t = float(np.clip(tail, floor, max(floor, cap)))
+    b = max(hi - m, 1e-6) / np.log(0.5 / (1.0 - BULK_Q / 100.0))
+    return PairThreshold(t, tail, share, cap, m, hi, float(min(1.0, 0.5 * np.exp(-(t - m) / b))))
 
 
 def _exponential_tail(m: np.ndarray | float, hi: np.ndarray | float, rate: float) -> np.ndarray | float:
