@@ -48,9 +48,11 @@ GRAD_NORM_SIGMA = 8.0
 DENSE_MIN_CORRELATION = 0.15
 DENSE_MAX_SHIFT = 0.15
 # RootSIFT for the coarse homography at this working resolution (longest side) and cap: the
-# dense stages refine it, so full-resolution features only cost time (1920x1280: SIFT and
-# matching 3 CPU s at 1920 px / 12000 features, ~0.7 s at 960 / 4000).
-FEATURE_MAX_SIDE = 960
+# dense stages refine it, so finer features only cost time (1920x1280: SIFT and matching 3 CPU s
+# at 1920 px / 12000 features, ~0.7 s at 960 / 4000, ~0.45 s at 720; the refined result is the
+# same at 960 and 720 on benchmarks/register_bench.py's 98 pairs, at 480 ten more pairs lose the
+# feature seed).
+FEATURE_MAX_SIDE = 720
 FEATURE_MAX = 4000
 # Last refinement at the detector's working resolution (detect.WORK_MAX_SIDE, whose shift
 # tolerance is 1 px there): LK of the gradient representation at up to FLOW_POINTS corners
