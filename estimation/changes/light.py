@@ -35,11 +35,10 @@ MIN_SHARE = 0.1
 
 @dataclass(frozen=True)
 class Pieces:
-    """Materials on one grid: ``labels`` (int32, 0..n-1) and, per material, where it takes a
+    """Materials on one grid: ``labels`` (int32, 0..len(centres)-1) and, per material, where it takes a
     median of its own (``enough``, bool; material_pieces)."""
 
     labels: np.ndarray
-    n: int
     centres: np.ndarray                          # n x len(chroma): each material's chromaticity
     enough: list[np.ndarray]
     boxes: list[tuple[int, int, int, int]]      # (y0, y1, x0, x1) of each material's ``enough``
@@ -91,16 +90,15 @@ def material_pieces(chroma: list[np.ndarray], n: int, window: int, min_share: fl
     x = np.stack([c.ravel() for c in chroma], axis=1).astype(np.float32)
     centres = _kmeans(x, n)
     labels = _nearest(x, centres).reshape(h, w)
-    n = centres.shape[0]
     enough, boxes = [], []
-    for j in range(n):
+    for j in range(centres.shape[0]):
         mine = (labels == j).astype(np.float32)
         share = cv2.boxFilter(mine, -1, (window, window), borderType=cv2.BORDER_REFLECT)
         e = (mine > 0) & (share >= min_share)
         ys, xs = np.nonzero(e.any(1))[0], np.nonzero(e.any(0))[0]
         enough.append(e)
         boxes.append((int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1) if ys.size else (0, 0, 0, 0))
-    return Pieces(labels, n, centres, enough, boxes)
+    return Pieces(labels, centres, enough, boxes)
 
 
 def _own_median(q: np.ndarray, plain: np.ndarray, k: int, pieces: Pieces) -> np.ndarray:

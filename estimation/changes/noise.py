@@ -99,11 +99,17 @@ class PairThreshold:
     null_rate: float
 
 
+def _bulk(evidence: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The usable evidence's regular subsample with its median and BULK_Q percentile."""
+    es = sample(evidence)[sample(usable)]
+    m, hi = (float(v) for v in np.percentile(es, [50.0, BULK_Q]))
+    return es, m, hi
+
+
 def tail_threshold(evidence: np.ndarray, usable: np.ndarray, rate: float) -> tuple[float, float, float]:
     """Threshold that a fraction ``rate`` of unchanged pixels passes, with the bulk's (median, BULK_Q
     percentile): an exponential tail P(E > t) = 0.5 exp(-(t - m) / b) through both."""
-    es = sample(evidence)[sample(usable)]
-    m, hi = (float(v) for v in np.percentile(es, [50.0, BULK_Q]))
+    _, m, hi = _bulk(evidence, usable)
     return float(_exponential_tail(m, hi, rate)), m, hi
 
 
@@ -115,22 +121,25 @@ def pair_threshold(evidence: np.ndarray, usable: np.ndarray, rate: float, floor:
 
     Precision is 1 - the false discovery rate, about (rate) / (rate + recall x share): a pair with a
     few small changes needs the far tail's rate, one with many can afford the bulk's."""
-    tail, m, hi = tail_threshold(evidence, usable, rate)
-    es = np.sort(sample(evidence)[sample(usable)])
-    beyond = (es.size - np.searchsorted(es, float(_exponential_tail(m, hi, SHARE_RATE)), side="right")) / max(1, es.size)
+    es, m, hi = _bulk(evidence, usable)                  # sampled once for the tail and the share
+    tail = float(_exponential_tail(m, hi, rate))
+    beyond = np.count_nonzero(es > float(_exponential_tail(m, hi, SHARE_RATE))) / max(1, es.size)
     share = max(0.0, float(beyond) - SHARE_RATE)
     w = float(np.clip(np.log(max(share, 1e-9) / share_few) / np.log(share_many / share_few), 0.0, 1.0))
     cap = cap_few if w <= 0.0 else cap_many if w >= 1.0 else float(np.exp((1.0 - w) * np.log(cap_few) + w * np.log(cap_many)))
     t = float(np.clip(tail, floor, max(floor, cap)))
-    b = max(hi - m, 1e-6) / np.log(0.5 / (1.0 - BULK_Q / 100.0))
-    return PairThreshold(t, tail, share, cap, m, hi, float(min(1.0, 0.5 * np.exp(-(t - m) / b))))
+    return PairThreshold(t, tail, share, cap, m, hi, float(min(1.0, 0.5 * np.exp(-(t - m) / _tail_scale(m, hi)))))
+
+
+def _tail_scale(m: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray | float:
+    """The scale b of the exponential tail P(E > t) = 0.5 exp(-(t - m) / b) through the median
+    ``m`` and the BULK_Q percentile ``hi``."""
+    return np.maximum(np.asarray(hi) - m, 1e-6) / np.log(0.5 / (1.0 - BULK_Q / 100.0))
 
 
 def _exponential_tail(m: np.ndarray | float, hi: np.ndarray | float, rate: float) -> np.ndarray | float:
-    """The threshold at ``rate`` of the exponential tail through the median ``m`` and the BULK_Q
-    percentile ``hi``."""
-    b = np.maximum(np.asarray(hi) - m, 1e-6) / np.log(0.5 / (1.0 - BULK_Q / 100.0))
-    return m + b * np.log(0.5 / rate)
+    """The threshold at ``rate`` of that tail."""
+    return m + _tail_scale(m, hi) * np.log(0.5 / rate)
 
 
 def ring_test(binary: np.ndarray, evidence: np.ndarray, comparable: np.ndarray, rate: float, t_pair: float,
