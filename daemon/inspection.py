@@ -515,6 +515,7 @@ def _bracketed(rig: Rig, site: str, image: np.ndarray, positions: dict[str, floa
     if clipped <= config.bracket_clipped_frac:
         return image, None
     shorts: list[Frame] = []
+    short_clipped: list[float] = []          # clipped_fraction of each short one, as taken
     t0, wall0 = rig.elapsed_seconds(), time.perf_counter()
 
     def done(out: np.ndarray, fused: dict | None, why_not: str) -> tuple[np.ndarray, Bracket]:
@@ -523,7 +524,7 @@ def _bracketed(rig: Rig, site: str, image: np.ndarray, positions: dict[str, floa
         first = shorts[0] if shorts else None
         scale = 0.0 if first is None else float(first.meta.get("exposure_scale", BRACKET_STEP))
         long_s = first.exposure_s / scale if first is not None and scale > 0 else 0.0
-        b = Bracket((long_s, *(f.exposure_s for f in shorts)), (clipped, *(clipped_fraction(f.image) for f in shorts)),
+        b = Bracket((long_s, *(f.exposure_s for f in shorts)), (clipped, *short_clipped),
                     spent, fused, why_not)
         if why_not:
             log.warning("change map of %s: %.1f %% of the %s image clips; not bracketed (%s)", site,
@@ -539,7 +540,8 @@ def _bracketed(rig: Rig, site: str, image: np.ndarray, positions: dict[str, floa
                 return done(image, None, "aborted")
             shorts.append(rig.capture_exposure(scale, timeout=config.capture_timeout_s))
             observer.on_frame(f"{what}-bracket", shorts[-1])
-            if clipped_fraction(shorts[-1].image) <= config.bracket_clipped_frac or \
+            short_clipped.append(clipped_fraction(shorts[-1].image))
+            if short_clipped[-1] <= config.bracket_clipped_frac or \
                     scale * BRACKET_STEP < BRACKET_MIN_SCALE:
                 break
             scale *= BRACKET_STEP

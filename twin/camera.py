@@ -73,7 +73,7 @@ class TwinFrameSource(FrameSource):
                 return
             count, T_world_cam, epoch, scale = job
             try:
-                if scale != 1.0 and self._render_at_exposure is not None:
+                if scale != 1.0:              # only set_exposure_scale, which needs the renderer, changes it
                     image = self._render_at_exposure(T_world_cam, epoch, count + self._seed_offset, scale)
                 else:
                     image = self._render(T_world_cam, epoch, count + self._seed_offset)

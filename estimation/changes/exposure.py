@@ -196,5 +196,5 @@ def fuse_exposures(long: np.ndarray, short: np.ndarray) -> FusedExposure:
     scale = min(1.0, (SATURATED - 1) / peak) if peak > 0 else 1.0
     out = np.clip(np.rint(F * np.float32(scale)), 0, SATURATED - 1).astype(np.uint8)
     out[lost] = 255
-    return FusedExposure(out, fit, scale, float((w < 1.0).mean()), float(clipped_mask(long).mean()),
+    return FusedExposure(out, fit, scale, float((w < 1.0).mean()), float((top >= SATURATED).mean()),
                          float(lost.mean()))
