@@ -33,6 +33,7 @@ change_bench.md and .json (change_bench_TAG.* with --tag) and change_bench_fgcd.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import sys
@@ -47,17 +48,20 @@ sys.path.insert(0, str(REPO))
 RESULTS = REPO / "benchmarks" / "results"
 TUNE_GROUPS = ("Db-1", "Db-2")
 VALIDATION_GROUPS = ("Db-3", "Db-4", "Db-5")
-# The package's folders (setup.py's LAYERS): --time compiles their bytecode first.
-LAYERS = ("estimation", "fileio", "drivers", "firmware_protocols", "daemon", "twin")
+
 # A pixel of the true change mask differs by more than this (8-bit levels, any channel) between
 # the renders with and without the changes (same pose, light and noise: only the change differs).
 TRUTH_LEVEL = 3
 MIN_CHANGE_PX = 3.0
-# What the sensor can show (the detector's DARK and SATURATED levels): --diagnose scores a second
-# truth without the changed pixels outside it in either render.
-DARK_LEVEL = 8
-SATURATED_LEVEL = 250
 MARGIN_PX = 2
+
+
+def package_folders() -> tuple[str, ...]:
+    """The package's folders as setup.py lists them (its LAYERS: the one owner of that list)."""
+    for node in ast.parse((REPO / "setup.py").read_text()).body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "LAYERS" for t in node.targets):
+            return tuple(ast.literal_eval(node.value))
+    raise SystemExit("setup.py: no LAYERS")
 
 
 def fgcd_dir() -> Path:
@@ -373,10 +377,12 @@ def diagnose_twin(rig, result, recorded: dict, T_world_ref, seed: int) -> dict:
     # A change the sensor cannot show (clipped, or in a shadow core below DARK in either render)
     # is not scored (neither found nor missed), as the small changes' margin; a change mostly
     # hidden is left out whole.
+    from acr.estimation.changes.detect import DARK, SATURATED      # what the sensor can show
+
     def shown(img):
         g = img if img.ndim == 2 else img.mean(axis=2)
         top = img if img.ndim == 2 else img.max(axis=2)
-        return (g >= DARK_LEVEL) & (top < SATURATED_LEVEL)
+        return (g >= DARK) & (top < SATURATED)
     hidden = truth & ~(shown(a) & shown(b))
     out["changes_shown_fraction"] = float(1.0 - hidden.sum() / max(1, truth.sum()))
     kw_o = {**kw, "dense_warp": oracle_dense_warp(renderer, intr, T_world_ref, T_cur)}
@@ -521,7 +527,7 @@ def run_time(repeat: int) -> list[dict]:
         # The command as installed: pip writes the package's bytecode at install; an editable
         # tree under PYTHONDONTWRITEBYTECODE=1 (this machine) would compile ~25 modules at every
         # start (~0.2 CPU s). Written into the tree's git-ignored __pycache__ folders.
-        for layer in LAYERS:
+        for layer in package_folders():
             compileall.compile_dir(str(REPO / layer), quiet=1)
         with tempfile.TemporaryDirectory() as tmp:
             cv2.imwrite(f"{tmp}/ref.png", ref)
